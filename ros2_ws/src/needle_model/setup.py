@@ -1,0 +1,27 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'needle_model'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Needle steering developers',
+    maintainer_email='needle-steering@example.org',
+    description='Mechanics-based needle steering model and predictor node.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'predictor = needle_model.predictor_node:main',
+        ],
+    },
+)

@@ -1,0 +1,22 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>needle_mpc</name>
+  <version>0.1.0</version>
+  <description>Nonlinear model predictive control of bevel rotation depths with delay compensation (Khadem et al. 2016, Sec. 6): the paper's simulated annealing and an exact superposition solver.</description>
+  <maintainer email="needle-steering@example.org">Needle steering developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>needle_model</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

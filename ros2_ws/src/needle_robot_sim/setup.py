@@ -1,0 +1,29 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'needle_robot_sim'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Needle steering developers',
+    maintainer_email='needle-steering@example.org',
+    description='Robot driver, needle-tissue plant and ultrasound simulator.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'robot_driver = needle_robot_sim.robot_driver_node:main',
+            'plant = needle_robot_sim.plant_node:main',
+            'us_sim = needle_robot_sim.us_sim_node:main',
+        ],
+    },
+)

@@ -1,0 +1,123 @@
+"""
+Shared pytest fixtures: ROS isolation for in-process node tests.
+
+Every test process claims its own ROS domain id (a localhost TCP port held for the life of the
+process, the domain_coordinator idea), discovery is restricted to localhost, each test gets a
+private rclpy ``Context``, and executors are shut down in teardown so no spinning thread
+survives interpreter exit.
+"""
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from typing import Callable, Iterator
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+for _pkg in ('needle_model', 'needle_tracking', 'needle_mpc', 'needle_robot_sim'):
+    _src = os.path.join(ROOT, 'ros2_ws', 'src', _pkg)
+    if _src not in sys.path:
+        sys.path.insert(0, _src)
+sys.path.insert(0, os.path.join(ROOT, 'scripts'))
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+os.environ.setdefault('RCUTILS_LOGGING_BUFFERED_STREAM', '1')
+
+_DOMAIN_PORT_BASE = 22119  # same base port as ament's domain_coordinator
+_domain_lock: socket.socket | None = None
+
+
+def _claim_domain_id() -> int:
+    """Claim a ROS domain id no other local process holds (1..101), by binding a port."""
+    global _domain_lock
+    start = 1 + os.getpid() % 101
+    for k in range(101):
+        did = 1 + (start + k - 1) % 101
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            sock.bind(('127.0.0.1', _DOMAIN_PORT_BASE + did))
+        except OSError:
+            sock.close()
+            continue
+        _domain_lock = sock
+        return did
+    raise RuntimeError('no free ROS domain id on this machine (1..101 all claimed)')
+
+
+DOMAIN_ID = _claim_domain_id()
+os.environ['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
+
+
+@pytest.fixture(scope='session')
+def ros_domain_id() -> int:
+    return DOMAIN_ID
+
+
+@pytest.fixture
+def ros_context(ros_domain_id: int) -> Iterator[object]:
+    """Give a private, initialised rclpy Context; shut it down afterwards."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain_id)
+    try:
+        yield ctx
+    finally:
+        rclpy.try_shutdown(context=ctx)
+        ctx.destroy()
+
+
+@pytest.fixture
+def executor(ros_context: object) -> Iterator[object]:
+    """Give a SingleThreadedExecutor on the private context; its nodes are destroyed after."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = SingleThreadedExecutor(context=ros_context)
+    try:
+        yield ex
+    finally:
+        nodes = list(ex.get_nodes())
+        ex.shutdown(timeout_sec=2.0)
+        for node in nodes:
+            node.destroy_node()
+
+
+def spin_until(executor: object, condition: Callable[[], bool], timeout: float = 10.0,
+               step: float = 0.02) -> bool:
+    """Spin ``executor`` until ``condition()`` is true or ``timeout`` seconds pass."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        executor.spin_once(timeout_sec=step)
+    return bool(condition())
+
+
+def wait_for_subscribers(executor: object, publisher: object, count: int = 1,
+                         timeout: float = 10.0) -> bool:
+    """Spin until ``publisher`` has matched ``count`` subscriptions (never a fixed sleep)."""
+    return spin_until(executor, lambda: publisher.get_subscription_count() >= count, timeout)
+
+
+def wait_for_publishers(executor: object, subscription: object, count: int = 1,
+                        timeout: float = 10.0) -> bool:
+    """Spin until ``subscription`` has matched ``count`` publishers."""
+    return spin_until(executor, lambda: subscription.get_publisher_count() >= count, timeout)
+
+
+@pytest.fixture(scope='session', autouse=True)
+def _clean_fastdds_shm() -> Iterator[None]:
+    """Remove Fast DDS shared-memory segments left by killed processes, before and after."""
+    def clean() -> None:
+        try:
+            subprocess.run(['fastdds', 'shm', 'clean'], capture_output=True, timeout=20)
+        except (OSError, subprocess.SubprocessError):
+            pass
+    clean()
+    yield
+    clean()
