@@ -1,0 +1,572 @@
+"""
+Mechanics-based needle steering model (Khadem et al. 2016, Sec. 4), Galerkin-reduced.
+
+Physics (eqs. 1, 5-9, 14): the needle is an Euler-Bernoulli cantilever of length l clamped at
+its base (x = 0) in a frame moving with the insertion speed V; at depth d the last d metres are
+in tissue.  The bevel's cutting force has a transverse component Q at the tip and an axial
+component P; both act in the tip's own frame (a follower load, which is what the paper's
+Galerkin term R_ij = P int W_j'' W_i expresses).  The tissue is a Kelvin-Voigt foundation whose
+springs are anchored on the cutting path CP(X) (the tip's deflection when it passed depth X):
+
+    EI w'''' + rho A w_tt + P w'' = s(d) Q delta_l - [Ks (w - CP(X)) + Cs w_t] H_inserted
+
+The restoring sign of the tissue term is the physical one (the paper writes the force on the
+right-hand side without its sign).  ``s(d) = +/-1`` is the bevel direction, flipped by each
+180-degree rotation.  The cutting forces build up linearly while the bevel (length D/tan(alpha))
+enters the tissue; without this the model's start is log-singular.
+
+Reduction (eqs. 10-20): ``w = eta + lambda(x) w0`` with ``lambda = (x/l)^2`` and
+``eta = sum_i phi_i W_i`` over n clamped-free modes.  The measured tip deflection w0 at depth d0
+enters through lambda; the measured cutting path CP over [0, d0] anchors the initial tissue
+springs (eq. 6, phase 1) and the tip's own path beyond d0 anchors the rest (eq. 7, phase 2).
+
+Numerics: depth steps of ``step_m``, BDF2 in time (L-stable: the undamped part of the needle
+outside the tissue is quasi-static, the inertia term is orders of magnitude below the others at
+these time scales), and the cutting-path memory integral evaluated by the trapezoidal rule on
+the step grid.  Because W_i(l - s) is a sum of cos, sin, exp(-b s) and exp(b s), that integral is
+carried by 4n recursive accumulators, so each step is a fixed linear map of an augmented state
+``z = [phi, phi_prev, J, CP_last, w0]``.  The maps are assembled for all steps at once; a
+prediction is then a chain of small mat-vecs, a batch a chain of mat-mats, and the response to
+the bevel-sign input is exactly linear (``transfer`` gives it as a matrix).
+"""
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+import math
+from typing import Callable, Optional, Sequence, Union
+
+import numpy as np
+from scipy.integrate import cumulative_simpson, simpson
+
+from .modes import kernel_basis, kernel_shift, ModeSet
+from .params import NeedleParams
+
+CuttingPath = Union[None, Callable[[np.ndarray], np.ndarray], tuple[Sequence[float],
+                                                                     Sequence[float]]]
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """
+    Numerical and modelling options of the mechanics model.
+
+    n_modes : number of clamped-free modes (paper: 4).
+    step_m : insertion-depth step of the time integration [m].
+    bevel_ramp : ramp the cutting forces over the bevel length at the entry (see module doc).
+    axial_load : 'follower' (the paper's P w'' term; the force turns with the tip) or 'fixed'
+        (a conservative axial load of fixed direction, for comparison with the classical
+        buckling-corrected cantilever).
+    reinit : how the needle shape is initialised from (d0, w0, CP): 'equilibrium' (the needle
+        at rest in its channel, tip at w0: a static solve) or 'paper' (eta = 0, the shape
+        lambda(x) w0 of eq. 10 alone).
+    """
+
+    n_modes: int = 4
+    step_m: float = 5e-4
+    bevel_ramp: bool = True
+    axial_load: str = 'follower'
+    reinit: str = 'equilibrium'
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n_modes, bool) or not isinstance(self.n_modes, int) \
+                or not 1 <= self.n_modes <= 24:
+            raise ValueError(f'n_modes must be an integer in [1, 24], got {self.n_modes!r}')
+        if not (isinstance(self.step_m, (int, float)) and math.isfinite(self.step_m)
+                and 1e-6 <= self.step_m <= 5e-3):
+            raise ValueError(f'step_m must be in [1e-6, 5e-3] m, got {self.step_m!r}')
+        if self.axial_load not in ('follower', 'fixed'):
+            raise ValueError(f"axial_load must be 'follower' or 'fixed', got {self.axial_load!r}")
+        if self.reinit not in ('equilibrium', 'paper'):
+            raise ValueError(f"reinit must be 'equilibrium' or 'paper', got {self.reinit!r}")
+
+
+@dataclass(frozen=True)
+class NeedleState:
+    """
+    Model state at an insertion depth: enough to continue a prediction exactly.
+
+    depth_m : insertion depth d0 [m].
+    w0_m : the lambda-shift amplitude (the measured tip deflection at re-initialisation) [m].
+    phi, phi_prev : modal coordinates now and one step earlier, shape (n,) [m].
+    cp_depth_m, cp_m : cutting-path nodes (ascending depths from 0 to d0, last = d0) and the
+        tissue-frame deflection there [m].
+    bevel_sign : +1 before any rotation (bending toward +y), -1 after an odd number.
+    """
+
+    depth_m: float
+    w0_m: float
+    phi: np.ndarray
+    phi_prev: np.ndarray
+    cp_depth_m: np.ndarray
+    cp_m: np.ndarray
+    bevel_sign: int = 1
+
+    @property
+    def tip_m(self) -> float:
+        return float(self.w0_m + np.sum(self.phi))
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """
+    Predicted insertion from a state.
+
+    depth_m : (N+1,) depth grid [m]; tip_m : (N+1,) tip deflection [m]; phi : (N+1, n);
+    sign : (N,) mean bevel sign on each step; states can be continued with ``state_at``.
+    """
+
+    depth_m: np.ndarray
+    tip_m: np.ndarray
+    phi: np.ndarray
+    sign: np.ndarray
+    w0_m: float
+    model: 'MechanicsModel' = field(repr=False)
+    start: NeedleState = field(repr=False)
+
+    @property
+    def final_tip_m(self) -> float:
+        return float(self.tip_m[-1])
+
+    def index_of(self, depth_m: float) -> int:
+        k = int(np.argmin(np.abs(self.depth_m - depth_m)))
+        if abs(self.depth_m[k] - depth_m) > 1e-9 + 1e-6 * self.model.options.step_m:
+            raise ValueError(f'depth {depth_m} m is not a node of this prediction\'s grid')
+        return k
+
+    def state_at(self, depth_m: float) -> NeedleState:
+        """The model state at a grid depth, to continue the prediction from there."""
+        k = self.index_of(depth_m)
+        st = self.start
+        d = self.depth_m[: k + 1]
+        cp_d = np.concatenate([st.cp_depth_m[:-1], d])
+        cp = np.concatenate([st.cp_m[:-1], self.tip_m[: k + 1]])
+        flips = int(np.sum(np.diff(np.sign(self.sign[:k])) != 0)) if k > 0 else 0
+        sign_now = int(np.sign(self.sign[k - 1])) if k > 0 else st.bevel_sign
+        del flips
+        return NeedleState(depth_m=float(self.depth_m[k]), w0_m=self.w0_m,
+                           phi=self.phi[k].copy(),
+                           phi_prev=self.phi[k - 1].copy() if k > 0 else st.phi_prev.copy(),
+                           cp_depth_m=cp_d, cp_m=cp, bevel_sign=sign_now or st.bevel_sign)
+
+    def shape_at(self, depth_m: float, points: int = 201) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Needle shape at a grid depth.
+
+        Returns
+        -------
+        X : (points,) tissue depth coordinate of needle points [m] (negative: outside tissue,
+            between the clamp and the entry point); the last is the tip, X = depth.
+        w : (points,) deflection [m].
+        """
+        k = self.index_of(depth_m)
+        return self.model.shape(self.phi[k], self.w0_m, float(self.depth_m[k]), points)
+
+
+def _sign_average(depths: np.ndarray, rotations: Sequence[float], s0: int) -> np.ndarray:
+    """Mean bevel sign over each step [depths[k], depths[k+1]] for the given flip depths."""
+    r = np.sort(np.asarray([x for x in rotations], dtype=float))
+    d0, d1 = depths[0], depths[-1]
+    r = r[(r > d0) & (r < d1)]
+    # cumulative integral of s over depth, piecewise linear with breakpoints at the flips
+    bp = np.concatenate([[d0], r, [d1]])
+    seg_sign = s0 * (-1.0) ** np.arange(bp.size - 1)
+    f_bp = np.concatenate([[0.0], np.cumsum(seg_sign * np.diff(bp))])
+    f = np.interp(depths, bp, f_bp)
+    return np.diff(f) / np.diff(depths)
+
+
+class MechanicsModel:
+    """
+    The Galerkin-reduced needle steering model.
+
+    Examples
+    --------
+    >>> m = MechanicsModel()
+    >>> p = m.predict(None, depth_end_m=0.135, speed_mps=0.005, rotations_m=[0.04, 0.08])
+    >>> p.final_tip_m  # doctest: +SKIP
+    """
+
+    name = 'mechanics'
+
+    def __init__(self, params: Optional[NeedleParams] = None,
+                 options: Optional[ModelOptions] = None) -> None:
+        self.params = params if params is not None else NeedleParams()
+        self.options = options if options is not None else ModelOptions()
+        self.modes = ModeSet(self.options.n_modes, self.params.length_m)
+        self._precompute()
+
+    # ------------------------------------------------------------------ assembly
+    def _precompute(self) -> None:
+        p, n, ell = self.params, self.options.n_modes, self.params.length_m
+        # fine grid in s = distance behind the tip, for depth-dependent integrals
+        npts = 4001 + 200 * n
+        s = np.linspace(0.0, ell, npts)
+        x = ell - s
+        W = self.modes.w(x)
+        lam = (x / ell) ** 2
+        self._s_grid = s
+        # A(d) = int_{l-d}^{l} W_i W_j dx, a(d) = int lambda W_i: cumulative in s
+        prod = (W[:, :, None] * W[:, None, :]).reshape(npts, n * n)
+        self._A_tab = np.concatenate(
+            [np.zeros((1, n * n)), cumulative_simpson(prod, x=s, axis=0)]).reshape(npts, n, n)
+        self._a_tab = np.concatenate(
+            [np.zeros((1, n)), cumulative_simpson(lam[:, None] * W, x=s, axis=0)])
+        xs = np.linspace(0.0, ell, npts)
+        Wx, W1, W2 = self.modes.w(xs), self.modes.w(xs, 1), self.modes.w(xs, 2)
+        lx, l1, l2 = (xs / ell) ** 2, 2 * xs / ell ** 2, np.full_like(xs, 2 / ell ** 2)
+        integ = lambda f: simpson(f, x=xs, axis=0)  # noqa: E731
+        b4 = self.modes.b ** 4
+        self.M = p.rho_a_kg_m * integ(Wx[:, :, None] * Wx[:, None, :])
+        self.K = p.ei_nm2 * b4[None, :] * integ(Wx[:, :, None] * Wx[:, None, :])  # strong form
+        self.K = 0.5 * (self.K + self.K.T)
+        self.K_lam = p.ei_nm2 * integ(l2[:, None] * W2)  # weak form: the tip moment of lambda
+        if self.options.axial_load == 'follower':
+            self.R1 = integ(Wx[:, :, None] * W2[:, None, :])  # per newton of P: int W_j'' W_i
+            self.R1_lam = integ(l2[:, None] * Wx)
+        else:
+            self.R1 = -integ(W1[:, :, None] * W1[:, None, :])  # -int W_i' W_j'
+            self.R1_lam = -integ(l1[:, None] * W1)
+        del lx
+        self.coef, self.b = self.modes.tip_kernel()
+
+    def A(self, d: np.ndarray) -> np.ndarray:
+        """int over the inserted part of W_i W_j, for depths d: (len(d), n, n)."""
+        d = np.atleast_1d(np.asarray(d, dtype=float))
+        idx = np.clip(d / self.params.length_m * (self._s_grid.size - 1), 0,
+                      self._s_grid.size - 1)
+        i0 = np.minimum(idx.astype(int), self._s_grid.size - 2)
+        t = (idx - i0)[:, None, None]
+        return (1 - t) * self._A_tab[i0] + t * self._A_tab[i0 + 1]
+
+    def a_lam(self, d: np.ndarray) -> np.ndarray:
+        d = np.atleast_1d(np.asarray(d, dtype=float))
+        idx = np.clip(d / self.params.length_m * (self._s_grid.size - 1), 0,
+                      self._s_grid.size - 1)
+        i0 = np.minimum(idx.astype(int), self._s_grid.size - 2)
+        t = (idx - i0)[:, None]
+        return (1 - t) * self._a_tab[i0] + t * self._a_tab[i0 + 1]
+
+    def ramp(self, d: np.ndarray) -> np.ndarray:
+        """Fraction of the cutting forces developed at depth d (bevel entering the tissue)."""
+        d = np.asarray(d, dtype=float)
+        if not self.options.bevel_ramp:
+            return np.ones_like(d)
+        return np.clip(d / self.params.bevel_length_m, 0.0, 1.0)
+
+    def grid(self, depth_start_m: float, depth_end_m: float) -> np.ndarray:
+        span = depth_end_m - depth_start_m
+        nsteps = max(1, int(math.ceil(span / self.options.step_m - 1e-9)))
+        return depth_start_m + span * np.arange(nsteps + 1) / nsteps
+
+    @property
+    def dim(self) -> int:
+        return 6 * self.options.n_modes + 2
+
+    def transitions(self, depths: np.ndarray, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Step maps of the augmented state for a depth grid (cached per grid and speed).
+
+        Returns
+        -------
+        Phi : (N, D, D) and Gam : (N, D): z[k+1] = Phi[k] z[k] + Gam[k] * sign[k].
+        """
+        key = (float(depths[0]), float(depths[-1]), depths.size, float(speed_mps))
+        return self._transitions_cached(key)
+
+    @lru_cache(maxsize=64)  # noqa: B019  (one cache per model instance via self in the key)
+    def _transitions_cached(self, key: tuple) -> tuple[np.ndarray, np.ndarray]:
+        d_start, d_end, npts, speed = key
+        depths = d_start + (d_end - d_start) * np.arange(npts) / (npts - 1)
+        p, n = self.params, self.options.n_modes
+        N = npts - 1
+        h = (d_end - d_start) / N  # depth step
+        dt = h / speed
+        d1 = depths[1:]
+        A1 = self.A(d1)  # (N, n, n)
+        rho = self.ramp(d1)  # (N,)
+        C = p.cs_ns_m2 * A1
+        Kt = self.K[None] + (rho * p.p_n)[:, None, None] * self.R1[None] + p.ks_n_m2 * A1
+        e0 = kernel_basis(self.b, np.array([0.0]))[0]  # (4n,)
+        eh = kernel_basis(self.b, np.array([h]))[0]
+        Lam = kernel_shift(self.b, h)
+        ones = np.ones(n)
+        ksc = p.ks_n_m2 * self.coef  # (n, 4n)
+        lhs = 1.5 / dt * C + Kt - 0.5 * h * (ksc @ e0)[None, :, None] * ones[None, None, :]
+        S = np.linalg.inv(lhs)  # (N, n, n)
+        D = self.dim
+        iphi, iprev = slice(0, n), slice(n, 2 * n)
+        iJ, icp, iw0 = slice(2 * n, 6 * n), 6 * n, 6 * n + 1
+        # right-hand side as a linear map of z: rhs = B z + g * sign
+        B = np.zeros((N, n, D))
+        B[:, :, iphi] = 2.0 / dt * C
+        B[:, :, iprev] = -0.5 / dt * C
+        B[:, :, iJ] = (ksc @ Lam)[None]
+        B[:, :, icp] = (0.5 * h * ksc @ eh)[None]
+        w0col = (-self.K_lam[None] - (rho * p.p_n)[:, None] * self.R1_lam[None]
+                 - p.ks_n_m2 * self.a_lam(d1) + 0.5 * h * (ksc @ e0)[None])
+        B[:, :, iw0] = w0col
+        g = (p.q_n * rho)[:, None] * ones[None]  # (N, n)
+        Phi = np.zeros((N, D, D))
+        Gam = np.zeros((N, D))
+        Phi[:, iphi, :] = S @ B
+        Gam[:, iphi] = np.einsum('kij,kj->ki', S, g)
+        Phi[:, iprev, iphi] = np.eye(n)[None]
+        # CP_new = 1' phi_new + w0
+        cp_row = ones @ Phi[:, iphi, :]  # (N, D)
+        cp_row[:, iw0] += 1.0
+        cp_g = Gam[:, iphi] @ ones
+        Phi[:, icp, :] = cp_row
+        Gam[:, icp] = cp_g
+        # J_new = Lam J + h/2 eh CP + h/2 e0 CP_new
+        Phi[:, iJ, iJ] = Lam[None]
+        Phi[:, iJ, icp] += 0.5 * h * eh[None]
+        Phi[:, iJ, :] += 0.5 * h * e0[None, :, None] * cp_row[:, None, :]
+        Gam[:, iJ] = 0.5 * h * e0[None] * cp_g[:, None]
+        Phi[:, iw0, iw0] = 1.0
+        Phi.setflags(write=False)
+        Gam.setflags(write=False)
+        return Phi, Gam
+
+    # ------------------------------------------------------------------ states
+    def initial_state(self, depth_m: float = 0.0, tip_m: float = 0.0,
+                      cutting_path: CuttingPath = None, bevel_sign: int = 1,
+                      speed_mps: float = 0.002) -> NeedleState:
+        """
+        State from image feedback: insertion depth d0, measured tip deflection w0, cutting path.
+
+        Parameters
+        ----------
+        depth_m : d0 [m], 0 <= d0 < l.
+        tip_m : measured tip deflection w0 at d0 [m].
+        cutting_path : None (a straight path from the entry to w0), a callable CP(X) [m] of
+            depth X [m], or (depths, deflections) samples; it is resampled on the step grid
+            and its last node is set to w0 (the tip is where it cuts).
+        bevel_sign : +1 or -1, the current bevel direction.
+        speed_mps : used by reinit='equilibrium' only to place the previous step.
+        """
+        for name, v in (('depth_m', depth_m), ('tip_m', tip_m), ('speed_mps', speed_mps)):
+            if not math.isfinite(float(v)):
+                raise ValueError(f'{name} must be finite, got {v!r}')
+        if not 0.0 <= depth_m < self.params.length_m:
+            raise ValueError(f'depth_m must be in [0, {self.params.length_m}) m, got {depth_m}')
+        if bevel_sign not in (1, -1):
+            raise ValueError(f'bevel_sign must be +1 or -1, got {bevel_sign!r}')
+        n = self.options.n_modes
+        h = self.options.step_m
+        if depth_m <= 0.0:
+            return NeedleState(0.0, 0.0, np.zeros(n), np.zeros(n), np.array([0.0]),
+                               np.array([0.0]), bevel_sign)
+        k = int(math.floor(depth_m / h + 1e-9))
+        nodes = depth_m - h * np.arange(k + 1)[::-1]
+        if nodes[0] > 1e-12:
+            nodes = np.concatenate([[0.0], nodes])
+        cp = self._eval_cp(cutting_path, nodes, depth_m, tip_m)
+        w0 = float(tip_m)
+        if self.options.reinit == 'paper':
+            phi = np.zeros(n)
+        else:
+            phi = self._equilibrium_phi(depth_m, w0, nodes, cp, bevel_sign)
+        return NeedleState(float(depth_m), w0, phi, phi.copy(), nodes, cp, bevel_sign)
+
+    @staticmethod
+    def _eval_cp(cutting_path: CuttingPath, nodes: np.ndarray, d0: float,
+                 w0: float) -> np.ndarray:
+        if cutting_path is None:
+            cp = w0 * nodes / d0
+        elif callable(cutting_path):
+            cp = np.asarray(cutting_path(nodes), dtype=float).reshape(-1)
+            if cp.shape != nodes.shape:
+                raise ValueError('cutting_path callable must return one value per depth')
+        else:
+            xs, ys = (np.asarray(a, dtype=float).reshape(-1) for a in cutting_path)
+            if xs.size == 0 or xs.size != ys.size:
+                raise ValueError('cutting_path samples must be two equal-length, non-empty '
+                                 'sequences (depths, deflections)')
+            if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(ys))):
+                raise ValueError('cutting_path samples contain NaN or infinite values')
+            order = np.argsort(xs)
+            cp = np.interp(nodes, xs[order], ys[order])
+        if not np.all(np.isfinite(cp)):
+            raise ValueError('cutting_path evaluates to NaN or infinite values')
+        cp = cp.copy()
+        cp[-1] = w0
+        return cp
+
+    def _history_J(self, nodes: np.ndarray, cp: np.ndarray, d0: float) -> np.ndarray:
+        """Trapezoid-weighted memory accumulators of a cutting-path history at depth d0."""
+        if nodes.size < 2:
+            return np.zeros(4 * self.options.n_modes)
+        w = np.zeros(nodes.size)
+        dx = np.diff(nodes)
+        w[:-1] += 0.5 * dx
+        w[1:] += 0.5 * dx
+        return (w * cp) @ kernel_basis(self.b, d0 - nodes)
+
+    def _equilibrium_phi(self, d0: float, w0: float, nodes: np.ndarray, cp: np.ndarray,
+                         s0: int) -> np.ndarray:
+        """Static needle shape in its channel with the tip held at w0 (Lagrange multiplier)."""
+        p, n = self.params, self.options.n_modes
+        A = self.A(np.array([d0]))[0]
+        rho = float(self.ramp(np.array([d0])))
+        Kt = self.K + rho * p.p_n * self.R1 + p.ks_n_m2 * A
+        J = self._history_J(nodes, cp, d0)
+        rhs = (s0 * p.q_n * rho * np.ones(n) + p.ks_n_m2 * self.coef @ J
+               - w0 * (self.K_lam + rho * p.p_n * self.R1_lam + p.ks_n_m2 * self.a_lam(
+                   np.array([d0]))[0]))
+        # [Kt 1; 1' 0] [phi; mu] = [rhs; 0]  (eta(l) = 0, i.e. the tip at w0)
+        big = np.zeros((n + 1, n + 1))
+        big[:n, :n] = Kt
+        big[:n, n] = 1.0
+        big[n, :n] = 1.0
+        sol = np.linalg.solve(big, np.concatenate([rhs, [0.0]]))
+        return sol[:n]
+
+    def pack(self, state: NeedleState) -> np.ndarray:
+        n = self.options.n_modes
+        if state.phi.shape != (n,):
+            raise ValueError(f'state has {state.phi.shape} modal coordinates, model uses {n}')
+        z = np.zeros(self.dim)
+        z[:n] = state.phi
+        z[n:2 * n] = state.phi_prev
+        z[2 * n:6 * n] = self._history_J(state.cp_depth_m, state.cp_m, state.depth_m)
+        z[6 * n] = state.cp_m[-1]
+        z[6 * n + 1] = state.w0_m
+        return z
+
+    # ------------------------------------------------------------------ prediction
+    def _check(self, state: Optional[NeedleState], depth_end_m: float,
+               speed_mps: float) -> NeedleState:
+        if state is None:
+            state = self.initial_state()
+        for name, v in (('depth_end_m', depth_end_m), ('speed_mps', speed_mps)):
+            if not math.isfinite(float(v)):
+                raise ValueError(f'{name} must be finite, got {v!r}')
+        if not speed_mps > 0:
+            raise ValueError(f'speed_mps must be > 0, got {speed_mps}')
+        if not state.depth_m < depth_end_m <= self.params.length_m:
+            raise ValueError(f'depth_end_m must be in ({state.depth_m}, '
+                             f'{self.params.length_m}] m, got {depth_end_m}')
+        return state
+
+    @staticmethod
+    def _check_rotations(rotations_m: Sequence[float], d0: float) -> list[float]:
+        rot = [float(r) for r in rotations_m]
+        for r in rot:
+            if not math.isfinite(r):
+                raise ValueError(f'rotation depth must be finite, got {r!r}')
+            if r < d0:
+                raise ValueError(f'rotation depth {r} m is before the start depth {d0} m')
+        return sorted(rot)
+
+    def predict(self, state: Optional[NeedleState], depth_end_m: float, speed_mps: float,
+                rotations_m: Sequence[float] = ()) -> Prediction:
+        """
+        Predict the tip trajectory from ``state`` (None: fresh insertion) to ``depth_end_m``.
+
+        Parameters
+        ----------
+        rotations_m : depths [m] of 180-degree bevel rotations (any number, any order).
+        """
+        state = self._check(state, depth_end_m, speed_mps)
+        rot = self._check_rotations(rotations_m, state.depth_m)
+        depths = self.grid(state.depth_m, depth_end_m)
+        sign = _sign_average(depths, rot, state.bevel_sign)
+        Phi, Gam = self.transitions(depths, speed_mps)
+        n = self.options.n_modes
+        z = self.pack(state)
+        zs = np.empty((depths.size, self.dim))
+        zs[0] = z
+        for k in range(depths.size - 1):
+            z = Phi[k] @ z + Gam[k] * sign[k]
+            zs[k + 1] = z
+        phi = zs[:, :n]
+        return Prediction(depths, zs[:, 6 * n] * 0 + phi.sum(axis=1) + state.w0_m, phi, sign,
+                          state.w0_m, self, state)
+
+    def sign_inputs(self, depths: np.ndarray, schedules: Sequence[Sequence[float]],
+                    s0: int) -> np.ndarray:
+        """Mean bevel sign per step for each schedule: (B, N)."""
+        return np.stack([_sign_average(depths, self._check_rotations(r, depths[0]), s0)
+                         for r in schedules]) if len(schedules) else np.zeros(
+            (0, depths.size - 1))
+
+    def transfer(self, state: Optional[NeedleState], depth_end_m: float,
+                 speed_mps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Exact linear input-output map of a prediction from ``state``.
+
+        ``tip = free + T @ sign`` for any bevel-sign input ``sign`` (N,) of mean signs per step.
+
+        Returns
+        -------
+        depths : (N+1,) [m]; free : (N+1,) tip with zero cutting force [m];
+        T : (N+1, N) tip response to a unit mean sign on each step [m].
+        """
+        state = self._check(state, depth_end_m, speed_mps)
+        depths = self.grid(state.depth_m, depth_end_m)
+        Phi, Gam = self.transitions(depths, speed_mps)
+        n, N = self.options.n_modes, depths.size - 1
+        out_row = np.zeros(self.dim)
+        out_row[:n] = 1.0
+        out_row[6 * n + 1] = 1.0
+        # propagate the free response and all N impulse responses together
+        Z = np.zeros((self.dim, N + 1))
+        Z[:, 0] = self.pack(state)
+        free = np.empty(N + 1)
+        T = np.zeros((N + 1, N))
+        free[0] = out_row @ Z[:, 0]
+        for k in range(N):
+            Z[:, : k + 1] = Phi[k] @ Z[:, : k + 1]
+            Z[:, k + 1] = Gam[k]
+            row = out_row @ Z[:, : k + 2]
+            free[k + 1] = row[0]
+            T[k + 1, : k + 1] = row[1:]
+        return depths, free, T
+
+    def predict_batch(self, state: Optional[NeedleState], depth_end_m: float, speed_mps: float,
+                      schedules: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Many rotation schedules from the same state in one vectorised call.
+
+        Returns
+        -------
+        depths : (N+1,) [m]; tips : (B, N+1) [m].
+        """
+        state = self._check(state, depth_end_m, speed_mps)
+        depths, free, T = self.transfer(state, depth_end_m, speed_mps)
+        U = self.sign_inputs(depths, schedules, state.bevel_sign)
+        return depths, free[None, :] + U @ T.T
+
+    def rotation_responses(self, state: Optional[NeedleState], depth_end_m: float,
+                           speed_mps: float, candidate_depths_m: Sequence[float]
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Superposition basis for rotation planning.
+
+        With no rotation the tip is ``base``; a schedule of flips at r_1 < ... < r_m (each a
+        candidate depth) gives ``base + sum_j (-2 s_{j-1}) G[idx(r_j)]`` where s_{j-1} is the
+        bevel sign before flip j (s_0 = state.bevel_sign, alternating).
+
+        Returns
+        -------
+        depths : (N+1,); base : (N+1,); G : (R, N+1), the tip response to switching the
+            cutting force on (+1) from each candidate depth to the end.
+        """
+        state = self._check(state, depth_end_m, speed_mps)
+        depths, free, T = self.transfer(state, depth_end_m, speed_mps)
+        s0 = state.bevel_sign
+        base = free + T @ np.full(depths.size - 1, float(s0))
+        cand = np.asarray(candidate_depths_m, dtype=float)
+        U = np.stack([_sign_average(depths, [r], 1) for r in cand]) if cand.size else \
+            np.zeros((0, depths.size - 1))
+        # a step from +1 to -1 at r is ones - 2 H_r; H_r = (ones - u_r)/2
+        H = 0.5 * (1.0 - U)
+        return depths, base, H @ T.T
+
+    # ------------------------------------------------------------------ shape
+    def shape(self, phi: np.ndarray, w0: float, depth_m: float,
+              points: int = 201) -> tuple[np.ndarray, np.ndarray]:
+        ell = self.params.length_m
+        x = np.linspace(0.0, ell, points)
+        w = self.modes.w(x) @ phi + w0 * (x / ell) ** 2
+        return x - (ell - depth_m), w
