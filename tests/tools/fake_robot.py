@@ -1,0 +1,43 @@
+"""
+Stand-in robot for launcher tests: publishes robot/joint_states with the insertion advancing.
+
+Run as ``python -m fake_robot --ros-args --params-file ...`` (tests/tools on PYTHONPATH).  Reads
+the common scenario parameters ``insertion_speed_mps`` and ``max_depth_m``; flips the bevel
+(rotation += pi) every 10 mm so the launcher's rotation count has something to count.
+"""
+
+import math
+import time
+
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from needle_model.ros_common import run_node, STATE_QOS
+
+
+class FakeRobot(Node):
+    def __init__(self) -> None:
+        super().__init__('fake_robot')
+        self.speed = self.declare_parameter(
+            'insertion_speed_mps', 0.002, ParameterDescriptor(description='m/s')).value
+        self.max_depth = self.declare_parameter(
+            'max_depth_m', 0.14, ParameterDescriptor(description='m')).value
+        self.pub = self.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+        self.t0 = time.monotonic()
+        self.create_timer(0.02, self.step)
+
+    def step(self) -> None:
+        depth = min(self.max_depth, self.speed * (time.monotonic() - self.t0))
+        msg = JointState(name=['insertion', 'rotation', 'probe'])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.position = [depth, math.pi * math.floor(depth / 0.01), depth]
+        self.pub.publish(msg)
+
+
+def main() -> None:
+    run_node(FakeRobot)
+
+
+if __name__ == '__main__':
+    main()
