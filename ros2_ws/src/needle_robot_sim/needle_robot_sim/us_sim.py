@@ -1,0 +1,460 @@
+"""
+Transverse B-mode ultrasound simulator at the probe plane (ROS-free, deterministic for a seed).
+
+Image formation, the way a scanner makes it: random point scatterers are convolved with an RF
+point-spread function (a Gaussian envelope modulated along the beam), the envelope is the
+magnitude of the analytic signal (Hilbert transform along the beam), then echogenicity, depth
+attenuation, gain and electronic noise are applied and the envelope is log-compressed to 8 bits.
+
+For real time the speckle is precomputed once per tissue layer as a large complex (analytic)
+texture.  A transverse image at probe position x crops the texture at a seeded offset chosen
+per elevation slice (``slice_thickness_m``); between two slices the two crops are mixed with
+power-preserving weights (cos, sin), so the speckle decorrelates smoothly as the probe moves
+and the same x always shows the same scatterers.  The needle cross-section (1.27 mm), its
+comet-tail reverberation, bright layer boundaries and optional clutter are added to the
+envelope before log compression.
+
+Geometry (docs/CONTRACT.md): columns u grow with +y, rows v with +z,
+y = (u - u0) * pixel_size_m, z = (v - v0) * pixel_size_m.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import Optional
+
+import cv2
+import numpy as np
+from scipy.signal import hilbert
+
+
+@dataclass(frozen=True)
+class UsFaults:
+    """
+    Configurable faults.
+
+    Attributes
+    ----------
+    drop_prob : probability that a frame is not delivered at all.
+    blank_prob : probability that a frame is all black (no needle, truth None).
+    gain_change_time_s : from this time on the gain is multiplied by ``gain_change_factor``
+        (negative: never).
+    gain_change_factor : the sudden gain factor.
+    out_of_view : ((t_start, t_end), ...) time intervals (s) in which the needle is out of
+        the image plane (not rendered, truth None).
+    clutter_count : extra bright echoes (e.g. calcifications) per elevation slice.
+    clutter_brightness : their peak amplitude, relative to the needle echo.
+
+    """
+
+    drop_prob: float = 0.0
+    blank_prob: float = 0.0
+    gain_change_time_s: float = -1.0
+    gain_change_factor: float = 1.0
+    out_of_view: tuple[tuple[float, float], ...] = ()
+    clutter_count: int = 0
+    clutter_brightness: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ('drop_prob', 'blank_prob'):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f'UsFaults.{name} must be in [0, 1], got {value}')
+        if not math.isfinite(self.gain_change_factor) or self.gain_change_factor <= 0.0:
+            raise ValueError(f'UsFaults.gain_change_factor must be > 0, '
+                             f'got {self.gain_change_factor}')
+        if self.clutter_count < 0:
+            raise ValueError(f'UsFaults.clutter_count must be >= 0, got {self.clutter_count}')
+        if self.clutter_brightness < 0.0:
+            raise ValueError(f'UsFaults.clutter_brightness must be >= 0, '
+                             f'got {self.clutter_brightness}')
+        for interval in self.out_of_view:
+            if len(interval) != 2 or interval[1] < interval[0]:
+                raise ValueError(f'UsFaults.out_of_view intervals must be (start, end) with '
+                                 f'end >= start, got {interval}')
+
+
+@dataclass(frozen=True)
+class UsSimConfig:
+    """
+    Ultrasound simulator settings.
+
+    Attributes
+    ----------
+    width, height : image size (px).  pixel_size_m : pixel size (m).  u0, v0 : pixel of y=z=0.
+    needle_diameter_m : outer diameter of the needle (m).
+    slice_thickness_m : elevation distance over which the speckle decorrelates (m).
+    psf_axial_px, psf_lateral_px : Gaussian PSF sigmas (px) along rows and columns.
+    rf_cycles_per_px : RF modulation frequency along the beam (rows).
+    scatterers_per_px : scatterer density of the tissue (fully developed speckle when >> 1
+        per resolution cell); ``gel_scatterers_per_px`` the same for the gelatin layer.
+    gel_depth_m : depth below the probe face (top row) of the gelatin/tissue boundary (m).
+    boundary_wave_px : amplitude (px) of the boundary's waviness.
+    gel_echogenicity, tissue_echogenicity : mean envelope scale of each layer.
+    boundary_brightness : peak amplitude of the bright boundary echo (tissue mean = 1).
+    fascia_depth_m : depth of a second, deeper bright boundary inside the tissue (<0: none).
+    attenuation_per_m : envelope attenuation exp(-a * depth) (1/m) after the scanner's TGC.
+    gain : overall envelope gain.
+    noise_level : electronic noise amplitude (tissue mean = 1).
+    dynamic_range_db : displayed dynamic range (dB).  floor_db : level shown black (dB).
+    needle_brightness : needle echo amplitude (tissue mean = 1).
+    comet_length_m, comet_period_m : comet-tail reverberation length and band spacing (m).
+    comet_brightness : comet-tail amplitude at its start, relative to the needle echo.
+    z_drift_per_m : out-of-plane drift of the needle, z = drift * probe x (m per m).
+    texture_rows, texture_cols : size of the precomputed speckle textures (px).
+    faults : UsFaults.
+
+    """
+
+    width: int = 640
+    height: int = 480
+    pixel_size_m: float = 6.3e-5
+    u0: float = 320.0
+    v0: float = 240.0
+    needle_diameter_m: float = 1.27e-3
+    slice_thickness_m: float = 4e-4
+    psf_axial_px: float = 1.6
+    psf_lateral_px: float = 3.0
+    rf_cycles_per_px: float = 0.22
+    scatterers_per_px: float = 2.0
+    gel_scatterers_per_px: float = 0.01
+    gel_depth_m: float = 5e-3
+    boundary_wave_px: float = 6.0
+    gel_echogenicity: float = 4.0
+    tissue_echogenicity: float = 1.0
+    boundary_brightness: float = 5.0
+    fascia_depth_m: float = 25e-3
+    attenuation_per_m: float = 20.0
+    gain: float = 1.0
+    noise_level: float = 0.03
+    dynamic_range_db: float = 55.0
+    floor_db: float = -30.0
+    needle_brightness: float = 40.0
+    comet_length_m: float = 3.5e-3
+    comet_period_m: float = 4.5e-4
+    comet_brightness: float = 0.35
+    z_drift_per_m: float = 0.0
+    texture_rows: int = 1024
+    texture_cols: int = 1024
+    faults: UsFaults = UsFaults()
+
+    def __post_init__(self) -> None:
+        for name in ('width', 'height', 'texture_rows', 'texture_cols'):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 16:
+                raise ValueError(f'UsSimConfig.{name} must be an integer >= 16, '
+                                 f'got {getattr(self, name)}')
+        if self.texture_rows < self.height + 16 or self.texture_cols < self.width + 16:
+            raise ValueError('UsSimConfig.texture_rows/texture_cols must exceed the image size '
+                             'by at least 16 px')
+        positive = ('pixel_size_m', 'needle_diameter_m', 'slice_thickness_m', 'psf_axial_px',
+                    'psf_lateral_px', 'scatterers_per_px', 'gel_scatterers_per_px',
+                    'dynamic_range_db', 'comet_period_m', 'gain')
+        for name in positive:
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0.0:
+                raise ValueError(f'UsSimConfig.{name} must be finite and > 0, got {value}')
+        nonneg = ('gel_depth_m', 'boundary_wave_px', 'gel_echogenicity', 'tissue_echogenicity',
+                  'boundary_brightness', 'attenuation_per_m', 'noise_level',
+                  'needle_brightness', 'comet_length_m', 'comet_brightness', 'rf_cycles_per_px')
+        for name in nonneg:
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0.0:
+                raise ValueError(f'UsSimConfig.{name} must be finite and >= 0, got {value}')
+        for name in ('u0', 'v0', 'floor_db', 'z_drift_per_m', 'fascia_depth_m'):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f'UsSimConfig.{name} must be finite')
+
+
+@dataclass(frozen=True)
+class UsFrame:
+    """
+    One simulated acquisition.
+
+    ``image`` is None for a dropped frame; ``truth`` is the needle centroid (u, v) in px or None
+    when no needle is visible; ``flags`` names the faults applied (e.g. ``('blank',)``).
+    """
+
+    t: float
+    image: Optional[np.ndarray]
+    truth: Optional[tuple[float, float]]
+    flags: tuple[str, ...]
+
+
+def speckle_texture(rows: int, cols: int, cfg: UsSimConfig, density: float,
+                    rng: np.random.Generator, reference_density: Optional[float] = None
+                    ) -> np.ndarray:
+    """
+    Analytic (complex) RF speckle: scatterers * PSF, Hilbert transform along the beam.
+
+    Parameters
+    ----------
+    rows : int
+        Texture rows (px).
+    cols : int
+        Texture columns (px).
+    cfg : UsSimConfig
+        The PSF settings.
+    density : float
+        Mean scatterers per pixel (Poisson count, Gaussian amplitudes).
+    rng : numpy.random.Generator
+        Random generator.
+    reference_density : float, optional
+        The envelope is normalised so that a texture of this density (default
+        ``density``) has mean envelope 1; sparser textures are proportionally darker.
+
+    Returns
+    -------
+    ndarray, complex64, shape (rows, cols)
+        Analytic RF signal; for fully developed speckle at the reference density the mean
+        envelope ``|.|`` is 1 (E|A|^2 = 4 / pi).
+
+    """
+    counts = rng.poisson(density, size=(rows, cols))
+    amp = rng.standard_normal((rows, cols)) * np.sqrt(counts)  # sum of `count` N(0, 1) echoes
+    half_a = int(math.ceil(4 * cfg.psf_axial_px))
+    half_l = int(math.ceil(4 * cfg.psf_lateral_px))
+    za = np.arange(-half_a, half_a + 1)
+    yl = np.arange(-half_l, half_l + 1)
+    psf_a = np.exp(-0.5 * (za / cfg.psf_axial_px) ** 2) * np.cos(
+        2.0 * math.pi * cfg.rf_cycles_per_px * za)
+    psf_l = np.exp(-0.5 * (yl / cfg.psf_lateral_px) ** 2)
+    rf = cv2.sepFilter2D(amp.astype(np.float32), cv2.CV_32F, psf_l.astype(np.float32),
+                         psf_a.astype(np.float32), borderType=cv2.BORDER_REFLECT)
+    analytic = hilbert(rf, axis=0)
+    power = float(np.mean(np.abs(analytic) ** 2))
+    if reference_density is not None:
+        power *= reference_density / density
+    analytic *= math.sqrt((4.0 / math.pi) / max(power, 1e-30))
+    return analytic.astype(np.complex64)
+
+
+class UltrasoundSim:
+    """
+    Transverse B-mode frames of the needle at the probe plane.
+
+    Parameters
+    ----------
+    config : UsSimConfig
+    seed : int
+        Fixes the textures, slice offsets, boundary, clutter, noise and faults.
+
+    """
+
+    def __init__(self, config: Optional[UsSimConfig] = None, seed: int = 0) -> None:
+        self.config = config if config is not None else UsSimConfig()
+        cfg = self.config
+        self._rng = np.random.default_rng(seed)
+        rng = np.random.default_rng([seed, 1])
+        h, w = cfg.height, cfg.width
+        self._tex_tissue = speckle_texture(cfg.texture_rows, cfg.texture_cols, cfg,
+                                           cfg.scatterers_per_px, rng)
+        self._tex_gel = speckle_texture(cfg.texture_rows, cfg.texture_cols, cfg,
+                                        cfg.gel_scatterers_per_px, rng, cfg.scatterers_per_px)
+        n_slices = 4096
+        self._off_r = rng.integers(0, cfg.texture_rows - h, size=n_slices)
+        self._off_c = rng.integers(0, cfg.texture_cols - w, size=n_slices)
+        self._clutter_seed = int(rng.integers(0, 2 ** 31))
+        rows = np.arange(h, dtype=np.float32)[:, None]
+        cols = np.arange(w, dtype=np.float32)[None, :]
+        # gelatin/tissue boundary: a wavy row per column
+        phase = rng.uniform(0, 2 * math.pi)
+        b_row = (cfg.gel_depth_m / cfg.pixel_size_m
+                 + cfg.boundary_wave_px * np.sin(2 * math.pi * cols / 230.0 + phase)
+                 + 0.4 * cfg.boundary_wave_px * np.sin(2 * math.pi * cols / 71.0 + 2 * phase))
+        tissue_mask = 1.0 / (1.0 + np.exp(-(rows - b_row) / 1.5))  # smooth step
+        depth_m = rows * cfg.pixel_size_m
+        atten = np.exp(-cfg.attenuation_per_m * depth_m)
+        self._w_tissue = (cfg.tissue_echogenicity * tissue_mask * atten).astype(np.float32)
+        self._w_gel = (cfg.gel_echogenicity * (1.0 - tissue_mask) * atten).astype(np.float32)
+        self._r_split_lo = int(max(0, math.floor(b_row.min() - 12)))
+        self._r_split_hi = int(min(h, math.ceil(b_row.max() + 12)))
+        # bright specular boundaries (gel/tissue and a deeper fascia), slowly varying strength
+        mod = 0.6 + 0.4 * np.sin(2 * math.pi * cols / 157.0 + 3 * phase) ** 2
+        bnd = cfg.boundary_brightness * mod * np.exp(-0.5 * ((rows - b_row) / 1.8) ** 2)
+        if cfg.fascia_depth_m > 0.0:
+            f_row = (cfg.fascia_depth_m / cfg.pixel_size_m
+                     + 4.0 * np.sin(2 * math.pi * cols / 310.0 + phase))
+            bnd = bnd + 0.6 * cfg.boundary_brightness * mod * np.exp(
+                -0.5 * ((rows - f_row) / 1.5) ** 2)
+        self._boundary = (bnd * atten).astype(np.float32)
+        noise = rng.standard_normal((2, h + 64, w + 64)).astype(np.float32)
+        self._noise = (cfg.noise_level * np.hypot(noise[0], noise[1]) / math.sqrt(2.0)
+                       ).astype(np.float32)
+        self._scale = np.float32(20.0 / math.log(10.0) * 255.0 / cfg.dynamic_range_db)
+        self._offset = np.float32(-cfg.floor_db * 255.0 / cfg.dynamic_range_db)
+        self.gain = cfg.gain
+        self._gain_changed = False
+        #: envelope of the last rendered frame (float32, H x W), before log compression
+        self.last_envelope: Optional[np.ndarray] = None
+
+    # -- geometry -----------------------------------------------------------------------------
+    def to_pixels(self, y_m: float, z_m: float) -> tuple[float, float]:
+        """Tissue-frame (y, z) in the image plane (m) -> pixel (u, v)."""
+        cfg = self.config
+        return cfg.u0 + y_m / cfg.pixel_size_m, cfg.v0 + z_m / cfg.pixel_size_m
+
+    def needle_truth(self, probe_x: float, needle_shape: Optional[np.ndarray]
+                     ) -> Optional[tuple[float, float]]:
+        """
+        Needle centroid (u, v) in px at the probe plane, or None if it is not in the image.
+
+        Parameters
+        ----------
+        probe_x : float
+            x of the image plane (m).
+        needle_shape : ndarray, shape (N, 2), or None
+            (x depth, y) of the inserted needle in m, ascending x; the last row is the tip.
+
+        """
+        if needle_shape is None or len(needle_shape) == 0:
+            return None
+        shp = np.asarray(needle_shape, dtype=float)
+        if shp.ndim != 2 or shp.shape[1] < 2:
+            raise ValueError(f'needle_shape must have shape (N, 2), got {shp.shape}')
+        tip_x = float(shp[-1, 0])
+        if not 0.0 <= probe_x <= tip_x or tip_x <= 0.0:
+            return None
+        y = float(np.interp(probe_x, shp[:, 0], shp[:, 1]))
+        z = self.config.z_drift_per_m * probe_x
+        u, v = self.to_pixels(y, z)
+        r = 0.5 * self.config.needle_diameter_m / self.config.pixel_size_m
+        if not (r <= u <= self.config.width - 1 - r and r <= v <= self.config.height - 1 - r):
+            return None
+        return u, v
+
+    # -- rendering ----------------------------------------------------------------------------
+    def _speckle(self, probe_x: float) -> np.ndarray:
+        cfg = self.config
+        h, w = cfg.height, cfg.width
+        pos = max(probe_x, 0.0) / cfg.slice_thickness_m
+        k = int(math.floor(pos))
+        f = pos - k
+        k0, k1 = k % len(self._off_r), (k + 1) % len(self._off_r)
+        a, b = np.float32(math.cos(0.5 * math.pi * f)), np.float32(math.sin(0.5 * math.pi * f))
+        env = np.empty((h, w), dtype=np.float32)
+        lo, hi = self._r_split_lo, self._r_split_hi
+        for tex, weight, r0, r1 in ((self._tex_tissue, self._w_tissue, lo, h),
+                                    (self._tex_gel, self._w_gel, 0, hi)):
+            if r1 <= r0:
+                continue
+            c0 = tex[self._off_r[k0] + r0:self._off_r[k0] + r1,
+                     self._off_c[k0]:self._off_c[k0] + w]
+            c1 = tex[self._off_r[k1] + r0:self._off_r[k1] + r1,
+                     self._off_c[k1]:self._off_c[k1] + w]
+            mag = np.abs(a * c0 + b * c1) if f > 1e-6 else np.abs(c0)
+            mag *= weight[r0:r1]
+            if tex is self._tex_tissue:
+                env[r0:r1] = mag
+                env[:r0] = 0.0
+            else:
+                env[r0:r1] += mag
+        return env
+
+    def _add_needle(self, env: np.ndarray, u: float, v: float) -> None:
+        cfg = self.config
+        r = 0.5 * cfg.needle_diameter_m / cfg.pixel_size_m
+        tail = cfg.comet_length_m / cfg.pixel_size_m
+        u_lo, u_hi = max(int(u - r - 6), 0), min(int(u + r + 7), cfg.width)
+        v_lo, v_hi = max(int(v - r - 6), 0), min(int(v + r + tail + 6), cfg.height)
+        if u_hi <= u_lo or v_hi <= v_lo:
+            return
+        dv = np.arange(v_lo, v_hi, dtype=np.float32)[:, None] - np.float32(v)
+        du = np.arange(u_lo, u_hi, dtype=np.float32)[None, :] - np.float32(u)
+        rr = np.sqrt(du * du + dv * dv)
+        disc = 1.0 / (1.0 + np.exp((rr - r) / 1.2))  # edge blurred by about the PSF
+        top = 1.0 + 0.5 * np.clip(-dv / r, -1.0, 1.0)  # specular: brighter upper wall
+        echo = cfg.needle_brightness * disc * top
+        # comet tail: decaying reverberation bands below the needle, about its width
+        below = dv - r
+        period = cfg.comet_period_m / cfg.pixel_size_m
+        width = r * (0.9 - 0.4 * np.clip(below / max(tail, 1.0), 0.0, 1.0))
+        lateral = 1.0 / (1.0 + np.exp((np.abs(du) - width) / 1.5))
+        bands = 0.55 + 0.45 * np.cos(2.0 * math.pi * below / period)
+        decay = np.exp(-np.clip(below, 0.0, None) / max(0.35 * tail, 1.0))
+        comet = (cfg.comet_brightness * cfg.needle_brightness * lateral * bands * decay
+                 * (below > 0) * (below < tail))
+        atten = math.exp(-cfg.attenuation_per_m * v * cfg.pixel_size_m)
+        env[v_lo:v_hi, u_lo:u_hi] += (self.gain * atten * (echo + comet)).astype(np.float32)
+
+    def _add_clutter(self, env: np.ndarray, probe_x: float) -> None:
+        cfg = self.config
+        n = cfg.faults.clutter_count
+        if n <= 0:
+            return
+        k = int(math.floor(max(probe_x, 0.0) / (4.0 * cfg.slice_thickness_m)))
+        rng = np.random.default_rng([self._clutter_seed, k])
+        r = 0.5 * cfg.needle_diameter_m / cfg.pixel_size_m
+        for _ in range(n):
+            cu = rng.uniform(40, cfg.width - 40)
+            cv = rng.uniform(self._r_split_hi + 20, cfg.height - 40)
+            size = rng.uniform(0.4, 0.9) * r
+            amp = cfg.faults.clutter_brightness * cfg.needle_brightness * rng.uniform(0.7, 1.3)
+            u_lo, u_hi = int(cu - 3 * size), int(cu + 3 * size) + 1
+            v_lo, v_hi = int(cv - 3 * size), int(cv + 3 * size) + 1
+            dv = np.arange(v_lo, v_hi, dtype=np.float32)[:, None] - np.float32(cv)
+            du = np.arange(u_lo, u_hi, dtype=np.float32)[None, :] - np.float32(cu)
+            blob = amp * np.exp(-0.5 * (du * du / (size * size) + dv * dv / (0.5 * size) ** 2))
+            env[v_lo:v_hi, u_lo:u_hi] += (self.gain * blob).astype(np.float32)
+
+    def render(self, probe_x: float, needle_shape: Optional[np.ndarray],
+               show_needle: bool = True) -> tuple[np.ndarray, Optional[tuple[float, float]]]:
+        """
+        Render one frame at probe position ``probe_x`` (m).
+
+        Parameters
+        ----------
+        probe_x : float
+            x of the image plane in ``tissue`` (m).
+        needle_shape : ndarray, shape (N, 2), or None
+            True shape of the inserted needle, columns (x depth, y) in m, ascending x.
+        show_needle : bool
+            False renders the tissue only (the needle out of the image plane).
+
+        Returns
+        -------
+        image : ndarray, uint8, shape (height, width)
+        truth : (u, v) needle centroid in px, or None when no needle is in the frame
+
+        """
+        if not math.isfinite(probe_x):
+            raise ValueError(f'render: probe_x must be finite, got {probe_x}')
+        cfg = self.config
+        env = self._speckle(probe_x)
+        env *= np.float32(self.gain)
+        env += self._boundary * np.float32(self.gain)
+        dr, dc = self._rng.integers(0, 64, size=2)
+        env += self._noise[dr:dr + cfg.height, dc:dc + cfg.width]
+        truth = self.needle_truth(probe_x, needle_shape) if show_needle else None
+        if truth is not None:
+            self._add_needle(env, truth[0], truth[1])
+        self._add_clutter(env, probe_x)
+        self.last_envelope = env
+        logged = cv2.log(np.maximum(env, np.float32(1e-6)))
+        img = cv2.convertScaleAbs(logged, alpha=float(self._scale), beta=float(self._offset))
+        return img, truth
+
+    def frame(self, t: float, probe_x: float, needle_shape: Optional[np.ndarray]) -> UsFrame:
+        """
+        Acquire the frame at time ``t`` (s) with the configured faults applied.
+
+        Returns a UsFrame; its ``truth`` is None whenever the needle is not visible in it.
+        """
+        faults = self.config.faults
+        flags: list[str] = []
+        if (faults.gain_change_time_s >= 0.0 and t >= faults.gain_change_time_s
+                and not self._gain_changed):
+            self.gain *= faults.gain_change_factor
+            self._gain_changed = True
+        if self._gain_changed:
+            flags.append('gain_changed')
+        if faults.drop_prob > 0.0 and self._rng.random() < faults.drop_prob:
+            return UsFrame(t, None, None, tuple(flags + ['dropped']))
+        if faults.blank_prob > 0.0 and self._rng.random() < faults.blank_prob:
+            blank = np.zeros((self.config.height, self.config.width), dtype=np.uint8)
+            return UsFrame(t, blank, None, tuple(flags + ['blank']))
+        hidden = any(a <= t <= b for a, b in faults.out_of_view)
+        if hidden:
+            flags.append('out_of_view')
+        if faults.clutter_count > 0:
+            flags.append('clutter')
+        img, truth = self.render(probe_x, needle_shape, show_needle=not hidden)
+        return UsFrame(t, img, truth, tuple(flags))
