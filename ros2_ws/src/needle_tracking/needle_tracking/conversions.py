@@ -1,0 +1,92 @@
+"""Message <-> numpy conversion for the needle_tracking nodes (the cv_bridge role)."""
+
+import array
+import math
+from typing import Optional
+
+from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray, Quaternion
+import numpy as np
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Header
+
+from needle_tracking.frames import decode_image
+
+PROBE_JOINT = 'probe'
+
+
+def image_to_mono8(msg: Image) -> np.ndarray:
+    """
+    Validate a sensor_msgs/Image and return it as mono8.
+
+    Returns
+    -------
+    ndarray, uint8, shape (height, width)
+
+    Raises
+    ------
+    ValueError
+        Naming the bad field (see ``frames.decode_image``).
+
+    """
+    return decode_image(msg.width, msg.height, msg.step, msg.encoding, msg.data,
+                        msg.is_bigendian)
+
+
+def mono8_to_image(img: np.ndarray, header: Header) -> Image:
+    """Build a mono8 sensor_msgs/Image from a uint8 (H, W) array and a header."""
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise ValueError(f'image must be uint8 (H, W), got {img.dtype} {img.shape}')
+    img = np.ascontiguousarray(img)
+    msg = Image(header=header, height=int(img.shape[0]), width=int(img.shape[1]),
+                encoding='mono8', is_bigendian=0, step=int(img.shape[1]))
+    msg.data = array.array('B', img.tobytes())
+    return msg
+
+
+def probe_position(msg: JointState) -> Optional[float]:
+    """
+    Return the ``probe`` joint position (m), or None when the message has no such joint.
+
+    Raises
+    ------
+    ValueError
+        If names and positions differ in length or the probe position is not finite.
+
+    """
+    names = list(msg.name)
+    if PROBE_JOINT not in names:
+        return None
+    if len(msg.position) != len(names):
+        raise ValueError(f'{len(names)} names but {len(msg.position)} positions')
+    x = float(msg.position[names.index(PROBE_JOINT)])
+    if not math.isfinite(x):
+        raise ValueError(f'probe position is not finite ({x})')
+    return x
+
+
+def tip_to_point(x_m: float, y_m: float, z_m: float, header: Header) -> PointStamped:
+    """Tip in the ``tissue`` frame as geometry_msgs/PointStamped."""
+    return PointStamped(header=header, point=Point(x=float(x_m), y=float(y_m), z=float(z_m)))
+
+
+def path_to_pose_array(samples: np.ndarray, header: Header) -> PoseArray:
+    """
+    Cutting path samples to a PoseArray.
+
+    Parameters
+    ----------
+    samples : ndarray, shape (N, 2)
+        Columns depth x (m) and CP(x) (m).
+    header : std_msgs/Header
+        Frame ``tissue``.
+
+    Returns
+    -------
+    geometry_msgs/PoseArray
+        position.x = depth, position.y = CP, orientation identity.
+
+    """
+    ident = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+    poses = [Pose(position=Point(x=float(x), y=float(y), z=0.0), orientation=ident)
+             for x, y in np.asarray(samples, dtype=float).reshape(-1, 2)]
+    return PoseArray(header=header, poses=poses)

@@ -1,0 +1,82 @@
+"""
+Image pixel -> ``tissue`` frame, and the probe-position history (ROS-free).
+
+Contract (docs/CONTRACT.md): the image plane is at x = probe joint position; columns u grow
+with +y and rows v with +z; y = (u - u0) * pixel_size_m, z = (v - v0) * pixel_size_m.
+"""
+
+from bisect import bisect_left
+from collections import deque
+from dataclasses import dataclass
+import math
+from typing import Optional
+
+
+@dataclass(frozen=True)
+class ImageGeometry:
+    """
+    Pixel size and image origin.
+
+    Attributes
+    ----------
+    pixel_size_m : float
+        Side of a pixel (m), the paper's 6.3e-5.
+    origin_u, origin_v : float
+        Pixel (column, row) of y = 0, z = 0.
+
+    """
+
+    pixel_size_m: float = 6.3e-5
+    origin_u: float = 320.0
+    origin_v: float = 240.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.pixel_size_m) and 1e-7 <= self.pixel_size_m <= 1e-2):
+            raise ValueError(f'pixel_size_m must be in [1e-7, 1e-2], got {self.pixel_size_m}')
+        for name in ('origin_u', 'origin_v'):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f'{name} must be finite, got {getattr(self, name)}')
+
+    def to_tissue(self, u: float, v: float, probe_x_m: float) -> tuple[float, float, float]:
+        """Pixel (u, v) in the image at probe position ``probe_x_m`` -> (x, y, z) m."""
+        return (float(probe_x_m), (u - self.origin_u) * self.pixel_size_m,
+                (v - self.origin_v) * self.pixel_size_m)
+
+    def to_pixel(self, y_m: float, z_m: float) -> tuple[float, float]:
+        """In-plane (y, z) m -> pixel (u, v)."""
+        return (self.origin_u + y_m / self.pixel_size_m, self.origin_v + z_m / self.pixel_size_m)
+
+
+class ProbeHistory:
+    """Short history of (stamp_ns, probe position m); look up the sample closest in time."""
+
+    def __init__(self, maxlen: int = 500) -> None:
+        if maxlen < 1:
+            raise ValueError(f'maxlen must be >= 1, got {maxlen}')
+        self._t: deque[int] = deque(maxlen=maxlen)
+        self._x: deque[float] = deque(maxlen=maxlen)
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, stamp_ns: int, x_m: float) -> None:
+        """Append a sample; out-of-order samples older than the newest are ignored."""
+        if self._t and stamp_ns < self._t[-1]:
+            return
+        self._t.append(int(stamp_ns))
+        self._x.append(float(x_m))
+
+    def latest(self) -> Optional[float]:
+        return self._x[-1] if self._x else None
+
+    def closest(self, stamp_ns: int) -> Optional[float]:
+        """Probe position of the sample closest in time to ``stamp_ns`` (None if empty)."""
+        if not self._t:
+            return None
+        t = list(self._t)
+        i = bisect_left(t, stamp_ns)
+        if i <= 0:
+            return self._x[0]
+        if i >= len(t):
+            return self._x[-1]
+        return self._x[i] if t[i] - stamp_ns < stamp_ns - t[i - 1] else self._x[i - 1]

@@ -1,0 +1,176 @@
+"""
+Node ``tracker``: Algorithm 5.1 on ``us/image``, tip and cutting path in ``tissue``.
+
+Subscribes ``us/image`` (mono8; other common encodings are converted) and
+``robot/joint_states`` (the ``probe`` joint gives the image plane's depth, the sample closest in
+time to the frame stamp).  Publishes ``tracking/tip`` (PointStamped, nothing while the track is
+lost) and, from a timer, ``tracking/cutting_path`` (PoseArray, the cubic fit sampled every
+``path_step_m`` from depth 0 to the current depth).  The tracker runs in the image callback: it
+takes about a millisecond per frame (scripts/bench_tracker.py), well below the frame period.
+"""
+
+from typing import Optional
+
+from geometry_msgs.msg import PointStamped, PoseArray
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+)
+from rclpy.node import Node
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Header
+
+from needle_model.ros_common import (
+    InputRejector,
+    run_node,
+    SENSOR_QOS,
+    stamp_to_ns,
+    STATE_QOS,
+)
+from needle_tracking.conversions import (
+    image_to_mono8,
+    path_to_pose_array,
+    probe_position,
+    tip_to_point,
+)
+from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
+from needle_tracking.geometry import ImageGeometry, ProbeHistory
+from needle_tracking.tracker import NeedleTracker, TrackerConfig, TrackResult
+
+
+def _frange(lo: float, hi: float) -> list[FloatingPointRange]:
+    return [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+
+
+def _irange(lo: int, hi: int) -> list[IntegerRange]:
+    return [IntegerRange(from_value=lo, to_value=hi, step=1)]
+
+
+class TrackerNode(Node):
+    """Thin ROS wrapper of ``needle_tracking.tracker.NeedleTracker``."""
+
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__('tracker', **kwargs)
+
+        def fparam(name: str, default: float, lo: float, hi: float, desc: str) -> float:
+            return float(self.declare_parameter(name, default, ParameterDescriptor(
+                description=desc, floating_point_range=_frange(lo, hi))).value)
+
+        def iparam(name: str, default: int, lo: int, hi: int, desc: str) -> int:
+            return int(self.declare_parameter(name, default, ParameterDescriptor(
+                description=desc, integer_range=_irange(lo, hi))).value)
+
+        roi_u = fparam('roi_u', -1.0, -1.0, 8192.0,
+                       'initial needle column (px); negative = automatic first-frame search')
+        roi_v = fparam('roi_v', -1.0, -1.0, 8192.0,
+                       'initial needle row (px); negative = automatic first-frame search')
+        self._config = TrackerConfig(
+            roi_size=iparam('roi_size', 75, 25, 1001, 'ROI side (px)'),
+            mask_diameter_px=iparam('mask_diameter_px', 21, 5, 101,
+                                    'SUSAN circular mask diameter (px), the needle diameter'),
+            median_ksize=iparam('median_ksize', 5, 1, 15, 'median filter aperture (odd)'),
+            min_confidence=fparam('min_confidence', 0.2, 0.0, 1.0,
+                                  'frames below this confidence are misses'),
+            reacquire_confidence=fparam('reacquire_confidence', 0.4, 0.0, 1.0,
+                                        'confidence needed to resume a lost track'),
+            lost_after=iparam('lost_after', 3, 1, 1000, 'consecutive misses that lose the track'),
+            max_jump_px=fparam('max_jump_px', 12.0, 0.5, 500.0,
+                               'largest plausible centroid motion (px per frame)'),
+            blank_std=fparam('blank_std', 2.0, 0.0, 254.0,
+                             'gray-level std below which a ROI or frame is blank'),
+            seed=iparam('seed', 0, 0, 2**31 - 1, 'seed of the fast SSD search'),
+        )
+        self._geometry = ImageGeometry(
+            pixel_size_m=fparam('pixel_size_m', 6.3e-5, 1e-7, 1e-2, 'pixel size (m)'),
+            origin_u=fparam('origin_u', 320.0, -1e5, 1e5, 'column of y = 0 (px)'),
+            origin_v=fparam('origin_v', 240.0, -1e5, 1e5, 'row of z = 0 (px)'),
+        )
+        self._path_config = CuttingPathConfig(
+            degree=iparam('path_degree', 3, 1, 5, 'cutting path polynomial degree'),
+            sample_step_m=fparam('path_step_m', 1e-3, 1e-5, 0.1,
+                                 'spacing of the published path samples (m)'),
+        )
+        path_rate = fparam('path_rate_hz', 5.0, 0.1, 100.0, 'cutting path publishing rate (Hz)')
+        self._frame_id = str(self.declare_parameter(
+            'frame_id', 'tissue', ParameterDescriptor(description='frame of the outputs')).value)
+        init = (roi_u, roi_v) if roi_u >= 0.0 and roi_v >= 0.0 else None
+
+        self._tracker = NeedleTracker(self._config, init_uv=init)
+        self._path = CuttingPath(self._path_config)
+        self._probe = ProbeHistory()
+        self._rejector = InputRejector(self)
+        self._path_dirty = False
+        self._last_stamp = None
+        self.frames = 0
+        self.tips = 0
+        self.last_result: Optional[TrackResult] = None
+
+        self._tip_pub = self.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
+        self._path_pub = self.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
+        self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS)
+        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        self.create_timer(1.0 / path_rate, self._publish_path)
+        self.get_logger().info(
+            f'tracker: ROI {self._config.roi_size} px at '
+            f'{"automatic search" if init is None else init}, mask '
+            f'{self._config.mask_diameter_px} px, pixel {self._geometry.pixel_size_m} m')
+
+    @property
+    def rejected(self) -> int:
+        return self._rejector.total
+
+    def _on_joints(self, msg: JointState) -> None:
+        try:
+            x = probe_position(msg)
+        except ValueError as exc:
+            self._rejector.reject('robot/joint_states', str(exc))
+            return
+        if x is not None:
+            self._probe.add(stamp_to_ns(msg.header.stamp), x)
+
+    def _on_image(self, msg: Image) -> None:
+        try:
+            frame = image_to_mono8(msg)
+        except ValueError as exc:
+            self._rejector.reject('us/image', str(exc))
+            return
+        n = self._config.roi_size
+        if frame.shape[0] < n or frame.shape[1] < n:
+            self._rejector.reject('us/image', f'image {frame.shape[1]}x{frame.shape[0]} '
+                                  f'smaller than roi_size {n}')
+            return
+        self.frames += 1
+        result = self._tracker.update(frame)
+        self.last_result = result
+        if not result.ok:
+            return
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        probe_x = self._probe.closest(stamp_ns)
+        x, y, z = self._geometry.to_tissue(result.u, result.v,
+                                           probe_x if probe_x is not None else 0.0)
+        header = Header(stamp=msg.header.stamp, frame_id=self._frame_id)
+        self._tip_pub.publish(tip_to_point(x, y, z, header))
+        self.tips += 1
+        if probe_x is not None and self._path.add(x, y):
+            self._path_dirty = True
+            self._last_stamp = msg.header.stamp
+
+    def _publish_path(self) -> None:
+        if not self._path_dirty or self._last_stamp is None:
+            return
+        self._path_dirty = False
+        depth = self._probe.latest()
+        samples = self._path.sample(depth)
+        if samples.shape[0] == 0:
+            return
+        header = Header(stamp=self._last_stamp, frame_id=self._frame_id)
+        self._path_pub.publish(path_to_pose_array(samples, header))
+
+
+def main(args: Optional[list[str]] = None) -> None:
+    run_node(TrackerNode, args=args)
+
+
+if __name__ == '__main__':
+    main()
