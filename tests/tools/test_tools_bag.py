@@ -1,0 +1,249 @@
+"""Recorder, bag reading with truncation recovery, replay and unknown types (scripts/)."""
+
+import array
+import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+from bagtools import BagReader, Recorder, recover_bag, resolve_msg_class
+from geometry_msgs.msg import PointStamped
+from helpers import spin_until, wait_for_subscribers
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import Image, JointState
+
+from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPTS = ROOT / 'scripts'
+
+
+def _image(k: int, width: int = 640, height: int = 480) -> Image:
+    img = Image(height=height, width=width, encoding='mono8', step=width)
+    img.header.frame_id = 'us_probe'
+    img.header.stamp.sec = k
+    img.data = array.array('B', bytes([k % 256]) * (width * height))
+    return img
+
+
+def _tip(k: int) -> PointStamped:
+    msg = PointStamped()
+    msg.header.frame_id = 'tissue'
+    msg.header.stamp.sec = k
+    msg.point.x = 0.001 * k
+    msg.point.y = 0.0002 * k
+    return msg
+
+
+def _write_rosbags_bag(path: Path, n_images: int = 12, n_tips: int = 10,
+                       period_ns: int = 100_000_000) -> list[tuple[str, int, bytes]]:
+    """Write a bag with the rosbags Writer (no ROS graph); return (topic, t, data) in order."""
+    from bagtools import type_definition
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    written = []
+    writer = Writer(path, version=8, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns = {}
+    for topic, typ in (('/us/image', 'sensor_msgs/msg/Image'),
+                       ('/tracking/tip', 'geometry_msgs/msg/PointStamped')):
+        msgdef, digest = type_definition(typ)
+        conns[topic] = writer.add_connection(topic, typ, msgdef=msgdef, rihs01=digest)
+    t0 = 1_700_000_000_000_000_000
+    for k in range(max(n_images, n_tips)):
+        t = t0 + k * period_ns
+        if k < n_images:
+            data = serialize_message(_image(k))
+            writer.write(conns['/us/image'], t, data)
+            written.append(('/us/image', t, data))
+        if k < n_tips:
+            data = serialize_message(_tip(k))
+            writer.write(conns['/tracking/tip'], t + 1000, data)
+            written.append(('/tracking/tip', t + 1000, data))
+    writer.close()
+    return written
+
+
+def test_recorder_records_topics_and_bag_reads_back(ros_context, executor, tmp_path):
+    import rclpy
+    from rosbags.highlevel import AnyReader
+
+    rec_node = rclpy.create_node('test_recorder', context=ros_context)
+    pub_node = rclpy.create_node('test_publisher', context=ros_context)
+    executor.add_node(rec_node)
+    executor.add_node(pub_node)
+    pubs = {
+        '/us/image': pub_node.create_publisher(Image, 'us/image', SENSOR_QOS),
+        '/tracking/tip': pub_node.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS),
+        '/robot/joint_states': pub_node.create_publisher(JointState, 'robot/joint_states',
+                                                         STATE_QOS),
+    }
+    bag = tmp_path / 'bag'
+    recorder = Recorder(rec_node, bag, topics=list(pubs), poll_s=0.1, chunk_interval_s=0.2)
+    for pub in pubs.values():
+        assert wait_for_subscribers(executor, pub)
+    n = 6
+    for k in range(n):
+        msgs = {'/us/image': _image(k), '/tracking/tip': _tip(k),
+                '/robot/joint_states': JointState(name=['insertion'], position=[0.001 * k])}
+        for topic, msg in msgs.items():
+            pubs[topic].publish(msg)
+            # wait for this one to be recorded: exact counts without relying on timing
+            assert spin_until(executor, lambda t=topic, c=k + 1: recorder.stats[t].count == c)
+    summary = recorder.close()
+    assert summary['writer_error'] is None
+    assert summary['messages'] == 3 * n
+    assert summary['dropped_queue'] == 0
+    assert (bag / 'metadata.yaml').exists()
+    with AnyReader([bag]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        assert types == {'/us/image': 'sensor_msgs/msg/Image',
+                         '/tracking/tip': 'geometry_msgs/msg/PointStamped',
+                         '/robot/joint_states': 'sensor_msgs/msg/JointState'}
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        assert counts == {t: n for t in pubs}
+        images = [deserialize_message(bytes(raw), Image) for c, _, raw in
+                  reader.messages([c for c in reader.connections if c.topic == '/us/image'])]
+    assert [im.header.stamp.sec for im in images] == list(range(n))
+    assert images[3].width == 640 and images[3].data[0] == 3
+
+
+@pytest.mark.parametrize('fraction', [0.03, 0.3, 0.62, 0.999])
+def test_truncated_bag_recovers_complete_prefix(tmp_path, fraction):
+    full = tmp_path / 'full'
+    written = _write_rosbags_bag(full)
+    mcap = next(full.glob('*.mcap'))
+    size = mcap.stat().st_size
+    cut = tmp_path / 'cut'
+    cut.mkdir()
+    with mcap.open('rb') as f:
+        (cut / 'cut.mcap').write_bytes(f.read(int(size * fraction)))
+    reader = BagReader(cut)
+    assert reader.info.truncated
+    assert reader.info.note.startswith('bag truncated: recovered')
+    got = [(m.topic, m.log_time_ns, m.data) for m in reader.messages()]
+    assert reader.info.message_count == len(got)
+    assert len(got) < len(written)
+    # what is recovered is exactly a prefix (per topic) of what was written, intact
+    for topic in ('/us/image', '/tracking/tip'):
+        mine = [g for g in got if g[0] == topic]
+        assert mine == [w for w in written if w[0] == topic][:len(mine)]
+    if fraction > 0.5:
+        assert len(got) > 0
+        assert deserialize_message(got[-1][2], resolve_msg_class(
+            reader.info.topics[got[-1][0]].msgtype)) is not None
+
+
+def test_complete_bag_and_recover_rewrite(tmp_path):
+    full = tmp_path / 'full'
+    written = _write_rosbags_bag(full, n_images=3, n_tips=3)
+    reader = BagReader(full)
+    assert not reader.info.truncated
+    assert [(m.topic, m.log_time_ns, m.data) for m in reader.messages()] == written
+    # cut, then rewrite into a complete bag with metadata.yaml
+    cut = tmp_path / 'cut'
+    cut.mkdir()
+    data = next(full.glob('*.mcap')).read_bytes()
+    (cut / 'cut.mcap').write_bytes(data[:len(data) - 200])
+    info = recover_bag(cut, tmp_path / 'fixed')
+    fixed = BagReader(tmp_path / 'fixed')
+    assert not fixed.info.truncated
+    assert fixed.info.message_count == info.message_count
+    assert fixed.info.message_count > 0
+
+
+def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp_path):
+    """SIGKILL the recorder process mid-run: the bag is recovered up to its last chunk."""
+    import rclpy
+
+    bag = tmp_path / 'bag'
+    proc = subprocess.Popen([sys.executable, str(SCRIPTS / 'bagtools.py'), 'record', str(bag),
+                             '--chunk-interval', '0.2', '--topics', '/robot/joint_states'],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=os.environ)
+    try:
+        node = rclpy.create_node('sigkill_pub', context=ros_context)
+        executor.add_node(node)
+        pub = node.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+        assert wait_for_subscribers(executor, pub, timeout=20.0)
+        for k in range(30):
+            pub.publish(JointState(name=['insertion'], position=[0.001 * k]))
+            spin_until(executor, lambda: False, timeout=0.02)
+        # the chunk interval is 0.2 s: wait until the file holds a complete chunk
+        mcap = bag / 'bag.mcap'
+        assert spin_until(executor, lambda: mcap.exists() and mcap.stat().st_size > 2000,
+                          timeout=10.0)
+        spin_until(executor, lambda: False, timeout=0.5)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    assert proc.returncode == -signal.SIGKILL
+    assert not (bag / 'metadata.yaml').exists()
+    reader = BagReader(bag)
+    assert reader.info.truncated
+    msgs = list(reader.messages())
+    assert len(msgs) >= 1
+    positions = [deserialize_message(m.data, JointState).position[0] for m in msgs]
+    assert positions == pytest.approx([0.001 * k for k in range(len(positions))])
+    out = subprocess.run([sys.executable, str(SCRIPTS / 'replay.py'), str(bag)],
+                         capture_output=True, text=True, timeout=60, env=os.environ)
+    assert out.returncode == 0, out.stderr
+    assert f'bag truncated: recovered {len(msgs)} messages' in out.stdout
+
+
+def test_replay_timing_and_remap_into_subscriber(ros_context, executor, tmp_path):
+    import rclpy
+
+    bag = tmp_path / 'bag'
+    _write_rosbags_bag(bag, n_images=0, n_tips=10, period_ns=100_000_000)
+    node = rclpy.create_node('replay_sink', context=ros_context)
+    executor.add_node(node)
+    got: list[tuple[float, PointStamped]] = []
+    node.create_subscription(PointStamped, 'replayed/tip',
+                             lambda m: got.append((time.monotonic(), m)), STATE_QOS)
+    proc = subprocess.Popen(
+        [sys.executable, str(SCRIPTS / 'replay.py'), str(bag), '--rate', '2',
+         '--topics', '/tracking/tip', '--remap', '/tracking/tip:=/replayed/tip',
+         '--wait-for-subscribers', '20'],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ)
+    try:
+        assert spin_until(executor, lambda: len(got) == 10, timeout=40.0)
+        assert proc.wait(20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out = proc.stdout.read()
+    assert 'replayed /replayed/tip: 10' in out
+    assert [m.point.x for _, m in got] == pytest.approx([0.001 * k for k in range(10)])
+    assert got[4][1].header.frame_id == 'tissue'
+    gaps = sorted(b[0] - a[0] for a, b in zip(got[:-1], got[1:]))
+    # recorded 0.1 s apart, played at rate 2: about 0.05 s apart (loose bounds, no speed claim)
+    assert 0.02 < gaps[len(gaps) // 2] < 0.15
+
+
+def test_replay_says_unknown_type(tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import get_types_from_msg, get_typestore, Stores
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg('float64 level\nstring label', 'fake_msgs/msg/Thing'))
+    Thing = store.types['fake_msgs/msg/Thing']
+    bag = tmp_path / 'bag'
+    with Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP) as writer:
+        conn = writer.add_connection('/thing', 'fake_msgs/msg/Thing', typestore=store)
+        for k in range(3):
+            writer.write(conn, 1000 + k, store.serialize_cdr(Thing(level=k, label='x'),
+                                                             'fake_msgs/msg/Thing'))
+    assert resolve_msg_class('fake_msgs/msg/Thing') is None
+    out = subprocess.run([sys.executable, str(SCRIPTS / 'replay.py'), str(bag)],
+                         capture_output=True, text=True, timeout=60, env=os.environ)
+    assert out.returncode == 0, out.stderr
+    assert 'type fake_msgs/msg/Thing unknown' in out.stdout
+    assert 'topic /thing skipped (3 messages)' in out.stdout
+    info = subprocess.run([sys.executable, str(SCRIPTS / 'bagtools.py'), 'info', str(bag)],
+                          capture_output=True, text=True, timeout=60)
+    assert '(type unknown here)' in info.stdout
+    shutil.rmtree(bag)
