@@ -1,22 +1,23 @@
 #!/usr/bin/env bash
 # Create (or reuse) .venv with the pinned dependencies and the four packages installed in
 # development mode.  Sourced by scripts/main.sh and scripts/test.sh; safe to run repeatedly.
-set -euo pipefail
+_needle_setup() {
+local ROOT VENV PY STAMP WANT pkg
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
 PY="${PYTHON:-python3.11}"
 command -v "$PY" >/dev/null 2>&1 || PY=python3
 if [ ! -x "$VENV/bin/python" ]; then
   echo "[setup] creating $VENV with $($PY --version)"
-  "$PY" -m venv "$VENV"
+  "$PY" -m venv "$VENV" || return 1
 fi
 STAMP="$VENV/.needle_stamp"
 WANT="$(cat "$ROOT/requirements.txt" "$ROOT/constraints.txt" "$ROOT"/ros2_ws/src/*/setup.py | sha256sum | cut -d' ' -f1)"
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   echo "[setup] installing pinned dependencies into $VENV"
-  "$VENV/bin/python" -m pip install --quiet -r "$ROOT/requirements.txt" -c "$ROOT/constraints.txt"
+  "$VENV/bin/python" -m pip install --quiet -r "$ROOT/requirements.txt" -c "$ROOT/constraints.txt" || return 1
   for pkg in needle_model needle_tracking needle_mpc needle_robot_sim; do
-    "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$ROOT/ros2_ws/src/$pkg"
+    "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$ROOT/ros2_ws/src/$pkg" || return 1
   done
   echo "$WANT" > "$STAMP"
 fi
@@ -24,3 +25,7 @@ export VIRTUAL_ENV="$VENV"
 export PATH="$VENV/bin:$PATH"
 export AMENT_PREFIX_PATH="$VENV"
 export PYTHONUNBUFFERED=1
+}
+# A function, so that sourcing this file does not change the caller's shell options.
+_needle_setup || { echo "[setup] failed" >&2; return 1 2>/dev/null || exit 1; }
+unset -f _needle_setup

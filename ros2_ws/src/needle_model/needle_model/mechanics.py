@@ -254,9 +254,28 @@ class MechanicsModel:
         return np.clip(d / self.params.bevel_length_m, 0.0, 1.0)
 
     def grid(self, depth_start_m: float, depth_end_m: float) -> np.ndarray:
-        span = depth_end_m - depth_start_m
-        nsteps = max(1, int(math.ceil(span / self.options.step_m - 1e-9)))
-        return depth_start_m + span * np.arange(nsteps + 1) / nsteps
+        """
+        Depth nodes from start to end: ``step_m`` apart, finer near the entry.
+
+        While the bevel enters the tissue the forces build up over a few millimetres and the
+        damping acts on a short inserted length, so the first six bevel lengths are resolved
+        with steps of step_m/8 (up to two bevel lengths) and step_m/2 (up to six).
+        """
+        h = self.options.step_m
+        lb = self.params.bevel_length_m
+        edges = [(2.0 * lb, h / 8.0), (6.0 * lb, h / 2.0), (math.inf, h)]
+        nodes = [depth_start_m]
+        d = depth_start_m
+        for edge, step in edges:
+            stop = min(edge, depth_end_m)
+            if stop <= d + 1e-12:
+                continue
+            k = max(1, int(math.ceil((stop - d) / step - 1e-9)))
+            nodes.extend(d + (stop - d) * np.arange(1, k + 1) / k)
+            d = stop
+            if d >= depth_end_m:
+                break
+        return np.asarray(nodes)
 
     @property
     def dim(self) -> int:
@@ -271,27 +290,30 @@ class MechanicsModel:
         Phi : (N, D, D) and Gam : (N, D): z[k+1] = Phi[k] z[k] + Gam[k] * sign[k].
         """
         key = (float(depths[0]), float(depths[-1]), depths.size, float(speed_mps))
-        return self._transitions_cached(key)
+        return self._transitions_cached(key, depths.tobytes())
 
     @lru_cache(maxsize=64)  # noqa: B019  (one cache per model instance via self in the key)
-    def _transitions_cached(self, key: tuple) -> tuple[np.ndarray, np.ndarray]:
-        d_start, d_end, npts, speed = key
-        depths = d_start + (d_end - d_start) * np.arange(npts) / (npts - 1)
+    def _transitions_cached(self, key: tuple, depth_bytes: bytes
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        speed = key[3]
+        depths = np.frombuffer(depth_bytes, dtype=float)
         p, n = self.params, self.options.n_modes
-        N = npts - 1
-        h = (d_end - d_start) / N  # depth step
-        dt = h / speed
+        N = depths.size - 1
+        h = np.diff(depths)  # (N,) depth steps
+        dt = (h / speed)[:, None, None]
+        hc = h[:, None]
         d1 = depths[1:]
         A1 = self.A(d1)  # (N, n, n)
         rho = self.ramp(d1)  # (N,)
         C = p.cs_ns_m2 * A1
         Kt = self.K[None] + (rho * p.p_n)[:, None, None] * self.R1[None] + p.ks_n_m2 * A1
         e0 = kernel_basis(self.b, np.array([0.0]))[0]  # (4n,)
-        eh = kernel_basis(self.b, np.array([h]))[0]
-        Lam = kernel_shift(self.b, h)
+        eh = kernel_basis(self.b, h)  # (N, 4n)
+        Lam = kernel_shift(self.b, h)  # (N, 4n, 4n)
         ones = np.ones(n)
         ksc = p.ks_n_m2 * self.coef  # (n, 4n)
-        lhs = 1.5 / dt * C + Kt - 0.5 * h * (ksc @ e0)[None, :, None] * ones[None, None, :]
+        lhs = (1.5 / dt * C + Kt
+               - 0.5 * h[:, None, None] * (ksc @ e0)[None, :, None] * ones[None, None, :])
         S = np.linalg.inv(lhs)  # (N, n, n)
         D = self.dim
         iphi, iprev = slice(0, n), slice(n, 2 * n)
@@ -300,10 +322,10 @@ class MechanicsModel:
         B = np.zeros((N, n, D))
         B[:, :, iphi] = 2.0 / dt * C
         B[:, :, iprev] = -0.5 / dt * C
-        B[:, :, iJ] = (ksc @ Lam)[None]
-        B[:, :, icp] = (0.5 * h * ksc @ eh)[None]
+        B[:, :, iJ] = ksc[None] @ Lam
+        B[:, :, icp] = 0.5 * hc * (eh @ ksc.T)
         w0col = (-self.K_lam[None] - (rho * p.p_n)[:, None] * self.R1_lam[None]
-                 - p.ks_n_m2 * self.a_lam(d1) + 0.5 * h * (ksc @ e0)[None])
+                 - p.ks_n_m2 * self.a_lam(d1) + 0.5 * hc * (ksc @ e0)[None])
         B[:, :, iw0] = w0col
         g = (p.q_n * rho)[:, None] * ones[None]  # (N, n)
         Phi = np.zeros((N, D, D))
@@ -318,10 +340,10 @@ class MechanicsModel:
         Phi[:, icp, :] = cp_row
         Gam[:, icp] = cp_g
         # J_new = Lam J + h/2 eh CP + h/2 e0 CP_new
-        Phi[:, iJ, iJ] = Lam[None]
-        Phi[:, iJ, icp] += 0.5 * h * eh[None]
-        Phi[:, iJ, :] += 0.5 * h * e0[None, :, None] * cp_row[:, None, :]
-        Gam[:, iJ] = 0.5 * h * e0[None] * cp_g[:, None]
+        Phi[:, iJ, iJ] = Lam
+        Phi[:, iJ, icp] += 0.5 * hc * eh
+        Phi[:, iJ, :] += 0.5 * hc[:, :, None] * e0[None, :, None] * cp_row[:, None, :]
+        Gam[:, iJ] = 0.5 * hc * e0[None] * cp_g[:, None]
         Phi[:, iw0, iw0] = 1.0
         Phi.setflags(write=False)
         Gam.setflags(write=False)

@@ -137,15 +137,16 @@ def kernel_basis(b: np.ndarray, s: np.ndarray) -> np.ndarray:
     return out
 
 
-def kernel_shift(b: np.ndarray, ds: float) -> np.ndarray:
-    """Matrix (4n, 4n) mapping [e_m(s)] to [e_m(s + ds)]."""
+def kernel_shift(b: np.ndarray, ds: float | np.ndarray) -> np.ndarray:
+    """Matrix (4n, 4n) mapping [e_m(s)] to [e_m(s + ds)]; (K, 4n, 4n) for an array of K shifts."""
+    ds_arr = np.atleast_1d(np.asarray(ds, dtype=float))
     n = b.size
-    lam = np.zeros((4 * n, 4 * n))
-    for i in range(n):
-        c, s = math.cos(b[i] * ds), math.sin(b[i] * ds)
-        j = 4 * i
-        lam[j, j], lam[j, j + 1] = c, -s
-        lam[j + 1, j], lam[j + 1, j + 1] = s, c
-        lam[j + 2, j + 2] = math.exp(-b[i] * ds)
-        lam[j + 3, j + 3] = math.exp(b[i] * ds)
-    return lam
+    lam = np.zeros((ds_arr.size, 4 * n, 4 * n))
+    bd = ds_arr[:, None] * b[None, :]  # (K, n)
+    c, s = np.cos(bd), np.sin(bd)
+    j = 4 * np.arange(n)
+    lam[:, j, j], lam[:, j, j + 1] = c, -s
+    lam[:, j + 1, j], lam[:, j + 1, j + 1] = s, c
+    lam[:, j + 2, j + 2] = np.exp(-bd)
+    lam[:, j + 3, j + 3] = np.exp(bd)
+    return lam[0] if np.ndim(ds) == 0 else lam
