@@ -63,7 +63,8 @@ def format_message(msg: Any, truncate: int = 16, indent: int = 0) -> list[str]:
     msg : rosidl message
         Any rclpy message instance.
     truncate : int
-        Sequences longer than this are shortened (negative: never); strings too.
+        Sequences longer than this are shortened (negative: never); strings longer than
+        ``max(truncate, 128)`` characters too.
     indent : int
         Indentation (spaces) of the first level.
 
@@ -81,7 +82,8 @@ def format_message(msg: Any, truncate: int = 16, indent: int = 0) -> list[str]:
             lines.append(f'{pad}{name}:')
             lines.extend(format_message(value, truncate, indent + 2))
         elif isinstance(value, str):
-            shown = value if truncate < 0 or len(value) <= truncate else value[:truncate] + '...'
+            limit = max(truncate, 128)
+            shown = value if truncate < 0 or len(value) <= limit else value[:limit] + '...'
             lines.append(f'{pad}{name}: {_scalar(shown)}')
         elif hasattr(value, '__len__') and not isinstance(value, bytes):
             seq = value

@@ -1,0 +1,171 @@
+"""
+scripts/launch.py process management, with stand-in nodes (tests/tools/fake_*.py).
+
+Two launcher processes form one graph (robot in one, tracker + recorder in the other); every
+process exits 0 on SIGINT; a SIGKILLed child is reported by name and signal; a missing node
+module is refused with a clear message.
+"""
+
+import json
+import os
+from pathlib import Path
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from bagtools import BagReader
+from launch import load_scenario, Progress
+
+ROOT = Path(__file__).resolve().parents[2]
+HERE = Path(__file__).resolve().parent
+
+
+def _scenario(tmp_path: Path, max_depth: float, speed: float = 0.01) -> Path:
+    path = tmp_path / 'fake.yaml'
+    path.write_text(f"""launcher:
+  nodes: [fake_robot, fake_tracker]
+  max_depth_m: {max_depth}
+  stop_timeout_s: 10.0
+  modules: {{fake_robot: fake_robot, fake_tracker: fake_tracker, ghost: no_such_pkg.ghost_node}}
+/**:
+  ros__parameters:
+    insertion_speed_mps: {speed}
+    max_depth_m: {max_depth}
+    desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]
+""")
+    return path
+
+
+class Launcher:
+    """A launcher subprocess whose output lines are collected by a thread."""
+
+    def __init__(self, args: list[str]) -> None:
+        env = dict(os.environ)
+        env['PYTHONPATH'] = os.pathsep.join([str(HERE), env.get('PYTHONPATH', '')])
+        self.proc = subprocess.Popen([sys.executable, str(ROOT / 'scripts' / 'launch.py')] + args,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                     text=True, env=env)
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip('\n'))
+
+    @property
+    def text(self) -> str:
+        return '\n'.join(self.lines)
+
+    def wait_for(self, pattern: str, timeout: float = 60.0) -> re.Match:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            m = re.search(pattern, self.text)
+            if m:
+                return m
+            if self.proc.poll() is not None:
+                self._t.join(5)
+                m = re.search(pattern, self.text)
+                if m:
+                    return m
+                raise AssertionError(f'launcher exited before {pattern!r}:\n{self.text}')
+            time.sleep(0.05)
+        raise AssertionError(f'no {pattern!r} within {timeout} s:\n{self.text}')
+
+    def finish(self, timeout: float = 60.0) -> int:
+        try:
+            rc = self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+        self._t.join(5)
+        return rc
+
+    def run_dir(self) -> Path:
+        return Path(re.search(r'^run (\S+)$', self.text, re.M).group(1))
+
+
+def test_scenario_files_load_and_progress_math():
+    for name in ('straight', 'obstacle', 'custom_example'):
+        launcher, params = load_scenario(ROOT / 'config' / 'scenarios' / f'{name}.yaml')
+        assert launcher['max_depth_m'] > 0
+        assert params['/**']['ros__parameters']['insertion_speed_mps'] == 0.002
+    _, params = load_scenario(ROOT / 'config' / 'scenarios' / 'obstacle.yaml')
+    p = Progress(coeffs=tuple(params['/**']['ros__parameters']['desired_path_coeffs']))
+    p.tip = (0.07, 0.0, 0.0)  # at the obstacle centroid: 3 mm from the desired path's apex
+    assert abs(p.path_error_m() - 0.003) < 1e-6
+    for r in (0.0, 3.14159, 0.0, 3.14159):
+        p.on_joints(['insertion', 'rotation'], [0.01, r])
+    assert p.rotations == 3
+
+
+def test_missing_module_is_refused(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'launch.py'), '--scenario',
+                          str(_scenario(tmp_path, 0.05)), '--nodes', 'fake_robot,ghost',
+                          '--runs-dir', str(tmp_path / 'runs')],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert 'node ghost not available (module no_such_pkg.ghost_node not importable)' in out.stderr
+    assert not (tmp_path / 'runs').exists()
+
+
+def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
+    scen = str(_scenario(tmp_path, max_depth=0.05, speed=0.01))  # 5 s insertion
+    runs = str(tmp_path / 'runs')
+    # B: the "tracker host", recording; A: the "robot host", no recording
+    b = Launcher(['--scenario', scen, '--nodes', 'fake_tracker', '--runs-dir', runs])
+    try:
+        b.wait_for(r'started fake_tracker')
+        a = Launcher(['--scenario', scen, '--nodes', 'fake_robot', '--no-record',
+                      '--runs-dir', runs])
+        try:
+            # B sees tracked tips, which its tracker only publishes on A's joint states
+            b.wait_for(r'tip x \d')
+            b.wait_for(r'depth +(2[5-9]|[34]\d)\.\d\d mm')  # give the recorder time to record
+            b.proc.send_signal(signal.SIGINT)  # Ctrl-C on the tracker host
+            assert b.finish() == 0, b.text
+            a.wait_for(r'insertion complete', timeout=60)  # the robot host runs to the end
+            assert a.finish() == 0, a.text
+        finally:
+            if a.proc.poll() is None:
+                a.proc.kill()
+    finally:
+        if b.proc.poll() is None:
+            b.proc.kill()
+    assert 'fake_robot     pid' in a.text and 'exited with code 0' in a.text
+    report = json.loads((b.run_dir() / 'report.json').read_text())
+    assert report['end_reason'] == 'stopped by SIGINT'
+    assert report['clean_exit']
+    assert {p['name']: p['returncode'] for p in report['processes']} == {
+        'fake_tracker': 0, 'recorder': 0}
+    assert report['recorder']['topics']['/tracking/tip']['count'] > 0
+    bag = BagReader(report['bag'])
+    assert not bag.info.truncated
+    assert bag.info.topics['/tracking/tip'].count > 0
+    assert bag.info.topics['/robot/joint_states'].count > 0
+
+
+def test_sigkilled_child_is_reported(tmp_path):
+    scen = str(_scenario(tmp_path, max_depth=1.0, speed=0.01))  # would run 100 s
+    lau = Launcher(['--scenario', scen, '--runs-dir', str(tmp_path / 'runs')])
+    try:
+        pid = int(lau.wait_for(r'started fake_tracker \(pid (\d+)\)').group(1))
+        lau.wait_for(r'tip x \d')
+        os.kill(pid, signal.SIGKILL)
+        rc = lau.finish()
+    finally:
+        if lau.proc.poll() is None:
+            lau.proc.kill()
+    assert rc == 1, lau.text
+    assert (f'process fake_tracker (pid {pid}) died during the run: killed by signal SIGKILL'
+            in lau.text)
+    report = json.loads((lau.run_dir() / 'report.json').read_text())
+    procs = {p['name']: p for p in report['processes']}
+    assert procs['fake_tracker']['died_during_run']
+    assert procs['fake_tracker']['how'] == 'killed by signal SIGKILL'
+    assert procs['fake_robot']['returncode'] == 0
+    assert procs['recorder']['returncode'] == 0
+    assert (Path(report['bag']) / 'metadata.yaml').exists()
