@@ -743,6 +743,42 @@ def recover_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def bench_main(args: argparse.Namespace) -> int:
+    """Frames/s of the recorder's writer path vs a plain file write of the same bytes."""
+    import array
+    import tempfile
+
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Image
+
+    img = Image(height=480, width=640, encoding='mono8', step=640)
+    img.data = array.array('B', bytes(640 * 480))
+    data = serialize_message(img)
+    n = args.frames
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        with open(os.path.join(tmp, 'raw.bin'), 'wb') as f:
+            for _ in range(n):
+                f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        raw_s = time.perf_counter() - t
+        t = time.perf_counter()
+        thread = _BagWriterThread(Path(tmp) / 'bag', chunk_interval_s=1.0, max_queue=n + 2)
+        msgdef, digest = type_definition('sensor_msgs/msg/Image')
+        thread.queue.put(('conn', '/us/image', 'sensor_msgs/msg/Image', msgdef, digest, []))
+        for k in range(n):
+            thread.queue.put(('msg', '/us/image', k, data))
+        thread.queue.put(('stop',))
+        thread.run()
+        bag_s = time.perf_counter() - t
+    mb = len(data) / 1e6
+    print(f'{n} frames of 640x480 mono8 ({mb:.2f} MB each)')
+    print(f'baseline plain file write: {n / raw_s:8.0f} frames/s')
+    print(f'recorder writer (rosbags MCAP, chunked): {n / bag_s:8.0f} frames/s')
+    return 0
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     ros_args: list[str] = []
@@ -766,9 +802,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     rcv = sub.add_parser('recover', help='rewrite a truncated bag into a complete one')
     rcv.add_argument('bag')
     rcv.add_argument('out')
+    bench = sub.add_parser('bench', help='writer throughput vs plain file write')
+    bench.add_argument('--frames', type=int, default=1000)
     args = parser.parse_args(argv)
     args.ros_args = ['bagtools'] + ros_args
-    return {'record': record_main, 'info': info_main, 'recover': recover_main}[args.cmd](args)
+    cmds = {'record': record_main, 'info': info_main, 'recover': recover_main,
+            'bench': bench_main}
+    return cmds[args.cmd](args)
 
 
 if __name__ == '__main__':

@@ -247,3 +247,40 @@ def test_replay_says_unknown_type(tmp_path):
                           capture_output=True, text=True, timeout=60)
     assert '(type unknown here)' in info.stdout
     shutil.rmtree(bag)
+
+
+def test_latency_figures_from_bag(tmp_path):
+    """Tips received 20 ms after their frame stamp, commands 50 ms after: p50s match."""
+    from bagtools import type_definition
+    from latency import bag_latencies
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from std_msgs.msg import Float64MultiArray
+
+    bag = tmp_path / 'bag'
+    writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    tip_def = type_definition('geometry_msgs/msg/PointStamped')
+    tip_c = writer.add_connection('/tracking/tip', 'geometry_msgs/msg/PointStamped',
+                                  msgdef=tip_def[0], rihs01=tip_def[1])
+    cmd_def = type_definition('std_msgs/msg/Float64MultiArray')
+    cmd_c = writer.add_connection('/mpc/command', 'std_msgs/msg/Float64MultiArray',
+                                  msgdef=cmd_def[0], rihs01=cmd_def[1])
+    t0 = 1_700_000_000 * 10**9
+    for k in range(20):
+        stamp = t0 + k * 100_000_000
+        tip = _tip(0)
+        tip.header.stamp.sec, tip.header.stamp.nanosec = divmod(stamp, 10**9)
+        writer.write(tip_c, stamp + 20_000_000, serialize_message(tip))
+        if k % 2 == 0:
+            writer.write(cmd_c, stamp + 50_000_000,
+                         serialize_message(Float64MultiArray(data=[0.05])))
+    writer.close()
+    tip_lat, dec_lat, note = bag_latencies(str(bag))
+    assert note == ''
+    assert len(tip_lat) == 20 and len(dec_lat) == 10
+    assert tip_lat == pytest.approx([0.02] * 20)
+    assert dec_lat == pytest.approx([0.05] * 10)
+    out = subprocess.run([sys.executable, str(SCRIPTS / 'latency.py'), str(bag)],
+                         capture_output=True, text=True, timeout=60)
+    assert 'frame stamp -> tip estimate: n 20, p50 20.0 ms, p95 20.0 ms' in out.stdout
+    assert 'frame stamp -> new decision: n 10, p50 50.0 ms' in out.stdout
