@@ -178,7 +178,12 @@ def cmd_echo(s: _Session, args: argparse.Namespace) -> int:
 
 
 def cmd_list(s: _Session, args: argparse.Namespace) -> int:
-    s.spin_until(lambda: False, args.spin_time)
+    if args.wait_for:
+        topic = _abs(args.wait_for)
+        s.spin_until(lambda: any(n == topic for n, _ in s.node.get_topic_names_and_types()),
+                     args.spin_time)
+    else:
+        s.spin_until(lambda: False, args.spin_time)
     for name, types in sorted(s.node.get_topic_names_and_types()):
         print(f'{name} [{", ".join(types)}]' if args.show_types else name)
     return 0
@@ -245,6 +250,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     ls = sub.add_parser('list', help='topics of the graph')
     ls.add_argument('-t', '--show-types', action='store_true', help='with their types')
     ls.add_argument('--spin-time', type=float, default=1.5, help='discovery time, s')
+    ls.add_argument('--wait-for', metavar='TOPIC',
+                    help='list as soon as TOPIC is seen (at most --spin-time)')
     h = sub.add_parser('hz', help='message rate of a topic')
     h.add_argument('topic')
     h.add_argument('--type', help='message type if the topic is not yet published')

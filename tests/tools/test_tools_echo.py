@@ -73,7 +73,8 @@ def test_echo_list_and_hz_of_live_topic(ros_context, executor, ros_domain_id):
     out = _run_while_publishing(executor, pub, msg, ['echo', 'tracking/tip', '--count', '2'])
     assert out.count('---') == 2
     assert '  frame_id: tissue\npoint:\n  x: 0.0125\n  y: -0.0003\n  z: 0.0\n---' in out
-    out = _run_while_publishing(executor, pub, msg, ['list', '-t', '--spin-time', '1.0'])
+    out = _run_while_publishing(executor, pub, msg, ['list', '-t', '--spin-time', '30',
+                                                     '--wait-for', 'tracking/tip'])
     assert '/tracking/tip [geometry_msgs/msg/PointStamped]' in out.splitlines()
     out = _run_while_publishing(executor, pub, msg, ['hz', '/tracking/tip', '--count', '2'])
     assert 'average rate:' in out and 'std dev:' in out
