@@ -71,6 +71,10 @@ class TrackerConfig:
         Half-size of the first re-acquisition window; grows by the same amount per lost frame.
     downsample : int
         Downsampling factor of the global matched-filter search.
+    reacquire_candidates : int
+        Local maxima of the global search checked by the ROI pipeline.
+    intensity_weighted : bool
+        Sub-pixel centroid weighted by gray level above the threshold (else binary shape).
     seed : int
         Seed of the fast search's random neighbours (deterministic runs).
 
@@ -83,12 +87,14 @@ class TrackerConfig:
     search_step: int = 8
     search_points: int = 16
     min_confidence: float = 0.2
-    reacquire_confidence: float = 0.4
+    reacquire_confidence: float = 0.6
     lost_after: int = 3
     max_jump_px: float = 12.0
     blank_std: float = 2.0
     reacquire_window_px: float = 60.0
     downsample: int = 4
+    reacquire_candidates: int = 5
+    intensity_weighted: bool = True
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -118,6 +124,9 @@ class TrackerConfig:
             raise ValueError(f'blank_std must be in [0, 255), got {self.blank_std}')
         if not self.reacquire_window_px > 0.0:
             raise ValueError(f'reacquire_window_px must be > 0, got {self.reacquire_window_px}')
+        if not 1 <= self.reacquire_candidates <= 50:
+            raise ValueError(f'reacquire_candidates must be in [1, 50], got '
+                             f'{self.reacquire_candidates}')
         if not 1 <= self.downsample <= 8:
             raise ValueError(f'downsample must be in [1, 8], got {self.downsample}')
 
@@ -165,6 +174,7 @@ class Detection:
     fill: float
     contrast: float
     threshold: float
+    ring_excess: float
 
 
 def disc_mask(diameter_px: int) -> np.ndarray:
@@ -411,7 +421,8 @@ class NeedleTracker:
         lo_v, hi_v = max(0, nv - int(r) - 3), min(n, nv + int(r) + 4)
         yy, xx = np.mgrid[lo_v:hi_v, lo_u:hi_u].astype(np.float32)
         bwin = binary[lo_v:hi_v, lo_u:hi_u]
-        wwin = bwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr)
+        wwin = bwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr) \
+            if cfg.intensity_weighted else bwin
         for _ in range(3):
             inside = ((xx - fu) ** 2 + (yy - fv) ** 2 <= r * r) * wwin
             s = float(inside.sum())
@@ -429,21 +440,41 @@ class NeedleTracker:
         if bg.size < 16:
             bg = filt.ravel()
         contrast = (inner - float(bg.mean())) / (float(bg.std()) + 1.0)
+        # Shape: mean gray level of a ring 1.5r..1.9r around the centroid, in 45-degree sectors,
+        # above the background beyond 2.5r, relative to the needle's own contrast.  An elongated
+        # blob (tissue boundary, clutter) brightens two opposite sectors; a needle with clutter
+        # touching one side does not.  The vertical pair is skipped: the comet tail is below.
+        du_, dv_ = gx - fu, gy - fv
+        rr2 = du_ ** 2 + dv_ ** 2
+        ring = (rr2 >= (1.5 * r) ** 2) & (rr2 < (1.9 * r) ** 2)
+        far = rr2 >= (2.5 * r) ** 2
+        far_mean = float(filt[far].mean()) if far.any() else float(bg.mean())
+        scale = max(inner - far_mean, 1.0)
+        sector = (np.round(np.arctan2(dv_, du_) / (math.pi / 4.0)).astype(int)) % 8
+        sector = np.broadcast_to(sector, (n, n))
+        excess = []
+        for k in range(8):
+            m = ring & (sector == k)
+            excess.append((float(filt[m].mean()) - far_mean) / scale if m.any() else 0.0)
+        ring_excess = max(min(excess[0], excess[4]), min(excess[1], excess[5]),
+                          min(excess[3], excess[7]))
         return Detection(u=fu + u0, v=fv + v0, nucleus=(nu + u0, nv + v0), fill=fill,
-                         contrast=contrast, threshold=thr)
+                         contrast=contrast, threshold=thr, ring_excess=ring_excess)
 
     def confidence(self, det: Detection, ssd_norm: float = 0.0) -> float:
         """Confidence in [0, 1] from the blob fill, the contrast and the SSD match quality."""
-        fill = min(1.0, max(0.0, (det.fill - 0.5) / 0.4))
+        fill = min(1.0, max(0.0, (det.fill - 0.8) / 0.13))
         contrast = min(1.0, max(0.0, (det.contrast - 1.5) / 2.5))
+        shape = min(1.0, max(0.0, 1.0 - (det.ring_excess - 0.25) / 0.15))
         match = 1.0 / (1.0 + max(0.0, ssd_norm)) if math.isfinite(ssd_norm) else 0.0
-        return float(fill * contrast * (0.7 + 0.3 * match))
+        return float(fill * contrast * shape * (0.7 + 0.3 * match))
 
     # --- global search (first frame, re-acquisition) ----------------------------------------
 
     def global_search(self, frame: np.ndarray,
                       around: Optional[tuple[float, float]] = None,
-                      half_window: Optional[float] = None) -> Optional[tuple[float, float]]:
+                      half_window: Optional[float] = None,
+                      candidates: int = 1) -> list[tuple[float, float]]:
         """
         Find the best disc-like blob by a matched filter on a downsampled frame.
 
@@ -457,10 +488,14 @@ class NeedleTracker:
             Centre (u, v) px of the search window; the whole frame when None.
         half_window : float, optional
             Half-size of the window (px).
+        candidates : int
+            Number of local maxima to return.
 
         Returns
         -------
-        (u, v) px of the best response, or None if the window is empty.
+        list of (u, v) px
+            The strongest local maxima of the response, best first (empty if the window is
+            empty).
 
         """
         cfg = self.config
@@ -473,7 +508,7 @@ class NeedleTracker:
             u1 = min(w, int(around[0] + half_window) + 1)
             v1 = min(h, int(around[1] + half_window) + 1)
         if u1 - u0 < 2 * f or v1 - v0 < 2 * f:
-            return None
+            return []
         sub = frame[v0:v1, u0:u1]
         small = cv2.resize(sub, ((u1 - u0) // f, (v1 - v0) // f),
                            interpolation=cv2.INTER_AREA).astype(np.float32)
@@ -486,8 +521,11 @@ class NeedleTracker:
         ring = ((d2 > (1.3 * r) ** 2) & (d2 <= (2.0 * r) ** 2)).astype(np.float32)
         kern = inner / inner.sum() - ring / max(ring.sum(), 1.0)
         resp = cv2.filter2D(small, cv2.CV_32F, kern, borderType=cv2.BORDER_REPLICATE)
-        iv, iu = np.unravel_index(int(np.argmax(resp)), resp.shape)
-        return (u0 + (iu + 0.5) * f - 0.5, v0 + (iv + 0.5) * f - 0.5)
+        # Local maxima (non-maximum suppression over a needle diameter), best first.
+        peaks = (resp >= cv2.dilate(resp, np.ones((k, k), np.uint8))) & (resp > 0)
+        pv, pu = np.nonzero(peaks)
+        order = np.argsort(-resp[pv, pu])[:max(1, candidates)]
+        return [(u0 + (pu[i] + 0.5) * f - 0.5, v0 + (pv[i] + 0.5) * f - 0.5) for i in order]
 
     # --- per-frame update -------------------------------------------------------------------
 
@@ -586,16 +624,22 @@ class NeedleTracker:
         half = None
         if around is not None:
             half = cfg.reacquire_window_px * self._lost_frames
-        cand = self.global_search(frame, around, half)
-        if cand is None:
+        cands = self.global_search(frame, around, half, cfg.reacquire_candidates)
+        best: Optional[Detection] = None
+        conf = -1.0
+        for cand in cands:
+            d = self.detect(frame, cand)
+            if d is None:
+                continue
+            # Second pass centred on the detection, so the whole blob is inside the ROI.
+            d = self.detect(frame, (d.u, d.v)) or d
+            c = self.confidence(d)
+            if c > conf:
+                best, conf = d, c
+        if best is None:
             return self._result(STATUS_LOST, 'no candidate', (0, 0, n))
-        det = self.detect(frame, cand)
-        u0, v0 = self._roi_origin(cand, frame.shape)
-        if det is None:
-            return self._result(STATUS_LOST, 'no bright blob at the candidate', (u0, v0, n))
-        # Second pass centred on the detection, so the whole blob is inside the ROI.
-        det = self.detect(frame, (det.u, det.v)) or det
-        conf = self.confidence(det)
+        det = best
+        u0, v0 = self._roi_origin((det.u, det.v), frame.shape)
         need = cfg.reacquire_confidence if self._ever_ok else cfg.min_confidence
         if conf < need:
             self._pending = None
