@@ -1,0 +1,160 @@
+"""Tier A: the ROS-free Algorithm 5.1 core against analytic answers and synthetic truth."""
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
+from needle_tracking.tracker import (
+    disc_mask,
+    fast_ssd_search,
+    isodata_threshold,
+    NeedleTracker,
+    STATUS_LOST,
+    STATUS_MISS,
+    susan_usan_area,
+    TrackerConfig,
+)
+
+
+def _run(cfg: SyntheticConfig, n: int, seed: int = 3, init: bool = True):
+    seq = SyntheticSequence(cfg, seed=seed)
+    frames = [seq.frame(k) for k in range(n)]
+    tracker = NeedleTracker(TrackerConfig(), init_uv=frames[0][1] if init else None)
+    return frames, [tracker.update(img) for img, _ in frames]
+
+
+def test_isodata_bimodal_threshold_between_the_modes() -> None:
+    img = np.full((40, 40), 50, np.uint8)
+    img[:, 20:] = 200
+    # Two equal classes at 50 and 200: the isodata fixed point is their midpoint.
+    assert isodata_threshold(img) == pytest.approx(125.0, abs=0.5)
+
+
+def test_isodata_unequal_classes() -> None:
+    img = np.full((100,), 10, np.uint8)
+    img[:10] = 250
+    t = isodata_threshold(img)
+    assert 10 < t < 250
+    assert t == pytest.approx(0.5 * (10 + 250), abs=1.0)
+
+
+@pytest.mark.parametrize('d', [5, 21, 22])
+def test_disc_mask_area_and_symmetry(d: int) -> None:
+    m = disc_mask(d)
+    assert m.shape == (d, d)
+    assert np.array_equal(m, m[::-1, ::-1]) and np.array_equal(m, m.T)
+    assert abs(m.sum() - math.pi * d * d / 4) / (math.pi * d * d / 4) < 0.12
+
+
+def test_usan_area_equals_brute_force_count() -> None:
+    rng = np.random.default_rng(0)
+    binary = (rng.random((30, 30)) > 0.6).astype(np.float32)
+    mask = disc_mask(7)
+    area = susan_usan_area(binary, mask)
+    pad = np.pad(binary, 3)
+    for v in range(30):
+        for u in range(30):
+            want = float((pad[v:v + 7, u:u + 7] * mask).sum()) if binary[v, u] else 0.0
+            assert area[v, u] == pytest.approx(want)
+
+
+def test_usan_maximum_at_disc_centre_not_on_the_tail() -> None:
+    img = np.zeros((75, 75), np.float32)
+    yy, xx = np.mgrid[0:75, 0:75]
+    img[(xx - 30) ** 2 + (yy - 25) ** 2 <= 10 ** 2] = 1.0
+    for row in (40, 44, 48, 52):  # comet-tail lines below the disc
+        img[row:row + 2, 21:40] = 1.0
+    area = susan_usan_area(img, disc_mask(21))
+    v, u = np.unravel_index(int(np.argmax(area)), area.shape)
+    assert (u, v) == (30, 25)
+
+
+@pytest.mark.parametrize('shift', [(0, 0), (3, -2), (-5, 4), (7, 7)])
+def test_fast_ssd_search_recovers_a_translation(shift: tuple[int, int]) -> None:
+    rng = np.random.default_rng(1)
+    base = rng.integers(0, 255, size=(120, 120)).astype(np.uint8)
+    import cv2
+    base = cv2.GaussianBlur(base, (0, 0), 3.0)
+    cur = np.roll(base, (shift[1], shift[0]), axis=(0, 1))
+    d, nssd = fast_ssd_search(base, (60, 60), cur, (0, 0), 20, 8, 16,
+                              np.random.default_rng(0))
+    assert d == shift
+    assert nssd == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize('noise', [0.4, 1.0])
+def test_tracking_accuracy_on_synthetic_sequence(noise: float) -> None:
+    frames, results = _run(SyntheticConfig(noise=noise), 80)
+    err = [math.hypot(r.u - t[0], r.v - t[1]) for r, (_, t) in zip(results, frames)]
+    assert all(r.ok for r in results), [r.reason for r in results if not r.ok]
+    assert float(np.sqrt(np.mean(np.square(err)))) <= 1.5
+    assert max(err) < 4.0
+    assert all(0.0 < r.confidence <= 1.0 for r in results)
+
+
+def test_comet_tail_does_not_bias_the_centroid_downwards() -> None:
+    frames, results = _run(SyntheticConfig(noise=0.4, comet_echoes=8), 60)
+    dv = [r.v - t[1] for r, (_, t) in zip(results, frames)]
+    assert abs(float(np.mean(dv))) < 0.5
+
+
+def test_automatic_initialisation_finds_the_needle() -> None:
+    frames, results = _run(SyntheticConfig(noise=0.6, n_clutter=6), 10, init=False)
+    assert results[0].ok and results[0].reason == 'initialised'
+    assert math.hypot(results[0].u - frames[0][1][0], results[0].v - frames[0][1][1]) < 2.0
+
+
+def test_blank_frames_out_of_view_and_reacquisition() -> None:
+    cfg = SyntheticConfig(noise=0.7, blank_frames=(10,), out_of_view=((20, 30),))
+    frames, results = _run(cfg, 45)
+    assert results[10].status == STATUS_MISS and results[10].reason == 'blank'
+    assert math.isnan(results[10].u)
+    assert results[11].ok  # a single dropout does not lose the track
+    hidden = results[20:30]
+    assert not any(r.ok for r in hidden)  # nothing reported while out of view
+    assert any(r.status == STATUS_LOST for r in hidden)
+    assert all(r.confidence == 0.0 for r in hidden if r.status == STATUS_LOST)
+    back = [k for k in range(30, 45) if results[k].ok]
+    assert back and back[0] <= 32, 're-acquired within two frames'
+    assert results[back[0]].reason == 'reacquired'
+    for k in back:
+        t = frames[k][1]
+        assert math.hypot(results[k].u - t[0], results[k].v - t[1]) < 3.0
+
+
+def test_jump_beyond_the_physical_limit_is_a_miss() -> None:
+    seq = SyntheticSequence(SyntheticConfig(noise=0.4, speed_px=0.0), seed=2)
+    img, truth = seq.frame(0)
+    tracker = NeedleTracker(TrackerConfig(max_jump_px=3.0), init_uv=truth)
+    assert tracker.update(img).ok
+    moved = SyntheticSequence(SyntheticConfig(noise=0.4, speed_px=0.0,
+                                              start_uv=(truth[0] + 15.0, truth[1])), seed=2)
+    r = tracker.update(moved.frame(1)[0])
+    assert r.status == STATUS_MISS and 'jump' in r.reason
+
+
+@pytest.mark.parametrize('field, value', [
+    ('roi_size', 10), ('mask_diameter_px', 3), ('median_ksize', 4),
+    ('min_confidence', 1.5), ('max_jump_px', float('nan')), ('lost_after', 0),
+])
+def test_config_rejects_bad_values_naming_the_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        TrackerConfig(**{field: value})
+
+
+@pytest.mark.parametrize('frame, match', [
+    (np.zeros((480, 640), np.float32), 'uint8'),
+    (np.zeros((480, 640, 3), np.uint8), '2-D'),
+    (np.zeros((40, 640), np.uint8), 'smaller than roi_size'),
+])
+def test_update_rejects_bad_frames(frame: np.ndarray, match: str) -> None:
+    tracker = NeedleTracker(TrackerConfig(), init_uv=(320.0, 240.0))
+    with pytest.raises(ValueError, match=match):
+        tracker.update(frame)
+
+
+def test_init_must_be_finite() -> None:
+    with pytest.raises(ValueError, match='init_uv'):
+        NeedleTracker(TrackerConfig(), init_uv=(float('nan'), 3.0))
