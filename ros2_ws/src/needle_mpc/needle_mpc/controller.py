@@ -1,0 +1,220 @@
+"""
+The NMPC loop of Algorithm 6.1 with the delay compensation of Sec. 6.2 (ROS-free).
+
+At each sample the controller gets the latest measurement (the tracked tip at its depth, the
+cutting path, the insertion depth and the bevel sign now, the flips already executed).  The
+solve runs ahead by ``t_max``: the state at the application depth d_a = depth + V t_max is
+predicted by the model from the measurement and the buffer of commands already sent (the
+executed flips after the measured depth and the planned flips before d_a, which the robot will
+perform while the solve runs); the problem is solved from that state with rotations only
+beyond d_a; the plan sent is the buffered flips in (depth, d_a] followed by the new ones (each
+``mpc/command`` message replaces the robot's plan, so committed flips are repeated).  Before
+the insertion starts one solve from the fresh state provides the first command.
+"""
+
+from dataclasses import dataclass, field, replace
+import math
+import time
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .problem import Problem, ProblemConfig
+from .solvers import Solution
+from .trajectories import cubic_around_obstacle, DesiredPath, Obstacle, straight_line
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """
+    problem : the optimisation settings; t_max_s : the time offset of the solve [s].
+
+    min_lead_m : rotations are planned at least this far beyond d_a [m] (robot reaction).
+    """
+
+    problem: ProblemConfig = field(default_factory=ProblemConfig)
+    t_max_s: float = 0.5
+    min_lead_m: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.t_max_s) and self.t_max_s >= 0.0):
+            raise ValueError(f'ControllerConfig.t_max_s must be finite and >= 0, '
+                             f'got {self.t_max_s}')
+        if not (math.isfinite(self.min_lead_m) and self.min_lead_m >= 0.0):
+            raise ValueError(f'ControllerConfig.min_lead_m must be finite and >= 0, '
+                             f'got {self.min_lead_m}')
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """
+    What the controller knows at a sample (SI units).
+
+    depth_m : insertion depth now; bevel_sign : bevel direction now (+1/-1).
+    tip_depth_m, tip_m : the tracked tip (x = probe plane depth, y); None: not tracked yet.
+    cutting_path : (depths, deflections) samples, or None (straight from the entry).
+    executed_flips_m : depths of the flips performed so far (ascending).
+    """
+
+    depth_m: float
+    bevel_sign: int = 1
+    tip_depth_m: Optional[float] = None
+    tip_m: Optional[float] = None
+    cutting_path: Optional[tuple[np.ndarray, np.ndarray]] = None
+    executed_flips_m: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """
+    One controller output.
+
+    plan_m : the rotation depths to send (ascending, all beyond the current depth).
+    apply_depth_m : d_a; committed_m : buffered flips kept in (depth, d_a];
+    solution : the solver's answer for the flips beyond d_a (None if the horizon was empty);
+    predicted_depth_m, predicted_tip_m : the model's tip prediction from d_a under the plan;
+    wall_s : the whole step's computation time [s].
+    """
+
+    plan_m: tuple[float, ...]
+    apply_depth_m: float
+    committed_m: tuple[float, ...]
+    solution: Optional[Solution]
+    predicted_depth_m: np.ndarray
+    predicted_tip_m: np.ndarray
+    wall_s: float
+
+
+def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
+             obstacle: Optional[Obstacle] = None, distance_m: float = 3e-3,
+             **problem_kw: object) -> tuple[ProblemConfig, DesiredPath, Optional[Obstacle]]:
+    """
+    Build the paper's scenarios (Sec. 7.2) as (problem config, desired path, obstacle).
+
+    'I': straight line to the target, horizon 20 mm, path tracking.  'II': cubic around a 4 mm
+    obstacle at 70 mm (3 mm from its centroid), the whole insertion as horizon, half the weight
+    on the target, the obstacle as a hard constraint.  ``problem_kw`` overrides ProblemConfig.
+    """
+    if name == 'I':
+        cfg = ProblemConfig(horizon_m=0.02, target_depth_m=target_depth_m, u_max=3,
+                            target_weight=0.0)
+        return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
+    if name == 'II':
+        ob = obstacle if obstacle is not None else Obstacle(0.07, 0.0, 0.002)
+        cfg = ProblemConfig(horizon_m=0.0, target_depth_m=target_depth_m, u_max=3,
+                            target_weight=0.5, obstacle_margin_m=0.75e-3)
+        path = cubic_around_obstacle(ob, distance_m, target_depth_m, target_y_m)
+        return replace(cfg, **problem_kw), path, ob
+    raise ValueError(f"scenario must be 'I' or 'II', got {name!r}")
+
+
+def advance_state(model: object, state: object, depth_to_m: float, speed_mps: float,
+                  flips_m: Sequence[float]) -> object:
+    """
+    Model state at ``depth_to_m`` after the flips in [state depth, depth_to] (m).
+
+    A flip exactly at a step boundary is applied by switching the state's bevel sign there
+    (the model's mean-sign input only sees flips strictly inside the prediction's span).
+    """
+    eps = 1e-9
+    d0 = float(state.depth_m)
+    at_start = sum(1 for r in flips_m if abs(r - d0) <= eps)
+    if at_start % 2:
+        state = replace(state, bevel_sign=-state.bevel_sign)
+    inside = [r for r in flips_m if d0 + eps < r < depth_to_m - eps]
+    if depth_to_m > d0 + eps:
+        pred = model.predict(state, depth_to_m, speed_mps, inside)
+        sign = state.bevel_sign * (-1) ** len(inside)
+        state = replace(pred.state_at(float(pred.depth_m[-1])), bevel_sign=sign)
+    at_end = sum(1 for r in flips_m if abs(r - depth_to_m) <= eps and depth_to_m > d0 + eps)
+    if at_end % 2:
+        state = replace(state, bevel_sign=-state.bevel_sign)
+    return state
+
+
+class NmpcController:
+    """
+    Receding-horizon controller with delay compensation.
+
+    Parameters
+    ----------
+    model : a needle_model.mechanics.MechanicsModel (the predictor).
+    solver : an object with ``solve(Problem) -> Solution`` (ExactSolver, SimulatedAnnealing).
+    desired : the desired tip path; obstacle : optional hard constraint.
+    """
+
+    def __init__(self, model: object, solver: object, desired: DesiredPath,
+                 config: Optional[ControllerConfig] = None,
+                 obstacle: Optional[Obstacle] = None) -> None:
+        self.model = model
+        self.solver = solver
+        self.desired = desired
+        self.config = config if config is not None else ControllerConfig()
+        self.obstacle = obstacle
+        self.sent_plan: tuple[float, ...] = ()
+        self.solves = 0
+
+    def reset(self) -> None:
+        self.sent_plan = ()
+        self.solves = 0
+
+    def apply_depth(self, depth_m: float) -> float:
+        """d_a = depth + V t_max, capped below the target depth [m]."""
+        pc = self.config.problem
+        return min(depth_m + pc.speed_mps * self.config.t_max_s, pc.target_depth_m)
+
+    def predict_apply_state(self, meas: Measurement, d_apply: float,
+                            committed: Sequence[float]) -> object:
+        """
+        Predict the model state at d_apply from the measurement and the command buffer.
+
+        The flips between the measured depth and d_apply are the executed ones after the
+        measurement plus the committed (sent, not yet executed) ones.
+        """
+        model = self.model
+        speed = self.config.problem.speed_mps
+        if meas.tip_depth_m is None or meas.tip_m is None or meas.tip_depth_m <= 0.0:
+            d_meas, state = 0.0, model.initial_state(bevel_sign=1)
+            replay = list(meas.executed_flips_m)
+        else:
+            d_meas = float(meas.tip_depth_m)
+            after = [r for r in meas.executed_flips_m if r > d_meas]
+            sign_meas = meas.bevel_sign * (-1) ** len(after)
+            state = model.initial_state(d_meas, float(meas.tip_m), meas.cutting_path,
+                                        int(sign_meas), speed)
+            replay = after
+        replay = sorted([r for r in replay if r > d_meas] + list(committed))
+        return advance_state(model, state, d_apply, speed, replay)
+
+    def step(self, meas: Measurement) -> PlanResult:
+        """One sample of Algorithm 6.1 with delay compensation; updates the sent plan."""
+        t0 = time.perf_counter()
+        for name in ('depth_m', 'tip_depth_m', 'tip_m'):
+            v = getattr(meas, name)
+            if v is not None and not math.isfinite(float(v)):
+                raise ValueError(f'Measurement.{name} must be finite, got {v!r}')
+        if meas.bevel_sign not in (1, -1):
+            raise ValueError(f'Measurement.bevel_sign must be +1 or -1, got {meas.bevel_sign!r}')
+        d_now = float(meas.depth_m)
+        d_apply = self.apply_depth(d_now)
+        done = meas.executed_flips_m
+        committed = tuple(r for r in self.sent_plan if d_now - 1e-9 <= r <= d_apply + 1e-9
+                          and not any(abs(r - e) <= 1e-9 for e in done))
+        pc = self.config.problem
+        solution = None
+        pdepth, ptip = np.zeros(0), np.zeros(0)
+        new: tuple[float, ...] = ()
+        if pc.horizon_end(d_apply) > d_apply + pc.grid_m + self.config.min_lead_m:
+            state = self.predict_apply_state(meas, d_apply, committed)
+            problem = Problem(self.model, state, pc, self.desired, self.obstacle)
+            if problem.n_candidates:
+                solution = self.solver.solve(problem)
+                new = tuple(r for r in solution.rotations_m
+                            if r > d_apply + self.config.min_lead_m - 1e-12)
+            pdepth = problem.depths_m
+            ptip = problem.tips(problem.indices_of(new)) if new else problem.base_m
+        plan = tuple(sorted(committed + new))
+        self.sent_plan = plan
+        self.solves += 1
+        return PlanResult(plan, d_apply, committed, solution, pdepth, ptip,
+                          time.perf_counter() - t0)

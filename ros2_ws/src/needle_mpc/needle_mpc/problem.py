@@ -1,0 +1,257 @@
+"""
+The NMPC optimal control problem of Algorithm 6.1 (eqs. 23-24) on a grid of rotation depths.
+
+From a model state at the application depth d_a the decision is a set of bevel flips at depths
+r_1 < ... < r_m (m <= U_max) on a grid of candidate depths in (d_a, d_end).  The cost is
+
+    J = sum_k w_k ((tip_k - desired_k) / 1 mm)^2 + Lambda * m
+
+over the model's depth nodes k of the horizon (the initial node excluded: nothing can change
+it).  The path weights are the trapezoid weights of the (possibly non-uniform) depth grid, so
+the path term is a depth average; ``target_weight`` moves that fraction of the weight onto the
+final node (1.0: pure targeting, w_{N-1} = 1 as in the paper's example).  Errors are in mm,
+so J is a weighted mean-square error [mm^2] and Lambda is in mm^2 per rotation.
+
+With the superposition basis of the model (``MechanicsModel.rotation_responses``) the tip of a
+schedule is ``base + sum_j c_j G[i_j]``, c_j = -2 s_0 (-1)^(j-1), exactly for the discrete
+model, so J is a quadratic form in the selected rows; the Gram matrix and the cross terms are
+precomputed here.  An optional obstacle is a hard constraint: the predicted tip must keep
+``radius + margin`` from its centroid at every depth node.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import Optional, Sequence
+
+import numpy as np
+
+from .trajectories import DesiredPath, Obstacle
+
+MM = 1e3  # metres -> millimetres
+
+
+@dataclass(frozen=True)
+class ProblemConfig:
+    """
+    The optimisation problem's settings (SI units, Lambda in mm^2 per rotation).
+
+    horizon_m : prediction horizon in depth [m] (0: up to the target depth; scenario I: 0.02).
+    target_depth_m : insertion ends there [m].
+    u_max : most rotations in the horizon (sum u <= U_max).
+    rotation_penalty_mm2 : Lambda of eq. 23.
+    grid_m : resolution of the candidate rotation depths [m], on an absolute grid from 0.
+    target_weight : fraction of the cost weight on the final node of the horizon, in [0, 1].
+    obstacle_margin_m : extra clearance the predicted tip keeps from an obstacle's boundary [m].
+    speed_mps : insertion speed [m/s].
+    """
+
+    horizon_m: float = 0.02
+    target_depth_m: float = 0.14
+    u_max: int = 3
+    rotation_penalty_mm2: float = 0.05
+    grid_m: float = 1e-3
+    target_weight: float = 0.0
+    obstacle_margin_m: float = 1e-3
+    speed_mps: float = 2e-3
+
+    def __post_init__(self) -> None:
+        for name in ('horizon_m', 'target_depth_m', 'rotation_penalty_mm2', 'grid_m',
+                     'target_weight', 'obstacle_margin_m', 'speed_mps'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f'ProblemConfig.{name} must be a finite number, got {v!r}')
+        if isinstance(self.u_max, bool) or not isinstance(self.u_max, int) \
+                or not 0 <= self.u_max <= 8:
+            raise ValueError(f'ProblemConfig.u_max must be an integer in [0, 8], '
+                             f'got {self.u_max!r}')
+        if self.horizon_m < 0.0:
+            raise ValueError(f'ProblemConfig.horizon_m must be >= 0, got {self.horizon_m}')
+        if self.target_depth_m <= 0.0:
+            raise ValueError(f'ProblemConfig.target_depth_m must be > 0, '
+                             f'got {self.target_depth_m}')
+        if self.rotation_penalty_mm2 < 0.0:
+            raise ValueError(f'ProblemConfig.rotation_penalty_mm2 must be >= 0, '
+                             f'got {self.rotation_penalty_mm2}')
+        if not 1e-4 <= self.grid_m <= 2e-2:
+            raise ValueError(f'ProblemConfig.grid_m must be in [1e-4, 2e-2] m, got {self.grid_m}')
+        if not 0.0 <= self.target_weight <= 1.0:
+            raise ValueError(f'ProblemConfig.target_weight must be in [0, 1], '
+                             f'got {self.target_weight}')
+        if self.obstacle_margin_m < 0.0:
+            raise ValueError(f'ProblemConfig.obstacle_margin_m must be >= 0, '
+                             f'got {self.obstacle_margin_m}')
+        if self.speed_mps <= 0.0:
+            raise ValueError(f'ProblemConfig.speed_mps must be > 0, got {self.speed_mps}')
+
+    def horizon_end(self, depth_start_m: float) -> float:
+        """Last depth of the horizon from ``depth_start_m`` [m]."""
+        if self.horizon_m <= 0.0:
+            return self.target_depth_m
+        return min(depth_start_m + self.horizon_m, self.target_depth_m)
+
+
+def candidate_depths(depth_start_m: float, depth_end_m: float, grid_m: float) -> np.ndarray:
+    """Grid depths strictly inside (depth_start, depth_end), multiples of ``grid_m`` [m]."""
+    eps = 1e-9
+    first = math.floor((depth_start_m + eps) / grid_m) + 1
+    last = math.ceil((depth_end_m - eps) / grid_m) - 1
+    if last < first:
+        return np.zeros(0)
+    return np.arange(first, last + 1) * grid_m
+
+
+def horizon_weights(depths_m: np.ndarray, target_weight: float) -> np.ndarray:
+    """
+    Cost weights w_k on the depth nodes: trapezoid path weights plus a final-node share.
+
+    Returns
+    -------
+    w : (N+1,) non-negative, sum 1, w[0] = 0 (the initial node is fixed).
+    """
+    d = np.asarray(depths_m, dtype=float)
+    w = np.zeros(d.size)
+    if d.size < 2:
+        return w
+    h = np.diff(d)
+    w[1:] += 0.5 * h
+    w[1:-1] += 0.5 * h[1:]
+    w *= (1.0 - target_weight) / w.sum()
+    w[-1] += target_weight
+    return w
+
+
+def flip_coefficients(m: int, s0: int) -> np.ndarray:
+    """Superposition multipliers c_j = -2 s_{j-1} of m sorted flips from bevel sign s0: (m,)."""
+    return -2.0 * s0 * (-1.0) ** np.arange(m)
+
+
+def superposition_basis(model: object, state: object, depth_end_m: float, speed_mps: float,
+                        candidates_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Build the basis of ``MechanicsModel.rotation_responses``, vectorised over the candidates.
+
+    Same definition (a flip inside a step enters as the step's mean sign), built from one
+    ``model.transfer`` call.
+
+    Returns
+    -------
+    depths : (N+1,) [m]; base : (N+1,) tip with no rotation [m]; G : (R, N+1) [m].
+    """
+    depths, free, T = model.transfer(state, depth_end_m, speed_mps)
+    base = free + T @ np.full(depths.size - 1, float(state.bevel_sign))
+    r = np.asarray(candidates_m, dtype=float).reshape(-1, 1)
+    lo, hi = depths[None, :-1], depths[None, 1:]
+    H = np.clip((hi - r) / (hi - lo), 0.0, 1.0)  # (R, N): share of each step after r
+    return depths, base, H @ T.T
+
+
+class Problem:
+    """
+    One NMPC problem instance: superposition basis, weights, desired path, constraint.
+
+    Attributes
+    ----------
+    depths_m : (N+1,) model depth nodes of the horizon [m].
+    desired_m : (N+1,) desired deflection at the nodes [m].
+    weights : (N+1,) cost weights w_k (sum 1).
+    base_m : (N+1,) predicted tip with no rotation [m].
+    G_m : (R, N+1) tip response to switching the bevel force on from each candidate [m].
+    candidates_m : (R,) candidate rotation depths [m].
+    s0 : bevel sign at the start of the horizon.
+    gram : (R, R) G W G^T [mm^2]; cross : (R,) G W (base - desired) [mm^2]; e0 : the
+        no-rotation tracking cost [mm^2].
+    """
+
+    def __init__(self, model: object, state: object, config: ProblemConfig,
+                 desired: DesiredPath, obstacle: Optional[Obstacle] = None) -> None:
+        self.model = model
+        self.state = state if state is not None else model.initial_state()
+        self.config = config
+        self.desired = desired
+        self.obstacle = obstacle
+        d0 = float(self.state.depth_m)
+        d_end = config.horizon_end(d0)
+        if not d_end > d0:
+            raise ValueError(f'the horizon from {d0} m is empty (target depth '
+                             f'{config.target_depth_m} m)')
+        self.depth_end_m = d_end
+        self.candidates_m = candidate_depths(d0, d_end, config.grid_m)
+        self.depths_m, self.base_m, self.G_m = superposition_basis(
+            model, self.state, d_end, config.speed_mps, self.candidates_m)
+        self.s0 = int(self.state.bevel_sign)
+        self.desired_m = desired(self.depths_m)
+        self.weights = horizon_weights(self.depths_m, config.target_weight)
+        err = (self.base_m - self.desired_m) * MM
+        Gs = self.G_m * MM
+        wG = Gs * self.weights[None, :]
+        self.gram = wG @ Gs.T
+        self.cross = wG @ err
+        self.e0 = float(np.sum(self.weights * err ** 2))
+        # obstacle: the depth nodes where the constraint can bind
+        self.clear_m = 0.0
+        self.window = np.zeros(0, dtype=int)
+        if obstacle is not None:
+            self.clear_m = obstacle.radius_m + config.obstacle_margin_m
+            self.window = np.flatnonzero(np.abs(self.depths_m - obstacle.depth_m)
+                                         < self.clear_m)
+
+    @property
+    def n_candidates(self) -> int:
+        return int(self.candidates_m.size)
+
+    # -------------------------------------------------------------- evaluation
+    def tips(self, indices: Sequence[int]) -> np.ndarray:
+        """Predicted tip (N+1,) [m] of flips at the candidates ``indices`` (any order)."""
+        idx = np.sort(np.asarray(indices, dtype=int))
+        c = flip_coefficients(idx.size, self.s0)
+        return self.base_m + c @ self.G_m[idx] if idx.size else self.base_m.copy()
+
+    def cost_of_tips(self, tips_m: np.ndarray, n_rotations: int) -> float:
+        """Eq. 24 for a predicted tip trajectory on this problem's nodes [mm^2]."""
+        e = (np.asarray(tips_m) - self.desired_m) * MM
+        return float(np.sum(self.weights * e ** 2)
+                     + self.config.rotation_penalty_mm2 * n_rotations)
+
+    def violation_of_tips(self, tips_m: np.ndarray) -> float:
+        """How far [m] the tip enters the obstacle's keep-out disc (0: feasible)."""
+        if self.obstacle is None or self.window.size == 0:
+            return 0.0
+        t = np.asarray(tips_m)[self.window]
+        dist = np.hypot(self.depths_m[self.window] - self.obstacle.depth_m,
+                        t - self.obstacle.y_m)
+        return float(max(0.0, self.clear_m - float(np.min(dist))))
+
+    def cost(self, indices: Sequence[int]) -> float:
+        """Quadratic-form cost of flips at candidate ``indices`` [mm^2] (O(m^2))."""
+        idx = np.sort(np.asarray(indices, dtype=int))
+        c = flip_coefficients(idx.size, self.s0)
+        quad = c @ self.gram[np.ix_(idx, idx)] @ c if idx.size else 0.0
+        return float(self.e0 + 2.0 * c @ self.cross[idx] + quad
+                     + self.config.rotation_penalty_mm2 * idx.size)
+
+    def indices_of(self, depths_m: Sequence[float]) -> np.ndarray:
+        """Candidate indices of rotation depths on the grid (ValueError if off the grid)."""
+        r = np.asarray(depths_m, dtype=float).reshape(-1)
+        if r.size == 0:
+            return np.zeros(0, dtype=int)
+        if self.n_candidates == 0:
+            raise ValueError('this problem has no candidate rotation depths')
+        idx = np.clip(np.searchsorted(self.candidates_m, r), 0, self.n_candidates - 1)
+        lo = np.clip(idx - 1, 0, None)
+        idx = np.where(np.abs(self.candidates_m[lo] - r) < np.abs(self.candidates_m[idx] - r),
+                       lo, idx)
+        if np.any(np.abs(self.candidates_m[idx] - r) > 1e-9):
+            raise ValueError(f'rotation depths {r.tolist()} are not all on the candidate grid')
+        return idx
+
+    def predict_cost(self, depths_m: Sequence[float]) -> tuple[float, float]:
+        """
+        Cost and obstacle violation by a full model prediction (the paper's evaluation).
+
+        Returns
+        -------
+        (cost [mm^2], violation [m]).
+        """
+        r = sorted(float(x) for x in depths_m)
+        pred = self.model.predict(self.state, self.depth_end_m, self.config.speed_mps, r)
+        return self.cost_of_tips(pred.tip_m, len(r)), self.violation_of_tips(pred.tip_m)
