@@ -1,8 +1,8 @@
 """
 Command-line interface of the needle model.
 
-``python -m needle_model predict --depth 0.135 --speed 0.005 --rotations 0.04 0.08`` prints one JSON
-object with the predicted tip trajectory.
+``python -m needle_model predict --depth 0.135 --speed 0.005 --rotations 0.04 0.08`` prints one
+JSON object with the predicted tip trajectory.
 """
 
 import argparse

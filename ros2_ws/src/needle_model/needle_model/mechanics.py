@@ -56,16 +56,16 @@ class ModelOptions:
     axial_load : 'follower' (the paper's P w'' term; the force turns with the tip) or 'fixed'
         (a conservative axial load of fixed direction, for comparison with the classical
         buckling-corrected cantilever).
-    reinit : how the needle shape is initialised from (d0, w0, CP): 'equilibrium' (the needle
-        at rest in its channel, tip at w0: a static solve) or 'paper' (eta = 0, the shape
-        lambda(x) w0 of eq. 10 alone).
+    reinit : how the needle shape is initialised from (d0, w0, CP): 'paper' (default; eta = 0,
+        the shape lambda(x) w0 of eq. 10 alone) or 'equilibrium' (the needle at rest in its
+        channel with the tip at w0: a static solve with the measured CP).
     """
 
     n_modes: int = 4
     step_m: float = 5e-4
     bevel_ramp: bool = True
     axial_load: str = 'follower'
-    reinit: str = 'equilibrium'
+    reinit: str = 'paper'
 
     def __post_init__(self) -> None:
         if isinstance(self.n_modes, bool) or not isinstance(self.n_modes, int) \
@@ -130,11 +130,11 @@ class Prediction:
     def index_of(self, depth_m: float) -> int:
         k = int(np.argmin(np.abs(self.depth_m - depth_m)))
         if abs(self.depth_m[k] - depth_m) > 1e-9 + 1e-6 * self.model.options.step_m:
-            raise ValueError(f'depth {depth_m} m is not a node of this prediction\'s grid')
+            raise ValueError(f"depth {depth_m} m is not a node of this prediction's grid")
         return k
 
     def state_at(self, depth_m: float) -> NeedleState:
-        """The model state at a grid depth, to continue the prediction from there."""
+        """Return the model state at a grid depth, to continue the prediction from there."""
         k = self.index_of(depth_m)
         st = self.start
         d = self.depth_m[: k + 1]
@@ -230,7 +230,7 @@ class MechanicsModel:
         self.coef, self.b = self.modes.tip_kernel()
 
     def A(self, d: np.ndarray) -> np.ndarray:
-        """int over the inserted part of W_i W_j, for depths d: (len(d), n, n)."""
+        """Int over the inserted part of W_i W_j, for depths d: (len(d), n, n)."""
         d = np.atleast_1d(np.asarray(d, dtype=float))
         idx = np.clip(d / self.params.length_m * (self._s_grid.size - 1), 0,
                       self._s_grid.size - 1)
@@ -426,10 +426,10 @@ class MechanicsModel:
 
     def _equilibrium_phi(self, d0: float, w0: float, nodes: np.ndarray, cp: np.ndarray,
                          s0: int) -> np.ndarray:
-        """Static needle shape in its channel with the tip held at w0 (Lagrange multiplier)."""
+        """Solve the static shape in the channel with the tip held at w0 (Lagrange multiplier)."""
         p, n = self.params, self.options.n_modes
         A = self.A(np.array([d0]))[0]
-        rho = float(self.ramp(np.array([d0])))
+        rho = float(self.ramp(np.array([d0]))[0])
         Kt = self.K + rho * p.p_n * self.R1 + p.ks_n_m2 * A
         J = self._history_J(nodes, cp, d0)
         rhs = (s0 * p.q_n * rho * np.ones(n) + p.ks_n_m2 * self.coef @ J

@@ -67,7 +67,7 @@ class ModeSet:
         return gamma, gm1_eb, kappa
 
     def _hyper(self, y: np.ndarray, sign: float) -> np.ndarray:
-        """gamma cosh(y) - sinh(y) (sign=+1) or gamma sinh(y) - cosh(y) (sign=-1), stable."""
+        """Gamma cosh(y) - sinh(y) (sign=+1) or gamma sinh(y) - cosh(y) (sign=-1), stable."""
         gamma, gm1_eb, _ = self._gk()
         beta = self.beta
         # (gamma - 1) e^y = gm1_eb * e^(y - beta)

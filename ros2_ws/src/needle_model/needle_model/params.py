@@ -15,6 +15,15 @@ from typing import Any, Mapping
 import yaml
 
 
+def _number(value: Any) -> Any:
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 @dataclass(frozen=True)
 class NeedleParams:
     """
@@ -52,9 +61,11 @@ class NeedleParams:
                 raise ValueError(f'needle parameter {name} must be > 0, got {getattr(self, name)}')
         for name in ('ks_n_m2', 'cs_ns_m2', 'p_n'):
             if getattr(self, name) < 0.0:
-                raise ValueError(f'needle parameter {name} must be >= 0, got {getattr(self, name)}')
+                raise ValueError(
+                    f'needle parameter {name} must be >= 0, got {getattr(self, name)}')
         if not 0.0 < self.bevel_deg < 90.0:
-            raise ValueError(f'needle parameter bevel_deg must be in (0, 90), got {self.bevel_deg}')
+            raise ValueError(
+                f'needle parameter bevel_deg must be in (0, 90), got {self.bevel_deg}')
         if self.p_n >= self.euler_load_n:
             raise ValueError(
                 f'needle parameter p_n = {self.p_n} N is at or above the Euler buckling load '
@@ -115,6 +126,9 @@ class NeedleParams:
             data = yaml.safe_load(fh) or {}
         if isinstance(data, Mapping) and set(data) == {'needle'}:
             data = data['needle']
+        if isinstance(data, Mapping):
+            # YAML 1.1 reads 2.5e5 (no dot) as a string: accept numeric strings
+            data = {k: _number(v) for k, v in data.items()}
         try:
             return cls.from_dict(data)
         except (TypeError, ValueError) as exc:

@@ -1,0 +1,212 @@
+"""
+Physics validation of the Galerkin needle model (issue: needle_model, "what it must show").
+
+(a) cantilever limits without tissue, (b) convergence in the number of modes, (c) agreement with
+an independent finite-element discretisation of the same PDE, (d) rotation reverses the bending
+and mirrored schedules mirror, (e) re-initialisation continuity.  Plus: the fast formulation
+equals the straightforward integration, batch and superposition equal single predictions.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_model.kinematic import KinematicModel
+from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_model.params import NeedleParams
+from needle_model.reference import fe_reference, galerkin_reference
+
+VALIDATION = ([], [0.04], [0.08], [0.04, 0.08])  # the paper's validation schedules
+DEPTH, SPEED = 0.135, 0.005
+
+
+def _no_tissue(**kw: float) -> NeedleParams:
+    return NeedleParams().replace(ks_n_m2=0.0, cs_ns_m2=0.0, **kw)
+
+
+# (a) -------------------------------------------------------------------------------------
+@pytest.mark.parametrize('n_modes,rel', [(4, 2e-3), (8, 3e-4)])
+def test_cantilever_tip_load_without_tissue(n_modes: int, rel: float) -> None:
+    p = _no_tissue(p_n=0.0)
+    tip = MechanicsModel(p, ModelOptions(n_modes=n_modes)).predict(None, 0.05, SPEED)
+    expected = p.q_n * p.length_m ** 3 / (3 * p.ei_nm2)
+    assert tip.final_tip_m == pytest.approx(expected, rel=rel)
+
+
+@pytest.mark.parametrize('axial_load', ['follower', 'fixed'])
+def test_buckling_corrected_cantilever(axial_load: str) -> None:
+    p = _no_tissue()
+    k = math.sqrt(p.p_n / p.ei_nm2)
+    kl = k * p.length_m
+    if axial_load == 'fixed':  # classical: axial load of fixed direction
+        expected = p.q_n / (p.p_n * k) * (math.tan(kl) - kl)
+    else:  # the cutting force turns with the tip: lateral tip force Q - P w'(l)
+        expected = p.q_n / (p.p_n * k) * (math.sin(kl) - kl * math.cos(kl))
+    model = MechanicsModel(p, ModelOptions(n_modes=8, axial_load=axial_load))
+    tip = model.predict(None, 0.05, SPEED).final_tip_m
+    assert tip == pytest.approx(expected, rel=1e-3)
+    plain = p.q_n * p.length_m ** 3 / (3 * p.ei_nm2)
+    # the axial load matters: +41 % (fixed) or -7 % (follower) against P = 0
+    assert abs(tip / plain - 1) > 0.05
+
+
+# (b) -------------------------------------------------------------------------------------
+def test_convergence_in_number_of_modes() -> None:
+    finals = {}
+    for n in (4, 8, 12, 16):
+        m = MechanicsModel(options=ModelOptions(n_modes=n))
+        finals[n] = np.array([m.predict(None, DEPTH, SPEED, r).final_tip_m for r in VALIDATION])
+    e4 = np.abs(finals[4] - finals[16]).max()
+    e8 = np.abs(finals[8] - finals[16]).max()
+    e12 = np.abs(finals[12] - finals[16]).max()
+    assert e8 < e4 and e12 < e8  # Cauchy convergence
+    assert e12 < 0.15e-3 and e8 < 0.5e-3
+    # the paper's 4 modes: truncation error of the final deflection, measured ~1.9 mm
+    assert e4 < 2.5e-3
+
+
+# (c) -------------------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize('rotations', VALIDATION)
+def test_agrees_with_independent_finite_elements(rotations: list) -> None:
+    """
+    Galerkin vs a Hermite finite-element beam (40 elements) of the same PDE.
+
+    Tolerances: 16 modes within 0.15 mm of the FE solution over the whole trajectory (both
+    converge to the PDE; the FE's own discretisation error at 40 elements and 0.5 mm steps
+    is ~0.02 mm, and 16 vs 12 modes differ by < 0.05 mm); the paper's 4-mode reduction within
+    2.5 mm (its truncation error, up to 1.9 mm on these schedules, is the price of 4 modes).
+    """
+    d_fe, y_fe = fe_reference(None, DEPTH, SPEED, rotations, n_elements=40, step_m=5e-4)
+    for n, tol in ((16, 0.15e-3), (4, 2.5e-3)):
+        pred = MechanicsModel(options=ModelOptions(n_modes=n)).predict(None, DEPTH, SPEED,
+                                                                       rotations)
+        y = np.interp(d_fe, pred.depth_m, pred.tip_m)
+        assert np.abs(y - y_fe).max() < tol, (n, np.abs(y - y_fe).max())
+
+
+# (d) -------------------------------------------------------------------------------------
+def test_rotation_reverses_bending_direction() -> None:
+    m = MechanicsModel()
+    straight = m.predict(None, DEPTH, SPEED, [])
+    rotated = m.predict(None, DEPTH, SPEED, [0.04])
+    slope_s = np.gradient(straight.tip_m, straight.depth_m)
+    slope_r = np.gradient(rotated.tip_m, rotated.depth_m)
+    assert np.all(slope_s[straight.depth_m > 0.01] > 0)  # bends toward + before any rotation
+    # after the flip the path curves the other way: the slope falls steadily and turns negative
+    after = rotated.depth_m > 0.045
+    assert np.all(np.diff(slope_r[after]) < 0)
+    assert np.all(slope_r[rotated.depth_m > 0.09] < 0)
+    assert rotated.final_tip_m < straight.final_tip_m - 3e-3
+
+
+def test_mirrored_schedules_mirror_trajectories() -> None:
+    m = MechanicsModel()
+    for rot in VALIDATION:
+        plus = m.predict(None, DEPTH, SPEED, rot)
+        minus = m.predict(m.initial_state(bevel_sign=-1), DEPTH, SPEED, rot)
+        np.testing.assert_allclose(minus.tip_m, -plus.tip_m, atol=1e-15)
+    # re-initialised from a mirrored measured state as well
+    cp = (np.linspace(0, 0.05, 11), 1e-3 * np.linspace(0, 1, 11) ** 2)
+    a = m.predict(m.initial_state(0.05, 1e-3, cp, 1), DEPTH, SPEED, [0.07])
+    b = m.predict(m.initial_state(0.05, -1e-3, (cp[0], -cp[1]), -1), DEPTH, SPEED, [0.07])
+    np.testing.assert_allclose(b.tip_m, -a.tip_m, atol=1e-15)
+
+
+def test_slower_insertion_deflects_more() -> None:
+    m = MechanicsModel()
+    assert m.predict(None, DEPTH, 0.002).final_tip_m > m.predict(None, DEPTH, 0.01).final_tip_m
+
+
+# (e) -------------------------------------------------------------------------------------
+def test_reinitialisation_from_model_state_is_exact() -> None:
+    m = MechanicsModel()
+    full = m.predict(None, DEPTH, SPEED, [0.04, 0.08])
+    for d in (0.03, 0.06, 0.1):
+        k = int(np.argmin(np.abs(full.depth_m - d)))
+        st = full.state_at(full.depth_m[k])
+        rest = m.predict(st, DEPTH, SPEED, [r for r in (0.04, 0.08) if r > st.depth_m])
+        np.testing.assert_allclose(rest.depth_m, full.depth_m[k:], atol=1e-12)
+        np.testing.assert_allclose(rest.tip_m, full.tip_m[k:], atol=1e-12)
+
+
+def test_reinitialisation_from_measurements_only() -> None:
+    """From (d0, w0, CP) alone the dynamic state is lost: bounded, measured deviation."""
+    m = MechanicsModel()
+    full = m.predict(None, DEPTH, SPEED, [0.08])
+    k = int(np.argmin(np.abs(full.depth_m - 0.06)))
+    d0 = full.depth_m[k]
+    st = m.initial_state(d0, full.tip_m[k], (full.depth_m[: k + 1], full.tip_m[: k + 1]), 1)
+    assert st.tip_m == pytest.approx(full.tip_m[k], abs=1e-15)
+    rest = m.predict(st, DEPTH, SPEED, [0.08])
+    assert rest.tip_m[0] == pytest.approx(full.tip_m[k], abs=1e-15)
+    assert np.abs(rest.tip_m - full.tip_m[k:]).max() < 0.5e-3
+
+
+# implementation equivalences ---------------------------------------------------------------
+def test_fast_equals_straightforward_integration() -> None:
+    m = MechanicsModel()
+    for rot in ([], [0.04, 0.08]):
+        d, y = galerkin_reference(None, None, DEPTH, SPEED, rot)
+        pred = m.predict(None, DEPTH, SPEED, rot)
+        np.testing.assert_allclose(d, pred.depth_m)
+        assert np.abs(y - pred.tip_m).max() < 1e-3 * 1e-3  # 10x below the 0.01 mm goal
+
+
+def test_batch_and_superposition_equal_single_predictions() -> None:
+    m = MechanicsModel()
+    st = m.initial_state(0.03, 0.8e-3, None, 1)
+    schedules = [[], [0.05], [0.0501, 0.09], [0.04, 0.07, 0.1]]
+    depths, tips = m.predict_batch(st, 0.14, 0.002, schedules)
+    for sched, row in zip(schedules, tips):
+        np.testing.assert_allclose(row, m.predict(st, 0.14, 0.002, sched).tip_m, atol=1e-13)
+    cand = np.array([0.04, 0.05, 0.07, 0.1])
+    d2, base, G = m.rotation_responses(st, 0.14, 0.002, cand)
+    sched = [0.04, 0.07, 0.1]
+    signs = [1, -1, 1]
+    combo = base + sum(-2 * s * G[list(cand).index(r)] for r, s in zip(sched, signs))
+    np.testing.assert_allclose(combo, tips[3], atol=1e-13)
+
+
+def test_shape_output() -> None:
+    m = MechanicsModel()
+    pred = m.predict(None, DEPTH, SPEED, [0.04])
+    k = int(np.argmin(np.abs(pred.depth_m - 0.1)))
+    X, w = pred.shape_at(pred.depth_m[k])
+    assert X[-1] == pytest.approx(pred.depth_m[k]) and w[-1] == pytest.approx(pred.tip_m[k])
+    assert X[0] == pytest.approx(pred.depth_m[k] - 0.2) and w[0] == pytest.approx(0.0, abs=1e-12)
+    # the inserted part of the needle lies close to its own cutting path (< 0.5 mm)
+    inside = X > 0.005
+    cp = np.interp(X[inside], pred.depth_m[: k + 1], pred.tip_m[: k + 1])
+    assert np.abs(w[inside] - cp).max() < 0.5e-3
+
+
+def test_kinematic_baseline_interface() -> None:
+    km = KinematicModel(curvature_per_m=1.0)
+    pred = km.predict(None, 0.1, SPEED, [])
+    assert pred.final_tip_m == pytest.approx(1.0 - math.cos(math.asin(0.1)), rel=1e-3)
+    flip = km.predict(None, 0.1, SPEED, [0.05])
+    # S-curve: the heading returns to zero and the offset is half the plain arc's
+    assert flip.heading_rad[-1] == pytest.approx(0.0, abs=1e-12)
+    assert flip.final_tip_m == pytest.approx(0.5 * pred.final_tip_m, rel=2e-3)
+    depths, tips = km.predict_batch(None, 0.1, SPEED, [[], [0.05]])
+    np.testing.assert_allclose(tips[1], flip.tip_m, atol=1e-15)
+    fitted = KinematicModel()
+    assert 0.1 < fitted.curvature_per_m < 5.0
+
+
+def test_bad_inputs_raise_value_error() -> None:
+    m = MechanicsModel()
+    with pytest.raises(ValueError, match='speed_mps'):
+        m.predict(None, DEPTH, 0.0)
+    with pytest.raises(ValueError, match='depth_end_m'):
+        m.predict(None, 0.3, SPEED)
+    with pytest.raises(ValueError, match='rotation depth'):
+        m.predict(None, DEPTH, SPEED, [float('nan')])
+    with pytest.raises(ValueError, match='before the start'):
+        m.predict(m.initial_state(0.05, 0.0), DEPTH, SPEED, [0.01])
+    with pytest.raises(ValueError, match='cutting_path samples contain NaN'):
+        m.initial_state(0.05, 0.0, ([0.0, 0.05], [0.0, float('nan')]))
+    with pytest.raises(ValueError, match='bevel_sign'):
+        m.initial_state(0.05, 0.0, None, 0)
