@@ -1,0 +1,185 @@
+"""Tier B: the us_ingest and tracker nodes in-process, on a private context and domain."""
+
+import array
+import os
+
+from builtin_interfaces.msg import Time
+import cv2
+from geometry_msgs.msg import PointStamped, PoseArray
+from helpers import spin_until, wait_for_publishers, wait_for_subscribers
+import numpy as np
+import pytest
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Header
+
+from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+from needle_tracking.geometry import ImageGeometry
+from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
+from needle_tracking.tracker import NeedleTracker, TrackerConfig
+from needle_tracking.tracker_node import TrackerNode
+from needle_tracking.us_ingest_node import UsIngestNode
+
+
+def _img_msg(img: np.ndarray, sec: int, nanosec: int = 0, encoding: str = 'mono8') -> Image:
+    ch = 1 if img.ndim == 2 else img.shape[2]
+    msg = Image(header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id='us_probe'),
+                height=img.shape[0], width=img.shape[1], encoding=encoding, is_bigendian=0,
+                step=img.shape[1] * ch * img.itemsize)
+    msg.data = array.array('B', np.ascontiguousarray(img).tobytes())
+    return msg
+
+
+def test_tracker_node_publishes_the_cores_tips_and_a_cutting_path(ros_context: object,
+                                                                    executor: object) -> None:
+    n_frames = 12
+    seq = SyntheticSequence(SyntheticConfig(noise=0.6), seed=7)
+    frames = [seq.frame(k)[0] for k in range(n_frames)]
+    init = seq.frame(0)[1]
+    node = TrackerNode(context=ros_context, parameter_overrides=[
+        Parameter('roi_u', value=float(init[0])), Parameter('roi_v', value=float(init[1])),
+        Parameter('path_rate_hz', value=50.0)])
+    probe = Node('probe_test', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    tips: list[PointStamped] = []
+    paths: list[PoseArray] = []
+    img_pub = probe.create_publisher(Image, 'us/image', SENSOR_QOS)
+    js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    tip_sub = probe.create_subscription(PointStamped, 'tracking/tip', tips.append, SENSOR_QOS)
+    path_sub = probe.create_subscription(PoseArray, 'tracking/cutting_path', paths.append,
+                                         STATE_QOS)
+    assert wait_for_subscribers(executor, img_pub) and wait_for_subscribers(executor, js_pub)
+    assert wait_for_publishers(executor, tip_sub) and wait_for_publishers(executor, path_sub)
+
+    core = NeedleTracker(TrackerConfig(), init_uv=(float(init[0]), float(init[1])))
+    geo = ImageGeometry()
+    for k, img in enumerate(frames):
+        depth = 0.010 + 0.001 * k
+        js = JointState(header=Header(stamp=Time(sec=100 + k)), name=['insertion', 'probe'],
+                        position=[depth + 0.001, depth])
+        js_pub.publish(js)
+        assert spin_until(executor, lambda k=k: len(node._probe) == k + 1)
+        img_pub.publish(_img_msg(img, 100 + k))
+        # wait for the node to process this frame (one result per frame, in order)
+        assert spin_until(executor, lambda k=k: node.frames == k + 1)
+        r = core.update(img)
+        assert r.ok
+    assert spin_until(executor, lambda: len(tips) == n_frames)
+    assert spin_until(executor, lambda: paths and len(paths[-1].poses) >= 21)
+    # Tips: same numbers as the core, in the tissue frame, stamped with the frame stamp.
+    core = NeedleTracker(TrackerConfig(), init_uv=(float(init[0]), float(init[1])))
+    for k, tip in enumerate(tips):
+        r = core.update(frames[k])
+        x, y, z = geo.to_tissue(r.u, r.v, 0.010 + 0.001 * k)
+        assert tip.header.frame_id == 'tissue' and tip.header.stamp.sec == 100 + k
+        assert tip.point.x == pytest.approx(x) and tip.point.y == pytest.approx(y)
+        assert tip.point.z == pytest.approx(z)
+    # Cutting path: from depth 0 to the current probe depth every 1 mm.
+    last = paths[-1]
+    xs = [p.position.x for p in last.poses]
+    assert xs[0] == 0.0 and xs[-1] == pytest.approx(0.010 + 0.001 * (n_frames - 1))
+    assert np.allclose(np.diff(xs), 1e-3)
+    assert all(p.orientation.w == 1.0 for p in last.poses)
+    ys_tip = np.array([t.point.y for t in tips])
+    ys_path = np.interp([t.point.x for t in tips], xs, [p.position.y for p in last.poses])
+    assert np.sqrt(np.mean((ys_tip - ys_path) ** 2)) < 2 * 6.3e-5
+
+
+def test_tracker_node_rejects_bad_input_and_keeps_running(ros_context: object,
+                                                          executor: object) -> None:
+    seq = SyntheticSequence(SyntheticConfig(noise=0.5), seed=8)
+    img, truth = seq.frame(0)
+    node = TrackerNode(context=ros_context, parameter_overrides=[
+        Parameter('roi_u', value=float(truth[0])), Parameter('roi_v', value=float(truth[1]))])
+    probe = Node('probe_test2', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    img_pub = probe.create_publisher(Image, 'us/image', SENSOR_QOS)
+    js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    assert wait_for_subscribers(executor, img_pub) and wait_for_subscribers(executor, js_pub)
+    bad = _img_msg(img, 1)
+    bad.step = 10  # step < width
+    img_pub.publish(bad)
+    assert spin_until(executor, lambda: node.rejected == 1)
+    short = _img_msg(img, 2)
+    short.data = short.data[:1000]
+    img_pub.publish(short)
+    assert spin_until(executor, lambda: node.rejected == 2)
+    img_pub.publish(_img_msg(img[:40, :40].copy(), 3))  # smaller than the ROI
+    assert spin_until(executor, lambda: node.rejected == 3)
+    js_pub.publish(JointState(name=['probe'], position=[float('nan')]))
+    assert spin_until(executor, lambda: node.rejected == 4)
+    js_pub.publish(JointState(name=['probe', 'insertion'], position=[0.01]))
+    assert spin_until(executor, lambda: node.rejected == 5)
+    assert node.frames == 0
+    img_pub.publish(_img_msg(img, 4))  # a good frame still goes through
+    assert spin_until(executor, lambda: node.frames == 1)
+    assert node.last_result is not None and node.last_result.ok
+
+
+def test_tracker_node_rejects_out_of_range_parameters(ros_context: object) -> None:
+    with pytest.raises(InvalidParameterValueException):
+        TrackerNode(context=ros_context, parameter_overrides=[
+            Parameter('pixel_size_m', value=-1.0)])
+
+
+def test_us_ingest_converts_encodings_keeps_stamps_and_drops_malformed(
+        ros_context: object, executor: object) -> None:
+    node = UsIngestNode(context=ros_context)
+    probe = Node('probe_ingest', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    out: list[Image] = []
+    raw_pub = probe.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
+    sub = probe.create_subscription(Image, 'us/image', out.append, SENSOR_QOS)
+    assert wait_for_subscribers(executor, raw_pub) and wait_for_publishers(executor, sub)
+    gray = (np.arange(48 * 64, dtype=np.uint32).reshape(48, 64) % 251).astype(np.uint8)
+    cases = [
+        (gray, 'mono8'),
+        (np.repeat(gray[:, :, None], 3, axis=2), 'rgb8'),
+        (np.repeat(gray[:, :, None], 3, axis=2), 'bgr8'),
+        (np.dstack([gray, gray, gray, np.full_like(gray, 255)]), 'rgba8'),
+        (gray.astype(np.uint16) * 256, 'mono16'),
+    ]
+    for k, (img, enc) in enumerate(cases):
+        raw_pub.publish(_img_msg(img, 50 + k, 123, enc))
+        assert spin_until(executor, lambda k=k: len(out) == k + 1), enc
+        msg = out[-1]
+        assert msg.encoding == 'mono8' and msg.width == 64 and msg.height == 48
+        assert msg.step == 64
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (50 + k, 123)
+        got = np.frombuffer(bytes(msg.data), np.uint8).reshape(48, 64)
+        assert np.abs(got.astype(int) - gray.astype(int)).max() <= 1, enc
+    bad = _img_msg(gray, 60, 0, 'mono8')
+    bad.height = 100  # data too short for the claimed size
+    raw_pub.publish(bad)
+    assert spin_until(executor, lambda: node.rejected == 1)
+    odd = _img_msg(gray, 61, 0, 'mono8')
+    odd.encoding = 'yuv422'
+    raw_pub.publish(odd)
+    assert spin_until(executor, lambda: node.rejected == 2)
+    raw_pub.publish(_img_msg(gray, 62))
+    assert spin_until(executor, lambda: len(out) == len(cases) + 1)
+    assert out[-1].header.stamp.sec == 62
+
+
+def test_us_ingest_file_source(ros_context: object, executor: object, tmp_path: object) -> None:
+    for k in range(3):
+        cv2.imwrite(os.path.join(str(tmp_path), f'{k:02d}.png'),
+                    np.full((30, 40), 50 * (k + 1), np.uint8))
+    node = UsIngestNode(context=ros_context, parameter_overrides=[
+        Parameter('source', value='file'), Parameter('path', value=str(tmp_path)),
+        Parameter('frame_rate_hz', value=100.0)])
+    probe = Node('probe_file', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    out: list[Image] = []
+    probe.create_subscription(Image, 'us/image', out.append, SENSOR_QOS)
+    assert spin_until(executor, lambda: node.published == 3)
+    assert spin_until(executor, lambda: len(out) >= 1)
+    vals = [int(np.frombuffer(bytes(m.data), np.uint8)[0]) for m in out]
+    assert set(vals) <= {50, 100, 150} and vals == sorted(vals)
+    assert all(m.encoding == 'mono8' and m.header.frame_id == 'us_probe' for m in out)
