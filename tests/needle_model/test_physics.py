@@ -94,9 +94,11 @@ def test_rotation_reverses_bending_direction() -> None:
     slope_s = np.gradient(straight.tip_m, straight.depth_m)
     slope_r = np.gradient(rotated.tip_m, rotated.depth_m)
     assert np.all(slope_s[straight.depth_m > 0.01] > 0)  # bends toward + before any rotation
-    # after the flip the path curves the other way: the slope falls steadily and turns negative
-    after = rotated.depth_m > 0.045
-    assert np.all(np.diff(slope_r[after]) < 0)
+    # at the flip the reversed tip force makes the small jump the paper describes (Sec. 7.1),
+    # toward -y; the path then curves the other way and the slope turns negative for good
+    at = lambda d: rotated.tip_m[np.argmin(np.abs(rotated.depth_m - d))]  # noqa: E731
+    assert at(0.042) < at(0.0399) - 0.1e-3
+    assert np.all(np.diff(slope_r[rotated.depth_m > 0.05]) < 0)
     assert np.all(slope_r[rotated.depth_m > 0.09] < 0)
     assert rotated.final_tip_m < straight.final_tip_m - 3e-3
 

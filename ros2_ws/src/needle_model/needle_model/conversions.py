@@ -1,0 +1,93 @@
+"""Message <-> numpy conversions for the needle model and the shared topic contract."""
+
+import math
+from typing import Optional, Sequence
+
+from geometry_msgs.msg import Pose, PoseArray
+import numpy as np
+from sensor_msgs.msg import JointState
+
+JOINTS = ('insertion', 'rotation', 'probe')
+
+
+def path_to_pose_array(depth_m: Sequence[float], y_m: Sequence[float], frame_id: str,
+                       stamp: object) -> PoseArray:
+    """Sampled path (x = depth, y = deflection) as a PoseArray with identity orientations."""
+    msg = PoseArray()
+    msg.header.frame_id = frame_id
+    msg.header.stamp = stamp
+    for x, y in zip(depth_m, y_m):
+        pose = Pose()
+        pose.position.x = float(x)
+        pose.position.y = float(y)
+        pose.orientation.w = 1.0
+        msg.poses.append(pose)
+    return msg
+
+
+def pose_array_to_path(msg: PoseArray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    PoseArray -> (depths, deflections), validated.
+
+    Raises
+    ------
+    ValueError : fewer than 2 poses, NaN/inf values, or depths not strictly increasing.
+    """
+    xs = np.array([p.position.x for p in msg.poses], dtype=float)
+    ys = np.array([p.position.y for p in msg.poses], dtype=float)
+    if xs.size < 2:
+        raise ValueError(f'cutting path has {xs.size} poses, need at least 2')
+    if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(ys))):
+        raise ValueError('cutting path contains NaN or infinite coordinates')
+    if np.any(np.diff(xs) <= 0):
+        raise ValueError('cutting path depths (position.x) are not strictly increasing')
+    return xs, ys
+
+
+def joint_positions(msg: JointState) -> dict[str, tuple[float, float]]:
+    """
+    JointState -> {name: (position, velocity)} for the contract joints, validated.
+
+    Raises
+    ------
+    ValueError : a contract joint missing, array lengths inconsistent, NaN/inf values.
+    """
+    names = list(msg.name)
+    if len(msg.position) != len(names):
+        raise ValueError(f'joint_states has {len(names)} names but {len(msg.position)} '
+                         'positions')
+    if len(msg.velocity) not in (0, len(names)):
+        raise ValueError(f'joint_states has {len(names)} names but {len(msg.velocity)} '
+                         'velocities')
+    out = {}
+    for j in JOINTS:
+        if j not in names:
+            raise ValueError(f'joint_states lacks joint {j!r} (has {names})')
+        i = names.index(j)
+        pos = float(msg.position[i])
+        vel = float(msg.velocity[i]) if len(msg.velocity) else 0.0
+        if not (math.isfinite(pos) and math.isfinite(vel)):
+            raise ValueError(f'joint_states {j} has a non-finite value ({pos}, {vel})')
+        out[j] = (pos, vel)
+    return out
+
+
+def bevel_sign(rotation_rad: float) -> int:
+    """Bevel direction from the rotation joint: +1 while cos(angle) >= 0."""
+    return 1 if math.cos(rotation_rad) >= 0.0 else -1
+
+
+def plan_from_array(data: Sequence[float]) -> list[float]:
+    """mpc/command payload -> sorted flip depths, validated (finite, non-negative)."""
+    plan = [float(v) for v in data]
+    for v in plan:
+        if not math.isfinite(v) or v < 0:
+            raise ValueError(f'mpc/command has an invalid rotation depth {v!r}')
+    return sorted(plan)
+
+
+def finite_point(x: float, y: float, z: float) -> Optional[str]:
+    """Return None when all finite, else a reason string."""
+    if not all(math.isfinite(v) for v in (x, y, z)):
+        return f'point has non-finite coordinates ({x}, {y}, {z})'
+    return None

@@ -1,0 +1,171 @@
+"""
+``predictor`` node: the model re-initialised from the measured state, predicting under the plan.
+
+Subscribes ``tracking/tip`` (PointStamped), ``tracking/cutting_path`` (PoseArray),
+``robot/joint_states`` (JointState) and ``mpc/command`` (Float64MultiArray of planned flip
+depths); publishes ``model/prediction`` (PoseArray: x = depth, y = predicted tip deflection) at
+``rate_hz``.  Callbacks only validate and store; the timer computes.
+"""
+
+import math
+from typing import Optional
+
+from geometry_msgs.msg import PointStamped, PoseArray
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from .conversions import (
+    bevel_sign,
+    finite_point,
+    joint_positions,
+    path_to_pose_array,
+    plan_from_array,
+    pose_array_to_path,
+)
+from .kinematic import KinematicModel
+from .mechanics import MechanicsModel, ModelOptions
+from .params import NeedleParams
+from .ros_common import InputRejector, LATCHED_QOS, run_node, SENSOR_QOS, STATE_QOS
+
+
+def _frange(lo: float, hi: float, text: str) -> ParameterDescriptor:
+    return ParameterDescriptor(description=text, floating_point_range=[
+        FloatingPointRange(from_value=lo, to_value=hi)])
+
+
+class PredictorNode(Node):
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__('predictor', **kwargs)
+        self._rate_hz = self.declare_parameter(
+            'rate_hz', 10.0, _frange(0.1, 200.0, 'prediction rate [Hz]')).value
+        self._speed = self.declare_parameter(
+            'insertion_speed_mps', 0.002, _frange(1e-4, 0.05, 'insertion speed [m/s]')).value
+        self._depth_end = self.declare_parameter(
+            'max_depth_m', 0.14, _frange(0.01, 0.2, 'predict to this depth [m]')).value
+        self._sample = self.declare_parameter(
+            'output_spacing_m', 1e-3, _frange(1e-4, 0.01, 'spacing of published samples [m]')
+        ).value
+        n_modes = self.declare_parameter('n_modes', 4, ParameterDescriptor(
+            description='Galerkin modes', integer_range=[IntegerRange(from_value=1, to_value=24,
+                                                                      step=1)])).value
+        step = self.declare_parameter(
+            'step_m', 5e-4, _frange(1e-5, 5e-3, 'integration depth step [m]')).value
+        kind = self.declare_parameter('model', 'mechanics', ParameterDescriptor(
+            description="'mechanics' or 'kinematic'")).value
+        params_file = self.declare_parameter('params_file', '', ParameterDescriptor(
+            description='YAML of needle/tissue parameters (empty: Table 1)')).value
+        if kind not in ('mechanics', 'kinematic'):
+            raise ValueError(f"parameter model must be 'mechanics' or 'kinematic', got {kind!r}")
+        params = NeedleParams.from_yaml(params_file) if params_file else NeedleParams()
+        self._model = (MechanicsModel(params, ModelOptions(n_modes=n_modes, step_m=step))
+                       if kind == 'mechanics' else KinematicModel(None, params, step))
+        self.add_on_set_parameters_callback(self._on_set)
+        self.rejects = InputRejector(self)
+        self._tip: Optional[tuple[float, float]] = None
+        self._path: Optional[tuple] = None
+        self._joints: Optional[dict] = None
+        self._plan: list[float] = []
+        self.last_prediction = None
+        self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
+        self.create_subscription(PoseArray, 'tracking/cutting_path', self._on_path, STATE_QOS)
+        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        self.create_subscription(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
+        self._pub = self.create_publisher(PoseArray, 'model/prediction', LATCHED_QOS)
+        self._timer = self.create_timer(1.0 / self._rate_hz, self.step)
+
+    def _on_set(self, params: list) -> SetParametersResult:
+        for p in params:
+            if p.name in ('n_modes', 'step_m', 'model', 'params_file'):
+                return SetParametersResult(successful=False,
+                                           reason=f'{p.name} can only be set at start')
+            if p.name == 'rate_hz':
+                self._timer.cancel()
+                self._timer = self.create_timer(1.0 / float(p.value), self.step)
+            elif p.name == 'insertion_speed_mps':
+                self._speed = float(p.value)
+            elif p.name == 'max_depth_m':
+                self._depth_end = float(p.value)
+            elif p.name == 'output_spacing_m':
+                self._sample = float(p.value)
+        return SetParametersResult(successful=True)
+
+    def _on_tip(self, msg: PointStamped) -> None:
+        bad = finite_point(msg.point.x, msg.point.y, msg.point.z)
+        if bad:
+            self.rejects.reject('tracking/tip', bad)
+            return
+        if not 0.0 <= msg.point.x < 0.2:
+            self.rejects.reject('tracking/tip', f'depth x = {msg.point.x} m out of [0, 0.2)')
+            return
+        self._tip = (msg.point.x, msg.point.y)
+
+    def _on_path(self, msg: PoseArray) -> None:
+        try:
+            self._path = pose_array_to_path(msg)
+        except ValueError as exc:
+            self.rejects.reject('tracking/cutting_path', str(exc))
+
+    def _on_joints(self, msg: JointState) -> None:
+        try:
+            self._joints = joint_positions(msg)
+        except ValueError as exc:
+            self.rejects.reject('robot/joint_states', str(exc))
+
+    def _on_plan(self, msg: Float64MultiArray) -> None:
+        try:
+            self._plan = plan_from_array(msg.data)
+        except ValueError as exc:
+            self.rejects.reject('mpc/command', str(exc))
+
+    def step(self) -> Optional[PoseArray]:
+        """Predict from the latest measured state and publish; None until there is a state."""
+        if self._joints is None:
+            return None
+        depth = self._joints['insertion'][0]
+        sign = bevel_sign(self._joints['rotation'][0])
+        if self._tip is not None and self._tip[0] > 0:
+            d0, w0 = self._tip
+        else:
+            d0, w0 = 0.0, 0.0
+        if d0 >= self._depth_end - 1e-4:
+            return None
+        try:
+            cp = None
+            if self._path is not None and d0 > 0:
+                cp = self._path
+            state = self._model.initial_state(d0, w0, cp, sign, self._speed)
+            plan = [r for r in self._plan if r > d0]
+            pred = self._model.predict(state, self._depth_end, self._speed, plan)
+        except ValueError as exc:
+            self.get_logger().error(f'prediction failed from d0={d0}, w0={w0}: {exc}')
+            return None
+        del depth
+        k = max(1, int(round(self._sample / max(self._model.options.step_m
+                                                  if hasattr(self._model, 'options')
+                                                  else self._model.step_m, 1e-9))))
+        idx = list(range(0, pred.depth_m.size, k))
+        if idx[-1] != pred.depth_m.size - 1:
+            idx.append(pred.depth_m.size - 1)
+        if not math.isfinite(float(pred.tip_m[-1])):
+            self.get_logger().error('prediction produced non-finite values; not published')
+            return None
+        msg = path_to_pose_array(pred.depth_m[idx], pred.tip_m[idx], 'tissue',
+                                 self.get_clock().now().to_msg())
+        self.last_prediction = pred
+        self._pub.publish(msg)
+        return msg
+
+
+def main(args: Optional[list[str]] = None) -> None:
+    run_node(PredictorNode, args)
+
+
+if __name__ == '__main__':
+    main()

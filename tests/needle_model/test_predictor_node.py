@@ -1,0 +1,97 @@
+"""In-process test of the predictor node: its prediction matches the core's."""
+
+from geometry_msgs.msg import PointStamped, PoseArray
+from helpers import spin_until, wait_for_subscribers
+import numpy as np
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from needle_model.conversions import path_to_pose_array, pose_array_to_path
+from needle_model.mechanics import MechanicsModel
+from needle_model.predictor_node import PredictorNode
+
+
+def _joints(insertion: float, rotation: float) -> JointState:
+    msg = JointState()
+    msg.name = ['insertion', 'rotation', 'probe']
+    msg.position = [insertion, rotation, insertion - 1e-3]
+    msg.velocity = [0.002, 0.0, 0.002]
+    return msg
+
+
+def test_prediction_matches_core(ros_context: object, executor: object) -> None:
+    import rclpy
+
+    node = PredictorNode(context=ros_context, parameter_overrides=[
+        Parameter('rate_hz', value=20.0), Parameter('max_depth_m', value=0.14)])
+    probe = rclpy.create_node('probe', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    got: list[PoseArray] = []
+    probe.create_subscription(PoseArray, 'model/prediction', got.append, 10)
+    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    pub_tip = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
+    pub_path = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
+    pub_js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    pub_cmd = probe.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
+    for pub in (pub_tip, pub_path, pub_js, pub_cmd):
+        assert wait_for_subscribers(executor, pub)
+    depths = np.linspace(0.0, 0.05, 26)
+    cp = 0.4 * depths ** 2
+    pub_path.publish(path_to_pose_array(depths, cp, 'tissue', probe.get_clock().now().to_msg()))
+    tip = PointStamped()
+    tip.header.frame_id = 'tissue'
+    tip.point.x, tip.point.y = 0.05, float(cp[-1])
+    pub_tip.publish(tip)
+    pub_js.publish(_joints(0.051, np.pi))  # bevel flipped once: sign -1
+    pub_cmd.publish(Float64MultiArray(data=[0.09, 0.07]))
+
+    def ready() -> bool:
+        return bool(got) and node._plan == [0.07, 0.09] and node._tip is not None \
+            and node._path is not None and node._joints is not None and \
+            abs(pose_array_to_path(got[-1])[0][0] - 0.05) < 1e-12
+    assert spin_until(executor, ready, timeout=20.0)
+    xs, ys = pose_array_to_path(got[-1])
+    model = MechanicsModel()
+    state = model.initial_state(0.05, float(cp[-1]), (depths, cp), -1, 0.002)
+    ref = model.predict(state, 0.14, 0.002, [0.07, 0.09])
+    np.testing.assert_allclose(ys, np.interp(xs, ref.depth_m, ref.tip_m), atol=1e-12)
+    assert xs[-1] == 0.14
+    assert ys[0] == cp[-1]
+
+
+def test_bad_input_is_rejected_and_node_keeps_running(ros_context: object,
+                                                      executor: object) -> None:
+    import rclpy
+
+    node = PredictorNode(context=ros_context)
+    probe = rclpy.create_node('probe2', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    pub_tip = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
+    pub_js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    pub_path = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
+    for pub in (pub_tip, pub_js, pub_path):
+        assert wait_for_subscribers(executor, pub)
+    bad_tip = PointStamped()
+    bad_tip.point.x, bad_tip.point.y = 0.05, float('nan')
+    pub_tip.publish(bad_tip)
+    bad_js = _joints(0.05, 0.0)
+    bad_js.name = ['insertion', 'rotation']
+    pub_js.publish(bad_js)
+    pub_path.publish(path_to_pose_array([0.0], [0.0], 'tissue', probe.get_clock().now().to_msg()))
+    assert spin_until(executor, lambda: node.rejects.total >= 3, timeout=10.0)
+    assert node.rejects.counts['tracking/tip'] == 1
+    assert node.rejects.counts['robot/joint_states'] == 1
+    assert node.rejects.counts['tracking/cutting_path'] == 1
+    assert node._tip is None and node._joints is None and node._path is None
+    # good data afterwards is used
+    pub_js.publish(_joints(0.02, 0.0))
+    assert spin_until(executor, lambda: node.last_prediction is not None, timeout=10.0)
+    assert node.last_prediction.depth_m[0] == 0.0
+    # a run-time parameter change that is not allowed leaves the old value
+    res = node.set_parameters([Parameter('n_modes', value=8)])
+    assert not res[0].successful
+    assert node.get_parameter('n_modes').value == 4
