@@ -1,0 +1,55 @@
+"""Message <-> numpy conversion for the nmpc node (the only place that touches message fields)."""
+
+import math
+from typing import Optional, Sequence
+
+from geometry_msgs.msg import PointStamped, PoseArray
+import numpy as np
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+
+def tip_from_msg(msg: PointStamped) -> tuple[float, float]:
+    """tracking/tip -> (depth x, deflection y) [m]; ValueError if not finite."""
+    x, y = float(msg.point.x), float(msg.point.y)
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise ValueError(f'tip has a non-finite coordinate (x={x}, y={y})')
+    return x, y
+
+
+def cutting_path_from_msg(msg: PoseArray) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """tracking/cutting_path -> (depths, CP) arrays [m] (None if empty); ValueError on NaN."""
+    if not msg.poses:
+        return None
+    xy = np.array([(p.position.x, p.position.y) for p in msg.poses], dtype=float)
+    if not np.all(np.isfinite(xy)):
+        raise ValueError('cutting path contains NaN or infinite positions')
+    return xy[:, 0].copy(), xy[:, 1].copy()
+
+
+def joints_from_msg(msg: JointState) -> tuple[float, float]:
+    """robot/joint_states -> (insertion depth [m], rotation angle [rad]); ValueError if absent."""
+    names = list(msg.name)
+    pos = list(msg.position)
+    if len(pos) != len(names):
+        raise ValueError(f'{len(names)} joint names but {len(pos)} positions')
+    try:
+        d = float(pos[names.index('insertion')])
+        a = float(pos[names.index('rotation')])
+    except ValueError as exc:
+        raise ValueError(f'joint_states lacks joint insertion or rotation (has {names})') from exc
+    if not (math.isfinite(d) and math.isfinite(a)):
+        raise ValueError(f'non-finite joint value (insertion={d}, rotation={a})')
+    return d, a
+
+
+def bevel_sign(rotation_rad: float) -> int:
+    """+1 if cos(angle) > 0 (bevel force toward +y), else -1."""
+    return 1 if math.cos(rotation_rad) > 0.0 else -1
+
+
+def plan_to_msg(depths_m: Sequence[float]) -> Float64MultiArray:
+    """Rotation depths [m], ascending -> mpc/command."""
+    msg = Float64MultiArray()
+    msg.data = [float(d) for d in sorted(depths_m)]
+    return msg

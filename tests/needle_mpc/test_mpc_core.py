@@ -1,0 +1,170 @@
+"""Tier A: the NMPC core against brute force, constraints, delay compensation, closed loop."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_model.params import NeedleParams
+from needle_mpc.closed_loop import LoopConfig, run_closed_loop
+from needle_mpc.controller import ControllerConfig, Measurement, NmpcController, scenario
+from needle_mpc.problem import Problem, ProblemConfig
+from needle_mpc.solvers import AnnealingConfig, ExactSolver, SimulatedAnnealing
+from needle_mpc.trajectories import cubic_around_obstacle, Obstacle, straight_line
+
+OB = Obstacle(0.07, 0.0, 0.002)
+
+
+@pytest.fixture(scope='module')
+def model() -> MechanicsModel:
+    return MechanicsModel(NeedleParams(), ModelOptions(n_modes=4, step_m=5e-4))
+
+
+def brute_force(pb: Problem) -> tuple[float, float, tuple]:
+    """Every schedule on the grid, each costed by a full model prediction."""
+    best = (math.inf, math.inf, ())
+    for m in range(pb.config.u_max + 1):
+        for comb in itertools.combinations(pb.candidates_m, m):
+            cost, viol = pb.predict_cost(comb)
+            if (viol, cost) < (best[0], best[1]):
+                best = (viol, cost, comb)
+    return best
+
+
+CASES = [  # depth, tip, sign, horizon, grid, u_max, target weight, obstacle
+    (0.02, 5e-4, 1, 0.02, 2e-3, 3, 0.0, None),
+    (0.05, 2e-3, -1, 0.03, 2e-3, 3, 0.3, OB),
+    (0.06, 1e-3, 1, 0.02, 1e-3, 2, 0.5, OB),
+    (0.10, -1e-3, -1, 0.0, 4e-3, 2, 1.0, None),
+]
+
+
+@pytest.mark.parametrize('case', CASES)
+def test_exact_solver_hits_the_brute_force_optimum(model, case):
+    d0, w0, s0, hor, grid, umax, tw, ob = case
+    st = model.initial_state(d0, w0, None, s0)
+    cfg = ProblemConfig(horizon_m=hor, grid_m=grid, u_max=umax, target_weight=tw,
+                        obstacle_margin_m=7.5e-4)
+    pb = Problem(model, st, cfg, cubic_around_obstacle(OB), ob)
+    viol, cost, comb = brute_force(pb)
+    sol = ExactSolver().solve(pb)
+    assert sol.rotations_m == pytest.approx(comb, abs=1e-12)
+    assert sol.cost == pytest.approx(cost, rel=1e-9, abs=1e-12)
+    assert sol.violation_m == pytest.approx(viol, abs=1e-12)
+    # the quadratic form and the model prediction agree on the answer
+    assert pb.predict_cost(sol.rotations_m)[0] == pytest.approx(sol.cost, rel=1e-9)
+
+
+def test_superposition_basis_equals_model_rotation_responses(model):
+    st = model.initial_state(0.03, 1e-3, None, -1)
+    pb = Problem(model, st, ProblemConfig(horizon_m=0.03), straight_line())
+    d, base, G = model.rotation_responses(st, pb.depth_end_m, 2e-3, pb.candidates_m)
+    np.testing.assert_allclose(pb.G_m, G, atol=1e-15)
+    np.testing.assert_allclose(pb.base_m, base, atol=1e-15)
+
+
+@pytest.mark.parametrize('evaluation', ['superposition', 'predict'])
+def test_annealing_reaches_the_optimum_of_a_small_problem(model, evaluation):
+    st = model.initial_state(0.02, 5e-4, None, 1)
+    pb = Problem(model, st, ProblemConfig(horizon_m=0.02, grid_m=2e-3, u_max=2),
+                 straight_line())
+    _, cost, comb = brute_force(pb)
+    sa = SimulatedAnnealing(AnnealingConfig(time_budget_s=1.5, reanneal=True, stall_iters=50,
+                                            evaluation=evaluation, seed=3))
+    sol = sa.solve(pb)
+    assert sol.cost == pytest.approx(cost, rel=1e-9)
+    assert sol.rotations_m == pytest.approx(comb, abs=1e-12)
+    assert sol.evaluations > 20
+
+
+@pytest.mark.parametrize('u_max', [0, 1, 2, 3])
+def test_u_max_is_always_respected(model, u_max):
+    rng = np.random.default_rng(u_max)
+    for _ in range(3):
+        d0 = float(rng.uniform(0.01, 0.1))
+        st = model.initial_state(d0, float(rng.uniform(-3e-3, 3e-3)), None,
+                                 int(rng.choice([-1, 1])))
+        cfg = ProblemConfig(horizon_m=0.03, grid_m=1e-3, u_max=u_max,
+                            rotation_penalty_mm2=0.0)
+        pb = Problem(model, st, cfg, straight_line(0.14, float(rng.uniform(-5e-3, 5e-3))))
+        for solver in (ExactSolver(), SimulatedAnnealing(AnnealingConfig(
+                time_budget_s=0.2, evaluation='superposition'))):
+            sol = solver.solve(pb)
+            assert len(sol.rotations_m) <= u_max
+            assert all(d0 < r < pb.depth_end_m for r in sol.rotations_m)
+            assert list(sol.rotations_m) == sorted(set(sol.rotations_m))
+
+
+def test_no_rotation_without_bevel_force():
+    weak = MechanicsModel(NeedleParams(q_n=1e-9), ModelOptions(n_modes=4, step_m=5e-4))
+    st = weak.initial_state(0.02, 0.0, None, 1)
+    pb = Problem(weak, st, ProblemConfig(horizon_m=0.02, grid_m=1e-3), straight_line())
+    assert np.max(np.abs(pb.base_m)) < 1e-9
+    assert ExactSolver().solve(pb).rotations_m == ()
+    # on this flat landscape plain SA may stall on a plateau: re-anneal for the whole budget
+    sa = SimulatedAnnealing(AnnealingConfig(time_budget_s=0.3, evaluation='superposition',
+                                            reanneal=True))
+    assert sa.solve(pb).rotations_m == ()
+
+
+def test_cubic_path_passes_the_obstacle_at_the_set_distance():
+    ob = Obstacle(0.07, 0.001, 0.002)
+    path = cubic_around_obstacle(ob, 3e-3, 0.14, 2e-3)
+    assert path(np.array([0.0]))[0] == pytest.approx(0.0, abs=1e-12)
+    assert path.target == pytest.approx((0.14, 2e-3), abs=1e-9)
+    assert path(np.array([0.07]))[0] == pytest.approx(0.004, abs=1e-9)
+    assert ob.clearance_m(path.depths_m, path.ys_m) == pytest.approx(1e-3, abs=2e-5)
+
+
+def test_invalid_configs_name_the_field():
+    with pytest.raises(ValueError, match='u_max'):
+        ProblemConfig(u_max=-1)
+    with pytest.raises(ValueError, match='grid_m'):
+        ProblemConfig(grid_m=float('nan'))
+    with pytest.raises(ValueError, match='evaluation'):
+        AnnealingConfig(evaluation='magic')
+    with pytest.raises(ValueError, match='radius_m'):
+        Obstacle(0.07, 0.0, -1.0)
+
+
+def test_apply_state_uses_the_command_buffer(model):
+    pc, desired, _ = scenario('I')
+    ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, t_max_s=2.0))
+    meas = Measurement(depth_m=0.030, bevel_sign=-1, tip_depth_m=0.029, tip_m=1e-3,
+                       executed_flips_m=(0.0295,))
+    # the flip at 29.5 mm happened after the measurement: the sign there was +1
+    st = ctrl.predict_apply_state(meas, 0.034, committed=[0.032])
+    ref0 = model.initial_state(0.029, 1e-3, None, 1)
+    ref = model.predict(ref0, 0.034, 2e-3, [0.0295, 0.032])
+    assert st.depth_m == pytest.approx(0.034)
+    assert st.tip_m == pytest.approx(ref.final_tip_m, abs=1e-12)
+    assert st.bevel_sign == 1
+
+
+def test_pre_insertion_solve_gives_the_first_command(model):
+    pc, desired, ob = scenario('II')
+    ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, 0.5), ob)
+    res = ctrl.step(Measurement(depth_m=0.0))
+    assert res.solution is not None and res.solution.feasible
+    assert len(res.plan_m) >= 1 and all(r > res.apply_depth_m for r in res.plan_m)
+
+
+@pytest.mark.parametrize('t_max', [1.0, 3.0])
+def test_delay_compensation_delivers_each_flip_before_its_depth(t_max):
+    res = run_closed_loop('I', ExactSolver(), seed=4, t_max_s=t_max,
+                          loop=LoopConfig(plant='model', sample_s=1.0))
+    assert res.late_flips == 0
+    assert len(res.flips_m) >= 1
+    assert len(res.flip_lead_m) == len(res.flips_m)
+    assert min(res.flip_lead_m) > 0.0  # delivered while the needle was short of the depth
+    assert res.final_error_m < 2e-3
+
+
+def test_closed_loop_scenario_two_avoids_the_obstacle():
+    res = run_closed_loop('II', ExactSolver(), seed=2,
+                          loop=LoopConfig(plant='model', sample_s=2.0))
+    assert res.late_flips == 0
+    assert res.clearance_m > 0.0
+    assert res.final_error_m < 3e-3
