@@ -1,0 +1,46 @@
+"""Tier B: the nmpc node in-process (private context, matched-count waits, no sleeps)."""
+
+from geometry_msgs.msg import PointStamped
+from helpers import spin_until, wait_for_publishers, wait_for_subscribers
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+from needle_mpc.nmpc_node import NmpcNode
+
+
+def test_nmpc_publishes_plans_and_survives_bad_input(ros_context, executor):
+    node = NmpcNode(context=ros_context, parameter_overrides=[
+        Parameter('period_s', value=0.1), Parameter('t_max_s', value=0.1)])
+    io = Node('nmpc_test_io', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(io)
+    got: list[list[float]] = []
+    sub = io.create_subscription(Float64MultiArray, 'mpc/command',
+                                 lambda m: got.append(list(m.data)), STATE_QOS)
+    tip_pub = io.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
+    js_pub = io.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    assert wait_for_publishers(executor, sub)
+    # the pre-insertion solve: a plan arrives before any joint state
+    assert spin_until(executor, lambda: len(got) >= 1)
+    assert wait_for_subscribers(executor, tip_pub) and wait_for_subscribers(executor, js_pub)
+    js = JointState(name=['insertion', 'rotation', 'probe'], position=[0.03, 0.0, 0.029])
+    tip = PointStamped()
+    tip.point.x, tip.point.y = 0.029, 1e-3
+    js_pub.publish(js)
+    tip_pub.publish(tip)
+    n = len(got)
+    assert spin_until(executor, lambda: len(got) >= n + 2)
+    assert all(r > 0.03 for r in got[-1])
+    assert got[-1] == sorted(got[-1]) and len(got[-1]) <= 3
+    # malformed input is rejected and counted; the node keeps publishing
+    bad = PointStamped()
+    bad.point.x, bad.point.y = float('nan'), 0.0
+    tip_pub.publish(bad)
+    js_pub.publish(JointState(name=['insertion'], position=[0.03]))
+    assert spin_until(executor, lambda: node.rejector.counts['tracking/tip'] >= 1
+                      and node.rejector.counts['robot/joint_states'] >= 1)
+    n = len(got)
+    assert spin_until(executor, lambda: len(got) >= n + 1)
