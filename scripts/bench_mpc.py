@@ -1,0 +1,53 @@
+#!/usr/bin/env python3
+"""
+Solver benchmark: the paper's simulated annealing (t_c = 10 s) vs the exact superposition solver.
+
+Same problems for both (scenario I windows and scenario II's full horizon from fresh and
+mid-insertion states); prints cost, feasibility, wall time and the speed ratio, measured in one
+run.  SA evaluates each candidate by one model prediction (the paper's way) and re-anneals until
+its budget is spent.  ``--quick`` uses a 1 s budget.
+"""
+
+import argparse
+import time
+
+from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_mpc.controller import scenario
+from needle_mpc.problem import Problem
+from needle_mpc.solvers import AnnealingConfig, ExactSolver, SimulatedAnnealing
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument('--quick', action='store_true', help='SA budget 1 s instead of 10 s')
+    ap.add_argument('--evaluation', default='predict', choices=['predict', 'superposition'])
+    args = ap.parse_args()
+    budget = 1.0 if args.quick else 10.0
+    model = MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
+    problems = []
+    for name, d0, w0, s0 in (('I', 0.005, 2e-4, 1), ('I', 0.06, 1.5e-3, -1),
+                             ('II', 0.005, 2e-4, 1), ('II', 0.04, 1.5e-3, -1)):
+        pc, desired, ob = scenario(name)
+        st = model.initial_state(d0, w0, None, s0)
+        problems.append((f'{name} from {d0 * 1e3:.0f} mm', Problem(model, st, pc, desired, ob)))
+    print(f'SA budget t_c = {budget:.0f} s, evaluation = {args.evaluation}')
+    print(f'{"problem":16s} {"cand":>4s} {"exact cost":>10s} {"ms":>7s} {"SA cost":>10s} '
+          f'{"SA s":>6s} {"SA best at s":>12s} {"evals":>6s} {"SA/exact t":>10s} feasible')
+    for label, pb in problems:
+        t0 = time.perf_counter()
+        pb2 = Problem(pb.model, pb.state, pb.config, pb.desired, pb.obstacle)
+        build = time.perf_counter() - t0
+        ex = ExactSolver().solve(pb2)
+        t_exact = build + ex.wall_s
+        sa = SimulatedAnnealing(AnnealingConfig(time_budget_s=budget, reanneal=True,
+                                                evaluation=args.evaluation, seed=1)).solve(pb)
+        print(f'{label:16s} {pb.n_candidates:4d} {ex.cost:10.4f} {t_exact * 1e3:7.1f} '
+              f'{sa.cost:10.4f} {sa.wall_s:6.2f} {sa.info["time_to_best_s"]:12.2f} '
+              f'{sa.evaluations:6d} {sa.wall_s / t_exact:10.0f} '
+              f'{ex.feasible}/{sa.feasible}')
+    print('exact ms = problem build (model transfer + basis) + enumeration; '
+          'cost in mm^2 (eq. 24)')
+
+
+if __name__ == '__main__':
+    main()
