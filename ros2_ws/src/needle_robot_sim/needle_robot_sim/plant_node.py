@@ -1,0 +1,121 @@
+"""
+plant: the needle-tissue plant (finite-element beam) driven by robot/joint_states.
+
+Publishes the ground truth for evaluation: sim/tip_truth (every update) and sim/needle_shape
+(at ``shape_rate_hz``).  Joint samples are queued by the subscription and integrated by the
+timer in stamp order, so the plant sees the whole rotation profile of each turn.
+"""
+
+from collections import deque
+from typing import Optional
+
+from geometry_msgs.msg import PointStamped, PoseArray
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+
+from needle_model.ros_common import (
+    InputRejector,
+    ns_to_stamp,
+    run_node,
+    SENSOR_QOS,
+    stamp_to_ns,
+    STATE_QOS,
+)
+from needle_robot_sim.conversions import joint_positions_from_msg, point_msg, shape_to_msg
+from needle_robot_sim.plant import Plant, PlantConfig
+
+
+class PlantNode(Node):
+
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__('plant', **kwargs)
+        seed = self.declare_parameter('seed', 0, ParameterDescriptor(
+            description='per-run parameter deviations and inhomogeneity phase',
+            integer_range=[IntegerRange(from_value=0, to_value=2 ** 31 - 1, step=1)])).value
+        dev = self.declare_parameter('deviation', 0.25, ParameterDescriptor(
+            description='half-width of the uniform random factors on Ks, Cs, Q, P',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=0.9,
+                                                     step=0.0)])).value
+        ne = self.declare_parameter('n_elements', 60, ParameterDescriptor(
+            description='beam elements (>= 40)',
+            integer_range=[IntegerRange(from_value=40, to_value=400, step=1)])).value
+        rate = self.declare_parameter('update_rate_hz', 100.0, ParameterDescriptor(
+            description='integration timer rate (Hz)',
+            floating_point_range=[FloatingPointRange(from_value=1.0, to_value=1000.0,
+                                                     step=0.0)])).value
+        shape_rate = self.declare_parameter('shape_rate_hz', 30.0, ParameterDescriptor(
+            description='sim/needle_shape publication rate (Hz)',
+            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=1000.0,
+                                                     step=0.0)])).value
+        self._plant = Plant(PlantConfig(deviation=dev, n_elements=ne), seed=seed)
+        self._shape_period_ns = int(1e9 / shape_rate)
+        self._rejector = InputRejector(self)
+        self._queue: deque[tuple[int, float, float]] = deque(maxlen=10000)
+        self._last_ns: Optional[int] = None
+        self._last_shape_ns: Optional[int] = None
+        self._rotation = 0.0
+        self._tip_pub = self.create_publisher(PointStamped, 'sim/tip_truth', SENSOR_QOS)
+        self._shape_pub = self.create_publisher(PoseArray, 'sim/needle_shape', STATE_QOS)
+        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        self.create_timer(1.0 / rate, self._on_timer)
+        f = self._plant.factors
+        self.get_logger().info(
+            'plant seed %d: factors Ks %.3f Cs %.3f Q %.3f P %.3f'
+            % (seed, f['ks_n_m2'], f['cs_ns_m2'], f['q_n'], f['p_n']))
+
+    @property
+    def plant(self) -> Plant:
+        return self._plant
+
+    @property
+    def rejected(self) -> int:
+        return self._rejector.total
+
+    def _on_joints(self, msg: JointState) -> None:
+        try:
+            pos = joint_positions_from_msg(msg)
+        except ValueError as exc:
+            self._rejector.reject('robot/joint_states', str(exc))
+            return
+        if 'insertion' not in pos:
+            self._rejector.reject('robot/joint_states', 'no insertion joint')
+            return
+        ins = pos['insertion']
+        length = self._plant.config.needle.length_m
+        if not 0.0 <= ins <= length:
+            self._rejector.reject('robot/joint_states',
+                                  f'insertion {ins} m outside [0, {length}]')
+            return
+        self._queue.append((stamp_to_ns(msg.header.stamp), ins,
+                            pos.get('rotation', self._rotation)))
+        self._rotation = pos.get('rotation', self._rotation)
+
+    def _on_timer(self) -> None:
+        stepped = False
+        while self._queue:
+            t_ns, ins, rot = self._queue.popleft()
+            if self._last_ns is None:
+                self._last_ns = t_ns
+                continue
+            if t_ns <= self._last_ns:
+                continue
+            self._plant.step((t_ns - self._last_ns) * 1e-9, ins, rot)
+            self._last_ns = t_ns
+            stepped = True
+        if not stepped or self._last_ns is None:
+            return
+        stamp = ns_to_stamp(self._last_ns)
+        self._tip_pub.publish(point_msg(self._plant.tip(), stamp, 'tissue'))
+        if (self._last_shape_ns is None
+                or self._last_ns - self._last_shape_ns >= self._shape_period_ns):
+            self._shape_pub.publish(shape_to_msg(self._plant.shape(), stamp))
+            self._last_shape_ns = self._last_ns
+
+
+def main(args: Optional[list[str]] = None) -> None:
+    run_node(PlantNode, args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,132 @@
+"""
+us_sim: transverse B-mode frames at the probe plane, from the true needle shape.
+
+Subscribes sim/needle_shape (the plant) and robot/joint_states (the probe joint); a timer at
+``frame_rate_hz`` publishes us/image_raw (mono8, frame ``us_probe``) and sim/us_truth (same
+stamp; point.x = u, point.y = v in px, frame ``us_probe_px``; NaN when no needle is in the frame).
+Dropped frames publish neither.
+"""
+
+from typing import Optional
+
+from geometry_msgs.msg import PointStamped, PoseArray
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from sensor_msgs.msg import Image, JointState
+
+from needle_model.ros_common import InputRejector, run_node, SENSOR_QOS, STATE_QOS
+from needle_robot_sim.conversions import (
+    image_to_msg,
+    joint_positions_from_msg,
+    point_msg,
+    shape_from_msg,
+    truth_px,
+)
+from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
+
+
+class UsSimNode(Node):
+
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__('us_sim', **kwargs)
+        d = UsSimConfig()
+        df = UsFaults()
+
+        def fp(name: str, default: float, desc: str, lo: float, hi: float) -> float:
+            return self.declare_parameter(name, default, ParameterDescriptor(
+                description=desc, floating_point_range=[
+                    FloatingPointRange(from_value=lo, to_value=hi, step=0.0)])).value
+
+        def ip(name: str, default: int, desc: str, lo: int, hi: int) -> int:
+            return self.declare_parameter(name, default, ParameterDescriptor(
+                description=desc, integer_range=[
+                    IntegerRange(from_value=lo, to_value=hi, step=1)])).value
+
+        seed = ip('seed', 0, 'speckle, clutter, noise and fault draws', 0, 2 ** 31 - 1)
+        rate = fp('frame_rate_hz', 30.0, 'frame rate (Hz)', 1.0, 200.0)
+        t_oov = fp('out_of_view_start_s', -1.0,
+                   'needle out of view from this time (s since the first frame); < 0: never',
+                   -1.0, 1e6)
+        t_oov_end = fp('out_of_view_end_s', -1.0, 'end of the out-of-view interval (s)',
+                       -1.0, 1e6)
+        faults = UsFaults(
+            drop_prob=fp('drop_prob', df.drop_prob, 'probability of a dropped frame', 0.0, 1.0),
+            blank_prob=fp('blank_prob', df.blank_prob, 'probability of a black frame',
+                          0.0, 1.0),
+            gain_change_time_s=fp('gain_change_time_s', df.gain_change_time_s,
+                                  'sudden gain change at this time (s since the first frame); '
+                                  '< 0: never', -1.0, 1e6),
+            gain_change_factor=fp('gain_change_factor', df.gain_change_factor,
+                                  'the sudden gain factor', 0.01, 100.0),
+            out_of_view=((t_oov, t_oov_end),) if 0.0 <= t_oov <= t_oov_end else (),
+            clutter_count=ip('clutter_count', df.clutter_count,
+                             'extra bright echoes per elevation slice', 0, 50),
+            clutter_brightness=fp('clutter_brightness', df.clutter_brightness,
+                                  'clutter amplitude relative to the needle echo', 0.0, 10.0),
+        )
+        cfg = UsSimConfig(
+            width=ip('width', d.width, 'image width (px)', 64, 4096),
+            height=ip('height', d.height, 'image height (px)', 64, 4096),
+            pixel_size_m=fp('pixel_size_m', d.pixel_size_m, 'pixel size (m)', 1e-6, 1e-3),
+            u0=fp('u0', d.u0, 'column of y = 0 (px)', -1e4, 1e4),
+            v0=fp('v0', d.v0, 'row of z = 0 (px)', -1e4, 1e4),
+            gain=fp('gain', d.gain, 'envelope gain', 0.01, 100.0),
+            noise_level=fp('noise_level', d.noise_level, 'electronic noise (tissue = 1)',
+                           0.0, 10.0),
+            z_drift_per_m=fp('z_drift_per_m', d.z_drift_per_m,
+                             'out-of-plane needle drift z per m of probe x', -1.0, 1.0),
+            faults=faults,
+        )
+        self._sim = UltrasoundSim(cfg, seed=seed)
+        self._rejector = InputRejector(self)
+        self._shape = None
+        self._probe_x: Optional[float] = None
+        self._t0_ns: Optional[int] = None
+        self.frames_published = 0
+        self._img_pub = self.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
+        self._truth_pub = self.create_publisher(PointStamped, 'sim/us_truth', SENSOR_QOS)
+        self.create_subscription(PoseArray, 'sim/needle_shape', self._on_shape, STATE_QOS)
+        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        self.create_timer(1.0 / rate, self._on_timer)
+
+    @property
+    def rejected(self) -> int:
+        return self._rejector.total
+
+    def _on_shape(self, msg: PoseArray) -> None:
+        try:
+            self._shape = shape_from_msg(msg)
+        except ValueError as exc:
+            self._rejector.reject('sim/needle_shape', str(exc))
+
+    def _on_joints(self, msg: JointState) -> None:
+        try:
+            pos = joint_positions_from_msg(msg)
+        except ValueError as exc:
+            self._rejector.reject('robot/joint_states', str(exc))
+            return
+        if 'probe' in pos:
+            self._probe_x = pos['probe']
+
+    def _on_timer(self) -> None:
+        if self._probe_x is None:
+            return
+        now = self.get_clock().now()
+        if self._t0_ns is None:
+            self._t0_ns = now.nanoseconds
+        t = (now.nanoseconds - self._t0_ns) * 1e-9
+        frame = self._sim.frame(t, self._probe_x, self._shape)
+        if frame.image is None:
+            return
+        stamp = now.to_msg()
+        self._img_pub.publish(image_to_msg(frame.image, stamp))
+        self._truth_pub.publish(point_msg(truth_px(frame.truth), stamp, 'us_probe_px'))
+        self.frames_published += 1
+
+
+def main(args: Optional[list[str]] = None) -> None:
+    run_node(UsSimNode, args)
+
+
+if __name__ == '__main__':
+    main()
