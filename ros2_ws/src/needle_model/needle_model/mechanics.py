@@ -122,6 +122,7 @@ class Prediction:
     w0_m: float
     model: 'MechanicsModel' = field(repr=False)
     start: NeedleState = field(repr=False)
+    rotations_m: tuple = ()
 
     @property
     def final_tip_m(self) -> float:
@@ -140,13 +141,13 @@ class Prediction:
         d = self.depth_m[: k + 1]
         cp_d = np.concatenate([st.cp_depth_m[:-1], d])
         cp = np.concatenate([st.cp_m[:-1], self.tip_m[: k + 1]])
-        flips = int(np.sum(np.diff(np.sign(self.sign[:k])) != 0)) if k > 0 else 0
-        sign_now = int(np.sign(self.sign[k - 1])) if k > 0 else st.bevel_sign
-        del flips
+        # bevel direction at this depth: one flip per rotation at or before it
+        flips = sum(1 for r in self.rotations_m if r <= self.depth_m[k] + 1e-12)
+        sign_now = st.bevel_sign * (-1) ** flips
         return NeedleState(depth_m=float(self.depth_m[k]), w0_m=self.w0_m,
                            phi=self.phi[k].copy(),
                            phi_prev=self.phi[k - 1].copy() if k > 0 else st.phi_prev.copy(),
-                           cp_depth_m=cp_d, cp_m=cp, bevel_sign=sign_now or st.bevel_sign)
+                           cp_depth_m=cp_d, cp_m=cp, bevel_sign=sign_now)
 
     def shape_at(self, depth_m: float, points: int = 201) -> tuple[np.ndarray, np.ndarray]:
         """
@@ -166,7 +167,8 @@ def _sign_average(depths: np.ndarray, rotations: Sequence[float], s0: int) -> np
     """Mean bevel sign over each step [depths[k], depths[k+1]] for the given flip depths."""
     r = np.sort(np.asarray([x for x in rotations], dtype=float))
     d0, d1 = depths[0], depths[-1]
-    r = r[(r > d0) & (r < d1)]
+    # a flip at the start depth acts from the start; one at (or beyond) the end has no effect
+    r = np.clip(r[(r >= d0) & (r < d1)], d0, d1)
     # cumulative integral of s over depth, piecewise linear with breakpoints at the flips
     bp = np.concatenate([[d0], r, [d1]])
     seg_sign = s0 * (-1.0) ** np.arange(bp.size - 1)
@@ -502,8 +504,8 @@ class MechanicsModel:
             z = Phi[k] @ z + Gam[k] * sign[k]
             zs[k + 1] = z
         phi = zs[:, :n]
-        return Prediction(depths, zs[:, 6 * n] * 0 + phi.sum(axis=1) + state.w0_m, phi, sign,
-                          state.w0_m, self, state)
+        return Prediction(depths, phi.sum(axis=1) + state.w0_m, phi, sign, state.w0_m, self,
+                          state, tuple(rot))
 
     def sign_inputs(self, depths: np.ndarray, schedules: Sequence[Sequence[float]],
                     s0: int) -> np.ndarray:
