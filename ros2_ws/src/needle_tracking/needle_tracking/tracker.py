@@ -11,8 +11,9 @@ ROS-free core.  Per frame, restricted to a ``roi_size`` square ROI (default 75 p
    mask centred on it, i.e. the convolution of the binary ROI with the disc mask, computed for
    every nucleus at once with ``cv2.filter2D``.  The nucleus of maximum USAN is the centroid
    of the biggest needle-sized blob, which rejects the thin comet-tail echoes below it.  The
-   integer nucleus is refined to sub-pixel by the centroid of the thresholded pixels inside
-   the mask around it (iterated, the mask following the centroid);
+   integer nucleus is refined to sub-pixel: the mean of the USAN map's peak (centroid of its
+   top 10 % in a 7x7 window) and of the gray-weighted centroid of the thresholded pixels
+   inside the mask (iterated, the mask following the centroid);
 4. the SSD motion vector of a 20x20 template between the previous and the current frame, with
    the paper's fast search (16 random neighbours, step halved until 1), extrapolates the ROI
    to the next frame.
@@ -75,6 +76,8 @@ class TrackerConfig:
         Local maxima of the global search checked by the ROI pipeline.
     intensity_weighted : bool
         Sub-pixel centroid weighted by gray level above the threshold (else binary shape).
+    subpixel : str
+        Sub-pixel refinement: 'usan' (USAN-map peak), 'centroid', or 'mean' of both.
     seed : int
         Seed of the fast search's random neighbours (deterministic runs).
 
@@ -95,6 +98,7 @@ class TrackerConfig:
     downsample: int = 4
     reacquire_candidates: int = 5
     intensity_weighted: bool = True
+    subpixel: str = 'mean'
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -127,6 +131,9 @@ class TrackerConfig:
         if not 1 <= self.reacquire_candidates <= 50:
             raise ValueError(f'reacquire_candidates must be in [1, 50], got '
                              f'{self.reacquire_candidates}')
+        if self.subpixel not in ('usan', 'centroid', 'mean'):
+            raise ValueError(f"subpixel must be 'usan', 'centroid' or 'mean', got "
+                             f'{self.subpixel!r}')
         if not 1 <= self.downsample <= 8:
             raise ValueError(f'downsample must be in [1, 8], got {self.downsample}')
 
@@ -414,32 +421,56 @@ class NeedleTracker:
         cu, cv = center[0] - u0, center[1] - v0
         j = int(np.argmin((cand[:, 1] - cu) ** 2 + (cand[:, 0] - cv) ** 2))
         nv, nu = int(cand[j, 0]), int(cand[j, 1])
-        # Sub-pixel: centroid of the thresholded pixels inside the mask, mask follows it.
+        # Sub-pixel refinement of the integer nucleus, two estimates:
+        # (a) the peak of the USAN map: centroid of (area - 0.9 max) in a 7x7 window; it depends
+        #     on the blob's outline only, not on the brightness inside (a brighter upper wall);
+        # (b) the centroid of the thresholded pixels inside the mask (weighted by gray level above
+        #     the threshold if ``intensity_weighted``), the mask following the centroid.
+        # ``subpixel`` = 'usan' (a), 'centroid' (b), or 'mean' of both (the default: lowest
+        # error on both simulators, scripts/eval_tracker.py).
         r = cfg.mask_diameter_px / 2.0
-        fu, fv = float(nu), float(nv)
         lo_u, hi_u = max(0, nu - int(r) - 3), min(n, nu + int(r) + 4)
         lo_v, hi_v = max(0, nv - int(r) - 3), min(n, nv + int(r) + 4)
         yy, xx = np.mgrid[lo_v:hi_v, lo_u:hi_u].astype(np.float32)
         bwin = binary[lo_v:hi_v, lo_u:hi_u]
-        wwin = bwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr) \
-            if cfg.intensity_weighted else bwin
-        for _ in range(3):
-            inside = ((xx - fu) ** 2 + (yy - fv) ** 2 <= r * r) * wwin
-            s = float(inside.sum())
-            if s <= 0.0:
-                break
-            fu = float((inside * xx).sum() / s)
-            fv = float((inside * yy).sum() / s)
+        pu, pv = float(nu), float(nv)
+        if cfg.subpixel != 'centroid':
+            a0v, a0u = max(0, nv - 3), max(0, nu - 3)
+            win = area[a0v:nv + 4, a0u:nu + 4]
+            wgt = np.clip(win - 0.9 * amax, 0.0, None)
+            sw = float(wgt.sum())
+            if sw > 0:
+                wy, wx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+                pu = a0u + float((wgt * wx).sum() / sw)
+                pv = a0v + float((wgt * wy).sum() / sw)
+        fu, fv = float(nu), float(nv)
+        if cfg.subpixel != 'usan':
+            wwin = bwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr) \
+                if cfg.intensity_weighted else bwin
+            for _ in range(3):
+                inside = ((xx - fu) ** 2 + (yy - fv) ** 2 <= r * r) * wwin
+                s = float(inside.sum())
+                if s <= 0.0:
+                    break
+                fu = float((inside * xx).sum() / s)
+                fv = float((inside * yy).sum() / s)
+        if cfg.subpixel == 'usan':
+            fu, fv = pu, pv
+        elif cfg.subpixel == 'mean':
+            fu, fv = 0.5 * (fu + pu), 0.5 * (fv + pv)
         disc = (xx - fu) ** 2 + (yy - fv) ** 2 <= r * r
         fill = min(1.0, float((bwin * disc).sum()) / self._mask_area)
-        # Contrast: needle vs ROI background (outside a 2r-radius disc), in background std.
+        # Contrast: needle vs ROI background (outside a 2r-radius disc) in robust units (median
+        # and MAD), so a bright structure elsewhere in the ROI does not mask the needle.
         inner = float(filt[lo_v:hi_v, lo_u:hi_u][disc].mean())
         gy, gx = np.ogrid[0:n, 0:n]
         bg_mask = (gx - fu) ** 2 + (gy - fv) ** 2 > (2.0 * r) ** 2
         bg = filt[bg_mask]
         if bg.size < 16:
             bg = filt.ravel()
-        contrast = (inner - float(bg.mean())) / (float(bg.std()) + 1.0)
+        bg_med = float(np.median(bg))
+        bg_sigma = 1.4826 * float(np.median(np.abs(bg.astype(np.float32) - bg_med)))
+        contrast = (inner - bg_med) / (bg_sigma + 1.0)
         # Shape: mean gray level of a ring 1.5r..1.9r around the centroid, in 45-degree sectors,
         # above the background beyond 2.5r, relative to the needle's own contrast.  An elongated
         # blob (tissue boundary, clutter) brightens two opposite sectors; a needle with clutter
@@ -448,7 +479,7 @@ class NeedleTracker:
         rr2 = du_ ** 2 + dv_ ** 2
         ring = (rr2 >= (1.5 * r) ** 2) & (rr2 < (1.9 * r) ** 2)
         far = rr2 >= (2.5 * r) ** 2
-        far_mean = float(filt[far].mean()) if far.any() else float(bg.mean())
+        far_mean = float(np.median(filt[far])) if far.any() else bg_med
         scale = max(inner - far_mean, 1.0)
         sector = (np.round(np.arctan2(dv_, du_) / (math.pi / 4.0)).astype(int)) % 8
         sector = np.broadcast_to(sector, (n, n))
@@ -461,13 +492,19 @@ class NeedleTracker:
         return Detection(u=fu + u0, v=fv + v0, nucleus=(nu + u0, nv + v0), fill=fill,
                          contrast=contrast, threshold=thr, ring_excess=ring_excess)
 
-    def confidence(self, det: Detection, ssd_norm: float = 0.0) -> float:
-        """Confidence in [0, 1] from the blob fill, the contrast and the SSD match quality."""
+    def confidence(self, det: Detection, ssd_norm: float = 0.0, shape: bool = False) -> float:
+        """
+        Confidence in [0, 1] from the blob fill, the contrast and the SSD match quality.
+
+        With ``shape`` (re-acquisition, no track to follow) also from the roundness: a blob
+        elongated across the ring around the disc scores 0.  While tracking, the needle may lie
+        on a bright tissue boundary, so the shape term is left out there.
+        """
         fill = min(1.0, max(0.0, (det.fill - 0.8) / 0.13))
         contrast = min(1.0, max(0.0, (det.contrast - 1.5) / 2.5))
-        shape = min(1.0, max(0.0, 1.0 - (det.ring_excess - 0.25) / 0.15))
+        roundness = min(1.0, max(0.0, 1.0 - (det.ring_excess - 0.25) / 0.15)) if shape else 1.0
         match = 1.0 / (1.0 + max(0.0, ssd_norm)) if math.isfinite(ssd_norm) else 0.0
-        return float(fill * contrast * shape * (0.7 + 0.3 * match))
+        return float(fill * contrast * roundness * (0.7 + 0.3 * match))
 
     # --- global search (first frame, re-acquisition) ----------------------------------------
 
@@ -633,7 +670,7 @@ class NeedleTracker:
                 continue
             # Second pass centred on the detection, so the whole blob is inside the ROI.
             d = self.detect(frame, (d.u, d.v)) or d
-            c = self.confidence(d)
+            c = self.confidence(d, shape=True)
             if c > conf:
                 best, conf = d, c
         if best is None:
