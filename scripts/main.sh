@@ -17,6 +17,6 @@ echo "[main] model benchmark"
 python scripts/bench_model.py --repeat 10 | tee "$RUN/bench_model.txt"
 if [ -f scripts/closed_loop_mpc.py ]; then
   echo "[main] in-process closed loop (NMPC on the perturbed plant)"
-  python scripts/closed_loop_mpc.py | tee "$RUN/closed_loop.txt" || echo "[main] closed loop failed"
+  python scripts/closed_loop_mpc.py --seeds 5 | tee "$RUN/closed_loop.txt" || echo "[main] closed loop failed"
 fi
 echo "[main] outputs in $RUN/"
