@@ -187,7 +187,8 @@ def test_shape_output() -> None:
 def test_kinematic_baseline_interface() -> None:
     km = KinematicModel(curvature_per_m=1.0)
     pred = km.predict(None, 0.1, SPEED, [])
-    assert pred.final_tip_m == pytest.approx(1.0 - math.cos(math.asin(0.1)), rel=1e-3)
+    assert pred.final_tip_m == pytest.approx(1.0 - math.cos(math.asin(0.1)), rel=6e-3)
+    assert pred.final_tip_m == pytest.approx(0.5 * 0.1 ** 2, rel=1e-12)  # small-angle arc
     flip = km.predict(None, 0.1, SPEED, [0.05])
     # S-curve: the heading returns to zero and the offset is half the plain arc's
     assert flip.heading_rad[-1] == pytest.approx(0.0, abs=1e-12)
@@ -196,6 +197,15 @@ def test_kinematic_baseline_interface() -> None:
     np.testing.assert_allclose(tips[1], flip.tip_m, atol=1e-15)
     fitted = KinematicModel()
     assert 0.1 < fitted.curvature_per_m < 5.0
+    # linear in the bevel-sign input: the transfer map reproduces predictions
+    st = fitted.initial_state(0.02, 0.5e-3, None, -1)
+    d, free, T = fitted.transfer(st, 0.1, SPEED)
+    for sched in ([], [0.05], [0.03, 0.0712]):
+        p = fitted.predict(st, 0.1, SPEED, sched)
+        u = fitted.predict_batch(st, 0.1, SPEED, [sched])[1][0]
+        from needle_model.mechanics import _sign_average
+        np.testing.assert_allclose(free + T @ _sign_average(d, sched, -1), p.tip_m, atol=1e-15)
+        np.testing.assert_allclose(u, p.tip_m, atol=1e-15)
 
 
 def test_bad_inputs_raise_value_error() -> None:

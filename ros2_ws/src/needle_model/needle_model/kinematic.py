@@ -2,7 +2,10 @@
 Kinematic bicycle (constant-curvature) needle model, Webster et al. 2006 (paper ref. 11), planar.
 
 The tip moves along arcs of constant curvature ``kappa`` whose sense follows the bevel:
-``d theta / d x = s(x) kappa``, ``d y / d x = tan(theta)`` with x the insertion depth.  It ignores
+``d theta / d x = s(x) kappa``, ``d y / d x = theta`` with x the insertion depth (the small-angle
+form: headings stay below ~0.1 rad here, where tan(theta) - theta < 0.04 %).  In this form the
+tip is linear in the bevel-sign input, so ``transfer`` gives the same superposition basis as the
+mechanics model and the same MPC solvers apply.  It ignores
 the tissue and the needle's elasticity, which is why the field's controllers built on it deviate
 in soft tissue (paper Sec. 2.2); it is the baseline against the mechanics model.  Same interface
 as :class:`needle_model.mechanics.MechanicsModel`.
@@ -66,7 +69,7 @@ class KinematicModel:
     def initial_state(self, depth_m: float = 0.0, tip_m: float = 0.0,
                       cutting_path: CuttingPath = None, bevel_sign: int = 1,
                       speed_mps: float = 0.002) -> KinematicState:
-        """State from feedback: the heading is the slope of the cutting path at d0."""
+        """Return the state from feedback: the heading is the slope of the cutting path at d0."""
         if not (math.isfinite(depth_m) and math.isfinite(tip_m)):
             raise ValueError('depth_m and tip_m must be finite')
         if bevel_sign not in (1, -1):
@@ -102,8 +105,33 @@ class KinematicModel:
                                                          axis=1)], axis=1)
         mid = 0.5 * (theta[..., 1:] + theta[..., :-1])
         y = state.tip_m + np.concatenate(
-            [np.zeros(theta.shape[:-1] + (1,)), np.cumsum(np.tan(mid) * h, axis=-1)], axis=-1)
+            [np.zeros(theta.shape[:-1] + (1,)), np.cumsum(mid * h, axis=-1)], axis=-1)
         return y, theta
+
+    def transfer(self, state: Optional[KinematicState], depth_end_m: float,
+                 speed_mps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Exact linear map ``tip = free + T @ sign`` (same contract as MechanicsModel.transfer).
+
+        Returns
+        -------
+        depths : (N+1,) [m]; free : (N+1,) [m]; T : (N+1, N) [m].
+
+        """
+        state = state or KinematicState()
+        depths = self._grid(state.depth_m, depth_end_m)
+        h = np.diff(depths)
+        n = h.size
+        zero = KinematicState(state.depth_m, state.tip_m, state.heading_rad, state.bevel_sign)
+        free, _ = self._run(zero, depths, np.zeros(n))
+        # unit sign on step j: theta gains kappa h_j from node j+1 on (half of it on step j)
+        T = np.zeros((n + 1, n))
+        kh = self.curvature_per_m * h
+        for j in range(n):
+            T[j + 1, j] = 0.5 * kh[j] * h[j]
+            if j + 2 <= n:
+                T[j + 2:, j] = 0.5 * kh[j] * h[j] + kh[j] * np.cumsum(h[j + 1:])
+        return depths, free, T
 
     def predict(self, state: Optional[KinematicState], depth_end_m: float, speed_mps: float,
                 rotations_m: Sequence[float] = ()) -> KinematicPrediction:
