@@ -12,7 +12,8 @@ frames missed while the needle was visible, false reports while it was not, lost
 and how many were re-acquired; the baselines (OpenCV template matching of the 21 px disc over
 the whole frame, and the brightest pixel after a Gaussian blur) on every frame with a needle.
 
-Usage: .venv/bin/python scripts/eval_tracker.py [--frames 200] [--generator all|sim|synthetic]
+Usage: .venv/bin/python scripts/eval_tracker.py [--frames 200] [--seeds 1]
+       [--generator all|sim|synthetic]
 """
 
 import argparse
@@ -59,13 +60,13 @@ def baseline_brightest(img: np.ndarray) -> tuple[float, float]:
     return float(u), float(v)
 
 
-def synthetic_sequences(n: int) -> Iterator[tuple[str, list[Frame]]]:
+def synthetic_sequences(n: int, seed: int) -> Iterator[tuple[str, list[Frame]]]:
     for k, (name, cfg) in enumerate(default_sequences().items()):
-        seq = SyntheticSequence(cfg, seed=100 + k)
+        seq = SyntheticSequence(cfg, seed=100 + k + 1000 * seed)
         yield name, [seq.frame(i) for i in range(n)]
 
 
-def sim_sequences(n: int) -> Iterator[tuple[str, list[Frame]]]:
+def sim_sequences(n: int, seed: int) -> Iterator[tuple[str, list[Frame]]]:
     from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
 
     fps = 30.0
@@ -87,9 +88,12 @@ def sim_sequences(n: int) -> Iterator[tuple[str, list[Frame]]]:
                                                       gain_change_factor=0.5)), 0.0),
         'sim_dropouts': (UsSimConfig(faults=UsFaults(
             blank_prob=0.05, out_of_view=((n / fps / 2, n / fps / 2 + 0.4),))), 0.0),
+        'sim_all_faults': (UsSimConfig(faults=UsFaults(
+            blank_prob=0.05, clutter_count=6, gain_change_time_s=n / fps / 3,
+            gain_change_factor=0.6, out_of_view=((n / fps / 2, n / fps / 2 + 0.5),))), 1.0e-3),
     }
     for k, (name, (cfg, sway)) in enumerate(scenarios.items()):
-        sim = UltrasoundSim(cfg, seed=200 + k)
+        sim = UltrasoundSim(cfg, seed=200 + k + 1000 * seed)
         frames = []
         for i in range(n):
             t = i / fps
@@ -130,22 +134,34 @@ def evaluate(frames: list[Frame], make: Callable[[Optional[tuple[float, float]]]
             u, v = fn(img)
             out.append(math.hypot(u - truth[0], v - truth[1]))
 
+    return {'frames': len(frames), 'err': err, 'err_tm': err_tm, 'err_bb': err_bb,
+            'missed': missed, 'false': false_reports, 'episodes': episodes,
+            'reacquired': reacquired, 'time_s': t_track}
+
+
+def summarize(runs: list[dict]) -> dict[str, float]:
+    """Pool the runs of one scenario over seeds."""
+    def cat(key: str) -> list[float]:
+        return [e for r in runs for e in r[key]]
+
     def rms(e: list[float]) -> float:
         return float(np.sqrt(np.mean(np.square(e)))) if e else math.nan
 
-    return {
-        'frames': len(frames), 'visible': len(err_tm), 'rms': rms(err),
-        'max': max(err) if err else math.nan, 'missed': missed, 'false': false_reports,
-        'episodes': episodes, 'reacquired': reacquired, 'ms': 1e3 * t_track / len(frames),
-        'tm_rms': rms(err_tm), 'tm_max': max(err_tm) if err_tm else math.nan,
-        'bb_rms': rms(err_bb), 'bb_max': max(err_bb) if err_bb else math.nan,
-    }
+    err, tm, bb = cat('err'), cat('err_tm'), cat('err_bb')
+    frames = sum(r['frames'] for r in runs)
+    out = {k: sum(r[k] for r in runs) for k in ('missed', 'false', 'episodes', 'reacquired')}
+    out.update(frames=frames, visible=len(tm), rms=rms(err), max=max(err, default=math.nan),
+               ms=1e3 * sum(r['time_s'] for r in runs) / max(frames, 1), tm_rms=rms(tm),
+               tm_max=max(tm, default=math.nan), bb_rms=rms(bb), bb_max=max(bb, default=math.nan))
+    return out
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     ap.add_argument('--frames', type=int, default=200)
     ap.add_argument('--generator', choices=('all', 'sim', 'synthetic'), default='all')
+    ap.add_argument('--seeds', type=int, default=1,
+                    help='independent seeds per scenario, results pooled')
     args = ap.parse_args()
     gens = []
     if args.generator in ('all', 'sim'):
@@ -166,14 +182,19 @@ def main() -> int:
             f'{"reacq":>5s} {"ms/f":>5s} | {"TM RMS":>7s} {"TM max":>7s} | '
             f'{"BB RMS":>7s} {"BB max":>7s}')
     for label, gen in gens:
-        print(f'\nGenerator: {label}; tracker = Algorithm 5.1 (ROI 75 px, SUSAN 21 px), '
-              'init at the first true position')
+        print(f'\nGenerator: {label}; {args.seeds} seed(s) x {args.frames} frames per '
+              'scenario; tracker = Algorithm 5.1 (ROI 75 px, SUSAN 21 px), init at the first '
+              'true position')
         print('baselines in the same run: TM = cv2.matchTemplate of the disc over the frame, '
               'BB = brightest pixel after blur (px)')
         print(head)
         print('-' * len(head))
-        for name, frames in gen(args.frames):
-            m = evaluate(frames, make)
+        pooled: dict[str, list[dict]] = {}
+        for seed in range(args.seeds):
+            for name, frames in gen(args.frames, seed):
+                pooled.setdefault(name, []).append(evaluate(frames, make))
+        for name, runs in pooled.items():
+            m = summarize(runs)
             print(f'{name:16s} {m["frames"]:6d} {m["visible"]:4d} | {m["rms"]:6.2f} '
                   f'{m["max"]:6.2f} {m["rms"] * PIXEL_MM:6.3f} {m["max"] * PIXEL_MM:6.3f} '
                   f'{m["missed"]:4d} {m["false"]:5d} {m["episodes"]:4d} {m["reacquired"]:5d} '

@@ -158,3 +158,22 @@ def test_update_rejects_bad_frames(frame: np.ndarray, match: str) -> None:
 def test_init_must_be_finite() -> None:
     with pytest.raises(ValueError, match='init_uv'):
         NeedleTracker(TrackerConfig(), init_uv=(float('nan'), 3.0))
+
+
+def test_reacquisition_ignores_round_clutter_without_a_comet_tail() -> None:
+    cfg = SyntheticConfig(noise=0.6, n_round_clutter=4, out_of_view=((10, 25),))
+    frames, results = _run(cfg, 35, seed=11)
+    assert not any(r.ok for r in results[10:25])  # the discs never pass for the needle
+    back = [k for k in range(25, 35) if results[k].ok]
+    assert back and back[0] <= 27
+    t = frames[back[0]][1]
+    assert math.hypot(results[back[0]].u - t[0], results[back[0]].v - t[1]) < 3.0
+
+
+def test_without_the_tail_requirement_round_clutter_can_be_taken() -> None:
+    cfg = SyntheticConfig(noise=0.6, n_round_clutter=4, out_of_view=((10, 25),))
+    seq = SyntheticSequence(cfg, seed=11)
+    tracker = NeedleTracker(TrackerConfig(reacquire_tail=False), init_uv=seq.frame(0)[1])
+    results = [tracker.update(seq.frame(k)[0]) for k in range(25)]
+    # documents why reacquire_tail exists: a tail-less disc passes the other tests
+    assert any(r.ok for r in results[10:25])

@@ -44,6 +44,8 @@ class SyntheticConfig:
         Number of reverberation echoes below the needle.
     n_clutter : int
         Number of static clutter blobs (bright tissue structures of other sizes).
+    n_round_clutter : int
+        Number of static needle-sized bright discs without a comet tail (hard clutter).
     blank_frames : tuple of int
         Frame indices rendered blank (probe dropout).
     out_of_view : tuple of (int, int)
@@ -62,6 +64,7 @@ class SyntheticConfig:
     needle_gain: float = 3.0
     comet_echoes: int = 6
     n_clutter: int = 0
+    n_round_clutter: int = 0
     blank_frames: tuple[int, ...] = ()
     out_of_view: tuple[tuple[int, int], ...] = ()
     gain_jumps: tuple[tuple[int, float], ...] = ()
@@ -117,6 +120,10 @@ class SyntheticSequence:
                 ax = (cfg.needle_diameter_px * rng.uniform(1.5, 3.0), cfg.needle_diameter_px / 5.0)
             cv2.ellipse(img, (int(cu), int(cv)), (max(1, int(ax[0])), max(1, int(ax[1]))),
                         float(rng.uniform(0, 180)), 0, 360, float(rng.uniform(0.6, 1.0)), -1)
+        for _ in range(cfg.n_round_clutter):
+            cu = rng.uniform(40, w - 40)
+            cv = rng.uniform(40, h - 40)
+            cv2.circle(img, (int(cu), int(cv)), int(cfg.needle_diameter_px / 2), 1.0, -1)
         return img
 
     def position(self, k: int) -> tuple[float, float]:
@@ -210,4 +217,5 @@ def default_sequences(n_frames: int = 200) -> dict[str, SyntheticConfig]:
         'gain_jumps': SyntheticConfig(noise=0.7, gain_jumps=((50, 0.5), (120, 1.6))),
         'dropouts': SyntheticConfig(noise=0.7, blank_frames=(40, 41, 90, 150, 151, 152),
                                     out_of_view=((100, 115),)),
+        'round_clutter': SyntheticConfig(noise=0.7, n_round_clutter=4, out_of_view=((60, 80),)),
     }

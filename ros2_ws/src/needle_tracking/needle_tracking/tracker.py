@@ -74,6 +74,10 @@ class TrackerConfig:
         Downsampling factor of the global matched-filter search.
     reacquire_candidates : int
         Local maxima of the global search checked by the ROI pipeline.
+    reacquire_tail : bool
+        Re-acquire only a blob with a comet tail below it (the needle's reverberation).
+    validate_after : int
+        Frames a track may look unlike a needle before a global search checks it (0 = never).
     intensity_weighted : bool
         Sub-pixel centroid weighted by gray level above the threshold (else binary shape).
     subpixel : str
@@ -97,6 +101,8 @@ class TrackerConfig:
     reacquire_window_px: float = 60.0
     downsample: int = 4
     reacquire_candidates: int = 5
+    reacquire_tail: bool = True
+    validate_after: int = 10
     intensity_weighted: bool = True
     subpixel: str = 'mean'
     seed: int = 0
@@ -128,6 +134,8 @@ class TrackerConfig:
             raise ValueError(f'blank_std must be in [0, 255), got {self.blank_std}')
         if not self.reacquire_window_px > 0.0:
             raise ValueError(f'reacquire_window_px must be > 0, got {self.reacquire_window_px}')
+        if self.validate_after < 0:
+            raise ValueError(f'validate_after must be >= 0, got {self.validate_after}')
         if not 1 <= self.reacquire_candidates <= 50:
             raise ValueError(f'reacquire_candidates must be in [1, 50], got '
                              f'{self.reacquire_candidates}')
@@ -182,6 +190,7 @@ class Detection:
     contrast: float
     threshold: float
     ring_excess: float
+    tail_excess: float
 
 
 def disc_mask(diameter_px: int) -> np.ndarray:
@@ -372,6 +381,7 @@ class NeedleTracker:
         self._lost_frames = 0
         self._frames_since_ok = 0
         self._pending: Optional[tuple[float, float]] = None
+        self._weak = 0
         self._ever_ok = False
         self.frame_index = -1
 
@@ -489,20 +499,30 @@ class NeedleTracker:
             excess.append((float(filt[m].mean()) - far_mean) / scale if m.any() else 0.0)
         ring_excess = max(min(excess[0], excess[4]), min(excess[1], excess[5]),
                           min(excess[3], excess[7]))
+        # Comet tail: the reverberation echoes below the needle (rows r+2 .. 2.5r under the
+        # centroid, within 0.6r of its column), above the far background, relative as above.
+        tail = (dv_ > r + 2.0) & (dv_ < 2.5 * r) & (np.abs(du_) < 0.6 * r)
+        tail_excess = ((float(filt[tail].mean()) - far_mean) / scale) if tail.any() else 0.0
         return Detection(u=fu + u0, v=fv + v0, nucleus=(nu + u0, nv + v0), fill=fill,
-                         contrast=contrast, threshold=thr, ring_excess=ring_excess)
+                         contrast=contrast, threshold=thr, ring_excess=ring_excess,
+                         tail_excess=tail_excess)
 
     def confidence(self, det: Detection, ssd_norm: float = 0.0, shape: bool = False) -> float:
         """
         Confidence in [0, 1] from the blob fill, the contrast and the SSD match quality.
 
-        With ``shape`` (re-acquisition, no track to follow) also from the roundness: a blob
-        elongated across the ring around the disc scores 0.  While tracking, the needle may lie
-        on a bright tissue boundary, so the shape term is left out there.
+        With ``shape`` (re-acquisition, no track to follow) also from the roundness (a blob
+        elongated across the ring around the disc scores 0) and, if ``reacquire_tail``, from the
+        comet tail below it (round clutter has none).  While tracking, the needle may lie on a
+        bright tissue boundary, so these terms are left out there.
         """
         fill = min(1.0, max(0.0, (det.fill - 0.8) / 0.13))
         contrast = min(1.0, max(0.0, (det.contrast - 1.5) / 2.5))
-        roundness = min(1.0, max(0.0, 1.0 - (det.ring_excess - 0.25) / 0.15)) if shape else 1.0
+        roundness = 1.0
+        if shape:
+            roundness = min(1.0, max(0.0, 1.0 - (det.ring_excess - 0.25) / 0.15))
+            if self.config.reacquire_tail:
+                roundness *= min(1.0, max(0.0, (det.tail_excess - 0.1) / 0.12))
         match = 1.0 / (1.0 + max(0.0, ssd_norm)) if math.isfinite(ssd_norm) else 0.0
         return float(fill * contrast * roundness * (0.7 + 0.3 * match))
 
@@ -580,6 +600,7 @@ class NeedleTracker:
         if self._misses >= self.config.lost_after:
             self._lost = True
             self._lost_frames = 0
+            self._weak = 0
             self._prev_img = None
             return self._result(STATUS_LOST, reason, roi)
         return self._result(STATUS_MISS, reason, roi, conf=conf)
@@ -648,7 +669,38 @@ class NeedleTracker:
             jump = math.hypot(det.u - self._last[0], det.v - self._last[1])
             if jump > cfg.max_jump_px * (1 + self._frames_since_ok):
                 return self._miss(f'jump of {jump:.1f} px', roi, conf)
+        if cfg.validate_after > 0:
+            # Track validation: a track that has not looked like a needle (round, with a comet
+            # tail) for validate_after frames, e.g. clutter taken while the needle was out of
+            # view, is checked against a global search and moved to a clearly better candidate.
+            now = self.confidence(det, ssd_norm, shape=True)
+            self._weak = self._weak + 1 if now < cfg.reacquire_confidence else 0
+            if self._weak >= cfg.validate_after:
+                self._weak = 0
+                alt, alt_conf = self._best_candidate(frame, None, None)
+                if (alt is not None and alt_conf >= cfg.reacquire_confidence
+                        and alt_conf > now + 0.2
+                        and math.hypot(alt.u - det.u, alt.v - det.v) > cfg.mask_diameter_px):
+                    self._frames_since_ok = 1  # no motion vector across the switch
+                    u0, v0 = self._roi_origin((alt.u, alt.v), frame.shape)
+                    return self._accept(frame, alt, alt_conf, 'switched', (u0, v0, n), None)
         return self._accept(frame, det, conf, '', roi, motion)
+
+    def _best_candidate(self, frame: np.ndarray, around: Optional[tuple[float, float]],
+                        half: Optional[float]) -> tuple[Optional[Detection], float]:
+        """Global-search candidates through the ROI pipeline; the best by shape confidence."""
+        best: Optional[Detection] = None
+        conf = -1.0
+        for cand in self.global_search(frame, around, half, self.config.reacquire_candidates):
+            d = self.detect(frame, cand)
+            if d is None:
+                continue
+            # Second pass centred on the detection, so the whole blob is inside the ROI.
+            d = self.detect(frame, (d.u, d.v)) or d
+            c = self.confidence(d, shape=True)
+            if c > conf:
+                best, conf = d, c
+        return best, conf
 
     def _reacquire(self, frame: np.ndarray) -> TrackResult:
         cfg = self.config
@@ -661,18 +713,7 @@ class NeedleTracker:
         half = None
         if around is not None:
             half = cfg.reacquire_window_px * self._lost_frames
-        cands = self.global_search(frame, around, half, cfg.reacquire_candidates)
-        best: Optional[Detection] = None
-        conf = -1.0
-        for cand in cands:
-            d = self.detect(frame, cand)
-            if d is None:
-                continue
-            # Second pass centred on the detection, so the whole blob is inside the ROI.
-            d = self.detect(frame, (d.u, d.v)) or d
-            c = self.confidence(d, shape=True)
-            if c > conf:
-                best, conf = d, c
+        best, conf = self._best_candidate(frame, around, half)
         if best is None:
             return self._result(STATUS_LOST, 'no candidate', (0, 0, n))
         det = best
