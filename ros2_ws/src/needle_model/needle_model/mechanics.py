@@ -310,10 +310,13 @@ class MechanicsModel:
         C = p.cs_ns_m2 * A1
         Kt = self.K[None] + (rho * p.p_n)[:, None, None] * self.R1[None] + p.ks_n_m2 * A1
         e0 = kernel_basis(self.b, np.array([0.0]))[0]  # (4n,)
-        eh = kernel_basis(self.b, h)  # (N, 4n)
-        Lam = kernel_shift(self.b, h)  # (N, 4n, 4n)
-        ones = np.ones(n)
         ksc = p.ks_n_m2 * self.coef  # (n, 4n)
+        # the grid has a handful of distinct steps: kernel maps once per distinct step
+        h_u, inv = np.unique(np.round(h, 15), return_inverse=True)
+        eh_u = kernel_basis(self.b, h_u)  # (U, 4n)
+        Lam_u = kernel_shift(self.b, h_u)  # (U, 4n, 4n)
+        eh, Lam, kscLam = eh_u[inv], Lam_u[inv], (ksc[None] @ Lam_u)[inv]
+        ones = np.ones(n)
         lhs = (1.5 / dt * C + Kt
                - 0.5 * h[:, None, None] * (ksc @ e0)[None, :, None] * ones[None, None, :])
         S = np.linalg.inv(lhs)  # (N, n, n)
@@ -324,7 +327,7 @@ class MechanicsModel:
         B = np.zeros((N, n, D))
         B[:, :, iphi] = 2.0 / dt * C
         B[:, :, iprev] = -0.5 / dt * C
-        B[:, :, iJ] = ksc[None] @ Lam
+        B[:, :, iJ] = kscLam
         B[:, :, icp] = 0.5 * hc * (eh @ ksc.T)
         w0col = (-self.K_lam[None] - (rho * p.p_n)[:, None] * self.R1_lam[None]
                  - p.ks_n_m2 * self.a_lam(d1) + 0.5 * hc * (ksc @ e0)[None])
@@ -344,7 +347,8 @@ class MechanicsModel:
         # J_new = Lam J + h/2 eh CP + h/2 e0 CP_new
         Phi[:, iJ, iJ] = Lam
         Phi[:, iJ, icp] += 0.5 * hc * eh
-        Phi[:, iJ, :] += 0.5 * hc[:, :, None] * e0[None, :, None] * cp_row[:, None, :]
+        nz = np.flatnonzero(e0)  # e0 = [1, 0, 1, 1] per mode: skip the zero rows
+        Phi[:, 2 * n + nz, :] += 0.5 * hc[:, :, None] * e0[None, nz, None] * cp_row[:, None, :]
         Gam[:, iJ] = 0.5 * hc * e0[None] * cp_g[:, None]
         Phi[:, iw0, iw0] = 1.0
         Phi.setflags(write=False)
@@ -497,12 +501,14 @@ class MechanicsModel:
         sign = _sign_average(depths, rot, state.bevel_sign)
         Phi, Gam = self.transitions(depths, speed_mps)
         n = self.options.n_modes
-        z = self.pack(state)
+        G = Gam * sign[:, None]
         zs = np.empty((depths.size, self.dim))
-        zs[0] = z
+        zs[0] = self.pack(state)
+        buf = np.empty(self.dim)
+        matmul, add = np.matmul, np.add
         for k in range(depths.size - 1):
-            z = Phi[k] @ z + Gam[k] * sign[k]
-            zs[k + 1] = z
+            matmul(Phi[k], zs[k], out=buf)
+            add(buf, G[k], out=zs[k + 1])
         phi = zs[:, :n]
         return Prediction(depths, phi.sum(axis=1) + state.w0_m, phi, sign, state.w0_m, self,
                           state, tuple(rot))
