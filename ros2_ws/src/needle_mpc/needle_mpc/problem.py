@@ -128,21 +128,29 @@ def flip_coefficients(m: int, s0: int) -> np.ndarray:
 def superposition_basis(model: object, state: object, depth_end_m: float, speed_mps: float,
                         candidates_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
-    Build the basis of ``MechanicsModel.rotation_responses``, vectorised over the candidates.
+    Build the basis of ``MechanicsModel.rotation_responses`` from one ``model.transfer`` call.
 
-    Same definition (a flip inside a step enters as the step's mean sign), built from one
-    ``model.transfer`` call.
+    Same definition (a flip inside a step enters as the step's mean sign).  A flip at r switches
+    the sign on every step after r and on the share ``(hi - r) / (hi - lo)`` of the step that
+    contains it, so G[r] is a reverse cumulative sum of the columns of T plus that share of one
+    column: O(N^2) work instead of the O(R N^2) product of the step-share matrix with T.
 
     Returns
     -------
     depths : (N+1,) [m]; base : (N+1,) tip with no rotation [m]; G : (R, N+1) [m].
     """
     depths, free, T = model.transfer(state, depth_end_m, speed_mps)
-    base = free + T @ np.full(depths.size - 1, float(state.bevel_sign))
-    r = np.asarray(candidates_m, dtype=float).reshape(-1, 1)
-    lo, hi = depths[None, :-1], depths[None, 1:]
-    H = np.clip((hi - r) / (hi - lo), 0.0, 1.0)  # (R, N): share of each step after r
-    return depths, base, H @ T.T
+    n = depths.size - 1
+    base = free + T @ np.full(n, float(state.bevel_sign))
+    r = np.asarray(candidates_m, dtype=float).reshape(-1)
+    # tail[:, k] = sum_{j >= k} T[:, j]; tail[:, n] = 0
+    tail = np.zeros((depths.size, n + 1))
+    tail[:, :n] = np.cumsum(T[:, ::-1], axis=1)[:, ::-1]
+    # step k holds r: depths[k] <= r < depths[k + 1] (clipped to the horizon)
+    k = np.clip(np.searchsorted(depths, r, side='right') - 1, 0, n - 1)
+    share = np.clip((depths[k + 1] - r) / (depths[k + 1] - depths[k]), 0.0, 1.0)
+    G = tail[:, k + 1].T + share[:, None] * T[:, k].T
+    return depths, base, np.ascontiguousarray(G)
 
 
 class Problem:

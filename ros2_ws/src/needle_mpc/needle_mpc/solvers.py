@@ -98,8 +98,17 @@ class ExactSolver:
 
     Schedules of m flips are costed in blocks: for each prefix of the first m - 2 flips, the
     costs of all (second-to-last, last) pairs after it form one matrix built from slices of the
-    Gram matrix (contiguous numpy work, about R^3 / 3 values for m = 3).  With an obstacle the
-    schedules are checked in ascending cost until the first feasible one.
+    Gram matrix (contiguous numpy work, about R^3 / 3 values for m = 3).
+
+    The obstacle constraint uses causality: the tip at a depth depends only on the flips before
+    it, so a candidate at or beyond the last depth node of the obstacle window has an all-zero
+    row of G on the window and the violation of a schedule is that of its flips before the
+    window's far edge (the first P candidates).  Each block's violations are therefore built
+    from three smaller pieces: the prefix alone (both last flips beyond the window), the prefix
+    plus one pre-window flip (a vector of length P'), and the prefix plus two pre-window flips
+    (a P' x P' matrix), where P' <= P is the number of pre-window candidates after the prefix.
+    The answer is the lexicographic minimum of (violation, cost) over every schedule: the
+    cheapest feasible schedule if any is feasible, else the least violating one.
     """
 
     name = 'exact'
@@ -115,125 +124,104 @@ class ExactSolver:
             raise ValueError(f'{total} schedules ({R} candidates, U_max = {U}) exceed '
                              f'max_schedules = {self.config.max_schedules}: coarsen grid_m or '
                              f'shorten horizon_m')
-        parts = [(m, *self._costs(problem, m)) for m in range(min(U, R) + 1)]
-        parts = [p for p in parts if p[1].size]
-        viol, cost, idx = self._pick(problem, parts)
+        search = _Search(problem)
+        for m in range(min(U, R) + 1):
+            search.run(m)
+        idx = np.asarray(search.best_idx, dtype=int)
         rot = tuple(float(x) for x in problem.candidates_m[idx])
-        return Solution(rot, cost, viol, total, time.perf_counter() - t0, self.name,
-                        {'candidates': R})
+        return Solution(rot, float(search.best[1]), float(search.best[0]), total,
+                        time.perf_counter() - t0, self.name,
+                        {'candidates': R, 'pre_window_candidates': search.P})
 
-    @staticmethod
-    def _costs(problem: Problem, m: int) -> tuple[np.ndarray, object]:
-        """All costs of m-flip schedules, flat, and a function flat index -> (K, m) indices."""
-        R = problem.n_candidates
-        c = flip_coefficients(m, problem.s0)
-        e0 = problem.e0 + problem.config.rotation_penalty_mm2 * m
-        cross, gram = problem.cross, problem.gram
-        diag = np.diag(gram)
+
+class _Search:
+    """The block enumeration of ExactSolver with its running (violation, cost) minimum."""
+
+    def __init__(self, pb: Problem) -> None:
+        self.pb = pb
+        self.R = pb.n_candidates
+        self.cross, self.gram = pb.cross, pb.gram
+        self.diag = np.diag(pb.gram)
+        self.best: tuple[float, float] = (math.inf, math.inf)
+        self.best_idx: tuple[int, ...] = ()
+        ob, win = pb.obstacle, pb.window
+        self.constrained = ob is not None and win.size > 0
+        self.P = 0
+        if self.constrained:
+            Gw = pb.G_m[:, win]
+            nz = np.flatnonzero(np.any(Gw != 0.0, axis=1))
+            self.P = int(nz[-1]) + 1 if nz.size else 0
+            self.Gw = Gw[:self.P]  # (P, W): rows of later candidates are exactly zero
+            self.base_w = pb.base_m[win]
+            self.dx2 = (pb.depths_m[win] - ob.depth_m) ** 2
+            self.y_ob, self.clear = ob.y_m, pb.clear_m
+
+    def viol(self, tips_w: np.ndarray) -> np.ndarray:
+        """Obstacle intrusion [m] of window tips (..., W) -> (...)."""
+        d2 = np.min(self.dx2 + (tips_w - self.y_ob) ** 2, axis=-1)
+        return np.maximum(0.0, self.clear - np.sqrt(d2))
+
+    def offer(self, V: np.ndarray, J: np.ndarray, rows: object) -> None:
+        """Fold a block of violations V and costs J (same shape) into the running minimum."""
+        v = float(V.min()) if np.ndim(V) else float(V)
+        if v > self.best[0]:
+            return
+        Jv = np.where(V <= v, J, np.inf) if np.ndim(J) else J
+        k = int(np.argmin(Jv)) if np.ndim(J) else 0
+        cost = float(np.ravel(Jv)[k]) if np.ndim(J) else float(J)
+        if not math.isfinite(cost):
+            return
+        if (v, cost) < self.best:
+            self.best = (v, cost)
+            self.best_idx = tuple(int(i) for i in rows(k))
+
+    def run(self, m: int) -> None:
+        pb, R = self.pb, self.R
+        c = flip_coefficients(m, pb.s0)
+        e0 = pb.e0 + pb.config.rotation_penalty_mm2 * m
+        cross, gram, diag = self.cross, self.gram, self.diag
+        con = self.constrained
         if m == 0:
-            return np.array([e0]), lambda f: np.zeros((np.size(f), 0), dtype=int)
+            v = self.viol(self.base_w)[()] if con else 0.0
+            self.offer(np.float64(v), np.float64(e0), lambda k: ())
+            return
         if m == 1:
             J = e0 + 2.0 * c[0] * cross + c[0] ** 2 * diag
-            return J, lambda f: np.asarray(f, dtype=int).reshape(-1, 1)
-        prefixes = combinations_array(R, m - 2)
-        inf_lower = np.where(np.triu(np.ones((R, R), dtype=bool), 1), 0.0, np.inf)
+            V = np.zeros(R)
+            if con:
+                V[:] = self.viol(self.base_w)
+                V[:self.P] = self.viol(self.base_w + c[0] * self.Gw)
+            self.offer(V, J, lambda k: (k,))
+            return
         cp, ca, cb = c[:m - 2], c[m - 2], c[m - 1]
-        blocks, starts, offsets = [], [], []
-        off = 0
-        for p in prefixes:
+        lower = np.tril(np.ones((R, R), dtype=bool))
+        for p in combinations_array(R, m - 2):
             st = int(p[-1]) + 1 if m > 2 else 0
             n = R - st
             if n < 2:
                 continue
-            pc = e0 + 2.0 * cp @ cross[p] + cp @ gram[np.ix_(p, p)] @ cp if m > 2 else e0
-            inter = cp @ gram[p, st:] if m > 2 else 0.0
-            a = 2.0 * ca * (cross[st:] + inter) + ca * ca * diag[st:]
-            b = 2.0 * cb * (cross[st:] + inter) + cb * cb * diag[st:]
-            blk = (pc + a[:, None]) + b[None, :] + 2.0 * ca * cb * gram[st:, st:]
-            blk += inf_lower[:n, :n]
-            blocks.append(blk.ravel())
-            starts.append(st)
-            offsets.append(off)
-            off += n * n
-        if not blocks:
-            return np.zeros(0), None
-        flat = np.concatenate(blocks)
-        offs = np.asarray(offsets)
-        sts = np.asarray(starts)
-        keep = [k for k, p in enumerate(prefixes) if (int(p[-1]) + 1 if m > 2 else 0) < R - 1]
-        pre = prefixes[keep]
-
-        def decode(f: np.ndarray) -> np.ndarray:
-            f = np.asarray(f, dtype=np.int64).reshape(-1)
-            blk = np.searchsorted(offs, f, side='right') - 1
-            n = R - sts[blk]
-            loc = f - offs[blk]
-            j, ll = loc // n + sts[blk], loc % n + sts[blk]
-            return np.column_stack([pre[blk], j, ll]).astype(int)
-        return flat, decode
-
-    @staticmethod
-    def _pick(problem: Problem, parts: list) -> tuple[float, float, np.ndarray]:
-        """
-        (violation, cost, indices) of the cheapest feasible schedule over all m.
-
-        ``parts`` holds (m, flat costs, decode) per number of flips.  Without an obstacle in
-        the horizon it is the global minimum; otherwise schedules are checked in ascending
-        cost (growing partial sorts) until one is feasible, or all were (least violation).
-        """
-        J = np.concatenate([p[1] for p in parts])
-        offs = np.cumsum([0] + [p[1].size for p in parts])
-
-        def decode(f: int) -> np.ndarray:
-            q = int(np.searchsorted(offs, f, side='right') - 1)
-            return parts[q][2](f - offs[q])[0]
-
-        ob, win = problem.obstacle, problem.window
-        if ob is None or win.size == 0:
-            k = int(np.argmin(J))
-            return 0.0, float(J[k]), decode(k)
-        dx2 = (problem.depths_m[win] - ob.depth_m) ** 2
-        Gw = problem.G_m[:, win]
-        base = problem.base_m[win]
-
-        def viol_of(rows: np.ndarray) -> np.ndarray:
-            v = np.empty(rows.size)
-            q = np.searchsorted(offs, rows, side='right') - 1
-            for pi in np.unique(q):
-                sel = np.flatnonzero(q == pi)
-                m, _, dec = parts[pi]
-                ids = dec(rows[sel] - offs[pi])
-                c = flip_coefficients(m, problem.s0)
-                t = np.broadcast_to(base, (sel.size, win.size)).copy()
-                for j in range(m):
-                    t += c[j] * Gw[ids[:, j]]
-                dist = np.sqrt(dx2[None, :] + (t - ob.y_m) ** 2).min(axis=1)
-                v[sel] = np.maximum(0.0, problem.clear_m - dist)
-            return v
-
-        n_finite = int(np.isfinite(J).sum())
-        done = 0
-        k = 4096
-        best_v, best_k = math.inf, -1
-        while done < n_finite:
-            k = min(k, n_finite)
-            if k < J.size:
-                top = np.argpartition(J, k - 1)[:k]
+            if m > 2:
+                pc = e0 + 2.0 * cp @ cross[p] + cp @ gram[np.ix_(p, p)] @ cp
+                inter = cp @ gram[p, st:]
             else:
-                top = np.arange(J.size)
-            top = top[np.argsort(J[top], kind='stable')][done:]
-            top = top[np.isfinite(J[top])]
-            v = viol_of(top)
-            ok = np.flatnonzero(v <= 0.0)
-            if ok.size:
-                f = int(top[ok[0]])
-                return 0.0, float(J[f]), decode(f)
-            i = int(np.argmin(v))
-            if v[i] < best_v:
-                best_v, best_k = float(v[i]), int(top[i])
-            done = k
-            k *= 8
-        return best_v, float(J[best_k]), decode(best_k)
+                pc, inter = e0, 0.0
+            lin = cross[st:] + inter
+            a = 2.0 * ca * lin + ca * ca * diag[st:]
+            b = 2.0 * cb * lin + cb * cb * diag[st:]
+            blk = (pc + a[:, None]) + b[None, :] + (2.0 * ca * cb) * gram[st:, st:]
+            blk[lower[:n, :n]] = np.inf
+            V = np.zeros((n, n))
+            if con:
+                pre = [int(i) for i in p if i < self.P]
+                tp = self.base_w + (cp[:len(pre)] @ self.Gw[pre] if pre else 0.0)
+                V[:] = self.viol(tp)
+                q = max(0, self.P - st)
+                if q:
+                    t1 = tp + ca * self.Gw[st:st + q]  # (q, W)
+                    V[:q, :] = self.viol(t1)[:, None]
+                    V[:q, :q] = self.viol(t1[:, None, :] + cb * self.Gw[None, st:st + q])
+                V[lower[:n, :n]] = np.inf  # j >= l: not a schedule
+            self.offer(V, blk, lambda k, p=p, st=st, n=n: (*p, st + k // n, st + k % n))
 
 
 @dataclass(frozen=True)
