@@ -68,7 +68,9 @@ def test_tracker_node_publishes_the_cores_tips_and_a_cutting_path(ros_context: o
         r = core.update(img)
         assert r.ok
     assert spin_until(executor, lambda: len(tips) == n_frames)
-    assert spin_until(executor, lambda: paths and len(paths[-1].poses) >= 21)
+    final_depth = 0.010 + 0.001 * (n_frames - 1)
+    assert spin_until(executor, lambda: bool(paths) and abs(
+        paths[-1].poses[-1].position.x - final_depth) < 1e-9)
     # Tips: same numbers as the core, in the tissue frame, stamped with the frame stamp.
     core = NeedleTracker(TrackerConfig(), init_uv=(float(init[0]), float(init[1])))
     for k, tip in enumerate(tips):
@@ -80,7 +82,7 @@ def test_tracker_node_publishes_the_cores_tips_and_a_cutting_path(ros_context: o
     # Cutting path: from depth 0 to the current probe depth every 1 mm.
     last = paths[-1]
     xs = [p.position.x for p in last.poses]
-    assert xs[0] == 0.0 and xs[-1] == pytest.approx(0.010 + 0.001 * (n_frames - 1))
+    assert xs[0] == 0.0 and xs[-1] == pytest.approx(final_depth) and len(xs) == 22
     assert np.allclose(np.diff(xs), 1e-3)
     assert all(p.orientation.w == 1.0 for p in last.poses)
     ys_tip = np.array([t.point.y for t in tips])
