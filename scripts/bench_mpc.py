@@ -11,8 +11,10 @@ its budget is spent.  ``--quick`` uses a 1 s budget.
 import argparse
 import time
 
+import numpy as np
+
 from needle_model.mechanics import MechanicsModel, ModelOptions
-from needle_mpc.controller import scenario
+from needle_mpc.controller import ControllerConfig, Measurement, NmpcController, scenario
 from needle_mpc.problem import Problem
 from needle_mpc.solvers import AnnealingConfig, ExactSolver, SimulatedAnnealing
 
@@ -47,6 +49,22 @@ def main() -> None:
               f'{ex.feasible}/{sa.feasible}')
     print('exact ms = problem build (model transfer + basis) + enumeration; '
           'cost in mm^2 (eq. 24)')
+    # whole controller decisions (state prediction from the measurement + build + solve)
+    pc, desired, ob = scenario('II')
+    ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, 1.0), ob)
+    times = []
+    for d in np.arange(0.0, 0.125, 0.005):
+        cp = (np.linspace(0.0, d, 20), np.zeros(20)) if d > 0 else None
+        meas = Measurement(depth_m=float(d), bevel_sign=1, tip_depth_m=float(d) if d else None,
+                           tip_m=0.0 if d else None, cutting_path=cp)
+        for _ in range(3):
+            ctrl.reset()
+            t0 = time.perf_counter()
+            ctrl.step(meas)
+            times.append(time.perf_counter() - t0)
+    ms = np.array(times) * 1e3
+    print(f'scenario II full-horizon decision (exact, NmpcController.step, depths 0-120 mm, '
+          f'{ms.size} solves): median {np.median(ms):.1f} ms, max {ms.max():.1f} ms')
 
 
 if __name__ == '__main__':

@@ -21,7 +21,17 @@ import numpy as np
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 
-from .controller import advance_state, ControllerConfig, Measurement, NmpcController, scenario
+from .controller import (
+    advance_state,
+    ControllerConfig,
+    make_model,
+    Measurement,
+    NmpcController,
+    scenario,
+)
+from .solvers import make_solver
+
+PAPER_T_MAX_S = 10.0  # the paper's time offset of the solve (Sec. 7.2)
 
 
 @dataclass(frozen=True)
@@ -124,11 +134,21 @@ class _FePlant:
         return float(self.plant.tip()[1])
 
 
-def run_closed_loop(scenario_name: str, solver: object, seed: int = 0,
+def run_closed_loop(scenario_name: str, solver: object = 'exact', seed: int = 0,
                     loop: Optional[LoopConfig] = None, t_max_s: Optional[float] = None,
-                    options: Optional[ModelOptions] = None, **problem_kw: object) -> LoopResult:
+                    options: Optional[ModelOptions] = None, model: str = 'mechanics',
+                    **problem_kw: object) -> LoopResult:
     """
     One seeded closed-loop insertion of scenario 'I' or 'II' to the target depth.
+
+    Parameters
+    ----------
+    solver : a solver object, or a name for ``make_solver``: 'exact', 'none' (no rotation)
+        or 'paper-sa' (Algorithm 6.2 with the paper's settings, superposition evaluation,
+        t_c <= 10 s; t_max defaults to the paper's 10 s for it).
+    t_max_s : time offset of the solve [s]; None: one sample period ('paper-sa': 10 s).
+    model : the controller's predictor, 'mechanics' or 'kinematic' (``make_model``); the
+        'model' plant is always the perturbed mechanics model.
 
     Returns
     -------
@@ -139,9 +159,14 @@ def run_closed_loop(scenario_name: str, solver: object, seed: int = 0,
     loop = loop if loop is not None else LoopConfig()
     options = options if options is not None else ModelOptions(n_modes=4, step_m=5e-4)
     pc, desired, obstacle = scenario(scenario_name, **problem_kw)
+    if isinstance(solver, str):
+        name = solver
+        solver = make_solver(name, seed=seed) if name == 'paper-sa' else make_solver(name)
+        if t_max_s is None and name == 'paper-sa':
+            t_max_s = PAPER_T_MAX_S
     t_max = loop.sample_s if t_max_s is None else float(t_max_s)
-    model = MechanicsModel(NeedleParams(), options)
-    ctrl = NmpcController(model, solver, desired, ControllerConfig(pc, t_max), obstacle)
+    predictor = make_model(model, NeedleParams(), options)
+    ctrl = NmpcController(predictor, solver, desired, ControllerConfig(pc, t_max), obstacle)
     rng = np.random.default_rng(seed)
     speed = pc.speed_mps
     if loop.plant == 'model':

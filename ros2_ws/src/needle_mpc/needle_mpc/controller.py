@@ -19,6 +19,10 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from needle_model.kinematic import KinematicModel
+from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_model.params import NeedleParams
+
 from .problem import Problem, ProblemConfig
 from .solvers import Solution
 from .trajectories import cubic_around_obstacle, DesiredPath, Obstacle, straight_line
@@ -108,28 +112,49 @@ def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
     raise ValueError(f"scenario must be 'I' or 'II', got {name!r}")
 
 
+MODELS = ('mechanics', 'kinematic')
+
+
+def make_model(name: str = 'mechanics', params: Optional[NeedleParams] = None,
+               options: Optional[ModelOptions] = None) -> object:
+    """
+    The controller's predictor: 'mechanics' (the paper's model) or 'kinematic' (the baseline).
+
+    'kinematic' is needle_model's small-angle bicycle model with the curvature fitted to the
+    mechanics model's straight insertion for ``params``, on the same depth step as ``options``.
+    Both expose ``transfer`` / ``predict`` / ``initial_state``, so every solver applies.
+    """
+    params = params if params is not None else NeedleParams()
+    options = options if options is not None else ModelOptions(n_modes=4, step_m=5e-4)
+    if name == 'mechanics':
+        return MechanicsModel(params, options)
+    if name == 'kinematic':
+        return KinematicModel(params=params, step_m=options.step_m)
+    raise ValueError(f'model must be one of {MODELS}, got {name!r}')
+
+
 def advance_state(model: object, state: object, depth_to_m: float, speed_mps: float,
                   flips_m: Sequence[float]) -> object:
     """
     Model state at ``depth_to_m`` after the flips in [state depth, depth_to] (m).
 
-    A flip exactly at a step boundary is applied by switching the state's bevel sign there
-    (the model's mean-sign input only sees flips strictly inside the prediction's span).
+    A flip at the start depth acts from the start (the model's sign input accepts it); one at
+    ``depth_to_m`` only switches the returned state's bevel sign.  Works for the mechanics and
+    the kinematic model (whose predictions carry the heading instead of ``state_at``).
     """
     eps = 1e-9
     d0 = float(state.depth_m)
-    at_start = sum(1 for r in flips_m if abs(r - d0) <= eps)
-    if at_start % 2:
-        state = replace(state, bevel_sign=-state.bevel_sign)
-    inside = [r for r in flips_m if d0 + eps < r < depth_to_m - eps]
-    if depth_to_m > d0 + eps:
-        pred = model.predict(state, depth_to_m, speed_mps, inside)
-        sign = state.bevel_sign * (-1) ** len(inside)
-        state = replace(pred.state_at(float(pred.depth_m[-1])), bevel_sign=sign)
-    at_end = sum(1 for r in flips_m if abs(r - depth_to_m) <= eps and depth_to_m > d0 + eps)
-    if at_end % 2:
-        state = replace(state, bevel_sign=-state.bevel_sign)
-    return state
+    used = sorted(max(float(r), d0) for r in flips_m if d0 - eps <= r <= depth_to_m + eps)
+    sign = int(state.bevel_sign) * (-1) ** len(used)
+    if depth_to_m <= d0 + eps:
+        return replace(state, bevel_sign=sign)
+    pred = model.predict(state, depth_to_m, speed_mps, used)
+    if hasattr(pred, 'state_at'):
+        end = pred.state_at(float(pred.depth_m[-1]))
+    else:  # kinematic: (depth, tip, heading)
+        end = replace(state, depth_m=float(pred.depth_m[-1]), tip_m=float(pred.tip_m[-1]),
+                      heading_rad=float(pred.heading_rad[-1]))
+    return replace(end, bevel_sign=sign)
 
 
 class NmpcController:
@@ -138,7 +163,7 @@ class NmpcController:
 
     Parameters
     ----------
-    model : a needle_model.mechanics.MechanicsModel (the predictor).
+    model : the predictor, a needle_model MechanicsModel or KinematicModel (``make_model``).
     solver : an object with ``solve(Problem) -> Solution`` (ExactSolver, SimulatedAnnealing).
     desired : the desired tip path; obstacle : optional hard constraint.
     """

@@ -19,11 +19,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from needle_model.mechanics import MechanicsModel, ModelOptions
-from needle_model.params import NeedleParams
 from needle_model.ros_common import InputRejector, run_node, SENSOR_QOS, STATE_QOS
 
-from .controller import ControllerConfig, Measurement, NmpcController, scenario
+from .controller import ControllerConfig, make_model, Measurement, NmpcController, scenario
 from .conversions import (
     bevel_sign,
     cutting_path_from_msg,
@@ -67,7 +65,9 @@ class NmpcNode(Node):
         margin = dp('obstacle_margin_m', 7.5e-4, _f(0.0, 0.01, 'obstacle margin [m]')).value
         speed = dp('insertion_speed_mps', 2e-3, _f(1e-4, 0.01, 'insertion speed [m/s]')).value
         solver = dp('solver', 'exact', ParameterDescriptor(
-            description="'exact' or 'annealing'")).value
+            description="'exact', 'annealing', 'paper-sa' or 'none'")).value
+        model_name = dp('model', 'mechanics', ParameterDescriptor(
+            description="predictor: 'mechanics' or 'kinematic'")).value
         budget = dp('annealing_budget_s', 10.0, _f(0.01, 60.0, 'SA time budget t_c [s]')).value
         t_max = dp('t_max_s', 0.5, _f(0.0, 30.0, 'time offset of the solve [s]')).value
         period = dp('period_s', 0.5, _f(0.01, 30.0, 'solve period [s]')).value
@@ -81,9 +81,9 @@ class NmpcNode(Node):
             kw['target_weight'] = tw
         ob = Obstacle(ob_depth, ob_y, ob_r) if sc == 'II' else None
         pc, desired, ob = scenario(sc, target_depth, target_y, ob, dist, **kw)
-        solver_obj = make_solver(solver, time_budget_s=budget) if solver == 'annealing' \
-            else make_solver(solver)
-        model = MechanicsModel(NeedleParams(), ModelOptions(n_modes=4, step_m=5e-4))
+        solver_obj = make_solver(solver, time_budget_s=budget) \
+            if solver in ('annealing', 'paper-sa') else make_solver(solver)
+        model = make_model(model_name)
         self.controller = NmpcController(model, solver_obj, desired,
                                          ControllerConfig(pc, t_max), ob)
         self.rejector = InputRejector(self)

@@ -161,40 +161,50 @@ class _Search:
         d2 = np.min(self.dx2 + (tips_w - self.y_ob) ** 2, axis=-1)
         return np.maximum(0.0, self.clear - np.sqrt(d2))
 
-    def offer(self, V: np.ndarray, J: np.ndarray, rows: object) -> None:
-        """Fold a block of violations V and costs J (same shape) into the running minimum."""
-        v = float(V.min()) if np.ndim(V) else float(V)
-        if v > self.best[0]:
-            return
-        Jv = np.where(V <= v, J, np.inf) if np.ndim(J) else J
-        k = int(np.argmin(Jv)) if np.ndim(J) else 0
-        cost = float(np.ravel(Jv)[k]) if np.ndim(J) else float(J)
-        if not math.isfinite(cost):
-            return
-        if (v, cost) < self.best:
+    def offer(self, V: object, J: np.ndarray, rows: object) -> None:
+        """
+        Fold a block into the running (violation, cost) minimum.
+
+        V : the block's violations [m], an array shaped like J or one float for all of it;
+        J : costs [mm^2] (inf: not a schedule); rows : flat index -> candidate indices.
+        """
+        if np.ndim(V):
+            v = float(V.min())
+            if v > self.best[0]:
+                return
+            J = np.where(V <= v, J, np.inf)
+        else:
+            v = float(V)
+            if v > self.best[0]:
+                return
+        k = int(np.argmin(J))
+        cost = float(J.flat[k])
+        if math.isfinite(cost) and (v, cost) < self.best:
             self.best = (v, cost)
             self.best_idx = tuple(int(i) for i in rows(k))
 
     def run(self, m: int) -> None:
-        pb, R = self.pb, self.R
+        pb, R, P = self.pb, self.R, self.P
         c = flip_coefficients(m, pb.s0)
         e0 = pb.e0 + pb.config.rotation_penalty_mm2 * m
         cross, gram, diag = self.cross, self.gram, self.diag
         con = self.constrained
+        v_free = float(self.viol(self.base_w)) if con else 0.0  # no pre-window flip
         if m == 0:
-            v = self.viol(self.base_w)[()] if con else 0.0
-            self.offer(np.float64(v), np.float64(e0), lambda k: ())
+            self.offer(v_free, np.array([e0]), lambda k: ())
             return
         if m == 1:
             J = e0 + 2.0 * c[0] * cross + c[0] ** 2 * diag
-            V = np.zeros(R)
-            if con:
-                V[:] = self.viol(self.base_w)
-                V[:self.P] = self.viol(self.base_w + c[0] * self.Gw)
-            self.offer(V, J, lambda k: (k,))
+            if con and P:
+                V = np.full(R, v_free)
+                V[:P] = self.viol(self.base_w + c[0] * self.Gw)
+                self.offer(V, J, lambda k: (k,))
+            else:
+                self.offer(v_free, J, lambda k: (k,))
             return
         cp, ca, cb = c[:m - 2], c[m - 2], c[m - 1]
-        lower = np.tril(np.ones((R, R), dtype=bool))
+        cab = 2.0 * ca * cb
+        inf_lower = np.where(np.triu(np.ones((R, R), dtype=bool), 1), 0.0, np.inf)
         for p in combinations_array(R, m - 2):
             st = int(p[-1]) + 1 if m > 2 else 0
             n = R - st
@@ -202,26 +212,34 @@ class _Search:
                 continue
             if m > 2:
                 pc = e0 + 2.0 * cp @ cross[p] + cp @ gram[np.ix_(p, p)] @ cp
-                inter = cp @ gram[p, st:]
+                lin = cross[st:] + cp @ gram[p, st:]
             else:
-                pc, inter = e0, 0.0
-            lin = cross[st:] + inter
-            a = 2.0 * ca * lin + ca * ca * diag[st:]
-            b = 2.0 * cb * lin + cb * cb * diag[st:]
-            blk = (pc + a[:, None]) + b[None, :] + (2.0 * ca * cb) * gram[st:, st:]
-            blk[lower[:n, :n]] = np.inf
-            V = np.zeros((n, n))
-            if con:
-                pre = [int(i) for i in p if i < self.P]
-                tp = self.base_w + (cp[:len(pre)] @ self.Gw[pre] if pre else 0.0)
-                V[:] = self.viol(tp)
-                q = max(0, self.P - st)
-                if q:
-                    t1 = tp + ca * self.Gw[st:st + q]  # (q, W)
-                    V[:q, :] = self.viol(t1)[:, None]
-                    V[:q, :q] = self.viol(t1[:, None, :] + cb * self.Gw[None, st:st + q])
-                V[lower[:n, :n]] = np.inf  # j >= l: not a schedule
-            self.offer(V, blk, lambda k, p=p, st=st, n=n: (*p, st + k // n, st + k % n))
+                pc, lin = e0, cross
+            a = (2.0 * ca) * lin + (ca * ca) * diag[st:] + pc
+            b = (2.0 * cb) * lin + (cb * cb) * diag[st:]
+            blk = cab * gram[st:, st:]
+            blk += a[:, None]
+            blk += b[None, :]
+            blk += inf_lower[:n, :n]
+
+            def rows(k: int, p: np.ndarray = p, st: int = st, n: int = n) -> tuple:
+                return (*p, st + k // n, st + k % n)
+            q = max(0, P - st) if con else 0
+            if not con:
+                self.offer(0.0, blk, rows)
+                continue
+            pre = [int(i) for i in p if i < P]
+            tp = self.base_w + cp[:len(pre)] @ self.Gw[pre] if pre else self.base_w
+            v_p = float(self.viol(tp)) if pre else v_free
+            if q == 0:  # the last two flips are beyond the window
+                self.offer(v_p, blk, rows)
+                continue
+            V = np.full((n, n), v_p)
+            t1 = tp + ca * self.Gw[st:st + q]  # (q, W)
+            V[:q, :] = self.viol(t1)[:, None]
+            V[:q, :q] = self.viol(t1[:, None, :] + cb * self.Gw[None, st:st + q])
+            V += inf_lower[:n, :n]  # j >= l: not a schedule
+            self.offer(V, blk, rows)
 
 
 @dataclass(frozen=True)
@@ -358,10 +376,51 @@ class SimulatedAnnealing:
                          'time_to_best_s': best[4]})
 
 
+class NoRotation:
+    """The 'none' controller: never rotates (the open-loop baseline); reports its cost."""
+
+    name = 'none'
+
+    def solve(self, problem: Problem) -> Solution:
+        t0 = time.perf_counter()
+        cost = problem.cost([])
+        viol = problem.violation_of_tips(problem.base_m)
+        return Solution((), cost, viol, 1, time.perf_counter() - t0, self.name)
+
+
+def paper_annealing_config(**kwargs: object) -> AnnealingConfig:
+    """
+    The paper's SA settings (Algorithm 6.2) with superposition evaluation.
+
+    t_c = 10 s as the cap (the paper's t_max), T0 = 1, stop on the average-change tolerance
+    (1e-6 relative over 500 iterations), no re-annealing, one seed; the superposition sum
+    replaces the model prediction per evaluation (the same costs, much faster) so closed-loop
+    runs stay short.  ``kwargs`` override fields.
+    """
+    base = {'t0': 1.0, 'time_budget_s': 10.0, 'tol': 1e-6, 'stall_iters': 500,
+            'reanneal': False, 'evaluation': 'superposition'}
+    base.update(kwargs)
+    return AnnealingConfig(**base)
+
+
+SOLVERS = ('exact', 'annealing', 'paper-sa', 'none')
+
+
 def make_solver(name: str, **kwargs: object) -> object:
-    """'exact' or 'annealing' (kwargs go to the solver's config)."""
+    """
+    A solver by name: 'exact', 'annealing', 'paper-sa' or 'none'.
+
+    kwargs go to the solver's config (ExactConfig, AnnealingConfig; 'paper-sa' overrides
+    ``paper_annealing_config``); 'none' takes none.
+    """
     if name == 'exact':
         return ExactSolver(ExactConfig(**kwargs))
     if name == 'annealing':
         return SimulatedAnnealing(AnnealingConfig(**kwargs))
-    raise ValueError(f"solver must be 'exact' or 'annealing', got {name!r}")
+    if name == 'paper-sa':
+        return SimulatedAnnealing(paper_annealing_config(**kwargs))
+    if name == 'none':
+        if kwargs:
+            raise ValueError(f"solver 'none' takes no settings, got {sorted(kwargs)}")
+        return NoRotation()
+    raise ValueError(f'solver must be one of {SOLVERS}, got {name!r}')
