@@ -2,29 +2,53 @@
 """
 In-process closed-loop NMPC runs: scenario I and II over seeds, on the perturbed model or FE plant.
 
-Prints per-scenario final targeting error, rotations, obstacle clearance, late flips and solve
-times (each figure measured in this run).
+Prints per-scenario final targeting error, rotations, obstacle clearance (distance from the tip
+path, i.e. the needle axis, to the obstacle's boundary), late flips and decision times (each
+figure measured in this run).  Problem settings can be overridden to tune scenario II.
 """
 
 import argparse
+import time
 
 import numpy as np
 
 from needle_mpc.closed_loop import LoopConfig, run_closed_loop
-from needle_mpc.solvers import ExactSolver
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument('--plant', default='model', choices=['model', 'fe'])
     ap.add_argument('--seeds', type=int, default=10)
+    ap.add_argument('--first-seed', type=int, default=0)
+    ap.add_argument('--scenarios', default='I,II')
+    ap.add_argument('--solver', default='exact', choices=['exact', 'paper-sa', 'none'])
+    ap.add_argument('--model', default='mechanics', choices=['mechanics', 'kinematic'])
     ap.add_argument('--sample-s', type=float, default=1.0, help='control period [s]')
-    ap.add_argument('--t-max-s', type=float, default=None, help='default: one period')
+    ap.add_argument('--t-max-s', type=float, default=None,
+                    help="default: one period ('paper-sa': 10 s)")
+    ap.add_argument('--margin-m', type=float, default=None, help='obstacle_margin_m override')
+    ap.add_argument('--lambda-mm2', type=float, default=None, help='rotation penalty override')
+    ap.add_argument('--target-weight', type=float, default=None)
     args = ap.parse_args()
     loop = LoopConfig(plant=args.plant, sample_s=args.sample_s)
-    for sc in ('I', 'II'):
-        rs = [run_closed_loop(sc, ExactSolver(), seed=s, loop=loop, t_max_s=args.t_max_s)
-              for s in range(args.seeds)]
+    kw = {}
+    if args.margin_m is not None:
+        kw['obstacle_margin_m'] = args.margin_m
+    if args.lambda_mm2 is not None:
+        kw['rotation_penalty_mm2'] = args.lambda_mm2
+    print(f'solver {args.solver}, model {args.model}, plant {args.plant}, period '
+          f'{args.sample_s} s, overrides {kw or "none"}')
+    for sc in args.scenarios.split(','):
+        skw = dict(kw)
+        if sc == 'I':
+            skw.pop('obstacle_margin_m', None)
+        if sc == 'II' and args.target_weight is not None:
+            skw['target_weight'] = args.target_weight
+        t0 = time.perf_counter()
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        rs = [run_closed_loop(sc, args.solver, seed=s, loop=loop, t_max_s=args.t_max_s,
+                              model=args.model, **skw) for s in seeds]
+        wall = time.perf_counter() - t0
         err = np.array([r.final_error_m for r in rs]) * 1e3
         rot = [len(r.flips_m) for r in rs]
         sol = np.concatenate([r.solve_s for r in rs]) * 1e3
@@ -32,11 +56,13 @@ def main() -> None:
         line = (f'scenario {sc} ({args.plant} plant, {args.seeds} seeds): error mean '
                 f'{err.mean():.2f} max {err.max():.2f} sd {err.std():.2f} mm; rotations '
                 f'max {max(rot)} mean {np.mean(rot):.1f}; late flips {late}'
-                f'; solve mean {sol.mean():.0f} max {sol.max():.0f} ms')
+                f'; decision median {np.median(sol):.0f} max {sol.max():.0f} ms')
         if sc == 'II':
             cl = np.array([r.clearance_m for r in rs]) * 1e3
-            line += f'; clearance min {cl.min():.2f} mean {cl.mean():.2f} mm (tip to boundary)'
-        print(line)
+            worst = int(np.argmin(cl)) + args.first_seed
+            line += (f'; clearance min {cl.min():.2f} (seed {worst}) mean {cl.mean():.2f} mm '
+                     f'(tip path to boundary)')
+        print(line + f'; wall {wall:.0f} s', flush=True)
 
 
 if __name__ == '__main__':

@@ -6,10 +6,17 @@ import math
 import numpy as np
 import pytest
 
+from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 from needle_mpc.closed_loop import LoopConfig, run_closed_loop
-from needle_mpc.controller import ControllerConfig, Measurement, NmpcController, scenario
+from needle_mpc.controller import (
+    advance_state,
+    ControllerConfig,
+    Measurement,
+    NmpcController,
+    scenario,
+)
 from needle_mpc.problem import Problem, ProblemConfig
 from needle_mpc.solvers import AnnealingConfig, ExactSolver, SimulatedAnnealing
 from needle_mpc.trajectories import cubic_around_obstacle, Obstacle, straight_line
@@ -168,3 +175,51 @@ def test_closed_loop_scenario_two_avoids_the_obstacle():
     assert res.late_flips == 0
     assert res.clearance_m > 0.0
     assert res.final_error_m < 3e-3
+
+
+@pytest.fixture(scope='module')
+def kinematic() -> KinematicModel:
+    return KinematicModel(params=NeedleParams(), step_m=5e-4)
+
+
+@pytest.mark.parametrize('which, d0, w0, s0', [('mechanics', 0.02, 1e-3, -1),
+                                               ('kinematic', 0.03, 1e-3, -1)])
+def test_exact_solver_is_exact_where_the_obstacle_binds(model, kinematic, which, d0, w0, s0):
+    mdl = model if which == 'mechanics' else kinematic
+    st = mdl.initial_state(d0, w0, None, s0)
+    cfg = ProblemConfig(horizon_m=0.0, grid_m=4e-3, u_max=2, target_weight=0.5,
+                        obstacle_margin_m=7.5e-4)
+    path = straight_line(0.14, 1e-3)
+    pb = Problem(mdl, st, cfg, path, OB)
+    free = ExactSolver().solve(Problem(mdl, st, cfg, path, None))
+    # the constraint is active: the unconstrained optimum enters the keep-out disc
+    assert pb.predict_cost(free.rotations_m)[1] > 0.0
+    viol, cost, comb = brute_force(pb)
+    sol = ExactSolver().solve(pb)
+    assert viol == 0.0 and sol.feasible
+    assert sol.rotations_m == pytest.approx(comb, abs=1e-12)
+    assert sol.cost == pytest.approx(cost, rel=1e-9)
+    assert sol.rotations_m != free.rotations_m
+
+
+def test_advance_state_handles_the_kinematic_model(kinematic):
+    st = kinematic.initial_state(0.02, 1e-3, None, 1)
+    out = advance_state(kinematic, st, 0.03, 2e-3, [0.02, 0.025, 0.03])
+    ref = kinematic.predict(st, 0.03, 2e-3, [0.02, 0.025])
+    assert out.depth_m == pytest.approx(0.03)
+    assert out.tip_m == pytest.approx(ref.final_tip_m, abs=1e-15)
+    assert out.heading_rad == pytest.approx(float(ref.heading_rad[-1]), abs=1e-15)
+    assert out.bevel_sign == -1  # three flips, the last one at the end depth
+
+
+def test_closed_loop_controller_options():
+    loop = LoopConfig(plant='model', sample_s=2.0)
+    none = run_closed_loop('I', 'none', seed=1, loop=loop)
+    assert none.flips_m == [] and none.late_flips == 0
+    kin = run_closed_loop('I', 'exact', seed=1, loop=loop, model='kinematic')
+    exact = run_closed_loop('I', 'exact', seed=1, loop=loop)
+    assert 1 <= len(exact.flips_m) and 1 <= len(kin.flips_m)
+    assert exact.final_error_m < none.final_error_m and kin.final_error_m < none.final_error_m
+    sa = run_closed_loop('I', 'paper-sa', seed=1, loop=loop)
+    assert sa.late_flips == 0 and min(sa.flip_lead_m) >= 0.02 - 1e-9  # t_max = 10 s at 2 mm/s
+    assert sa.final_error_m < none.final_error_m
