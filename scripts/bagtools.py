@@ -500,6 +500,41 @@ class _BagWriterThread(threading.Thread):
                 self.error = self.error or exc
 
 
+# docs/CONTRACT.md: topic -> (type, 'sensor' | 'state'); 'sensor' streams are best effort.
+CONTRACT_TOPICS: dict[str, tuple[str, str]] = {
+    '/us/image_raw': ('sensor_msgs/msg/Image', 'sensor'),
+    '/us/image': ('sensor_msgs/msg/Image', 'sensor'),
+    '/robot/joint_states': ('sensor_msgs/msg/JointState', 'state'),
+    '/tracking/tip': ('geometry_msgs/msg/PointStamped', 'sensor'),
+    '/tracking/cutting_path': ('geometry_msgs/msg/PoseArray', 'state'),
+    '/model/prediction': ('geometry_msgs/msg/PoseArray', 'state'),
+    '/mpc/command': ('std_msgs/msg/Float64MultiArray', 'state'),
+    '/robot/stop': ('std_msgs/msg/Bool', 'state'),
+    '/robot/status': ('std_msgs/msg/String', 'state'),
+    '/sim/tip_truth': ('geometry_msgs/msg/PointStamped', 'sensor'),
+    '/sim/needle_shape': ('geometry_msgs/msg/PoseArray', 'state'),
+    '/sim/us_truth': ('geometry_msgs/msg/PointStamped', 'sensor'),
+    '/clock': ('rosgraph_msgs/msg/Clock', 'state'),
+}
+
+
+def contract_qos(kind: str, depth: int = 100) -> Any:
+    """
+    Subscriber QoS for a contract topic subscribed before its publishers exist.
+
+    'sensor': BEST_EFFORT (matches every publisher); 'state': RELIABLE VOLATILE (matches the
+    reliable STATE_QOS and the transient-local LATCHED_QOS publishers, and keeps their
+    delivery guarantee).
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=(ReliabilityPolicy.BEST_EFFORT if kind == 'sensor'
+                     else ReliabilityPolicy.RELIABLE),
+        durability=DurabilityPolicy.VOLATILE)
+
+
 def _hidden(topic: str) -> bool:
     return any(part.startswith('_') for part in topic.split('/') if part)
 
@@ -524,12 +559,16 @@ class Recorder:
         The longest time a message stays in an unwritten chunk, s.
     max_queue : int
         Messages waiting for the writer thread before new ones are dropped (and counted).
+    contract : bool
+        Subscribe the topics of docs/CONTRACT.md at once, with their known types and QoS, so
+        no message is missed while the graph is polled (other topics are still discovered).
 
     """
 
     def __init__(self, node: Any, bag_dir: Path, topics: Optional[Sequence[str]] = None,
                  exclude: Optional[str] = None, poll_s: float = 0.5,
-                 chunk_interval_s: float = 1.0, max_queue: int = 2000) -> None:
+                 chunk_interval_s: float = 1.0, max_queue: int = 2000,
+                 contract: bool = False) -> None:
         if poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1:
             raise ValueError('poll_s and chunk_interval_s must be > 0 and max_queue >= 1')
         self.node = node
@@ -544,6 +583,16 @@ class Recorder:
         self._lock = threading.Lock()
         self._started = time.monotonic()
         self._closed = False
+        self._fixed: set[str] = set()
+        if contract:
+            for topic, (msgtype, kind) in CONTRACT_TOPICS.items():
+                if self._only is not None and topic not in self._only:
+                    continue
+                if self._exclude is not None and self._exclude.search(topic):
+                    continue
+                if self._add_topic(topic, msgtype, [], contract_qos(kind)):
+                    self._subscribe(topic, msgtype, contract_qos(kind), (-1, -1))
+                    self._fixed.add(topic)
         self._timer = node.create_timer(poll_s, self.poll)
         self.poll()
 
@@ -563,7 +612,7 @@ class Recorder:
                 continue
             if self._exclude is not None and self._exclude.search(topic):
                 continue
-            if topic in self.skipped:
+            if topic in self.skipped or topic in self._fixed:
                 continue
             if len(types) != 1:
                 self._skip(topic, f'several types on the topic ({", ".join(types)})')
@@ -591,7 +640,8 @@ class Recorder:
         self.skipped[topic] = reason
         self.node.get_logger().warning(f'not recording {topic}: {reason}')
 
-    def _add_topic(self, topic: str, msgtype: str, infos: Sequence[Any]) -> bool:
+    def _add_topic(self, topic: str, msgtype: str, infos: Sequence[Any],
+                   offered: Any = None) -> bool:
         if resolve_msg_class(msgtype) is None:
             self._skip(topic, f'type {msgtype} unknown (its Python module is not importable)')
             return False
@@ -601,6 +651,8 @@ class Recorder:
             return False
         self.stats[topic] = TopicStats(msgtype)
         qos = [_qos_to_rosbags(i.qos_profile) for i in infos[:1]]
+        if not qos and offered is not None:
+            qos = [_qos_to_rosbags(offered)]
         self._thread.queue.put(('conn', topic, msgtype, definition[0], definition[1], qos))
         return True
 
@@ -694,7 +746,7 @@ def record_main(args: argparse.Namespace) -> int:
     try:
         recorder = Recorder(node, bag, topics=args.topics or None, exclude=args.exclude,
                             poll_s=args.poll, chunk_interval_s=args.chunk_interval,
-                            max_queue=args.max_queue)
+                            max_queue=args.max_queue, contract=args.contract)
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
         node.destroy_node()
@@ -797,6 +849,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                      help='close and flush the MCAP chunk at least this often, s')
     rec.add_argument('--max-queue', type=int, default=2000, help='writer queue length')
     rec.add_argument('--name', default='recorder', help='node name')
+    rec.add_argument('--contract', action='store_true',
+                     help='subscribe the docs/CONTRACT.md topics at start (known types, QoS)')
     inf = sub.add_parser('info', help='print what a bag holds (recovering a truncated bag)')
     inf.add_argument('bag')
     rcv = sub.add_parser('recover', help='rewrite a truncated bag into a complete one')

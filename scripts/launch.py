@@ -50,6 +50,12 @@ NODE_MODULES: dict[str, str] = {
     'nmpc': 'needle_mpc.nmpc_node',
 }
 DEFAULT_NODES = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
+# The node that owns /clock when the rate is not 1: it gets ``clock_rate_factor:=rate`` and
+# ``use_sim_time:=false``; every other node gets ``use_sim_time:=true``.
+CLOCK_NODE = 'robot_driver'
+# Started after every other node of this launcher is up (has its subscriptions), so the
+# insertion does not begin while the tracker or the controller are still importing.
+START_LAST = ('robot_driver',)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -70,6 +76,9 @@ class LaunchConfig:
     record: bool = True
     stop_timeout_s: float = 10.0
     desired_path_coeffs: tuple[float, ...] = (0.0,)
+    clock_node: str = CLOCK_NODE
+    start_last: tuple[str, ...] = START_LAST
+    ready_timeout_s: float = 120.0  # wall seconds for the first nodes to come up
 
     def __post_init__(self) -> None:
         if not (self.rate > 0 and math.isfinite(self.rate)):
@@ -112,6 +121,11 @@ def load_scenario(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
 def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
                  args: argparse.Namespace) -> LaunchConfig:
     common = params.get('/**', {}).get('ros__parameters', {})
+    if getattr(args, 'max_depth', None) is not None:
+        launcher['max_depth_m'] = float(args.max_depth)
+        params.setdefault('/**', {'ros__parameters': {}})
+        common = params['/**']['ros__parameters']
+        common['max_depth_m'] = float(args.max_depth)
     modules = dict(NODE_MODULES)
     extra = launcher.get('modules') or {}
     if not isinstance(extra, dict):
@@ -132,7 +146,10 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
                          else launcher.get('duration_s', 0.0)),
         record=not args.no_record and bool(launcher.get('record', True)),
         stop_timeout_s=float(launcher.get('stop_timeout_s', 10.0)),
-        desired_path_coeffs=tuple(float(c) for c in coeffs))
+        desired_path_coeffs=tuple(float(c) for c in coeffs),
+        clock_node=str(launcher.get('clock_node', CLOCK_NODE)),
+        start_last=tuple(str(n) for n in launcher.get('start_last', START_LAST)),
+        ready_timeout_s=float(launcher.get('ready_timeout_s', 120.0)))
 
 
 def module_available(module: str) -> bool:
@@ -206,10 +223,16 @@ class Child:
 
 
 def stop_children(children: Sequence[Child], timeout_s: float) -> None:
-    """SIGINT every live child, then SIGTERM, then SIGKILL whatever is still alive."""
+    """
+    SIGTERM every live child, then SIGKILL whatever is still alive after ``timeout_s``.
+
+    SIGTERM, not SIGINT: rclpy's SIGTERM handler shuts the context down and ``spin`` returns
+    (the node exits 0), whereas SIGINT raises KeyboardInterrupt asynchronously, which can land
+    inside rclpy's C++ message take and end the process with a RuntimeError (seen once in the
+    tracker while frames were arriving).
+    """
     live = [c for c in children if c.proc is not None and c.poll() is None]
-    for sig, label in ((signal.SIGINT, ''), (signal.SIGTERM, 'SIGTERM'),
-                       (signal.SIGKILL, 'SIGKILL')):
+    for sig, label in ((signal.SIGTERM, ''), (signal.SIGKILL, 'SIGKILL')):
         if not live:
             return
         for c in live:
@@ -348,6 +371,37 @@ def wait_for_line(path: Path, text: str, child: Child, timeout_s: float) -> bool
     return False
 
 
+_STANDARD_TOPICS = ('/rosout', '/parameter_events')
+
+
+def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
+                  cancelled: Any) -> list[str]:
+    """
+    Spin ``node`` until every child's node has a subscription of its own in the graph.
+
+    A node subscribes its inputs at the end of its constructor (after building its model or
+    tracker), so this says it is ready.  Returns the names still not up (empty: all up); a
+    child that exited is not waited for (the run loop reports it).
+    """
+    import rclpy
+
+    pending = {c.name: c for c in children}
+    deadline = time.monotonic() + timeout_s
+    while pending and time.monotonic() < deadline and not cancelled():
+        for name, c in list(pending.items()):
+            if c.poll() is not None:
+                del pending[name]
+                continue
+            try:
+                subs = node.get_subscriber_names_and_types_by_node(name, '/')
+            except Exception:  # noqa: BLE001 - the node is not in the graph yet
+                continue
+            if any(t not in _STANDARD_TOPICS for t, _ in subs):
+                del pending[name]
+        rclpy.spin_once(node, timeout_sec=0.1)
+    return sorted(pending)
+
+
 def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -377,7 +431,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         recorder = Child('recorder', [sys.executable, str(SCRIPTS / 'bagtools.py'), 'record',
                                       str(run_dir / 'bag'), '--stats',
                                       str(run_dir / 'recorder.json'),
-                                      '--name', f'recorder_{os.getpid()}'],
+                                      '--name', f'recorder_{os.getpid()}', '--contract'],
                          run_dir / 'logs' / 'recorder.log')
         recorder.start(env)
         print(f'launch: started recorder (pid {recorder.proc.pid}) -> {run_dir / "bag"}',
@@ -387,17 +441,6 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                   f'{recorder.tail()}', file=sys.stderr)
             stop_children([recorder], cfg.stop_timeout_s)
             return 1
-    for name in cfg.nodes:
-        cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
-               '--params-file', str(params_file), '-r', f'__node:={name}']
-        if cfg.rate != 1.0:
-            cmd += ['-p', 'use_sim_time:=true']
-        child = Child(name, cmd, run_dir / 'logs' / f'{name}.log')
-        child.start(env)
-        children.append(child)
-        print(f'launch: started {name} (pid {child.proc.pid}): python -m {cfg.modules[name]}',
-              flush=True)
-
     stop_requested: list[str] = []
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -408,6 +451,36 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     rclpy.init(args=['launch'], signal_handler_options=SignalHandlerOptions.NO)
     progress = Progress(coeffs=cfg.desired_path_coeffs)
     node = make_progress_node(progress)
+
+    def start(name: str) -> Child:
+        cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
+               '--params-file', str(params_file), '-r', f'__node:={name}']
+        if cfg.rate != 1.0 and name == cfg.clock_node:
+            cmd += ['-p', 'use_sim_time:=false', '-p', f'clock_rate_factor:={cfg.rate!r}']
+        elif cfg.rate != 1.0:
+            cmd += ['-p', 'use_sim_time:=true']
+        child = Child(name, cmd, run_dir / 'logs' / f'{name}.log')
+        child.start(env)
+        children.append(child)
+        print(f'launch: started {name} (pid {child.proc.pid}): python -m {cfg.modules[name]}',
+              flush=True)
+        return child
+
+    first = [n for n in cfg.nodes if n not in cfg.start_last]
+    last = [n for n in cfg.nodes if n in cfg.start_last]
+    for name in first:
+        start(name)
+    if last and first:
+        waiting = wait_until_up(node, [c for c in children], cfg.ready_timeout_s,
+                                lambda: bool(stop_requested))
+        if waiting:
+            print(f'launch: not up after {cfg.ready_timeout_s:g} s: {", ".join(waiting)}; '
+                  'starting the rest anyway', file=sys.stderr, flush=True)
+        else:
+            print(f'launch: {", ".join(first)} up; starting {", ".join(last)}', flush=True)
+    for name in last:
+        start(name)
+
     tty = sys.stdout.isatty()
     t0 = time.monotonic()
     wall_limit = cfg.duration_s / cfg.rate if cfg.duration_s > 0 else math.inf
@@ -504,6 +577,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('--no-record', action='store_true', help='do not record a bag')
     parser.add_argument('--runs-dir', default=str(ROOT / 'runs'), help='parent of run dirs')
     parser.add_argument('--duration', type=float, help='run time limit, scenario seconds')
+    parser.add_argument('--max-depth', type=float,
+                        help='end the insertion at this depth, m (sets max_depth_m of the nodes)')
     parser.add_argument('--list-nodes', action='store_true',
                         help='print the node table and which modules are importable')
     args = parser.parse_args(argv)

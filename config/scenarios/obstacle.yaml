@@ -1,22 +1,91 @@
-# Scenario II of Khadem et al. 2016: a 4 mm circular obstacle at 70 mm depth between the entry
-# point and the target at 140 mm depth; the desired path is a cubic (here with c3 = 0) from the
-# entry point to the target that passes 3 mm from the obstacle centroid (1 mm from its edge).
+# Scenario II of Khadem et al. 2016 (Sec. 7.2): a 4 mm circular obstacle at 70 mm depth between
+# the entry point and the target at 140 mm depth; the desired path is the cubic (here c3 = 0)
+# from the entry point to the target that passes 3 mm from the obstacle centroid (1 mm from its
+# edge); at most U_max = 3 rotations, the whole insertion as the horizon.
 # Same format as straight.yaml: ROS 2 params file plus the `launcher` section.
 launcher:
   nodes: [plant, us_sim, robot_driver, us_ingest, tracker, predictor, nmpc]
-  rate: 1.0
-  max_depth_m: 0.14
-  duration_s: 100.0
-  record: true
-  stop_timeout_s: 10.0
+  rate: 1.0             # real-time factor; != 1: robot_driver publishes /clock, use_sim_time
+  max_depth_m: 0.14     # the run ends when joint `insertion` reaches this depth
+  duration_s: 100.0     # run time limit in scenario seconds (0: none); 70 s of insertion
+  record: true          # record every topic to runs/<timestamp>/bag
+  stop_timeout_s: 10.0  # per stage of SIGINT -> SIGTERM -> SIGKILL at the end
+  # modules: {my_node: my_pkg.my_node}   # extra or replacement node modules
 
 /**:
   ros__parameters:
-    use_sim_time: false
-    insertion_speed_mps: 0.002
-    max_depth_m: 0.14
-    target_m: [0.14, 0.0]
-    obstacle_center_m: [0.07, 0.0]   # centroid (x depth, y), m
-    obstacle_radius_m: 0.002         # 4 mm diameter
-    # y(x) = 0.6122449 x (0.14 - x): y(0) = 0, y(0.14) = 0, apex y(0.07) = 3.0 mm
+    use_sim_time: false          # the launcher sets it from `rate`
+    insertion_speed_mps: 0.002   # 2 mm/s (robot_driver, predictor, nmpc)
+    max_depth_m: 0.14            # total insertion depth, m (robot_driver, predictor)
+    target_m: [0.14, 0.0]        # target (x depth, y deflection) in `tissue`, m
+    obstacle_center_m: [0.07, 0.0]
+    obstacle_radius_m: 0.002     # 4 mm diameter
+    # desired tip path y(x) = c0 + c1 x + c2 x^2 + c3 x^3 (x, y in m):
+    # y = 0.6122449 x (0.14 - x): y(0) = 0, y(0.14) = 0, apex y(0.07) = 3.0 mm
     desired_path_coeffs: [0.0, 0.08571429, -0.6122449, 0.0]
+
+robot_driver:
+  ros__parameters:
+    publish_rate_hz: 100.0       # joint_states, sim time
+    probe_offset_m: 0.001        # image plane 1 mm behind the tip
+    tracking_timeout_s: 0.5      # halt when tracking/tip is older (sim s)
+    command_timeout_s: 3.0       # halt when mpc/command is older (sim s); nmpc heartbeat 1 s
+    watchdog_enabled: true
+    watchdog_auto_resume: true
+    # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it owns /clock)
+
+plant:
+  ros__parameters:
+    seed: 1                      # per-run deviations of Ks, Cs, Q, P and the inhomogeneity
+    deviation: 0.25              # +-25 % model mismatch against Table 1
+    n_elements: 60
+    update_rate_hz: 100.0
+    shape_rate_hz: 30.0
+
+us_sim:
+  ros__parameters:
+    seed: 1
+    frame_rate_hz: 30.0
+    width: 640
+    height: 480
+    pixel_size_m: 6.3e-5         # 0.063 mm/px (CONTRACT.md)
+    u0: 320.0                    # column of y = 0
+    v0: 240.0                    # row of z = 0
+
+us_ingest:
+  ros__parameters:
+    source: topic
+
+tracker:
+  ros__parameters:
+    # the needle enters at y = z = 0, i.e. pixel (u0, v0) of the image geometry
+    roi_u: 320.0
+    roi_v: 240.0
+    roi_size: 75
+    mask_diameter_px: 21         # 1.27 mm needle / 0.063 mm px
+    pixel_size_m: 6.3e-5
+    origin_u: 320.0
+    origin_v: 240.0
+    path_rate_hz: 5.0
+
+predictor:
+  ros__parameters:
+    rate_hz: 5.0
+    model: mechanics
+    n_modes: 4
+
+nmpc:
+  ros__parameters:
+    scenario: 'II'
+    target_depth_m: 0.14
+    target_y_m: 0.0
+    obstacle_depth_m: 0.07
+    obstacle_y_m: 0.0
+    obstacle_radius_m: 0.002
+    obstacle_distance_m: 0.003   # the desired path's apex 3 mm from the centroid
+    obstacle_margin_m: 0.00075
+    u_max: 3
+    horizon_m: -1.0              # scenario default: the whole insertion
+    solver: exact
+    period_s: 1.0                # one decision per second (sim s)
+    t_max_s: 1.0                 # delay compensation: d_a = depth + V t_max

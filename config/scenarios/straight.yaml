@@ -1,11 +1,13 @@
-# Scenario I of Khadem et al. 2016: follow a straight line to a target at 140 mm depth.
+# Scenario I of Khadem et al. 2016 (Sec. 7.2): insert at 2 mm/s to 140 mm and follow the straight
+# line y = 0 from the entry point to the target at 140 mm depth, at most U_max = 3 rotations in
+# the 20 mm receding horizon.
 # ROS 2 params-file format (read by every node through --params-file) plus the `launcher`
 # section, which scripts/launch.py removes before handing the file to the nodes.
-# Node authors: add your node's parameters under a section named after the node
-# (`tracker:`, `nmpc:`, ...), or under `/**` when several nodes share them.
+# `/**` applies to every node (a node ignores what it does not declare); a section named after
+# a node applies to that node only and comes after `/**`, so it overrides it.
 launcher:
   nodes: [plant, us_sim, robot_driver, us_ingest, tracker, predictor, nmpc]
-  rate: 1.0             # real-time factor; != 1 sets use_sim_time on every node
+  rate: 1.0             # real-time factor; != 1: robot_driver publishes /clock, use_sim_time
   max_depth_m: 0.14     # the run ends when joint `insertion` reaches this depth
   duration_s: 100.0     # run time limit in scenario seconds (0: none); 70 s of insertion
   record: true          # record every topic to runs/<timestamp>/bag
@@ -15,10 +17,71 @@ launcher:
 /**:
   ros__parameters:
     use_sim_time: false          # the launcher sets it from `rate`
-    insertion_speed_mps: 0.002   # 2 mm/s
-    max_depth_m: 0.14            # total insertion depth, m
+    insertion_speed_mps: 0.002   # 2 mm/s (robot_driver, predictor, nmpc)
+    max_depth_m: 0.14            # total insertion depth, m (robot_driver, predictor)
     target_m: [0.14, 0.0]        # target (x depth, y deflection) in `tissue`, m
     obstacle_center_m: [0.07, 0.0]
-    obstacle_radius_m: 0.0       # no obstacle in scenario I
     # desired tip path y(x) = c0 + c1 x + c2 x^2 + c3 x^3 (x, y in m): the straight line y = 0
+    # (the launcher's progress line and report measure the distance to it)
     desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]
+
+robot_driver:
+  ros__parameters:
+    publish_rate_hz: 100.0       # joint_states, sim time
+    probe_offset_m: 0.001        # image plane 1 mm behind the tip
+    tracking_timeout_s: 0.5      # halt when tracking/tip is older (sim s)
+    command_timeout_s: 3.0       # halt when mpc/command is older (sim s); nmpc heartbeat 1 s
+    watchdog_enabled: true
+    watchdog_auto_resume: true
+    # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it owns /clock)
+
+plant:
+  ros__parameters:
+    seed: 1                      # per-run deviations of Ks, Cs, Q, P and the inhomogeneity
+    deviation: 0.25              # +-25 % model mismatch against Table 1
+    n_elements: 60
+    update_rate_hz: 100.0
+    shape_rate_hz: 30.0
+
+us_sim:
+  ros__parameters:
+    seed: 1
+    frame_rate_hz: 30.0
+    width: 640
+    height: 480
+    pixel_size_m: 6.3e-5         # 0.063 mm/px (CONTRACT.md)
+    u0: 320.0                    # column of y = 0
+    v0: 240.0                    # row of z = 0
+
+us_ingest:
+  ros__parameters:
+    source: topic
+
+tracker:
+  ros__parameters:
+    # the needle enters at y = z = 0, i.e. pixel (u0, v0) of the image geometry
+    roi_u: 320.0
+    roi_v: 240.0
+    roi_size: 75
+    mask_diameter_px: 21         # 1.27 mm needle / 0.063 mm px
+    pixel_size_m: 6.3e-5
+    origin_u: 320.0
+    origin_v: 240.0
+    path_rate_hz: 5.0
+
+predictor:
+  ros__parameters:
+    rate_hz: 5.0
+    model: mechanics
+    n_modes: 4
+
+nmpc:
+  ros__parameters:
+    scenario: 'I'
+    target_depth_m: 0.14
+    target_y_m: 0.0
+    u_max: 3
+    horizon_m: -1.0              # scenario default: 20 mm
+    solver: exact
+    period_s: 1.0                # one decision per second (sim s)
+    t_max_s: 1.0                 # delay compensation: d_a = depth + V t_max
