@@ -25,8 +25,9 @@ One seeded insertion, advanced on a fixed joint-state tick (``joint_dt_s``, the 
 Controllers: ``nmpc`` (exact solver on the 4-mode mechanics model), ``kinematic`` (exact solver on
 ``needle_model.kinematic.KinematicModel`` with its default curvature, fitted to the nominal
 mechanics model; wrapped here so the controller can continue its predictions), ``paper-sa``
-(the paper's simulated annealing, predict evaluation, an iteration budget so runs are
-deterministic, the paper's t_max = period = 10 s) and ``none`` (no rotation ever planned).
+(the paper's simulated annealing, Algorithm 6.2, evaluated through the exact superposition
+map, with an iteration budget instead of the wall-clock t_c so runs are deterministic; the
+paper's t_max = period = 10 s) and ``none`` (no rotation ever planned).
 
 Figures: targeting error = distance from the true final tip (plant) to the target at 140 mm;
 clearance = smallest distance from the true tip path (plant, every tick) to the obstacle's
@@ -79,7 +80,10 @@ class SimConfig:
     period_s, t_max_s : controller period and solve offset; None = the controller's default
         (nmpc / kinematic: 0.5 s and 0.5 s as nmpc_node; paper-sa: 10 s and 10 s as the paper).
     sa_max_iter : simulated-annealing iteration budget per solve (paper-sa).
+    obstacle_margin_m : the controllers' obstacle constraint margin beyond the radius (scenario
+        II); needle_mpc's default is 0.75 mm, this loop uses 1.25 mm (see docs/evaluation.md).
     deviation : plant parameter spread (+-25 %).
+    robot_rate_hz : the robot's internal joint-loop rate (RobotConfig.control_rate_hz, >= 500).
     watchdog : the robot's watchdog (halts while tracking is lost > 0.5 s).
     max_time_s : give up after this much simulated time.
     record_frames : keep every k-th frame (0: none) with its ROI, for figures.
@@ -92,6 +96,8 @@ class SimConfig:
     period_s: Optional[float] = None
     t_max_s: Optional[float] = None
     sa_max_iter: int = 3000
+    obstacle_margin_m: float = 1.25e-3
+    robot_rate_hz: float = 1000.0
     deviation: float = 0.25
     max_depth_m: float = 0.14
     watchdog: bool = True
@@ -99,7 +105,8 @@ class SimConfig:
     record_frames: int = 0
 
     def __post_init__(self) -> None:
-        for name in ('frame_rate_hz', 'joint_dt_s', 'path_rate_hz', 'max_depth_m', 'max_time_s'):
+        for name in ('frame_rate_hz', 'joint_dt_s', 'path_rate_hz', 'max_depth_m', 'max_time_s',
+                     'robot_rate_hz'):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f'SimConfig.{name} must be finite and > 0, got {v}')
@@ -109,6 +116,9 @@ class SimConfig:
                 raise ValueError(f'SimConfig.{name} must be finite and >= 0, got {v}')
         if self.period_s is not None and self.period_s <= 0.0:
             raise ValueError(f'SimConfig.period_s must be > 0, got {self.period_s}')
+        if not (math.isfinite(self.obstacle_margin_m) and self.obstacle_margin_m >= 0.0):
+            raise ValueError(f'SimConfig.obstacle_margin_m must be finite and >= 0, '
+                             f'got {self.obstacle_margin_m}')
         if self.sa_max_iter < 1:
             raise ValueError(f'SimConfig.sa_max_iter must be >= 1, got {self.sa_max_iter}')
         if not 0.0 <= self.deviation < 1.0:
@@ -218,7 +228,8 @@ def make_controller(name: str, scen: str, cfg: SimConfig
     """
     if name not in CONTROLLERS:
         raise ValueError(f'controller must be one of {CONTROLLERS}, got {name!r}')
-    pc, desired, obstacle = scenario(scen)
+    kw = {'obstacle_margin_m': cfg.obstacle_margin_m} if scen == 'II' else {}
+    pc, desired, obstacle = scenario(scen, **kw)
     if name == 'paper-sa':
         period, t_max = 10.0, 10.0
     else:
@@ -233,7 +244,7 @@ def make_controller(name: str, scen: str, cfg: SimConfig
         model = MechanicsModel(NeedleParams(), ModelOptions(n_modes=4, step_m=5e-4))
     if name == 'paper-sa':
         solver: object = SimulatedAnnealing(AnnealingConfig(
-            time_budget_s=60.0, max_iter=cfg.sa_max_iter, evaluation='predict', seed=0))
+            time_budget_s=60.0, max_iter=cfg.sa_max_iter, evaluation='superposition', seed=0))
     else:
         solver = ExactSolver()
     ctrl = NmpcController(model, solver, desired, ControllerConfig(pc, t_max), obstacle)
@@ -265,7 +276,7 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
     ctrl, period, t_max, desired, obstacle = make_controller(controller, scen, cfg)
     target = (cfg.max_depth_m, float(desired(np.array([cfg.max_depth_m]))[0]))
 
-    robot = RobotSim(RobotConfig(max_depth_m=cfg.max_depth_m))
+    robot = RobotSim(RobotConfig(max_depth_m=cfg.max_depth_m, control_rate_hz=cfg.robot_rate_hz))
     robot.set_watchdog_enabled(cfg.watchdog)
     plant = Plant(PlantConfig(deviation=cfg.deviation), seed=seed)
     us = UltrasoundSim(UsSimConfig(), seed=seed)
