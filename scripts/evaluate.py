@@ -69,6 +69,7 @@ def summarise(runs: Sequence[dict]) -> dict:
         'lost_episodes': int(sum(r['lost_episodes'] for r in runs)),
         'tracking_rms_mm': float(np.nanmean([r['tracking_rms_mm'] for r in runs])),
         'halts': int(sum(r['halts'] for r in runs)),
+        'incomplete': int(sum(1 for r in runs if not r['completed'])),
         'wall_s_mean': float(np.mean([r['wall_s'] for r in runs])),
     }
 

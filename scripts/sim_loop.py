@@ -135,7 +135,9 @@ class SimResult:
     Arrays: ``true_m`` (N, 3) columns t [s], depth x [m], true tip y [m] every tick;
     ``tracked_m`` (M, 4) t, probe x, tracked y, true y at the probe plane [m];
     ``frames`` (t, image, roi) kept for figures.  ``lost_frames`` counts frames without a tip
-    once the needle was in view; ``lost_episodes`` the lost-track episodes (status 'lost').
+    once the needle was in view; ``lost_episodes`` the lost-track episodes (status 'lost');
+    ``halts`` the robot's halts (watchdog); ``completed`` whether the insertion reached its
+    depth before ``max_time_s``.
     """
 
     scenario: str
@@ -155,6 +157,7 @@ class SimResult:
     lost_episodes: int
     frames_total: int
     halts: int
+    completed: bool
     sim_time_s: float
     wall_s: float
     solve_s: list[float] = field(default_factory=list)
@@ -175,7 +178,7 @@ class SimResult:
             'tracking_rms_mm': self.tracking_rms_m * 1e3,
             'tracking_max_mm': self.tracking_max_m * 1e3,
             'lost_frames': self.lost_frames, 'lost_episodes': self.lost_episodes,
-            'frames': self.frames_total, 'halts': self.halts,
+            'frames': self.frames_total, 'halts': self.halts, 'completed': self.completed,
             'sim_time_s': self.sim_time_s, 'wall_s': self.wall_s,
             'solve_mean_ms': float(np.mean(self.solve_s) * 1e3) if self.solve_s else 0.0,
             'solve_max_ms': float(np.max(self.solve_s) * 1e3) if self.solve_s else 0.0,
@@ -276,7 +279,10 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
     ctrl, period, t_max, desired, obstacle = make_controller(controller, scen, cfg)
     target = (cfg.max_depth_m, float(desired(np.array([cfg.max_depth_m]))[0]))
 
-    robot = RobotSim(RobotConfig(max_depth_m=cfg.max_depth_m, control_rate_hz=cfg.robot_rate_hz))
+    # the driver's controller watchdog must outlast the controller period (as a graph run with
+    # the paper's 10 s period would configure it): 2 s or two periods
+    robot = RobotSim(RobotConfig(max_depth_m=cfg.max_depth_m, control_rate_hz=cfg.robot_rate_hz,
+                                 command_timeout_s=max(2.0, 2.0 * period)))
     robot.set_watchdog_enabled(cfg.watchdog)
     plant = Plant(PlantConfig(deviation=cfg.deviation), seed=seed)
     us = UltrasoundSim(UsSimConfig(), seed=seed)
@@ -402,7 +408,7 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
         tracking_rms_m=float(np.sqrt(np.mean(terr ** 2))) if terr.size else math.nan,
         tracking_max_m=float(terr.max()) if terr.size else math.nan,
         lost_frames=lost_frames, lost_episodes=lost_episodes, frames_total=n_frames,
-        halts=halts, sim_time_s=t, wall_s=time.perf_counter() - wall0, solve_s=solve_s,
+        halts=halts, completed=robot.status.startswith('done'), sim_time_s=t, wall_s=time.perf_counter() - wall0, solve_s=solve_s,
         true_m=true_m, tracked_m=tracked_m, frames=frames)
 
 
