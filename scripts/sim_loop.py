@@ -408,7 +408,8 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
         tracking_rms_m=float(np.sqrt(np.mean(terr ** 2))) if terr.size else math.nan,
         tracking_max_m=float(terr.max()) if terr.size else math.nan,
         lost_frames=lost_frames, lost_episodes=lost_episodes, frames_total=n_frames,
-        halts=halts, completed=robot.status.startswith('done'), sim_time_s=t, wall_s=time.perf_counter() - wall0, solve_s=solve_s,
+        halts=halts, completed=robot.status.startswith('done'), sim_time_s=t,
+        wall_s=time.perf_counter() - wall0, solve_s=solve_s,
         true_m=true_m, tracked_m=tracked_m, frames=frames)
 
 
