@@ -186,6 +186,10 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help='paper-sa iterations per solve')
     ap.add_argument('--robot-rate', type=float, default=1000.0,
                     help='robot joint-loop rate [Hz] (>= 500)')
+    ap.add_argument('--joint-dt', type=float, default=0.01,
+                    help='joint-state tick robot -> plant -> controller [s]')
+    ap.add_argument('--period', type=float, default=0.5,
+                    help="nmpc / kinematic period = t_max [s] (paper-sa: the paper's 10 s)")
     ap.add_argument('--no-progress', action='store_true')
     args = ap.parse_args(argv)
     if args.runs < 1:
@@ -195,7 +199,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     controllers = list(CONTROLLERS) if 'all' in args.controller else list(dict.fromkeys(
         args.controller))
     cfg_kw = {'frame_rate_hz': args.frame_rate, 'max_depth_m': args.depth,
-              'sa_max_iter': args.sa_max_iter, 'robot_rate_hz': args.robot_rate}
+              'sa_max_iter': args.sa_max_iter, 'robot_rate_hz': args.robot_rate,
+              'joint_dt_s': args.joint_dt, 'period_s': args.period}
     SimConfig(**cfg_kw)  # validate before starting workers
     doc = evaluate(scenarios, controllers, args.runs, args.seed, cfg_kw,
                    workers=max(1, args.workers), progress=not args.no_progress,

@@ -77,8 +77,8 @@ class SimConfig:
     frame_rate_hz : ultrasound frame rate (the graph's 30 Hz default).
     joint_dt_s : joint-state tick (robot -> plant -> controller), 0.01 s = the driver's 100 Hz.
     path_rate_hz : rate at which the controller gets a new cutting path (tracker_node: 5 Hz).
-    period_s, t_max_s : controller period and solve offset; None = the controller's default
-        (nmpc / kinematic: 0.5 s and 0.5 s as nmpc_node; paper-sa: 10 s and 10 s as the paper).
+    period_s, t_max_s : period and solve offset of nmpc / kinematic; None = nmpc_node's 0.5 s
+        (t_max defaults to the period); paper-sa always uses the paper's 10 s and 10 s.
     sa_max_iter : simulated-annealing iteration budget per solve (paper-sa).
     obstacle_margin_m : the controllers' obstacle constraint margin beyond the radius (scenario
         II); needle_mpc's default is 0.75 mm, this loop uses 1.25 mm (see docs/evaluation.md).
@@ -234,11 +234,10 @@ def make_controller(name: str, scen: str, cfg: SimConfig
     kw = {'obstacle_margin_m': cfg.obstacle_margin_m} if scen == 'II' else {}
     pc, desired, obstacle = scenario(scen, **kw)
     if name == 'paper-sa':
-        period, t_max = 10.0, 10.0
+        period, t_max = 10.0, 10.0  # the paper's t_c = t_max = 10 s
     else:
-        period, t_max = 0.5, 0.5
-    period = cfg.period_s if cfg.period_s is not None else period
-    t_max = cfg.t_max_s if cfg.t_max_s is not None else t_max
+        period = cfg.period_s if cfg.period_s is not None else 0.5
+        t_max = cfg.t_max_s if cfg.t_max_s is not None else period
     if name == 'none':
         return None, period, t_max, desired, obstacle
     if name == 'kinematic':
