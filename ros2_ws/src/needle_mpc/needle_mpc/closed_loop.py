@@ -22,7 +22,7 @@ from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 
 from .controller import (
-    advance_state,
+    advance_path,
     ControllerConfig,
     make_model,
     Measurement,
@@ -63,7 +63,13 @@ class LoopConfig:
 
 @dataclass
 class LoopResult:
-    """Outcome of one closed-loop insertion (SI units; tip trajectory is the true one)."""
+    """
+    Outcome of one closed-loop insertion (SI units).
+
+    depth_m, tip_m : the true tip path on the plant's own steps (0.5 mm model nodes, 0.1 mm
+    FE steps); clearance_m : its smallest distance to the obstacle's boundary (the needle
+    axis, not its surface: subtract the 0.635 mm needle radius for the surface).
+    """
 
     depth_m: np.ndarray
     tip_m: np.ndarray
@@ -81,10 +87,12 @@ class _ModelPlant:
         self.state = self.model.initial_state()
         self.speed = speed
         self.sign = 1
+        self.path: list[tuple[float, float]] = [(0.0, 0.0)]
 
     def advance(self, depth_to: float, flips: list[float], dt: float) -> None:
         del dt
-        self.state = advance_state(self.model, self.state, depth_to, self.speed, flips)
+        self.state, d, y = advance_path(self.model, self.state, depth_to, self.speed, flips)
+        self.path.extend(zip(d[1:].tolist(), y[1:].tolist()))
         self.sign = self.state.bevel_sign
 
     @property
@@ -106,6 +114,7 @@ class _FePlant:
         self.flip_times: list[float] = []
         self.t = 0.0
         self.sign = 1
+        self.path: list[tuple[float, float]] = [(0.0, 0.0)]
 
     def _angle(self, t: float) -> float:
         a = 0.0
@@ -123,6 +132,7 @@ class _FePlant:
         for k in range(1, n + 1):
             t = self.t + dt * k / n
             self.plant.step(dt / n, d0 + (depth_to - d0) * k / n, self._angle(t))
+            self.path.append((self.depth, self.tip))
         self.t += dt
 
     @property
@@ -181,7 +191,6 @@ def run_closed_loop(scenario_name: str, solver: object = 'exact', seed: int = 0,
     # hand insertion to the start depth (no rotation)
     plant.advance(loop.start_depth_m, [], loop.start_depth_m / speed)
     hist_d, hist_y = [0.0], [0.0]
-    true_d, true_y = [0.0, plant.depth], [0.0, plant.tip]
     executed: list[float] = []
     robot_plan: list[float] = []
     first_delivery: dict[float, float] = {}  # plan depth -> needle depth at first delivery
@@ -229,8 +238,6 @@ def run_closed_loop(scenario_name: str, solver: object = 'exact', seed: int = 0,
                 plant.advance(d_to, flips, dt)
                 executed.extend(flips)
                 robot_plan = [r for r in robot_plan if r not in flips]
-                true_d.append(plant.depth)
-                true_y.append(plant.tip)
                 t = te
             due = [p for td, p in deliveries if td <= t + 1e-12]
             deliveries = [(td, p) for td, p in deliveries if td > t + 1e-12]
@@ -241,7 +248,7 @@ def run_closed_loop(scenario_name: str, solver: object = 'exact', seed: int = 0,
         res = ctrl.step(measure())
         solve_s.append(res.wall_s)
         deliveries.append((t + t_max, res.plan_m))
-    td, ty = np.array(true_d), np.array(true_y)
+    td, ty = (np.array(a) for a in zip(*plant.path))  # the tip path on the plant's own steps
     target_y = float(desired(np.array([d_end]))[0])
     clearance = obstacle.clearance_m(td, ty) if obstacle is not None else math.inf
     lead = [r - first_delivery[round(r, 9)] for r in executed if round(r, 9) in first_delivery]

@@ -106,7 +106,7 @@ def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
     if name == 'II':
         ob = obstacle if obstacle is not None else Obstacle(0.07, 0.0, 0.002)
         cfg = ProblemConfig(horizon_m=0.0, target_depth_m=target_depth_m, u_max=3,
-                            target_weight=0.5, obstacle_margin_m=0.75e-3)
+                            target_weight=0.5, obstacle_margin_m=1.25e-3)
         path = cubic_around_obstacle(ob, distance_m, target_depth_m, target_y_m)
         return replace(cfg, **problem_kw), path, ob
     raise ValueError(f"scenario must be 'I' or 'II', got {name!r}")
@@ -142,19 +142,32 @@ def advance_state(model: object, state: object, depth_to_m: float, speed_mps: fl
     ``depth_to_m`` only switches the returned state's bevel sign.  Works for the mechanics and
     the kinematic model (whose predictions carry the heading instead of ``state_at``).
     """
+    return advance_path(model, state, depth_to_m, speed_mps, flips_m)[0]
+
+
+def advance_path(model: object, state: object, depth_to_m: float, speed_mps: float,
+                 flips_m: Sequence[float]) -> tuple[object, np.ndarray, np.ndarray]:
+    """
+    ``advance_state`` that also returns the tip path on the way.
+
+    Returns
+    -------
+    (state at depth_to_m, depths (K,) [m], tip deflections (K,) [m]) with K >= 1 model nodes
+    from the start depth to depth_to_m.
+    """
     eps = 1e-9
     d0 = float(state.depth_m)
     used = sorted(max(float(r), d0) for r in flips_m if d0 - eps <= r <= depth_to_m + eps)
     sign = int(state.bevel_sign) * (-1) ** len(used)
     if depth_to_m <= d0 + eps:
-        return replace(state, bevel_sign=sign)
+        return replace(state, bevel_sign=sign), np.array([d0]), np.array([float(state.tip_m)])
     pred = model.predict(state, depth_to_m, speed_mps, used)
     if hasattr(pred, 'state_at'):
         end = pred.state_at(float(pred.depth_m[-1]))
     else:  # kinematic: (depth, tip, heading)
         end = replace(state, depth_m=float(pred.depth_m[-1]), tip_m=float(pred.tip_m[-1]),
                       heading_rad=float(pred.heading_rad[-1]))
-    return replace(end, bevel_sign=sign)
+    return replace(end, bevel_sign=sign), np.asarray(pred.depth_m), np.asarray(pred.tip_m)
 
 
 class NmpcController:

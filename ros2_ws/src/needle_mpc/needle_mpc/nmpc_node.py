@@ -62,7 +62,7 @@ class NmpcNode(Node):
         grid = dp('grid_m', 1e-3, _f(1e-4, 2e-2, 'rotation depth grid [m]')).value
         tw = dp('target_weight', -1.0, _f(-1.0, 1.0,
                 'share of the cost on the final depth; -1: the scenario default')).value
-        margin = dp('obstacle_margin_m', 7.5e-4, _f(0.0, 0.01, 'obstacle margin [m]')).value
+        margin = dp('obstacle_margin_m', 1.25e-3, _f(0.0, 0.01, 'obstacle margin [m]')).value
         speed = dp('insertion_speed_mps', 2e-3, _f(1e-4, 0.01, 'insertion speed [m/s]')).value
         solver = dp('solver', 'exact', ParameterDescriptor(
             description="'exact', 'annealing', 'paper-sa' or 'none'")).value
