@@ -1,0 +1,75 @@
+"""scripts/sim_loop.py: determinism, a short full-loop insertion, the kinematic wrapper."""
+
+import math
+
+import numpy as np
+import pytest
+from sim_loop import KinematicPredictor, run_insertion, SimConfig
+
+from needle_model.kinematic import KinematicModel
+
+FAST = dict(frame_rate_hz=10.0, joint_dt_s=0.02, robot_rate_hz=500.0, period_s=1.0)
+
+
+def test_same_seed_same_run_and_other_seed_differs():
+    cfg = SimConfig(max_depth_m=0.012, **FAST)
+    a = run_insertion('straight', 'nmpc', seed=3, config=cfg)
+    b = run_insertion('straight', 'nmpc', seed=3, config=cfg)
+    c = run_insertion('straight', 'nmpc', seed=4, config=cfg)
+    assert a.completed and b.completed
+    np.testing.assert_array_equal(a.true_m, b.true_m)
+    np.testing.assert_array_equal(a.tracked_m, b.tracked_m)
+    assert a.flips_m == b.flips_m
+    assert a.final_error_m == b.final_error_m
+    # another seed: another plant (parameter factors) and other speckle
+    assert not np.array_equal(a.true_m[:, 2], c.true_m[:, 2])
+
+
+def test_short_insertion_tracker_in_the_loop_steers_better_than_none():
+    cfg = SimConfig(max_depth_m=0.04, **FAST)
+    steer = run_insertion('straight', 'nmpc', seed=1, config=cfg)
+    free = run_insertion('straight', 'none', seed=1, config=cfg)
+    for r in (steer, free):
+        assert r.completed
+        assert r.true_m[-1, 1] == pytest.approx(0.04, abs=1e-6)
+        assert r.frames_total > 0.9 * 20.0 * 10.0  # 20 s of insertion at 10 frames/s
+        # the tracker follows the needle cross-section to a small error (px = 0.063 mm)
+        assert r.tracking_rms_m < 0.15e-3
+        assert r.lost_episodes == 0
+    assert free.rotations == 0 and free.plans == 0
+    assert steer.rotations >= 1 and steer.late_flips == 0
+    # without steering the bevel pushes the tip ~1-4 mm off at 40 mm; the NMPC keeps it close
+    assert free.final_error_m > 1e-3
+    assert steer.final_error_m < 0.5e-3
+    assert steer.final_error_m < 0.25 * free.final_error_m
+    s = steer.summary()
+    assert s['error_mm'] == pytest.approx(steer.final_error_m * 1e3)
+    assert s['clearance_mm'] is None and s['completed'] is True
+
+
+def test_kinematic_predictor_continues_like_one_prediction():
+    model = KinematicPredictor()
+    ref = KinematicModel()
+    st = model.initial_state()
+    flips = [0.012, 0.031]
+    whole = ref.predict(st, 0.05, 0.002, flips)
+    first = model.predict(st, 0.02, 0.002, [f for f in flips if f < 0.02])
+    mid = first.state_at(0.02)
+    assert mid.bevel_sign == -1 and mid.depth_m == pytest.approx(0.02)
+    rest = model.predict(mid, 0.05, 0.002, [f for f in flips if f >= 0.02])
+    assert rest.final_tip_m == pytest.approx(whole.final_tip_m, abs=1e-9)
+    assert rest.state_at(0.05).bevel_sign == 1
+
+
+@pytest.mark.parametrize('field,value', [('frame_rate_hz', 0.0), ('period_s', -1.0),
+                                         ('deviation', 1.5), ('robot_rate_hz', math.nan)])
+def test_bad_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        SimConfig(**{field: value})
+
+
+def test_unknown_controller_and_scenario_rejected():
+    with pytest.raises(ValueError, match='controller'):
+        run_insertion('straight', 'pid')
+    with pytest.raises(ValueError, match='scenario'):
+        run_insertion('curvy', 'none')
