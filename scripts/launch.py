@@ -56,6 +56,7 @@ CLOCK_NODE = 'robot_driver'
 # Started after every other node of this launcher is up (has its subscriptions), so the
 # insertion does not begin while the tracker or the controller are still importing.
 START_LAST = ('robot_driver',)
+HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
 
 
 # ----------------------------------------------------------------------------------------------
@@ -402,6 +403,26 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
     return sorted(pending)
 
 
+def settled_count(node: Any, topic: str, quiet_s: float, timeout_s: float) -> int:
+    """
+    Spin until the subscriber count of ``topic`` has not changed for ``quiet_s`` seconds.
+
+    A node's subscriptions appear in the graph one after another, so the count seen the moment
+    the node is up can still be short by one.
+    """
+    import rclpy
+
+    n = node.count_subscribers(topic)
+    since = time.monotonic()
+    deadline = since + timeout_s
+    while time.monotonic() - since < quiet_s and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        m = node.count_subscribers(topic)
+        if m != n:
+            n, since = m, time.monotonic()
+    return n
+
+
 def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -452,9 +473,9 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     progress = Progress(coeffs=cfg.desired_path_coeffs)
     node = make_progress_node(progress)
 
-    def start(name: str) -> Child:
+    def start(name: str, extra: Sequence[str] = ()) -> Child:
         cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
-               '--params-file', str(params_file), '-r', f'__node:={name}']
+               '--params-file', str(params_file), '-r', f'__node:={name}', *extra]
         if cfg.rate != 1.0 and name == cfg.clock_node:
             cmd += ['-p', 'use_sim_time:=false', '-p', f'clock_rate_factor:={cfg.rate!r}']
         elif cfg.rate != 1.0:
@@ -478,8 +499,12 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                   'starting the rest anyway', file=sys.stderr, flush=True)
         else:
             print(f'launch: {", ".join(first)} up; starting {", ".join(last)}', flush=True)
+    # The robot holds the insertion until every subscriber of its joint states seen now (these
+    # nodes, the recorder, the progress node, nodes of other launchers) has matched it.
+    n_subs = settled_count(node, 'robot/joint_states', 1.0, 15.0) if last else 0
     for name in last:
-        start(name)
+        start(name, ['-p', f'hold_until_subscribers:={n_subs}']
+              if name == HOLD_NODE and n_subs > 0 else ())
 
     tty = sys.stdout.isatty()
     t0 = time.monotonic()

@@ -1,0 +1,247 @@
+"""
+Tier C: the real node graph through scripts/launch.py, accelerated, recorded and replayed.
+
+One launcher run (module fixture) of scenario I shortened to ``DEPTH_M`` at ``RATE`` times real
+time on the conftest domain id.  Its bag is read back with rosbags (AnyReader): every contract
+topic is present at a plausible rate in sim time, the tip ends near the desired path, every
+process exited 0.  Then the bag's ``us/image`` and ``robot/joint_states`` are replayed, in the
+order the recorder received them, into a fresh in-process tracker with the run's parameters,
+which must reproduce the recorded ``tracking/tip``.
+"""
+
+import array
+import json
+import os
+from pathlib import Path
+import re
+import subprocess
+import sys
+from typing import Any
+
+from helpers import spin_until, wait_for_subscribers
+import numpy as np
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosbags.highlevel import AnyReader
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+RATE = 2.0        # real-time factor of the run
+DEPTH_M = 0.04    # shortened insertion: 20 s of sim time at 2 mm/s
+TIP_TOL_M = 2e-3  # "target region": within 2 mm of the desired path at the final depth
+
+# Configured rates (Hz of sim time) from the scenario file and the node defaults.  The bag must
+# show each within [rate / SLOW, rate * FAST]: this 2-core machine is shared with other jobs,
+# so a loaded run delivers fewer frames than configured (measured down to a third), never more.
+SLOW, FAST = 6.0, 1.5
+EXPECTED_HZ = {
+    '/us/image_raw': 30.0, '/us/image': 30.0, '/sim/us_truth': 30.0,
+    '/robot/joint_states': 100.0, '/clock': 100.0, '/sim/tip_truth': 100.0,
+    '/sim/needle_shape': 30.0, '/tracking/cutting_path': 5.0, '/model/prediction': 5.0,
+    '/mpc/command': 1.0,
+}
+# robot/status is published on every change and at least once a second: a lower bound only.
+MIN_HZ = {'/robot/status': 1.0}
+# tracking/tip is published once per frame while tracked: checked against us/image instead.
+# robot/stop has no publisher in the graph (an operator's or supervisor's input): only its
+# connection is in the bag (the recorder subscribes every contract topic).
+
+
+def _scenario(tmp: Path) -> Path:
+    text = (ROOT / 'config' / 'scenarios' / 'straight.yaml').read_text()
+    data = yaml.safe_load(text)
+    data['launcher']['max_depth_m'] = DEPTH_M
+    data['launcher']['duration_s'] = 60.0
+    data['/**']['ros__parameters']['max_depth_m'] = DEPTH_M
+    data['/**']['ros__parameters']['target_m'] = [DEPTH_M, 0.0]
+    data['nmpc']['ros__parameters']['target_depth_m'] = DEPTH_M
+    path = tmp / 'e2e.yaml'
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def _stamp_s(msg: Any) -> float:
+    if hasattr(msg, 'clock'):
+        return msg.clock.sec + msg.clock.nanosec * 1e-9
+    h = getattr(msg, 'header', None)
+    return h.stamp.sec + h.stamp.nanosec * 1e-9 if h is not None else float('nan')
+
+
+@pytest.fixture(scope='module')
+def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    tmp = tmp_path_factory.mktemp('graph')
+    env = dict(os.environ)  # conftest set ROS_DOMAIN_ID and localhost discovery
+    out = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'launch.py'), '--scenario',
+                          str(_scenario(tmp)), '--rate', str(RATE), '--runs-dir',
+                          str(tmp / 'runs')], capture_output=True, text=True, env=env,
+                         timeout=240)
+    m = re.search(r'^run (\S+)$', out.stdout, re.M)
+    assert m, out.stdout + out.stderr
+    run_dir = Path(m.group(1))
+    msgs: dict[str, list[tuple[int, Any]]] = {}
+    with AnyReader([run_dir / 'bag']) as reader:
+        connections = {c.topic for c in reader.connections}
+        for conn, t_ns, raw in reader.messages():
+            msgs.setdefault(conn.topic, []).append((t_ns, reader.deserialize(raw, conn.msgtype)))
+    return {'rc': out.returncode, 'out': out.stdout + out.stderr, 'dir': run_dir,
+            'report': json.loads((run_dir / 'report.json').read_text()),
+            'connections': connections, 'msgs': msgs}
+
+
+def test_graph_runs_to_the_end_and_every_process_exits_0(run: dict[str, Any]) -> None:
+    assert run['rc'] == 0, run['out']
+    rep = run['report']
+    assert rep['end_reason'].startswith('insertion complete'), rep['end_reason']
+    procs = {p['name']: p['returncode'] for p in rep['processes']}
+    assert procs == {n: 0 for n in ('plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker',
+                                    'predictor', 'nmpc', 'recorder')}, run['out']
+    assert rep['clean_exit']
+    assert (run['dir'] / 'bag' / 'metadata.yaml').exists()
+
+
+def test_every_contract_topic_at_a_plausible_rate(run: dict[str, Any]) -> None:
+    msgs = run['msgs']
+    assert '/robot/stop' in run['connections']
+    clock = np.array([_stamp_s(m) for _, m in msgs['/clock']])
+    sim_span = clock.max() - clock.min()
+    assert sim_span > 0.8 * DEPTH_M / 0.002, sim_span  # the whole insertion is in the bag
+    wall_span = (msgs['/clock'][-1][0] - msgs['/clock'][0][0]) * 1e-9
+    assert sim_span / wall_span > 1.0  # faster than real time (sim s per wall s)
+    for topic, hz in EXPECTED_HZ.items():
+        assert topic in msgs, f'{topic} missing from the bag'
+        t = np.array([m[0] for m in msgs[topic]]) * 1e-9
+        # rate per sim second: wall receive span times the run's sim/wall ratio
+        rate = len(t) / max((t[-1] - t[0]) * sim_span / wall_span, 1e-9)
+        assert hz / SLOW <= rate <= hz * FAST, f'{topic}: {rate:.2f} Hz (configured {hz})'
+    for topic, hz in MIN_HZ.items():
+        t = np.array([m[0] for m in msgs[topic]]) * 1e-9
+        assert len(t) / ((t[-1] - t[0]) * sim_span / wall_span) >= hz / SLOW, topic
+    n_tip, n_img = len(msgs['/tracking/tip']), len(msgs['/us/image'])
+    assert 0.5 * n_img <= n_tip <= n_img  # tracked in most frames, at most one tip per frame
+    # every tip carries the stamp of a frame; the recorder (best effort, like the tracker) may
+    # miss a frame the tracker got, and then the middleware reports it lost
+    img_stamps = {_stamp_s(m) for _, m in msgs['/us/image']}
+    with_frame = sum(_stamp_s(m) in img_stamps for _, m in msgs['/tracking/tip'])
+    lost = run['report']['recorder']['topics']['/us/image']['lost_in_transport']
+    assert n_tip - with_frame <= lost, (n_tip, with_frame, lost)
+
+
+def test_tip_reaches_the_target_region(run: dict[str, Any]) -> None:
+    msgs = run['msgs']
+    depth = [m.position[list(m.name).index('insertion')] for _, m in msgs['/robot/joint_states']]
+    assert max(depth) == pytest.approx(DEPTH_M, abs=1e-4)
+    tip = msgs['/tracking/tip'][-1][1].point
+    truth = msgs['/sim/tip_truth'][-1][1].point
+    # desired path of scenario I: y = 0; the image plane is 1 mm behind the tip
+    assert tip.x > DEPTH_M - 3e-3, tip.x
+    assert abs(tip.y) < TIP_TOL_M, tip.y
+    assert truth.x == pytest.approx(DEPTH_M, abs=5e-4)
+    assert abs(truth.y) < TIP_TOL_M, truth.y
+    assert len(msgs['/mpc/command']) > 0
+
+
+def _ns(stamp: Any) -> int:
+    return stamp.sec * 10**9 + stamp.nanosec
+
+
+def _replay(run: dict[str, Any], ctx: object, executor: object,
+            name: str) -> dict[int, tuple[float, float, float]]:
+    """
+    Replay the bag's us/image and robot/joint_states into a fresh in-process tracker.
+
+    In the recorder's receive order, with the run's tracker parameters, waiting for each
+    message to be taken.  Returns the tracker's tips by frame stamp (ns).
+    """
+    from geometry_msgs.msg import PointStamped
+    from sensor_msgs.msg import Image, JointState
+
+    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_tracking.tracker_node import TrackerNode
+
+    params = yaml.safe_load((run['dir'] / 'params.yaml').read_text())
+    overrides = [Parameter(k, value=v) for k, v in params['tracker']['ros__parameters'].items()]
+    tracker = TrackerNode(context=ctx, parameter_overrides=overrides)
+    tips: dict[int, tuple[float, float, float]] = {}
+
+    def on_tip(m: Any) -> None:
+        tips[_ns(m.header.stamp)] = (m.point.x, m.point.y, m.point.z)
+
+    feeder = Node(name, context=ctx)
+    executor.add_node(tracker)
+    executor.add_node(feeder)
+    img_pub = feeder.create_publisher(Image, 'us/image', SENSOR_QOS)
+    js_pub = feeder.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    feeder.create_subscription(PointStamped, 'tracking/tip', on_tip, SENSOR_QOS)
+    assert wait_for_subscribers(executor, img_pub) and wait_for_subscribers(executor, js_pub)
+    stream = sorted([(t, 'img', m) for t, m in run['msgs']['/us/image']]
+                    + [(t, 'js', m) for t, m in run['msgs']['/robot/joint_states']],
+                    key=lambda e: e[0])
+    for _, kind, m in stream:  # rosbags messages -> rclpy messages
+        if kind == 'js':
+            msg = JointState(name=list(m.name), position=list(m.position),
+                             velocity=list(m.velocity))
+            msg.header.stamp.sec, msg.header.stamp.nanosec = m.header.stamp.sec, \
+                m.header.stamp.nanosec
+            js_pub.publish(msg)
+            probe, t_ns = tracker._probe, _ns(m.header.stamp)  # wait for this sample
+            assert spin_until(executor, lambda p=probe, s=t_ns: len(p._t) > 0
+                              and p._t[-1] >= s, timeout=5.0)
+        else:
+            msg = Image(height=m.height, width=m.width, encoding=m.encoding,
+                        is_bigendian=m.is_bigendian, step=m.step)
+            msg.header.stamp.sec, msg.header.stamp.nanosec = m.header.stamp.sec, \
+                m.header.stamp.nanosec
+            msg.header.frame_id = m.header.frame_id
+            msg.data = array.array('B', m.data.tobytes())
+            n = tracker.frames
+            img_pub.publish(msg)
+            assert spin_until(executor, lambda n=n: tracker.frames > n, timeout=5.0)
+    assert spin_until(executor, lambda: len(tips) >= tracker.tips, timeout=5.0)
+    assert len(tips) == tracker.tips and tracker.frames == len(run['msgs']['/us/image'])
+    executor.remove_node(tracker)
+    executor.remove_node(feeder)
+    tracker.destroy_node()
+    feeder.destroy_node()
+    return tips
+
+
+def test_replayed_frames_reproduce_the_recorded_tips(run: dict[str, Any], ros_context: object,
+                                                     executor: object) -> None:
+    tips = _replay(run, ros_context, executor, 'bag_feeder')
+    recorded = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec:
+                (m.point.x, m.point.y, m.point.z) for _, m in run['msgs']['/tracking/tip']}
+    in_bag = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+              for _, m in run['msgs']['/us/image']}
+    expected = sorted(s for s in recorded if s in in_bag)  # frames the recorder lost: no replay
+    common = sorted(set(expected) & set(tips))
+    rec = np.array([recorded[s] for s in common])
+    rep = np.array([tips[s] for s in common])
+    d = np.abs(rep - rec)
+    print(f'replay: {len(tips)} tips from {len(in_bag)} frames; recorded {len(recorded)} tips, '
+          f'{len(expected)} with their frame in the bag, {len(common)} reproduced; '
+          f'extra {len(set(tips) - set(expected))}; max |dx| {d[:, 0].max():.3g} m, '
+          f'|dy| {d[:, 1].max():.3g} m, |dz| {d[:, 2].max():.3g} m; '
+          f'n(|dy| > 1e-9) {(d[:, 1] > 1e-9).sum()}')
+    # Every recorded tip whose frame is in the bag is reproduced (same frame stamps).
+    assert len(common) == len(expected), sorted(set(expected) - set(tips))[:5]
+    # A replayed tip the run did not publish is a frame the live tracker never processed: its
+    # best-effort reader (depth 5) drops frames when the loaded tracker falls behind, and no
+    # topic says which.  The replay feeds every recorded frame and waits for each.
+    extra = len(set(tips) - set(expected))
+    assert extra <= 0.1 * len(expected), extra
+    # y, z come from the image alone: identical for the same frame sequence.  After a frame the
+    # live tracker dropped, its ROI started elsewhere, which can move the sub-pixel estimate
+    # for a few frames (seen: 6 of 154 frames, up to 0.08 mm = 1.3 px).
+    same = np.all(d[:, 1:] <= 1e-9, axis=1)
+    assert same.mean() >= (1.0 if extra == 0 else 0.9), same.mean()
+    assert d[:, 1:].max() <= 2e-4
+    # x is the probe joint of the sample closest in time to the frame among those received so
+    # far: the live tracker may have had fewer in hand (joint states queued behind frames), the
+    # replay waits for each.  Most agree exactly; none by more than 1 mm (0.5 s at 2 mm/s).
+    assert np.median(d[:, 0]) <= 1e-9
+    assert d[:, 0].max() <= 1e-3
+
+    # The replay itself is deterministic: a second fresh tracker gives the same tips.
+    again = _replay(run, ros_context, executor, 'bag_feeder_2')
+    assert again == tips
