@@ -104,6 +104,12 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None,
             executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A SIGINT/SIGTERM shuts the context down asynchronously: a callback running at that
+        # moment fails to publish (RCLError 'context is invalid') or a message take is
+        # interrupted (RuntimeError).  That is a requested stop, not a failure.
+        if rclpy.ok():
+            raise
     finally:
         if executor is not None:
             executor.shutdown()

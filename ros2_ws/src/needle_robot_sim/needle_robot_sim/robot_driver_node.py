@@ -11,7 +11,7 @@ import time
 from typing import Optional
 
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -80,8 +80,16 @@ class RobotDriverNode(Node):
                               '> 0: publish /clock running this many times faster than wall '
                               'time; 0: follow the node clock', 0.0, 100.0)
         watchdog = p('watchdog_enabled', True, 'watchdog on tracking/tip and mpc/command')
+        self._hold_subs = int(self.declare_parameter('hold_until_subscribers', 0,
+                              ParameterDescriptor(
+            description='hold the insertion at 0 until robot/joint_states has this many '
+                        'subscribers (the launcher sets it so no node misses the start); 0: off',
+            integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)])).value)
         self._sim = RobotSim(cfg)
         self._sim.set_watchdog_enabled(bool(watchdog))
+        self._holding = self._hold_subs > 0
+        if self._holding:
+            self._sim.set_stop(True)
         self._rejector = InputRejector(self)
         self._joint_pub = self.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
         self._status_pub = self.create_publisher(String, 'robot/status', STATE_QOS)
@@ -153,7 +161,12 @@ class RobotDriverNode(Node):
     def _on_timer(self) -> None:
         dt = self._advance()
         sim = self._sim
-        if self._stop is not None:
+        if self._holding and self._joint_pub.get_subscription_count() >= self._hold_subs:
+            self._holding = False
+            sim.set_stop(bool(self._stop))
+            self.get_logger().info(f'{self._hold_subs} subscribers of robot/joint_states: '
+                                   'insertion starts')
+        if self._stop is not None and not self._holding:
             sim.set_stop(self._stop)
             self._stop = None
         if self._tip_seen:
