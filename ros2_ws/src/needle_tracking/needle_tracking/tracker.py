@@ -499,10 +499,14 @@ class NeedleTracker:
             excess.append((float(filt[m].mean()) - far_mean) / scale if m.any() else 0.0)
         ring_excess = max(min(excess[0], excess[4]), min(excess[1], excess[5]),
                           min(excess[3], excess[7]))
-        # Comet tail: the reverberation echoes below the needle (rows r+2 .. 2.5r under the
-        # centroid, within 0.6r of its column), above the far background, relative as above.
-        tail = (dv_ > r + 2.0) & (dv_ < 2.5 * r) & (np.abs(du_) < 0.6 * r)
-        tail_excess = ((float(filt[tail].mean()) - far_mean) / scale) if tail.any() else 0.0
+        # Comet tail: the reverberation echoes below the needle (rows r+2 .. 3r under the
+        # centroid, within 0.7r of its column), above the same rows beside it (1.2r..2.2r off
+        # the column), relative to the needle's contrast.
+        rows = (dv_ > r + 2.0) & (dv_ < 3.0 * r)
+        tail = rows & (np.abs(du_) < 0.7 * r)
+        side = rows & (np.abs(du_) > 1.2 * r) & (np.abs(du_) < 2.2 * r)
+        tail_excess = ((float(filt[tail].mean()) - float(filt[side].mean())) / scale
+                       if tail.any() and side.any() else 0.0)
         return Detection(u=fu + u0, v=fv + v0, nucleus=(nu + u0, nv + v0), fill=fill,
                          contrast=contrast, threshold=thr, ring_excess=ring_excess,
                          tail_excess=tail_excess)
@@ -674,7 +678,9 @@ class NeedleTracker:
             # tail) for validate_after frames, e.g. clutter taken while the needle was out of
             # view, is checked against a global search and moved to a clearly better candidate.
             now = self.confidence(det, ssd_norm, shape=True)
-            self._weak = self._weak + 1 if now < cfg.reacquire_confidence else 0
+            # leaky count: a single needle-like frame does not clear a long unlike-needle run
+            self._weak = self._weak + 1 if now < cfg.reacquire_confidence \
+                else max(0, self._weak - 2)
             if self._weak >= cfg.validate_after:
                 self._weak = 0
                 alt, alt_conf = self._best_candidate(frame, None, None)
