@@ -136,8 +136,15 @@ def _run_dir(bag: Path) -> Path:
 
 
 def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75,
-                 geometry: Optional[dict[str, Any]] = None) -> list[Path]:
-    """Write the three PNGs of a run; return their paths."""
+                 geometry: Optional[dict[str, Any]] = None,
+                 origin_px: tuple[float, float] = (U0, V0),
+                 pixel_m: float = PIXEL_M) -> list[Path]:
+    """
+    Write the three PNGs of a run; return their paths.
+
+    ``origin_px`` is the pixel (u0, v0) of y = z = 0 and ``pixel_m`` the pixel size [m]
+    (docs/CONTRACT.md defaults), used to draw the tracked ROI into the frames.
+    """
     import matplotlib
 
     matplotlib.use('Agg')
@@ -194,7 +201,7 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
         ax.plot([tx * 1e3], [ty * 1e3], 'kx', ms=9, label='target')
     ax.set_xlabel('depth x [mm]')
     ax.set_ylabel('deflection y [mm]')
-    ax.set_title(f'tip trajectories ({len(flips)} rotations)')
+    ax.set_title(f'tip trajectories ({len(flips)} rotations; axes not to scale)')
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc='best')
     fig.tight_layout()
@@ -235,15 +242,18 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
         n = min(n_frames, len(images))
         pick = np.linspace(0, len(images) - 1, n).round().astype(int)
         fig, axes = plt.subplots(1, n, figsize=(2.6 * n, 2.6), squeeze=False)
+        t_first = images[0][0]
         for ax, i in zip(axes[0], pick):
             t, img = images[i]
             ax.imshow(img, cmap='gray', vmin=0, vmax=255)
-            title = f't {t:.1f} s'
+            ax.set_xlim(-0.5, img.shape[1] - 0.5)
+            ax.set_ylim(img.shape[0] - 0.5, -0.5)
+            title = f't {t - t_first:.1f} s'
             if tip.size:
                 j = int(np.argmin(np.abs(tip[:, 0] - t)))
                 if abs(tip[j, 0] - t) < 1e-3:
-                    u = U0 + tip[j, 2] / PIXEL_M
-                    v = V0 + tip[j, 3] / PIXEL_M
+                    u = origin_px[0] + tip[j, 2] / pixel_m
+                    v = origin_px[1] + tip[j, 3] / pixel_m
                     ax.add_patch(Rectangle((u - roi_size / 2, v - roi_size / 2), roi_size,
                                            roi_size, fill=False, ec='lime', lw=1.2))
                     ax.plot([u], [v], '+', color='lime', ms=8)
@@ -272,6 +282,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument('--out', type=Path, default=None, help='default: the run directory')
     ap.add_argument('--frames', type=int, default=6, help='ultrasound frames in the strip')
     ap.add_argument('--roi-size', type=int, default=75, help='tracker ROI side [px]')
+    ap.add_argument('--origin', type=float, nargs=2, metavar=('U0', 'V0'), default=(U0, V0),
+                    help='pixel of y = z = 0 (default: the contract 320 240)')
+    ap.add_argument('--pixel-size', type=float, default=PIXEL_M, help='pixel size [m]')
     ap.add_argument('--obstacle', type=float, nargs=3, metavar=('X', 'Y', 'R'), default=None)
     ap.add_argument('--desired', type=float, nargs=4, metavar='C', default=None,
                     help='desired path coefficients c0..c3 [m]')
@@ -286,7 +299,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.desired:
         geo['desired_path_coeffs'] = args.desired
     out = args.out if args.out is not None else _run_dir(args.bag)
-    for p in make_figures(args.bag, out, args.frames, args.roi_size, geo):
+    for p in make_figures(args.bag, out, args.frames, args.roi_size, geo,
+                          tuple(args.origin), args.pixel_size):
         print(p)
     return 0
 

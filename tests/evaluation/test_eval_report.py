@@ -111,7 +111,8 @@ def test_report_writes_nonempty_pngs(tmp_path, capsys):
         '/**:\n  ros__parameters:\n    target_m: [0.14, 0.0]\n'
         '    obstacle_center_m: [0.07, 0.0]\n    obstacle_radius_m: 0.002\n'
         '    desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]\n')
-    assert report.main([str(bag), '--frames', '4', '--roi-size', '31']) == 0
+    assert report.main([str(bag), '--frames', '4', '--roi-size', '31',
+                        '--origin', '80', '60']) == 0
     printed = capsys.readouterr().out.split()
     names = sorted(p.rsplit('/', 1)[-1] for p in printed)
     assert names == ['error.png', 'trajectories.png', 'us_strip.png']
