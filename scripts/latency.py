@@ -7,15 +7,23 @@ Usage::
     python scripts/latency.py runs/<timestamp>/bag [--tip-topic /tracking/tip]
         [--command-topic /mpc/command]
 
-Definitions (all times from the bag; the recorder stamps each message when it receives it):
+Definitions (all times from the bag; the recorder stamps each message with its wall-clock
+receive time, ``log_time``):
 
-- tip latency = receive time of a ``tracking/tip`` message - its header stamp (= the stamp of
-  the ultrasound frame it was computed from, per docs/CONTRACT.md);
-- decision latency = receive time of an ``mpc/command`` message - the frame stamp of the newest
-  tip estimate received before it.
+- frame -> tip = receive time of a ``tracking/tip`` - its header stamp (= the stamp of the
+  ultrasound frame it was computed from, docs/CONTRACT.md);
+- frame -> next decision = receive time of the first ``mpc/command`` received after that tip -
+  the frame stamp: what a frame waits until a decision that can have used it (includes the
+  wait for the nmpc timer, ``period_s``);
+- decision age = receive time of an ``mpc/command`` - the frame stamp of the newest tip
+  received before it (the freshest measurement the decision could have used).
 
-Both include the hop to the recorder.  They are meaningful only for runs at ``--rate 1``
-(stamps in wall-clock time); with sim time the script says so instead of printing numbers.
+Stamps in sim time (a ``--rate`` != 1 run, the bag has ``/clock``) are mapped to wall time
+through the recorded ``/clock`` messages (sim value -> receive time, interpolated), so the
+figures are wall-clock seconds; they are printed also in sim seconds (x the rate: how far the
+scenario advanced meanwhile).  Each figure includes the hop to the recorder; the mapping
+includes the hop of ``/clock`` to the recorder (about the same hop as to the us_sim node that
+stamps the frames).
 """
 
 from __future__ import annotations
@@ -42,16 +50,35 @@ def percentiles(values_s: Sequence[float]) -> Optional[dict[str, float]]:
             'p95': float(np.percentile(a, 95)), 'max': float(a.max())}
 
 
+def clock_map(reader: BagReader) -> Optional[tuple[np.ndarray, np.ndarray]]:
+    """Recorded /clock as (sim ns, receive ns) sorted by sim time, or None if absent."""
+    from rclpy.serialization import deserialize_message
+    from rosgraph_msgs.msg import Clock
+
+    if '/clock' not in reader.info.topics:
+        return None
+    sim, recv = [], []
+    for m in reader.messages(['/clock']):
+        c = deserialize_message(m.data, Clock).clock
+        sim.append(c.sec * 1_000_000_000 + c.nanosec)
+        recv.append(m.log_time_ns)
+    if len(sim) < 2:
+        return None
+    order = np.argsort(sim, kind='stable')
+    return np.asarray(sim, dtype=np.int64)[order], np.asarray(recv, dtype=np.int64)[order]
+
+
 def bag_latencies(bag: str, tip_topic: str = '/tracking/tip',
-                  command_topic: str = '/mpc/command') -> tuple[list[float], list[float], str]:
+                  command_topic: str = '/mpc/command') -> dict[str, object]:
     """
     Compute the latencies of a bag.
 
     Returns
     -------
-    tuple
-        ``(tip_latencies_s, decision_latencies_s, note)``; note is non-empty when the bag was
-        truncated or the stamps are not wall-clock time.
+    dict
+        ``tip_s``, ``next_decision_s``, ``decision_age_s`` (lists of wall-clock seconds),
+        ``rate`` (sim s per wall s, 1 without /clock), ``note`` (non-empty when the bag was
+        truncated or the stamps could not be mapped).
 
     """
     from geometry_msgs.msg import PointStamped
@@ -70,19 +97,43 @@ def bag_latencies(bag: str, tip_topic: str = '/tracking/tip',
         else:
             cmds_recv.append(m.log_time_ns)
     order = np.argsort(tips_recv, kind='stable')
-    tips_recv = [tips_recv[i] for i in order]
-    tips_stamp = [tips_stamp[i] for i in order]
-    tip_lat = [(r - s) * 1e-9 for r, s in zip(tips_recv, tips_stamp)]
+    # times relative to the first receive time (ns, exact integers) before going to float
+    base = min(tips_recv + cmds_recv) if tips_recv or cmds_recv else 0
+    recv = (np.asarray(tips_recv, dtype=np.int64) - base)[order].astype(float)
+    stamp = (np.asarray(tips_stamp, dtype=np.int64) - base)[order].astype(float)
+    rate = 1.0
+    cm = clock_map(reader)
+    if cm is not None and recv.size:
+        sim, wall = cm
+        s0 = int(sim[0])  # sim-time origin, for exact float math
+        stamp = (np.asarray(tips_stamp, dtype=np.int64)[order] - s0).astype(float)
+        sim, wall = sim - s0, wall - base
+        rate = float((sim[-1] - sim[0]) / max(wall[-1] - wall[0], 1))
+        sim, wall = sim.astype(float), wall.astype(float)
+        inside = (stamp >= sim[0]) & (stamp <= sim[-1])
+        if not inside.all():
+            notes.append(f'{int((~inside).sum())} tips stamped outside the recorded /clock '
+                         'span: left out')
+        recv, stamp = recv[inside], np.interp(stamp[inside], sim, wall)
+    tip_lat = list((recv - stamp) * 1e-9)
     if tip_lat and abs(float(np.median(tip_lat))) > 10.0:
-        notes.append('tip stamps are not wall-clock time (sim time?): run with --rate 1 '
-                     'to measure latency')
-        return [], [], '; '.join(notes)
-    dec_lat = []
-    for c in cmds_recv:
-        i = bisect.bisect_right(tips_recv, c) - 1
+        notes.append('tip stamps are neither wall-clock time nor mapped by a recorded /clock: '
+                     'no latency figures')
+        return {'tip_s': [], 'next_decision_s': [], 'decision_age_s': [], 'rate': rate,
+                'note': '; '.join(notes)}
+    cmds = np.sort(np.asarray(cmds_recv, dtype=np.int64) - base).astype(float)
+    nxt = []
+    for r, st in zip(recv, stamp):
+        j = int(np.searchsorted(cmds, r, side='right'))
+        if j < cmds.size:
+            nxt.append((cmds[j] - st) * 1e-9)
+    age = []
+    for c in cmds:
+        i = bisect.bisect_right(list(recv), c) - 1 if recv.size else -1
         if i >= 0:
-            dec_lat.append((c - tips_stamp[i]) * 1e-9)
-    return tip_lat, dec_lat, '; '.join(notes)
+            age.append((c - stamp[i]) * 1e-9)
+    return {'tip_s': tip_lat, 'next_decision_s': nxt, 'decision_age_s': age, 'rate': rate,
+            'note': '; '.join(notes)}
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -90,22 +141,49 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('bag')
     parser.add_argument('--tip-topic', default='/tracking/tip')
     parser.add_argument('--command-topic', default='/mpc/command')
+    parser.add_argument('--rates', action='store_true',
+                        help='also print the delivered message rates (per sim second)')
     args = parser.parse_args(argv)
     try:
-        tip, dec, note = bag_latencies(args.bag, args.tip_topic, args.command_topic)
+        res = bag_latencies(args.bag, args.tip_topic, args.command_topic)
     except BagError as exc:
         print(f'latency: {exc}', file=sys.stderr)
         return 2
-    if note:
-        print(note)
-    for label, values in (('frame stamp -> tip estimate', tip),
-                          ('frame stamp -> new decision', dec)):
-        p = percentiles(values)
+    if res['note']:
+        print(res['note'])
+    rate = float(res['rate'])
+    print(f'{args.bag}: sim/wall rate {rate:.2f}'
+          + (' (stamps mapped to wall time through /clock)' if rate != 1.0 else ''))
+    for label, key in (('frame stamp -> tip estimate', 'tip_s'),
+                       ('frame stamp -> next decision', 'next_decision_s'),
+                       ('decision age (newest tip)', 'decision_age_s')):
+        p = percentiles(res[key])
         if p is None:
             print(f'{label}: no samples')
-        else:
-            print(f"{label}: n {p['n']}, p50 {p['p50'] * 1e3:.1f} ms, "
-                  f"p95 {p['p95'] * 1e3:.1f} ms, max {p['max'] * 1e3:.1f} ms")
+            continue
+        line = (f"{label}: n {p['n']}, p50 {p['p50'] * 1e3:.1f} ms, "
+                f"p95 {p['p95'] * 1e3:.1f} ms, max {p['max'] * 1e3:.1f} ms wall")
+        if rate != 1.0:
+            line += (f" (sim: p50 {p['p50'] * rate * 1e3:.1f} ms, "
+                     f"p95 {p['p95'] * rate * 1e3:.1f} ms)")
+        print(line)
+    if args.rates:
+        reader = BagReader(args.bag)
+        cm = clock_map(reader)
+        if cm is not None:
+            span_s = (cm[0][-1] - cm[0][0]) * 1e-9
+        else:  # real time: the receive-time span of the joint states
+            t = [m.log_time_ns for m in reader.messages(['/robot/joint_states'])]
+            span_s = (max(t) - min(t)) * 1e-9 if len(t) > 1 else None
+        if span_s:
+            print(f'delivered rates over {span_s:.1f} s of '
+                  f"{'sim' if cm is not None else 'bag'} time (messages / s):")
+            for topic in ('/us/image_raw', '/us/image', '/tracking/tip', '/robot/joint_states',
+                          '/sim/tip_truth', '/sim/needle_shape', '/tracking/cutting_path',
+                          '/model/prediction', '/mpc/command'):
+                t = reader.info.topics.get(topic)
+                if t is not None:
+                    print(f'  {topic:24s} {t.count / span_s:7.1f}')
     return 0
 
 

@@ -275,12 +275,51 @@ def test_latency_figures_from_bag(tmp_path):
             writer.write(cmd_c, stamp + 50_000_000,
                          serialize_message(Float64MultiArray(data=[0.05])))
     writer.close()
-    tip_lat, dec_lat, note = bag_latencies(str(bag))
-    assert note == ''
-    assert len(tip_lat) == 20 and len(dec_lat) == 10
-    assert tip_lat == pytest.approx([0.02] * 20)
-    assert dec_lat == pytest.approx([0.05] * 10)
+    res = bag_latencies(str(bag))
+    assert res['note'] == '' and res['rate'] == 1.0
+    assert res['tip_s'] == pytest.approx([0.02] * 20)
+    # the first command after each tip: 30 ms later for even frames, 130 ms for odd ones (the
+    # next command comes with the next even frame), none after the last tip
+    assert res['next_decision_s'] == pytest.approx([0.05, 0.15] * 9 + [0.05])
+    assert res['decision_age_s'] == pytest.approx([0.05] * 10)
     out = subprocess.run([sys.executable, str(SCRIPTS / 'latency.py'), str(bag)],
                          capture_output=True, text=True, timeout=60)
     assert 'frame stamp -> tip estimate: n 20, p50 20.0 ms, p95 20.0 ms' in out.stdout
-    assert 'frame stamp -> new decision: n 10, p50 50.0 ms' in out.stdout
+    assert 'frame stamp -> next decision: n 19, p50 50.0 ms' in out.stdout
+    assert 'decision age (newest tip): n 10, p50 50.0 ms' in out.stdout
+
+
+def test_latency_in_sim_time_maps_stamps_through_clock(tmp_path):
+    """A 2x run: sim stamps -> wall through the recorded /clock; tips 20 ms (wall) late."""
+    from bagtools import type_definition
+    from latency import bag_latencies
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosgraph_msgs.msg import Clock
+
+    bag = tmp_path / 'bag'
+    writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns = {}
+    for topic, typ in (('/tracking/tip', 'geometry_msgs/msg/PointStamped'),
+                       ('/clock', 'rosgraph_msgs/msg/Clock')):
+        d = type_definition(typ)
+        conns[topic] = writer.add_connection(topic, typ, msgdef=d[0], rihs01=d[1])
+    t0 = 1_700_000_000 * 10**9
+    for k in range(300):  # /clock every 10 ms wall, sim time twice as fast, from sim 0
+        wall = t0 + k * 10_000_000
+        c = Clock()
+        c.clock.sec, c.clock.nanosec = divmod(2 * k * 10_000_000, 10**9)
+        writer.write(conns['/clock'], wall, serialize_message(c))
+    for k in range(1, 20):
+        sim = k * 250_000_000  # sim stamp; its wall time is t0 + sim / 2
+        tip = _tip(0)
+        tip.header.stamp.sec, tip.header.stamp.nanosec = divmod(sim, 10**9)
+        writer.write(conns['/tracking/tip'], t0 + sim // 2 + 20_000_000, serialize_message(tip))
+    writer.close()
+    res = bag_latencies(str(bag))
+    assert res['rate'] == pytest.approx(2.0)
+    assert res['tip_s'] == pytest.approx([0.02] * 19)
+    out = subprocess.run([sys.executable, str(SCRIPTS / 'latency.py'), str(bag)],
+                         capture_output=True, text=True, timeout=60)
+    assert ('frame stamp -> tip estimate: n 19, p50 20.0 ms, p95 20.0 ms, max 20.0 ms wall '
+            '(sim: p50 40.0 ms, p95 40.0 ms)') in out.stdout
