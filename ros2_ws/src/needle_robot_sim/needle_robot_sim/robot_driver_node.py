@@ -184,6 +184,9 @@ class RobotDriverNode(Node):
         stamp = ns_to_stamp(self._sim_ns)
         self._joint_pub.publish(joint_state_to_msg(sample, stamp))
         status = sim.status
+        if self._holding:
+            status = (f'waiting: {self._joint_pub.get_subscription_count()} of '
+                      f'{self._hold_subs} joint-state subscribers matched')
         t = self._sim_ns * 1e-9
         if status != self._last_status or t - self._last_status_pub >= 1.0:
             self._status_pub.publish(String(data=status))
