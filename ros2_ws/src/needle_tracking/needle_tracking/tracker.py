@@ -275,6 +275,12 @@ def susan_usan_area(binary: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return area * binary
 
 
+def _median_u8(values: np.ndarray) -> float:
+    """Median (lower) of non-negative integer values < 256 by histogram, O(n)."""
+    counts = np.bincount(values.ravel(), minlength=256)
+    return float(np.searchsorted(np.cumsum(counts), (values.size + 1) // 2))
+
+
 def ssd(a: np.ndarray, b: np.ndarray) -> float:
     """Sum of squared differences of two equal-shape patches, eq. (21)."""
     d = a.astype(np.float32) - b.astype(np.float32)
@@ -325,26 +331,51 @@ def fast_ssd_search(prev: np.ndarray, prev_center: tuple[int, int], cur: np.ndar
     tpl = tpl.astype(np.float32)
     energy = float(np.sum((tpl - tpl.mean()) ** 2)) + 1e-6
     h, w = cur.shape
-
-    def cost(d: tuple[int, int]) -> float:
-        u0, v0 = pu + d[0] - half, pv + d[1] - half
-        if u0 < 0 or v0 < 0 or u0 + template_size > w or v0 + template_size > h:
-            return math.inf
-        return ssd(tpl, cur[v0:v0 + template_size, u0:u0 + template_size])
-
-    best = (int(start[0]), int(start[1]))
-    best_cost = cost(best)
-    s = max(1, int(step))
+    # Every displacement the search can visit lies within +-reach of the start, so the SSD of
+    # all of them is computed at once (cv2.matchTemplate TM_SQDIFF, eq. (21)) and the search
+    # below only reads it: the same candidates and result as evaluating them one by one.
+    s0 = max(1, int(step))
+    reach = 0
+    s = s0
     while True:
-        offs = rng.integers(-s, s + 1, size=(points, 2))
-        for du, dv in offs:
-            cand = (best[0] + int(du), best[1] + int(dv))
-            c = cost(cand)
-            if c < best_cost:
-                best, best_cost = cand, c
+        reach += s
         if s == 1:
             break
         s //= 2
+    su, sv = int(start[0]), int(start[1])
+    ru0, rv0 = pu + su - half - reach, pv + sv - half - reach
+    ru1, rv1 = ru0 + template_size + 2 * reach, rv0 + template_size + 2 * reach
+    cu0, cv0 = max(ru0, 0), max(rv0, 0)
+    cu1, cv1 = min(ru1, w), min(rv1, h)
+    if cu1 - cu0 < template_size or cv1 - cv0 < template_size:
+        return (su, sv), math.inf
+    region = cur[cv0:cv1, cu0:cu1].astype(np.float32)
+    table = cv2.matchTemplate(region, tpl, cv2.TM_SQDIFF)
+
+    th, tw = table.shape
+    ou, ov = pu - half - cu0, pv - half - cv0  # table index of displacement (0, 0)
+
+    def cost(d: np.ndarray) -> np.ndarray:
+        iu, iv = d[:, 0] + ou, d[:, 1] + ov
+        ok = (iu >= 0) & (iv >= 0) & (iu < tw) & (iv < th)
+        out = np.full(d.shape[0], np.inf)
+        out[ok] = table[iv[ok], iu[ok]]
+        return out
+
+    best = np.array([su, sv])
+    best_cost = float(cost(best[None, :])[0])
+    s = s0
+    while True:
+        # ``points`` random neighbours within +-s of the current centre; keep the minimum.
+        cand = best[None, :] + rng.integers(-s, s + 1, size=(points, 2))
+        c = cost(cand)
+        j = int(np.argmin(c))
+        if c[j] < best_cost:
+            best, best_cost = cand[j], float(c[j])
+        if s == 1:
+            break
+        s //= 2
+    best = (int(best[0]), int(best[1]))
     return best, best_cost / energy
 
 
@@ -478,8 +509,8 @@ class NeedleTracker:
         bg = filt[bg_mask]
         if bg.size < 16:
             bg = filt.ravel()
-        bg_med = float(np.median(bg))
-        bg_sigma = 1.4826 * float(np.median(np.abs(bg.astype(np.float32) - bg_med)))
+        bg_med = _median_u8(bg)
+        bg_sigma = 1.4826 * _median_u8(np.abs(bg.astype(np.int16) - int(bg_med)))
         contrast = (inner - bg_med) / (bg_sigma + 1.0)
         # Shape: mean gray level of a ring 1.5r..1.9r around the centroid, in 45-degree sectors,
         # above the background beyond 2.5r, relative to the needle's own contrast.  An elongated
@@ -489,14 +520,13 @@ class NeedleTracker:
         rr2 = du_ ** 2 + dv_ ** 2
         ring = (rr2 >= (1.5 * r) ** 2) & (rr2 < (1.9 * r) ** 2)
         far = rr2 >= (2.5 * r) ** 2
-        far_mean = float(np.median(filt[far])) if far.any() else bg_med
+        far_mean = _median_u8(filt[far]) if far.any() else bg_med
         scale = max(inner - far_mean, 1.0)
         sector = (np.round(np.arctan2(dv_, du_) / (math.pi / 4.0)).astype(int)) % 8
         sector = np.broadcast_to(sector, (n, n))
-        excess = []
-        for k in range(8):
-            m = ring & (sector == k)
-            excess.append((float(filt[m].mean()) - far_mean) / scale if m.any() else 0.0)
+        cnt = np.bincount(sector[ring], minlength=8)
+        tot = np.bincount(sector[ring], weights=filt[ring].astype(np.float64), minlength=8)
+        excess = [(tot[k] / cnt[k] - far_mean) / scale if cnt[k] else 0.0 for k in range(8)]
         ring_excess = max(min(excess[0], excess[4]), min(excess[1], excess[5]),
                           min(excess[3], excess[7]))
         # Comet tail: the reverberation echoes below the needle (rows r+2 .. 3r under the
