@@ -19,11 +19,34 @@ from needle_mpc.problem import Problem
 from needle_mpc.solvers import AnnealingConfig, ExactSolver, SimulatedAnnealing
 
 
+def reachability() -> None:
+    """Scenario II from 5 mm, pure targeting: the exact optimum's target error per margin."""
+    model = MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
+    st = model.initial_state(0.005, 2e-4, None, 1)
+    print('scenario II, nominal model, from 5 mm, target_weight 1 (pure targeting), exact')
+    for u_max, grid in ((3, 1e-3), (4, 2e-3), (5, 4e-3)):
+        for margin in (0.75e-3, 1.0e-3, 1.25e-3):
+            pc, desired, ob = scenario('II', target_weight=1.0, obstacle_margin_m=margin,
+                                       u_max=u_max, grid_m=grid)
+            pb = Problem(model, st, pc, desired, ob)
+            sol = ExactSolver().solve(pb)
+            tips = pb.tips(pb.indices_of(sol.rotations_m))
+            print(f'U_max {u_max} grid {grid * 1e3:.0f} mm margin {margin * 1e3:.2f} mm: '
+                  f'target error {abs(tips[-1] - desired.target[1]) * 1e3:.2f} mm, '
+                  f'predicted clearance {ob.clearance_m(pb.depths_m, tips) * 1e3:.2f} mm, '
+                  f'flips {[round(r * 1e3) for r in sol.rotations_m]} mm')
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument('--quick', action='store_true', help='SA budget 1 s instead of 10 s')
     ap.add_argument('--evaluation', default='predict', choices=['predict', 'superposition'])
+    ap.add_argument('--reachability', action='store_true',
+                    help='only: best open-loop target error vs obstacle margin (nominal model)')
     args = ap.parse_args()
+    if args.reachability:
+        reachability()
+        return
     budget = 1.0 if args.quick else 10.0
     model = MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
     problems = []
