@@ -79,6 +79,11 @@ class TrackerNode(Node):
                                'largest plausible centroid motion (px per frame)'),
             blank_std=fparam('blank_std', 2.0, 0.0, 254.0,
                              'gray-level std below which a ROI or frame is blank'),
+            validate_after=iparam('validate_after', 10, 0, 10000,
+                                  'frames unlike a needle before a track check (0 = off)'),
+            reacquire_tail=bool(self.declare_parameter('reacquire_tail', True,
+                                ParameterDescriptor(
+                description='re-acquire only blobs with a comet tail below them')).value),
             seed=iparam('seed', 0, 0, 2**31 - 1, 'seed of the fast SSD search'),
         )
         self._geometry = ImageGeometry(
