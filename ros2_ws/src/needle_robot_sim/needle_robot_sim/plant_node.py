@@ -25,6 +25,8 @@ from needle_model.ros_common import (
 from needle_robot_sim.conversions import joint_positions_from_msg, point_msg, shape_to_msg
 from needle_robot_sim.plant import Plant, PlantConfig
 
+MAX_FUTURE_NS = 1_000_000_000  # joint states stamped further ahead of the clock are rejected
+
 
 class PlantNode(Node):
 
@@ -87,8 +89,20 @@ class PlantNode(Node):
             self._rejector.reject('robot/joint_states',
                                   f'insertion {ins} m outside [0, {length}]')
             return
-        self._queue.append((stamp_to_ns(msg.header.stamp), ins,
-                            pos.get('rotation', self._rotation)))
+        t_ns = stamp_to_ns(msg.header.stamp)
+        now_ns = self.get_clock().now().nanoseconds
+        if t_ns > now_ns + MAX_FUTURE_NS:
+            # a stamp from the future would freeze the plant until the clock caught up
+            self._rejector.reject('robot/joint_states',
+                                  f'stamp {t_ns * 1e-9:.3f} s is more than '
+                                  f'{MAX_FUTURE_NS * 1e-9:.1f} s ahead of the clock')
+            return
+        last = self._queue[-1][0] if self._queue else self._last_ns
+        if last is not None and t_ns <= last:
+            self._rejector.reject('robot/joint_states',
+                                  f'stamp {t_ns * 1e-9:.3f} s not after the previous one')
+            return
+        self._queue.append((t_ns, ins, pos.get('rotation', self._rotation)))
         self._rotation = pos.get('rotation', self._rotation)
 
     def _on_timer(self) -> None:

@@ -1,0 +1,244 @@
+"""
+Fuzz every node's subscriptions with random and malformed messages.
+
+For a bounded number of messages per topic, then check that the node is alive (no callback
+raised) and still produces correct output on good data.
+"""
+
+import array
+import math
+from typing import Callable
+
+from fuzz import random_message
+from geometry_msgs.msg import PointStamped, PoseArray
+from helpers import spin_until, wait_for_subscribers
+import numpy as np
+import pytest
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Bool, Float64MultiArray
+
+FUZZ_MESSAGES_PER_TOPIC = 60
+
+
+def _joints(insertion: float = 0.03, rotation: float = 0.0) -> JointState:
+    msg = JointState()
+    msg.name = ['insertion', 'rotation', 'probe']
+    msg.position = [insertion, rotation, insertion - 1e-3]
+    msg.velocity = [0.002, 0.0, 0.002]
+    return msg
+
+
+def _fuzz(node: object, probe: object, executor: object, seed: int) -> int:
+    """Publish random messages on every topic the node subscribes to; return how many."""
+    rng = np.random.default_rng(seed)
+    pubs = []
+    for sub in node.subscriptions:
+        qos = QoSProfile(depth=100, reliability=sub.qos_profile.reliability,
+                         durability=sub.qos_profile.durability)
+        pub = probe.create_publisher(sub.msg_type, sub.topic_name, qos)
+        pubs.append((pub, sub.msg_type))
+    for pub, _ in pubs:
+        assert wait_for_subscribers(executor, pub)
+    sent = 0
+    for _ in range(FUZZ_MESSAGES_PER_TOPIC):
+        for pub, cls in pubs:
+            pub.publish(random_message(cls, rng))
+            sent += 1
+        executor.spin_once(timeout_sec=0.0)
+    # let every queued message be delivered (any exception in a callback propagates here)
+    spin_until(executor, lambda: False, timeout=1.0)
+    for pub, _ in pubs:
+        probe.destroy_publisher(pub)
+    return sent
+
+
+def _make(kind: str, ctx: object) -> object:
+    from rclpy.parameter import Parameter
+
+    if kind == 'predictor':
+        from needle_model.predictor_node import PredictorNode
+        return PredictorNode(context=ctx, parameter_overrides=[Parameter('rate_hz', value=20.0)])
+    if kind == 'us_ingest':
+        from needle_tracking.us_ingest_node import UsIngestNode
+        return UsIngestNode(context=ctx)
+    if kind == 'tracker':
+        from needle_tracking.tracker_node import TrackerNode
+        return TrackerNode(context=ctx)
+    if kind == 'nmpc':
+        from needle_mpc.nmpc_node import NmpcNode
+        return NmpcNode(context=ctx, parameter_overrides=[Parameter('period_s', value=0.2)])
+    if kind == 'robot_driver':
+        from needle_robot_sim.robot_driver_node import RobotDriverNode
+        return RobotDriverNode(context=ctx)
+    if kind == 'plant':
+        from needle_robot_sim.plant_node import PlantNode
+        return PlantNode(context=ctx)
+    if kind == 'us_sim':
+        from needle_robot_sim.us_sim_node import UsSimNode
+        return UsSimNode(context=ctx)
+    raise ValueError(kind)
+
+
+def _check_predictor(node: object, probe: object, ex: object) -> None:
+    from needle_model.mechanics import MechanicsModel
+    from needle_model.ros_common import STATE_QOS
+    got: list = []
+    probe.create_subscription(PoseArray, 'model/prediction', got.append, 10)
+    pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    plan = probe.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
+    assert wait_for_subscribers(ex, pub) and wait_for_subscribers(ex, plan)
+    node._tip = None  # fuzzed tips may be valid-looking; restart from a fresh insertion
+    node._path = None
+    plan.publish(Float64MultiArray(data=[0.06]))
+    pub.publish(_joints(0.0, 0.0))
+    assert spin_until(ex, lambda: node._plan == [0.06] and node._joints is not None
+                      and node._joints['insertion'][0] == 0.0, timeout=10.0)
+    n0 = len(got)
+    assert spin_until(ex, lambda: len(got) > n0 + 1, timeout=10.0)
+    ys = np.array([p.position.y for p in got[-1].poses])
+    xs = np.array([p.position.x for p in got[-1].poses])
+    if node._tip is None:
+        ref = MechanicsModel().predict(None, 0.14, 0.002, [0.06])
+        np.testing.assert_allclose(ys, np.interp(xs, ref.depth_m, ref.tip_m), atol=1e-12)
+    assert np.all(np.isfinite(ys))
+
+
+def _check_us_ingest(node: object, probe: object, ex: object) -> None:
+    from needle_model.ros_common import SENSOR_QOS
+    got: list = []
+    probe.create_subscription(Image, 'us/image', got.append, SENSOR_QOS)
+    pub = probe.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
+    assert wait_for_subscribers(ex, pub)
+    img = Image(width=64, height=48, encoding='mono8', step=64)
+    pixels = np.arange(64 * 48, dtype=np.uint8)
+    img.data = array.array('B', pixels.tobytes())
+    img.header.stamp.sec = 1234
+
+    def delivered() -> bool:
+        pub.publish(img)
+        return any(m.header.stamp.sec == 1234 for m in got)
+    assert spin_until(ex, delivered, timeout=10.0)
+    out = [m for m in got if m.header.stamp.sec == 1234][-1]
+    assert out.encoding == 'mono8' and (out.width, out.height) == (64, 48)
+    assert np.array_equal(np.frombuffer(out.data, np.uint8), pixels)
+
+
+def _check_tracker(node: object, probe: object, ex: object) -> None:
+    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
+    got: list = []
+    probe.create_subscription(PointStamped, 'tracking/tip', got.append, SENSOR_QOS)
+    img_pub = probe.create_publisher(Image, 'us/image', SENSOR_QOS)
+    js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    assert wait_for_subscribers(ex, img_pub) and wait_for_subscribers(ex, js_pub)
+    seq = SyntheticSequence(SyntheticConfig(), seed=3)
+    errors = []
+    for k in range(25):
+        frame, truth = seq.frame(k)
+        js = _joints(0.02 + 1e-4 * k)
+        js.header.stamp.sec = 500 + k
+        js_pub.publish(js)
+        img = Image(width=frame.shape[1], height=frame.shape[0], encoding='mono8',
+                    step=frame.shape[1])
+        img.data = array.array('B', frame.tobytes())
+        img.header.stamp.sec = 500 + k
+        n0 = len(got)
+        img_pub.publish(img)
+        spin_until(ex, lambda n0=n0: len(got) > n0, timeout=2.0)
+        if len(got) > n0 and truth is not None and got[-1].header.stamp.sec == 500 + k:
+            u = node._geometry.origin_u + got[-1].point.y / node._geometry.pixel_size_m
+            v = node._geometry.origin_v + got[-1].point.z / node._geometry.pixel_size_m
+            errors.append(math.hypot(u - truth[0], v - truth[1]))
+    # after the fuzz the track may first have to be (re)acquired: most good frames give tips
+    assert len(errors) >= 15, len(errors)
+    assert np.median(errors) < 2.0, errors
+
+
+def _check_nmpc(node: object, probe: object, ex: object) -> None:
+    from needle_model.conversions import path_to_pose_array
+    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    got: list = []
+    probe.create_subscription(Float64MultiArray, 'mpc/command', got.append, STATE_QOS)
+    tip_pub = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
+    js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    cp_pub = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
+    for p in (tip_pub, js_pub, cp_pub):
+        assert wait_for_subscribers(ex, p)
+    xs = np.linspace(0, 0.03, 31)
+    n0 = len(got)
+
+    def fed() -> bool:
+        js_pub.publish(_joints(0.03))
+        tip = PointStamped()
+        tip.point.x, tip.point.y = 0.03, 1.5e-3
+        tip_pub.publish(tip)
+        cp_pub.publish(path_to_pose_array(xs, 1.5e-3 * (xs / 0.03) ** 2, 'tissue',
+                                          probe.get_clock().now().to_msg()))
+        return len(got) > n0 + 1
+    assert spin_until(ex, fed, timeout=30.0)
+    plan = list(got[-1].data)
+    assert all(math.isfinite(v) for v in plan) and plan == sorted(plan)
+    assert all(0.03 < v <= 0.14 for v in plan)
+
+
+def _check_robot_driver(node: object, probe: object, ex: object) -> None:
+    from needle_model.ros_common import STATE_QOS
+    got: list = []
+    probe.create_subscription(JointState, 'robot/joint_states', got.append, STATE_QOS)
+    stop = probe.create_publisher(Bool, 'robot/stop', STATE_QOS)
+    assert wait_for_subscribers(ex, stop)
+    stop.publish(Bool(data=False))
+    assert spin_until(ex, lambda: len(got) > 10, timeout=10.0)
+    for m in got[-10:]:
+        assert all(math.isfinite(v) for v in m.position)
+        ins = m.position[list(m.name).index('insertion')]
+        assert 0.0 <= ins <= 0.2
+
+
+def _check_plant(node: object, probe: object, ex: object) -> None:
+    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    got: list = []
+    probe.create_subscription(PointStamped, 'sim/tip_truth', got.append, SENSOR_QOS)
+    js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    assert wait_for_subscribers(ex, js)
+    d = [0.0]
+
+    def fed() -> bool:
+        d[0] += 1e-4
+        msg = _joints(d[0])
+        msg.header.stamp = node.get_clock().now().to_msg()
+        js.publish(msg)
+        return len(got) > 3
+    assert spin_until(ex, fed, timeout=10.0)
+    assert all(math.isfinite(m.point.y) for m in got[-3:])
+
+
+def _check_us_sim(node: object, probe: object, ex: object) -> None:
+    from needle_model.ros_common import SENSOR_QOS
+    got: list = []
+    probe.create_subscription(Image, 'us/image_raw', got.append, SENSOR_QOS)
+    assert spin_until(ex, lambda: len(got) > 2, timeout=10.0)
+    img = got[-1]
+    assert img.width * img.height == len(img.data) and img.encoding == 'mono8'
+
+
+CHECKS: dict[str, Callable] = {
+    'predictor': _check_predictor, 'us_ingest': _check_us_ingest, 'tracker': _check_tracker,
+    'nmpc': _check_nmpc, 'robot_driver': _check_robot_driver, 'plant': _check_plant,
+    'us_sim': _check_us_sim,
+}
+
+
+@pytest.mark.parametrize('kind', list(CHECKS))
+def test_node_survives_fuzz_and_still_works(kind: str, ros_context: object,
+                                            executor: object) -> None:
+    import rclpy
+
+    node = _make(kind, ros_context)
+    probe = rclpy.create_node(f'fuzz_probe_{kind}', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    sent = _fuzz(node, probe, executor, seed=hash(kind) % 1000)
+    assert sent >= FUZZ_MESSAGES_PER_TOPIC * len(list(node.subscriptions))
+    CHECKS[kind](node, probe, executor)
