@@ -44,6 +44,7 @@ import argparse
 from dataclasses import dataclass, field
 import json
 import math
+from pathlib import Path
 import sys
 import time
 from typing import Optional
@@ -134,10 +135,12 @@ class SimResult:
 
     Arrays: ``true_m`` (N, 3) columns t [s], depth x [m], true tip y [m] every tick;
     ``tracked_m`` (M, 4) t, probe x, tracked y, true y at the probe plane [m];
-    ``frames`` (t, image, roi) kept for figures.  ``lost_frames`` counts frames without a tip
-    once the needle was in view; ``lost_episodes`` the lost-track episodes (status 'lost');
-    ``halts`` the robot's halts (watchdog); ``completed`` whether the insertion reached its
-    depth before ``max_time_s``.
+    ``frames`` (t, probe x, image, roi, ok, (u, v), truth) kept for figures; ``joints_m``
+    (N, 4) t, insertion, rotation, probe; ``tips_m`` (M, 4) t, x, y, z published tips;
+    ``predictions`` [(t, depths, tips)] per solve; ``commands`` [(t delivered, plan)].
+    ``lost_frames`` counts frames without a tip once the needle was in view;
+    ``lost_episodes`` the lost-track episodes (status 'lost'); ``halts`` the robot's halts
+    (watchdog); ``completed`` whether the insertion reached its depth before ``max_time_s``.
     """
 
     scenario: str
@@ -164,6 +167,10 @@ class SimResult:
     true_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     tracked_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     frames: list = field(default_factory=list)
+    joints_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    tips_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    predictions: list = field(default_factory=list)
+    commands: list = field(default_factory=list)
 
     def summary(self) -> dict:
         """JSON-ready scalars (mm for lengths)."""
@@ -311,9 +318,15 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
                            executed_flips_m=tuple(c_executed))
         res = ctrl.step(meas)
         solve_s.append(res.wall_s)
+        if res.predicted_depth_m.size:
+            predictions.append((t_now, res.predicted_depth_m.copy(), res.predicted_tip_m.copy()))
         pending_plans.append((t_now + t_max, res.plan_m))
         plans += 1
 
+    predictions: list = []
+    commands: list = []
+    joint_rows: list[tuple[float, float, float, float]] = []
+    tip_rows: list[tuple[float, float, float, float]] = []
     true_rows = [(0.0, 0.0, 0.0)]
     tracked_rows: list[tuple[float, float, float, float]] = []
     frames: list = []
@@ -342,7 +355,9 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
         pending_plans = [(td, p) for td, p in pending_plans if td > t + 1e-9]
         for p in due:
             late += len(robot.set_plan(p))
+            commands.append((t, p))
         s = robot.step(dt)
+        joint_rows.append((t, s.insertion, s.rotation, s.probe))
         if robot.halted and not was_halted:
             halts += 1
         was_halted = robot.halted
@@ -366,7 +381,8 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
                 n_frames += 1
                 seen_needle = seen_needle or fr.truth is not None
                 if res.ok:
-                    x, y, _ = geom.to_tissue(res.u, res.v, s.probe)
+                    x, y, z = geom.to_tissue(res.u, res.v, s.probe)
+                    tip_rows.append((t, x, y, z))
                     c_tip = (x, y)
                     robot.note_tracking()
                     path.add(x, y)
@@ -409,7 +425,83 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
         lost_frames=lost_frames, lost_episodes=lost_episodes, frames_total=n_frames,
         halts=halts, completed=robot.status.startswith('done'), sim_time_s=t,
         wall_s=time.perf_counter() - wall0, solve_s=solve_s,
-        true_m=true_m, tracked_m=tracked_m, frames=frames)
+        true_m=true_m, tracked_m=tracked_m, frames=frames,
+        joints_m=np.array(joint_rows).reshape(-1, 4), tips_m=np.array(tip_rows).reshape(-1, 4),
+        predictions=predictions, commands=commands)
+
+
+def write_bag(result: SimResult, bag_dir: Path, scenario_file: Optional[Path] = None) -> Path:
+    """
+    Write an in-process run as a rosbag2 MCAP bag of the contract topics (for report.py).
+
+    Stamps and log times are the run's simulated time [s].  Topics: ``/robot/joint_states``,
+    ``/sim/tip_truth``, ``/tracking/tip``, ``/model/prediction``, ``/mpc/command`` and, for the
+    recorded frames (``SimConfig.record_frames``), ``/us/image`` and ``/sim/us_truth``.  The
+    scenario's ``/**`` parameters go to ``params.yaml`` beside the bag directory.
+    """
+    import array
+
+    from bagtools import type_definition
+    from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray
+    from rclpy.serialization import serialize_message
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from sensor_msgs.msg import Image, JointState
+    from std_msgs.msg import Float64MultiArray
+    import yaml
+
+    def stamp(msg: object, t: float, frame: str) -> object:
+        msg.header.stamp.sec = int(t)
+        msg.header.stamp.nanosec = int(round((t - int(t)) * 1e9)) % 1_000_000_000
+        msg.header.frame_id = frame
+        return msg
+
+    topics = {'/robot/joint_states': 'sensor_msgs/msg/JointState',
+              '/sim/tip_truth': 'geometry_msgs/msg/PointStamped',
+              '/tracking/tip': 'geometry_msgs/msg/PointStamped',
+              '/sim/us_truth': 'geometry_msgs/msg/PointStamped',
+              '/model/prediction': 'geometry_msgs/msg/PoseArray',
+              '/mpc/command': 'std_msgs/msg/Float64MultiArray',
+              '/us/image': 'sensor_msgs/msg/Image'}
+    events: list[tuple[float, str, object]] = []
+    for t, ins, rot, probe in result.joints_m[::2]:
+        events.append((t, '/robot/joint_states', stamp(JointState(
+            name=['insertion', 'rotation', 'probe'], position=[ins, rot, probe]), t, 'tissue')))
+    for t, x, y in result.true_m[::5]:
+        events.append((t, '/sim/tip_truth', stamp(PointStamped(point=Point(x=x, y=y)), t,
+                                                  'tissue')))
+    for t, x, y, z in result.tips_m:
+        events.append((t, '/tracking/tip', stamp(PointStamped(point=Point(x=x, y=y, z=z)), t,
+                                                 'tissue')))
+    for t, depths, tips in result.predictions:
+        msg = PoseArray(poses=[Pose() for _ in depths[::4]])
+        for pose, d, y in zip(msg.poses, depths[::4], tips[::4]):
+            pose.position.x, pose.position.y = float(d), float(y)
+        events.append((t, '/model/prediction', stamp(msg, t, 'tissue')))
+    for t, plan in result.commands:
+        events.append((t, '/mpc/command', Float64MultiArray(data=[float(r) for r in plan])))
+    for t, _probe, img, _roi, _ok, _uv, truth in result.frames:
+        msg = Image(height=img.shape[0], width=img.shape[1], encoding='mono8', step=img.shape[1])
+        msg.data = array.array('B', img.tobytes())
+        events.append((t, '/us/image', stamp(msg, t, 'us_probe')))
+        u, v = truth if truth is not None else (math.nan, math.nan)
+        events.append((t, '/sim/us_truth', stamp(PointStamped(point=Point(x=u, y=v)), t,
+                                                 'us_probe_px')))
+    events.sort(key=lambda e: e[0])
+    bag_dir = Path(bag_dir)
+    writer = Writer(bag_dir, version=8, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    conns = {}
+    for topic, typ in topics.items():
+        msgdef, digest = type_definition(typ)
+        conns[topic] = writer.add_connection(topic, typ, msgdef=msgdef, rihs01=digest)
+    for t, topic, msg in events:
+        writer.write(conns[topic], int(round(t * 1e9)), serialize_message(msg))
+    writer.close()
+    if scenario_file is not None and scenario_file.is_file():
+        doc = yaml.safe_load(scenario_file.read_text()) or {}
+        common = {'/**': doc.get('/**', {})}
+        (bag_dir.parent / 'params.yaml').write_text(yaml.safe_dump(common))
+    return bag_dir
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -421,16 +513,25 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument('--depth', type=float, default=0.14, help='insertion depth [m]')
     ap.add_argument('--period', type=float, default=None, help='controller period [s]')
     ap.add_argument('--t-max', type=float, default=None, help='solve offset t_max [s]')
+    ap.add_argument('--bag', type=Path, default=None,
+                    help='write the run as an MCAP bag here (for scripts/report.py)')
+    ap.add_argument('--bag-frame-every', type=int, default=10,
+                    help='record every k-th ultrasound frame into the bag')
     args = ap.parse_args(argv)
     cfg = SimConfig(frame_rate_hz=args.frame_rate, max_depth_m=args.depth,
-                    period_s=args.period, t_max_s=args.t_max)
+                    period_s=args.period, t_max_s=args.t_max,
+                    record_frames=args.bag_frame_every if args.bag else 0)
     res = run_insertion(args.scenario, args.controller, args.seed, cfg)
     print(json.dumps(res.summary(), indent=1))
+    if args.bag is not None:
+        root = Path(__file__).resolve().parents[1]
+        write_bag(res, args.bag, root / 'config' / 'scenarios' / f'{args.scenario}.yaml')
+        print(f'wrote {args.bag}')
     return 0
 
 
 __all__ = ['CONTROLLERS', 'KinematicPredictor', 'make_controller', 'run_insertion',
-           'SimConfig', 'SimResult']
+           'SimConfig', 'SimResult', 'write_bag']
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -1,18 +1,20 @@
 """scripts/sim_loop.py: determinism, a short full-loop insertion, the kinematic wrapper."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
-from sim_loop import KinematicPredictor, run_insertion, SimConfig
+import report
+from sim_loop import KinematicPredictor, run_insertion, SimConfig, write_bag
 
 from needle_model.kinematic import KinematicModel
 
 FAST = dict(frame_rate_hz=10.0, joint_dt_s=0.02, robot_rate_hz=500.0, period_s=1.0)
 
 
-def test_same_seed_same_run_and_other_seed_differs():
-    cfg = SimConfig(max_depth_m=0.012, **FAST)
+def test_same_seed_same_run_and_other_seed_differs(tmp_path):
+    cfg = SimConfig(max_depth_m=0.012, record_frames=10, **FAST)
     a = run_insertion('straight', 'nmpc', seed=3, config=cfg)
     b = run_insertion('straight', 'nmpc', seed=3, config=cfg)
     c = run_insertion('straight', 'nmpc', seed=4, config=cfg)
@@ -23,6 +25,15 @@ def test_same_seed_same_run_and_other_seed_differs():
     assert a.final_error_m == b.final_error_m
     # another seed: another plant (parameter factors) and other speckle
     assert not np.array_equal(a.true_m[:, 2], c.true_m[:, 2])
+    # the run as a bag of contract topics, read back by report.py
+    scen = Path(__file__).resolve().parents[2] / 'config' / 'scenarios' / 'straight.yaml'
+    bag = write_bag(a, tmp_path / 'bag', scen)
+    run = report.load_run(bag)
+    assert run['tip'].shape[0] == a.tips_m.shape[0] > 0
+    assert len(run['images']) == len(a.frames) > 0
+    assert len(run['predictions']) == len(a.predictions)
+    assert report.scenario_geometry(bag)['desired_path_coeffs'] == [0.0, 0.0, 0.0, 0.0]
+    assert len(report.make_figures(bag, tmp_path / 'fig', n_frames=3)) == 3
 
 
 def test_short_insertion_tracker_in_the_loop_steers_better_than_none():
