@@ -53,7 +53,8 @@ def main() -> int:
     counter = iter(range(10 ** 6))
 
     def cold() -> object:
-        model._transitions_cached.cache_clear()  # a new grid: step maps assembled anew
+        model._transitions_cached.cache_clear()  # nothing cached: step maps assembled anew
+        model._abs_maps.clear()
         return model.predict(None, depth, speed, rot)
     t_cold, pred = timed(cold, args.repeat)
     t_warm, pred_w = timed(lambda: model.predict(None, depth, speed, rot), args.repeat)
@@ -68,6 +69,7 @@ def main() -> int:
     fresh = MechanicsModel()
     def batch_cold() -> object:
         fresh._transitions_cached.cache_clear()
+        fresh._abs_maps.clear()
         return fresh.predict_batch(None, depth, speed, schedules)
     t_batch_cold, (_, tips) = timed(batch_cold, 3)
     fresh.predict_batch(None, depth, speed, schedules)
@@ -81,16 +83,16 @@ def main() -> int:
     print(f'needle model benchmark: 140 mm at 2 mm/s, 4 modes, {steps} depth steps')
     print(f'  reference (straightforward) one prediction : {t_ref * 1e3:9.2f} ms')
     print(f'  model construction (once per parameters)   : {t_build * 1e3:9.2f} ms')
-    print(f'  fast, one prediction, cold (new grid)      : {t_cold * 1e3:9.2f} ms'
+    print(f'  fast, one prediction, nothing cached       : {t_cold * 1e3:9.2f} ms'
           f'   ({t_ref / t_cold:5.0f}x faster)')
     print(f'  fast, one prediction, same grid (cached)   : {t_warm * 1e3:9.2f} ms'
           f'   ({t_ref / t_warm:5.0f}x faster)')
     print(f'  fast, one prediction, new re-init at 30 mm : {t_new_state * 1e3:9.2f} ms'
-          '   (measured state, new grid)')
+          '   (a new measured state each time; maps of the shared grid cached)')
     print(f'  max |fast - reference| tip difference      : {diff * 1e3:.2e} mm')
     print(f'  reference, {args.batch} candidates (extrapolated from {n_ref_batch}) : '
           f'{t_ref_batch:8.2f} s')
-    print(f'  fast batch of {args.batch}, cold (new grid)   : {t_batch_cold * 1e3:9.2f} ms'
+    print(f'  fast batch of {args.batch}, nothing cached  : {t_batch_cold * 1e3:9.2f} ms'
           f'   ({t_ref_batch / t_batch_cold:5.0f}x faster)')
     print(f'  fast batch of {args.batch}, cached grid       : {t_batch * 1e3:9.2f} ms'
           f'   ({t_ref_batch / t_batch:5.0f}x faster)')

@@ -195,6 +195,8 @@ class MechanicsModel:
         self.params = params if params is not None else NeedleParams()
         self.options = options if options is not None else ModelOptions()
         self.modes = ModeSet(self.options.n_modes, self.params.length_m)
+        self._abs_nodes: Optional[np.ndarray] = None
+        self._abs_maps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         self._precompute()
 
     # ------------------------------------------------------------------ assembly
@@ -255,29 +257,40 @@ class MechanicsModel:
             return np.ones_like(d)
         return np.clip(d / self.params.bevel_length_m, 0.0, 1.0)
 
-    def grid(self, depth_start_m: float, depth_end_m: float) -> np.ndarray:
+    @property
+    def absolute_nodes(self) -> np.ndarray:
         """
-        Depth nodes from start to end: ``step_m`` apart, finer near the entry.
+        The fixed depth grid from the entry to the needle length: ``step_m`` apart, finer first.
 
         While the bevel enters the tissue the forces build up over a few millimetres and the
         damping acts on a short inserted length, so the first six bevel lengths are resolved
-        with steps of step_m/8 (up to two bevel lengths) and step_m/2 (up to six).
+        with steps of step_m/8 (up to two bevel lengths) and step_m/2 (up to six).  Every
+        prediction uses these nodes (plus its own start and end), so the step maps of all
+        predictions at one speed are computed once and shared.
         """
-        h = self.options.step_m
-        lb = self.params.bevel_length_m
-        edges = [(2.0 * lb, h / 8.0), (6.0 * lb, h / 2.0), (math.inf, h)]
-        nodes = [depth_start_m]
-        d = depth_start_m
-        for edge, step in edges:
-            stop = min(edge, depth_end_m)
-            if stop <= d + 1e-12:
-                continue
-            k = max(1, int(math.ceil((stop - d) / step - 1e-9)))
-            nodes.extend(d + (stop - d) * np.arange(1, k + 1) / k)
-            d = stop
-            if d >= depth_end_m:
-                break
-        return np.asarray(nodes)
+        if self._abs_nodes is None:
+            h = self.options.step_m
+            lb = self.params.bevel_length_m
+            ell = self.params.length_m
+            edges = [(min(2.0 * lb, ell), h / 8.0), (min(6.0 * lb, ell), h / 2.0), (ell, h)]
+            nodes = [0.0]
+            d = 0.0
+            for edge, step in edges:
+                if edge <= d + 1e-12:
+                    continue
+                k = max(1, int(math.ceil((edge - d) / step - 1e-9)))
+                nodes.extend(d + (edge - d) * np.arange(1, k + 1) / k)
+                d = edge
+            self._abs_nodes = np.asarray(nodes)
+            self._abs_nodes.setflags(write=False)
+        return self._abs_nodes
+
+    def grid(self, depth_start_m: float, depth_end_m: float) -> np.ndarray:
+        """Depth nodes of a prediction: start, the absolute nodes strictly between, end."""
+        a = self.absolute_nodes
+        tol = 1e-9 * self.options.step_m
+        inner = a[(a > depth_start_m + tol) & (a < depth_end_m - tol)]
+        return np.concatenate([[depth_start_m], inner, [depth_end_m]])
 
     @property
     def dim(self) -> int:
@@ -285,14 +298,59 @@ class MechanicsModel:
 
     def transitions(self, depths: np.ndarray, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
         """
-        Step maps of the augmented state for a depth grid (cached per grid and speed).
+        Step maps of the augmented state for a depth grid.
+
+        Steps between consecutive absolute nodes come from one cached assembly per speed; only
+        a partial first or last step (a start or end between nodes) is assembled anew.
 
         Returns
         -------
         Phi : (N, D, D) and Gam : (N, D): z[k+1] = Phi[k] z[k] + Gam[k] * sign[k].
+
         """
+        a = self.absolute_nodes
+        idx = np.searchsorted(a, depths)
+        idx_c = np.clip(idx, 0, a.size - 1)
+        on = np.abs(a[idx_c] - depths) <= 1e-12
+        step_on = on[:-1] & on[1:] & (idx_c[1:] == idx_c[:-1] + 1)
+        if np.all(step_on):
+            Phi_a, Gam_a = self._absolute_maps(float(speed_mps))
+            return Phi_a[idx_c[0]: idx_c[-1]], Gam_a[idx_c[0]: idx_c[-1]]
+        if not np.any(step_on):
+            return self._maps_for(depths, speed_mps)
+        Phi_a, Gam_a = self._absolute_maps(float(speed_mps))
+        parts_phi, parts_gam = [], []
+        k = 0
+        n_steps = depths.size - 1
+        while k < n_steps:
+            if step_on[k]:
+                j = k
+                while j < n_steps and step_on[j]:
+                    j += 1
+                parts_phi.append(Phi_a[idx_c[k]: idx_c[j]])
+                parts_gam.append(Gam_a[idx_c[k]: idx_c[j]])
+                k = j
+            else:
+                ph, ga = self._maps_for(depths[k: k + 2], speed_mps)
+                parts_phi.append(ph)
+                parts_gam.append(ga)
+                k += 1
+        return np.concatenate(parts_phi), np.concatenate(parts_gam)
+
+    def _absolute_maps(self, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
+        maps = self._abs_maps.get(speed_mps)
+        if maps is None:
+            nodes = self.absolute_nodes
+            key = (0.0, float(nodes[-1]), nodes.size, speed_mps)
+            maps = self._transitions_cached.__wrapped__(self, key, nodes.tobytes())
+            if len(self._abs_maps) >= 8:
+                self._abs_maps.pop(next(iter(self._abs_maps)))
+            self._abs_maps[speed_mps] = maps
+        return maps
+
+    def _maps_for(self, depths: np.ndarray, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
         key = (float(depths[0]), float(depths[-1]), depths.size, float(speed_mps))
-        return self._transitions_cached(key, depths.tobytes())
+        return self._transitions_cached(key, np.ascontiguousarray(depths).tobytes())
 
     @lru_cache(maxsize=64)  # noqa: B019  (one cache per model instance via self in the key)
     def _transitions_cached(self, key: tuple, depth_bytes: bytes
