@@ -9,6 +9,7 @@ import array
 import math
 from typing import Callable
 
+from faults_nodes import make_node
 from fuzz import random_message
 from geometry_msgs.msg import PointStamped, PoseArray
 from helpers import spin_until, wait_for_subscribers
@@ -51,33 +52,6 @@ def _fuzz(node: object, probe: object, executor: object, seed: int) -> int:
     for pub, _ in pubs:
         probe.destroy_publisher(pub)
     return sent
-
-
-def _make(kind: str, ctx: object) -> object:
-    from rclpy.parameter import Parameter
-
-    if kind == 'predictor':
-        from needle_model.predictor_node import PredictorNode
-        return PredictorNode(context=ctx, parameter_overrides=[Parameter('rate_hz', value=20.0)])
-    if kind == 'us_ingest':
-        from needle_tracking.us_ingest_node import UsIngestNode
-        return UsIngestNode(context=ctx)
-    if kind == 'tracker':
-        from needle_tracking.tracker_node import TrackerNode
-        return TrackerNode(context=ctx)
-    if kind == 'nmpc':
-        from needle_mpc.nmpc_node import NmpcNode
-        return NmpcNode(context=ctx, parameter_overrides=[Parameter('period_s', value=0.2)])
-    if kind == 'robot_driver':
-        from needle_robot_sim.robot_driver_node import RobotDriverNode
-        return RobotDriverNode(context=ctx)
-    if kind == 'plant':
-        from needle_robot_sim.plant_node import PlantNode
-        return PlantNode(context=ctx)
-    if kind == 'us_sim':
-        from needle_robot_sim.us_sim_node import UsSimNode
-        return UsSimNode(context=ctx)
-    raise ValueError(kind)
 
 
 def _check_predictor(node: object, probe: object, ex: object) -> None:
@@ -134,7 +108,7 @@ def _check_tracker(node: object, probe: object, ex: object) -> None:
     assert wait_for_subscribers(ex, img_pub) and wait_for_subscribers(ex, js_pub)
     seq = SyntheticSequence(SyntheticConfig(), seed=3)
     errors = []
-    for k in range(25):
+    for k in range(40):
         frame, truth = seq.frame(k)
         js = _joints(0.02 + 1e-4 * k)
         js.header.stamp.sec = 500 + k
@@ -146,11 +120,13 @@ def _check_tracker(node: object, probe: object, ex: object) -> None:
         n0 = len(got)
         img_pub.publish(img)
         spin_until(ex, lambda n0=n0: len(got) > n0, timeout=2.0)
-        if len(got) > n0 and truth is not None and got[-1].header.stamp.sec == 500 + k:
+        if k >= 15 and len(got) > n0 and truth is not None and \
+                got[-1].header.stamp.sec == 500 + k:
             u = node._geometry.origin_u + got[-1].point.y / node._geometry.pixel_size_m
             v = node._geometry.origin_v + got[-1].point.z / node._geometry.pixel_size_m
             errors.append(math.hypot(u - truth[0], v - truth[1]))
-    # after the fuzz the track may first have to be (re)acquired: most good frames give tips
+    # after the fuzz the track may first have to be (re)acquired: after 15 frames, most good
+    # frames give tips, and accurate ones
     assert len(errors) >= 15, len(errors)
     assert np.median(errors) < 2.0, errors
 
@@ -234,8 +210,11 @@ CHECKS: dict[str, Callable] = {
 def test_node_survives_fuzz_and_still_works(kind: str, ros_context: object,
                                             executor: object) -> None:
     import rclpy
+    from rclpy.parameter import Parameter
 
-    node = _make(kind, ros_context)
+    over = {'predictor': [Parameter('rate_hz', value=20.0)],
+            'nmpc': [Parameter('period_s', value=0.2)]}.get(kind, [])
+    node = make_node(kind, ros_context, over)
     probe = rclpy.create_node(f'fuzz_probe_{kind}', context=ros_context)
     executor.add_node(node)
     executor.add_node(probe)

@@ -33,6 +33,10 @@ _GAUSS_XI = 0.5 * (_GAUSS_XI + 1.0)  # on [0, 1]
 _GAUSS_W = 0.5 * _GAUSS_W
 
 
+
+MAX_STEP_S = 10.0  # longest step one call integrates (bounds the sub-step count)
+MAX_TURN_RAD = 100.0  # largest rotation change one call accepts
+
 @dataclass(frozen=True)
 class TissueLayer:
     """
@@ -286,9 +290,15 @@ class Plant:
             raise ValueError(f'Plant.step: insertion_m must be in [0, {self._length}], '
                              f'got {insertion_m}')
         cfg = self.config
+        if dt > MAX_STEP_S:
+            raise ValueError(f'Plant.step: dt = {dt} s exceeds {MAX_STEP_S} s; step in pieces')
+        turn = abs(rotation_rad - self._rotation)
+        if turn > MAX_TURN_RAD:
+            raise ValueError(f'Plant.step: rotation change {turn} rad in one step exceeds '
+                             f'{MAX_TURN_RAD} rad')
         n = max(1, int(math.ceil(abs(insertion_m - self._depth) / cfg.cp_resolution_m)),
                 int(math.ceil(dt / cfg.max_dt_s)),
-                int(math.ceil(abs(rotation_rad - self._rotation) / cfg.max_rotation_step_rad)))
+                int(math.ceil(turn / cfg.max_rotation_step_rad)))
         d0, r0 = self._depth, self._rotation
         for k in range(1, n + 1):
             f = k / n

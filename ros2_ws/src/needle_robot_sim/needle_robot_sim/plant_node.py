@@ -26,6 +26,7 @@ from needle_robot_sim.conversions import joint_positions_from_msg, point_msg, sh
 from needle_robot_sim.plant import Plant, PlantConfig
 
 MAX_FUTURE_NS = 1_000_000_000  # joint states stamped further ahead of the clock are rejected
+MAX_GAP_NS = 1_000_000_000  # a longer gap between joint states is not integrated
 
 
 class PlantNode(Node):
@@ -114,7 +115,17 @@ class PlantNode(Node):
                 continue
             if t_ns <= self._last_ns:
                 continue
-            self._plant.step((t_ns - self._last_ns) * 1e-9, ins, rot)
+            if t_ns - self._last_ns > MAX_GAP_NS:
+                # a jump in time (e.g. a clock reset) is not integrated as one huge step
+                self._rejector.reject('robot/joint_states',
+                                      f'gap of {(t_ns - self._last_ns) * 1e-9:.3g} s between '
+                                      'joint-state stamps: not integrated, re-anchored')
+                self._last_ns = t_ns
+                continue
+            try:
+                self._plant.step((t_ns - self._last_ns) * 1e-9, ins, rot)
+            except ValueError as exc:
+                self._rejector.reject('robot/joint_states', str(exc))
             self._last_ns = t_ns
             stepped = True
         if not stepped or self._last_ns is None:

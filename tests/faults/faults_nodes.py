@@ -1,0 +1,31 @@
+"""Construct each node of the graph in-process (shared by the fault tests)."""
+
+from typing import Optional
+
+NODE_KINDS = ['predictor', 'us_ingest', 'tracker', 'nmpc', 'robot_driver', 'plant', 'us_sim']
+
+
+def make_node(kind: str, ctx: object, overrides: Optional[list] = None) -> object:
+    kw = {'context': ctx, 'parameter_overrides': list(overrides or [])}
+    if kind == 'predictor':
+        from needle_model.predictor_node import PredictorNode
+        return PredictorNode(**kw)
+    if kind == 'us_ingest':
+        from needle_tracking.us_ingest_node import UsIngestNode
+        return UsIngestNode(**kw)
+    if kind == 'tracker':
+        from needle_tracking.tracker_node import TrackerNode
+        return TrackerNode(**kw)
+    if kind == 'nmpc':
+        from needle_mpc.nmpc_node import NmpcNode
+        return NmpcNode(**kw)
+    if kind == 'robot_driver':
+        from needle_robot_sim.robot_driver_node import RobotDriverNode
+        return RobotDriverNode(**kw)
+    if kind == 'plant':
+        from needle_robot_sim.plant_node import PlantNode
+        return PlantNode(**kw)
+    if kind == 'us_sim':
+        from needle_robot_sim.us_sim_node import UsSimNode
+        return UsSimNode(**kw)
+    raise ValueError(f'unknown node kind {kind!r}')
