@@ -2,9 +2,20 @@
 robot_driver: the simulated 3-DoF needle robot (insertion, rotation, probe) as a ROS node.
 
 Publishes robot/joint_states and robot/status, executes mpc/command flips, obeys robot/stop,
-runs the watchdog on tracking/tip and mpc/command.  With ``clock_rate_factor`` > 0 it is the
-sim clock: it publishes /clock advancing ``clock_rate_factor`` times faster than wall time
-(the other nodes then run with ``use_sim_time:=true``; this node must not).
+runs the watchdog on tracking/tip and mpc/command.
+
+Fail-safe policy: a watchdog halt (tracking lost longer than ``tracking_timeout_s``, controller
+silent longer than ``command_timeout_s``) latches: the insertion holds until ``robot/stop``
+false arrives while both streams are fresh (a resume request with a stale stream is refused
+and said so on robot/status), or, after ``watchdog_hold_timeout_s`` of holding, the run ends
+(``ended: ...``; the insertion never resumes).  ``watchdog_auto_resume:=true`` restores the
+old behaviour (resume as soon as both streams are fresh).  Tips with duplicated, out-of-order
+or future stamps do not feed the watchdog; while a second publisher is matched on
+``mpc/command`` or ``tracking/tip`` its messages are refused (so the watchdog halts).
+
+With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock advancing
+``clock_rate_factor`` times faster than wall time (the other nodes
+then run with ``use_sim_time:=true``; this node must not).
 """
 
 import time
@@ -21,8 +32,10 @@ from std_msgs.msg import Bool, Float64MultiArray, String
 from needle_model.ros_common import (
     InputRejector,
     ns_to_stamp,
+    PublisherGuard,
     run_node,
     SENSOR_QOS,
+    StampGuard,
     STATE_QOS,
 )
 from needle_robot_sim.conversions import joint_state_to_msg, plan_from_msg
@@ -71,9 +84,15 @@ class RobotDriverNode(Node):
             command_timeout_s=p('command_timeout_s', d.command_timeout_s,
                                 'halt when mpc/command is older than this (s); 0 = off',
                                 0.0, 600.0),
-            watchdog_auto_resume=p('watchdog_auto_resume', True,
-                                   'resume when both inputs are fresh again'),
+            # the core always reports freshness; this node latches the halt unless auto-resume
+            watchdog_auto_resume=True,
         )
+        self._auto_resume = bool(p('watchdog_auto_resume', False,
+                                   'true: resume as soon as both inputs are fresh again; false: '
+                                   'hold until robot/stop false arrives with fresh inputs'))
+        self._hold_timeout_s = float(p('watchdog_hold_timeout_s', 0.0,
+                                       'after a watchdog halt held this long (sim s) the run '
+                                       'ends; 0: hold indefinitely', 0.0, 3600.0))
         self._rate_hz = p('publish_rate_hz', 100.0, 'joint_states rate (Hz, sim time)',
                           1.0, 1000.0)
         self._rate_factor = p('clock_rate_factor', 0.0,
@@ -91,15 +110,27 @@ class RobotDriverNode(Node):
         if self._holding:
             self._sim.set_stop(True)
         self._rejector = InputRejector(self)
+        self._tip_stamps = StampGuard(self, 'tracking/tip', self._rejector,
+                                      now_ns=self._stamp_clock_ns)
+        self._pub_guard = PublisherGuard(self, self._rejector)
         self._joint_pub = self.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
         self._status_pub = self.create_publisher(String, 'robot/status', STATE_QOS)
         self._clock_pub = (self.create_publisher(ClockMsg, '/clock', 10)
                            if self._rate_factor > 0.0 else None)
-        self.create_subscription(Float64MultiArray, 'mpc/command', self._on_command, STATE_QOS)
+        self._pub_guard.watch(self.create_subscription(
+            Float64MultiArray, 'mpc/command', self._on_command, STATE_QOS))
         self.create_subscription(Bool, 'robot/stop', self._on_stop, STATE_QOS)
-        self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
+        self._pub_guard.watch(self.create_subscription(
+            PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS))
         self._plans: list[list[float]] = []
         self._stop: Optional[bool] = None
+        self._operator_stop = False
+        self._wd_reason = ''  # the core watchdog's current reason ('' = both streams fresh)
+        self._latched = ''  # a watchdog halt held until told (and safe) to resume
+        self._latched_at = 0.0
+        self._ended = ''
+        self._resume_refused = ''
+        self._applied_stop: Optional[bool] = None
         self._tip_seen = False
         self._last_status = ''
         self._last_status_pub = -1e9
@@ -125,8 +156,27 @@ class RobotDriverNode(Node):
     def rejected(self) -> int:
         return self._rejector.total
 
+    @property
+    def latched(self) -> str:
+        """The watchdog reason the insertion is held for ('' when not latched)."""
+        return self._latched
+
+    @property
+    def ended(self) -> str:
+        return self._ended
+
+    def _stamp_clock_ns(self) -> int:
+        # stamps of the graph are on the sim clock this node publishes (if it owns /clock)
+        if self._rate_factor > 0.0:
+            return self._sim_ns if self._t_wall is not None else 0
+        return self.get_clock().now().nanoseconds
+
     # -- callbacks store ----------------------------------------------------------------------
     def _on_command(self, msg: Float64MultiArray) -> None:
+        if self._pub_guard.extra('mpc/command'):
+            self._rejector.reject('mpc/command', 'refused: more than one publisher on '
+                                  'mpc/command (ambiguous plan)')
+            return
         try:
             self._plans.append(plan_from_msg(msg.data))
         except ValueError as exc:
@@ -139,6 +189,12 @@ class RobotDriverNode(Node):
         pt = msg.point
         if not all(map(lambda v: v == v and abs(v) != float('inf'), (pt.x, pt.y, pt.z))):
             self._rejector.reject('tracking/tip', 'point contains NaN/inf')
+            return
+        if self._pub_guard.extra('tracking/tip'):
+            self._rejector.reject('tracking/tip', 'refused: more than one publisher on '
+                                  'tracking/tip')
+            return
+        if not self._tip_stamps.accept(msg.header.stamp):
             return
         self._tip_seen = True
 
@@ -163,11 +219,12 @@ class RobotDriverNode(Node):
         sim = self._sim
         if self._holding and self._joint_pub.get_subscription_count() >= self._hold_subs:
             self._holding = False
-            sim.set_stop(bool(self._stop))
             self.get_logger().info(f'{self._hold_subs} subscribers of robot/joint_states: '
                                    'insertion starts')
-        if self._stop is not None and not self._holding:
-            sim.set_stop(self._stop)
+        if self._stop is not None:
+            self._operator_stop = self._stop
+            if not self._stop:
+                self._request_resume()
             self._stop = None
         if self._tip_seen:
             sim.note_tracking()
@@ -176,14 +233,39 @@ class RobotDriverNode(Node):
             for warning in sim.set_plan(plan):
                 self.get_logger().warning(warning)
         self._plans.clear()
+        self._apply_stop()
         sample = sim.step(min(dt, 1.0))
         msgs = sim.messages
         for text in msgs[self._n_messages:]:
             self.get_logger().warning(text) if 'halted' in text else self.get_logger().info(text)
+            if text.startswith('watchdog: ') and text.endswith('insertion halted'):
+                self._wd_reason = text[len('watchdog: '):-len('; insertion halted')]
+                if not self._auto_resume and not self._latched and not self._ended:
+                    self._latched = self._wd_reason
+                    self._latched_at = self._sim_ns * 1e-9
+                    self._resume_refused = ''
+            elif text.startswith('watchdog: inputs fresh again'):
+                self._wd_reason = ''
         self._n_messages = len(msgs)
+        if (self._latched and self._hold_timeout_s > 0.0
+                and self._sim_ns * 1e-9 - self._latched_at >= self._hold_timeout_s):
+            self._ended = (f'held {self._hold_timeout_s:g} s after {self._latched}; '
+                           'run ended (watchdog_hold_timeout_s)')
+            self._latched = ''
+            self.get_logger().error(f'watchdog: {self._ended}')
+        self._apply_stop()
         stamp = ns_to_stamp(self._sim_ns)
         self._joint_pub.publish(joint_state_to_msg(sample, stamp))
         status = sim.status
+        if self._ended:
+            status = f'ended: {self._ended}'
+        elif self._latched:
+            fresh = ('inputs fresh, send robot/stop false to resume' if not self._wd_reason
+                     else f'still {self._wd_reason}')
+            status = (f'halted: {self._latched}; holding until robot/stop false with fresh '
+                      f'inputs ({fresh}){self._resume_refused}')
+            if self._operator_stop:
+                status += '; stop requested'
         if self._holding:
             status = (f'waiting: {self._joint_pub.get_subscription_count()} of '
                       f'{self._hold_subs} joint-state subscribers matched')
@@ -192,6 +274,28 @@ class RobotDriverNode(Node):
             self._status_pub.publish(String(data=status))
             self._last_status = status
             self._last_status_pub = t
+
+
+    def _request_resume(self) -> None:
+        """robot/stop false: unlatch a watchdog halt if both streams are fresh, else refuse."""
+        if self._ended:
+            self.get_logger().warning(f'resume refused: {self._ended}')
+            return
+        if not self._latched:
+            return
+        if self._wd_reason:
+            self._resume_refused = f'; resume refused: {self._wd_reason}'
+            self.get_logger().warning(f'resume refused: {self._wd_reason}')
+            return
+        self.get_logger().info(f'resumed by robot/stop false after {self._latched}')
+        self._latched = ''
+        self._resume_refused = ''
+
+    def _apply_stop(self) -> None:
+        stop = bool(self._holding or self._operator_stop or self._latched or self._ended)
+        if stop != self._applied_stop:
+            self._sim.set_stop(stop)
+            self._applied_stop = stop
 
 
 def main(args: Optional[list[str]] = None) -> None:
