@@ -65,7 +65,9 @@ def _check_predictor(node: object, probe: object, ex: object) -> None:
     node._tip = None  # fuzzed tips may be valid-looking; restart from a fresh insertion
     node._path = None
     plan.publish(Float64MultiArray(data=[0.06]))
-    pub.publish(_joints(0.0, 0.0))
+    js = _joints(0.0, 0.0)
+    js.header.stamp = node.get_clock().now().to_msg()  # good data: stamped now
+    pub.publish(js)
     assert spin_until(ex, lambda: node._plan == [0.06] and node._joints is not None
                       and node._joints['insertion'][0] == 0.0, timeout=10.0)
     n0 = len(got)
@@ -108,20 +110,22 @@ def _check_tracker(node: object, probe: object, ex: object) -> None:
     assert wait_for_subscribers(ex, img_pub) and wait_for_subscribers(ex, js_pub)
     seq = SyntheticSequence(SyntheticConfig(), seed=3)
     errors = []
+    from needle_model.ros_common import ns_to_stamp
+    t0 = node.get_clock().now().nanoseconds  # good data: stamped from now, 1 ms apart
     for k in range(40):
         frame, truth = seq.frame(k)
         js = _joints(0.02 + 1e-4 * k)
-        js.header.stamp.sec = 500 + k
+        js.header.stamp = ns_to_stamp(t0 + 1_000_000 * k)
         js_pub.publish(js)
         img = Image(width=frame.shape[1], height=frame.shape[0], encoding='mono8',
                     step=frame.shape[1])
         img.data = array.array('B', frame.tobytes())
-        img.header.stamp.sec = 500 + k
+        img.header.stamp = ns_to_stamp(t0 + 1_000_000 * k)
         n0 = len(got)
         img_pub.publish(img)
         spin_until(ex, lambda n0=n0: len(got) > n0, timeout=2.0)
         if k >= 15 and len(got) > n0 and truth is not None and \
-                got[-1].header.stamp.sec == 500 + k:
+                got[-1].header.stamp == img.header.stamp:
             u = node._geometry.origin_u + got[-1].point.y / node._geometry.pixel_size_m
             v = node._geometry.origin_v + got[-1].point.z / node._geometry.pixel_size_m
             errors.append(math.hypot(u - truth[0], v - truth[1]))
@@ -145,8 +149,11 @@ def _check_nmpc(node: object, probe: object, ex: object) -> None:
     n0 = len(got)
 
     def fed() -> bool:
-        js_pub.publish(_joints(0.03))
+        js = _joints(0.03)
+        js.header.stamp = probe.get_clock().now().to_msg()  # good data: stamped now
+        js_pub.publish(js)
         tip = PointStamped()
+        tip.header.stamp = js.header.stamp
         tip.point.x, tip.point.y = 0.03, 1.5e-3
         tip_pub.publish(tip)
         cp_pub.publish(path_to_pose_array(xs, 1.5e-3 * (xs / 0.03) ** 2, 'tissue',

@@ -32,7 +32,15 @@ from .conversions import (
 from .kinematic import KinematicModel
 from .mechanics import MechanicsModel, ModelOptions
 from .params import NeedleParams
-from .ros_common import InputRejector, LATCHED_QOS, run_node, SENSOR_QOS, STATE_QOS
+from .ros_common import (
+    InputRejector,
+    LATCHED_QOS,
+    PublisherGuard,
+    run_node,
+    SENSOR_QOS,
+    StampGuard,
+    STATE_QOS,
+)
 
 
 def _frange(lo: float, hi: float, text: str) -> ParameterDescriptor:
@@ -68,15 +76,23 @@ class PredictorNode(Node):
                        if kind == 'mechanics' else KinematicModel(None, params, step))
         self.add_on_set_parameters_callback(self._on_set)
         self.rejects = InputRejector(self)
+        self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejects)
+        self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejects)
+        self._pub_guard = PublisherGuard(self, self.rejects)
         self._tip: Optional[tuple[float, float]] = None
         self._path: Optional[tuple] = None
         self._joints: Optional[dict] = None
         self._plan: list[float] = []
         self.last_prediction = None
-        self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
-        self.create_subscription(PoseArray, 'tracking/cutting_path', self._on_path, STATE_QOS)
-        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
-        self.create_subscription(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
+        for sub in (
+                self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS),
+                self.create_subscription(PoseArray, 'tracking/cutting_path', self._on_path,
+                                         STATE_QOS),
+                self.create_subscription(JointState, 'robot/joint_states', self._on_joints,
+                                         STATE_QOS),
+                self.create_subscription(Float64MultiArray, 'mpc/command', self._on_plan,
+                                         STATE_QOS)):
+            self._pub_guard.watch(sub)
         self._pub = self.create_publisher(PoseArray, 'model/prediction', LATCHED_QOS)
         self._timer = self.create_timer(1.0 / self._rate_hz, self.step)
 
@@ -104,6 +120,8 @@ class PredictorNode(Node):
         if not 0.0 <= msg.point.x < 0.2:
             self.rejects.reject('tracking/tip', f'depth x = {msg.point.x} m out of [0, 0.2)')
             return
+        if not self._tip_stamps.accept(msg.header.stamp):
+            return
         self._tip = (msg.point.x, msg.point.y)
 
     def _on_path(self, msg: PoseArray) -> None:
@@ -114,9 +132,12 @@ class PredictorNode(Node):
 
     def _on_joints(self, msg: JointState) -> None:
         try:
-            self._joints = joint_positions(msg)
+            joints = joint_positions(msg)
         except ValueError as exc:
             self.rejects.reject('robot/joint_states', str(exc))
+            return
+        if self._joint_stamps.accept(msg.header.stamp):
+            self._joints = joints
 
     def _on_plan(self, msg: Float64MultiArray) -> None:
         try:

@@ -19,7 +19,14 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from needle_model.ros_common import InputRejector, run_node, SENSOR_QOS, STATE_QOS
+from needle_model.ros_common import (
+    InputRejector,
+    PublisherGuard,
+    run_node,
+    SENSOR_QOS,
+    StampGuard,
+    STATE_QOS,
+)
 
 from .controller import ControllerConfig, make_model, Measurement, NmpcController, scenario
 from .conversions import (
@@ -87,6 +94,9 @@ class NmpcNode(Node):
         self.controller = NmpcController(model, solver_obj, desired,
                                          ControllerConfig(pc, t_max), ob)
         self.rejector = InputRejector(self)
+        self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejector)
+        self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejector)
+        self._pub_guard = PublisherGuard(self, self.rejector)
         self._lock = threading.Lock()
         self._tip: Optional[tuple[float, float]] = None
         self._cp = None
@@ -96,15 +106,19 @@ class NmpcNode(Node):
         self.last_plan: Optional[tuple[float, ...]] = None
         self.solve_count = 0
         subs = ReentrantCallbackGroup()
-        self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS,
-                                 callback_group=subs)
-        self.create_subscription(PoseArray, 'tracking/cutting_path', self._on_cp, STATE_QOS,
-                                 callback_group=subs)
-        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS,
-                                 callback_group=subs)
+        for sub in (
+                self.create_subscription(PointStamped, 'tracking/tip', self._on_tip,
+                                         SENSOR_QOS, callback_group=subs),
+                self.create_subscription(PoseArray, 'tracking/cutting_path', self._on_cp,
+                                         STATE_QOS, callback_group=subs),
+                self.create_subscription(JointState, 'robot/joint_states', self._on_joints,
+                                         STATE_QOS, callback_group=subs)):
+            self._pub_guard.watch(sub)
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
         self.timer = self.create_timer(period, self._solve,
                                        callback_group=MutuallyExclusiveCallbackGroup())
+        self.get_logger().info(f'nmpc: scenario {sc}, solver {solver}, period {period:g} s: '
+                               'subscribed')
 
     # subscription callbacks: validate and store
     def _on_tip(self, msg: PointStamped) -> None:
@@ -114,7 +128,8 @@ class NmpcNode(Node):
             self.rejector.reject('tracking/tip', str(exc))
             return
         with self._lock:
-            self._tip = tip
+            if self._tip_stamps.accept(msg.header.stamp):
+                self._tip = tip
 
     def _on_cp(self, msg: PoseArray) -> None:
         try:
@@ -133,6 +148,8 @@ class NmpcNode(Node):
             return
         sign = bevel_sign(angle)
         with self._lock:
+            if not self._joint_stamps.accept(msg.header.stamp):
+                return
             if self._depth is not None and sign != self._sign:
                 self._executed.append(depth)  # a flip was executed (seen at this depth)
             self._depth, self._sign = depth, sign

@@ -17,9 +17,11 @@ from sensor_msgs.msg import JointState
 from needle_model.ros_common import (
     InputRejector,
     ns_to_stamp,
+    PublisherGuard,
     run_node,
     SENSOR_QOS,
     stamp_to_ns,
+    StampGuard,
     STATE_QOS,
 )
 from needle_robot_sim.conversions import joint_positions_from_msg, point_msg, shape_to_msg
@@ -54,13 +56,17 @@ class PlantNode(Node):
         self._plant = Plant(PlantConfig(deviation=dev, n_elements=ne), seed=seed)
         self._shape_period_ns = int(1e9 / shape_rate)
         self._rejector = InputRejector(self)
+        self._joint_stamps = StampGuard(self, 'robot/joint_states', self._rejector,
+                                        max_future_s=MAX_FUTURE_NS * 1e-9)
+        self._pub_guard = PublisherGuard(self, self._rejector)
         self._queue: deque[tuple[int, float, float]] = deque(maxlen=10000)
         self._last_ns: Optional[int] = None
         self._last_shape_ns: Optional[int] = None
         self._rotation = 0.0
         self._tip_pub = self.create_publisher(PointStamped, 'sim/tip_truth', SENSOR_QOS)
         self._shape_pub = self.create_publisher(PoseArray, 'sim/needle_shape', STATE_QOS)
-        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        self._pub_guard.watch(self.create_subscription(
+            JointState, 'robot/joint_states', self._on_joints, STATE_QOS))
         self.create_timer(1.0 / rate, self._on_timer)
         f = self._plant.factors
         self.get_logger().info(
@@ -90,19 +96,11 @@ class PlantNode(Node):
             self._rejector.reject('robot/joint_states',
                                   f'insertion {ins} m outside [0, {length}]')
             return
+        # a stamp from the future would freeze the plant until the clock caught up; duplicated
+        # and out-of-order ones are not integrated
+        if not self._joint_stamps.accept(msg.header.stamp):
+            return
         t_ns = stamp_to_ns(msg.header.stamp)
-        now_ns = self.get_clock().now().nanoseconds
-        if t_ns > now_ns + MAX_FUTURE_NS:
-            # a stamp from the future would freeze the plant until the clock caught up
-            self._rejector.reject('robot/joint_states',
-                                  f'stamp {t_ns * 1e-9:.3f} s is more than '
-                                  f'{MAX_FUTURE_NS * 1e-9:.1f} s ahead of the clock')
-            return
-        last = self._queue[-1][0] if self._queue else self._last_ns
-        if last is not None and t_ns <= last:
-            self._rejector.reject('robot/joint_states',
-                                  f'stamp {t_ns * 1e-9:.3f} s not after the previous one')
-            return
         self._queue.append((t_ns, ins, pos.get('rotation', self._rotation)))
         self._rotation = pos.get('rotation', self._rotation)
 

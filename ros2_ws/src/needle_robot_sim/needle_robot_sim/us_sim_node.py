@@ -14,7 +14,14 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 
-from needle_model.ros_common import InputRejector, run_node, SENSOR_QOS, STATE_QOS
+from needle_model.ros_common import (
+    InputRejector,
+    PublisherGuard,
+    run_node,
+    SENSOR_QOS,
+    StampGuard,
+    STATE_QOS,
+)
 from needle_robot_sim.conversions import (
     image_to_msg,
     joint_positions_from_msg,
@@ -79,14 +86,18 @@ class UsSimNode(Node):
         )
         self._sim = UltrasoundSim(cfg, seed=seed)
         self._rejector = InputRejector(self)
+        self._joint_stamps = StampGuard(self, 'robot/joint_states', self._rejector)
+        self._pub_guard = PublisherGuard(self, self._rejector)
         self._shape = None
         self._probe_x: Optional[float] = None
         self._t0_ns: Optional[int] = None
         self.frames_published = 0
         self._img_pub = self.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
         self._truth_pub = self.create_publisher(PointStamped, 'sim/us_truth', SENSOR_QOS)
-        self.create_subscription(PoseArray, 'sim/needle_shape', self._on_shape, STATE_QOS)
-        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        self._pub_guard.watch(
+            self.create_subscription(PoseArray, 'sim/needle_shape', self._on_shape, STATE_QOS))
+        self._pub_guard.watch(self.create_subscription(
+            JointState, 'robot/joint_states', self._on_joints, STATE_QOS))
         self.create_timer(1.0 / rate, self._on_timer)
 
     @property
@@ -105,7 +116,7 @@ class UsSimNode(Node):
         except ValueError as exc:
             self._rejector.reject('robot/joint_states', str(exc))
             return
-        if 'probe' in pos:
+        if 'probe' in pos and self._joint_stamps.accept(msg.header.stamp):
             self._probe_x = pos['probe']
 
     def _on_timer(self) -> None:

@@ -23,9 +23,11 @@ from std_msgs.msg import Header
 
 from needle_model.ros_common import (
     InputRejector,
+    PublisherGuard,
     run_node,
     SENSOR_QOS,
     stamp_to_ns,
+    StampGuard,
     STATE_QOS,
 )
 from needle_tracking.conversions import (
@@ -105,6 +107,9 @@ class TrackerNode(Node):
         self._path = CuttingPath(self._path_config)
         self._probe = ProbeHistory()
         self._rejector = InputRejector(self)
+        self._image_stamps = StampGuard(self, 'us/image', self._rejector)
+        self._joint_stamps = StampGuard(self, 'robot/joint_states', self._rejector)
+        self._pub_guard = PublisherGuard(self, self._rejector)
         self._path_dirty = False
         self._last_stamp = None
         self.frames = 0
@@ -113,8 +118,10 @@ class TrackerNode(Node):
 
         self._tip_pub = self.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
         self._path_pub = self.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
-        self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS)
-        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        self._pub_guard.watch(
+            self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS))
+        self._pub_guard.watch(self.create_subscription(
+            JointState, 'robot/joint_states', self._on_joints, STATE_QOS))
         self.create_timer(1.0 / path_rate, self._publish_path)
         self.get_logger().info(
             f'tracker: ROI {self._config.roi_size} px at '
@@ -131,7 +138,7 @@ class TrackerNode(Node):
         except ValueError as exc:
             self._rejector.reject('robot/joint_states', str(exc))
             return
-        if x is not None:
+        if x is not None and self._joint_stamps.accept(msg.header.stamp):
             self._probe.add(stamp_to_ns(msg.header.stamp), x)
 
     def _on_image(self, msg: Image) -> None:
@@ -144,6 +151,8 @@ class TrackerNode(Node):
         if frame.shape[0] < n or frame.shape[1] < n:
             self._rejector.reject('us/image', f'image {frame.shape[1]}x{frame.shape[0]} '
                                   f'smaller than roi_size {n}')
+            return
+        if not self._image_stamps.accept(msg.header.stamp):
             return
         self.frames += 1
         result = self._tracker.update(frame)

@@ -20,7 +20,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from needle_model.ros_common import InputRejector, run_node, SENSOR_QOS
+from needle_model.ros_common import (
+    InputRejector,
+    PublisherGuard,
+    run_node,
+    SENSOR_QOS,
+    StampGuard,
+)
 from needle_tracking.conversions import image_to_mono8, mono8_to_image
 from needle_tracking.frames import FileSource, FileSourceConfig
 
@@ -48,11 +54,14 @@ class UsIngestNode(Node):
         if self._source not in ('topic', 'file'):
             raise ValueError(f"parameter source must be 'topic' or 'file', got {self._source!r}")
         self._rejector = InputRejector(self)
+        self._raw_stamps = StampGuard(self, 'us/image_raw', self._rejector)
+        self._pub_guard = PublisherGuard(self, self._rejector)
         self.published = 0
         self._pub = self.create_publisher(Image, 'us/image', SENSOR_QOS)
         self._file: Optional[FileSource] = None
         if self._source == 'topic':
-            self.create_subscription(Image, 'us/image_raw', self._on_raw, SENSOR_QOS)
+            self._pub_guard.watch(
+                self.create_subscription(Image, 'us/image_raw', self._on_raw, SENSOR_QOS))
         else:
             self._file = FileSource(FileSourceConfig(path=path, loop=loop))
             self._timer = self.create_timer(1.0 / rate, self._on_file_timer)
@@ -68,6 +77,8 @@ class UsIngestNode(Node):
             img = image_to_mono8(msg)
         except ValueError as exc:
             self._rejector.reject('us/image_raw', str(exc))
+            return
+        if not self._raw_stamps.accept(msg.header.stamp):
             return
         if msg.encoding == 'mono8' and msg.step == msg.width:
             out = msg  # already normalised: republish as is (no copy)

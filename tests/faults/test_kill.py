@@ -1,0 +1,223 @@
+"""
+Tier C: SIGKILL a node of the real graph mid-run, through scripts/launch.py.
+
+Two launchers form one graph (docs/tools.md, "two hosts"): launcher K runs the node to kill
+alone (``--no-record``), launcher B runs the rest with the recorder and starts last.  Once the
+insertion runs, the test SIGKILLs the node: K must name the dead process and the signal; B's
+robot_driver must halt (status ``halted: ...``, insertion velocity 0 in the bag) and hold
+(``watchdog_auto_resume: false``), then end the run after ``watchdog_hold_timeout_s``.  In the
+tracker run the recorder is then SIGKILLed too: B names it, the bag (without footer or
+metadata) is recovered up to its last complete chunk and replay.py says so.
+
+The measured time from the kill to the halted status and to zero insertion velocity (receive
+times in the bag, wall clock, real-time run) is printed (``pytest -s``) and written to
+``<tmp>/kill_<node>.json``; docs/faults.md states it.  No timed assertions.
+"""
+
+import json
+import os
+from pathlib import Path
+import re
+import signal
+import subprocess
+import sys
+import time
+from typing import Any, Callable, Optional
+
+import pytest
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / 'scripts'))
+
+from bagtools import BagReader  # noqa: E402
+
+DEPTH_M = 0.06        # long enough that the kill happens mid-insertion
+KILL_AT_M = 0.004     # kill once the insertion passed this depth
+TRACKING_TIMEOUT_S = 0.5
+COMMAND_TIMEOUT_S = 3.0
+HOLD_TIMEOUT_S = 2.0
+ALL = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
+DEPTH = re.compile(r'depth\s+([0-9.]+) mm')
+
+
+def _scenario(tmp: Path) -> Path:
+    data = yaml.safe_load((ROOT / 'config' / 'scenarios' / 'straight.yaml').read_text())
+    data['launcher'].update(max_depth_m=DEPTH_M, duration_s=90.0, stop_timeout_s=5.0)
+    common = data['/**']['ros__parameters']
+    common.update(max_depth_m=DEPTH_M, target_m=[DEPTH_M, 0.0])
+    data['nmpc']['ros__parameters']['target_depth_m'] = DEPTH_M
+    data['robot_driver']['ros__parameters'].update(
+        watchdog_auto_resume=False, watchdog_hold_timeout_s=HOLD_TIMEOUT_S,
+        tracking_timeout_s=TRACKING_TIMEOUT_S, command_timeout_s=COMMAND_TIMEOUT_S)
+    path = tmp / 'kill.yaml'
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+class Launcher:
+    """scripts/launch.py as a subprocess, its output in a file."""
+
+    def __init__(self, name: str, tmp: Path, scenario: Path, nodes: list[str],
+                 record: bool) -> None:
+        self.runs = tmp / f'runs_{name}'
+        self.out = tmp / f'launch_{name}.txt'
+        cmd = [sys.executable, str(ROOT / 'scripts' / 'launch.py'), '--scenario', str(scenario),
+               '--rate', '1', '--runs-dir', str(self.runs), '--nodes', ','.join(nodes)]
+        if not record:
+            cmd.append('--no-record')
+        self._fh = open(self.out, 'w')  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(cmd, stdout=self._fh, stderr=subprocess.STDOUT,
+                                     env=dict(os.environ), cwd=ROOT)
+
+    def text(self) -> str:
+        return self.out.read_text()
+
+    def pid(self, node: str) -> Optional[int]:
+        m = re.search(rf'launch: started {node} \(pid (\d+)\)', self.text())
+        return int(m.group(1)) if m else None
+
+    def log(self, node: str) -> str:
+        logs = list(self.runs.glob(f'*/logs/{node}.log'))
+        return logs[0].read_text(errors='replace') if logs else ''
+
+    def bag(self) -> Path:
+        return next(self.runs.glob('*/bag'))
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            rc = self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait()
+        self._fh.close()
+        return rc
+
+
+def _wait(cond: Callable[[], bool], timeout: float, what: str, launchers: list) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(0.1)
+    pytest.fail(f'timed out waiting for {what}:\n' + '\n----\n'.join(
+        la.text()[-3000:] for la in launchers))
+
+
+def _depth(b: Launcher) -> float:
+    found = DEPTH.findall(b.text())
+    return float(found[-1]) * 1e-3 if found else 0.0
+
+
+def _halt_figures(bag: Path, t_kill_ns: int, reason: str) -> dict[str, Any]:
+    reader = BagReader(bag)
+    status, joints = [], []
+    for m in reader.messages(['/robot/status', '/robot/joint_states']):
+        if m.topic == '/robot/status':
+            status.append((m.log_time_ns, deserialize_message(m.data, String).data))
+        else:
+            js = deserialize_message(m.data, JointState)
+            i = list(js.name).index('insertion')
+            joints.append((m.log_time_ns, js.position[i], js.velocity[i]))
+    halted = [(t, s) for t, s in status if t >= t_kill_ns and reason in s]
+    zero = [(t, x) for t, x, v in joints if t >= t_kill_ns and v == 0.0]
+    moving_before = [v for t, x, v in joints if t < t_kill_ns][-20:]
+    return {'info': reader.info, 'status': status, 'joints': joints, 'halted': halted,
+            'zero': zero, 'moving_before': moving_before,
+            'halt_status_s': (halted[0][0] - t_kill_ns) * 1e-9 if halted else None,
+            'zero_velocity_s': (zero[0][0] - t_kill_ns) * 1e-9 if zero else None}
+
+
+def _run_kill(tmp: Path, victim: str, kill_recorder: bool) -> dict[str, Any]:
+    scen = _scenario(tmp)
+    k = Launcher('k', tmp, scen, [victim], record=False)
+    launchers = [k]
+    try:
+        # both launchers start together (K's node joins the graph while B's nodes start); the
+        # kill waits until the insertion is under way and the victim's output has arrived
+        b = Launcher('b', tmp, scen, [n for n in ALL if n != victim], record=True)
+        launchers.append(b)
+        armed = {'tracker': 'tip x ', 'nmpc': 'plan mm ['}[victim]
+        _wait(lambda: _depth(b) >= KILL_AT_M and armed in (b.text().splitlines() or [''])[-1],
+              180.0, 'insertion under way', launchers)
+        pid = k.pid(victim)
+        t_kill_ns = time.time_ns()
+        os.kill(pid, signal.SIGKILL)
+        k_rc = k.proc.wait(timeout=60)
+        _wait(lambda: 'ended: ' in b.text(), 30.0, 'driver ended the run after holding',
+              launchers)
+        time.sleep(2.5)  # let the recorder close a chunk holding the halt
+        b_rc = None
+        if kill_recorder:
+            rec = b.pid('recorder')
+            t_rec_kill = time.time_ns()
+            os.kill(rec, signal.SIGKILL)
+            b_rc = b.proc.wait(timeout=90)
+        else:
+            t_rec_kill = None
+        figs = _halt_figures(b.bag(), t_kill_ns, {'tracker': 'tracking lost',
+                                                  'nmpc': 'controller silent'}[victim])
+        figs.update(victim=victim, k_rc=k_rc, k_out=k.text(), b_out=b.text(),
+                    b_rc=b_rc, t_rec_kill_ns=t_rec_kill, bag=b.bag())
+        return figs
+    finally:
+        for la in reversed(launchers):
+            la.stop()
+
+
+def _report(tmp: Path, figs: dict[str, Any]) -> None:
+    out = {k: figs[k] for k in ('victim', 'halt_status_s', 'zero_velocity_s')}
+    (tmp / f'kill_{figs["victim"]}.json').write_text(json.dumps(out))
+    print(f'\nSIGKILL {figs["victim"]}: halted status after {figs["halt_status_s"]:.3f} s, '
+          f'insertion velocity 0 after {figs["zero_velocity_s"]:.3f} s (wall, real-time run)')
+
+
+def _check_halt(figs: dict[str, Any], reason: str) -> None:
+    victim = figs['victim']
+    # the launcher of the killed node names it and the signal, and fails
+    assert figs['k_rc'] == 1, figs['k_out']
+    assert re.search(rf'process {victim} \(pid \d+\) died during the run: killed by signal '
+                     r'SIGKILL', figs['k_out']), figs['k_out']
+    # it was moving before the kill, then halted for the stated reason and held
+    assert figs['moving_before'] and max(figs['moving_before']) > 0.0
+    assert figs['halted'], [s for _, s in figs['status']][-20:]
+    assert 'holding until robot/stop false' in figs['halted'][0][1]
+    assert figs['zero'], figs['joints'][-5:]
+    t0, x0 = figs['zero'][0]
+    held = [x for t, x, v in figs['joints'] if t >= t0]
+    assert max(held) - x0 < 1e-4 and x0 < DEPTH_M - 1e-3  # held short of the end
+    assert all(v == 0.0 for t, x, v in figs['joints'] if t >= figs['halted'][0][0])
+    assert any(s.startswith('ended: held') and reason in s for _, s in figs['status'])
+    _report(Path(figs['bag']).parents[2], figs)
+
+
+@pytest.mark.slow
+def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
+        tmp_path: Path) -> None:
+    figs = _run_kill(tmp_path, 'tracker', kill_recorder=True)
+    _check_halt(figs, 'tracking lost')
+    # the recorder's launcher names the recorder and the signal
+    assert figs['b_rc'] == 1, figs['b_out']
+    assert re.search(r'process recorder \(pid \d+\) died during the run: killed by signal '
+                     r'SIGKILL', figs['b_out']), figs['b_out'][-3000:]
+    bag = Path(figs['bag'])
+    info = figs['info']
+    assert not (bag / 'metadata.yaml').exists()
+    assert info.truncated and 'recovered' in info.note, info.note
+    assert info.topics['/robot/joint_states'].count > 100
+    out = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'replay.py'), str(bag),
+                          '--topics', '/robot/status', '--rate', '100'],
+                         capture_output=True, text=True, timeout=60, env=dict(os.environ))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert 'truncated' in (out.stdout + out.stderr), out.stdout + out.stderr
+
+
+@pytest.mark.slow
+def test_sigkill_nmpc_halts_driver(tmp_path: Path) -> None:
+    figs = _run_kill(tmp_path, 'nmpc', kill_recorder=False)
+    _check_halt(figs, 'controller silent')
