@@ -1,0 +1,184 @@
+"""
+Tier B: stamp faults and second publishers on every subscriber.
+
+Every stamped subscription rejects duplicated, out-of-order and far-future stamps; every node
+reports a second publisher on a topic it subscribes to; the robot driver refuses plans while a
+second publisher is matched on mpc/command.
+
+Each rejection goes through the node's InputRejector (the reason named, counted, rate-limited
+log) and the node keeps accepting good data afterwards.
+"""
+
+import array
+from typing import Any, Callable
+
+from faults_nodes import make_node
+from geometry_msgs.msg import PointStamped
+from helpers import spin_until, wait_for_subscribers
+import pytest
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Float64MultiArray
+
+from needle_model.ros_common import (
+    InputRejector,
+    ns_to_stamp,
+    StampGuard,
+    STATE_QOS,
+)
+
+
+def _joints(stamp: Any) -> JointState:
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = ['insertion', 'rotation', 'probe']
+    msg.position = [0.03, 0.0, 0.029]
+    msg.velocity = [0.002, 0.0, 0.002]
+    return msg
+
+
+def _tip(stamp: Any) -> PointStamped:
+    msg = PointStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = 'tissue'
+    msg.point.x, msg.point.y = 0.03, 1e-4
+    return msg
+
+
+def _image(stamp: Any) -> Image:
+    msg = Image(width=128, height=96, encoding='mono8', step=128)
+    msg.header.stamp = stamp
+    msg.header.frame_id = 'us_probe'
+    msg.data = array.array('B', bytes(128 * 96))
+    return msg
+
+
+CASES: list[tuple[str, str, type, Callable[[Any], Any]]] = [
+    ('us_ingest', 'us/image_raw', Image, _image),
+    ('tracker', 'us/image', Image, _image),
+    ('tracker', 'robot/joint_states', JointState, _joints),
+    ('predictor', 'tracking/tip', PointStamped, _tip),
+    ('predictor', 'robot/joint_states', JointState, _joints),
+    ('nmpc', 'tracking/tip', PointStamped, _tip),
+    ('nmpc', 'robot/joint_states', JointState, _joints),
+    ('robot_driver', 'tracking/tip', PointStamped, _tip),
+    ('plant', 'robot/joint_states', JointState, _joints),
+    ('us_sim', 'robot/joint_states', JointState, _joints),
+]
+
+
+def _rejector(node: object) -> InputRejector:
+    found = [v for v in vars(node).values() if isinstance(v, InputRejector)]
+    assert len(found) == 1
+    return found[0]
+
+
+def _record_reasons(node: object) -> list[tuple[str, str]]:
+    rej = _rejector(node)
+    seen: list[tuple[str, str]] = []
+    original = rej.reject
+
+    def reject(topic: str, reason: str) -> bool:
+        seen.append((topic, reason))
+        return original(topic, reason)
+    rej.reject = reject
+    return seen
+
+
+def _guard(node: object, topic: str) -> StampGuard:
+    found = [v for v in vars(node).values() if isinstance(v, StampGuard) and v.topic == topic]
+    assert len(found) == 1, f'{topic}: no stamp guard'
+    return found[0]
+
+
+@pytest.mark.parametrize(('kind', 'topic', 'cls', 'make'), CASES,
+                         ids=[f'{c[0]}:{c[1]}' for c in CASES])
+def test_stamp_faults_rejected_with_reason_then_good_data_accepted(
+        kind: str, topic: str, cls: type, make: Callable, ros_context: object,
+        executor: object) -> None:
+    import rclpy
+
+    node = make_node(kind, ros_context)
+    probe = rclpy.create_node(f'stamp_probe_{kind}', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    sub = next(s for s in node.subscriptions if s.topic_name.endswith(topic))
+    pub = probe.create_publisher(cls, topic, QoSProfile(
+        depth=10, reliability=sub.qos_profile.reliability))
+    assert wait_for_subscribers(executor, pub)
+    reasons = _record_reasons(node)
+    guard = _guard(node, sub.topic_name.lstrip('/'))
+    now = node.get_clock().now().nanoseconds
+
+    def send_until(stamp_ns: int, cond: Callable[[], bool]) -> bool:
+        def once() -> bool:
+            pub.publish(make(ns_to_stamp(stamp_ns)))
+            return cond()
+        return spin_until(executor, once, timeout=10.0)
+
+    def rejected(word: str) -> Callable[[], bool]:
+        return lambda: any(t == topic and word in r for t, r in reasons)
+
+    good = now - 5_000_000_000
+    assert send_until(good, lambda: guard.last_ns == good), reasons
+    assert send_until(good, rejected('duplicate stamp')), reasons
+    assert send_until(good - 1_000_000_000, rejected('out-of-order stamp')), reasons
+    assert send_until(now + 30_000_000_000, rejected('ahead of the clock')), reasons
+    assert guard.last_ns == good  # none of them was taken
+    n = _rejector(node).counts[topic]
+    assert n >= 3
+    later = good + 10_000_000
+    assert send_until(later, lambda: guard.last_ns == later), reasons  # good data again
+
+
+def test_stamp_guard_follows_a_restarted_source(ros_context: object) -> None:
+    import rclpy
+
+    node = rclpy.create_node('guard_probe', context=ros_context)
+    rej = InputRejector(node)
+    guard = StampGuard(node, 'x', rej, rearm_after=5)
+    base = node.get_clock().now().nanoseconds - 10_000_000_000
+    assert guard.accept(ns_to_stamp(base))
+    older = [base - 9_000_000_000 + k for k in range(5)]
+    assert [guard.accept(ns_to_stamp(t)) for t in older] == [False] * 4 + [True]
+    assert rej.counts['x'] == 4 and guard.last_ns == older[-1]
+    node.destroy_node()
+
+
+@pytest.mark.parametrize('kind', ['tracker', 'nmpc', 'robot_driver', 'us_sim'])
+def test_second_publisher_reported_and_counted(kind: str, ros_context: object,
+                                               executor: object) -> None:
+    import rclpy
+
+    node = make_node(kind, ros_context)
+    executor.add_node(node)
+    topic = {'tracker': 'us/image', 'nmpc': 'tracking/tip', 'robot_driver': 'mpc/command',
+             'us_sim': 'robot/joint_states'}[kind]
+    cls = {'us/image': Image, 'tracking/tip': PointStamped, 'mpc/command': Float64MultiArray,
+           'robot/joint_states': JointState}[topic]
+    probes = [rclpy.create_node(f'second_pub_{kind}_{i}', context=ros_context)
+              for i in range(2)]
+    for p in probes:
+        executor.add_node(p)
+    pubs = [p.create_publisher(cls, topic, STATE_QOS) for p in probes]
+    reasons = _record_reasons(node)
+    assert all(wait_for_subscribers(executor, p) for p in pubs)
+    assert spin_until(executor, lambda: any(
+        t.endswith(topic) and '2 publishers, expected at most 1' in r for t, r in reasons),
+        timeout=10.0), reasons
+    assert _rejector(node).total >= 1
+    if kind == 'robot_driver':
+        # policy: plans from an ambiguous mpc/command are refused (the watchdog then halts)
+        n_plans = len(node.sim.pending_flips)
+        pubs[0].publish(Float64MultiArray(data=[0.05]))
+        assert spin_until(executor, lambda: any('refused' in r for _, r in reasons),
+                          timeout=10.0), reasons
+        assert len(node.sim.pending_flips) == n_plans
+        probes[1].destroy_publisher(pubs[1])
+        assert spin_until(executor, lambda: not node._pub_guard.extra('mpc/command'),
+                          timeout=10.0)
+
+        def accepted() -> bool:
+            pubs[0].publish(Float64MultiArray(data=[0.05]))
+            return node.sim.pending_flips == (0.05,)
+        assert spin_until(executor, accepted, timeout=10.0)
