@@ -114,6 +114,7 @@ class TrackerNode(Node):
         self._last_stamp = None
         self.frames = 0
         self.tips = 0
+        self.lost_events = 0
         self.last_result: Optional[TrackResult] = None
 
         self._tip_pub = self.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
@@ -156,7 +157,14 @@ class TrackerNode(Node):
             return
         self.frames += 1
         result = self._tracker.update(frame)
+        previous = self.last_result.status if self.last_result is not None else 'ok'
         self.last_result = result
+        if result.status == 'lost' and previous != 'lost':
+            self.lost_events += 1
+            self.get_logger().warning(f'track lost ({result.reason}): no tip is published '
+                                      'until the needle is found again')
+        elif result.ok and previous == 'lost':
+            self.get_logger().info(f'track re-acquired at ({result.u:.1f}, {result.v:.1f}) px')
         if not result.ok:
             return
         stamp_ns = stamp_to_ns(msg.header.stamp)
