@@ -123,14 +123,19 @@ def _halt_figures(bag: Path, t_kill_ns: int, reason: str) -> dict[str, Any]:
         else:
             js = deserialize_message(m.data, JointState)
             i = list(js.name).index('insertion')
-            joints.append((m.log_time_ns, js.position[i], js.velocity[i]))
+            joints.append((m.log_time_ns, js.position[i], js.velocity[i],
+                           js.header.stamp.sec * 10 ** 9 + js.header.stamp.nanosec))
     halted = [(t, s) for t, s in status if t >= t_kill_ns and reason in s]
-    zero = [(t, x) for t, x, v in joints if t >= t_kill_ns and v == 0.0]
-    moving_before = [v for t, x, v in joints if t < t_kill_ns][-20:]
+    zero = [(t, x) for t, x, v, _ in joints if t >= t_kill_ns and v == 0.0]
+    # the driver's own time of the first zero-velocity sample (real-time run: its node clock is
+    # the wall clock), free of the hop to the recorder
+    zero_stamp = [st for t, x, v, st in joints if st >= t_kill_ns and v == 0.0]
+    moving_before = [v for t, x, v, _ in joints if t < t_kill_ns][-20:]
     return {'info': reader.info, 'status': status, 'joints': joints, 'halted': halted,
             'zero': zero, 'moving_before': moving_before,
             'halt_status_s': (halted[0][0] - t_kill_ns) * 1e-9 if halted else None,
-            'zero_velocity_s': (zero[0][0] - t_kill_ns) * 1e-9 if zero else None}
+            'zero_velocity_s': (zero[0][0] - t_kill_ns) * 1e-9 if zero else None,
+            'zero_velocity_stamp_s': (zero_stamp[0] - t_kill_ns) * 1e-9 if zero_stamp else None}
 
 
 def _run_kill(tmp: Path, victim: str, kill_recorder: bool) -> dict[str, Any]:
@@ -171,10 +176,13 @@ def _run_kill(tmp: Path, victim: str, kill_recorder: bool) -> dict[str, Any]:
 
 
 def _report(tmp: Path, figs: dict[str, Any]) -> None:
-    out = {k: figs[k] for k in ('victim', 'halt_status_s', 'zero_velocity_s')}
+    out = {k: figs[k] for k in ('victim', 'halt_status_s', 'zero_velocity_s',
+                                'zero_velocity_stamp_s')}
     (tmp / f'kill_{figs["victim"]}.json').write_text(json.dumps(out))
     print(f'\nSIGKILL {figs["victim"]}: halted status after {figs["halt_status_s"]:.3f} s, '
-          f'insertion velocity 0 after {figs["zero_velocity_s"]:.3f} s (wall, real-time run)')
+          f'insertion velocity 0 after {figs["zero_velocity_s"]:.3f} s (bag receive times); '
+          f'first zero-velocity sample stamped {figs["zero_velocity_stamp_s"]:.3f} s after '
+          'the kill (driver clock; wall, real-time run)')
 
 
 def _check_halt(figs: dict[str, Any], reason: str) -> None:
@@ -189,9 +197,9 @@ def _check_halt(figs: dict[str, Any], reason: str) -> None:
     assert 'holding until robot/stop false' in figs['halted'][0][1]
     assert figs['zero'], figs['joints'][-5:]
     t0, x0 = figs['zero'][0]
-    held = [x for t, x, v in figs['joints'] if t >= t0]
+    held = [x for t, x, v, _ in figs['joints'] if t >= t0]
     assert max(held) - x0 < 1e-4 and x0 < DEPTH_M - 1e-3  # held short of the end
-    assert all(v == 0.0 for t, x, v in figs['joints'] if t >= figs['halted'][0][0])
+    assert all(v == 0.0 for t, x, v, _ in figs['joints'] if t >= figs['halted'][0][0])
     assert any(s.startswith('ended: held') and reason in s for _, s in figs['status'])
     _report(Path(figs['bag']).parents[2], figs)
 
@@ -215,6 +223,8 @@ def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
                          capture_output=True, text=True, timeout=60, env=dict(os.environ))
     assert out.returncode == 0, out.stdout + out.stderr
     assert 'truncated' in (out.stdout + out.stderr), out.stdout + out.stderr
+    said = [ln for ln in (out.stdout + out.stderr).splitlines() if 'truncated' in ln]
+    print(f'recorder SIGKILL: BagReader: {info.note}; replay.py: {said[0]}')
 
 
 @pytest.mark.slow
