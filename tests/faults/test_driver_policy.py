@@ -52,6 +52,7 @@ class Rig:
             if tips:
                 msg = PointStamped()
                 msg.header.stamp = self.driver.get_clock().now().to_msg()
+                self.last_tip_ns = self.driver.get_clock().now().nanoseconds
                 msg.point.x = self.depth()
                 self.tip.publish(msg)
             return cond()
@@ -72,10 +73,15 @@ def test_tracking_loss_latches_until_told_and_safe(ros_context: Any, executor: A
     assert r.spin(lambda: r.last('running') and len(r.joints) > 20 and r.depth() > 0.0,
                   tips=True)
     # tracking lost: halted, holding, says why
+    n_moving = len(r.joints)
     assert r.spin(lambda: r.last('halted: tracking lost'), tips=False)
     assert 'holding until robot/stop false' in r.status[-1]
     assert r.driver.latched.startswith('tracking lost')
     held = r.held_depth(tips=False)
+    stopped = next(m for m in r.joints[n_moving:] if m.velocity[0] == 0.0)
+    t_stop = stopped.header.stamp.sec * 10 ** 9 + stopped.header.stamp.nanosec
+    print(f'\nlast tip -> zero insertion velocity {(t_stop - r.last_tip_ns) * 1e-9:.3f} s '
+          '(tracking_timeout_s 0.3, driver clock)')
     # a resume request while the tracker is still silent is refused, and said so
     r.stop.publish(Bool(data=False))
     assert r.spin(lambda: r.last('resume refused: tracking lost'), tips=False)
