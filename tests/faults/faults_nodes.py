@@ -2,6 +2,8 @@
 
 from typing import Optional
 
+from needle_model.ros_common import InputRejector
+
 NODE_KINDS = ['predictor', 'us_ingest', 'tracker', 'nmpc', 'robot_driver', 'plant', 'us_sim']
 
 
@@ -29,3 +31,23 @@ def make_node(kind: str, ctx: object, overrides: Optional[list] = None) -> objec
         from needle_robot_sim.us_sim_node import UsSimNode
         return UsSimNode(**kw)
     raise ValueError(f'unknown node kind {kind!r}')
+
+
+def rejector_of(node: object) -> InputRejector:
+    """The node's InputRejector (whatever its attribute is called)."""
+    found = [v for v in vars(node).values() if isinstance(v, InputRejector)]
+    assert len(found) == 1
+    return found[0]
+
+
+def record_reasons(node: object) -> list[tuple[str, str]]:
+    """Wrap the node's rejector: returns the list that collects every (topic, reason)."""
+    rej = rejector_of(node)
+    seen: list[tuple[str, str]] = []
+    original = rej.reject
+
+    def reject(topic: str, reason: str) -> bool:
+        seen.append((topic, reason))
+        return original(topic, reason)
+    rej.reject = reject
+    return seen

@@ -12,7 +12,7 @@ log) and the node keeps accepting good data afterwards.
 import array
 from typing import Any, Callable
 
-from faults_nodes import make_node
+from faults_nodes import make_node, record_reasons, rejector_of
 from geometry_msgs.msg import PointStamped
 from helpers import spin_until, wait_for_subscribers
 import pytest
@@ -67,24 +67,6 @@ CASES: list[tuple[str, str, type, Callable[[Any], Any]]] = [
 ]
 
 
-def _rejector(node: object) -> InputRejector:
-    found = [v for v in vars(node).values() if isinstance(v, InputRejector)]
-    assert len(found) == 1
-    return found[0]
-
-
-def _record_reasons(node: object) -> list[tuple[str, str]]:
-    rej = _rejector(node)
-    seen: list[tuple[str, str]] = []
-    original = rej.reject
-
-    def reject(topic: str, reason: str) -> bool:
-        seen.append((topic, reason))
-        return original(topic, reason)
-    rej.reject = reject
-    return seen
-
-
 def _guard(node: object, topic: str) -> StampGuard:
     found = [v for v in vars(node).values() if isinstance(v, StampGuard) and v.topic == topic]
     assert len(found) == 1, f'{topic}: no stamp guard'
@@ -106,7 +88,7 @@ def test_stamp_faults_rejected_with_reason_then_good_data_accepted(
     pub = probe.create_publisher(cls, topic, QoSProfile(
         depth=10, reliability=sub.qos_profile.reliability))
     assert wait_for_subscribers(executor, pub)
-    reasons = _record_reasons(node)
+    reasons = record_reasons(node)
     guard = _guard(node, sub.topic_name.lstrip('/'))
     now = node.get_clock().now().nanoseconds
 
@@ -125,7 +107,7 @@ def test_stamp_faults_rejected_with_reason_then_good_data_accepted(
     assert send_until(good - 1_000_000_000, rejected('out-of-order stamp')), reasons
     assert send_until(now + 30_000_000_000, rejected('ahead of the clock')), reasons
     assert guard.last_ns == good  # none of them was taken
-    n = _rejector(node).counts[topic]
+    n = rejector_of(node).counts[topic]
     assert n >= 3
     later = good + 10_000_000
     assert send_until(later, lambda: guard.last_ns == later), reasons  # good data again
@@ -161,12 +143,12 @@ def test_second_publisher_reported_and_counted(kind: str, ros_context: object,
     for p in probes:
         executor.add_node(p)
     pubs = [p.create_publisher(cls, topic, STATE_QOS) for p in probes]
-    reasons = _record_reasons(node)
+    reasons = record_reasons(node)
     assert all(wait_for_subscribers(executor, p) for p in pubs)
     assert spin_until(executor, lambda: any(
         t.endswith(topic) and '2 publishers, expected at most 1' in r for t, r in reasons),
         timeout=10.0), reasons
-    assert _rejector(node).total >= 1
+    assert rejector_of(node).total >= 1
     if kind == 'robot_driver':
         # policy: plans from an ambiguous mpc/command are refused (the watchdog then halts)
         n_plans = len(node.sim.pending_flips)

@@ -22,6 +22,7 @@ from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Header
 
 from needle_model.ros_common import (
+    all_finite,
     InputRejector,
     PublisherGuard,
     run_node,
@@ -134,6 +135,12 @@ class TrackerNode(Node):
         return self._rejector.total
 
     def _on_joints(self, msg: JointState) -> None:
+        if not all_finite(msg.position):
+            # only the probe joint is used here, but a NaN anywhere means a broken sample
+            values = ', '.join(f'{n}={p}' for n, p in zip(msg.name, msg.position))
+            self._rejector.reject('robot/joint_states',
+                                  f'position has a non-finite value ({values})')
+            return
         try:
             x = probe_position(msg)
         except ValueError as exc:
