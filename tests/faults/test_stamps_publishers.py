@@ -164,3 +164,22 @@ def test_second_publisher_reported_and_counted(kind: str, ros_context: object,
             pubs[0].publish(Float64MultiArray(data=[0.05]))
             return node.sim.pending_flips == (0.05,)
         assert spin_until(executor, accepted, timeout=10.0)
+
+
+def test_rejection_log_is_rate_limited_per_kind_of_reason(ros_context: object) -> None:
+    import rclpy
+
+    node = rclpy.create_node('rate_probe', context=ros_context)
+    rej = InputRejector(node, period_s=60.0)
+    guard = StampGuard(node, 'x', rej, rearm_after=10 ** 6)
+    base = node.get_clock().now().nanoseconds - 10 ** 9
+    assert guard.accept(ns_to_stamp(base))
+    for k in range(1, 200):  # each reason carries a different stamp
+        assert not guard.accept(ns_to_stamp(base - k * 1_000_000))
+    for _ in range(50):
+        assert not guard.accept(ns_to_stamp(base))
+    rej.reject('x', 'data length 12188 < step * height = 12288')
+    rej.reject('x', 'data length 0 < step * height = 12288')
+    assert rej.counts['x'] == 199 + 50 + 2
+    assert rej.logged == 3  # one per kind: out of order, duplicate, data length
+    node.destroy_node()

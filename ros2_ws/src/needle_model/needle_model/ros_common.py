@@ -8,6 +8,7 @@ import these, so every node handles bad input the same way.
 
 from collections import Counter
 import math
+import re
 import time
 from typing import Callable, Optional, Sequence
 
@@ -44,11 +45,15 @@ LATCHED_QOS = QoSProfile(
 )
 
 
+_NUMBER = re.compile(r'[-+]?(?:\d+\.?\d*(?:e[-+]?\d+)?|nan|inf)', re.IGNORECASE)
+
+
 class InputRejector:
     """
     Count rejected messages per reason and log each reason at most once per ``period_s``.
 
     ``reject(topic, reason)`` returns False so a callback can ``return rejector.reject(...)``.
+    The rate limit is per topic and kind of reason: numbers in the reason do not make it new.
     """
 
     def __init__(self, node: Node, period_s: float = 2.0) -> None:
@@ -56,13 +61,16 @@ class InputRejector:
         self._period_s = period_s
         self._last_log: dict[str, float] = {}
         self.counts: Counter[str] = Counter()
+        self.logged = 0  # error lines written (the rest were rate-limited)
 
     def reject(self, topic: str, reason: str) -> bool:
-        key = f'{topic}: {reason}'
+        # rate-limited per kind of reason: the numbers in it (stamps, sizes, values) vary
+        key = f'{topic}: {_NUMBER.sub("#", reason)}'
         self.counts[topic] += 1
         now = time.monotonic()
         if now - self._last_log.get(key, -math.inf) >= self._period_s:
             self._last_log[key] = now
+            self.logged += 1
             self._node.get_logger().error(
                 f'rejected message on {topic}: {reason} '
                 f'({self.counts[topic]} rejected on this topic so far)')
