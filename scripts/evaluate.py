@@ -190,6 +190,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help='joint-state tick robot -> plant -> controller [s]')
     ap.add_argument('--period', type=float, default=0.5,
                     help="nmpc / kinematic period = t_max [s] (paper-sa: the paper's 10 s)")
+    ap.add_argument('--rotation-penalty', type=float, default=None,
+                    help="Lambda of eq. 23 [mm^2 per rotation] (default: the scenario's)")
     ap.add_argument('--no-watchdog', action='store_true',
                     help="disable the robot's watchdog (a needle leaving the image halts it)")
     ap.add_argument('--no-progress', action='store_true')
@@ -203,7 +205,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     cfg_kw = {'frame_rate_hz': args.frame_rate, 'max_depth_m': args.depth,
               'sa_max_iter': args.sa_max_iter, 'robot_rate_hz': args.robot_rate,
               'joint_dt_s': args.joint_dt, 'period_s': args.period,
-              'watchdog': not args.no_watchdog}
+              'watchdog': not args.no_watchdog,
+              'rotation_penalty_mm2': args.rotation_penalty}
     SimConfig(**cfg_kw)  # validate before starting workers
     doc = evaluate(scenarios, controllers, args.runs, args.seed, cfg_kw,
                    workers=max(1, args.workers), progress=not args.no_progress,

@@ -88,6 +88,8 @@ class SimConfig:
     watchdog : the robot's watchdog (halts while tracking is lost > 0.5 s).
     max_time_s : give up after this much simulated time.
     record_frames : keep every k-th frame (0: none) with its ROI, for figures.
+    rotation_penalty_mm2 : Lambda of eq. 23 for nmpc / kinematic / paper-sa (None: the
+        scenario's default).
 
     """
 
@@ -104,6 +106,7 @@ class SimConfig:
     watchdog: bool = True
     max_time_s: float = 200.0
     record_frames: int = 0
+    rotation_penalty_mm2: Optional[float] = None
 
     def __post_init__(self) -> None:
         for name in ('frame_rate_hz', 'joint_dt_s', 'path_rate_hz', 'max_depth_m', 'max_time_s',
@@ -238,7 +241,9 @@ def make_controller(name: str, scen: str, cfg: SimConfig
     """
     if name not in CONTROLLERS:
         raise ValueError(f'controller must be one of {CONTROLLERS}, got {name!r}')
-    kw = {'obstacle_margin_m': cfg.obstacle_margin_m} if scen == 'II' else {}
+    kw: dict = {'obstacle_margin_m': cfg.obstacle_margin_m} if scen == 'II' else {}
+    if cfg.rotation_penalty_mm2 is not None:
+        kw['rotation_penalty_mm2'] = cfg.rotation_penalty_mm2
     pc, desired, obstacle = scenario(scen, **kw)
     if name == 'paper-sa':
         period, t_max = 10.0, 10.0  # the paper's t_c = t_max = 10 s

@@ -83,7 +83,8 @@ nmpc:
     obstacle_y_m: 0.0
     obstacle_radius_m: 0.002
     obstacle_distance_m: 0.003   # the desired path's apex 3 mm from the centroid
-    obstacle_margin_m: 0.00075
+    obstacle_margin_m: 0.00125      # predicted tip path kept radius + 1.25 mm from the centroid
+    rotation_penalty_mm2: 0.5       # Lambda of eq. 23 (tuned, docs/evaluation.md)
     u_max: 3
     horizon_m: -1.0              # scenario default: the whole insertion
     solver: exact

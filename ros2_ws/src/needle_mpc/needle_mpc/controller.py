@@ -105,8 +105,11 @@ def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
         return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
     if name == 'II':
         ob = obstacle if obstacle is not None else Obstacle(0.07, 0.0, 0.002)
+        # Lambda 0.5 mm^2: tuned on 20 seeded closed loops (0.05 / 0.3 / 0.5 / 1.0 gave at most
+        # 13 / 7 / 6 / 6 rotations with e_max 0.51 / 0.79 / 1.07 / 1.40 mm; docs/evaluation.md)
         cfg = ProblemConfig(horizon_m=0.0, target_depth_m=target_depth_m, u_max=3,
-                            target_weight=0.5, obstacle_margin_m=1.25e-3)
+                            target_weight=0.5, obstacle_margin_m=1.25e-3,
+                            rotation_penalty_mm2=0.5)
         path = cubic_around_obstacle(ob, distance_m, target_depth_m, target_y_m)
         return replace(cfg, **problem_kw), path, ob
     raise ValueError(f"scenario must be 'I' or 'II', got {name!r}")

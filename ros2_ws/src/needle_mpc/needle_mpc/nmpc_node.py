@@ -65,7 +65,8 @@ class NmpcNode(Node):
         horizon = dp('horizon_m', -1.0, _f(-1.0, 0.2,
                      'horizon in depth [m]; 0: to the target; -1: the scenario default')).value
         u_max = dp('u_max', 3, _i(0, 8, 'most rotations in the horizon')).value
-        lam = dp('rotation_penalty_mm2', 0.05, _f(0.0, 1e3, 'Lambda [mm^2/rotation]')).value
+        lam = dp('rotation_penalty_mm2', -1.0, _f(
+            -1.0, 1e3, 'Lambda [mm^2/rotation]; -1: the scenario default')).value
         grid = dp('grid_m', 1e-3, _f(1e-4, 2e-2, 'rotation depth grid [m]')).value
         tw = dp('target_weight', -1.0, _f(-1.0, 1.0,
                 'share of the cost on the final depth; -1: the scenario default')).value
@@ -80,8 +81,10 @@ class NmpcNode(Node):
         period = dp('period_s', 0.5, _f(0.01, 30.0, 'solve period [s]')).value
         if sc not in ('I', 'II'):
             raise ValueError(f"parameter scenario must be 'I' or 'II', got {sc!r}")
-        kw: dict = {'u_max': u_max, 'rotation_penalty_mm2': lam, 'grid_m': grid,
-                    'speed_mps': speed, 'obstacle_margin_m': margin}
+        kw: dict = {'u_max': u_max, 'grid_m': grid, 'speed_mps': speed,
+                    'obstacle_margin_m': margin}
+        if lam >= 0.0:
+            kw['rotation_penalty_mm2'] = lam
         if horizon >= 0.0:
             kw['horizon_m'] = horizon
         if tw >= 0.0:
