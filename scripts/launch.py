@@ -527,6 +527,9 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                 end_reason = f'stopped by {stop_requested[0]}'
             elif progress.depth_m is not None and progress.depth_m >= cfg.max_depth_m - 1e-6:
                 end_reason = f'insertion complete (depth {progress.depth_m * 1e3:.2f} mm)'
+            elif progress.status and progress.status.startswith('ended'):
+                # the driver ended the run (a watchdog hold timed out): stop the graph
+                end_reason = f'robot driver {progress.status}'
             elif now - t0 >= wall_limit:
                 end_reason = f'duration limit {cfg.duration_s:g} s reached'
             if now - last_print >= (0.2 if tty else 1.0) or end_reason:
