@@ -80,6 +80,7 @@ class LaunchConfig:
     clock_node: str = CLOCK_NODE
     start_last: tuple[str, ...] = START_LAST
     ready_timeout_s: float = 120.0  # wall seconds for the first nodes to come up
+    end_when_driver_ends: bool = True  # stop the graph when robot/status says 'ended: ...'
 
     def __post_init__(self) -> None:
         if not (self.rate > 0 and math.isfinite(self.rate)):
@@ -150,7 +151,8 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
         desired_path_coeffs=tuple(float(c) for c in coeffs),
         clock_node=str(launcher.get('clock_node', CLOCK_NODE)),
         start_last=tuple(str(n) for n in launcher.get('start_last', START_LAST)),
-        ready_timeout_s=float(launcher.get('ready_timeout_s', 120.0)))
+        ready_timeout_s=float(launcher.get('ready_timeout_s', 120.0)),
+        end_when_driver_ends=bool(launcher.get('end_when_driver_ends', True)))
 
 
 def module_available(module: str) -> bool:
@@ -527,7 +529,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                 end_reason = f'stopped by {stop_requested[0]}'
             elif progress.depth_m is not None and progress.depth_m >= cfg.max_depth_m - 1e-6:
                 end_reason = f'insertion complete (depth {progress.depth_m * 1e3:.2f} mm)'
-            elif progress.status and progress.status.startswith('ended'):
+            elif cfg.end_when_driver_ends and progress.status.startswith('ended'):
                 # the driver ended the run (a watchdog hold timed out): stop the graph
                 end_reason = f'robot driver {progress.status}'
             elif now - t0 >= wall_limit:

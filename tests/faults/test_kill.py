@@ -46,7 +46,9 @@ DEPTH = re.compile(r'depth\s+([0-9.]+) mm')
 
 def _scenario(tmp: Path) -> Path:
     data = yaml.safe_load((ROOT / 'config' / 'scenarios' / 'straight.yaml').read_text())
-    data['launcher'].update(max_depth_m=DEPTH_M, duration_s=90.0, stop_timeout_s=5.0)
+    # keep the graph up after the driver ends the run, so the recorder can be killed after it
+    data['launcher'].update(max_depth_m=DEPTH_M, duration_s=90.0, stop_timeout_s=5.0,
+                            end_when_driver_ends=False)
     common = data['/**']['ros__parameters']
     common.update(max_depth_m=DEPTH_M, target_m=[DEPTH_M, 0.0])
     data['nmpc']['ros__parameters']['target_depth_m'] = DEPTH_M
