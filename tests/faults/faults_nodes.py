@@ -51,3 +51,30 @@ def record_reasons(node: object) -> list[tuple[str, str]]:
         return original(topic, reason)
     rej.reject = reject
     return seen
+
+
+def node_with_publisher(kind: str, topic: str, cls: type, ctx: object, executor: object,
+                        probe_name: str) -> tuple[object, object, object, object]:
+    """
+    Start node ``kind`` and a probe publishing ``cls`` on the node's subscription to ``topic``.
+
+    The publisher matches the subscription's reliability, and is matched before returning.
+
+    Returns
+    -------
+    (node, probe, subscription, publisher)
+
+    """
+    from helpers import wait_for_subscribers
+    import rclpy
+    from rclpy.qos import QoSProfile
+
+    node = make_node(kind, ctx)
+    probe = rclpy.create_node(probe_name, context=ctx)
+    executor.add_node(node)
+    executor.add_node(probe)
+    sub = next(s for s in node.subscriptions if s.topic_name.endswith(topic))
+    pub = probe.create_publisher(cls, topic, QoSProfile(
+        depth=10, reliability=sub.qos_profile.reliability))
+    assert wait_for_subscribers(executor, pub)
+    return node, probe, sub, pub

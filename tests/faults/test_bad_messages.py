@@ -10,11 +10,10 @@ import array
 import math
 from typing import Any, Callable
 
-from faults_nodes import make_node, record_reasons, rejector_of
+from faults_nodes import node_with_publisher, record_reasons, rejector_of
 from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray
-from helpers import spin_until, wait_for_subscribers
+from helpers import spin_until
 import pytest
-from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, JointState
 
 
@@ -79,16 +78,8 @@ CASES: list[tuple[str, str, type, str, Callable[[], Any]]] = [
 def test_bad_message_rejected_with_reason_and_counted(
         kind: str, topic: str, cls: type, name: str, make: Callable, ros_context: object,
         executor: object) -> None:
-    import rclpy
-
-    node = make_node(kind, ros_context)
-    probe = rclpy.create_node(f'bad_probe_{kind}', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    sub = next(s for s in node.subscriptions if s.topic_name.endswith(topic))
-    pub = probe.create_publisher(cls, topic, QoSProfile(
-        depth=10, reliability=sub.qos_profile.reliability))
-    assert wait_for_subscribers(executor, pub)
+    node, probe, sub, pub = node_with_publisher(kind, topic, cls, ros_context, executor,
+                                                f'bad_probe_{kind}')
     reasons = record_reasons(node)
 
     def once() -> bool:

@@ -12,11 +12,10 @@ log) and the node keeps accepting good data afterwards.
 import array
 from typing import Any, Callable
 
-from faults_nodes import make_node, record_reasons, rejector_of
+from faults_nodes import make_node, node_with_publisher, record_reasons, rejector_of
 from geometry_msgs.msg import PointStamped
 from helpers import spin_until, wait_for_subscribers
 import pytest
-from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -78,16 +77,8 @@ def _guard(node: object, topic: str) -> StampGuard:
 def test_stamp_faults_rejected_with_reason_then_good_data_accepted(
         kind: str, topic: str, cls: type, make: Callable, ros_context: object,
         executor: object) -> None:
-    import rclpy
-
-    node = make_node(kind, ros_context)
-    probe = rclpy.create_node(f'stamp_probe_{kind}', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    sub = next(s for s in node.subscriptions if s.topic_name.endswith(topic))
-    pub = probe.create_publisher(cls, topic, QoSProfile(
-        depth=10, reliability=sub.qos_profile.reliability))
-    assert wait_for_subscribers(executor, pub)
+    node, probe, sub, pub = node_with_publisher(kind, topic, cls, ros_context, executor,
+                                                f'stamp_probe_{kind}')
     reasons = record_reasons(node)
     guard = _guard(node, sub.topic_name.lstrip('/'))
     now = node.get_clock().now().nanoseconds
