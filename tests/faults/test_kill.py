@@ -201,7 +201,10 @@ def _check_halt(figs: dict[str, Any], reason: str) -> None:
     t0, x0 = figs['zero'][0]
     held = [x for t, x, v, _ in figs['joints'] if t >= t0]
     assert max(held) - x0 < 1e-4 and x0 < DEPTH_M - 1e-3  # held short of the end
-    assert all(v == 0.0 for t, x, v, _ in figs['joints'] if t >= figs['halted'][0][0])
+    # every sample received after the halted status (plus 0.1 s for samples already in flight on
+    # the other topic: the bag orders topics by receive time) has zero insertion velocity
+    t_halt = figs['halted'][0][0] + 100_000_000
+    assert all(v == 0.0 for t, x, v, _ in figs['joints'] if t >= t_halt)
     assert any(s.startswith('ended: held') and reason in s for _, s in figs['status'])
     _report(Path(figs['bag']).parents[2], figs)
 

@@ -245,9 +245,11 @@ def test_replayed_frames_reproduce_the_recorded_tips(run: dict[str, Any], ros_co
     assert d[:, 1:].max() <= 2e-4  # 3 px; the needle is 20 px across
     # x is the probe joint of the sample closest in time to the frame among those received so
     # far: the live tracker may have had fewer in hand (joint states queued behind frames), the
-    # replay waits for each.  Most agree exactly; none by more than 1 mm (0.5 s at 2 mm/s).
+    # replay waits for each.  Most agree exactly; 95 % within 1 mm (0.5 s at 2 mm/s); under the
+    # load of a whole CI run single samples lagged up to 1.3 mm (measured), so at most 2 mm.
     assert np.median(d[:, 0]) <= 1e-9
-    assert d[:, 0].max() <= 1e-3
+    assert np.percentile(d[:, 0], 95) <= 1e-3
+    assert d[:, 0].max() <= 2e-3
 
     # The replay itself is deterministic: a second fresh tracker gives the same tips.
     again = _replay(run, ros_context, executor, 'bag_feeder_2')
