@@ -11,12 +11,7 @@ import math
 from typing import Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
-    SetParametersResult,
-)
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -33,7 +28,9 @@ from .kinematic import KinematicModel
 from .mechanics import MechanicsModel, ModelOptions
 from .params import NeedleParams
 from .ros_common import (
+    float_range,
     InputRejector,
+    int_range,
     LATCHED_QOS,
     PublisherGuard,
     run_node,
@@ -43,28 +40,22 @@ from .ros_common import (
 )
 
 
-def _frange(lo: float, hi: float, text: str) -> ParameterDescriptor:
-    return ParameterDescriptor(description=text, floating_point_range=[
-        FloatingPointRange(from_value=lo, to_value=hi)])
-
-
 class PredictorNode(Node):
     def __init__(self, **kwargs: object) -> None:
         super().__init__('predictor', **kwargs)
         self._rate_hz = self.declare_parameter(
-            'rate_hz', 10.0, _frange(0.1, 200.0, 'prediction rate [Hz]')).value
+            'rate_hz', 10.0, float_range(0.1, 200.0, 'prediction rate [Hz]')).value
         self._speed = self.declare_parameter(
-            'insertion_speed_mps', 0.002, _frange(1e-4, 0.05, 'insertion speed [m/s]')).value
+            'insertion_speed_mps', 0.002, float_range(1e-4, 0.05, 'insertion speed [m/s]')).value
         self._depth_end = self.declare_parameter(
-            'max_depth_m', 0.14, _frange(0.01, 0.2, 'predict to this depth [m]')).value
+            'max_depth_m', 0.14, float_range(0.01, 0.2, 'predict to this depth [m]')).value
         self._sample = self.declare_parameter(
-            'output_spacing_m', 1e-3, _frange(1e-4, 0.01, 'spacing of published samples [m]')
+            'output_spacing_m', 1e-3, float_range(1e-4, 0.01, 'spacing of published samples [m]')
         ).value
-        n_modes = self.declare_parameter('n_modes', 4, ParameterDescriptor(
-            description='Galerkin modes', integer_range=[IntegerRange(from_value=1, to_value=24,
-                                                                      step=1)])).value
+        n_modes = self.declare_parameter('n_modes', 4,
+                                         int_range(1, 24, 'Galerkin modes')).value
         step = self.declare_parameter(
-            'step_m', 5e-4, _frange(1e-5, 5e-3, 'integration depth step [m]')).value
+            'step_m', 5e-4, float_range(1e-5, 5e-3, 'integration depth step [m]')).value
         kind = self.declare_parameter('model', 'mechanics', ParameterDescriptor(
             description="'mechanics' or 'kinematic'")).value
         params_file = self.declare_parameter('params_file', '', ParameterDescriptor(

@@ -12,6 +12,7 @@ import re
 import time
 from typing import Callable, Optional, Sequence
 
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
@@ -46,6 +47,18 @@ LATCHED_QOS = QoSProfile(
 
 
 _NUMBER = re.compile(r'[-+]?(?:\d+\.?\d*(?:e[-+]?\d+)?|nan|inf)', re.IGNORECASE)
+
+
+def float_range(lo: float, hi: float, text: str) -> ParameterDescriptor:
+    """Descriptor of a float parameter limited to [lo, hi]."""
+    return ParameterDescriptor(description=text, floating_point_range=[
+        FloatingPointRange(from_value=lo, to_value=hi)])
+
+
+def int_range(lo: int, hi: int, text: str) -> ParameterDescriptor:
+    """Descriptor of an integer parameter limited to [lo, hi]."""
+    return ParameterDescriptor(description=text, integer_range=[
+        IntegerRange(from_value=lo, to_value=hi, step=1)])
 
 
 class InputRejector:

@@ -13,12 +13,13 @@ import threading
 from typing import Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from needle_model.ros_common import float_range as _f
 from needle_model.ros_common import (
     InputRejector,
     PublisherGuard,
@@ -27,6 +28,7 @@ from needle_model.ros_common import (
     StampGuard,
     STATE_QOS,
 )
+from needle_model.ros_common import int_range as _i
 
 from .controller import ControllerConfig, make_model, Measurement, NmpcController, scenario
 from .conversions import (
@@ -38,16 +40,6 @@ from .conversions import (
 )
 from .solvers import make_solver
 from .trajectories import Obstacle
-
-
-def _f(lo: float, hi: float, text: str) -> ParameterDescriptor:
-    return ParameterDescriptor(description=text, floating_point_range=[
-        FloatingPointRange(from_value=lo, to_value=hi)])
-
-
-def _i(lo: int, hi: int, text: str) -> ParameterDescriptor:
-    return ParameterDescriptor(description=text, integer_range=[
-        IntegerRange(from_value=lo, to_value=hi, step=1)])
 
 
 class NmpcNode(Node):
