@@ -14,9 +14,10 @@ import time
 import numpy as np
 
 from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_mpc.closed_loop import LoopConfig, run_closed_loop
 from needle_mpc.controller import ControllerConfig, Measurement, NmpcController, scenario
 from needle_mpc.problem import Problem
-from needle_mpc.solvers import AnnealingConfig, ExactSolver, SimulatedAnnealing
+from needle_mpc.solvers import AnnealingConfig, ExactConfig, ExactSolver, SimulatedAnnealing
 
 
 def reachability() -> None:
@@ -74,21 +75,37 @@ def main() -> None:
           'cost in mm^2 (eq. 24)')
     # whole controller decisions (state prediction from the measurement + build + solve)
     pc, desired, ob = scenario('II')
-    ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, 1.0), ob)
-    times = []
-    for d in np.arange(0.0, 0.125, 0.005):
-        cp = (np.linspace(0.0, d, 20), np.zeros(20)) if d > 0 else None
-        meas = Measurement(depth_m=float(d), bevel_sign=1, tip_depth_m=float(d) if d else None,
-                           tip_m=0.0 if d else None, cutting_path=cp)
-        for _ in range(3):
-            ctrl.reset()
-            t0 = time.perf_counter()
-            ctrl.step(meas)
-            times.append(time.perf_counter() - t0)
-    ms = np.array(times) * 1e3
-    print(f'scenario II full-horizon decision (exact, NmpcController.step, depths 0-120 mm, '
-          f'{ms.size} solves): median {np.median(ms):.1f} ms, max {ms.max():.1f} ms')
-
+    print('scenario II full-horizon decisions (NmpcController.step = state prediction + '
+          'build + solve):')
+    ref = {}
+    for method in ('blocks', 'auto'):
+        ctrl = NmpcController(model, ExactSolver(ExactConfig(method=method)), desired,
+                              ControllerConfig(pc, 1.0), ob)
+        times = []
+        for d in np.arange(0.0, 0.125, 0.005):
+            cp = (np.linspace(0.0, d, 20), np.zeros(20)) if d > 0 else None
+            meas = Measurement(depth_m=float(d), bevel_sign=1,
+                               tip_depth_m=float(d) if d else None, tip_m=0.0 if d else None,
+                               cutting_path=cp)
+            for _ in range(3):
+                ctrl.reset()
+                t0 = time.perf_counter()
+                ctrl.step(meas)
+                times.append(time.perf_counter() - t0)
+        ms = np.array(times) * 1e3
+        ref[method] = ms
+        label = 'block enumeration (reference)' if method == 'blocks' else 'exact (sweep)'
+        print(f'  {label:30s} depths 0-120 mm, {ms.size} solves: median {np.median(ms):5.1f} '
+              f'ms, p95 {np.percentile(ms, 95):5.1f} ms, max {ms.max():5.1f} ms')
+    print(f'  blocks/sweep median ratio {np.median(ref["blocks"]) / np.median(ref["auto"]):.1f}x,'
+          f' max ratio {ref["blocks"].max() / ref["auto"].max():.1f}x')
+    ms = []
+    for seed in range(3):
+        res = run_closed_loop('II', ExactSolver(), seed=seed, loop=LoopConfig(plant='fe'))
+        ms.extend(res.solve_s)
+    ms = np.array(ms) * 1e3
+    print(f'  closed loop, FE plant, seeds 0-2, {ms.size} decisions:         median '
+          f'{np.median(ms):5.1f} ms, p95 {np.percentile(ms, 95):5.1f} ms, max {ms.max():5.1f} ms')
 
 if __name__ == '__main__':
     main()

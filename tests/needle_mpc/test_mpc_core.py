@@ -18,7 +18,13 @@ from needle_mpc.controller import (
     scenario,
 )
 from needle_mpc.problem import Problem, ProblemConfig
-from needle_mpc.solvers import AnnealingConfig, ExactSolver, SimulatedAnnealing
+from needle_mpc.solvers import (
+    AnnealingConfig,
+    ExactConfig,
+    ExactSolver,
+    quantize_violation,
+    SimulatedAnnealing,
+)
 from needle_mpc.trajectories import cubic_around_obstacle, Obstacle, straight_line
 
 OB = Obstacle(0.07, 0.0, 0.002)
@@ -35,6 +41,7 @@ def brute_force(pb: Problem) -> tuple[float, float, tuple]:
     for m in range(pb.config.u_max + 1):
         for comb in itertools.combinations(pb.candidates_m, m):
             cost, viol = pb.predict_cost(comb)
+            viol = float(quantize_violation(viol))
             if (viol, cost) < (best[0], best[1]):
                 best = (viol, cost, comb)
     return best
@@ -59,7 +66,7 @@ def test_exact_solver_hits_the_brute_force_optimum(model, case):
     sol = ExactSolver().solve(pb)
     assert sol.rotations_m == pytest.approx(comb, abs=1e-12)
     assert sol.cost == pytest.approx(cost, rel=1e-9, abs=1e-12)
-    assert sol.violation_m == pytest.approx(viol, abs=1e-12)
+    assert sol.violation_m == pytest.approx(viol, abs=1e-12)  # both on the 1 nm grid
     # the quadratic form and the model prediction agree on the answer
     assert pb.predict_cost(sol.rotations_m)[0] == pytest.approx(sol.cost, rel=1e-9)
 
@@ -200,6 +207,44 @@ def test_exact_solver_is_exact_where_the_obstacle_binds(model, kinematic, which,
     assert sol.rotations_m == pytest.approx(comb, abs=1e-12)
     assert sol.cost == pytest.approx(cost, rel=1e-9)
     assert sol.rotations_m != free.rotations_m
+
+
+def test_feasibility_sweep_equals_the_block_enumeration(model, kinematic):
+    """Seeded random problems: the U_max <= 3 sweep returns what the reference search returns."""
+    rng = np.random.default_rng(7)
+    infeasible = 0
+    for t in range(60):
+        mdl = kinematic if t % 3 == 0 else model
+        ob = Obstacle(float(rng.uniform(0.03, 0.11)), float(rng.uniform(-3e-3, 3e-3)),
+                      float(rng.uniform(1e-3, 3e-3)))
+        d0 = float(rng.uniform(0.0, 0.1))
+        st = mdl.initial_state(d0, float(rng.uniform(-3e-3, 3e-3)), None,
+                               int(rng.choice([-1, 1])))
+        cfg = ProblemConfig(horizon_m=float(rng.choice([0.0, 0.02, 0.04])),
+                            grid_m=float(rng.choice([1e-3, 2e-3])), u_max=int(rng.integers(0, 4)),
+                            target_weight=float(rng.uniform(0.0, 1.0)),
+                            obstacle_margin_m=float(rng.uniform(0.0, 2e-3)),
+                            rotation_penalty_mm2=float(rng.uniform(0.0, 1.0)))
+        path = cubic_around_obstacle(ob, ob.radius_m + float(rng.uniform(1e-4, 3e-3)))
+        pb = Problem(mdl, st, cfg, path, ob if t % 10 else None)
+        fast = ExactSolver().solve(pb)
+        ref = ExactSolver(ExactConfig(method='blocks')).solve(pb)
+        assert ref.info['method'] == 'blocks'
+        assert fast.info['method'] == 'sweep'
+        infeasible += ref.violation_m > 0.0
+        assert fast.rotations_m == ref.rotations_m, t
+        assert fast.cost == pytest.approx(ref.cost, rel=1e-9, abs=1e-12)
+        assert fast.violation_m == ref.violation_m  # on the 1 nm grid
+        assert len(fast.rotations_m) <= cfg.u_max
+    # both kinds ran: the cheapest feasible schedule, and the least violating one
+    assert 3 <= infeasible <= 57
+
+
+def test_exact_config_method_is_validated():
+    with pytest.raises(ValueError, match='ExactConfig.method'):
+        ExactConfig(method='fast')
+    with pytest.raises(ValueError, match='ExactConfig.max_schedules'):
+        ExactConfig(max_schedules=True)
 
 
 def test_advance_state_handles_the_kinematic_model(kinematic):

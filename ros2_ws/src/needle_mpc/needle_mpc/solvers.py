@@ -53,6 +53,22 @@ class Solution:
         return self.violation_m <= 0.0
 
 
+VIOLATION_QUANTUM_M = 1e-9
+
+
+def quantize_violation(intrusion_m: np.ndarray) -> np.ndarray:
+    """
+    Obstacle intrusions [m] rounded up to whole nanometres (0 stays 0, any intrusion >= 1 nm).
+
+    The exact solvers rank schedules by (violation, cost).  Two formulations of the same
+    window tips differ by rounding (1e-19 m), which must not decide between two equally
+    intruding schedules of very different cost: at 1 nm they compare equal and the cost
+    decides.
+    """
+    q = VIOLATION_QUANTUM_M
+    return np.ceil(np.maximum(0.0, intrusion_m) / q) * q
+
+
 @lru_cache(maxsize=16)
 def combinations_array(n: int, m: int) -> np.ndarray:
     """
@@ -80,16 +96,31 @@ def combinations_array(n: int, m: int) -> np.ndarray:
     return out
 
 
+EXACT_METHODS = ('auto', 'blocks')
+
+
 @dataclass(frozen=True)
 class ExactConfig:
-    """max_schedules : refuse (ValueError) problems with more schedules than this."""
+    """
+    Settings of the exact solver.
+
+    max_schedules : refuse (ValueError) problems with more schedules than this.
+    method : 'auto' (the middle-flip sweep for U_max <= 3, the block enumeration otherwise) or
+        'blocks' (always the block enumeration: the reference the sweep is tested against).
+        Both return the same optimum.
+    """
 
     max_schedules: int = 20_000_000
+    method: str = 'auto'
 
     def __post_init__(self) -> None:
-        if not isinstance(self.max_schedules, int) or self.max_schedules < 1:
+        if isinstance(self.max_schedules, bool) or not isinstance(self.max_schedules, int) \
+                or self.max_schedules < 1:
             raise ValueError(f'ExactConfig.max_schedules must be a positive integer, '
                              f'got {self.max_schedules!r}')
+        if self.method not in EXACT_METHODS:
+            raise ValueError(f'ExactConfig.method must be one of {EXACT_METHODS}, '
+                             f'got {self.method!r}')
 
 
 class ExactSolver:
@@ -124,14 +155,115 @@ class ExactSolver:
             raise ValueError(f'{total} schedules ({R} candidates, U_max = {U}) exceed '
                              f'max_schedules = {self.config.max_schedules}: coarsen grid_m or '
                              f'shorten horizon_m')
-        search = _Search(problem)
-        for m in range(min(U, R) + 1):
-            search.run(m)
-        idx = np.asarray(search.best_idx, dtype=int)
+        if self.config.method == 'auto' and U <= 3:
+            found, method = _sweep(problem), 'sweep'
+        else:
+            method = 'blocks'
+            search = _Search(problem)
+            for m in range(min(U, R) + 1):
+                search.run(m)
+            found = (search.best[0], search.best[1], search.best_idx, search.P)
+        viol, cost, best_idx, P = found
+        idx = np.asarray(best_idx, dtype=int)
         rot = tuple(float(x) for x in problem.candidates_m[idx])
-        return Solution(rot, float(search.best[1]), float(search.best[0]), total,
-                        time.perf_counter() - t0, self.name,
-                        {'candidates': R, 'pre_window_candidates': search.P})
+        return Solution(rot, float(cost), float(viol), total, time.perf_counter() - t0,
+                        self.name, {'candidates': R, 'pre_window_candidates': P,
+                                    'method': method})
+
+
+def _sweep(pb: Problem) -> tuple[float, float, tuple[int, ...], int]:
+    """
+    The lexicographic minimum of (violation, cost) over every schedule of <= U_max <= 3 flips.
+
+    Costs: with u_a = 2 c_a cross + c_a^2 diag (the flip coefficients c_a do not depend on m),
+    J(i, j, l) = e0 + 3 Lambda + u_0[i] + u_1[j] + u_2[l] + 2 (c_0 c_1 g_ij + c_0 c_2 g_il
+    + c_1 c_2 g_jl), swept by the middle flip j: for each j the block over (i < j, l > j) is
+    a contiguous slice of two R x R matrices plus one row, so the whole sweep costs C(R, 3)
+    additions in R numpy calls.  Violations use causality as ``_Search`` does: only flips
+    before the window's far edge (the first P candidates) move the window's tips, so a block
+    needs new tips only for l < P, a (j, P - 1 - j, W) array, and takes the rest from the
+    tables of singles and pairs.  A block whose least violation exceeds the best so far is
+    skipped after its violations, before its costs are masked.
+
+    Returns
+    -------
+    (violation [m], cost [mm^2], candidate indices, P).
+    """
+    R, U = pb.n_candidates, min(pb.config.u_max, pb.n_candidates)
+    lam = pb.config.rotation_penalty_mm2
+    c = flip_coefficients(3, pb.s0)
+    gram, cross, diag = pb.gram, pb.cross, np.diag(pb.gram)
+    u = [2.0 * c[a] * cross + c[a] ** 2 * diag for a in range(3)]
+    ob, win = pb.obstacle, pb.window
+    con = ob is not None and win.size > 0
+    P = 0
+    best: list = [math.inf, math.inf, ()]  # violation, cost, indices
+
+    def offer(V: object, J: np.ndarray, rows: object) -> None:
+        v = float(np.min(V)) if np.ndim(V) else float(V)
+        if v > best[0]:
+            return
+        if np.ndim(V):
+            J = np.where(V <= v, J, np.inf)
+        k = int(np.argmin(J))
+        cost = float(J.flat[k])
+        if math.isfinite(cost) and (v, cost) < (best[0], best[1]):
+            best[:] = [v, cost, rows(k)]
+
+    if con:
+        Gw = pb.G_m[:, win]
+        nz = np.flatnonzero(np.any(Gw != 0.0, axis=1))
+        P = int(nz[-1]) + 1 if nz.size else 0
+        Gw = Gw[:P]
+        dx2 = (pb.depths_m[win] - ob.depth_m) ** 2
+        bw = pb.base_m[win] - ob.y_m
+        clear = pb.clear_m
+
+        def viol(t: np.ndarray) -> np.ndarray:  # window tips - y (..., W) -> intrusion [m]
+            return quantize_violation(clear - np.sqrt(np.min(dx2 + t * t, axis=-1)))
+        v0 = float(viol(bw))
+        v1 = np.full(R, v0)
+        v1[:P] = viol(bw + c[0] * Gw)
+        v2 = np.repeat(v1[:, None], R, axis=1)  # j >= P: only i can move the window
+        v2[:P, :P] = viol(bw + c[0] * Gw[:, None, :] + c[1] * Gw[None, :, :])
+    offer(v0 if con else 0.0, np.array([pb.e0]), lambda k: ())
+    if U >= 1:
+        offer(v1 if con else 0.0, pb.e0 + lam + u[0], lambda k: (k,))
+    if U >= 2:
+        Ga = (2.0 * c[0] * c[1]) * gram
+        Ga += u[0][:, None]
+        Ga += u[1][None, :]
+        upper = np.triu(np.ones((R, R), dtype=bool), 1)  # i < j: a schedule
+        J2 = np.where(upper, Ga + (pb.e0 + 2.0 * lam), np.inf)
+        offer(np.where(upper, v2, np.inf) if con else 0.0, J2, lambda k: (k // R, k % R))
+    if U >= 3:
+        Ga += pb.e0 + 3.0 * lam
+        Gb = (2.0 * c[0] * c[2]) * gram
+        Gb += u[2][None, :]
+        Gc = (2.0 * c[1] * c[2]) * gram
+        if con:
+            A = c[0] * Gw  # (P, W)
+            B = c[2] * Gw
+        for j in range(1, R - 1):
+            nl = R - 1 - j
+            blk = Gb[:j, j + 1:] + Ga[:j, j, None]
+            blk += Gc[j, j + 1:]
+
+            def rows(k: int, j: int = j, nl: int = nl) -> tuple[int, ...]:
+                return (k // nl, j, j + 1 + k % nl)
+            if not con:
+                offer(0.0, blk, rows)
+            elif j >= P:  # only the first flip can move the window
+                offer(v1[:j, None], blk, rows)
+            else:
+                q = P - 1 - j  # last flips l in (j, P) move the window
+                V = np.empty((j, nl))
+                V[:, q:] = v2[:j, j, None]
+                if q > 0:
+                    V[:, :q] = viol(A[:j, None, :]
+                                    + (B[j + 1:P] + (bw + c[1] * Gw[j]))[None, :, :])
+                offer(V, blk, rows)
+    return best[0], best[1], best[2], P
 
 
 class _Search:
@@ -159,7 +291,7 @@ class _Search:
     def viol(self, tips_w: np.ndarray) -> np.ndarray:
         """Obstacle intrusion [m] of window tips (..., W) -> (...)."""
         d2 = np.min(self.dx2 + (tips_w - self.y_ob) ** 2, axis=-1)
-        return np.maximum(0.0, self.clear - np.sqrt(d2))
+        return quantize_violation(self.clear - np.sqrt(d2))
 
     def offer(self, V: object, J: np.ndarray, rows: object) -> None:
         """
