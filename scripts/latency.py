@@ -16,7 +16,9 @@ receive time, ``log_time``):
   the frame stamp: what a frame waits until a decision that can have used it (includes the
   wait for the nmpc timer, ``period_s``);
 - decision age = receive time of an ``mpc/command`` - the frame stamp of the newest tip
-  received before it (the freshest measurement the decision could have used).
+  received before it (the freshest measurement the decision could have used);
+- decision compute = the nmpc node's own wall-clock time of each decision (state prediction,
+  problem build and solve), published on ``mpc/solve_time`` (absent from older bags).
 
 Stamps in sim time (a ``--rate`` != 1 run, the bag has ``/clock``) are mapped to wall time
 through the recorded ``/clock`` messages (sim value -> receive time, interpolated), so the
@@ -76,15 +78,20 @@ def bag_latencies(bag: str, tip_topic: str = '/tracking/tip',
     Returns
     -------
     dict
-        ``tip_s``, ``next_decision_s``, ``decision_age_s`` (lists of wall-clock seconds),
+        ``tip_s``, ``next_decision_s``, ``decision_age_s``, ``solve_s`` (lists of wall-clock
+        seconds),
         ``rate`` (sim s per wall s, 1 without /clock), ``note`` (non-empty when the bag was
         truncated or the stamps could not be mapped).
 
     """
     from geometry_msgs.msg import PointStamped
     from rclpy.serialization import deserialize_message
+    from std_msgs.msg import Float64
 
     reader = BagReader(bag)
+    solve_s = [float(deserialize_message(m.data, Float64).data)
+               for m in reader.messages(['/mpc/solve_time'])] \
+        if '/mpc/solve_time' in reader.info.topics else []
     notes = [reader.info.note] if reader.info.note else []
     tips_recv: list[int] = []
     tips_stamp: list[int] = []
@@ -119,8 +126,8 @@ def bag_latencies(bag: str, tip_topic: str = '/tracking/tip',
     if tip_lat and abs(float(np.median(tip_lat))) > 10.0:
         notes.append('tip stamps are neither wall-clock time nor mapped by a recorded /clock: '
                      'no latency figures')
-        return {'tip_s': [], 'next_decision_s': [], 'decision_age_s': [], 'rate': rate,
-                'note': '; '.join(notes)}
+        return {'tip_s': [], 'next_decision_s': [], 'decision_age_s': [], 'solve_s': solve_s,
+                'rate': rate, 'note': '; '.join(notes)}
     cmds = np.sort(np.asarray(cmds_recv, dtype=np.int64) - base).astype(float)
     nxt = []
     for r, st in zip(recv, stamp):
@@ -132,8 +139,8 @@ def bag_latencies(bag: str, tip_topic: str = '/tracking/tip',
         i = bisect.bisect_right(list(recv), c) - 1 if recv.size else -1
         if i >= 0:
             age.append((c - stamp[i]) * 1e-9)
-    return {'tip_s': tip_lat, 'next_decision_s': nxt, 'decision_age_s': age, 'rate': rate,
-            'note': '; '.join(notes)}
+    return {'tip_s': tip_lat, 'next_decision_s': nxt, 'decision_age_s': age,
+            'solve_s': solve_s, 'rate': rate, 'note': '; '.join(notes)}
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -167,6 +174,10 @@ def main(argv: Optional[list[str]] = None) -> int:
             line += (f" (sim: p50 {p['p50'] * rate * 1e3:.1f} ms, "
                      f"p95 {p['p95'] * rate * 1e3:.1f} ms)")
         print(line)
+    p = percentiles(res['solve_s'])
+    if p is not None:  # the node's own clock: wall seconds at any rate
+        print(f"decision compute (mpc/solve_time): n {p['n']}, p50 {p['p50'] * 1e3:.1f} ms, "
+              f"p95 {p['p95'] * 1e3:.1f} ms, max {p['max'] * 1e3:.1f} ms wall")
     if args.rates:
         reader = BagReader(args.bag)
         cm = clock_map(reader)

@@ -5,7 +5,7 @@ from helpers import spin_until, wait_for_publishers, wait_for_subscribers
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray
 
 from needle_model.ros_common import SENSOR_QOS, STATE_QOS
 from needle_mpc.nmpc_node import NmpcNode
@@ -20,9 +20,12 @@ def test_nmpc_publishes_plans_and_survives_bad_input(ros_context, executor):
     got: list[list[float]] = []
     sub = io.create_subscription(Float64MultiArray, 'mpc/command',
                                  lambda m: got.append(list(m.data)), STATE_QOS)
+    times: list[float] = []
+    tsub = io.create_subscription(Float64, 'mpc/solve_time', lambda m: times.append(m.data),
+                                  STATE_QOS)
     tip_pub = io.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
     js_pub = io.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
-    assert wait_for_publishers(executor, sub)
+    assert wait_for_publishers(executor, sub) and wait_for_publishers(executor, tsub)
     # the pre-insertion solve: a plan arrives before any joint state
     assert spin_until(executor, lambda: len(got) >= 1)
     assert wait_for_subscribers(executor, tip_pub) and wait_for_subscribers(executor, js_pub)
@@ -44,3 +47,6 @@ def test_nmpc_publishes_plans_and_survives_bad_input(ros_context, executor):
                       and node.rejector.counts['robot/joint_states'] >= 1)
     n = len(got)
     assert spin_until(executor, lambda: len(got) >= n + 1)
+    # every decision also reports its computation time (wall-clock seconds)
+    assert spin_until(executor, lambda: len(times) >= 3)
+    assert all(0.0 < t < 60.0 for t in times)

@@ -254,7 +254,7 @@ def test_latency_figures_from_bag(tmp_path):
     from bagtools import type_definition
     from latency import bag_latencies
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from std_msgs.msg import Float64MultiArray
+    from std_msgs.msg import Float64, Float64MultiArray
 
     bag = tmp_path / 'bag'
     writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -265,6 +265,9 @@ def test_latency_figures_from_bag(tmp_path):
     cmd_def = type_definition('std_msgs/msg/Float64MultiArray')
     cmd_c = writer.add_connection('/mpc/command', 'std_msgs/msg/Float64MultiArray',
                                   msgdef=cmd_def[0], rihs01=cmd_def[1])
+    time_def = type_definition('std_msgs/msg/Float64')
+    time_c = writer.add_connection('/mpc/solve_time', 'std_msgs/msg/Float64',
+                                   msgdef=time_def[0], rihs01=time_def[1])
     t0 = 1_700_000_000 * 10**9
     for k in range(20):
         stamp = t0 + k * 100_000_000
@@ -274,6 +277,8 @@ def test_latency_figures_from_bag(tmp_path):
         if k % 2 == 0:
             writer.write(cmd_c, stamp + 50_000_000,
                          serialize_message(Float64MultiArray(data=[0.05])))
+            writer.write(time_c, stamp + 50_000_000,
+                         serialize_message(Float64(data=0.004 + 0.001 * (k // 2))))
     writer.close()
     res = bag_latencies(str(bag))
     assert res['note'] == '' and res['rate'] == 1.0
@@ -282,11 +287,14 @@ def test_latency_figures_from_bag(tmp_path):
     # next command comes with the next even frame), none after the last tip
     assert res['next_decision_s'] == pytest.approx([0.05, 0.15] * 9 + [0.05])
     assert res['decision_age_s'] == pytest.approx([0.05] * 10)
+    assert res['solve_s'] == pytest.approx([0.004 + 0.001 * k for k in range(10)])
     out = subprocess.run([sys.executable, str(SCRIPTS / 'latency.py'), str(bag)],
                          capture_output=True, text=True, timeout=60)
     assert 'frame stamp -> tip estimate: n 20, p50 20.0 ms, p95 20.0 ms' in out.stdout
     assert 'frame stamp -> next decision: n 19, p50 50.0 ms' in out.stdout
     assert 'decision age (newest tip): n 10, p50 50.0 ms' in out.stdout
+    assert 'decision compute (mpc/solve_time): n 10, p50 8.5 ms, p95 12.6 ms, max 13.0 ms' \
+        in out.stdout
 
 
 def test_latency_in_sim_time_maps_stamps_through_clock(tmp_path):

@@ -2,9 +2,12 @@
 The ``nmpc`` node: NMPC of bevel rotation depths with delay compensation (Sec. 6).
 
 Subscribes ``tracking/tip``, ``tracking/cutting_path`` and ``robot/joint_states`` (callbacks
-only store the latest sample), solves in a timer of its own MutuallyExclusiveCallbackGroup
-(run under a MultiThreadedExecutor so messages keep arriving while it computes) and publishes
-``mpc/command`` (Float64MultiArray of planned flip depths, every solve, also as a heartbeat).
+only store the latest sample).  A timer (ROS clock: sim time when use_sim_time) wakes a solver
+thread of the node's own, so the single-threaded executor keeps taking messages while it
+computes (rclpy's MultiThreadedExecutor was measured to burn a core on these topics and to fall
+behind them; docs/needle_mpc.md), and the solver thread publishes
+``mpc/command`` (Float64MultiArray of planned flip depths, every solve, also as a heartbeat)
+and ``mpc/solve_time`` (Float64: that decision's computation time, wall-clock seconds).
 The first solve runs before the insertion starts (no joint state yet, or depth 0).
 """
 
@@ -14,10 +17,9 @@ from typing import Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray
 
 from needle_model.ros_common import float_range as _f
 from needle_model.ros_common import (
@@ -100,18 +102,23 @@ class NmpcNode(Node):
         self._executed: list[float] = []
         self.last_plan: Optional[tuple[float, ...]] = None
         self.solve_count = 0
-        subs = ReentrantCallbackGroup()
         for sub in (
                 self.create_subscription(PointStamped, 'tracking/tip', self._on_tip,
-                                         SENSOR_QOS, callback_group=subs),
+                                         SENSOR_QOS),
                 self.create_subscription(PoseArray, 'tracking/cutting_path', self._on_cp,
-                                         STATE_QOS, callback_group=subs),
+                                         STATE_QOS),
                 self.create_subscription(JointState, 'robot/joint_states', self._on_joints,
-                                         STATE_QOS, callback_group=subs)):
+                                         STATE_QOS)):
             self._pub_guard.watch(sub)
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
-        self.timer = self.create_timer(period, self._solve,
-                                       callback_group=MutuallyExclusiveCallbackGroup())
+        self.pub_time = self.create_publisher(Float64, 'mpc/solve_time', STATE_QOS)
+        # the timer only wakes the solver thread (a solve longer than the period runs the next
+        # one right after it, never two at once)
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self.timer = self.create_timer(period, self._wake.set)
+        self._worker = threading.Thread(target=self._work, name='nmpc-solver', daemon=True)
+        self._worker.start()
         self.get_logger().info(f'nmpc: scenario {sc}, solver {solver}, period {period:g} s: '
                                'subscribed')
 
@@ -149,6 +156,26 @@ class NmpcNode(Node):
                 self._executed.append(depth)  # a flip was executed (seen at this depth)
             self._depth, self._sign = depth, sign
 
+    def _work(self) -> None:
+        while True:
+            self._wake.wait()
+            if self._stop.is_set():
+                return
+            self._wake.clear()
+            try:
+                self._solve()
+            except Exception as exc:  # the solver thread must survive
+                if self._stop.is_set() or not self.context.ok():
+                    return  # shutting down: a publish on a closed context
+                self.rejector.reject('nmpc solve', f'{type(exc).__name__}: {exc}')
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._worker.is_alive() and self._worker is not threading.current_thread():
+            self._worker.join(timeout=30.0)
+        super().destroy_node()
+
     def _solve(self) -> None:
         with self._lock:
             depth = 0.0 if self._depth is None else self._depth
@@ -167,6 +194,7 @@ class NmpcNode(Node):
         self.last_plan = res.plan_m
         self.solve_count += 1
         self.pub.publish(plan_to_msg(res.plan_m))
+        self.pub_time.publish(Float64(data=float(res.wall_s)))
         if res.solution is not None and not math.isinf(res.solution.cost):
             self.get_logger().debug(
                 f'depth {depth * 1e3:.1f} mm: plan {[round(r * 1e3, 1) for r in res.plan_m]} '
@@ -174,7 +202,7 @@ class NmpcNode(Node):
 
 
 def main(args: Optional[list[str]] = None) -> None:
-    run_node(NmpcNode, args=args, threads=2)
+    run_node(NmpcNode, args=args)
 
 
 if __name__ == '__main__':
