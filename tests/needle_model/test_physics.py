@@ -171,6 +171,37 @@ def test_batch_and_superposition_equal_single_predictions() -> None:
     np.testing.assert_allclose(combo, tips[3], atol=1e-13)
 
 
+def test_cached_transfer_equals_forward_propagation() -> None:
+    """The absolute-grid table path of ``transfer`` = the O(N^2) forward loop, any start/end."""
+    rng = np.random.default_rng(3)
+    for opts in (ModelOptions(n_modes=4, step_m=5e-4), ModelOptions(n_modes=6, step_m=1e-3)):
+        m = MechanicsModel(options=opts)
+        a = m.absolute_nodes
+        cases = [(0.0, 0.14), (0.005, 0.14), (0.0123, 0.0323), (float(a[40]), float(a[200])),
+                 (0.001, float(a[-1]))]
+        cases += [tuple(sorted(float(x) for x in rng.uniform(0.0, 0.2, 2))) for _ in range(20)]
+        used = 0
+        for d0, d1 in cases:
+            if d1 - d0 < 2e-3:
+                continue
+            st = m.initial_state(d0, float(rng.uniform(-2e-3, 2e-3)) if d0 > 0 else 0.0,
+                                 None, int(rng.choice([-1, 1])))
+            depths = m.grid(d0, d1)
+            Phi, Gam = m.transitions(depths, SPEED)
+            z0 = m.pack(st)
+            free_ref, T_ref = m._transfer_loop(Phi, Gam, z0, m._out_row())
+            fast = m._transfer_on_grid(depths, Phi, Gam, z0, SPEED)
+            assert fast is not None, (d0, d1)
+            used += 1
+            np.testing.assert_allclose(fast[0], free_ref, rtol=0, atol=1e-12 * max(
+                1e-3, np.abs(free_ref).max()))
+            np.testing.assert_allclose(fast[1], T_ref, rtol=0, atol=1e-12 * np.abs(T_ref).max())
+            d, free, T = m.transfer(st, d1, SPEED)  # the public call takes the same path
+            np.testing.assert_array_equal(free, fast[0])
+            np.testing.assert_array_equal(T, fast[1])
+        assert used >= 20
+
+
 def test_shape_output() -> None:
     m = MechanicsModel()
     pred = m.predict(None, DEPTH, SPEED, [0.04])

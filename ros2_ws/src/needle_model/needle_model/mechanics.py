@@ -197,6 +197,7 @@ class MechanicsModel:
         self.modes = ModeSet(self.options.n_modes, self.params.length_m)
         self._abs_nodes: Optional[np.ndarray] = None
         self._abs_maps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        self._abs_transfer: dict[float, np.ndarray] = {}
         self._precompute()
 
     # ------------------------------------------------------------------ assembly
@@ -593,13 +594,28 @@ class MechanicsModel:
         state = self._check(state, depth_end_m, speed_mps)
         depths = self.grid(state.depth_m, depth_end_m)
         Phi, Gam = self.transitions(depths, speed_mps)
-        n, N = self.options.n_modes, depths.size - 1
+        out_row = self._out_row()
+        z0 = self.pack(state)
+        fast = self._transfer_on_grid(depths, Phi, Gam, z0, float(speed_mps))
+        if fast is not None:
+            return depths, fast[0], fast[1]
+        return (depths, *self._transfer_loop(Phi, Gam, z0, out_row))
+
+    def _out_row(self) -> np.ndarray:
+        """The tip deflection as a row on the augmented state (sum of the modes + w0)."""
+        n = self.options.n_modes
         out_row = np.zeros(self.dim)
         out_row[:n] = 1.0
         out_row[6 * n + 1] = 1.0
-        # propagate the free response and all N impulse responses together
-        Z = np.zeros((self.dim, N + 1))
-        Z[:, 0] = self.pack(state)
+        return out_row
+
+    @staticmethod
+    def _transfer_loop(Phi: np.ndarray, Gam: np.ndarray, z0: np.ndarray, out_row: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """Free response and impulse responses by forward propagation: O(N^2 D^2)."""
+        N = Gam.shape[0]
+        Z = np.zeros((z0.size, N + 1))
+        Z[:, 0] = z0
         free = np.empty(N + 1)
         T = np.zeros((N + 1, N))
         free[0] = out_row @ Z[:, 0]
@@ -609,7 +625,58 @@ class MechanicsModel:
             row = out_row @ Z[:, : k + 2]
             free[k + 1] = row[0]
             T[k + 1, : k + 1] = row[1:]
-        return depths, free, T
+        return free, T
+
+    def _transfer_on_grid(self, depths: np.ndarray, Phi: np.ndarray, Gam: np.ndarray,
+                          z0: np.ndarray, speed_mps: float
+                          ) -> Optional[tuple[np.ndarray, np.ndarray]]:
+        """
+        ``transfer`` from the cached impulse responses of the absolute grid, or None.
+
+        The impulse responses do not depend on the state: between absolute nodes they are a
+        block of the absolute grid's table T_abs (computed once per speed).  Only the first
+        column (the possibly partial first step), the free response (forward passes of two
+        vectors) and, when the end lies between nodes, the last row (one backward pass of a
+        row vector) are computed here: O(N D^2) instead of O(N^2 D^2).
+        """
+        N = depths.size - 1
+        if N < 3:
+            return None
+        a = self.absolute_nodes
+        i1 = int(np.searchsorted(a, depths[1]))
+        last = N if abs(a[min(i1 + N - 1, a.size - 1)] - depths[-1]) <= 1e-12 else N - 1
+        if i1 + last - 1 >= a.size or abs(a[i1] - depths[1]) > 1e-12 \
+                or abs(a[i1 + last - 2] - depths[last - 1]) > 1e-12:
+            return None
+        Tabs = self._abs_transfer.get(speed_mps)
+        if Tabs is None:
+            Phi_a, Gam_a = self._absolute_maps(speed_mps)
+            z = np.zeros(self.dim)
+            Tabs = self._transfer_loop(Phi_a, Gam_a, z, self._out_row())[1]
+            Tabs.setflags(write=False)
+            if len(self._abs_transfer) >= 8:
+                self._abs_transfer.pop(next(iter(self._abs_transfer)))
+            self._abs_transfer[speed_mps] = Tabs
+        out_row = self._out_row()
+        T = np.zeros((N + 1, N))
+        # node i <-> absolute node i1 - 1 + i, step j <-> absolute step i1 - 1 + j (i, j >= 1)
+        o = i1 - 1
+        T[1:last + 1, 1:last] = Tabs[o + 1:o + last + 1, o + 1:o + last]
+        # forward: the free response and the first step's impulse response
+        free = np.empty(N + 1)
+        free[0] = out_row @ z0
+        V = np.column_stack([Phi[0] @ z0, Gam[0]])
+        free[1], T[1, 0] = out_row @ V
+        for k in range(1, N):
+            V = Phi[k] @ V
+            free[k + 1], T[k + 1, 0] = out_row @ V
+        if last == N - 1:  # the end between nodes: row N by a backward pass
+            T[N, N - 1] = out_row @ Gam[N - 1]
+            r = out_row @ Phi[N - 1]
+            for j in range(N - 2, 0, -1):
+                T[N, j] = r @ Gam[j]
+                r = r @ Phi[j]
+        return free, T
 
     def predict_batch(self, state: Optional[NeedleState], depth_end_m: float, speed_mps: float,
                       schedules: Sequence[Sequence[float]]) -> tuple[np.ndarray, np.ndarray]:

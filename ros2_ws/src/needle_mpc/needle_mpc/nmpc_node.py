@@ -88,6 +88,8 @@ class NmpcNode(Node):
         solver_obj = make_solver(solver, time_budget_s=budget) \
             if solver in ('annealing', 'paper-sa') else make_solver(solver)
         model = make_model(model_name)
+        # fill the model's caches (step maps, impulse-response table) before the first decision
+        model.transfer(model.initial_state(), pc.target_depth_m, pc.speed_mps)
         self.controller = NmpcController(model, solver_obj, desired,
                                          ControllerConfig(pc, t_max), ob)
         self.rejector = InputRejector(self)

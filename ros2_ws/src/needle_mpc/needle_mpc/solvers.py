@@ -257,11 +257,20 @@ def _sweep(pb: Problem) -> tuple[float, float, tuple[int, ...], int]:
                 offer(v1[:j, None], blk, rows)
             else:
                 q = P - 1 - j  # last flips l in (j, P) move the window
+                if q > 0:
+                    t = A[:j, None, :] + (B[j + 1:P] + (bw + c[1] * Gw[j]))[None, :, :]
+                if best[0] == 0.0:  # only feasible schedules can still win: no magnitudes
+                    # (sqrt(d2) >= clear is exactly 'quantized violation == 0')
+                    blk[v2[:j, j] > 0.0, q:] = np.inf
+                    if q > 0:
+                        sub = blk[:, :q]
+                        sub[np.sqrt(np.min(dx2 + t * t, axis=-1)) < clear] = np.inf
+                    offer(0.0, blk, rows)
+                    continue
                 V = np.empty((j, nl))
                 V[:, q:] = v2[:j, j, None]
                 if q > 0:
-                    V[:, :q] = viol(A[:j, None, :]
-                                    + (B[j + 1:P] + (bw + c[1] * Gw[j]))[None, :, :])
+                    V[:, :q] = viol(t)
                 offer(V, blk, rows)
     return best[0], best[1], best[2], P
 
