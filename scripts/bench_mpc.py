@@ -38,15 +38,43 @@ def reachability() -> None:
                   f'flips {[round(r * 1e3) for r in sol.rotations_m]} mm')
 
 
+def per_depth() -> None:
+    """Scenario II decisions from a fresh model: 3 timed repeats per measured depth."""
+    model = MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
+    pc, desired, ob = scenario('II')
+    ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, 1.0), ob)
+    print('scenario II decision (NmpcController.step, exact) per depth; the first call of the '
+          'process fills the model caches')
+    for d in np.arange(0.0, 0.125, 0.005):
+        cp = (np.linspace(0.0, d, 20), np.zeros(20)) if d > 0 else None
+        meas = Measurement(depth_m=float(d), bevel_sign=1, tip_depth_m=float(d) if d else None,
+                           tip_m=0.0 if d else None, cutting_path=cp)
+        ms = []
+        for _ in range(3):
+            ctrl.reset()
+            t0 = time.perf_counter()
+            res = ctrl.step(meas)
+            ms.append((time.perf_counter() - t0) * 1e3)
+        sol = res.solution
+        print(f'{d * 1e3:5.0f} mm: {" ".join(f"{t:5.1f}" for t in ms)} ms, '
+              f'{sol.info["candidates"] if sol else 0:3d} candidates, predicted intrusion '
+              f'{sol.violation_m * 1e3 if sol else 0.0:.3f} mm')
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument('--quick', action='store_true', help='SA budget 1 s instead of 10 s')
     ap.add_argument('--evaluation', default='predict', choices=['predict', 'superposition'])
     ap.add_argument('--reachability', action='store_true',
                     help='only: best open-loop target error vs obstacle margin (nominal model)')
+    ap.add_argument('--per-depth', action='store_true',
+                    help='only: scenario II decision time per depth (3 repeats, a fresh model)')
     args = ap.parse_args()
     if args.reachability:
         reachability()
+        return
+    if args.per_depth:
+        per_depth()
         return
     budget = 1.0 if args.quick else 10.0
     model = MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
