@@ -120,6 +120,31 @@ def load_scenario(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     return launcher, data
 
 
+def apply_overrides(params: dict[str, Any], items: list[str]) -> None:
+    """
+    Apply ``--set NODE.PARAM=VALUE`` items to the ROS parameters (VALUE parsed as YAML).
+
+    NODE is a node name (its section is created if the scenario has none) or ``/**`` (every
+    node).  A malformed item raises ValueError naming it.
+    """
+    for item in items:
+        key, sep, raw = item.partition('=')
+        node, dot, name = key.strip().rpartition('.')
+        if not sep or not dot or not node or not name or not raw.strip():
+            raise ValueError(f'--set {item!r}: expected NODE.PARAM=VALUE, e.g. '
+                             'nmpc.period_s=0.1')
+        if node != '/**' and not node.replace('_', '').isalnum():
+            raise ValueError(f'--set {item!r}: {node!r} is not a node name')
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise ValueError(f'--set {item!r}: value is not valid YAML ({exc})') from None
+        if isinstance(value, dict) or value is None:
+            raise ValueError(f'--set {item!r}: value must be a scalar or a list')
+        section = params.setdefault(node, {'ros__parameters': {}})
+        section.setdefault('ros__parameters', {})[name] = value
+
+
 def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
                  args: argparse.Namespace) -> LaunchConfig:
     common = params.get('/**', {}).get('ros__parameters', {})
@@ -611,10 +636,14 @@ def main(argv: Optional[list[str]] = None) -> int:
                         help='end the insertion at this depth, m (sets max_depth_m of the nodes)')
     parser.add_argument('--list-nodes', action='store_true',
                         help='print the node table and which modules are importable')
+    parser.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
+                        help='override a node parameter of the scenario (repeatable), e.g. '
+                        '--set nmpc.period_s=0.1 --set nmpc.t_max_s=0.1')
     args = parser.parse_args(argv)
     try:
         path = scenario_path(args.scenario)
         launcher, params = load_scenario(path)
+        apply_overrides(params, args.set)
         cfg = build_config(path, launcher, params, args)
     except (ValueError, yaml.YAMLError) as exc:
         print(f'launch: {exc}', file=sys.stderr)

@@ -17,7 +17,7 @@ import threading
 import time
 
 from bagtools import BagReader
-from launch import load_scenario, Progress
+from launch import apply_overrides, load_scenario, Progress
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -101,6 +101,30 @@ def test_scenario_files_load_and_progress_math():
     for r in (0.0, 3.14159, 0.0, 3.14159):
         p.on_joints(['insertion', 'rotation'], [0.01, r])
     assert p.rotations == 3
+
+
+def test_parameter_overrides_from_the_command_line(tmp_path):
+    _, params = load_scenario(ROOT / 'config' / 'scenarios' / 'obstacle.yaml')
+    apply_overrides(params, ['nmpc.period_s=0.1', 'nmpc.solver=paper-sa', '/**.seed=3',
+                             'new_node.flags=[1, 2]'])
+    assert params['nmpc']['ros__parameters']['period_s'] == 0.1
+    assert params['nmpc']['ros__parameters']['solver'] == 'paper-sa'
+    assert params['nmpc']['ros__parameters']['u_max'] == 3  # the rest of the section stays
+    assert params['/**']['ros__parameters']['seed'] == 3
+    assert params['new_node']['ros__parameters']['flags'] == [1, 2]
+    for bad, why in (('nmpc.period_s', 'expected NODE.PARAM=VALUE'),
+                     ('period_s=0.1', 'expected NODE.PARAM=VALUE'),
+                     ('nmpc.period_s=', 'expected NODE.PARAM=VALUE'),
+                     ('nm pc.period_s=1', 'is not a node name'),
+                     ('nmpc.period_s=[1', 'not valid YAML'),
+                     ('nmpc.period_s={a: 1}', 'scalar or a list')):
+        with pytest.raises(ValueError, match=why):
+            apply_overrides(params, [bad])
+    out = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'launch.py'), '--scenario',
+                          'obstacle', '--set', 'nmpc.period_s', '--runs-dir',
+                          str(tmp_path / 'runs')], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--set 'nmpc.period_s': expected" in out.stderr
+    assert not (tmp_path / 'runs').exists()
 
 
 def test_missing_module_is_refused(tmp_path):
