@@ -1,5 +1,7 @@
 """Tier B: the nmpc node in-process (private context, matched-count waits, no sleeps)."""
 
+import threading
+
 from geometry_msgs.msg import PointStamped
 from helpers import spin_until, wait_for_publishers, wait_for_subscribers
 from rclpy.node import Node
@@ -50,3 +52,40 @@ def test_nmpc_publishes_plans_and_survives_bad_input(ros_context, executor):
     # every decision also reports its computation time (wall-clock seconds)
     assert spin_until(executor, lambda: len(times) >= 3)
     assert all(0.0 < t < 60.0 for t in times)
+
+
+class _GatedSolver:
+    """Wraps a solver; each solve blocks until the test opens the gate."""
+
+    def __init__(self, inner: object) -> None:
+        self.inner = inner
+        self.entered = threading.Event()
+        self.gate = threading.Event()
+
+    def solve(self, problem: object) -> object:
+        self.entered.set()
+        self.gate.wait(10.0)
+        return self.inner.solve(problem)
+
+
+def test_messages_are_taken_while_a_solve_runs(ros_context, executor):
+    node = NmpcNode(context=ros_context, parameter_overrides=[
+        Parameter('period_s', value=0.05), Parameter('t_max_s', value=0.1)])
+    gated = _GatedSolver(node.controller.solver)
+    node.controller.solver = gated
+    io = Node('nmpc_test_io2', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(io)
+    js_pub = io.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    try:
+        assert wait_for_subscribers(executor, js_pub)
+        assert spin_until(executor, gated.entered.is_set)  # a solve is blocked in the solver
+        n = node.solve_count
+        js_pub.publish(JointState(name=['insertion', 'rotation', 'probe'],
+                                  position=[0.02, 0.0, 0.019]))
+        # the executor takes the joint state while the solver thread is still inside solve()
+        assert spin_until(executor, lambda: node._depth == 0.02)
+        assert node.solve_count == n and not gated.gate.is_set()
+    finally:
+        gated.gate.set()
+    assert spin_until(executor, lambda: node.solve_count > n)
