@@ -55,6 +55,7 @@ def main() -> int:
     def cold() -> object:
         model._transitions_cached.cache_clear()  # nothing cached: step maps assembled anew
         model._abs_maps.clear()
+        model._abs_transfer.clear()
         return model.predict(None, depth, speed, rot)
     t_cold, pred = timed(cold, args.repeat)
     t_warm, pred_w = timed(lambda: model.predict(None, depth, speed, rot), args.repeat)
@@ -70,6 +71,7 @@ def main() -> int:
     def batch_cold() -> object:
         fresh._transitions_cached.cache_clear()
         fresh._abs_maps.clear()
+        fresh._abs_transfer.clear()
         return fresh.predict_batch(None, depth, speed, schedules)
     t_batch_cold, (_, tips) = timed(batch_cold, 3)
     fresh.predict_batch(None, depth, speed, schedules)
@@ -78,6 +80,21 @@ def main() -> int:
     bdiff = max(float(np.abs(tips[i] - galerkin_reference(None, None, depth, speed,
                                                           schedules[i])[1]).max())
                 for i in check)
+
+    # transfer (the MPC's impulse responses) from a new state: cached table vs forward loop
+    def transfer_parts() -> tuple:
+        st = model.initial_state(0.005 + 1e-6 * next(counter), 2e-4)
+        depths = model.grid(st.depth_m, depth)
+        Phi, Gam = model.transitions(depths, speed)
+        return depths, Phi, Gam, model.pack(st)
+    model.transfer(None, depth, speed)  # the table of the speed
+    parts = [transfer_parts() for _ in range(args.repeat)]
+    it_loop, it_tab = iter(parts), iter(parts)
+    t_loop, (free_l, T_l) = timed(lambda: model._transfer_loop(
+        *next(it_loop)[1:], model._out_row()), args.repeat)
+    t_tab, (free_t, T_t) = timed(lambda: model._transfer_on_grid(
+        *next(it_tab), speed), args.repeat)
+    tdiff = float(np.abs(T_t - T_l).max() / np.abs(T_l).max())
 
     steps = pred.depth_m.size - 1
     print(f'needle model benchmark: 140 mm at 2 mm/s, 4 modes, {steps} depth steps')
@@ -97,6 +114,9 @@ def main() -> int:
     print(f'  fast batch of {args.batch}, cached grid       : {t_batch * 1e3:9.2f} ms'
           f'   ({t_ref_batch / t_batch:5.0f}x faster)')
     print(f'  max |batch - reference| on {len(check)} checked rows : {bdiff * 1e3:.2e} mm')
+    print(f'  transfer from a new state at 5 mm, forward loop  : {t_loop * 1e3:9.2f} ms')
+    print(f'  transfer from a new state, cached grid table    : {t_tab * 1e3:9.2f} ms'
+          f'   ({t_loop / t_tab:5.1f}x faster; max relative difference {tdiff:.1e})')
     print('  paper: ~20 predictions in a 10 s budget (~500 ms each)')
     return 0
 
