@@ -663,19 +663,21 @@ class MechanicsModel:
         o = i1 - 1
         T[1:last + 1, 1:last] = Tabs[o + 1:o + last + 1, o + 1:o + last]
         # forward: the free response and the first step's impulse response
-        free = np.empty(N + 1)
-        free[0] = out_row @ z0
-        V = np.column_stack([Phi[0] @ z0, Gam[0]])
-        free[1], T[1, 0] = out_row @ V
+        Vs = np.empty((N + 1, z0.size, 2))  # states of the two responses at each node
+        Vs[0, :, 0], Vs[0, :, 1] = z0, 0.0
+        Vs[1, :, 0], Vs[1, :, 1] = Phi[0] @ z0, Gam[0]
         for k in range(1, N):
-            V = Phi[k] @ V
-            free[k + 1], T[k + 1, 0] = out_row @ V
+            np.matmul(Phi[k], Vs[k], out=Vs[k + 1])
+        out = np.einsum('d,kdc->kc', out_row, Vs)
+        free = out[:, 0].copy()
+        T[1:, 0] = out[1:, 1]
         if last == N - 1:  # the end between nodes: row N by a backward pass
+            R = np.empty((N - 2, z0.size))  # R[j - 1]: node N's row on the state at node j + 1
+            R[N - 3] = out_row @ Phi[N - 1]
+            for j in range(N - 2, 1, -1):
+                np.matmul(R[j - 1], Phi[j], out=R[j - 2])
+            T[N, 1:N - 1] = np.einsum('jd,jd->j', R, Gam[1:N - 1])
             T[N, N - 1] = out_row @ Gam[N - 1]
-            r = out_row @ Phi[N - 1]
-            for j in range(N - 2, 0, -1):
-                T[N, j] = r @ Gam[j]
-                r = r @ Phi[j]
         return free, T
 
     def predict_batch(self, state: Optional[NeedleState], depth_end_m: float, speed_mps: float,
