@@ -437,6 +437,10 @@ class TopicStats:
     count: int = 0
     dropped_queue: int = 0  # the writer fell behind (queue full)
     lost_in_transport: int = 0  # reported by the middleware (message_lost events)
+    # most publishers seen at a graph poll: matched by the recorder's subscription / in the
+    # graph (a difference that stays says the middleware did not match an existing publisher)
+    publishers_matched: int = 0
+    publishers_in_graph: int = 0
 
 
 class _BagWriterThread(threading.Thread):
@@ -607,6 +611,11 @@ class Recorder:
         """Subscribe topics that appeared (or whose publishers' QoS changed)."""
         if self._closed:
             return
+        for topic, (sub, _) in self._subs.items():
+            st = self.stats[topic]
+            st.publishers_matched = max(st.publishers_matched, sub.get_publisher_count())
+            st.publishers_in_graph = max(st.publishers_in_graph,
+                                         self.node.count_publishers(topic))
         for topic, types in self.node.get_topic_names_and_types():
             if _hidden(topic) or (self._only is not None and topic not in self._only):
                 continue
@@ -716,8 +725,12 @@ def format_summary(summary: dict[str, Any]) -> str:
              f"recorder: dropped {summary['dropped_queue']} (writer queue full), "
              f"lost in transport {summary['lost_in_transport']}"]
     for topic, s in summary['topics'].items():
-        lines.append(f"  {topic:32s} {s['msgtype']:36s} {s['count']:7d} "
-                     f"dropped {s['dropped_queue']} lost {s['lost_in_transport']}")
+        line = (f"  {topic:32s} {s['msgtype']:36s} {s['count']:7d} "
+                f"dropped {s['dropped_queue']} lost {s['lost_in_transport']}")
+        if 'publishers_in_graph' in s:
+            line += (f" publishers matched {s['publishers_matched']} of "
+                     f"{s['publishers_in_graph']}")
+        lines.append(line)
     for topic, reason in summary['skipped_topics'].items():
         lines.append(f'  {topic:32s} NOT RECORDED: {reason}')
     if summary['writer_error']:

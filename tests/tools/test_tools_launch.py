@@ -169,7 +169,8 @@ def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
     assert report['clean_exit']
     assert {p['name']: p['returncode'] for p in report['processes']} == {
         'fake_tracker': 0, 'recorder': 0}
-    assert report['recorder']['topics']['/tracking/tip']['count'] > 0
+    assert report['recorder']['topics']['/tracking/tip']['count'] > 0, (report['recorder'],
+                                                                        b.text)
     bag = BagReader(report['bag'])
     assert not bag.info.truncated
     assert bag.info.topics['/tracking/tip'].count > 0
