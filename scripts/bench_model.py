@@ -93,7 +93,7 @@ def main() -> int:
     t_loop, (free_l, T_l) = timed(lambda: model._transfer_loop(
         *next(it_loop)[1:], model._out_row()), args.repeat)
     t_tab, (free_t, T_t) = timed(lambda: model._transfer_on_grid(
-        *next(it_tab), speed), args.repeat)
+        *next(it_tab), speed, model._out_row()), args.repeat)
     tdiff = float(np.abs(T_t - T_l).max() / np.abs(T_l).max())
 
     steps = pred.depth_m.size - 1

@@ -38,6 +38,13 @@ def reachability() -> None:
                   f'flips {[round(r * 1e3) for r in sol.rotations_m]} mm')
 
 
+def measurement_at(d: float) -> Measurement:
+    """The bench's measurement at depth d: tip at the path start, a straight cutting path."""
+    cp = (np.linspace(0.0, d, 20), np.zeros(20)) if d > 0 else None
+    return Measurement(depth_m=float(d), bevel_sign=1, tip_depth_m=float(d) if d else None,
+                       tip_m=0.0 if d else None, cutting_path=cp)
+
+
 def per_depth() -> None:
     """Scenario II decisions from a fresh model: 3 timed repeats per measured depth."""
     model = MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
@@ -46,9 +53,7 @@ def per_depth() -> None:
     print('scenario II decision (NmpcController.step, exact) per depth; the first call of the '
           'process fills the model caches')
     for d in np.arange(0.0, 0.125, 0.005):
-        cp = (np.linspace(0.0, d, 20), np.zeros(20)) if d > 0 else None
-        meas = Measurement(depth_m=float(d), bevel_sign=1, tip_depth_m=float(d) if d else None,
-                           tip_m=0.0 if d else None, cutting_path=cp)
+        meas = measurement_at(d)
         ms = []
         for _ in range(3):
             ctrl.reset()
@@ -111,10 +116,7 @@ def main() -> None:
                               ControllerConfig(pc, 1.0), ob)
         times = []
         for d in np.arange(0.0, 0.125, 0.005):
-            cp = (np.linspace(0.0, d, 20), np.zeros(20)) if d > 0 else None
-            meas = Measurement(depth_m=float(d), bevel_sign=1,
-                               tip_depth_m=float(d) if d else None, tip_m=0.0 if d else None,
-                               cutting_path=cp)
+            meas = measurement_at(d)
             for _ in range(3):
                 ctrl.reset()
                 t0 = time.perf_counter()

@@ -190,7 +190,7 @@ def test_cached_transfer_equals_forward_propagation() -> None:
             Phi, Gam = m.transitions(depths, SPEED)
             z0 = m.pack(st)
             free_ref, T_ref = m._transfer_loop(Phi, Gam, z0, m._out_row())
-            fast = m._transfer_on_grid(depths, Phi, Gam, z0, SPEED)
+            fast = m._transfer_on_grid(depths, Phi, Gam, z0, SPEED, m._out_row())
             assert fast is not None, (d0, d1)
             used += 1
             np.testing.assert_allclose(fast[0], free_ref, rtol=0, atol=1e-12 * max(

@@ -596,7 +596,7 @@ class MechanicsModel:
         Phi, Gam = self.transitions(depths, speed_mps)
         out_row = self._out_row()
         z0 = self.pack(state)
-        fast = self._transfer_on_grid(depths, Phi, Gam, z0, float(speed_mps))
+        fast = self._transfer_on_grid(depths, Phi, Gam, z0, float(speed_mps), out_row)
         if fast is not None:
             return depths, fast[0], fast[1]
         return (depths, *self._transfer_loop(Phi, Gam, z0, out_row))
@@ -628,7 +628,7 @@ class MechanicsModel:
         return free, T
 
     def _transfer_on_grid(self, depths: np.ndarray, Phi: np.ndarray, Gam: np.ndarray,
-                          z0: np.ndarray, speed_mps: float
+                          z0: np.ndarray, speed_mps: float, out_row: np.ndarray
                           ) -> Optional[tuple[np.ndarray, np.ndarray]]:
         """
         ``transfer`` from the cached impulse responses of the absolute grid, or None.
@@ -652,12 +652,11 @@ class MechanicsModel:
         if Tabs is None:
             Phi_a, Gam_a = self._absolute_maps(speed_mps)
             z = np.zeros(self.dim)
-            Tabs = self._transfer_loop(Phi_a, Gam_a, z, self._out_row())[1]
+            Tabs = self._transfer_loop(Phi_a, Gam_a, z, out_row)[1]
             Tabs.setflags(write=False)
             if len(self._abs_transfer) >= 8:
                 self._abs_transfer.pop(next(iter(self._abs_transfer)))
             self._abs_transfer[speed_mps] = Tabs
-        out_row = self._out_row()
         T = np.zeros((N + 1, N))
         # node i <-> absolute node i1 - 1 + i, step j <-> absolute step i1 - 1 + j (i, j >= 1)
         o = i1 - 1

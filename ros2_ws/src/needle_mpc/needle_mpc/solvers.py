@@ -162,13 +162,72 @@ class ExactSolver:
             search = _Search(problem)
             for m in range(min(U, R) + 1):
                 search.run(m)
-            found = (search.best[0], search.best[1], search.best_idx, search.P)
+            found = (search.best.v, search.best.cost, search.best.idx, search.P)
         viol, cost, best_idx, P = found
         idx = np.asarray(best_idx, dtype=int)
         rot = tuple(float(x) for x in problem.candidates_m[idx])
         return Solution(rot, float(cost), float(viol), total, time.perf_counter() - t0,
                         self.name, {'candidates': R, 'pre_window_candidates': P,
                                     'method': method})
+
+
+class _Best:
+    """The running lexicographic minimum of (violation, cost) over blocks of schedules."""
+
+    def __init__(self) -> None:
+        self.v = math.inf
+        self.cost = math.inf
+        self.idx: tuple[int, ...] = ()
+
+    def offer(self, V: object, J: np.ndarray, rows: object) -> None:
+        """
+        Fold a block into the minimum.
+
+        V : the block's violations [m], an array broadcastable to J or one float for all of it;
+        J : costs [mm^2] (inf: not a schedule); rows : flat index -> candidate indices.
+        """
+        v = float(np.min(V)) if np.ndim(V) else float(V)
+        if v > self.v:
+            return
+        if np.ndim(V):
+            J = np.where(V <= v, J, np.inf)
+        k = int(np.argmin(J))
+        cost = float(J.flat[k])
+        if math.isfinite(cost) and (v, cost) < (self.v, self.cost):
+            self.v, self.cost = v, cost
+            self.idx = tuple(int(i) for i in rows(k))
+
+
+class _Window:
+    """
+    The obstacle constraint on a problem's window nodes, in the form both methods use.
+
+    Gw : (P, W) rows of G on the window for the first P candidates (the rows of later
+    candidates are exactly zero: causality); base : (W,) no-flip tips minus the obstacle's y;
+    dx2 : (W,) squared depth offsets from the centroid; clear : radius + margin [m].
+    """
+
+    def __init__(self, pb: Problem) -> None:
+        ob, win = pb.obstacle, pb.window
+        Gw = pb.G_m[:, win]
+        nz = np.flatnonzero(np.any(Gw != 0.0, axis=1))
+        self.P = int(nz[-1]) + 1 if nz.size else 0
+        self.Gw = Gw[:self.P]
+        self.base = pb.base_m[win] - ob.y_m
+        self.dx2 = (pb.depths_m[win] - ob.depth_m) ** 2
+        self.clear = pb.clear_m
+
+    def min_d2(self, t: np.ndarray) -> np.ndarray:
+        """Smallest squared distance to the centroid of window tips - y (..., W) -> (...)."""
+        return np.min(self.dx2 + t * t, axis=-1)
+
+    def viol(self, t: np.ndarray) -> np.ndarray:
+        """Obstacle intrusion [m] (on the 1 nm grid) of window tips - y (..., W) -> (...)."""
+        return quantize_violation(self.clear - np.sqrt(self.min_d2(t)))
+
+    @staticmethod
+    def applies(pb: Problem) -> bool:
+        return pb.obstacle is not None and pb.window.size > 0
 
 
 def _sweep(pb: Problem) -> tuple[float, float, tuple[int, ...], int]:
@@ -194,33 +253,13 @@ def _sweep(pb: Problem) -> tuple[float, float, tuple[int, ...], int]:
     c = flip_coefficients(3, pb.s0)
     gram, cross, diag = pb.gram, pb.cross, np.diag(pb.gram)
     u = [2.0 * c[a] * cross + c[a] ** 2 * diag for a in range(3)]
-    ob, win = pb.obstacle, pb.window
-    con = ob is not None and win.size > 0
+    con = _Window.applies(pb)
     P = 0
-    best: list = [math.inf, math.inf, ()]  # violation, cost, indices
-
-    def offer(V: object, J: np.ndarray, rows: object) -> None:
-        v = float(np.min(V)) if np.ndim(V) else float(V)
-        if v > best[0]:
-            return
-        if np.ndim(V):
-            J = np.where(V <= v, J, np.inf)
-        k = int(np.argmin(J))
-        cost = float(J.flat[k])
-        if math.isfinite(cost) and (v, cost) < (best[0], best[1]):
-            best[:] = [v, cost, rows(k)]
-
+    best = _Best()
+    offer = best.offer
     if con:
-        Gw = pb.G_m[:, win]
-        nz = np.flatnonzero(np.any(Gw != 0.0, axis=1))
-        P = int(nz[-1]) + 1 if nz.size else 0
-        Gw = Gw[:P]
-        dx2 = (pb.depths_m[win] - ob.depth_m) ** 2
-        bw = pb.base_m[win] - ob.y_m
-        clear = pb.clear_m
-
-        def viol(t: np.ndarray) -> np.ndarray:  # window tips - y (..., W) -> intrusion [m]
-            return quantize_violation(clear - np.sqrt(np.min(dx2 + t * t, axis=-1)))
+        w = _Window(pb)
+        P, Gw, bw, viol = w.P, w.Gw, w.base, w.viol
         v0 = float(viol(bw))
         v1 = np.full(R, v0)
         v1[:P] = viol(bw + c[0] * Gw)
@@ -259,12 +298,12 @@ def _sweep(pb: Problem) -> tuple[float, float, tuple[int, ...], int]:
                 q = P - 1 - j  # last flips l in (j, P) move the window
                 if q > 0:
                     t = A[:j, None, :] + (B[j + 1:P] + (bw + c[1] * Gw[j]))[None, :, :]
-                if best[0] == 0.0:  # only feasible schedules can still win: no magnitudes
+                if best.v == 0.0:  # only feasible schedules can still win: no magnitudes
                     # (sqrt(d2) >= clear is exactly 'quantized violation == 0')
                     blk[v2[:j, j] > 0.0, q:] = np.inf
                     if q > 0:
                         sub = blk[:, :q]
-                        sub[np.sqrt(np.min(dx2 + t * t, axis=-1)) < clear] = np.inf
+                        sub[np.sqrt(w.min_d2(t)) < w.clear] = np.inf
                     offer(0.0, blk, rows)
                     continue
                 V = np.empty((j, nl))
@@ -272,7 +311,7 @@ def _sweep(pb: Problem) -> tuple[float, float, tuple[int, ...], int]:
                 if q > 0:
                     V[:, :q] = viol(t)
                 offer(V, blk, rows)
-    return best[0], best[1], best[2], P
+    return best.v, best.cost, best.idx, P
 
 
 class _Search:
@@ -283,46 +322,13 @@ class _Search:
         self.R = pb.n_candidates
         self.cross, self.gram = pb.cross, pb.gram
         self.diag = np.diag(pb.gram)
-        self.best: tuple[float, float] = (math.inf, math.inf)
-        self.best_idx: tuple[int, ...] = ()
-        ob, win = pb.obstacle, pb.window
-        self.constrained = ob is not None and win.size > 0
+        self.best = _Best()
+        self.offer = self.best.offer
+        self.constrained = _Window.applies(pb)
         self.P = 0
         if self.constrained:
-            Gw = pb.G_m[:, win]
-            nz = np.flatnonzero(np.any(Gw != 0.0, axis=1))
-            self.P = int(nz[-1]) + 1 if nz.size else 0
-            self.Gw = Gw[:self.P]  # (P, W): rows of later candidates are exactly zero
-            self.base_w = pb.base_m[win]
-            self.dx2 = (pb.depths_m[win] - ob.depth_m) ** 2
-            self.y_ob, self.clear = ob.y_m, pb.clear_m
-
-    def viol(self, tips_w: np.ndarray) -> np.ndarray:
-        """Obstacle intrusion [m] of window tips (..., W) -> (...)."""
-        d2 = np.min(self.dx2 + (tips_w - self.y_ob) ** 2, axis=-1)
-        return quantize_violation(self.clear - np.sqrt(d2))
-
-    def offer(self, V: object, J: np.ndarray, rows: object) -> None:
-        """
-        Fold a block into the running (violation, cost) minimum.
-
-        V : the block's violations [m], an array shaped like J or one float for all of it;
-        J : costs [mm^2] (inf: not a schedule); rows : flat index -> candidate indices.
-        """
-        if np.ndim(V):
-            v = float(V.min())
-            if v > self.best[0]:
-                return
-            J = np.where(V <= v, J, np.inf)
-        else:
-            v = float(V)
-            if v > self.best[0]:
-                return
-        k = int(np.argmin(J))
-        cost = float(J.flat[k])
-        if math.isfinite(cost) and (v, cost) < self.best:
-            self.best = (v, cost)
-            self.best_idx = tuple(int(i) for i in rows(k))
+            w = _Window(pb)
+            self.P, self.Gw, self.base_w, self.viol = w.P, w.Gw, w.base, w.viol
 
     def run(self, m: int) -> None:
         pb, R, P = self.pb, self.R, self.P
