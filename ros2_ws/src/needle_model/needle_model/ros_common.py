@@ -14,7 +14,7 @@ from typing import Callable, Optional, Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -212,19 +212,13 @@ def all_finite(values: Sequence[float]) -> bool:
     return all(math.isfinite(float(v)) for v in values)
 
 
-def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None,
-             threads: int = 1) -> None:
+def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> None:
     """Jazzy ``main()`` idiom: init, spin, clean shutdown on Ctrl-C or external shutdown."""
     rclpy.init(args=args)
     node = None
-    executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else None
     try:
         node = factory()
-        if executor is None:
-            rclpy.spin(node)
-        else:
-            executor.add_node(node)
-            executor.spin()
+        rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
@@ -234,8 +228,6 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None,
         if rclpy.ok():
             raise
     finally:
-        if executor is not None:
-            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -4,8 +4,9 @@ The ``nmpc`` node: NMPC of bevel rotation depths with delay compensation (Sec. 6
 Subscribes ``tracking/tip``, ``tracking/cutting_path`` and ``robot/joint_states`` (callbacks
 only store the latest sample).  A timer (ROS clock: sim time when use_sim_time) wakes a solver
 thread of the node's own, so the single-threaded executor keeps taking messages while it
-computes (rclpy's MultiThreadedExecutor was measured to burn a core on these topics and to fall
-behind them; docs/needle_mpc.md), and the solver thread publishes
+computes (rclpy's MultiThreadedExecutor took twice the CPU on these topics when idle, and a
+whole core, falling behind them, beside a graph run; docs/needle_mpc.md), and the solver
+thread publishes
 ``mpc/command`` (Float64MultiArray of planned flip depths, every solve, also as a heartbeat)
 and ``mpc/solve_time`` (Float64: that decision's computation time, wall-clock seconds).
 The first solve runs before the insertion starts (no joint state yet, or depth 0).
