@@ -844,12 +844,17 @@ def bench_main(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: Optional[list[str]] = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    ros_args: list[str] = []
+def split_ros_args(argv: Optional[list[str]]) -> tuple[list[str], list[str]]:
+    """Split a command line (default sys.argv[1:]) at ``--ros-args``: (ours, ROS's)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     if '--ros-args' in argv:
         i = argv.index('--ros-args')
-        argv, ros_args = argv[:i], argv[i:]
+        return argv[:i], argv[i:]
+    return argv, []
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    argv, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
     sub = parser.add_subparsers(dest='cmd', required=True)
     rec = sub.add_parser('record', help='record topics to a rosbag2 MCAP bag')

@@ -26,7 +26,7 @@ from typing import Any, Callable, Optional
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from bagtools import adaptive_qos, resolve_msg_class  # noqa: E402
+from bagtools import adaptive_qos, resolve_msg_class, split_ros_args  # noqa: E402
 
 
 def _is_msg(value: Any) -> bool:
@@ -232,11 +232,7 @@ def cmd_hz(s: _Session, args: argparse.Namespace) -> int:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    ros_args: list[str] = []
-    if '--ros-args' in argv:
-        i = argv.index('--ros-args')
-        argv, ros_args = argv[:i], argv[i:]
+    argv, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(description='echo / list / hz of the live graph')
     sub = parser.add_subparsers(dest='cmd', required=True)
     e = sub.add_parser('echo', help='print messages field by field')

@@ -25,7 +25,7 @@ from typing import Any, Optional, Sequence
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from bagtools import BagError, BagReader, resolve_msg_class  # noqa: E402
+from bagtools import BagError, BagReader, resolve_msg_class, split_ros_args  # noqa: E402
 
 
 def _abs(topic: str) -> str:
@@ -146,11 +146,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    argv = sys.argv[1:] if argv is None else argv
-    ros_args: list[str] = []
-    if '--ros-args' in argv:
-        i = argv.index('--ros-args')
-        argv, ros_args = argv[:i], argv[i:]
+    argv, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(description='Publish a bag with its original timing.')
     parser.add_argument('bag', help='bag directory or .mcap file')
     parser.add_argument('--rate', type=float, default=1.0, help='time scale (2 = twice as fast)')
