@@ -27,7 +27,7 @@ def feed() -> None:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
 
     rclpy.init()
     node = Node('executor_bench_feeder')
@@ -62,7 +62,7 @@ def measure(kind: str, seconds: float) -> tuple[float, float]:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
-    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
 
     ctx = Context()
     rclpy.init(context=ctx)

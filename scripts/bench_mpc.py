@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
+from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
 from needle_model.mechanics import MechanicsModel, ModelOptions
-from needle_mpc.closed_loop import LoopConfig, run_closed_loop
 from needle_mpc.controller import ControllerConfig, Measurement, NmpcController, scenario
 from needle_mpc.problem import Problem
 from needle_mpc.solvers import AnnealingConfig, ExactConfig, ExactSolver, SimulatedAnnealing

@@ -19,28 +19,21 @@ Usage: .venv/bin/python scripts/bench_tracker.py [--frames 500] [--repeat 3]
 """
 
 import argparse
-import os
 import sys
 import time
 from typing import Callable
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for _pkg in ('needle_tracking', 'needle_robot_sim', 'needle_model'):
-    sys.path.insert(0, os.path.join(ROOT, 'ros2_ws', 'src', _pkg))
-sys.path.insert(0, os.path.join(ROOT, 'scripts'))
-
-from eval_tracker import baseline_brightest, baseline_template  # noqa: E402
-
-from needle_tracking.frames import decode_image  # noqa: E402
-from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence  # noqa: E402
-from needle_tracking.tracker import NeedleTracker, TrackerConfig  # noqa: E402
+from needle_evaluation.eval_tracker import baseline_brightest, baseline_template
+from needle_tracking.frames import decode_image
+from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
+from needle_tracking.tracker import NeedleTracker, TrackerConfig
 
 
 def render(n: int) -> tuple[str, list[np.ndarray], tuple[float, float]]:
     try:
-        from eval_tracker import sim_sequences
+        from needle_evaluation.eval_tracker import sim_sequences
         name, frames = next(iter(sim_sequences(n, 0)))
         label = f'needle_robot_sim.us_sim ({name})'
     except ImportError:

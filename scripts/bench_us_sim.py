@@ -17,10 +17,10 @@ import time
 os.environ.setdefault('OMP_NUM_THREADS', '1')
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
-from needle_robot_sim.us_sim import speckle_texture, UltrasoundSim, UsSimConfig  # noqa: E402
+from needle_robot_sim.us_sim import speckle_texture, UltrasoundSim, UsSimConfig
 
 
 def main() -> None:

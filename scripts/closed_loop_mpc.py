@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from needle_mpc.closed_loop import LoopConfig, run_closed_loop
+from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
 
 
 def main() -> None:

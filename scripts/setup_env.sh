@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Create (or reuse) .venv with the pinned dependencies and the four packages installed in
+# Create (or reuse) .venv with the pinned dependencies and every package of ros2_ws/src installed in
 # development mode.  Sourced by scripts/main.sh and scripts/test.sh; safe to run repeatedly.
 _needle_setup() {
-local ROOT VENV PY STAMP WANT pkg
+local ROOT VENV PY STAMP WANT pkg src
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
 PY="${PYTHON:-python3.11}"
@@ -16,11 +16,23 @@ WANT="$(cat "$ROOT/requirements.txt" "$ROOT/constraints.txt" "$ROOT"/ros2_ws/src
 if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
   echo "[setup] installing pinned dependencies into $VENV"
   "$VENV/bin/python" -m pip install --quiet -r "$ROOT/requirements.txt" -c "$ROOT/constraints.txt" || return 1
-  for pkg in needle_model needle_tracking needle_mpc needle_robot_sim; do
-    "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$ROOT/ros2_ws/src/$pkg" || return 1
+  for src in "$ROOT"/ros2_ws/src/*/; do
+    [ -f "$src/package.xml" ] || continue
+    "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$src" || return 1
   done
   echo "$WANT" > "$STAMP"
 fi
+# The ament index of the development install, as colcon build --symlink-install lays it out:
+# a resource marker per package and share/<pkg>/ linking package.xml and config/ to the source,
+# so ament_index_python finds the packages and their scenario files under AMENT_PREFIX_PATH.
+for src in "$ROOT"/ros2_ws/src/*/; do
+  pkg="$(basename "$src")"
+  [ -f "$src/package.xml" ] || continue
+  mkdir -p "$VENV/share/ament_index/resource_index/packages" "$VENV/share/$pkg"
+  : > "$VENV/share/ament_index/resource_index/packages/$pkg"
+  ln -sfn "${src%/}/package.xml" "$VENV/share/$pkg/package.xml"
+  if [ -d "$src/config" ]; then ln -sfn "${src%/}/config" "$VENV/share/$pkg/config"; fi
+done
 export VIRTUAL_ENV="$VENV"
 export PATH="$VENV/bin:$PATH"
 export AMENT_PREFIX_PATH="$VENV"

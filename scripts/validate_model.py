@@ -15,7 +15,6 @@ import os
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(ROOT, 'ros2_ws', 'src', 'needle_model'))
 
 from needle_model.mechanics import MechanicsModel, ModelOptions  # noqa: E402
 from needle_model.reference import fe_reference  # noqa: E402

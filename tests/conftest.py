@@ -17,11 +17,6 @@ from typing import Callable, Iterator
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for _pkg in ('needle_model', 'needle_tracking', 'needle_mpc', 'needle_robot_sim'):
-    _src = os.path.join(ROOT, 'ros2_ws', 'src', _pkg)
-    if _src not in sys.path:
-        sys.path.insert(0, _src)
-sys.path.insert(0, os.path.join(ROOT, 'scripts'))
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)

@@ -2,9 +2,10 @@
 
 import json
 
-import evaluate
 import numpy as np
 import pytest
+
+from needle_evaluation import evaluate
 
 
 def test_tiny_evaluation_json_schema(tmp_path, capsys):

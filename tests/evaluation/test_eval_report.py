@@ -7,9 +7,10 @@ from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray
 import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
-import report
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray
+
+from needle_bringup import report
 
 T0_S = 1_700_000_000
 
@@ -48,8 +49,9 @@ def _frame(t: float, u: float, v: float) -> Image:
 
 def write_bag(path, flip_depth=0.02):
     """A 40 mm run at 2 mm/s: truth, tracked tip, joints with one flip, plans, frames."""
-    from bagtools import type_definition
     from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from needle_bringup.bag import type_definition
 
     topics = {'/sim/tip_truth': 'geometry_msgs/msg/PointStamped',
               '/tracking/tip': 'geometry_msgs/msg/PointStamped',

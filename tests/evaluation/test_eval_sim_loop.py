@@ -1,13 +1,13 @@
 """scripts/sim_loop.py: determinism, a short full-loop insertion, the kinematic wrapper."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
-import report
-from sim_loop import KinematicPredictor, run_insertion, SimConfig, write_bag
 
+from needle_bringup import report
+from needle_bringup.scenarios import scenario_path
+from needle_evaluation.harness import KinematicPredictor, run_insertion, SimConfig, write_bag
 from needle_model.kinematic import KinematicModel
 
 FAST = dict(frame_rate_hz=10.0, joint_dt_s=0.02, robot_rate_hz=500.0, period_s=1.0)
@@ -26,7 +26,7 @@ def test_same_seed_same_run_and_other_seed_differs(tmp_path):
     # another seed: another plant (parameter factors) and other speckle
     assert not np.array_equal(a.true_m[:, 2], c.true_m[:, 2])
     # the run as a bag of contract topics, read back by report.py
-    scen = Path(__file__).resolve().parents[2] / 'config' / 'scenarios' / 'straight.yaml'
+    scen = scenario_path('straight')
     bag = write_bag(a, tmp_path / 'bag', scen)
     run = report.load_run(bag)
     assert run['tip'].shape[0] == a.tips_m.shape[0] > 0

@@ -2,7 +2,7 @@
 
 from typing import Optional
 
-from needle_model.ros_common import InputRejector
+from needle_common.guards import InputRejector
 
 NODE_KINDS = ['predictor', 'us_ingest', 'tracker', 'nmpc', 'robot_driver', 'plant', 'us_sim']
 

@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 
-from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.robot_driver_node import RobotDriverNode
 
 

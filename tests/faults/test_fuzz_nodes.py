@@ -55,8 +55,8 @@ def _fuzz(node: object, probe: object, executor: object, seed: int) -> int:
 
 
 def _check_predictor(node: object, probe: object, ex: object) -> None:
+    from needle_common.qos import STATE_QOS
     from needle_model.mechanics import MechanicsModel
-    from needle_model.ros_common import STATE_QOS
     got: list = []
     probe.create_subscription(PoseArray, 'model/prediction', got.append, 10)
     pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
@@ -81,7 +81,7 @@ def _check_predictor(node: object, probe: object, ex: object) -> None:
 
 
 def _check_us_ingest(node: object, probe: object, ex: object) -> None:
-    from needle_model.ros_common import SENSOR_QOS
+    from needle_common.qos import SENSOR_QOS
     got: list = []
     probe.create_subscription(Image, 'us/image', got.append, SENSOR_QOS)
     pub = probe.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
@@ -101,7 +101,7 @@ def _check_us_ingest(node: object, probe: object, ex: object) -> None:
 
 
 def _check_tracker(node: object, probe: object, ex: object) -> None:
-    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
     from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
     got: list = []
     probe.create_subscription(PointStamped, 'tracking/tip', got.append, SENSOR_QOS)
@@ -110,7 +110,7 @@ def _check_tracker(node: object, probe: object, ex: object) -> None:
     assert wait_for_subscribers(ex, img_pub) and wait_for_subscribers(ex, js_pub)
     seq = SyntheticSequence(SyntheticConfig(), seed=3)
     errors = []
-    from needle_model.ros_common import ns_to_stamp
+    from needle_common.conversions import ns_to_stamp
     t0 = node.get_clock().now().nanoseconds  # good data: stamped from now, 1 ms apart
     for k in range(40):
         frame, truth = seq.frame(k)
@@ -136,8 +136,8 @@ def _check_tracker(node: object, probe: object, ex: object) -> None:
 
 
 def _check_nmpc(node: object, probe: object, ex: object) -> None:
-    from needle_model.conversions import path_to_pose_array
-    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_common.conversions import path_to_pose_array
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
     got: list = []
     probe.create_subscription(Float64MultiArray, 'mpc/command', got.append, STATE_QOS)
     tip_pub = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
@@ -166,7 +166,7 @@ def _check_nmpc(node: object, probe: object, ex: object) -> None:
 
 
 def _check_robot_driver(node: object, probe: object, ex: object) -> None:
-    from needle_model.ros_common import STATE_QOS
+    from needle_common.qos import STATE_QOS
     got: list = []
     probe.create_subscription(JointState, 'robot/joint_states', got.append, STATE_QOS)
     stop = probe.create_publisher(Bool, 'robot/stop', STATE_QOS)
@@ -180,7 +180,7 @@ def _check_robot_driver(node: object, probe: object, ex: object) -> None:
 
 
 def _check_plant(node: object, probe: object, ex: object) -> None:
-    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
     got: list = []
     probe.create_subscription(PointStamped, 'sim/tip_truth', got.append, SENSOR_QOS)
     js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
@@ -198,7 +198,7 @@ def _check_plant(node: object, probe: object, ex: object) -> None:
 
 
 def _check_us_sim(node: object, probe: object, ex: object) -> None:
-    from needle_model.ros_common import SENSOR_QOS
+    from needle_common.qos import SENSOR_QOS
     got: list = []
     probe.create_subscription(Image, 'us/image_raw', got.append, SENSOR_QOS)
     assert spin_until(ex, lambda: len(got) > 2, timeout=10.0)

@@ -30,10 +30,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 import yaml
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / 'scripts'))
+from needle_bringup.bag import BagReader
+from needle_bringup.scenarios import scenario_path
 
-from bagtools import BagReader  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 DEPTH_M = 0.06        # long enough that the kill happens mid-insertion
 KILL_AT_M = 0.004     # kill once the insertion passed this depth
@@ -45,7 +45,7 @@ DEPTH = re.compile(r'depth\s+([0-9.]+) mm')
 
 
 def _scenario(tmp: Path) -> Path:
-    data = yaml.safe_load((ROOT / 'config' / 'scenarios' / 'straight.yaml').read_text())
+    data = yaml.safe_load(scenario_path('straight').read_text())
     # keep the graph up after the driver ends the run, so the recorder can be killed after it
     data['launcher'].update(max_depth_m=DEPTH_M, duration_s=90.0, stop_timeout_s=5.0,
                             end_when_driver_ends=False)
@@ -67,7 +67,7 @@ class Launcher:
                  record: bool) -> None:
         self.runs = tmp / f'runs_{name}'
         self.out = tmp / f'launch_{name}.txt'
-        cmd = [sys.executable, str(ROOT / 'scripts' / 'launch.py'), '--scenario', str(scenario),
+        cmd = [sys.executable, '-m', 'needle_bringup.launcher', '--scenario', str(scenario),
                '--rate', '1', '--runs-dir', str(self.runs), '--nodes', ','.join(nodes)]
         if not record:
             cmd.append('--no-record')
@@ -223,7 +223,7 @@ def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
     assert not (bag / 'metadata.yaml').exists()
     assert info.truncated and 'recovered' in info.note, info.note
     assert info.topics['/robot/joint_states'].count > 100
-    out = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'replay.py'), str(bag),
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.replay', str(bag),
                           '--topics', '/robot/status', '--rate', '100'],
                          capture_output=True, text=True, timeout=60, env=dict(os.environ))
     assert out.returncode == 0, out.stdout + out.stderr

@@ -19,12 +19,9 @@ import pytest
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray
 
-from needle_model.ros_common import (
-    InputRejector,
-    ns_to_stamp,
-    StampGuard,
-    STATE_QOS,
-)
+from needle_common.conversions import ns_to_stamp
+from needle_common.guards import InputRejector, StampGuard
+from needle_common.qos import STATE_QOS
 
 
 def _joints(stamp: Any) -> JointState:

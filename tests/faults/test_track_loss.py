@@ -17,7 +17,8 @@ from helpers import spin_until, wait_for_subscribers
 import numpy as np
 from sensor_msgs.msg import Image, JointState
 
-from needle_model.ros_common import ns_to_stamp, SENSOR_QOS, STATE_QOS
+from needle_common.conversions import ns_to_stamp
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
 from needle_tracking.tracker_node import TrackerNode
 

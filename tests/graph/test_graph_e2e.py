@@ -26,6 +26,8 @@ from rclpy.parameter import Parameter
 from rosbags.highlevel import AnyReader
 import yaml
 
+from needle_bringup.scenarios import scenario_path
+
 ROOT = Path(__file__).resolve().parents[2]
 RATE = 1.5        # real-time factor of the run (faster than real time, with margin under load)
 DEPTH_M = 0.04    # shortened insertion: 20 s of sim time at 2 mm/s, 13 s of wall time
@@ -50,7 +52,7 @@ MIN_HZ = {'/robot/status': 1.0}
 
 
 def _scenario(tmp: Path) -> Path:
-    text = (ROOT / 'config' / 'scenarios' / 'straight.yaml').read_text()
+    text = scenario_path('straight').read_text()
     data = yaml.safe_load(text)
     data['launcher']['max_depth_m'] = DEPTH_M
     data['launcher']['duration_s'] = 60.0
@@ -73,7 +75,7 @@ def _stamp_s(msg: Any) -> float:
 def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     tmp = tmp_path_factory.mktemp('graph')
     env = dict(os.environ)  # conftest set ROS_DOMAIN_ID and localhost discovery
-    out = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'launch.py'), '--scenario',
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.launcher', '--scenario',
                           str(_scenario(tmp)), '--rate', str(RATE), '--runs-dir',
                           str(tmp / 'runs')], capture_output=True, text=True, env=env,
                          timeout=240)
@@ -157,7 +159,7 @@ def _replay(run: dict[str, Any], ctx: object, executor: object,
     from geometry_msgs.msg import PointStamped
     from sensor_msgs.msg import Image, JointState
 
-    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
     from needle_tracking.tracker_node import TrackerNode
 
     params = yaml.safe_load((run['dir'] / 'params.yaml').read_text())

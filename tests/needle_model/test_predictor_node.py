@@ -7,7 +7,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from needle_model.conversions import path_to_pose_array, pose_array_to_path
+from needle_common.conversions import path_to_pose_array, pose_array_to_path
 from needle_model.mechanics import MechanicsModel
 from needle_model.predictor_node import PredictorNode
 
@@ -30,7 +30,7 @@ def test_prediction_matches_core(ros_context: object, executor: object) -> None:
     executor.add_node(probe)
     got: list[PoseArray] = []
     probe.create_subscription(PoseArray, 'model/prediction', got.append, 10)
-    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
     pub_tip = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
     pub_path = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
     pub_js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
@@ -69,7 +69,7 @@ def test_bad_input_is_rejected_and_node_keeps_running(ros_context: object,
     probe = rclpy.create_node('probe2', context=ros_context)
     executor.add_node(node)
     executor.add_node(probe)
-    from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
     pub_tip = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
     pub_js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
     pub_path = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
+from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
 from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
-from needle_mpc.closed_loop import LoopConfig, run_closed_loop
 from needle_mpc.controller import (
     advance_state,
     ControllerConfig,
@@ -117,9 +117,11 @@ def test_no_rotation_without_bevel_force():
     pb = Problem(weak, st, ProblemConfig(horizon_m=0.02, grid_m=1e-3), straight_line())
     assert np.max(np.abs(pb.base_m)) < 1e-9
     assert ExactSolver().solve(pb).rotations_m == ()
-    # on this flat landscape plain SA may stall on a plateau: re-anneal for the whole budget
-    sa = SimulatedAnnealing(AnnealingConfig(time_budget_s=0.3, evaluation='superposition',
-                                            reanneal=True))
+    # on this flat landscape plain SA may stall on a plateau: re-anneal for the whole budget.
+    # The budget is an iteration count (a time budget made the test depend on the machine's
+    # load: 0.3 s is about 700 iterations idle and failed under load)
+    sa = SimulatedAnnealing(AnnealingConfig(time_budget_s=600.0, evaluation='superposition',
+                                            reanneal=True, max_iter=2000))
     assert sa.solve(pb).rotations_m == ()
 
 

@@ -9,7 +9,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
-from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_mpc.nmpc_node import NmpcNode
 
 

@@ -7,7 +7,7 @@ from helpers import spin_until, wait_for_publishers, wait_for_subscribers
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
-from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import image_from_msg
 from needle_robot_sim.plant_node import PlantNode
 from needle_robot_sim.robot_driver_node import RobotDriverNode

@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Header
 
-from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_tracking.geometry import ImageGeometry
 from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
 from needle_tracking.tracker import NeedleTracker, TrackerConfig

@@ -13,7 +13,8 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from needle_model.ros_common import run_node, STATE_QOS
+from needle_common.node import run_node
+from needle_common.qos import STATE_QOS
 
 
 class FakeRobot(Node):

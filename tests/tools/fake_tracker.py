@@ -9,7 +9,8 @@ from geometry_msgs.msg import PointStamped
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from needle_model.ros_common import run_node, SENSOR_QOS, STATE_QOS
+from needle_common.node import run_node
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 
 
 class FakeTracker(Node):

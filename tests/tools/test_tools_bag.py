@@ -9,17 +9,17 @@ import subprocess
 import sys
 import time
 
-from bagtools import BagReader, Recorder, recover_bag, resolve_msg_class
 from geometry_msgs.msg import PointStamped
 from helpers import spin_until, wait_for_subscribers
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, JointState
 
-from needle_model.ros_common import SENSOR_QOS, STATE_QOS
+from needle_bringup.bag import BagReader, recover_bag, resolve_msg_class
+from needle_bringup.recorder import Recorder
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPTS = ROOT / 'scripts'
 
 
 def _image(k: int, width: int = 640, height: int = 480) -> Image:
@@ -42,8 +42,9 @@ def _tip(k: int) -> PointStamped:
 def _write_rosbags_bag(path: Path, n_images: int = 12, n_tips: int = 10,
                        period_ns: int = 100_000_000) -> list[tuple[str, int, bytes]]:
     """Write a bag with the rosbags Writer (no ROS graph); return (topic, t, data) in order."""
-    from bagtools import type_definition
     from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from needle_bringup.bag import type_definition
 
     written = []
     writer = Writer(path, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -161,7 +162,7 @@ def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp
     import rclpy
 
     bag = tmp_path / 'bag'
-    proc = subprocess.Popen([sys.executable, str(SCRIPTS / 'bagtools.py'), 'record', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
                              '--chunk-interval', '0.2', '--topics', '/robot/joint_states'],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=os.environ)
     try:
@@ -188,7 +189,7 @@ def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp
     assert len(msgs) >= 1
     positions = [deserialize_message(m.data, JointState).position[0] for m in msgs]
     assert positions == pytest.approx([0.001 * k for k in range(len(positions))])
-    out = subprocess.run([sys.executable, str(SCRIPTS / 'replay.py'), str(bag)],
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.replay', str(bag)],
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
     assert f'bag truncated: recovered {len(msgs)} messages' in out.stdout
@@ -205,7 +206,7 @@ def test_replay_timing_and_remap_into_subscriber(ros_context, executor, tmp_path
     node.create_subscription(PointStamped, 'replayed/tip',
                              lambda m: got.append((time.monotonic(), m)), STATE_QOS)
     proc = subprocess.Popen(
-        [sys.executable, str(SCRIPTS / 'replay.py'), str(bag), '--rate', '2',
+        [sys.executable, '-m', 'needle_bringup.replay', str(bag), '--rate', '2',
          '--topics', '/tracking/tip', '--remap', '/tracking/tip:=/replayed/tip',
          '--wait-for-subscribers', '20'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ)
@@ -238,12 +239,12 @@ def test_replay_says_unknown_type(tmp_path):
             writer.write(conn, 1000 + k, store.serialize_cdr(Thing(level=k, label='x'),
                                                              'fake_msgs/msg/Thing'))
     assert resolve_msg_class('fake_msgs/msg/Thing') is None
-    out = subprocess.run([sys.executable, str(SCRIPTS / 'replay.py'), str(bag)],
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.replay', str(bag)],
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
     assert 'type fake_msgs/msg/Thing unknown' in out.stdout
     assert 'topic /thing skipped (3 messages)' in out.stdout
-    info = subprocess.run([sys.executable, str(SCRIPTS / 'bagtools.py'), 'info', str(bag)],
+    info = subprocess.run([sys.executable, '-m', 'needle_bringup.bag_cli', 'info', str(bag)],
                           capture_output=True, text=True, timeout=60)
     assert '(type unknown here)' in info.stdout
     shutil.rmtree(bag)
@@ -251,10 +252,11 @@ def test_replay_says_unknown_type(tmp_path):
 
 def test_latency_figures_from_bag(tmp_path):
     """Tips received 20 ms after their frame stamp, commands 50 ms after: p50s match."""
-    from bagtools import type_definition
-    from latency import bag_latencies
     from rosbags.rosbag2 import StoragePlugin, Writer
     from std_msgs.msg import Float64, Float64MultiArray
+
+    from needle_bringup.bag import type_definition
+    from needle_bringup.latency import bag_latencies
 
     bag = tmp_path / 'bag'
     writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -288,7 +290,7 @@ def test_latency_figures_from_bag(tmp_path):
     assert res['next_decision_s'] == pytest.approx([0.05, 0.15] * 9 + [0.05])
     assert res['decision_age_s'] == pytest.approx([0.05] * 10)
     assert res['solve_s'] == pytest.approx([0.004 + 0.001 * k for k in range(10)])
-    out = subprocess.run([sys.executable, str(SCRIPTS / 'latency.py'), str(bag)],
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.latency', str(bag)],
                          capture_output=True, text=True, timeout=60)
     assert 'frame stamp -> tip estimate: n 20, p50 20.0 ms, p95 20.0 ms' in out.stdout
     assert 'frame stamp -> next decision: n 19, p50 50.0 ms' in out.stdout
@@ -299,10 +301,11 @@ def test_latency_figures_from_bag(tmp_path):
 
 def test_latency_in_sim_time_maps_stamps_through_clock(tmp_path):
     """A 2x run: sim stamps -> wall through the recorded /clock; tips 20 ms (wall) late."""
-    from bagtools import type_definition
-    from latency import bag_latencies
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosgraph_msgs.msg import Clock
+
+    from needle_bringup.bag import type_definition
+    from needle_bringup.latency import bag_latencies
 
     bag = tmp_path / 'bag'
     writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -327,7 +330,7 @@ def test_latency_in_sim_time_maps_stamps_through_clock(tmp_path):
     res = bag_latencies(str(bag))
     assert res['rate'] == pytest.approx(2.0)
     assert res['tip_s'] == pytest.approx([0.02] * 19)
-    out = subprocess.run([sys.executable, str(SCRIPTS / 'latency.py'), str(bag)],
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.latency', str(bag)],
                          capture_output=True, text=True, timeout=60)
     assert ('frame stamp -> tip estimate: n 19, p50 20.0 ms, p95 20.0 ms, max 20.0 ms wall '
             '(sim: p50 40.0 ms, p95 40.0 ms)') in out.stdout

@@ -1,19 +1,16 @@
 """scripts/echo.py: field-by-field formatting, echo/list of a live topic, hz statistics."""
 
 import os
-from pathlib import Path
 import subprocess
 import sys
 
-from echo import format_message, format_sequence, hz_stats
 from geometry_msgs.msg import PointStamped, Pose, PoseArray
 from helpers import spin_until
 import pytest
 from sensor_msgs.msg import JointState
 
-from needle_model.ros_common import SENSOR_QOS
-
-SCRIPTS = Path(__file__).resolve().parents[2] / 'scripts'
+from needle_bringup.echo import format_message, format_sequence, hz_stats
+from needle_common.qos import SENSOR_QOS
 
 
 def test_format_message_nested_and_shortened():
@@ -42,7 +39,7 @@ def test_hz_stats():
 
 
 def _run_while_publishing(executor, pub, msg, cmd):
-    proc = subprocess.Popen([sys.executable, str(SCRIPTS / 'echo.py')] + cmd,
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.echo'] + cmd,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ)
     try:
@@ -81,7 +78,7 @@ def test_echo_list_and_hz_of_live_topic(ros_context, executor, ros_domain_id):
 
 
 def test_echo_times_out_on_missing_topic(ros_domain_id):
-    out = subprocess.run([sys.executable, str(SCRIPTS / 'echo.py'), 'echo', '/no/such/topic',
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.echo', 'echo', '/no/such/topic',
                           '--timeout', '0.5'], capture_output=True, text=True, timeout=60,
                          env=os.environ)
     assert out.returncode == 1

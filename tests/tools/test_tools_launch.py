@@ -16,9 +16,11 @@ import sys
 import threading
 import time
 
-from bagtools import BagReader
-from launch import apply_overrides, load_scenario, Progress
 import pytest
+
+from needle_bringup.bag import BagReader
+from needle_bringup.launcher import apply_overrides, load_scenario, Progress
+from needle_bringup.scenarios import scenario_path
 
 ROOT = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
@@ -46,7 +48,7 @@ class Launcher:
     def __init__(self, args: list[str]) -> None:
         env = dict(os.environ)
         env['PYTHONPATH'] = os.pathsep.join([str(HERE), env.get('PYTHONPATH', '')])
-        self.proc = subprocess.Popen([sys.executable, str(ROOT / 'scripts' / 'launch.py')] + args,
+        self.proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.launcher'] + args,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                      text=True, env=env)
         self.lines: list[str] = []
@@ -91,10 +93,10 @@ class Launcher:
 
 def test_scenario_files_load_and_progress_math():
     for name in ('straight', 'obstacle', 'custom_example'):
-        launcher, params = load_scenario(ROOT / 'config' / 'scenarios' / f'{name}.yaml')
+        launcher, params = load_scenario(scenario_path(name))
         assert launcher['max_depth_m'] > 0
         assert params['/**']['ros__parameters']['insertion_speed_mps'] == 0.002
-    _, params = load_scenario(ROOT / 'config' / 'scenarios' / 'obstacle.yaml')
+    _, params = load_scenario(scenario_path('obstacle'))
     p = Progress(coeffs=tuple(params['/**']['ros__parameters']['desired_path_coeffs']))
     p.tip = (0.07, 0.0, 0.0)  # at the obstacle centroid: 3 mm from the desired path's apex
     assert abs(p.path_error_m() - 0.003) < 1e-6
@@ -104,7 +106,7 @@ def test_scenario_files_load_and_progress_math():
 
 
 def test_parameter_overrides_from_the_command_line(tmp_path):
-    _, params = load_scenario(ROOT / 'config' / 'scenarios' / 'obstacle.yaml')
+    _, params = load_scenario(scenario_path('obstacle'))
     apply_overrides(params, ['nmpc.period_s=0.1', 'nmpc.solver=paper-sa', '/**.seed=3',
                              'new_node.flags=[1, 2]'])
     assert params['nmpc']['ros__parameters']['period_s'] == 0.1
@@ -120,7 +122,7 @@ def test_parameter_overrides_from_the_command_line(tmp_path):
                      ('nmpc.period_s={a: 1}', 'scalar or a list')):
         with pytest.raises(ValueError, match=why):
             apply_overrides(params, [bad])
-    out = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'launch.py'), '--scenario',
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.launcher', '--scenario',
                           'obstacle', '--set', 'nmpc.period_s', '--runs-dir',
                           str(tmp_path / 'runs')], capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "--set 'nmpc.period_s': expected" in out.stderr
@@ -128,7 +130,7 @@ def test_parameter_overrides_from_the_command_line(tmp_path):
 
 
 def test_missing_module_is_refused(tmp_path):
-    out = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'launch.py'), '--scenario',
+    out = subprocess.run([sys.executable, '-m', 'needle_bringup.launcher', '--scenario',
                           str(_scenario(tmp_path, 0.05)), '--nodes', 'fake_robot,ghost',
                           '--runs-dir', str(tmp_path / 'runs')],
                          capture_output=True, text=True, timeout=60)

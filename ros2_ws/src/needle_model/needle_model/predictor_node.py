@@ -16,28 +16,22 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from .conversions import (
-    bevel_sign,
+from needle_common.conversions import (
     finite_point,
     joint_positions,
     path_to_pose_array,
     plan_from_array,
     pose_array_to_path,
 )
+from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.node import run_node
+from needle_common.parameters import float_range, int_range
+from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
+from needle_model.bevel import bevel_sign
+
 from .kinematic import KinematicModel
 from .mechanics import MechanicsModel, ModelOptions
 from .params import NeedleParams
-from .ros_common import (
-    float_range,
-    InputRejector,
-    int_range,
-    LATCHED_QOS,
-    PublisherGuard,
-    run_node,
-    SENSOR_QOS,
-    StampGuard,
-    STATE_QOS,
-)
 
 
 class PredictorNode(Node):

@@ -43,11 +43,6 @@ def joints_from_msg(msg: JointState) -> tuple[float, float]:
     return d, a
 
 
-def bevel_sign(rotation_rad: float) -> int:
-    """+1 if cos(angle) > 0 (bevel force toward +y), else -1."""
-    return 1 if math.cos(rotation_rad) > 0.0 else -1
-
-
 def plan_to_msg(depths_m: Sequence[float]) -> Float64MultiArray:
     """Rotation depths [m], ascending -> mpc/command."""
     msg = Float64MultiArray()

@@ -22,20 +22,15 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
-from needle_model.ros_common import float_range as _f
-from needle_model.ros_common import (
-    InputRejector,
-    PublisherGuard,
-    run_node,
-    SENSOR_QOS,
-    StampGuard,
-    STATE_QOS,
-)
-from needle_model.ros_common import int_range as _i
+from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.node import run_node
+from needle_common.parameters import float_range as _f
+from needle_common.parameters import int_range as _i
+from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_model.bevel import bevel_sign
 
 from .controller import ControllerConfig, make_model, Measurement, NmpcController, scenario
 from .conversions import (
-    bevel_sign,
     cutting_path_from_msg,
     joints_from_msg,
     plan_to_msg,

@@ -14,16 +14,10 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from needle_model.ros_common import (
-    InputRejector,
-    ns_to_stamp,
-    PublisherGuard,
-    run_node,
-    SENSOR_QOS,
-    stamp_to_ns,
-    StampGuard,
-    STATE_QOS,
-)
+from needle_common.conversions import ns_to_stamp, stamp_to_ns
+from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.node import run_node
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import joint_positions_from_msg, point_msg, shape_to_msg
 from needle_robot_sim.plant import Plant, PlantConfig
 

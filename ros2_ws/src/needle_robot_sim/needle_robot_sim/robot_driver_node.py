@@ -29,15 +29,10 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
-from needle_model.ros_common import (
-    InputRejector,
-    ns_to_stamp,
-    PublisherGuard,
-    run_node,
-    SENSOR_QOS,
-    StampGuard,
-    STATE_QOS,
-)
+from needle_common.conversions import ns_to_stamp
+from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.node import run_node
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import joint_state_to_msg, plan_from_msg
 from needle_robot_sim.robot import RobotConfig, RobotSim, RPM_300
 

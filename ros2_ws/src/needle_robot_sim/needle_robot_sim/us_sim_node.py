@@ -14,14 +14,9 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 
-from needle_model.ros_common import (
-    InputRejector,
-    PublisherGuard,
-    run_node,
-    SENSOR_QOS,
-    StampGuard,
-    STATE_QOS,
-)
+from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.node import run_node
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import (
     image_to_msg,
     joint_positions_from_msg,

@@ -21,16 +21,10 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Header
 
-from needle_model.ros_common import (
-    all_finite,
-    InputRejector,
-    PublisherGuard,
-    run_node,
-    SENSOR_QOS,
-    stamp_to_ns,
-    StampGuard,
-    STATE_QOS,
-)
+from needle_common.conversions import all_finite, stamp_to_ns
+from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.node import run_node
+from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_tracking.conversions import (
     image_to_mono8,
     path_to_pose_array,

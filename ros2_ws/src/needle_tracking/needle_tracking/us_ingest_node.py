@@ -20,13 +20,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from needle_model.ros_common import (
-    InputRejector,
-    PublisherGuard,
-    run_node,
-    SENSOR_QOS,
-    StampGuard,
-)
+from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.node import run_node
+from needle_common.qos import SENSOR_QOS
 from needle_tracking.conversions import image_to_mono8, mono8_to_image
 from needle_tracking.frames import FileSource, FileSourceConfig
 

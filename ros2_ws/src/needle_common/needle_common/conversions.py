@@ -1,4 +1,9 @@
-"""Message <-> numpy conversions for the needle model and the shared topic contract."""
+"""
+Message <-> numpy conversions of the topic contract: the one copy every package uses.
+
+Every ``*_from_msg`` style parser raises ``ValueError`` naming what is wrong with a malformed
+message, so a node can reject it with that reason and keep running.
+"""
 
 import math
 from typing import Optional, Sequence
@@ -7,7 +12,7 @@ from geometry_msgs.msg import Pose, PoseArray
 import numpy as np
 from sensor_msgs.msg import JointState
 
-JOINTS = ('insertion', 'rotation', 'probe')
+from needle_common.contract import JOINTS
 
 
 def path_to_pose_array(depth_m: Sequence[float], y_m: Sequence[float], frame_id: str,
@@ -72,11 +77,6 @@ def joint_positions(msg: JointState) -> dict[str, tuple[float, float]]:
     return out
 
 
-def bevel_sign(rotation_rad: float) -> int:
-    """Bevel direction from the rotation joint: +1 while cos(angle) >= 0."""
-    return 1 if math.cos(rotation_rad) >= 0.0 else -1
-
-
 def plan_from_array(data: Sequence[float]) -> list[float]:
     """mpc/command payload -> sorted flip depths, validated (finite, non-negative)."""
     plan = [float(v) for v in data]
@@ -91,3 +91,19 @@ def finite_point(x: float, y: float, z: float) -> Optional[str]:
     if not all(math.isfinite(v) for v in (x, y, z)):
         return f'point has non-finite coordinates ({x}, {y}, {z})'
     return None
+
+
+def stamp_to_ns(stamp: object) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(ns: int) -> object:
+    """Integer nanoseconds -> builtin_interfaces/Time."""
+    from builtin_interfaces.msg import Time
+
+    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
+
+
+def all_finite(values: Sequence[float]) -> bool:
+    return all(math.isfinite(float(v)) for v in values)

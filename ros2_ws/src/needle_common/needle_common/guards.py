@@ -1,64 +1,21 @@
 """
-ROS plumbing shared by every node of the stack (the only module here that imports rclpy).
+Input guards of every node: a rate-limited rejector with counters, stamp and publisher checks.
 
-QoS profiles as named constants, a counter of rejected inputs with rate-limited error logs,
-time helpers and the Jazzy ``main()`` idiom.  The other packages depend on needle_model and
-import these, so every node handles bad input the same way.
+Every node handles bad input the same way: a rejected message is counted per topic and logged
+with its reason at most once per period per kind of reason, and the node keeps running.
 """
 
 from collections import Counter
 import math
 import re
 import time
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import (
-    DurabilityPolicy,
-    HistoryPolicy,
-    QoSProfile,
-    ReliabilityPolicy,
-)
 
-# Image and tip-estimate streams: newest data matters, a lost sample is not retransmitted.
-SENSOR_QOS = QoSProfile(
-    reliability=ReliabilityPolicy.BEST_EFFORT,
-    durability=DurabilityPolicy.VOLATILE,
-    history=HistoryPolicy.KEEP_LAST,
-    depth=5,
-)
-# Robot state and commands: reliable, a short history.
-STATE_QOS = QoSProfile(
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-)
-# Latched-style plan and path topics: a late joiner gets the last value.
-LATCHED_QOS = QoSProfile(
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.TRANSIENT_LOCAL,
-    history=HistoryPolicy.KEEP_LAST,
-    depth=1,
-)
-
+from needle_common.conversions import stamp_to_ns
 
 _NUMBER = re.compile(r'[-+]?(?:\d+\.?\d*(?:e[-+]?\d+)?|nan|inf)', re.IGNORECASE)
-
-
-def float_range(lo: float, hi: float, text: str) -> ParameterDescriptor:
-    """Descriptor of a float parameter limited to [lo, hi]."""
-    return ParameterDescriptor(description=text, floating_point_range=[
-        FloatingPointRange(from_value=lo, to_value=hi)])
-
-
-def int_range(lo: int, hi: int, text: str) -> ParameterDescriptor:
-    """Descriptor of an integer parameter limited to [lo, hi]."""
-    return ParameterDescriptor(description=text, integer_range=[
-        IntegerRange(from_value=lo, to_value=hi, step=1)])
 
 
 class InputRejector:
@@ -194,40 +151,3 @@ class PublisherGuard:
     @property
     def topics_with_extra(self) -> dict[str, int]:
         return dict(self._extra)
-
-
-def stamp_to_ns(stamp: object) -> int:
-    """builtin_interfaces/Time -> integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
-def ns_to_stamp(ns: int) -> object:
-    """Integer nanoseconds -> builtin_interfaces/Time."""
-    from builtin_interfaces.msg import Time
-
-    return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
-
-
-def all_finite(values: Sequence[float]) -> bool:
-    return all(math.isfinite(float(v)) for v in values)
-
-
-def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> None:
-    """Jazzy ``main()`` idiom: init, spin, clean shutdown on Ctrl-C or external shutdown."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = factory()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        # A SIGINT/SIGTERM shuts the context down asynchronously: a callback running at that
-        # moment fails to publish (RCLError 'context is invalid') or a message take is
-        # interrupted (RuntimeError).  That is a requested stop, not a failure.
-        if rclpy.ok():
-            raise
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()

@@ -20,8 +20,7 @@ import numpy as np
 
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
-
-from .controller import (
+from needle_mpc.controller import (
     advance_path,
     ControllerConfig,
     make_model,
@@ -29,7 +28,7 @@ from .controller import (
     NmpcController,
     scenario,
 )
-from .solvers import make_solver
+from needle_mpc.solvers import make_solver
 
 PAPER_T_MAX_S = 10.0  # the paper's time offset of the solve (Sec. 7.2)
 

@@ -1,0 +1,1 @@
+"""Launcher, recorder, bag tools, replay, echo, latency and report of the needle-steering graph."""

@@ -1,0 +1,50 @@
+"""
+``needle_bag``: the record, info, recover and bench verbs on rosbag2 MCAP bags.
+
+    needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract] ...
+    needle_bag info BAG
+    needle_bag recover BAG OUT_BAG_DIR
+    needle_bag bench [--frames N]
+"""
+
+import argparse
+import sys
+from typing import Optional
+
+from needle_bringup.bag import info_main, recover_main
+from needle_bringup.recorder import bench_main, record_main
+from needle_bringup.rosargs import split_ros_args
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    argv, ros_args = split_ros_args(argv)
+    parser = argparse.ArgumentParser(description='Record, inspect and recover rosbag2 MCAP bags.')
+    sub = parser.add_subparsers(dest='cmd', required=True)
+    rec = sub.add_parser('record', help='record topics to a rosbag2 MCAP bag')
+    rec.add_argument('bag', help='bag directory to create')
+    rec.add_argument('--topics', nargs='*', help='only these topics (default: all)')
+    rec.add_argument('--exclude', help='regular expression of topics not to record')
+    rec.add_argument('--stats', help='JSON statistics file (default: <bag>_recorder.json)')
+    rec.add_argument('--poll', type=float, default=0.5, help='graph polling period, s')
+    rec.add_argument('--chunk-interval', type=float, default=1.0,
+                     help='close and flush the MCAP chunk at least this often, s')
+    rec.add_argument('--max-queue', type=int, default=2000, help='writer queue length')
+    rec.add_argument('--name', default='recorder', help='node name')
+    rec.add_argument('--contract', action='store_true',
+                     help='subscribe the docs/CONTRACT.md topics at start (known types, QoS)')
+    inf = sub.add_parser('info', help='print what a bag holds (recovering a truncated bag)')
+    inf.add_argument('bag')
+    rcv = sub.add_parser('recover', help='rewrite a truncated bag into a complete one')
+    rcv.add_argument('bag')
+    rcv.add_argument('out')
+    bench = sub.add_parser('bench', help='writer throughput vs plain file write')
+    bench.add_argument('--frames', type=int, default=1000)
+    args = parser.parse_args(argv)
+    args.ros_args = ['bagtools'] + ros_args
+    cmds = {'record': record_main, 'info': info_main, 'recover': recover_main,
+            'bench': bench_main}
+    return cmds[args.cmd](args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

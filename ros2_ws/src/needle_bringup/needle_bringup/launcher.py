@@ -1,0 +1,650 @@
+#!/usr/bin/env python3
+"""
+Launch the needle-steering graph: every node its own process, the run recorded to an MCAP bag.
+
+Usage::
+
+    python scripts/launch.py [--scenario straight|obstacle|PATH.yaml] [--rate R]
+        [--nodes us_ingest,tracker] [--no-record] [--runs-dir runs] [--duration S]
+
+Each node runs as ``python -m <module> --ros-args --params-file <run>/params.yaml
+-r __node:=<name>`` (plus ``-p use_sim_time:=true`` when ``--rate`` != 1).  The recorder
+(``scripts/bagtools.py record``) writes ``runs/<timestamp>/bag`` (rosbag2 MCAP with
+metadata.yaml).  A single refreshing line shows depth, tracked tip, distance to the desired path
+and rotations so far.  At the end of the insertion (joint ``insertion`` >= ``max_depth_m``), on
+``duration_s`` or on Ctrl-C, every node gets SIGINT (then SIGTERM, then SIGKILL if it hangs), the
+recorder finalises the bag, and ``report.json`` / ``report.txt`` are written.  A process that
+dies during the run is reported by name with its exit code or signal, and the run stops.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, dataclass, field
+import datetime
+import importlib.util
+import json
+import math
+import os
+from pathlib import Path
+import signal
+import subprocess
+import sys
+import time
+from typing import Any, Optional, Sequence
+
+import yaml
+
+from needle_bringup.scenarios import known_scenarios, scenario_path
+
+# The node table of docs/CONTRACT.md: launcher name -> python module.
+NODE_MODULES: dict[str, str] = {
+    'us_sim': 'needle_robot_sim.us_sim_node',
+    'plant': 'needle_robot_sim.plant_node',
+    'robot_driver': 'needle_robot_sim.robot_driver_node',
+    'us_ingest': 'needle_tracking.us_ingest_node',
+    'tracker': 'needle_tracking.tracker_node',
+    'predictor': 'needle_model.predictor_node',
+    'nmpc': 'needle_mpc.nmpc_node',
+}
+DEFAULT_NODES = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
+# The node that owns /clock when the rate is not 1: it gets ``clock_rate_factor:=rate`` and
+# ``use_sim_time:=false``; every other node gets ``use_sim_time:=true``.
+CLOCK_NODE = 'robot_driver'
+# Started after every other node of this launcher is up (has its subscriptions), so the
+# insertion does not begin while the tracker or the controller are still importing.
+START_LAST = ('robot_driver',)
+HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
+
+
+# ----------------------------------------------------------------------------------------------
+# Scenario files
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    """The launcher section of a scenario file (plus the command-line overrides)."""
+
+    scenario: str
+    nodes: tuple[str, ...]
+    modules: dict[str, str]
+    rate: float = 1.0
+    max_depth_m: float = 0.14
+    duration_s: float = 0.0  # 0: no limit; else run time limit in scenario (sim) seconds
+    record: bool = True
+    stop_timeout_s: float = 10.0
+    desired_path_coeffs: tuple[float, ...] = (0.0,)
+    clock_node: str = CLOCK_NODE
+    start_last: tuple[str, ...] = START_LAST
+    ready_timeout_s: float = 120.0  # wall seconds for the first nodes to come up
+    end_when_driver_ends: bool = True  # stop the graph when robot/status says 'ended: ...'
+
+    def __post_init__(self) -> None:
+        if not (self.rate > 0 and math.isfinite(self.rate)):
+            raise ValueError(f'rate must be a finite number > 0, got {self.rate}')
+        if not self.max_depth_m > 0:
+            raise ValueError(f'max_depth_m must be > 0, got {self.max_depth_m}')
+        if self.duration_s < 0:
+            raise ValueError(f'duration_s must be >= 0, got {self.duration_s}')
+        if self.stop_timeout_s <= 0:
+            raise ValueError(f'stop_timeout_s must be > 0, got {self.stop_timeout_s}')
+        if not self.nodes:
+            raise ValueError('nodes: no node selected')
+
+
+def load_scenario(path: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Return ``(launcher_section, ros_params)``: the file minus ``launcher``, as a params file."""
+    if not path.exists():
+        known = ', '.join(known_scenarios())
+        raise ValueError(f'scenario file {path} not found (known scenarios: {known})')
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f'{path}: top level must be a mapping')
+    launcher = data.pop('launcher', {}) or {}
+    if not isinstance(launcher, dict):
+        raise ValueError(f'{path}: launcher section must be a mapping')
+    for key, section in data.items():
+        if not (isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict)):
+            raise ValueError(f'{path}: section {key!r} has no ros__parameters mapping')
+    return launcher, data
+
+
+def apply_overrides(params: dict[str, Any], items: list[str]) -> None:
+    """
+    Apply ``--set NODE.PARAM=VALUE`` items to the ROS parameters (VALUE parsed as YAML).
+
+    NODE is a node name (its section is created if the scenario has none) or ``/**`` (every
+    node).  A malformed item raises ValueError naming it.
+    """
+    for item in items:
+        key, sep, raw = item.partition('=')
+        node, dot, name = key.strip().rpartition('.')
+        if not sep or not dot or not node or not name or not raw.strip():
+            raise ValueError(f'--set {item!r}: expected NODE.PARAM=VALUE, e.g. '
+                             'nmpc.period_s=0.1')
+        if node != '/**' and not node.replace('_', '').isalnum():
+            raise ValueError(f'--set {item!r}: {node!r} is not a node name')
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError as exc:
+            raise ValueError(f'--set {item!r}: value is not valid YAML ({exc})') from None
+        if isinstance(value, dict) or value is None:
+            raise ValueError(f'--set {item!r}: value must be a scalar or a list')
+        section = params.setdefault(node, {'ros__parameters': {}})
+        section.setdefault('ros__parameters', {})[name] = value
+
+
+def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
+                 args: argparse.Namespace) -> LaunchConfig:
+    common = params.get('/**', {}).get('ros__parameters', {})
+    if getattr(args, 'max_depth', None) is not None:
+        launcher['max_depth_m'] = float(args.max_depth)
+        params.setdefault('/**', {'ros__parameters': {}})
+        common = params['/**']['ros__parameters']
+        common['max_depth_m'] = float(args.max_depth)
+    modules = dict(NODE_MODULES)
+    extra = launcher.get('modules') or {}
+    if not isinstance(extra, dict):
+        raise ValueError('launcher.modules must map node names to python modules')
+    modules.update({str(k): str(v) for k, v in extra.items()})
+    nodes = launcher.get('nodes') or DEFAULT_NODES
+    if args.nodes:
+        nodes = [n.strip() for n in args.nodes.split(',') if n.strip()]
+    unknown = [n for n in nodes if n not in modules]
+    if unknown:
+        raise ValueError(f'unknown node(s) {", ".join(unknown)} (known: {", ".join(modules)})')
+    coeffs = common.get('desired_path_coeffs', [0.0])
+    return LaunchConfig(
+        scenario=str(path), nodes=tuple(nodes), modules=modules,
+        rate=float(args.rate if args.rate is not None else launcher.get('rate', 1.0)),
+        max_depth_m=float(launcher.get('max_depth_m', common.get('max_depth_m', 0.14))),
+        duration_s=float(args.duration if args.duration is not None
+                         else launcher.get('duration_s', 0.0)),
+        record=not args.no_record and bool(launcher.get('record', True)),
+        stop_timeout_s=float(launcher.get('stop_timeout_s', 10.0)),
+        desired_path_coeffs=tuple(float(c) for c in coeffs),
+        clock_node=str(launcher.get('clock_node', CLOCK_NODE)),
+        start_last=tuple(str(n) for n in launcher.get('start_last', START_LAST)),
+        ready_timeout_s=float(launcher.get('ready_timeout_s', 120.0)),
+        end_when_driver_ends=bool(launcher.get('end_when_driver_ends', True)))
+
+
+def module_available(module: str) -> bool:
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):
+        return False
+
+
+# ----------------------------------------------------------------------------------------------
+# Processes
+# ----------------------------------------------------------------------------------------------
+
+
+def _die_with_parent() -> None:
+    """Child preexec: get SIGTERM if the launcher dies (Linux prctl PR_SET_PDEATHSIG)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def describe_exit(code: Optional[int]) -> str:
+    if code is None:
+        return 'still running'
+    if code < 0:
+        try:
+            return f'killed by signal {signal.Signals(-code).name}'
+        except ValueError:
+            return f'killed by signal {-code}'
+    return f'exited with code {code}'
+
+
+@dataclass
+class Child:
+    name: str
+    cmd: list[str]
+    log_path: Path
+    proc: Optional[subprocess.Popen] = None
+    returncode: Optional[int] = None
+    died_during_run: bool = False
+    escalation: str = ''  # '', 'SIGTERM', 'SIGKILL': what it took to stop it
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        log = self.log_path.open('wb')
+        self.proc = subprocess.Popen(self.cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                     stdin=subprocess.DEVNULL, start_new_session=True,
+                                     preexec_fn=_die_with_parent)
+        log.close()
+
+    def poll(self) -> Optional[int]:
+        if self.proc is not None and self.returncode is None:
+            self.returncode = self.proc.poll()
+        return self.returncode
+
+    def tail(self, lines: int = 8) -> str:
+        try:
+            text = self.log_path.read_text(errors='replace').rstrip().splitlines()
+        except OSError:
+            return ''
+        return '\n'.join('    | ' + t for t in text[-lines:])
+
+    def report(self) -> dict[str, Any]:
+        return {'name': self.name, 'pid': self.proc.pid if self.proc else None,
+                'returncode': self.returncode, 'how': describe_exit(self.returncode),
+                'died_during_run': self.died_during_run, 'escalation': self.escalation,
+                'log': str(self.log_path)}
+
+
+def stop_children(children: Sequence[Child], timeout_s: float) -> None:
+    """
+    SIGTERM every live child, then SIGKILL whatever is still alive after ``timeout_s``.
+
+    SIGTERM, not SIGINT: rclpy's SIGTERM handler shuts the context down and ``spin`` returns
+    (the node exits 0), whereas SIGINT raises KeyboardInterrupt asynchronously, which can land
+    inside rclpy's C++ message take and end the process with a RuntimeError (seen once in the
+    tracker while frames were arriving).
+    """
+    live = [c for c in children if c.proc is not None and c.poll() is None]
+    for sig, label in ((signal.SIGTERM, ''), (signal.SIGKILL, 'SIGKILL')):
+        if not live:
+            return
+        for c in live:
+            if label:
+                c.escalation = label
+            try:
+                c.proc.send_signal(sig)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + (timeout_s if sig != signal.SIGKILL else 5.0)
+        while live and time.monotonic() < deadline:
+            time.sleep(0.05)
+            live = [c for c in live if c.poll() is None]
+
+
+# ----------------------------------------------------------------------------------------------
+# Progress
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Progress:
+    """What the launcher's small node has seen of the run."""
+
+    coeffs: tuple[float, ...] = (0.0,)
+    depth_m: Optional[float] = None
+    rotation_rad: Optional[float] = None
+    turned_rad: float = 0.0
+    tip: Optional[tuple[float, float, float]] = None
+    plan: Optional[list[float]] = None
+    status: str = ''
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def on_joints(self, names: Sequence[str], positions: Sequence[float]) -> None:
+        self.counts['joint_states'] = self.counts.get('joint_states', 0) + 1
+        pos = dict(zip(names, positions))
+        if 'insertion' in pos and math.isfinite(pos['insertion']):
+            self.depth_m = float(pos['insertion'])
+        if 'rotation' in pos and math.isfinite(pos['rotation']):
+            r = float(pos['rotation'])
+            if self.rotation_rad is not None:
+                self.turned_rad += abs(r - self.rotation_rad)
+            self.rotation_rad = r
+
+    @property
+    def rotations(self) -> int:
+        """Bevel flips (180 degrees each) performed so far."""
+        return int(math.floor(self.turned_rad / math.pi + 0.5))
+
+    def path_error_m(self) -> Optional[float]:
+        if self.tip is None:
+            return None
+        x, y = self.tip[0], self.tip[1]
+        desired = sum(c * x ** i for i, c in enumerate(self.coeffs))
+        return abs(y - desired)
+
+    def line(self, elapsed_s: float) -> str:
+        def mm(v: Optional[float], fmt: str = '6.2f') -> str:
+            return '--' if v is None else format(v * 1e3, fmt)
+
+        tip = ('--' if self.tip is None
+               else f'x {self.tip[0] * 1e3:.1f} y {self.tip[1] * 1e3:+.2f} mm')
+        plan = '--' if self.plan is None else '[' + ' '.join(
+            f'{d * 1e3:.0f}' for d in self.plan[:4]) + ('..' if len(self.plan) > 4 else '') + ']'
+        text = (f't {elapsed_s:6.1f} s | depth {mm(self.depth_m)} mm | tip {tip} | '
+                f'path err {mm(self.path_error_m(), ".2f")} mm | rotations {self.rotations} | '
+                f'plan mm {plan}')
+        return text + (f' | {self.status}' if self.status else '')
+
+    def summary(self) -> dict[str, Any]:
+        return {'depth_m': self.depth_m, 'tip_m': list(self.tip) if self.tip else None,
+                'path_error_m': self.path_error_m(), 'rotations': self.rotations,
+                'last_plan_m': self.plan, 'status': self.status, 'counts': dict(self.counts)}
+
+
+def make_progress_node(progress: Progress) -> Any:
+    from geometry_msgs.msg import PointStamped
+    import rclpy
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray, String
+
+    # Best effort matches reliable and best-effort publishers alike.
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                     reliability=ReliabilityPolicy.BEST_EFFORT)
+    node = rclpy.create_node(f'launcher_{os.getpid()}')
+
+    def on_tip(m: PointStamped) -> None:
+        progress.counts['tip'] = progress.counts.get('tip', 0) + 1
+        p = (m.point.x, m.point.y, m.point.z)
+        if all(math.isfinite(v) for v in p):
+            progress.tip = p
+
+    def on_cmd(m: Float64MultiArray) -> None:
+        progress.counts['command'] = progress.counts.get('command', 0) + 1
+        progress.plan = list(m.data)
+
+    def on_status(m: String) -> None:
+        progress.status = m.data
+
+    node.create_subscription(JointState, 'robot/joint_states',
+                             lambda m: progress.on_joints(m.name, m.position), qos)
+    node.create_subscription(PointStamped, 'tracking/tip', on_tip, qos)
+    node.create_subscription(Float64MultiArray, 'mpc/command', on_cmd, qos)
+    node.create_subscription(String, 'robot/status', on_status, qos)
+    return node
+
+
+# ----------------------------------------------------------------------------------------------
+# The run
+# ----------------------------------------------------------------------------------------------
+
+
+def make_run_dir(runs_dir: Path) -> Path:
+    stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
+    run = runs_dir / stamp
+    k = 1
+    while run.exists():
+        run = runs_dir / f'{stamp}-{k}'
+        k += 1
+    run.mkdir(parents=True)
+    return run
+
+
+def wait_for_line(path: Path, text: str, child: Child, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if child.poll() is not None:
+            return False
+        try:
+            if text in path.read_text(errors='replace'):
+                return True
+        except OSError:
+            pass
+        time.sleep(0.05)
+    return False
+
+
+_STANDARD_TOPICS = ('/rosout', '/parameter_events')
+
+
+def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
+                  cancelled: Any) -> list[str]:
+    """
+    Spin ``node`` until every child's node has a subscription of its own in the graph.
+
+    A node subscribes its inputs at the end of its constructor (after building its model or
+    tracker), so this says it is ready.  Returns the names still not up (empty: all up); a
+    child that exited is not waited for (the run loop reports it).
+    """
+    import rclpy
+
+    pending = {c.name: c for c in children}
+    deadline = time.monotonic() + timeout_s
+    while pending and time.monotonic() < deadline and not cancelled():
+        for name, c in list(pending.items()):
+            if c.poll() is not None:
+                del pending[name]
+                continue
+            try:
+                subs = node.get_subscriber_names_and_types_by_node(name, '/')
+            except Exception:  # noqa: BLE001 - the node is not in the graph yet
+                continue
+            if any(t not in _STANDARD_TOPICS for t, _ in subs):
+                del pending[name]
+        rclpy.spin_once(node, timeout_sec=0.1)
+    return sorted(pending)
+
+
+def settled_count(node: Any, topic: str, quiet_s: float, timeout_s: float) -> int:
+    """
+    Spin until the subscriber count of ``topic`` has not changed for ``quiet_s`` seconds.
+
+    A node's subscriptions appear in the graph one after another, so the count seen the moment
+    the node is up can still be short by one.
+    """
+    import rclpy
+
+    n = node.count_subscribers(topic)
+    since = time.monotonic()
+    deadline = since + timeout_s
+    while time.monotonic() - since < quiet_s and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        m = node.count_subscribers(topic)
+        if m != n:
+            n, since = m, time.monotonic()
+    return n
+
+
+def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    missing = [(n, cfg.modules[n]) for n in cfg.nodes if not module_available(cfg.modules[n])]
+    if missing:
+        for name, module in missing:
+            print(f'launch: node {name} not available (module {module} not importable)',
+                  file=sys.stderr)
+        print('launch: refusing to start an incomplete graph '
+              '(choose available nodes with --nodes)', file=sys.stderr)
+        return 2
+
+    run_dir = make_run_dir(runs_dir)
+    common = params.setdefault('/**', {'ros__parameters': {}})['ros__parameters']
+    common['use_sim_time'] = cfg.rate != 1.0
+    common['real_time_factor'] = cfg.rate
+    params_file = run_dir / 'params.yaml'
+    params_file.write_text(yaml.safe_dump(params, sort_keys=False))
+    Path(run_dir / 'scenario.yaml').write_text(Path(cfg.scenario).read_text())
+    env = dict(os.environ)
+    env.setdefault('PYTHONUNBUFFERED', '1')
+
+    children: list[Child] = []
+    recorder: Optional[Child] = None
+    if cfg.record:
+        recorder = Child('recorder', [sys.executable, '-m', 'needle_bringup.bag_cli', 'record',
+                                      str(run_dir / 'bag'), '--stats',
+                                      str(run_dir / 'recorder.json'),
+                                      '--name', f'recorder_{os.getpid()}', '--contract'],
+                         run_dir / 'logs' / 'recorder.log')
+        recorder.start(env)
+        print(f'launch: started recorder (pid {recorder.proc.pid}) -> {run_dir / "bag"}',
+              flush=True)
+        if not wait_for_line(recorder.log_path, 'recording to', recorder, 30.0):
+            print(f'launch: recorder failed to start ({describe_exit(recorder.poll())})\n'
+                  f'{recorder.tail()}', file=sys.stderr)
+            stop_children([recorder], cfg.stop_timeout_s)
+            return 1
+    stop_requested: list[str] = []
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop_requested.append(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    rclpy.init(args=['launch'], signal_handler_options=SignalHandlerOptions.NO)
+    progress = Progress(coeffs=cfg.desired_path_coeffs)
+    node = make_progress_node(progress)
+
+    def start(name: str, extra: Sequence[str] = ()) -> Child:
+        cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
+               '--params-file', str(params_file), '-r', f'__node:={name}', *extra]
+        if cfg.rate != 1.0 and name == cfg.clock_node:
+            cmd += ['-p', 'use_sim_time:=false', '-p', f'clock_rate_factor:={cfg.rate!r}']
+        elif cfg.rate != 1.0:
+            cmd += ['-p', 'use_sim_time:=true']
+        child = Child(name, cmd, run_dir / 'logs' / f'{name}.log')
+        child.start(env)
+        children.append(child)
+        print(f'launch: started {name} (pid {child.proc.pid}): python -m {cfg.modules[name]}',
+              flush=True)
+        return child
+
+    first = [n for n in cfg.nodes if n not in cfg.start_last]
+    last = [n for n in cfg.nodes if n in cfg.start_last]
+    for name in first:
+        start(name)
+    if last and first:
+        waiting = wait_until_up(node, [c for c in children], cfg.ready_timeout_s,
+                                lambda: bool(stop_requested))
+        if waiting:
+            print(f'launch: not up after {cfg.ready_timeout_s:g} s: {", ".join(waiting)}; '
+                  'starting the rest anyway', file=sys.stderr, flush=True)
+        else:
+            print(f'launch: {", ".join(first)} up; starting {", ".join(last)}', flush=True)
+    # The robot holds the insertion until every subscriber of its joint states seen now (these
+    # nodes, the recorder, the progress node, nodes of other launchers) has matched it.
+    n_subs = settled_count(node, 'robot/joint_states', 1.0, 15.0) if last else 0
+    for name in last:
+        start(name, ['-p', f'hold_until_subscribers:={n_subs}']
+              if name == HOLD_NODE and n_subs > 0 else ())
+
+    tty = sys.stdout.isatty()
+    t0 = time.monotonic()
+    wall_limit = cfg.duration_s / cfg.rate if cfg.duration_s > 0 else math.inf
+    last_print = 0.0
+    end_reason = ''
+    died: list[Child] = []
+    try:
+        while not end_reason:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            now = time.monotonic()
+            for c in children + ([recorder] if recorder else []):
+                if c.poll() is not None and not c.died_during_run:
+                    c.died_during_run = True
+                    died.append(c)
+            if died:
+                end_reason = 'process died: ' + ', '.join(
+                    f'{c.name} {describe_exit(c.returncode)}' for c in died)
+            elif stop_requested:
+                end_reason = f'stopped by {stop_requested[0]}'
+            elif progress.depth_m is not None and progress.depth_m >= cfg.max_depth_m - 1e-6:
+                end_reason = f'insertion complete (depth {progress.depth_m * 1e3:.2f} mm)'
+            elif cfg.end_when_driver_ends and progress.status.startswith('ended'):
+                # the driver ended the run (a watchdog hold timed out): stop the graph
+                end_reason = f'robot driver {progress.status}'
+            elif now - t0 >= wall_limit:
+                end_reason = f'duration limit {cfg.duration_s:g} s reached'
+            if now - last_print >= (0.2 if tty else 1.0) or end_reason:
+                line = progress.line(now - t0)
+                print(('\r' + line[:200].ljust(120)) if tty else line, end='' if tty else '\n',
+                      flush=True)
+                last_print = now
+        if tty:
+            print()
+        for c in died:
+            print(f'launch: process {c.name} (pid {c.proc.pid}) died during the run: '
+                  f'{describe_exit(c.returncode)}\n{c.tail()}', file=sys.stderr, flush=True)
+        print(f'launch: {end_reason}; stopping nodes', flush=True)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        stop_children(list(reversed(children)), cfg.stop_timeout_s)
+        if recorder is not None:
+            stop_children([recorder], max(cfg.stop_timeout_s, 30.0))
+    return write_report(cfg, run_dir, end_reason, children, recorder, progress, t0)
+
+
+def write_report(cfg: LaunchConfig, run_dir: Path, end_reason: str, children: list[Child],
+                 recorder: Optional[Child], progress: Progress, t0: float) -> int:
+    procs = [c.report() for c in children + ([recorder] if recorder else [])]
+    report: dict[str, Any] = {
+        'run_dir': str(run_dir), 'scenario': cfg.scenario, 'rate': cfg.rate,
+        'nodes': list(cfg.nodes), 'end_reason': end_reason,
+        'wall_time_s': round(time.monotonic() - t0, 3), 'processes': procs,
+        'progress': progress.summary(), 'config': asdict(cfg),
+    }
+    if recorder is not None:
+        stats = run_dir / 'recorder.json'
+        report['recorder'] = json.loads(stats.read_text()) if stats.exists() else None
+        report['bag'] = str(run_dir / 'bag')
+    clean = all(p['returncode'] == 0 and not p['escalation'] for p in procs)
+    died = [p for p in procs if p['died_during_run']]
+    report['clean_exit'] = clean
+    (run_dir / 'report.json').write_text(json.dumps(report, indent=2, default=str))
+    lines = [f'run {run_dir}', f'  scenario {cfg.scenario}, rate {cfg.rate:g}, '
+             f'{report["wall_time_s"]:.1f} s wall, {end_reason}']
+    s = progress.summary()
+    if s['depth_m'] is not None:
+        lines.append(f"  final depth {s['depth_m'] * 1e3:.2f} mm, rotations {s['rotations']}")
+    if s['tip_m'] is not None:
+        lines.append(f"  last tracked tip x {s['tip_m'][0] * 1e3:.2f} mm, "
+                     f"y {s['tip_m'][1] * 1e3:+.3f} mm, "
+                     f"distance to desired path {s['path_error_m'] * 1e3:.3f} mm")
+    for p in procs:
+        extra = f" (needed {p['escalation']})" if p['escalation'] else ''
+        lines.append(f"  {p['name']:14s} pid {p['pid']}: {p['how']}{extra}")
+    rec = report.get('recorder')
+    if rec:
+        lines.append(f"  bag {report['bag']}: {rec['messages']} messages on "
+                     f"{len(rec['topics'])} topics, dropped {rec['dropped_queue']}, "
+                     f"lost in transport {rec['lost_in_transport']}")
+    elif recorder is not None:
+        lines.append('  recorder statistics missing (the recorder did not finish)')
+    text = '\n'.join(lines)
+    (run_dir / 'report.txt').write_text(text + '\n')
+    print(text, flush=True)
+    if died:
+        return 1
+    return 0 if clean else 1
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    parser = argparse.ArgumentParser(description='Launch the needle-steering graph.')
+    parser.add_argument('--scenario', default='straight',
+                        help='scenario name in config/scenarios or a YAML path')
+    parser.add_argument('--rate', type=float, help='real-time factor (default from scenario)')
+    parser.add_argument('--nodes', help='comma-separated subset of nodes to start here')
+    parser.add_argument('--no-record', action='store_true', help='do not record a bag')
+    parser.add_argument('--runs-dir', default='runs', help='parent of run dirs (default: ./runs)')
+    parser.add_argument('--duration', type=float, help='run time limit, scenario seconds')
+    parser.add_argument('--max-depth', type=float,
+                        help='end the insertion at this depth, m (sets max_depth_m of the nodes)')
+    parser.add_argument('--list-nodes', action='store_true',
+                        help='print the node table and which modules are importable')
+    parser.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
+                        help='override a node parameter of the scenario (repeatable), e.g. '
+                        '--set nmpc.period_s=0.1 --set nmpc.t_max_s=0.1')
+    args = parser.parse_args(argv)
+    try:
+        path = scenario_path(args.scenario)
+        launcher, params = load_scenario(path)
+        apply_overrides(params, args.set)
+        cfg = build_config(path, launcher, params, args)
+    except (ValueError, yaml.YAMLError) as exc:
+        print(f'launch: {exc}', file=sys.stderr)
+        return 2
+    if args.list_nodes:
+        for name, module in cfg.modules.items():
+            ok = 'available' if module_available(module) else 'NOT importable'
+            print(f'{name:14s} {module:40s} {ok}')
+        return 0
+    return run(cfg, params, Path(args.runs_dir))
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,445 @@
+"""
+The recorder: an rclpy node that writes every topic of the graph to a rosbag2 MCAP bag.
+
+``Recorder`` subscribes (serialized, ``raw=True``) every topic it discovers by polling the graph
+and writes a rosbag2 MCAP bag (with metadata.yaml) through the rosbags Writer.  Chunks are closed
+at least every ``chunk_interval_s`` and flushed to disk, so a SIGKILL loses at most the last
+chunk; SIGINT/SIGTERM close the bag properly.  Per-topic counts and drops go to a JSON file.
+
+Command line: ``needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+import json
+import os
+from pathlib import Path
+import queue
+import re
+import signal
+import sys
+import threading
+import time
+from typing import Any, Optional, Sequence
+
+from needle_bringup.bag import resolve_msg_class, type_definition
+from needle_common.contract import CONTRACT_TOPICS
+
+
+def _qos_to_rosbags(profile: Any) -> Any:
+    """Convert an rclpy QoSProfile to a rosbags Qos (both use the rmw enum values)."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    def t(d: Any) -> Any:
+        ns = int(getattr(d, 'nanoseconds', 0))
+        if ns <= 0 or ns >= 2**62:
+            return QosTime(0, 0) if ns <= 0 else QosTime(2147483647, 4294967295)
+        return QosTime(ns // 1_000_000_000, ns % 1_000_000_000)
+
+    def enum(cls: Any, value: Any) -> Any:
+        try:
+            return cls(int(value))
+        except ValueError:
+            return cls.UNKNOWN
+
+    return Qos(enum(QosHistory, profile.history), int(profile.depth),
+               enum(QosReliability, profile.reliability), enum(QosDurability, profile.durability),
+               t(profile.deadline), t(profile.lifespan), enum(QosLiveliness, profile.liveliness),
+               t(profile.liveliness_lease_duration), bool(profile.avoid_ros_namespace_conventions))
+
+
+def adaptive_qos(publisher_infos: Sequence[Any], depth: int = 100) -> Any:
+    """
+    Return a subscriber QoS compatible with every publisher of a topic.
+
+    BEST_EFFORT unless every publisher is RELIABLE (a best-effort reader matches both);
+    TRANSIENT_LOCAL only if every publisher is (a transient-local reader does not match a
+    volatile writer), so latched topics still deliver their last value to a late joiner.
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    infos = list(publisher_infos)
+    reliable = bool(infos) and all(
+        i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+    latched = bool(infos) and all(
+        i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+@dataclass
+class TopicStats:
+    msgtype: str
+    count: int = 0
+    dropped_queue: int = 0  # the writer fell behind (queue full)
+    lost_in_transport: int = 0  # reported by the middleware (message_lost events)
+    # most publishers seen at a graph poll: matched by the recorder's subscription / in the
+    # graph (a difference that stays says the middleware did not match an existing publisher)
+    publishers_matched: int = 0
+    publishers_in_graph: int = 0
+
+
+class _BagWriterThread(threading.Thread):
+    """
+    Own the rosbags Writer: connections and messages arrive on a queue, chunks close on time.
+
+    rosbags closes an MCAP chunk every 1 MiB; this thread also closes it every
+    ``chunk_interval_s`` and flushes the file, so the bag on disk is at most one chunk behind.
+    """
+
+    def __init__(self, bag_dir: Path, chunk_interval_s: float, max_queue: int) -> None:
+        super().__init__(name='bag_writer', daemon=True)
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self.queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=max_queue)
+        self.writer = Writer(bag_dir, version=8, storage_plugin=StoragePlugin.MCAP)
+        self.writer.open()
+        self.chunk_interval_s = chunk_interval_s
+        self.error: Optional[BaseException] = None
+        self.incremental = hasattr(self.writer.storage, 'close_chunk')
+        self.chunks_flushed = 0
+
+    def _flush_chunk(self) -> None:
+        storage = self.writer.storage
+        if not self.incremental or storage is None:
+            return
+        if storage.chunk.msgs:
+            storage.close_chunk()
+            self.chunks_flushed += 1
+        storage.bio.flush()
+
+    def run(self) -> None:
+        conns: dict[str, Any] = {}
+        last_flush = time.monotonic()
+        try:
+            while True:
+                try:
+                    item = self.queue.get(timeout=min(0.1, self.chunk_interval_s))
+                except queue.Empty:
+                    item = None
+                if item is not None:
+                    if item[0] == 'msg':
+                        _, topic, t_ns, data = item
+                        self.writer.write(conns[topic], t_ns, data)
+                    elif item[0] == 'conn':
+                        _, topic, msgtype, msgdef, digest, qos = item
+                        conns[topic] = self.writer.add_connection(
+                            topic, msgtype, msgdef=msgdef, rihs01=digest,
+                            offered_qos_profiles=qos)
+                    elif item[0] == 'stop':
+                        break
+                if time.monotonic() - last_flush >= self.chunk_interval_s:
+                    self._flush_chunk()
+                    last_flush = time.monotonic()
+        except BaseException as exc:  # noqa: BLE001 - reported by the recorder
+            self.error = exc
+        finally:
+            try:
+                self.writer.close()
+            except BaseException as exc:  # noqa: BLE001
+                self.error = self.error or exc
+
+
+def contract_qos(kind: str, depth: int = 100) -> Any:
+    """
+    Subscriber QoS for a contract topic subscribed before its publishers exist.
+
+    'sensor': BEST_EFFORT (matches every publisher); 'state': RELIABLE VOLATILE (matches the
+    reliable STATE_QOS and the transient-local LATCHED_QOS publishers, and keeps their
+    delivery guarantee).
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
+        reliability=(ReliabilityPolicy.BEST_EFFORT if kind == 'sensor'
+                     else ReliabilityPolicy.RELIABLE),
+        durability=DurabilityPolicy.VOLATILE)
+
+
+def _hidden(topic: str) -> bool:
+    return any(part.startswith('_') for part in topic.split('/') if part)
+
+
+class Recorder:
+    """
+    Record every discovered topic of the graph into a rosbag2 MCAP bag.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The node used for graph queries and subscriptions (spun by the caller).
+    bag_dir : Path
+        The bag directory to create (must not exist).
+    topics : sequence of str, optional
+        Record only these topics (default: every topic discovered).
+    exclude : str, optional
+        Regular expression of topics not to record.
+    poll_s : float
+        Graph polling period, s.
+    chunk_interval_s : float
+        The longest time a message stays in an unwritten chunk, s.
+    max_queue : int
+        Messages waiting for the writer thread before new ones are dropped (and counted).
+    contract : bool
+        Subscribe the topics of docs/CONTRACT.md at once, with their known types and QoS, so
+        no message is missed while the graph is polled (other topics are still discovered).
+
+    """
+
+    def __init__(self, node: Any, bag_dir: Path, topics: Optional[Sequence[str]] = None,
+                 exclude: Optional[str] = None, poll_s: float = 0.5,
+                 chunk_interval_s: float = 1.0, max_queue: int = 2000,
+                 contract: bool = False) -> None:
+        if poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1:
+            raise ValueError('poll_s and chunk_interval_s must be > 0 and max_queue >= 1')
+        self.node = node
+        self.bag_dir = Path(bag_dir)
+        self._only = {self._resolve(t) for t in topics} if topics else None
+        self._exclude = re.compile(exclude) if exclude else None
+        self._thread = _BagWriterThread(self.bag_dir, chunk_interval_s, max_queue)
+        self._thread.start()
+        self._subs: dict[str, tuple[Any, tuple[int, int]]] = {}
+        self.stats: dict[str, TopicStats] = {}
+        self.skipped: dict[str, str] = {}
+        self._lock = threading.Lock()
+        self._started = time.monotonic()
+        self._closed = False
+        self._fixed: set[str] = set()
+        if contract:
+            for topic, (msgtype, kind) in CONTRACT_TOPICS.items():
+                if self._only is not None and topic not in self._only:
+                    continue
+                if self._exclude is not None and self._exclude.search(topic):
+                    continue
+                if self._add_topic(topic, msgtype, [], contract_qos(kind)):
+                    self._subscribe(topic, msgtype, contract_qos(kind), (-1, -1))
+                    self._fixed.add(topic)
+        self._timer = node.create_timer(poll_s, self.poll)
+        self.poll()
+
+    def _resolve(self, topic: str) -> str:
+        return topic if topic.startswith('/') else '/' + topic
+
+    def _choose_qos(self, topic: str) -> Optional[tuple[Any, list[Any]]]:
+        infos = self.node.get_publishers_info_by_topic(topic)
+        return (adaptive_qos(infos), infos) if infos else None
+
+    def poll(self) -> None:
+        """Subscribe topics that appeared (or whose publishers' QoS changed)."""
+        if self._closed:
+            return
+        for topic, (sub, _) in self._subs.items():
+            st = self.stats[topic]
+            st.publishers_matched = max(st.publishers_matched, sub.get_publisher_count())
+            st.publishers_in_graph = max(st.publishers_in_graph,
+                                         self.node.count_publishers(topic))
+        for topic, types in self.node.get_topic_names_and_types():
+            if _hidden(topic) or (self._only is not None and topic not in self._only):
+                continue
+            if self._exclude is not None and self._exclude.search(topic):
+                continue
+            if topic in self.skipped or topic in self._fixed:
+                continue
+            if len(types) != 1:
+                self._skip(topic, f'several types on the topic ({", ".join(types)})')
+                continue
+            msgtype = types[0]
+            chosen = self._choose_qos(topic)
+            if chosen is None:
+                continue
+            qos, infos = chosen
+            key = (int(qos.reliability), int(qos.durability))
+            if topic in self._subs:
+                sub, old_key = self._subs[topic]
+                if old_key == key:
+                    continue
+                self.node.destroy_subscription(sub)
+                self.node.get_logger().warning(
+                    f'publishers of {topic} changed QoS; resubscribed '
+                    f'(reliability {key[0]}, durability {key[1]})')
+            else:
+                if not self._add_topic(topic, msgtype, infos):
+                    continue
+            self._subscribe(topic, msgtype, qos, key)
+
+    def _skip(self, topic: str, reason: str) -> None:
+        self.skipped[topic] = reason
+        self.node.get_logger().warning(f'not recording {topic}: {reason}')
+
+    def _add_topic(self, topic: str, msgtype: str, infos: Sequence[Any],
+                   offered: Any = None) -> bool:
+        if resolve_msg_class(msgtype) is None:
+            self._skip(topic, f'type {msgtype} unknown (its Python module is not importable)')
+            return False
+        definition = type_definition(msgtype)
+        if definition is None:
+            self._skip(topic, f'type {msgtype} has no message definition in the Jazzy typestore')
+            return False
+        self.stats[topic] = TopicStats(msgtype)
+        qos = [_qos_to_rosbags(i.qos_profile) for i in infos[:1]]
+        if not qos and offered is not None:
+            qos = [_qos_to_rosbags(offered)]
+        self._thread.queue.put(('conn', topic, msgtype, definition[0], definition[1], qos))
+        return True
+
+    def _subscribe(self, topic: str, msgtype: str, qos: Any, key: tuple[int, int]) -> None:
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        stats = self.stats[topic]
+        q = self._thread.queue
+        clock = self.node.get_clock()
+
+        def on_msg(data: bytes) -> None:
+            try:
+                q.put_nowait(('msg', topic, clock.now().nanoseconds, data))
+                stats.count += 1
+            except queue.Full:
+                stats.dropped_queue += 1
+
+        def on_lost(info: Any) -> None:
+            stats.lost_in_transport += int(info.total_count_change)
+
+        events = SubscriptionEventCallbacks(message_lost=on_lost, use_default_callbacks=False)
+        try:
+            sub = self.node.create_subscription(
+                resolve_msg_class(msgtype), topic, on_msg, qos, raw=True, event_callbacks=events)
+        except Exception:  # noqa: BLE001 - message_lost unsupported by this rmw
+            sub = self.node.create_subscription(
+                resolve_msg_class(msgtype), topic, on_msg, qos, raw=True)
+        self._subs[topic] = (sub, key)
+
+    def close(self, timeout_s: float = 30.0) -> dict[str, Any]:
+        """Stop subscribing, write what is queued, finalise the bag; return the statistics."""
+        if not self._closed:
+            self._closed = True
+            self._timer.cancel()
+            for sub, _ in self._subs.values():
+                self.node.destroy_subscription(sub)
+            self._subs.clear()
+            self._thread.queue.put(('stop',))
+            self._thread.join(timeout_s)
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        topics = {t: vars(s).copy() for t, s in sorted(self.stats.items())}
+        return {
+            'bag': str(self.bag_dir),
+            'duration_s': round(time.monotonic() - self._started, 3),
+            'messages': sum(s.count for s in self.stats.values()),
+            'dropped_queue': sum(s.dropped_queue for s in self.stats.values()),
+            'lost_in_transport': sum(s.lost_in_transport for s in self.stats.values()),
+            'topics': topics,
+            'skipped_topics': dict(self.skipped),
+            'chunks_flushed_on_time': self._thread.chunks_flushed,
+            'incremental_chunks': self._thread.incremental,
+            'writer_error': repr(self._thread.error) if self._thread.error else None,
+        }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    lines = [f"recorder: {summary['messages']} messages on {len(summary['topics'])} topics "
+             f"in {summary['duration_s']:.1f} s -> {summary['bag']}",
+             f"recorder: dropped {summary['dropped_queue']} (writer queue full), "
+             f"lost in transport {summary['lost_in_transport']}"]
+    for topic, s in summary['topics'].items():
+        line = (f"  {topic:32s} {s['msgtype']:36s} {s['count']:7d} "
+                f"dropped {s['dropped_queue']} lost {s['lost_in_transport']}")
+        if 'publishers_in_graph' in s:
+            line += (f" publishers matched {s['publishers_matched']} of "
+                     f"{s['publishers_in_graph']}")
+        lines.append(line)
+    for topic, reason in summary['skipped_topics'].items():
+        lines.append(f'  {topic:32s} NOT RECORDED: {reason}')
+    if summary['writer_error']:
+        lines.append(f"recorder: WRITER ERROR {summary['writer_error']}")
+    return '\n'.join(lines)
+
+
+def record_main(args: argparse.Namespace) -> int:
+    """Run the recorder process until SIGINT/SIGTERM; finalise the bag; exit 0."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    bag = Path(args.bag)
+    rclpy.init(args=args.ros_args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = rclpy.create_node(args.name)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        recorder = Recorder(node, bag, topics=args.topics or None, exclude=args.exclude,
+                            poll_s=args.poll, chunk_interval_s=args.chunk_interval,
+                            max_queue=args.max_queue, contract=args.contract)
+    except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
+        print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 2
+    print(f'recorder: recording to {bag}', flush=True)
+    try:
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    finally:
+        summary = recorder.close()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    stats_path = Path(args.stats) if args.stats else bag.parent / f'{bag.name}_recorder.json'
+    stats_path.write_text(json.dumps(summary, indent=2))
+    print(format_summary(summary), flush=True)
+    return 1 if summary['writer_error'] else 0
+
+
+def bench_main(args: argparse.Namespace) -> int:
+    """Frames/s of the recorder's writer path vs a plain file write of the same bytes."""
+    import array
+    import tempfile
+
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Image
+
+    img = Image(height=480, width=640, encoding='mono8', step=640)
+    img.data = array.array('B', bytes(640 * 480))
+    data = serialize_message(img)
+    n = args.frames
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        with open(os.path.join(tmp, 'raw.bin'), 'wb') as f:
+            for _ in range(n):
+                f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        raw_s = time.perf_counter() - t
+        t = time.perf_counter()
+        thread = _BagWriterThread(Path(tmp) / 'bag', chunk_interval_s=1.0, max_queue=n + 2)
+        msgdef, digest = type_definition('sensor_msgs/msg/Image')
+        thread.queue.put(('conn', '/us/image', 'sensor_msgs/msg/Image', msgdef, digest, []))
+        for k in range(n):
+            thread.queue.put(('msg', '/us/image', k, data))
+        thread.queue.put(('stop',))
+        thread.run()
+        bag_s = time.perf_counter() - t
+    mb = len(data) / 1e6
+    print(f'{n} frames of 640x480 mono8 ({mb:.2f} MB each)')
+    print(f'baseline plain file write: {n / raw_s:8.0f} frames/s')
+    print(f'recorder writer (rosbags MCAP, chunked): {n / bag_s:8.0f} frames/s')
+    return 0

@@ -1,0 +1,29 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>needle_bringup</name>
+  <version>0.1.0</version>
+  <description>Launcher, MCAP recorder, bag reader and recovery, replay, echo, bag info, latency and run report of the needle-steering graph, with the scenario files.</description>
+  <maintainer email="needle-steering@example.org">Needle steering developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>needle_common</exec_depend>
+  <exec_depend>needle_model</exec_depend>
+  <exec_depend>needle_tracking</exec_depend>
+  <exec_depend>needle_mpc</exec_depend>
+  <exec_depend>needle_robot_sim</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

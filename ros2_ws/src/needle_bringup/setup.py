@@ -1,0 +1,33 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'needle_bringup'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config/scenarios', glob('config/scenarios/*.yaml')),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Needle steering developers',
+    maintainer_email='needle-steering@example.org',
+    description='Launcher, recorder, bag tools, replay, echo, latency and report of the graph.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'needle_launch = needle_bringup.launcher:main',
+            'needle_bag = needle_bringup.bag_cli:main',
+            'needle_replay = needle_bringup.replay:main',
+            'needle_echo = needle_bringup.echo:main',
+            'needle_latency = needle_bringup.latency:main',
+            'needle_report = needle_bringup.report:main',
+            'needle_soak = needle_bringup.soak:main',
+        ],
+    },
+)

@@ -1,0 +1,1 @@
+"""Shared ROS plumbing of the needle-steering stack (see docs/architecture.md)."""

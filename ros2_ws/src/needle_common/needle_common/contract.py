@@ -1,0 +1,47 @@
+"""
+The topic contract of the needle-steering graph (docs/CONTRACT.md) as data.
+
+Topic names are relative (namespaces and remaps work); the table keys are the names under the
+root namespace, as a bag records them.  ``kind`` is 'sensor' (best effort, newest data
+matters: images and tip estimates) or 'state' (reliable: robot state, commands, plans).
+"""
+
+from dataclasses import dataclass
+
+# Joints of robot/joint_states, in this order: insertion [m], rotation [rad], probe [m].
+JOINTS = ('insertion', 'rotation', 'probe')
+
+# Frames (REP 103 units): x along the insertion axis from the entry point, y the in-plane
+# deflection (+ = the direction the needle bends before any rotation), z out of plane.
+TISSUE_FRAME = 'tissue'
+# The transverse image plane: image columns grow with y, rows with z.
+PROBE_FRAME = 'us_probe'
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One contract topic: its name, ROS type name and QoS kind."""
+
+    name: str
+    msgtype: str
+    kind: str  # 'sensor' | 'state'
+
+
+TOPICS: tuple[Topic, ...] = (
+    Topic('/us/image_raw', 'sensor_msgs/msg/Image', 'sensor'),
+    Topic('/us/image', 'sensor_msgs/msg/Image', 'sensor'),
+    Topic('/robot/joint_states', 'sensor_msgs/msg/JointState', 'state'),
+    Topic('/tracking/tip', 'geometry_msgs/msg/PointStamped', 'sensor'),
+    Topic('/tracking/cutting_path', 'geometry_msgs/msg/PoseArray', 'state'),
+    Topic('/model/prediction', 'geometry_msgs/msg/PoseArray', 'state'),
+    Topic('/mpc/command', 'std_msgs/msg/Float64MultiArray', 'state'),
+    Topic('/mpc/solve_time', 'std_msgs/msg/Float64', 'state'),
+    Topic('/robot/stop', 'std_msgs/msg/Bool', 'state'),
+    Topic('/robot/status', 'std_msgs/msg/String', 'state'),
+    Topic('/sim/tip_truth', 'geometry_msgs/msg/PointStamped', 'sensor'),
+    Topic('/sim/needle_shape', 'geometry_msgs/msg/PoseArray', 'state'),
+    Topic('/sim/us_truth', 'geometry_msgs/msg/PointStamped', 'sensor'),
+    Topic('/clock', 'rosgraph_msgs/msg/Clock', 'state'),
+)
+# name -> (type, kind), the form the recorder subscribes from
+CONTRACT_TOPICS: dict[str, tuple[str, str]] = {t.name: (t.msgtype, t.kind) for t in TOPICS}

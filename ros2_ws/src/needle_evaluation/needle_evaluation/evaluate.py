@@ -1,0 +1,230 @@
+#!/usr/bin/env python3
+"""
+Evaluation of seeded closed-loop insertions: the paper's Table 3 columns per controller.
+
+Each run is ``sim_loop.run_insertion`` (in-process, no ROS; robot, FE plant, ultrasound,
+tracker, controller in the graph's event order).  Runs use seeds S, S+1, ..., S+N-1 for every
+scenario and controller (the same perturbed plants for every controller), in ``--workers``
+processes, with a progress bar on stderr.  Printed per scenario and controller: max rotations,
+e_max, e_mean, sigma (sample standard deviation, ddof=1) of the targeting error and the minimum
+obstacle clearance, beside the paper's Table 3.
+
+    python scripts/evaluate.py --scenario straight obstacle --controller all --runs 20 \
+        --json out/evaluation.json
+
+JSON: ``{"config": {...}, "summary": [{"scenario", "controller", "runs", "e_max_mm",
+"e_mean_mm", "e_std_mm", "rotations_max", "rotations_mean", "clearance_min_mm", ...}],
+"runs": [per-run summaries]}`` (lengths in mm; clearance null without an obstacle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from multiprocessing import get_context
+import os
+from pathlib import Path
+import sys
+import time
+from typing import Optional, Sequence
+
+import numpy as np
+
+from needle_evaluation.harness import CONTROLLERS, run_insertion, SimConfig
+
+# Khadem et al. 2016, Table 3 (experiments): rotations, e_max, e_mean, sigma [mm], clearance
+PAPER_TABLE3 = {
+    'straight': {'rotations_max': 13, 'e_max_mm': 2.10, 'e_mean_mm': 1.75, 'e_std_mm': 0.61,
+                 'clearance_min_mm': None},
+    'obstacle': {'rotations_max': 7, 'e_max_mm': 2.85, 'e_mean_mm': 2.25, 'e_std_mm': 0.97,
+                 'clearance_min_mm': 1.4},
+}
+SCENARIO_NAMES = ('straight', 'obstacle')
+
+
+def _one(job: tuple[str, str, int, dict]) -> dict:
+    scen, ctrl, seed, cfg_kw = job
+    res = run_insertion(scen, ctrl, seed, SimConfig(**cfg_kw))
+    out = res.summary()
+    out['scenario_name'] = scen
+    return out
+
+
+def summarise(runs: Sequence[dict]) -> dict:
+    """Table 3 columns of a list of run summaries (mm)."""
+    err = np.array([r['error_mm'] for r in runs], dtype=float)
+    rot = np.array([r['rotations'] for r in runs], dtype=int)
+    cl = [r['clearance_mm'] for r in runs if r['clearance_mm'] is not None]
+    return {
+        'runs': len(runs),
+        'e_max_mm': float(err.max()), 'e_mean_mm': float(err.mean()),
+        'e_std_mm': float(err.std(ddof=1)) if err.size > 1 else 0.0,
+        'rotations_max': int(rot.max()), 'rotations_mean': float(rot.mean()),
+        'clearance_min_mm': float(min(cl)) if cl else None,
+        'clearance_below_1mm': int(sum(1 for c in cl if c < 1.0)),
+        'late_flips': int(sum(r['late_flips'] for r in runs)),
+        'lost_episodes': int(sum(r['lost_episodes'] for r in runs)),
+        'tracking_rms_mm': float(np.nanmean([r['tracking_rms_mm'] for r in runs])),
+        'halts': int(sum(r['halts'] for r in runs)),
+        'incomplete': int(sum(1 for r in runs if not r['completed'])),
+        'wall_s_mean': float(np.mean([r['wall_s'] for r in runs])),
+    }
+
+
+def _fmt(v: Optional[float], spec: str = '.2f') -> str:
+    return '-' if v is None else format(v, spec)
+
+
+def format_table(summary: Sequence[dict]) -> str:
+    """Table 3 columns per scenario and controller, with the paper's row."""
+    head = (f'{"scenario":9} {"controller":10} {"runs":>4} {"rot max":>7} {"rot mean":>8} '
+            f'{"e_max":>6} {"e_mean":>6} {"sigma":>6} {"clear min":>9} {"lost":>4} '
+            f'{"track rms":>9}')
+    lines = [head, '-' * len(head)]
+    for scen in SCENARIO_NAMES:
+        rows = [s for s in summary if s['scenario'] == scen]
+        if not rows:
+            continue
+        p = PAPER_TABLE3[scen]
+        lines.append(f'{scen:9} {"paper T3":10} {"":>4} {p["rotations_max"]:>7} {"":>8} '
+                     f'{p["e_max_mm"]:>6.2f} {p["e_mean_mm"]:>6.2f} {p["e_std_mm"]:>6.2f} '
+                     f'{_fmt(p["clearance_min_mm"]):>9}')
+        for s in rows:
+            lines.append(
+                f'{scen:9} {s["controller"]:10} {s["runs"]:>4} {s["rotations_max"]:>7} '
+                f'{s["rotations_mean"]:>8.1f} {s["e_max_mm"]:>6.2f} {s["e_mean_mm"]:>6.2f} '
+                f'{s["e_std_mm"]:>6.2f} {_fmt(s["clearance_min_mm"]):>9} '
+                f'{s["lost_episodes"]:>4} {s["tracking_rms_mm"]:>9.3f}')
+    lines.append('(lengths in mm; e = |true final tip - target| at 140 mm; clearance = true tip '
+                 'path to obstacle boundary; lost = lost-track episodes, all runs)')
+    return '\n'.join(lines)
+
+
+def _bar(done: int, total: int, t0: float, label: str) -> None:
+    width = 30
+    k = int(width * done / max(total, 1))
+    el = time.perf_counter() - t0
+    eta = el / done * (total - done) if done else 0.0
+    sys.stderr.write(f'\r[{"#" * k}{"." * (width - k)}] {done}/{total} {el:6.0f} s '
+                     f'eta {eta:5.0f} s {label[:40]:40}')
+    if done == total:
+        sys.stderr.write('\n')
+    sys.stderr.flush()
+
+
+def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, seed: int,
+             cfg_kw: dict, workers: int = 1, progress: bool = True,
+             partial: Optional[Path] = None) -> dict:
+    """
+    Run every (scenario, controller, seed); return the JSON document (config, summary, runs).
+
+    With ``partial`` the runs finished so far are rewritten there after each run.
+    """
+    jobs = [(sc, c, seed + k, cfg_kw) for sc in scenarios for c in controllers
+            for k in range(runs)]
+    # seed by seed, so that an interrupted evaluation has every cell equally filled
+    order = sorted(range(len(jobs)), key=lambda i: (jobs[i][2], jobs[i][0] != 'obstacle'))
+    results: list[Optional[dict]] = [None] * len(jobs)
+    t0 = time.perf_counter()
+    if progress:
+        _bar(0, len(jobs), t0, '')
+    if workers > 1:
+        with get_context('fork').Pool(workers, maxtasksperchild=8) as pool:
+            it = pool.imap(_one, [jobs[i] for i in order])
+            for n, i in enumerate(order, 1):
+                results[i] = next(it)
+                if partial is not None:
+                    _write(partial, {'partial': True, 'runs': [r for r in results if r]})
+                if progress:
+                    r = results[i]
+                    _bar(n, len(jobs), t0, f'{r["scenario_name"]} {r["controller"]} '
+                         f'seed {r["seed"]}: {r["error_mm"]:.2f} mm')
+    else:
+        for n, i in enumerate(order, 1):
+            results[i] = _one(jobs[i])
+            if partial is not None:
+                _write(partial, {'partial': True, 'runs': [r for r in results if r]})
+            if progress:
+                r = results[i]
+                _bar(n, len(jobs), t0, f'{r["scenario_name"]} {r["controller"]} '
+                     f'seed {r["seed"]}: {r["error_mm"]:.2f} mm')
+    done = [r for r in results if r is not None]
+    summary = []
+    for sc in scenarios:
+        for c in controllers:
+            rs = [r for r in done if r['scenario_name'] == sc and r['controller'] == c]
+            if rs:
+                summary.append({'scenario': sc, 'controller': c, **summarise(rs)})
+    return {'config': {'runs': runs, 'seed': seed, 'workers': workers,
+                       'wall_s': time.perf_counter() - t0, **cfg_kw},
+            'paper_table3': PAPER_TABLE3, 'summary': summary, 'runs': done}
+
+
+def _write(path: Path, doc: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + '.tmp')
+    tmp.write_text(json.dumps(doc, indent=1, default=_json_default))
+    os.replace(tmp, path)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--scenario', nargs='+', default=['straight'],
+                    choices=list(SCENARIO_NAMES) + ['all'])
+    ap.add_argument('--controller', nargs='+', default=['nmpc'],
+                    choices=list(CONTROLLERS) + ['all'])
+    ap.add_argument('--runs', type=int, default=20, help='seeds per scenario and controller')
+    ap.add_argument('--seed', type=int, default=0, help='first seed')
+    ap.add_argument('--json', type=Path, default=None, help='write the results here')
+    ap.add_argument('--workers', type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument('--frame-rate', type=float, default=30.0, help='ultrasound frames/s')
+    ap.add_argument('--depth', type=float, default=0.14, help='insertion depth [m]')
+    ap.add_argument('--sa-max-iter', type=int, default=SimConfig.sa_max_iter,
+                    help='paper-sa iterations per solve')
+    ap.add_argument('--robot-rate', type=float, default=1000.0,
+                    help='robot joint-loop rate [Hz] (>= 500)')
+    ap.add_argument('--joint-dt', type=float, default=0.01,
+                    help='joint-state tick robot -> plant -> controller [s]')
+    ap.add_argument('--period', type=float, default=0.5,
+                    help="nmpc / kinematic period = t_max [s] (paper-sa: the paper's 10 s)")
+    ap.add_argument('--rotation-penalty', type=float, default=None,
+                    help="Lambda of eq. 23 [mm^2 per rotation] (default: the scenario's)")
+    ap.add_argument('--no-watchdog', action='store_true',
+                    help="disable the robot's watchdog (a needle leaving the image halts it)")
+    ap.add_argument('--no-progress', action='store_true')
+    args = ap.parse_args(argv)
+    if args.runs < 1:
+        ap.error('--runs must be >= 1')
+    scenarios = list(SCENARIO_NAMES) if 'all' in args.scenario else list(dict.fromkeys(
+        args.scenario))
+    controllers = list(CONTROLLERS) if 'all' in args.controller else list(dict.fromkeys(
+        args.controller))
+    cfg_kw = {'frame_rate_hz': args.frame_rate, 'max_depth_m': args.depth,
+              'sa_max_iter': args.sa_max_iter, 'robot_rate_hz': args.robot_rate,
+              'joint_dt_s': args.joint_dt, 'period_s': args.period,
+              'watchdog': not args.no_watchdog,
+              'rotation_penalty_mm2': args.rotation_penalty}
+    SimConfig(**cfg_kw)  # validate before starting workers
+    doc = evaluate(scenarios, controllers, args.runs, args.seed, cfg_kw,
+                   workers=max(1, args.workers), progress=not args.no_progress,
+                   partial=args.json.with_suffix('.partial.json') if args.json else None)
+    print(format_table(doc['summary']))
+    print(f'{len(doc["runs"])} insertions in {doc["config"]["wall_s"]:.0f} s wall '
+          f'({args.workers} workers, {args.frame_rate:g} frames/s)')
+    if args.json is not None:
+        _write(args.json, doc)
+        print(f'wrote {args.json}')
+    return 0
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, float) and math.isinf(o):
+        return None
+    raise TypeError(f'not JSON serialisable: {type(o).__name__}')
+
+
+if __name__ == '__main__':
+    sys.exit(main())
