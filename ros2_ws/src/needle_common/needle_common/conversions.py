@@ -49,13 +49,18 @@ def pose_array_to_path(msg: PoseArray) -> tuple[np.ndarray, np.ndarray]:
     return xs, ys
 
 
-def joint_positions(msg: JointState) -> dict[str, tuple[float, float]]:
+def joint_positions(msg: JointState, required: Sequence[str] = JOINTS
+                    ) -> dict[str, tuple[float, float]]:
     """
-    JointState -> {name: (position, velocity)} for the contract joints, validated.
+    JointState -> {name: (position, velocity)} of the ``required`` joints, validated.
+
+    The one robot/joint_states parser of every consumer: each asks for the joints it uses
+    (default: all contract joints); a non-finite value of any contract joint in the message
+    rejects the whole sample.  Velocities may be absent (then 0.0).
 
     Raises
     ------
-    ValueError : a contract joint missing, array lengths inconsistent, NaN/inf values.
+    ValueError : a required joint missing, array lengths inconsistent, NaN/inf values.
     """
     names = list(msg.name)
     if len(msg.position) != len(names):
@@ -64,16 +69,20 @@ def joint_positions(msg: JointState) -> dict[str, tuple[float, float]]:
     if len(msg.velocity) not in (0, len(names)):
         raise ValueError(f'joint_states has {len(names)} names but {len(msg.velocity)} '
                          'velocities')
-    out = {}
-    for j in JOINTS:
+    for j in required:
         if j not in names:
             raise ValueError(f'joint_states lacks joint {j!r} (has {names})')
-        i = names.index(j)
+    out = {}
+    for i, j in enumerate(names):
+        if j not in JOINTS:
+            continue
         pos = float(msg.position[i])
         vel = float(msg.velocity[i]) if len(msg.velocity) else 0.0
+        # any non-finite contract joint makes the whole sample corrupt, used or not
         if not (math.isfinite(pos) and math.isfinite(vel)):
             raise ValueError(f'joint_states {j} has a non-finite value ({pos}, {vel})')
-        out[j] = (pos, vel)
+        if j in required:
+            out[j] = (pos, vel)
     return out
 
 

@@ -5,7 +5,6 @@ from typing import Optional, Sequence
 
 from geometry_msgs.msg import PointStamped, PoseArray
 import numpy as np
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 
@@ -26,21 +25,6 @@ def cutting_path_from_msg(msg: PoseArray) -> Optional[tuple[np.ndarray, np.ndarr
         raise ValueError('cutting path contains NaN or infinite positions')
     return xy[:, 0].copy(), xy[:, 1].copy()
 
-
-def joints_from_msg(msg: JointState) -> tuple[float, float]:
-    """robot/joint_states -> (insertion depth [m], rotation angle [rad]); ValueError if absent."""
-    names = list(msg.name)
-    pos = list(msg.position)
-    if len(pos) != len(names):
-        raise ValueError(f'{len(names)} joint names but {len(pos)} positions')
-    try:
-        d = float(pos[names.index('insertion')])
-        a = float(pos[names.index('rotation')])
-    except ValueError as exc:
-        raise ValueError(f'joint_states lacks joint insertion or rotation (has {names})') from exc
-    if not (math.isfinite(d) and math.isfinite(a)):
-        raise ValueError(f'non-finite joint value (insertion={d}, rotation={a})')
-    return d, a
 
 
 def plan_to_msg(depths_m: Sequence[float]) -> Float64MultiArray:

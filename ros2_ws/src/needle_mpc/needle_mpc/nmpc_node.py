@@ -22,6 +22,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
+from needle_common.conversions import joint_positions
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import float_range as _f
@@ -32,7 +33,6 @@ from needle_model.bevel import bevel_sign
 from .controller import ControllerConfig, make_model, Measurement, NmpcController, scenario
 from .conversions import (
     cutting_path_from_msg,
-    joints_from_msg,
     plan_to_msg,
     tip_from_msg,
 )
@@ -142,7 +142,8 @@ class NmpcNode(Node):
 
     def _on_joints(self, msg: JointState) -> None:
         try:
-            depth, angle = joints_from_msg(msg)
+            joints = joint_positions(msg, ('insertion', 'rotation'))
+            depth, angle = joints['insertion'][0], joints['rotation'][0]
         except ValueError as exc:
             self.rejector.reject('robot/joint_states', str(exc))
             return

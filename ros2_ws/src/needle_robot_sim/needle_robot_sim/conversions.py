@@ -12,40 +12,20 @@ from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray
 import numpy as np
 from sensor_msgs.msg import Image, JointState
 
+from needle_common.contract import JOINTS
 from needle_robot_sim.robot import JointSample
-
-JOINT_NAMES = ('insertion', 'rotation', 'probe')
 
 
 def joint_state_to_msg(sample: JointSample, stamp: object) -> JointState:
     """JointSample -> sensor_msgs/JointState with joints insertion, rotation, probe."""
     msg = JointState()
     msg.header.stamp = stamp
-    msg.name = list(JOINT_NAMES)
+    msg.name = list(JOINTS)
     msg.position = [float(sample.insertion), float(sample.rotation), float(sample.probe)]
     msg.velocity = [float(sample.insertion_vel), float(sample.rotation_vel),
                     float(sample.probe_vel)]
     return msg
 
-
-def joint_positions_from_msg(msg: JointState) -> dict[str, float]:
-    """
-    Positions of the joints in ``msg`` by name (only finite values of known joints).
-
-    Raises ValueError when names and positions differ in length, a known joint is NaN/inf,
-    or none of insertion/rotation/probe is present.
-    """
-    if len(msg.name) != len(msg.position):
-        raise ValueError(f'{len(msg.name)} names but {len(msg.position)} positions')
-    out = {}
-    for name, pos in zip(msg.name, msg.position):
-        if name in JOINT_NAMES:
-            if not math.isfinite(pos):
-                raise ValueError(f'joint {name} position is {pos}')
-            out[name] = float(pos)
-    if not out:
-        raise ValueError(f'none of the joints {JOINT_NAMES} in {list(msg.name)}')
-    return out
 
 
 def shape_to_msg(shape: np.ndarray, stamp: object, frame_id: str = 'tissue') -> PoseArray:

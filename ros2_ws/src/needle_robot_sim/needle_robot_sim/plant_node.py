@@ -14,11 +14,11 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
-from needle_common.conversions import ns_to_stamp, stamp_to_ns
+from needle_common.conversions import joint_positions, ns_to_stamp, stamp_to_ns
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.qos import SENSOR_QOS, STATE_QOS
-from needle_robot_sim.conversions import joint_positions_from_msg, point_msg, shape_to_msg
+from needle_robot_sim.conversions import point_msg, shape_to_msg
 from needle_robot_sim.plant import Plant, PlantConfig
 
 MAX_FUTURE_NS = 1_000_000_000  # joint states stamped further ahead of the clock are rejected
@@ -77,14 +77,11 @@ class PlantNode(Node):
 
     def _on_joints(self, msg: JointState) -> None:
         try:
-            pos = joint_positions_from_msg(msg)
+            pos = joint_positions(msg, ('insertion', 'rotation'))
         except ValueError as exc:
             self._rejector.reject('robot/joint_states', str(exc))
             return
-        if 'insertion' not in pos:
-            self._rejector.reject('robot/joint_states', 'no insertion joint')
-            return
-        ins = pos['insertion']
+        ins = pos['insertion'][0]
         length = self._plant.config.needle.length_m
         if not 0.0 <= ins <= length:
             self._rejector.reject('robot/joint_states',
@@ -95,8 +92,8 @@ class PlantNode(Node):
         if not self._joint_stamps.accept(msg.header.stamp):
             return
         t_ns = stamp_to_ns(msg.header.stamp)
-        self._queue.append((t_ns, ins, pos.get('rotation', self._rotation)))
-        self._rotation = pos.get('rotation', self._rotation)
+        self._rotation = pos['rotation'][0]
+        self._queue.append((t_ns, ins, self._rotation))
 
     def _on_timer(self) -> None:
         stepped = False

@@ -14,12 +14,12 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 
+from needle_common.conversions import joint_positions
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import (
     image_to_msg,
-    joint_positions_from_msg,
     point_msg,
     shape_from_msg,
     truth_px,
@@ -107,12 +107,12 @@ class UsSimNode(Node):
 
     def _on_joints(self, msg: JointState) -> None:
         try:
-            pos = joint_positions_from_msg(msg)
+            pos = joint_positions(msg, ('probe',))
         except ValueError as exc:
             self._rejector.reject('robot/joint_states', str(exc))
             return
-        if 'probe' in pos and self._joint_stamps.accept(msg.header.stamp):
-            self._probe_x = pos['probe']
+        if self._joint_stamps.accept(msg.header.stamp):
+            self._probe_x = pos['probe'][0]
 
     def _on_timer(self) -> None:
         if self._probe_x is None:

@@ -1,17 +1,13 @@
 """Message <-> numpy conversion for the needle_tracking nodes (the cv_bridge role)."""
 
 import array
-import math
-from typing import Optional
 
 from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray, Quaternion
 import numpy as np
-from sensor_msgs.msg import Image, JointState
+from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from needle_tracking.frames import decode_image
-
-PROBE_JOINT = 'probe'
 
 
 def image_to_mono8(msg: Image) -> np.ndarray:
@@ -42,26 +38,6 @@ def mono8_to_image(img: np.ndarray, header: Header) -> Image:
     msg.data = array.array('B', img.tobytes())
     return msg
 
-
-def probe_position(msg: JointState) -> Optional[float]:
-    """
-    Return the ``probe`` joint position (m), or None when the message has no such joint.
-
-    Raises
-    ------
-    ValueError
-        If names and positions differ in length or the probe position is not finite.
-
-    """
-    names = list(msg.name)
-    if PROBE_JOINT not in names:
-        return None
-    if len(msg.position) != len(names):
-        raise ValueError(f'{len(names)} names but {len(msg.position)} positions')
-    x = float(msg.position[names.index(PROBE_JOINT)])
-    if not math.isfinite(x):
-        raise ValueError(f'probe position is not finite ({x})')
-    return x
 
 
 def tip_to_point(x_m: float, y_m: float, z_m: float, header: Header) -> PointStamped:

@@ -21,14 +21,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Header
 
-from needle_common.conversions import all_finite, stamp_to_ns
+from needle_common.conversions import all_finite, joint_positions, stamp_to_ns
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_tracking.conversions import (
     image_to_mono8,
     path_to_pose_array,
-    probe_position,
     tip_to_point,
 )
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
@@ -136,11 +135,11 @@ class TrackerNode(Node):
                                   f'position has a non-finite value ({values})')
             return
         try:
-            x = probe_position(msg)
+            x = joint_positions(msg, ('probe',))['probe'][0]
         except ValueError as exc:
             self._rejector.reject('robot/joint_states', str(exc))
             return
-        if x is not None and self._joint_stamps.accept(msg.header.stamp):
+        if self._joint_stamps.accept(msg.header.stamp):
             self._probe.add(stamp_to_ns(msg.header.stamp), x)
 
     def _on_image(self, msg: Image) -> None:
