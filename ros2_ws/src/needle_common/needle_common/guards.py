@@ -9,7 +9,7 @@ from collections import Counter
 import math
 import re
 import time
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 from rclpy.node import Node
 
@@ -151,3 +151,220 @@ class PublisherGuard:
     @property
     def topics_with_extra(self) -> dict[str, int]:
         return dict(self._extra)
+
+
+# -- one identified publisher per input -------------------------------------------------------
+TRUSTED = 'trusted'
+NO_PUBLISHER = 'no publisher'
+AMBIGUOUS = 'ambiguous'
+CHANGED = 'changed'
+
+
+class _Stream:
+    def __init__(self, topic: str, require_release: bool) -> None:
+        self.topic = topic
+        self.require_release = require_release
+        self.sub: Any = None
+        self.state = NO_PUBLISHER
+        self.reason = 'no publisher has matched yet'
+        self.trusted: Optional[tuple[str, bytes]] = None  # (node name, gid) of the trusted one
+        self.publishers: list[tuple[str, bytes]] = []
+        self.matched = 0
+        self.last_seq: Optional[int] = None
+        self.gaps = 0  # messages of the trusted stream that never arrived (sequence gaps)
+        self.accepted = 0
+
+
+class SourceGuard:
+    """
+    One identified publisher per input: matched events, publisher identity, sequence numbers.
+
+    In rclpy 7.1 (Jazzy) the ``MessageInfo`` of a message carries timestamps and the
+    publication sequence number but no publisher GID, so streams are identified by what is
+    there.  ``subscribe`` creates the subscription with a ``matched`` event callback, which
+    reports at once when a publisher appears or leaves (no polling); the graph
+    (``get_publishers_info_by_topic``) names it (node name, GID).  A message is admitted only
+    while exactly one publisher is matched and it is the trusted one, and only if its
+    publication sequence number is after the previous admitted one (a new writer starts at 1,
+    so a short-lived foreign publisher is refused even before its matched event is handled).
+
+    States per topic: ``trusted``; ``no publisher``; ``ambiguous`` (more than one matched:
+    refused until only one is left; its identity is checked again then); ``changed`` (the single
+    publisher is not the trusted one: with ``require_release`` refused until ``release``, else
+    logged and trusted).  ``on_change(topic, state, reason)`` is called on every change of
+    state, so a driver can halt at once.  Refusals go through the node's ``InputRejector``.
+    """
+
+    def __init__(self, node: Node, rejector: 'InputRejector',
+                 on_change: Optional[Callable[[str, str, str], None]] = None) -> None:
+        self._node = node
+        self._rejector = rejector
+        self._on_change = on_change
+        self._streams: dict[str, _Stream] = {}
+
+    def subscribe(self, msg_type: Any, topic: str, callback: Callable[[Any], None], qos: Any,
+                  require_release: bool = False, **kwargs: Any) -> Any:
+        """Create a guarded subscription: ``callback(msg)`` runs only for admitted messages."""
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
+        stream = _Stream(topic, require_release)
+        self._streams[topic] = stream
+
+        def on_message(msg: Any, info: Any) -> None:
+            if self.admit(topic, info):
+                callback(msg)
+
+        stream.sub = self._node.create_subscription(
+            msg_type, topic, on_message, qos,
+            event_callbacks=SubscriptionEventCallbacks(
+                matched=lambda ev: self._on_matched(stream, int(ev.current_count))),
+            **kwargs)
+        return stream.sub
+
+    # -- state -----------------------------------------------------------------------------
+    def _graph_publishers(self, stream: _Stream) -> list[tuple[str, bytes]]:
+        infos = self._node.get_publishers_info_by_topic(stream.sub.topic_name)
+        return sorted((f'{i.node_namespace.rstrip("/")}/{i.node_name}', bytes(i.endpoint_gid))
+                      for i in infos)
+
+    def _on_matched(self, stream: _Stream, count: int) -> None:
+        stream.matched = count
+        self.refresh(stream.topic)
+
+    def refresh(self, topic: str) -> None:
+        """Re-derive a topic's state from its matched count and the graph."""
+        stream = self._streams[topic]
+        stream.publishers = self._graph_publishers(stream)
+        count = stream.matched
+        names = ', '.join(n for n, _ in stream.publishers) or 'unnamed'
+        if count <= 0:
+            self._set(stream, NO_PUBLISHER, 'no publisher matched')
+        elif count > 1:
+            self._set(stream, AMBIGUOUS, f'{count} publishers matched ({names}); expected 1')
+        else:
+            # the matched one; a QoS-incompatible extra publisher in the graph cannot deliver
+            ident = (stream.publishers[0] if len(stream.publishers) == 1
+                     else (names, b''.join(g for _, g in stream.publishers)))
+            if stream.trusted is None:
+                stream.trusted = ident
+                self._set(stream, TRUSTED, f'trusting {ident[0]}')
+            elif ident[1] == stream.trusted[1]:
+                self._set(stream, TRUSTED, f'trusting {ident[0]}')
+            elif stream.require_release:
+                self._set(stream, CHANGED, f'publisher changed from {stream.trusted[0]} to '
+                          f'{ident[0]}: refused until a halt and an explicit release')
+            else:
+                old = stream.trusted[0]
+                stream.trusted = ident
+                self._set(stream, TRUSTED, f'publisher changed from {old} to {ident[0]}; '
+                          'trusting the new one')
+
+    def _set(self, stream: _Stream, state: str, reason: str) -> None:
+        if state == stream.state and reason == stream.reason:
+            return
+        if state != TRUSTED or stream.state != TRUSTED:
+            stream.last_seq = None  # a new stream of sequence numbers
+        stream.state, stream.reason = state, reason
+        # (rclpy refuses two severities from one call site)
+        if state == TRUSTED:
+            self._node.get_logger().info(f'{stream.topic}: {reason}')
+        else:
+            self._node.get_logger().warning(f'{stream.topic}: {reason}')
+        if self._on_change is not None:
+            self._on_change(stream.topic, state, reason)
+
+    def admit(self, topic: str, info: Any) -> bool:
+        """True for a message of the trusted stream; refuses (with the reason) otherwise."""
+        stream = self._streams[topic]
+        if stream.state != TRUSTED:
+            return self._rejector.reject(topic, f'refused: {stream.reason}')
+        seq = info.get('publication_sequence_number') if isinstance(info, dict) else None
+        if seq is not None and seq > 0:
+            last = stream.last_seq
+            if last is not None and seq <= last:
+                return self._rejector.reject(
+                    topic, f'refused: publication sequence number {seq} after {last} '
+                    '(not the trusted stream)')
+            if last is not None and seq > last + 1:
+                stream.gaps += seq - last - 1
+            stream.last_seq = seq
+        stream.accepted += 1
+        return True
+
+    def release(self, topic: str) -> bool:
+        """Accept the single matched publisher of a ``changed`` topic as the trusted one."""
+        stream = self._streams[topic]
+        if stream.state != CHANGED or len(stream.publishers) != 1:
+            return stream.state == TRUSTED
+        stream.trusted = stream.publishers[0]
+        self._set(stream, TRUSTED, f'released: trusting {stream.trusted[0]}')
+        return True
+
+    def state(self, topic: str) -> tuple[str, str]:
+        s = self._streams[topic]
+        return s.state, s.reason
+
+    def trusted(self, topic: str) -> bool:
+        return self._streams[topic].state == TRUSTED
+
+    def untrusted(self) -> dict[str, str]:
+        """Topics not in the trusted state, with their reasons."""
+        return {t: s.reason for t, s in self._streams.items() if s.state != TRUSTED}
+
+    def gaps(self, topic: str) -> int:
+        return self._streams[topic].gaps
+
+
+class ClockMonitor:
+    """
+    Watches the node's ROS clock: a jump backwards and a second ``/clock`` source, in words.
+
+    A backward jump (a restarted or replayed clock source) is caught at once by an rcl jump
+    callback on the node's clock; a second publisher on ``/clock`` by a graph count every
+    ``check_period_s`` (two interleaved clock sources also make the clock jump back, which is
+    caught at once; the count names them, without a second subscription to the 500 Hz clock).
+    Each is logged as an error, counted, kept in ``fault`` (cleared by ``clear``) and passed to
+    ``on_fault(reason)`` (the driver halts).
+    """
+
+    def __init__(self, node: Node, on_fault: Optional[Callable[[str], None]] = None,
+                 min_backward_s: float = 0.0, check_period_s: float = 1.0) -> None:
+        from rclpy.clock import Clock, ClockType, JumpThreshold
+        from rclpy.duration import Duration
+
+        self._node = node
+        self._on_fault = on_fault
+        self.fault = ''
+        self.jumps = 0
+        self.sources = 0
+        self._handle = node.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None,
+                          min_backward=Duration(nanoseconds=-max(int(min_backward_s * 1e9), 1)),
+                          on_clock_change=True),
+            post_callback=self._on_jump)
+        self._timer = node.create_timer(
+            check_period_s, lambda: self._on_sources(node.count_publishers('/clock')),
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _on_jump(self, jump: Any) -> None:
+        delta_s = jump.delta.nanoseconds * 1e-9
+        if delta_s < 0:
+            self.jumps += 1
+            self._report(f'/clock jumped back {-delta_s:.3f} s (a restarted or second clock '
+                         'source?)')
+
+    def _on_sources(self, count: int) -> None:
+        was, self.sources = self.sources, count
+        if count > 1 and was <= 1:
+            names = ', '.join(i.node_name for i in
+                              self._node.get_publishers_info_by_topic('/clock'))
+            self._report(f'{count} publishers on /clock ({names}); expected 1')
+
+    def _report(self, reason: str) -> None:
+        self.fault = reason
+        self._node.get_logger().error(reason)
+        if self._on_fault is not None:
+            self._on_fault(reason)
+
+    def clear(self) -> None:
+        self.fault = ''
