@@ -13,7 +13,7 @@ import numpy as np
 from sensor_msgs.msg import Image, JointState
 
 from needle_common.contract import JOINTS
-from needle_robot_sim.robot import JointSample
+from needle_robot_sim.actuators import JointSample
 
 
 def joint_state_to_msg(sample: JointSample, stamp: object) -> JointState:

@@ -1,25 +1,35 @@
 """
 Robot driver core: insertion stage, bevel rotation and ultrasound-probe stage (paper Sec. 7).
 
-ROS-free and deterministic.  ``RobotSim.step(dt)`` advances a simulated 3-DoF robot:
+ROS-free and deterministic.  ``RobotSim.step(dt)`` advances the 3-DoF robot at
+``control_rate_hz``; each control tick runs three parts, each in its own module:
 
-- insertion: constant speed towards a maximum depth, acceleration and speed limited; a stop
-  halts it at once (velocity set to 0 in the same step) and holds;
-- rotation: a motor (inertia + viscous friction, torque limit, speed limit 300 rpm) under a
-  cascaded PID position loop run at ``control_rate_hz`` (>= 500 Hz); each executed plan depth
-  flips the bevel by 180 degrees (target angle 0, pi, 0, ...);
-- probe: a stage (mass + friction, force and speed limits) under a PID keeping the image plane
-  ``probe_offset_m`` behind the tip;
-- a watchdog halting insertion when the tracker's or the controller's output is stale.
+- safety (``safety.Watchdog``): halts the insertion when the tracker's or the controller's
+  output is stale, and an operator stop (``set_stop``) halts it at once (velocity 0 in the same
+  step) and holds;
+- limits (here): the insertion runs at constant speed towards the maximum depth, speed and
+  acceleration limited, decelerating to stop exactly there;
+- the flip plan (``flip_plan.FlipPlan``): each executed plan depth flips the bevel by 180
+  degrees (target angle 0, pi, 0, ...);
+
+and drives the axes through the ``actuators.Actuators`` protocol: by default the simulated
+stages (``stages.SimStages``: rotation motor under a cascaded PID, probe stage under a PID
+keeping the image plane ``probe_offset_m`` behind the tip); a hardware backend is another
+``Actuators`` passed as ``RobotSim(config, actuators=...)``.  The driver node's fail-safe
+latch/hold/resume policy on top of this core is ``safety.SafetyPolicy`` (``driver.py``).
 """
 
 from dataclasses import dataclass
 import math
 from typing import Optional, Sequence
 
-import numpy as np
+from needle_robot_sim.actuators import Actuators, JointSample
+from needle_robot_sim.events import Event, InputsFresh
+from needle_robot_sim.flip_plan import FlipPlan
+from needle_robot_sim.safety import Watchdog
+from needle_robot_sim.stages import _clip, RPM_300, SimStages, StageConfig
 
-RPM_300 = 300.0 * 2.0 * math.pi / 60.0  # rad/s
+__all__ = ['JointSample', 'RobotConfig', 'RobotSim', 'RPM_300']
 
 
 @dataclass(frozen=True)
@@ -99,50 +109,48 @@ class RobotConfig:
             raise ValueError(f'RobotConfig.max_rotation_rate_rad_s must be <= {RPM_300:.4f} '
                              f'(300 rpm), got {self.max_rotation_rate_rad_s}')
 
-
-@dataclass(frozen=True)
-class JointSample:
-    """Joint positions (m, rad, m) and velocities at time ``t`` (s)."""
-
-    t: float
-    insertion: float
-    rotation: float
-    probe: float
-    insertion_vel: float
-    rotation_vel: float
-    probe_vel: float
+    def stages(self) -> StageConfig:
+        """The simulated stages' part of this config (travel = ``max_depth_m``)."""
+        return StageConfig(
+            travel_m=self.max_depth_m, max_rotation_rate_rad_s=self.max_rotation_rate_rad_s,
+            rot_inertia_kg_m2=self.rot_inertia_kg_m2, rot_friction_nms=self.rot_friction_nms,
+            rot_max_torque_nm=self.rot_max_torque_nm, rot_kp=self.rot_kp, rot_ki=self.rot_ki,
+            rot_kd=self.rot_kd, rot_kv=self.rot_kv, probe_mass_kg=self.probe_mass_kg,
+            probe_friction_ns_m=self.probe_friction_ns_m,
+            probe_max_force_n=self.probe_max_force_n,
+            probe_max_speed_mps=self.probe_max_speed_mps, probe_kp=self.probe_kp,
+            probe_ki=self.probe_ki, probe_kd=self.probe_kd)
 
 
 class RobotSim:
     """
-    The simulated robot and its driver logic.
+    The robot driver core over its actuators (the simulated stages unless given).
 
     Time is the robot's own clock (``time_s``), advanced by ``step``; heartbeat times given to
-    ``note_tracking``/``note_command`` are on the same clock (default: now).
+    ``note_tracking``/``note_command`` are on the same clock (default: now).  Events (typed,
+    ``events.py``) are queued for ``take_events``; ``messages`` keeps their text.
+
+    Parameters
+    ----------
+    config : the driver settings (limits, plan tolerances, watchdog, simulated stages).
+    actuators : the axes to drive; None: ``SimStages(config.stages())`` with the probe starting
+        ``probe_offset_m`` behind the entry point.
+
     """
 
-    def __init__(self, config: Optional[RobotConfig] = None) -> None:
+    def __init__(self, config: Optional[RobotConfig] = None,
+                 actuators: Optional[Actuators] = None) -> None:
         self.config = config if config is not None else RobotConfig()
+        cfg = self.config
+        self._act: Actuators = (actuators if actuators is not None
+                                else SimStages(cfg.stages(), probe_m=-cfg.probe_offset_m))
+        self._plan = FlipPlan(cfg.flip_same_tol_m, cfg.flip_late_tol_m)
+        self._watchdog = Watchdog(cfg.tracking_timeout_s, cfg.command_timeout_s,
+                                  cfg.watchdog_auto_resume)
         self._t = 0.0
-        self._x = 0.0
-        self._v = 0.0
-        self._th = 0.0
-        self._om = 0.0
-        self._th_target = 0.0
-        self._rot_int = 0.0
-        self._p = -self.config.probe_offset_m
-        self._pv = 0.0
-        self._p_int = 0.0
-        self._p_prev_err: Optional[float] = None
         self._stopped = False
-        self._halt_reason = ''
-        self._pending: list[float] = []
-        self._executed: list[float] = []
-        self._flips_done = 0
-        self._last_tip: Optional[float] = None
-        self._last_cmd: Optional[float] = None
-        self._watchdog_enabled = True
         self._max_accel_seen = 0.0
+        self._events: list[Event] = []
         self.messages: list[str] = []  # human-readable events (warnings), newest last
 
     # -- commands -----------------------------------------------------------------------------
@@ -154,49 +162,37 @@ class RobotSim:
         most ``flip_late_tol_m`` is executed at once; older ones are dropped with a warning.
         Counts as a controller heartbeat.  Returns the warnings (also appended to ``messages``).
         """
-        vals = [float(d) for d in depths_m]
-        for d in vals:
-            if not math.isfinite(d):
-                raise ValueError(f'RobotSim.set_plan: depth must be finite, got {d}')
-        cfg = self.config
-        self._last_cmd = self._t
-        warnings = []
-        pending = []
-        for d in sorted(vals):
-            if any(abs(d - e) <= cfg.flip_same_tol_m for e in self._executed):
-                continue
-            if d >= self._x:
-                pending.append(d)
-            elif self._x - d <= cfg.flip_late_tol_m:
-                self._flip(d)
-            else:
-                warnings.append(f'dropped rotation planned at {d * 1e3:.2f} mm: already at '
-                                f'{self._x * 1e3:.2f} mm')
-        self._pending = pending
-        self.messages.extend(warnings)
-        return warnings
+        dropped = self._plan.set(depths_m, self._act.read().insertion)
+        self._watchdog.note_command(self._t)
+        for event in dropped:
+            self._report(event)
+        return [str(event) for event in dropped]
 
     def set_stop(self, stop: bool) -> None:
-        """Emergency stop (True: halt insertion at once and hold; False: resume if safe)."""
+        """Emergency stop (True: halt insertion at once and hold; False: release the stop)."""
         self._stopped = bool(stop)
         if self._stopped:
-            self._v = 0.0
+            self._act.hold_insertion()
 
     def note_tracking(self, t: Optional[float] = None) -> None:
         """Record that a tracker output arrived (heartbeat) at robot time ``t`` (default now)."""
-        self._last_tip = self._t if t is None else float(t)
+        self._watchdog.note_tracking(self._t if t is None else float(t))
 
     def note_command(self, t: Optional[float] = None) -> None:
         """Record a controller output (heartbeat) at robot time ``t`` (default now)."""
-        self._last_cmd = self._t if t is None else float(t)
+        self._watchdog.note_command(self._t if t is None else float(t))
 
     def set_watchdog_enabled(self, enabled: bool) -> None:
-        self._watchdog_enabled = bool(enabled)
+        self._watchdog.set_enabled(enabled)
 
-    def _flip(self, depth: float) -> None:
-        self._executed.append(depth)
-        self._flips_done += 1
-        self._th_target = math.pi if self._flips_done % 2 == 1 else 0.0
+    def take_events(self) -> list[Event]:
+        """The events since the last call, oldest first (the queue is emptied)."""
+        events, self._events = self._events, []
+        return events
+
+    def _report(self, event: Event) -> None:
+        self._events.append(event)
+        self.messages.append(str(event))
 
     # -- state --------------------------------------------------------------------------------
     @property
@@ -205,54 +201,43 @@ class RobotSim:
 
     @property
     def sample(self) -> JointSample:
-        return JointSample(self._t, self._x, self._th, self._p, self._v, self._om, self._pv)
+        r = self._act.read()
+        return JointSample(self._t, r.insertion, r.rotation, r.probe, r.insertion_vel,
+                           r.rotation_vel, r.probe_vel)
 
     @property
     def rotation_target(self) -> float:
-        return self._th_target
+        return self._plan.rotation_target
 
     @property
     def executed_flips(self) -> tuple[float, ...]:
         """Plan depths executed so far (m), in execution order."""
-        return tuple(self._executed)
+        return self._plan.executed
 
     @property
     def pending_flips(self) -> tuple[float, ...]:
-        return tuple(self._pending)
+        return self._plan.pending
 
     @property
     def max_accel_seen(self) -> float:
-        """Largest insertion acceleration used so far (m/s^2), stops excluded."""
+        """Largest insertion acceleration commanded so far (m/s^2), stops excluded."""
         return self._max_accel_seen
-
-    def _watchdog_reason(self) -> str:
-        if not self._watchdog_enabled:
-            return ''
-        cfg = self.config
-        if cfg.tracking_timeout_s > 0.0 and self._last_tip is not None:
-            age = self._t - self._last_tip
-            if age > cfg.tracking_timeout_s:
-                return f'tracking lost for {age:.2f} s'
-        if cfg.command_timeout_s > 0.0 and self._last_cmd is not None:
-            age = self._t - self._last_cmd
-            if age > cfg.command_timeout_s:
-                return f'controller silent for {age:.2f} s'
-        return ''
 
     @property
     def status(self) -> str:
         """``running``, ``done: reached ...``, or ``halted: <reason>``."""
         if self._stopped:
             return 'halted: stop requested'
-        if self._halt_reason:
-            return f'halted: {self._halt_reason}'
-        if self._x >= self.config.max_depth_m - 1e-12:
+        reason = self._watchdog.halt_reason
+        if reason:
+            return f'halted: {reason}'
+        if self._act.read().insertion >= self.config.max_depth_m - 1e-12:
             return f'done: reached maximum depth {self.config.max_depth_m * 1e3:.1f} mm'
         return 'running'
 
     @property
     def halted(self) -> bool:
-        return self._stopped or bool(self._halt_reason)
+        return self._stopped or bool(self._watchdog.halt_reason)
 
     # -- simulation ---------------------------------------------------------------------------
     def step(self, dt: float) -> JointSample:
@@ -267,56 +252,26 @@ class RobotSim:
 
     def _tick(self, h: float) -> None:
         cfg = self.config
+        act = self._act
         self._t += h
-        # watchdog
-        reason = self._watchdog_reason()
-        if reason:
-            if not self._halt_reason:
-                self.messages.append(f'watchdog: {reason}; insertion halted')
-                self._v = 0.0
-            self._halt_reason = reason
-        elif self._halt_reason and cfg.watchdog_auto_resume:
-            self.messages.append('watchdog: inputs fresh again; insertion resumed')
-            self._halt_reason = ''
-        # insertion stage
-        if self.halted:
-            self._v = 0.0
+        event = self._watchdog.update(self._t)
+        if event is not None:
+            if isinstance(event, InputsFresh) and self._stopped:
+                event = InputsFresh(resumed=False)
+            self._report(event)
+        # insertion: constant speed, speed and acceleration limited, stopping at the max depth
+        if self._stopped or self._watchdog.halt_reason:
+            act.hold_insertion()
         else:
+            now = act.read()
+            a_max = cfg.max_accel_mps2
             v_cmd = min(cfg.insertion_speed_mps, cfg.max_speed_mps)
-            remaining = cfg.max_depth_m - self._x
-            # decelerate to stop exactly at the maximum depth
-            v_cmd = min(v_cmd, math.sqrt(max(2.0 * cfg.max_accel_mps2 * remaining, 0.0)))
-            dv = np.clip(v_cmd - self._v, -cfg.max_accel_mps2 * h, cfg.max_accel_mps2 * h)
+            remaining = cfg.max_depth_m - now.insertion
+            v_cmd = min(v_cmd, math.sqrt(max(2.0 * a_max * remaining, 0.0)))
+            dv = _clip(v_cmd - now.insertion_vel, -a_max * h, a_max * h)
             self._max_accel_seen = max(self._max_accel_seen, abs(dv) / h)
-            self._v = float(self._v + dv)
-            self._x = min(self._x + self._v * h, cfg.max_depth_m)
-            if self._x >= cfg.max_depth_m:
-                self._v = 0.0
-        # flips due at this depth
-        while self._pending and self._x >= self._pending[0]:
-            self._flip(self._pending.pop(0))
-        # rotation: outer position PID -> velocity set-point (<= limit) -> inner velocity loop
-        err = self._th_target - self._th
-        w_max = cfg.max_rotation_rate_rad_s
-        w_unsat = cfg.rot_kp * err + cfg.rot_ki * self._rot_int - cfg.rot_kd * self._om
-        w_set = float(np.clip(w_unsat, -w_max, w_max))
-        if w_set == w_unsat:  # conditional integration (anti-windup)
-            self._rot_int += err * h
-        torque = float(np.clip(cfg.rot_kv * (w_set - self._om),
-                               -cfg.rot_max_torque_nm, cfg.rot_max_torque_nm))
-        alpha = (torque - cfg.rot_friction_nms * self._om) / cfg.rot_inertia_kg_m2
-        self._om = float(np.clip(self._om + alpha * h, -w_max, w_max))  # drive speed limit
-        self._th += self._om * h
-        # probe stage PID on the image-plane target
-        target = self._x - cfg.probe_offset_m
-        perr = target - self._p
-        derr = 0.0 if self._p_prev_err is None else (perr - self._p_prev_err) / h
-        self._p_prev_err = perr
-        f_unsat = cfg.probe_kp * perr + cfg.probe_ki * self._p_int + cfg.probe_kd * derr
-        force = float(np.clip(f_unsat, -cfg.probe_max_force_n, cfg.probe_max_force_n))
-        if force == f_unsat:
-            self._p_int += perr * h
-        acc = (force - cfg.probe_friction_ns_m * self._pv) / cfg.probe_mass_kg
-        self._pv = float(np.clip(self._pv + acc * h, -cfg.probe_max_speed_mps,
-                                 cfg.probe_max_speed_mps))
-        self._p += self._pv * h
+            act.drive_insertion(float(now.insertion_vel + dv), h)
+        depth = act.read().insertion
+        self._plan.advance(depth)  # flips due at this depth
+        act.drive_rotation(self._plan.rotation_target, h)
+        act.drive_probe(depth - cfg.probe_offset_m, h)  # image plane behind the tip
