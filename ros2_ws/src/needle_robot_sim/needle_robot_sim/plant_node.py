@@ -10,13 +10,13 @@ from collections import deque
 from typing import Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from needle_common.conversions import joint_positions, ns_to_stamp, stamp_to_ns
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
+from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import point_msg, shape_to_msg
 from needle_robot_sim.plant import Plant, PlantConfig
@@ -29,24 +29,18 @@ class PlantNode(Node):
 
     def __init__(self, **kwargs: object) -> None:
         super().__init__('plant', **kwargs)
-        seed = self.declare_parameter('seed', 0, ParameterDescriptor(
-            description='per-run parameter deviations and inhomogeneity phase',
-            integer_range=[IntegerRange(from_value=0, to_value=2 ** 31 - 1, step=1)])).value
-        dev = self.declare_parameter('deviation', 0.25, ParameterDescriptor(
-            description='half-width of the uniform random factors on Ks, Cs, Q, P',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=0.9,
-                                                     step=0.0)])).value
-        ne = self.declare_parameter('n_elements', 60, ParameterDescriptor(
-            description='beam elements (>= 40)',
-            integer_range=[IntegerRange(from_value=40, to_value=400, step=1)])).value
-        rate = self.declare_parameter('update_rate_hz', 100.0, ParameterDescriptor(
-            description='integration timer rate (Hz)',
-            floating_point_range=[FloatingPointRange(from_value=1.0, to_value=1000.0,
-                                                     step=0.0)])).value
-        shape_rate = self.declare_parameter('shape_rate_hz', 30.0, ParameterDescriptor(
-            description='sim/needle_shape publication rate (Hz)',
-            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=1000.0,
-                                                     step=0.0)])).value
+        # every parameter is read once here (read-only: none is applied at run time)
+        seed = declare(self, 'seed', 0, 'per-run parameter deviations and inhomogeneity phase',
+                       lo=0, hi=2 ** 31 - 1, read_only=True)
+        dev = declare(self, 'deviation', 0.25,
+                      'half-width of the uniform random factors on Ks, Cs, Q, P', lo=0.0, hi=0.9,
+                      read_only=True)
+        ne = declare(self, 'n_elements', 60, 'beam elements (>= 40)', lo=40, hi=400,
+                     read_only=True)
+        rate = declare(self, 'update_rate_hz', 100.0, 'integration timer rate', lo=1.0,
+                       hi=1000.0, units='Hz', read_only=True)
+        shape_rate = declare(self, 'shape_rate_hz', 30.0, 'sim/needle_shape publication rate',
+                             lo=0.1, hi=1000.0, units='Hz', read_only=True)
         self._plant = Plant(PlantConfig(deviation=dev, n_elements=ne), seed=seed)
         self._shape_period_ns = int(1e9 / shape_rate)
         self._rejector = InputRejector(self)

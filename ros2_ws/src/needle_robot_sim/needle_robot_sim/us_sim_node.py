@@ -10,13 +10,13 @@ Dropped frames publish neither.
 from typing import Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 
 from needle_common.conversions import joint_positions
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
+from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import (
     image_to_msg,
@@ -34,30 +34,28 @@ class UsSimNode(Node):
         d = UsSimConfig()
         df = UsFaults()
 
-        def fp(name: str, default: float, desc: str, lo: float, hi: float) -> float:
-            return self.declare_parameter(name, default, ParameterDescriptor(
-                description=desc, floating_point_range=[
-                    FloatingPointRange(from_value=lo, to_value=hi, step=0.0)])).value
+        def fp(name: str, default: float, desc: str, lo: float, hi: float,
+               units: str = '') -> float:
+            # every parameter is read once here (read-only: none is applied at run time)
+            return declare(self, name, default, desc, lo=lo, hi=hi, units=units, read_only=True)
 
-        def ip(name: str, default: int, desc: str, lo: int, hi: int) -> int:
-            return self.declare_parameter(name, default, ParameterDescriptor(
-                description=desc, integer_range=[
-                    IntegerRange(from_value=lo, to_value=hi, step=1)])).value
+        def ip(name: str, default: int, desc: str, lo: int, hi: int, units: str = '') -> int:
+            return declare(self, name, default, desc, lo=lo, hi=hi, units=units, read_only=True)
 
         seed = ip('seed', 0, 'speckle, clutter, noise and fault draws', 0, 2 ** 31 - 1)
-        rate = fp('frame_rate_hz', 30.0, 'frame rate (Hz)', 1.0, 200.0)
+        rate = fp('frame_rate_hz', 30.0, 'frame rate', 1.0, 200.0, 'Hz')
         t_oov = fp('out_of_view_start_s', -1.0,
-                   'needle out of view from this time (s since the first frame); < 0: never',
-                   -1.0, 1e6)
-        t_oov_end = fp('out_of_view_end_s', -1.0, 'end of the out-of-view interval (s)',
-                       -1.0, 1e6)
+                   'needle out of view from this time (since the first frame); < 0: never',
+                   -1.0, 1e6, 's')
+        t_oov_end = fp('out_of_view_end_s', -1.0, 'end of the out-of-view interval',
+                       -1.0, 1e6, 's')
         faults = UsFaults(
             drop_prob=fp('drop_prob', df.drop_prob, 'probability of a dropped frame', 0.0, 1.0),
             blank_prob=fp('blank_prob', df.blank_prob, 'probability of a black frame',
                           0.0, 1.0),
             gain_change_time_s=fp('gain_change_time_s', df.gain_change_time_s,
-                                  'sudden gain change at this time (s since the first frame); '
-                                  '< 0: never', -1.0, 1e6),
+                                  'sudden gain change at this time (since the first frame); '
+                                  '< 0: never', -1.0, 1e6, 's'),
             gain_change_factor=fp('gain_change_factor', df.gain_change_factor,
                                   'the sudden gain factor', 0.01, 100.0),
             out_of_view=((t_oov, t_oov_end),) if 0.0 <= t_oov <= t_oov_end else (),
@@ -67,16 +65,17 @@ class UsSimNode(Node):
                                   'clutter amplitude relative to the needle echo', 0.0, 10.0),
         )
         cfg = UsSimConfig(
-            width=ip('width', d.width, 'image width (px)', 64, 4096),
-            height=ip('height', d.height, 'image height (px)', 64, 4096),
-            pixel_size_m=fp('pixel_size_m', d.pixel_size_m, 'pixel size (m)', 1e-6, 1e-3),
-            u0=fp('u0', d.u0, 'column of y = 0 (px)', -1e4, 1e4),
-            v0=fp('v0', d.v0, 'row of z = 0 (px)', -1e4, 1e4),
+            width=ip('width', d.width, 'image width', 64, 4096, 'px'),
+            height=ip('height', d.height, 'image height', 64, 4096, 'px'),
+            pixel_size_m=fp('pixel_size_m', d.pixel_size_m, 'pixel size', 1e-6, 1e-3, 'm'),
+            u0=fp('u0', d.u0, 'column of y = 0', -1e4, 1e4, 'px'),
+            v0=fp('v0', d.v0, 'row of z = 0', -1e4, 1e4, 'px'),
             gain=fp('gain', d.gain, 'envelope gain', 0.01, 100.0),
             noise_level=fp('noise_level', d.noise_level, 'electronic noise (tissue = 1)',
                            0.0, 10.0),
             z_drift_per_m=fp('z_drift_per_m', d.z_drift_per_m,
-                             'out-of-plane needle drift z per m of probe x', -1.0, 1.0),
+                             'out-of-plane needle drift z per m of probe x', -1.0, 1.0,
+                             'm/m'),
             faults=faults,
         )
         self._sim = UltrasoundSim(cfg, seed=seed)
