@@ -27,7 +27,7 @@ from needle_robot_sim.actuators import Actuators, JointSample
 from needle_robot_sim.events import Event, InputsFresh
 from needle_robot_sim.flip_plan import FlipPlan
 from needle_robot_sim.safety import Watchdog
-from needle_robot_sim.stages import _clip, RPM_300, SimStages, StageConfig
+from needle_robot_sim.stages import clip, RPM_300, SimStages, StageConfig
 
 __all__ = ['JointSample', 'RobotConfig', 'RobotSim', 'RPM_300']
 
@@ -268,7 +268,7 @@ class RobotSim:
             v_cmd = min(cfg.insertion_speed_mps, cfg.max_speed_mps)
             remaining = cfg.max_depth_m - now.insertion
             v_cmd = min(v_cmd, math.sqrt(max(2.0 * a_max * remaining, 0.0)))
-            dv = _clip(v_cmd - now.insertion_vel, -a_max * h, a_max * h)
+            dv = clip(v_cmd - now.insertion_vel, -a_max * h, a_max * h)
             self._max_accel_seen = max(self._max_accel_seen, abs(dv) / h)
             act.drive_insertion(float(now.insertion_vel + dv), h)
         depth = act.read().insertion

@@ -20,7 +20,7 @@ from needle_robot_sim.actuators import JointReading
 RPM_300 = 300.0 * 2.0 * math.pi / 60.0  # rad/s
 
 
-def _clip(value: float, lo: float, hi: float) -> float:
+def clip(value: float, lo: float, hi: float) -> float:
     """``value`` limited to [lo, hi] (the same float as numpy.clip, without its overhead)."""
     return lo if value < lo else hi if value > hi else value
 
@@ -113,13 +113,13 @@ class SimStages:
         err = angle_rad - self._th
         w_max = cfg.max_rotation_rate_rad_s
         w_unsat = cfg.rot_kp * err + cfg.rot_ki * self._rot_int - cfg.rot_kd * self._om
-        w_set = _clip(w_unsat, -w_max, w_max)
+        w_set = clip(w_unsat, -w_max, w_max)
         if w_set == w_unsat:  # conditional integration (anti-windup)
             self._rot_int += err * h_s
-        torque = _clip(cfg.rot_kv * (w_set - self._om), -cfg.rot_max_torque_nm,
+        torque = clip(cfg.rot_kv * (w_set - self._om), -cfg.rot_max_torque_nm,
                        cfg.rot_max_torque_nm)
         alpha = (torque - cfg.rot_friction_nms * self._om) / cfg.rot_inertia_kg_m2
-        self._om = _clip(self._om + alpha * h_s, -w_max, w_max)  # drive speed limit
+        self._om = clip(self._om + alpha * h_s, -w_max, w_max)  # drive speed limit
         self._th += self._om * h_s
 
     def drive_probe(self, position_m: float, h_s: float) -> None:
@@ -128,10 +128,10 @@ class SimStages:
         derr = 0.0 if self._p_prev_err is None else (perr - self._p_prev_err) / h_s
         self._p_prev_err = perr
         f_unsat = cfg.probe_kp * perr + cfg.probe_ki * self._p_int + cfg.probe_kd * derr
-        force = _clip(f_unsat, -cfg.probe_max_force_n, cfg.probe_max_force_n)
+        force = clip(f_unsat, -cfg.probe_max_force_n, cfg.probe_max_force_n)
         if force == f_unsat:
             self._p_int += perr * h_s
         acc = (force - cfg.probe_friction_ns_m * self._pv) / cfg.probe_mass_kg
-        self._pv = _clip(self._pv + acc * h_s, -cfg.probe_max_speed_mps,
+        self._pv = clip(self._pv + acc * h_s, -cfg.probe_max_speed_mps,
                          cfg.probe_max_speed_mps)
         self._p += self._pv * h_s
