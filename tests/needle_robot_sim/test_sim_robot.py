@@ -5,7 +5,11 @@ import math
 import numpy as np
 import pytest
 
+from needle_robot_sim.actuators import Actuators, JointReading
+from needle_robot_sim.events import FlipDropped, InputsFresh, WatchdogHalt
+from needle_robot_sim.flip_plan import FlipPlan
 from needle_robot_sim.robot import RobotConfig, RobotSim, RPM_300
+from needle_robot_sim.stages import SimStages
 
 
 def _run(sim: RobotSim, seconds: float, dt: float = 1e-3) -> list:
@@ -135,3 +139,97 @@ def test_plan_flips_at_depths_once_late_ones_at_once_old_ones_dropped() -> None:
     assert len(warnings) == 1 and 'dropped' in warnings[0]
     with pytest.raises(ValueError, match='finite'):
         sim.set_plan([math.nan])
+
+
+def test_core_events_are_typed_and_messages_keep_their_text() -> None:
+    sim = RobotSim(RobotConfig(tracking_timeout_s=0.5, command_timeout_s=0.0))
+    sim.note_tracking()
+    _run(sim, 1.0, dt=0.01)
+    sim.note_tracking()
+    sim.step(0.01)
+    _run(sim, 0.3, dt=0.01)
+    x = sim.sample.insertion
+    assert sim.set_plan([x - 0.01]) == [str(FlipDropped(x - 0.01, x))]
+    events = sim.take_events()
+    assert [type(e) for e in events] == [WatchdogHalt, InputsFresh, FlipDropped]
+    assert events[0].reason.startswith('tracking lost for 0.5')
+    assert sim.messages == [str(e) for e in events]
+    assert sim.messages[0].endswith('; insertion halted')
+    assert sim.take_events() == []  # drained; messages keep the history
+
+
+class Recording:
+    """Wraps an Actuators implementation and records the calls the driver core makes."""
+
+    def __init__(self, inner: Actuators) -> None:
+        self.inner = inner
+        self.calls: list[tuple] = []
+
+    def read(self) -> JointReading:
+        self.calls.append(('read',))
+        return self.inner.read()
+
+    def hold_insertion(self) -> None:
+        self.calls.append(('hold',))
+        self.inner.hold_insertion()
+
+    def drive_insertion(self, velocity_mps: float, h_s: float) -> None:
+        self.calls.append(('insertion', velocity_mps, h_s))
+        self.inner.drive_insertion(velocity_mps, h_s)
+
+    def drive_rotation(self, angle_rad: float, h_s: float) -> None:
+        self.calls.append(('rotation', angle_rad, h_s))
+        self.inner.drive_rotation(angle_rad, h_s)
+
+    def drive_probe(self, position_m: float, h_s: float) -> None:
+        self.calls.append(('probe', position_m, h_s))
+        self.inner.drive_probe(position_m, h_s)
+
+
+def test_the_core_drives_any_actuators_through_the_protocol_per_tick() -> None:
+    cfg = RobotConfig(max_depth_m=0.01, insertion_speed_mps=0.004, max_accel_mps2=0.01,
+                      command_timeout_s=0.0)
+    rec = Recording(SimStages(cfg.stages(), probe_m=-cfg.probe_offset_m))
+    sim, ref = RobotSim(cfg, actuators=rec), RobotSim(cfg)
+    for s in (sim, ref):
+        s.set_plan([0.002])
+    rec.calls.clear()
+    a = [sim.step(0.01) for _ in range(400)]
+    b = [ref.step(0.01) for _ in range(400)]
+    assert a == b  # the same trajectory as the built-in simulated stages
+    per_tick = [c[0] for c in rec.calls[:5]]
+    assert per_tick == ['read', 'insertion', 'read', 'rotation', 'probe']
+    drives = [c for c in rec.calls if c[0] != 'read']
+    h = 1.0 / cfg.control_rate_hz
+    assert all(c[-1] == pytest.approx(h) for c in drives)
+    v = np.array([c[1] for c in drives if c[0] == 'insertion'])
+    assert np.max(v) <= cfg.insertion_speed_mps + 1e-12  # the driver limits the set-point
+    until_end = v[:np.flatnonzero(v == 0.0)[0]]  # the stage's end stop zeroes it at the end
+    assert np.max(np.abs(np.diff(until_end))) <= cfg.max_accel_mps2 * h + 1e-12
+    targets = {c[1] for c in drives if c[0] == 'rotation'}
+    assert targets == {0.0, math.pi}  # the plan's flip at 2 mm
+    probe = [(c[1], s.insertion) for c, s in zip([c for c in drives if c[0] == 'probe'][9::10],
+                                                 a)]
+    assert all(t == pytest.approx(x - cfg.probe_offset_m) for t, x in probe)
+    assert a[-1].insertion == pytest.approx(cfg.max_depth_m)
+    sim.set_stop(True)
+    rec.calls.clear()
+    sim.step(0.002)
+    assert [c[0] for c in rec.calls].count('hold') == 2 and not any(
+        c[0] == 'insertion' for c in rec.calls)
+
+
+def test_flip_plan_alternates_the_target_and_reports_dropped_depths() -> None:
+    plan = FlipPlan(same_tol_m=5e-4, late_tol_m=1e-3)
+    assert plan.set([0.010, 0.004], depth_now_m=0.0) == []
+    assert plan.pending == (0.004, 0.010) and plan.rotation_target == 0.0
+    plan.advance(0.0045)
+    assert plan.executed == (0.004,) and plan.rotation_target == math.pi
+    dropped = plan.set([0.0042, 0.001, 0.0040, 0.012], depth_now_m=0.0045)
+    assert dropped == [FlipDropped(0.001, 0.0045)]  # 0.0042 and 0.0040 are the executed flip
+    assert plan.pending == (0.012,)
+    assert plan.set([0.0048], depth_now_m=0.005) == []  # 0.2 mm late: at once
+    assert plan.executed == (0.004, 0.0048) and plan.rotation_target == 0.0
+    with pytest.raises(ValueError, match='finite'):
+        plan.set([0.02, math.inf], depth_now_m=0.005)
+    assert plan.pending == ()  # the last accepted plan (0.0048 executed) stays
