@@ -8,6 +8,7 @@
   <license>Apache-2.0</license>
 
   <exec_depend>needle_common</exec_depend>
+  <exec_depend>needle_bringup</exec_depend>
   <exec_depend>needle_model</exec_depend>
   <exec_depend>needle_tracking</exec_depend>
   <exec_depend>needle_mpc</exec_depend>
