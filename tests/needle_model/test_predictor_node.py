@@ -95,3 +95,23 @@ def test_bad_input_is_rejected_and_node_keeps_running(ros_context: object,
     res = node.set_parameters([Parameter('n_modes', value=8)])
     assert not res[0].successful
     assert node.get_parameter('n_modes').value == 4
+
+
+def test_parameters_declared_with_units_the_model_ones_read_only(ros_context: object) -> None:
+    import pytest
+
+    node = PredictorNode(context=ros_context)
+    try:
+        ours = set(node._parameters) - {'use_sim_time', 'start_type_description_service'}
+        ro = {n for n in ours if node.describe_parameter(n).read_only}
+        assert ro == {'n_modes', 'step_m', 'model', 'params_file'}
+        assert node.describe_parameter('rate_hz').description == 'prediction rate [Hz]'
+        assert node.describe_parameter('step_m').description == 'integration depth step [m]'
+        res = node.set_parameters([Parameter('model', value='kinematic')])[0]
+        assert not res.successful and 'read-only' in res.reason
+        res = node.set_parameters([Parameter('rate_hz', value=20.0)])[0]
+        assert res.successful and node._timer.timer_period_ns == 50_000_000
+    finally:
+        node.destroy_node()
+    with pytest.raises(ValueError, match="'model'"):
+        PredictorNode(context=ros_context, parameter_overrides=[Parameter('model', value='fe')])

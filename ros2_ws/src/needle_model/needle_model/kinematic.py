@@ -18,12 +18,15 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .mechanics import _sign_average, CuttingPath, MechanicsModel
+from .mechanics import _sign_average, MechanicsModel
 from .params import NeedleParams
+from .predictor import CuttingPath
 
 
 @dataclass(frozen=True)
 class KinematicState:
+    """The kinematic model's state: depth [m], tip deflection [m], heading [rad], bevel sign."""
+
     depth_m: float = 0.0
     tip_m: float = 0.0
     heading_rad: float = 0.0
@@ -32,13 +35,33 @@ class KinematicState:
 
 @dataclass(frozen=True)
 class KinematicPrediction:
+    """
+    Predicted insertion from a state; continued from any node with ``state_at``.
+
+    depth_m, tip_m, heading_rad : (N+1,) depth grid [m], tip deflection [m], heading [rad];
+    start : the state it started from; rotations_m : the flip depths it applied (ascending).
+    """
+
     depth_m: np.ndarray
     tip_m: np.ndarray
     heading_rad: np.ndarray
+    start: KinematicState = KinematicState()
+    rotations_m: tuple[float, ...] = ()
 
     @property
     def final_tip_m(self) -> float:
         return float(self.tip_m[-1])
+
+    def state_at(self, depth_m: float) -> KinematicState:
+        """The state at a grid depth (ValueError if not a node), to continue from there."""
+        k = int(np.argmin(np.abs(self.depth_m - depth_m)))
+        step = float(self.depth_m[1] - self.depth_m[0]) if self.depth_m.size > 1 else 0.0
+        if abs(self.depth_m[k] - depth_m) > 1e-9 + 1e-6 * step:
+            raise ValueError(f"depth {depth_m} m is not a node of this prediction's grid")
+        # bevel direction at this depth: one flip per rotation at or before it
+        flips = sum(1 for r in self.rotations_m if r <= self.depth_m[k] + 1e-12)
+        return KinematicState(float(self.depth_m[k]), float(self.tip_m[k]),
+                              float(self.heading_rad[k]), self.start.bevel_sign * (-1) ** flips)
 
 
 @lru_cache(maxsize=8)
@@ -52,6 +75,17 @@ def fitted_curvature(params: NeedleParams, speed_mps: float = 0.002,
 
 
 class KinematicModel:
+    """
+    The constant-curvature bicycle model; a ``needle_model.predictor.Predictor``.
+
+    Parameters
+    ----------
+    curvature_per_m : kappa [1/m]; None: fitted to the mechanics model's straight insertion
+        for ``params`` (``fitted_curvature``).
+    params : needle and tissue parameters (default: Table 1).
+    step_m : depth step of the prediction grid [m].
+    """
+
     name = 'kinematic'
 
     def __init__(self, curvature_per_m: Optional[float] = None,
@@ -135,6 +169,13 @@ class KinematicModel:
 
     def predict(self, state: Optional[KinematicState], depth_end_m: float, speed_mps: float,
                 rotations_m: Sequence[float] = ()) -> KinematicPrediction:
+        """
+        Predict the tip from ``state`` (None: fresh insertion) to ``depth_end_m`` [m].
+
+        Parameters
+        ----------
+        rotations_m : depths [m] of 180-degree bevel rotations (any number, any order).
+        """
         state = state or KinematicState()
         if not (math.isfinite(depth_end_m) and depth_end_m > state.depth_m):
             raise ValueError(f'depth_end_m must be > {state.depth_m}, got {depth_end_m}')
@@ -142,7 +183,7 @@ class KinematicModel:
         depths = self._grid(state.depth_m, depth_end_m)
         sign = _sign_average(depths, rot, state.bevel_sign)
         y, theta = self._run(state, depths, sign)
-        return KinematicPrediction(depths, y, theta)
+        return KinematicPrediction(depths, y, theta, state, tuple(rot))
 
     def predict_batch(self, state: Optional[KinematicState], depth_end_m: float,
                       speed_mps: float, schedules: Sequence[Sequence[float]]

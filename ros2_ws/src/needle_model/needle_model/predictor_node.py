@@ -8,11 +8,12 @@ depths); publishes ``model/prediction`` (PoseArray: x = depth, y = predicted tip
 """
 
 import math
-from typing import Optional
+from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
@@ -25,40 +26,40 @@ from needle_common.conversions import (
 )
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
-from needle_common.parameters import float_range, int_range
+from needle_common.parameters import declare
 from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
 from needle_model.bevel import bevel_sign
 
 from .kinematic import KinematicModel
 from .mechanics import MechanicsModel, ModelOptions
 from .params import NeedleParams
+from .predictor import Predictor
 
 
 class PredictorNode(Node):
     def __init__(self, **kwargs: object) -> None:
         super().__init__('predictor', **kwargs)
-        self._rate_hz = self.declare_parameter(
-            'rate_hz', 10.0, float_range(0.1, 200.0, 'prediction rate [Hz]')).value
-        self._speed = self.declare_parameter(
-            'insertion_speed_mps', 0.002, float_range(1e-4, 0.05, 'insertion speed [m/s]')).value
-        self._depth_end = self.declare_parameter(
-            'max_depth_m', 0.14, float_range(0.01, 0.2, 'predict to this depth [m]')).value
-        self._sample = self.declare_parameter(
-            'output_spacing_m', 1e-3, float_range(1e-4, 0.01, 'spacing of published samples [m]')
-        ).value
-        n_modes = self.declare_parameter('n_modes', 4,
-                                         int_range(1, 24, 'Galerkin modes')).value
-        step = self.declare_parameter(
-            'step_m', 5e-4, float_range(1e-5, 5e-3, 'integration depth step [m]')).value
-        kind = self.declare_parameter('model', 'mechanics', ParameterDescriptor(
-            description="'mechanics' or 'kinematic'")).value
-        params_file = self.declare_parameter('params_file', '', ParameterDescriptor(
-            description='YAML of needle/tissue parameters (empty: Table 1)')).value
-        if kind not in ('mechanics', 'kinematic'):
-            raise ValueError(f"parameter model must be 'mechanics' or 'kinematic', got {kind!r}")
+        # applied at run time (``_on_set``): the rate, the speed, the depth and the spacing
+        self._rate_hz = declare(self, 'rate_hz', 10.0, 'prediction rate', lo=0.1, hi=200.0,
+                                units='Hz')
+        self._speed = declare(self, 'insertion_speed_mps', 0.002, 'insertion speed', lo=1e-4,
+                              hi=0.05, units='m/s')
+        self._depth_end = declare(self, 'max_depth_m', 0.14, 'predict to this depth', lo=0.01,
+                                  hi=0.2, units='m')
+        self._sample = declare(self, 'output_spacing_m', 1e-3, 'spacing of published samples',
+                               lo=1e-4, hi=0.01, units='m')
+        # the model is built once: read-only
+        n_modes = declare(self, 'n_modes', 4, 'Galerkin modes', lo=1, hi=24, read_only=True)
+        self._step = declare(self, 'step_m', 5e-4, 'integration depth step', lo=1e-5, hi=5e-3,
+                             units='m', read_only=True)
+        kind = declare(self, 'model', 'mechanics', "'mechanics' or 'kinematic'",
+                       choices=('mechanics', 'kinematic'), read_only=True)
+        params_file = declare(self, 'params_file', '',
+                              'YAML of needle/tissue parameters (empty: Table 1)', read_only=True)
         params = NeedleParams.from_yaml(params_file) if params_file else NeedleParams()
-        self._model = (MechanicsModel(params, ModelOptions(n_modes=n_modes, step_m=step))
-                       if kind == 'mechanics' else KinematicModel(None, params, step))
+        self._model: Predictor[Any] = (
+            MechanicsModel(params, ModelOptions(n_modes=n_modes, step_m=self._step))
+            if kind == 'mechanics' else KinematicModel(None, params, self._step))
         self.add_on_set_parameters_callback(self._on_set)
         self.rejects = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejects)
@@ -81,11 +82,9 @@ class PredictorNode(Node):
         self._pub = self.create_publisher(PoseArray, 'model/prediction', LATCHED_QOS)
         self._timer = self.create_timer(1.0 / self._rate_hz, self.step)
 
-    def _on_set(self, params: list) -> SetParametersResult:
+    def _on_set(self, params: list[Parameter]) -> SetParametersResult:
+        # n_modes, step_m, model and params_file are read-only: rclpy refuses them before this
         for p in params:
-            if p.name in ('n_modes', 'step_m', 'model', 'params_file'):
-                return SetParametersResult(successful=False,
-                                           reason=f'{p.name} can only be set at start')
             if p.name == 'rate_hz':
                 self._timer.cancel()
                 self._timer = self.create_timer(1.0 / float(p.value), self.step)
@@ -153,9 +152,7 @@ class PredictorNode(Node):
             self.get_logger().error(f'prediction failed from d0={d0}, w0={w0}: {exc}')
             return None
         del depth
-        k = max(1, int(round(self._sample / max(self._model.options.step_m
-                                                  if hasattr(self._model, 'options')
-                                                  else self._model.step_m, 1e-9))))
+        k = max(1, int(round(self._sample / max(self._step, 1e-9))))
         idx = list(range(0, pred.depth_m.size, k))
         if idx[-1] != pred.depth_m.size - 1:
             idx.append(pred.depth_m.size - 1)
