@@ -15,9 +15,10 @@ import numpy as np
 
 from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
 from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_mpc.annealing import AnnealingConfig, SimulatedAnnealing
 from needle_mpc.controller import ControllerConfig, Measurement, NmpcController, scenario
+from needle_mpc.exact import ExactConfig, ExactSolver
 from needle_mpc.problem import Problem
-from needle_mpc.solvers import AnnealingConfig, ExactConfig, ExactSolver, SimulatedAnnealing
 
 
 def reachability() -> None:

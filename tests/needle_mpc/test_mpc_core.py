@@ -10,21 +10,21 @@ from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
 from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
+from needle_model.predictor import Predictor
+from needle_mpc.annealing import AnnealingConfig, SimulatedAnnealing
 from needle_mpc.controller import (
     advance_state,
     ControllerConfig,
+    make_model,
     Measurement,
+    MODELS,
     NmpcController,
     scenario,
 )
+from needle_mpc.exact import ExactConfig, ExactSolver, quantize_violation
 from needle_mpc.problem import Problem, ProblemConfig
-from needle_mpc.solvers import (
-    AnnealingConfig,
-    ExactConfig,
-    ExactSolver,
-    quantize_violation,
-    SimulatedAnnealing,
-)
+from needle_mpc.solution import Solution, Solver
+from needle_mpc.solvers import make_solver, SOLVERS
 from needle_mpc.trajectories import cubic_around_obstacle, Obstacle, straight_line
 
 OB = Obstacle(0.07, 0.0, 0.002)
@@ -257,6 +257,31 @@ def test_advance_state_handles_the_kinematic_model(kinematic):
     assert out.tip_m == pytest.approx(ref.final_tip_m, abs=1e-15)
     assert out.heading_rad == pytest.approx(float(ref.heading_rad[-1]), abs=1e-15)
     assert out.bevel_sign == -1  # three flips, the last one at the end depth
+
+
+@pytest.mark.parametrize('name', SOLVERS)
+def test_every_solver_by_name_is_a_solver(model, name):
+    solver = make_solver(name, **({'max_iter': 200} if name in ('annealing', 'paper-sa') else {}))
+    assert isinstance(solver, Solver)
+    pc, desired, _ = scenario('I')
+    sol = solver.solve(Problem(model, model.initial_state(0.02, 1e-4, None, 1), pc, desired))
+    assert isinstance(sol, Solution) and sol.solver == solver.name
+    assert list(sol.rotations_m) == sorted(sol.rotations_m)
+    assert all(0.02 < r < 0.04 for r in sol.rotations_m)
+
+
+@pytest.mark.parametrize('name', MODELS)
+def test_every_model_by_name_is_a_predictor_the_controller_continues(name):
+    m = make_model(name)
+    assert isinstance(m, Predictor)
+    st = m.initial_state(0.02, 1e-3, None, 1)
+    full = m.predict(st, 0.04, 2e-3, [0.025])
+    k = int(np.argmin(np.abs(full.depth_m - 0.03)))  # a node of the model's own grid
+    mid = advance_state(m, st, float(full.depth_m[k]), 2e-3, [0.025])
+    assert mid.depth_m == full.depth_m[k] and mid.bevel_sign == -1
+    rest = m.predict(mid, 0.04, 2e-3, [])
+    np.testing.assert_allclose(rest.depth_m, full.depth_m[k:], atol=1e-12)
+    np.testing.assert_allclose(rest.tip_m, full.tip_m[k:], atol=1e-12)
 
 
 def test_closed_loop_controller_options():

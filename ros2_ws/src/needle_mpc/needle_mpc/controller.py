@@ -10,21 +10,26 @@ perform while the solve runs); the problem is solved from that state with rotati
 beyond d_a; the plan sent is the buffered flips in (depth, d_a] followed by the new ones (each
 ``mpc/command`` message replaces the robot's plan, so committed flips are repeated).  Before
 the insertion starts one solve from the fresh state provides the first command.
+
+The controller is typed against two seams: the model is a ``needle_model.predictor.Predictor``
+(``make_model``: the mechanics or the kinematic model) and the solver a
+``needle_mpc.solution.Solver`` (``needle_mpc.solvers.make_solver``).
 """
 
 from dataclasses import dataclass, field, replace
 import math
 import time
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence, TypeVar
 
 import numpy as np
 
 from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
+from needle_model.predictor import ModelState, Predictor
 
 from .problem import Problem, ProblemConfig
-from .solvers import Solution
+from .solution import Solution, Solver
 from .trajectories import cubic_around_obstacle, DesiredPath, Obstacle, straight_line
 
 
@@ -91,7 +96,7 @@ class PlanResult:
 
 def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
              obstacle: Optional[Obstacle] = None, distance_m: float = 3e-3,
-             **problem_kw: object) -> tuple[ProblemConfig, DesiredPath, Optional[Obstacle]]:
+             **problem_kw: Any) -> tuple[ProblemConfig, DesiredPath, Optional[Obstacle]]:
     """
     Build the paper's scenarios (Sec. 7.2) as (problem config, desired path, obstacle).
 
@@ -117,15 +122,18 @@ def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
 
 MODELS = ('mechanics', 'kinematic')
 
+S = TypeVar('S', bound=ModelState)
+
 
 def make_model(name: str = 'mechanics', params: Optional[NeedleParams] = None,
-               options: Optional[ModelOptions] = None) -> object:
+               options: Optional[ModelOptions] = None) -> Predictor[Any]:
     """
     The controller's predictor: 'mechanics' (the paper's model) or 'kinematic' (the baseline).
 
     'kinematic' is needle_model's small-angle bicycle model with the curvature fitted to the
     mechanics model's straight insertion for ``params``, on the same depth step as ``options``.
-    Both expose ``transfer`` / ``predict`` / ``initial_state``, so every solver applies.
+    Both are ``Predictor``s (``transfer`` / ``predict`` / ``initial_state``), so every solver
+    applies.
     """
     params = params if params is not None else NeedleParams()
     options = options if options is not None else ModelOptions(n_modes=4, step_m=5e-4)
@@ -136,20 +144,20 @@ def make_model(name: str = 'mechanics', params: Optional[NeedleParams] = None,
     raise ValueError(f'model must be one of {MODELS}, got {name!r}')
 
 
-def advance_state(model: object, state: object, depth_to_m: float, speed_mps: float,
-                  flips_m: Sequence[float]) -> object:
+def advance_state(model: Predictor[S], state: S, depth_to_m: float, speed_mps: float,
+                  flips_m: Sequence[float]) -> S:
     """
     Model state at ``depth_to_m`` after the flips in [state depth, depth_to] (m).
 
     A flip at the start depth acts from the start (the model's sign input accepts it); one at
-    ``depth_to_m`` only switches the returned state's bevel sign.  Works for the mechanics and
-    the kinematic model (whose predictions carry the heading instead of ``state_at``).
+    ``depth_to_m`` only switches the returned state's bevel sign.  Any ``Predictor`` applies:
+    the state is continued through its prediction's ``state_at``.
     """
     return advance_path(model, state, depth_to_m, speed_mps, flips_m)[0]
 
 
-def advance_path(model: object, state: object, depth_to_m: float, speed_mps: float,
-                 flips_m: Sequence[float]) -> tuple[object, np.ndarray, np.ndarray]:
+def advance_path(model: Predictor[S], state: S, depth_to_m: float, speed_mps: float,
+                 flips_m: Sequence[float]) -> tuple[S, np.ndarray, np.ndarray]:
     """
     ``advance_state`` that also returns the tip path on the way.
 
@@ -165,11 +173,7 @@ def advance_path(model: object, state: object, depth_to_m: float, speed_mps: flo
     if depth_to_m <= d0 + eps:
         return replace(state, bevel_sign=sign), np.array([d0]), np.array([float(state.tip_m)])
     pred = model.predict(state, depth_to_m, speed_mps, used)
-    if hasattr(pred, 'state_at'):
-        end = pred.state_at(float(pred.depth_m[-1]))
-    else:  # kinematic: (depth, tip, heading)
-        end = replace(state, depth_m=float(pred.depth_m[-1]), tip_m=float(pred.tip_m[-1]),
-                      heading_rad=float(pred.heading_rad[-1]))
+    end = pred.state_at(float(pred.depth_m[-1]))
     return replace(end, bevel_sign=sign), np.asarray(pred.depth_m), np.asarray(pred.tip_m)
 
 
@@ -179,12 +183,14 @@ class NmpcController:
 
     Parameters
     ----------
-    model : the predictor, a needle_model MechanicsModel or KinematicModel (``make_model``).
-    solver : an object with ``solve(Problem) -> Solution`` (ExactSolver, SimulatedAnnealing).
+    model : the predictor, a ``needle_model.predictor.Predictor``: MechanicsModel or
+        KinematicModel (``make_model``).
+    solver : a ``needle_mpc.solution.Solver``, ``solve(Problem) -> Solution`` (ExactSolver,
+        SimulatedAnnealing, NoRotation; ``make_solver``).
     desired : the desired tip path; obstacle : optional hard constraint.
     """
 
-    def __init__(self, model: object, solver: object, desired: DesiredPath,
+    def __init__(self, model: Predictor[Any], solver: Solver, desired: DesiredPath,
                  config: Optional[ControllerConfig] = None,
                  obstacle: Optional[Obstacle] = None) -> None:
         self.model = model
@@ -205,7 +211,7 @@ class NmpcController:
         return min(depth_m + pc.speed_mps * self.config.t_max_s, pc.target_depth_m)
 
     def predict_apply_state(self, meas: Measurement, d_apply: float,
-                            committed: Sequence[float]) -> object:
+                            committed: Sequence[float]) -> ModelState:
         """
         Predict the model state at d_apply from the measurement and the command buffer.
 

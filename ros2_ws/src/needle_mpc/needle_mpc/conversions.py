@@ -1,11 +1,22 @@
-"""Message <-> numpy conversion for the nmpc node (the only place that touches message fields)."""
+"""
+Message <-> numpy conversion for the nmpc node (the only place that touches message fields).
+
+The cutting path is parsed by the one shared parser, ``needle_common.conversions
+.pose_array_to_path`` (at least 2 poses, finite, strictly increasing depths); the name
+``cutting_path_from_msg`` stays for the node.  The plan is only built here (``plan_to_msg``);
+its consumers parse it with ``needle_common.conversions.plan_from_array``.
+"""
 
 import math
-from typing import Optional, Sequence
+from typing import Sequence
 
-from geometry_msgs.msg import PointStamped, PoseArray
-import numpy as np
+from geometry_msgs.msg import PointStamped
 from std_msgs.msg import Float64MultiArray
+
+# re-exported for nmpc_node until it imports needle_common.conversions.pose_array_to_path
+from needle_common.conversions import pose_array_to_path as cutting_path_from_msg
+
+__all__ = ['cutting_path_from_msg', 'plan_to_msg', 'tip_from_msg']
 
 
 def tip_from_msg(msg: PointStamped) -> tuple[float, float]:
@@ -14,17 +25,6 @@ def tip_from_msg(msg: PointStamped) -> tuple[float, float]:
     if not (math.isfinite(x) and math.isfinite(y)):
         raise ValueError(f'tip has a non-finite coordinate (x={x}, y={y})')
     return x, y
-
-
-def cutting_path_from_msg(msg: PoseArray) -> Optional[tuple[np.ndarray, np.ndarray]]:
-    """tracking/cutting_path -> (depths, CP) arrays [m] (None if empty); ValueError on NaN."""
-    if not msg.poses:
-        return None
-    xy = np.array([(p.position.x, p.position.y) for p in msg.poses], dtype=float)
-    if not np.all(np.isfinite(xy)):
-        raise ValueError('cutting path contains NaN or infinite positions')
-    return xy[:, 0].copy(), xy[:, 1].copy()
-
 
 
 def plan_to_msg(depths_m: Sequence[float]) -> Float64MultiArray:

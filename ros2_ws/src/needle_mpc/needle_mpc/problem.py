@@ -12,6 +12,8 @@ the path term is a depth average; ``target_weight`` moves that fraction of the w
 final node (1.0: pure targeting, w_{N-1} = 1 as in the paper's example).  Errors are in mm,
 so J is a weighted mean-square error [mm^2] and Lambda is in mm^2 per rotation.
 
+The model is any ``needle_model.predictor.Predictor`` (the mechanics or the kinematic model):
+the problem needs its ``transfer`` (the basis) and ``predict`` (the paper's evaluation) only.
 With the superposition basis of the model (``MechanicsModel.rotation_responses``) the tip of a
 schedule is ``base + sum_j c_j G[i_j]``, c_j = -2 s_0 (-1)^(j-1), exactly for the discrete
 model, so J is a quadratic form in the selected rows; the Gram matrix and the cross terms are
@@ -21,9 +23,11 @@ precomputed here.  An optional obstacle is a hard constraint: the predicted tip 
 
 from dataclasses import dataclass
 import math
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
+
+from needle_model.predictor import ModelState, Predictor
 
 from .trajectories import DesiredPath, Obstacle
 
@@ -125,8 +129,9 @@ def flip_coefficients(m: int, s0: int) -> np.ndarray:
     return -2.0 * s0 * (-1.0) ** np.arange(m)
 
 
-def superposition_basis(model: object, state: object, depth_end_m: float, speed_mps: float,
-                        candidates_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def superposition_basis(model: Predictor[Any], state: ModelState, depth_end_m: float,
+                        speed_mps: float, candidates_m: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     Build the basis of ``MechanicsModel.rotation_responses`` from one ``model.transfer`` call.
 
@@ -170,10 +175,11 @@ class Problem:
         no-rotation tracking cost [mm^2].
     """
 
-    def __init__(self, model: object, state: object, config: ProblemConfig,
-                 desired: DesiredPath, obstacle: Optional[Obstacle] = None) -> None:
+    def __init__(self, model: Predictor[Any], state: Optional[ModelState],
+                 config: ProblemConfig, desired: DesiredPath,
+                 obstacle: Optional[Obstacle] = None) -> None:
         self.model = model
-        self.state = state if state is not None else model.initial_state()
+        self.state: ModelState = state if state is not None else model.initial_state()
         self.config = config
         self.desired = desired
         self.obstacle = obstacle
