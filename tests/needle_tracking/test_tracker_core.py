@@ -5,17 +5,18 @@ import math
 import numpy as np
 import pytest
 
-from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
-from needle_tracking.tracker import (
+from needle_tracking.detection import (
+    detect_needle,
+    detection_confidence,
     disc_mask,
     fast_ssd_search,
+    global_search,
     isodata_threshold,
-    NeedleTracker,
-    STATUS_LOST,
-    STATUS_MISS,
+    roi_origin,
     susan_usan_area,
-    TrackerConfig,
 )
+from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
+from needle_tracking.tracker import NeedleTracker, STATUS_LOST, STATUS_MISS, TrackerConfig
 
 
 def _run(cfg: SyntheticConfig, n: int, seed: int = 3, init: bool = True):
@@ -82,6 +83,27 @@ def test_fast_ssd_search_recovers_a_translation(shift: tuple[int, int]) -> None:
                               np.random.default_rng(0))
     assert d == shift
     assert nssd == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize('center, origin', [((320.0, 240.0), (283, 203)),
+                                            ((3.0, 470.0), (0, 405)),
+                                            ((700.0, -9.0), (565, 0))])
+def test_roi_origin_centres_and_clamps_the_roi(center: tuple, origin: tuple) -> None:
+    assert roi_origin(center, (480, 640), 75) == origin
+
+
+def test_primitives_alone_find_the_needle_without_a_tracker() -> None:
+    img, truth = SyntheticSequence(SyntheticConfig(noise=0.6), seed=4).frame(0)
+    (gu, gv), *_ = global_search(img, 21, 4, candidates=3)
+    assert math.hypot(gu - truth[0], gv - truth[1]) < 4.0
+    det = detect_needle(img, (gu, gv), 75, disc_mask(21))
+    assert det is not None and math.hypot(det.u - truth[0], det.v - truth[1]) < 1.5
+    assert detection_confidence(det, shape=True) >= 0.6  # a needle: round, with a comet tail
+    # the tracker's steps are these primitives with its config
+    tracker = NeedleTracker(TrackerConfig())
+    assert tracker.detect(img, (gu, gv)) == det
+    assert tracker.confidence(det, 0.5) == detection_confidence(det, 0.5)
+    assert detect_needle(np.full((80, 80), 9, np.uint8), (40.0, 40.0), 75, disc_mask(21)) is None
 
 
 @pytest.mark.parametrize('noise', [0.4, 1.0])
