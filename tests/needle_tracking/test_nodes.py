@@ -128,6 +128,27 @@ def test_tracker_node_rejects_out_of_range_parameters(ros_context: object) -> No
             Parameter('pixel_size_m', value=-1.0)])
 
 
+@pytest.mark.parametrize('make, unit', [(TrackerNode, ('pixel_size_m', '[m]')),
+                                        (UsIngestNode, ('frame_rate_hz', '[Hz]'))])
+def test_node_parameters_are_read_only_with_units(ros_context: object, make: type,
+                                                   unit: tuple[str, str]) -> None:
+    node = make(context=ros_context)
+    try:
+        names = [n for n in node._parameters  # without rclpy's own
+                 if n not in ('use_sim_time', 'start_type_description_service')]
+        assert names and all(node.describe_parameter(n).read_only for n in names)
+        assert node.describe_parameter(unit[0]).description.endswith(unit[1])
+        res = node.set_parameters([Parameter(unit[0], value=1e-3)])[0]
+        assert not res.successful and 'read-only' in res.reason
+    finally:
+        node.destroy_node()
+
+
+def test_us_ingest_refuses_an_unknown_source_naming_it(ros_context: object) -> None:
+    with pytest.raises(ValueError, match="'source'"):
+        UsIngestNode(context=ros_context, parameter_overrides=[Parameter('source', value='usb')])
+
+
 def test_us_ingest_converts_encodings_keeps_stamps_and_drops_malformed(
         ros_context: object, executor: object) -> None:
     node = UsIngestNode(context=ros_context)

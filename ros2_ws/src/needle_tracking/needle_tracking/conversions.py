@@ -1,8 +1,12 @@
-"""Message <-> numpy conversion for the needle_tracking nodes (the cv_bridge role)."""
+"""
+Message <-> numpy conversion for the needle_tracking nodes (the cv_bridge role).
+
+The cutting path goes out through the shared ``needle_common.conversions.path_to_pose_array``.
+"""
 
 import array
 
-from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray, Quaternion
+from geometry_msgs.msg import Point, PointStamped
 import numpy as np
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
@@ -39,30 +43,6 @@ def mono8_to_image(img: np.ndarray, header: Header) -> Image:
     return msg
 
 
-
 def tip_to_point(x_m: float, y_m: float, z_m: float, header: Header) -> PointStamped:
     """Tip in the ``tissue`` frame as geometry_msgs/PointStamped."""
     return PointStamped(header=header, point=Point(x=float(x_m), y=float(y_m), z=float(z_m)))
-
-
-def path_to_pose_array(samples: np.ndarray, header: Header) -> PoseArray:
-    """
-    Cutting path samples to a PoseArray.
-
-    Parameters
-    ----------
-    samples : ndarray, shape (N, 2)
-        Columns depth x (m) and CP(x) (m).
-    header : std_msgs/Header
-        Frame ``tissue``.
-
-    Returns
-    -------
-    geometry_msgs/PoseArray
-        position.x = depth, position.y = CP, orientation identity.
-
-    """
-    ident = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
-    poses = [Pose(position=Point(x=float(x), y=float(y), z=0.0), orientation=ident)
-             for x, y in np.asarray(samples, dtype=float).reshape(-1, 2)]
-    return PoseArray(header=header, poses=poses)

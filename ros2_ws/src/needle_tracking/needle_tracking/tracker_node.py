@@ -9,38 +9,27 @@ lost) and, from a timer, ``tracking/cutting_path`` (PoseArray, the cubic fit sam
 takes about a millisecond per frame (scripts/bench_tracker.py), well below the frame period.
 """
 
-from typing import Optional
+from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from rcl_interfaces.msg import (
-    FloatingPointRange,
-    IntegerRange,
-    ParameterDescriptor,
-)
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Header
 
-from needle_common.conversions import all_finite, joint_positions, stamp_to_ns
+from needle_common.conversions import (
+    all_finite,
+    joint_positions,
+    path_to_pose_array,
+    stamp_to_ns,
+)
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
+from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
-from needle_tracking.conversions import (
-    image_to_mono8,
-    path_to_pose_array,
-    tip_to_point,
-)
+from needle_tracking.conversions import image_to_mono8, tip_to_point
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
 from needle_tracking.geometry import ImageGeometry, ProbeHistory
 from needle_tracking.tracker import NeedleTracker, TrackerConfig, TrackResult
-
-
-def _frange(lo: float, hi: float) -> list[FloatingPointRange]:
-    return [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
-
-
-def _irange(lo: int, hi: int) -> list[IntegerRange]:
-    return [IntegerRange(from_value=lo, to_value=hi, step=1)]
 
 
 class TrackerNode(Node):
@@ -49,52 +38,51 @@ class TrackerNode(Node):
     def __init__(self, **kwargs: object) -> None:
         super().__init__('tracker', **kwargs)
 
-        def fparam(name: str, default: float, lo: float, hi: float, desc: str) -> float:
-            return float(self.declare_parameter(name, default, ParameterDescriptor(
-                description=desc, floating_point_range=_frange(lo, hi))).value)
+        def p(name: str, default: object, description: str, lo: Optional[float] = None,
+              hi: Optional[float] = None, units: str = '') -> Any:
+            # the tracker, geometry and path are built once here: no parameter applies at
+            # run time, so all are read-only
+            return declare(self, name, default, description, lo=lo, hi=hi, units=units,
+                           read_only=True)
 
-        def iparam(name: str, default: int, lo: int, hi: int, desc: str) -> int:
-            return int(self.declare_parameter(name, default, ParameterDescriptor(
-                description=desc, integer_range=_irange(lo, hi))).value)
-
-        roi_u = fparam('roi_u', -1.0, -1.0, 8192.0,
-                       'initial needle column (px); negative = automatic first-frame search')
-        roi_v = fparam('roi_v', -1.0, -1.0, 8192.0,
-                       'initial needle row (px); negative = automatic first-frame search')
+        roi_u = p('roi_u', -1.0, 'initial needle column; negative = automatic first-frame '
+                  'search', -1.0, 8192.0, 'px')
+        roi_v = p('roi_v', -1.0, 'initial needle row; negative = automatic first-frame search',
+                  -1.0, 8192.0, 'px')
         self._config = TrackerConfig(
-            roi_size=iparam('roi_size', 75, 25, 1001, 'ROI side (px)'),
-            mask_diameter_px=iparam('mask_diameter_px', 21, 5, 101,
-                                    'SUSAN circular mask diameter (px), the needle diameter'),
-            median_ksize=iparam('median_ksize', 5, 1, 15, 'median filter aperture (odd)'),
-            min_confidence=fparam('min_confidence', 0.2, 0.0, 1.0,
-                                  'frames below this confidence are misses'),
-            reacquire_confidence=fparam('reacquire_confidence', 0.4, 0.0, 1.0,
-                                        'confidence needed to resume a lost track'),
-            lost_after=iparam('lost_after', 3, 1, 1000, 'consecutive misses that lose the track'),
-            max_jump_px=fparam('max_jump_px', 12.0, 0.5, 500.0,
-                               'largest plausible centroid motion (px per frame)'),
-            blank_std=fparam('blank_std', 2.0, 0.0, 254.0,
-                             'gray-level std below which a ROI or frame is blank'),
-            validate_after=iparam('validate_after', 10, 0, 10000,
-                                  'frames unlike a needle before a track check (0 = off)'),
-            reacquire_tail=bool(self.declare_parameter('reacquire_tail', True,
-                                ParameterDescriptor(
-                description='re-acquire only blobs with a comet tail below them')).value),
-            seed=iparam('seed', 0, 0, 2**31 - 1, 'seed of the fast SSD search'),
+            roi_size=p('roi_size', 75, 'ROI side', 25, 1001, 'px'),
+            mask_diameter_px=p('mask_diameter_px', 21,
+                               'SUSAN circular mask diameter, the needle diameter', 5, 101, 'px'),
+            median_ksize=p('median_ksize', 5, 'median filter aperture (odd)', 1, 15, 'px'),
+            min_confidence=p('min_confidence', 0.2, 'frames below this confidence are misses',
+                             0.0, 1.0),
+            reacquire_confidence=p('reacquire_confidence', 0.4,
+                                   'confidence needed to resume a lost track', 0.0, 1.0),
+            lost_after=p('lost_after', 3, 'consecutive misses that lose the track', 1, 1000,
+                         'frames'),
+            max_jump_px=p('max_jump_px', 12.0, 'largest plausible centroid motion', 0.5, 500.0,
+                          'px per frame'),
+            blank_std=p('blank_std', 2.0, 'gray-level std below which a ROI or frame is blank',
+                        0.0, 254.0, 'gray levels'),
+            validate_after=p('validate_after', 10,
+                             'frames unlike a needle before a track check (0 = off)', 0, 10000,
+                             'frames'),
+            reacquire_tail=p('reacquire_tail', True,
+                             're-acquire only blobs with a comet tail below them'),
+            seed=p('seed', 0, 'seed of the fast SSD search', 0, 2**31 - 1),
         )
         self._geometry = ImageGeometry(
-            pixel_size_m=fparam('pixel_size_m', 6.3e-5, 1e-7, 1e-2, 'pixel size (m)'),
-            origin_u=fparam('origin_u', 320.0, -1e5, 1e5, 'column of y = 0 (px)'),
-            origin_v=fparam('origin_v', 240.0, -1e5, 1e5, 'row of z = 0 (px)'),
+            pixel_size_m=p('pixel_size_m', 6.3e-5, 'pixel size', 1e-7, 1e-2, 'm'),
+            origin_u=p('origin_u', 320.0, 'column of y = 0', -1e5, 1e5, 'px'),
+            origin_v=p('origin_v', 240.0, 'row of z = 0', -1e5, 1e5, 'px'),
         )
         self._path_config = CuttingPathConfig(
-            degree=iparam('path_degree', 3, 1, 5, 'cutting path polynomial degree'),
-            sample_step_m=fparam('path_step_m', 1e-3, 1e-5, 0.1,
-                                 'spacing of the published path samples (m)'),
+            degree=p('path_degree', 3, 'cutting path polynomial degree', 1, 5),
+            sample_step_m=p('path_step_m', 1e-3, 'spacing of the published path samples',
+                            1e-5, 0.1, 'm'),
         )
-        path_rate = fparam('path_rate_hz', 5.0, 0.1, 100.0, 'cutting path publishing rate (Hz)')
-        self._frame_id = str(self.declare_parameter(
-            'frame_id', 'tissue', ParameterDescriptor(description='frame of the outputs')).value)
+        path_rate = p('path_rate_hz', 5.0, 'cutting path publishing rate', 0.1, 100.0, 'Hz')
+        self._frame_id = p('frame_id', 'tissue', 'frame of the outputs')
         init = (roi_u, roi_v) if roi_u >= 0.0 and roi_v >= 0.0 else None
 
         self._tracker = NeedleTracker(self._config, init_uv=init)
@@ -186,8 +174,8 @@ class TrackerNode(Node):
         samples = self._path.sample(depth)
         if samples.shape[0] == 0:
             return
-        header = Header(stamp=self._last_stamp, frame_id=self._frame_id)
-        self._path_pub.publish(path_to_pose_array(samples, header))
+        self._path_pub.publish(path_to_pose_array(samples[:, 0], samples[:, 1], self._frame_id,
+                                                  self._last_stamp))
 
 
 def main(args: Optional[list[str]] = None) -> None:

@@ -15,13 +15,13 @@ tracker's ``pixel_size_m`` must be set to the same value.
 
 from typing import Optional
 
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
+from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS
 from needle_tracking.conversions import image_to_mono8, mono8_to_image
 from needle_tracking.frames import FileSource, FileSourceConfig
@@ -32,23 +32,20 @@ class UsIngestNode(Node):
 
     def __init__(self, **kwargs: object) -> None:
         super().__init__('us_ingest', **kwargs)
-        self._source = str(self.declare_parameter('source', 'topic', ParameterDescriptor(
-            description="'topic' (us/image_raw) or 'file' (video or folder of images)")).value)
-        path = str(self.declare_parameter('path', '', ParameterDescriptor(
-            description='video file or image folder when source is file')).value)
-        rate = float(self.declare_parameter('frame_rate_hz', 30.0, ParameterDescriptor(
-            description='frame rate of a file source (Hz)',
-            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=1000.0)])).value)
-        loop = bool(self.declare_parameter('loop', False, ParameterDescriptor(
-            description='restart a file source at its end')).value)
-        self.pixel_size_m = float(self.declare_parameter('pixel_size_m', 6.3e-5,
-                                  ParameterDescriptor(
-            description='pixel size of the source (m); set the tracker to the same',
-            floating_point_range=[FloatingPointRange(from_value=1e-7, to_value=1e-2)])).value)
-        self._frame_id = str(self.declare_parameter('frame_id', 'us_probe', ParameterDescriptor(
-            description='frame_id of file-source frames')).value)
-        if self._source not in ('topic', 'file'):
-            raise ValueError(f"parameter source must be 'topic' or 'file', got {self._source!r}")
+        # the source is opened once here: no parameter applies at run time, all are read-only
+        self._source = declare(self, 'source', 'topic',
+                               "'topic' (us/image_raw) or 'file' (video or folder of images)",
+                               choices=('topic', 'file'), read_only=True)
+        path = declare(self, 'path', '', 'video file or image folder when source is file',
+                       read_only=True)
+        rate = declare(self, 'frame_rate_hz', 30.0, 'frame rate of a file source', lo=0.1,
+                       hi=1000.0, units='Hz', read_only=True)
+        loop = declare(self, 'loop', False, 'restart a file source at its end', read_only=True)
+        self.pixel_size_m = declare(self, 'pixel_size_m', 6.3e-5,
+                                    'pixel size of the source; set the tracker to the same',
+                                    lo=1e-7, hi=1e-2, units='m', read_only=True)
+        self._frame_id = declare(self, 'frame_id', 'us_probe', 'frame_id of file-source frames',
+                                 read_only=True)
         self._rejector = InputRejector(self)
         self._raw_stamps = StampGuard(self, 'us/image_raw', self._rejector)
         self._pub_guard = PublisherGuard(self, self._rejector)
