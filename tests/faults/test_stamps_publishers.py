@@ -17,7 +17,6 @@ from geometry_msgs.msg import PointStamped
 from helpers import spin_until, wait_for_subscribers
 import pytest
 from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Float64MultiArray
 
 from needle_common.conversions import ns_to_stamp
 from needle_common.guards import InputRejector, StampGuard
@@ -115,43 +114,46 @@ def test_stamp_guard_follows_a_restarted_source(ros_context: object) -> None:
     node.destroy_node()
 
 
-@pytest.mark.parametrize('kind', ['tracker', 'nmpc', 'robot_driver', 'us_sim'])
-def test_second_publisher_reported_and_counted(kind: str, ros_context: object,
-                                               executor: object) -> None:
+@pytest.mark.parametrize('kind', ['tracker', 'predictor', 'us_sim', 'plant', 'us_ingest'])
+def test_second_publisher_makes_the_input_untrusted_until_it_leaves(
+        kind: str, ros_context: object, executor: object) -> None:
+    """A second matched publisher: the input's messages are refused (any content), at once."""
     import rclpy
 
     node = make_node(kind, ros_context)
     executor.add_node(node)
-    topic = {'tracker': 'us/image', 'nmpc': 'tracking/tip', 'robot_driver': 'mpc/command',
-             'us_sim': 'robot/joint_states'}[kind]
-    cls = {'us/image': Image, 'tracking/tip': PointStamped, 'mpc/command': Float64MultiArray,
+    topic = {'tracker': 'us/image', 'predictor': 'tracking/tip', 'us_sim': 'robot/joint_states',
+             'plant': 'robot/joint_states', 'us_ingest': 'us/image_raw'}[kind]
+    cls = {'us/image': Image, 'us/image_raw': Image, 'tracking/tip': PointStamped,
            'robot/joint_states': JointState}[topic]
     probes = [rclpy.create_node(f'second_pub_{kind}_{i}', context=ros_context)
               for i in range(2)]
     for p in probes:
         executor.add_node(p)
-    pubs = [p.create_publisher(cls, topic, STATE_QOS) for p in probes]
     reasons = record_reasons(node)
-    assert all(wait_for_subscribers(executor, p) for p in pubs)
-    assert spin_until(executor, lambda: any(
-        t.endswith(topic) and '2 publishers, expected at most 1' in r for t, r in reasons),
-        timeout=10.0), reasons
-    assert rejector_of(node).total >= 1
-    if kind == 'robot_driver':
-        # policy: plans from an ambiguous mpc/command are refused (the watchdog then halts)
-        n_plans = len(node.sim.pending_flips)
-        pubs[0].publish(Float64MultiArray(data=[0.05]))
-        assert spin_until(executor, lambda: any('refused' in r for _, r in reasons),
-                          timeout=10.0), reasons
-        assert len(node.sim.pending_flips) == n_plans
-        probes[1].destroy_publisher(pubs[1])
-        assert spin_until(executor, lambda: not node._pub_guard.extra('mpc/command'),
-                          timeout=10.0)
 
-        def accepted() -> bool:
-            pubs[0].publish(Float64MultiArray(data=[0.05]))
-            return node.sim.pending_flips == (0.05,)
-        assert spin_until(executor, accepted, timeout=10.0)
+    def untrusted_refusals() -> int:
+        return sum(1 for t, r in reasons if t.endswith(topic) and 'publishers matched' in r)
+
+    first = probes[0].create_publisher(cls, topic, STATE_QOS)
+    assert wait_for_subscribers(executor, first)
+    second = probes[1].create_publisher(cls, topic, STATE_QOS)
+    assert wait_for_subscribers(executor, second)
+
+    def refused_once() -> bool:
+        first.publish(cls())
+        return untrusted_refusals() >= 1
+    assert spin_until(executor, refused_once, timeout=10.0), reasons
+    assert any('refused: 2 publishers matched' in r and f'second_pub_{kind}_1' in r
+               for _, r in reasons), reasons
+    probes[1].destroy_publisher(second)
+    assert spin_until(executor, lambda: node._sources.trusted(topic), timeout=10.0)
+    n = untrusted_refusals()
+    total = rejector_of(node).total
+    first.publish(cls())  # admitted again (then checked for content like any message)
+    assert spin_until(executor, lambda: rejector_of(node).total > total or
+                      node._sources._streams[topic].accepted > 0, timeout=10.0)
+    assert untrusted_refusals() == n
 
 
 def test_rejection_log_is_rate_limited_per_kind_of_reason(ros_context: object) -> None:

@@ -189,7 +189,9 @@ class SourceGuard:
     so a short-lived foreign publisher is refused even before its matched event is handled).
 
     States per topic: ``trusted``; ``no publisher``; ``ambiguous`` (more than one matched:
-    refused until only one is left; its identity is checked again then); ``changed`` (the single
+    refused until only one is left; its identity is checked again then; the matched count is
+    also read from the middleware with every message, so the state never lags behind a matched
+    event the executor has not handled yet); ``changed`` (the single
     publisher is not the trusted one: with ``require_release`` refused until ``release``, else
     logged and trusted).  ``on_change(topic, state, reason)`` is called on every change of
     state, so a driver can halt at once.  Refusals go through the node's ``InputRejector``.
@@ -256,6 +258,7 @@ class SourceGuard:
             else:
                 old = stream.trusted[0]
                 stream.trusted = ident
+                stream.last_seq = None  # the new writer counts from 1
                 self._set(stream, TRUSTED, f'publisher changed from {old} to {ident[0]}; '
                           'trusting the new one')
 
@@ -276,11 +279,24 @@ class SourceGuard:
     def admit(self, topic: str, info: Any) -> bool:
         """True for a message of the trusted stream; refuses (with the reason) otherwise."""
         stream = self._streams[topic]
+        # the matched count from the middleware, now: a message can be taken before the
+        # matched event that announced its publisher has been handled by the executor
+        count = stream.sub.get_publisher_count()
+        if count != stream.matched:
+            stream.matched = count
+            self.refresh(topic)
         if stream.state != TRUSTED:
             return self._rejector.reject(topic, f'refused: {stream.reason}')
         seq = info.get('publication_sequence_number') if isinstance(info, dict) else None
         if seq is not None and seq > 0:
             last = stream.last_seq
+            if last is not None and seq <= last:
+                # a publisher that left and another that came between two messages leave the
+                # matched count at 1: the graph tells whether the writer changed
+                self.refresh(topic)
+                if stream.state != TRUSTED:
+                    return self._rejector.reject(topic, f'refused: {stream.reason}')
+                last = stream.last_seq
             if last is not None and seq <= last:
                 return self._rejector.reject(
                     topic, f'refused: publication sequence number {seq} after {last} '

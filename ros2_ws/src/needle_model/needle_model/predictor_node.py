@@ -24,7 +24,7 @@ from needle_common.conversions import (
     plan_from_array,
     pose_array_to_path,
 )
-from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
@@ -64,21 +64,18 @@ class PredictorNode(Node):
         self.rejects = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejects)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejects)
-        self._pub_guard = PublisherGuard(self, self.rejects)
+        self._sources = SourceGuard(self, self.rejects)
+        self._clock_monitor = ClockMonitor(self)
         self._tip: Optional[tuple[float, float]] = None
         self._path: Optional[tuple] = None
         self._joints: Optional[dict] = None
         self._plan: list[float] = []
         self.last_prediction = None
-        for sub in (
-                self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS),
-                self.create_subscription(PoseArray, 'tracking/cutting_path', self._on_path,
-                                         STATE_QOS),
-                self.create_subscription(JointState, 'robot/joint_states', self._on_joints,
-                                         STATE_QOS),
-                self.create_subscription(Float64MultiArray, 'mpc/command', self._on_plan,
-                                         STATE_QOS)):
-            self._pub_guard.watch(sub)
+        # one identified publisher per input: a second one makes the input untrusted (refused)
+        self._sources.subscribe(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
+        self._sources.subscribe(PoseArray, 'tracking/cutting_path', self._on_path, STATE_QOS)
+        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        self._sources.subscribe(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
         self._pub = self.create_publisher(PoseArray, 'model/prediction', LATCHED_QOS)
         self._timer = self.create_timer(1.0 / self._rate_hz, self.step)
 

@@ -14,7 +14,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from needle_common.conversions import joint_positions, ns_to_stamp, stamp_to_ns
-from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
@@ -46,15 +46,15 @@ class PlantNode(Node):
         self._rejector = InputRejector(self)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self._rejector,
                                         max_future_s=MAX_FUTURE_NS * 1e-9)
-        self._pub_guard = PublisherGuard(self, self._rejector)
+        self._sources = SourceGuard(self, self._rejector)
+        self._clock_monitor = ClockMonitor(self)
         self._queue: deque[tuple[int, float, float]] = deque(maxlen=10000)
         self._last_ns: Optional[int] = None
         self._last_shape_ns: Optional[int] = None
         self._rotation = 0.0
         self._tip_pub = self.create_publisher(PointStamped, 'sim/tip_truth', SENSOR_QOS)
         self._shape_pub = self.create_publisher(PoseArray, 'sim/needle_shape', STATE_QOS)
-        self._pub_guard.watch(self.create_subscription(
-            JointState, 'robot/joint_states', self._on_joints, STATE_QOS))
+        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.create_timer(1.0 / rate, self._on_timer)
         f = self._plant.factors
         self.get_logger().info(

@@ -14,7 +14,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 
 from needle_common.conversions import joint_positions
-from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
@@ -81,17 +81,16 @@ class UsSimNode(Node):
         self._sim = UltrasoundSim(cfg, seed=seed)
         self._rejector = InputRejector(self)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self._rejector)
-        self._pub_guard = PublisherGuard(self, self._rejector)
+        self._sources = SourceGuard(self, self._rejector)
+        self._clock_monitor = ClockMonitor(self)
         self._shape = None
         self._probe_x: Optional[float] = None
         self._t0_ns: Optional[int] = None
         self.frames_published = 0
         self._img_pub = self.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
         self._truth_pub = self.create_publisher(PointStamped, 'sim/us_truth', SENSOR_QOS)
-        self._pub_guard.watch(
-            self.create_subscription(PoseArray, 'sim/needle_shape', self._on_shape, STATE_QOS))
-        self._pub_guard.watch(self.create_subscription(
-            JointState, 'robot/joint_states', self._on_joints, STATE_QOS))
+        self._sources.subscribe(PoseArray, 'sim/needle_shape', self._on_shape, STATE_QOS)
+        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.create_timer(1.0 / rate, self._on_timer)
 
     @property

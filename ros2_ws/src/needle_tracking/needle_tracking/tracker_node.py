@@ -22,7 +22,7 @@ from needle_common.conversions import (
     path_to_pose_array,
     stamp_to_ns,
 )
-from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
@@ -91,7 +91,8 @@ class TrackerNode(Node):
         self._rejector = InputRejector(self)
         self._image_stamps = StampGuard(self, 'us/image', self._rejector)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self._rejector)
-        self._pub_guard = PublisherGuard(self, self._rejector)
+        self._sources = SourceGuard(self, self._rejector)
+        self._clock_monitor = ClockMonitor(self)
         self._path_dirty = False
         self._last_stamp = None
         self.frames = 0
@@ -101,10 +102,8 @@ class TrackerNode(Node):
 
         self._tip_pub = self.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
         self._path_pub = self.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
-        self._pub_guard.watch(
-            self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS))
-        self._pub_guard.watch(self.create_subscription(
-            JointState, 'robot/joint_states', self._on_joints, STATE_QOS))
+        self._sources.subscribe(Image, 'us/image', self._on_image, SENSOR_QOS)
+        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.create_timer(1.0 / path_rate, self._publish_path)
         self.get_logger().info(
             f'tracker: ROI {self._config.roi_size} px at '

@@ -19,7 +19,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS
@@ -48,13 +48,13 @@ class UsIngestNode(Node):
                                  read_only=True)
         self._rejector = InputRejector(self)
         self._raw_stamps = StampGuard(self, 'us/image_raw', self._rejector)
-        self._pub_guard = PublisherGuard(self, self._rejector)
+        self._sources = SourceGuard(self, self._rejector)
+        self._clock_monitor = ClockMonitor(self)
         self.published = 0
         self._pub = self.create_publisher(Image, 'us/image', SENSOR_QOS)
         self._file: Optional[FileSource] = None
         if self._source == 'topic':
-            self._pub_guard.watch(
-                self.create_subscription(Image, 'us/image_raw', self._on_raw, SENSOR_QOS))
+            self._sources.subscribe(Image, 'us/image_raw', self._on_raw, SENSOR_QOS)
         else:
             self._file = FileSource(FileSourceConfig(path=path, loop=loop))
             self._timer = self.create_timer(1.0 / rate, self._on_file_timer)
