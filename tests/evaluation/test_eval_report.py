@@ -51,7 +51,7 @@ def write_bag(path, flip_depth=0.02):
     """A 40 mm run at 2 mm/s: truth, tracked tip, joints with one flip, plans, frames."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from needle_bringup.bag import type_definition
+    from needle_common.bag import type_definition
 
     topics = {'/sim/tip_truth': 'geometry_msgs/msg/PointStamped',
               '/tracking/tip': 'geometry_msgs/msg/PointStamped',

@@ -30,8 +30,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 import yaml
 
-from needle_bringup.bag import BagReader
 from needle_bringup.scenarios import scenario_path
+from needle_common.bag import BagReader
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -124,12 +124,30 @@ def test_cli_missing_bag(tmp_path: Path) -> None:
     _assert_clean_error(_cli('track', str(tmp_path / 'none')), 'does not exist')
 
 
-def test_cli_truncated_and_corrupt_bags(tmp_path: Path, frames: list) -> None:
+def test_cli_reads_truncated_and_unfinished_bags_like_replay(tmp_path: Path,
+                                                             frames: list) -> None:
+    """A bag cut mid-file, or without metadata.yaml (a SIGKILLed recorder), is recovered."""
     bag = tmp_path / 'trunc'
     _write_bag(bag, StoragePlugin.MCAP, frames[:6], extra=False)
     mcap = next(bag.glob('*.mcap'))
-    mcap.write_bytes(mcap.read_bytes()[:mcap.stat().st_size // 2])
-    _assert_clean_error(_cli('track', str(bag), '--roi', '1', '1'), 'bag')
+    whole = mcap.read_bytes()
+    # unfinished: no metadata.yaml (the recorder never closed the bag); the file is complete
+    (bag / 'metadata.yaml').unlink()
+    proc = _cli('track', str(bag), '--roi', '1', '1')
+    assert proc.returncode == 0, proc.stderr
+    assert 'metadata.yaml missing' in proc.stderr
+    assert len(list(csv.DictReader(io.StringIO(proc.stdout)))) == 6
+    # truncated: the second half of the file is gone; the frames before the cut are tracked
+    mcap.write_bytes(whole[:len(whole) // 2])
+    proc = _cli('track', str(bag), '--roi', '1', '1')
+    assert proc.returncode == 0, proc.stderr
+    assert 'Traceback' not in proc.stderr
+    assert 'bag truncated: recovered' in proc.stderr
+    rows = list(csv.DictReader(io.StringIO(proc.stdout)))
+    assert 1 <= len(rows) < 6
+
+
+def test_cli_junk_file_is_a_clean_error(tmp_path: Path) -> None:
     junk = tmp_path / 'junk.mcap'
     junk.write_bytes(b'not a bag at all' * 10)
     _assert_clean_error(_cli('track', str(junk)), 'cannot open bag')

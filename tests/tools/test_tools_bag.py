@@ -15,8 +15,8 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, JointState
 
-from needle_bringup.bag import BagReader, recover_bag, resolve_msg_class
 from needle_bringup.recorder import Recorder
+from needle_common.bag import BagReader, recover_bag, resolve_msg_class
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -44,7 +44,7 @@ def _write_rosbags_bag(path: Path, n_images: int = 12, n_tips: int = 10,
     """Write a bag with the rosbags Writer (no ROS graph); return (topic, t, data) in order."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from needle_bringup.bag import type_definition
+    from needle_common.bag import type_definition
 
     written = []
     writer = Writer(path, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -255,8 +255,8 @@ def test_latency_figures_from_bag(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from std_msgs.msg import Float64, Float64MultiArray
 
-    from needle_bringup.bag import type_definition
     from needle_bringup.latency import bag_latencies
+    from needle_common.bag import type_definition
 
     bag = tmp_path / 'bag'
     writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -304,8 +304,8 @@ def test_latency_in_sim_time_maps_stamps_through_clock(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosgraph_msgs.msg import Clock
 
-    from needle_bringup.bag import type_definition
     from needle_bringup.latency import bag_latencies
+    from needle_common.bag import type_definition
 
     bag = tmp_path / 'bag'
     writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)

@@ -18,9 +18,9 @@ import time
 
 import pytest
 
-from needle_bringup.bag import BagReader
 from needle_bringup.launcher import apply_overrides, load_scenario, Progress
 from needle_bringup.scenarios import scenario_path
+from needle_common.bag import BagReader
 
 ROOT = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent

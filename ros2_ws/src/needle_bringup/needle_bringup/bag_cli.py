@@ -11,9 +11,37 @@ import argparse
 import sys
 from typing import Optional
 
-from needle_bringup.bag import info_main, recover_main
 from needle_bringup.recorder import bench_main, record_main
 from needle_bringup.rosargs import split_ros_args
+from needle_common.bag import BagError, BagReader, recover_bag, resolve_msg_class
+
+
+def info_main(args: argparse.Namespace) -> int:
+    try:
+        reader = BagReader(args.bag)
+    except BagError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    info = reader.info
+    if info.note:
+        print(info.note)
+    span = (info.end_ns - info.start_ns) * 1e-9
+    print(f'{info.path}: {info.message_count} messages, {span:.3f} s')
+    for topic, t in sorted(info.topics.items()):
+        known = '' if resolve_msg_class(t.msgtype) else '  (type unknown here)'
+        print(f'  {topic:32s} {t.msgtype:36s} {t.count:7d}{known}')
+    return 0
+
+
+def recover_main(args: argparse.Namespace) -> int:
+    try:
+        info = recover_bag(args.bag, args.out)
+    except BagError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    print(info.note or 'bag was complete')
+    print(f'wrote {info.message_count} messages to {args.out}')
+    return 0
 
 
 def main(argv: Optional[list[str]] = None) -> int:

@@ -24,9 +24,9 @@ import threading
 import time
 from typing import Any, Callable, Optional
 
-from needle_bringup.bag import resolve_msg_class
 from needle_bringup.recorder import adaptive_qos
 from needle_bringup.rosargs import split_ros_args
+from needle_common.bag import resolve_msg_class
 
 
 def _is_msg(value: Any) -> bool:

@@ -37,7 +37,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from needle_bringup.bag import BagError, BagReader
+from needle_common.bag import BagError, BagReader
 
 
 def percentiles(values_s: Sequence[float]) -> Optional[dict[str, float]]:

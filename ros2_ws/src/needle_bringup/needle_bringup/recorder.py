@@ -24,7 +24,7 @@ import threading
 import time
 from typing import Any, Optional, Sequence
 
-from needle_bringup.bag import resolve_msg_class, type_definition
+from needle_common.bag import resolve_msg_class, type_definition
 from needle_common.contract import CONTRACT_TOPICS
 
 

@@ -22,8 +22,8 @@ import threading
 import time
 from typing import Any, Optional, Sequence
 
-from needle_bringup.bag import BagError, BagReader, resolve_msg_class
 from needle_bringup.rosargs import split_ros_args
+from needle_common.bag import BagError, BagReader, resolve_msg_class
 
 
 def _abs(topic: str) -> str:

@@ -31,7 +31,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from needle_bringup.bag import BagReader, resolve_msg_class
+from needle_common.bag import BagReader, resolve_msg_class
 
 PIXEL_M = 6.3e-5
 U0, V0 = 320.0, 240.0

@@ -454,7 +454,7 @@ def write_bag(result: SimResult, bag_dir: Path, scenario_file: Optional[Path] = 
     from std_msgs.msg import Float64MultiArray
     import yaml
 
-    from needle_bringup.bag import type_definition
+    from needle_common.bag import type_definition
 
     def stamp(msg: object, t: float, frame: str) -> object:
         msg.header.stamp.sec = int(t)

@@ -1,11 +1,12 @@
 """
 Command line: ``python -m needle_tracking track BAG --topic /us/image --roi U V``.
 
-Reads a rosbag2 bag (MCAP or sqlite3) of ``sensor_msgs/Image`` frames with rosbags' AnyReader,
-runs the Algorithm 5.1 tracker (ROS-free, no rclpy needed) and writes CSV to stdout:
-``stamp_ns,u_px,v_px,confidence,status,reason``, one row per frame; u/v are empty and the
-confidence 0 where the track is lost.  A missing, truncated or corrupt bag, or a missing topic
-or one of another type, is reported on stderr with exit code 2.
+Reads a rosbag2 bag (MCAP or sqlite3) of ``sensor_msgs/Image`` frames through
+``needle_common.bag.BagReader`` (the reader of replay: a truncated or unfinished MCAP bag is read
+up to its last complete record, said on stderr), runs the Algorithm 5.1 tracker (ROS-free) and
+writes CSV to stdout: ``stamp_ns,u_px,v_px,confidence,status,reason``, one row per frame; u/v
+are empty and the confidence 0 where the track is lost.  A missing or unreadable bag, a corrupt
+message, or a missing topic or one of another type, is reported on stderr with exit code 2.
 """
 
 import argparse
@@ -31,64 +32,58 @@ def _norm_topic(topic: str) -> str:
     return '/' + topic.lstrip('/')
 
 
-def iter_bag_images(bag: str, topic: str) -> Iterator[tuple[int, object]]:
+def iter_bag_images(bag: str, topic: str, err: Optional[TextIO] = None
+                    ) -> Iterator[tuple[int, object]]:
     """
     Open a rosbag2 bag and return an iterator of (stamp_ns, Image) of ``topic``.
 
-    The bag and topic are checked before this returns; messages come in log-time order.
-    ``stamp_ns`` is the header stamp (acquisition), or the bag's log time when it is zero.
+    The bag is read by ``needle_common.bag.BagReader``, the reader of replay and the other
+    tools: a complete bag through rosbags' AnyReader, a truncated or unfinished MCAP bag (no
+    footer, no metadata.yaml, e.g. a SIGKILLed recorder) up to its last complete record, with
+    a note on ``err`` saying what was recovered.  The bag and topic are checked before this
+    returns; messages come in log-time order.  ``stamp_ns`` is the header stamp
+    (acquisition), or the bag's log time when it is zero.
 
     Raises
     ------
     CliError
         For a missing or unreadable bag, a missing topic or a topic of another type (at
-        once), or a truncated or corrupt message stream (while iterating).
+        once), or a corrupt message (while iterating).
 
     """
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import get_typestore, Stores
+    from needle_common.bag import BagError, BagReader, jazzy_typestore
 
     path = Path(bag)
     if not path.exists():
         raise CliError(f'bag {bag!r} does not exist')
     want = _norm_topic(topic)
     try:
-        reader = AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY))
-        reader.open()
-    except Exception as exc:  # rosbags raises many types for broken bags
+        reader = BagReader(path)
+    except (BagError, Exception) as exc:  # noqa: BLE001 - many error types for broken bags
         raise CliError(f'cannot open bag {bag!r}: {type(exc).__name__}: {exc}') from exc
-    conns = [c for c in reader.connections if _norm_topic(c.topic) == want]
-    problem = None
-    if not conns:
-        have = ', '.join(sorted(f'{c.topic} ({c.msgtype})' for c in reader.connections))
-        problem = f'topic {want} not in bag {bag!r} (topics: {have or "none"})'
-    elif any(c.msgtype != IMAGE_TYPE for c in conns):
-        problem = f'topic {want} has type {conns[0].msgtype}, expected {IMAGE_TYPE}'
-    if problem is not None:
-        _close(reader)
-        raise CliError(problem)
-    return _messages(reader, conns, bag)
+    if reader.info.note and err is not None:
+        print(f'note: {reader.info.note}', file=err)
+    topics = {_norm_topic(name): (name, info) for name, info in reader.info.topics.items()}
+    if want not in topics:
+        have = ', '.join(sorted(f'{n} ({i.msgtype})' for n, i in reader.info.topics.items()))
+        raise CliError(f'topic {want} not in bag {bag!r} (topics: {have or "none"})')
+    name, info = topics[want]
+    if info.msgtype != IMAGE_TYPE:
+        raise CliError(f'topic {want} has type {info.msgtype}, expected {IMAGE_TYPE}')
+    return _messages(reader, name, jazzy_typestore(), bag)
 
 
-def _close(reader: object) -> None:
+def _messages(reader: object, topic: str, typestore: object, bag: str
+              ) -> Iterator[tuple[int, object]]:
     try:
-        reader.close()
-    except Exception:  # noqa: BLE001 - closing a broken bag must not mask the first error
-        pass
-
-
-def _messages(reader: object, conns: list, bag: str) -> Iterator[tuple[int, object]]:
-    try:
-        for conn, log_ns, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
+        for m in reader.messages([topic]):
+            msg = typestore.deserialize_cdr(m.data, m.msgtype)
             stamp = msg.header.stamp
             ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-            yield (ns if ns > 0 else int(log_ns)), msg
+            yield (ns if ns > 0 else int(m.log_time_ns)), msg
     except Exception as exc:
         raise CliError(f'bag {bag!r} is truncated or corrupt: '
                        f'{type(exc).__name__}: {exc}') from exc
-    finally:
-        _close(reader)
 
 
 def _fmt(x: float) -> str:
@@ -98,7 +93,7 @@ def _fmt(x: float) -> str:
 def track_bag(bag: str, topic: str, roi: Optional[tuple[float, float]], config: TrackerConfig,
               out: TextIO, err: TextIO) -> int:
     """Track every frame of ``topic`` in ``bag``; CSV rows to ``out``. Returns the row count."""
-    frames = iter_bag_images(bag, topic)
+    frames = iter_bag_images(bag, topic, err)
     tracker = NeedleTracker(config, init_uv=roi)
     writer = csv.writer(out, lineterminator='\n')
     writer.writerow(COLUMNS)

@@ -6,19 +6,18 @@ Bags: message type discovery, a reader for complete and truncated MCAP bags, and
   missing metadata.yaml) record by record up to the last complete record, saying so.
 - ``recover_bag``: rewrites a truncated bag into a complete one.
 
-Command line: ``needle_bag info BAG``, ``needle_bag recover BAG OUT_BAG_DIR`` (``bag_cli``).
+Shared by the tools (needle_bringup: ``needle_bag info``, replay, latency, report) and the
+tracking CLI (``python -m needle_tracking track``), so every reader recovers the same way.
 """
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass, field
 import importlib
 from io import BytesIO
 import os
 from pathlib import Path
 import struct
-import sys
 from typing import Any, Iterator, Optional, Sequence
 
 # ----------------------------------------------------------------------------------------------
@@ -359,30 +358,3 @@ def recover_bag(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Bag
     writer.close()
     return reader.info
 
-
-def info_main(args: argparse.Namespace) -> int:
-    try:
-        reader = BagReader(args.bag)
-    except BagError as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    info = reader.info
-    if info.note:
-        print(info.note)
-    span = (info.end_ns - info.start_ns) * 1e-9
-    print(f'{info.path}: {info.message_count} messages, {span:.3f} s')
-    for topic, t in sorted(info.topics.items()):
-        known = '' if resolve_msg_class(t.msgtype) else '  (type unknown here)'
-        print(f'  {topic:32s} {t.msgtype:36s} {t.count:7d}{known}')
-    return 0
-
-
-def recover_main(args: argparse.Namespace) -> int:
-    try:
-        info = recover_bag(args.bag, args.out)
-    except BagError as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    print(info.note or 'bag was complete')
-    print(f'wrote {info.message_count} messages to {args.out}')
-    return 0
