@@ -84,7 +84,7 @@ def test_messages_are_taken_while_a_solve_runs(ros_context, executor):
         js_pub.publish(JointState(name=['insertion', 'rotation', 'probe'],
                                   position=[0.02, 0.0, 0.019]))
         # the executor takes the joint state while the solver thread is still inside solve()
-        assert spin_until(executor, lambda: node._depth == 0.02)
+        assert spin_until(executor, lambda: node.inputs.depth_m == 0.02)
         assert node.solve_count == n and not gated.gate.is_set()
     finally:
         gated.gate.set()

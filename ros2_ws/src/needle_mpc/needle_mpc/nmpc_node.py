@@ -9,7 +9,10 @@ whole core, falling behind them, beside a graph run; docs/needle_mpc.md), and th
 thread publishes
 ``mpc/command`` (Float64MultiArray of planned flip depths, every solve, also as a heartbeat)
 and ``mpc/solve_time`` (Float64: that decision's computation time, wall-clock seconds).
-The first solve runs before the insertion starts (no joint state yet, or depth 0).
+The first solve runs before the insertion starts (no joint state yet, or depth 0).  What the
+callbacks store and the measurement each solve uses are ``needle_mpc.inputs.ControllerInputs``
+(the assembly the in-process harness uses too).  Every parameter is read once at start
+(read-only).
 """
 
 import math
@@ -17,7 +20,6 @@ import threading
 from typing import Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
@@ -25,52 +27,62 @@ from std_msgs.msg import Float64, Float64MultiArray
 from needle_common.conversions import joint_positions
 from needle_common.guards import InputRejector, PublisherGuard, StampGuard
 from needle_common.node import run_node
-from needle_common.parameters import float_range as _f
-from needle_common.parameters import int_range as _i
+from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
-from needle_model.bevel import bevel_sign
 
-from .controller import ControllerConfig, make_model, Measurement, NmpcController, scenario
+from .controller import ControllerConfig, make_model, MODELS, NmpcController, scenario
 from .conversions import (
     cutting_path_from_msg,
     plan_to_msg,
     tip_from_msg,
 )
+from .inputs import ControllerInputs
 from .solvers import make_solver
 from .trajectories import Obstacle
+
+SCENARIO_IDS = ('I', 'II')  # needle_mpc.controller.scenario's names (the paper's)
+SOLVER_NAMES = ('exact', 'annealing', 'paper-sa', 'none')  # make_solver's names
 
 
 class NmpcNode(Node):
     def __init__(self, **kwargs: object) -> None:
         super().__init__('nmpc', **kwargs)
-        dp = self.declare_parameter
-        sc = dp('scenario', 'I', ParameterDescriptor(description="'I' or 'II'")).value
-        target_depth = dp('target_depth_m', 0.14, _f(0.01, 0.2, 'target depth [m]')).value
-        target_y = dp('target_y_m', 0.0, _f(-0.05, 0.05, 'target deflection [m]')).value
-        ob_depth = dp('obstacle_depth_m', 0.07, _f(0.001, 0.2, 'obstacle centroid x [m]')).value
-        ob_y = dp('obstacle_y_m', 0.0, _f(-0.05, 0.05, 'obstacle centroid y [m]')).value
-        ob_r = dp('obstacle_radius_m', 0.002, _f(1e-4, 0.02, 'obstacle radius [m]')).value
+
+        def dp(name: str, default: object, description: str, **kw: object) -> object:
+            # read once here: nothing is applied at run time, so every parameter is read-only
+            return declare(self, name, default, description, read_only=True, **kw)
+
+        sc = dp('scenario', 'I', "the paper's scenario (I: straight, II: obstacle)",
+                choices=SCENARIO_IDS)
+        target_depth = dp('target_depth_m', 0.14, 'target depth', lo=0.01, hi=0.2, units='m')
+        target_y = dp('target_y_m', 0.0, 'target deflection', lo=-0.05, hi=0.05, units='m')
+        ob_depth = dp('obstacle_depth_m', 0.07, 'obstacle centroid x', lo=0.001, hi=0.2,
+                      units='m')
+        ob_y = dp('obstacle_y_m', 0.0, 'obstacle centroid y', lo=-0.05, hi=0.05, units='m')
+        ob_r = dp('obstacle_radius_m', 0.002, 'obstacle radius', lo=1e-4, hi=0.02, units='m')
         dist = dp('obstacle_distance_m', 0.003,
-                  _f(1e-4, 0.05, 'desired path distance from the obstacle centroid [m]')).value
-        horizon = dp('horizon_m', -1.0, _f(-1.0, 0.2,
-                     'horizon in depth [m]; 0: to the target; -1: the scenario default')).value
-        u_max = dp('u_max', 3, _i(0, 8, 'most rotations in the horizon')).value
-        lam = dp('rotation_penalty_mm2', -1.0, _f(
-            -1.0, 1e3, 'Lambda [mm^2/rotation]; -1: the scenario default')).value
-        grid = dp('grid_m', 1e-3, _f(1e-4, 2e-2, 'rotation depth grid [m]')).value
-        tw = dp('target_weight', -1.0, _f(-1.0, 1.0,
-                'share of the cost on the final depth; -1: the scenario default')).value
-        margin = dp('obstacle_margin_m', 1.25e-3, _f(0.0, 0.01, 'obstacle margin [m]')).value
-        speed = dp('insertion_speed_mps', 2e-3, _f(1e-4, 0.01, 'insertion speed [m/s]')).value
-        solver = dp('solver', 'exact', ParameterDescriptor(
-            description="'exact', 'annealing', 'paper-sa' or 'none'")).value
-        model_name = dp('model', 'mechanics', ParameterDescriptor(
-            description="predictor: 'mechanics' or 'kinematic'")).value
-        budget = dp('annealing_budget_s', 10.0, _f(0.01, 60.0, 'SA time budget t_c [s]')).value
-        t_max = dp('t_max_s', 0.5, _f(0.0, 30.0, 'time offset of the solve [s]')).value
-        period = dp('period_s', 0.5, _f(0.01, 30.0, 'solve period [s]')).value
-        if sc not in ('I', 'II'):
-            raise ValueError(f"parameter scenario must be 'I' or 'II', got {sc!r}")
+                  'desired path distance from the obstacle centroid', lo=1e-4, hi=0.05,
+                  units='m')
+        horizon = dp('horizon_m', -1.0,
+                     'horizon in depth; 0: to the target; -1: the scenario default',
+                     lo=-1.0, hi=0.2, units='m')
+        u_max = dp('u_max', 3, 'most rotations in the horizon', lo=0, hi=8)
+        lam = dp('rotation_penalty_mm2', -1.0, 'Lambda; -1: the scenario default', lo=-1.0,
+                 hi=1e3, units='mm^2/rotation')
+        grid = dp('grid_m', 1e-3, 'rotation depth grid', lo=1e-4, hi=2e-2, units='m')
+        tw = dp('target_weight', -1.0,
+                'share of the cost on the final depth; -1: the scenario default', lo=-1.0,
+                hi=1.0)
+        margin = dp('obstacle_margin_m', 1.25e-3, 'obstacle margin', lo=0.0, hi=0.01,
+                    units='m')
+        speed = dp('insertion_speed_mps', 2e-3, 'insertion speed', lo=1e-4, hi=0.01,
+                   units='m/s')
+        solver = dp('solver', 'exact', 'the solver', choices=SOLVER_NAMES)
+        model_name = dp('model', 'mechanics', 'the predictor', choices=MODELS)
+        budget = dp('annealing_budget_s', 10.0, 'SA time budget t_c', lo=0.01, hi=60.0,
+                    units='s')
+        t_max = dp('t_max_s', 0.5, 'time offset of the solve', lo=0.0, hi=30.0, units='s')
+        period = dp('period_s', 0.5, 'solve period', lo=0.01, hi=30.0, units='s')
         kw: dict = {'u_max': u_max, 'grid_m': grid, 'speed_mps': speed,
                     'obstacle_margin_m': margin}
         if lam >= 0.0:
@@ -93,11 +105,7 @@ class NmpcNode(Node):
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejector)
         self._pub_guard = PublisherGuard(self, self.rejector)
         self._lock = threading.Lock()
-        self._tip: Optional[tuple[float, float]] = None
-        self._cp = None
-        self._depth: Optional[float] = None
-        self._sign = 1
-        self._executed: list[float] = []
+        self.inputs = ControllerInputs()  # guarded by self._lock
         self.last_plan: Optional[tuple[float, ...]] = None
         self.solve_count = 0
         for sub in (
@@ -129,7 +137,7 @@ class NmpcNode(Node):
             return
         with self._lock:
             if self._tip_stamps.accept(msg.header.stamp):
-                self._tip = tip
+                self.inputs.on_tip(*tip)
 
     def _on_cp(self, msg: PoseArray) -> None:
         try:
@@ -138,7 +146,7 @@ class NmpcNode(Node):
             self.rejector.reject('tracking/cutting_path', str(exc))
             return
         with self._lock:
-            self._cp = cp
+            self.inputs.on_cutting_path(cp)
 
     def _on_joints(self, msg: JointState) -> None:
         try:
@@ -147,13 +155,9 @@ class NmpcNode(Node):
         except ValueError as exc:
             self.rejector.reject('robot/joint_states', str(exc))
             return
-        sign = bevel_sign(angle)
         with self._lock:
-            if not self._joint_stamps.accept(msg.header.stamp):
-                return
-            if self._depth is not None and sign != self._sign:
-                self._executed.append(depth)  # a flip was executed (seen at this depth)
-            self._depth, self._sign = depth, sign
+            if self._joint_stamps.accept(msg.header.stamp):
+                self.inputs.on_joints(depth, angle)
 
     def _work(self) -> None:
         while True:
@@ -177,14 +181,8 @@ class NmpcNode(Node):
 
     def _solve(self) -> None:
         with self._lock:
-            depth = 0.0 if self._depth is None else self._depth
-            tip, cp, sign = self._tip, self._cp, self._sign
-            executed = tuple(self._executed)
-        use_tip = tip is not None and 0.0 < tip[0] <= depth + 1e-3
-        meas = Measurement(depth_m=depth, bevel_sign=sign,
-                           tip_depth_m=min(tip[0], depth) if use_tip else None,
-                           tip_m=tip[1] if use_tip else None, cutting_path=cp,
-                           executed_flips_m=executed)
+            meas = self.inputs.measurement()
+        depth = meas.depth_m
         try:
             res = self.controller.step(meas)
         except ValueError as exc:

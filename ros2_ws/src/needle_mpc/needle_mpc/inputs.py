@@ -1,0 +1,76 @@
+"""
+The controller's inputs and the ``Measurement`` built from them (ROS-free).
+
+The one assembly of what the controller knows at a sample, used by ``nmpc_node`` (its
+subscription callbacks feed it, its solver thread reads it) and by the in-process harness
+(``needle_evaluation.harness``), so both give the controller the same measurement from the same
+samples:
+
+- joint states (insertion depth, rotation angle): the bevel sign is
+  ``needle_model.bevel.bevel_sign`` of the angle; a change of sign since the previous sample is
+  an executed flip, recorded at the depth of the sample that shows it;
+- the latest tracked tip (x = probe-plane depth, y) and the latest cutting path;
+- ``measurement()``: the depth now (0 before any joint state), the bevel sign, the tip when it
+  lies in (0, depth + 1 mm] (at most at the depth now), the cutting path and the executed flips.
+"""
+
+from typing import Optional
+
+import numpy as np
+
+from needle_model.bevel import bevel_sign
+
+from .controller import Measurement
+
+TIP_AHEAD_TOL_M = 1e-3  # a tip further ahead of the insertion depth is not used [m]
+
+CuttingPathSamples = Optional[tuple[np.ndarray, np.ndarray]]
+
+
+class ControllerInputs:
+    """
+    The latest samples of the controller's three inputs.
+
+    Attributes
+    ----------
+    depth_m : insertion depth of the latest joint state [m] (None before the first).
+    bevel_sign : bevel direction of the latest joint state (+1 before the first).
+    executed_flips_m : depths of the flips seen so far [m], in the order seen.
+    tip_m : the latest tracked tip (x, y) [m], or None.
+    cutting_path : the latest cutting path (depths, deflections) [m], or None.
+    """
+
+    def __init__(self) -> None:
+        self.depth_m: Optional[float] = None
+        self.bevel_sign = 1
+        self.executed_flips_m: list[float] = []
+        self.tip_m: Optional[tuple[float, float]] = None
+        self.cutting_path: CuttingPathSamples = None
+
+    def on_joints(self, insertion_m: float, rotation_rad: float) -> None:
+        """Take one joint-state sample (insertion [m], rotation [rad])."""
+        sign = bevel_sign(rotation_rad)
+        if self.depth_m is not None and sign != self.bevel_sign:
+            self.executed_flips_m.append(insertion_m)  # a flip was executed (seen here)
+        self.depth_m, self.bevel_sign = insertion_m, sign
+
+    def on_tip(self, x_m: float, y_m: float) -> None:
+        """Take the latest tracked tip (x = probe-plane depth, y) [m]."""
+        self.tip_m = (x_m, y_m)
+
+    def on_cutting_path(self, path: CuttingPathSamples) -> None:
+        """Take the latest cutting path (depths, deflections) [m], or None."""
+        self.cutting_path = path
+
+    def measurement(self) -> Measurement:
+        """The controller's ``Measurement`` from the latest samples."""
+        depth = 0.0 if self.depth_m is None else self.depth_m
+        tip = self.tip_m
+        use_tip = tip is not None and 0.0 < tip[0] <= depth + TIP_AHEAD_TOL_M
+        return Measurement(depth_m=depth, bevel_sign=self.bevel_sign,
+                           tip_depth_m=min(tip[0], depth) if use_tip else None,
+                           tip_m=tip[1] if use_tip else None, cutting_path=self.cutting_path,
+                           executed_flips_m=tuple(self.executed_flips_m))
+
+
+__all__ = ['ControllerInputs', 'TIP_AHEAD_TOL_M']

@@ -1,0 +1,45 @@
+"""Tier A: the controller-input assembly nmpc_node and the harness share."""
+
+import math
+
+import numpy as np
+
+from needle_mpc.controller import Measurement
+from needle_mpc.inputs import ControllerInputs
+
+
+def test_before_any_sample_the_measurement_is_the_fresh_state():
+    assert ControllerInputs().measurement() == Measurement(depth_m=0.0)
+
+
+def test_flips_are_the_sign_changes_of_the_rotation_seen_at_their_depth():
+    inp = ControllerInputs()
+    # the first sample sets the sign without a flip, whatever the angle
+    inp.on_joints(0.001, math.pi)
+    assert inp.bevel_sign == -1 and inp.executed_flips_m == []
+    for depth, angle in ((0.002, 0.5 * math.pi + 0.1), (0.003, 0.3), (0.004, 0.2),
+                         (0.005, -2.0), (0.006, 2.0 * math.pi)):
+        inp.on_joints(depth, angle)
+    # cos: -0.10 (still -1), 0.96 (flip at 3 mm), 0.98, -0.42 (flip at 5 mm), 1.0 (flip at 6 mm)
+    assert inp.executed_flips_m == [0.003, 0.005, 0.006]
+    meas = inp.measurement()
+    assert meas.depth_m == 0.006 and meas.bevel_sign == 1
+    assert meas.executed_flips_m == (0.003, 0.005, 0.006)
+
+
+def test_the_tip_is_used_only_within_a_millimetre_ahead_of_the_depth():
+    inp = ControllerInputs()
+    cp = (np.array([0.0, 0.01]), np.array([0.0, 1e-4]))
+    inp.on_cutting_path(cp)
+    inp.on_tip(0.0095, 2e-4)
+    assert inp.measurement().tip_m is None  # no joint state yet: depth 0
+    inp.on_joints(0.009, 0.0)
+    meas = inp.measurement()
+    # at most 1 mm ahead: used, at the depth now
+    assert meas.tip_depth_m == 0.009 and meas.tip_m == 2e-4 and meas.cutting_path is cp
+    inp.on_tip(0.0101, 3e-4)
+    assert inp.measurement().tip_m is None and inp.measurement().tip_depth_m is None
+    inp.on_tip(0.008, 3e-4)
+    assert inp.measurement().tip_depth_m == 0.008
+    inp.on_cutting_path(None)
+    assert inp.measurement().cutting_path is None
