@@ -2,9 +2,11 @@
 """
 In-process closed-loop NMPC runs: scenario I and II over seeds, on the perturbed model or FE plant.
 
-Prints per-scenario final targeting error, rotations, obstacle clearance (distance from the tip
-path, i.e. the needle axis, to the obstacle's boundary), late flips and decision times (each
-figure measured in this run).  Problem settings can be overridden to tune scenario II.
+Prints per-scenario final targeting error (mean, max, sample sd: evaluate's Table 3 summary),
+rotations, obstacle clearance (distance from the tip path, i.e. the needle axis, to the
+obstacle's boundary), late flips and decision times (each figure measured in this run).  The
+harness with tip sensing (``needle_evaluation.closed_loop``).  Problem settings can be
+overridden to tune scenario II.
 """
 
 import argparse
@@ -13,6 +15,8 @@ import time
 import numpy as np
 
 from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
+from needle_evaluation.evaluate import summarise
+from needle_evaluation.harness import resolve_scenario
 
 
 def main() -> None:
@@ -39,31 +43,31 @@ def main() -> None:
     print(f'solver {args.solver}, model {args.model}, plant {args.plant}, period '
           f'{args.sample_s} s, overrides {kw or "none"}')
     for sc in args.scenarios.split(','):
+        scen = resolve_scenario(sc)
         skw = dict(kw)
-        if sc == 'I':
+        if not scen.has_obstacle:
             skw.pop('obstacle_margin_m', None)
-        if sc == 'II' and args.target_weight is not None:
+        if scen.has_obstacle and args.target_weight is not None:
             skw['target_weight'] = args.target_weight
         t0 = time.perf_counter()
         seeds = range(args.first_seed, args.first_seed + args.seeds)
         rs = [run_closed_loop(sc, args.solver, seed=s, loop=loop, t_max_s=args.t_max_s,
                               model=args.model, **skw) for s in seeds]
         wall = time.perf_counter() - t0
-        err = np.array([r.final_error_m for r in rs]) * 1e3
-        rot = [len(r.flips_m) for r in rs]
-        sol = np.concatenate([r.solve_s for r in rs]) * 1e3
-        late = sum(r.late_flips for r in rs)
+        st = summarise([r.summary() for r in rs])
         line = (f'scenario {sc} ({args.plant} plant, {args.seeds} seeds): error mean '
-                f'{err.mean():.2f} max {err.max():.2f} sd {err.std():.2f} mm; rotations '
-                f'max {max(rot)} mean {np.mean(rot):.1f}; late flips {late}'
-                f'; decision median {np.median(sol):.0f} max {sol.max():.0f} ms')
-        if sc == 'II':
+                f'{st["e_mean_mm"]:.2f} max {st["e_max_mm"]:.2f} sd {st["e_std_mm"]:.2f} mm; '
+                f'rotations max {st["rotations_max"]} mean {st["rotations_mean"]:.1f}; late '
+                f'flips {st["late_flips"]}')
+        sol = np.concatenate([np.asarray(r.solve_s) for r in rs]) * 1e3
+        if sol.size:  # no decisions without a controller
+            line += f'; decision median {np.median(sol):.0f} max {sol.max():.0f} ms'
+        if scen.has_obstacle:
             cl = np.array([r.clearance_m for r in rs]) * 1e3
             worst = int(np.argmin(cl)) + args.first_seed
             line += (f'; clearance min {cl.min():.2f} (seed {worst}) mean {cl.mean():.2f} mm '
                      f'(tip path to boundary)')
         print(line + f'; wall {wall:.0f} s', flush=True)
-
 
 if __name__ == '__main__':
     main()

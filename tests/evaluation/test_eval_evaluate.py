@@ -10,7 +10,8 @@ from needle_evaluation import evaluate
 
 def test_tiny_evaluation_json_schema(tmp_path, capsys):
     out = tmp_path / 'eval.json'
-    rc = evaluate.main(['--scenario', 'obstacle', '--controller', 'none', 'nmpc',
+    # 'II': the paper's name of the obstacle scenario, an alias
+    rc = evaluate.main(['--scenario', 'II', '--controller', 'none', 'nmpc',
                         '--runs', '2', '--seed', '5', '--depth', '0.012', '--frame-rate', '5',
                         '--joint-dt', '0.02', '--robot-rate', '500', '--workers', '1',
                         '--no-progress', '--json', str(out)])
@@ -29,7 +30,8 @@ def test_tiny_evaluation_json_schema(tmp_path, capsys):
         runs = [r for r in doc['runs'] if r['scenario_name'] == s['scenario']
                 and r['controller'] == s['controller']]
         err = np.array([r['error_mm'] for r in runs])
-        assert s['runs'] == 2
+        assert s['runs'] == 2 and s['scenario'] == 'obstacle'
+        assert all(r['scenario'] == 'obstacle' and r['paper_scenario'] == 'II' for r in runs)
         assert s['e_max_mm'] == pytest.approx(err.max())
         assert s['e_mean_mm'] == pytest.approx(err.mean())
         assert s['e_std_mm'] == pytest.approx(err.std(ddof=1))

@@ -1,4 +1,4 @@
-"""scripts/sim_loop.py: determinism, a short full-loop insertion, the kinematic wrapper."""
+"""The harness, full system (scripts/sim_loop.py): determinism, a short run, the factories."""
 
 import math
 
@@ -7,8 +7,18 @@ import pytest
 
 from needle_bringup import report
 from needle_bringup.scenarios import scenario_path
-from needle_evaluation.harness import KinematicPredictor, run_insertion, SimConfig, write_bag
+from needle_evaluation.harness import (
+    HarnessConfig,
+    make_controller,
+    resolve_scenario,
+    run_insertion,
+    SCENARIOS,
+    SimConfig,
+    write_bag,
+)
 from needle_model.kinematic import KinematicModel
+from needle_model.mechanics import MechanicsModel
+from needle_mpc.solvers import ExactSolver, SimulatedAnnealing
 
 FAST = dict(frame_rate_hz=10.0, joint_dt_s=0.02, robot_rate_hz=500.0, period_s=1.0)
 
@@ -58,18 +68,38 @@ def test_short_insertion_tracker_in_the_loop_steers_better_than_none():
     assert s['clearance_mm'] is None and s['completed'] is True
 
 
-def test_kinematic_predictor_continues_like_one_prediction():
-    model = KinematicPredictor()
-    ref = KinematicModel()
-    st = model.initial_state()
-    flips = [0.012, 0.031]
-    whole = ref.predict(st, 0.05, 0.002, flips)
-    first = model.predict(st, 0.02, 0.002, [f for f in flips if f < 0.02])
-    mid = first.state_at(0.02)
-    assert mid.bevel_sign == -1 and mid.depth_m == pytest.approx(0.02)
-    rest = model.predict(mid, 0.05, 0.002, [f for f in flips if f >= 0.02])
-    assert rest.final_tip_m == pytest.approx(whole.final_tip_m, abs=1e-9)
-    assert rest.state_at(0.05).bevel_sign == 1
+def test_scenario_names_and_their_paper_aliases():
+    assert resolve_scenario('I') is resolve_scenario('straight') is SCENARIOS['straight']
+    assert resolve_scenario('II').name == 'obstacle' and resolve_scenario('II').paper_id == 'II'
+    assert not SCENARIOS['straight'].has_obstacle and SCENARIOS['obstacle'].has_obstacle
+
+
+def test_controller_factory():
+    cfg = HarnessConfig(period_s=1.0)
+    kin = make_controller('kinematic', 'II', cfg)
+    assert isinstance(kin.controller.model, KinematicModel)
+    assert isinstance(kin.controller.solver, ExactSolver)
+    assert kin.obstacle is not None and kin.problem.obstacle_margin_m == 1.25e-3
+    assert (kin.period_s, kin.t_max_s) == (1.0, 1.0)
+    nmpc = make_controller('nmpc', 'straight')
+    assert isinstance(nmpc.controller.model, MechanicsModel)
+    assert nmpc.obstacle is None and (nmpc.period_s, nmpc.t_max_s) == (0.5, 0.5)
+    # paper-sa: the paper's 10 s period and t_max whatever the nmpc period, an iteration budget
+    sa = make_controller('paper-sa', 'obstacle', cfg)
+    assert isinstance(sa.controller.solver, SimulatedAnnealing)
+    assert (sa.period_s, sa.t_max_s) == (10.0, 10.0)
+    assert sa.controller.solver.config.max_iter == 3000 and sa.controller.solver.config.seed == 0
+    assert sa.controller.solver.config.evaluation == 'superposition'
+    none = make_controller('none', 'I', HarnessConfig(rotation_penalty_mm2=0.3))
+    assert none.controller is None and none.problem.rotation_penalty_mm2 == 0.3
+
+
+def test_ultrasound_sensing_needs_the_fe_plant():
+    with pytest.raises(ValueError, match='plant'):
+        HarnessConfig(plant='model', sensing='ultrasound')
+    with pytest.raises(ValueError, match='sensing'):
+        HarnessConfig(sensing='camera')
+    assert HarnessConfig(plant='model', sensing='tip').plant == 'model'
 
 
 @pytest.mark.parametrize('field,value', [('frame_rate_hz', 0.0), ('period_s', -1.0),

@@ -1,4 +1,4 @@
-"""Tier A: the NMPC core against brute force, constraints, delay compensation, closed loop."""
+"""Tier A: the NMPC core against brute force, constraints, delay compensation."""
 
 import itertools
 import math
@@ -6,7 +6,6 @@ import math
 import numpy as np
 import pytest
 
-from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
 from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
@@ -167,25 +166,6 @@ def test_pre_insertion_solve_gives_the_first_command(model):
     assert len(res.plan_m) >= 1 and all(r > res.apply_depth_m for r in res.plan_m)
 
 
-@pytest.mark.parametrize('t_max', [1.0, 3.0])
-def test_delay_compensation_delivers_each_flip_before_its_depth(t_max):
-    res = run_closed_loop('I', ExactSolver(), seed=4, t_max_s=t_max,
-                          loop=LoopConfig(plant='model', sample_s=1.0))
-    assert res.late_flips == 0
-    assert len(res.flips_m) >= 1
-    assert len(res.flip_lead_m) == len(res.flips_m)
-    assert min(res.flip_lead_m) > 0.0  # delivered while the needle was short of the depth
-    assert res.final_error_m < 2e-3
-
-
-def test_closed_loop_scenario_two_avoids_the_obstacle():
-    res = run_closed_loop('II', ExactSolver(), seed=2,
-                          loop=LoopConfig(plant='model', sample_s=2.0))
-    assert res.late_flips == 0
-    assert res.clearance_m > 0.0
-    assert res.final_error_m < 3e-3
-
-
 @pytest.fixture(scope='module')
 def kinematic() -> KinematicModel:
     return KinematicModel(params=NeedleParams(), step_m=5e-4)
@@ -257,16 +237,3 @@ def test_advance_state_handles_the_kinematic_model(kinematic):
     assert out.tip_m == pytest.approx(ref.final_tip_m, abs=1e-15)
     assert out.heading_rad == pytest.approx(float(ref.heading_rad[-1]), abs=1e-15)
     assert out.bevel_sign == -1  # three flips, the last one at the end depth
-
-
-def test_closed_loop_controller_options():
-    loop = LoopConfig(plant='model', sample_s=2.0)
-    none = run_closed_loop('I', 'none', seed=1, loop=loop)
-    assert none.flips_m == [] and none.late_flips == 0
-    kin = run_closed_loop('I', 'exact', seed=1, loop=loop, model='kinematic')
-    exact = run_closed_loop('I', 'exact', seed=1, loop=loop)
-    assert 1 <= len(exact.flips_m) and 1 <= len(kin.flips_m)
-    assert exact.final_error_m < none.final_error_m and kin.final_error_m < none.final_error_m
-    sa = run_closed_loop('I', 'paper-sa', seed=1, loop=loop)
-    assert sa.late_flips == 0 and min(sa.flip_lead_m) >= 0.02 - 1e-9  # t_max = 10 s at 2 mm/s
-    assert sa.final_error_m < none.final_error_m

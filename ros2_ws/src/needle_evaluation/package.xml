@@ -7,13 +7,19 @@
   <maintainer email="needle-steering@example.org">Needle steering developers</maintainer>
   <license>Apache-2.0</license>
 
+  <exec_depend>needle_bringup</exec_depend>
   <exec_depend>needle_common</exec_depend>
   <exec_depend>needle_model</exec_depend>
   <exec_depend>needle_tracking</exec_depend>
   <exec_depend>needle_mpc</exec_depend>
   <exec_depend>needle_robot_sim</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- from pip (requirements.txt): rosbags (bag export), dask[distributed] (the Dask executor,
+       imported only when --scheduler is given) -->
 
   <test_depend>python3-pytest</test_depend>
 

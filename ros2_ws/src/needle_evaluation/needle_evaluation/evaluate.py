@@ -2,12 +2,14 @@
 """
 Evaluation of seeded closed-loop insertions: the paper's Table 3 columns per controller.
 
-Each run is ``sim_loop.run_insertion`` (in-process, no ROS; robot, FE plant, ultrasound,
-tracker, controller in the graph's event order).  Runs use seeds S, S+1, ..., S+N-1 for every
-scenario and controller (the same perturbed plants for every controller), in ``--workers``
-processes, with a progress bar on stderr.  Printed per scenario and controller: max rotations,
-e_max, e_mean, sigma (sample standard deviation, ddof=1) of the targeting error and the minimum
-obstacle clearance, beside the paper's Table 3.
+Each run is ``needle_evaluation.harness.run`` (in-process, no ROS; by default the full system:
+robot, FE plant, ultrasound, tracker, controller in the graph's event order; ``--sensing tip``
+and ``--plant model`` select the other chains).  Runs use seeds S, S+1, ..., S+N-1 for every
+scenario and controller (the same perturbed plants for every controller), through an executor
+(``needle_evaluation.executors``): ``--workers`` local processes by default, or the workers of a
+Dask cluster with ``--scheduler tcp://HOST:8786``; a progress bar on stderr.  Printed per
+scenario and controller: max rotations, e_max, e_mean, sigma (sample standard deviation, ddof=1)
+of the targeting error and the minimum obstacle clearance, beside the paper's Table 3.
 
     python scripts/evaluate.py --scenario straight obstacle --controller all --runs 20 \
         --json out/evaluation.json
@@ -22,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from multiprocessing import get_context
 import os
 from pathlib import Path
 import sys
@@ -31,7 +32,16 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from needle_evaluation.harness import CONTROLLERS, run_insertion, SimConfig
+from needle_evaluation.executors import Executor, LocalExecutor, make_executor
+from needle_evaluation.harness import (
+    CONTROLLERS,
+    HarnessConfig,
+    PLANTS,
+    resolve_scenario,
+    run,
+    SCENARIO_ALIASES,
+    SENSING,
+)
 
 # Khadem et al. 2016, Table 3 (experiments): rotations, e_max, e_mean, sigma [mm], clearance
 PAPER_TABLE3 = {
@@ -43,11 +53,11 @@ PAPER_TABLE3 = {
 SCENARIO_NAMES = ('straight', 'obstacle')
 
 
-def _one(job: tuple[str, str, int, dict]) -> dict:
+def run_job(job: tuple[str, str, int, dict]) -> dict:
+    """One evaluation job (scenario, controller, seed, HarnessConfig fields) -> its summary."""
     scen, ctrl, seed, cfg_kw = job
-    res = run_insertion(scen, ctrl, seed, SimConfig(**cfg_kw))
-    out = res.summary()
-    out['scenario_name'] = scen
+    out = run(scen, ctrl, seed, HarnessConfig(**cfg_kw)).summary()
+    out['scenario_name'] = scen  # the name the evaluation asked for (= 'scenario')
     return out
 
 
@@ -115,12 +125,14 @@ def _bar(done: int, total: int, t0: float, label: str) -> None:
 
 def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, seed: int,
              cfg_kw: dict, workers: int = 1, progress: bool = True,
-             partial: Optional[Path] = None) -> dict:
+             partial: Optional[Path] = None, executor: Optional[Executor] = None) -> dict:
     """
     Run every (scenario, controller, seed); return the JSON document (config, summary, runs).
 
-    With ``partial`` the runs finished so far are rewritten there after each run.
+    Jobs go through ``executor`` (default: ``LocalExecutor(workers)``).  With ``partial`` the
+    runs finished so far are rewritten there after each run.
     """
+    executor = executor if executor is not None else LocalExecutor(max(1, workers))
     jobs = [(sc, c, seed + k, cfg_kw) for sc in scenarios for c in controllers
             for k in range(runs)]
     # seed by seed, so that an interrupted evaluation has every cell equally filled
@@ -129,26 +141,13 @@ def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, se
     t0 = time.perf_counter()
     if progress:
         _bar(0, len(jobs), t0, '')
-    if workers > 1:
-        with get_context('fork').Pool(workers, maxtasksperchild=8) as pool:
-            it = pool.imap(_one, [jobs[i] for i in order])
-            for n, i in enumerate(order, 1):
-                results[i] = next(it)
-                if partial is not None:
-                    _write(partial, {'partial': True, 'runs': [r for r in results if r]})
-                if progress:
-                    r = results[i]
-                    _bar(n, len(jobs), t0, f'{r["scenario_name"]} {r["controller"]} '
-                         f'seed {r["seed"]}: {r["error_mm"]:.2f} mm')
-    else:
-        for n, i in enumerate(order, 1):
-            results[i] = _one(jobs[i])
-            if partial is not None:
-                _write(partial, {'partial': True, 'runs': [r for r in results if r]})
-            if progress:
-                r = results[i]
-                _bar(n, len(jobs), t0, f'{r["scenario_name"]} {r["controller"]} '
-                     f'seed {r["seed"]}: {r["error_mm"]:.2f} mm')
+    for n, (k, r) in enumerate(executor.map(run_job, [jobs[i] for i in order]), 1):
+        results[order[k]] = r
+        if partial is not None:
+            _write(partial, {'partial': True, 'runs': [r for r in results if r]})
+        if progress:
+            _bar(n, len(jobs), t0, f'{r["scenario_name"]} {r["controller"]} '
+                 f'seed {r["seed"]}: {r["error_mm"]:.2f} mm')
     done = [r for r in results if r is not None]
     summary = []
     for sc in scenarios:
@@ -157,6 +156,7 @@ def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, se
             if rs:
                 summary.append({'scenario': sc, 'controller': c, **summarise(rs)})
     return {'config': {'runs': runs, 'seed': seed, 'workers': workers,
+                       'executor': executor.describe(),
                        'wall_s': time.perf_counter() - t0, **cfg_kw},
             'paper_table3': PAPER_TABLE3, 'summary': summary, 'runs': done}
 
@@ -171,23 +171,31 @@ def _write(path: Path, doc: dict) -> None:
 def main(argv: Optional[list[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--scenario', nargs='+', default=['straight'],
-                    choices=list(SCENARIO_NAMES) + ['all'])
+                    choices=list(SCENARIO_NAMES) + sorted(SCENARIO_ALIASES) + ['all'])
     ap.add_argument('--controller', nargs='+', default=['nmpc'],
                     choices=list(CONTROLLERS) + ['all'])
     ap.add_argument('--runs', type=int, default=20, help='seeds per scenario and controller')
     ap.add_argument('--seed', type=int, default=0, help='first seed')
     ap.add_argument('--json', type=Path, default=None, help='write the results here')
-    ap.add_argument('--workers', type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument('--workers', type=int, default=min(2, os.cpu_count() or 1),
+                    help='local worker processes (without --scheduler)')
+    ap.add_argument('--scheduler', default=None, metavar='tcp://HOST:8786',
+                    help="run the jobs on this Dask scheduler's workers instead")
+    ap.add_argument('--plant', default='fe', choices=list(PLANTS),
+                    help="'fe' (finite elements) or 'model' (perturbed mechanics model)")
+    ap.add_argument('--sensing', default='ultrasound', choices=list(SENSING),
+                    help="'ultrasound' (robot, US sim, tracker) or 'tip' (true tip + noise)")
     ap.add_argument('--frame-rate', type=float, default=30.0, help='ultrasound frames/s')
     ap.add_argument('--depth', type=float, default=0.14, help='insertion depth [m]')
-    ap.add_argument('--sa-max-iter', type=int, default=SimConfig.sa_max_iter,
+    ap.add_argument('--sa-max-iter', type=int, default=HarnessConfig.sa_max_iter,
                     help='paper-sa iterations per solve')
     ap.add_argument('--robot-rate', type=float, default=1000.0,
                     help='robot joint-loop rate [Hz] (>= 500)')
     ap.add_argument('--joint-dt', type=float, default=0.01,
                     help='joint-state tick robot -> plant -> controller [s]')
     ap.add_argument('--period', type=float, default=0.5,
-                    help="nmpc / kinematic period = t_max [s] (paper-sa: the paper's 10 s)")
+                    help="nmpc / kinematic period = t_max [s] (paper-sa: the paper's 10 s; "
+                    'tip sensing: also the sample period)')
     ap.add_argument('--rotation-penalty', type=float, default=None,
                     help="Lambda of eq. 23 [mm^2 per rotation] (default: the scenario's)")
     ap.add_argument('--no-watchdog', action='store_true',
@@ -197,21 +205,26 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.runs < 1:
         ap.error('--runs must be >= 1')
     scenarios = list(SCENARIO_NAMES) if 'all' in args.scenario else list(dict.fromkeys(
-        args.scenario))
+        resolve_scenario(sc).name for sc in args.scenario))
     controllers = list(CONTROLLERS) if 'all' in args.controller else list(dict.fromkeys(
         args.controller))
-    cfg_kw = {'frame_rate_hz': args.frame_rate, 'max_depth_m': args.depth,
-              'sa_max_iter': args.sa_max_iter, 'robot_rate_hz': args.robot_rate,
-              'joint_dt_s': args.joint_dt, 'period_s': args.period,
-              'watchdog': not args.no_watchdog,
+    cfg_kw = {'plant': args.plant, 'sensing': args.sensing, 'frame_rate_hz': args.frame_rate,
+              'max_depth_m': args.depth, 'sa_max_iter': args.sa_max_iter,
+              'robot_rate_hz': args.robot_rate, 'joint_dt_s': args.joint_dt,
+              'period_s': args.period, 'watchdog': not args.no_watchdog,
               'rotation_penalty_mm2': args.rotation_penalty}
-    SimConfig(**cfg_kw)  # validate before starting workers
+    try:
+        HarnessConfig(**cfg_kw)  # validate before starting workers
+    except ValueError as exc:
+        ap.error(str(exc))
+    executor = make_executor(args.workers, args.scheduler)
     doc = evaluate(scenarios, controllers, args.runs, args.seed, cfg_kw,
                    workers=max(1, args.workers), progress=not args.no_progress,
-                   partial=args.json.with_suffix('.partial.json') if args.json else None)
+                   partial=args.json.with_suffix('.partial.json') if args.json else None,
+                   executor=executor)
     print(format_table(doc['summary']))
     print(f'{len(doc["runs"])} insertions in {doc["config"]["wall_s"]:.0f} s wall '
-          f'({args.workers} workers, {args.frame_rate:g} frames/s)')
+          f'({executor.describe()}, {args.frame_rate:g} frames/s)')
     if args.json is not None:
         _write(args.json, doc)
         print(f'wrote {args.json}')

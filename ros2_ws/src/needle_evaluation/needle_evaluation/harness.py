@@ -1,37 +1,36 @@
 #!/usr/bin/env python3
 """
-In-process full-system closed loop: the node graph's cores and event order, without ROS.
+The in-process closed loop: the one harness of the stack's cores, without ROS.
 
-One seeded insertion, advanced on a fixed joint-state tick (``joint_dt_s``, the driver's 100 Hz
-``robot/joint_states``), in the order the graph runs:
+One seeded insertion of a scenario under a controller, on a plant, through a sensing chain:
 
-1. ``RobotSim.step`` (insertion at 2 mm/s, rotation PID executing the plan's flips, probe PID
-   keeping the image plane 1 mm behind the tip, watchdog);
-2. ``Plant.step`` with the joint values (FE needle-tissue plant, seeded +-25 % Ks, Cs, Q, P,
-   gelatin entry layer, inhomogeneity);
-3. the controller's joint-state callback: depth, bevel sign from cos(rotation), executed flips
-   from sign changes (as ``nmpc_node`` infers them);
-4. at the frame rate: ``UltrasoundSim.frame`` at the probe plane with the plant's true shape,
-   ``needle_tracking.frames.decode_image`` (the ``us_ingest`` mono8 conversion), the tracker core
-   (Algorithm 5.1), pixel -> ``tissue`` with the probe position, the cutting-path cubic fit; a
-   tip is a tracking heartbeat for the robot's watchdog; nothing while the track is lost;
-5. at the cutting-path rate (5 Hz, as ``tracker_node``): the sampled cubic is what the
-   controller holds;
-6. at the controller period: ``NmpcController.step`` from the latest tip, cutting path and joint
-   state (the same ``Measurement`` the node builds; while the track is lost the controller has no
-   new tip and uses the last one it received); the plan reaches ``RobotSim.set_plan`` ``t_max``
-   later (the delay compensation assumes exactly that).
+- scenarios: ``straight`` and ``obstacle`` (the paper's scenarios I and II, accepted as aliases
+  'I' / 'II'), built by ``needle_mpc.controller.scenario``;
+- plants (``plant_kind``): ``'model'`` (the 4-mode mechanics model with Ks, Cs, Q, P perturbed
+  by up to +-25 %, seeded) or ``'fe'`` (needle_robot_sim's finite-element plant with its own
+  seeded perturbations, gelatin entry layer and inhomogeneity);
+- sensing: ``'tip'`` (the true tip plus Gaussian noise every controller period, the measured
+  tips as the cutting path, an ideal robot: constant speed, each flip at its planned depth) or
+  ``'ultrasound'`` (``RobotSim`` on a fixed joint tick, ``UltrasoundSim`` at the probe plane,
+  the ``us_ingest`` mono8 conversion, the tracker core of Algorithm 5.1 and the cutting-path
+  cubic, in the node graph's event order);
+- controllers (``make_controller``): ``nmpc`` (exact solver on the 4-mode mechanics model),
+  ``kinematic`` (exact solver on ``needle_model.kinematic.KinematicModel``, curvature fitted to
+  the nominal mechanics model), ``paper-sa`` (Algorithm 6.2 through the exact superposition map;
+  the paper's t_max = period = 10 s) and ``none`` (no controller: no rotation ever planned).
 
-Controllers: ``nmpc`` (exact solver on the 4-mode mechanics model), ``kinematic`` (exact solver on
-``needle_model.kinematic.KinematicModel`` with its default curvature, fitted to the nominal
-mechanics model; wrapped here so the controller can continue its predictions), ``paper-sa``
-(the paper's simulated annealing, Algorithm 6.2, evaluated through the exact superposition
-map, with an iteration budget instead of the wall-clock t_c so runs are deterministic; the
-paper's t_max = period = 10 s) and ``none`` (no rotation ever planned).
+What the controller gets is assembled by ``needle_mpc.inputs.ControllerInputs`` from joint
+samples, tips and cutting paths, exactly as ``nmpc_node`` assembles it from its subscriptions.
 
-Figures: targeting error = distance from the true final tip (plant) to the target at 140 mm;
-clearance = smallest distance from the true tip path (plant, every tick) to the obstacle's
-boundary (tip centreline; the needle radius is 0.635 mm).
+The two sensing chains keep their own event loops (``_run_tip``, ``_run_ultrasound``): the tip
+chain advances from event to event (samples and command deliveries) on an ideal robot, the
+ultrasound chain on the driver's joint tick through the robot's joint loops; merging them would
+change the order of events and with it the results.  Everything else (scenario, plant factory,
+controller factory, controller inputs, result and figures, bag export) is shared.
+
+Figures: targeting error = distance from the true final tip (plant) to the target (the desired
+path at the final depth); clearance = smallest distance from the true tip path (every plant
+step or tick) to the obstacle's boundary (tip centreline; the needle radius is 0.635 mm).
 
 Usage (one run, prints a JSON summary)::
 
@@ -47,16 +46,24 @@ import math
 from pathlib import Path
 import sys
 import time
-from typing import Optional
+from typing import Mapping, Optional
 
 import numpy as np
 
 from needle_bringup.scenarios import scenario_path
-from needle_model.kinematic import KinematicModel, KinematicState
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
-from needle_mpc.controller import ControllerConfig, Measurement, NmpcController, scenario
-from needle_mpc.solvers import AnnealingConfig, ExactSolver, SimulatedAnnealing
+from needle_mpc.controller import (
+    advance_path,
+    ControllerConfig,
+    make_model,
+    NmpcController,
+)
+from needle_mpc.controller import scenario as build_scenario
+from needle_mpc.inputs import ControllerInputs
+from needle_mpc.problem import ProblemConfig
+from needle_mpc.solvers import make_solver
+from needle_mpc.trajectories import DesiredPath, Obstacle
 from needle_robot_sim.plant import Plant, PlantConfig
 from needle_robot_sim.robot import RobotConfig, RobotSim
 from needle_robot_sim.us_sim import UltrasoundSim, UsSimConfig
@@ -66,120 +73,385 @@ from needle_tracking.geometry import ImageGeometry
 from needle_tracking.tracker import NeedleTracker, TrackerConfig
 
 CONTROLLERS = ('nmpc', 'paper-sa', 'kinematic', 'none')
-SCENARIOS = {'straight': 'I', 'obstacle': 'II', 'I': 'I', 'II': 'II'}
+PLANTS = ('model', 'fe')
+SENSING = ('tip', 'ultrasound')
+PAPER_PERIOD_S = 10.0  # the paper's t_c = t_max = 10 s (Sec. 7.2)
+DEFAULT_PERIOD_S = 0.5  # nmpc_node's period_s = t_max_s
 
 
+# -- scenarios ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class SimConfig:
+class Scenario:
+    """A scenario: its name, the paper's number (needle_mpc's name), whether it has an obstacle."""
+
+    name: str
+    paper_id: str
+    has_obstacle: bool
+
+
+SCENARIOS = {'straight': Scenario('straight', 'I', False),
+             'obstacle': Scenario('obstacle', 'II', True)}
+SCENARIO_ALIASES = {'I': 'straight', 'II': 'obstacle'}
+
+
+def resolve_scenario(name: str | Scenario) -> Scenario:
+    """The scenario of ``name``: 'straight' / 'obstacle', or the paper's 'I' / 'II'."""
+    if isinstance(name, Scenario):
+        return name
+    key = SCENARIO_ALIASES.get(name, name)
+    if key not in SCENARIOS:
+        raise ValueError(f'scenario must be one of {sorted(SCENARIOS)} (or '
+                         f'{sorted(SCENARIO_ALIASES)}), got {name!r}')
+    return SCENARIOS[key]
+
+
+# -- settings ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class HarnessConfig:
     """
     Settings of one in-process insertion (SI units).
 
     Attributes
     ----------
+    plant : 'fe' or 'model'; sensing : 'ultrasound' or 'tip' (see the module docstring; the
+        ultrasound chain images the plant's needle shape, so it needs the 'fe' plant).
+    deviation : plant parameter spread (+-25 %).
+    max_depth_m : insertion depth (the target is the desired path there); None: the
+        scenario's target depth (140 mm).
+    period_s, t_max_s : period and solve offset of nmpc / kinematic; None = nmpc_node's 0.5 s
+        (t_max defaults to the period).  With tip sensing the period is also the sample period.
+    sa_period_s, sa_t_max_s : the same for paper-sa (the paper's 10 s and 10 s).
+    sa_max_iter : simulated-annealing iteration budget per solve (None: the wall-clock budget
+        only); sa_budget_s : its wall-clock budget t_c; sa_seed : its seed (None: the run's).
+    predictor : the controller's predictor, 'mechanics' or 'kinematic' (None: the controller's
+        own: kinematic for 'kinematic', mechanics otherwise).
+    model_options : options of the mechanics model (predictor and 'model' plant); None: 4
+        modes, 0.5 mm steps.
+    obstacle_margin_m : the controllers' obstacle margin beyond the radius (obstacle scenario);
+        None: the scenario's (1.25 mm).
+    rotation_penalty_mm2 : Lambda of eq. 23 (None: the scenario's default).
+    problem_overrides : further keyword arguments of ``needle_mpc.controller.scenario``
+        (ProblemConfig fields, target).
+    noise_m : tip sensing: the tip measurement noise (std); start_depth_m : the depth inserted
+        by hand before the first solve; turn_time_s : duration of a flip on the 'fe' plant.
     frame_rate_hz : ultrasound frame rate (the graph's 30 Hz default).
     joint_dt_s : joint-state tick (robot -> plant -> controller), 0.01 s = the driver's 100 Hz.
     path_rate_hz : rate at which the controller gets a new cutting path (tracker_node: 5 Hz).
-    period_s, t_max_s : period and solve offset of nmpc / kinematic; None = nmpc_node's 0.5 s
-        (t_max defaults to the period); paper-sa always uses the paper's 10 s and 10 s.
-    sa_max_iter : simulated-annealing iteration budget per solve (paper-sa).
-    obstacle_margin_m : the controllers' obstacle constraint margin beyond the radius (scenario
-        II); needle_mpc's default is 0.75 mm, this loop uses 1.25 mm (see docs/evaluation.md).
-    deviation : plant parameter spread (+-25 %).
     robot_rate_hz : the robot's internal joint-loop rate (RobotConfig.control_rate_hz, >= 500).
     watchdog : the robot's watchdog (halts while tracking is lost > 0.5 s).
     max_time_s : give up after this much simulated time.
     record_frames : keep every k-th frame (0: none) with its ROI, for figures.
-    rotation_penalty_mm2 : Lambda of eq. 23 for nmpc / kinematic / paper-sa (None: the
-        scenario's default).
 
     """
 
+    plant: str = 'fe'
+    sensing: str = 'ultrasound'
+    deviation: float = 0.25
+    max_depth_m: Optional[float] = None
+    period_s: Optional[float] = None
+    t_max_s: Optional[float] = None
+    sa_period_s: float = PAPER_PERIOD_S
+    sa_t_max_s: float = PAPER_PERIOD_S
+    sa_max_iter: Optional[int] = 3000
+    sa_budget_s: float = 60.0
+    sa_seed: Optional[int] = 0
+    predictor: Optional[str] = None
+    model_options: Optional[ModelOptions] = None
+    obstacle_margin_m: Optional[float] = None
+    rotation_penalty_mm2: Optional[float] = None
+    problem_overrides: Mapping[str, object] = field(default_factory=dict)
+    noise_m: float = 6e-5
+    start_depth_m: float = 5e-3
+    turn_time_s: float = 0.15
     frame_rate_hz: float = 30.0
     joint_dt_s: float = 0.01
     path_rate_hz: float = 5.0
-    period_s: Optional[float] = None
-    t_max_s: Optional[float] = None
-    sa_max_iter: int = 3000
-    obstacle_margin_m: float = 1.25e-3
     robot_rate_hz: float = 1000.0
-    deviation: float = 0.25
-    max_depth_m: float = 0.14
     watchdog: bool = True
     max_time_s: float = 200.0
     record_frames: int = 0
-    rotation_penalty_mm2: Optional[float] = None
 
     def __post_init__(self) -> None:
-        for name in ('frame_rate_hz', 'joint_dt_s', 'path_rate_hz', 'max_depth_m', 'max_time_s',
-                     'robot_rate_hz'):
-            v = getattr(self, name)
+        name = type(self).__name__
+        if self.plant not in PLANTS:
+            raise ValueError(f'{name}.plant must be one of {PLANTS}, got {self.plant!r}')
+        if self.sensing not in SENSING:
+            raise ValueError(f'{name}.sensing must be one of {SENSING}, got {self.sensing!r}')
+        if self.sensing == 'ultrasound' and self.plant != 'fe':
+            raise ValueError(f"{name}.sensing 'ultrasound' images the FE plant's needle shape: "
+                             f"it needs plant 'fe', got {self.plant!r}")
+        for f in ('frame_rate_hz', 'joint_dt_s', 'path_rate_hz', 'max_time_s', 'robot_rate_hz',
+                  'sa_period_s', 'sa_budget_s'):
+            v = getattr(self, f)
             if not (math.isfinite(v) and v > 0.0):
-                raise ValueError(f'SimConfig.{name} must be finite and > 0, got {v}')
-        for name in ('period_s', 't_max_s'):
-            v = getattr(self, name)
+                raise ValueError(f'{name}.{f} must be finite and > 0, got {v}')
+        for f in ('noise_m', 'start_depth_m', 'turn_time_s', 'sa_t_max_s'):
+            v = getattr(self, f)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f'{name}.{f} must be finite and >= 0, got {v}')
+        for f in ('period_s', 't_max_s', 'obstacle_margin_m'):
+            v = getattr(self, f)
             if v is not None and not (math.isfinite(v) and v >= 0.0):
-                raise ValueError(f'SimConfig.{name} must be finite and >= 0, got {v}')
-        if self.period_s is not None and self.period_s <= 0.0:
-            raise ValueError(f'SimConfig.period_s must be > 0, got {self.period_s}')
-        if not (math.isfinite(self.obstacle_margin_m) and self.obstacle_margin_m >= 0.0):
-            raise ValueError(f'SimConfig.obstacle_margin_m must be finite and >= 0, '
-                             f'got {self.obstacle_margin_m}')
-        if self.sa_max_iter < 1:
-            raise ValueError(f'SimConfig.sa_max_iter must be >= 1, got {self.sa_max_iter}')
+                raise ValueError(f'{name}.{f} must be finite and >= 0, got {v}')
+        for f in ('period_s', 'max_depth_m'):
+            v = getattr(self, f)
+            if v is not None and not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f'{name}.{f} must be finite and > 0, got {v}')
+        if self.sa_max_iter is not None and self.sa_max_iter < 1:
+            raise ValueError(f'{name}.sa_max_iter must be >= 1, got {self.sa_max_iter}')
         if not 0.0 <= self.deviation < 1.0:
-            raise ValueError(f'SimConfig.deviation must be in [0, 1), got {self.deviation}')
+            raise ValueError(f'{name}.deviation must be in [0, 1), got {self.deviation}')
         if self.record_frames < 0:
-            raise ValueError(f'SimConfig.record_frames must be >= 0, got {self.record_frames}')
+            raise ValueError(f'{name}.record_frames must be >= 0, got {self.record_frames}')
+        if self.predictor not in (None, 'mechanics', 'kinematic'):
+            raise ValueError(f"{name}.predictor must be None, 'mechanics' or 'kinematic', "
+                             f'got {self.predictor!r}')
 
 
-@dataclass
-class SimResult:
+SimConfig = HarnessConfig  # the name run_insertion's callers use
+
+
+# -- controller factory ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ControllerSetup:
+    """A controller (None for 'none') with its problem, desired path, obstacle and timing [s]."""
+
+    controller: Optional[NmpcController]
+    problem: ProblemConfig
+    desired: DesiredPath
+    obstacle: Optional[Obstacle]
+    period_s: float
+    t_max_s: float
+
+
+def make_controller(name: str, scenario: str | Scenario, config: Optional[HarnessConfig] = None,
+                    seed: int = 0, solver: Optional[object] = None) -> ControllerSetup:
     """
-    Outcome of one insertion.
+    Build a controller of ``CONTROLLERS`` for a scenario.
 
-    Arrays: ``true_m`` (N, 3) columns t [s], depth x [m], true tip y [m] every tick;
-    ``tracked_m`` (M, 4) t, probe x, tracked y, true y at the probe plane [m];
-    ``frames`` (t, probe x, image, roi, ok, (u, v), truth) kept for figures; ``joints_m``
-    (N, 4) t, insertion, rotation, probe; ``tips_m`` (M, 4) t, x, y, z published tips;
+    Parameters
+    ----------
+    name : 'nmpc', 'paper-sa', 'kinematic' or 'none'.
+    scenario : a scenario name or alias, or a Scenario.
+    config : the predictor, timing, annealing and problem settings (HarnessConfig).
+    seed : the run's seed (the annealing seed when ``config.sa_seed`` is None).
+    solver : a solver object replacing the controller's own (not for 'none').
+
+    """
+    if name not in CONTROLLERS:
+        raise ValueError(f'controller must be one of {CONTROLLERS}, got {name!r}')
+    scen = resolve_scenario(scenario)
+    cfg = config if config is not None else HarnessConfig()
+    kw = dict(cfg.problem_overrides)
+    if scen.has_obstacle and cfg.obstacle_margin_m is not None:
+        kw['obstacle_margin_m'] = cfg.obstacle_margin_m
+    if cfg.rotation_penalty_mm2 is not None:
+        kw['rotation_penalty_mm2'] = cfg.rotation_penalty_mm2
+    pc, desired, obstacle = build_scenario(scen.paper_id, **kw)
+    if name == 'paper-sa':
+        period, t_max = cfg.sa_period_s, cfg.sa_t_max_s
+    else:
+        period = cfg.period_s if cfg.period_s is not None else DEFAULT_PERIOD_S
+        t_max = cfg.t_max_s if cfg.t_max_s is not None else period
+    if name == 'none':
+        if solver is not None:
+            raise ValueError("controller 'none' takes no solver")
+        return ControllerSetup(None, pc, desired, obstacle, period, t_max)
+    predictor = cfg.predictor or ('kinematic' if name == 'kinematic' else 'mechanics')
+    model = make_model(predictor, NeedleParams(), _model_options(cfg))
+    if solver is None:
+        if name == 'paper-sa':
+            sa: dict = {'time_budget_s': cfg.sa_budget_s,
+                        'seed': seed if cfg.sa_seed is None else cfg.sa_seed}
+            if cfg.sa_max_iter is not None:
+                sa['max_iter'] = cfg.sa_max_iter
+            solver = make_solver('paper-sa', **sa)
+        else:
+            solver = make_solver('exact')
+    ctrl = NmpcController(model, solver, desired, ControllerConfig(pc, t_max), obstacle)
+    return ControllerSetup(ctrl, pc, desired, obstacle, period, t_max)
+
+
+def _model_options(cfg: HarnessConfig) -> ModelOptions:
+    return cfg.model_options if cfg.model_options is not None else ModelOptions(
+        n_modes=4, step_m=5e-4)
+
+
+# -- plants ------------------------------------------------------------------------------------
+class ModelPlant:
+    """
+    The mechanics model with perturbed Ks, Cs, Q, P as the plant (depth-driven, ideal robot).
+
+    ``path`` holds (t, depth, tip) on the model's own depth nodes.
+    """
+
+    def __init__(self, params: NeedleParams, options: ModelOptions, speed_mps: float) -> None:
+        self.model = MechanicsModel(params, options)
+        self.state = self.model.initial_state()
+        self.speed = speed_mps
+        self.sign = 1
+        self.path: list[tuple[float, float, float]] = []
+
+    def advance(self, t0: float, depth_to: float, flips: list[float], dt: float) -> None:
+        """Insert from time t0 to ``depth_to`` over dt, flipping at ``flips`` (ascending)."""
+        del dt
+        d0 = self.depth
+        self.state, d, y = advance_path(self.model, self.state, depth_to, self.speed, flips)
+        self.path.extend((t0 + (dk - d0) / self.speed, dk, yk)
+                         for dk, yk in zip(d[1:].tolist(), y[1:].tolist()))
+        self.sign = self.state.bevel_sign
+
+    @property
+    def depth(self) -> float:
+        return float(self.state.depth_m)
+
+    @property
+    def tip(self) -> float:
+        return self.state.tip_m
+
+
+class FePlant:
+    """
+    needle_robot_sim's FE plant: driven by joint values (``step``) or by an ideal robot.
+
+    ``advance`` (tip sensing) performs each flip as a 180-degree turn of ``turn_time_s``
+    starting when the needle reaches its depth and records (t, depth, tip) in ``path``.
+    """
+
+    def __init__(self, seed: int, deviation: float, speed_mps: float, turn_time_s: float
+                 ) -> None:
+        self.plant = Plant(PlantConfig(deviation=deviation), seed=seed)
+        self.speed = speed_mps
+        self.turn = turn_time_s
+        self.flip_times: list[float] = []
+        self.t = 0.0
+        self.sign = 1
+        self.path: list[tuple[float, float, float]] = []
+
+    def step(self, dt: float, insertion_m: float, rotation_rad: float) -> None:
+        """Advance by dt to the given joint values (the joint-driven plant)."""
+        self.plant.step(dt, insertion_m, rotation_rad)
+
+    def shape(self) -> np.ndarray:
+        return self.plant.shape()
+
+    def tip_xy(self) -> np.ndarray:
+        return self.plant.tip()
+
+    def _angle(self, t: float) -> float:
+        a = 0.0
+        for k, tf in enumerate(self.flip_times):
+            frac = min(max((t - tf) / self.turn, 0.0), 1.0)
+            a += math.pi * frac if k % 2 == 0 else -math.pi * frac
+        return a
+
+    def advance(self, t0: float, depth_to: float, flips: list[float], dt: float) -> None:
+        """Insert from time t0 to ``depth_to`` over dt, flipping at ``flips`` (ascending)."""
+        d0 = self.plant.depth_m
+        for r in flips:
+            self.flip_times.append(self.t + (r - d0) / self.speed)
+        self.sign *= (-1) ** len(flips)
+        n = max(1, int(math.ceil(dt / 0.05)))
+        for k in range(1, n + 1):
+            t = self.t + dt * k / n
+            self.plant.step(dt / n, d0 + (depth_to - d0) * k / n, self._angle(t))
+            self.path.append((t0 + dt * k / n, self.depth, self.tip))
+        self.t += dt  # the flips' clock, started at the hand insertion
+
+    @property
+    def depth(self) -> float:
+        return float(self.plant.depth_m)
+
+    @property
+    def tip(self) -> float:
+        return float(self.plant.tip()[1])
+
+
+def make_plant(kind: str, seed: int, config: HarnessConfig, rng: np.random.Generator,
+               speed_mps: float) -> ModelPlant | FePlant:
+    """The plant of a run ('model' draws its parameter factors from ``rng``; 'fe' its own)."""
+    if kind == 'model':
+        f = rng.uniform(1.0 - config.deviation, 1.0 + config.deviation, 4)
+        nominal = NeedleParams()
+        params = nominal.replace(ks_n_m2=nominal.ks_n_m2 * f[0], cs_ns_m2=nominal.cs_ns_m2 * f[1],
+                                 q_n=nominal.q_n * f[2], p_n=nominal.p_n * f[3])
+        return ModelPlant(params, _model_options(config), speed_mps)
+    if kind == 'fe':
+        return FePlant(seed, config.deviation, speed_mps, config.turn_time_s)
+    raise ValueError(f'plant must be one of {PLANTS}, got {kind!r}')
+
+
+# -- the result --------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    """
+    Outcome of one insertion (SI units).
+
+    Arrays: ``true_m`` (N, 3) columns t [s], depth x [m], true tip y [m] on every plant step
+    (tip sensing: the plant's own steps, t < 0 during the hand insertion) or tick (ultrasound);
+    ``tracked_m`` (M, 4) t, x, measured / tracked y, true y there [m];
+    ``frames`` (t, probe x, image, roi, ok, (u, v), truth) kept for figures (ultrasound);
+    ``joints_m`` (N, 7) t, insertion, rotation, probe and their velocities (ultrasound);
+    ``tips_m`` (M, 4) t, x, y, z of the tips the controller received;
     ``predictions`` [(t, depths, tips)] per solve; ``commands`` [(t delivered, plan)].
-    ``lost_frames`` counts frames without a tip once the needle was in view;
-    ``lost_episodes`` the lost-track episodes (status 'lost'); ``halts`` the robot's halts
-    (watchdog); ``completed`` whether the insertion reached its depth before ``max_time_s``.
+    ``flips_m`` the flips the robot executed; ``flip_lead_m`` (tip sensing) for each how far
+    ahead of the needle its command was first delivered; ``lost_frames`` counts frames without a
+    tip once the needle was in view; ``lost_episodes`` the lost-track episodes (status 'lost');
+    ``halts`` the robot's halts (watchdog); ``completed`` whether the insertion reached its
+    depth (before ``max_time_s``).
     """
 
     scenario: str
     controller: str
     seed: int
+    plant: str
+    sensing: str
     final_error_m: float
     final_tip_m: tuple[float, float]
     target_m: tuple[float, float]
     clearance_m: float
-    rotations: int
     flips_m: list[float]
     plans: int
     late_flips: int
     tracking_rms_m: float
     tracking_max_m: float
-    lost_frames: int
-    lost_episodes: int
-    frames_total: int
-    halts: int
     completed: bool
     sim_time_s: float
     wall_s: float
+    lost_frames: int = 0
+    lost_episodes: int = 0
+    frames_total: int = 0
+    halts: int = 0
+    flip_lead_m: list[float] = field(default_factory=list)
     solve_s: list[float] = field(default_factory=list)
     true_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     tracked_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     frames: list = field(default_factory=list)
-    joints_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    joints_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     tips_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     predictions: list = field(default_factory=list)
     commands: list = field(default_factory=list)
 
+    @property
+    def rotations(self) -> int:
+        return len(self.flips_m)
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        """The true tip path's depths [m]."""
+        return self.true_m[:, 1]
+
+    @property
+    def tip_m(self) -> np.ndarray:
+        """The true tip path's deflections [m]."""
+        return self.true_m[:, 2]
+
     def summary(self) -> dict:
         """JSON-ready scalars (mm for lengths)."""
         return {
-            'scenario': self.scenario, 'controller': self.controller, 'seed': self.seed,
+            'scenario': self.scenario, 'paper_scenario': SCENARIOS[self.scenario].paper_id,
+            'controller': self.controller, 'seed': self.seed, 'plant': self.plant,
+            'sensing': self.sensing,
             'error_mm': self.final_error_m * 1e3,
             'final_tip_mm': [v * 1e3 for v in self.final_tip_m],
             'target_mm': [v * 1e3 for v in self.target_m],
@@ -196,142 +468,237 @@ class SimResult:
         }
 
 
-# -- the kinematic predictor, continued the way NmpcController needs it ----------------------
-@dataclass(frozen=True)
-class _KinPrediction:
-    depth_m: np.ndarray
-    tip_m: np.ndarray
-    heading_rad: np.ndarray
-    rotations_m: tuple[float, ...]
-    start_sign: int
-
-    @property
-    def final_tip_m(self) -> float:
-        return float(self.tip_m[-1])
-
-    def state_at(self, depth_m: float) -> KinematicState:
-        k = int(np.argmin(np.abs(self.depth_m - depth_m)))
-        flips = sum(1 for r in self.rotations_m if r <= self.depth_m[k] + 1e-12)
-        return KinematicState(float(self.depth_m[k]), float(self.tip_m[k]),
-                              float(self.heading_rad[k]), self.start_sign * (-1) ** flips)
+SimResult = RunResult  # the name run_insertion's callers use
 
 
-class KinematicPredictor(KinematicModel):
+def _result(run: tuple[Scenario, str, int, HarnessConfig], setup: ControllerSetup,
+            depth_end: float, true_m: np.ndarray, tracked_m: np.ndarray, **kw: object
+            ) -> RunResult:
+    """The figures of a run from its true tip path and its tracked tips (both chains)."""
+    scen, controller, seed, cfg = run
+    target = (depth_end, float(setup.desired(np.array([depth_end]))[0]))
+    final = (float(true_m[-1, 1]), float(true_m[-1, 2]))
+    err = math.hypot(final[0] - target[0], final[1] - target[1])
+    clearance = (setup.obstacle.clearance_m(true_m[:, 1], true_m[:, 2])
+                 if setup.obstacle is not None else math.inf)
+    good = tracked_m[np.isfinite(tracked_m[:, 3])] if tracked_m.size else tracked_m
+    terr = np.abs(good[:, 2] - good[:, 3]) if good.size else np.zeros(0)
+    return RunResult(
+        scenario=scen.name, controller=controller, seed=seed, plant=cfg.plant,
+        sensing=cfg.sensing, final_error_m=err, final_tip_m=final, target_m=target,
+        clearance_m=clearance,
+        tracking_rms_m=float(np.sqrt(np.mean(terr ** 2))) if terr.size else math.nan,
+        tracking_max_m=float(terr.max()) if terr.size else math.nan,
+        true_m=true_m, tracked_m=tracked_m, **kw)
+
+
+def _rows(rows: list, width: int) -> np.ndarray:
+    return np.array(rows, dtype=float).reshape(-1, width)
+
+
+# -- the harness -------------------------------------------------------------------------------
+def run(scenario: str = 'straight', controller: str = 'nmpc', seed: int = 0,
+        config: Optional[HarnessConfig] = None, solver: Optional[object] = None) -> RunResult:
     """
-    ``KinematicModel`` whose predictions have ``state_at`` (continuation), for NmpcController.
-
-    needle_mpc's ``advance_state`` continues a prediction through ``pred.state_at``; the
-    kinematic model's prediction has no such method yet, so this wrapper adds it (the state is
-    depth, tip, heading and bevel sign).
-    """
-
-    def predict(self, state: Optional[KinematicState], depth_end_m: float, speed_mps: float,
-                rotations_m: tuple = ()) -> _KinPrediction:
-        state = state or KinematicState()
-        p = super().predict(state, depth_end_m, speed_mps, rotations_m)
-        return _KinPrediction(p.depth_m, p.tip_m, p.heading_rad,
-                              tuple(float(r) for r in rotations_m), int(state.bevel_sign))
-
-
-def make_controller(name: str, scen: str, cfg: SimConfig
-                    ) -> tuple[Optional[NmpcController], float, float, object, object]:
-    """
-    Build a controller: (controller or None, period [s], t_max [s], desired path, obstacle).
-
-    ``name`` is one of CONTROLLERS; ``scen`` 'I' or 'II'.
-    """
-    if name not in CONTROLLERS:
-        raise ValueError(f'controller must be one of {CONTROLLERS}, got {name!r}')
-    kw: dict = {'obstacle_margin_m': cfg.obstacle_margin_m} if scen == 'II' else {}
-    if cfg.rotation_penalty_mm2 is not None:
-        kw['rotation_penalty_mm2'] = cfg.rotation_penalty_mm2
-    pc, desired, obstacle = scenario(scen, **kw)
-    if name == 'paper-sa':
-        period, t_max = 10.0, 10.0  # the paper's t_c = t_max = 10 s
-    else:
-        period = cfg.period_s if cfg.period_s is not None else 0.5
-        t_max = cfg.t_max_s if cfg.t_max_s is not None else period
-    if name == 'none':
-        return None, period, t_max, desired, obstacle
-    if name == 'kinematic':
-        model: object = KinematicPredictor()
-    else:
-        model = MechanicsModel(NeedleParams(), ModelOptions(n_modes=4, step_m=5e-4))
-    if name == 'paper-sa':
-        solver: object = SimulatedAnnealing(AnnealingConfig(
-            time_budget_s=60.0, max_iter=cfg.sa_max_iter, evaluation='superposition', seed=0))
-    else:
-        solver = ExactSolver()
-    ctrl = NmpcController(model, solver, desired, ControllerConfig(pc, t_max), obstacle)
-    return ctrl, period, t_max, desired, obstacle
-
-
-def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', seed: int = 0,
-                  config: Optional[SimConfig] = None) -> SimResult:
-    """
-    One seeded closed-loop insertion through robot, plant, ultrasound, tracker and controller.
+    One seeded closed-loop insertion.
 
     Parameters
     ----------
-    scenario_name : 'straight' / 'I' or 'obstacle' / 'II'.
+    scenario : 'straight' / 'I' or 'obstacle' / 'II'.
     controller : 'nmpc', 'paper-sa', 'kinematic' or 'none'.
-    seed : seeds the plant (parameter factors, inhomogeneity) and the ultrasound simulator.
-    config : SimConfig.
+    seed : seeds the plant (parameter factors, inhomogeneity), the tip noise and the
+        ultrasound simulator.
+    config : HarnessConfig (plant, sensing and the settings).
+    solver : a solver object replacing the controller's own.
 
     Returns
     -------
-    SimResult (deterministic for the arguments, apart from wall times).
+    RunResult (deterministic for the arguments, apart from wall times and, for paper-sa
+    without an iteration budget, the wall-clock-bounded annealing).
 
     """
-    if scenario_name not in SCENARIOS:
-        raise ValueError(f'scenario must be one of {sorted(SCENARIOS)}, got {scenario_name!r}')
-    cfg = config if config is not None else SimConfig()
-    scen = SCENARIOS[scenario_name]
+    cfg = config if config is not None else HarnessConfig()
+    scen = resolve_scenario(scenario)
     wall0 = time.perf_counter()
-    ctrl, period, t_max, desired, obstacle = make_controller(controller, scen, cfg)
-    target = (cfg.max_depth_m, float(desired(np.array([cfg.max_depth_m]))[0]))
+    setup = make_controller(controller, scen, cfg, seed, solver)
+    loop = _run_tip if cfg.sensing == 'tip' else _run_ultrasound
+    res = loop((scen, controller, seed, cfg), setup)
+    res.wall_s = time.perf_counter() - wall0
+    return res
 
+
+def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', seed: int = 0,
+                  config: Optional[HarnessConfig] = None) -> RunResult:
+    """``run`` under its older name (the full system: FE plant, ultrasound sensing)."""
+    return run(scenario_name, controller, seed, config)
+
+
+def _depth_end(cfg: HarnessConfig, setup: ControllerSetup) -> float:
+    return cfg.max_depth_m if cfg.max_depth_m is not None else setup.problem.target_depth_m
+
+
+def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: ControllerSetup
+             ) -> RunResult:
+    """
+    Tip sensing on an ideal robot, from event to event.
+
+    Every period the tip is measured (true tip + Gaussian noise), the controller solves from the
+    measurement, and its plan reaches the robot ``t_max`` later (a plan that arrives after the
+    needle passed one of its depths drops that flip, counted as late).  The insertion starts at
+    ``start_depth_m`` (inserted by hand in the paper) after one solve before the insertion,
+    whose plan is delivered at once.  The joint samples the controller inputs get are the
+    robot's at each flip and at the end of each advance.
+    """
+    _scen, _name, seed, cfg = run_key
+    ctrl, t_max = setup.controller, setup.t_max_s
+    sample_s = setup.period_s
+    rng = np.random.default_rng(seed)
+    speed = setup.problem.speed_mps
+    plant = make_plant(cfg.plant, seed, cfg, rng, speed)
+    d_end = _depth_end(cfg, setup)
+    inputs = ControllerInputs()
+    angle = 0.0  # the rotation joint of the ideal robot: 0 or pi
+    # hand insertion to the start depth (no rotation), ending at t = 0
+    plant.path.append((-cfg.start_depth_m / speed, 0.0, 0.0))
+    plant.advance(-cfg.start_depth_m / speed, cfg.start_depth_m, [],
+                  cfg.start_depth_m / speed)
+    inputs.on_joints(plant.depth, angle)
+    hist_d, hist_y = [0.0], [0.0]
+    executed: list[float] = []
+    robot_plan: list[float] = []
+    first_delivery: dict[float, float] = {}  # plan depth -> needle depth at first delivery
+    deliveries: list[tuple[float, tuple[float, ...]]] = []
+    tracked_rows: list[tuple[float, float, float, float]] = []
+    predictions: list = []
+    commands: list = []
+    solve_s: list[float] = []
+    late = 0
+
+    def sample(t: float) -> None:
+        # the tip sensor: the true tip + noise; the measured tips are the cutting path
+        y = plant.tip + rng.normal(0.0, cfg.noise_m)
+        hist_d.append(plant.depth)
+        hist_y.append(y)
+        tracked_rows.append((t, plant.depth, y, plant.tip))
+        inputs.on_tip(plant.depth, y)
+        inputs.on_cutting_path((np.array(hist_d), np.array(hist_y)))
+
+    def solve(t: float) -> tuple[float, ...]:
+        res = ctrl.step(inputs.measurement())
+        solve_s.append(res.wall_s)
+        if res.predicted_depth_m.size:
+            predictions.append((t, res.predicted_depth_m.copy(), res.predicted_tip_m.copy()))
+        return res.plan_m
+
+    def deliver(plan: tuple[float, ...], t: float) -> None:
+        nonlocal late, robot_plan
+        commands.append((t, plan))
+        now = plant.depth
+        keep = []
+        for r in plan:
+            if any(abs(r - e) < 1e-9 for e in executed):
+                continue
+            if r < now - 1e-12:
+                late += 1
+                continue
+            keep.append(r)
+            first_delivery.setdefault(round(r, 9), now)
+        robot_plan = keep
+
+    def advance(t0: float, dt: float) -> None:
+        nonlocal robot_plan, angle
+        d_to = min(plant.depth + speed * dt, d_end)
+        flips = [r for r in robot_plan if plant.depth <= r < d_to]
+        plant.advance(t0, d_to, flips, dt)
+        for r in flips:  # the joint samples at each flip, then at the end of the advance
+            angle = math.pi - angle
+            inputs.on_joints(r, angle)
+        inputs.on_joints(plant.depth, angle)
+        executed.extend(flips)
+        robot_plan = [r for r in robot_plan if r not in flips]
+
+    sample(0.0)
+    if ctrl is not None:  # the solve before the insertion starts (delivered at once)
+        deliver(solve(0.0), 0.0)
+    t = 0.0
+    while plant.depth < d_end - 1e-9:
+        t_next = t + sample_s
+        # events in (t, t_next]: deliveries due, then the sample
+        events = sorted([td for td, _ in deliveries if td <= t_next + 1e-12]) + [t_next]
+        for te in events:
+            dt = te - t
+            if dt > 1e-12:
+                advance(t, dt)
+                t = te
+            due = [p for td, p in deliveries if td <= t + 1e-12]
+            deliveries = [(td, p) for td, p in deliveries if td > t + 1e-12]
+            for p in due:
+                deliver(p, t)
+        if plant.depth >= d_end - 1e-9:
+            break
+        sample(t)
+        if ctrl is not None:
+            deliveries.append((t + t_max, solve(t)))
+    lead = [r - first_delivery[round(r, 9)] for r in executed if round(r, 9) in first_delivery]
+    tracked_m = _rows(tracked_rows, 4)
+    return _result(
+        run_key, setup, d_end, _rows(plant.path, 3), tracked_m, flips_m=list(executed),
+        plans=len(solve_s), late_flips=late, completed=plant.depth >= d_end - 1e-9,
+        sim_time_s=t, wall_s=0.0, frames_total=len(tracked_rows), flip_lead_m=lead,
+        solve_s=solve_s, tips_m=np.column_stack([tracked_m[:, :3], np.zeros(len(tracked_m))]),
+        predictions=predictions, commands=commands)
+
+
+def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: ControllerSetup
+                    ) -> RunResult:
+    """
+    The full system on the driver's joint tick (``joint_dt_s``), in the graph's event order.
+
+    1. ``RobotSim.step`` (insertion at 2 mm/s, rotation PID executing the plan's flips, probe
+       PID keeping the image plane 1 mm behind the tip, watchdog);
+    2. ``FePlant.step`` with the joint values;
+    3. the controller inputs' joint-state sample (depth, bevel sign, executed flips);
+    4. at the frame rate: ``UltrasoundSim.frame`` at the probe plane with the plant's true
+       shape, ``decode_image`` (the ``us_ingest`` mono8 conversion), the tracker core, pixel ->
+       ``tissue`` with the probe position, the cutting-path cubic fit; a tip is a tracking
+       heartbeat for the robot's watchdog and the controller's latest tip; nothing while the
+       track is lost;
+    5. at the cutting-path rate (5 Hz, as ``tracker_node``): the sampled cubic becomes the
+       controller's cutting path;
+    6. at the controller period: ``NmpcController.step`` from the controller inputs'
+       measurement; the plan reaches ``RobotSim.set_plan`` ``t_max`` later (the delay
+       compensation assumes exactly that).  One solve runs before the insertion starts.
+    """
+    _scen, _name, seed, cfg = run_key
+    ctrl, period, t_max = setup.controller, setup.period_s, setup.t_max_s
+    d_end = _depth_end(cfg, setup)
     # the driver's controller watchdog must outlast the controller period (as a graph run with
     # the paper's 10 s period would configure it): 2 s or two periods
-    robot = RobotSim(RobotConfig(max_depth_m=cfg.max_depth_m, control_rate_hz=cfg.robot_rate_hz,
+    robot = RobotSim(RobotConfig(max_depth_m=d_end, control_rate_hz=cfg.robot_rate_hz,
                                  command_timeout_s=max(2.0, 2.0 * period)))
     robot.set_watchdog_enabled(cfg.watchdog)
-    plant = Plant(PlantConfig(deviation=cfg.deviation), seed=seed)
+    plant = make_plant(cfg.plant, seed, cfg, np.random.default_rng(seed),
+                       robot.config.insertion_speed_mps)
     us = UltrasoundSim(UsSimConfig(), seed=seed)
     geom = ImageGeometry(pixel_size_m=us.config.pixel_size_m, origin_u=us.config.u0,
                          origin_v=us.config.v0)
     tracker = NeedleTracker(TrackerConfig(), init_uv=None)
     path = CuttingPath(CuttingPathConfig())
-
-    # controller-side state (what nmpc_node holds from its subscriptions)
-    c_depth: Optional[float] = None
-    c_sign = 1
-    c_executed: list[float] = []
-    c_tip: Optional[tuple[float, float]] = None
-    c_cp: Optional[tuple[np.ndarray, np.ndarray]] = None
+    inputs = ControllerInputs()
     pending_plans: list[tuple[float, tuple[float, ...]]] = []
     solve_s: list[float] = []
-    plans = 0
     late = 0
+    predictions: list = []
+    commands: list = []
 
     def solve(t_now: float) -> None:
-        nonlocal plans
-        depth = 0.0 if c_depth is None else c_depth
-        use_tip = c_tip is not None and 0.0 < c_tip[0] <= depth + 1e-3
-        meas = Measurement(depth_m=depth, bevel_sign=c_sign,
-                           tip_depth_m=min(c_tip[0], depth) if use_tip else None,
-                           tip_m=c_tip[1] if use_tip else None, cutting_path=c_cp,
-                           executed_flips_m=tuple(c_executed))
-        res = ctrl.step(meas)
+        res = ctrl.step(inputs.measurement())
         solve_s.append(res.wall_s)
         if res.predicted_depth_m.size:
             predictions.append((t_now, res.predicted_depth_m.copy(), res.predicted_tip_m.copy()))
         pending_plans.append((t_now + t_max, res.plan_m))
-        plans += 1
 
-    predictions: list = []
-    commands: list = []
-    joint_rows: list[tuple[float, float, float, float]] = []
+    joint_rows: list[tuple[float, ...]] = []
     tip_rows: list[tuple[float, float, float, float]] = []
     true_rows = [(0.0, 0.0, 0.0)]
     tracked_rows: list[tuple[float, float, float, float]] = []
@@ -363,18 +730,15 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
             late += len(robot.set_plan(p))
             commands.append((t, p))
         s = robot.step(dt)
-        joint_rows.append((t, s.insertion, s.rotation, s.probe))
+        joint_rows.append((t, s.insertion, s.rotation, s.probe, s.insertion_vel,
+                           s.rotation_vel, s.probe_vel))
         if robot.halted and not was_halted:
             halts += 1
         was_halted = robot.halted
         plant.step(dt, s.insertion, s.rotation)
-        tip = plant.tip()
+        tip = plant.tip_xy()
         true_rows.append((t, float(tip[0]), float(tip[1])))
-        # controller's joint-state callback
-        sign = 1 if math.cos(s.rotation) > 0.0 else -1
-        if c_depth is not None and sign != c_sign:
-            c_executed.append(s.insertion)
-        c_depth, c_sign = s.insertion, sign
+        inputs.on_joints(s.insertion, s.rotation)  # the controller's joint-state callback
         # ultrasound frame -> ingest -> tracker
         if t >= next_frame - 1e-9:
             next_frame += frame_dt
@@ -389,7 +753,7 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
                 if res.ok:
                     x, y, z = geom.to_tissue(res.u, res.v, s.probe)
                     tip_rows.append((t, x, y, z))
-                    c_tip = (x, y)
+                    inputs.on_tip(x, y)
                     robot.note_tracking()
                     path.add(x, y)
                     y_true = (float(np.interp(s.probe, *plant.shape().T))
@@ -408,59 +772,50 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
             next_path += path_dt
             samples = path.sample(s.probe) if len(path) else np.zeros((0, 2))
             if samples.shape[0] >= 2:
-                c_cp = (samples[:, 0].copy(), samples[:, 1].copy())
+                inputs.on_cutting_path((samples[:, 0].copy(), samples[:, 1].copy()))
         if robot.status.startswith('done') or t > cfg.max_time_s:
             break
         if ctrl is not None and t >= next_solve - 1e-9:
             next_solve += period
             solve(t)
-    true_m = np.array(true_rows)
-    tracked_m = np.array(tracked_rows) if tracked_rows else np.zeros((0, 4))
-    final = (float(true_m[-1, 1]), float(true_m[-1, 2]))
-    err = math.hypot(final[0] - target[0], final[1] - target[1])
-    clearance = (obstacle.clearance_m(true_m[:, 1], true_m[:, 2]) if obstacle is not None
-                 else math.inf)
-    good = tracked_m[np.isfinite(tracked_m[:, 3])] if tracked_m.size else tracked_m
-    terr = np.abs(good[:, 2] - good[:, 3]) if good.size else np.zeros(0)
-    return SimResult(
-        scenario=scen, controller=controller, seed=seed, final_error_m=err, final_tip_m=final,
-        target_m=target, clearance_m=clearance, rotations=len(robot.executed_flips),
-        flips_m=list(robot.executed_flips), plans=plans, late_flips=late,
-        tracking_rms_m=float(np.sqrt(np.mean(terr ** 2))) if terr.size else math.nan,
-        tracking_max_m=float(terr.max()) if terr.size else math.nan,
+    return _result(
+        run_key, setup, d_end, np.array(true_rows), _rows(tracked_rows, 4),
+        flips_m=list(robot.executed_flips), plans=len(solve_s), late_flips=late,
+        completed=robot.status.startswith('done'), sim_time_s=t, wall_s=0.0,
         lost_frames=lost_frames, lost_episodes=lost_episodes, frames_total=n_frames,
-        halts=halts, completed=robot.status.startswith('done'), sim_time_s=t,
-        wall_s=time.perf_counter() - wall0, solve_s=solve_s,
-        true_m=true_m, tracked_m=tracked_m, frames=frames,
-        joints_m=np.array(joint_rows).reshape(-1, 4), tips_m=np.array(tip_rows).reshape(-1, 4),
-        predictions=predictions, commands=commands)
+        halts=halts, solve_s=solve_s, frames=frames, joints_m=_rows(joint_rows, 7),
+        tips_m=_rows(tip_rows, 4), predictions=predictions, commands=commands)
 
 
-def write_bag(result: SimResult, bag_dir: Path, scenario_file: Optional[Path] = None) -> Path:
+# -- bag export --------------------------------------------------------------------------------
+def write_bag(result: RunResult, bag_dir: Path, scenario_file: Optional[Path] = None) -> Path:
     """
     Write an in-process run as a rosbag2 MCAP bag of the contract topics (for report.py).
 
-    Stamps and log times are the run's simulated time [s].  Topics: ``/robot/joint_states``,
-    ``/sim/tip_truth``, ``/tracking/tip``, ``/model/prediction``, ``/mpc/command`` and, for the
-    recorded frames (``SimConfig.record_frames``), ``/us/image`` and ``/sim/us_truth``.  The
-    scenario's ``/**`` parameters go to ``params.yaml`` beside the bag directory.
+    Stamps and log times are the run's simulated time [s].  Topics: ``/robot/joint_states``
+    (ultrasound runs), ``/sim/tip_truth``, ``/tracking/tip``, ``/model/prediction``,
+    ``/mpc/command`` and, for the recorded frames (``HarnessConfig.record_frames``),
+    ``/us/image`` and ``/sim/us_truth``; every message is built by the conversion its graph
+    publisher uses.  The scenario's ``/**`` parameters go to ``params.yaml`` beside the bag
+    directory.
     """
-    import array
-
-    from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray
     from rclpy.serialization import serialize_message
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from sensor_msgs.msg import Image, JointState
-    from std_msgs.msg import Float64MultiArray
+    from std_msgs.msg import Header
     import yaml
 
     from needle_bringup.bag import type_definition
+    from needle_common.conversions import ns_to_stamp, path_to_pose_array
+    from needle_mpc.conversions import plan_to_msg
+    from needle_robot_sim.conversions import joint_state_to_msg, point_msg, truth_px
+    from needle_robot_sim.robot import JointSample
+    from needle_tracking.conversions import mono8_to_image, tip_to_point
 
-    def stamp(msg: object, t: float, frame: str) -> object:
-        msg.header.stamp.sec = int(t)
-        msg.header.stamp.nanosec = int(round((t - int(t)) * 1e9)) % 1_000_000_000
-        msg.header.frame_id = frame
-        return msg
+    def stamp(t: float) -> object:
+        return ns_to_stamp(int(round(t * 1e9)))
+
+    def header(t: float, frame: str) -> Header:
+        return Header(stamp=stamp(t), frame_id=frame)
 
     topics = {'/robot/joint_states': 'sensor_msgs/msg/JointState',
               '/sim/tip_truth': 'geometry_msgs/msg/PointStamped',
@@ -470,29 +825,23 @@ def write_bag(result: SimResult, bag_dir: Path, scenario_file: Optional[Path] = 
               '/mpc/command': 'std_msgs/msg/Float64MultiArray',
               '/us/image': 'sensor_msgs/msg/Image'}
     events: list[tuple[float, str, object]] = []
-    for t, ins, rot, probe in result.joints_m[::2]:
-        events.append((t, '/robot/joint_states', stamp(JointState(
-            name=['insertion', 'rotation', 'probe'], position=[ins, rot, probe]), t, 'tissue')))
+    for row in result.joints_m[::2]:
+        t = float(row[0])
+        events.append((t, '/robot/joint_states',
+                       joint_state_to_msg(JointSample(*(float(v) for v in row)), stamp(t))))
     for t, x, y in result.true_m[::5]:
-        events.append((t, '/sim/tip_truth', stamp(PointStamped(point=Point(x=x, y=y)), t,
-                                                  'tissue')))
+        events.append((t, '/sim/tip_truth', point_msg((x, y, 0.0), stamp(t), 'tissue')))
     for t, x, y, z in result.tips_m:
-        events.append((t, '/tracking/tip', stamp(PointStamped(point=Point(x=x, y=y, z=z)), t,
-                                                 'tissue')))
+        events.append((t, '/tracking/tip', tip_to_point(x, y, z, header(t, 'tissue'))))
     for t, depths, tips in result.predictions:
-        msg = PoseArray(poses=[Pose() for _ in depths[::4]])
-        for pose, d, y in zip(msg.poses, depths[::4], tips[::4]):
-            pose.position.x, pose.position.y = float(d), float(y)
-        events.append((t, '/model/prediction', stamp(msg, t, 'tissue')))
+        events.append((t, '/model/prediction',
+                       path_to_pose_array(depths[::4], tips[::4], 'tissue', stamp(t))))
     for t, plan in result.commands:
-        events.append((t, '/mpc/command', Float64MultiArray(data=[float(r) for r in plan])))
+        events.append((t, '/mpc/command', plan_to_msg(plan)))
     for t, _probe, img, _roi, _ok, _uv, truth in result.frames:
-        msg = Image(height=img.shape[0], width=img.shape[1], encoding='mono8', step=img.shape[1])
-        msg.data = array.array('B', img.tobytes())
-        events.append((t, '/us/image', stamp(msg, t, 'us_probe')))
-        u, v = truth if truth is not None else (math.nan, math.nan)
-        events.append((t, '/sim/us_truth', stamp(PointStamped(point=Point(x=u, y=v)), t,
-                                                 'us_probe_px')))
+        events.append((t, '/us/image', mono8_to_image(img, header(t, 'us_probe'))))
+        events.append((t, '/sim/us_truth', point_msg(truth_px(truth), stamp(t),
+                                                     'us_probe_px')))
     events.sort(key=lambda e: e[0])
     bag_dir = Path(bag_dir)
     writer = Writer(bag_dir, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -512,10 +861,14 @@ def write_bag(result: SimResult, bag_dir: Path, scenario_file: Optional[Path] = 
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    ap = argparse.ArgumentParser(description='One in-process full-system insertion.')
-    ap.add_argument('--scenario', default='straight', choices=['straight', 'obstacle'])
+    ap = argparse.ArgumentParser(description='One in-process closed-loop insertion.')
+    ap.add_argument('--scenario', default='straight',
+                    choices=sorted(SCENARIOS) + sorted(SCENARIO_ALIASES))
     ap.add_argument('--controller', default='nmpc', choices=list(CONTROLLERS))
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--plant', default='fe', choices=list(PLANTS))
+    ap.add_argument('--sensing', default='ultrasound', choices=list(SENSING),
+                    help="'ultrasound' (robot, US sim, tracker) or 'tip' (true tip + noise)")
     ap.add_argument('--frame-rate', type=float, default=30.0, help='ultrasound frames/s')
     ap.add_argument('--depth', type=float, default=0.14, help='insertion depth [m]')
     ap.add_argument('--period', type=float, default=None, help='controller period [s]')
@@ -525,19 +878,25 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument('--bag-frame-every', type=int, default=10,
                     help='record every k-th ultrasound frame into the bag')
     args = ap.parse_args(argv)
-    cfg = SimConfig(frame_rate_hz=args.frame_rate, max_depth_m=args.depth,
-                    period_s=args.period, t_max_s=args.t_max,
-                    record_frames=args.bag_frame_every if args.bag else 0)
-    res = run_insertion(args.scenario, args.controller, args.seed, cfg)
+    try:
+        cfg = HarnessConfig(plant=args.plant, sensing=args.sensing,
+                            frame_rate_hz=args.frame_rate, max_depth_m=args.depth,
+                            period_s=args.period, t_max_s=args.t_max,
+                            record_frames=args.bag_frame_every if args.bag else 0)
+    except ValueError as exc:
+        ap.error(str(exc))
+    res = run(args.scenario, args.controller, args.seed, cfg)
     print(json.dumps(res.summary(), indent=1))
     if args.bag is not None:
-        write_bag(res, args.bag, scenario_path(args.scenario))
+        write_bag(res, args.bag, scenario_path(res.scenario))
         print(f'wrote {args.bag}')
     return 0
 
 
-__all__ = ['CONTROLLERS', 'KinematicPredictor', 'make_controller', 'run_insertion',
-           'SimConfig', 'SimResult', 'write_bag']
+__all__ = ['CONTROLLERS', 'ControllerSetup', 'FePlant', 'HarnessConfig', 'make_controller',
+           'make_plant', 'ModelPlant', 'PLANTS', 'resolve_scenario', 'run', 'run_insertion',
+           'RunResult', 'Scenario', 'SCENARIO_ALIASES', 'SCENARIOS', 'SENSING', 'SimConfig',
+           'SimResult', 'write_bag']
 
 if __name__ == '__main__':
     sys.exit(main())
