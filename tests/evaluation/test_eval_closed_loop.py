@@ -6,8 +6,9 @@ Moved from tests/needle_mpc/test_mpc_core.py (the loop lives in needle_evaluatio
 
 import pytest
 
+from needle_bringup import report
 from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
-from needle_evaluation.harness import run
+from needle_evaluation.harness import HarnessConfig, run, write_bag
 from needle_mpc.solvers import ExactSolver
 
 
@@ -56,3 +57,13 @@ def test_run_closed_loop_is_the_harness_with_tip_sensing():
     assert a.tips_m.shape[0] == a.tracked_m.shape[0] == a.frames_total > 30
     assert 3e-5 < a.tracking_rms_m < 1.2e-4  # noise_m = 0.06 mm
     assert a.plans == len(a.solve_s) == a.frames_total
+
+
+def test_a_tip_sensing_run_exports_as_a_bag(tmp_path):
+    res = run('straight', 'nmpc', 1, HarnessConfig(plant='model', sensing='tip',
+                                                  max_depth_m=0.03, period_s=1.0))
+    assert res.completed and res.true_m[0, 0] == 0.0 and (res.true_m[:, 0] >= 0.0).all()
+    loaded = report.load_run(write_bag(res, tmp_path / 'bag'))
+    assert loaded['tip'].shape[0] == res.tips_m.shape[0] == res.frames_total
+    assert len(loaded['commands']) == len(res.commands) == res.plans
+    assert loaded['joints'].shape[0] == 0 and len(loaded['images']) == 0

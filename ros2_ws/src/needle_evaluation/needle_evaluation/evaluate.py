@@ -223,8 +223,10 @@ def main(argv: Optional[list[str]] = None) -> int:
                    partial=args.json.with_suffix('.partial.json') if args.json else None,
                    executor=executor)
     print(format_table(doc['summary']))
+    chain = (f'{args.frame_rate:g} frames/s' if args.sensing == 'ultrasound'
+             else f'{args.sensing} sensing, {args.plant} plant')
     print(f'{len(doc["runs"])} insertions in {doc["config"]["wall_s"]:.0f} s wall '
-          f'({executor.describe()}, {args.frame_rate:g} frames/s)')
+          f'({executor.describe()}, {chain})')
     if args.json is not None:
         _write(args.json, doc)
         print(f'wrote {args.json}')

@@ -6,14 +6,14 @@ One seeded insertion of a scenario under a controller, on a plant, through a sen
 
 - scenarios: ``straight`` and ``obstacle`` (the paper's scenarios I and II, accepted as aliases
   'I' / 'II'), built by ``needle_mpc.controller.scenario``;
-- plants (``plant_kind``): ``'model'`` (the 4-mode mechanics model with Ks, Cs, Q, P perturbed
-  by up to +-25 %, seeded) or ``'fe'`` (needle_robot_sim's finite-element plant with its own
-  seeded perturbations, gelatin entry layer and inhomogeneity);
-- sensing: ``'tip'`` (the true tip plus Gaussian noise every controller period, the measured
-  tips as the cutting path, an ideal robot: constant speed, each flip at its planned depth) or
-  ``'ultrasound'`` (``RobotSim`` on a fixed joint tick, ``UltrasoundSim`` at the probe plane,
-  the ``us_ingest`` mono8 conversion, the tracker core of Algorithm 5.1 and the cutting-path
-  cubic, in the node graph's event order);
+- plants (``HarnessConfig.plant``): ``'model'`` (the 4-mode mechanics model with Ks, Cs, Q, P
+  perturbed by up to +-25 %, seeded) or ``'fe'`` (needle_robot_sim's finite-element plant with
+  its own seeded perturbations, gelatin entry layer and inhomogeneity);
+- sensing (``HarnessConfig.sensing``): ``'tip'`` (the true tip plus Gaussian noise every
+  controller period, the measured tips as the cutting path, an ideal robot: constant speed,
+  each flip at its planned depth) or ``'ultrasound'`` (``RobotSim`` on a fixed joint tick,
+  ``UltrasoundSim`` at the probe plane, the ``us_ingest`` mono8 conversion, the tracker core of
+  Algorithm 5.1 and the cutting-path cubic, in the node graph's event order);
 - controllers (``make_controller``): ``nmpc`` (exact solver on the 4-mode mechanics model),
   ``kinematic`` (exact solver on ``needle_model.kinematic.KinematicModel``, curvature fitted to
   the nominal mechanics model), ``paper-sa`` (Algorithm 6.2 through the exact superposition map;
@@ -189,7 +189,7 @@ class HarnessConfig:
             v = getattr(self, f)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f'{name}.{f} must be finite and >= 0, got {v}')
-        for f in ('period_s', 't_max_s', 'obstacle_margin_m'):
+        for f in ('t_max_s', 'obstacle_margin_m'):
             v = getattr(self, f)
             if v is not None and not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f'{name}.{f} must be finite and >= 0, got {v}')
@@ -388,7 +388,8 @@ class RunResult:
     Outcome of one insertion (SI units).
 
     Arrays: ``true_m`` (N, 3) columns t [s], depth x [m], true tip y [m] on every plant step
-    (tip sensing: the plant's own steps, t < 0 during the hand insertion) or tick (ultrasound);
+    (tip sensing: the plant's own steps, from the start of the hand insertion) or joint tick
+    (ultrasound);
     ``tracked_m`` (M, 4) t, x, measured / tracked y, true y there [m];
     ``frames`` (t, probe x, image, roi, ok, (u, v), truth) kept for figures (ultrasound);
     ``joints_m`` (N, 7) t, insertion, rotation, probe and their velocities (ultrasound);
@@ -558,10 +559,11 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
     d_end = _depth_end(cfg, setup)
     inputs = ControllerInputs()
     angle = 0.0  # the rotation joint of the ideal robot: 0 or pi
-    # hand insertion to the start depth (no rotation), ending at t = 0
-    plant.path.append((-cfg.start_depth_m / speed, 0.0, 0.0))
-    plant.advance(-cfg.start_depth_m / speed, cfg.start_depth_m, [],
-                  cfg.start_depth_m / speed)
+    # hand insertion to the start depth (no rotation); the loop's clock t starts after it, the
+    # recorded times (the run's clock) at its start
+    t_hand = cfg.start_depth_m / speed
+    plant.path.append((0.0, 0.0, 0.0))
+    plant.advance(0.0, cfg.start_depth_m, [], t_hand)
     inputs.on_joints(plant.depth, angle)
     hist_d, hist_y = [0.0], [0.0]
     executed: list[float] = []
@@ -579,7 +581,7 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
         y = plant.tip + rng.normal(0.0, cfg.noise_m)
         hist_d.append(plant.depth)
         hist_y.append(y)
-        tracked_rows.append((t, plant.depth, y, plant.tip))
+        tracked_rows.append((t_hand + t, plant.depth, y, plant.tip))
         inputs.on_tip(plant.depth, y)
         inputs.on_cutting_path((np.array(hist_d), np.array(hist_y)))
 
@@ -587,12 +589,13 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
         res = ctrl.step(inputs.measurement())
         solve_s.append(res.wall_s)
         if res.predicted_depth_m.size:
-            predictions.append((t, res.predicted_depth_m.copy(), res.predicted_tip_m.copy()))
+            predictions.append((t_hand + t, res.predicted_depth_m.copy(),
+                                res.predicted_tip_m.copy()))
         return res.plan_m
 
     def deliver(plan: tuple[float, ...], t: float) -> None:
         nonlocal late, robot_plan
-        commands.append((t, plan))
+        commands.append((t_hand + t, plan))
         now = plant.depth
         keep = []
         for r in plan:
@@ -609,7 +612,7 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
         nonlocal robot_plan, angle
         d_to = min(plant.depth + speed * dt, d_end)
         flips = [r for r in robot_plan if plant.depth <= r < d_to]
-        plant.advance(t0, d_to, flips, dt)
+        plant.advance(t_hand + t0, d_to, flips, dt)
         for r in flips:  # the joint samples at each flip, then at the end of the advance
             angle = math.pi - angle
             inputs.on_joints(r, angle)
@@ -644,7 +647,7 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
     return _result(
         run_key, setup, d_end, _rows(plant.path, 3), tracked_m, flips_m=list(executed),
         plans=len(solve_s), late_flips=late, completed=plant.depth >= d_end - 1e-9,
-        sim_time_s=t, wall_s=0.0, frames_total=len(tracked_rows), flip_lead_m=lead,
+        sim_time_s=t_hand + t, wall_s=0.0, frames_total=len(tracked_rows), flip_lead_m=lead,
         solve_s=solve_s, tips_m=np.column_stack([tracked_m[:, :3], np.zeros(len(tracked_m))]),
         predictions=predictions, commands=commands)
 
