@@ -1,9 +1,10 @@
 """
-scripts/launch.py process management, with stand-in nodes (tests/tools/fake_*.py).
+The launcher's process management (``python -m needle_bringup.launcher``), with stand-in nodes.
 
-Two launcher processes form one graph (robot in one, tracker + recorder in the other); every
-process exits 0 on SIGINT; a SIGKILLed child is reported by name and signal; a missing node
-module is refused with a clear message.
+The stand-ins are tests/tools/fake_*.py.  Two launcher processes form one graph (robot in one,
+tracker + recorder in the other); the robot starts only once the recorder has matched the
+tracker's publishers (the readiness handshake); every process exits 0 on SIGINT; a SIGKILLed
+child is reported by name and signal; a missing node module is refused with a clear message.
 """
 
 import json
@@ -22,6 +23,8 @@ from needle_bringup.bag import BagReader
 from needle_bringup.launcher import apply_overrides, load_scenario, Progress
 from needle_bringup.scenarios import scenario_path
 
+pytestmark = pytest.mark.graph
+
 ROOT = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
 
@@ -30,6 +33,8 @@ def _scenario(tmp_path: Path, max_depth: float, speed: float = 0.01) -> Path:
     path = tmp_path / 'fake.yaml'
     path.write_text(f"""launcher:
   nodes: [fake_robot, fake_tracker]
+  start_last: [fake_robot]
+  hold_node: fake_robot
   max_depth_m: {max_depth}
   stop_timeout_s: 10.0
   modules: {{fake_robot: fake_robot, fake_tracker: fake_tracker, ghost: no_such_pkg.ghost_node}}
@@ -139,18 +144,22 @@ def test_missing_module_is_refused(tmp_path):
     assert not (tmp_path / 'runs').exists()
 
 
-# Known intermittent failure under heavy load (the recorder on the tracker host sometimes records
-# no tracking/tip in this 5 s run); rerun up to twice until the race is found.
-@pytest.mark.flaky(reruns=2)
 def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
     scen = str(_scenario(tmp_path, max_depth=0.05, speed=0.01))  # 5 s insertion
     runs = str(tmp_path / 'runs')
     # B: the "tracker host", recording; A: the "robot host", no recording
     b = Launcher(['--scenario', scen, '--nodes', 'fake_tracker', '--runs-dir', runs])
     try:
-        b.wait_for(r'started fake_tracker')
+        # the readiness handshake: B's recorder has matched fake_tracker's publisher of
+        # tracking/tip (which publishes as soon as joint states arrive); only then the robot
+        # host starts (docs/tools.md: start the robot's host last)
+        ready = b.wait_for(r'launch: recorder ready: matched (\d+)/\d+ contract topics (.*)')
+        assert '/tracking/tip 1/1' in ready.group(2), b.text
+        # the robot holds the insertion until the whole graph's joint-state subscribers have
+        # matched (both progress nodes, the recorder, fake_tracker): under load A discovers
+        # B's processes only seconds after it starts
         a = Launcher(['--scenario', scen, '--nodes', 'fake_robot', '--no-record',
-                      '--runs-dir', runs])
+                      '--runs-dir', runs, '--hold-subscribers', '4'])
         try:
             # B sees tracked tips, which its tracker only publishes on A's joint states
             b.wait_for(r'tip x \d')
@@ -165,14 +174,20 @@ def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
     finally:
         if b.proc.poll() is None:
             b.proc.kill()
+    assert 'fake_robot holds the insertion until 4 subscribers' in a.text, a.text
     assert 'fake_robot     pid' in a.text and 'exited with code 0' in a.text
     report = json.loads((b.run_dir() / 'report.json').read_text())
     assert report['end_reason'] == 'stopped by SIGINT'
     assert report['clean_exit']
     assert {p['name']: p['returncode'] for p in report['processes']} == {
         'fake_tracker': 0, 'recorder': 0}
+    assert report['recorder_ready']['ready'], report['recorder_ready']
+    assert report['recorder_ready']['matched']['/tracking/tip'] == [1, 1]
     assert report['recorder']['topics']['/tracking/tip']['count'] > 0, (report['recorder'],
                                                                         b.text)
+    log = (b.run_dir() / 'logs' / 'recorder.log').read_text()
+    assert re.search(r'^recorder: ready: matched 1/1 contract topics \(/tracking/tip 1/1\)$',
+                     log, re.M), log
     bag = BagReader(report['bag'])
     assert not bag.info.truncated
     assert bag.info.topics['/tracking/tip'].count > 0

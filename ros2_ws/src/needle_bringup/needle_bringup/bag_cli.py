@@ -1,7 +1,8 @@
 """
 ``needle_bag``: the record, info, recover and bench verbs on rosbag2 MCAP bags.
 
-    needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract] ...
+    needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract]
+        [--ready-file FILE] ...
     needle_bag info BAG
     needle_bag recover BAG OUT_BAG_DIR
     needle_bag bench [--frames N]
@@ -32,6 +33,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     rec.add_argument('--name', default='recorder', help='node name')
     rec.add_argument('--contract', action='store_true',
                      help='subscribe the docs/CONTRACT.md topics at start (known types, QoS)')
+    rec.add_argument('--ready-file',
+                     help='with --contract: JSON file of the publishers matched per contract '
+                     'topic, rewritten when they change (the launcher waits on it)')
     inf = sub.add_parser('info', help='print what a bag holds (recovering a truncated bag)')
     inf.add_argument('bag')
     rcv = sub.add_parser('recover', help='rewrite a truncated bag into a complete one')

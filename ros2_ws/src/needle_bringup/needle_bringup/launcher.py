@@ -4,17 +4,22 @@ Launch the needle-steering graph: every node its own process, the run recorded t
 
 Usage::
 
-    python scripts/launch.py [--scenario straight|obstacle|PATH.yaml] [--rate R]
+    needle_launch [--scenario straight|obstacle|PATH.yaml] [--rate R]
         [--nodes us_ingest,tracker] [--no-record] [--runs-dir runs] [--duration S]
 
-Each node runs as ``python -m <module> --ros-args --params-file <run>/params.yaml
--r __node:=<name>`` (plus ``-p use_sim_time:=true`` when ``--rate`` != 1).  The recorder
-(``scripts/bagtools.py record``) writes ``runs/<timestamp>/bag`` (rosbag2 MCAP with
-metadata.yaml).  A single refreshing line shows depth, tracked tip, distance to the desired path
-and rotations so far.  At the end of the insertion (joint ``insertion`` >= ``max_depth_m``), on
-``duration_s`` or on Ctrl-C, every node gets SIGINT (then SIGTERM, then SIGKILL if it hangs), the
-recorder finalises the bag, and ``report.json`` / ``report.txt`` are written.  A process that
-dies during the run is reported by name with its exit code or signal, and the run stops.
+(``python -m needle_bringup.launcher`` or ``python scripts/launch.py`` alike.)  Each node runs as
+``python -m <module> --ros-args --params-file <run>/params.yaml -r __node:=<name>`` (plus
+``-p use_sim_time:=true`` when ``--rate`` != 1).  The recorder (``needle_bag record
+--contract``) writes ``runs/<timestamp>/bag`` (rosbag2 MCAP with metadata.yaml).  Start order:
+the recorder; every node but the start-last ones (``robot_driver``); once they are up, the
+launcher waits until the recorder has matched every publisher of the contract topics in the
+graph (its ready file), then starts ``robot_driver``, which holds the insertion until its joint
+states have as many subscribers as the graph had.  A single refreshing line shows depth,
+tracked tip, distance to the desired path and rotations so far.  At the end of the insertion
+(joint ``insertion`` >= ``max_depth_m``), on ``duration_s`` or on Ctrl-C, every node gets
+SIGTERM (then SIGKILL if it hangs), the recorder finalises the bag, and ``report.json`` /
+``report.txt`` are written.  A process that dies during the run is reported by name with its
+exit code or signal, and the run stops.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from typing import Any, Optional, Sequence
 import yaml
 
 from needle_bringup.scenarios import known_scenarios, scenario_path
+from needle_common.contract import CONTRACT_TOPICS
 
 # The node table of docs/CONTRACT.md: launcher name -> python module.
 NODE_MODULES: dict[str, str] = {
@@ -78,6 +84,13 @@ class LaunchConfig:
     clock_node: str = CLOCK_NODE
     start_last: tuple[str, ...] = START_LAST
     ready_timeout_s: float = 120.0  # wall seconds for the first nodes to come up
+    hold_node: str = HOLD_NODE  # the start-last node given hold_until_subscribers
+    # wall seconds for the recorder to match the contract publishers before the start-last
+    # nodes start anyway (with a message naming what it has not matched)
+    recorder_ready_timeout_s: float = 30.0
+    # the hold node holds the insertion until at least this many subscribers of its joint
+    # states have matched (0: as many as this launcher sees in the graph when it starts it)
+    hold_subscribers: int = 0
     end_when_driver_ends: bool = True  # stop the graph when robot/status says 'ended: ...'
 
     def __post_init__(self) -> None:
@@ -89,6 +102,11 @@ class LaunchConfig:
             raise ValueError(f'duration_s must be >= 0, got {self.duration_s}')
         if self.stop_timeout_s <= 0:
             raise ValueError(f'stop_timeout_s must be > 0, got {self.stop_timeout_s}')
+        if self.hold_subscribers < 0:
+            raise ValueError(f'hold_subscribers must be >= 0, got {self.hold_subscribers}')
+        if self.recorder_ready_timeout_s <= 0:
+            raise ValueError('recorder_ready_timeout_s must be > 0, got '
+                             f'{self.recorder_ready_timeout_s}')
         if not self.nodes:
             raise ValueError('nodes: no node selected')
 
@@ -167,6 +185,10 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
         clock_node=str(launcher.get('clock_node', CLOCK_NODE)),
         start_last=tuple(str(n) for n in launcher.get('start_last', START_LAST)),
         ready_timeout_s=float(launcher.get('ready_timeout_s', 120.0)),
+        hold_node=str(launcher.get('hold_node', HOLD_NODE)),
+        recorder_ready_timeout_s=float(launcher.get('recorder_ready_timeout_s', 30.0)),
+        hold_subscribers=int(args.hold_subscribers if getattr(args, 'hold_subscribers', None)
+                             is not None else launcher.get('hold_subscribers', 0)),
         end_when_driver_ends=bool(launcher.get('end_when_driver_ends', True)))
 
 
@@ -420,6 +442,71 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
     return sorted(pending)
 
 
+def _read_json(path: Path) -> Optional[dict[str, Any]]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def recorder_shortfall(node: Any, state: dict[str, Any]) -> dict[str, tuple[int, int]]:
+    """
+    Contract topics whose publishers the recorder has not all matched: ``(matched, expected)``.
+
+    ``state`` is the recorder's ready file.  A topic's expected publishers are the most that
+    this launcher's node or the recorder sees in the graph: either may have discovered a
+    publisher the other has not yet.
+    """
+    topics = state.get('topics') or {}
+    short: dict[str, tuple[int, int]] = {}
+    for topic in CONTRACT_TOPICS:
+        rec = topics.get(topic) or {}
+        matched = int(rec.get('matched', 0))
+        expected = max(int(rec.get('in_graph', 0)), node.count_publishers(topic))
+        if matched < expected:
+            short[topic] = (matched, expected)
+    return short
+
+
+def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: float,
+                        timeout_s: float, cancelled: Any) -> dict[str, Any]:
+    """
+    Spin ``node`` until the recorder has matched every contract publisher, for ``quiet_s``.
+
+    The readiness handshake: the recorder rewrites ``ready_file`` whenever the publishers its
+    contract subscriptions have matched change (``needle_bag record --ready-file``).  A
+    publisher it has not matched is one whose messages would not be recorded, so the insertion
+    must not start before.  Returns ``{'ready': bool, 'matched': {topic: [matched,
+    expected]}, 'missing': {topic: [matched, expected]}, 'waited_s': s}``; ``missing`` is
+    ``{'(no ready file)': [0, 1]}`` if the recorder never wrote it.
+    """
+    import rclpy
+
+    t0 = time.monotonic()
+    ok_since: Optional[float] = None
+    state: Optional[dict[str, Any]] = None
+    short: dict[str, tuple[int, int]] = {'(no ready file)': (0, 1)}
+    while time.monotonic() - t0 < timeout_s and not cancelled() and recorder.poll() is None:
+        rclpy.spin_once(node, timeout_sec=0.05)
+        state = _read_json(ready_file) or state
+        if state is None:
+            continue
+        short = recorder_shortfall(node, state)
+        now = time.monotonic()
+        if short:
+            ok_since = None
+        elif ok_since is None:
+            ok_since = now
+        elif now - ok_since >= quiet_s:
+            break
+    matched = {}
+    for topic, rec in ((state or {}).get('topics') or {}).items():
+        matched[topic] = list(short.get(topic, (rec['matched'], rec['in_graph'])))
+    return {'ready': not short and ok_since is not None, 'matched': matched,
+            'missing': {t: list(v) for t, v in short.items()},
+            'waited_s': round(time.monotonic() - t0, 3)}
+
+
 def settled_count(node: Any, topic: str, quiet_s: float, timeout_s: float) -> int:
     """
     Spin until the subscriber count of ``topic`` has not changed for ``quiet_s`` seconds.
@@ -465,11 +552,14 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
 
     children: list[Child] = []
     recorder: Optional[Child] = None
+    ready_file = run_dir / 'recorder_ready.json'
+    recorder_ready: Optional[dict[str, Any]] = None
     if cfg.record:
         recorder = Child('recorder', [sys.executable, '-m', 'needle_bringup.bag_cli', 'record',
                                       str(run_dir / 'bag'), '--stats',
                                       str(run_dir / 'recorder.json'),
-                                      '--name', f'recorder_{os.getpid()}', '--contract'],
+                                      '--name', f'recorder_{os.getpid()}', '--contract',
+                                      '--ready-file', str(ready_file)],
                          run_dir / 'logs' / 'recorder.log')
         recorder.start(env)
         print(f'launch: started recorder (pid {recorder.proc.pid}) -> {run_dir / "bag"}',
@@ -508,20 +598,44 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     last = [n for n in cfg.nodes if n in cfg.start_last]
     for name in first:
         start(name)
-    if last and first:
+    if first and (last or recorder is not None):
         waiting = wait_until_up(node, [c for c in children], cfg.ready_timeout_s,
                                 lambda: bool(stop_requested))
         if waiting:
             print(f'launch: not up after {cfg.ready_timeout_s:g} s: {", ".join(waiting)}; '
                   'starting the rest anyway', file=sys.stderr, flush=True)
         else:
-            print(f'launch: {", ".join(first)} up; starting {", ".join(last)}', flush=True)
+            print(f'launch: {", ".join(first)} up', flush=True)
+    if recorder is not None:
+        # The readiness handshake: nothing that moves starts before the recorder has matched
+        # every publisher of the contract topics in the graph (a best-effort publisher sends
+        # only to the readers it has matched; under load discovery takes seconds).
+        recorder_ready = wait_recorder_ready(node, ready_file, recorder, 0.5,
+                                             cfg.recorder_ready_timeout_s,
+                                             lambda: bool(stop_requested))
+        topics = recorder_ready['matched']
+        detail = ', '.join(f'{t} {m}/{e}' for t, (m, e) in topics.items())
+        if recorder_ready['ready']:
+            print(f'launch: recorder ready: matched {len(topics)}/{len(topics)} contract '
+                  f'topics' + (f' ({detail})' if detail else ''), flush=True)
+        elif recorder.poll() is None and not stop_requested:
+            missing = ', '.join(f'{t} {m} of {e}' for t, (m, e) in
+                                recorder_ready['missing'].items())
+            print(f'launch: recorder not ready after {cfg.recorder_ready_timeout_s:g} s: '
+                  f'publishers matched {missing}; starting anyway (the bag misses what they '
+                  'publish until the recorder matches them)', file=sys.stderr, flush=True)
     # The robot holds the insertion until every subscriber of its joint states seen now (these
-    # nodes, the recorder, the progress node, nodes of other launchers) has matched it.
-    n_subs = settled_count(node, 'robot/joint_states', 1.0, 15.0) if last else 0
-    for name in last:
+    # nodes, the recorder, the progress node, nodes of other launchers) has matched it, or as
+    # many as --hold-subscribers says (another host's processes may not be discovered yet).
+    n_subs = (max(settled_count(node, 'robot/joint_states', 1.0, 15.0), cfg.hold_subscribers)
+              if last else 0)
+    if last and not stop_requested:
+        hold = (f' ({cfg.hold_node} holds the insertion until {n_subs} subscribers of '
+                'robot/joint_states have matched)' if cfg.hold_node in last and n_subs else '')
+        print(f'launch: starting {", ".join(last)}{hold}', flush=True)
+    for name in last if not stop_requested else []:
         start(name, ['-p', f'hold_until_subscribers:={n_subs}']
-              if name == HOLD_NODE and n_subs > 0 else ())
+              if name == cfg.hold_node and n_subs > 0 else ())
 
     tty = sys.stdout.isatty()
     t0 = time.monotonic()
@@ -566,11 +680,13 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         stop_children(list(reversed(children)), cfg.stop_timeout_s)
         if recorder is not None:
             stop_children([recorder], max(cfg.stop_timeout_s, 30.0))
-    return write_report(cfg, run_dir, end_reason, children, recorder, progress, t0)
+    return write_report(cfg, run_dir, end_reason, children, recorder, progress, t0,
+                        recorder_ready)
 
 
 def write_report(cfg: LaunchConfig, run_dir: Path, end_reason: str, children: list[Child],
-                 recorder: Optional[Child], progress: Progress, t0: float) -> int:
+                 recorder: Optional[Child], progress: Progress, t0: float,
+                 recorder_ready: Optional[dict[str, Any]] = None) -> int:
     procs = [c.report() for c in children + ([recorder] if recorder else [])]
     report: dict[str, Any] = {
         'run_dir': str(run_dir), 'scenario': cfg.scenario, 'rate': cfg.rate,
@@ -581,6 +697,7 @@ def write_report(cfg: LaunchConfig, run_dir: Path, end_reason: str, children: li
     if recorder is not None:
         stats = run_dir / 'recorder.json'
         report['recorder'] = json.loads(stats.read_text()) if stats.exists() else None
+        report['recorder_ready'] = recorder_ready
         report['bag'] = str(run_dir / 'bag')
     clean = all(p['returncode'] == 0 and not p['escalation'] for p in procs)
     died = [p for p in procs if p['died_during_run']]
@@ -624,6 +741,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('--duration', type=float, help='run time limit, scenario seconds')
     parser.add_argument('--max-depth', type=float,
                         help='end the insertion at this depth, m (sets max_depth_m of the nodes)')
+    parser.add_argument('--hold-subscribers', type=int, metavar='N',
+                        help='the robot holds the insertion until at least N subscribers of '
+                        'robot/joint_states have matched (default: as many as the graph has '
+                        'when it starts; on a second host give the count of the whole graph)')
     parser.add_argument('--list-nodes', action='store_true',
                         help='print the node table and which modules are importable')
     parser.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',

@@ -6,7 +6,15 @@ and writes a rosbag2 MCAP bag (with metadata.yaml) through the rosbags Writer.  
 at least every ``chunk_interval_s`` and flushed to disk, so a SIGKILL loses at most the last
 chunk; SIGINT/SIGTERM close the bag properly.  Per-topic counts and drops go to a JSON file.
 
-Command line: ``needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract]``.
+With ``contract``, the recorder also says when it is ready: whenever the publishers matched by
+its contract subscriptions change, it prints ``recorder: ready: matched N/M contract topics
+(TOPIC matched/in-graph, ...)`` (``matching`` instead of ``ready`` while a publisher in the graph
+is not matched yet) and rewrites the ``--ready-file`` (JSON, replaced atomically).  The launcher
+waits for it before it releases the insertion: a publisher that the recorder's subscription has
+not matched yet is one whose messages are not recorded.
+
+Command line: ``needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract]
+[--ready-file FILE]``.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 from needle_bringup.bag import resolve_msg_class, type_definition
 from needle_common.contract import CONTRACT_TOPICS
@@ -195,15 +203,23 @@ class Recorder:
     contract : bool
         Subscribe the topics of docs/CONTRACT.md at once, with their known types and QoS, so
         no message is missed while the graph is polled (other topics are still discovered).
+    on_matches : callable, optional
+        With ``contract``: called with :meth:`contract_matches` at start and whenever it
+        changes (checked every ``match_period_s``).
+    match_period_s : float
+        How often the contract matches are checked, s.
 
     """
 
     def __init__(self, node: Any, bag_dir: Path, topics: Optional[Sequence[str]] = None,
                  exclude: Optional[str] = None, poll_s: float = 0.5,
                  chunk_interval_s: float = 1.0, max_queue: int = 2000,
-                 contract: bool = False) -> None:
-        if poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1:
-            raise ValueError('poll_s and chunk_interval_s must be > 0 and max_queue >= 1')
+                 contract: bool = False,
+                 on_matches: Optional[Callable[[dict[str, tuple[int, int]]], None]] = None,
+                 match_period_s: float = 0.1) -> None:
+        if poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1 or match_period_s <= 0:
+            raise ValueError('poll_s, chunk_interval_s and match_period_s must be > 0 and '
+                             'max_queue >= 1')
         self.node = node
         self.bag_dir = Path(bag_dir)
         self._only = {self._resolve(t) for t in topics} if topics else None
@@ -228,6 +244,39 @@ class Recorder:
                     self._fixed.add(topic)
         self._timer = node.create_timer(poll_s, self.poll)
         self.poll()
+        self._on_matches = on_matches
+        self._last_matches: Optional[dict[str, tuple[int, int]]] = None
+        self._match_timer = None
+        if on_matches is not None and self._fixed:
+            self._match_timer = node.create_timer(match_period_s, self._check_matches)
+            self._check_matches()
+
+    def contract_matches(self) -> dict[str, tuple[int, int]]:
+        """
+        Publishers of each contract topic: ``(matched, in_graph)``.
+
+        ``matched`` is the number of publishers the recorder's subscription has matched,
+        ``in_graph`` the number this node sees in the graph.  Only contract topics with a
+        publisher on either count are listed.  A topic is covered when ``matched >= in_graph``.
+        """
+        out: dict[str, tuple[int, int]] = {}
+        for topic in sorted(self._fixed):
+            entry = self._subs.get(topic)
+            if entry is None:
+                continue
+            matched = entry[0].get_publisher_count()
+            in_graph = self.node.count_publishers(topic)
+            if matched or in_graph:
+                out[topic] = (matched, in_graph)
+        return out
+
+    def _check_matches(self) -> None:
+        if self._closed or self._on_matches is None:
+            return
+        matches = self.contract_matches()
+        if matches != self._last_matches:
+            self._last_matches = matches
+            self._on_matches(matches)
 
     def _resolve(self, topic: str) -> str:
         return topic if topic.startswith('/') else '/' + topic
@@ -325,6 +374,8 @@ class Recorder:
         if not self._closed:
             self._closed = True
             self._timer.cancel()
+            if self._match_timer is not None:
+                self._match_timer.cancel()
             for sub, _ in self._subs.values():
                 self.node.destroy_subscription(sub)
             self._subs.clear()
@@ -367,6 +418,33 @@ def format_summary(summary: dict[str, Any]) -> str:
     return '\n'.join(lines)
 
 
+def format_matches(matches: dict[str, tuple[int, int]]) -> str:
+    """
+    The readiness line: ``recorder: ready: matched N/M contract topics (TOPIC m/g, ...)``.
+
+    M counts the contract topics with a publisher, N those whose every publisher in the graph
+    is matched; ``matching`` replaces ``ready`` while N < M.
+    """
+    n = sum(m >= g for m, g in matches.values())
+    state = 'ready' if n == len(matches) else 'matching'
+    detail = ', '.join(f'{t} {m}/{g}' for t, (m, g) in matches.items())
+    return (f'recorder: {state}: matched {n}/{len(matches)} contract topics'
+            + (f' ({detail})' if detail else ''))
+
+
+def write_ready_file(path: Path, matches: dict[str, tuple[int, int]]) -> None:
+    """
+    Replace ``path`` (atomically) by the contract matches as JSON.
+
+    ``{"ready": bool, "topics": {topic: {"matched": m, "in_graph": g}}}``
+    """
+    data = {'ready': all(m >= g for m, g in matches.values()),
+            'topics': {t: {'matched': m, 'in_graph': g} for t, (m, g) in matches.items()}}
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_text(json.dumps(data))
+    os.replace(tmp, path)
+
+
 def record_main(args: argparse.Namespace) -> int:
     """Run the recorder process until SIGINT/SIGTERM; finalise the bag; exit 0."""
     import rclpy
@@ -385,10 +463,18 @@ def record_main(args: argparse.Namespace) -> int:
     node = rclpy.create_node(args.name)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    ready_file = Path(args.ready_file) if getattr(args, 'ready_file', None) else None
+
+    def on_matches(matches: dict[str, tuple[int, int]]) -> None:
+        print(format_matches(matches), flush=True)
+        if ready_file is not None:
+            write_ready_file(ready_file, matches)
+
     try:
         recorder = Recorder(node, bag, topics=args.topics or None, exclude=args.exclude,
                             poll_s=args.poll, chunk_interval_s=args.chunk_interval,
-                            max_queue=args.max_queue, contract=args.contract)
+                            max_queue=args.max_queue, contract=args.contract,
+                            on_matches=on_matches if args.contract else None)
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
         node.destroy_node()
