@@ -1,10 +1,16 @@
 """
-Shared pytest fixtures: ROS isolation for in-process node tests.
+Shared pytest fixtures: ROS isolation for in-process node tests, and the test tiers.
 
 Every test process claims its own ROS domain id (a localhost TCP port held for the life of the
 process, the domain_coordinator idea), discovery is restricted to localhost, each test gets a
 private rclpy ``Context``, and executors are shut down in teardown so no spinning thread
 survives interpreter exit.
+
+Tests import the installed packages (``scripts/setup_env.sh`` installs ``ros2_ws/src/*``); nothing
+here touches ``sys.path``.  Every test carries exactly one tier marker (``core``, ``node``,
+``graph``, registered in pytest.ini), from a ``pytestmark = pytest.mark.<tier>`` line after the
+module's imports; collection stops with the list of tests that have none, so ``-m core`` never
+skips a module silently.
 """
 
 import os
@@ -21,6 +27,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 os.environ.setdefault('RCUTILS_LOGGING_BUFFERED_STREAM', '1')
+
+TIERS = ('core', 'node', 'graph')
 
 _DOMAIN_PORT_BASE = 22119  # same base port as ament's domain_coordinator
 _domain_lock: socket.socket | None = None
@@ -116,3 +124,19 @@ def _clean_fastdds_shm() -> Iterator[None]:
     clean()
     yield
     clean()
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Refuse a collected test without exactly one tier marker (``core``, ``node``, ``graph``)."""
+    bad: dict[str, set[str]] = {}
+    for item in items:
+        tiers = {m.name for m in item.iter_markers() if m.name in TIERS}
+        if len(tiers) != 1:
+            bad.setdefault(item.nodeid.split('::')[0], set()).update(tiers)
+    if bad:
+        lines = [f'  {path}: {", ".join(sorted(t)) if t else "none"}'
+                 for path, t in sorted(bad.items())]
+        raise pytest.UsageError(
+            'every test module needs exactly one tier marker, `pytestmark = pytest.mark.core`'
+            ' (pure), `.node` (in-process nodes) or `.graph` (subprocess graph), after its '
+            'imports; tiers found:\n' + '\n'.join(lines))

@@ -3,7 +3,10 @@
 import os
 
 from helpers import spin_until, wait_for_subscribers
+import pytest
 from std_msgs.msg import Float64
+
+pytestmark = pytest.mark.node
 
 
 def test_domain_id_and_discovery_range(ros_domain_id: int) -> None:

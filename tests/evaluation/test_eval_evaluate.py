@@ -7,6 +7,8 @@ import pytest
 
 from needle_evaluation import evaluate
 
+pytestmark = pytest.mark.core
+
 
 def test_tiny_evaluation_json_schema(tmp_path, capsys):
     out = tmp_path / 'eval.json'

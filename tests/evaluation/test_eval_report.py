@@ -12,6 +12,8 @@ from std_msgs.msg import Float64MultiArray
 
 from needle_bringup import report
 
+pytestmark = pytest.mark.core
+
 T0_S = 1_700_000_000
 
 

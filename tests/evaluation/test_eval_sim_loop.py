@@ -10,6 +10,8 @@ from needle_bringup.scenarios import scenario_path
 from needle_evaluation.harness import KinematicPredictor, run_insertion, SimConfig, write_bag
 from needle_model.kinematic import KinematicModel
 
+pytestmark = pytest.mark.core
+
 FAST = dict(frame_rate_hz=10.0, joint_dt_s=0.02, robot_rate_hz=500.0, period_s=1.0)
 
 

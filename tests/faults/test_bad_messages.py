@@ -16,6 +16,8 @@ from helpers import spin_until
 import pytest
 from sensor_msgs.msg import Image, JointState
 
+pytestmark = pytest.mark.node
+
 
 def _image(width: int = 128, height: int = 96, encoding: str = 'mono8',
            step: int = -1, n: int = -1) -> Image:

@@ -11,12 +11,15 @@ from typing import Any
 
 from geometry_msgs.msg import PointStamped
 from helpers import spin_until, wait_for_publishers, wait_for_subscribers
+import pytest
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.robot_driver_node import RobotDriverNode
+
+pytestmark = pytest.mark.node
 
 
 class Rig:

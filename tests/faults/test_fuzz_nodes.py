@@ -19,6 +19,8 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, Float64MultiArray
 
+pytestmark = pytest.mark.node
+
 FUZZ_MESSAGES_PER_TOPIC = 60
 
 

@@ -13,6 +13,8 @@ from rcl_interfaces.msg import ParameterType
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.parameter import Parameter
 
+pytestmark = pytest.mark.node
+
 
 def _ranged(node: object) -> list[tuple[str, object, float, float]]:
     """(name, kind, lo, hi) of every parameter with a declared numeric range."""

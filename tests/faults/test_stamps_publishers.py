@@ -23,6 +23,8 @@ from needle_common.conversions import ns_to_stamp
 from needle_common.guards import InputRejector, StampGuard
 from needle_common.qos import STATE_QOS
 
+pytestmark = pytest.mark.node
+
 
 def _joints(stamp: Any) -> JointState:
     msg = JointState()

@@ -15,12 +15,15 @@ import math
 from geometry_msgs.msg import PointStamped
 from helpers import spin_until, wait_for_subscribers
 import numpy as np
+import pytest
 from sensor_msgs.msg import Image, JointState
 
 from needle_common.conversions import ns_to_stamp
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
 from needle_tracking.tracker_node import TrackerNode
+
+pytestmark = pytest.mark.node
 
 N_FRAMES = 110
 BLANK = tuple(range(30, 38))      # probe dropout: 8 blank frames

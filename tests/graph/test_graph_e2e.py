@@ -28,6 +28,8 @@ import yaml
 
 from needle_bringup.scenarios import scenario_path
 
+pytestmark = pytest.mark.graph
+
 ROOT = Path(__file__).resolve().parents[2]
 RATE = 1.5        # real-time factor of the run (faster than real time, with margin under load)
 DEPTH_M = 0.04    # shortened insertion: 20 s of sim time at 2 mm/s, 13 s of wall time

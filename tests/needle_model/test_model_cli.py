@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.core
+
 ENV = dict(os.environ)
 
 

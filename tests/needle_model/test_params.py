@@ -7,6 +7,8 @@ import pytest
 from needle_model.mechanics import ModelOptions
 from needle_model.params import NeedleParams
 
+pytestmark = pytest.mark.core
+
 
 def test_table1_defaults() -> None:
     p = NeedleParams()

@@ -17,6 +17,8 @@ from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 from needle_model.reference import fe_reference, galerkin_reference
 
+pytestmark = pytest.mark.core
+
 VALIDATION = ([], [0.04], [0.08], [0.04, 0.08])  # the paper's validation schedules
 DEPTH, SPEED = 0.135, 0.005
 

@@ -3,6 +3,7 @@
 from geometry_msgs.msg import PointStamped, PoseArray
 from helpers import spin_until, wait_for_subscribers
 import numpy as np
+import pytest
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -10,6 +11,8 @@ from std_msgs.msg import Float64MultiArray
 from needle_common.conversions import path_to_pose_array, pose_array_to_path
 from needle_model.mechanics import MechanicsModel
 from needle_model.predictor_node import PredictorNode
+
+pytestmark = pytest.mark.node
 
 
 def _joints(insertion: float, rotation: float) -> JointState:

@@ -27,6 +27,8 @@ from needle_mpc.solvers import (
 )
 from needle_mpc.trajectories import cubic_around_obstacle, Obstacle, straight_line
 
+pytestmark = pytest.mark.core
+
 OB = Obstacle(0.07, 0.0, 0.002)
 
 

@@ -4,6 +4,7 @@ import threading
 
 from geometry_msgs.msg import PointStamped
 from helpers import spin_until, wait_for_publishers, wait_for_subscribers
+import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -11,6 +12,8 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_mpc.nmpc_node import NmpcNode
+
+pytestmark = pytest.mark.node
 
 
 def test_nmpc_publishes_plans_and_survives_bad_input(ros_context, executor):

@@ -4,6 +4,7 @@ import math
 
 from geometry_msgs.msg import PointStamped, PoseArray
 from helpers import spin_until, wait_for_publishers, wait_for_subscribers
+import pytest
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
@@ -12,6 +13,8 @@ from needle_robot_sim.conversions import image_from_msg
 from needle_robot_sim.plant_node import PlantNode
 from needle_robot_sim.robot_driver_node import RobotDriverNode
 from needle_robot_sim.us_sim_node import UsSimNode
+
+pytestmark = pytest.mark.node
 
 
 def test_driver_publishes_joints_obeys_stop_and_rejects_nan(ros_context, executor) -> None:

@@ -8,6 +8,8 @@ import pytest
 from needle_robot_sim.params import NeedleParams
 from needle_robot_sim.plant import Plant, PlantConfig, simulate_insertion, TissueLayer
 
+pytestmark = pytest.mark.core
+
 NOMINAL = PlantConfig(deviation=0.0, inhomogeneity=0.0, layers=(TissueLayer(0.0),))
 
 

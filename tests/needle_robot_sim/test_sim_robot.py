@@ -7,6 +7,8 @@ import pytest
 
 from needle_robot_sim.robot import RobotConfig, RobotSim, RPM_300
 
+pytestmark = pytest.mark.core
+
 
 def _run(sim: RobotSim, seconds: float, dt: float = 1e-3) -> list:
     return [sim.step(dt) for _ in range(int(round(seconds / dt)))]

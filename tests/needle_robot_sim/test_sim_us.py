@@ -9,6 +9,8 @@ from needle_robot_sim.plant import Plant
 from needle_robot_sim.trackers import brightest_pixel, template_match
 from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
 
+pytestmark = pytest.mark.core
+
 SHAPE = np.column_stack([np.linspace(0.0, 0.06, 61), np.linspace(0.0, 2e-3, 61)])
 
 

@@ -16,6 +16,8 @@ from rosbags.typesys import get_typestore, Stores
 from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
 from needle_tracking.tracker import NeedleTracker, TrackerConfig
 
+pytestmark = pytest.mark.core
+
 TS = get_typestore(Stores.ROS2_JAZZY)
 IMAGE = 'sensor_msgs/msg/Image'
 N_FRAMES = 24

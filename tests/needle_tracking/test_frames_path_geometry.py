@@ -11,6 +11,8 @@ from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
 from needle_tracking.frames import decode_image, FileSource, FileSourceConfig
 from needle_tracking.geometry import ImageGeometry, ProbeHistory
 
+pytestmark = pytest.mark.core
+
 GRAY = np.arange(12, dtype=np.uint8).reshape(3, 4) * 20
 
 

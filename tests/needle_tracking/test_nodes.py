@@ -22,6 +22,8 @@ from needle_tracking.tracker import NeedleTracker, TrackerConfig
 from needle_tracking.tracker_node import TrackerNode
 from needle_tracking.us_ingest_node import UsIngestNode
 
+pytestmark = pytest.mark.node
+
 
 def _img_msg(img: np.ndarray, sec: int, nanosec: int = 0, encoding: str = 'mono8') -> Image:
     ch = 1 if img.ndim == 2 else img.shape[2]

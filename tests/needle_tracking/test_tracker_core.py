@@ -17,6 +17,8 @@ from needle_tracking.tracker import (
     TrackerConfig,
 )
 
+pytestmark = pytest.mark.core
+
 
 def _run(cfg: SyntheticConfig, n: int, seed: int = 3, init: bool = True):
     seq = SyntheticSequence(cfg, seed=seed)

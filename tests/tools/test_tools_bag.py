@@ -19,6 +19,8 @@ from needle_bringup.bag import BagReader, recover_bag, resolve_msg_class
 from needle_bringup.recorder import Recorder
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 
+pytestmark = pytest.mark.graph
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

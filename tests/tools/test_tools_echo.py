@@ -12,6 +12,8 @@ from sensor_msgs.msg import JointState
 from needle_bringup.echo import format_message, format_sequence, hz_stats
 from needle_common.qos import SENSOR_QOS
 
+pytestmark = pytest.mark.graph
+
 
 def test_format_message_nested_and_shortened():
     msg = JointState(name=['insertion', 'rotation'], position=[0.5, 1.0, 2.0, 3.0, 4.0])
