@@ -12,6 +12,7 @@
   <exec_depend>needle_tracking</exec_depend>
   <exec_depend>needle_mpc</exec_depend>
   <exec_depend>needle_robot_sim</exec_depend>
+  <exec_depend>needle_bringup</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
 

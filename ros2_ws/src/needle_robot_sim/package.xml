@@ -7,6 +7,7 @@
   <maintainer email="needle-steering@example.org">Needle steering developers</maintainer>
   <license>Apache-2.0</license>
 
+  <exec_depend>needle_common</exec_depend>
   <exec_depend>needle_model</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
