@@ -1,6 +1,11 @@
-"""Recorder, bag reading with truncation recovery, replay and unknown types (scripts/)."""
+"""
+Recorder, its readiness report, bag reading with truncation recovery, replay, unknown types.
+
+The tools run as ``python -m needle_bringup.<module>`` (bag_cli, replay, latency).
+"""
 
 import array
+import json
 import os
 from pathlib import Path
 import shutil
@@ -16,7 +21,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, JointState
 
 from needle_bringup.bag import BagReader, recover_bag, resolve_msg_class
-from needle_bringup.recorder import Recorder
+from needle_bringup.recorder import format_matches, Recorder, write_ready_file
+from needle_common.contract import CONTRACT_TOPICS
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 
 pytestmark = pytest.mark.graph
@@ -113,6 +119,44 @@ def test_recorder_records_topics_and_bag_reads_back(ros_context, executor, tmp_p
                   reader.messages([c for c in reader.connections if c.topic == '/us/image'])]
     assert [im.header.stamp.sec for im in images] == list(range(n))
     assert images[3].width == 640 and images[3].data[0] == 3
+
+
+def test_recorder_reports_the_contract_publishers_it_has_matched(ros_context, executor,
+                                                                 tmp_path):
+    """The readiness handshake: a report on start and whenever the matched publishers change."""
+    import rclpy
+
+    rec_node = rclpy.create_node('test_ready_recorder', context=ros_context)
+    pub_node = rclpy.create_node('test_ready_publisher', context=ros_context)
+    executor.add_node(rec_node)
+    executor.add_node(pub_node)
+    reports: list[dict[str, tuple[int, int]]] = []
+    recorder = Recorder(rec_node, tmp_path / 'bag', contract=True, exclude='^/us/',
+                        on_matches=reports.append, match_period_s=0.05)
+    try:
+        # at once, every contract topic but the excluded ones
+        assert reports
+        assert set(reports[0]) == {t for t in CONTRACT_TOPICS if not t.startswith('/us/')}
+        assert format_matches(reports[0]) == 'recorder: ready: matched 0/0 contract topics'
+        pub = pub_node.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
+        assert spin_until(executor, lambda: reports[-1]['/tracking/tip'] == (1, 1))
+        assert pub.get_subscription_count() == 1
+        line = format_matches(reports[-1])
+        assert line == 'recorder: ready: matched 1/1 contract topics (/tracking/tip 1/1)'
+        # a publisher the graph shows but the subscription has not matched: not ready
+        waiting = dict(reports[-1], **{'/robot/status': (0, 1)})
+        assert format_matches(waiting) == ('recorder: matching: matched 1/2 contract topics '
+                                           '(/robot/status 0/1, /tracking/tip 1/1)')
+        write_ready_file(tmp_path / 'ready.json', waiting)
+        data = json.loads((tmp_path / 'ready.json').read_text())
+        assert data['ready'] is False
+        assert data['topics']['/robot/status'] == {'matched': 0, 'in_graph': 1}
+        n = len(reports)
+        pub_node.destroy_publisher(pub)  # the publisher leaves: reported too
+        assert spin_until(executor, lambda: reports[-1]['/tracking/tip'] == (0, 0))
+        assert len(reports) > n
+    finally:
+        recorder.close()
 
 
 @pytest.mark.parametrize('fraction', [0.03, 0.3, 0.62, 0.999])

@@ -194,6 +194,29 @@ def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
     assert bag.info.topics['/robot/joint_states'].count > 0
 
 
+def test_recorder_not_ready_is_named_and_the_run_goes_on(tmp_path):
+    # fake_tracker also publishes robot/status BEST_EFFORT: the recorder's RELIABLE contract
+    # subscription never matches it, so the handshake times out and says what is missing
+    scen = _scenario(tmp_path, max_depth=0.005, speed=0.01)
+    scen.write_text(scen.read_text().replace('  max_depth_m: 0.005\n', '  max_depth_m: 0.005\n'
+                                             '  recorder_ready_timeout_s: 2.0\n', 1)
+                    + 'fake_tracker:\n  ros__parameters:\n    best_effort_status: true\n')
+    lau = Launcher(['--scenario', str(scen), '--runs-dir', str(tmp_path / 'runs')])
+    try:
+        rc = lau.finish()
+    finally:
+        if lau.proc.poll() is None:
+            lau.proc.kill()
+    assert rc == 0, lau.text
+    assert re.search(r'launch: recorder not ready after 2 s: publishers matched '
+                     r'/robot/status 0 of 1; starting anyway', lau.text), lau.text
+    report = json.loads((lau.run_dir() / 'report.json').read_text())
+    assert report['end_reason'].startswith('insertion complete'), report['end_reason']
+    assert not report['recorder_ready']['ready']
+    assert report['recorder_ready']['missing'] == {'/robot/status': [0, 1]}
+    assert report['recorder_ready']['matched']['/tracking/tip'] == [1, 1]
+
+
 def test_sigkilled_child_is_reported(tmp_path):
     scen = str(_scenario(tmp_path, max_depth=1.0, speed=0.01))  # would run 100 s
     lau = Launcher(['--scenario', scen, '--runs-dir', str(tmp_path / 'runs')])

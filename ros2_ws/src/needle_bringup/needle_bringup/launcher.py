@@ -32,6 +32,7 @@ import json
 import math
 import os
 from pathlib import Path
+import re
 import signal
 import subprocess
 import sys
@@ -41,7 +42,6 @@ from typing import Any, Optional, Sequence
 import yaml
 
 from needle_bringup.scenarios import known_scenarios, scenario_path
-from needle_common.contract import CONTRACT_TOPICS
 
 # The node table of docs/CONTRACT.md: launcher name -> python module.
 NODE_MODULES: dict[str, str] = {
@@ -91,6 +91,7 @@ class LaunchConfig:
     # the hold node holds the insertion until at least this many subscribers of its joint
     # states have matched (0: as many as this launcher sees in the graph when it starts it)
     hold_subscribers: int = 0
+    record_exclude: str = ''  # regular expression of topics the recorder leaves out
     end_when_driver_ends: bool = True  # stop the graph when robot/status says 'ended: ...'
 
     def __post_init__(self) -> None:
@@ -102,6 +103,10 @@ class LaunchConfig:
             raise ValueError(f'duration_s must be >= 0, got {self.duration_s}')
         if self.stop_timeout_s <= 0:
             raise ValueError(f'stop_timeout_s must be > 0, got {self.stop_timeout_s}')
+        try:
+            re.compile(self.record_exclude)
+        except re.error as exc:
+            raise ValueError(f'record_exclude {self.record_exclude!r}: {exc}') from None
         if self.hold_subscribers < 0:
             raise ValueError(f'hold_subscribers must be >= 0, got {self.hold_subscribers}')
         if self.recorder_ready_timeout_s <= 0:
@@ -186,6 +191,7 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
         start_last=tuple(str(n) for n in launcher.get('start_last', START_LAST)),
         ready_timeout_s=float(launcher.get('ready_timeout_s', 120.0)),
         hold_node=str(launcher.get('hold_node', HOLD_NODE)),
+        record_exclude=str(launcher.get('record_exclude', '') or ''),
         recorder_ready_timeout_s=float(launcher.get('recorder_ready_timeout_s', 30.0)),
         hold_subscribers=int(args.hold_subscribers if getattr(args, 'hold_subscribers', None)
                              is not None else launcher.get('hold_subscribers', 0)),
@@ -453,14 +459,12 @@ def recorder_shortfall(node: Any, state: dict[str, Any]) -> dict[str, tuple[int,
     """
     Contract topics whose publishers the recorder has not all matched: ``(matched, expected)``.
 
-    ``state`` is the recorder's ready file.  A topic's expected publishers are the most that
-    this launcher's node or the recorder sees in the graph: either may have discovered a
-    publisher the other has not yet.
+    ``state`` is the recorder's ready file, which lists the contract topics it subscribes.  A
+    topic's expected publishers are the most that this launcher's node or the recorder sees in
+    the graph: either may have discovered a publisher the other has not yet.
     """
-    topics = state.get('topics') or {}
     short: dict[str, tuple[int, int]] = {}
-    for topic in CONTRACT_TOPICS:
-        rec = topics.get(topic) or {}
+    for topic, rec in (state.get('topics') or {}).items():
         matched = int(rec.get('matched', 0))
         expected = max(int(rec.get('in_graph', 0)), node.count_publishers(topic))
         if matched < expected:
@@ -501,7 +505,9 @@ def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: f
             break
     matched = {}
     for topic, rec in ((state or {}).get('topics') or {}).items():
-        matched[topic] = list(short.get(topic, (rec['matched'], rec['in_graph'])))
+        m, e = short.get(topic, (rec['matched'], rec['in_graph']))
+        if m or e:
+            matched[topic] = [m, e]
     return {'ready': not short and ok_since is not None, 'matched': matched,
             'missing': {t: list(v) for t, v in short.items()},
             'waited_s': round(time.monotonic() - t0, 3)}
@@ -559,7 +565,8 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                                       str(run_dir / 'bag'), '--stats',
                                       str(run_dir / 'recorder.json'),
                                       '--name', f'recorder_{os.getpid()}', '--contract',
-                                      '--ready-file', str(ready_file)],
+                                      '--ready-file', str(ready_file)]
+                         + (['--exclude', cfg.record_exclude] if cfg.record_exclude else []),
                          run_dir / 'logs' / 'recorder.log')
         recorder.start(env)
         print(f'launch: started recorder (pid {recorder.proc.pid}) -> {run_dir / "bag"}',

@@ -256,19 +256,13 @@ class Recorder:
         Publishers of each contract topic: ``(matched, in_graph)``.
 
         ``matched`` is the number of publishers the recorder's subscription has matched,
-        ``in_graph`` the number this node sees in the graph.  Only contract topics with a
-        publisher on either count are listed.  A topic is covered when ``matched >= in_graph``.
+        ``in_graph`` the number this node sees in the graph; every contract topic the recorder
+        subscribes is listed (not those ``topics`` or ``exclude`` leave out).  A topic is
+        covered when ``matched >= in_graph``.
         """
-        out: dict[str, tuple[int, int]] = {}
-        for topic in sorted(self._fixed):
-            entry = self._subs.get(topic)
-            if entry is None:
-                continue
-            matched = entry[0].get_publisher_count()
-            in_graph = self.node.count_publishers(topic)
-            if matched or in_graph:
-                out[topic] = (matched, in_graph)
-        return out
+        return {topic: (self._subs[topic][0].get_publisher_count(),
+                        self.node.count_publishers(topic))
+                for topic in sorted(self._fixed) if topic in self._subs}
 
     def _check_matches(self) -> None:
         if self._closed or self._on_matches is None:
@@ -425,10 +419,11 @@ def format_matches(matches: dict[str, tuple[int, int]]) -> str:
     M counts the contract topics with a publisher, N those whose every publisher in the graph
     is matched; ``matching`` replaces ``ready`` while N < M.
     """
-    n = sum(m >= g for m, g in matches.values())
-    state = 'ready' if n == len(matches) else 'matching'
-    detail = ', '.join(f'{t} {m}/{g}' for t, (m, g) in matches.items())
-    return (f'recorder: {state}: matched {n}/{len(matches)} contract topics'
+    offered = {t: mg for t, mg in matches.items() if mg[0] or mg[1]}
+    n = sum(m >= g for m, g in offered.values())
+    state = 'ready' if n == len(offered) else 'matching'
+    detail = ', '.join(f'{t} {m}/{g}' for t, (m, g) in offered.items())
+    return (f'recorder: {state}: matched {n}/{len(offered)} contract topics'
             + (f' ({detail})' if detail else ''))
 
 
@@ -436,7 +431,8 @@ def write_ready_file(path: Path, matches: dict[str, tuple[int, int]]) -> None:
     """
     Replace ``path`` (atomically) by the contract matches as JSON.
 
-    ``{"ready": bool, "topics": {topic: {"matched": m, "in_graph": g}}}``
+    ``{"ready": bool, "topics": {topic: {"matched": m, "in_graph": g}}}``, every contract
+    topic the recorder subscribes.
     """
     data = {'ready': all(m >= g for m, g in matches.values()),
             'topics': {t: {'matched': m, 'in_graph': g} for t, (m, g) in matches.items()}}
