@@ -296,9 +296,12 @@ class BagReader:
             topic, sid, qos = scan.channels.get(cid, (None, 0, ''))
             if topic is None:
                 continue
-            name, enc, text = scan.schemas.get(sid, ('', 'ros2msg', ''))
-            ti = info.topics.setdefault(topic, TopicInfo(
-                msgtype=name, durability=_durability_of(qos), msgdef=text, msgdef_encoding=enc))
+            ti = info.topics.get(topic)
+            if ti is None:  # once per topic: parsing the QoS YAML per message took 20 ms each
+                name, enc, text = scan.schemas.get(sid, ('', 'ros2msg', ''))
+                ti = info.topics[topic] = TopicInfo(
+                    msgtype=name, durability=_durability_of(qos), msgdef=text,
+                    msgdef_encoding=enc)
             ti.count += 1
             n += 1
             start = t_ns if start is None else min(start, t_ns)
