@@ -32,7 +32,6 @@ import json
 import math
 import os
 from pathlib import Path
-import re
 import signal
 import subprocess
 import sys
@@ -91,7 +90,6 @@ class LaunchConfig:
     # the hold node holds the insertion until at least this many subscribers of its joint
     # states have matched (0: as many as this launcher sees in the graph when it starts it)
     hold_subscribers: int = 0
-    record_exclude: str = ''  # regular expression of topics the recorder leaves out
     end_when_driver_ends: bool = True  # stop the graph when robot/status says 'ended: ...'
 
     def __post_init__(self) -> None:
@@ -103,10 +101,6 @@ class LaunchConfig:
             raise ValueError(f'duration_s must be >= 0, got {self.duration_s}')
         if self.stop_timeout_s <= 0:
             raise ValueError(f'stop_timeout_s must be > 0, got {self.stop_timeout_s}')
-        try:
-            re.compile(self.record_exclude)
-        except re.error as exc:
-            raise ValueError(f'record_exclude {self.record_exclude!r}: {exc}') from None
         if self.hold_subscribers < 0:
             raise ValueError(f'hold_subscribers must be >= 0, got {self.hold_subscribers}')
         if self.recorder_ready_timeout_s <= 0:
@@ -191,7 +185,6 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
         start_last=tuple(str(n) for n in launcher.get('start_last', START_LAST)),
         ready_timeout_s=float(launcher.get('ready_timeout_s', 120.0)),
         hold_node=str(launcher.get('hold_node', HOLD_NODE)),
-        record_exclude=str(launcher.get('record_exclude', '') or ''),
         recorder_ready_timeout_s=float(launcher.get('recorder_ready_timeout_s', 30.0)),
         hold_subscribers=int(args.hold_subscribers if getattr(args, 'hold_subscribers', None)
                              is not None else launcher.get('hold_subscribers', 0)),
@@ -565,8 +558,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                                       str(run_dir / 'bag'), '--stats',
                                       str(run_dir / 'recorder.json'),
                                       '--name', f'recorder_{os.getpid()}', '--contract',
-                                      '--ready-file', str(ready_file)]
-                         + (['--exclude', cfg.record_exclude] if cfg.record_exclude else []),
+                                      '--ready-file', str(ready_file)],
                          run_dir / 'logs' / 'recorder.log')
         recorder.start(env)
         print(f'launch: started recorder (pid {recorder.proc.pid}) -> {run_dir / "bag"}',
