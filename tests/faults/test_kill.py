@@ -1,5 +1,5 @@
 """
-Tier C: SIGKILL a node of the real graph mid-run, through scripts/launch.py.
+Tier C: SIGKILL a node of the real graph mid-run, through the launcher.
 
 Two launchers form one graph (docs/tools.md, "two hosts"): launcher K runs the node to kill
 alone (``--no-record``), launcher B runs the rest with the recorder and starts last.  Once the
@@ -11,7 +11,10 @@ metadata) is recovered up to its last complete chunk and replay.py says so.
 
 The measured time from the kill to the halted status and to zero insertion velocity (receive
 times in the bag, wall clock, real-time run) is printed (``pytest -s``) and written to
-``<tmp>/kill_<node>.json``; docs/faults.md states it.  No timed assertions.
+``<tmp>/kill_<node>.json``; docs/faults.md states it.  It is bounded by what the configuration
+allows (``halt_bound_s``: the victim's watchdog timeout, one control period and a stated
+scheduling slack).  The test waits on conditions (output lines, the bag on disk), never on a
+fixed sleep.
 """
 
 import json
@@ -33,6 +36,8 @@ import yaml
 from needle_bringup.bag import BagReader
 from needle_bringup.scenarios import scenario_path
 
+pytestmark = pytest.mark.graph
+
 ROOT = Path(__file__).resolve().parents[2]
 
 DEPTH_M = 0.06        # long enough that the kill happens mid-insertion
@@ -40,6 +45,18 @@ KILL_AT_M = 0.004     # kill once the insertion passed this depth
 TRACKING_TIMEOUT_S = 0.5
 COMMAND_TIMEOUT_S = 3.0
 HOLD_TIMEOUT_S = 2.0
+# The driver's watchdog runs once per tick of its joint-state timer: robot_driver
+# publish_rate_hz 100 in straight.yaml (1x: its node clock is the wall clock).
+CONTROL_PERIOD_S = 0.01
+# The driver's timer runs late on this loaded machine: the zero-velocity sample was stamped
+# up to 0.005 s beyond timeout + period (driver clock; docs/faults.md).  1 s keeps the bound
+# robust under load average ~10 and still catches a halt that waits for anything else.
+SCHEDULING_SLACK_S = 1.0
+# Receive times in the bag add the hop to the recorder, whose callbacks lag while it writes
+# 18 MB/s of frames: the halted status arrived up to 0.55 s after the driver's halt (soak
+# running) and, in one run at load average 10, a zero-velocity sample 0.5 s after its stamp.
+DELIVERY_SLACK_S = 1.0
+WATCHDOG_TIMEOUT_S = {'tracker': TRACKING_TIMEOUT_S, 'nmpc': COMMAND_TIMEOUT_S}
 ALL = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
 DEPTH = re.compile(r'depth\s+([0-9.]+) mm')
 
@@ -101,12 +118,25 @@ class Launcher:
         return rc
 
 
-def _wait(cond: Callable[[], bool], timeout: float, what: str, launchers: list) -> None:
+def halt_bound_s(victim: str) -> float:
+    """
+    Latest halt after the kill that the configuration allows, s.
+
+    The victim's last message reached the driver at or before the kill, so its watchdog
+    timeout expires at most ``timeout`` after the kill; the driver's next tick (one control
+    period) halts the insertion and publishes the zero-velocity sample and the halted status;
+    ``SCHEDULING_SLACK_S`` covers the timer running late.
+    """
+    return WATCHDOG_TIMEOUT_S[victim] + CONTROL_PERIOD_S + SCHEDULING_SLACK_S
+
+
+def _wait(cond: Callable[[], bool], timeout: float, what: str, launchers: list,
+          poll_s: float = 0.1) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if cond():
             return
-        time.sleep(0.1)
+        time.sleep(poll_s)  # polling a condition, not a wait for something to happen
     pytest.fail(f'timed out waiting for {what}:\n' + '\n----\n'.join(
         la.text()[-3000:] for la in launchers))
 
@@ -114,6 +144,15 @@ def _wait(cond: Callable[[], bool], timeout: float, what: str, launchers: list) 
 def _depth(b: Launcher) -> float:
     found = DEPTH.findall(b.text())
     return float(found[-1]) * 1e-3 if found else 0.0
+
+
+def _bag_holds_status(bag: Path, prefix: str) -> bool:
+    """True once the bag on disk (complete chunks of a live bag) holds a status ``prefix...``."""
+    try:
+        return any(deserialize_message(m.data, String).data.startswith(prefix)
+                   for m in BagReader(bag).messages(['/robot/status']))
+    except Exception:  # noqa: BLE001 - not a readable bag yet (no complete chunk)
+        return False
 
 
 def _halt_figures(bag: Path, t_kill_ns: int, reason: str) -> dict[str, Any]:
@@ -158,15 +197,18 @@ def _run_kill(tmp: Path, victim: str, kill_recorder: bool) -> dict[str, Any]:
         k_rc = k.proc.wait(timeout=60)
         _wait(lambda: 'ended: ' in b.text(), 30.0, 'driver ended the run after holding',
               launchers)
-        time.sleep(2.5)  # let the recorder close a chunk holding the halt
-        b_rc = None
         if kill_recorder:
+            # SIGKILL the recorder once the bag on disk holds the end of the run (the recorder
+            # closes and flushes a chunk at least every second)
+            _wait(lambda: _bag_holds_status(b.bag(), 'ended: '), 30.0,
+                  'the bag on disk to hold the ended status', launchers, poll_s=1.0)
             rec = b.pid('recorder')
             t_rec_kill = time.time_ns()
             os.kill(rec, signal.SIGKILL)
             b_rc = b.proc.wait(timeout=90)
         else:
             t_rec_kill = None
+            b_rc = b.stop()  # SIGTERM: the recorder finalises the bag
         figs = _halt_figures(b.bag(), t_kill_ns, {'tracker': 'tracking lost',
                                                   'nmpc': 'controller silent'}[victim])
         figs.update(victim=victim, k_rc=k_rc, k_out=k.text(), b_out=b.text(),
@@ -180,11 +222,12 @@ def _run_kill(tmp: Path, victim: str, kill_recorder: bool) -> dict[str, Any]:
 def _report(tmp: Path, figs: dict[str, Any]) -> None:
     out = {k: figs[k] for k in ('victim', 'halt_status_s', 'zero_velocity_s',
                                 'zero_velocity_stamp_s')}
+    out['bound_s'] = halt_bound_s(figs['victim'])
     (tmp / f'kill_{figs["victim"]}.json').write_text(json.dumps(out))
     print(f'\nSIGKILL {figs["victim"]}: halted status after {figs["halt_status_s"]:.3f} s, '
           f'insertion velocity 0 after {figs["zero_velocity_s"]:.3f} s (bag receive times); '
           f'first zero-velocity sample stamped {figs["zero_velocity_stamp_s"]:.3f} s after '
-          'the kill (driver clock; wall, real-time run)')
+          f'the kill (driver clock; wall, real-time run); bound {out["bound_s"]:.2f} s')
 
 
 def _check_halt(figs: dict[str, Any], reason: str) -> None:
@@ -205,6 +248,14 @@ def _check_halt(figs: dict[str, Any], reason: str) -> None:
     # the other topic: the bag orders topics by receive time) has zero insertion velocity
     t_halt = figs['halted'][0][0] + 100_000_000
     assert all(v == 0.0 for t, x, v, _ in figs['joints'] if t >= t_halt)
+    # the halt came in time: the watchdog timeout plus one control period plus the slack, on
+    # the driver's clock; the bag's receive times add the hop to the recorder.  (Shorter is
+    # possible: a tracker that stalled before the kill was already stale when it died.)
+    bound = halt_bound_s(victim)
+    assert figs['zero_velocity_stamp_s'] is not None, figs['joints'][-5:]
+    assert figs['zero_velocity_stamp_s'] <= bound, (figs['zero_velocity_stamp_s'], bound)
+    assert figs['zero_velocity_s'] <= bound + DELIVERY_SLACK_S, (figs['zero_velocity_s'], bound)
+    assert figs['halt_status_s'] <= bound + DELIVERY_SLACK_S, (figs['halt_status_s'], bound)
     assert any(s.startswith('ended: held') and reason in s for _, s in figs['status'])
     _report(Path(figs['bag']).parents[2], figs)
 
@@ -236,3 +287,4 @@ def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
 def test_sigkill_nmpc_halts_driver(tmp_path: Path) -> None:
     figs = _run_kill(tmp_path, 'nmpc', kill_recorder=False)
     _check_halt(figs, 'controller silent')
+    assert figs['b_rc'] == 0, figs['b_out'][-3000:]  # the rest of the graph stops cleanly
