@@ -1,5 +1,5 @@
 """
-Tier C: the real node graph through scripts/launch.py, accelerated, recorded and replayed.
+Tier C: the real node graph through the launcher, accelerated, recorded and replayed.
 
 One launcher run (module fixture) of scenario I shortened to ``DEPTH_M`` at ``RATE`` times real
 time on the conftest domain id.  Its bag is read back with rosbags (AnyReader): every contract

@@ -1,4 +1,4 @@
-"""scripts/echo.py: field-by-field formatting, echo/list of a live topic, hz statistics."""
+"""needle_bringup.echo: field-by-field formatting, echo/list of a live topic, hz statistics."""
 
 import os
 import subprocess
