@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The test command: lint (ruff, ament's rules) and the whole pytest suite.
-# Usage: bash scripts/test.sh [pytest args...]
+# Usage: bash scripts/test.sh [pytest args...], e.g. -m core (tier A, quick), -m node, -m graph
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=scripts/setup_env.sh
