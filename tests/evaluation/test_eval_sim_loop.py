@@ -20,6 +20,8 @@ from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel
 from needle_mpc.solvers import ExactSolver, SimulatedAnnealing
 
+pytestmark = pytest.mark.core
+
 FAST = dict(frame_rate_hz=10.0, joint_dt_s=0.02, robot_rate_hz=500.0, period_s=1.0)
 
 

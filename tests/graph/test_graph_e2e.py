@@ -1,5 +1,5 @@
 """
-Tier C: the real node graph through scripts/launch.py, accelerated, recorded and replayed.
+Tier C: the real node graph through the launcher, accelerated, recorded and replayed.
 
 One launcher run (module fixture) of scenario I shortened to ``DEPTH_M`` at ``RATE`` times real
 time on the conftest domain id.  Its bag is read back with rosbags (AnyReader): every contract
@@ -27,6 +27,8 @@ from rosbags.highlevel import AnyReader
 import yaml
 
 from needle_bringup.scenarios import scenario_path
+
+pytestmark = pytest.mark.graph
 
 ROOT = Path(__file__).resolve().parents[2]
 RATE = 1.5        # real-time factor of the run (faster than real time, with margin under load)

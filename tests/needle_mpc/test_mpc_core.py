@@ -26,6 +26,8 @@ from needle_mpc.solution import Solution, Solver
 from needle_mpc.solvers import make_solver, SOLVERS
 from needle_mpc.trajectories import cubic_around_obstacle, Obstacle, straight_line
 
+pytestmark = pytest.mark.core
+
 OB = Obstacle(0.07, 0.0, 0.002)
 
 

@@ -11,6 +11,8 @@ from needle_robot_sim.flip_plan import FlipPlan
 from needle_robot_sim.robot import RobotConfig, RobotSim, RPM_300
 from needle_robot_sim.stages import SimStages
 
+pytestmark = pytest.mark.core
+
 
 def _run(sim: RobotSim, seconds: float, dt: float = 1e-3) -> list:
     return [sim.step(dt) for _ in range(int(round(seconds / dt)))]

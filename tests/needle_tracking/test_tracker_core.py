@@ -18,6 +18,8 @@ from needle_tracking.detection import (
 from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
 from needle_tracking.tracker import NeedleTracker, STATUS_LOST, STATUS_MISS, TrackerConfig
 
+pytestmark = pytest.mark.core
+
 
 def _run(cfg: SyntheticConfig, n: int, seed: int = 3, init: bool = True):
     seq = SyntheticSequence(cfg, seed=seed)

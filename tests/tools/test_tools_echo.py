@@ -1,4 +1,4 @@
-"""scripts/echo.py: field-by-field formatting, echo/list of a live topic, hz statistics."""
+"""needle_bringup.echo: field-by-field formatting, echo/list of a live topic, hz statistics."""
 
 import os
 import subprocess
@@ -11,6 +11,8 @@ from sensor_msgs.msg import JointState
 
 from needle_bringup.echo import format_message, format_sequence, hz_stats
 from needle_common.qos import SENSOR_QOS
+
+pytestmark = pytest.mark.graph
 
 
 def test_format_message_nested_and_shortened():

@@ -1,9 +1,10 @@
 """
-scripts/launch.py process management, with stand-in nodes (tests/tools/fake_*.py).
+The launcher's process management (``python -m needle_bringup.launcher``), with stand-in nodes.
 
-Two launcher processes form one graph (robot in one, tracker + recorder in the other); every
-process exits 0 on SIGINT; a SIGKILLed child is reported by name and signal; a missing node
-module is refused with a clear message.
+The stand-ins are tests/tools/fake_*.py.  Two launcher processes form one graph (robot in one,
+tracker + recorder in the other); the robot starts only once the recorder has matched the
+tracker's publishers (the readiness handshake); every process exits 0 on SIGINT; a SIGKILLed
+child is reported by name and signal; a missing node module is refused with a clear message.
 """
 
 import json
@@ -22,6 +23,8 @@ from needle_bringup.launcher import apply_overrides, load_scenario, Progress
 from needle_bringup.scenarios import scenario_path
 from needle_common.bag import BagReader
 
+pytestmark = pytest.mark.graph
+
 ROOT = Path(__file__).resolve().parents[2]
 HERE = Path(__file__).resolve().parent
 
@@ -30,6 +33,8 @@ def _scenario(tmp_path: Path, max_depth: float, speed: float = 0.01) -> Path:
     path = tmp_path / 'fake.yaml'
     path.write_text(f"""launcher:
   nodes: [fake_robot, fake_tracker]
+  start_last: [fake_robot]
+  hold_node: fake_robot
   max_depth_m: {max_depth}
   stop_timeout_s: 10.0
   modules: {{fake_robot: fake_robot, fake_tracker: fake_tracker, ghost: no_such_pkg.ghost_node}}
@@ -139,18 +144,22 @@ def test_missing_module_is_refused(tmp_path):
     assert not (tmp_path / 'runs').exists()
 
 
-# Known intermittent failure under heavy load (the recorder on the tracker host sometimes records
-# no tracking/tip in this 5 s run); rerun up to twice until the race is found.
-@pytest.mark.flaky(reruns=2)
 def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
     scen = str(_scenario(tmp_path, max_depth=0.05, speed=0.01))  # 5 s insertion
     runs = str(tmp_path / 'runs')
     # B: the "tracker host", recording; A: the "robot host", no recording
     b = Launcher(['--scenario', scen, '--nodes', 'fake_tracker', '--runs-dir', runs])
     try:
-        b.wait_for(r'started fake_tracker')
+        # the readiness handshake: B's recorder has matched fake_tracker's publisher of
+        # tracking/tip (which publishes as soon as joint states arrive); only then the robot
+        # host starts (docs/tools.md: start the robot's host last)
+        ready = b.wait_for(r'launch: recorder ready: matched (\d+)/\d+ contract topics (.*)')
+        assert '/tracking/tip 1/1' in ready.group(2), b.text
+        # the robot holds the insertion until the whole graph's joint-state subscribers have
+        # matched (both progress nodes, the recorder, fake_tracker): under load A discovers
+        # B's processes only seconds after it starts
         a = Launcher(['--scenario', scen, '--nodes', 'fake_robot', '--no-record',
-                      '--runs-dir', runs])
+                      '--runs-dir', runs, '--hold-subscribers', '4'])
         try:
             # B sees tracked tips, which its tracker only publishes on A's joint states
             b.wait_for(r'tip x \d')
@@ -165,18 +174,47 @@ def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
     finally:
         if b.proc.poll() is None:
             b.proc.kill()
+    assert 'fake_robot holds the insertion until 4 subscribers' in a.text, a.text
     assert 'fake_robot     pid' in a.text and 'exited with code 0' in a.text
     report = json.loads((b.run_dir() / 'report.json').read_text())
     assert report['end_reason'] == 'stopped by SIGINT'
     assert report['clean_exit']
     assert {p['name']: p['returncode'] for p in report['processes']} == {
         'fake_tracker': 0, 'recorder': 0}
+    assert report['recorder_ready']['ready'], report['recorder_ready']
+    assert report['recorder_ready']['matched']['/tracking/tip'] == [1, 1]
     assert report['recorder']['topics']['/tracking/tip']['count'] > 0, (report['recorder'],
                                                                         b.text)
+    log = (b.run_dir() / 'logs' / 'recorder.log').read_text()
+    assert re.search(r'^recorder: ready: matched 1/1 contract topics \(/tracking/tip 1/1\)$',
+                     log, re.M), log
     bag = BagReader(report['bag'])
     assert not bag.info.truncated
     assert bag.info.topics['/tracking/tip'].count > 0
     assert bag.info.topics['/robot/joint_states'].count > 0
+
+
+def test_recorder_not_ready_is_named_and_the_run_goes_on(tmp_path):
+    # fake_tracker also publishes robot/status BEST_EFFORT: the recorder's RELIABLE contract
+    # subscription never matches it, so the handshake times out and says what is missing
+    scen = _scenario(tmp_path, max_depth=0.005, speed=0.01)
+    scen.write_text(scen.read_text().replace('  max_depth_m: 0.005\n', '  max_depth_m: 0.005\n'
+                                             '  recorder_ready_timeout_s: 2.0\n', 1)
+                    + 'fake_tracker:\n  ros__parameters:\n    best_effort_status: true\n')
+    lau = Launcher(['--scenario', str(scen), '--runs-dir', str(tmp_path / 'runs')])
+    try:
+        rc = lau.finish()
+    finally:
+        if lau.proc.poll() is None:
+            lau.proc.kill()
+    assert rc == 0, lau.text
+    assert re.search(r'launch: recorder not ready after 2 s: publishers matched '
+                     r'/robot/status 0 of 1; starting anyway', lau.text), lau.text
+    report = json.loads((lau.run_dir() / 'report.json').read_text())
+    assert report['end_reason'].startswith('insertion complete'), report['end_reason']
+    assert not report['recorder_ready']['ready']
+    assert report['recorder_ready']['missing'] == {'/robot/status': [0, 1]}
+    assert report['recorder_ready']['matched']['/tracking/tip'] == [1, 1]
 
 
 def test_sigkilled_child_is_reported(tmp_path):
