@@ -11,6 +11,8 @@ from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
 from needle_evaluation.harness import HarnessConfig, run, write_bag
 from needle_mpc.solvers import ExactSolver
 
+pytestmark = pytest.mark.core
+
 
 @pytest.mark.parametrize('t_max', [1.0, 3.0])
 def test_delay_compensation_delivers_each_flip_before_its_depth(t_max):

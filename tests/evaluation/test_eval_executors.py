@@ -14,6 +14,8 @@ import pytest
 from needle_evaluation import evaluate
 from needle_evaluation.executors import DaskExecutor, LocalExecutor, make_executor
 
+pytestmark = pytest.mark.core
+
 # short insertions (30 mm) on the perturbed-model plant with tip sensing, nmpc every 1 s
 CFG = {'plant': 'model', 'sensing': 'tip', 'max_depth_m': 0.03, 'period_s': 1.0}
 WALL_CLOCK = ('wall_s', 'solve_mean_ms', 'solve_max_ms')  # measured, not computed

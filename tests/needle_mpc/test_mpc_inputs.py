@@ -3,9 +3,12 @@
 import math
 
 import numpy as np
+import pytest
 
 from needle_mpc.controller import Measurement
 from needle_mpc.inputs import ControllerInputs
+
+pytestmark = pytest.mark.core
 
 
 def test_before_any_sample_the_measurement_is_the_fresh_state():

@@ -24,6 +24,8 @@ from needle_robot_sim.events import (
 from needle_robot_sim.robot import RobotConfig, RobotSim
 from needle_robot_sim.safety import SafetyConfig, SafetyPolicy, Watchdog
 
+pytestmark = pytest.mark.core
+
 DT = 0.01  # driver cycle (s), the node's 100 Hz
 
 

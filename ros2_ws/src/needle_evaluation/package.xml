@@ -19,7 +19,7 @@
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <!-- from pip (requirements.txt): rosbags (bag export), dask[distributed] (the Dask executor,
-       imported only when --scheduler is given) -->
+       imported only with a scheduler address) -->
 
   <test_depend>python3-pytest</test_depend>
 
