@@ -116,7 +116,7 @@ def test_stamp_guard_follows_a_restarted_source(ros_context: object) -> None:
     node.destroy_node()
 
 
-@pytest.mark.parametrize('kind', ['tracker', 'predictor', 'us_sim', 'plant', 'us_ingest'])
+@pytest.mark.parametrize('kind', ['tracker', 'predictor', 'nmpc', 'us_sim', 'plant', 'us_ingest'])
 def test_second_publisher_makes_the_input_untrusted_until_it_leaves(
         kind: str, ros_context: object, executor: object) -> None:
     """A second matched publisher: the input's messages are refused (any content), at once."""
@@ -124,7 +124,8 @@ def test_second_publisher_makes_the_input_untrusted_until_it_leaves(
 
     node = make_node(kind, ros_context)
     executor.add_node(node)
-    topic = {'tracker': 'us/image', 'predictor': 'tracking/tip', 'us_sim': 'robot/joint_states',
+    topic = {'tracker': 'us/image', 'predictor': 'tracking/tip', 'nmpc': 'robot/joint_states',
+             'us_sim': 'robot/joint_states',
              'plant': 'robot/joint_states', 'us_ingest': 'us/image_raw'}[kind]
     cls = {'us/image': Image, 'us/image_raw': Image, 'tracking/tip': PointStamped,
            'robot/joint_states': JointState}[topic]

@@ -354,6 +354,8 @@ def make_progress_node(progress: Progress) -> Any:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
 
+    from needle_common.guards import InputRejector, SourceGuard
+
     # Best effort matches reliable and best-effort publishers alike.
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                      reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -372,11 +374,15 @@ def make_progress_node(progress: Progress) -> Any:
     def on_status(m: String) -> None:
         progress.status = m.data
 
-    node.create_subscription(JointState, 'robot/joint_states',
-                             lambda m: progress.on_joints(m.name, m.position), qos)
-    node.create_subscription(PointStamped, 'tracking/tip', on_tip, qos)
-    node.create_subscription(Float64MultiArray, 'mpc/command', on_cmd, qos)
-    node.create_subscription(String, 'robot/status', on_status, qos)
+    # the progress line, the end of the insertion and the driver's 'ended' come from the one
+    # identified publisher of each topic (a second one is refused, and said so)
+    sources = SourceGuard(node, InputRejector(node))
+    sources.subscribe(JointState, 'robot/joint_states',
+                      lambda m: progress.on_joints(m.name, m.position), qos)
+    sources.subscribe(PointStamped, 'tracking/tip', on_tip, qos)
+    sources.subscribe(Float64MultiArray, 'mpc/command', on_cmd, qos)
+    sources.subscribe(String, 'robot/status', on_status, qos)
+    node.sources = sources  # kept with the node (the guard holds the subscriptions' state)
     return node
 
 

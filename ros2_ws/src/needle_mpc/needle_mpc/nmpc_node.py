@@ -25,7 +25,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from needle_common.conversions import joint_positions
-from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
@@ -103,19 +103,16 @@ class NmpcNode(Node):
         self.rejector = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejector)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejector)
-        self._pub_guard = PublisherGuard(self, self.rejector)
+        self._sources = SourceGuard(self, self.rejector)
+        self._clock_monitor = ClockMonitor(self)
         self._lock = threading.Lock()
         self.inputs = ControllerInputs()  # guarded by self._lock
         self.last_plan: Optional[tuple[float, ...]] = None
         self.solve_count = 0
-        for sub in (
-                self.create_subscription(PointStamped, 'tracking/tip', self._on_tip,
-                                         SENSOR_QOS),
-                self.create_subscription(PoseArray, 'tracking/cutting_path', self._on_cp,
-                                         STATE_QOS),
-                self.create_subscription(JointState, 'robot/joint_states', self._on_joints,
-                                         STATE_QOS)):
-            self._pub_guard.watch(sub)
+        # one identified publisher per input: a second one makes the input untrusted (refused)
+        self._sources.subscribe(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
+        self._sources.subscribe(PoseArray, 'tracking/cutting_path', self._on_cp, STATE_QOS)
+        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
         self.pub_time = self.create_publisher(Float64, 'mpc/solve_time', STATE_QOS)
         # the timer only wakes the solver thread (a solve longer than the period runs the next
