@@ -200,10 +200,20 @@ def _check_plant(node: object, probe: object, ex: object) -> None:
 
 
 def _check_us_sim(node: object, probe: object, ex: object) -> None:
-    from needle_common.qos import SENSOR_QOS
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
     got: list = []
     probe.create_subscription(Image, 'us/image_raw', got.append, SENSOR_QOS)
-    assert spin_until(ex, lambda: len(got) > 2, timeout=10.0)
+    # good data: a probe position (frames need one; the fuzz may not have left a valid one:
+    # its seed comes from hash(kind), which varies between processes)
+    js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    assert wait_for_subscribers(ex, js)
+
+    def fed() -> bool:
+        msg = _joints(0.03)
+        msg.header.stamp = node.get_clock().now().to_msg()
+        js.publish(msg)
+        return len(got) > 2
+    assert spin_until(ex, fed, timeout=10.0)
     img = got[-1]
     assert img.width * img.height == len(img.data) and img.encoding == 'mono8'
 
