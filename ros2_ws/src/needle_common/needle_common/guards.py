@@ -276,6 +276,13 @@ class SourceGuard:
     def admit(self, topic: str, info: Any) -> bool:
         """True for a message of the trusted stream; refuses (with the reason) otherwise."""
         stream = self._streams[topic]
+        if stream.state == NO_PUBLISHER:
+            # a message proves a matched publisher: its matched event may not have been
+            # handled yet (the executor takes messages and events in any order)
+            count = stream.sub.get_publisher_count() if stream.sub is not None else 0
+            if count != stream.matched:
+                stream.matched = count
+                self.refresh(topic)
         if stream.state != TRUSTED:
             return self._rejector.reject(topic, f'refused: {stream.reason}')
         seq = info.get('publication_sequence_number') if isinstance(info, dict) else None
