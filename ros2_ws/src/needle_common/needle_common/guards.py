@@ -172,6 +172,7 @@ class _Stream:
         self.matched = 0
         self.last_seq: Optional[int] = None
         self.gaps = 0  # messages of the trusted stream that never arrived (sequence gaps)
+        self.transients = 0  # publishers that matched and left between two matched events
         self.accepted = 0
 
 
@@ -192,7 +193,10 @@ class SourceGuard:
     refused until only one is left; its identity is checked again then); ``changed`` (the single
     publisher is not the trusted one: with ``require_release`` refused until ``release``, else
     logged and trusted).  ``on_change(topic, state, reason)`` is called on every change of
-    state, so a driver can halt at once.  Refusals go through the node's ``InputRejector``.
+    state, so a driver can halt at once; also (as ``ambiguous``, the state staying
+    ``trusted``) when a matched event shows that another publisher matched and left before
+    the event was handled (a short-lived second publisher, counted in ``transients``).
+    Refusals go through the node's ``InputRejector``.
     """
 
     def __init__(self, node: Node, rejector: 'InputRejector',
@@ -217,7 +221,9 @@ class SourceGuard:
         stream.sub = self._node.create_subscription(
             msg_type, topic, on_message, qos,
             event_callbacks=SubscriptionEventCallbacks(
-                matched=lambda ev: self._on_matched(stream, int(ev.current_count))),
+                matched=lambda ev: self._on_matched(
+                    stream, int(ev.current_count), int(getattr(ev, 'total_count_change', 0)),
+                    int(getattr(ev, 'current_count_change', 0)))),
             **kwargs)
         return stream.sub
 
@@ -227,9 +233,21 @@ class SourceGuard:
         return sorted((f'{i.node_namespace.rstrip("/")}/{i.node_name}', bytes(i.endpoint_gid))
                       for i in infos)
 
-    def _on_matched(self, stream: _Stream, count: int) -> None:
+    def _on_matched(self, stream: _Stream, count: int, new_matches: int = 0,
+                    net_change: int = 0) -> None:
         stream.matched = count
+        before = stream.state
         self.refresh(stream.topic)
+        # more publishers matched than are left: one came and went before this event was
+        # handled (a short-lived publisher; its messages are refused by sequence number)
+        transient = new_matches - max(net_change, 0)
+        if transient > 0 and before == TRUSTED and stream.state == TRUSTED:
+            stream.transients += transient
+            reason = (f'{transient} other publisher(s) matched and left before the matched '
+                      'event was handled (a short-lived second publisher)')
+            self._node.get_logger().warning(f'{stream.topic}: {reason}')
+            if self._on_change is not None:
+                self._on_change(stream.topic, AMBIGUOUS, reason)
 
     def refresh(self, topic: str) -> None:
         """Re-derive a topic's state from its matched count and the graph."""
