@@ -117,9 +117,8 @@ def test_watchdog_can_be_disabled() -> None:
     assert sim.status == 'running'
 
 
-def test_plan_flips_at_depths_once_late_ones_at_once_old_ones_dropped() -> None:
-    sim = RobotSim(RobotConfig(insertion_speed_mps=0.005, flip_late_tol_m=1e-3,
-                               command_timeout_s=0.0))
+def test_plan_flips_at_depths_once_passed_ones_dropped_never_late() -> None:
+    sim = RobotSim(RobotConfig(insertion_speed_mps=0.005, command_timeout_s=0.0))
     sim.set_plan([0.004, 0.010])
     while sim.sample.insertion < 0.0045:
         sim.step(0.01)
@@ -135,8 +134,8 @@ def test_plan_flips_at_depths_once_late_ones_at_once_old_ones_dropped() -> None:
         sim.step(0.01)
     x = sim.sample.insertion
     warnings = sim.set_plan([x - 0.5e-3, x - 5e-3])  # one just passed, one long past
-    assert sim.executed_flips[-1] == pytest.approx(x - 0.5e-3)
-    assert len(warnings) == 1 and 'dropped' in warnings[0]
+    assert sim.executed_flips == (0.004, 0.010)  # a passed flip is never executed late
+    assert len(warnings) == 2 and all('dropped' in w for w in warnings)
     with pytest.raises(ValueError, match='finite'):
         sim.set_plan([math.nan])
 
@@ -220,7 +219,7 @@ def test_the_core_drives_any_actuators_through_the_protocol_per_tick() -> None:
 
 
 def test_flip_plan_alternates_the_target_and_reports_dropped_depths() -> None:
-    plan = FlipPlan(same_tol_m=5e-4, late_tol_m=1e-3)
+    plan = FlipPlan(same_tol_m=5e-4)
     assert plan.set([0.010, 0.004], depth_now_m=0.0) == []
     assert plan.pending == (0.004, 0.010) and plan.rotation_target == 0.0
     plan.advance(0.0045)
@@ -228,8 +227,9 @@ def test_flip_plan_alternates_the_target_and_reports_dropped_depths() -> None:
     dropped = plan.set([0.0042, 0.001, 0.0040, 0.012], depth_now_m=0.0045)
     assert dropped == [FlipDropped(0.001, 0.0045)]  # 0.0042 and 0.0040 are the executed flip
     assert plan.pending == (0.012,)
-    assert plan.set([0.0048], depth_now_m=0.005) == []  # 0.2 mm late: at once
-    assert plan.executed == (0.004, 0.0048) and plan.rotation_target == 0.0
+    # 0.2 mm late: dropped and reported, never executed late
+    assert plan.set([0.0048], depth_now_m=0.005) == [FlipDropped(0.0048, 0.005)]
+    assert plan.executed == (0.004,) and plan.rotation_target == math.pi
     with pytest.raises(ValueError, match='finite'):
         plan.set([0.02, math.inf], depth_now_m=0.005)
-    assert plan.pending == ()  # the last accepted plan (0.0048 executed) stays
+    assert plan.pending == ()  # the last accepted plan stays

@@ -10,22 +10,26 @@ ROS-free and deterministic.  ``RobotSim.step(dt)`` advances the 3-DoF robot at
 - limits (here): the insertion runs at constant speed towards the maximum depth, speed and
   acceleration limited, decelerating to stop exactly there;
 - the flip plan (``flip_plan.FlipPlan``): each executed plan depth flips the bevel by 180
-  degrees (target angle 0, pi, 0, ...);
+  degrees (target angle 0, pi, 0, ...); ``check_plan`` says why a plan must be refused
+  (``plan_limits``: the lead and spacing a flip needs at the insertion speed, the maximum depth
+  and count), and a flip the insertion has passed is dropped and reported, never executed late;
 
 and drives the axes through the ``actuators.Actuators`` protocol: by default the simulated
 stages (``stages.SimStages``: rotation motor under a cascaded PID, probe stage under a PID
 keeping the image plane ``probe_offset_m`` behind the tip); a hardware backend is another
 ``Actuators`` passed as ``RobotSim(config, actuators=...)``.  The driver node's fail-safe
 latch/hold/resume policy on top of this core is ``safety.SafetyPolicy`` (``driver.py``).
+``reconfigure`` applies the settings that may change at run time (limits, timeouts, plan
+checks).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 from typing import Optional, Sequence
 
 from needle_robot_sim.actuators import Actuators, JointSample
 from needle_robot_sim.events import Event, InputsFresh
-from needle_robot_sim.flip_plan import FlipPlan
+from needle_robot_sim.flip_plan import FlipPlan, PlanLimits
 from needle_robot_sim.safety import Watchdog
 from needle_robot_sim.stages import clip, RPM_300, SimStages, StageConfig
 
@@ -50,8 +54,12 @@ class RobotConfig:
     probe_offset_m : image plane this far behind the tip (m).
     probe_mass_kg, probe_friction_ns_m, probe_max_force_n, probe_max_speed_mps : probe stage.
     probe_kp, probe_ki, probe_kd : probe PID (N/m, N/(m s), N s/m).
-    flip_same_tol_m : a plan depth within this of an executed flip is that flip (not repeated).
-    flip_late_tol_m : a plan depth passed by less than this is executed at once; older dropped.
+    flip_same_tol_m : a plan depth within this of an executed or pending flip is that flip (an
+        executed one is not repeated).
+    flip_time_s : time a 180-degree flip takes (s; 0.2 s bounds the simulated stage's step
+        response); the insertion covers speed x this while flipping: the lead a new flip
+        needs and the least spacing of two flips.
+    max_plan_flips : most flip depths one plan may hold.
     tracking_timeout_s, command_timeout_s : watchdog timeouts (s); <= 0 disables that check.
     watchdog_auto_resume : resume insertion once both streams are fresh again.
 
@@ -79,7 +87,8 @@ class RobotConfig:
     probe_ki: float = 8000.0
     probe_kd: float = 100.0
     flip_same_tol_m: float = 5e-4
-    flip_late_tol_m: float = 1e-3
+    flip_time_s: float = 0.2
+    max_plan_flips: int = 20
     tracking_timeout_s: float = 0.5
     command_timeout_s: float = 2.0
     watchdog_auto_resume: bool = True
@@ -98,10 +107,14 @@ class RobotConfig:
                 raise ValueError(f'RobotConfig.{name} must be > 0, got {getattr(self, name)}')
         nonneg = ('insertion_speed_mps', 'rot_friction_nms', 'rot_ki', 'rot_kd',
                   'probe_offset_m', 'probe_friction_ns_m', 'probe_ki', 'probe_kd',
-                  'flip_same_tol_m', 'flip_late_tol_m')
+                  'flip_same_tol_m', 'flip_time_s')
         for name in nonneg:
             if getattr(self, name) < 0.0:
                 raise ValueError(f'RobotConfig.{name} must be >= 0, got {getattr(self, name)}')
+        if isinstance(self.max_plan_flips, bool) or not isinstance(self.max_plan_flips, int) \
+                or self.max_plan_flips < 1:
+            raise ValueError(f'RobotConfig.max_plan_flips must be an int >= 1, '
+                             f'got {self.max_plan_flips!r}')
         if self.control_rate_hz < 500.0:
             raise ValueError(f'RobotConfig.control_rate_hz must be >= 500, '
                              f'got {self.control_rate_hz}')
@@ -144,7 +157,8 @@ class RobotSim:
         cfg = self.config
         self._act: Actuators = (actuators if actuators is not None
                                 else SimStages(cfg.stages(), probe_m=-cfg.probe_offset_m))
-        self._plan = FlipPlan(cfg.flip_same_tol_m, cfg.flip_late_tol_m)
+        self._own_stages = actuators is None
+        self._plan = FlipPlan(cfg.flip_same_tol_m)
         self._watchdog = Watchdog(cfg.tracking_timeout_s, cfg.command_timeout_s,
                                   cfg.watchdog_auto_resume)
         self._t = 0.0
@@ -153,14 +167,56 @@ class RobotSim:
         self._events: list[Event] = []
         self.messages: list[str] = []  # human-readable events (warnings), newest last
 
+    # -- settings -----------------------------------------------------------------------------
+    RUNTIME = ('insertion_speed_mps', 'max_depth_m', 'max_speed_mps', 'max_accel_mps2',
+               'flip_same_tol_m', 'flip_time_s', 'max_plan_flips', 'tracking_timeout_s',
+               'command_timeout_s')
+
+    def reconfigure(self, **changes: object) -> None:
+        """
+        Apply new values of the ``RUNTIME`` settings now (validated as a whole first).
+
+        Raises ``ValueError`` (nothing changed) for an invalid value or another setting.  A new
+        ``max_depth_m`` also moves the end of the simulated insertion travel.
+        """
+        other = sorted(set(changes) - set(self.RUNTIME))
+        if other:
+            raise ValueError(f'RobotSim.reconfigure: {other} cannot change at run time')
+        cfg = replace(self.config, **changes)  # validates
+        self._watchdog.set_timeouts(cfg.tracking_timeout_s, cfg.command_timeout_s)
+        self._plan.same_tol_m = cfg.flip_same_tol_m
+        self.config = cfg
+        if self._own_stages and isinstance(self._act, SimStages):
+            self._act.config = cfg.stages()
+
+    @property
+    def speed_mps(self) -> float:
+        """Insertion speed the plan checks assume (m/s): commanded, or faster if moving so."""
+        cfg = self.config
+        return max(min(cfg.insertion_speed_mps, cfg.max_speed_mps),
+                   abs(self._act.read().insertion_vel))
+
+    def plan_limits(self) -> PlanLimits:
+        """The plan checks now: lead and spacing = speed x ``flip_time_s``, depth, count."""
+        cfg = self.config
+        speed = self.speed_mps
+        flip_m = speed * cfg.flip_time_s
+        return PlanLimits(max_depth_m=cfg.max_depth_m, max_flips=cfg.max_plan_flips,
+                          lead_m=flip_m, spacing_m=flip_m, speed_mps=speed)
+
+    def check_plan(self, depths_m: Sequence[float]) -> str:
+        """Why the plan ``depths_m`` must be refused as a whole now ('' when it may count)."""
+        return self._plan.check(depths_m, self._act.read().insertion, self.plan_limits())
+
     # -- commands -----------------------------------------------------------------------------
     def set_plan(self, depths_m: Sequence[float]) -> list[str]:
         """
         Replace the rotation plan with ``depths_m`` (m, planned 180-degree flips).
 
-        Depths already executed (within ``flip_same_tol_m``) are ignored; a depth passed by at
-        most ``flip_late_tol_m`` is executed at once; older ones are dropped with a warning.
-        Counts as a controller heartbeat.  Returns the warnings (also appended to ``messages``).
+        Depths of executed flips (within ``flip_same_tol_m``) are ignored, those of pending
+        ones stay pending; a depth the insertion has passed is dropped with a warning (never
+        executed late).  No checks (``check_plan`` is the driver's); counts as a controller
+        heartbeat.  Returns the warnings (also appended to ``messages``).
         """
         dropped = self._plan.set(depths_m, self._act.read().insertion)
         self._watchdog.note_command(self._t)
@@ -184,6 +240,10 @@ class RobotSim:
 
     def set_watchdog_enabled(self, enabled: bool) -> None:
         self._watchdog.set_enabled(enabled)
+
+    @property
+    def watchdog_enabled(self) -> bool:
+        return self._watchdog.enabled
 
     def take_events(self) -> list[Event]:
         """The events since the last call, oldest first (the queue is emptied)."""
