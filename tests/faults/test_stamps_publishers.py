@@ -2,8 +2,8 @@
 Tier B: stamp faults and second publishers on every subscriber.
 
 Every stamped subscription rejects duplicated, out-of-order and far-future stamps; every node
-reports a second publisher on a topic it subscribes to; the robot driver refuses plans while a
-second publisher is matched on mpc/command.
+reports a second publisher on a topic it subscribes to (the robot driver's identity checks:
+test_failsafe_driver_identity.py).
 
 Each rejection goes through the node's InputRejector (the reason named, counted, rate-limited
 log) and the node keeps accepting good data afterwards.
@@ -115,7 +115,9 @@ def test_stamp_guard_follows_a_restarted_source(ros_context: object) -> None:
     node.destroy_node()
 
 
-@pytest.mark.parametrize('kind', ['tracker', 'nmpc', 'robot_driver', 'us_sim'])
+# robot_driver: one identified publisher per input (SourceGuard), a second one halts it:
+# tests/faults/test_failsafe_driver_identity.py
+@pytest.mark.parametrize('kind', ['tracker', 'nmpc', 'us_sim'])
 def test_second_publisher_reported_and_counted(kind: str, ros_context: object,
                                                executor: object) -> None:
     import rclpy
@@ -137,21 +139,6 @@ def test_second_publisher_reported_and_counted(kind: str, ros_context: object,
         t.endswith(topic) and '2 publishers, expected at most 1' in r for t, r in reasons),
         timeout=10.0), reasons
     assert rejector_of(node).total >= 1
-    if kind == 'robot_driver':
-        # policy: plans from an ambiguous mpc/command are refused (the watchdog then halts)
-        n_plans = len(node.sim.pending_flips)
-        pubs[0].publish(Float64MultiArray(data=[0.05]))
-        assert spin_until(executor, lambda: any('refused' in r for _, r in reasons),
-                          timeout=10.0), reasons
-        assert len(node.sim.pending_flips) == n_plans
-        probes[1].destroy_publisher(pubs[1])
-        assert spin_until(executor, lambda: not node._pub_guard.extra('mpc/command'),
-                          timeout=10.0)
-
-        def accepted() -> bool:
-            pubs[0].publish(Float64MultiArray(data=[0.05]))
-            return node.sim.pending_flips == (0.05,)
-        assert spin_until(executor, accepted, timeout=10.0)
 
 
 def test_rejection_log_is_rate_limited_per_kind_of_reason(ros_context: object) -> None:

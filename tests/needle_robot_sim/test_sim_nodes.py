@@ -16,8 +16,11 @@ from needle_robot_sim.us_sim_node import UsSimNode
 
 def test_driver_publishes_joints_obeys_stop_and_rejects_nan(ros_context, executor) -> None:
     from rclpy.node import Node
+    from rclpy.parameter import Parameter
 
-    driver = RobotDriverNode(context=ros_context)
+    # no watchdog: the driver moves without a tracker and a controller (bench use)
+    driver = RobotDriverNode(context=ros_context, parameter_overrides=[
+        Parameter('watchdog_enabled', value=False)])
     probe = Node('probe_driver', context=ros_context)
     executor.add_node(driver)
     executor.add_node(probe)
@@ -34,7 +37,9 @@ def test_driver_publishes_joints_obeys_stop_and_rejects_nan(ros_context, executo
     cmd_pub.publish(Float64MultiArray(data=[math.nan]))
     assert spin_until(executor, lambda: driver.rejected == 1)
     stop_pub.publish(Bool(data=True))
-    assert spin_until(executor, lambda: bool(status) and status[-1] == 'halted: stop requested')
+    # (the status also names the refused plan: '...; plan refused: flip 1 of 1 is not finite')
+    assert spin_until(executor, lambda: bool(status)
+                      and status[-1].startswith('halted: stop requested'))
     n = len(joints)
     assert spin_until(executor, lambda: len(joints) > n + 10)
     held = [m.position[0] for m in joints[n + 2:]]
@@ -62,8 +67,10 @@ def test_watchdog_halts_driver_when_controller_silent(ros_context, executor) -> 
 
 def test_plant_and_us_sim_chain_publish_truth_and_frames(ros_context, executor) -> None:
     from rclpy.node import Node
+    from rclpy.parameter import Parameter
 
-    driver = RobotDriverNode(context=ros_context)
+    driver = RobotDriverNode(context=ros_context, parameter_overrides=[
+        Parameter('watchdog_enabled', value=False)])
     plant = PlantNode(context=ros_context)
     us = UsSimNode(context=ros_context)
     probe = Node('probe_chain', context=ros_context)

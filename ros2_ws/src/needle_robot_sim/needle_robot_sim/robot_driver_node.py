@@ -2,44 +2,95 @@
 robot_driver: the simulated 3-DoF needle robot (insertion, rotation, probe) as a ROS node.
 
 Publishes robot/joint_states and robot/status, executes mpc/command flips, obeys robot/stop,
-runs the watchdog on tracking/tip and mpc/command.  The node converts and checks messages and
-runs ``driver.RobotDriver.cycle`` (robot core ``robot.RobotSim`` under ``safety.SafetyPolicy``)
-on its timer, logs the typed events the cycle returns and publishes its sample and status.
+runs the watchdog on tracking/tip and mpc/command.  The node converts and checks messages,
+identifies their publishers and runs ``driver.RobotDriver.cycle`` (robot core
+``robot.RobotSim`` under ``safety.SafetyPolicy``, tips through ``plausibility.TipGate``) on its
+timer, logs the typed events the cycle returns and publishes its sample and status.
 
-Fail-safe policy: a watchdog halt (tracking lost longer than ``tracking_timeout_s``, controller
-silent longer than ``command_timeout_s``) latches: the insertion holds until ``robot/stop``
-false arrives while both streams are fresh (a resume request with a stale stream is refused
-and said so on robot/status), or, after ``watchdog_hold_timeout_s`` of holding, the run ends
-(``ended: ...``; the insertion never resumes).  ``watchdog_auto_resume:=true`` restores the
-old behaviour (resume as soon as both streams are fresh).  Tips with duplicated, out-of-order
-or future stamps do not feed the watchdog; while a second publisher is matched on
-``mpc/command`` or ``tracking/tip`` its messages are refused (so the watchdog halts).
+Fail safe by default (docs/faults.md, "Robot driver fail-safe policy"):
 
-With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock advancing
-``clock_rate_factor`` times faster than wall time (the other nodes
-then run with ``use_sim_time:=true``; this node must not).
+- armed from the start: no stage moves until every required input has arrived (a tip, a plan
+  when ``command_timeout_s`` > 0, the clock under ``use_sim_time``); the status says what is
+  missing (``waiting: no tracking/tip yet (no trusted publisher); no mpc/command yet``);
+- one trusted publisher per input: ``tracking/tip`` and ``mpc/command`` through
+  ``needle_common.guards.SourceGuard`` (matched events, graph identity, sequence numbers);
+  while a second publisher is matched the input is refused and the driver halts at once
+  (latched); a changed publisher (a restarted tracker) is accepted only after that halt and an
+  explicit release (``robot/stop`` false), never by auto-resume;
+- plans are checked before they count (``RobotSim.check_plan``): a refused plan is logged,
+  counted, named in robot/status and is no controller heartbeat; tips pass a depth and an
+  innovation gate (against a fresh ``model/prediction``), a run of implausible ones halts;
+- stops cannot be lost: ``robot/stop`` is reliable and keeps all; each ``true`` holds at least
+  ``stop_min_hold_s``; every stop and release is logged with its publisher;
+- a watchdog halt latches until ``robot/stop`` false arrives with trusted, fresh inputs, or
+  after ``watchdog_hold_timeout_s`` on hold the run ends; ``watchdog_auto_resume:=true``
+  resumes on fresh inputs instead, but never after a fault or a refused input;
+- ``/clock`` jumping back or a second ``/clock`` source (``needle_common.guards.ClockMonitor``)
+  halts the driver;
+- robot/status is published when it changes plus a 1 Hz heartbeat (driver clock).
+
+Parameters that can change at run time are applied (``add_on_set_parameters_callback``); the
+others are read-only.  With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock
+advancing ``clock_rate_factor`` times faster than wall time (the other nodes then run with
+``use_sim_time:=true``; this node must not).
 """
 
+from collections import deque
+from dataclasses import replace
 import time
-from typing import Optional
+from typing import Any, Optional
 
-from geometry_msgs.msg import PointStamped
+from geometry_msgs.msg import PointStamped, PoseArray
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
-from needle_common.conversions import ns_to_stamp
-from needle_common.guards import InputRejector, PublisherGuard, StampGuard
+from needle_common.conversions import ns_to_stamp, pose_array_to_path, stamp_to_ns
+from needle_common.guards import (
+    AMBIGUOUS,
+    CHANGED,
+    ClockMonitor,
+    InputRejector,
+    SourceGuard,
+    StampGuard,
+    TRUSTED,
+)
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import SENSOR_QOS, STATE_QOS
-from needle_robot_sim.conversions import joint_state_to_msg, plan_from_msg
-from needle_robot_sim.driver import RobotDriver
-from needle_robot_sim.events import Event, Level
+from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
+from needle_robot_sim.conversions import joint_state_to_msg
+from needle_robot_sim.driver import COMMAND, RobotDriver, Source, StopRequest, TIP
+from needle_robot_sim.events import (
+    Event,
+    Level,
+    PlanRefused,
+    PublisherReleased,
+    Resumed,
+    TipRefused,
+)
+from needle_robot_sim.plausibility import TipGate, TipGateConfig
 from needle_robot_sim.robot import RobotConfig, RobotSim, RPM_300
 from needle_robot_sim.safety import SafetyConfig, SafetyPolicy
+
+PREDICTION = 'model/prediction'
+# robot/stop: reliable and keep-all, so no stop is overwritten in the reader's history
+STOP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL)
+STATUS_HEARTBEAT_S = 1.0
+CLOCK_CHECK_S = 0.2  # period of the /clock publisher count (a second clock source)
+# run-time parameters -> the field they set
+ROBOT_RUNTIME = set(RobotSim.RUNTIME)
+SAFETY_RUNTIME = {'watchdog_auto_resume': 'auto_resume',
+                  'watchdog_hold_timeout_s': 'hold_timeout_s',
+                  'stop_min_hold_s': 'stop_min_hold_s',
+                  'first_tip_depth_m': 'first_tip_depth_m'}
+GATE_RUNTIME = {'tip_x_tol_m': 'x_tol_m', 'tip_latency_s': 'latency_s',
+                'tip_innovation_m': 'innovation_m', 'tip_implausible_halt': 'halt_after'}
 
 
 class RobotDriverNode(Node):
@@ -47,13 +98,15 @@ class RobotDriverNode(Node):
     def __init__(self, **kwargs: object) -> None:
         super().__init__('robot_driver', **kwargs)
         d = RobotConfig()
+        ds = SafetyConfig()
+        dg = TipGateConfig()
 
         def p(name: str, default: object, desc: str, lo: Optional[float] = None,
-              hi: Optional[float] = None, units: str = '') -> object:
-            # every parameter is read once here: none is applied at run time
+              hi: Optional[float] = None, units: str = '', read_only: bool = False) -> Any:
             return declare(self, name, default, desc, lo=lo, hi=hi, units=units,
-                           read_only=True)
+                           read_only=read_only)
 
+        # applied at run time (the callback below): limits, timeouts, plan and tip checks
         cfg = RobotConfig(
             insertion_speed_mps=p('insertion_speed_mps', d.insertion_speed_mps,
                                   'insertion speed, clamped to max_speed_mps', 0.0, 0.05, 'm/s'),
@@ -63,80 +116,148 @@ class RobotDriverNode(Node):
                             1e-4, 0.05, 'm/s'),
             max_accel_mps2=p('max_accel_mps2', d.max_accel_mps2,
                              'insertion acceleration limit', 1e-3, 1.0, 'm/s^2'),
-            max_rotation_rate_rad_s=p('max_rotation_rate_rad_s', d.max_rotation_rate_rad_s,
-                                      'rotation speed limit, <= 300 rpm', 0.1, RPM_300, 'rad/s'),
-            probe_offset_m=p('probe_offset_m', d.probe_offset_m,
-                             'image plane this far behind the tip', 0.0, 0.02, 'm'),
-            flip_late_tol_m=p('flip_late_tol_m', d.flip_late_tol_m,
-                              'a planned flip passed by less than this runs at once',
-                              0.0, 0.01, 'm'),
             flip_same_tol_m=p('flip_same_tol_m', d.flip_same_tol_m,
-                              'a planned flip this close to an executed one is that one',
-                              0.0, 0.01, 'm'),
+                              'a planned flip this close to an executed or pending one is '
+                              'that one', 0.0, 0.01, 'm'),
+            flip_time_s=p('flip_time_s', d.flip_time_s,
+                          'a 180-degree flip takes this long: a new flip must be planned more '
+                          'than speed x this ahead, flips at least that far apart', 0.0, 5.0,
+                          's'),
+            max_plan_flips=p('max_plan_flips', d.max_plan_flips,
+                             'a plan with more flips is refused', 1, 10000),
             tracking_timeout_s=p('tracking_timeout_s', d.tracking_timeout_s,
                                  'halt when tracking/tip is older than this; 0 = off',
                                  0.0, 60.0, 's'),
             command_timeout_s=p('command_timeout_s', d.command_timeout_s,
                                 'halt when mpc/command is older than this; 0 = off',
                                 0.0, 600.0, 's'),
+            # fixed at start: the stages and the image-plane geometry
+            max_rotation_rate_rad_s=p('max_rotation_rate_rad_s', d.max_rotation_rate_rad_s,
+                                      'rotation speed limit, <= 300 rpm', 0.1, RPM_300,
+                                      'rad/s', read_only=True),
+            probe_offset_m=p('probe_offset_m', d.probe_offset_m,
+                             'image plane this far behind the tip', 0.0, 0.02, 'm',
+                             read_only=True),
             # the core's watchdog resumes by itself; the SafetyPolicy latches unless auto-resume
             watchdog_auto_resume=True,
         )
         safety = SafetyConfig(
-            auto_resume=bool(p('watchdog_auto_resume', False,
-                               'true: resume as soon as both inputs are fresh again; false: '
-                               'hold until robot/stop false arrives with fresh inputs')),
-            hold_timeout_s=float(p('watchdog_hold_timeout_s', 0.0,
-                                   'after a watchdog halt held this long (sim time) the '
-                                   'run ends; 0: hold indefinitely', 0.0, 3600.0, 's')),
+            auto_resume=bool(p('watchdog_auto_resume', ds.auto_resume,
+                               'true: resume as soon as the inputs are fresh again, unless a '
+                               'fault or a refused input came first; false: hold until '
+                               'robot/stop false arrives with fresh inputs')),
+            hold_timeout_s=float(p('watchdog_hold_timeout_s', ds.hold_timeout_s,
+                                   'after a halt held this long (driver clock) the run ends; '
+                                   '0: hold indefinitely', 0.0, 3600.0, 's')),
             hold_until_subscribers=int(p(
-                'hold_until_subscribers', 0,
+                'hold_until_subscribers', ds.hold_until_subscribers,
                 'hold the insertion at 0 until robot/joint_states has this many subscribers '
-                '(the launcher sets it so no node misses the start); 0: off', 0, 1000)),
+                '(the launcher sets it so no node misses the start); 0: off', 0, 1000,
+                read_only=True)),
+            stop_min_hold_s=float(p('stop_min_hold_s', ds.stop_min_hold_s,
+                                    'every stop (and halt) holds at least this long before a '
+                                    'release takes effect', 0.0, 60.0, 's')),
+            first_tip_depth_m=float(p('first_tip_depth_m', ds.first_tip_depth_m,
+                                      'with a trusted tracker matched, insert at most this '
+                                      'deep before its first tip (the needle shows once it '
+                                      'passes the image plane, probe_offset_m behind the tip)',
+                                      0.0, 0.02, 'm')),
         )
+        gate = TipGateConfig(
+            x_tol_m=p('tip_x_tol_m', dg.x_tol_m, 'depth gate tolerance: tip x in [depth - '
+                      'probe_offset_m - speed x tip_latency_s - this, depth + this]',
+                      0.0, 0.05, 'm'),
+            latency_s=p('tip_latency_s', dg.latency_s, 'oldest frame a tip may come from '
+                        '(depth gate)', 0.0, 10.0, 's'),
+            innovation_m=p('tip_innovation_m', dg.innovation_m,
+                           'largest |tip y - predicted y| with a fresh model/prediction',
+                           0.0, 0.05, 'm'),
+            halt_after=p('tip_implausible_halt', dg.halt_after,
+                         'this many implausible tips in a row halt the driver', 1, 1000),
+        )
+        self._prediction_timeout_s = float(p(
+            'prediction_timeout_s', 1.0, 'a model/prediction older than this (stamp, driver '
+            'clock) is not used by the innovation gate', 0.0, 60.0, 's'))
         self._rate_hz = p('publish_rate_hz', 100.0, 'joint_states rate (sim time)', 1.0, 1000.0,
-                          'Hz')
+                          'Hz', read_only=True)
         self._rate_factor = p('clock_rate_factor', 0.0,
                               '> 0: publish /clock running this many times faster than wall '
-                              'time; 0: follow the node clock', 0.0, 100.0)
-        watchdog = p('watchdog_enabled', True, 'watchdog on tracking/tip and mpc/command')
+                              'time; 0: follow the node clock', 0.0, 100.0, read_only=True)
+        watchdog = p('watchdog_enabled', True, 'watchdog on tracking/tip and mpc/command; '
+                     'false: no input is required to move (bench use)')
         sim = RobotSim(cfg)
         sim.set_watchdog_enabled(bool(watchdog))
-        self._driver = RobotDriver(sim, SafetyPolicy(safety))
+        self._driver = RobotDriver(sim, SafetyPolicy(safety), TipGate(gate))
+        self._use_sim_time = (self._rate_factor == 0.0
+                              and bool(self.get_parameter('use_sim_time').value))
         self._rejector = InputRejector(self)
+        self._guard = SourceGuard(self, self._rejector, on_change=self._on_source_change)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self._rejector,
                                       now_ns=self._stamp_clock_ns)
-        self._pub_guard = PublisherGuard(self, self._rejector)
         self._joint_pub = self.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
         self._status_pub = self.create_publisher(String, 'robot/status', STATE_QOS)
         self._clock_pub = (self.create_publisher(ClockMsg, '/clock', 10)
                            if self._rate_factor > 0.0 else None)
-        self._pub_guard.watch(self.create_subscription(
-            Float64MultiArray, 'mpc/command', self._on_command, STATE_QOS))
-        self.create_subscription(Bool, 'robot/stop', self._on_stop, STATE_QOS)
-        self._pub_guard.watch(self.create_subscription(
-            PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS))
-        self._plans: list[list[float]] = []
-        self._stop: Optional[bool] = None
-        self._tip_seen = False
+        # per-cycle inputs, in arrival order (callbacks store, the timer computes)
+        self._plans: list[Any] = []
+        self._stops: list[StopRequest] = []
+        self._tips: list[tuple[float, float]] = []
+        self._faults: list[str] = []
+        self._prediction: Optional[tuple[int, Any, Any]] = None
+        self._refused_seen = 0
+        self.log_lines: deque[str] = deque(maxlen=2000)  # what was logged (tests, audit)
+        self.stop_log: list[tuple[int, bool, str]] = []  # (driver ns, stop, publisher)
+        self.fault_log: list[tuple[int, str]] = []  # (driver ns, fault)
+        self._guard.subscribe(Float64MultiArray, COMMAND, self._on_command, STATE_QOS,
+                              require_release=True)
+        self._guard.subscribe(PointStamped, TIP, self._on_tip, SENSOR_QOS,
+                              require_release=True)
+        self._guard.subscribe(PoseArray, PREDICTION, self._on_prediction, LATCHED_QOS)
+        self._stop_sub = self.create_subscription(
+            Bool, 'robot/stop', self._on_stop, STOP_QOS,
+            event_callbacks=SubscriptionEventCallbacks(matched=self._on_stop_matched))
+        self._clock_mon = ClockMonitor(self, on_fault=self._on_clock_fault,
+                                   check_period_s=CLOCK_CHECK_S)
         self._last_status = ''
-        self._last_status_pub = -1e9
+        self._last_status_pub = -1e18
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
         if self._clock_pub is not None:
-            wall = Clock(clock_type=ClockType.STEADY_TIME)
             period = 1.0 / min(self._rate_hz * self._rate_factor, 500.0)
             self._timer = self.create_timer(period, self._on_timer, clock=wall)
         else:
             self._timer = self.create_timer(1.0 / self._rate_hz, self._on_timer)
+        self._last_cycle_wall = -1e18
+        self._cycles = 0
+        self._heartbeat = self.create_timer(STATUS_HEARTBEAT_S, self._on_heartbeat, clock=wall)
         self._t_wall: Optional[float] = None
         self._t_node: Optional[int] = None
         self._sim_ns = 0
+        self.add_on_set_parameters_callback(self._on_set)
+        if safety.first_tip_depth_m <= cfg.probe_offset_m:
+            self.get_logger().warning(
+                f'first_tip_depth_m {safety.first_tip_depth_m * 1e3:.1f} mm <= probe_offset_m '
+                f'{cfg.probe_offset_m * 1e3:.1f} mm: the needle cannot reach the image plane '
+                'before the first tip is required')
         self.get_logger().info(
             f'robot_driver: {cfg.insertion_speed_mps * 1e3:.2f} mm/s to '
-            f'{cfg.max_depth_m * 1e3:.1f} mm, clock_rate_factor {self._rate_factor}')
+            f'{cfg.max_depth_m * 1e3:.1f} mm, clock_rate_factor {self._rate_factor}; '
+            'waiting for its inputs')
 
     @property
     def sim(self) -> RobotSim:
         return self._driver.robot
+
+    @property
+    def driver(self) -> RobotDriver:
+        return self._driver
+
+    @property
+    def guard(self) -> SourceGuard:
+        return self._guard
+
+    @property
+    def clock_monitor(self) -> ClockMonitor:
+        return self._clock_mon
 
     @property
     def rejected(self) -> int:
@@ -144,12 +265,16 @@ class RobotDriverNode(Node):
 
     @property
     def latched(self) -> str:
-        """The watchdog reason the insertion is held for ('' when not latched)."""
+        """The reason the insertion is held for ('' when not latched)."""
         return self._driver.policy.latched
 
     @property
     def ended(self) -> str:
         return self._driver.policy.ended
+
+    def now_ns(self) -> int:
+        """The driver clock (ns): the sim clock it publishes, or the node clock."""
+        return self._stamp_clock_ns()
 
     def _stamp_clock_ns(self) -> int:
         # stamps of the graph are on the sim clock this node publishes (if it owns /clock)
@@ -157,32 +282,100 @@ class RobotDriverNode(Node):
             return self._sim_ns if self._t_wall is not None else 0
         return self.get_clock().now().nanoseconds
 
+    # -- parameters ---------------------------------------------------------------------------
+    def _on_set(self, params: list) -> SetParametersResult:
+        robot_ch: dict[str, Any] = {}
+        safety_ch: dict[str, Any] = {}
+        gate_ch: dict[str, Any] = {}
+        watchdog = None
+        prediction_timeout = None
+        for prm in params:
+            if prm.name in ROBOT_RUNTIME:
+                robot_ch[prm.name] = prm.value
+            elif prm.name in SAFETY_RUNTIME:
+                safety_ch[SAFETY_RUNTIME[prm.name]] = prm.value
+            elif prm.name in GATE_RUNTIME:
+                gate_ch[GATE_RUNTIME[prm.name]] = prm.value
+            elif prm.name == 'watchdog_enabled':
+                watchdog = bool(prm.value)
+            elif prm.name == 'prediction_timeout_s':
+                prediction_timeout = float(prm.value)
+        driver = self._driver
+        try:  # validate everything before applying anything
+            replace(driver.robot.config, **robot_ch)
+            safety = replace(driver.policy.config, **safety_ch)
+            gate = replace(driver.gate.config, **gate_ch)
+        except (ValueError, TypeError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        if robot_ch:
+            driver.robot.reconfigure(**robot_ch)
+        if safety_ch:
+            for event in driver.policy.reconfigure(safety, self.now_ns() * 1e-9):
+                self._log(event)
+        driver.gate.config = gate
+        if watchdog is not None:
+            driver.robot.set_watchdog_enabled(watchdog)
+        if prediction_timeout is not None:
+            self._prediction_timeout_s = prediction_timeout
+        names = ', '.join(f'{prm.name}={prm.value!r}' for prm in params)
+        self.get_logger().info(f'parameters applied at run time: {names}')
+        return SetParametersResult(successful=True)
+
     # -- callbacks store ----------------------------------------------------------------------
-    def _on_command(self, msg: Float64MultiArray) -> None:
-        if self._pub_guard.extra('mpc/command'):
-            self._rejector.reject('mpc/command', 'refused: more than one publisher on '
-                                  'mpc/command (ambiguous plan)')
+    def _on_source_change(self, topic: str, state: str, reason: str) -> None:
+        if topic not in (TIP, COMMAND) or state not in (AMBIGUOUS, CHANGED):
             return
-        try:
-            self._plans.append(plan_from_msg(msg.data))
-        except ValueError as exc:
-            self._rejector.reject('mpc/command', str(exc))
+        fault = f'{topic} untrusted: {reason}'
+        self._faults.append(fault)
+        self.fault_log.append((self.now_ns(), fault))
+        self._rejector.reject(topic, f'untrusted input: {reason}')
+
+    def _on_clock_fault(self, reason: str) -> None:
+        fault = f'clock: {reason}'
+        self._faults.append(fault)
+        self.fault_log.append((self.now_ns(), fault))
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        self._plans.append(msg.data)  # checked (size first) by the driver cycle
+
+    def _publisher_names(self, topic: str) -> list[str]:
+        infos = self.get_publishers_info_by_topic(topic)
+        return sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos)
+
+    def _stop_source(self) -> str:
+        names = self._publisher_names(self._stop_sub.topic_name)
+        if len(names) == 1:
+            return names[0]
+        if names:
+            return f'one of {", ".join(names)} ({len(names)} publishers matched)'
+        return 'an unknown publisher (no longer in the graph)'
+
+    def _on_stop_matched(self, event: Any) -> None:
+        names = ', '.join(self._publisher_names(self._stop_sub.topic_name)) or 'none'
+        self.get_logger().info(f'robot/stop: {event.current_count} publisher(s) matched '
+                               f'({names})')
 
     def _on_stop(self, msg: Bool) -> None:
-        self._stop = bool(msg.data)
+        source = self._stop_source()
+        self._stops.append(StopRequest(bool(msg.data), source))
+        self.stop_log.append((self.now_ns(), bool(msg.data), source))
 
     def _on_tip(self, msg: PointStamped) -> None:
         pt = msg.point
         if not all(map(lambda v: v == v and abs(v) != float('inf'), (pt.x, pt.y, pt.z))):
-            self._rejector.reject('tracking/tip', 'point contains NaN/inf')
-            return
-        if self._pub_guard.extra('tracking/tip'):
-            self._rejector.reject('tracking/tip', 'refused: more than one publisher on '
-                                  'tracking/tip')
+            self._rejector.reject(TIP, 'point contains NaN/inf')
             return
         if not self._tip_stamps.accept(msg.header.stamp):
             return
-        self._tip_seen = True
+        self._tips.append((float(pt.x), float(pt.y)))
+
+    def _on_prediction(self, msg: PoseArray) -> None:
+        try:
+            depths, ys = pose_array_to_path(msg)
+        except ValueError as exc:
+            self._rejector.reject(PREDICTION, str(exc))
+            return
+        self._prediction = (stamp_to_ns(msg.header.stamp), depths, ys)
 
     # -- timer computes -----------------------------------------------------------------------
     def _advance(self) -> float:
@@ -200,27 +393,82 @@ class RobotDriverNode(Node):
         self._sim_ns = now_ns
         return dt
 
+    def sources(self) -> dict[str, Source]:
+        """The publisher state of tracking/tip and mpc/command, for the driver cycle."""
+        out = {}
+        for topic in (TIP, COMMAND):
+            state, reason = self._guard.state(topic)
+            out[topic] = Source(trusted=state == TRUSTED, reason=reason,
+                                conflict=state in (AMBIGUOUS, CHANGED),
+                                releasable=state == CHANGED)
+        return out
+
+    def _fresh_prediction(self) -> Optional[tuple[Any, Any]]:
+        if self._prediction is None:
+            return None
+        stamp_ns, depths, ys = self._prediction
+        age_s = (self._sim_ns - stamp_ns) * 1e-9
+        if -1.0 <= age_s <= self._prediction_timeout_s:
+            return depths, ys
+        return None
+
     def _on_timer(self) -> None:
         dt = self._advance()
+        driver = self._driver
         subscribers = (self._joint_pub.get_subscription_count()
-                       if self._driver.policy.waiting else 0)
-        out = self._driver.cycle(dt, self._sim_ns * 1e-9, subscribers=subscribers,
-                                 stop=self._stop, tracking=self._tip_seen, plans=self._plans)
-        self._stop = None
-        self._tip_seen = False
-        self._plans.clear()
+                       if driver.policy.waiting else 0)
+        refused = self._rejector.total - self._refused_seen
+        active = ([f'{self._clock_mon.sources} publishers on /clock']
+                  if self._clock_mon.sources > 1 else [])
+        out = driver.cycle(dt, self._sim_ns * 1e-9, subscribers=subscribers,
+                           stops=self._stops, tips=self._tips, plans=self._plans,
+                           prediction=self._fresh_prediction(), faults=self._faults,
+                           sources=self.sources(), faults_active=active, refused=refused)
+        self._stops, self._tips, self._plans, self._faults = [], [], [], []
         for event in out.events:
-            self._log(event)
+            self._handle(event)
+        self._refused_seen = self._rejector.total
         self._joint_pub.publish(joint_state_to_msg(out.sample, ns_to_stamp(self._sim_ns)))
-        t = self._sim_ns * 1e-9
-        if out.status != self._last_status or t - self._last_status_pub >= 1.0:
-            self._status_pub.publish(String(data=out.status))
-            self._last_status = out.status
+        self._cycles += 1
+        self._last_cycle_wall = time.monotonic()
+        self._publish_status(out.status, self._sim_ns * 1e-9)
+
+    def _publish_status(self, status: str, t: float) -> None:
+        since = t - self._last_status_pub
+        if status != self._last_status or since >= STATUS_HEARTBEAT_S or since < 0.0:
+            self._status_pub.publish(String(data=status))
+            self._last_status = status
             self._last_status_pub = t
+
+    def _on_heartbeat(self) -> None:
+        # no control cycle for a second of wall time: sim time without a (running) /clock
+        if not self._use_sim_time or time.monotonic() - self._last_cycle_wall < 1.0:
+            return
+        if self._cycles == 0:
+            missing = self._driver.missing(self.sources(), clock_ok=False)
+            status = f'waiting: {missing}'
+        else:
+            status = 'stalled: /clock stopped (no control cycle for more than 1 s)'
+        self._status_pub.publish(String(data=status))
+        self._last_status = status
+
+    def _handle(self, event: Event) -> None:
+        if isinstance(event, PublisherReleased):
+            self._guard.release(event.topic)
+        elif isinstance(event, Resumed):
+            self._clock_mon.clear()
+        if isinstance(event, (TipRefused, PlanRefused)):
+            # counted and logged (rate-limited per kind of reason) by the rejector
+            self.log_lines.append(str(event))
+            self._rejector.reject(TIP if isinstance(event, TipRefused) else COMMAND,
+                                  str(event))
+            return
+        self._log(event)
 
     def _log(self, event: Event) -> None:
         # one call site per severity: rclpy refuses a severity change at the same call site
         text = str(event)
+        self.log_lines.append(text)
         if event.level is Level.ERROR:
             self.get_logger().error(text)
         elif event.level is Level.WARNING:
