@@ -37,6 +37,7 @@ RUNTIME: list[tuple[str, object, Callable[[RobotDriverNode], object]]] = [
     ('watchdog_hold_timeout_s', 7.0, lambda n: n.driver.policy.config.hold_timeout_s),
     ('stop_min_hold_s', 0.25, lambda n: n.driver.policy.config.stop_min_hold_s),
     ('first_tip_depth_m', 3e-3, lambda n: n.driver.policy.config.first_tip_depth_m),
+    ('watchdog_refusal_memory_s', 9.0, lambda n: n.driver.policy.config.refusal_memory_s),
     ('tip_x_tol_m', 1e-3, lambda n: n.driver.gate.config.x_tol_m),
     ('tip_latency_s', 0.5, lambda n: n.driver.gate.config.latency_s),
     ('tip_innovation_m', 2e-3, lambda n: n.driver.gate.config.innovation_m),

@@ -428,17 +428,32 @@ def test_a_fault_latches_at_once_even_with_auto_resume_and_a_release_needs_trust
     assert out.status == 'running' and r.depth() > held
 
 
-def test_a_refused_input_turns_auto_resume_off_until_an_explicit_release() -> None:
-    r = Rig(auto_resume=True)
+def test_a_refused_input_keeps_auto_resume_off_for_the_refusal_memory() -> None:
+    r = Rig(auto_resume=True, refusal_memory_s=5.0)
     r.run(50, tracking=True)
     out = _cycle(r, tracking=True, refused=1)
-    assert out.events == (AutoResumeOff('1 refused input(s)'),)
+    assert out.events == (AutoResumeOff('1 refused input(s): a halt within 5 s latches'),)
+    assert not r.driver.policy.auto_resume_applies(r.now_s)
     r.run(50, tracking=False)
-    assert r.of(Latched), 'the halt latches now'
+    assert r.of(Latched), 'a halt within the refusal memory latches'
     out = r.run(20, tracking=True)
     assert out.sample.insertion_vel == 0.0 and 'holding until robot/stop false' in out.status
     r.run(1, tracking=True, stop=False)
-    assert r.of(Resumed) and r.driver.policy.auto_resume_applies
+    assert r.of(Resumed)
+    # clean for longer than the memory: a halt resumes by itself again
+    r.run(600, tracking=True)
+    assert r.driver.policy.auto_resume_applies(r.now_s)
+    n_latched = len(r.of(Latched))
+    r.run(50, tracking=False)
+    out = r.run(20, tracking=True)
+    assert len(r.of(Latched)) == n_latched and out.status == 'running'
+    # a refused input during an automatic halt latches it
+    r.run(50, tracking=False)
+    out = _cycle(r, tracking=False, refused=1)
+    assert isinstance(out.events[-1], Latched) or any(isinstance(e, Latched)
+                                                      for e in out.events)
+    out = r.run(20, tracking=True)
+    assert 'holding until robot/stop false' in out.status
 
 
 def test_stop_holds_at_least_the_minimum_hold_and_a_release_by_another_is_said() -> None:

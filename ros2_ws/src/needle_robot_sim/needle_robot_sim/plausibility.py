@@ -38,7 +38,7 @@ class TipGateConfig:
     """
 
     x_tol_m: float = 5e-4
-    latency_s: float = 1.0
+    latency_s: float = 2.0
     innovation_m: float = 1e-3
     halt_after: int = 5
 

@@ -88,7 +88,8 @@ ROBOT_RUNTIME = set(RobotSim.RUNTIME)
 SAFETY_RUNTIME = {'watchdog_auto_resume': 'auto_resume',
                   'watchdog_hold_timeout_s': 'hold_timeout_s',
                   'stop_min_hold_s': 'stop_min_hold_s',
-                  'first_tip_depth_m': 'first_tip_depth_m'}
+                  'first_tip_depth_m': 'first_tip_depth_m',
+                  'watchdog_refusal_memory_s': 'refusal_memory_s'}
 GATE_RUNTIME = {'tip_x_tol_m': 'x_tol_m', 'tip_latency_s': 'latency_s',
                 'tip_innovation_m': 'innovation_m', 'tip_implausible_halt': 'halt_after'}
 
@@ -162,6 +163,10 @@ class RobotDriverNode(Node):
                                       'deep before its first tip (the needle shows once it '
                                       'passes the image plane, probe_offset_m behind the tip)',
                                       0.0, 0.02, 'm')),
+            refusal_memory_s=float(p('watchdog_refusal_memory_s', ds.refusal_memory_s,
+                                     'with watchdog_auto_resume, a halt this soon after a '
+                                     'refused input (or with one during it) latches',
+                                     0.0, 3600.0, 's')),
         )
         gate = TipGateConfig(
             x_tol_m=p('tip_x_tol_m', dg.x_tol_m, 'depth gate tolerance: tip x in [depth - '

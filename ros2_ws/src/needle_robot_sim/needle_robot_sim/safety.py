@@ -22,8 +22,9 @@ Two layers, each a small state machine emitting typed events (``events.py``):
   * A fault (``fault``: a second or changed publisher on an input, a clock fault, a run of
     implausible tips) halts at once and latches (``FaultHalt``) whatever ``auto_resume`` says.
   * ``auto_resume`` leaves the watchdog's own resume in force instead of latching, but never
-    after a fault or a refused input (``note_refused``): from then on (``AutoResumeOff``)
-    halts latch until an explicit release.
+    after a fault (until an explicit release) nor after a refused input (``note_refused``):
+    a halt that starts within ``refusal_memory_s`` of a refused input, or during which one is
+    refused, latches (``AutoResumeOff`` says so).
   * Stops cannot be lost: every ``request_stop(True)`` holds for at least ``stop_min_hold_s``
     (``StopChanged``, ``StopRepeated``); a release takes effect only after that hold
     (``ReleasePending``), a release by another publisher than the one that stopped is said so
@@ -168,6 +169,8 @@ class SafetyConfig:
     first_tip_depth_m : with a trusted tracker matched, the insertion may go this deep (m)
         before its first tip (the needle shows in the image plane only once it passes it,
         ``probe_offset_m`` behind the tip); deeper, it waits for the tip.
+    refusal_memory_s : with ``auto_resume``, a halt starting within this long (s, driver
+        clock) after a refused input latches all the same.
 
     """
 
@@ -176,9 +179,11 @@ class SafetyConfig:
     hold_until_subscribers: int = 0
     stop_min_hold_s: float = 0.5
     first_tip_depth_m: float = 2e-3
+    refusal_memory_s: float = 5.0
 
     def __post_init__(self) -> None:
-        for name in ('hold_timeout_s', 'stop_min_hold_s', 'first_tip_depth_m'):
+        for name in ('hold_timeout_s', 'stop_min_hold_s', 'first_tip_depth_m',
+                     'refusal_memory_s'):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f'SafetyConfig.{name} must be finite and >= 0, got {value}')
@@ -212,7 +217,8 @@ class SafetyPolicy:
         self._latched_at_s = 0.0
         self._ended = ''
         self._refused = ''  # why the last release of this latch was refused
-        self._auto_ok = True  # auto-resume may apply (no fault, no refused input since)
+        self._faulted = False  # a fault since the last explicit release: no auto-resume
+        self._last_refused_s = -math.inf
         self._untrusted: dict[str, str] = {}
         self._releasable: tuple[str, ...] = ()
         self._faults_active: tuple[str, ...] = ()
@@ -226,7 +232,7 @@ class SafetyPolicy:
         self._config = config
         if self._waiting and config.hold_until_subscribers <= 0:
             self._waiting = False
-        if not self._auto_applies() and self._wd_reason:
+        if not self._auto_applies(now_s) and self._wd_reason:
             return self._latch(self._wd_reason, now_s)
         return []
 
@@ -262,23 +268,26 @@ class SafetyPolicy:
         return []
 
     def note_refused(self, count: int, now_s: float) -> list[Event]:
-        """``count`` inputs were refused this cycle: auto-resume stops applying."""
-        if count <= 0 or not self._auto_ok:
+        """``count`` inputs were refused this cycle: auto-resume stops applying for a while."""
+        if count <= 0:
             return []
-        self._auto_ok = False
+        applied = self._auto_applies(now_s)
+        self._last_refused_s = now_s
         events: list[Event] = []
-        if self._config.auto_resume:
-            events.append(AutoResumeOff(f'{count} refused input(s)'))
-            if self._wd_reason:
-                events += self._latch(self._wd_reason, now_s)
+        if applied:
+            events.append(AutoResumeOff(
+                f'{count} refused input(s): a halt within {self._config.refusal_memory_s:g} s '
+                'latches'))
+        if self._config.auto_resume and self._wd_reason:
+            events += self._latch(self._wd_reason, now_s)
         return events
 
     def fault(self, reason: str, now_s: float) -> list[Event]:
         """A fault: halt at once and latch (never resumed automatically)."""
         events: list[Event] = []
-        if self._auto_ok and self._config.auto_resume:
+        if self._auto_applies(now_s):
             events.append(AutoResumeOff(reason))
-        self._auto_ok = False
+        self._faulted = True
         if self._ended or self._latched:
             return events  # already held; the fault is in the status while it lasts
         self._start_latch(reason, now_s)
@@ -327,7 +336,7 @@ class SafetyPolicy:
         events: list[Event] = [event]
         if isinstance(event, WatchdogHalt):
             self._wd_reason = event.reason
-            if not self._auto_applies():
+            if not self._auto_applies(now_s):
                 events += self._latch(event.reason, now_s)
         elif isinstance(event, InputsFresh):
             self._wd_reason = ''
@@ -348,8 +357,9 @@ class SafetyPolicy:
         return events
 
     # -- internals ----------------------------------------------------------------------------
-    def _auto_applies(self) -> bool:
-        return self._config.auto_resume and self._auto_ok
+    def _auto_applies(self, now_s: float) -> bool:
+        return (self._config.auto_resume and not self._faulted
+                and now_s - self._last_refused_s > self._config.refusal_memory_s)
 
     def _start_latch(self, reason: str, now_s: float) -> None:
         self._latched = reason
@@ -391,9 +401,9 @@ class SafetyPolicy:
                 events.append(Resumed(self._latched, source))
                 self._latched = ''
                 self._refused = ''
-                self._auto_ok = True
+                self._faulted = False
         elif not self.blocker():
-            self._auto_ok = True
+            self._faulted = False
         return events
 
     # -- state --------------------------------------------------------------------------------
@@ -431,10 +441,9 @@ class SafetyPolicy:
         """Why the run ended ('' while it has not)."""
         return self._ended
 
-    @property
-    def auto_resume_applies(self) -> bool:
-        """``auto_resume`` is configured and still applies (no fault, no refused input)."""
-        return self._auto_applies()
+    def auto_resume_applies(self, now_s: float) -> bool:
+        """``auto_resume`` is configured and applies at ``now_s`` (no fault, no recent refusal)."""
+        return self._auto_applies(now_s)
 
     def status(self, robot_status: str, subscribers: int = 0) -> str:
         """
