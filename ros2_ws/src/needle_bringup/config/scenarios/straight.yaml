@@ -32,12 +32,10 @@ robot_driver:
     tracking_timeout_s: 0.5      # halt when tracking/tip is older (sim s)
     command_timeout_s: 3.0       # halt when mpc/command is older (sim s); nmpc heartbeat 1 s
     watchdog_enabled: true
-    # The node's default is the fail-safe hold: after a watchdog halt it waits for robot/stop
-    # false with fresh inputs (an operator), or ends the run after watchdog_hold_timeout_s.
-    # These simulated runs stand in for that operator and resume as soon as both inputs are
-    # fresh again (the halts still happen and are recorded on robot/status): under load the
-    # accelerated graph has tracking gaps longer than tracking_timeout_s.
-    watchdog_auto_resume: true
+    # Fail safe (the node's defaults): nothing moves before the tracker, the controller and
+    # the clock are there; a watchdog halt, a second or changed publisher on an input, a clock
+    # fault or a run of implausible tips holds until robot/stop false with trusted, fresh
+    # inputs, or ends the run after watchdog_hold_timeout_s (docs/faults.md).
     watchdog_hold_timeout_s: 10.0
     # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it owns /clock)
 
