@@ -2,8 +2,8 @@
 Tier B: stamp faults and second publishers on every subscriber.
 
 Every stamped subscription rejects duplicated, out-of-order and far-future stamps; every node
-reports a second publisher on a topic it subscribes to; the robot driver refuses plans while a
-second publisher is matched on mpc/command.
+reports a second publisher on a topic it subscribes to (the robot driver's identity checks:
+test_failsafe_driver_identity.py).
 
 Each rejection goes through the node's InputRejector (the reason named, counted, rate-limited
 log) and the node keeps accepting good data afterwards.
@@ -116,6 +116,7 @@ def test_stamp_guard_follows_a_restarted_source(ros_context: object) -> None:
     node.destroy_node()
 
 
+# robot_driver: a second publisher halts it: tests/faults/test_failsafe_driver_identity.py
 @pytest.mark.parametrize('kind', ['tracker', 'predictor', 'nmpc', 'us_sim', 'plant', 'us_ingest'])
 def test_second_publisher_makes_the_input_untrusted_until_it_leaves(
         kind: str, ros_context: object, executor: object) -> None:

@@ -114,45 +114,6 @@ class StampGuard:
         self._older_in_row = 0
 
 
-class PublisherGuard:
-    """
-    Detects a second publisher on topics that must have one (checked by a 1 s node timer).
-
-    ``watch(subscription, expected=1)`` registers a topic; ``extra(topic)`` is True while more
-    than ``expected`` publishers are matched.  Each check that finds too many counts a rejection
-    (reason ``N publishers, expected at most M``) through the ``InputRejector``, rate-limited.
-    Per-message publisher identity is not available: Jazzy's MessageInfo holds timestamps and
-    sequence numbers only, so the graph count is the evidence.
-    """
-
-    def __init__(self, node: Node, rejector: 'InputRejector', period_s: float = 1.0) -> None:
-        self._node = node
-        self._rejector = rejector
-        self._subs: dict[str, tuple[object, int]] = {}
-        self._extra: dict[str, int] = {}
-        self._timer = node.create_timer(period_s, self.check)
-
-    def watch(self, subscription: object, expected: int = 1) -> None:
-        self._subs[subscription.topic_name] = (subscription, expected)
-
-    def check(self) -> None:
-        for topic, (sub, expected) in self._subs.items():
-            n = sub.get_publisher_count()
-            if n > expected:
-                self._extra[topic] = n
-                self._rejector.reject(topic, f'{n} publishers, expected at most {expected} '
-                                      '(a second publisher on this topic)')
-            else:
-                self._extra.pop(topic, None)
-
-    def extra(self, topic: str) -> bool:
-        return any(t == topic or t.endswith('/' + topic.lstrip('/')) for t in self._extra)
-
-    @property
-    def topics_with_extra(self) -> dict[str, int]:
-        return dict(self._extra)
-
-
 # -- one identified publisher per input -------------------------------------------------------
 TRUSTED = 'trusted'
 NO_PUBLISHER = 'no publisher'
@@ -172,6 +133,7 @@ class _Stream:
         self.matched = 0
         self.last_seq: Optional[int] = None
         self.gaps = 0  # messages of the trusted stream that never arrived (sequence gaps)
+        self.transients = 0  # publishers that matched and left between two matched events
         self.accepted = 0
 
 
@@ -194,7 +156,10 @@ class SourceGuard:
     event the executor has not handled yet); ``changed`` (the single
     publisher is not the trusted one: with ``require_release`` refused until ``release``, else
     logged and trusted).  ``on_change(topic, state, reason)`` is called on every change of
-    state, so a driver can halt at once.  Refusals go through the node's ``InputRejector``.
+    state, so a driver can halt at once; also (as ``ambiguous``, the state staying
+    ``trusted``) when a matched event shows that another publisher matched and left before
+    the event was handled (a short-lived second publisher, counted in ``transients``).
+    Refusals go through the node's ``InputRejector``.
     """
 
     def __init__(self, node: Node, rejector: 'InputRejector',
@@ -219,7 +184,9 @@ class SourceGuard:
         stream.sub = self._node.create_subscription(
             msg_type, topic, on_message, qos,
             event_callbacks=SubscriptionEventCallbacks(
-                matched=lambda ev: self._on_matched(stream, int(ev.current_count))),
+                matched=lambda ev: self._on_matched(
+                    stream, int(ev.current_count), int(getattr(ev, 'total_count_change', 0)),
+                    int(getattr(ev, 'current_count_change', 0)))),
             **kwargs)
         return stream.sub
 
@@ -229,9 +196,21 @@ class SourceGuard:
         return sorted((f'{i.node_namespace.rstrip("/")}/{i.node_name}', bytes(i.endpoint_gid))
                       for i in infos)
 
-    def _on_matched(self, stream: _Stream, count: int) -> None:
+    def _on_matched(self, stream: _Stream, count: int, new_matches: int = 0,
+                    net_change: int = 0) -> None:
         stream.matched = count
+        before = stream.state
         self.refresh(stream.topic)
+        # more publishers matched than are left: one came and went before this event was
+        # handled (a short-lived publisher; its messages are refused by sequence number)
+        transient = new_matches - max(net_change, 0)
+        if transient > 0 and before == TRUSTED and stream.state == TRUSTED:
+            stream.transients += transient
+            reason = (f'{transient} other publisher(s) matched and left before the matched '
+                      'event was handled (a short-lived second publisher)')
+            self._node.get_logger().warning(f'{stream.topic}: {reason}')
+            if self._on_change is not None:
+                self._on_change(stream.topic, AMBIGUOUS, reason)
 
     def refresh(self, topic: str) -> None:
         """Re-derive a topic's state from its matched count and the graph."""
@@ -281,7 +260,7 @@ class SourceGuard:
         stream = self._streams[topic]
         # the matched count from the middleware, now: a message can be taken before the
         # matched event that announced its publisher has been handled by the executor
-        count = stream.sub.get_publisher_count()
+        count = stream.sub.get_publisher_count() if stream.sub is not None else stream.matched
         if count != stream.matched:
             stream.matched = count
             self.refresh(topic)
