@@ -14,6 +14,8 @@ from driver_rig import CYCLE_S, DriverRig, stamp_ns
 import pytest
 from rosgraph_msgs.msg import Clock
 
+pytestmark = pytest.mark.node
+
 CLOCK_CHECK_S = 0.2  # robot_driver_node.CLOCK_CHECK_S: the /clock publisher count period
 
 

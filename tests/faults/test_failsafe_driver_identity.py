@@ -14,10 +14,13 @@ from driver_rig import CYCLE_S, DriverRig, stamp_ns
 from faults_nodes import record_reasons
 from geometry_msgs.msg import PointStamped, PoseArray
 from helpers import wait_for_subscribers
+import pytest
 from std_msgs.msg import Float64MultiArray
 
 from needle_common.conversions import ns_to_stamp, path_to_pose_array
 from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
+
+pytestmark = pytest.mark.node
 
 TRACKING_TIMEOUT_S = 2.0  # long: a halt within it is not the watchdog's
 

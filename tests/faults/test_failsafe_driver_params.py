@@ -16,6 +16,8 @@ from rclpy.parameter import Parameter
 
 from needle_robot_sim.robot_driver_node import RobotDriverNode
 
+pytestmark = pytest.mark.node
+
 
 def _set(node: RobotDriverNode, name: str, value: object) -> Any:
     return node.set_parameters([Parameter(name, value=value)])[0]

@@ -14,9 +14,12 @@ from typing import Any
 from driver_rig import CYCLE_S, DriverRig, stamp_ns
 from faults_nodes import record_reasons
 from helpers import spin_until, wait_for_subscribers
+import pytest
 from std_msgs.msg import Float64MultiArray
 
 from needle_common.qos import STATE_QOS
+
+pytestmark = pytest.mark.node
 
 
 def test_a_flip_behind_the_depth_from_a_short_lived_second_publisher_is_not_executed(

@@ -12,6 +12,9 @@ from typing import Any
 
 from driver_rig import DriverRig
 from helpers import spin_until
+import pytest
+
+pytestmark = pytest.mark.node
 
 NOBODY = 'waiting: no tracking/tip yet (no trusted publisher); no mpc/command yet'
 

@@ -11,9 +11,12 @@ from typing import Any
 
 from driver_rig import CYCLE_S, DriverRig, stamp_ns
 from helpers import spin_until, wait_for_subscribers
+import pytest
 from std_msgs.msg import Bool
 
 from needle_common.qos import STATE_QOS
+
+pytestmark = pytest.mark.node
 
 HOLD_S = 0.5
 
