@@ -1,5 +1,5 @@
 """
-Recorder, its readiness report, bag reading with truncation recovery, replay, unknown types.
+Recorder (readiness, unseen counts), bag reading with truncation recovery, replay, unknown types.
 
 The tools run as ``python -m needle_bringup.<module>`` (bag_cli, replay, latency).
 """
@@ -8,6 +8,7 @@ import array
 import json
 import os
 from pathlib import Path
+import re
 import shutil
 import signal
 import subprocess
@@ -19,8 +20,9 @@ from helpers import spin_until, wait_for_subscribers
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Bool
 
-from needle_bringup.recorder import format_matches, Recorder, write_ready_file
+from needle_bringup.recorder import format_matches, format_summary, Recorder, write_ready_file
 from needle_common.bag import BagReader, recover_bag, resolve_msg_class
 from needle_common.contract import CONTRACT_TOPICS
 from needle_common.qos import SENSOR_QOS, STATE_QOS
@@ -157,6 +159,155 @@ def test_recorder_reports_the_contract_publishers_it_has_matched(ros_context, ex
         assert len(reports) > n
     finally:
         recorder.close()
+
+
+@pytest.fixture
+def other_node(ros_domain_id):
+    """A node in a second context: its own DDS participant, as another process would have."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain_id)
+    node = rclpy.create_node('audit_other_process', context=ctx)
+    try:
+        yield node
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+        ctx.destroy()
+
+
+def _stops_from_bag(bag: Path) -> list[bool]:
+    return [deserialize_message(m.data, Bool).data
+            for m in BagReader(bag).messages(['/robot/stop'])]
+
+
+def _stop(k: int) -> Bool:
+    return Bool(data=k % 3 == 0)
+
+
+def test_recorder_counts_the_stops_it_could_not_have_seen(ros_context, executor, other_node,
+                                                          tmp_path):
+    """
+    Issue 16 (6): a publisher appears mid-run and publishes 204 robot/stop messages at once.
+
+    main's recorder subscribed at its next 0.5 s graph poll, kept 100 of the burst that
+    followed (its queue depth) and reported lost 0.  Now: the first 100, published before the
+    recorder could have subscribed, are reported unseen from the sequence numbers, and the 104
+    published once its subscription has matched are all in the bag.
+    """
+    import rclpy
+
+    rec_node = rclpy.create_node('audit_recorder', context=ros_context)
+    executor.add_node(rec_node)
+    bag = tmp_path / 'bag'
+    recorder = Recorder(rec_node, bag, chunk_interval_s=0.2)  # topics discovered, no contract
+    try:
+        pub = other_node.create_publisher(Bool, 'robot/stop', STATE_QOS)
+        for k in range(100):  # the recorder's executor has not run: it cannot have subscribed
+            pub.publish(_stop(k))
+        assert '/robot/stop' not in recorder.stats
+        assert spin_until(executor, lambda: pub.get_subscription_count() == 1 and (
+            '/robot/stop' in recorder.stats
+            and recorder.stats['/robot/stop'].publishers_matched == 1), timeout=30.0)
+        for k in range(100, 204):  # at once; the recorder does not spin meanwhile
+            pub.publish(_stop(k))
+        assert spin_until(executor, lambda: recorder.stats['/robot/stop'].count == 104,
+                          timeout=30.0)
+    finally:
+        summary = recorder.close()
+    st = summary['topics']['/robot/stop']
+    assert (st['count'], st['unseen'], st['unseen_exact']) == (104, 100, True), st
+    assert (st['dropped_queue'], st['lost_in_transport']) == (0, 0)
+    assert st['count'] + st['unseen'] == 204
+    assert _stops_from_bag(bag) == [_stop(k).data for k in range(100, 204)]
+    text = format_summary(summary)
+    assert re.search(r'^  /robot/stop +std_msgs/msg/Bool +104 dropped 0 lost 0 unseen 100 '
+                     r'publishers matched 1 of 1$', text, re.M), text
+    # /rosout and /parameter_events have a publisher in each node: a lower bound in the total
+    assert 'lost in transport 0, unseen >= 100 (published, never received' in text
+
+
+def test_recorder_records_every_stop_of_a_publisher_it_has_matched(ros_context, executor,
+                                                                   other_node, tmp_path):
+    """
+    The handshake case: robot/stop subscribed at start (contract, RELIABLE VOLATILE).
+
+    A publisher that waits for the match, then publishes 204 at once: every one is in the bag,
+    none unseen (main's depth-100 subscription kept the last 100 and reported lost 0).
+    """
+    import rclpy
+
+    rec_node = rclpy.create_node('audit_recorder', context=ros_context)
+    executor.add_node(rec_node)
+    bag = tmp_path / 'bag'
+    recorder = Recorder(rec_node, bag, contract=True, exclude='^/us/', chunk_interval_s=0.2)
+    try:
+        pub = other_node.create_publisher(Bool, 'robot/stop', STATE_QOS)
+        assert spin_until(executor, lambda: pub.get_subscription_count() == 1 and (
+            recorder.contract_matches()['/robot/stop'] == (1, 1)), timeout=30.0)
+        for k in range(204):
+            pub.publish(_stop(k))
+        assert spin_until(executor, lambda: recorder.stats['/robot/stop'].count == 204,
+                          timeout=30.0)
+    finally:
+        summary = recorder.close()
+    st = summary['topics']['/robot/stop']
+    assert (st['count'], st['unseen'], st['unseen_exact']) == (204, 0, True), st
+    assert st['dropped_queue'] == 0
+    assert _stops_from_bag(bag) == [_stop(k).data for k in range(204)]
+
+
+def test_recorder_process_reports_unseen_stops_of_a_late_publisher(ros_context, executor,
+                                                                   tmp_path):
+    """
+    The issue's case through ``needle_bag record --contract`` (a process, as the launcher runs it).
+
+    A publisher appears once the recorder is ready and publishes 100 robot/stop at once (most
+    before the recorder's process has matched it), then, matched, 104 more: the stats account
+    for all 204 (recorded + unseen), exactly.
+    """
+    import rclpy
+    from rclpy.duration import Duration
+
+    bag = tmp_path / 'bag'
+    ready = tmp_path / 'ready.json'
+    stats = tmp_path / 'stats.json'
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
+                             '--contract', '--exclude', '^/us/', '--ready-file', str(ready),
+                             '--stats', str(stats)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=os.environ)
+    try:
+        node = rclpy.create_node('late_stop_publisher', context=ros_context)
+        executor.add_node(node)
+        assert spin_until(executor, ready.exists, timeout=30.0)
+        pub = node.create_publisher(Bool, 'robot/stop', STATE_QOS)
+        before_match = 0
+        for k in range(100):
+            pub.publish(_stop(k))
+            before_match += pub.get_subscription_count() == 0  # no reader when it was sent
+
+        def matched() -> bool:
+            topics = json.loads(ready.read_text())['topics']
+            return topics['/robot/stop']['matched'] == 1 and pub.get_subscription_count() == 1
+
+        assert spin_until(executor, matched, timeout=30.0)
+        for k in range(100, 204):
+            pub.publish(_stop(k))
+        assert pub.wait_for_all_acked(Duration(seconds=20))
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out
+    st = json.loads(stats.read_text())['topics']['/robot/stop']
+    assert st['count'] + st['unseen'] == 204, (st, out)
+    assert st['unseen_exact'], st
+    assert st['count'] >= 104 and st['unseen'] >= before_match, (st, before_match)
+    assert len(_stops_from_bag(bag)) == st['count']
+    assert re.search(rf'^  /robot/stop .* {st["count"]} dropped 0 lost \d+ unseen '
+                     rf'{st["unseen"]} ', out, re.M), out
 
 
 @pytest.mark.parametrize('fraction', [0.03, 0.3, 0.62, 0.999])

@@ -2,7 +2,7 @@
 ``needle_bag``: the record, info, recover and bench verbs on rosbag2 MCAP bags.
 
     needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract]
-        [--ready-file FILE] ...
+        [--ready-file FILE] [--watch S] [--poll S] ...
     needle_bag info BAG
     needle_bag recover BAG OUT_BAG_DIR
     needle_bag bench [--frames N]
@@ -54,7 +54,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     rec.add_argument('--topics', nargs='*', help='only these topics (default: all)')
     rec.add_argument('--exclude', help='regular expression of topics not to record')
     rec.add_argument('--stats', help='JSON statistics file (default: <bag>_recorder.json)')
-    rec.add_argument('--poll', type=float, default=0.5, help='graph polling period, s')
+    rec.add_argument('--poll', type=float, default=0.5,
+                     help='period of the full re-check of the publishers of every topic, s')
+    rec.add_argument('--watch', type=float, default=0.02,
+                     help='graph watch period: topic names and types compared with the last '
+                     'look, new topics subscribed at once, s')
     rec.add_argument('--chunk-interval', type=float, default=1.0,
                      help='close and flush the MCAP chunk at least this often, s')
     rec.add_argument('--max-queue', type=int, default=2000, help='writer queue length')

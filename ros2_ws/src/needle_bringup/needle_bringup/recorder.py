@@ -1,10 +1,23 @@
 """
 The recorder: an rclpy node that writes every topic of the graph to a rosbag2 MCAP bag.
 
-``Recorder`` subscribes (serialized, ``raw=True``) every topic it discovers by polling the graph
-and writes a rosbag2 MCAP bag (with metadata.yaml) through the rosbags Writer.  Chunks are closed
+``Recorder`` subscribes (serialized, ``raw=True``) every topic it discovers in the graph and
+writes a rosbag2 MCAP bag (with metadata.yaml) through the rosbags Writer.  Chunks are closed
 at least every ``chunk_interval_s`` and flushed to disk, so a SIGKILL loses at most the last
 chunk; SIGINT/SIGTERM close the bag properly.  Per-topic counts and drops go to a JSON file.
+
+New publishers: rclpy 7.1 has no graph-change callback (the rcl graph guard condition is not
+exposed, ros2/rclpy#929), so the recorder watches the graph with its cheapest query, the topic
+names and types (about 0.1 ms), every ``watch_s`` (0.02 s), and does the per-topic work (publisher
+QoS, subscribing) only when that answer changed.  Its own subscriptions report publishers as
+they match or offer an incompatible QoS (``matched`` / ``incompatible_qos`` events), which
+re-checks the topic at the next watch.  A full re-check runs every ``poll_s`` as a safety net.
+
+Messages it could not have seen: every subscription callback takes the MessageInfo and its
+``publication_sequence_number``; :class:`needle_bringup.sequence.SequenceTracker` counts per topic
+the messages published before the first one received and the gaps (``unseen``, distinct from
+``dropped_queue`` and ``lost_in_transport``), and says when several publishers make it a lower
+bound.
 
 With ``contract``, the recorder also says when it is ready: whenever the publishers matched by
 its contract subscriptions change, it prints ``recorder: ready: matched N/M contract topics
@@ -14,7 +27,7 @@ waits for it before it releases the insertion: a publisher that the recorder's s
 not matched yet is one whose messages are not recorded.
 
 Command line: ``needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract]
-[--ready-file FILE]``.
+[--ready-file FILE] [--watch S] [--poll S]``.
 """
 
 from __future__ import annotations
@@ -32,8 +45,15 @@ import threading
 import time
 from typing import Any, Callable, Optional, Sequence
 
+from needle_bringup.sequence import SequenceTracker
 from needle_common.bag import resolve_msg_class, type_definition
 from needle_common.contract import CONTRACT_TOPICS
+
+# Subscription depths: a reliable stream's messages must not be overwritten in the recorder's
+# queue by a burst (204 robot/stop messages published at once overflowed a depth of 100: the
+# 104 oldest were gone, seen only as a sequence gap); images are large and best effort.
+SENSOR_DEPTH = 100
+STATE_DEPTH = 1000
 
 
 def _qos_to_rosbags(profile: Any) -> Any:
@@ -92,10 +112,17 @@ class TopicStats:
     count: int = 0
     dropped_queue: int = 0  # the writer fell behind (queue full)
     lost_in_transport: int = 0  # reported by the middleware (message_lost events)
-    # most publishers seen at a graph poll: matched by the recorder's subscription / in the
-    # graph (a difference that stays says the middleware did not match an existing publisher)
+    # published but never received, from sequence numbers (SequenceTracker): before the first
+    # one received from a publisher, and gaps; a lower bound unless unseen_exact
+    unseen: int = 0
+    unseen_exact: bool = True
+    unseen_note: str = ''
+    # most publishers at once: matched by the recorder's subscription (its matched events) / in
+    # the graph at a poll (a difference that stays says the middleware did not match an
+    # existing publisher)
     publishers_matched: int = 0
     publishers_in_graph: int = 0
+    publishers_incompatible: int = 0  # publishers whose QoS the subscription cannot match
 
 
 class _BagWriterThread(threading.Thread):
@@ -159,16 +186,18 @@ class _BagWriterThread(threading.Thread):
                 self.error = self.error or exc
 
 
-def contract_qos(kind: str, depth: int = 100) -> Any:
+def contract_qos(kind: str, depth: Optional[int] = None) -> Any:
     """
     Subscriber QoS for a contract topic subscribed before its publishers exist.
 
-    'sensor': BEST_EFFORT (matches every publisher); 'state': RELIABLE VOLATILE (matches the
-    reliable STATE_QOS and the transient-local LATCHED_QOS publishers, and keeps their
-    delivery guarantee).
+    'sensor': BEST_EFFORT (matches every publisher), depth SENSOR_DEPTH; 'state': RELIABLE
+    VOLATILE (matches the reliable STATE_QOS and the transient-local LATCHED_QOS publishers, and
+    keeps their delivery guarantee), depth STATE_DEPTH.
     """
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+    if depth is None:
+        depth = SENSOR_DEPTH if kind == 'sensor' else STATE_DEPTH
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST, depth=depth,
         reliability=(ReliabilityPolicy.BEST_EFFORT if kind == 'sensor'
@@ -195,19 +224,22 @@ class Recorder:
     exclude : str, optional
         Regular expression of topics not to record.
     poll_s : float
-        Graph polling period, s.
+        Period of the full re-check of every topic's publishers (QoS, counts), s.
     chunk_interval_s : float
         The longest time a message stays in an unwritten chunk, s.
     max_queue : int
         Messages waiting for the writer thread before new ones are dropped (and counted).
     contract : bool
         Subscribe the topics of docs/CONTRACT.md at once, with their known types and QoS, so
-        no message is missed while the graph is polled (other topics are still discovered).
+        no message is missed while the graph is discovered (other topics are still discovered).
     on_matches : callable, optional
         With ``contract``: called with :meth:`contract_matches` at start and whenever it
-        changes (checked every ``match_period_s``).
+        changes (at once on a matched event, and checked every ``match_period_s``).
     match_period_s : float
         How often the contract matches are checked, s.
+    watch_s : float
+        Period of the graph watch (the topic names and types compared with the last answer;
+        a new topic is subscribed at the watch that sees it), s.
 
     """
 
@@ -216,10 +248,11 @@ class Recorder:
                  chunk_interval_s: float = 1.0, max_queue: int = 2000,
                  contract: bool = False,
                  on_matches: Optional[Callable[[dict[str, tuple[int, int]]], None]] = None,
-                 match_period_s: float = 0.1) -> None:
-        if poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1 or match_period_s <= 0:
-            raise ValueError('poll_s, chunk_interval_s and match_period_s must be > 0 and '
-                             'max_queue >= 1')
+                 match_period_s: float = 0.1, watch_s: float = 0.02) -> None:
+        if (poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1 or match_period_s <= 0
+                or watch_s <= 0):
+            raise ValueError('poll_s, chunk_interval_s, match_period_s and watch_s must be > 0 '
+                             'and max_queue >= 1')
         self.node = node
         self.bag_dir = Path(bag_dir)
         self._only = {self._resolve(t) for t in topics} if topics else None
@@ -228,11 +261,18 @@ class Recorder:
         self._thread.start()
         self._subs: dict[str, tuple[Any, tuple[int, int]]] = {}
         self.stats: dict[str, TopicStats] = {}
+        self._trackers: dict[str, SequenceTracker] = {}
         self.skipped: dict[str, str] = {}
+        self.received = 0  # messages taken from the subscriptions (recorded or dropped)
         self._lock = threading.Lock()
         self._started = time.monotonic()
         self._closed = False
         self._fixed: set[str] = set()
+        self._pending: list[str] = []  # topics in the graph without a publisher yet
+        self._dirty = False  # a subscription's publishers changed: re-check at the next watch
+        self._watched: Any = None  # the last answer of the graph watch
+        self._on_matches = on_matches
+        self._last_matches: Optional[dict[str, tuple[int, int]]] = None
         if contract:
             for topic, (msgtype, kind) in CONTRACT_TOPICS.items():
                 if self._only is not None and topic not in self._only:
@@ -240,12 +280,11 @@ class Recorder:
                 if self._exclude is not None and self._exclude.search(topic):
                     continue
                 if self._add_topic(topic, msgtype, [], contract_qos(kind)):
-                    self._subscribe(topic, msgtype, contract_qos(kind), (-1, -1))
                     self._fixed.add(topic)
+                    self._subscribe(topic, msgtype, contract_qos(kind), (-1, -1))
         self._timer = node.create_timer(poll_s, self.poll)
-        self.poll()
-        self._on_matches = on_matches
-        self._last_matches: Optional[dict[str, tuple[int, int]]] = None
+        self._watch_timer = node.create_timer(watch_s, self._watch)
+        self._watch()
         self._match_timer = None
         if on_matches is not None and self._fixed:
             self._match_timer = node.create_timer(match_period_s, self._check_matches)
@@ -276,10 +315,28 @@ class Recorder:
         return topic if topic.startswith('/') else '/' + topic
 
     def _choose_qos(self, topic: str) -> Optional[tuple[Any, list[Any]]]:
-        infos = self.node.get_publishers_info_by_topic(topic)
-        return (adaptive_qos(infos), infos) if infos else None
+        from rclpy.qos import ReliabilityPolicy
 
-    def poll(self) -> None:
+        infos = self.node.get_publishers_info_by_topic(topic)
+        if not infos:
+            return None
+        qos = adaptive_qos(infos, depth=SENSOR_DEPTH)
+        if qos.reliability == ReliabilityPolicy.RELIABLE:
+            qos.depth = STATE_DEPTH
+        return qos, infos
+
+    def _watch(self) -> None:
+        """Compare the graph's topics (and the pending topics' publishers) with the last look."""
+        if self._closed:
+            return
+        names = self.node.get_topic_names_and_types()
+        pending = [self.node.count_publishers(t) for t in self._pending]
+        if self._dirty or (names, pending) != self._watched:
+            self._dirty = False
+            self.poll(names)
+            self._watched = (names, [self.node.count_publishers(t) for t in self._pending])
+
+    def poll(self, names: Optional[list[tuple[str, list[str]]]] = None) -> None:
         """Subscribe topics that appeared (or whose publishers' QoS changed)."""
         if self._closed:
             return
@@ -288,7 +345,8 @@ class Recorder:
             st.publishers_matched = max(st.publishers_matched, sub.get_publisher_count())
             st.publishers_in_graph = max(st.publishers_in_graph,
                                          self.node.count_publishers(topic))
-        for topic, types in self.node.get_topic_names_and_types():
+        pending = []
+        for topic, types in (self.node.get_topic_names_and_types() if names is None else names):
             if _hidden(topic) or (self._only is not None and topic not in self._only):
                 continue
             if self._exclude is not None and self._exclude.search(topic):
@@ -301,6 +359,8 @@ class Recorder:
             msgtype = types[0]
             chosen = self._choose_qos(topic)
             if chosen is None:
+                if topic not in self._subs:
+                    pending.append(topic)
                 continue
             qos, infos = chosen
             key = (int(qos.reliability), int(qos.durability))
@@ -309,6 +369,7 @@ class Recorder:
                 if old_key == key:
                     continue
                 self.node.destroy_subscription(sub)
+                self._trackers[topic].resubscribed()
                 self.node.get_logger().warning(
                     f'publishers of {topic} changed QoS; resubscribed '
                     f'(reliability {key[0]}, durability {key[1]})')
@@ -316,6 +377,7 @@ class Recorder:
                 if not self._add_topic(topic, msgtype, infos):
                     continue
             self._subscribe(topic, msgtype, qos, key)
+        self._pending = pending
 
     def _skip(self, topic: str, reason: str) -> None:
         self.skipped[topic] = reason
@@ -331,20 +393,41 @@ class Recorder:
             self._skip(topic, f'type {msgtype} has no message definition in the Jazzy typestore')
             return False
         self.stats[topic] = TopicStats(msgtype)
+        self._trackers[topic] = SequenceTracker()
         qos = [_qos_to_rosbags(i.qos_profile) for i in infos[:1]]
         if not qos and offered is not None:
             qos = [_qos_to_rosbags(offered)]
         self._thread.queue.put(('conn', topic, msgtype, definition[0], definition[1], qos))
         return True
 
+    def _probe(self, topic: str) -> tuple[int, frozenset[bytes]]:
+        """Publishers matched by the topic's subscription now, and the graph's publisher GIDs."""
+        sub = self._subs.get(topic)
+        matched = sub[0].get_publisher_count() if sub is not None else 0
+        gids = frozenset(bytes(i.endpoint_gid)
+                         for i in self.node.get_publishers_info_by_topic(topic))
+        return matched, gids
+
     def _subscribe(self, topic: str, msgtype: str, qos: Any, key: tuple[int, int]) -> None:
         from rclpy.event_handler import SubscriptionEventCallbacks
 
         stats = self.stats[topic]
+        tracker = self._trackers[topic]
         q = self._thread.queue
         clock = self.node.get_clock()
+        fixed = topic in self._fixed
 
-        def on_msg(data: bytes) -> None:
+        def probe() -> tuple[int, frozenset[bytes]]:
+            return self._probe(topic)
+
+        def on_msg(data: bytes, info: dict[str, Any]) -> None:
+            # the per-message path: no graph query unless the sequence number is not the next
+            seq = info['publication_sequence_number']
+            if seq == tracker.expected:
+                tracker.expected = seq + 1
+            else:
+                tracker.on_message(seq, probe)
+            self.received += 1
             try:
                 q.put_nowait(('msg', topic, clock.now().nanoseconds, data))
                 stats.count += 1
@@ -354,11 +437,32 @@ class Recorder:
         def on_lost(info: Any) -> None:
             stats.lost_in_transport += int(info.total_count_change)
 
-        events = SubscriptionEventCallbacks(message_lost=on_lost, use_default_callbacks=False)
+        def on_matched(info: Any) -> None:
+            current = int(info.current_count)
+            stats.publishers_matched = max(stats.publishers_matched, current)
+            tracker.on_publishers(current)
+            if fixed:
+                self._check_matches()
+            else:
+                self._dirty = True
+
+        def on_incompatible(info: Any) -> None:
+            stats.publishers_incompatible = max(stats.publishers_incompatible,
+                                                int(info.total_count))
+            if fixed:
+                self.node.get_logger().warning(
+                    f'a publisher of {topic} offers a QoS the contract subscription cannot '
+                    f'match (policy {info.last_policy_kind}); its messages are not recorded')
+            else:
+                self._dirty = True
+
+        events = SubscriptionEventCallbacks(
+            message_lost=on_lost, matched=on_matched, incompatible_qos=on_incompatible,
+            use_default_callbacks=False)
         try:
             sub = self.node.create_subscription(
                 resolve_msg_class(msgtype), topic, on_msg, qos, raw=True, event_callbacks=events)
-        except Exception:  # noqa: BLE001 - message_lost unsupported by this rmw
+        except Exception:  # noqa: BLE001 - an event unsupported by this rmw
             sub = self.node.create_subscription(
                 resolve_msg_class(msgtype), topic, on_msg, qos, raw=True)
         self._subs[topic] = (sub, key)
@@ -368,6 +472,7 @@ class Recorder:
         if not self._closed:
             self._closed = True
             self._timer.cancel()
+            self._watch_timer.cancel()
             if self._match_timer is not None:
                 self._match_timer.cancel()
             for sub, _ in self._subs.values():
@@ -378,6 +483,10 @@ class Recorder:
         return self.summary()
 
     def summary(self) -> dict[str, Any]:
+        for topic, tracker in self._trackers.items():
+            st = self.stats[topic]
+            st.unseen, st.unseen_exact, st.unseen_note = (tracker.unseen, tracker.exact,
+                                                          tracker.note)
         topics = {t: vars(s).copy() for t, s in sorted(self.stats.items())}
         return {
             'bag': str(self.bag_dir),
@@ -385,6 +494,8 @@ class Recorder:
             'messages': sum(s.count for s in self.stats.values()),
             'dropped_queue': sum(s.dropped_queue for s in self.stats.values()),
             'lost_in_transport': sum(s.lost_in_transport for s in self.stats.values()),
+            'unseen': sum(s.unseen for s in self.stats.values()),
+            'unseen_exact': all(s.unseen_exact for s in self.stats.values()),
             'topics': topics,
             'skipped_topics': dict(self.skipped),
             'chunks_flushed_on_time': self._thread.chunks_flushed,
@@ -393,17 +504,32 @@ class Recorder:
         }
 
 
+def _unseen_text(unseen: int, exact: bool, note: str) -> str:
+    if exact:
+        return f'unseen {unseen}'
+    if unseen == 0 and note.startswith('no publication'):
+        return 'unseen unknown'
+    return f'unseen >= {unseen}'
+
+
 def format_summary(summary: dict[str, Any]) -> str:
     lines = [f"recorder: {summary['messages']} messages on {len(summary['topics'])} topics "
              f"in {summary['duration_s']:.1f} s -> {summary['bag']}",
              f"recorder: dropped {summary['dropped_queue']} (writer queue full), "
-             f"lost in transport {summary['lost_in_transport']}"]
+             f"lost in transport {summary['lost_in_transport']}, "
+             + _unseen_text(summary.get('unseen', 0), summary.get('unseen_exact', True), '')
+             + ' (published, never received: before the first one received from a '
+             'publisher, or gaps in its sequence numbers)']
     for topic, s in summary['topics'].items():
         line = (f"  {topic:32s} {s['msgtype']:36s} {s['count']:7d} "
                 f"dropped {s['dropped_queue']} lost {s['lost_in_transport']}")
+        if 'unseen' in s:
+            line += ' ' + _unseen_text(s['unseen'], s['unseen_exact'], s['unseen_note'])
         if 'publishers_in_graph' in s:
             line += (f" publishers matched {s['publishers_matched']} of "
                      f"{s['publishers_in_graph']}")
+        if s.get('unseen_note'):
+            line += f" ({s['unseen_note']})"
         lines.append(line)
     for topic, reason in summary['skipped_topics'].items():
         lines.append(f'  {topic:32s} NOT RECORDED: {reason}')
@@ -441,6 +567,26 @@ def write_ready_file(path: Path, matches: dict[str, tuple[int, int]]) -> None:
     os.replace(tmp, path)
 
 
+def drain(executor: Any, recorder: Recorder, idle_s: float = 0.05, max_s: float = 2.0) -> int:
+    """
+    Take what the subscriptions still hold before the recorder closes; return how many.
+
+    Spins until no message came for ``idle_s`` (or ``max_s`` passed): messages the middleware
+    has delivered but the executor has not taken yet would otherwise be neither recorded nor
+    counted anywhere.
+    """
+    start = recorder.received
+    deadline = time.monotonic() + max_s
+    idle_since = time.monotonic()
+    last = recorder.received
+    while time.monotonic() < deadline and time.monotonic() - idle_since < idle_s:
+        executor.spin_once(timeout_sec=idle_s / 5)
+        if recorder.received != last:
+            last = recorder.received
+            idle_since = time.monotonic()
+    return recorder.received - start
+
+
 def record_main(args: argparse.Namespace) -> int:
     """Run the recorder process until SIGINT/SIGTERM; finalise the bag; exit 0."""
     import rclpy
@@ -470,7 +616,8 @@ def record_main(args: argparse.Namespace) -> int:
         recorder = Recorder(node, bag, topics=args.topics or None, exclude=args.exclude,
                             poll_s=args.poll, chunk_interval_s=args.chunk_interval,
                             max_queue=args.max_queue, contract=args.contract,
-                            on_matches=on_matches if args.contract else None)
+                            on_matches=on_matches if args.contract else None,
+                            watch_s=getattr(args, 'watch', 0.02))
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
         node.destroy_node()
@@ -480,6 +627,7 @@ def record_main(args: argparse.Namespace) -> int:
     try:
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
+        drain(executor, recorder)
     finally:
         summary = recorder.close()
         executor.shutdown()
