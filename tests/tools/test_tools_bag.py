@@ -214,7 +214,7 @@ def test_recorder_counts_the_stops_it_could_not_have_seen(ros_context, executor,
         for k in range(100, 204):  # at once; the recorder does not spin meanwhile
             pub.publish(_stop(k))
         assert spin_until(executor, lambda: recorder.stats['/robot/stop'].count == 104,
-                          timeout=30.0)
+                          timeout=30.0), recorder.stats['/robot/stop']
     finally:
         summary = recorder.close()
     st = summary['topics']['/robot/stop']
@@ -225,8 +225,10 @@ def test_recorder_counts_the_stops_it_could_not_have_seen(ros_context, executor,
     text = format_summary(summary)
     assert re.search(r'^  /robot/stop +std_msgs/msg/Bool +104 dropped 0 lost 0 unseen 100 '
                      r'publishers matched 1 of 1$', text, re.M), text
-    # /rosout and /parameter_events have a publisher in each node: a lower bound in the total
+    # /rosout and /parameter_events: publishers, nothing received, so the total is a bound
     assert 'lost in transport 0, unseen >= 100 (published, never received' in text
+    assert re.search(r'^  /rosout .* 0 dropped 0 lost 0 unseen unknown .*\(nothing received: '
+                     r'what its publishers sent is unknown\)$', text, re.M), text
 
 
 def test_recorder_records_every_stop_of_a_publisher_it_has_matched(ros_context, executor,
@@ -250,7 +252,7 @@ def test_recorder_records_every_stop_of_a_publisher_it_has_matched(ros_context, 
         for k in range(204):
             pub.publish(_stop(k))
         assert spin_until(executor, lambda: recorder.stats['/robot/stop'].count == 204,
-                          timeout=30.0)
+                          timeout=30.0), recorder.stats['/robot/stop']
     finally:
         summary = recorder.close()
     st = summary['topics']['/robot/stop']

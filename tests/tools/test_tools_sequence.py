@@ -16,14 +16,17 @@ B = frozenset({b'B'})
 
 
 class Probe:
-    """Stands in for the graph: matched publishers now, their GIDs; counts the calls."""
+    """Stands in for the subscription and the graph; counts the graph queries."""
 
     def __init__(self, matched: int = 1, gids: frozenset = A) -> None:
-        self.matched, self.gids, self.calls = matched, gids, 0
+        self.matched, self.gids, self.graph_queries = matched, gids, 0
 
-    def __call__(self) -> tuple[int, frozenset]:
-        self.calls += 1
-        return self.matched, self.gids
+    def count(self) -> int:
+        return self.matched
+
+    def query(self) -> frozenset:
+        self.graph_queries += 1
+        return self.gids
 
 
 def feed(tracker: SequenceTracker, seqs, probe: Probe) -> None:
@@ -31,14 +34,14 @@ def feed(tracker: SequenceTracker, seqs, probe: Probe) -> None:
         if seq == tracker.expected:  # the recorder's inline fast path
             tracker.expected = seq + 1
         else:
-            tracker.on_message(seq, probe)
+            tracker.on_message(seq, probe.count, probe.query)
 
 
 def test_consecutive_numbers_from_one_nothing_unseen_one_probe():
     t, probe = SequenceTracker(), Probe()
     feed(t, range(1, 1001), probe)
     assert (t.unseen, t.exact, t.note) == (0, True, '')
-    assert probe.calls == 1  # the first message only: no graph query per message
+    assert probe.graph_queries == 1  # the first message only: none per message
 
 
 def test_the_issue_case_first_number_191_of_204():
@@ -74,16 +77,15 @@ def test_a_number_that_goes_back_starts_a_new_publisher():
 def test_several_publishers_suspend_counting_and_say_lower_bound():
     t, probe = SequenceTracker(), Probe()
     feed(t, range(5, 11), probe)  # 4 unseen before the first
-    t.on_publishers(2)  # a second publisher matched: the numbers interleave
-    assert t.several and not t.exact
-    probe.matched, probe.gids = 2, A | B
-    calls = probe.calls
+    probe.matched, probe.gids = 2, A | B  # a second publisher: the numbers interleave
+    queries = probe.graph_queries
     feed(t, [11, 1, 12, 2, 13, 3, 20, 7], probe)
+    assert t.several and not t.exact
     assert t.unseen == 4  # nothing guessed from interleaved numbers
-    assert probe.calls == calls  # and no graph query while suspended
-    t.on_publishers(1)  # one left: the next message is a new baseline, not counted
-    probe.matched, probe.gids = 1, B
+    assert probe.graph_queries == queries  # and no graph query while suspended
+    probe.matched, probe.gids = 1, B  # one left: the next message is a new baseline, not counted
     feed(t, [30, 31, 33], probe)
+    assert not t.several
     assert t.unseen == 4 + 1
     assert not t.exact and t.note.startswith('several publishers')
 

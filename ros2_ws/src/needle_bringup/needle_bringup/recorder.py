@@ -6,12 +6,13 @@ writes a rosbag2 MCAP bag (with metadata.yaml) through the rosbags Writer.  Chun
 at least every ``chunk_interval_s`` and flushed to disk, so a SIGKILL loses at most the last
 chunk; SIGINT/SIGTERM close the bag properly.  Per-topic counts and drops go to a JSON file.
 
-New publishers: rclpy 7.1 has no graph-change callback (the rcl graph guard condition is not
-exposed, ros2/rclpy#929), so the recorder watches the graph with its cheapest query, the topic
-names and types (about 0.1 ms), every ``watch_s`` (0.02 s), and does the per-topic work (publisher
-QoS, subscribing) only when that answer changed.  Its own subscriptions report publishers as
-they match or offer an incompatible QoS (``matched`` / ``incompatible_qos`` events), which
-re-checks the topic at the next watch.  A full re-check runs every ``poll_s`` as a safety net.
+New topics: rclpy 7.1 has no graph-change callback (the rcl graph guard condition is not
+exposed, ros2/rclpy#929), so a watch thread asks the graph its cheapest question, the topic names
+and types (about 0.1 ms), every ``watch_s`` (0.02 s), and only when the answer changed wakes the
+executor (a guard condition) for the per-topic work: publisher QoS, subscribing.  The watch
+stays off the executor, whose every wake-up walks all its entities (0.4 ms measured), and
+subscriptions carry no event handler but ``message_lost`` (each is one more entity per wait).
+A full re-check runs every ``poll_s`` (0.5 s) as before, for QoS changes on known topics.
 
 Messages it could not have seen: every subscription callback takes the MessageInfo and its
 ``publication_sequence_number``; :class:`needle_bringup.sequence.SequenceTracker` counts per topic
@@ -117,12 +118,10 @@ class TopicStats:
     unseen: int = 0
     unseen_exact: bool = True
     unseen_note: str = ''
-    # most publishers at once: matched by the recorder's subscription (its matched events) / in
-    # the graph at a poll (a difference that stays says the middleware did not match an
-    # existing publisher)
+    # most publishers seen at a graph poll: matched by the recorder's subscription / in the
+    # graph (a difference that stays says the middleware did not match an existing publisher)
     publishers_matched: int = 0
     publishers_in_graph: int = 0
-    publishers_incompatible: int = 0  # publishers whose QoS the subscription cannot match
 
 
 class _BagWriterThread(threading.Thread):
@@ -186,6 +185,46 @@ class _BagWriterThread(threading.Thread):
                 self.error = self.error or exc
 
 
+class _GraphWatch(threading.Thread):
+    """
+    Ask the graph for its topic names and types every ``period_s``; on a change, trigger.
+
+    Also counts the publishers of the ``pending`` topics (in the graph, no publisher yet): a
+    publisher appearing on a known topic does not change the names.  Runs outside the executor
+    and only reads the graph; ``trigger`` (a guard condition's) wakes the executor.
+    """
+
+    def __init__(self, node: Any, period_s: float, pending: Callable[[], Sequence[str]],
+                 trigger: Callable[[], None]) -> None:
+        super().__init__(name='graph_watch', daemon=True)
+        self._node = node
+        self._period_s = period_s
+        self._pending = pending
+        self._trigger = trigger
+        self._stopping = threading.Event()
+        self._last: Any = None
+        self.looks = 0
+        self.changes = 0
+
+    def run(self) -> None:
+        while not self._stopping.wait(self._period_s):
+            try:
+                pending = tuple(self._pending())
+                look = (self._node.get_topic_names_and_types(), pending,
+                        [self._node.count_publishers(t) for t in pending])
+            except Exception:  # noqa: BLE001 - the node or its context is gone
+                return
+            self.looks += 1
+            if look != self._last:  # the first look too: the graph may have changed since
+                self.changes += self._last is not None
+                self._last = look
+                self._trigger()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stopping.set()
+        self.join(timeout_s)
+
+
 def contract_qos(kind: str, depth: Optional[int] = None) -> Any:
     """
     Subscriber QoS for a contract topic subscribed before its publishers exist.
@@ -234,12 +273,12 @@ class Recorder:
         no message is missed while the graph is discovered (other topics are still discovered).
     on_matches : callable, optional
         With ``contract``: called with :meth:`contract_matches` at start and whenever it
-        changes (at once on a matched event, and checked every ``match_period_s``).
+        changes (checked every ``match_period_s``).
     match_period_s : float
         How often the contract matches are checked, s.
     watch_s : float
-        Period of the graph watch (the topic names and types compared with the last answer;
-        a new topic is subscribed at the watch that sees it), s.
+        Period of the graph watch (the topic names and types compared with the last answer,
+        in a thread; a new topic is subscribed as soon as the watch sees it), s.
 
     """
 
@@ -269,8 +308,6 @@ class Recorder:
         self._closed = False
         self._fixed: set[str] = set()
         self._pending: list[str] = []  # topics in the graph without a publisher yet
-        self._dirty = False  # a subscription's publishers changed: re-check at the next watch
-        self._watched: Any = None  # the last answer of the graph watch
         self._on_matches = on_matches
         self._last_matches: Optional[dict[str, tuple[int, int]]] = None
         if contract:
@@ -283,8 +320,11 @@ class Recorder:
                     self._fixed.add(topic)
                     self._subscribe(topic, msgtype, contract_qos(kind), (-1, -1))
         self._timer = node.create_timer(poll_s, self.poll)
-        self._watch_timer = node.create_timer(watch_s, self._watch)
-        self._watch()
+        self.poll()
+        self._graph_changed = node.create_guard_condition(self.poll)
+        self._watcher = _GraphWatch(node, watch_s, lambda: self._pending,
+                                    self._graph_changed.trigger)
+        self._watcher.start()
         self._match_timer = None
         if on_matches is not None and self._fixed:
             self._match_timer = node.create_timer(match_period_s, self._check_matches)
@@ -325,18 +365,7 @@ class Recorder:
             qos.depth = STATE_DEPTH
         return qos, infos
 
-    def _watch(self) -> None:
-        """Compare the graph's topics (and the pending topics' publishers) with the last look."""
-        if self._closed:
-            return
-        names = self.node.get_topic_names_and_types()
-        pending = [self.node.count_publishers(t) for t in self._pending]
-        if self._dirty or (names, pending) != self._watched:
-            self._dirty = False
-            self.poll(names)
-            self._watched = (names, [self.node.count_publishers(t) for t in self._pending])
-
-    def poll(self, names: Optional[list[tuple[str, list[str]]]] = None) -> None:
+    def poll(self) -> None:
         """Subscribe topics that appeared (or whose publishers' QoS changed)."""
         if self._closed:
             return
@@ -346,7 +375,7 @@ class Recorder:
             st.publishers_in_graph = max(st.publishers_in_graph,
                                          self.node.count_publishers(topic))
         pending = []
-        for topic, types in (self.node.get_topic_names_and_types() if names is None else names):
+        for topic, types in self.node.get_topic_names_and_types():
             if _hidden(topic) or (self._only is not None and topic not in self._only):
                 continue
             if self._exclude is not None and self._exclude.search(topic):
@@ -400,13 +429,15 @@ class Recorder:
         self._thread.queue.put(('conn', topic, msgtype, definition[0], definition[1], qos))
         return True
 
-    def _probe(self, topic: str) -> tuple[int, frozenset[bytes]]:
-        """Publishers matched by the topic's subscription now, and the graph's publisher GIDs."""
+    def _matched(self, topic: str) -> int:
+        """Publishers the topic's subscription has matched now (no graph query)."""
         sub = self._subs.get(topic)
-        matched = sub[0].get_publisher_count() if sub is not None else 0
-        gids = frozenset(bytes(i.endpoint_gid)
+        return sub[0].get_publisher_count() if sub is not None else 0
+
+    def _gids(self, topic: str) -> frozenset[bytes]:
+        """GIDs of the topic's publishers in the graph now (a graph query)."""
+        return frozenset(bytes(i.endpoint_gid)
                          for i in self.node.get_publishers_info_by_topic(topic))
-        return matched, gids
 
     def _subscribe(self, topic: str, msgtype: str, qos: Any, key: tuple[int, int]) -> None:
         from rclpy.event_handler import SubscriptionEventCallbacks
@@ -415,10 +446,12 @@ class Recorder:
         tracker = self._trackers[topic]
         q = self._thread.queue
         clock = self.node.get_clock()
-        fixed = topic in self._fixed
 
-        def probe() -> tuple[int, frozenset[bytes]]:
-            return self._probe(topic)
+        def matched() -> int:
+            return self._matched(topic)
+
+        def gids() -> frozenset[bytes]:
+            return self._gids(topic)
 
         def on_msg(data: bytes, info: dict[str, Any]) -> None:
             # the per-message path: no graph query unless the sequence number is not the next
@@ -426,7 +459,7 @@ class Recorder:
             if seq == tracker.expected:
                 tracker.expected = seq + 1
             else:
-                tracker.on_message(seq, probe)
+                tracker.on_message(seq, matched, gids)
             self.received += 1
             try:
                 q.put_nowait(('msg', topic, clock.now().nanoseconds, data))
@@ -437,32 +470,12 @@ class Recorder:
         def on_lost(info: Any) -> None:
             stats.lost_in_transport += int(info.total_count_change)
 
-        def on_matched(info: Any) -> None:
-            current = int(info.current_count)
-            stats.publishers_matched = max(stats.publishers_matched, current)
-            tracker.on_publishers(current)
-            if fixed:
-                self._check_matches()
-            else:
-                self._dirty = True
-
-        def on_incompatible(info: Any) -> None:
-            stats.publishers_incompatible = max(stats.publishers_incompatible,
-                                                int(info.total_count))
-            if fixed:
-                self.node.get_logger().warning(
-                    f'a publisher of {topic} offers a QoS the contract subscription cannot '
-                    f'match (policy {info.last_policy_kind}); its messages are not recorded')
-            else:
-                self._dirty = True
-
-        events = SubscriptionEventCallbacks(
-            message_lost=on_lost, matched=on_matched, incompatible_qos=on_incompatible,
-            use_default_callbacks=False)
+        # message_lost only: every event handler is one more entity in each executor wait
+        events = SubscriptionEventCallbacks(message_lost=on_lost, use_default_callbacks=False)
         try:
             sub = self.node.create_subscription(
                 resolve_msg_class(msgtype), topic, on_msg, qos, raw=True, event_callbacks=events)
-        except Exception:  # noqa: BLE001 - an event unsupported by this rmw
+        except Exception:  # noqa: BLE001 - message_lost unsupported by this rmw
             sub = self.node.create_subscription(
                 resolve_msg_class(msgtype), topic, on_msg, qos, raw=True)
         self._subs[topic] = (sub, key)
@@ -471,8 +484,9 @@ class Recorder:
         """Stop subscribing, write what is queued, finalise the bag; return the statistics."""
         if not self._closed:
             self._closed = True
+            self._watcher.stop()
             self._timer.cancel()
-            self._watch_timer.cancel()
+            self.node.destroy_guard_condition(self._graph_changed)
             if self._match_timer is not None:
                 self._match_timer.cancel()
             for sub, _ in self._subs.values():
@@ -487,6 +501,10 @@ class Recorder:
             st = self.stats[topic]
             st.unseen, st.unseen_exact, st.unseen_note = (tracker.unseen, tracker.exact,
                                                           tracker.note)
+            if st.count + st.dropped_queue == 0 and max(st.publishers_matched,
+                                                        st.publishers_in_graph) > 0:
+                st.unseen_exact = False
+                st.unseen_note = 'nothing received: what its publishers sent is unknown'
         topics = {t: vars(s).copy() for t, s in sorted(self.stats.items())}
         return {
             'bag': str(self.bag_dir),
@@ -504,12 +522,10 @@ class Recorder:
         }
 
 
-def _unseen_text(unseen: int, exact: bool, note: str) -> str:
+def _unseen_text(unseen: int, exact: bool) -> str:
     if exact:
         return f'unseen {unseen}'
-    if unseen == 0 and note.startswith('no publication'):
-        return 'unseen unknown'
-    return f'unseen >= {unseen}'
+    return f'unseen >= {unseen}' if unseen else 'unseen unknown'
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -517,14 +533,14 @@ def format_summary(summary: dict[str, Any]) -> str:
              f"in {summary['duration_s']:.1f} s -> {summary['bag']}",
              f"recorder: dropped {summary['dropped_queue']} (writer queue full), "
              f"lost in transport {summary['lost_in_transport']}, "
-             + _unseen_text(summary.get('unseen', 0), summary.get('unseen_exact', True), '')
+             + _unseen_text(summary.get('unseen', 0), summary.get('unseen_exact', True))
              + ' (published, never received: before the first one received from a '
              'publisher, or gaps in its sequence numbers)']
     for topic, s in summary['topics'].items():
         line = (f"  {topic:32s} {s['msgtype']:36s} {s['count']:7d} "
                 f"dropped {s['dropped_queue']} lost {s['lost_in_transport']}")
         if 'unseen' in s:
-            line += ' ' + _unseen_text(s['unseen'], s['unseen_exact'], s['unseen_note'])
+            line += ' ' + _unseen_text(s['unseen'], s['unseen_exact'])
         if 'publishers_in_graph' in s:
             line += (f" publishers matched {s['publishers_matched']} of "
                      f"{s['publishers_in_graph']}")
@@ -617,7 +633,7 @@ def record_main(args: argparse.Namespace) -> int:
                             poll_s=args.poll, chunk_interval_s=args.chunk_interval,
                             max_queue=args.max_queue, contract=args.contract,
                             on_matches=on_matches if args.contract else None,
-                            watch_s=getattr(args, 'watch', 0.02))
+                            watch_s=args.watch)
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
         node.destroy_node()

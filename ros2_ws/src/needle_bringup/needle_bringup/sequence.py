@@ -23,24 +23,21 @@ from __future__ import annotations
 
 from typing import Callable, Optional
 
-# (publishers the subscription has matched now, the GIDs of the topic's publishers in the graph)
-Probe = Callable[[], tuple[int, frozenset[bytes]]]
-
 
 class SequenceTracker:
     """
     Count the unseen messages of one topic from the sequence numbers of those received.
 
     The caller's fast path is ``if seq == tracker.expected: tracker.expected = seq + 1``, and
-    :meth:`on_message` otherwise: consecutive messages cost one comparison, and ``probe`` (a
-    graph query) runs only on the first message, a gap, or a number that goes back.  Call
-    :meth:`on_publishers` with the matched count whenever it changes (the subscription's
-    ``matched`` event).
+    :meth:`on_message` otherwise: consecutive messages cost one comparison; ``matched`` (the
+    subscription's matched-publisher count, no graph query) and ``gids`` (a graph query) are
+    called only on the first message, a gap or a number that goes back, and ``matched`` on each
+    message while several publishers are matched.
 
     Attributes
     ----------
     expected : int
-        The number the current stream's next message should carry (-1: no stream yet).
+        The number the current stream's next message should carry (-1: none).
     unseen : int
         Messages published but never received (a lower bound unless ``exact``).
     exact : bool
@@ -70,26 +67,6 @@ class SequenceTracker:
             self.exact = False
             self.note = note
 
-    def _suspend(self) -> None:
-        self._several = True
-        self._inexact('several publishers at once: their sequence numbers interleave')
-        self.expected = -1
-
-    def on_publishers(self, matched: int) -> None:
-        """
-        Take the number of publishers the subscription has matched now.
-
-        More than one suspends counting; back to one or none, the next message starts a new
-        baseline (what came before it is not counted: some of it may have been received).
-        """
-        if matched > 1 and not self._several:
-            self._suspend()
-        elif matched <= 1 and self._several:
-            self._several = False
-            self._count_first = False
-            self._resume = 0
-            self.expected = -1
-
     def resubscribed(self) -> None:
         """
         Take a new subscription on the same topic (its publishers changed QoS).
@@ -101,7 +78,8 @@ class SequenceTracker:
             self._resume = self.expected
             self.expected = -1
 
-    def on_message(self, seq: Optional[int], probe: Probe) -> None:
+    def on_message(self, seq: Optional[int], matched: Callable[[], int],
+                   gids: Callable[[], frozenset[bytes]]) -> None:
         """
         Account a received message numbered ``seq`` (None: the middleware gives no numbers).
 
@@ -109,16 +87,23 @@ class SequenceTracker:
         ----------
         seq : int or None
             ``MessageInfo['publication_sequence_number']``.
-        probe : callable
-            Returns ``(matched, gids)``: the publishers the subscription has matched now and the
-            GIDs of the topic's publishers in the graph.  Called only off the fast path.
+        matched : callable
+            The number of publishers the subscription has matched now.
+        gids : callable
+            The GIDs of the topic's publishers in the graph now.
 
         """
         if seq is not None and seq == self.expected:
             self.expected = seq + 1
             return
         if self._several:
-            return
+            if matched() > 1:
+                return
+            # one publisher left: this message is a new baseline; what came before it is not
+            # counted (some of it may have been received)
+            self._several = False
+            self._count_first = False
+            self.expected = -1
         if seq is None or seq < 1:
             self._inexact('no publication sequence numbers from the middleware')
             self.expected = -1
@@ -127,16 +112,18 @@ class SequenceTracker:
             if seq < self._resume:
                 return  # a replay of a message received before
             self.expected, self._resume = self._resume, 0
-        matched, publishers = probe()
-        appeared = publishers - self._publishers
-        self._publishers = publishers
-        if matched > 1:
+        if matched() > 1:
             if self.expected < 0 and self._count_first:
                 self.unseen += seq - 1  # none of this topic seen yet: still a lower bound
-                self._count_first = False
-            self._suspend()
+            self._count_first = False
+            self._several = True
+            self._inexact('several publishers at once: their sequence numbers interleave')
+            self.expected = -1
             return
-        if self.expected < 0:  # a baseline: the topic's first message or the first after several
+        publishers = gids()
+        appeared = publishers - self._publishers
+        self._publishers = publishers
+        if self.expected < 0:  # a baseline: the topic's first message, or the first after several
             if self._count_first:
                 self.unseen += seq - 1
             self._count_first = False
