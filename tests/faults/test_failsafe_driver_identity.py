@@ -96,8 +96,8 @@ def test_a_second_controller_halts_the_driver(ros_context: Any, executor: Any) -
 
 
 def _prediction(r: DriverRig, y: float = 0.0) -> PoseArray:
-    d = r.depth()
-    return path_to_pose_array([d - 5e-3, d + 20e-3], [y, y], 'tissue',
+    d = r.depth()  # anchored at a tracked tip just behind the needle (as the predictor)
+    return path_to_pose_array([max(d - 2e-3, 1e-4), d + 20e-3], [y, y], 'tissue',
                               ns_to_stamp(r.now_ns()))
 
 

@@ -377,6 +377,9 @@ def test_tip_gates_depth_and_innovation() -> None:
     why = gate.check(0.019, 2.6e-3, 0.020, 1e-3, 2e-3, pred)
     assert 'is 2.500 mm from the prediction 0.100 mm at x 19.000 mm (bound 1.000 mm)' in why
     assert gate.refused == 2 and gate.in_row == 1
+    # an open-loop prediction (from the entry point, before any tip) is not used
+    open_loop = (np.array([0.0, 0.030]), np.array([0.0, 0.0]))
+    assert gate.check(0.019, 2.6e-3, 0.020, 1e-3, 2e-3, open_loop) == ''
 
 
 def test_implausible_tips_are_no_heartbeat_and_a_run_of_them_halts() -> None:

@@ -9,8 +9,10 @@ tracking heartbeat only if it agrees with what the driver knows:
   ``depth - probe_offset_m - speed * latency_s - x_tol_m <= x <= depth + x_tol_m``
   (depth and speed of the insertion now);
 - prediction: when a fresh model prediction (``model/prediction``: y against depth, from the
-  predictor) is at hand, ``|y - y_predicted(x)| <= innovation_m`` (the prediction is held
-  constant beyond its ends).
+  predictor) anchored at a tracked tip is at hand, ``|y - y_predicted(x)| <= innovation_m``
+  (the prediction is held constant beyond its ends).  The predictor starts its prediction at
+  the depth of the last tip it used; one starting at depth 0 is the open-loop prediction
+  before any tip (the first tracked tips may be 1 mm or more off it) and is not used.
 
 A refused tip is counted; ``halt_after`` refused in a row is a fault (the driver halts).
 """
@@ -85,7 +87,7 @@ class TipGate:
         if not lo <= x_m <= hi:
             return (f'tip x {_mm(x_m)} outside [{_mm(lo)}, {_mm(hi)}] for the insertion at '
                     f'{_mm(depth_m)} (probe offset, speed x latency)')
-        if prediction is not None:
+        if prediction is not None and prediction[0][0] > 0.0:  # anchored at a tip
             depths, ys = prediction
             y_pred = float(np.interp(x_m, depths, ys))
             if abs(y_m - y_pred) > self.config.innovation_m:
