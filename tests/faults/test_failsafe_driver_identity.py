@@ -113,7 +113,7 @@ def test_implausible_tips_are_refused_counted_and_a_run_of_them_halts(ros_contex
     def refused() -> int:
         return sum(t == 'tracking/tip' and 'implausible' in why for t, why in reasons)
     # a tip 3 mm ahead of the needle (depth gate), then tips 2.5 mm off the prediction
-    # (innovation bound tip_innovation_m 1 mm): refused and counted; the 5th in a row halts
+    # (innovation bound tip_innovation_m 2 mm): refused and counted; the 5th in a row halts
     r.feed_tips = False
     t0 = r.now_ns()
     r.tip_pub.publish(r.tip_msg(x=r.depth() + 3e-3))
@@ -126,7 +126,7 @@ def test_implausible_tips_are_refused_counted_and_a_run_of_them_halts(ros_contex
     lines = list(r.driver.log_lines)
     assert any(s.startswith('implausible tip refused: tip x ') and 'outside' in s
                for s in lines)
-    assert any('from the prediction' in s and '(bound 1.000 mm)' in s for s in lines)
+    assert any('from the prediction' in s and '(bound 2.000 mm)' in s for s in lines)
     pred.publish(_prediction(r))
     r.tip_pub.publish(r.tip_msg(y=2.5e-3))
     assert r.spin(lambda: r.last_status().startswith('halted: 5 implausible tips in a row'))

@@ -40,7 +40,7 @@ RUNTIME: list[tuple[str, object, Callable[[RobotDriverNode], object]]] = [
     ('watchdog_refusal_memory_s', 9.0, lambda n: n.driver.policy.config.refusal_memory_s),
     ('tip_x_tol_m', 1e-3, lambda n: n.driver.gate.config.x_tol_m),
     ('tip_latency_s', 0.5, lambda n: n.driver.gate.config.latency_s),
-    ('tip_innovation_m', 2e-3, lambda n: n.driver.gate.config.innovation_m),
+    ('tip_innovation_m', 3e-3, lambda n: n.driver.gate.config.innovation_m),
     ('tip_implausible_halt', 9, lambda n: n.driver.gate.config.halt_after),
     ('prediction_timeout_s', 3.0, lambda n: n._prediction_timeout_s),
 ]

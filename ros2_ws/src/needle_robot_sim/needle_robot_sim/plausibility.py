@@ -41,7 +41,7 @@ class TipGateConfig:
 
     x_tol_m: float = 5e-4
     latency_s: float = 2.0
-    innovation_m: float = 1e-3
+    innovation_m: float = 2e-3
     halt_after: int = 5
 
     def __post_init__(self) -> None:
