@@ -145,7 +145,16 @@ def test_tip_reaches_the_target_region(run: dict[str, Any]) -> None:
     # desired path of scenario I: y = 0; the image plane is 1 mm behind the tip
     assert tip.x > DEPTH_M - 3e-3, tip.x
     assert abs(tip.y) < TIP_TOL_M, tip.y
-    assert truth.x == pytest.approx(DEPTH_M, abs=5e-4)
+    # the plant's last truth is the depth of the joint sample it integrated last: when the
+    # launcher ends the run at the final depth, a loaded plant may not have published the last
+    # ~1 mm yet (measured 38.4 / 38.9 mm of 40 under a whole CI run): compare with the joint
+    # depth at the truth's stamp, and require the end region like the tracked tip
+    joints = {_ns(m.header.stamp): m.position[list(m.name).index('insertion')]
+              for _, m in msgs['/robot/joint_states']}
+    t_truth = _ns(msgs['/sim/tip_truth'][-1][1].header.stamp)
+    at = joints[min(joints, key=lambda s: abs(s - t_truth))]
+    assert truth.x == pytest.approx(at, abs=5e-4), (truth.x, at)
+    assert truth.x > DEPTH_M - 3e-3, truth.x
     assert abs(truth.y) < TIP_TOL_M, truth.y
     assert len(msgs['/mpc/command']) > 0
 

@@ -583,13 +583,14 @@ def write_ready_file(path: Path, matches: dict[str, tuple[int, int]]) -> None:
     os.replace(tmp, path)
 
 
-def drain(executor: Any, recorder: Recorder, idle_s: float = 0.05, max_s: float = 2.0) -> int:
+def drain(executor: Any, recorder: Recorder, idle_s: float = 0.5, max_s: float = 5.0) -> int:
     """
     Take what the subscriptions still hold before the recorder closes; return how many.
 
     Spins until no message came for ``idle_s`` (or ``max_s`` passed): messages the middleware
     has delivered but the executor has not taken yet would otherwise be neither recorded nor
-    counted anywhere.
+    counted anywhere.  (With 50 ms, a loaded machine's recorder stopped with 191 of 204
+    acknowledged robot/stop messages still untaken: the executor had other work ready first.)
     """
     start = recorder.received
     deadline = time.monotonic() + max_s
