@@ -9,7 +9,8 @@ launcher:
   nodes: [plant, us_sim, robot_driver, us_ingest, tracker, predictor, nmpc]
   rate: 1.0             # real-time factor; != 1: robot_driver publishes /clock, use_sim_time
   max_depth_m: 0.14     # the run ends when joint `insertion` reaches this depth
-  duration_s: 100.0     # run time limit in scenario seconds (0: none); 70 s of insertion
+  duration_s: 200.0     # run time limit in scenario seconds (0: none); 70 s of insertion plus
+                        # the auto-resumed tracking-loss halts of a loaded 2-core machine
   record: true          # record every topic to runs/<timestamp>/bag
   stop_timeout_s: 10.0  # per stage of SIGINT -> SIGTERM -> SIGKILL at the end
   # modules: {my_node: my_pkg.my_node}   # extra or replacement node modules
@@ -33,9 +34,14 @@ robot_driver:
     command_timeout_s: 3.0       # halt when mpc/command is older (sim s); nmpc heartbeat 1 s
     watchdog_enabled: true
     # Fail safe (the node's defaults): nothing moves before the tracker, the controller and
-    # the clock are there; a watchdog halt, a second or changed publisher on an input, a clock
-    # fault or a run of implausible tips holds until robot/stop false with trusted, fresh
-    # inputs, or ends the run after watchdog_hold_timeout_s (docs/faults.md).
+    # the clock are there; a second or changed publisher on an input, a clock fault or a run of
+    # implausible tips holds until robot/stop false with trusted, fresh inputs, or ends the run
+    # after watchdog_hold_timeout_s (docs/faults.md).  These simulated runs stand in for the
+    # operator after a plain tracking-loss halt only: on this 2-core machine the accelerated
+    # graph still has tracking gaps longer than tracking_timeout_s (the plant node stalls
+    # 0.2-0.55 s under load, issue 17), so they resume once the inputs are fresh again.  Auto
+    # resume never applies after an identity change, a clock fault or a refused input.
+    watchdog_auto_resume: true
     watchdog_hold_timeout_s: 10.0
     # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it owns /clock)
 
