@@ -174,6 +174,7 @@ def _halt_figures(bag: Path, t_kill_ns: int, reason: str) -> dict[str, Any]:
     moving_before = [v for t, x, v, _ in joints if t < t_kill_ns][-20:]
     return {'info': reader.info, 'status': status, 'joints': joints, 'halted': halted,
             'zero': zero, 'moving_before': moving_before,
+            'zero_stamp_ns': zero_stamp[0] if zero_stamp else None,
             'halt_status_s': (halted[0][0] - t_kill_ns) * 1e-9 if halted else None,
             'zero_velocity_s': (zero[0][0] - t_kill_ns) * 1e-9 if zero else None,
             'zero_velocity_stamp_s': (zero_stamp[0] - t_kill_ns) * 1e-9 if zero_stamp else None}
@@ -244,10 +245,11 @@ def _check_halt(figs: dict[str, Any], reason: str) -> None:
     t0, x0 = figs['zero'][0]
     held = [x for t, x, v, _ in figs['joints'] if t >= t0]
     assert max(held) - x0 < 1e-4 and x0 < DEPTH_M - 1e-3  # held short of the end
-    # every sample received after the halted status (plus 0.1 s for samples already in flight on
-    # the other topic: the bag orders topics by receive time) has zero insertion velocity
-    t_halt = figs['halted'][0][0] + 100_000_000
-    assert all(v == 0.0 for t, x, v, _ in figs['joints'] if t >= t_halt)
+    # once halted it stays halted: every sample the driver stamped after its first zero-velocity
+    # sample has zero insertion velocity (the driver's own clock: the bag's receive order across
+    # topics put the halted status up to 0.4 s before earlier joint samples under load)
+    assert figs['zero_stamp_ns'] is not None, figs['joints'][-5:]
+    assert all(v == 0.0 for t, x, v, st in figs['joints'] if st >= figs['zero_stamp_ns'])
     # the halt came in time: the watchdog timeout plus one control period plus the slack, on
     # the driver's clock; the bag's receive times add the hop to the recorder.  (Shorter is
     # possible: a tracker that stalled before the kill was already stale when it died.)

@@ -208,13 +208,19 @@ def test_recorder_not_ready_is_named_and_the_run_goes_on(tmp_path):
         if lau.proc.poll() is None:
             lau.proc.kill()
     assert rc == 0, lau.text
+    # the unmatched publisher is named (the tracker's tip may also still be unmatched after 2 s
+    # when discovery is slow on a loaded machine)
     assert re.search(r'launch: recorder not ready after 2 s: publishers matched '
-                     r'/robot/status 0 of 1; starting anyway', lau.text), lau.text
+                     r'(/\S+ \d+ of \d+, )*/robot/status 0 of 1(, /\S+ \d+ of \d+)*; '
+                     r'starting anyway', lau.text), lau.text
     report = json.loads((lau.run_dir() / 'report.json').read_text())
     assert report['end_reason'].startswith('insertion complete'), report['end_reason']
     assert not report['recorder_ready']['ready']
-    assert report['recorder_ready']['missing'] == {'/robot/status': [0, 1]}
-    assert report['recorder_ready']['matched']['/tracking/tip'] == [1, 1]
+    missing = report['recorder_ready']['missing']
+    assert missing['/robot/status'] == [0, 1]
+    assert set(missing) <= {'/robot/status', '/tracking/tip'}, missing
+    if '/tracking/tip' not in missing:
+        assert report['recorder_ready']['matched']['/tracking/tip'] == [1, 1]
 
 
 def test_sigkilled_child_is_reported(tmp_path):
