@@ -55,12 +55,16 @@ def test_a_plan_of_1e5_flips_1_um_apart_is_refused_with_its_reason(ros_context: 
     huge = [depth + 2e-3 + 1e-6 * k for k in range(100000)]
     r.cmd_pub.publish(Float64MultiArray(data=huge))
     why = '100000 flips, more than max_plan_flips = 20'
-    assert r.spin(lambda: r.last_status().endswith(f'; plan refused: {why}'))
+    # the rig's controller keeps sending good plans: a later status may already replace the
+    # refusal's, so look for it among every status received (not only the newest)
+    n = len(r.status)
+    assert r.spin(lambda: any(s.endswith(f'; plan refused: {why}') for _, s in r.status[n:]))
     assert r.driver.driver.plans_refused >= 1
     assert any(line.startswith(f'plan refused: {why}') for line in r.driver.log_lines)
     # within the count, the spacing check refuses flips closer than a flip takes
+    n = len(r.status)
     r.cmd_pub.publish(Float64MultiArray(data=huge[:15]))
-    assert r.spin(lambda: 'less than a flip takes' in r.last_status())
+    assert r.spin(lambda: any('less than a flip takes' in s for _, s in r.status[n:]))
     assert r.driver.sim.executed_flips == () and r.driver.sim.pending_flips == ()
     r.spin_for(0.5)
     assert max(abs(m.position[1]) for m in r.joints) == 0.0  # no rotation at all
