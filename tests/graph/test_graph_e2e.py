@@ -260,13 +260,14 @@ def test_replayed_frames_reproduce_the_recorded_tips(run: dict[str, Any], ros_co
     same = np.all(d[:, 1:] <= 1e-9, axis=1)
     assert same.mean() >= (1.0 if extra == 0 and lost == 0 else 0.5), same.mean()
     assert d[:, 1:].max() <= 2e-4  # 3 px; the needle is 20 px across
-    # x is the probe joint of the sample closest in time to the frame among those received so
-    # far: the live tracker may have had fewer in hand (joint states queued behind frames), the
-    # replay waits for each.  Most agree exactly; 95 % within 1 mm (0.5 s at 2 mm/s); under the
-    # load of a whole CI run single samples lagged up to 1.3 mm (measured), so at most 2 mm.
-    assert np.median(d[:, 0]) <= 1e-9
-    assert np.percentile(d[:, 0], 95) <= 1e-3
-    assert d[:, 0].max() <= 2e-3
+    # x is the probe joint interpolated at the frame stamp between the two joint samples that
+    # bracket it; the tracker waits for the second, so the answer does not depend on which
+    # message arrived first.  It is exact unless the recorder lost a joint sample.
+    lost_js = run['report']['recorder']['topics']['/robot/joint_states']['lost_in_transport']
+    if lost_js == 0:
+        assert d[:, 0].max() <= 1e-9, d[:, 0].max()
+    else:
+        assert np.median(d[:, 0]) <= 1e-9
 
     # The replay itself is deterministic: a second fresh tracker gives the same tips.
     again = _replay(run, ros_context, executor, 'bag_feeder_2')

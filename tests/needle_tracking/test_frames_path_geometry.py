@@ -101,15 +101,20 @@ def test_geometry_follows_the_contract() -> None:
         ImageGeometry(pixel_size_m=0.0)
 
 
-def test_probe_history_closest_in_time() -> None:
+def test_probe_history_interpolates_between_the_bracketing_samples_only() -> None:
     h = ProbeHistory(maxlen=3)
-    assert h.closest(5) is None
+    assert h.at(5) is None and h.latest() is None
     for t, x in [(0, 0.0), (10, 1.0), (20, 2.0), (30, 3.0)]:
         h.add(t, x)
-    assert len(h) == 3  # oldest dropped
-    assert h.closest(-100) == 1.0
-    assert h.closest(14) == 1.0 and h.closest(16) == 2.0
-    assert h.closest(1000) == 3.0 and h.latest() == 3.0
+    assert len(h) == 3 and h.oldest_ns() == 10  # oldest dropped
+    assert h.at(5) is None  # older than every sample kept
+    assert h.at(10) == 1.0 and h.at(30) == 3.0
+    assert h.at(14) == pytest.approx(1.4) and h.at(25) == pytest.approx(2.5)
+    assert h.at(31) is None  # not bracketed yet: the caller waits
+    h.add(25, 9.0)  # out of order: ignored
+    assert h.at(28) == pytest.approx(2.8)
+    h.add(40, 5.0)
+    assert h.at(35) == pytest.approx(4.0) and h.latest() == 5.0
 
 
 def test_cutting_path_recovers_an_exact_cubic_and_drops_nan() -> None:

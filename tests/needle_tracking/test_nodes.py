@@ -92,6 +92,65 @@ def test_tracker_node_publishes_the_cores_tips_and_a_cutting_path(ros_context: o
     assert np.sqrt(np.mean((ys_tip - ys_path) ** 2)) < 2 * 6.3e-5
 
 
+def test_tracker_tip_waits_for_the_bracketing_joint_sample_whatever_arrives_first(
+        ros_context: object, executor: object) -> None:
+    # x is the probe depth interpolated at the frame stamp: a frame that arrives before the joint
+    # sample after it waits for that sample (so live and replayed tips agree exactly), and a
+    # frame no joint sample brackets within probe_wait_s is dropped, never given a guessed x.
+    seq = SyntheticSequence(SyntheticConfig(noise=0.5), seed=9)
+    frames = [seq.frame(k) for k in range(8)]
+    init = frames[0][1]
+    node = TrackerNode(context=ros_context, parameter_overrides=[
+        Parameter('roi_u', value=float(init[0])), Parameter('roi_v', value=float(init[1])),
+        Parameter('probe_wait_s', value=0.25)])
+    probe = Node('probe_test_wait', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    tips: list[PointStamped] = []
+    img_pub = probe.create_publisher(Image, 'us/image', SENSOR_QOS)
+    js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    tip_sub = probe.create_subscription(PointStamped, 'tracking/tip', tips.append, SENSOR_QOS)
+    assert wait_for_subscribers(executor, img_pub) and wait_for_subscribers(executor, js_pub)
+    assert wait_for_publishers(executor, tip_sub)
+
+    def joints(sec: int, nanosec: int, depth: float) -> None:
+        n = len(node._probe)
+        js_pub.publish(JointState(header=Header(stamp=Time(sec=sec, nanosec=nanosec)),
+                                  name=['probe'], position=[depth]))
+        assert spin_until(executor, lambda: len(node._probe) == n + 1)
+
+    def frame(k: int, sec: int, nanosec: int) -> None:
+        n = node.frames
+        img_pub.publish(_img_msg(frames[k][0], sec, nanosec))
+        assert spin_until(executor, lambda: node.frames == n + 1)
+        assert node.last_result is not None and node.last_result.ok
+
+    # A frame before any joint sample waits; the first sample comes after it, so its depth is
+    # unknown (older than every sample): dropped, named.
+    frame(0, 10, 0)
+    assert node.rejected == 0 and not tips
+    joints(10, 100_000_000, 0.020)
+    assert spin_until(executor, lambda: node.rejected == 1)
+    frame(1, 10, 200_000_000)  # waits: no sample at or after 10.2 s yet
+    frame(2, 10, 300_000_000)
+    assert not tips and node.rejected == 1
+    # The sample after frames 1 and 2 arrives: both go out, in order, interpolated.
+    joints(10, 400_000_000, 0.023)
+    assert spin_until(executor, lambda: len(tips) == 2)
+    assert [t.header.stamp.nanosec for t in tips] == [200_000_000, 300_000_000]
+    assert tips[0].point.x == pytest.approx(0.021) and tips[1].point.x == pytest.approx(0.022)
+    # Joint sample first, frame after: the same interpolation, published at once.
+    joints(10, 500_000_000, 0.024)
+    frame(3, 10, 450_000_000)
+    assert spin_until(executor, lambda: len(tips) == 3)
+    assert tips[2].point.x == pytest.approx(0.0235)
+    # The joint stream stops: frames go on, the waiting ones are dropped, no tip is guessed.
+    for k, ns in ((4, 600_000_000), (5, 700_000_000), (6, 800_000_000), (7, 900_000_000)):
+        frame(k, 10, ns)
+    assert spin_until(executor, lambda: node.rejected == 2)  # 10.6 s is 0.3 s old at 10.9 s
+    assert len(tips) == 3
+
+
 def test_tracker_node_rejects_bad_input_and_keeps_running(ros_context: object,
                                                           executor: object) -> None:
     seq = SyntheticSequence(SyntheticConfig(noise=0.5), seed=8)

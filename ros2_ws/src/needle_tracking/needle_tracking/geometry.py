@@ -48,7 +48,13 @@ class ImageGeometry:
 
 
 class ProbeHistory:
-    """Short history of (stamp_ns, probe position m); look up the sample closest in time."""
+    """
+    Short history of (stamp_ns, probe position m).
+
+    ``at`` interpolates between the two samples that bracket a stamp and answers None until a
+    sample at or after it has arrived: the answer then depends only on the samples, never on
+    when they arrived relative to the frame (a live tracker and a bag replay agree exactly).
+    """
 
     def __init__(self, maxlen: int = 500) -> None:
         if maxlen < 1:
@@ -69,14 +75,21 @@ class ProbeHistory:
     def latest(self) -> Optional[float]:
         return self._x[-1] if self._x else None
 
-    def closest(self, stamp_ns: int) -> Optional[float]:
-        """Probe position of the sample closest in time to ``stamp_ns`` (None if empty)."""
-        if not self._t:
+    def oldest_ns(self) -> Optional[int]:
+        return self._t[0] if self._t else None
+
+    def at(self, stamp_ns: int) -> Optional[float]:
+        """
+        Probe position at ``stamp_ns``, linear between the bracketing samples.
+
+        None when no sample at or after ``stamp_ns`` has arrived yet, or the stamp is older than
+        the oldest sample kept (the caller decides whether to wait or to drop).
+        """
+        if not self._t or stamp_ns > self._t[-1] or stamp_ns < self._t[0]:
             return None
-        t = list(self._t)
-        i = bisect_left(t, stamp_ns)
-        if i <= 0:
-            return self._x[0]
-        if i >= len(t):
-            return self._x[-1]
-        return self._x[i] if t[i] - stamp_ns < stamp_ns - t[i - 1] else self._x[i - 1]
+        i = bisect_left(self._t, stamp_ns)
+        t1, x1 = self._t[i], self._x[i]
+        if t1 == stamp_ns or i == 0:
+            return x1
+        t0, x0 = self._t[i - 1], self._x[i - 1]
+        return x0 + (x1 - x0) * (stamp_ns - t0) / (t1 - t0)

@@ -2,13 +2,17 @@
 Node ``tracker``: Algorithm 5.1 on ``us/image``, tip and cutting path in ``tissue``.
 
 Subscribes ``us/image`` (mono8; other common encodings are converted) and
-``robot/joint_states`` (the ``probe`` joint gives the image plane's depth, the sample closest in
-time to the frame stamp).  Publishes ``tracking/tip`` (PointStamped, nothing while the track is
-lost) and, from a timer, ``tracking/cutting_path`` (PoseArray, the cubic fit sampled every
+``robot/joint_states`` (the ``probe`` joint gives the image plane's depth at the frame stamp,
+interpolated between the two joint samples that bracket it: a tracked frame's tip waits, at most
+``probe_wait_s`` of frame time, for the first joint sample at or after its stamp, so the tip is
+the same whichever of the two messages arrived first, live or replayed from a bag; no tip is
+published with a guessed depth).  Publishes ``tracking/tip`` (PointStamped, nothing while the
+track is lost) and, from a timer, ``tracking/cutting_path`` (PoseArray, the cubic fit sampled every
 ``path_step_m`` from depth 0 to the current depth).  The tracker runs in the image callback: it
 takes about a millisecond per frame (scripts/bench_tracker.py), well below the frame period.
 """
 
+from collections import deque
 from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
@@ -83,6 +87,9 @@ class TrackerNode(Node):
         )
         path_rate = p('path_rate_hz', 5.0, 'cutting path publishing rate', 0.1, 100.0, 'Hz')
         self._frame_id = p('frame_id', 'tissue', 'frame of the outputs')
+        self._probe_wait_ns = int(1e9 * p(
+            'probe_wait_s', 0.5, 'longest a tracked frame waits for a joint sample at or after '
+            'its stamp (frame time); older frames are dropped with a warning', 0.0, 10.0, 's'))
         init = (roi_u, roi_v) if roi_u >= 0.0 and roi_v >= 0.0 else None
 
         self._tracker = NeedleTracker(self._config, init_uv=init)
@@ -95,6 +102,9 @@ class TrackerNode(Node):
         self._clock_monitor = ClockMonitor(self)
         self._path_dirty = False
         self._last_stamp = None
+        # tracked frames waiting for the joint sample that brackets their stamp, oldest first:
+        # (stamp ns, header stamp, u, v)
+        self._pending: deque[tuple[int, Any, float, float]] = deque()
         self.frames = 0
         self.tips = 0
         self.lost_events = 0
@@ -128,6 +138,7 @@ class TrackerNode(Node):
             return
         if self._joint_stamps.accept(msg.header.stamp):
             self._probe.add(stamp_to_ns(msg.header.stamp), x)
+            self._flush_pending()
 
     def _on_image(self, msg: Image) -> None:
         try:
@@ -154,16 +165,37 @@ class TrackerNode(Node):
             self.get_logger().info(f'track re-acquired at ({result.u:.1f}, {result.v:.1f}) px')
         if not result.ok:
             return
-        stamp_ns = stamp_to_ns(msg.header.stamp)
-        probe_x = self._probe.closest(stamp_ns)
-        x, y, z = self._geometry.to_tissue(result.u, result.v,
-                                           probe_x if probe_x is not None else 0.0)
-        header = Header(stamp=msg.header.stamp, frame_id=self._frame_id)
-        self._tip_pub.publish(tip_to_point(x, y, z, header))
-        self.tips += 1
-        if probe_x is not None and self._path.add(x, y):
-            self._path_dirty = True
-            self._last_stamp = msg.header.stamp
+        self._pending.append((stamp_to_ns(msg.header.stamp), msg.header.stamp, result.u,
+                              result.v))
+        self._flush_pending()
+
+    def _flush_pending(self) -> None:
+        """Publish, in frame order, every waiting tip whose stamp the joint samples bracket."""
+        newest = self._pending[-1][0] if self._pending else 0
+        while self._pending:
+            stamp_ns, stamp, u, v = self._pending[0]
+            probe_x = self._probe.at(stamp_ns)
+            if probe_x is None:
+                oldest = self._probe.oldest_ns()
+                if oldest is not None and stamp_ns < oldest:
+                    reason = 'is older than every robot/joint_states sample kept'
+                elif newest - stamp_ns > self._probe_wait_ns:
+                    reason = (f'had no robot/joint_states sample at or after it within '
+                              f'{self._probe_wait_ns / 1e9:g} s of frame time')
+                else:
+                    return  # wait for the next joint sample
+                self._pending.popleft()
+                self._rejector.reject('us/image', f'tracked frame at {stamp_ns / 1e9:.3f} s '
+                                      f'{reason}: its depth is unknown, no tip published')
+                continue
+            self._pending.popleft()
+            x, y, z = self._geometry.to_tissue(u, v, probe_x)
+            header = Header(stamp=stamp, frame_id=self._frame_id)
+            self._tip_pub.publish(tip_to_point(x, y, z, header))
+            self.tips += 1
+            if self._path.add(x, y):
+                self._path_dirty = True
+                self._last_stamp = stamp
 
     def _publish_path(self) -> None:
         if not self._path_dirty or self._last_stamp is None:
