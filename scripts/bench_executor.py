@@ -5,8 +5,9 @@ Executor benchmark: CPU use and delivered messages of a node with the nmpc node'
 A feeder process publishes ``robot/joint_states`` at 100 Hz and ``tracking/tip`` every third
 tick (33 Hz), as the graph does.  This process subscribes to both (the callbacks only count),
 spun in turn by rclpy's ``MultiThreadedExecutor(2)`` with a reentrant callback group (the first
-nmpc design) and by a ``SingleThreadedExecutor`` (the current one), and prints for each the
-messages taken per second and the CPU time of this process over the window.
+nmpc design), by rclpy's ``SingleThreadedExecutor`` and by ``needle_common.executor.
+LeanExecutor`` (what every node process runs), and prints for each the messages taken per
+second, the CPU time of this process over the window and the CPU per message.
 
 Usage: python scripts/bench_executor.py [--seconds 10]
 (uses ROS_DOMAIN_ID from the environment, default 77; discovery limited to localhost)
@@ -62,6 +63,7 @@ def measure(kind: str, seconds: float) -> tuple[float, float]:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState
 
+    from needle_common.executor import LeanExecutor
     from needle_common.qos import SENSOR_QOS, STATE_QOS
 
     ctx = Context()
@@ -75,8 +77,12 @@ def measure(kind: str, seconds: float) -> tuple[float, float]:
     node.create_subscription(JointState, 'robot/joint_states', cb, STATE_QOS,
                              callback_group=group)
     node.create_subscription(PointStamped, 'tracking/tip', cb, SENSOR_QOS, callback_group=group)
-    ex = MultiThreadedExecutor(num_threads=2, context=ctx) if kind == 'multi' \
-        else SingleThreadedExecutor(context=ctx)
+    if kind == 'multi':
+        ex = MultiThreadedExecutor(num_threads=2, context=ctx)
+    elif kind == 'lean':
+        ex = LeanExecutor(context=ctx)
+    else:
+        ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     spinner = threading.Thread(target=ex.spin, daemon=True)
     spinner.start()
@@ -110,10 +116,16 @@ def main() -> int:
     try:
         print(f'inputs: joint states 100/s + tips 33/s (about 133 messages/s), '
               f'{args.seconds:g} s per executor')
+        per = {}
         for kind, label in (('multi', 'MultiThreadedExecutor(2), reentrant group'),
-                            ('single', 'SingleThreadedExecutor')):
+                            ('single', 'SingleThreadedExecutor'),
+                            ('lean', 'needle_common LeanExecutor')):
             rate, cpu = measure(kind, args.seconds)
-            print(f'  {label:42s}: {rate:6.1f} messages/s taken, CPU {cpu:5.1f} % of a core')
+            per[kind] = 1e4 * cpu / max(rate, 1e-9)
+            print(f'  {label:42s}: {rate:6.1f} messages/s taken, CPU {cpu:5.1f} % of a core, '
+                  f'{per[kind]:6.0f} us per message')
+        print(f'  LeanExecutor: {per["single"] / max(per["lean"], 1e-9):.1f}x less CPU per '
+              'message than SingleThreadedExecutor')
     finally:
         feeder.terminate()
         feeder.wait(timeout=10)

@@ -157,3 +157,15 @@ def test_cli_junk_file_is_a_clean_error(tmp_path: Path) -> None:
 
 def test_cli_bad_roi(bags: dict) -> None:
     _assert_clean_error(_cli('track', str(bags['mcap']), '--roi', 'nan', '3'), '--roi')
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_bag_reader_gives_nothing_for_a_topic_the_bag_lacks(bags: dict, storage: str) -> None:
+    # rosbags reads every connection when given an empty list: a topic the bag lacks (e.g.
+    # us/image_raw, recorded only on request) must give no messages, not the whole bag
+    from needle_common.bag import BagReader
+
+    reader = BagReader(str(bags[storage]))
+    assert list(reader.messages(['/us/image_raw'])) == []
+    assert {m.topic for m in reader.messages(['/robot/stop'])} == {'/robot/stop'}
+    assert len(list(reader.messages(['/us/image']))) == N_FRAMES

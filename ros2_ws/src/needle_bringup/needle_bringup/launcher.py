@@ -91,6 +91,10 @@ class LaunchConfig:
     # states have matched (0: as many as this launcher sees in the graph when it starts it)
     hold_subscribers: int = 0
     end_when_driver_ends: bool = True  # stop the graph when robot/status says 'ended: ...'
+    # us/image_raw is recorded only when asked, or when no us_ingest node of this launcher
+    # normalises it into us/image (a mono8 simulator's raw frames are byte-identical to the
+    # normalised ones: recording both doubled the bag and the recorder's CPU)
+    record_raw_images: bool = False
 
     def __post_init__(self) -> None:
         if not (self.rate > 0 and math.isfinite(self.rate)):
@@ -188,7 +192,15 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
         recorder_ready_timeout_s=float(launcher.get('recorder_ready_timeout_s', 30.0)),
         hold_subscribers=int(args.hold_subscribers if getattr(args, 'hold_subscribers', None)
                              is not None else launcher.get('hold_subscribers', 0)),
-        end_when_driver_ends=bool(launcher.get('end_when_driver_ends', True)))
+        end_when_driver_ends=bool(launcher.get('end_when_driver_ends', True)),
+        record_raw_images=bool(launcher.get('record_raw_images', False)))
+
+
+def record_exclude(cfg: LaunchConfig) -> list[str]:
+    """The recorder's ``--exclude`` arguments for this launch (none, or us/image_raw)."""
+    if cfg.record_raw_images or 'us_ingest' not in cfg.nodes:
+        return []
+    return ['--exclude', r'^/us/image_raw$']
 
 
 def module_available(module: str) -> bool:
@@ -391,6 +403,27 @@ def make_progress_node(progress: Progress) -> Any:
 # ----------------------------------------------------------------------------------------------
 
 
+_EXECUTORS: dict[int, Any] = {}
+
+
+def spin_once(node: Any, timeout_sec: float) -> None:
+    """Spin the launcher's node once on its own LeanExecutor (needle_common.executor)."""
+    from needle_common.executor import LeanExecutor
+
+    executor = _EXECUTORS.get(id(node))
+    if executor is None:
+        executor = LeanExecutor(context=node.context)
+        executor.add_node(node)
+        _EXECUTORS[id(node)] = executor
+    executor.spin_once(timeout_sec=timeout_sec)
+
+
+def release_executor(node: Any) -> None:
+    executor = _EXECUTORS.pop(id(node), None)
+    if executor is not None:
+        executor.shutdown(timeout_sec=1.0)
+
+
 def make_run_dir(runs_dir: Path) -> Path:
     stamp = datetime.datetime.now().strftime('%Y%m%d-%H%M%S')
     run = runs_dir / stamp
@@ -428,8 +461,6 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
     tracker), so this says it is ready.  Returns the names still not up (empty: all up); a
     child that exited is not waited for (the run loop reports it).
     """
-    import rclpy
-
     pending = {c.name: c for c in children}
     deadline = time.monotonic() + timeout_s
     while pending and time.monotonic() < deadline and not cancelled():
@@ -443,7 +474,7 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
                 continue
             if any(t not in _STANDARD_TOPICS for t, _ in subs):
                 del pending[name]
-        rclpy.spin_once(node, timeout_sec=0.1)
+        spin_once(node, timeout_sec=0.1)
     return sorted(pending)
 
 
@@ -483,14 +514,12 @@ def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: f
     expected]}, 'missing': {topic: [matched, expected]}, 'waited_s': s}``; ``missing`` is
     ``{'(no ready file)': [0, 1]}`` if the recorder never wrote it.
     """
-    import rclpy
-
     t0 = time.monotonic()
     ok_since: Optional[float] = None
     state: Optional[dict[str, Any]] = None
     short: dict[str, tuple[int, int]] = {'(no ready file)': (0, 1)}
     while time.monotonic() - t0 < timeout_s and not cancelled() and recorder.poll() is None:
-        rclpy.spin_once(node, timeout_sec=0.05)
+        spin_once(node, timeout_sec=0.05)
         state = _read_json(ready_file) or state
         if state is None:
             continue
@@ -519,13 +548,11 @@ def settled_count(node: Any, topic: str, quiet_s: float, timeout_s: float) -> in
     A node's subscriptions appear in the graph one after another, so the count seen the moment
     the node is up can still be short by one.
     """
-    import rclpy
-
     n = node.count_subscribers(topic)
     since = time.monotonic()
     deadline = since + timeout_s
     while time.monotonic() - since < quiet_s and time.monotonic() < deadline:
-        rclpy.spin_once(node, timeout_sec=0.05)
+        spin_once(node, timeout_sec=0.05)
         m = node.count_subscribers(topic)
         if m != n:
             n, since = m, time.monotonic()
@@ -564,7 +591,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                                       str(run_dir / 'bag'), '--stats',
                                       str(run_dir / 'recorder.json'),
                                       '--name', f'recorder_{os.getpid()}', '--contract',
-                                      '--ready-file', str(ready_file)],
+                                      '--ready-file', str(ready_file), *record_exclude(cfg)],
                          run_dir / 'logs' / 'recorder.log')
         recorder.start(env)
         print(f'launch: started recorder (pid {recorder.proc.pid}) -> {run_dir / "bag"}',
@@ -650,7 +677,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     died: list[Child] = []
     try:
         while not end_reason:
-            rclpy.spin_once(node, timeout_sec=0.05)
+            spin_once(node, timeout_sec=0.05)
             now = time.monotonic()
             for c in children + ([recorder] if recorder else []):
                 if c.poll() is not None and not c.died_during_run:
@@ -680,6 +707,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                   f'{describe_exit(c.returncode)}\n{c.tail()}', file=sys.stderr, flush=True)
         print(f'launch: {end_reason}; stopping nodes', flush=True)
     finally:
+        release_executor(node)
         node.destroy_node()
         rclpy.try_shutdown()
         stop_children(list(reversed(children)), cfg.stop_timeout_s)

@@ -607,8 +607,9 @@ def drain(executor: Any, recorder: Recorder, idle_s: float = 0.5, max_s: float =
 def record_main(args: argparse.Namespace) -> int:
     """Run the recorder process until SIGINT/SIGTERM; finalise the bag; exit 0."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
+
+    from needle_common.executor import LeanExecutor
 
     bag = Path(args.bag)
     rclpy.init(args=args.ros_args, signal_handler_options=SignalHandlerOptions.NO)
@@ -620,7 +621,7 @@ def record_main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     node = rclpy.create_node(args.name)
-    executor = SingleThreadedExecutor()
+    executor = LeanExecutor()
     executor.add_node(node)
     ready_file = Path(args.ready_file) if getattr(args, 'ready_file', None) else None
 

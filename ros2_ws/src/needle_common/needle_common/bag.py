@@ -325,6 +325,8 @@ class BagReader:
 
             with AnyReader([self.path], default_typestore=jazzy_typestore()) as reader:
                 conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+                if not conns:
+                    return  # (rosbags reads every connection when given none)
                 for conn, t_ns, raw in reader.messages(connections=conns):
                     yield BagMessage(conn.topic, conn.msgtype, t_ns, bytes(raw))
             return

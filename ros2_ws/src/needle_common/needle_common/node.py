@@ -1,25 +1,40 @@
 """The Jazzy ``main()`` idiom shared by every node."""
 
+import time
 from typing import Callable, Optional
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from needle_common.executor import LeanExecutor
+
 
 def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> None:
-    """Jazzy ``main()`` idiom: init, spin, clean shutdown on Ctrl-C or external shutdown."""
+    """
+    Jazzy ``main()`` idiom: init, spin, clean shutdown on Ctrl-C or external shutdown.
+
+    The node is spun by ``needle_common.executor.LeanExecutor`` (half the CPU per message of
+    rclpy's single-threaded executor, ``scripts/bench_executor.py``).
+    """
     rclpy.init(args=args)
     node = None
     try:
         node = factory()
-        rclpy.spin(node)
+        executor = LeanExecutor()
+        executor.add_node(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
         # A SIGINT/SIGTERM shuts the context down asynchronously: a callback running at that
         # moment fails to publish (RCLError 'context is invalid') or a message take is
         # interrupted (RuntimeError).  That is a requested stop, not a failure.
+        # The signal handler shuts the context down just after waking the executor: give it
+        # a moment before calling the exception a failure.
+        deadline = time.monotonic() + 0.5
+        while rclpy.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)
         if rclpy.ok():
             raise
     finally:

@@ -173,7 +173,9 @@ class NmpcNode(Node):
         self._stop.set()
         self._wake.set()
         if self._worker.is_alive() and self._worker is not threading.current_thread():
-            self._worker.join(timeout=30.0)
+            # a solve in progress is not interrupted: wait at most 1.5 s (a stop must take
+            # under 2 s); the daemon thread then finds the context closed and returns
+            self._worker.join(timeout=1.5)
         super().destroy_node()
 
     def _solve(self) -> None:

@@ -37,12 +37,16 @@ class PlantNode(Node):
                       read_only=True)
         ne = declare(self, 'n_elements', 60, 'beam elements (>= 40)', lo=40, hi=400,
                      read_only=True)
-        rate = declare(self, 'update_rate_hz', 100.0, 'integration timer rate', lo=1.0,
-                       hi=1000.0, units='Hz', read_only=True)
+        rate = declare(self, 'update_rate_hz', 30.0,
+                       'integration timer rate (each tick integrates every queued joint sample '
+                       'and publishes sim/tip_truth)', lo=1.0, hi=1000.0, units='Hz',
+                       read_only=True)
         shape_rate = declare(self, 'shape_rate_hz', 30.0, 'sim/needle_shape publication rate',
                              lo=0.1, hi=1000.0, units='Hz', read_only=True)
         self._plant = Plant(PlantConfig(deviation=dev, n_elements=ne), seed=seed)
-        self._shape_period_ns = int(1e9 / shape_rate)
+        # a shape is due one shape period after the last, less half an update period (timer
+        # jitter at equal rates would otherwise skip every other one)
+        self._shape_period_ns = int(1e9 / shape_rate - 0.5e9 / rate)
         self._rejector = InputRejector(self)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self._rejector,
                                         max_future_s=MAX_FUTURE_NS * 1e-9)

@@ -9,6 +9,7 @@ launcher:
   max_depth_m: 0.12     # the run ends when joint `insertion` reaches this depth
   duration_s: 90.0      # run time limit in scenario seconds (0: none); 60 s of insertion
   record: true          # record every topic to runs/<timestamp>/bag
+  record_raw_images: false  # us/image_raw too (identical to us/image for the mono8 simulator)
   stop_timeout_s: 10.0  # per stage of SIGINT -> SIGTERM -> SIGKILL at the end
   # modules: {my_tracker: my_pkg.my_tracker_node}  # then list my_tracker in nodes
 
@@ -47,7 +48,7 @@ plant:
     seed: 7                      # per-run deviations of Ks, Cs, Q, P and the inhomogeneity
     deviation: 0.25              # +-25 % model mismatch against Table 1
     n_elements: 60
-    update_rate_hz: 100.0
+    update_rate_hz: 30.0         # integrates every joint sample; sim/tip_truth rate
     shape_rate_hz: 30.0
 
 us_sim:

@@ -12,6 +12,7 @@ launcher:
   duration_s: 200.0     # run time limit in scenario seconds (0: none); 70 s of insertion plus
                         # the auto-resumed tracking-loss halts of a loaded 2-core machine
   record: true          # record every topic to runs/<timestamp>/bag
+  record_raw_images: false  # us/image_raw too (identical to us/image for the mono8 simulator)
   stop_timeout_s: 10.0  # per stage of SIGINT -> SIGTERM -> SIGKILL at the end
   # modules: {my_node: my_pkg.my_node}   # extra or replacement node modules
 
@@ -50,7 +51,7 @@ plant:
     seed: 1                      # per-run deviations of Ks, Cs, Q, P and the inhomogeneity
     deviation: 0.25              # +-25 % model mismatch against Table 1
     n_elements: 60
-    update_rate_hz: 100.0
+    update_rate_hz: 30.0         # integrates every joint sample; sim/tip_truth rate
     shape_rate_hz: 30.0
 
 us_sim:

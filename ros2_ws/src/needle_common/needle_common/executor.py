@@ -1,0 +1,287 @@
+"""
+A lean single-threaded executor for the node processes.
+
+rclpy's ``SingleThreadedExecutor`` rebuilds its wait set in Python on every wake-up (a context
+manager, a filter and a list per entity; the parameter services and the QoS event handlers of
+every publisher and subscription are entities too) and wraps each callback in a ``Task`` whose
+end triggers its guard condition, which wakes the wait set once more for nothing.  Measured on a
+subscriber of 100 Hz joint states: about 1 ms of CPU per message (``scripts/bench_executor.py``).
+
+``LeanExecutor`` keeps the entity lists and the handles between wake-ups (rebuilt only when a
+node gains or loses an entity, or a node is added or removed), refills the same ``WaitSet`` with
+one call per entity, and runs the ready callbacks directly, in the order timers, subscriptions
+(each drained of at most ``max_take`` queued messages), services, clients, waitables, guard
+conditions.  Callbacks run one at a time, so every callback group behaves as mutually exclusive;
+coroutine callbacks are run as tasks.  It is used by ``needle_common.node.run_node`` (every node
+process); in-process tests keep using rclpy's executors, which run the same callbacks.
+"""
+
+from __future__ import annotations
+
+from contextlib import ExitStack
+import inspect
+import threading
+from typing import Any, Optional
+
+from rclpy.context import Context
+from rclpy.exceptions import InvalidHandle
+from rclpy.executors import Executor, ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.subscription import Subscription
+from rclpy.task import Task
+
+
+class LeanExecutor(Executor):
+    """Single-threaded executor with a persistent wait set (see the module docstring)."""
+
+    def __init__(self, *, context: Optional[Context] = None, max_take: int = 10) -> None:
+        super().__init__(context=context)
+        self._max_take = max(1, int(max_take))
+        self._signature: Optional[tuple[Any, ...]] = None
+        self._stack: Optional[ExitStack] = None
+        self._wait_set: Any = None
+        self._subs: list[Any] = []
+        self._timers: list[Any] = []
+        self._services: list[Any] = []
+        self._clients: list[Any] = []
+        self._guards: list[Any] = []
+        self._waitables: list[Any] = []
+        self.wakeups = 0
+        self.rebuilds = 0
+        # held while spinning: shutdown() from another thread waits for the wait to end before
+        # it releases the handles the wait set uses
+        self._spin_lock = threading.Lock()
+
+    # -- the entity lists ---------------------------------------------------------------------
+    def _current_signature(self) -> tuple[Any, ...]:
+        sig: list[Any] = []
+        for node in self.get_nodes():
+            sig.append((id(node), len(node._subscriptions), len(node._timers),
+                        len(node._services), len(node._clients), len(node._guards),
+                        len(node._Node__waitables)))
+        return tuple(sorted(sig))
+
+    def _release(self) -> None:
+        if self._stack is not None:
+            self._stack.close()
+        self._stack = None
+        self._wait_set = None
+
+    def _rebuild(self) -> None:
+        self._release()
+        self.rebuilds += 1
+        nodes = self.get_nodes()
+        stack = ExitStack()
+        subs, timers, services, clients, guards, waitables = [], [], [], [], [], []
+
+        def enter(entity: Any, handle: Any, into: list[Any]) -> None:
+            try:
+                stack.enter_context(handle)
+            except InvalidHandle:
+                return
+            into.append(entity)
+
+        for node in nodes:
+            for s in node.subscriptions:
+                enter(s, s.handle, subs)
+            for t in node.timers:
+                enter(t, t.handle, timers)
+            for s in node.services:
+                enter(s, s.handle, services)
+            for c in node.clients:
+                enter(c, c.handle, clients)
+            for g in node.guards:
+                enter(g, g.handle, guards)
+            for w in node.waitables:
+                enter(w, w, waitables)
+        own = []
+        for g in (self._guard, self._sigint_gc):
+            if g is not None:
+                enter(g, g.handle, own)
+        stack.enter_context(self._context.handle)
+        n_events = 0
+        n_subs, n_guards, n_timers = len(subs), len(guards) + len(own), len(timers)
+        n_clients, n_services = len(clients), len(services)
+        for w in waitables:
+            n = w.get_num_entities()
+            n_subs += n.num_subscriptions
+            n_guards += n.num_guard_conditions
+            n_timers += n.num_timers
+            n_clients += n.num_clients
+            n_services += n.num_services
+            n_events += n.num_events
+        self._wait_set = _rclpy.WaitSet(n_subs, n_guards, n_timers, n_clients, n_services,
+                                        n_events, self._context.handle)
+        self._stack = stack
+        self._subs, self._timers, self._services = subs, timers, services
+        self._clients, self._guards, self._waitables = clients, guards + own, waitables
+        self._signature = self._current_signature()
+
+    # -- spinning -----------------------------------------------------------------------------
+    def spin_once(self, timeout_sec: Optional[float] = None) -> None:
+        """
+        Wait (at most ``timeout_sec``; None: forever) and run every ready callback.
+
+        Returns at once after ``shutdown``; raises ``ExternalShutdownException`` when the
+        context is shut down (a signal), as rclpy's executors do.
+        """
+        with self._spin_lock:
+            if self._is_shutdown:
+                self._release()
+                return
+            self._spin_once(timeout_sec)
+
+    def _spin_once(self, timeout_sec: Optional[float]) -> None:
+        if not self._context.ok():
+            raise ExternalShutdownException()
+        self._run_tasks()
+        if self._wait_set is None or self._current_signature() != self._signature:
+            self._rebuild()
+        ws = self._wait_set
+        ws.clear_entities()
+        for s in self._subs:
+            ws.add_subscription(s.handle)
+        for t in self._timers:
+            ws.add_timer(t.handle)
+        for s in self._services:
+            ws.add_service(s.handle)
+        for c in self._clients:
+            ws.add_client(c.handle)
+        for g in self._guards:
+            ws.add_guard_condition(g.handle)
+        for w in self._waitables:
+            w.add_to_wait_set(ws)
+        if timeout_sec is None or timeout_sec < 0:
+            timeout_ns = -1
+        else:
+            timeout_ns = int(float(timeout_sec) * 1e9)
+        ws.wait(timeout_ns)
+        self.wakeups += 1
+        if self._is_shutdown:
+            self._release()
+            return
+        if not self._context.ok():
+            raise ExternalShutdownException()
+        guards_ready = set(ws.get_ready_entities('guard_condition'))
+        timers_ready = set(ws.get_ready_entities('timer'))
+        subs_ready = set(ws.get_ready_entities('subscription'))
+        services_ready = set(ws.get_ready_entities('service'))
+        clients_ready = set(ws.get_ready_entities('client'))
+        ready_waitables = [w for w in self._waitables if w.is_ready(ws)]
+        if self._sigint_gc is not None and self._sigint_gc.handle.pointer in guards_ready:
+            # SIGINT/SIGTERM: rclpy triggers this before it shuts the context down; a take
+            # now can fail on the closing context, so nothing more is run
+            raise ExternalShutdownException()
+        if self._guard is not None and self._guard.handle.pointer in guards_ready:
+            self._signature = None  # add/remove node, new task, shutdown: rebuild next time
+        for t in self._timers:
+            if t.handle.pointer in timers_ready:
+                try:
+                    with t.handle:
+                        if not t.handle.is_timer_ready():
+                            continue
+                        t.handle.call_timer()
+                except InvalidHandle:
+                    continue
+                self._call(t.callback)
+        for s in self._subs:
+            if s.handle.pointer in subs_ready:
+                self._take_messages(s)
+        for s in self._services:
+            if s.handle.pointer in services_ready:
+                try:
+                    with s.handle:
+                        request, header = s.handle.service_take_request(s.srv_type.Request)
+                except InvalidHandle:
+                    continue
+                if header is None:
+                    continue
+                response = self._call(s.callback, request, s.srv_type.Response())
+                s.send_response(response, header)
+        for c in self._clients:
+            if c.handle.pointer in clients_ready:
+                try:
+                    with c.handle:
+                        header, response = c.handle.take_response(c.srv_type.Response)
+                except InvalidHandle:
+                    continue
+                if header is None:
+                    continue
+                try:
+                    future = c.get_pending_request(header.request_id.sequence_number)
+                except KeyError:
+                    continue
+                future._set_executor(self)
+                future.set_result(response)
+        for w in ready_waitables:
+            data = w.take_data()
+            for future in getattr(w, '_futures', ()):
+                future._set_executor(self)
+            self._call(w.execute, data)
+        for g in self._guards:
+            if (g is not self._guard and g is not self._sigint_gc
+                    and g.handle.pointer in guards_ready and g.callback is not None):
+                self._call(g.callback)
+        self._run_tasks()
+
+    def _take_messages(self, s: Subscription) -> None:
+        message_only = s._callback_type is Subscription.CallbackType.MessageOnly
+        for _ in range(self._max_take):
+            try:
+                with s.handle:
+                    msg_info = s.handle.take_message(s.msg_type, s.raw)
+            except InvalidHandle:
+                return
+            if msg_info is None:
+                return
+            if message_only:
+                self._call(s.callback, msg_info[0])
+            else:
+                self._call(s.callback, *msg_info)
+
+    def _call(self, callback: Any, *args: Any) -> Any:
+        result = callback(*args)
+        if inspect.iscoroutine(result):
+            task = Task(result, executor=self)  # run it to its first await now
+            task()
+            if not task.done():
+                with self._tasks_lock:
+                    self._tasks.append((task, None, None))
+                return None
+            return task.result()
+        return result
+
+    def _run_tasks(self) -> None:
+        if not self._tasks:
+            return
+        with self._tasks_lock:
+            tasks = list(self._tasks)
+        for task, _, _ in tasks:
+            if not task.done() and not task.executing():
+                task()
+        with self._tasks_lock:
+            self._tasks = [t for t in self._tasks if not t[0].done()]
+
+    def spin_once_until_future_complete(self, future: Any,
+                                        timeout_sec: Optional[float] = None) -> None:
+        """As ``spin_once`` (the future wakes the executor when done)."""
+        future.add_done_callback(lambda _f: self.wake())
+        self.spin_once(getattr(timeout_sec, 'timeout', timeout_sec))
+
+    def shutdown(self, timeout_sec: Optional[float] = None) -> bool:
+        """Stop: wake a spinning thread, release the handles it held, then rclpy's shutdown."""
+        with self._shutdown_lock:
+            if not self._is_shutdown and self._guard is not None:
+                self._is_shutdown = True
+                self._guard.trigger()
+        self._is_shutdown = True
+        wait = 5.0 if timeout_sec is None or timeout_sec < 0 else float(timeout_sec)
+        got = self._spin_lock.acquire(timeout=wait)
+        try:
+            if got:
+                self._release()
+                self._signature = None
+        finally:
+            if got:
+                self._spin_lock.release()
+        return super().shutdown(timeout_sec) and got
