@@ -113,7 +113,7 @@ def configured_rates(params: dict[str, Any], rate: float) -> dict[str, float]:
              '/model/prediction': p('predictor', 'rate_hz', 5.0),
              '/mpc/command': 1.0 / p('nmpc', 'period_s', 1.0)}
     if rate != 1.0:
-        rates['/clock'] = joints
+        rates['/clock'] = p('robot_driver', 'clock_publish_rate_hz', 50.0)
     return rates
 
 
@@ -274,6 +274,10 @@ def main() -> int:
         print(f'bench_graph: the launcher failed (exit {rc})', file=sys.stderr)
         return 1
     report = json.loads((run_dir / 'report.json').read_text())
+    driver_log = run_dir / 'logs' / 'robot_driver.log'
+    halts = [ln.split(']: ', 1)[-1].strip() for ln in
+             (driver_log.read_text().splitlines() if driver_log.exists() else [])
+             if 'insertion halted' in ln]
     params = yaml.safe_load((run_dir / 'params.yaml').read_text())
     # CPU over the run from the last node's start (the graph is up) to the end of the run
     starts = [s[0][0] for s in sampler.samples.values() if s]
@@ -292,6 +296,7 @@ def main() -> int:
               'end_reason': end_reason, 'wall_s': wall, 'cpu': cpu, 'cpu_total_pct': total,
               'core_costs_ms': {k: 1e3 * v for k, v in costs.items()},
               'floor_pct': 100.0 * floor, 'report_end': report.get('end_reason'),
+              'halts': halts,
               'recorder': {k: report.get('recorder', {}).get(k) for k in
                            ('messages', 'lost_in_transport', 'dropped_queue', 'unseen')},
               **figs}
@@ -323,6 +328,7 @@ def main() -> int:
         f'{k} {v:.3f} ms' for k, v in result['core_costs_ms'].items()))
     print(f'compute floor {result["floor_pct"]:.1f} % of a core; graph {total:.1f} %: '
           f'{total / max(result["floor_pct"], 1e-9):.1f}x the floor')
+    print(f'insertion halts: {len(halts)}' + (' (' + '; '.join(halts[:4]) + ')' if halts else ''))
     if figs['latency_note']:
         print(f'note: {figs["latency_note"]}')
     if args.json:

@@ -188,6 +188,12 @@ class RobotDriverNode(Node):
         self._rate_factor = p('clock_rate_factor', 0.0,
                               '> 0: publish /clock running this many times faster than wall '
                               'time; 0: follow the node clock', 0.0, 100.0, read_only=True)
+        clock_hz = p('clock_publish_rate_hz', 50.0, 'rate of /clock (sim time) when this node '
+                     'owns it: every node of the graph wakes for each /clock message, and the '
+                     'fastest sim-time timer of the graph is 30 Hz', 1.0, 1000.0, 'Hz',
+                     read_only=True)
+        self._clock_period_ns = int(1e9 / clock_hz - 0.5e9 / self._rate_hz)
+        self._last_clock_ns: Optional[int] = None
         watchdog = p('watchdog_enabled', True, 'watchdog on tracking/tip and mpc/command; '
                      'false: no input is required to move (bench use)')
         sim = RobotSim(cfg)
@@ -390,7 +396,10 @@ class RobotDriverNode(Node):
             dt = 0.0 if self._t_wall is None else (now - self._t_wall) * self._rate_factor
             self._t_wall = now
             self._sim_ns += int(dt * 1e9)
-            self._clock_pub.publish(ClockMsg(clock=ns_to_stamp(self._sim_ns)))
+            if (self._last_clock_ns is None
+                    or self._sim_ns - self._last_clock_ns >= self._clock_period_ns):
+                self._clock_pub.publish(ClockMsg(clock=ns_to_stamp(self._sim_ns)))
+                self._last_clock_ns = self._sim_ns
             return dt
         now_ns = self.get_clock().now().nanoseconds
         dt = 0.0 if self._t_node is None else max(now_ns - self._t_node, 0) * 1e-9
