@@ -2,7 +2,8 @@
 # The main job.  Creates/reuses .venv (through setup_env.sh), then:
 #  1. runs scenario II of the paper (4 mm obstacle at 70 mm, cubic desired path 3 mm from its
 #     centroid, target at 140 mm, 2 mm/s, U_max 3) as the whole ROS graph through the launcher,
-#     faster than real time (MAIN_RATE, default 2), recorded to runs/<timestamp>/bag;
+#     at real time (MAIN_RATE, default 1: the 2-core machine keeps up with the graph only at
+#     real time; faster runs lose tracking, issue 17), recorded to runs/<timestamp>/bag;
 #  2. prints the graph's latency figures (scripts/latency.py) and delivered rates;
 #  3. draws the run's figures (scripts/report.py, when present);
 #  4. runs the model validation (paper Sec. 7.1 set-up, with a plot);
@@ -14,7 +15,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=scripts/setup_env.sh
 source "$ROOT/scripts/setup_env.sh"
 cd "$ROOT"
-RATE="${MAIN_RATE:-2}"
+RATE="${MAIN_RATE:-1}"
 SCENARIO="${MAIN_SCENARIO:-obstacle}"
 export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$((102 + RANDOM % 100))}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"

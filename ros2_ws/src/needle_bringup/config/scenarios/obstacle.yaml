@@ -34,14 +34,14 @@ robot_driver:
     command_timeout_s: 3.0       # halt when mpc/command is older (sim s); nmpc heartbeat 1 s
     watchdog_enabled: true
     # Fail safe (the node's defaults): nothing moves before the tracker, the controller and
-    # the clock are there; a second or changed publisher on an input, a clock fault or a run of
-    # implausible tips holds until robot/stop false with trusted, fresh inputs, or ends the run
-    # after watchdog_hold_timeout_s (docs/faults.md).  These simulated runs stand in for the
-    # operator after a plain tracking-loss halt only: on this 2-core machine the accelerated
-    # graph still has tracking gaps longer than tracking_timeout_s (the plant node stalls
-    # 0.2-0.55 s under load, issue 17), so they resume once the inputs are fresh again.  Auto
-    # resume never applies after an identity change, a clock fault or a refused input.
-    watchdog_auto_resume: true
+    # the clock are there; a tracking loss, a silent controller, a second or changed publisher
+    # on an input, a clock fault or a run of implausible tips halts and holds until robot/stop
+    # false with trusted, fresh inputs, or ends the run after watchdog_hold_timeout_s
+    # (docs/faults.md).  The main job runs at real time, where the graph keeps tracking on a
+    # 2-core machine; faster runs that lose tracking end on the hold timeout unless
+    # watchdog_auto_resume: true is set (it never applies after an identity change, a clock
+    # fault or a refused input).
+    watchdog_auto_resume: false
     watchdog_hold_timeout_s: 10.0
     # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it owns /clock)
 
