@@ -230,6 +230,8 @@ class SourceGuard:
                 stream.trusted = ident
                 self._set(stream, TRUSTED, f'trusting {ident[0]}')
             elif ident[1] == stream.trusted[1]:
+                # the same writer; its node name may have been unknown when it matched
+                stream.trusted = ident
                 self._set(stream, TRUSTED, f'trusting {ident[0]}')
             elif stream.require_release:
                 self._set(stream, CHANGED, f'publisher changed from {stream.trusted[0]} to '
@@ -263,6 +265,10 @@ class SourceGuard:
         count = stream.sub.get_publisher_count() if stream.sub is not None else stream.matched
         if count != stream.matched:
             stream.matched = count
+            self.refresh(topic)
+        elif stream.trusted is not None and '_UNKNOWN_' in stream.trusted[0]:
+            # the writer matched before discovery gave its node name: ask the graph again
+            # (the same GID stays trusted; the log then names the node)
             self.refresh(topic)
         if stream.state != TRUSTED:
             return self._rejector.reject(topic, f'refused: {stream.reason}')
