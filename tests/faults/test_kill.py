@@ -258,7 +258,12 @@ def _check_halt(figs: dict[str, Any], reason: str) -> None:
     assert figs['zero_velocity_stamp_s'] <= bound, (figs['zero_velocity_stamp_s'], bound)
     assert figs['zero_velocity_s'] <= bound + DELIVERY_SLACK_S, (figs['zero_velocity_s'], bound)
     assert figs['halt_status_s'] <= bound + DELIVERY_SLACK_S, (figs['halt_status_s'], bound)
-    assert any(s.startswith('ended: held') and reason in s for _, s in figs['status'])
+    # it held, then ended the run; the victim's silence was detected by its own watchdog (under
+    # load a tracking gap at the kill can halt the driver first: seen with a core kept busy,
+    # 'ended: held 2 s after tracking lost' while the log shows 'controller silent' 0.7 s later)
+    assert any(s.startswith('ended: held') for _, s in figs['status'])
+    driver_log = (Path(figs['bag']).parent / 'logs' / 'robot_driver.log').read_text()
+    assert f'watchdog: {reason}' in driver_log, driver_log[-2000:]
     _report(Path(figs['bag']).parents[2], figs)
 
 
