@@ -403,25 +403,9 @@ def make_progress_node(progress: Progress) -> Any:
 # ----------------------------------------------------------------------------------------------
 
 
-_EXECUTORS: dict[int, Any] = {}
-
-
 def spin_once(node: Any, timeout_sec: float) -> None:
-    """Spin the launcher's node once on its own LeanExecutor (needle_common.executor)."""
-    from needle_common.executor import LeanExecutor
-
-    executor = _EXECUTORS.get(id(node))
-    if executor is None:
-        executor = LeanExecutor(context=node.context)
-        executor.add_node(node)
-        _EXECUTORS[id(node)] = executor
-    executor.spin_once(timeout_sec=timeout_sec)
-
-
-def release_executor(node: Any) -> None:
-    executor = _EXECUTORS.pop(id(node), None)
-    if executor is not None:
-        executor.shutdown(timeout_sec=1.0)
+    """Spin the launcher's node once on the executor ``run`` added it to (a LeanExecutor)."""
+    node.executor.spin_once(timeout_sec=timeout_sec)
 
 
 def make_run_dir(runs_dir: Path) -> Path:
@@ -563,6 +547,8 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
+    from needle_common.executor import LeanExecutor
+
     missing = [(n, cfg.modules[n]) for n in cfg.nodes if not module_available(cfg.modules[n])]
     if missing:
         for name, module in missing:
@@ -611,6 +597,8 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     rclpy.init(args=['launch'], signal_handler_options=SignalHandlerOptions.NO)
     progress = Progress(coeffs=cfg.desired_path_coeffs)
     node = make_progress_node(progress)
+    executor = LeanExecutor()
+    executor.add_node(node)  # held here: node.executor is a weak reference
 
     def start(name: str, extra: Sequence[str] = ()) -> Child:
         cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
@@ -707,7 +695,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                   f'{describe_exit(c.returncode)}\n{c.tail()}', file=sys.stderr, flush=True)
         print(f'launch: {end_reason}; stopping nodes', flush=True)
     finally:
-        release_executor(node)
+        executor.shutdown(timeout_sec=1.0)
         node.destroy_node()
         rclpy.try_shutdown()
         stop_children(list(reversed(children)), cfg.stop_timeout_s)

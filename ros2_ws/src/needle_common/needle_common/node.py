@@ -19,9 +19,9 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
     """
     rclpy.init(args=args)
     node = None
+    executor = LeanExecutor()
     try:
         node = factory()
-        executor = LeanExecutor()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -38,6 +38,9 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
         if rclpy.ok():
             raise
     finally:
+        # the executor holds the node's handles between wake-ups: release them first, so the
+        # node's entities are destroyed now rather than at interpreter exit
+        executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
