@@ -75,12 +75,8 @@ def ros_context(ros_domain_id: int) -> Iterator[object]:
         ctx.destroy()
 
 
-@pytest.fixture
-def executor(ros_context: object) -> Iterator[object]:
-    """Give a SingleThreadedExecutor on the private context; its nodes are destroyed after."""
-    from rclpy.executors import SingleThreadedExecutor
-
-    ex = SingleThreadedExecutor(context=ros_context)
+def _managed(ex: object) -> Iterator[object]:
+    """Yield ``ex``; afterwards shut it down and destroy the nodes it had."""
     try:
         yield ex
     finally:
@@ -88,6 +84,22 @@ def executor(ros_context: object) -> Iterator[object]:
         ex.shutdown(timeout_sec=2.0)
         for node in nodes:
             node.destroy_node()
+
+
+@pytest.fixture
+def executor(ros_context: object) -> Iterator[object]:
+    """Give a SingleThreadedExecutor on the private context; its nodes are destroyed after."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    yield from _managed(SingleThreadedExecutor(context=ros_context))
+
+
+@pytest.fixture
+def lean_executor(ros_context: object) -> Iterator[object]:
+    """Give the node processes' LeanExecutor on the private context, managed as ``executor``."""
+    from needle_common.executor import LeanExecutor
+
+    yield from _managed(LeanExecutor(context=ros_context))
 
 
 def spin_until(executor: object, condition: Callable[[], bool], timeout: float = 10.0,

@@ -23,15 +23,8 @@ pytestmark = pytest.mark.node
 
 
 @pytest.fixture
-def lean(ros_context: object) -> Any:
-    ex = LeanExecutor(context=ros_context)
-    try:
-        yield ex
-    finally:
-        nodes = list(ex.get_nodes())
-        ex.shutdown(timeout_sec=2.0)
-        for node in nodes:
-            node.destroy_node()
+def lean(lean_executor: Any) -> Any:
+    return lean_executor
 
 
 def test_timers_subscriptions_with_info_and_queued_messages_in_order(ros_context: object,

@@ -34,27 +34,36 @@ def _img_msg(img: np.ndarray, sec: int, nanosec: int = 0, encoding: str = 'mono8
     return msg
 
 
+def _tracker_rig(ros_context: object, executor: object, probe_name: str,
+                 init: tuple[float, float], **params: float) -> tuple:
+    """A TrackerNode at ROI ``init`` and a probe node feeding it; waits for the matches."""
+    node = TrackerNode(context=ros_context, parameter_overrides=[
+        Parameter('roi_u', value=float(init[0])), Parameter('roi_v', value=float(init[1])),
+        *[Parameter(k, value=v) for k, v in params.items()]])
+    probe = Node(probe_name, context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    tips: list[PointStamped] = []
+    img_pub = probe.create_publisher(Image, 'us/image', SENSOR_QOS)
+    js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    tip_sub = probe.create_subscription(PointStamped, 'tracking/tip', tips.append, SENSOR_QOS)
+    assert wait_for_subscribers(executor, img_pub) and wait_for_subscribers(executor, js_pub)
+    assert wait_for_publishers(executor, tip_sub)
+    return node, probe, img_pub, js_pub, tips
+
+
 def test_tracker_node_publishes_the_cores_tips_and_a_cutting_path(ros_context: object,
                                                                     executor: object) -> None:
     n_frames = 12
     seq = SyntheticSequence(SyntheticConfig(noise=0.6), seed=7)
     frames = [seq.frame(k)[0] for k in range(n_frames)]
     init = seq.frame(0)[1]
-    node = TrackerNode(context=ros_context, parameter_overrides=[
-        Parameter('roi_u', value=float(init[0])), Parameter('roi_v', value=float(init[1])),
-        Parameter('path_rate_hz', value=50.0)])
-    probe = Node('probe_test', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    tips: list[PointStamped] = []
+    node, probe, img_pub, js_pub, tips = _tracker_rig(ros_context, executor, 'probe_test', init,
+                                                      path_rate_hz=50.0)
     paths: list[PoseArray] = []
-    img_pub = probe.create_publisher(Image, 'us/image', SENSOR_QOS)
-    js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
-    tip_sub = probe.create_subscription(PointStamped, 'tracking/tip', tips.append, SENSOR_QOS)
     path_sub = probe.create_subscription(PoseArray, 'tracking/cutting_path', paths.append,
                                          STATE_QOS)
-    assert wait_for_subscribers(executor, img_pub) and wait_for_subscribers(executor, js_pub)
-    assert wait_for_publishers(executor, tip_sub) and wait_for_publishers(executor, path_sub)
+    assert wait_for_publishers(executor, path_sub)
 
     core = NeedleTracker(TrackerConfig(), init_uv=(float(init[0]), float(init[1])))
     geo = ImageGeometry()
@@ -100,18 +109,8 @@ def test_tracker_tip_waits_for_the_bracketing_joint_sample_whatever_arrives_firs
     seq = SyntheticSequence(SyntheticConfig(noise=0.5), seed=9)
     frames = [seq.frame(k) for k in range(8)]
     init = frames[0][1]
-    node = TrackerNode(context=ros_context, parameter_overrides=[
-        Parameter('roi_u', value=float(init[0])), Parameter('roi_v', value=float(init[1])),
-        Parameter('probe_wait_s', value=0.25)])
-    probe = Node('probe_test_wait', context=ros_context)
-    executor.add_node(node)
-    executor.add_node(probe)
-    tips: list[PointStamped] = []
-    img_pub = probe.create_publisher(Image, 'us/image', SENSOR_QOS)
-    js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
-    tip_sub = probe.create_subscription(PointStamped, 'tracking/tip', tips.append, SENSOR_QOS)
-    assert wait_for_subscribers(executor, img_pub) and wait_for_subscribers(executor, js_pub)
-    assert wait_for_publishers(executor, tip_sub)
+    node, _, img_pub, js_pub, tips = _tracker_rig(ros_context, executor, 'probe_test_wait', init,
+                                                  probe_wait_s=0.25)
 
     def joints(sec: int, nanosec: int, depth: float) -> None:
         n = len(node._probe)
