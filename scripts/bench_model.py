@@ -53,9 +53,7 @@ def main() -> int:
     counter = iter(range(10 ** 6))
 
     def cold() -> object:
-        model._transitions_cached.cache_clear()  # nothing cached: step maps assembled anew
-        model._abs_maps.clear()
-        model._abs_transfer.clear()
+        model.step_maps.clear()  # nothing cached: step maps assembled anew
         return model.predict(None, depth, speed, rot)
     t_cold, pred = timed(cold, args.repeat)
     t_warm, pred_w = timed(lambda: model.predict(None, depth, speed, rot), args.repeat)
@@ -69,9 +67,7 @@ def main() -> int:
     t_ref_batch = t_ref_b / n_ref_batch * args.batch
     fresh = MechanicsModel()
     def batch_cold() -> object:
-        fresh._transitions_cached.cache_clear()
-        fresh._abs_maps.clear()
-        fresh._abs_transfer.clear()
+        fresh.step_maps.clear()
         return fresh.predict_batch(None, depth, speed, schedules)
     t_batch_cold, (_, tips) = timed(batch_cold, 3)
     fresh.predict_batch(None, depth, speed, schedules)

@@ -31,7 +31,6 @@ the bevel-sign input is exactly linear (``transfer`` gives it as a matrix).
 """
 
 from dataclasses import dataclass, field
-from functools import lru_cache
 import math
 from typing import Callable, Optional, Sequence, Union
 
@@ -40,6 +39,7 @@ from scipy.integrate import cumulative_simpson, simpson
 
 from .modes import kernel_basis, kernel_shift, ModeSet
 from .params import NeedleParams
+from .step_maps import forward_responses, StepMapCache
 
 CuttingPath = Union[None, Callable[[np.ndarray], np.ndarray], tuple[Sequence[float],
                                                                      Sequence[float]]]
@@ -196,9 +196,9 @@ class MechanicsModel:
         self.options = options if options is not None else ModelOptions()
         self.modes = ModeSet(self.options.n_modes, self.params.length_m)
         self._abs_nodes: Optional[np.ndarray] = None
-        self._abs_maps: dict[float, tuple[np.ndarray, np.ndarray]] = {}
-        self._abs_transfer: dict[float, np.ndarray] = {}
         self._precompute()
+        #: the step maps of all predictions (per speed), see needle_model.step_maps
+        self.step_maps = StepMapCache(self._assemble_maps, self.absolute_nodes, self._out_row())
 
     # ------------------------------------------------------------------ assembly
     def _precompute(self) -> None:
@@ -309,55 +309,10 @@ class MechanicsModel:
         Phi : (N, D, D) and Gam : (N, D): z[k+1] = Phi[k] z[k] + Gam[k] * sign[k].
 
         """
-        a = self.absolute_nodes
-        idx = np.searchsorted(a, depths)
-        idx_c = np.clip(idx, 0, a.size - 1)
-        on = np.abs(a[idx_c] - depths) <= 1e-12
-        step_on = on[:-1] & on[1:] & (idx_c[1:] == idx_c[:-1] + 1)
-        if np.all(step_on):
-            Phi_a, Gam_a = self._absolute_maps(float(speed_mps))
-            return Phi_a[idx_c[0]: idx_c[-1]], Gam_a[idx_c[0]: idx_c[-1]]
-        if not np.any(step_on):
-            return self._maps_for(depths, speed_mps)
-        Phi_a, Gam_a = self._absolute_maps(float(speed_mps))
-        parts_phi, parts_gam = [], []
-        k = 0
-        n_steps = depths.size - 1
-        while k < n_steps:
-            if step_on[k]:
-                j = k
-                while j < n_steps and step_on[j]:
-                    j += 1
-                parts_phi.append(Phi_a[idx_c[k]: idx_c[j]])
-                parts_gam.append(Gam_a[idx_c[k]: idx_c[j]])
-                k = j
-            else:
-                ph, ga = self._maps_for(depths[k: k + 2], speed_mps)
-                parts_phi.append(ph)
-                parts_gam.append(ga)
-                k += 1
-        return np.concatenate(parts_phi), np.concatenate(parts_gam)
+        return self.step_maps.transitions(depths, speed_mps)
 
-    def _absolute_maps(self, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
-        maps = self._abs_maps.get(speed_mps)
-        if maps is None:
-            nodes = self.absolute_nodes
-            key = (0.0, float(nodes[-1]), nodes.size, speed_mps)
-            maps = self._transitions_cached.__wrapped__(self, key, nodes.tobytes())
-            if len(self._abs_maps) >= 8:
-                self._abs_maps.pop(next(iter(self._abs_maps)))
-            self._abs_maps[speed_mps] = maps
-        return maps
-
-    def _maps_for(self, depths: np.ndarray, speed_mps: float) -> tuple[np.ndarray, np.ndarray]:
-        key = (float(depths[0]), float(depths[-1]), depths.size, float(speed_mps))
-        return self._transitions_cached(key, np.ascontiguousarray(depths).tobytes())
-
-    @lru_cache(maxsize=64)  # noqa: B019  (one cache per model instance via self in the key)
-    def _transitions_cached(self, key: tuple, depth_bytes: bytes
-                            ) -> tuple[np.ndarray, np.ndarray]:
-        speed = key[3]
-        depths = np.frombuffer(depth_bytes, dtype=float)
+    def _assemble_maps(self, depths: np.ndarray, speed: float) -> tuple[np.ndarray, np.ndarray]:
+        """Step maps of the steps between consecutive ``depths`` (uncached; see StepMapCache)."""
         p, n = self.params, self.options.n_modes
         N = depths.size - 1
         h = np.diff(depths)  # (N,) depth steps
@@ -410,8 +365,6 @@ class MechanicsModel:
         Phi[:, 2 * n + nz, :] += 0.5 * hc[:, :, None] * e0[None, nz, None] * cp_row[:, None, :]
         Gam[:, iJ] = 0.5 * hc * e0[None] * cp_g[:, None]
         Phi[:, iw0, iw0] = 1.0
-        Phi.setflags(write=False)
-        Gam.setflags(write=False)
         return Phi, Gam
 
     # ------------------------------------------------------------------ states
@@ -609,23 +562,8 @@ class MechanicsModel:
         out_row[6 * n + 1] = 1.0
         return out_row
 
-    @staticmethod
-    def _transfer_loop(Phi: np.ndarray, Gam: np.ndarray, z0: np.ndarray, out_row: np.ndarray
-                       ) -> tuple[np.ndarray, np.ndarray]:
-        """Free response and impulse responses by forward propagation: O(N^2 D^2)."""
-        N = Gam.shape[0]
-        Z = np.zeros((z0.size, N + 1))
-        Z[:, 0] = z0
-        free = np.empty(N + 1)
-        T = np.zeros((N + 1, N))
-        free[0] = out_row @ Z[:, 0]
-        for k in range(N):
-            Z[:, : k + 1] = Phi[k] @ Z[:, : k + 1]
-            Z[:, k + 1] = Gam[k]
-            row = out_row @ Z[:, : k + 2]
-            free[k + 1] = row[0]
-            T[k + 1, : k + 1] = row[1:]
-        return free, T
+    #: free response and impulse responses by forward propagation: O(N^2 D^2)
+    _transfer_loop = staticmethod(forward_responses)
 
     def _transfer_on_grid(self, depths: np.ndarray, Phi: np.ndarray, Gam: np.ndarray,
                           z0: np.ndarray, speed_mps: float, out_row: np.ndarray
@@ -648,15 +586,7 @@ class MechanicsModel:
         if i1 + last - 1 >= a.size or abs(a[i1] - depths[1]) > 1e-12 \
                 or abs(a[i1 + last - 2] - depths[last - 1]) > 1e-12:
             return None
-        Tabs = self._abs_transfer.get(speed_mps)
-        if Tabs is None:
-            Phi_a, Gam_a = self._absolute_maps(speed_mps)
-            z = np.zeros(self.dim)
-            Tabs = self._transfer_loop(Phi_a, Gam_a, z, out_row)[1]
-            Tabs.setflags(write=False)
-            if len(self._abs_transfer) >= 8:
-                self._abs_transfer.pop(next(iter(self._abs_transfer)))
-            self._abs_transfer[speed_mps] = Tabs
+        Tabs = self.step_maps.impulse_table(speed_mps)
         T = np.zeros((N + 1, N))
         # node i <-> absolute node i1 - 1 + i, step j <-> absolute step i1 - 1 + j (i, j >= 1)
         o = i1 - 1
