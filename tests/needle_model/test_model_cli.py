@@ -20,11 +20,28 @@ def test_predict_json() -> None:
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert len(out['depth_m']) == len(out['tip_deflection_m']) > 100
-    assert out['depth_m'][0] == 0.0 and out['depth_m'][-1] == pytest.approx(0.135)
+    # the default: a fresh insertion from the 5 mm pre-insertion, material-rate damping
+    assert out['damping'] == 'material' and out['start'] == 'preinserted'
+    assert out['depth_m'][0] == out['start_depth_m'] == 0.005
+    assert out['tip_deflection_m'][0] == 0.0 and out['depth_m'][-1] == pytest.approx(0.135)
     assert out['final_tip_deflection_m'] == out['tip_deflection_m'][-1]
     r0 = run('--depth', '0.135', '--speed', '0.005', '--rotations')
     assert r0.returncode == 0, r0.stderr
     assert json.loads(r0.stdout)['final_tip_deflection_m'] > out['final_tip_deflection_m'] > 0
+
+
+def test_physics_options() -> None:
+    base = ('--depth', '0.135', '--speed', '0.005', '--rotations', '0.04', '0.08')
+    default = json.loads(run(*base).stdout)['final_tip_deflection_m']
+    literal = run(*base, '--damping', 'needle_frame', '--start', 'ramp')
+    assert literal.returncode == 0, literal.stderr
+    out = json.loads(literal.stdout)
+    assert out['damping'] == 'needle_frame' and out['start'] == 'ramp'
+    assert out['depth_m'][0] == 0.0 and out['final_tip_deflection_m'] != default
+    deeper = json.loads(run(*base, '--preinsert', '0.01').stdout)
+    assert deeper['depth_m'][0] == pytest.approx(0.01)
+    bad = run(*base, '--damping', 'tissue')
+    assert bad.returncode == 2 and 'invalid choice' in bad.stderr
 
 
 def test_reinit_options_and_kinematic(tmp_path) -> None:
@@ -55,7 +72,9 @@ def test_errors_are_clear(args: tuple, message: str) -> None:
     assert message in r.stderr and 'Traceback' not in r.stderr
 
 
-def test_help_states_sign_convention() -> None:
+def test_help_states_sign_convention_and_physics_options() -> None:
     r = run('--help')
-    assert r.returncode == 0 and 'positive deflection is the direction the needle bends' in \
-        r.stdout.replace('\n', ' ').replace('  ', ' ')
+    text = ' '.join(r.stdout.split())
+    assert r.returncode == 0 and 'positive deflection is the direction the needle bends' in text
+    assert '--damping {material,needle_frame}' in text and 'material (default)' in text
+    assert '--start {preinserted,ramp,zero}' in text and 'preinserted (default)' in text

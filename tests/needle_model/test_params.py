@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from needle_model.mechanics import ModelOptions
+from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 
 
@@ -71,7 +71,15 @@ def test_yaml_loader(tmp_path) -> None:
     ({'n_modes': 0}, 'n_modes'), ({'n_modes': 2.5}, 'n_modes'), ({'step_m': float('nan')},
                                                                  'step_m'),
     ({'axial_load': 'sideways'}, 'axial_load'), ({'reinit': 'guess'}, 'reinit'),
+    ({'damping': 'viscous'}, 'damping'), ({'start': 'ramp'}, 'start'),
+    ({'preinsert_m': 0.0}, 'preinsert_m'), ({'preinsert_m': float('inf')}, 'preinsert_m'),
+    ({'bevel_ramp': 1}, 'bevel_ramp'),
 ])
 def test_model_options_validated(kw: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         ModelOptions(**kw)
+
+
+def test_preinsertion_must_fit_the_needle() -> None:
+    with pytest.raises(ValueError, match='preinsert_m'):
+        MechanicsModel(NeedleParams(), ModelOptions(preinsert_m=0.25))

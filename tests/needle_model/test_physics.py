@@ -3,14 +3,19 @@ Physics validation of the Galerkin needle model (issue: needle_model, "what it m
 
 (a) cantilever limits without tissue, (b) convergence in the number of modes, (c) agreement with
 an independent finite-element discretisation of the same PDE, (d) rotation reverses the bending
-and mirrored schedules mirror, (e) re-initialisation continuity.  Plus: the fast formulation
-equals the straightforward integration, batch and superposition equal single predictions.
+and mirrored schedules mirror, (e) re-initialisation continuity, (f) the tissue damping on the
+material rate (issue 11): no drag on a needle sliding along its channel, a quasi-static
+insertion nearly independent of the speed, and the pre-inserted start independent of the step.
+Plus: the fast formulation equals the straightforward integration, batch and superposition
+equal single predictions.  All under the default physics (material-rate damping, 5 mm
+pre-insertion) unless a test says otherwise.
 """
 
 import math
 
 import numpy as np
 import pytest
+from scipy.integrate import simpson
 
 from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel, ModelOptions
@@ -60,28 +65,36 @@ def test_convergence_in_number_of_modes() -> None:
     e4 = np.abs(finals[4] - finals[16]).max()
     e8 = np.abs(finals[8] - finals[16]).max()
     e12 = np.abs(finals[12] - finals[16]).max()
+    print(f'final-deflection error against 16 modes: 4 modes {e4 * 1e3:.3f}, 8 modes '
+          f'{e8 * 1e3:.3f}, 12 modes {e12 * 1e3:.3f} mm')
     assert e8 < e4 and e12 < e8  # Cauchy convergence
-    assert e12 < 0.15e-3 and e8 < 0.5e-3
-    # the paper's 4 modes: truncation error of the final deflection, measured ~1.9 mm
-    assert e4 < 2.5e-3
+    # measured 0.12 / 0.58 mm (12 / 8 modes); with the paper-literal damping 0.07 / 0.35 mm
+    assert e12 < 0.15e-3 and e8 < 0.75e-3
+    # the paper's 4 modes: truncation error of the final deflection, measured 3.3 mm (1.9 mm
+    # with the paper-literal damping, whose deflections are smaller)
+    assert e4 < 3.5e-3
 
 
 # (c) -------------------------------------------------------------------------------------
 @pytest.mark.slow
+@pytest.mark.parametrize('damping,tol4', [('material', 3.5e-3), ('needle_frame', 2.5e-3)])
 @pytest.mark.parametrize('rotations', VALIDATION)
-def test_agrees_with_independent_finite_elements(rotations: list) -> None:
+def test_agrees_with_independent_finite_elements(rotations: list, damping: str,
+                                                 tol4: float) -> None:
     """
-    Galerkin vs a Hermite finite-element beam (40 elements) of the same PDE.
+    Galerkin vs a Hermite finite-element beam (40 elements) of the same PDE, same physics.
 
     Tolerances: 16 modes within 0.15 mm of the FE solution over the whole trajectory (both
     converge to the PDE; the FE's own discretisation error at 40 elements and 0.5 mm steps
-    is ~0.02 mm, and 16 vs 12 modes differ by < 0.05 mm); the paper's 4-mode reduction within
-    2.5 mm (its truncation error, up to 1.9 mm on these schedules, is the price of 4 modes).
+    is ~0.02 mm, and 16 vs 12 modes differ by < 0.12 mm); the paper's 4-mode reduction within
+    3.5 mm (material rate; its truncation error on these schedules, measured up to 3.3 mm, is
+    the price of 4 modes) or 2.5 mm (paper-literal damping, measured up to 1.9 mm).
     """
-    d_fe, y_fe = fe_reference(None, DEPTH, SPEED, rotations, n_elements=40, step_m=5e-4)
-    for n, tol in ((16, 0.15e-3), (4, 2.5e-3)):
-        pred = MechanicsModel(options=ModelOptions(n_modes=n)).predict(None, DEPTH, SPEED,
-                                                                       rotations)
+    d_fe, y_fe = fe_reference(None, DEPTH, SPEED, rotations, n_elements=40, step_m=5e-4,
+                              damping=damping)
+    for n, tol in ((16, 0.15e-3), (4, tol4)):
+        pred = MechanicsModel(options=ModelOptions(n_modes=n, damping=damping)).predict(
+            None, DEPTH, SPEED, rotations)
         y = np.interp(d_fe, pred.depth_m, pred.tip_m)
         assert np.abs(y - y_fe).max() < tol, (n, np.abs(y - y_fe).max())
 
@@ -99,7 +112,10 @@ def test_rotation_reverses_bending_direction() -> None:
     at = lambda d: rotated.tip_m[np.argmin(np.abs(rotated.depth_m - d))]  # noqa: E731
     assert at(0.042) < at(0.0399) - 0.1e-3
     assert np.all(np.diff(slope_r[rotated.depth_m > 0.05]) < 0)
-    assert np.all(slope_r[rotated.depth_m > 0.09] < 0)
+    # ... so once it turns negative (the 4-mode model: at about 91 mm) it stays negative
+    turned = np.flatnonzero(slope_r < 0)
+    assert turned.size and np.all(slope_r[turned[turned > np.argmax(
+        rotated.depth_m > 0.05)][0]:] < 0)
     assert rotated.final_tip_m < straight.final_tip_m - 3e-3
 
 
@@ -119,6 +135,87 @@ def test_mirrored_schedules_mirror_trajectories() -> None:
 def test_slower_insertion_deflects_more() -> None:
     m = MechanicsModel()
     assert m.predict(None, DEPTH, 0.002).final_tip_m > m.predict(None, DEPTH, 0.01).final_tip_m
+
+
+# (f) -------------------------------------------------------------------------------------
+@pytest.mark.parametrize('damping', ['material', 'needle_frame'])
+def test_needle_sliding_along_its_channel(damping: str) -> None:
+    """
+    A needle whose shape is its cutting path, advancing at V with Q = 0, along that path.
+
+    The channel is the needle's own shape (so the springs are unloaded) and the needle moves
+    along it: at a fixed tissue point nothing moves, w_t = V CP'.  In the Galerkin space that
+    motion is the projection A phi' = int W V w' (computed here by independent quadrature).
+    The material rate gives it no damping force (to round-off: below 1e-10 of the drag,
+    measured 2e-13); the paper-literal Cs w_t gives the drag Cs V CP' per unit length, projected:
+    int W_j Cs V CP'.  Its total, Cs V (CP(d) - CP(0)), is printed for the model's own
+    no-rotation path at 135 mm, 5 mm/s.
+    """
+    p = NeedleParams()
+    m = MechanicsModel(p, ModelOptions(damping=damping))
+    ell, d, v = p.length_m, 0.09, SPEED
+    rng = np.random.default_rng(11)
+    phi, w0 = rng.uniform(-1e-3, 1e-3, m.options.n_modes), 1.2e-3
+    x = np.linspace(ell - d, ell, 40001)  # the inserted part
+    W = m.modes.w(x)
+    cp_slope = m.modes.w(x, 1) @ phi + 2.0 * x / ell ** 2 * w0  # CP'(X) = w'(x), X = x - l + d
+    A = simpson(W[:, :, None] * W[:, None, :], x=x, axis=0)
+    drag = p.cs_ns_m2 * v * simpson(W * cp_slope[:, None], x=x, axis=0)  # int W_j Cs V CP'
+    phi_rate = np.linalg.solve(A, drag / p.cs_ns_m2)  # sliding: w_t = V w'
+    force = m.damping_force(d, v, phi, phi_rate, w0)
+    print(f'{damping}: generalised damping force on the sliding needle, max |f_j| '
+          f"{np.abs(force).max():.3e} N; projected drag max |int W_j Cs V CP'| "
+          f'{np.abs(drag).max():.3e} N')
+    if damping == 'material':
+        assert np.abs(force).max() <= 1e-10 * np.abs(drag).max(), force
+    else:
+        np.testing.assert_allclose(force, drag, rtol=1e-9)
+        path = m.predict(None, DEPTH, v).tip_m
+        print(f"  total drag Cs V (CP(d) - CP(0)) on the model's own path to 135 mm: "
+              f'{p.cs_ns_m2 * v * (path[-1] - path[0]):.2f} N (Q = {p.q_n} N)')
+
+
+def test_speed_dependence_of_a_quasi_static_insertion() -> None:
+    """No rotation to 135 mm at 2 and 5 mm/s: < 1 mm apart with the material rate."""
+    finals = {}
+    for damping in ('material', 'needle_frame'):
+        m = MechanicsModel(options=ModelOptions(damping=damping))
+        finals[damping] = [m.predict(None, DEPTH, v).final_tip_m for v in (0.002, 0.005)]
+        print(f'{damping}: final deflection at 135 mm, 2 mm/s {finals[damping][0] * 1e3:.3f} '
+              f'mm, 5 mm/s {finals[damping][1] * 1e3:.3f} mm')
+    change = {k: abs(a - b) for k, (a, b) in finals.items()}
+    assert change['material'] < 1e-3
+    assert change['needle_frame'] > 1e-3 and change['needle_frame'] > change['material']
+
+
+def test_preinserted_start() -> None:
+    """
+    A fresh insertion starts from the straight, resting needle after 5 mm (paper Sec. 7.2).
+
+    Its result does not depend on the depth step (no rotation; steps 0.5, 0.25, 0.1 mm:
+    within 0.01 mm, the model's accuracy goal; a start at zero depth without the ramp moves by
+    millimetres) nor on the bevel ramp (the 3.5 mm bevel is in the tissue from the start).
+    """
+    m = MechanicsModel()
+    st = m.initial_state()
+    assert st.depth_m == m.options.preinsert_m == 5e-3
+    assert st.w0_m == 0.0 and not np.any(st.phi) and not np.any(st.phi_prev)
+    assert st.cp_depth_m[0] == 0.0 and st.cp_depth_m[-1] == st.depth_m and not np.any(st.cp_m)
+    assert m.predict(None, DEPTH, SPEED).depth_m[0] == st.depth_m
+    finals = [MechanicsModel(options=ModelOptions(step_m=h)).predict(
+        None, DEPTH, SPEED).final_tip_m for h in (5e-4, 2.5e-4, 1e-4)]
+    print('final at steps 0.5 / 0.25 / 0.1 mm: '
+          + ' / '.join(f'{f * 1e3:.4f}' for f in finals) + ' mm')
+    assert max(finals) - min(finals) < 0.01e-3
+    for rot in ([], [0.04, 0.08]):
+        a = m.predict(None, DEPTH, SPEED, rot)
+        b = MechanicsModel(options=ModelOptions(bevel_ramp=False)).predict(None, DEPTH, SPEED,
+                                                                           rot)
+        np.testing.assert_array_equal(a.tip_m, b.tip_m)
+    # the start at zero depth remains an option (the former default)
+    zero = MechanicsModel(options=ModelOptions(start='zero'))
+    assert zero.initial_state().depth_m == 0.0
+    assert zero.predict(None, DEPTH, SPEED).depth_m[0] == 0.0
 
 
 # (e) -------------------------------------------------------------------------------------
@@ -147,10 +244,12 @@ def test_reinitialisation_from_measurements_only() -> None:
 
 
 # implementation equivalences ---------------------------------------------------------------
-def test_fast_equals_straightforward_integration() -> None:
-    m = MechanicsModel()
+@pytest.mark.parametrize('options', [ModelOptions(), ModelOptions(damping='needle_frame',
+                                                                 start='zero')])
+def test_fast_equals_straightforward_integration(options: ModelOptions) -> None:
+    m = MechanicsModel(options=options)
     for rot in ([], [0.04, 0.08]):
-        d, y = galerkin_reference(None, None, DEPTH, SPEED, rot)
+        d, y = galerkin_reference(None, options, DEPTH, SPEED, rot)
         pred = m.predict(None, DEPTH, SPEED, rot)
         np.testing.assert_allclose(d, pred.depth_m)
         assert np.abs(y - pred.tip_m).max() < 1e-3 * 1e-3  # 10x below the 0.01 mm goal
@@ -186,7 +285,7 @@ def test_cached_transfer_equals_forward_propagation() -> None:
                 continue
             st = m.initial_state(d0, float(rng.uniform(-2e-3, 2e-3)) if d0 > 0 else 0.0,
                                  None, int(rng.choice([-1, 1])))
-            depths = m.grid(d0, d1)
+            depths = m.grid(st.depth_m, d1)  # a fresh insertion starts at the pre-insertion
             Phi, Gam = m.transitions(depths, SPEED)
             z0 = m.pack(st)
             free_ref, T_ref = m._transfer_loop(Phi, Gam, z0, m._out_row())

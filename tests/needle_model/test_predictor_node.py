@@ -3,12 +3,13 @@
 from geometry_msgs.msg import PointStamped, PoseArray
 from helpers import spin_until, wait_for_subscribers
 import numpy as np
+import pytest
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from needle_model.conversions import path_to_pose_array, pose_array_to_path
-from needle_model.mechanics import MechanicsModel
+from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.predictor_node import PredictorNode
 
 
@@ -90,7 +91,8 @@ def test_bad_input_is_rejected_and_node_keeps_running(ros_context: object,
     # good data afterwards is used
     pub_js.publish(_joints(0.02, 0.0))
     assert spin_until(executor, lambda: node.last_prediction is not None, timeout=10.0)
-    assert node.last_prediction.depth_m[0] == 0.0
+    # no tip yet: a fresh insertion, from the straight pre-insertion (ModelOptions.start)
+    assert node.last_prediction.depth_m[0] == pytest.approx(ModelOptions().preinsert_m)
     # a run-time parameter change that is not allowed leaves the old value
     res = node.set_parameters([Parameter('n_modes', value=8)])
     assert not res[0].successful

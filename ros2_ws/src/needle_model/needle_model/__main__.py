@@ -2,7 +2,10 @@
 Command-line interface of the needle model.
 
 ``python -m needle_model predict --depth 0.135 --speed 0.005 --rotations 0.04 0.08`` prints one
-JSON object with the predicted tip trajectory.
+JSON object with the predicted tip trajectory.  Defaults: the tissue damping acts on the
+tissue's material rate and a fresh insertion starts from the paper's 5 mm straight
+pre-insertion, so the trajectory starts at 5 mm; ``--damping needle_frame`` and
+``--start ramp`` select the paper-literal damping and a start at zero depth.
 """
 
 import argparse
@@ -14,12 +17,23 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .kinematic import KinematicModel
-from .mechanics import MechanicsModel, ModelOptions
+from .mechanics import DAMPING, MechanicsModel, ModelOptions
 from .params import NeedleParams
 
 SIGN_HELP = ('Sign convention: positive deflection is the direction the needle bends before any '
              'rotation (the bevel force direction at insertion start); each rotation is a '
              '180-degree flip of the bevel.  All values SI (m, m/s).')
+START_HELP = ('where a fresh insertion (--d0 0) starts: preinserted (default) = the straight '
+              "needle at rest after a hand pre-insertion of --preinsert (the paper's 5 mm; the "
+              'trajectory starts there, --depth stays the total inserted depth); ramp = at zero '
+              'depth with the cutting forces ramped in over the bevel length (3.5 mm); zero = '
+              'at zero depth without the ramp (log-singular: depends on --step)')
+DAMPING_HELP = ("tissue damping: material (default) = Kelvin-Voigt on the tissue's material "
+                "rate Cs (w_t - V w'), no force on a needle sliding along its channel; "
+                "needle_frame = the paper's printed Cs w_t (rate at a fixed needle point)")
+START_OPTIONS = {'preinserted': {'start': 'preinserted'},
+                 'ramp': {'start': 'zero', 'bevel_ramp': True},
+                 'zero': {'start': 'zero', 'bevel_ramp': False}}
 
 
 def read_cutting_path_csv(path: str) -> tuple[np.ndarray, np.ndarray]:
@@ -60,13 +74,19 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument('--params', help='YAML file of needle/tissue parameters (Table 1 defaults)')
     pr.add_argument('--w0', type=float, default=0.0,
                     help='measured tip deflection at --d0 [m] (re-initialisation)')
-    pr.add_argument('--d0', type=float, default=0.0, help='insertion depth of --w0 [m]')
+    pr.add_argument('--d0', type=float, default=0.0,
+                    help='insertion depth of --w0 [m] (0: a fresh insertion, see --start)')
     pr.add_argument('--cutting-path', help='CSV of depth,deflection [m] over [0, d0]')
     pr.add_argument('--bevel-sign', type=int, choices=(1, -1), default=1,
                     help='bevel direction at d0 (+1: bending toward +y)')
     pr.add_argument('--model', choices=('mechanics', 'kinematic'), default='mechanics')
     pr.add_argument('--modes', type=int, default=4, help='number of Galerkin modes (paper: 4)')
     pr.add_argument('--step', type=float, default=5e-4, help='depth step of the integration [m]')
+    pr.add_argument('--damping', choices=DAMPING, default='material', help=DAMPING_HELP)
+    pr.add_argument('--start', choices=tuple(START_OPTIONS), default='preinserted',
+                    help=START_HELP)
+    pr.add_argument('--preinsert', type=float, default=5e-3,
+                    help='depth of the straight pre-insertion of --start preinserted [m]')
     pr.add_argument('--curvature', type=float, default=None,
                     help='kinematic model curvature [1/m] (default: fitted to the mechanics '
                          'model at the given parameters)')
@@ -85,7 +105,9 @@ def predict(args: argparse.Namespace) -> dict:
     if args.every < 1:
         raise ValueError('--every must be >= 1')
     if args.model == 'mechanics':
-        model = MechanicsModel(params, ModelOptions(n_modes=args.modes, step_m=args.step))
+        model = MechanicsModel(params, ModelOptions(
+            n_modes=args.modes, step_m=args.step, damping=args.damping,
+            preinsert_m=args.preinsert, **START_OPTIONS[args.start]))
     else:
         model = KinematicModel(args.curvature, params, step_m=args.step)
     state = model.initial_state(args.d0, args.w0, cp, args.bevel_sign, args.speed)
@@ -112,6 +134,9 @@ def predict(args: argparse.Namespace) -> dict:
     if args.model == 'mechanics':
         out['n_modes'] = args.modes
         out['step_m'] = args.step
+        out['damping'] = args.damping
+        out['start'] = args.start
+        out['start_depth_m'] = float(pred.depth_m[0])
     else:
         out['curvature_per_m'] = model.curvature_per_m
     if args.plot:

@@ -8,12 +8,35 @@ component P; both act in the tip's own frame (a follower load, which is what the
 Galerkin term R_ij = P int W_j'' W_i expresses).  The tissue is a Kelvin-Voigt foundation whose
 springs are anchored on the cutting path CP(X) (the tip's deflection when it passed depth X):
 
-    EI w'''' + rho A w_tt + P w'' = s(d) Q delta_l - [Ks (w - CP(X)) + Cs w_t] H_inserted
+    EI w'''' + rho A w_tt + P w'' = s(d) Q delta_l - [Ks (w - CP(X)) + Cs (w_t - V w')] H_inserted
 
 The restoring sign of the tissue term is the physical one (the paper writes the force on the
 right-hand side without its sign).  ``s(d) = +/-1`` is the bevel direction, flipped by each
-180-degree rotation.  The cutting forces build up linearly while the bevel (length D/tan(alpha))
-enters the tissue; without this the model's start is log-singular.
+180-degree rotation.
+
+Damping on the tissue's material rate (default, ``damping='material'``).  Eq. 5 puts the
+Kelvin-Voigt law on the tissue deformation x_s = w - CP(X) of a tissue point X.  That point
+sits at the needle coordinate x = X + l - d(t), which moves toward the base at dx/dt = -V, so
+its rate is the material derivative D x_s/Dt = w_t + w' dx/dt = w_t - V w' (CP is fixed in the
+tissue).  A needle sliding along its own channel, w(x, t) = CP(x - l + d(t)), has
+w_t = V CP' = V w' and feels no damping force.  The paper prints ``Cs w_t`` (eqs. 6-7), the rate
+at a fixed needle point; that reading (``damping='needle_frame'``) drags such a needle sideways
+with Cs V CP' per unit length, so its answers depend on the insertion speed even for a
+quasi-static insertion.  Galerkin reduction of the convected term with
+w = sum phi_i W_i + lambda w0 (w_t = sum phi_i' W_i, w' = sum phi_i W_i' + lambda' w0):
+
+    int_inserted W_j Cs (w_t - V w') dx = Cs [A phi' - V (B phi + b w0)]_j,
+    A_ji = int W_j W_i,  B_ji = int W_j W_i',  b_j = int W_j lambda',  lambda' = 2 x / l^2,
+
+all over the inserted part x in [l - d, l]: a non-symmetric stiffness proportional to V and a
+load on w0, both linear in the state and independent of the bevel sign (superposition holds).
+
+Start (``start='preinserted'``, default): as in the paper's experiments (Sec. 7.2), a fresh
+insertion begins from a straight hand pre-insertion of ``preinsert_m`` = 5 mm (d0 = 5 mm,
+w0 = 0, the cutting path zero over it, at rest as in eq. 3).  ``start='zero'`` begins at zero
+depth; the cutting forces must then build up while the bevel (length D/tan(alpha)) enters the
+tissue (``bevel_ramp``), without which that start is log-singular, and the answer depends on
+the ramp's length (README, "The needle model").
 
 Reduction (eqs. 10-20): ``w = eta + lambda(x) w0`` with ``lambda = (x/l)^2`` and
 ``eta = sum_i phi_i W_i`` over n clamped-free modes.  The measured tip deflection w0 at depth d0
@@ -41,6 +64,9 @@ from .modes import kernel_basis, kernel_shift, ModeSet
 from .params import NeedleParams
 from .step_maps import forward_responses, StepMapCache
 
+DAMPING = ('material', 'needle_frame')  # ModelOptions.damping
+STARTS = ('preinserted', 'zero')  # ModelOptions.start
+
 CuttingPath = Union[None, Callable[[np.ndarray], np.ndarray], tuple[Sequence[float],
                                                                      Sequence[float]]]
 
@@ -52,7 +78,16 @@ class ModelOptions:
 
     n_modes : number of clamped-free modes (paper: 4).
     step_m : insertion-depth step of the time integration [m].
-    bevel_ramp : ramp the cutting forces over the bevel length at the entry (see module doc).
+    damping : 'material' (default; Kelvin-Voigt damping on the tissue's material rate
+        w_t - V w', frame-indifferent) or 'needle_frame' (the paper's printed Cs w_t, the rate
+        at a fixed needle point; see the module doc).
+    start : where a fresh insertion (``initial_state()`` at depth 0) starts: 'preinserted'
+        (default; a straight needle at rest after a pre-insertion of ``preinsert_m``, as in the
+        paper's experiments) or 'zero' (at zero depth, regularised by ``bevel_ramp``).
+    preinsert_m : depth of the straight pre-insertion [m] (paper: 5 mm), below the needle length.
+    bevel_ramp : the cutting forces are the fraction d / (bevel length) of their value while the
+        bevel enters the tissue (depths below D/tan(alpha) = 3.5 mm: matters for start='zero'
+        and for re-initialisations that shallow, not for the 5 mm pre-inserted start).
     axial_load : 'follower' (the paper's P w'' term; the force turns with the tip) or 'fixed'
         (a conservative axial load of fixed direction, for comparison with the classical
         buckling-corrected cantilever).
@@ -63,6 +98,9 @@ class ModelOptions:
 
     n_modes: int = 4
     step_m: float = 5e-4
+    damping: str = 'material'
+    start: str = 'preinserted'
+    preinsert_m: float = 5e-3
     bevel_ramp: bool = True
     axial_load: str = 'follower'
     reinit: str = 'paper'
@@ -74,6 +112,16 @@ class ModelOptions:
         if not (isinstance(self.step_m, (int, float)) and math.isfinite(self.step_m)
                 and 1e-6 <= self.step_m <= 5e-3):
             raise ValueError(f'step_m must be in [1e-6, 5e-3] m, got {self.step_m!r}')
+        if self.damping not in DAMPING:
+            raise ValueError(f'damping must be one of {DAMPING}, got {self.damping!r}')
+        if self.start not in STARTS:
+            raise ValueError(f'start must be one of {STARTS}, got {self.start!r}')
+        if isinstance(self.preinsert_m, bool) or not (
+                isinstance(self.preinsert_m, (int, float)) and math.isfinite(self.preinsert_m)
+                and self.preinsert_m > 0.0):
+            raise ValueError(f'preinsert_m must be a finite depth > 0 m, got {self.preinsert_m!r}')
+        if not isinstance(self.bevel_ramp, bool):
+            raise ValueError(f'bevel_ramp must be True or False, got {self.bevel_ramp!r}')
         if self.axial_load not in ('follower', 'fixed'):
             raise ValueError(f"axial_load must be 'follower' or 'fixed', got {self.axial_load!r}")
         if self.reinit not in ('equilibrium', 'paper'):
@@ -195,6 +243,9 @@ class MechanicsModel:
         self.params = params if params is not None else NeedleParams()
         self.options = options if options is not None else ModelOptions()
         self.modes = ModeSet(self.options.n_modes, self.params.length_m)
+        if not self.options.preinsert_m < self.params.length_m:
+            raise ValueError(f'preinsert_m = {self.options.preinsert_m} m must be below the '
+                             f'needle length {self.params.length_m} m')
         self._abs_nodes: Optional[np.ndarray] = None
         self._precompute()
         #: the step maps of all predictions (per speed), see needle_model.step_maps
@@ -216,6 +267,12 @@ class MechanicsModel:
             [np.zeros((1, n * n)), cumulative_simpson(prod, x=s, axis=0)]).reshape(npts, n, n)
         self._a_tab = np.concatenate(
             [np.zeros((1, n)), cumulative_simpson(lam[:, None] * W, x=s, axis=0)])
+        # convected damping (module doc): B(d) = int W_j W_i', b(d) = int W_j lambda'
+        prod_b = (W[:, :, None] * self.modes.w(x, 1)[:, None, :]).reshape(npts, n * n)
+        self._B_tab = np.concatenate(
+            [np.zeros((1, n * n)), cumulative_simpson(prod_b, x=s, axis=0)]).reshape(npts, n, n)
+        self._b_tab = np.concatenate([np.zeros((1, n)), cumulative_simpson(
+            (2.0 * x / ell ** 2)[:, None] * W, x=s, axis=0)])
         xs = np.linspace(0.0, ell, npts)
         Wx, W1, W2 = self.modes.w(xs), self.modes.w(xs, 1), self.modes.w(xs, 2)
         lx, l1, l2 = (xs / ell) ** 2, 2 * xs / ell ** 2, np.full_like(xs, 2 / ell ** 2)
@@ -234,22 +291,55 @@ class MechanicsModel:
         del lx
         self.coef, self.b = self.modes.tip_kernel()
 
+    def _depth_table(self, tab: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """A table cumulative in the distance behind the tip, at depths d (linear interp.)."""
+        d = np.atleast_1d(np.asarray(d, dtype=float))
+        idx = np.clip(d / self.params.length_m * (self._s_grid.size - 1), 0,
+                      self._s_grid.size - 1)
+        i0 = np.minimum(idx.astype(int), self._s_grid.size - 2)
+        t = (idx - i0).reshape((-1,) + (1,) * (tab.ndim - 1))
+        return (1 - t) * tab[i0] + t * tab[i0 + 1]
+
     def A(self, d: np.ndarray) -> np.ndarray:
         """Int over the inserted part of W_i W_j, for depths d: (len(d), n, n)."""
-        d = np.atleast_1d(np.asarray(d, dtype=float))
-        idx = np.clip(d / self.params.length_m * (self._s_grid.size - 1), 0,
-                      self._s_grid.size - 1)
-        i0 = np.minimum(idx.astype(int), self._s_grid.size - 2)
-        t = (idx - i0)[:, None, None]
-        return (1 - t) * self._A_tab[i0] + t * self._A_tab[i0 + 1]
+        return self._depth_table(self._A_tab, d)
 
     def a_lam(self, d: np.ndarray) -> np.ndarray:
-        d = np.atleast_1d(np.asarray(d, dtype=float))
-        idx = np.clip(d / self.params.length_m * (self._s_grid.size - 1), 0,
-                      self._s_grid.size - 1)
-        i0 = np.minimum(idx.astype(int), self._s_grid.size - 2)
-        t = (idx - i0)[:, None]
-        return (1 - t) * self._a_tab[i0] + t * self._a_tab[i0 + 1]
+        """Int over the inserted part of lambda W_i, for depths d: (len(d), n)."""
+        return self._depth_table(self._a_tab, d)
+
+    def damping_terms(self, d: np.ndarray, speed_mps: float
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Generalised damping force on the modes at depths d: ``C phi' + Cv phi + cv w0``.
+
+        The step maps are assembled from these terms.
+
+        Returns
+        -------
+        C : (len(d), n, n) = Cs A [N s/m]; Cv : (len(d), n, n) = -V Cs B and cv : (len(d), n)
+        = -V Cs b [N/m], the convected part of the material rate (zero for 'needle_frame').
+        """
+        cs = self.params.cs_ns_m2
+        C = cs * self.A(d)
+        if self.options.damping == 'needle_frame':
+            return C, np.zeros_like(C), np.zeros(C.shape[:2])
+        v = float(speed_mps)
+        return (C, -v * cs * self._depth_table(self._B_tab, d),
+                -v * cs * self._depth_table(self._b_tab, d))
+
+    def damping_force(self, depth_m: float, speed_mps: float, phi: np.ndarray,
+                      phi_rate: np.ndarray, w0_m: float) -> np.ndarray:
+        """
+        Generalised Kelvin-Voigt damping force on the modes, int_inserted W_j Cs r dx: (n,) [N].
+
+        r is the deformation rate of ``options.damping`` (material: w_t - V w'; needle frame:
+        w_t) of the needle ``sum phi_i W_i + lambda w0_m`` moving at ``phi_rate`` (n,) [m/s]
+        while it is inserted at ``speed_mps``, at insertion depth ``depth_m``.
+        """
+        C, Cv, cv = self.damping_terms(np.array([float(depth_m)]), speed_mps)
+        return (C[0] @ np.asarray(phi_rate, dtype=float) + Cv[0] @ np.asarray(phi, dtype=float)
+                + cv[0] * float(w0_m))
 
     def ramp(self, d: np.ndarray) -> np.ndarray:
         """Fraction of the cutting forces developed at depth d (bevel entering the tissue)."""
@@ -321,7 +411,7 @@ class MechanicsModel:
         d1 = depths[1:]
         A1 = self.A(d1)  # (N, n, n)
         rho = self.ramp(d1)  # (N,)
-        C = p.cs_ns_m2 * A1
+        C, Cv, cv = self.damping_terms(d1, speed)  # Cv, cv: the convected (material) part
         Kt = self.K[None] + (rho * p.p_n)[:, None, None] * self.R1[None] + p.ks_n_m2 * A1
         e0 = kernel_basis(self.b, np.array([0.0]))[0]  # (4n,)
         ksc = p.ks_n_m2 * self.coef  # (n, 4n)
@@ -331,7 +421,7 @@ class MechanicsModel:
         Lam_u = kernel_shift(self.b, h_u)  # (U, 4n, 4n)
         eh, Lam, kscLam = eh_u[inv], Lam_u[inv], (ksc[None] @ Lam_u)[inv]
         ones = np.ones(n)
-        lhs = (1.5 / dt * C + Kt
+        lhs = (1.5 / dt * C + Cv + Kt
                - 0.5 * h[:, None, None] * (ksc @ e0)[None, :, None] * ones[None, None, :])
         S = np.linalg.inv(lhs)  # (N, n, n)
         D = self.dim
@@ -344,7 +434,7 @@ class MechanicsModel:
         B[:, :, iJ] = kscLam
         B[:, :, icp] = 0.5 * hc * (eh @ ksc.T)
         w0col = (-self.K_lam[None] - (rho * p.p_n)[:, None] * self.R1_lam[None]
-                 - p.ks_n_m2 * self.a_lam(d1) + 0.5 * hc * (ksc @ e0)[None])
+                 - p.ks_n_m2 * self.a_lam(d1) + 0.5 * hc * (ksc @ e0)[None] - cv)
         B[:, :, iw0] = w0col
         g = (p.q_n * rho)[:, None] * ones[None]  # (N, n)
         Phi = np.zeros((N, D, D))
@@ -374,6 +464,11 @@ class MechanicsModel:
         """
         State from image feedback: insertion depth d0, measured tip deflection w0, cutting path.
 
+        ``depth_m = 0`` is a fresh insertion: with ``start='preinserted'`` the straight needle
+        at rest after the pre-insertion (d0 = preinsert_m, w0 = 0, the cutting path zero over
+        [0, d0]; tip_m and cutting_path are not used), with ``start='zero'`` the needle at the
+        entry point.
+
         Parameters
         ----------
         depth_m : d0 [m], 0 <= d0 < l.
@@ -392,14 +487,15 @@ class MechanicsModel:
         if bevel_sign not in (1, -1):
             raise ValueError(f'bevel_sign must be +1 or -1, got {bevel_sign!r}')
         n = self.options.n_modes
-        h = self.options.step_m
-        if depth_m <= 0.0:
+        if depth_m <= 0.0 and self.options.start == 'zero':
             return NeedleState(0.0, 0.0, np.zeros(n), np.zeros(n), np.array([0.0]),
                                np.array([0.0]), bevel_sign)
-        k = int(math.floor(depth_m / h + 1e-9))
-        nodes = depth_m - h * np.arange(k + 1)[::-1]
-        if nodes[0] > 1e-12:
-            nodes = np.concatenate([[0.0], nodes])
+        if depth_m <= 0.0:  # the straight pre-insertion, at rest
+            d0 = float(self.options.preinsert_m)
+            nodes = self._history_nodes(d0)
+            return NeedleState(d0, 0.0, np.zeros(n), np.zeros(n), nodes, np.zeros(nodes.size),
+                               bevel_sign)
+        nodes = self._history_nodes(depth_m)
         cp = self._eval_cp(cutting_path, nodes, depth_m, tip_m)
         w0 = float(tip_m)
         if self.options.reinit == 'paper':
@@ -407,6 +503,15 @@ class MechanicsModel:
         else:
             phi = self._equilibrium_phi(depth_m, w0, nodes, cp, bevel_sign)
         return NeedleState(float(depth_m), w0, phi, phi.copy(), nodes, cp, bevel_sign)
+
+    def _history_nodes(self, d0: float) -> np.ndarray:
+        """Cutting-path nodes of a state at d0: step_m apart back from d0, and the entry."""
+        h = self.options.step_m
+        k = int(math.floor(d0 / h + 1e-9))
+        nodes = d0 - h * np.arange(k + 1)[::-1]
+        if nodes[0] > 1e-12:
+            nodes = np.concatenate([[0.0], nodes])
+        return nodes
 
     @staticmethod
     def _eval_cp(cutting_path: CuttingPath, nodes: np.ndarray, d0: float,
