@@ -1,5 +1,7 @@
 """Tier A: the finite-element needle-tissue plant against analytic answers and physics."""
 
+import copy
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -63,6 +65,76 @@ def test_deflection_depends_on_speed_through_damping() -> None:
     assert abs(slow - fast) > 1e-5
 
 
+@pytest.mark.slow
+def test_speed_dependence_with_the_material_rate() -> None:
+    """No rotation to 135 mm at 2 and 5 mm/s: < 1 mm apart with the default material rate."""
+    change = {}
+    for damping in ('material', 'needle_frame'):
+        cfg = replace(NOMINAL, damping=damping)
+        slow, fast = (simulate_insertion(Plant(cfg, seed=0), 0.135, v, dt=0.02)[-1, 1]
+                      for v in (0.002, 0.005))
+        print(f'plant, {damping}: final at 135 mm, 2 mm/s {slow * 1e3:.3f} mm, 5 mm/s '
+              f'{fast * 1e3:.3f} mm')
+        change[damping] = abs(slow - fast)
+    assert change['material'] < 1e-3 < change['needle_frame']
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('damping', ['material', 'needle_frame'])
+def test_plant_equals_the_fe_reference_of_the_same_physics(damping: str) -> None:
+    """
+    Two independent discretisations of the same PDE agree: the plant and fe_reference.
+
+    Nominal tissue, P = 0 (the plant's axial load has a fixed direction, the reference's
+    follows the tip).  The plant takes the material rate semi-Lagrangian with backward Euler
+    on 0.1 mm sub-steps, the reference as -V w' in the element matrices with BDF2 on 0.25 mm
+    steps: within 0.05 mm over the whole trajectory (measured 0.02 mm for both options).
+    """
+    from needle_model.reference import fe_reference
+
+    nd = NeedleParams(p_n=0.0)
+    cfg = replace(NOMINAL, needle=nd, damping=damping)
+    traj = simulate_insertion(Plant(cfg, seed=0), 0.135, 0.005, dt=0.01)
+    d, y = fe_reference(nd, 0.135, 0.005, (), n_elements=60, step_m=2.5e-4, damping=damping)
+    diff = np.abs(np.interp(d, traj[:, 0], traj[:, 1]) - y).max()
+    print(f'plant - fe_reference ({damping}): max {diff * 1e3:.3f} mm, finals '
+          f'{traj[-1, 1] * 1e3:.3f} / {y[-1] * 1e3:.3f} mm')
+    assert diff < 0.05e-3
+
+
+def test_preinserted_start_is_straight_and_needs_no_ramp() -> None:
+    """The default start: held straight to 5 mm (paper Sec. 7.2), then the physics."""
+    plant = Plant(NOMINAL, seed=0)
+    for k in range(1, 11):  # to 5 mm in 0.5 mm steps
+        plant.step(0.25, 5e-4 * k, 0.0)
+        assert plant.tip()[1] == 0.0
+        assert np.all(plant.full_shape()[:, 1] == 0.0)
+    assert np.all(plant.cutting_path()[:, 1] == 0.0)
+    assert plant.cutting_path()[-1, 0] == pytest.approx(0.005)
+    after = simulate_insertion(plant, 0.03, 0.005, start_depth_m=0.005)
+    assert after[-1, 1] > 1e-4
+    # the same as inserting from zero in one go, with or without the bevel ramp
+    for cfg in (NOMINAL, replace(NOMINAL, ramp_force=False)):
+        again = simulate_insertion(Plant(cfg, seed=0), 0.03, 0.005)
+        np.testing.assert_allclose(again[-1, 1], after[-1, 1], rtol=1e-9)
+    zero = simulate_insertion(Plant(replace(NOMINAL, start='zero'), seed=0), 0.03, 0.005)
+    assert abs(zero[-1, 1] - after[-1, 1]) > 1e-5  # the start at zero depth is another start
+
+
+def test_both_damping_forms_agree_at_a_fixed_depth() -> None:
+    """Without insertion a tissue point stays at its needle point: the two rates coincide."""
+    material = Plant(NOMINAL, seed=0)
+    simulate_insertion(material, 0.02, 0.005)
+    frame = copy.deepcopy(material)
+    frame.config = replace(frame.config, damping='needle_frame')
+    for plant in (material, frame):
+        for _ in range(50):  # relax at 20 mm with the bevel flipped
+            plant.step(0.02, 0.02, math.pi)
+    moved = material.tip()[1] - simulate_insertion(Plant(NOMINAL, seed=0), 0.02, 0.005)[-1, 1]
+    assert abs(moved) > 1e-5
+    np.testing.assert_allclose(frame.full_shape(), material.full_shape(), rtol=0, atol=1e-15)
+
+
 def test_seeded_deviations_are_deterministic_and_bounded() -> None:
     a, b, c = Plant(seed=3), Plant(seed=3), Plant(seed=4)
     assert a.factors == b.factors
@@ -84,6 +156,12 @@ def test_mesh_refinement_converges() -> None:
 def test_bad_input_raises_naming_the_field() -> None:
     with pytest.raises(ValueError, match='n_elements'):
         PlantConfig(n_elements=10)
+    with pytest.raises(ValueError, match='damping'):
+        PlantConfig(damping='viscous')
+    with pytest.raises(ValueError, match='start'):
+        PlantConfig(start='ramp')
+    with pytest.raises(ValueError, match='preinsert_m'):
+        PlantConfig(preinsert_m=-1e-3)
     plant = Plant(seed=0)
     with pytest.raises(ValueError, match='insertion_m'):
         plant.step(0.01, math.nan, 0.0)

@@ -4,16 +4,29 @@ Needle-tissue plant: a finite-element Euler-Bernoulli beam on a Kelvin-Voigt fou
 The simulated "truth" the controller never sees.  It solves the same PDE as the paper's
 eq. (1)/(9),
 
-    EI w'''' + P w'' = Q_y delta_tip - [Ks(X) (w - CP(X)) + Cs(X) w_t]   on the inserted part,
+    EI w'''' + P w'' = Q_y delta_tip - [Ks(X) (w - CP(X)) + Cs(X) D/Dt (w - CP(X))]
 
-independently of the controller's 4-mode Galerkin model: cubic Hermite beam elements (clamped
-base, free tip), the foundation integrated exactly over the inserted part of each element
-(Gauss quadrature on the sub-interval, so it moves smoothly with depth), backward-Euler in time
-(the foundation makes the problem stiff), quasi-static (the rho A w_tt term is negligible).
-The cutting path CP(X) is stored on a depth grid: the tip's lateral position when it passed X.
-The bevel force follows the actual rotation angle, Q_y = Q cos(rotation), so partial turns
-matter; Q and P ramp in over the first bevel length; Ks, Cs and Q change with depth (layers and
-a smooth inhomogeneity); Ks, Cs, Q and P get per-run random factors drawn from the seed.
+on the inserted part, independently of the controller's 4-mode Galerkin model: cubic Hermite
+beam elements (clamped base, free tip), the foundation integrated exactly over the inserted
+part of each element (Gauss quadrature on the sub-interval, so it moves smoothly with depth),
+backward-Euler in time (the foundation makes the problem stiff), quasi-static (the rho A w_tt
+term is negligible).  The cutting path CP(X) is stored on a depth grid: the tip's lateral
+position when it passed X.  The bevel force follows the actual rotation angle,
+Q_y = Q cos(rotation), so partial turns matter; Ks, Cs and Q change with depth (layers and a
+smooth inhomogeneity); Ks, Cs, Q and P get per-run random factors drawn from the seed.
+
+Damping (``PlantConfig.damping``): 'material' (default) takes the Kelvin-Voigt rate D/Dt at a
+fixed tissue point, semi-Lagrangian: over a sub-step that inserts by dd the tissue point at
+needle coordinate s was at s + dd, so its rate is (w_new(s) - w_old(s + dd)) / dt (and
+(w_new(s) - CP(X)) / dt for tissue cut during the sub-step, undeformed before).  A needle
+sliding along its channel feels no damping.  'needle_frame' is the paper's printed Cs w_t,
+(w_new(s) - w_old(s)) / dt at a fixed needle point.
+
+Start (``PlantConfig.start``): 'preinserted' (default) is the paper's 5 mm hand pre-insertion:
+while the insertion has not passed ``preinsert_m`` the needle is held straight (no forces, the
+cutting path is zero), so a robot inserting from zero depth hands the plant the straight,
+resting needle at 5 mm.  'zero' applies the forces from the entry, with Q and P ramped in over
+the first bevel length (``ramp_force``) to regularise that start.
 
 Frames: needle coordinate s from the clamp (0) to the tip (l); a needle point's depth in the
 tissue is X = d - (l - s) for insertion depth d; y = w (the ``tissue`` frame's deflection).
@@ -78,7 +91,10 @@ class PlantConfig:
     cp_resolution_m : cutting-path depth grid spacing (m); also the largest depth sub-step.
     max_dt_s : largest internal time sub-step (s).
     max_rotation_step_rad : largest rotation change per sub-step (rad), resolves turns.
-    ramp_force : ramp Q and P in over the first bevel length (regularises the start).
+    ramp_force : ramp Q and P in over the first bevel length (regularises start='zero').
+    damping : 'material' (the tissue's material rate, default) or 'needle_frame' (module doc).
+    start : 'preinserted' (straight and force-free until ``preinsert_m``, default) or 'zero'.
+    preinsert_m : depth of the straight hand pre-insertion (m), paper: 5 mm.
 
     """
 
@@ -92,6 +108,9 @@ class PlantConfig:
     max_dt_s: float = 0.02
     max_rotation_step_rad: float = 0.1
     ramp_force: bool = True
+    damping: str = 'material'
+    start: str = 'preinserted'
+    preinsert_m: float = 5e-3
 
     def __post_init__(self) -> None:
         if int(self.n_elements) != self.n_elements or self.n_elements < 40:
@@ -108,10 +127,19 @@ class PlantConfig:
             raise ValueError(f'PlantConfig.inhomogeneity must be in [0, 1), '
                              f'got {self.inhomogeneity}')
         for name in ('inhomogeneity_wavelength_m', 'cp_resolution_m', 'max_dt_s',
-                     'max_rotation_step_rad'):
+                     'max_rotation_step_rad', 'preinsert_m'):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f'PlantConfig.{name} must be finite and > 0, got {value}')
+        if self.damping not in ('material', 'needle_frame'):
+            raise ValueError(f"PlantConfig.damping must be 'material' or 'needle_frame', "
+                             f'got {self.damping!r}')
+        if self.start not in ('preinserted', 'zero'):
+            raise ValueError(f"PlantConfig.start must be 'preinserted' or 'zero', "
+                             f'got {self.start!r}')
+        if not self.preinsert_m < self.needle.length_m:
+            raise ValueError(f'PlantConfig.preinsert_m must be below the needle length, '
+                             f'got {self.preinsert_m}')
 
 
 def _hermite(xi: np.ndarray, h: float) -> np.ndarray:
@@ -180,6 +208,8 @@ class Plant:
         self._cp_y = np.zeros(n_cp)
         self._cp_filled = 0  # grid points [0, _cp_filled) hold the cutting path
         self._u = np.zeros(ndof)
+        # held straight and force-free until the pre-insertion depth is passed (start doc)
+        self._guided_to = cfg.preinsert_m if cfg.start == 'preinserted' else 0.0
         self._depth = 0.0
         self._rotation = 0.0
         self._time = 0.0
@@ -222,13 +252,14 @@ class Plant:
         n = max(self._cp_filled, 1)
         return np.interp(x, self._cp_x[:n], self._cp_y[:n])
 
-    def _foundation(self, depth: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _foundation(self, depth: float, d_old: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """
-        Foundation element matrices for insertion depth ``depth`` (m).
+        Foundation element matrices for a sub-step from depth ``d_old`` to ``depth`` (m).
 
         Returns the indices of the (partly) inserted elements (k,), their stiffness and damping
-        matrices (k, 4, 4) and cutting-path loads (k, 4).
+        matrices (k, 4, 4), cutting-path loads (k, 4) and the damping loads of the old state
+        (k, 4): int Cs N_i w_old, with w_old taken where each tissue point was (module doc).
         """
         s_in = self._length - depth
         elems = np.nonzero(self._s_nodes[1:] > s_in)[0]
@@ -244,8 +275,16 @@ class Plant:
         wc = wg * cs * self._cs
         kf = np.einsum('egi,egj->eij', shp * wk[:, :, None], shp)
         cf = np.einsum('egi,egj->eij', shp * wc[:, :, None], shp)
-        fcp = np.einsum('eg,egi->ei', wk * self._cp_at(xg), shp)
-        return elems, kf, cf, fcp
+        cp = self._cp_at(xg)
+        fcp = np.einsum('eg,egi->ei', wk * cp, shp)
+        if self.config.damping == 'needle_frame':
+            fcu = np.einsum('eij,ej->ei', cf, self._u[self._dofs[elems]])
+        else:  # the old deflection where the tissue point was: s + (depth - d_old)
+            s_old = sg + (depth - d_old)
+            w_old = np.where(s_old <= self._length, self.deflection_at(s_old.ravel()).reshape(
+                s_old.shape), cp)
+            fcu = np.einsum('eg,egi->ei', wc * w_old, shp)
+        return elems, kf, cf, fcp, fcu
 
     def _record_cp(self, d_old: float, d_new: float, y_old: float, y_new: float) -> None:
         """Store the tip's lateral position for cutting-path grid points newly passed."""
@@ -307,11 +346,21 @@ class Plant:
 
     def _substep(self, dt: float, depth: float, rotation: float) -> None:
         d_old = self._depth
+        if d_old < self._guided_to:  # the straight hand pre-insertion
+            d_hand = min(depth, self._guided_to)
+            self._record_cp(d_old, d_hand, 0.0, 0.0)
+            self._depth = d_hand
+            self._rotation = rotation
+            if depth <= self._guided_to:
+                return
+            self._guided_to = 0.0
+            dt *= (depth - d_hand) / (depth - d_old)  # the part of the sub-step beyond it
+            d_old = d_hand
         y_old = float(self._u[-2])
         # anchor the newly cut tissue at the old tip position, solve, then refine the anchors
         first_new = self._cp_filled
         self._record_cp(d_old, depth, y_old, y_old)
-        elems, kf, cf, fcp = self._foundation(depth)
+        elems, kf, cf, fcp, fcu = self._foundation(depth, d_old)
         tip_layer_q = self._layer_scales(np.array([max(depth, 0.0)]))[2][0]
         ramp = min(depth / self._bevel_m, 1.0) if self.config.ramp_force else 1.0
         q_y = self._q * tip_layer_q * ramp * math.cos(rotation)
@@ -320,8 +369,7 @@ class Plant:
         b = np.zeros(self._ndof)
         if len(elems):
             band = band + self._assemble(kf + cf / dt, elems)
-            cu = np.einsum('eij,ej->ei', cf, self._u[self._dofs[elems]]) / dt
-            b += self._assemble_vec(fcp + cu, elems)
+            b += self._assemble_vec(fcp + fcu / dt, elems)
         b[-2] += q_y
         u = np.zeros(self._ndof)
         u[2:] = solveh_banded(band[:, 2:], b[2:], lower=True, check_finite=False)
