@@ -39,6 +39,7 @@ from typing import Optional
 import numpy as np
 from scipy.linalg import solveh_banded
 
+from needle_model.mechanics import DAMPING, STARTS
 from needle_robot_sim.params import bevel_length_m, NeedleParams
 
 _GAUSS_XI, _GAUSS_W = np.polynomial.legendre.leggauss(4)
@@ -131,12 +132,10 @@ class PlantConfig:
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
                 raise ValueError(f'PlantConfig.{name} must be finite and > 0, got {value}')
-        if self.damping not in ('material', 'needle_frame'):
-            raise ValueError(f"PlantConfig.damping must be 'material' or 'needle_frame', "
-                             f'got {self.damping!r}')
-        if self.start not in ('preinserted', 'zero'):
-            raise ValueError(f"PlantConfig.start must be 'preinserted' or 'zero', "
-                             f'got {self.start!r}')
+        if self.damping not in DAMPING:
+            raise ValueError(f'PlantConfig.damping must be one of {DAMPING}, got {self.damping!r}')
+        if self.start not in STARTS:
+            raise ValueError(f'PlantConfig.start must be one of {STARTS}, got {self.start!r}')
         if not self.preinsert_m < self.needle.length_m:
             raise ValueError(f'PlantConfig.preinsert_m must be below the needle length, '
                              f'got {self.preinsert_m}')
