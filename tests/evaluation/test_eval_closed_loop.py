@@ -42,7 +42,11 @@ def test_closed_loop_controller_options():
     assert 1 <= len(exact.flips_m) and 1 <= len(kin.flips_m)
     assert exact.final_error_m < none.final_error_m and kin.final_error_m < none.final_error_m
     sa = run_closed_loop('I', 'paper-sa', seed=1, loop=loop)
-    assert sa.late_flips == 0 and min(sa.flip_lead_m) >= 0.02 - 1e-9  # t_max = 10 s at 2 mm/s
+    # every flip reaches the robot before the needle is at its depth: the first plan is
+    # delivered at once (its flips lie beyond d + V t_max = 20 mm ahead), each later plan
+    # t_max after its solve, when the needle is at that solve's d_a, short of the new flips
+    assert sa.late_flips == 0 and min(sa.flip_lead_m) >= 0.0
+    assert sa.flip_lead_m[0] >= 0.02 - 1e-9  # t_max = 10 s at 2 mm/s
     assert sa.final_error_m < none.final_error_m
 
 
