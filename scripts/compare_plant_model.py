@@ -5,11 +5,13 @@ Compare the sim's plant (FE beam, layers, seeded deviations) with the controller
 For the schedules none, [0.04], [0.08], [0.04, 0.08] (flip depths, m) at 5 mm/s to 135 mm,
 prints the tip trajectories of ``needle_model.mechanics.MechanicsModel`` (Table 1) and of the
 plant, their difference, and the plant's run time.  The plant is run at nominal parameters
-(``--seed -1``: no deviation, no inhomogeneity, default gelatin-over-tissue layers) and with
-the seeded +-25 % deviations of ``--seeds``.  Without needle_model's mechanics the plant at
-nominal parameters is compared with its perturbed runs.
+(no deviation, no inhomogeneity, default gelatin-over-tissue layers), once as the model's
+twin ('plant nom', no effect beyond the model) and once with the effects of the independent
+plant ('plant ind', stiffening, torsion, the seed-0 inclusions), and with the seeded +-25 %
+deviations of ``--seeds`` (effects on; ``--twin``: off).  Without needle_model's mechanics the
+plant at nominal parameters is compared with its perturbed runs.
 
-    python scripts/compare_plant_model.py [--seeds 0 1 2] [--every-mm 15]
+    python scripts/compare_plant_model.py [--seeds 0 1 2] [--every-mm 15] [--twin]
 """
 
 import argparse
@@ -17,18 +19,23 @@ import time
 
 import numpy as np
 
-from needle_robot_sim.plant import Plant, PlantConfig, simulate_insertion
+from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig, simulate_insertion
+
+NOMINAL_TWIN, NOMINAL_INDEPENDENT = -1, -2
 
 SCHEDULES = {'none': (), '[0.04]': (0.04,), '[0.08]': (0.08,), '[0.04, 0.08]': (0.04, 0.08)}
 DEPTH_END = 0.135
 SPEED = 0.005
 
 
-def _plant_traj(seed: int, rotations: tuple) -> tuple[np.ndarray, float]:
-    if seed < 0:
+def _plant_traj(seed: int, rotations: tuple, effects: tuple = EFFECTS
+                ) -> tuple[np.ndarray, float]:
+    if seed == NOMINAL_TWIN:
+        cfg, seed = PlantConfig.twin(deviation=0.0, inhomogeneity=0.0), 0
+    elif seed == NOMINAL_INDEPENDENT:
         cfg, seed = PlantConfig(deviation=0.0, inhomogeneity=0.0), 0
     else:
-        cfg = PlantConfig()
+        cfg = PlantConfig(effects=effects)
     t0 = time.perf_counter()
     traj = simulate_insertion(Plant(cfg, seed=seed), DEPTH_END, SPEED, rotations, dt=0.01)
     return traj, time.perf_counter() - t0
@@ -38,7 +45,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[1])
     ap.add_argument('--seeds', type=int, nargs='*', default=[0, 1, 2])
     ap.add_argument('--every-mm', type=float, default=15.0)
+    ap.add_argument('--twin', action='store_true',
+                    help="the seeded plants without the effects beyond the model's physics")
     args = ap.parse_args()
+    effects = () if args.twin else EFFECTS
     try:
         from needle_model.mechanics import MechanicsModel
         model = MechanicsModel()
@@ -55,18 +65,20 @@ def main() -> None:
             ref = np.interp(grid, np.asarray(pred.depth_m), np.asarray(pred.tip_m))
             ref_name = 'model'
         else:
-            nom, _ = _plant_traj(-1, rot)
+            nom, _ = _plant_traj(NOMINAL_TWIN, rot)
             ref = np.interp(grid, nom[:, 0], nom[:, 1])
             ref_name = 'nominal'
         print(f'\nschedule {name} at {SPEED * 1e3:.0f} mm/s to {DEPTH_END * 1e3:.0f} mm '
               f'(tip y in mm)')
         print(header)
         print(f'{ref_name:9s}' + ''.join(f'{v * 1e3:7.2f}' for v in ref))
-        seeds = ([-1] if model is not None else []) + list(args.seeds)
+        seeds = ([NOMINAL_TWIN] if model is not None else []) + [NOMINAL_INDEPENDENT] + list(
+            args.seeds)
         for seed in seeds:
-            traj, wall = _plant_traj(seed, rot)
+            traj, wall = _plant_traj(seed, rot, effects)
             y = np.interp(grid, traj[:, 0], traj[:, 1])
-            label = 'plant nom' if seed < 0 else f'plant s{seed}'
+            label = {NOMINAL_TWIN: 'plant nom', NOMINAL_INDEPENDENT: 'plant ind'}.get(
+                seed, f'plant s{seed}')
             print(f'{label:9s}' + ''.join(f'{v * 1e3:7.2f}' for v in y))
             fine = np.linspace(0.005, DEPTH_END, 200)
             if model is not None:

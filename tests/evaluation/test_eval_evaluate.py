@@ -64,3 +64,32 @@ def test_summarise_matches_numpy():
     assert s['clearance_below_1mm'] == 1 and s['lost_episodes'] == 3
     table = evaluate.format_table([{'scenario': 'obstacle', 'controller': 'nmpc', **s}])
     assert '2.85' in table and '1.40' in table and '0.60' in table
+
+
+@pytest.mark.parametrize('flags, effects', [
+    ([], ['stiffening', 'torsion', 'inclusions']),
+    (['--no-torsion'], ['stiffening', 'inclusions']),
+    (['--no-stiffening', '--no-inclusions'], ['torsion']),
+    (['--twin'], []),
+])
+def test_the_plant_effects_are_chosen_by_flags_and_recorded(tmp_path, capsys, flags, effects):
+    out = tmp_path / 'eval.json'
+    rc = evaluate.main(['--scenario', 'I', '--controller', 'none', '--runs', '1',
+                        '--depth', '0.012', '--frame-rate', '5', '--joint-dt', '0.02',
+                        '--robot-rate', '500', '--workers', '1', '--no-progress',
+                        '--json', str(out), *flags])
+    assert rc == 0
+    assert ('plant effects ' + (' '.join(effects) if effects else 'none (twin)')
+            in capsys.readouterr().out)
+    assert json.loads(out.read_text())['config']['plant_effects'] == effects
+
+
+def test_the_plant_effects_change_the_run_and_bad_names_are_refused():
+    from needle_evaluation.harness import HarnessConfig, run
+
+    kw = dict(sensing='tip', period_s=1.0, max_depth_m=0.05)
+    twin = run('straight', 'none', 3, HarnessConfig(plant_effects=(), **kw))
+    indep = run('straight', 'none', 3, HarnessConfig(**kw))
+    assert twin.final_error_m != indep.final_error_m
+    with pytest.raises(ValueError, match="plant_effects must be distinct names of .*'creep'"):
+        HarnessConfig(plant_effects=('creep',))

@@ -12,7 +12,7 @@ from needle_robot_sim.plant import Plant, PlantConfig, simulate_insertion, Tissu
 
 pytestmark = pytest.mark.core
 
-NOMINAL = PlantConfig(deviation=0.0, inhomogeneity=0.0, layers=(TissueLayer(0.0),))
+NOMINAL = PlantConfig.twin(deviation=0.0, inhomogeneity=0.0, layers=(TissueLayer(0.0),))
 
 
 @pytest.mark.parametrize('p_n', [0.0, 0.29, 0.6])
@@ -20,8 +20,8 @@ def test_no_tissue_matches_cantilever_with_axial_load(p_n: float) -> None:
     # No foundation: tip load Q on a clamped beam with compressive end load P,
     # delta = Q (tan(kl) - kl) / (P k), k = sqrt(P / EI); P = 0: Q l^3 / (3 EI).
     nd = NeedleParams(ks_n_m2=0.0, cs_ns_m2=0.0, p_n=p_n)
-    plant = Plant(PlantConfig(needle=nd, deviation=0.0, inhomogeneity=0.0,
-                              layers=(TissueLayer(0.0),), n_elements=40), seed=0)
+    plant = Plant(PlantConfig.twin(needle=nd, deviation=0.0, inhomogeneity=0.0,
+                                   layers=(TissueLayer(0.0),), n_elements=40), seed=0)
     plant.step(0.01, 0.01, 0.0)  # past the bevel ramp: full Q and P
     ei = nd.E_pa * nd.inertia_m4
     length = nd.length_m
@@ -164,6 +164,15 @@ def test_bad_input_raises_naming_the_field() -> None:
         PlantConfig(start='ramp')
     with pytest.raises(ValueError, match='preinsert_m'):
         PlantConfig(preinsert_m=-1e-3)
+    with pytest.raises(ValueError, match="effects must be distinct names of .*'friction'"):
+        PlantConfig(effects=('torsion', 'friction'))
+    with pytest.raises(ValueError, match='effects'):
+        PlantConfig(effects=('torsion', 'torsion'))
+    for name, value in (('stiffening_m', 0.0), ('torsion_freq_hz', math.nan),
+                        ('torsion_zeta0', 0.0), ('torsion_zeta_per_m', -1.0),
+                        ('n_inclusions', 2.5)):
+        with pytest.raises(ValueError, match=name):
+            PlantConfig(**{name: value})
     plant = Plant(seed=0)
     with pytest.raises(ValueError, match='insertion_m'):
         plant.step(0.01, math.nan, 0.0)

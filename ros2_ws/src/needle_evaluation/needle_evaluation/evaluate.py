@@ -4,7 +4,11 @@ Evaluation of seeded closed-loop insertions: the paper's Table 3 columns per con
 
 Each run is ``needle_evaluation.harness.run`` (in-process, no ROS; by default the full system:
 robot, FE plant, ultrasound, tracker, controller in the graph's event order; ``--sensing tip``
-and ``--plant model`` select the other chains).  Runs use seeds S, S+1, ..., S+N-1 for every
+and ``--plant model`` select the other chains).  The FE plant is the independent one: every
+effect beyond the controller model's physics is on (``needle_robot_sim.plant`` module doc);
+``--no-stiffening``, ``--no-torsion``, ``--no-inclusions`` switch one off and ``--twin`` all
+(the model's twin, the plant of the figures before issue 12); ``config.plant_effects`` in the
+JSON lists those that were on.  Runs use seeds S, S+1, ..., S+N-1 for every
 scenario and controller (the same perturbed plants for every controller), through an executor
 (``needle_evaluation.executors``): ``--workers`` local processes by default, or the workers of a
 Dask cluster with ``--scheduler tcp://HOST:8786``; a progress bar on stderr.  Printed per
@@ -34,8 +38,10 @@ import numpy as np
 
 from needle_evaluation.executors import Executor, LocalExecutor, make_executor
 from needle_evaluation.harness import (
+    add_plant_effect_arguments,
     CONTROLLERS,
     HarnessConfig,
+    plant_effects_from_args,
     PLANTS,
     resolve_scenario,
     run,
@@ -201,6 +207,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument('--no-watchdog', action='store_true',
                     help="disable the robot's watchdog (a needle leaving the image halts it)")
     ap.add_argument('--no-progress', action='store_true')
+    add_plant_effect_arguments(ap)
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error('--runs must be >= 1')
@@ -212,7 +219,8 @@ def main(argv: Optional[list[str]] = None) -> int:
               'max_depth_m': args.depth, 'sa_max_iter': args.sa_max_iter,
               'robot_rate_hz': args.robot_rate, 'joint_dt_s': args.joint_dt,
               'period_s': args.period, 'watchdog': not args.no_watchdog,
-              'rotation_penalty_mm2': args.rotation_penalty}
+              'rotation_penalty_mm2': args.rotation_penalty,
+              'plant_effects': list(plant_effects_from_args(args))}
     try:
         HarnessConfig(**cfg_kw)  # validate before starting workers
     except ValueError as exc:
@@ -225,6 +233,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     print(format_table(doc['summary']))
     chain = (f'{args.frame_rate:g} frames/s' if args.sensing == 'ultrasound'
              else f'{args.sensing} sensing, {args.plant} plant')
+    if args.plant == 'fe':
+        effects = cfg_kw['plant_effects']
+        chain += ', plant effects ' + (' '.join(effects) if effects else 'none (twin)')
     print(f'{len(doc["runs"])} insertions in {doc["config"]["wall_s"]:.0f} s wall '
           f'({executor.describe()}, {chain})')
     if args.json is not None:

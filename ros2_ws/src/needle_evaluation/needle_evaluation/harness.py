@@ -64,7 +64,7 @@ from needle_mpc.inputs import ControllerInputs
 from needle_mpc.problem import ProblemConfig
 from needle_mpc.solvers import make_solver
 from needle_mpc.trajectories import DesiredPath, Obstacle
-from needle_robot_sim.plant import Plant, PlantConfig
+from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig
 from needle_robot_sim.robot import RobotConfig, RobotSim
 from needle_robot_sim.us_sim import UltrasoundSim, UsSimConfig
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
@@ -116,6 +116,9 @@ class HarnessConfig:
     plant : 'fe' or 'model'; sensing : 'ultrasound' or 'tip' (see the module docstring; the
         ultrasound chain images the plant's needle shape, so it needs the 'fe' plant).
     deviation : plant parameter spread (+-25 %).
+    plant_effects : the FE plant's effects beyond the model's physics
+        (``needle_robot_sim.plant.EFFECTS``); None: all of them (the independent plant, the
+        default), (): the model's twin.
     max_depth_m : insertion depth (the target is the desired path there); None: the
         scenario's target depth (140 mm).
     period_s, t_max_s : period and solve offset of nmpc / kinematic; None = nmpc_node's 0.5 s
@@ -147,6 +150,7 @@ class HarnessConfig:
     plant: str = 'fe'
     sensing: str = 'ultrasound'
     deviation: float = 0.25
+    plant_effects: Optional[tuple[str, ...]] = None
     max_depth_m: Optional[float] = None
     period_s: Optional[float] = None
     t_max_s: Optional[float] = None
@@ -173,6 +177,13 @@ class HarnessConfig:
 
     def __post_init__(self) -> None:
         name = type(self).__name__
+        if self.plant_effects is not None:
+            effects = tuple(self.plant_effects)
+            bad = [e for e in effects if e not in EFFECTS]
+            if bad or len(set(effects)) != len(effects):
+                raise ValueError(f'{name}.plant_effects must be distinct names of {EFFECTS}, '
+                                 f'got {effects!r}')
+            object.__setattr__(self, 'plant_effects', effects)
         if self.plant not in PLANTS:
             raise ValueError(f'{name}.plant must be one of {PLANTS}, got {self.plant!r}')
         if self.sensing not in SENSING:
@@ -318,9 +329,11 @@ class FePlant:
     starting when the needle reaches its depth and records (t, depth, tip) in ``path``.
     """
 
-    def __init__(self, seed: int, deviation: float, speed_mps: float, turn_time_s: float
-                 ) -> None:
-        self.plant = Plant(PlantConfig(deviation=deviation), seed=seed)
+    def __init__(self, seed: int, deviation: float, speed_mps: float, turn_time_s: float,
+                 effects: Optional[tuple[str, ...]] = None) -> None:
+        cfg = PlantConfig(deviation=deviation) if effects is None else PlantConfig(
+            deviation=deviation, effects=effects)
+        self.plant = Plant(cfg, seed=seed)
         self.speed = speed_mps
         self.turn = turn_time_s
         self.flip_times: list[float] = []
@@ -377,7 +390,8 @@ def make_plant(kind: str, seed: int, config: HarnessConfig, rng: np.random.Gener
                                  q_n=nominal.q_n * f[2], p_n=nominal.p_n * f[3])
         return ModelPlant(params, _model_options(config), speed_mps)
     if kind == 'fe':
-        return FePlant(seed, config.deviation, speed_mps, config.turn_time_s)
+        return FePlant(seed, config.deviation, speed_mps, config.turn_time_s,
+                       config.plant_effects)
     raise ValueError(f'plant must be one of {PLANTS}, got {kind!r}')
 
 
@@ -863,6 +877,23 @@ def write_bag(result: RunResult, bag_dir: Path, scenario_file: Optional[Path] = 
     return bag_dir
 
 
+def add_plant_effect_arguments(ap: argparse.ArgumentParser) -> None:
+    """The FE plant's effect flags: ``--twin`` and one ``--no-EFFECT`` per effect."""
+    g = ap.add_argument_group('FE plant effects beyond the model (all on by default)')
+    g.add_argument('--twin', action='store_true',
+                   help="the model's twin: no effect beyond the controller model's physics")
+    for effect in EFFECTS:
+        g.add_argument(f'--no-{effect}', dest=f'no_{effect}', action='store_true',
+                       help=f"switch the plant's '{effect}' off")
+
+
+def plant_effects_from_args(args: argparse.Namespace) -> tuple[str, ...]:
+    """The effects that are on after ``add_plant_effect_arguments``' flags."""
+    if args.twin:
+        return ()
+    return tuple(e for e in EFFECTS if not getattr(args, f'no_{e}'))
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     ap = argparse.ArgumentParser(description='One in-process closed-loop insertion.')
     ap.add_argument('--scenario', default='straight',
@@ -880,9 +911,11 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help='write the run as an MCAP bag here (for scripts/report.py)')
     ap.add_argument('--bag-frame-every', type=int, default=10,
                     help='record every k-th ultrasound frame into the bag')
+    add_plant_effect_arguments(ap)
     args = ap.parse_args(argv)
     try:
         cfg = HarnessConfig(plant=args.plant, sensing=args.sensing,
+                            plant_effects=plant_effects_from_args(args),
                             frame_rate_hz=args.frame_rate, max_depth_m=args.depth,
                             period_s=args.period, t_max_s=args.t_max,
                             record_frames=args.bag_frame_every if args.bag else 0)
@@ -896,7 +929,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     return 0
 
 
-__all__ = ['CONTROLLERS', 'ControllerSetup', 'FePlant', 'HarnessConfig', 'make_controller',
+__all__ = ['add_plant_effect_arguments', 'CONTROLLERS', 'ControllerSetup', 'FePlant',
+           'HarnessConfig', 'make_controller', 'plant_effects_from_args',
            'make_plant', 'ModelPlant', 'PLANTS', 'resolve_scenario', 'run', 'run_insertion',
            'RunResult', 'Scenario', 'SCENARIO_ALIASES', 'SCENARIOS', 'SENSING', 'SimConfig',
            'SimResult', 'write_bag']

@@ -28,6 +28,28 @@ cutting path is zero), so a robot inserting from zero depth hands the plant the 
 resting needle at 5 mm.  'zero' applies the forces from the entry, with Q and P ramped in over
 the first bevel length (``ramp_force``) to regularise that start.
 
+Effects the controller's model does not have (issue 12; ``PlantConfig.effects``, all on by
+default, ``PlantConfig.twin()`` switches them off and leaves the model's validation oracle):
+
+- 'stiffening': a strain-stiffening foundation, the spring force Ks x (1 + (x / x_st)^2) on the
+  tissue deformation x = w - CP (soft tissue stiffens with strain, Fung's law; the cubic term
+  is its lowest-order symmetric form).  ``stiffening_m`` (x_st, default 0.5 mm) is our choice:
+  a 0.25 mm deformation is 25 % stiffer.  Integrated with the secant stiffness of the previous
+  sub-step's deformation at each tissue point (sub-steps of 0.1 mm).
+- 'torsion': the bevel at the tip follows the base rotation through the shaft's torsional
+  compliance and the tissue's friction along the inserted length, a second-order lag
+  theta_t'' = wn^2 (theta_b - theta_t) - 2 zeta wn theta_t' with wn = 2 pi
+  ``torsion_freq_hz`` and zeta = ``torsion_zeta0`` + ``torsion_zeta_per_m`` x inserted
+  length: near the entry a flip overshoots (zeta 0.6: about 10 %), deep in it lags (zeta 2 at
+  140 mm: about 0.3 s, 0.6 mm of insertion).  Swensen et al. (IEEE TBME 2014, torsional
+  dynamics of steerable needles) measured such tip lags growing with the inserted length; the
+  figures here are ours, not fitted.  Q_y = Q cos(theta_t).
+- 'inclusions': ``n_inclusions`` seeded stiffer or softer discs in the (depth, y) plane (centre
+  depth 20-130 mm, y within +-4 mm, radius 3-6 mm, Ks and Cs scale 0.5-2, log-uniform), a
+  Gaussian profile each: the scale at a tissue point is prod_i 1 + (s_i - 1) exp(-(r_i/R_i)^2),
+  r_i its distance from centre i, the point at (X, CP(X)).  On top of the layers and the smooth
+  inhomogeneity.  Drawn after the per-run factors, so the seed gives the twin's factors.
+
 Frames: needle coordinate s from the clamp (0) to the tip (l); a needle point's depth in the
 tissue is X = d - (l - s) for insertion depth d; y = w (the ``tissue`` frame's deflection).
 """
@@ -48,6 +70,7 @@ _GAUSS_W = 0.5 * _GAUSS_W
 
 
 
+EFFECTS = ('stiffening', 'torsion', 'inclusions')
 MAX_STEP_S = 10.0  # longest step one call integrates (bounds the sub-step count)
 MAX_TURN_RAD = 100.0  # largest rotation change one call accepts
 
@@ -96,6 +119,11 @@ class PlantConfig:
     damping : 'material' (the tissue's material rate, default) or 'needle_frame' (module doc).
     start : 'preinserted' (straight and force-free until ``preinsert_m``, default) or 'zero'.
     preinsert_m : depth of the straight hand pre-insertion (m), paper: 5 mm.
+    effects : the effects beyond the model's physics that are on (module doc), a subset of
+        ``EFFECTS``; () is the model's twin.
+    stiffening_m : x_st of 'stiffening' (m).
+    torsion_freq_hz, torsion_zeta0, torsion_zeta_per_m : the tip's torsional lag (module doc).
+    n_inclusions : number of seeded inclusions of 'inclusions'.
 
     """
 
@@ -112,8 +140,40 @@ class PlantConfig:
     damping: str = 'material'
     start: str = 'preinserted'
     preinsert_m: float = 5e-3
+    effects: tuple[str, ...] = ('stiffening', 'torsion', 'inclusions')
+    stiffening_m: float = 5e-4
+    torsion_freq_hz: float = 2.0
+    torsion_zeta0: float = 0.6
+    torsion_zeta_per_m: float = 10.0
+    n_inclusions: int = 3
+
+    @classmethod
+    def twin(cls, **kwargs: object) -> 'PlantConfig':
+        """The plant with no effect beyond the model's physics (its validation oracle)."""
+        kwargs.setdefault('effects', ())
+        return cls(**kwargs)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
+        effects = tuple(self.effects)
+        unknown = [e for e in effects if e not in EFFECTS]
+        if unknown or len(set(effects)) != len(effects):
+            raise ValueError(f'PlantConfig.effects must be distinct names of {EFFECTS}, '
+                             f'got {effects!r}')
+        object.__setattr__(self, 'effects', effects)
+        for name in ('stiffening_m', 'torsion_freq_hz'):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0.0:
+                raise ValueError(f'PlantConfig.{name} must be finite and > 0, got {value}')
+        for name in ('torsion_zeta0', 'torsion_zeta_per_m'):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0.0:
+                raise ValueError(f'PlantConfig.{name} must be finite and >= 0, got {value}')
+        if self.torsion_zeta0 <= 0.0:
+            raise ValueError(f'PlantConfig.torsion_zeta0 must be > 0, got {self.torsion_zeta0}')
+        if isinstance(self.n_inclusions, bool) or int(self.n_inclusions) != self.n_inclusions \
+                or not 0 <= self.n_inclusions <= 20:
+            raise ValueError(f'PlantConfig.n_inclusions must be an integer in [0, 20], '
+                             f'got {self.n_inclusions}')
         if int(self.n_elements) != self.n_elements or self.n_elements < 40:
             raise ValueError(f'PlantConfig.n_elements must be an integer >= 40, '
                              f'got {self.n_elements}')
@@ -176,6 +236,13 @@ class Plant:
         self._q = nd.q_n * factors[2]
         self._p = nd.p_n * factors[3]
         self._phase = float(rng.uniform(0.0, 2.0 * math.pi))
+        # the inclusions, drawn after the twin's draws: (depth, y, radius, scale) rows
+        k = int(cfg.n_inclusions) if 'inclusions' in cfg.effects else 0
+        self.inclusions = np.column_stack([
+            rng.uniform(0.02, 0.13, k), rng.uniform(-4e-3, 4e-3, k), rng.uniform(3e-3, 6e-3, k),
+            np.exp(rng.uniform(math.log(0.5), math.log(2.0), k))]) if k else np.zeros((0, 4))
+        self._stiffening = 'stiffening' in cfg.effects
+        self._torsion = 'torsion' in cfg.effects
         self._bevel_m = bevel_length_m(nd)
         self._length = nd.length_m
         ne = int(cfg.n_elements)
@@ -211,6 +278,8 @@ class Plant:
         self._guided_to = cfg.preinsert_m if cfg.start == 'preinserted' else 0.0
         self._depth = 0.0
         self._rotation = 0.0
+        self._tip_angle = 0.0  # the bevel's angle at the tip (= the base's without torsion)
+        self._tip_rate = 0.0
         self._time = 0.0
 
     # -- assembly helpers ---------------------------------------------------------------------
@@ -270,20 +339,50 @@ class Plant:
         shp = _hermite((sg - s_a[:, None]) / self._h, self._h)  # (k, ng, 4)
         xg = np.maximum(sg - s_in, 0.0)
         ks, cs, _ = self._layer_scales(xg)
+        cp = self._cp_at(xg)
+        if self.inclusions.shape[0]:
+            inc = self._inclusion_scale(xg, cp)
+            ks, cs = ks * inc, cs * inc
+        material = self.config.damping != 'needle_frame'
+        w_old = None
+        if material or self._stiffening:  # the old deflection where each tissue point was
+            s_old = sg + (depth - d_old)
+            w_old = np.where(s_old <= self._length, self.deflection_at(s_old.ravel()).reshape(
+                s_old.shape), cp)
+        if self._stiffening:  # secant stiffness of the last deformation (module doc)
+            ks = ks * (1.0 + ((w_old - cp) / self.config.stiffening_m) ** 2)
         wk = wg * ks * self._ks
         wc = wg * cs * self._cs
         kf = np.einsum('egi,egj->eij', shp * wk[:, :, None], shp)
         cf = np.einsum('egi,egj->eij', shp * wc[:, :, None], shp)
-        cp = self._cp_at(xg)
         fcp = np.einsum('eg,egi->ei', wk * cp, shp)
-        if self.config.damping == 'needle_frame':
+        if not material:
             fcu = np.einsum('eij,ej->ei', cf, self._u[self._dofs[elems]])
-        else:  # the old deflection where the tissue point was: s + (depth - d_old)
-            s_old = sg + (depth - d_old)
-            w_old = np.where(s_old <= self._length, self.deflection_at(s_old.ravel()).reshape(
-                s_old.shape), cp)
+        else:
             fcu = np.einsum('eg,egi->ei', wc * w_old, shp)
         return elems, kf, cf, fcp, fcu
+
+    def _inclusion_scale(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Product of the inclusions' Ks/Cs scales at tissue points (x, y) (m), shape of x."""
+        out = np.ones_like(x)
+        for xc, yc, r, scale in self.inclusions:
+            out *= 1.0 + (scale - 1.0) * np.exp(-((x - xc) ** 2 + (y - yc) ** 2) / r ** 2)
+        return out
+
+    def _turn_tip(self, dt: float, base: float) -> None:
+        """Advance the tip's bevel angle towards the base's over ``dt`` (module doc)."""
+        if not self._torsion:
+            self._tip_angle, self._tip_rate = base, 0.0
+            return
+        cfg = self.config
+        wn = 2.0 * math.pi * cfg.torsion_freq_hz
+        zeta = cfg.torsion_zeta0 + cfg.torsion_zeta_per_m * max(self._depth, 0.0)
+        n = max(1, int(math.ceil(dt * wn * max(zeta, 1.0) / 0.1)))
+        h = dt / n
+        for _ in range(n):  # semi-implicit Euler, h wn zeta <= 0.1
+            self._tip_rate += h * (wn * wn * (base - self._tip_angle)
+                                   - 2.0 * zeta * wn * self._tip_rate)
+            self._tip_angle += h * self._tip_rate
 
     def _record_cp(self, d_old: float, d_new: float, y_old: float, y_new: float) -> None:
         """Store the tip's lateral position for cutting-path grid points newly passed."""
@@ -344,6 +443,7 @@ class Plant:
         self._time += dt
 
     def _substep(self, dt: float, depth: float, rotation: float) -> None:
+        self._turn_tip(dt, rotation)
         d_old = self._depth
         if d_old < self._guided_to:  # the straight hand pre-insertion
             d_hand = min(depth, self._guided_to)
@@ -362,7 +462,7 @@ class Plant:
         elems, kf, cf, fcp, fcu = self._foundation(depth, d_old)
         tip_layer_q = self._layer_scales(np.array([max(depth, 0.0)]))[2][0]
         ramp = min(depth / self._bevel_m, 1.0) if self.config.ramp_force else 1.0
-        q_y = self._q * tip_layer_q * ramp * math.cos(rotation)
+        q_y = self._q * tip_layer_q * ramp * math.cos(self._tip_angle)
         p_ax = self._p * tip_layer_q * ramp
         band = self._kb - p_ax * self._kgeo
         b = np.zeros(self._ndof)
@@ -384,6 +484,11 @@ class Plant:
     def time_s(self) -> float:
         """Simulated time (s)."""
         return self._time
+
+    @property
+    def tip_angle_rad(self) -> float:
+        """The bevel's angle at the tip (rad); the base's rotation without 'torsion'."""
+        return self._tip_angle
 
     @property
     def depth_m(self) -> float:

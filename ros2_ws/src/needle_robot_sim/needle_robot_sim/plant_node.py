@@ -19,7 +19,7 @@ from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import point_msg, shape_to_msg
-from needle_robot_sim.plant import Plant, PlantConfig
+from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig
 
 MAX_FUTURE_NS = 1_000_000_000  # joint states stamped further ahead of the clock are rejected
 MAX_GAP_NS = 1_000_000_000  # a longer gap between joint states is not integrated
@@ -43,7 +43,13 @@ class PlantNode(Node):
                        read_only=True)
         shape_rate = declare(self, 'shape_rate_hz', 30.0, 'sim/needle_shape publication rate',
                              lo=0.1, hi=1000.0, units='Hz', read_only=True)
-        self._plant = Plant(PlantConfig(deviation=dev, n_elements=ne), seed=seed)
+        # the effects beyond the controller model's physics (plant.py module doc); all off is
+        # the model's twin
+        effects = tuple(e for e in EFFECTS if declare(
+            self, e, True, f"the plant's '{e}' effect beyond the model's physics (all three "
+            "off: the model's twin)", read_only=True))
+        self._plant = Plant(PlantConfig(deviation=dev, n_elements=ne, effects=effects),
+                            seed=seed)
         # a shape is due one shape period after the last, less half an update period (timer
         # jitter at equal rates would otherwise skip every other one)
         self._shape_period_ns = int(1e9 / shape_rate - 0.5e9 / rate)
@@ -62,8 +68,9 @@ class PlantNode(Node):
         self.create_timer(1.0 / rate, self._on_timer)
         f = self._plant.factors
         self.get_logger().info(
-            'plant seed %d: factors Ks %.3f Cs %.3f Q %.3f P %.3f'
-            % (seed, f['ks_n_m2'], f['cs_ns_m2'], f['q_n'], f['p_n']))
+            'plant seed %d: factors Ks %.3f Cs %.3f Q %.3f P %.3f; effects %s'
+            % (seed, f['ks_n_m2'], f['cs_ns_m2'], f['q_n'], f['p_n'],
+               ' '.join(effects) if effects else 'none (twin)'))
 
     @property
     def plant(self) -> Plant:
