@@ -32,6 +32,7 @@ class LoopConfig:
     sample_s : tracking/control period [s]; start_depth_m : hand-inserted depth [m];
     turn_time_s : duration of a flip on the 'fe' plant [s].
     plant_effects : the 'fe' plant's effects beyond the model (None: all; (): the twin).
+    adaptation : the controller re-estimates the bevel-force scale (needle_mpc.adaptation).
     """
 
     plant: str = 'model'
@@ -41,6 +42,7 @@ class LoopConfig:
     start_depth_m: float = 5e-3
     turn_time_s: float = 0.15
     plant_effects: Optional[tuple[str, ...]] = None
+    adaptation: bool = False
 
     def __post_init__(self) -> None:
         self.harness_config()  # validates
@@ -51,7 +53,7 @@ class LoopConfig:
         """The harness settings of this loop (tip sensing; paper-sa at this sample period)."""
         return HarnessConfig(
             plant=self.plant, sensing='tip', deviation=self.deviation, noise_m=self.noise_m,
-            plant_effects=self.plant_effects,
+            plant_effects=self.plant_effects, adaptation=self.adaptation,
             start_depth_m=self.start_depth_m, turn_time_s=self.turn_time_s,
             period_s=self.sample_s, t_max_s=t_max_s, sa_period_s=self.sample_s,
             sa_t_max_s=PAPER_T_MAX_S if t_max_s is None else float(t_max_s),

@@ -53,6 +53,7 @@ import numpy as np
 from needle_bringup.scenarios import scenario_path
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
+from needle_mpc.adaptation import CurvatureEstimator
 from needle_mpc.controller import (
     advance_path,
     ControllerConfig,
@@ -119,6 +120,8 @@ class HarnessConfig:
     plant_effects : the FE plant's effects beyond the model's physics
         (``needle_robot_sim.plant.EFFECTS``); None: all of them (the independent plant, the
         default), (): the model's twin.
+    adaptation : the mechanics-model controllers (nmpc, paper-sa) re-estimate the bevel-force
+        scale from the tracked history (``needle_mpc.adaptation``).
     max_depth_m : insertion depth (the target is the desired path there); None: the
         scenario's target depth (140 mm).
     period_s, t_max_s : period and solve offset of nmpc / kinematic; None = nmpc_node's 0.5 s
@@ -151,6 +154,7 @@ class HarnessConfig:
     sensing: str = 'ultrasound'
     deviation: float = 0.25
     plant_effects: Optional[tuple[str, ...]] = None
+    adaptation: bool = False
     max_depth_m: Optional[float] = None
     period_s: Optional[float] = None
     t_max_s: Optional[float] = None
@@ -279,7 +283,11 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
             solver = make_solver('paper-sa', **sa)
         else:
             solver = make_solver('exact')
-    ctrl = NmpcController(model, solver, desired, ControllerConfig(pc, t_max), obstacle)
+    adaptation = None
+    if cfg.adaptation and isinstance(model, MechanicsModel):
+        adaptation = CurvatureEstimator(model, speed_mps=pc.speed_mps)
+    ctrl = NmpcController(model, solver, desired, ControllerConfig(pc, t_max), obstacle,
+                          adaptation)
     return ControllerSetup(ctrl, pc, desired, obstacle, period, t_max)
 
 

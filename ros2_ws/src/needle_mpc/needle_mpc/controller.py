@@ -28,6 +28,7 @@ from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 from needle_model.predictor import ModelState, Predictor
 
+from .adaptation import CurvatureEstimator, Estimate
 from .problem import Problem, ProblemConfig
 from .solution import Solution, Solver
 from .trajectories import cubic_around_obstacle, DesiredPath, Obstacle, straight_line
@@ -83,6 +84,7 @@ class PlanResult:
     solution : the solver's answer for the flips beyond d_a (None if the horizon was empty);
     predicted_depth_m, predicted_tip_m : the model's tip prediction from d_a under the plan;
     wall_s : the whole step's computation time [s].
+    estimate : the adaptation's estimate after this sample's update (None without one).
     """
 
     plan_m: tuple[float, ...]
@@ -92,6 +94,7 @@ class PlanResult:
     predicted_depth_m: np.ndarray
     predicted_tip_m: np.ndarray
     wall_s: float
+    estimate: Optional[Estimate] = None
 
 
 def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
@@ -192,8 +195,11 @@ class NmpcController:
 
     def __init__(self, model: Predictor[Any], solver: Solver, desired: DesiredPath,
                  config: Optional[ControllerConfig] = None,
-                 obstacle: Optional[Obstacle] = None) -> None:
+                 obstacle: Optional[Obstacle] = None,
+                 adaptation: Optional[CurvatureEstimator] = None) -> None:
+        self.nominal_model = model
         self.model = model
+        self.adaptation = adaptation
         self.solver = solver
         self.desired = desired
         self.config = config if config is not None else ControllerConfig()
@@ -204,6 +210,9 @@ class NmpcController:
     def reset(self) -> None:
         self.sent_plan = ()
         self.solves = 0
+        self.model = self.nominal_model
+        if self.adaptation is not None:
+            self.adaptation.reset()
 
     def apply_depth(self, depth_m: float) -> float:
         """d_a = depth + V t_max, capped below the target depth [m]."""
@@ -242,6 +251,11 @@ class NmpcController:
                 raise ValueError(f'Measurement.{name} must be finite, got {v!r}')
         if meas.bevel_sign not in (1, -1):
             raise ValueError(f'Measurement.bevel_sign must be +1 or -1, got {meas.bevel_sign!r}')
+        estimate = None
+        if self.adaptation is not None:  # the bevel-force scale from the tracked history
+            self.adaptation.update(meas.cutting_path, meas.executed_flips_m)
+            self.model = self.adaptation.controller_model()
+            estimate = self.adaptation.estimate()
         d_now = float(meas.depth_m)
         d_apply = self.apply_depth(d_now)
         done = meas.executed_flips_m
@@ -264,4 +278,4 @@ class NmpcController:
         self.sent_plan = plan
         self.solves += 1
         return PlanResult(plan, d_apply, committed, solution, pdepth, ptip,
-                          time.perf_counter() - t0)
+                          time.perf_counter() - t0, estimate)
