@@ -207,6 +207,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument('--no-watchdog', action='store_true',
                     help="disable the robot's watchdog (a needle leaving the image halts it)")
     ap.add_argument('--no-progress', action='store_true')
+    ap.add_argument('--adaptation', action='store_true',
+                    help='nmpc and paper-sa re-estimate the bevel-force scale online '
+                    '(needle_mpc.adaptation)')
     add_plant_effect_arguments(ap)
     args = ap.parse_args(argv)
     if args.runs < 1:
@@ -220,7 +223,8 @@ def main(argv: Optional[list[str]] = None) -> int:
               'robot_rate_hz': args.robot_rate, 'joint_dt_s': args.joint_dt,
               'period_s': args.period, 'watchdog': not args.no_watchdog,
               'rotation_penalty_mm2': args.rotation_penalty,
-              'plant_effects': list(plant_effects_from_args(args))}
+              'plant_effects': list(plant_effects_from_args(args)),
+              'adaptation': args.adaptation}
     try:
         HarnessConfig(**cfg_kw)  # validate before starting workers
     except ValueError as exc:
