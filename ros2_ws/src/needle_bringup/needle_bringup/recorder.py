@@ -27,7 +27,8 @@ is not matched yet) and rewrites the ``--ready-file`` (JSON, replaced atomically
 waits for it before it releases the insertion: a publisher that the recorder's subscription has
 not matched yet is one whose messages are not recorded.
 
-Command line: ``needle_bag record OUT_BAG_DIR [--stats FILE] [--exclude REGEX] [--contract]
+Command line: ``needle_bag record OUT_BAG_DIR [--stats FILE] [--topics T ...] [--exclude REGEX]
+[--compression zstd|lz4|none] [--max-bag-size BYTES] [--max-bag-duration S] [--contract]
 [--ready-file FILE] [--watch S] [--poll S]``.
 """
 
@@ -47,7 +48,7 @@ import time
 from typing import Any, Callable, Optional, Sequence
 
 from needle_bringup.sequence import SequenceTracker
-from needle_common.bag import resolve_msg_class, type_definition
+from needle_common.bag import BagWriter, resolve_msg_class, type_definition
 from needle_common.contract import CONTRACT_TOPICS
 
 # Subscription depths: a reliable stream's messages must not be overwritten in the recorder's
@@ -126,32 +127,29 @@ class TopicStats:
 
 class _BagWriterThread(threading.Thread):
     """
-    Own the rosbags Writer: connections and messages arrive on a queue, chunks close on time.
+    Own the bag writer: connections and messages arrive on a queue, chunks close on time.
 
-    rosbags closes an MCAP chunk every 1 MiB; this thread also closes it every
-    ``chunk_interval_s`` and flushes the file, so the bag on disk is at most one chunk behind.
+    An MCAP chunk closes at 1 MiB; this thread also closes it every ``chunk_interval_s`` and
+    flushes the file, so the bag on disk is at most one chunk behind.  The writer compresses
+    the chunks (``compression``) and splits the bag (``max_bag_size`` bytes,
+    ``max_bag_duration_s``), see :class:`needle_common.bag.BagWriter`.
     """
 
-    def __init__(self, bag_dir: Path, chunk_interval_s: float, max_queue: int) -> None:
+    def __init__(self, bag_dir: Path, chunk_interval_s: float, max_queue: int,
+                 compression: str = 'zstd', max_bag_size: int = 0,
+                 max_bag_duration_s: float = 0.0) -> None:
         super().__init__(name='bag_writer', daemon=True)
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
         self.queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=max_queue)
-        self.writer = Writer(bag_dir, version=8, storage_plugin=StoragePlugin.MCAP)
+        self.writer = BagWriter(bag_dir, compression=compression, max_bag_size=max_bag_size,
+                                max_bag_duration_s=max_bag_duration_s)
         self.writer.open()
         self.chunk_interval_s = chunk_interval_s
         self.error: Optional[BaseException] = None
-        self.incremental = hasattr(self.writer.storage, 'close_chunk')
+        self.incremental = True
         self.chunks_flushed = 0
 
     def _flush_chunk(self) -> None:
-        storage = self.writer.storage
-        if not self.incremental or storage is None:
-            return
-        if storage.chunk.msgs:
-            storage.close_chunk()
-            self.chunks_flushed += 1
-        storage.bio.flush()
+        self.chunks_flushed += self.writer.flush()
 
     def run(self) -> None:
         conns: dict[str, Any] = {}
@@ -279,6 +277,12 @@ class Recorder:
     watch_s : float
         Period of the graph watch (the topic names and types compared with the last answer,
         in a thread; a new topic is subscribed as soon as the watch sees it), s.
+    compression : str
+        MCAP chunk compression: ``zstd`` (default), ``lz4`` or ``none``.
+    max_bag_size : int
+        Split the bag into a new file once the current one holds this many bytes (0: never).
+    max_bag_duration_s : float
+        Split the bag into a new file every this many seconds of log time (0: never).
 
     """
 
@@ -287,7 +291,9 @@ class Recorder:
                  chunk_interval_s: float = 1.0, max_queue: int = 2000,
                  contract: bool = False,
                  on_matches: Optional[Callable[[dict[str, tuple[int, int]]], None]] = None,
-                 match_period_s: float = 0.1, watch_s: float = 0.02) -> None:
+                 match_period_s: float = 0.1, watch_s: float = 0.02,
+                 compression: str = 'zstd', max_bag_size: int = 0,
+                 max_bag_duration_s: float = 0.0) -> None:
         if (poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1 or match_period_s <= 0
                 or watch_s <= 0):
             raise ValueError('poll_s, chunk_interval_s, match_period_s and watch_s must be > 0 '
@@ -296,7 +302,8 @@ class Recorder:
         self.bag_dir = Path(bag_dir)
         self._only = {self._resolve(t) for t in topics} if topics else None
         self._exclude = re.compile(exclude) if exclude else None
-        self._thread = _BagWriterThread(self.bag_dir, chunk_interval_s, max_queue)
+        self._thread = _BagWriterThread(self.bag_dir, chunk_interval_s, max_queue, compression,
+                                        max_bag_size, max_bag_duration_s)
         self._thread.start()
         self._subs: dict[str, tuple[Any, tuple[int, int]]] = {}
         self.stats: dict[str, TopicStats] = {}
@@ -517,9 +524,20 @@ class Recorder:
             'topics': topics,
             'skipped_topics': dict(self.skipped),
             'chunks_flushed_on_time': self._thread.chunks_flushed,
+            'compression': self._thread.writer.compression,
+            'files': [f.path for f in self._thread.writer.files],
+            'cpu_s': round(_cpu_s(), 3),
             'incremental_chunks': self._thread.incremental,
             'writer_error': repr(self._thread.error) if self._thread.error else None,
         }
+
+
+def _cpu_s() -> float:
+    """CPU time of this process so far (user + system), s."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
 
 
 def _unseen_text(unseen: int, exact: bool) -> str:
@@ -635,7 +653,9 @@ def record_main(args: argparse.Namespace) -> int:
                             poll_s=args.poll, chunk_interval_s=args.chunk_interval,
                             max_queue=args.max_queue, contract=args.contract,
                             on_matches=on_matches if args.contract else None,
-                            watch_s=args.watch)
+                            watch_s=args.watch, compression=args.compression,
+                            max_bag_size=args.max_bag_size,
+                            max_bag_duration_s=args.max_bag_duration)
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
         node.destroy_node()
