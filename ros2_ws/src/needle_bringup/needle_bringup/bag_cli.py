@@ -120,6 +120,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     rec.add_argument('--name', default='recorder', help='node name')
     rec.add_argument('--contract', action='store_true',
                      help='subscribe the docs/CONTRACT.md topics at start (known types, QoS)')
+    rec.add_argument('--namespace', default='',
+                     help="with --contract: the namespace of the graph's topics")
     rec.add_argument('--ready-file',
                      help='with --contract: JSON file of the publishers matched per contract '
                      'topic, rewritten when they change (the launcher waits on it)')

@@ -40,6 +40,7 @@ from typing import Any, Optional, Sequence
 
 import yaml
 
+from needle_bringup.rosargs import split_ros_args
 from needle_bringup.scenarios import known_scenarios, scenario_path
 
 # The node table of docs/CONTRACT.md: launcher name -> python module.
@@ -95,6 +96,9 @@ class LaunchConfig:
     # normalises it into us/image (a mono8 simulator's raw frames are byte-identical to the
     # normalised ones: recording both doubled the bag and the recorder's CPU)
     record_raw_images: bool = False
+    record_options: tuple[str, ...] = ()  # recorder options (topics, compression, splitting)
+    namespace: str = ''  # every node is pushed into it
+    ros_args: tuple[str, ...] = ()  # passed to every node after its own --ros-args items
 
     def __post_init__(self) -> None:
         if not (self.rate > 0 and math.isfinite(self.rate)):
@@ -201,6 +205,223 @@ def record_exclude(cfg: LaunchConfig) -> list[str]:
     if cfg.record_raw_images or 'us_ingest' not in cfg.nodes:
         return []
     return ['--exclude', r'^/us/image_raw$']
+
+
+# ----------------------------------------------------------------------------------------------
+# Parameters: params files, the scenario geometry, checks against the declared parameters
+# ----------------------------------------------------------------------------------------------
+
+# The scenario geometry, given once under ``/**``: the launcher's progress line and the report
+# read it, and the nmpc's own keys are derived from it (GEOMETRY_TO_NMPC).
+GEOMETRY_KEYS = ('target_m', 'obstacle_center_m', 'obstacle_radius_m', 'desired_path_coeffs')
+GEOMETRY_TO_NMPC = {'target_m': ('target_depth_m', 'target_y_m'),
+                    'obstacle_center_m': ('obstacle_depth_m', 'obstacle_y_m')}
+# set by the launcher itself after the checks (run(), start())
+LAUNCHER_KEYS = ('real_time_factor',)
+
+
+def _node_of(section: str) -> str:
+    """The node name of a params-file section: ``nmpc``, ``/nmpc``, ``/ns/nmpc``, ``/**/nmpc``."""
+    return section if section == '/**' else section.rstrip('/').rsplit('/', 1)[-1]
+
+
+def merge_params_file(params: dict[str, Any], path: Path) -> None:
+    """
+    Layer a standard ROS 2 params file over the scenario's parameters (its values win).
+
+    Sections are matched by node name (``nmpc``, ``/nmpc``, ``/ns/nmpc`` and ``/**/nmpc`` are
+    all the nmpc's); ``/**`` is every node's.  Raises ValueError naming a malformed file.
+    """
+    if not path.exists():
+        raise ValueError(f'--params-file {path}: no such file')
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f'--params-file {path}: top level must be a mapping')
+    for key, section in data.items():
+        if not (isinstance(section, dict) and isinstance(section.get('ros__parameters'), dict)):
+            raise ValueError(f'--params-file {path}: section {key!r} has no ros__parameters '
+                             'mapping')
+        node = _node_of(str(key))
+        target = params.setdefault(node, {'ros__parameters': {}})
+        target.setdefault('ros__parameters', {}).update(section['ros__parameters'])
+
+
+def derive_geometry(params: dict[str, Any]) -> None:
+    """
+    Give the nmpc the scenario geometry of ``/**`` (its one definition) in its own keys.
+
+    ``target_m`` [x, y] becomes ``target_depth_m``, ``target_y_m``; ``obstacle_center_m`` [x, y]
+    ``obstacle_depth_m``, ``obstacle_y_m`` (``obstacle_radius_m`` the nmpc declares under that
+    name).  A value the nmpc's section also gives must agree, else ValueError naming both.
+    """
+    common = params.get('/**', {}).get('ros__parameters', {})
+    nmpc = None
+    for key, names in GEOMETRY_TO_NMPC.items():
+        if key not in common:
+            continue
+        value = common[key]
+        if not (isinstance(value, list) and len(value) == 2
+                and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                        for v in value)):
+            raise ValueError(f'/**.{key}: expected [x, y] in m, got {value!r}')
+        if nmpc is None:
+            nmpc = params.setdefault('nmpc', {'ros__parameters': {}})['ros__parameters']
+        for name, v in zip(names, value):
+            if name in nmpc and nmpc[name] != v:
+                raise ValueError(f'nmpc.{name} = {nmpc[name]!r} contradicts /**.{key} = '
+                                 f'{value!r}: give the scenario geometry once, in /**.{key}')
+            nmpc[name] = float(v)
+
+
+def declared_table() -> dict[str, dict[str, Any]]:
+    """The generated table of declared parameters (``scripts/gen_parameters.py``)."""
+    from needle_bringup.declared_parameters import DECLARED
+
+    return DECLARED
+
+
+def check_parameters(params: dict[str, Any], modules: dict[str, str],
+                     table: Optional[dict[str, dict[str, Any]]] = None) -> list[str]:
+    """
+    Check every parameter key against what the nodes declare; return the errors (none: ok).
+
+    A section must name a node the launcher knows; a key of a node whose module is the one
+    the table was made from must be declared by it; a ``/**`` key must be declared by some
+    node (or be the scenario geometry).  Each error names the key and the nearest declared one.
+    Nodes of other modules (``launcher.modules`` replacements) are not checked.
+    """
+    from needle_bringup.param_table import nearest
+
+    table = declared_table() if table is None else table
+    every = sorted({p for t in table.values() for p in t['parameters']} | set(GEOMETRY_KEYS)
+                   | set(LAUNCHER_KEYS))
+    errors = []
+    for section, body in params.items():
+        keys = list((body or {}).get('ros__parameters', {}))
+        if section == '/**':
+            for key in keys:
+                if key not in every:
+                    near = nearest(key, every)
+                    errors.append(f"unknown parameter '/**.{key}': no node declares '{key}'"
+                                  + (f" (nearest declared: '{near}')" if near else ''))
+            continue
+        node = _node_of(section)
+        if node not in modules:
+            near = nearest(node, list(modules))
+            errors.append(f"unknown node '{node}' (parameters {', '.join(keys) or 'none'})"
+                          + (f" (nearest node: '{near}')" if near else '')
+                          + f"; nodes: {', '.join(modules)}")
+            continue
+        entry = table.get(node)
+        if entry is None or entry['module'] != modules[node]:
+            continue
+        for key in keys:
+            if key not in entry['parameters']:
+                near = nearest(key, list(entry['parameters']))
+                errors.append(f"unknown parameter '{node}.{key}': {node} declares no '{key}'"
+                              + (f" (nearest declared: '{near}')" if near else ''))
+    return errors
+
+
+def namespace_args(namespace: str) -> list[str]:
+    """``--ros-args`` items that put a node in ``namespace`` (none for the root)."""
+    ns = namespace.strip()
+    if not ns or ns == '/':
+        return []
+    return ['-r', '__ns:=' + (ns if ns.startswith('/') else '/' + ns)]
+
+
+def record_options(args: argparse.Namespace, launcher: dict[str, Any]) -> tuple[str, ...]:
+    """The recorder's options of this launch: topics, exclude, compression, splitting."""
+    out: list[str] = []
+    topics = args.record_topics or launcher.get('record_topics') or []
+    if topics:
+        out += ['--topics', *[str(t) for t in topics]]
+    exclude = args.record_exclude or launcher.get('record_exclude')
+    if exclude:
+        out += ['--exclude', str(exclude)]
+    compression = args.compression or launcher.get('compression')
+    if compression:
+        out += ['--compression', str(compression)]
+    size = args.max_bag_size if args.max_bag_size is not None else launcher.get('max_bag_size')
+    if size:
+        out += ['--max-bag-size', str(int(size))]
+    dur = (args.max_bag_duration if args.max_bag_duration is not None
+           else launcher.get('max_bag_duration_s'))
+    if dur:
+        out += ['--max-bag-duration', str(float(dur))]
+    return tuple(out)
+
+
+def record_args(cfg: LaunchConfig) -> list[str]:
+    """
+    The recorder's arguments of this launch: ``record_exclude`` plus the recording options.
+
+    Two excludes (the raw images and the user's) become one regular expression.
+    """
+    opts = list(cfg.record_options)
+    raw = record_exclude(cfg)
+    if raw and '--exclude' in opts:
+        i = opts.index('--exclude')
+        opts[i + 1] = f'(?:{raw[1]})|(?:{opts[i + 1]})'
+        return opts + (['--namespace', cfg.namespace] if cfg.namespace else [])
+    return raw + opts + (['--namespace', cfg.namespace] if cfg.namespace else [])
+
+
+def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
+    """The launcher's recording and parameter options (beside the scenario's)."""
+    parser.add_argument('--params-file', action='append', default=[], metavar='FILE',
+                        help='a standard ROS 2 params YAML layered over the scenario '
+                        '(repeatable; later files win; --set wins over all)')
+    parser.add_argument('--namespace', default='', help='push every node into this namespace')
+    parser.add_argument('--record-topics', nargs='+', metavar='TOPIC',
+                        help='record only these topics')
+    parser.add_argument('--record-exclude', metavar='REGEX',
+                        help='do not record topics matching REGEX')
+    parser.add_argument('--record-raw-images', action='store_true',
+                        help='record us/image_raw as well as us/image (default: us/image only '
+                        'while a us_ingest node normalises the raw frames)')
+    parser.add_argument('--compression', choices=('zstd', 'lz4', 'none'),
+                        help='MCAP chunk compression of the bag (default zstd)')
+    parser.add_argument('--max-bag-size', type=int, metavar='BYTES',
+                        help='split the bag into files of about BYTES')
+    parser.add_argument('--max-bag-duration', type=float, metavar='S',
+                        help='split the bag every S seconds')
+
+
+def prepare_parameters(args: argparse.Namespace, params: dict[str, Any],
+                       modules: dict[str, str]) -> None:
+    """Params files, ``--set``, the geometry, then the check (ValueError listing errors)."""
+    for f in args.params_file:
+        merge_params_file(params, Path(f))
+    apply_overrides(params, args.set)
+    derive_geometry(params)
+    errors = check_parameters(params, modules)
+    if errors:
+        raise ValueError('\nlaunch: '.join(errors))
+
+
+def launcher_modules(launcher: dict[str, Any]) -> dict[str, str]:
+    """The node table with the scenario's ``launcher.modules`` (as ``build_config``)."""
+    extra = launcher.get('modules') or {}
+    if not isinstance(extra, dict):
+        raise ValueError('launcher.modules must map node names to python modules')
+    return {**NODE_MODULES, **{str(k): str(v) for k, v in extra.items()}}
+
+
+def node_ros_args(cfg: LaunchConfig) -> list[str]:
+    """The user's ``--ros-args ...`` items for every node (without the leading flag)."""
+    return [a for a in cfg.ros_args if a != '--ros-args']
+
+
+def with_launch_options(cfg: LaunchConfig, args: argparse.Namespace, launcher: dict[str, Any],
+                        ros_args: Sequence[str]) -> LaunchConfig:
+    """``cfg`` with the recording options, the namespace and the pass-through ROS args."""
+    from dataclasses import replace
+
+    return replace(cfg, record_options=record_options(args, launcher),
+                   namespace=args.namespace, ros_args=tuple(ros_args),
+                   record_raw_images=cfg.record_raw_images or args.record_raw_images)
 
 
 def module_available(module: str) -> bool:
@@ -577,7 +798,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                                       str(run_dir / 'bag'), '--stats',
                                       str(run_dir / 'recorder.json'),
                                       '--name', f'recorder_{os.getpid()}', '--contract',
-                                      '--ready-file', str(ready_file), *record_exclude(cfg)],
+                                      '--ready-file', str(ready_file), *record_args(cfg)],
                          run_dir / 'logs' / 'recorder.log')
         recorder.start(env)
         print(f'launch: started recorder (pid {recorder.proc.pid}) -> {run_dir / "bag"}',
@@ -594,7 +815,9 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    rclpy.init(args=['launch'], signal_handler_options=SignalHandlerOptions.NO)
+    ns_args = namespace_args(cfg.namespace)
+    rclpy.init(args=['launch'] + (['--ros-args', *ns_args] if ns_args else []),
+               signal_handler_options=SignalHandlerOptions.NO)
     progress = Progress(coeffs=cfg.desired_path_coeffs)
     node = make_progress_node(progress)
     executor = LeanExecutor()
@@ -602,7 +825,8 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
 
     def start(name: str, extra: Sequence[str] = ()) -> Child:
         cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
-               '--params-file', str(params_file), '-r', f'__node:={name}', *extra]
+               '--params-file', str(params_file), '-r', f'__node:={name}',
+               *namespace_args(cfg.namespace), *extra, *node_ros_args(cfg)]
         if cfg.rate != 1.0 and name == cfg.clock_node:
             cmd += ['-p', 'use_sim_time:=false', '-p', f'clock_rate_factor:={cfg.rate!r}']
         elif cfg.rate != 1.0:
@@ -771,12 +995,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                         help='override a node parameter of the scenario (repeatable), e.g. '
                         '--set nmpc.period_s=0.1 --set nmpc.t_max_s=0.1')
+    add_launch_arguments(parser)
+    argv, ros_args = split_ros_args(argv)
     args = parser.parse_args(argv)
     try:
         path = scenario_path(args.scenario)
         launcher, params = load_scenario(path)
-        apply_overrides(params, args.set)
+        prepare_parameters(args, params, launcher_modules(launcher))
         cfg = build_config(path, launcher, params, args)
+        cfg = with_launch_options(cfg, args, launcher, ros_args)
     except (ValueError, yaml.YAMLError) as exc:
         print(f'launch: {exc}', file=sys.stderr)
         return 2

@@ -137,7 +137,7 @@ class _BagWriterThread(threading.Thread):
 
     def __init__(self, bag_dir: Path, chunk_interval_s: float, max_queue: int,
                  compression: str = 'zstd', max_bag_size: int = 0,
-                 max_bag_duration_s: float = 0.0) -> None:
+                 max_bag_duration_s: float = 0.0, namespace: str = '') -> None:
         super().__init__(name='bag_writer', daemon=True)
         self.queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=max_queue)
         self.writer = BagWriter(bag_dir, compression=compression, max_bag_size=max_bag_size,
@@ -283,6 +283,8 @@ class Recorder:
         Split the bag into a new file once the current one holds this many bytes (0: never).
     max_bag_duration_s : float
         Split the bag into a new file every this many seconds of log time (0: never).
+    namespace : str
+        With ``contract``: the graph's namespace (the contract topics are subscribed in it).
 
     """
 
@@ -293,7 +295,7 @@ class Recorder:
                  on_matches: Optional[Callable[[dict[str, tuple[int, int]]], None]] = None,
                  match_period_s: float = 0.1, watch_s: float = 0.02,
                  compression: str = 'zstd', max_bag_size: int = 0,
-                 max_bag_duration_s: float = 0.0) -> None:
+                 max_bag_duration_s: float = 0.0, namespace: str = '') -> None:
         if (poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1 or match_period_s <= 0
                 or watch_s <= 0):
             raise ValueError('poll_s, chunk_interval_s, match_period_s and watch_s must be > 0 '
@@ -318,7 +320,9 @@ class Recorder:
         self._on_matches = on_matches
         self._last_matches: Optional[dict[str, tuple[int, int]]] = None
         if contract:
+            ns = '/' + namespace.strip('/') if namespace.strip('/') else ''
             for topic, (msgtype, kind) in CONTRACT_TOPICS.items():
+                topic = topic if topic == '/clock' else ns + topic
                 if self._only is not None and topic not in self._only:
                     continue
                 if self._exclude is not None and self._exclude.search(topic):
@@ -655,7 +659,8 @@ def record_main(args: argparse.Namespace) -> int:
                             on_matches=on_matches if args.contract else None,
                             watch_s=args.watch, compression=args.compression,
                             max_bag_size=args.max_bag_size,
-                            max_bag_duration_s=args.max_bag_duration)
+                            max_bag_duration_s=args.max_bag_duration,
+                            namespace=args.namespace)
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
         node.destroy_node()

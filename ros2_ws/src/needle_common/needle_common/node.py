@@ -1,5 +1,6 @@
 """The Jazzy ``main()`` idiom shared by every node."""
 
+import sys
 import time
 from typing import Callable, Optional
 
@@ -8,6 +9,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from needle_common.executor import LeanExecutor
+from needle_common.parameters import ParameterError
 
 
 def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> None:
@@ -15,10 +17,12 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
     Jazzy ``main()`` idiom: init, spin, clean shutdown on Ctrl-C or external shutdown.
 
     The node is spun by ``needle_common.executor.LeanExecutor`` (half the CPU per message of
-    rclpy's single-threaded executor, ``scripts/bench_executor.py``).
+    rclpy's single-threaded executor, ``scripts/bench_executor.py``).  A parameter of the
+    wrong type or out of range ends the process with one line and exit code 2.
     """
     rclpy.init(args=args)
     node = None
+    code = 0
     executor = LeanExecutor()
     try:
         node = factory()
@@ -26,6 +30,10 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except ParameterError as exc:
+        # a wrong type or an out-of-range value: one line naming it, no traceback
+        print(f'error: {exc}', file=sys.stderr, flush=True)
+        code = 2
     except Exception:
         # A SIGINT/SIGTERM shuts the context down asynchronously: a callback running at that
         # moment fails to publish (RCLError 'context is invalid') or a message take is
@@ -44,3 +52,5 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    if code:
+        sys.exit(code)

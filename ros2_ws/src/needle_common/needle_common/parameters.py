@@ -3,7 +3,50 @@
 from typing import Any, Optional, Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
+
+
+class ParameterError(InvalidParameterValueException, InvalidParameterTypeException, ValueError):
+    """
+    A parameter given a value of the wrong type or out of its range, said in one line.
+
+    Still an ``InvalidParameterValueException`` and an ``InvalidParameterTypeException``
+    (what rclpy raised) and a ValueError (what a refused choice was), so callers catching those
+    keep working; ``run_node`` prints the line
+    and exits 2 instead of a traceback.
+    """
+
+    def __init__(self, message: str) -> None:
+        Exception.__init__(self, message)
+
+
+def _type_name(value: Any) -> str:
+    if isinstance(value, bool):
+        return 'bool'
+    if isinstance(value, int):
+        return 'integer'
+    if isinstance(value, float):
+        return 'double'
+    if isinstance(value, str):
+        return 'string'
+    if isinstance(value, (list, tuple)):
+        inner = {_type_name(v) for v in value}
+        return (inner.pop() + ' array') if len(inner) == 1 else 'array'
+    return type(value).__name__
+
+
+def _wanted(default: Any, lo: Optional[float], hi: Optional[float], units: str,
+            choices: Optional[Sequence[str]]) -> str:
+    """What a parameter accepts: ``a double in [0, 1] m``, ``a string, one of: a, b``."""
+    text = f'{"an" if _type_name(default)[0] in "aeiou" else "a"} {_type_name(default)}'
+    if lo is not None:
+        text += f' in [{lo:g}, {hi:g}]'
+    if units:
+        text += f' {units}'
+    if choices:
+        text += ', one of: ' + ', '.join(choices)
+    return text
 
 
 def float_range(lo: float, hi: float, text: str) -> ParameterDescriptor:
@@ -55,9 +98,23 @@ def declare(node: Node, name: str, default: Any, description: str, *,
     ``InvalidParameterValueException`` at declaration, a later set is refused); ``choices``
     are checked here (ValueError naming the parameter and the choices).  ``read_only``
     parameters cannot be set at run time (rclpy refuses with a reason).
+
+    A value of the wrong type or out of range raises :class:`ParameterError` with one line
+    naming the node, the parameter, the value given, its type and what is accepted.
     """
-    value = node.declare_parameter(
-        name, default, descriptor(description, default, lo, hi, units, read_only, choices)).value
+    wanted = _wanted(default, lo, hi, units, choices)
+    given = getattr(node, '_parameter_overrides', {}).get(name)  # what the node was given
+    try:
+        value = node.declare_parameter(
+            name, default,
+            descriptor(description, default, lo, hi, units, read_only, choices)).value
+    except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+        shown = given.value if given is not None else '?'
+        raise ParameterError(
+            f'{node.get_name()}: parameter {name} = {shown!r} ({_type_name(shown)}) refused: '
+            f'expected {wanted}') from exc
     if choices and value not in choices:
-        raise ValueError(f'parameter {name!r} is {value!r}, must be one of {list(choices)}')
+        raise ParameterError(f'{node.get_name()}: parameter {name} = {value!r} '
+                             f'({_type_name(value)}) refused: '
+                             f'expected {wanted}')
     return value

@@ -19,6 +19,8 @@ launcher:
     use_sim_time: false          # the launcher sets it from `rate`
     insertion_speed_mps: 0.002   # 2 mm/s (robot_driver, predictor, nmpc)
     max_depth_m: 0.14            # total insertion depth, m (robot_driver, predictor)
+    # the scenario geometry, given once: the launcher derives the nmpc's target_depth_m,
+    # target_y_m, obstacle_depth_m, obstacle_y_m from it (obstacle_radius_m is the nmpc's)
     target_m: [0.14, 0.0]        # target (x depth, y deflection) in `tissue`, m
     obstacle_center_m: [0.07, 0.0]
     obstacle_radius_m: 0.002     # 4 mm diameter
@@ -88,11 +90,6 @@ predictor:
 nmpc:
   ros__parameters:
     scenario: 'II'
-    target_depth_m: 0.14
-    target_y_m: 0.0
-    obstacle_depth_m: 0.07
-    obstacle_y_m: 0.0
-    obstacle_radius_m: 0.002
     obstacle_distance_m: 0.003   # the desired path's apex 3 mm from the centroid
     obstacle_margin_m: 0.00125      # predicted tip path kept radius + 1.25 mm from the centroid
     rotation_penalty_mm2: 0.5       # Lambda of eq. 23 (tuned, docs/evaluation.md)

@@ -21,6 +21,8 @@ launcher:
     use_sim_time: false          # the launcher sets it from `rate`
     insertion_speed_mps: 0.002   # 2 mm/s (robot_driver, predictor, nmpc)
     max_depth_m: 0.14            # total insertion depth, m (robot_driver, predictor)
+    # the scenario geometry, given once: the launcher derives the nmpc's target_depth_m,
+    # target_y_m, obstacle_depth_m, obstacle_y_m from it (obstacle_radius_m is the nmpc's)
     target_m: [0.14, 0.0]        # target (x depth, y deflection) in `tissue`, m
     obstacle_center_m: [0.07, 0.0]
     # desired tip path y(x) = c0 + c1 x + c2 x^2 + c3 x^3 (x, y in m): the straight line y = 0
@@ -89,8 +91,6 @@ predictor:
 nmpc:
   ros__parameters:
     scenario: 'I'
-    target_depth_m: 0.14
-    target_y_m: 0.0
     u_max: 3
     horizon_m: -1.0              # scenario default: 20 mm
     solver: exact
