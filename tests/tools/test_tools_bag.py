@@ -356,13 +356,15 @@ def test_complete_bag_and_recover_rewrite(tmp_path):
     assert fixed.info.message_count > 0
 
 
-def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp_path):
-    """SIGKILL the recorder process mid-run: the bag is recovered up to its last chunk."""
+@pytest.mark.parametrize('split', [False, True])
+def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp_path, split):
+    """SIGKILL the (zstd, optionally split) recorder mid-run: the bag is recovered."""
     import rclpy
 
     bag = tmp_path / 'bag'
     proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
-                             '--chunk-interval', '0.2', '--topics', '/robot/joint_states'],
+                             '--chunk-interval', '0.2', '--topics', '/robot/joint_states']
+                            + (['--max-bag-duration', '0.3'] if split else []),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=os.environ)
     try:
         node = rclpy.create_node('sigkill_pub', context=ros_context)
@@ -373,8 +375,8 @@ def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp
             pub.publish(JointState(name=['insertion'], position=[0.001 * k]))
             spin_until(executor, lambda: False, timeout=0.02)
         # the chunk interval is 0.2 s: wait until the file holds a complete chunk
-        mcap = bag / 'bag.mcap'
-        assert spin_until(executor, lambda: mcap.exists() and mcap.stat().st_size > 2000,
+        mcap = bag / 'bag_0.mcap'
+        assert spin_until(executor, lambda: mcap.exists() and mcap.stat().st_size > 600,
                           timeout=10.0)
         spin_until(executor, lambda: False, timeout=0.5)
     finally:
@@ -392,6 +394,49 @@ def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
     assert f'bag truncated: recovered {len(msgs)} messages' in out.stdout
+    if split:  # 30 samples 20+ ms apart, pieces of 0.3 s: the closed pieces are complete
+        assert len(list(bag.glob('bag_*.mcap'))) >= 2
+        assert reader.info.note.count('.mcap') >= 3  # the cut file and the list of files
+
+
+def test_recorder_process_splits_and_compresses(ros_context, executor, tmp_path):
+    """A zstd recorder split every 0.3 s, stopped by SIGINT: every piece complete, listed."""
+    from mcap.reader import make_reader
+    import rclpy
+    from rclpy.duration import Duration
+    import yaml
+
+    bag = tmp_path / 'bag'
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
+                             '--topics', '/robot/joint_states', '--max-bag-duration', '0.3',
+                             '--compression', 'zstd'],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=os.environ)
+    try:
+        node = rclpy.create_node('split_pub', context=ros_context)
+        executor.add_node(node)
+        pub = node.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+        assert wait_for_subscribers(executor, pub, timeout=20.0)
+        for k in range(30):
+            pub.publish(JointState(name=['insertion'], position=[0.001 * k]))
+            spin_until(executor, lambda: False, timeout=0.03)
+        assert pub.wait_for_all_acked(Duration(seconds=20))
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    files = meta['relative_file_paths']
+    assert len(files) >= 2 and sorted(p.name for p in bag.glob('*.mcap')) == sorted(files)
+    positions = []
+    for name in files:  # each piece alone, with the mcap library
+        with (bag / name).open('rb') as f:
+            reader = make_reader(f)
+            assert {c.compression for c in reader.get_summary().chunk_indexes} == {'zstd'}
+            positions += [deserialize_message(m.data, JointState).position[0]
+                          for _, _, m in reader.iter_messages()]
+    assert positions == pytest.approx([0.001 * k for k in range(30)])
+    summary = json.loads((tmp_path / 'bag_recorder.json').read_text())
+    assert summary['compression'] == 'zstd' and summary['files'] == files
 
 
 def test_replay_timing_and_remap_into_subscriber(ros_context, executor, tmp_path):

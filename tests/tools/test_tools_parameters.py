@@ -1,0 +1,169 @@
+"""
+Parameters checked, layered and documented; a node's one-line refusal; a quiet closed pipe.
+
+The launcher's checks, params files, the scenario geometry, the nodes' one-line refusals, the
+generated docs/parameters.md, and a tool's quiet end on a closed pipe.
+
+Every mistake of issue 14 gets its exact message: a typo in a parameter name (``--set`` and a
+scenario file), a typo in a node name, a geometry given twice and contradicting, a params file
+with a string for a double, an out-of-range value, an unknown choice.
+"""
+
+import os
+from pathlib import Path
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from needle_bringup.launcher import (
+    check_parameters,
+    derive_geometry,
+    load_scenario,
+    merge_params_file,
+    NODE_MODULES,
+    record_args,
+)
+from needle_bringup.param_table import outputs
+from needle_bringup.scenarios import scenario_path
+
+pytestmark = pytest.mark.node
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_generated_parameter_table_and_docs_are_fresh() -> None:
+    """Regenerate from the live descriptors: docs/parameters.md and the table are current."""
+    for path, text in outputs(ROOT).items():
+        assert path.read_text() == text, (
+            f'{path.relative_to(ROOT)} is stale: run python scripts/gen_parameters.py')
+    docs = (ROOT / 'docs' / 'parameters.md').read_text()
+    assert ('| period_s | double | 0.5 | [0.01, 30] | s | solve period (read-only) |'
+            in docs)
+
+
+def _launch(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, '-m', 'needle_bringup.launcher', *args,
+                           '--runs-dir', str(tmp_path / 'runs')], capture_output=True,
+                          text=True, timeout=120, env=os.environ)
+
+
+@pytest.mark.parametrize('args, message', [
+    (['--set', 'nmpc.perod_s=0.1'],
+     "launch: unknown parameter 'nmpc.perod_s': nmpc declares no 'perod_s' "
+     "(nearest declared: 'period_s')"),
+    (['--set', 'nmcp.period_s=0.1'],
+     "launch: unknown node 'nmcp' (parameters period_s) (nearest node: 'nmpc'); nodes: "
+     'us_sim, plant, robot_driver, us_ingest, tracker, predictor, nmpc'),
+    (['--set', '/**.insertion_sped_mps=0.003'],
+     "launch: unknown parameter '/**.insertion_sped_mps': no node declares "
+     "'insertion_sped_mps' (nearest declared: 'insertion_speed_mps')"),
+    (['--set', 'nmpc.target_depth_m=0.1'],
+     'launch: nmpc.target_depth_m = 0.1 contradicts /**.target_m = [0.14, 0.0]: give the '
+     'scenario geometry once, in /**.target_m'),
+])
+def test_the_launcher_refuses_unknown_keys_naming_the_nearest(args, message, tmp_path) -> None:
+    out = _launch('--scenario', 'obstacle', *args, tmp_path=tmp_path)
+    assert out.returncode == 2
+    assert out.stderr.strip() == message
+    assert not (tmp_path / 'runs').exists()  # nothing started
+
+
+def test_a_scenario_file_and_a_params_file_are_checked_too(tmp_path) -> None:
+    data = yaml.safe_load(scenario_path('straight').read_text())
+    data['tracker']['ros__parameters']['roi_sise'] = 75
+    bad = tmp_path / 'typo.yaml'
+    bad.write_text(yaml.safe_dump(data))
+    out = _launch('--scenario', str(bad), tmp_path=tmp_path)
+    assert out.returncode == 2
+    assert out.stderr.strip() == ("launch: unknown parameter 'tracker.roi_sise': tracker "
+                                  "declares no 'roi_sise' (nearest declared: 'roi_size')")
+    pf = tmp_path / 'over.yaml'
+    pf.write_text('/nmpc:\n  ros__parameters:\n    u_maxx: 2\n')
+    out = _launch('--scenario', 'straight', '--params-file', str(pf), tmp_path=tmp_path)
+    assert out.returncode == 2
+    assert out.stderr.strip() == ("launch: unknown parameter 'nmpc.u_maxx': nmpc declares no "
+                                  "'u_maxx' (nearest declared: 'u_max')")
+
+
+def test_params_files_layer_over_the_scenario_and_the_geometry_is_given_once(tmp_path) -> None:
+    _, params = load_scenario(scenario_path('obstacle'))
+    assert 'target_depth_m' not in params['nmpc']['ros__parameters']  # one definition: /**
+    pf = tmp_path / 'over.yaml'
+    pf.write_text('/**:\n  ros__parameters:\n    target_m: [0.12, 0.001]\n'
+                  '/nmpc:\n  ros__parameters:\n    period_s: 0.2\n'
+                  '/ns/tracker:\n  ros__parameters:\n    roi_size: 61\n')
+    merge_params_file(params, pf)
+    derive_geometry(params)
+    nmpc = params['nmpc']['ros__parameters']
+    assert (nmpc['period_s'], nmpc['u_max']) == (0.2, 3)  # layered: the rest stays
+    assert (nmpc['target_depth_m'], nmpc['target_y_m']) == (0.12, 0.001)
+    assert (nmpc['obstacle_depth_m'], nmpc['obstacle_y_m']) == (0.07, 0.0)
+    assert params['tracker']['ros__parameters']['roi_size'] == 61
+    assert check_parameters(params, dict(NODE_MODULES)) == []
+    for name in ('straight', 'obstacle', 'custom_example'):
+        _, p = load_scenario(scenario_path(name))
+        derive_geometry(p)
+        assert check_parameters(p, dict(NODE_MODULES)) == [], name
+
+
+def test_recording_namespace_and_ros_args_reach_the_processes(tmp_path) -> None:
+    from dataclasses import replace
+
+    from needle_bringup.launcher import LaunchConfig, namespace_args, node_ros_args
+
+    cfg = LaunchConfig(scenario='x', nodes=('us_ingest', 'tracker'), modules=dict(NODE_MODULES),
+                       record_options=('--exclude', '^/sim/', '--compression', 'lz4',
+                                       '--max-bag-duration', '10.0'),
+                       namespace='lab1', ros_args=('--ros-args', '--log-level', 'debug'))
+    assert record_args(cfg) == ['--exclude', '(?:^/us/image_raw$)|(?:^/sim/)', '--compression',
+                                'lz4', '--max-bag-duration', '10.0', '--namespace', 'lab1']
+    assert record_args(replace(cfg, record_raw_images=True, namespace='')) == [
+        '--exclude', '^/sim/', '--compression', 'lz4', '--max-bag-duration', '10.0']
+    assert namespace_args('lab1') == ['-r', '__ns:=/lab1'] and namespace_args('') == []
+    assert node_ros_args(cfg) == ['--log-level', 'debug']
+
+
+BAD_TYPE = 'tracker:\n  ros__parameters:\n    min_confidence: high\n'
+
+
+@pytest.mark.parametrize('module, ros_args, line', [
+    ('needle_tracking.tracker_node', ['--params-file', '{bad}'],
+     "error: tracker: parameter min_confidence = 'high' (string) refused: expected a double "
+     'in [0, 1]'),
+    ('needle_mpc.nmpc_node', ['-p', 'period_s:=100.0'],
+     'error: nmpc: parameter period_s = 100.0 (double) refused: expected a double in '
+     '[0.01, 30] s'),
+    ('needle_mpc.nmpc_node', ['-p', 'solver:=fast'],
+     "error: nmpc: parameter solver = 'fast' (string) refused: expected a string, one of: "
+     'exact, annealing, paper-sa, none'),
+])
+def test_a_node_given_a_wrong_value_exits_with_one_line(module, ros_args, line,
+                                                        tmp_path) -> None:
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text(BAD_TYPE)
+    out = subprocess.run([sys.executable, '-m', module, '--ros-args',
+                          *[a.format(bad=bad) for a in ros_args]],
+                         capture_output=True, text=True, timeout=120, env=os.environ)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [line]
+
+
+def test_bag_info_into_a_closed_pipe_ends_quietly(tmp_path) -> None:
+    from needle_common.bag import BagWriter, type_definition
+
+    bag = tmp_path / 'bag'
+    w = BagWriter(bag)
+    w.open()
+    msgdef, digest = type_definition('std_msgs/msg/Bool')
+    for k in range(300):  # 300 topics: more lines than one write
+        conn = w.add_connection(f'/t{k}', 'std_msgs/msg/Bool', msgdef=msgdef, rihs01=digest)
+        w.write(conn, 10**9 + k, b'\x00\x01\x00\x00\x01')
+    w.close()
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'info', str(bag)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=os.environ)
+    proc.stdout.close()  # what `| head` does once it has its lines
+    err = proc.stderr.read().decode()
+    assert proc.wait(60) == 0
+    assert err == ''
