@@ -469,6 +469,41 @@ def test_replay_timing_and_remap_into_subscriber(ros_context, executor, tmp_path
     assert 0.02 < gaps[len(gaps) // 2] < 0.15
 
 
+def test_replay_start_offset_duration_clock_and_progress(ros_context, executor, tmp_path):
+    """Tips 0.1 s apart: --start-offset 0.3 --duration 0.45 plays tips 3..7, with /clock."""
+    import rclpy
+    from rosgraph_msgs.msg import Clock
+
+    from needle_common.conversions import stamp_to_ns
+
+    bag = tmp_path / 'bag'
+    written = _write_rosbags_bag(bag, n_images=0, n_tips=10, period_ns=100_000_000)
+    t0 = written[0][1]
+    node = rclpy.create_node('replay_sink', context=ros_context)
+    executor.add_node(node)
+    got: list[PointStamped] = []
+    clock: list[int] = []
+    node.create_subscription(PointStamped, 'tracking/tip', got.append, STATE_QOS)
+    node.create_subscription(Clock, '/clock', lambda m: clock.append(stamp_to_ns(m.clock)), 10)
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'needle_bringup.replay', str(bag), '--start-offset', '0.3',
+         '--duration', '0.45', '--clock', '50', '--wait-for-subscribers', '20'],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ)
+    try:
+        assert spin_until(executor, lambda: proc.poll() is not None, timeout=40.0)
+        assert spin_until(executor, lambda: len(got) == 5, timeout=10.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert 'replayed /tracking/tip: 5' in out
+    assert [m.point.x for m in got] == pytest.approx([0.001 * k for k in range(3, 8)])
+    assert clock and all(t0 + 300_000_000 <= t <= t0 + 760_000_000 for t in clock)
+    assert clock == sorted(clock)
+    assert err.strip().splitlines()[-1] == 'replay:     0.45 / 0.45 s (100.0 %), 5 messages'
+
+
 def test_replay_says_unknown_type(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import get_types_from_msg, get_typestore, Stores

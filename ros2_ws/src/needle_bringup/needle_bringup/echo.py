@@ -25,7 +25,7 @@ import time
 from typing import Any, Callable, Optional
 
 from needle_bringup.recorder import adaptive_qos
-from needle_bringup.rosargs import split_ros_args
+from needle_bringup.rosargs import quiet_pipe, split_ros_args
 from needle_common.bag import resolve_msg_class
 
 
@@ -231,6 +231,7 @@ def cmd_hz(s: _Session, args: argparse.Namespace) -> int:
     return 0
 
 
+@quiet_pipe
 def main(argv: Optional[list[str]] = None) -> int:
     argv, ros_args = split_ros_args(argv)
     parser = argparse.ArgumentParser(description='echo / list / hz of the live graph')
