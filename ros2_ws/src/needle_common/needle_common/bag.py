@@ -391,6 +391,8 @@ def chunk_compression(files: Sequence[Path]) -> dict[str, int]:
 
     out: dict[str, int] = {}
     for file in files:
+        if file.suffix != '.mcap':
+            continue  # (sqlite3 storage has no chunks)
         chunks: list[str] = []
         try:
             with file.open('rb') as f:
@@ -550,8 +552,15 @@ class BagReader:
                     msgtype=conn.msgtype, durability=dur, msgdef=conn.msgdef.data,
                     msgdef_encoding='ros2msg' if conn.msgdef.format.name == 'MSG' else 'ros2idl'))
                 t.count += conn.msgcount
-            info.files = mcap_files(self.path)
-            info.storage_file = info.files[0]
+            import yaml
+
+            meta = yaml.safe_load((self.path / 'metadata.yaml').read_text()) or {}
+            meta = meta.get('rosbag2_bagfile_information', {})
+            info.storage_id = str(meta.get('storage_identifier', 'mcap'))
+            names = meta.get('relative_file_paths') or []
+            info.files = [self.path / Path(n).name for n in names
+                          if (self.path / Path(n).name).exists()]
+            info.storage_file = info.files[0] if info.files else None
 
     # -- truncated / metadata-less MCAP ------------------------------------------------------
     def _info_scan(self, why: str) -> None:
