@@ -123,6 +123,58 @@ def test_recorder_records_topics_and_bag_reads_back(ros_context, executor, tmp_p
     assert images[3].width == 640 and images[3].data[0] == 3
 
 
+def test_recorder_keeps_raw_frames_only_where_they_differ(ros_context, executor, tmp_path):
+    """Raw mono8 frames equal to the normalised ones are dropped; rgb8 raw frames are kept."""
+    import rclpy
+    from rosbags.highlevel import AnyReader
+
+    rec_node = rclpy.create_node('test_recorder', context=ros_context)
+    pub_node = rclpy.create_node('test_publisher', context=ros_context)
+    executor.add_node(rec_node)
+    executor.add_node(pub_node)
+    raw_pub = pub_node.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
+    norm_pub = pub_node.create_publisher(Image, 'us/image', SENSOR_QOS)
+    bag = tmp_path / 'bag'
+    recorder = Recorder(rec_node, bag, topics=['/us/image_raw', '/us/image'], poll_s=0.1,
+                        dedupe_raw=('/us/image_raw', '/us/image'))
+    for pub in (raw_pub, norm_pub):
+        assert wait_for_subscribers(executor, pub)
+    for k in range(6):
+        norm = _image(k, width=64, height=48)
+        raw = norm
+        if k >= 4:  # another encoding: the raw frame differs from the normalised one
+            raw = Image(header=norm.header, height=48, width=64, encoding='rgb8', step=192)
+            raw.data = array.array('B', bytes([k]) * (64 * 48 * 3))
+        n = recorder.received
+        raw_pub.publish(raw)
+        assert spin_until(executor, lambda m=n: recorder.received == m + 1)
+        norm_pub.publish(norm)
+        assert spin_until(executor, lambda c=k + 1: recorder.stats['/us/image'].count == c)
+    summary = recorder.close()
+    assert summary['topics']['/us/image_raw']['count'] == 2
+    assert summary['topics']['/us/image_raw']['deduplicated'] == 4
+    with AnyReader([bag]) as reader:
+        raws = [deserialize_message(bytes(d), Image) for c, _, d in reader.messages(
+            [c for c in reader.connections if c.topic == '/us/image_raw'])]
+        assert sum(c.msgcount for c in reader.connections if c.topic == '/us/image') == 6
+    assert [(m.header.stamp.sec, m.encoding) for m in raws] == [(4, 'rgb8'), (5, 'rgb8')]
+
+
+def test_image_content_ignores_the_cdr_padding():
+    from needle_bringup.recorder import image_content
+
+    a = bytearray(serialize_message(_image(3, width=8, height=2)))
+    b = bytearray(a)
+    # the padding bytes (rclpy leaves them unset): 3 after frame_id 'us_probe', 1 after
+    # is_bigendian (offsets from the 4-byte encapsulation header)
+    b[25:28] = b'\xff\xfe\xfd'
+    b[47] = 0xfc
+    assert a != b and image_content(bytes(a)) == image_content(bytes(b))
+    assert image_content(bytes(a))[:5] == (2, 8, b'mono8\x00', 0, 8)
+    assert image_content(bytes(a))[5] == bytes([3]) * 16
+    assert image_content(b'\x00\x01\x00\x00') is None
+
+
 def test_recorder_reports_the_contract_publishers_it_has_matched(ros_context, executor,
                                                                  tmp_path):
     """The readiness handshake: a report on start and whenever the matched publishers change."""

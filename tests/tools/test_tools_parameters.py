@@ -113,7 +113,8 @@ def test_recording_namespace_and_ros_args_reach_the_processes(tmp_path) -> None:
 
     from needle_bringup.launcher import LaunchConfig, namespace_args, node_ros_args
 
-    cfg = LaunchConfig(scenario='x', nodes=('us_ingest', 'tracker'), modules=dict(NODE_MODULES),
+    cfg = LaunchConfig(scenario='x', nodes=('us_sim', 'us_ingest', 'tracker'),
+                       modules=dict(NODE_MODULES),
                        record_options=('--exclude', '^/sim/', '--compression', 'lz4',
                                        '--max-bag-duration', '10.0'),
                        namespace='lab1', ros_args=('--ros-args', '--log-level', 'debug'))
@@ -121,6 +122,10 @@ def test_recording_namespace_and_ros_args_reach_the_processes(tmp_path) -> None:
                                 'lz4', '--max-bag-duration', '10.0', '--namespace', 'lab1']
     assert record_args(replace(cfg, record_raw_images=True, namespace='')) == [
         '--exclude', '^/sim/', '--compression', 'lz4', '--max-bag-duration', '10.0']
+    # without the simulator (a real probe): raw frames only where they differ
+    assert record_args(replace(cfg, nodes=('us_ingest', 'tracker'), namespace='')) == [
+        '--dedupe-raw', '/us/image_raw:/us/image', '--exclude', '^/sim/', '--compression', 'lz4',
+        '--max-bag-duration', '10.0']
     assert namespace_args('lab1') == ['-r', '__ns:=/lab1'] and namespace_args('') == []
     assert node_ros_args(cfg) == ['--log-level', 'debug']
 

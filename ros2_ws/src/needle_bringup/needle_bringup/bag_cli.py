@@ -120,6 +120,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     rec.add_argument('--name', default='recorder', help='node name')
     rec.add_argument('--contract', action='store_true',
                      help='subscribe the docs/CONTRACT.md topics at start (known types, QoS)')
+    rec.add_argument('--dedupe-raw', metavar='RAW:NORMALISED',
+                     help='record a frame of RAW only where it differs from the NORMALISED '
+                     'frame of the same stamp, e.g. /us/image_raw:/us/image')
     rec.add_argument('--namespace', default='',
                      help="with --contract: the namespace of the graph's topics")
     rec.add_argument('--ready-file',

@@ -201,10 +201,19 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
 
 
 def record_exclude(cfg: LaunchConfig) -> list[str]:
-    """The recorder's ``--exclude`` arguments for this launch (none, or us/image_raw)."""
+    """
+    The recorder's image options for this launch: one copy of each image stream by default.
+
+    None with ``record_raw_images`` or without a us_ingest node here (us/image_raw is then the
+    only copy); ``--exclude us/image_raw`` when this launcher also runs us_sim (its mono8 raw
+    frames are byte-identical to the normalised ones); otherwise (a real probe, another
+    encoding) ``--dedupe-raw``: a raw frame is recorded only where it differs.
+    """
     if cfg.record_raw_images or 'us_ingest' not in cfg.nodes:
         return []
-    return ['--exclude', r'^/us/image_raw$']
+    if 'us_sim' in cfg.nodes:
+        return ['--exclude', r'^/us/image_raw$']
+    return ['--dedupe-raw', '/us/image_raw:/us/image']
 
 
 # ----------------------------------------------------------------------------------------------
@@ -361,7 +370,7 @@ def record_args(cfg: LaunchConfig) -> list[str]:
     """
     opts = list(cfg.record_options)
     raw = record_exclude(cfg)
-    if raw and '--exclude' in opts:
+    if raw[:1] == ['--exclude'] and '--exclude' in opts:
         i = opts.index('--exclude')
         opts[i + 1] = f'(?:{raw[1]})|(?:{opts[i + 1]})'
         return opts + (['--namespace', cfg.namespace] if cfg.namespace else [])

@@ -119,10 +119,103 @@ class TopicStats:
     unseen: int = 0
     unseen_exact: bool = True
     unseen_note: str = ''
+    # raw frames not written because the normalised frame of the same stamp was identical
+    deduplicated: int = 0
     # most publishers seen at a graph poll: matched by the recorder's subscription / in the
     # graph (a difference that stays says the middleware did not match an existing publisher)
     publishers_matched: int = 0
     publishers_in_graph: int = 0
+
+
+def image_content(data: bytes) -> Optional[tuple[Any, ...]]:
+    """
+    ``(height, width, encoding, is_bigendian, step, pixels)`` of a CDR sensor_msgs/Image.
+
+    Parsed from the serialized bytes (little-endian XCDR1, as Fast DDS writes it), without the
+    header and the padding bytes (which rclpy leaves unset); None when it does not parse.
+    """
+    import struct
+
+    try:
+        if data[1] != 1:  # not little-endian CDR
+            return None
+        pos = 4 + 8  # encapsulation, stamp
+
+        def align(p: int, n: int) -> int:
+            return p + (-(p - 4)) % n
+
+        def string(p: int) -> tuple[bytes, int]:
+            p = align(p, 4)
+            n = struct.unpack_from('<I', data, p)[0]
+            return data[p + 4:p + 4 + n], p + 4 + n
+
+        _, pos = string(pos)  # frame_id
+        pos = align(pos, 4)
+        height, width = struct.unpack_from('<II', data, pos)
+        encoding, pos = string(pos + 8)
+        bigendian = data[pos]
+        pos = align(pos + 1, 4)
+        step, n = struct.unpack_from('<II', data, pos)
+        pixels = data[pos + 8:pos + 8 + n]
+        if len(pixels) != n:
+            return None
+        return height, width, encoding, bigendian, step, pixels
+    except (IndexError, struct.error):
+        return None
+
+
+class RawImageDedupe:
+    """
+    Keep a raw frame only where it differs from the normalised frame of the same stamp.
+
+    ``raw()`` holds each raw frame (by its header stamp) until the normalised frame of that
+    stamp arrives: ``normalised()`` drops it when height, width, encoding, step and pixels are
+    the same (a mono8 source), else returns it to be written (another encoding).  A raw frame
+    whose normalised one does not come within ``hold_ns`` (or past ``max_pending`` frames) is
+    written; raw frames are returned in their arrival order.
+    """
+
+    def __init__(self, hold_ns: int = 1_000_000_000, max_pending: int = 64) -> None:
+        self.hold_ns = hold_ns
+        self.max_pending = max_pending
+        self._pending: dict[bytes, tuple[int, bytes]] = {}  # stamp -> (receive ns, data)
+        self.deduplicated = 0
+
+    def raw(self, t_ns: int, data: bytes) -> list[tuple[int, bytes]]:
+        """Hold a raw frame; return the held frames now due (expired or too many)."""
+        self._pending[bytes(data[4:12])] = (t_ns, data)
+        due = []
+        for key, (t, d) in list(self._pending.items()):
+            if t_ns - t < self.hold_ns and len(self._pending) <= self.max_pending:
+                break
+            del self._pending[key]
+            due.append((t, d))
+        return due
+
+    def normalised(self, data: bytes) -> list[tuple[int, bytes]]:
+        """The raw frames to write now that this normalised frame arrived (maybe none)."""
+        key = bytes(data[4:12])
+        if key not in self._pending:
+            return []
+        due = []
+        for k in list(self._pending):  # older raw frames first: their normalised one is lost
+            t, d = self._pending.pop(k)
+            if k != key:
+                due.append((t, d))
+                continue
+            content = image_content(d)
+            if content is not None and content == image_content(data):
+                self.deduplicated += 1
+            else:
+                due.append((t, d))
+            break
+        return due
+
+    def flush(self) -> list[tuple[int, bytes]]:
+        """Every held raw frame (at close)."""
+        due = list(self._pending.values())
+        self._pending.clear()
+        return due
 
 
 class _BagWriterThread(threading.Thread):
@@ -137,7 +230,8 @@ class _BagWriterThread(threading.Thread):
 
     def __init__(self, bag_dir: Path, chunk_interval_s: float, max_queue: int,
                  compression: str = 'zstd', max_bag_size: int = 0,
-                 max_bag_duration_s: float = 0.0, namespace: str = '') -> None:
+                 max_bag_duration_s: float = 0.0, namespace: str = '',
+                 dedupe_raw: Optional[tuple[str, str]] = None) -> None:
         super().__init__(name='bag_writer', daemon=True)
         self.queue: queue.Queue[tuple[Any, ...]] = queue.Queue(maxsize=max_queue)
         self.writer = BagWriter(bag_dir, compression=compression, max_bag_size=max_bag_size,
@@ -285,6 +379,9 @@ class Recorder:
         Split the bag into a new file every this many seconds of log time (0: never).
     namespace : str
         With ``contract``: the graph's namespace (the contract topics are subscribed in it).
+    dedupe_raw : (str, str), optional
+        ``(raw_topic, normalised_topic)``: record a raw frame only where it differs from the
+        normalised frame of the same stamp (:class:`RawImageDedupe`).
 
     """
 
@@ -295,7 +392,8 @@ class Recorder:
                  on_matches: Optional[Callable[[dict[str, tuple[int, int]]], None]] = None,
                  match_period_s: float = 0.1, watch_s: float = 0.02,
                  compression: str = 'zstd', max_bag_size: int = 0,
-                 max_bag_duration_s: float = 0.0, namespace: str = '') -> None:
+                 max_bag_duration_s: float = 0.0, namespace: str = '',
+                 dedupe_raw: Optional[tuple[str, str]] = None) -> None:
         if (poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1 or match_period_s <= 0
                 or watch_s <= 0):
             raise ValueError('poll_s, chunk_interval_s, match_period_s and watch_s must be > 0 '
@@ -318,6 +416,9 @@ class Recorder:
         self._fixed: set[str] = set()
         self._pending: list[str] = []  # topics in the graph without a publisher yet
         self._on_matches = on_matches
+        self._dedupe_topics = (tuple(self._resolve(t) for t in dedupe_raw) if dedupe_raw
+                               else None)
+        self._dedupe = RawImageDedupe()
         self._last_matches: Optional[dict[str, tuple[int, int]]] = None
         if contract:
             ns = '/' + namespace.strip('/') if namespace.strip('/') else ''
@@ -458,6 +559,9 @@ class Recorder:
         q = self._thread.queue
         clock = self.node.get_clock()
 
+        roles = dict(zip(self._dedupe_topics or (), ('raw', 'normalised')))
+        role = roles.get(topic, '')
+
         def matched() -> int:
             return self._matched(topic)
 
@@ -472,11 +576,17 @@ class Recorder:
             else:
                 tracker.on_message(seq, matched, gids)
             self.received += 1
+            t_ns = clock.now().nanoseconds
+            if role == 'raw':
+                self._write_raw(self._dedupe.raw(t_ns, data))
+                return
             try:
-                q.put_nowait(('msg', topic, clock.now().nanoseconds, data))
+                q.put_nowait(('msg', topic, t_ns, data))
                 stats.count += 1
             except queue.Full:
                 stats.dropped_queue += 1
+            if role == 'normalised':
+                self._write_raw(self._dedupe.normalised(data))
 
         def on_lost(info: Any) -> None:
             stats.lost_in_transport += int(info.total_count_change)
@@ -491,6 +601,20 @@ class Recorder:
                 resolve_msg_class(msgtype), topic, on_msg, qos, raw=True)
         self._subs[topic] = (sub, key)
 
+    def _write_raw(self, frames: list[tuple[int, bytes]]) -> None:
+        """Queue raw frames the de-duplication let through (counted on the raw topic)."""
+        raw = self._dedupe_topics[0]
+        stats = self.stats.get(raw)
+        if stats is None:
+            return
+        stats.deduplicated = self._dedupe.deduplicated
+        for t_ns, data in frames:
+            try:
+                self._thread.queue.put_nowait(('msg', raw, t_ns, data))
+                stats.count += 1
+            except queue.Full:
+                stats.dropped_queue += 1
+
     def close(self, timeout_s: float = 30.0) -> dict[str, Any]:
         """Stop subscribing, write what is queued, finalise the bag; return the statistics."""
         if not self._closed:
@@ -503,6 +627,8 @@ class Recorder:
             for sub, _ in self._subs.values():
                 self.node.destroy_subscription(sub)
             self._subs.clear()
+            if self._dedupe_topics is not None:
+                self._write_raw(self._dedupe.flush())
             self._thread.queue.put(('stop',))
             self._thread.join(timeout_s)
         return self.summary()
@@ -561,6 +687,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     for topic, s in summary['topics'].items():
         line = (f"  {topic:32s} {s['msgtype']:36s} {s['count']:7d} "
                 f"dropped {s['dropped_queue']} lost {s['lost_in_transport']}")
+        if s.get('deduplicated'):
+            line += f" deduplicated {s['deduplicated']}"
         if 'unseen' in s:
             line += ' ' + _unseen_text(s['unseen'], s['unseen_exact'])
         if 'publishers_in_graph' in s:
@@ -660,7 +788,9 @@ def record_main(args: argparse.Namespace) -> int:
                             watch_s=args.watch, compression=args.compression,
                             max_bag_size=args.max_bag_size,
                             max_bag_duration_s=args.max_bag_duration,
-                            namespace=args.namespace)
+                            namespace=args.namespace,
+                            dedupe_raw=tuple(args.dedupe_raw.split(':', 1))
+                            if args.dedupe_raw else None)
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
         node.destroy_node()
