@@ -135,13 +135,13 @@ BAD_TYPE = 'tracker:\n  ros__parameters:\n    min_confidence: high\n'
 
 @pytest.mark.parametrize('module, ros_args, line', [
     ('needle_tracking.tracker_node', ['--params-file', '{bad}'],
-     "error: tracker: parameter min_confidence = 'high' (string) refused: expected a double "
+     "error: tracker: parameter 'min_confidence' = 'high' (string) refused: expected a double "
      'in [0, 1]'),
     ('needle_mpc.nmpc_node', ['-p', 'period_s:=100.0'],
-     'error: nmpc: parameter period_s = 100.0 (double) refused: expected a double in '
+     "error: nmpc: parameter 'period_s' = 100.0 (double) refused: expected a double in "
      '[0.01, 30] s'),
     ('needle_mpc.nmpc_node', ['-p', 'solver:=fast'],
-     "error: nmpc: parameter solver = 'fast' (string) refused: expected a string, one of: "
+     "error: nmpc: parameter 'solver' = 'fast' (string) refused: expected a string, one of: "
      'exact, annealing, paper-sa, none'),
 ])
 def test_a_node_given_a_wrong_value_exits_with_one_line(module, ros_args, line,

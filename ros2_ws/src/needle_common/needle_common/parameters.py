@@ -111,10 +111,10 @@ def declare(node: Node, name: str, default: Any, description: str, *,
     except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
         shown = given.value if given is not None else '?'
         raise ParameterError(
-            f'{node.get_name()}: parameter {name} = {shown!r} ({_type_name(shown)}) refused: '
+            f'{node.get_name()}: parameter {name!r} = {shown!r} ({_type_name(shown)}) refused: '
             f'expected {wanted}') from exc
     if choices and value not in choices:
-        raise ParameterError(f'{node.get_name()}: parameter {name} = {value!r} '
+        raise ParameterError(f'{node.get_name()}: parameter {name!r} = {value!r} '
                              f'({_type_name(value)}) refused: '
                              f'expected {wanted}')
     return value
