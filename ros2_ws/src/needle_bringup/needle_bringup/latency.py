@@ -37,6 +37,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from needle_bringup.rosargs import quiet_pipe
 from needle_common.bag import BagError, BagReader
 
 
@@ -140,6 +141,7 @@ def bag_latencies(bag: str, tip_topic: str = '/tracking/tip',
             'solve_s': solve_s, 'rate': rate, 'note': '; '.join(notes)}
 
 
+@quiet_pipe
 def main(argv: Optional[list[str]] = None) -> int:
     parser = argparse.ArgumentParser(description='Latency figures of a recorded run.')
     parser.add_argument('bag')
