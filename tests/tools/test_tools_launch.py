@@ -18,10 +18,11 @@ import threading
 import time
 
 import pytest
+import yaml
 
 from needle_bringup.launcher import apply_overrides, load_scenario, Progress
 from needle_bringup.scenarios import scenario_path
-from needle_common.bag import BagReader
+from needle_common.bag import BagReader, chunk_compression
 
 pytestmark = pytest.mark.graph
 
@@ -221,6 +222,33 @@ def test_recorder_not_ready_is_named_and_the_run_goes_on(tmp_path):
     assert set(missing) <= {'/robot/status', '/tracking/tip'}, missing
     if '/tracking/tip' not in missing:
         assert report['recorder_ready']['matched']['/tracking/tip'] == [1, 1]
+
+
+def test_namespace_params_file_and_ros_args_reach_the_nodes(tmp_path):
+    """--namespace lab, a params file over the scenario, --ros-args --log-level debug."""
+    scen = str(_scenario(tmp_path, max_depth=0.01, speed=0.01))  # 1 s insertion
+    pf = tmp_path / 'over.yaml'
+    pf.write_text('/**:\n  ros__parameters:\n    insertion_speed_mps: 0.02\n')
+    lau = Launcher(['--scenario', scen, '--runs-dir', str(tmp_path / 'runs'), '--namespace',
+                    'lab', '--params-file', str(pf), '--compression', 'lz4',
+                    '--ros-args', '--log-level', 'debug'])
+    try:
+        lau.wait_for(r'insertion complete', timeout=90)
+        assert lau.finish() == 0, lau.text
+    finally:
+        if lau.proc.poll() is None:
+            lau.proc.kill()
+    run = lau.run_dir()
+    params = yaml.safe_load((run / 'params.yaml').read_text())
+    assert params['/**']['ros__parameters']['insertion_speed_mps'] == 0.02
+    assert '[DEBUG]' in (run / 'logs' / 'fake_tracker.log').read_text()
+    report = json.loads((run / 'report.json').read_text())
+    assert report['recorder_ready']['matched']['/lab/tracking/tip'] == [1, 1]
+    bag = BagReader(report['bag'])
+    assert bag.info.topics['/lab/tracking/tip'].count > 0
+    assert bag.info.topics['/lab/robot/joint_states'].count > 0
+    assert '/tracking/tip' not in bag.info.topics
+    assert set(chunk_compression(bag.info.files)) == {'lz4'}
 
 
 def test_sigkilled_child_is_reported(tmp_path):

@@ -667,7 +667,7 @@ _STANDARD_TOPICS = ('/rosout', '/parameter_events')
 
 
 def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
-                  cancelled: Any) -> list[str]:
+                  cancelled: Any, namespace: str = '/') -> list[str]:
     """
     Spin ``node`` until every child's node has a subscription of its own in the graph.
 
@@ -683,7 +683,7 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
                 del pending[name]
                 continue
             try:
-                subs = node.get_subscriber_names_and_types_by_node(name, '/')
+                subs = node.get_subscriber_names_and_types_by_node(name, namespace)
             except Exception:  # noqa: BLE001 - the node is not in the graph yet
                 continue
             if any(t not in _STANDARD_TOPICS for t, _ in subs):
@@ -853,7 +853,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         start(name)
     if first and (last or recorder is not None):
         waiting = wait_until_up(node, [c for c in children], cfg.ready_timeout_s,
-                                lambda: bool(stop_requested))
+                                lambda: bool(stop_requested), node.get_namespace())
         if waiting:
             print(f'launch: not up after {cfg.ready_timeout_s:g} s: {", ".join(waiting)}; '
                   'starting the rest anyway', file=sys.stderr, flush=True)
