@@ -123,6 +123,58 @@ def test_recorder_records_topics_and_bag_reads_back(ros_context, executor, tmp_p
     assert images[3].width == 640 and images[3].data[0] == 3
 
 
+def test_recorder_keeps_raw_frames_only_where_they_differ(ros_context, executor, tmp_path):
+    """Raw mono8 frames equal to the normalised ones are dropped; rgb8 raw frames are kept."""
+    import rclpy
+    from rosbags.highlevel import AnyReader
+
+    rec_node = rclpy.create_node('test_recorder', context=ros_context)
+    pub_node = rclpy.create_node('test_publisher', context=ros_context)
+    executor.add_node(rec_node)
+    executor.add_node(pub_node)
+    raw_pub = pub_node.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
+    norm_pub = pub_node.create_publisher(Image, 'us/image', SENSOR_QOS)
+    bag = tmp_path / 'bag'
+    recorder = Recorder(rec_node, bag, topics=['/us/image_raw', '/us/image'], poll_s=0.1,
+                        dedupe_raw=('/us/image_raw', '/us/image'))
+    for pub in (raw_pub, norm_pub):
+        assert wait_for_subscribers(executor, pub)
+    for k in range(6):
+        norm = _image(k, width=64, height=48)
+        raw = norm
+        if k >= 4:  # another encoding: the raw frame differs from the normalised one
+            raw = Image(header=norm.header, height=48, width=64, encoding='rgb8', step=192)
+            raw.data = array.array('B', bytes([k]) * (64 * 48 * 3))
+        n = recorder.received
+        raw_pub.publish(raw)
+        assert spin_until(executor, lambda m=n: recorder.received == m + 1)
+        norm_pub.publish(norm)
+        assert spin_until(executor, lambda c=k + 1: recorder.stats['/us/image'].count == c)
+    summary = recorder.close()
+    assert summary['topics']['/us/image_raw']['count'] == 2
+    assert summary['topics']['/us/image_raw']['deduplicated'] == 4
+    with AnyReader([bag]) as reader:
+        raws = [deserialize_message(bytes(d), Image) for c, _, d in reader.messages(
+            [c for c in reader.connections if c.topic == '/us/image_raw'])]
+        assert sum(c.msgcount for c in reader.connections if c.topic == '/us/image') == 6
+    assert [(m.header.stamp.sec, m.encoding) for m in raws] == [(4, 'rgb8'), (5, 'rgb8')]
+
+
+def test_image_content_ignores_the_cdr_padding():
+    from needle_bringup.recorder import image_content
+
+    a = bytearray(serialize_message(_image(3, width=8, height=2)))
+    b = bytearray(a)
+    # the padding bytes (rclpy leaves them unset): 3 after frame_id 'us_probe', 1 after
+    # is_bigendian (offsets from the 4-byte encapsulation header)
+    b[25:28] = b'\xff\xfe\xfd'
+    b[47] = 0xfc
+    assert a != b and image_content(bytes(a)) == image_content(bytes(b))
+    assert image_content(bytes(a))[:5] == (2, 8, b'mono8\x00', 0, 8)
+    assert image_content(bytes(a))[5] == bytes([3]) * 16
+    assert image_content(b'\x00\x01\x00\x00') is None
+
+
 def test_recorder_reports_the_contract_publishers_it_has_matched(ros_context, executor,
                                                                  tmp_path):
     """The readiness handshake: a report on start and whenever the matched publishers change."""
@@ -356,13 +408,15 @@ def test_complete_bag_and_recover_rewrite(tmp_path):
     assert fixed.info.message_count > 0
 
 
-def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp_path):
-    """SIGKILL the recorder process mid-run: the bag is recovered up to its last chunk."""
+@pytest.mark.parametrize('split', [False, True])
+def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp_path, split):
+    """SIGKILL the (zstd, optionally split) recorder mid-run: the bag is recovered."""
     import rclpy
 
     bag = tmp_path / 'bag'
     proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
-                             '--chunk-interval', '0.2', '--topics', '/robot/joint_states'],
+                             '--chunk-interval', '0.2', '--topics', '/robot/joint_states']
+                            + (['--max-bag-duration', '0.3'] if split else []),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=os.environ)
     try:
         node = rclpy.create_node('sigkill_pub', context=ros_context)
@@ -373,8 +427,8 @@ def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp
             pub.publish(JointState(name=['insertion'], position=[0.001 * k]))
             spin_until(executor, lambda: False, timeout=0.02)
         # the chunk interval is 0.2 s: wait until the file holds a complete chunk
-        mcap = bag / 'bag.mcap'
-        assert spin_until(executor, lambda: mcap.exists() and mcap.stat().st_size > 2000,
+        mcap = bag / 'bag_0.mcap'
+        assert spin_until(executor, lambda: mcap.exists() and mcap.stat().st_size > 600,
                           timeout=10.0)
         spin_until(executor, lambda: False, timeout=0.5)
     finally:
@@ -392,6 +446,49 @@ def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
     assert f'bag truncated: recovered {len(msgs)} messages' in out.stdout
+    if split:  # 30 samples 20+ ms apart, pieces of 0.3 s: the closed pieces are complete
+        assert len(list(bag.glob('bag_*.mcap'))) >= 2
+        assert reader.info.note.count('.mcap') >= 3  # the cut file and the list of files
+
+
+def test_recorder_process_splits_and_compresses(ros_context, executor, tmp_path):
+    """A zstd recorder split every 0.3 s, stopped by SIGINT: every piece complete, listed."""
+    from mcap.reader import make_reader
+    import rclpy
+    from rclpy.duration import Duration
+    import yaml
+
+    bag = tmp_path / 'bag'
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
+                             '--topics', '/robot/joint_states', '--max-bag-duration', '0.3',
+                             '--compression', 'zstd'],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=os.environ)
+    try:
+        node = rclpy.create_node('split_pub', context=ros_context)
+        executor.add_node(node)
+        pub = node.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+        assert wait_for_subscribers(executor, pub, timeout=20.0)
+        for k in range(30):
+            pub.publish(JointState(name=['insertion'], position=[0.001 * k]))
+            spin_until(executor, lambda: False, timeout=0.03)
+        assert pub.wait_for_all_acked(Duration(seconds=20))
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    files = meta['relative_file_paths']
+    assert len(files) >= 2 and sorted(p.name for p in bag.glob('*.mcap')) == sorted(files)
+    positions = []
+    for name in files:  # each piece alone, with the mcap library
+        with (bag / name).open('rb') as f:
+            reader = make_reader(f)
+            assert {c.compression for c in reader.get_summary().chunk_indexes} == {'zstd'}
+            positions += [deserialize_message(m.data, JointState).position[0]
+                          for _, _, m in reader.iter_messages()]
+    assert positions == pytest.approx([0.001 * k for k in range(30)])
+    summary = json.loads((tmp_path / 'bag_recorder.json').read_text())
+    assert summary['compression'] == 'zstd' and summary['files'] == files
 
 
 def test_replay_timing_and_remap_into_subscriber(ros_context, executor, tmp_path):
@@ -422,6 +519,41 @@ def test_replay_timing_and_remap_into_subscriber(ros_context, executor, tmp_path
     gaps = sorted(b[0] - a[0] for a, b in zip(got[:-1], got[1:]))
     # recorded 0.1 s apart, played at rate 2: about 0.05 s apart (loose bounds, no speed claim)
     assert 0.02 < gaps[len(gaps) // 2] < 0.15
+
+
+def test_replay_start_offset_duration_clock_and_progress(ros_context, executor, tmp_path):
+    """Tips 0.1 s apart: --start-offset 0.3 --duration 0.45 plays tips 3..7, with /clock."""
+    import rclpy
+    from rosgraph_msgs.msg import Clock
+
+    from needle_common.conversions import stamp_to_ns
+
+    bag = tmp_path / 'bag'
+    written = _write_rosbags_bag(bag, n_images=0, n_tips=10, period_ns=100_000_000)
+    t0 = written[0][1]
+    node = rclpy.create_node('replay_sink', context=ros_context)
+    executor.add_node(node)
+    got: list[PointStamped] = []
+    clock: list[int] = []
+    node.create_subscription(PointStamped, 'tracking/tip', got.append, STATE_QOS)
+    node.create_subscription(Clock, '/clock', lambda m: clock.append(stamp_to_ns(m.clock)), 10)
+    proc = subprocess.Popen(
+        [sys.executable, '-m', 'needle_bringup.replay', str(bag), '--start-offset', '0.3',
+         '--duration', '0.45', '--clock', '50', '--wait-for-subscribers', '20'],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ)
+    try:
+        assert spin_until(executor, lambda: proc.poll() is not None, timeout=40.0)
+        assert spin_until(executor, lambda: len(got) == 5, timeout=10.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert 'replayed /tracking/tip: 5' in out
+    assert [m.point.x for m in got] == pytest.approx([0.001 * k for k in range(3, 8)])
+    assert clock and all(t0 + 300_000_000 <= t <= t0 + 760_000_000 for t in clock)
+    assert clock == sorted(clock)
+    assert err.strip().splitlines()[-1] == 'replay:     0.45 / 0.45 s (100.0 %), 5 messages'
 
 
 def test_replay_says_unknown_type(tmp_path):
