@@ -228,7 +228,9 @@ def test_namespace_params_file_and_ros_args_reach_the_nodes(tmp_path):
     """--namespace lab, a params file over the scenario, --ros-args --log-level debug."""
     scen = str(_scenario(tmp_path, max_depth=0.01, speed=0.01))  # 1 s insertion
     pf = tmp_path / 'over.yaml'
-    pf.write_text('/**:\n  ros__parameters:\n    insertion_speed_mps: 0.02\n')
+    # the params file slows it to 2.5 s: the recorder matches the robot, which starts after
+    # the recorder's readiness handshake, within that time (it missed a 0.5 s run under load)
+    pf.write_text('/**:\n  ros__parameters:\n    insertion_speed_mps: 0.004\n')
     lau = Launcher(['--scenario', scen, '--runs-dir', str(tmp_path / 'runs'), '--namespace',
                     'lab', '--params-file', str(pf), '--compression', 'lz4',
                     '--ros-args', '--log-level', 'debug'])
@@ -240,7 +242,7 @@ def test_namespace_params_file_and_ros_args_reach_the_nodes(tmp_path):
             lau.proc.kill()
     run = lau.run_dir()
     params = yaml.safe_load((run / 'params.yaml').read_text())
-    assert params['/**']['ros__parameters']['insertion_speed_mps'] == 0.02
+    assert params['/**']['ros__parameters']['insertion_speed_mps'] == 0.004
     assert '[DEBUG]' in (run / 'logs' / 'fake_tracker.log').read_text()
     report = json.loads((run / 'report.json').read_text())
     assert report['recorder_ready']['matched']['/lab/tracking/tip'] == [1, 1]
