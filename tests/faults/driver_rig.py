@@ -7,12 +7,17 @@ A real RobotDriverNode in-process with probe nodes around it (the fail-safe driv
 of robot/status and robot/joint_states.  Optionally a ``sim_clock`` publishing /clock (the
 driver then runs on ``use_sim_time``).  Everything waits on matched counts, never on fixed
 sleeps.  Times are the driver's clock (ns), the clock its joint samples are stamped with.
+
+The driver is a lifecycle node: the rig configures and activates it once its probes are matched
+(``activate`` False leaves it unconfigured).  Without a tracker or a controller at the start
+the rig sets ``activation_requires_inputs`` false (unless given), so the driver is active and
+armed and its start wait is what the test sees.
 """
 
 from typing import Any, Callable, Optional
 
 from geometry_msgs.msg import PointStamped
-from helpers import spin_until, wait_for_publishers, wait_for_subscribers
+from helpers import activate_driver, spin_until, wait_for_publishers, wait_for_subscribers
 import rclpy
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -40,9 +45,11 @@ class DriverRig:
     """
 
     def __init__(self, ctx: Any, ex: Any, tracker: bool = True, controller: bool = True,
-                 sim_clock: bool = False, **params: Any) -> None:
+                 sim_clock: bool = False, activate: bool = True, **params: Any) -> None:
         self.ctx = ctx
         self.ex = ex
+        if not (tracker and controller):
+            params.setdefault('activation_requires_inputs', False)
         over = [Parameter(k, value=v) for k, v in params.items()]
         if sim_clock:
             over.append(Parameter('use_sim_time', value=True))
@@ -82,6 +89,29 @@ class DriverRig:
             self.tick_clock()
         assert wait_for_publishers(ex, s1) and wait_for_publishers(ex, s2)
         assert wait_for_subscribers(ex, self.stop_pub)
+        if activate:
+            self.activate()
+
+    def activate(self) -> None:
+        """
+        Configure and activate the driver once its input probes are trusted.
+
+        The statuses of the unconfigured driver are dropped: the first one published once
+        active is waited for (one writer delivers in order, so none older comes after it).
+        """
+        d = self.driver
+        for topic, pub in (('tracking/tip', self.tip_pub), ('mpc/command', self.cmd_pub)):
+            if pub is not None:
+                assert spin_until(self.ex, lambda t=topic: d.guard.state(t)[0] == 'trusted')
+        activate_driver(d)
+
+        def active_status() -> bool:
+            self.tick_clock()
+            return any(not s.startswith(('unconfigured', 'inactive')) for _, s in self.status)
+        assert spin_until(self.ex, active_status, step=0.01)
+        first = next(i for i, (_, s) in enumerate(self.status)
+                     if not s.startswith(('unconfigured', 'inactive')))
+        del self.status[:first]
 
     def now_ns(self) -> int:
         """The driver clock (ns)."""

@@ -22,8 +22,15 @@ def make_node(kind: str, ctx: object, overrides: Optional[list] = None) -> objec
         from needle_mpc.nmpc_node import NmpcNode
         return NmpcNode(**kw)
     if kind == 'robot_driver':
+        from helpers import activate_driver
+        from rclpy.parameter import Parameter
+
         from needle_robot_sim.robot_driver_node import RobotDriverNode
-        return RobotDriverNode(**kw)
+        # a lifecycle node: activated here, armed (its inputs are what the tests send)
+        kw['parameter_overrides'].insert(0, Parameter('activation_requires_inputs', value=False))
+        node = RobotDriverNode(**kw)
+        activate_driver(node)
+        return node
     if kind == 'plant':
         from needle_robot_sim.plant_node import PlantNode
         return PlantNode(**kw)

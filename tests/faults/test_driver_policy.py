@@ -10,7 +10,7 @@ after that long on hold.  ``watchdog_auto_resume:=true`` resumes once the inputs
 from typing import Any
 
 from geometry_msgs.msg import PointStamped
-from helpers import spin_until, wait_for_publishers, wait_for_subscribers
+from helpers import activate_driver, spin_until, wait_for_publishers, wait_for_subscribers
 import pytest
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
@@ -46,6 +46,9 @@ class Rig:
         self.stop = self.probe.create_publisher(Bool, 'robot/stop', STATE_QOS)
         assert wait_for_publishers(ex, s1) and wait_for_publishers(ex, s2)
         assert wait_for_subscribers(ex, self.tip) and wait_for_subscribers(ex, self.stop)
+        # a lifecycle node: activated once its tip publisher (the probe) is trusted
+        assert spin_until(ex, lambda: self.driver.guard.trusted('tracking/tip'))
+        activate_driver(self.driver)
 
     def depth(self) -> float:
         return self.joints[-1].position[0] if self.joints else 0.0

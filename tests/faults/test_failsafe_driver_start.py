@@ -11,7 +11,7 @@ cycle and the status says so.  Real RobotDriverNode in-process, probe nodes arou
 from typing import Any
 
 from driver_rig import DriverRig
-from helpers import spin_until
+from helpers import activate_driver, spin_until
 import pytest
 
 pytestmark = pytest.mark.node
@@ -67,7 +67,9 @@ def test_under_sim_time_no_clock_means_no_cycle_and_the_status_says_so(
     from needle_robot_sim.robot_driver_node import RobotDriverNode
 
     driver = RobotDriverNode(context=ros_context, parameter_overrides=[
-        Parameter('use_sim_time', value=True)])
+        Parameter('use_sim_time', value=True),
+        Parameter('activation_requires_inputs', value=False)])
+    activate_driver(driver)  # a lifecycle node: active and armed, no input yet
     probe = rclpy.create_node('status_probe', context=ros_context)
     executor.add_node(driver)
     executor.add_node(probe)

@@ -3,7 +3,7 @@
 import math
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from helpers import spin_until, wait_for_publishers, wait_for_subscribers
+from helpers import activate_driver, spin_until, wait_for_publishers, wait_for_subscribers
 import pytest
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
@@ -24,6 +24,7 @@ def test_driver_publishes_joints_obeys_stop_and_rejects_nan(ros_context, executo
     # no watchdog: the driver moves without a tracker and a controller (bench use)
     driver = RobotDriverNode(context=ros_context, parameter_overrides=[
         Parameter('watchdog_enabled', value=False)])
+    activate_driver(driver)  # a lifecycle node
     probe = Node('probe_driver', context=ros_context)
     executor.add_node(driver)
     executor.add_node(probe)
@@ -54,7 +55,9 @@ def test_watchdog_halts_driver_when_controller_silent(ros_context, executor) -> 
     from rclpy.parameter import Parameter
 
     driver = RobotDriverNode(context=ros_context, parameter_overrides=[
-        Parameter('command_timeout_s', value=0.3)])
+        Parameter('command_timeout_s', value=0.3),
+        Parameter('activation_requires_inputs', value=False)])
+    activate_driver(driver)  # a lifecycle node, armed: no tracker here
     probe = Node('probe_wd', context=ros_context)
     executor.add_node(driver)
     executor.add_node(probe)
@@ -74,6 +77,7 @@ def test_plant_and_us_sim_chain_publish_truth_and_frames(ros_context, executor) 
 
     driver = RobotDriverNode(context=ros_context, parameter_overrides=[
         Parameter('watchdog_enabled', value=False)])
+    activate_driver(driver)  # a lifecycle node
     plant = PlantNode(context=ros_context)
     us = UsSimNode(context=ros_context)
     probe = Node('probe_chain', context=ros_context)

@@ -13,13 +13,15 @@ Usage::
 --contract``) writes ``runs/<timestamp>/bag`` (rosbag2 MCAP with metadata.yaml).  Start order:
 the recorder; every node but the start-last ones (``robot_driver``); once they are up, the
 launcher waits until the recorder has matched every publisher of the contract topics in the
-graph (its ready file), then starts ``robot_driver``, which holds the insertion until its joint
-states have as many subscribers as the graph had.  A single refreshing line shows depth,
-tracked tip, distance to the desired path and rotations so far.  At the end of the insertion
-(joint ``insertion`` >= ``max_depth_m``), on ``duration_s`` or on Ctrl-C, every node gets
-SIGTERM (then SIGKILL if it hangs), the recorder finalises the bag, and ``report.json`` /
-``report.txt`` are written.  A process that dies during the run is reported by name with its
-exit code or signal, and the run stops.
+graph (its ready file), then starts ``robot_driver`` (a lifecycle node: no stage moves until
+activated) and configures and activates it once its joint states have as many subscribers as
+the graph had (the driver refuses the activation, naming why, until then; the launcher retries
+for ``ACTIVATE_TIMEOUT_S``, then ends the run with the driver's reason).  A single refreshing
+line shows depth, tracked tip, distance to the desired path and rotations so far.  At the end
+of the insertion (joint ``insertion`` >= ``max_depth_m``), on ``duration_s`` or on Ctrl-C,
+every node gets SIGTERM (then SIGKILL if it hangs), the recorder finalises the bag, and
+``report.json`` / ``report.txt`` are written.  A process that dies during the run is reported
+by name with its exit code or signal, and the run stops.
 """
 
 from __future__ import annotations
@@ -60,6 +62,9 @@ CLOCK_NODE = 'robot_driver'
 # insertion does not begin while the tracker or the controller are still importing.
 START_LAST = ('robot_driver',)
 HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
+# Lifecycle nodes: configured and activated by the launcher once started (no stage moves before)
+MANAGED_NODES = ('robot_driver',)
+ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run ends
 
 
 # ----------------------------------------------------------------------------------------------
@@ -543,6 +548,54 @@ def settled_count(node: Any, topic: str, quiet_s: float, timeout_s: float) -> in
     return n
 
 
+def activate_managed(node: Any, name: str, progress: Progress, timeout_s: float,
+                     stopped: Any) -> str:
+    """
+    Configure, then activate the lifecycle node ``name``; '' when active, else why not.
+
+    An activation the node refuses (its joint states not yet matched by the graph, an input
+    without a publisher) is retried every 0.5 s for ``timeout_s`` wall seconds; the node names
+    the reason in robot/status, which is printed when it changes.
+    """
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    client = node.create_client(ChangeState, f'/{name}/change_state')
+    deadline = time.monotonic() + timeout_s
+
+    def call(transition: int) -> Optional[bool]:
+        while not client.service_is_ready():
+            if stopped() or time.monotonic() > deadline:
+                return None
+            spin_once(node, timeout_sec=0.05)
+        future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        while not future.done():
+            if stopped() or time.monotonic() > deadline:
+                return None
+            spin_once(node, timeout_sec=0.05)
+        return bool(future.result().success)
+
+    try:
+        if not call(Transition.TRANSITION_CONFIGURE):
+            return f'{name} not configured ({progress.status or "no status"})'
+        said = ''
+        while True:
+            ok = call(Transition.TRANSITION_ACTIVATE)
+            if ok:
+                print(f'launch: {name} activated', flush=True)
+                return ''
+            if ok is None:
+                return f'{name} not activated ({progress.status or "no status"})'
+            t_retry = time.monotonic() + 0.5
+            while time.monotonic() < t_retry and not stopped():
+                spin_once(node, timeout_sec=0.05)
+            if progress.status and progress.status != said:
+                said = progress.status
+                print(f'launch: {name} refused the activation: {said}; retrying', flush=True)
+    finally:
+        node.destroy_client(client)
+
+
 def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -657,11 +710,18 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         start(name, ['-p', f'hold_until_subscribers:={n_subs}']
               if name == cfg.hold_node and n_subs > 0 else ())
 
+    end_reason = ''
+    for name in (n for n in last if n in MANAGED_NODES and not stop_requested):
+        why = activate_managed(node, name, progress, ACTIVATE_TIMEOUT_S,
+                               lambda: bool(stop_requested) or any(
+                                   c.poll() is not None for c in children))
+        if why and not stop_requested:
+            print(f'launch: {why}; ending the run', file=sys.stderr, flush=True)
+            end_reason = why
     tty = sys.stdout.isatty()
     t0 = time.monotonic()
     wall_limit = cfg.duration_s / cfg.rate if cfg.duration_s > 0 else math.inf
     last_print = 0.0
-    end_reason = ''
     died: list[Child] = []
     try:
         while not end_reason:

@@ -16,6 +16,7 @@ from rclpy.node import Node
 from needle_common.conversions import stamp_to_ns
 
 _NUMBER = re.compile(r'[-+]?(?:\d+\.?\d*(?:e[-+]?\d+)?|nan|inf)', re.IGNORECASE)
+_DIGITS = re.compile(r'[-+]?\d+\.?\d*(?:e[-+]?\d+)?', re.IGNORECASE)  # nan/inf kept as words
 
 
 class InputRejector:
@@ -31,12 +32,15 @@ class InputRejector:
         self._period_s = period_s
         self._last_log: dict[str, float] = {}
         self.counts: Counter[str] = Counter()
+        # per topic and kind of reason ('topic: reason', digits as '#'), for /diagnostics
+        self.by_reason: Counter[str] = Counter()
         self.logged = 0  # error lines written (the rest were rate-limited)
 
     def reject(self, topic: str, reason: str) -> bool:
         # rate-limited per kind of reason: the numbers in it (stamps, sizes, values) vary
         key = f'{topic}: {_NUMBER.sub("#", reason)}'
         self.counts[topic] += 1
+        self.by_reason[f'{topic}: {_DIGITS.sub("#", reason)}'] += 1
         now = time.monotonic()
         if now - self._last_log.get(key, -math.inf) >= self._period_s:
             self._last_log[key] = now
@@ -135,6 +139,7 @@ class _Stream:
         self.gaps = 0  # messages of the trusted stream that never arrived (sequence gaps)
         self.transients = 0  # publishers that matched and left between two matched events
         self.accepted = 0
+        self.last_admit_ns: Optional[int] = None  # time.monotonic_ns() of the last admitted
 
 
 class SourceGuard:
@@ -290,6 +295,7 @@ class SourceGuard:
                 stream.gaps += seq - last - 1
             stream.last_seq = seq
         stream.accepted += 1
+        stream.last_admit_ns = time.monotonic_ns()
         return True
 
     def release(self, topic: str) -> bool:
@@ -307,6 +313,15 @@ class SourceGuard:
 
     def trusted(self, topic: str) -> bool:
         return self._streams[topic].state == TRUSTED
+
+    def topics(self) -> list[str]:
+        """The guarded topics, in subscription order."""
+        return list(self._streams)
+
+    def age_s(self, topic: str) -> Optional[float]:
+        """Wall seconds since the last admitted message of ``topic`` (None: none yet)."""
+        last = self._streams[topic].last_admit_ns
+        return None if last is None else (time.monotonic_ns() - last) * 1e-9
 
     def untrusted(self) -> dict[str, str]:
         """Topics not in the trusted state, with their reasons."""

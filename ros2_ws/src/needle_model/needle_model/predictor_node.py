@@ -24,6 +24,7 @@ from needle_common.conversions import (
     plan_from_array,
     pose_array_to_path,
 )
+from needle_common.diagnostics import Health, NodeDiagnostics
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
@@ -78,6 +79,15 @@ class PredictorNode(Node):
         self._sources.subscribe(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
         self._pub = self.create_publisher(PoseArray, 'model/prediction', LATCHED_QOS)
         self._timer = self.create_timer(1.0 / self._rate_hz, self.step)
+        self._diag = NodeDiagnostics(self, self._health, self.rejects, sources=self._sources)
+
+    def _health(self) -> Health:
+        if self._joints is None:
+            state = 'waiting for robot/joint_states'
+        else:
+            state = 'predicting' + ('' if self._tip is not None else ' (no tracked tip yet)')
+        rate = float(self.get_parameter('rate_hz').value)
+        return Health(state=state, values={'planned flips': len(self._plan), 'rate [Hz]': rate})
 
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
         # n_modes, step_m, model and params_file are read-only: rclpy refuses them before this

@@ -15,6 +15,7 @@ callbacks store and the measurement each solve uses are ``needle_mpc.inputs.Cont
 (read-only).
 """
 
+from collections import deque
 import math
 import threading
 from typing import Optional
@@ -25,6 +26,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from needle_common.conversions import joint_positions
+from needle_common.diagnostics import Health, NodeDiagnostics, summary
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
@@ -122,6 +124,9 @@ class NmpcNode(Node):
         self.timer = self.create_timer(period, self._wake.set)
         self._worker = threading.Thread(target=self._work, name='nmpc-solver', daemon=True)
         self._worker.start()
+        self.decision_times_s: deque[float] = deque(maxlen=200)  # the last 200 decisions
+        self._solver_name = solver
+        self._diag = NodeDiagnostics(self, self._health, self.rejector, sources=self._sources)
         self.get_logger().info(f'nmpc: scenario {sc}, solver {solver}, period {period:g} s: '
                                'subscribed')
 
@@ -178,6 +183,19 @@ class NmpcNode(Node):
             self._worker.join(timeout=1.5)
         super().destroy_node()
 
+    def _health(self) -> Health:
+        times = list(self.decision_times_s)
+        stats = summary(times)
+        plan = self.last_plan
+        state = (f'deciding: {self.solve_count} decisions' if self.solve_count
+                 else 'waiting for the first decision')
+        return Health(state=state, values={
+            'decisions': self.solve_count, 'solver': self._solver_name,
+            'decision time last [s]': times[-1] if times else None,
+            'decision time p50 [s]': stats['p50'], 'decision time p95 [s]': stats['p95'],
+            'decision time max [s]': stats['max'],
+            'plan [m]': ', '.join(f'{d:.4f}' for d in plan) if plan else ''})
+
     def _solve(self) -> None:
         with self._lock:
             meas = self.inputs.measurement()
@@ -191,6 +209,7 @@ class NmpcNode(Node):
         self.solve_count += 1
         self.pub.publish(plan_to_msg(res.plan_m))
         self.pub_time.publish(Float64(data=float(res.wall_s)))
+        self.decision_times_s.append(float(res.wall_s))
         if res.solution is not None and not math.isinf(res.solution.cost):
             self.get_logger().debug(
                 f'depth {depth * 1e3:.1f} mm: plan {[round(r * 1e3, 1) for r in res.plan_m]} '

@@ -99,7 +99,19 @@ class RobotDriver:
         self.last_tip_s: Optional[float] = None
         self.last_plan_s: Optional[float] = None
         self._applied_stop: Optional[bool] = None
+        # a hold from outside the policy (the node's lifecycle: not active); '' = none
+        self.held = ''
         robot.set_stop(True)  # held until the first cycle says otherwise
+
+    def set_held(self, reason: str) -> None:
+        """
+        Hold the stages for ``reason`` whatever the policy says ('' releases this hold).
+
+        Applied at once (the robot core's stop), and at every cycle until released; the policy
+        keeps taking the inputs meanwhile, so its state (heartbeats, latches) stays current.
+        """
+        self.held = reason
+        self._apply_stop()
 
     def missing(self, sources: Optional[Mapping[str, Source]] = None,
                 clock_ok: bool = True) -> str:
@@ -203,12 +215,14 @@ class RobotDriver:
         events += policy.check_hold(now_s)
         self._apply_stop()
         status = policy.status(robot.status, subscribers)
+        if self.held and not policy.ended:
+            status = f'inactive: {self.held}'
         if self.plan_refusal and not policy.ended:
             status += f'; plan refused: {self.plan_refusal}'
         return DriverCycle(sample, status, tuple(events))
 
     def _apply_stop(self) -> None:
-        hold = self.policy.hold
+        hold = self.policy.hold or bool(self.held)
         if hold != self._applied_stop:
             self.robot.set_stop(hold)
             self._applied_stop = hold

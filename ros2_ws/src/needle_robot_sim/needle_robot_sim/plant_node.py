@@ -14,6 +14,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from needle_common.conversions import joint_positions, ns_to_stamp, stamp_to_ns
+from needle_common.diagnostics import Health, NodeDiagnostics
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
@@ -60,10 +61,16 @@ class PlantNode(Node):
         self._shape_pub = self.create_publisher(PoseArray, 'sim/needle_shape', STATE_QOS)
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.create_timer(1.0 / rate, self._on_timer)
+        self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
         f = self._plant.factors
         self.get_logger().info(
             'plant seed %d: factors Ks %.3f Cs %.3f Q %.3f P %.3f'
             % (seed, f['ks_n_m2'], f['cs_ns_m2'], f['q_n'], f['p_n']))
+
+    def _health(self) -> Health:
+        state = ('integrating' if self._last_ns is not None
+                 else 'waiting for robot/joint_states')
+        return Health(state=state, values={'joint samples queued': len(self._queue)})
 
     @property
     def plant(self) -> Plant:

@@ -27,7 +27,15 @@ Fail safe by default (docs/faults.md, "Robot driver fail-safe policy"):
   resumes on fresh inputs instead, but never after a fault or a refused input;
 - ``/clock`` jumping back or a second ``/clock`` source (``needle_common.guards.ClockMonitor``)
   halts the driver;
-- robot/status is published when it changes plus a 1 Hz heartbeat (driver clock).
+- robot/status is published when it changes plus a 1 Hz heartbeat (driver clock);
+- a managed (lifecycle) node: no stage moves until it is configured and activated (the
+  launcher does both once the graph has matched).  Unconfigured it runs no control cycle and
+  publishes no joint state; inactive (configured, or deactivated) it runs its cycle with the
+  stages held (velocity 0), so its inputs stay current; activation is refused, with the reason
+  in the log and robot/status, while it cannot succeed: fewer ``robot/joint_states``
+  subscribers matched than ``hold_until_subscribers``, a required input
+  (``tracking/tip``, ``mpc/command``) without a trusted publisher (unless
+  ``activation_requires_inputs`` is false), or the run has ended.  Deactivate halts and holds.
 
 Parameters that can change at run time are applied (``add_on_set_parameters_callback``); the
 others are read-only.  With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock
@@ -44,13 +52,14 @@ from geometry_msgs.msg import PointStamped, PoseArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
 from needle_common.conversions import ns_to_stamp, pose_array_to_path, stamp_to_ns
+from needle_common.diagnostics import ERROR, Health, NodeDiagnostics, OK, WARN
 from needle_common.guards import (
     AMBIGUOUS,
     CHANGED,
@@ -94,7 +103,7 @@ GATE_RUNTIME = {'tip_x_tol_m': 'x_tol_m', 'tip_latency_s': 'latency_s',
                 'tip_innovation_m': 'innovation_m', 'tip_implausible_halt': 'halt_after'}
 
 
-class RobotDriverNode(Node):
+class RobotDriverNode(LifecycleNode):
 
     def __init__(self, **kwargs: object) -> None:
         super().__init__('robot_driver', **kwargs)
@@ -183,6 +192,12 @@ class RobotDriverNode(Node):
         self._prediction_timeout_s = float(p(
             'prediction_timeout_s', 1.0, 'a model/prediction older than this (stamp, driver '
             'clock) is not used by the innovation gate', 0.0, 60.0, 's'))
+        self._requires_inputs = bool(p(
+            'activation_requires_inputs', True, 'refuse activation while a required input '
+            '(tracking/tip, mpc/command; none with watchdog_enabled false) has no trusted '
+            'publisher; false: activate and wait armed, the status naming what is missing',
+            read_only=True))
+        self._hold_subscribers = safety.hold_until_subscribers
         self._rate_hz = p('publish_rate_hz', 100.0, 'joint_states rate (sim time)', 1.0, 1000.0,
                           'Hz', read_only=True)
         self._rate_factor = p('clock_rate_factor', 0.0,
@@ -199,6 +214,10 @@ class RobotDriverNode(Node):
         sim = RobotSim(cfg)
         sim.set_watchdog_enabled(bool(watchdog))
         self._driver = RobotDriver(sim, SafetyPolicy(safety), TipGate(gate))
+        # lifecycle: 'unconfigured' | 'inactive' | 'active' | 'finalized', and why it holds
+        self._lifecycle = 'unconfigured'
+        self._lifecycle_note = 'waiting for configure and activate'
+        self._driver.set_held(self._lifecycle_note)
         self._use_sim_time = (self._rate_factor == 0.0
                               and bool(self.get_parameter('use_sim_time').value))
         self._rejector = InputRejector(self)
@@ -231,6 +250,11 @@ class RobotDriverNode(Node):
                                    check_period_s=CLOCK_CHECK_S)
         self._last_status = ''
         self._last_status_pub = -1e18
+        self._diag = NodeDiagnostics(
+            self, self._health, self._rejector,
+            inputs={TIP: cfg.tracking_timeout_s, COMMAND: cfg.command_timeout_s,
+                    PREDICTION: self._prediction_timeout_s, 'robot/stop': 0.0},
+            now_ns=self._stamp_clock_ns)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         if self._clock_pub is not None:
             period = 1.0 / min(self._rate_hz * self._rate_factor, 500.0)
@@ -252,7 +276,7 @@ class RobotDriverNode(Node):
         self.get_logger().info(
             f'robot_driver: {cfg.insertion_speed_mps * 1e3:.2f} mm/s to '
             f'{cfg.max_depth_m * 1e3:.1f} mm, clock_rate_factor {self._rate_factor}; '
-            'waiting for its inputs')
+            'unconfigured: no stage moves until configured and activated')
 
     @property
     def sim(self) -> RobotSim:
@@ -282,6 +306,130 @@ class RobotDriverNode(Node):
     @property
     def ended(self) -> str:
         return self._driver.policy.ended
+
+    @property
+    def lifecycle_state(self) -> str:
+        """``unconfigured``, ``inactive``, ``active`` or ``finalized``."""
+        return self._lifecycle
+
+    @property
+    def lifecycle_note(self) -> str:
+        """Why the stages are held by the lifecycle ('' when active), e.g. a refusal."""
+        return self._lifecycle_note
+
+    # -- diagnostics --------------------------------------------------------------------------
+    def halt_reason(self) -> str:
+        """Why the stages are held now ('' while they may move), for /diagnostics."""
+        policy = self._driver.policy
+        robot = self._driver.robot
+        if policy.ended:
+            return f'ended: {policy.ended}'
+        if self._lifecycle != 'active':
+            return f'{self._lifecycle}: {self._lifecycle_note}'
+        if policy.latched:
+            return policy.latched
+        if policy.missing or policy.waiting:
+            return f'waiting: {policy.missing or "joint-state subscribers"}'
+        if policy.operator_stop:
+            return 'stop requested'
+        return robot.status[len('halted: '):] if robot.halted else ''
+
+    def _health(self) -> Health:
+        robot = self._driver.robot
+        cfg = robot.config
+        halt = self.halt_reason()
+        if self._driver.policy.ended or self._driver.policy.latched:
+            level = ERROR
+        elif halt:
+            level = WARN
+        else:
+            level = OK
+        sample = robot.sample
+        return Health(
+            state=f'{self._lifecycle}: {self._last_status or self._lifecycle_note}',
+            level=level,
+            values={'lifecycle': self._lifecycle, 'halt reason': halt,
+                    'activation': self.activation_blocker() if self._lifecycle == 'inactive'
+                    else '',
+                    'insertion [m]': float(sample.insertion),
+                    'rotation [rad]': float(sample.rotation),
+                    'probe [m]': float(sample.probe),
+                    'flips executed': len(robot.executed_flips),
+                    'flips pending': len(robot.pending_flips),
+                    'plans refused': self._driver.plans_refused,
+                    'limit insertion_speed_mps': cfg.insertion_speed_mps,
+                    'limit max_speed_mps': cfg.max_speed_mps,
+                    'limit max_accel_mps2': cfg.max_accel_mps2,
+                    'limit max_depth_m': cfg.max_depth_m,
+                    'limit max_rotation_rate_rad_s': cfg.max_rotation_rate_rad_s,
+                    'limit max_plan_flips': cfg.max_plan_flips,
+                    'watchdog': robot.watchdog_enabled},
+            timeouts={TIP: cfg.tracking_timeout_s, COMMAND: cfg.command_timeout_s,
+                      PREDICTION: self._prediction_timeout_s})
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def _hold(self, state: str, note: str) -> None:
+        self._lifecycle = state
+        self._lifecycle_note = note
+        self._driver.set_held(note)
+
+    def activation_blocker(self) -> str:
+        """Why an activation cannot succeed now ('' when it can)."""
+        if self.ended:
+            return f'the run has ended ({self.ended})'
+        need = self._hold_subscribers
+        have = self._joint_pub.get_subscription_count()
+        if need and have < need:
+            return (f'graph not matched: {have} of {need} robot/joint_states subscribers '
+                    '(hold_until_subscribers)')
+        robot = self._driver.robot
+        if not (self._requires_inputs and robot.watchdog_enabled):
+            return ''
+        missing = []
+        for topic, timeout in ((TIP, robot.config.tracking_timeout_s),
+                               (COMMAND, robot.config.command_timeout_s)):
+            state, reason = self._guard.state(topic)
+            if timeout > 0.0 and state != TRUSTED:
+                missing.append(f'{topic}: {reason or state}')
+        return ('no trusted publisher of a required input (' + '; '.join(missing) + ')'
+                if missing else '')
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        # every parameter, publisher and subscription exists from construction (the guards
+        # watch the inputs from the start); configuring lets the held control cycle run
+        self._hold('inactive', 'configured, waiting for activation')
+        self.get_logger().info('configured: the control cycle runs with the stages held')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        why = self.activation_blocker()
+        if why:
+            self._hold('inactive', f'activation refused: {why}')
+            self.get_logger().error(f'activation refused: {why}')
+            return TransitionCallbackReturn.FAILURE
+        self._lifecycle = 'active'
+        self._lifecycle_note = ''
+        self._driver.set_held('')
+        self.get_logger().info('activated: the stages follow the fail-safe policy')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        depth = self._driver.robot.sample.insertion
+        self._hold('inactive', f'deactivated at {depth * 1e3:.2f} mm: halted, holding')
+        self.get_logger().warning(f'deactivated: halted at {depth * 1e3:.2f} mm and holding')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._hold('unconfigured', 'cleaned up, waiting for configure and activate')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._hold('finalized', 'shut down')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._hold('unconfigured', 'lifecycle error, waiting for configure and activate')
+        return TransitionCallbackReturn.SUCCESS
 
     def now_ns(self) -> int:
         """The driver clock (ns): the sim clock it publishes, or the node clock."""
@@ -347,6 +495,7 @@ class RobotDriverNode(Node):
         self.fault_log.append((self.now_ns(), fault))
 
     def _on_command(self, msg: Float64MultiArray) -> None:
+        self._diag.touch(COMMAND)
         self._plans.append(msg.data)  # checked (size first) by the driver cycle
 
     def _publisher_names(self, topic: str) -> list[str]:
@@ -367,11 +516,13 @@ class RobotDriverNode(Node):
                                f'({names})')
 
     def _on_stop(self, msg: Bool) -> None:
+        self._diag.touch('robot/stop')
         source = self._stop_source()
         self._stops.append(StopRequest(bool(msg.data), source))
         self.stop_log.append((self.now_ns(), bool(msg.data), source))
 
     def _on_tip(self, msg: PointStamped) -> None:
+        self._diag.touch(TIP)
         pt = msg.point
         if not all(map(lambda v: v == v and abs(v) != float('inf'), (pt.x, pt.y, pt.z))):
             self._rejector.reject(TIP, 'point contains NaN/inf')
@@ -381,6 +532,7 @@ class RobotDriverNode(Node):
         self._tips.append((float(pt.x), float(pt.y)))
 
     def _on_prediction(self, msg: PoseArray) -> None:
+        self._diag.touch(PREDICTION)
         try:
             depths, ys = pose_array_to_path(msg)
         except ValueError as exc:
@@ -429,6 +581,13 @@ class RobotDriverNode(Node):
     def _on_timer(self) -> None:
         dt = self._advance()
         driver = self._driver
+        if self._lifecycle in ('unconfigured', 'finalized'):
+            # no control cycle: the stages stay held; stops and faults wait for the first
+            # cycle (none is lost), tips are dropped (stale by then), the newest plan is kept
+            self._tips, self._plans = [], self._plans[-1:]
+            self._publish_status(f'{self._lifecycle}: {self._lifecycle_note}',
+                                 self._sim_ns * 1e-9)
+            return
         subscribers = (self._joint_pub.get_subscription_count()
                        if driver.policy.waiting else 0)
         refused = self._rejector.total - self._refused_seen
@@ -458,7 +617,9 @@ class RobotDriverNode(Node):
         # no control cycle for a second of wall time: sim time without a (running) /clock
         if not self._use_sim_time or time.monotonic() - self._last_cycle_wall < 1.0:
             return
-        if self._cycles == 0:
+        if self._lifecycle != 'active':
+            status = f'{self._lifecycle}: {self._lifecycle_note}; no /clock yet'
+        elif self._cycles == 0:
             missing = self._driver.missing(self.sources(), clock_ok=False)
             status = f'waiting: {missing}'
         else:

@@ -14,6 +14,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 
 from needle_common.conversions import joint_positions
+from needle_common.diagnostics import Health, NodeDiagnostics
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
@@ -92,6 +93,13 @@ class UsSimNode(Node):
         self._sources.subscribe(PoseArray, 'sim/needle_shape', self._on_shape, STATE_QOS)
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.create_timer(1.0 / rate, self._on_timer)
+        self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
+
+    def _health(self) -> Health:
+        state = ('rendering' if self.frames_published else
+                 'waiting for sim/needle_shape and robot/joint_states')
+        return Health(state=state, values={'frames published': self.frames_published,
+                                           'probe x [m]': self._probe_x})
 
     @property
     def rejected(self) -> int:

@@ -26,6 +26,7 @@ from needle_common.conversions import (
     path_to_pose_array,
     stamp_to_ns,
 )
+from needle_common.diagnostics import Health, NodeDiagnostics, WARN
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
@@ -115,6 +116,7 @@ class TrackerNode(Node):
         self._sources.subscribe(Image, 'us/image', self._on_image, SENSOR_QOS)
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.create_timer(1.0 / path_rate, self._publish_path)
+        self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
         self.get_logger().info(
             f'tracker: ROI {self._config.roi_size} px at '
             f'{"automatic search" if init is None else init}, mask '
@@ -123,6 +125,19 @@ class TrackerNode(Node):
     @property
     def rejected(self) -> int:
         return self._rejector.total
+
+    def _health(self) -> Health:
+        res = self.last_result
+        if res is None:
+            state, level = 'no frame yet', WARN
+        elif res.status == 'lost':
+            state, level = f'lost: {res.reason}', WARN
+        else:
+            state, level = ('tracking' if res.status == 'ok' else f'miss: {res.reason}'), 0
+        return Health(state=state, level=level, values={
+            'confidence': float(res.confidence) if res is not None else None,
+            'track losses': self.lost_events, 'frames': self.frames, 'tips': self.tips,
+            'tips waiting for a joint sample': len(self._pending)})
 
     def _on_joints(self, msg: JointState) -> None:
         if not all_finite(msg.position):

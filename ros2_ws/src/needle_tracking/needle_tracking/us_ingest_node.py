@@ -19,6 +19,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
+from needle_common.diagnostics import Health, NodeDiagnostics
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
@@ -58,8 +59,15 @@ class UsIngestNode(Node):
         else:
             self._file = FileSource(FileSourceConfig(path=path, loop=loop))
             self._timer = self.create_timer(1.0 / rate, self._on_file_timer)
+        self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
         self.get_logger().info(f'us_ingest: source {self._source} {path}, pixel '
                                f'{self.pixel_size_m} m')
+
+    def _health(self) -> Health:
+        state = f'normalising frames ({self._source})' if self.published else \
+            f'waiting for frames ({self._source})'
+        return Health(state=state, values={'frames published': self.published,
+                                           'source': self._source})
 
     @property
     def rejected(self) -> int:
