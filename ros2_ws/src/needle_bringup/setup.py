@@ -28,6 +28,7 @@ setup(
             'needle_latency = needle_bringup.latency:main',
             'needle_report = needle_bringup.report:main',
             'needle_soak = needle_bringup.soak:main',
+            'viz = needle_bringup.viz_node:main',
         ],
     },
 )

@@ -53,6 +53,7 @@ NODE_MODULES: dict[str, str] = {
     'tracker': 'needle_tracking.tracker_node',
     'predictor': 'needle_model.predictor_node',
     'nmpc': 'needle_mpc.nmpc_node',
+    'viz': 'needle_bringup.viz_node',
 }
 DEFAULT_NODES = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
 # The node that owns /clock when the rate is not 1: it gets ``clock_rate_factor:=rate`` and
@@ -65,6 +66,10 @@ HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
 # Lifecycle nodes: configured and activated by the launcher once started (no stage moves before)
 MANAGED_NODES = ('robot_driver',)
 ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run ends
+# The markers and annotated-image node, added to a simulated graph (plant, tracker and driver
+# started here) unless --no-viz or the scenario names its nodes with viz already
+VIZ_NODE = 'viz'
+VIZ_NEEDS = ('plant', 'tracker', 'robot_driver')
 
 
 # ----------------------------------------------------------------------------------------------
@@ -199,6 +204,16 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
                              is not None else launcher.get('hold_subscribers', 0)),
         end_when_driver_ends=bool(launcher.get('end_when_driver_ends', True)),
         record_raw_images=bool(launcher.get('record_raw_images', False)))
+
+
+def with_viz(cfg: LaunchConfig) -> LaunchConfig:
+    """``cfg`` with the ``viz`` node added when it starts a simulated graph (``VIZ_NEEDS``)."""
+    from dataclasses import replace
+
+    if (VIZ_NODE in cfg.nodes or not set(VIZ_NEEDS) <= set(cfg.nodes)
+            or not module_available(cfg.modules.get(VIZ_NODE, ''))):
+        return cfg
+    return replace(cfg, nodes=cfg.nodes + (VIZ_NODE,))
 
 
 def record_exclude(cfg: LaunchConfig) -> list[str]:
@@ -826,6 +841,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                         help='the robot holds the insertion until at least N subscribers of '
                         'robot/joint_states have matched (default: as many as the graph has '
                         'when it starts; on a second host give the count of the whole graph)')
+    parser.add_argument('--no-viz', action='store_true',
+                        help='do not add the viz node (markers, annotated image) to the graph')
     parser.add_argument('--list-nodes', action='store_true',
                         help='print the node table and which modules are importable')
     parser.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
@@ -837,6 +854,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         launcher, params = load_scenario(path)
         apply_overrides(params, args.set)
         cfg = build_config(path, launcher, params, args)
+        if not args.no_viz:
+            cfg = with_viz(cfg)
     except (ValueError, yaml.YAMLError) as exc:
         print(f'launch: {exc}', file=sys.stderr)
         return 2

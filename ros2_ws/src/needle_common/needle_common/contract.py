@@ -42,6 +42,10 @@ TOPICS: tuple[Topic, ...] = (
     Topic('/sim/needle_shape', 'geometry_msgs/msg/PoseArray', 'state'),
     Topic('/sim/us_truth', 'geometry_msgs/msg/PointStamped', 'sensor'),
     Topic('/clock', 'rosgraph_msgs/msg/Clock', 'state'),
+    # looking at a run (issue 15): every node's health, the viz node's markers and images
+    Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'state'),
+    Topic('/viz/markers', 'visualization_msgs/msg/MarkerArray', 'state'),
+    Topic('/us/image_annotated', 'sensor_msgs/msg/Image', 'sensor'),
 )
 # name -> (type, kind), the form the recorder subscribes from
 CONTRACT_TOPICS: dict[str, tuple[str, str]] = {t.name: (t.msgtype, t.kind) for t in TOPICS}
