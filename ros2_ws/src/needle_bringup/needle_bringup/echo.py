@@ -8,6 +8,8 @@ Usage::
     python scripts/echo.py list [-t]
     python scripts/echo.py hz TOPIC [--window N] [--count N]
 
+``echo /diagnostics`` prints each node's status as a block (level, node, message, then its
+key/value pairs; ``--node NAME`` keeps one node, ``--raw`` prints the fields instead).
 The message type is discovered from the graph (waiting up to ``--timeout`` for the topic to
 appear); the subscription QoS adapts to the publishers (best effort unless all are reliable,
 transient local if all are), so latched topics print their last value.
@@ -104,6 +106,31 @@ def format_message(msg: Any, truncate: int = 16, indent: int = 0) -> list[str]:
     return lines
 
 
+DIAGNOSTIC_LEVELS = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
+
+
+def format_diagnostics(msg: Any, node: str = '') -> list[str]:
+    """
+    A ``diagnostic_msgs/DiagnosticArray`` as one readable block per status.
+
+    ``[LEVEL] name: message`` then ``key: value`` lines indented; ``node`` keeps only the
+    statuses whose name ends with it (``robot_driver`` or ``/robot_driver``).
+    """
+    stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+    lines = []
+    want = node.strip('/')
+    for status in msg.status:
+        if want and status.name.strip('/').split('/')[-1] != want:
+            continue
+        level = status.level[0] if isinstance(status.level, (bytes, bytearray)) else \
+            int(status.level)
+        lines.append(f'[{DIAGNOSTIC_LEVELS.get(level, level)}] {status.name}: {status.message}'
+                     f'  (t {stamp:.3f} s)')
+        width = max((len(kv.key) for kv in status.values), default=0)
+        lines += [f'    {kv.key.ljust(width)}  {kv.value}' for kv in status.values]
+    return lines
+
+
 def _abs(topic: str) -> str:
     return topic if topic.startswith('/') else '/' + topic
 
@@ -164,12 +191,19 @@ def cmd_echo(s: _Session, args: argparse.Namespace) -> int:
         return 1
     limit = 1 if args.once else args.count
     received = [0]
+    diagnostics = type_name.endswith('DiagnosticArray') and not args.raw
 
     def on_msg(msg: Any) -> None:
         if limit and received[0] >= limit:
             return
+        if diagnostics:
+            text = format_diagnostics(msg, args.node)
+            if not text:
+                return  # another node's status
+        else:
+            text = format_message(msg, args.truncate)
         received[0] += 1
-        print('\n'.join(format_message(msg, args.truncate)) + '\n---', flush=True)
+        print('\n'.join(text) + '\n---', flush=True)
 
     qos = adaptive_qos(s.node.get_publishers_info_by_topic(topic), depth=10)
     s.node.create_subscription(cls, topic, on_msg, qos)
@@ -243,6 +277,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     e.add_argument('--timeout', type=float, default=10.0, help='wait for the topic, s')
     e.add_argument('--truncate', type=int, default=16,
                    help='shorten sequences/strings longer than this (-1: never)')
+    e.add_argument('--node', default='', help="/diagnostics: only this node's status")
+    e.add_argument('--raw', action='store_true',
+                   help='/diagnostics: field by field, not the readable block')
     ls = sub.add_parser('list', help='topics of the graph')
     ls.add_argument('-t', '--show-types', action='store_true', help='with their types')
     ls.add_argument('--spin-time', type=float, default=1.5, help='discovery time, s')
