@@ -9,12 +9,21 @@ is called ``bag``, else the bag directory) and prints each path:
 
 - ``trajectories.png``: tracked tip (``tracking/tip``), true tip (``sim/tip_truth``), desired
   path (``desired_path_coeffs`` of the run's scenario/params file), the last and earlier model
-  predictions (``model/prediction``), the executed rotation depths (sign changes of
-  cos(``rotation``) in ``robot/joint_states``), the last plan (``mpc/command``) and the obstacle;
-- ``error.png``: distance of the true tip to the desired path against depth, the tracking error
-  (tracked minus true tip at the probe plane) and the final targeting error;
-- ``us_strip.png``: a strip of ultrasound frames (``us/image``, else ``us/image_raw``) with the
-  tracked ROI (``--roi-size`` px around the tip tracked in that frame) and the true centroid.
+  predictions (``model/prediction``, clipped: the y-range comes from the true, tracked and
+  desired paths and the obstacle), the executed rotation depths (sign changes of
+  cos(``rotation``) in ``robot/joint_states``), the last plan (``mpc/command``), the obstacle
+  and the target; the main axes are not to scale, so an inset shows the obstacle region 1:1;
+- ``error.png``: two panels, the path error (true tip minus desired path against depth, with
+  the final value) and the tracking error (tracked minus true tip at the probe depth, RMS);
+- ``us_strip.png``: ultrasound frames (``us/image``, else ``us/image_raw``) in which the needle
+  is (``sim/us_truth`` in the image, else a tracked tip), two rows, each with the tracked ROI
+  (``--roi-size`` px around the tip tracked in that frame), the true centroid and a 5 mm bar.
+
+It also appends the run's figures from the bag's truth to ``report.txt`` of the run directory
+(replacing an earlier such section) and prints them: the true final error (against the desired
+path and the target), the minimum obstacle clearance and where it occurred, the rotations and
+their depths, the tracking RMS against the truth and the decision time p50 / p95 / max
+(``mpc/solve_time``).
 
 The bag is read with ``bagtools.BagReader`` (truncated bags are recovered up to the last complete
 record).  Scenario geometry comes from ``scenario.yaml`` / ``params.yaml`` next to the bag, or
@@ -55,7 +64,7 @@ def load_run(bag: Path) -> dict[str, Any]:
 
     reader = BagReader(bag)
     out: dict[str, Any] = {'tip': [], 'truth': [], 'joints': [], 'predictions': [], 'paths': [],
-                           'commands': [], 'images': [], 'us_truth': [],
+                           'commands': [], 'images': [], 'us_truth': [], 'solve_times': [],
                            'note': reader.info.note if reader.info.truncated else ''}
     topics = reader.info.topics
     image_topic = '/us/image' if '/us/image' in topics else '/us/image_raw'
@@ -64,7 +73,7 @@ def load_run(bag: Path) -> dict[str, Any]:
         name = m.topic
         if name not in ('/tracking/tip', '/sim/tip_truth', '/robot/joint_states',
                         '/model/prediction', '/tracking/cutting_path', '/mpc/command',
-                        image_topic, '/sim/us_truth'):
+                        image_topic, '/sim/us_truth', '/mpc/solve_time'):
             continue
         cls = classes.get(m.msgtype) or resolve_msg_class(m.msgtype)
         if cls is None:
@@ -86,6 +95,8 @@ def load_run(bag: Path) -> dict[str, Any]:
             out[key].append((_stamp(msg), xy))
         elif name == '/mpc/command':
             out['commands'].append((m.log_time_ns * 1e-9, list(msg.data)))
+        elif name == '/mpc/solve_time':
+            out['solve_times'].append(float(msg.data))
         elif name == image_topic:
             if msg.encoding not in ('mono8', '8UC1'):
                 continue
@@ -105,6 +116,115 @@ def executed_flips(joints: np.ndarray) -> list[float]:
     sign = np.where(np.cos(joints[:, 2]) > 0.0, 1, -1)
     idx = np.nonzero(np.diff(sign))[0] + 1
     return [float(joints[i, 1]) for i in idx]
+
+
+def _nearest_rank(values: Sequence[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
+
+
+def run_summary(run: dict[str, Any], geo: dict[str, Any]) -> dict[str, Any]:
+    """
+    The run's figures from the bag's truth (SI units).
+
+    Parameters
+    ----------
+    run : ``load_run``'s output.
+    geo : ``desired_path_coeffs``, ``obstacle_center_m``, ``obstacle_radius_m``, ``target_m``
+        (any may be missing).
+
+    Returns
+    -------
+    dict with (None where the bag or the geometry lacks what it needs) ``final_depth_m``,
+    ``final_path_error_m`` (true tip y minus the desired path at the final depth),
+    ``final_target_error_m`` (distance of the final true tip to the target), ``clearance_m``
+    (least distance of the true tip path to the obstacle's edge; < 0 inside) with
+    ``clearance_at_m`` (x, y of the tip there), ``flips_m`` (executed rotation depths),
+    ``tracking_rms_m`` / ``tracking_max_m`` / ``tracking_n`` (tracked tip y minus the true tip
+    path at the same depth), ``decision_s`` ({'p50', 'p95', 'max', 'n'}).
+    """
+    truth, tip = run['truth'], run['tip']
+    coeffs = geo.get('desired_path_coeffs')
+    out: dict[str, Any] = {'final_depth_m': None, 'final_path_error_m': None,
+                           'final_target_error_m': None, 'clearance_m': None,
+                           'clearance_at_m': None, 'flips_m': executed_flips(run['joints']),
+                           'tracking_rms_m': None, 'tracking_max_m': None, 'tracking_n': 0,
+                           'decision_s': None}
+    if truth.size:
+        x, y = float(truth[-1, 1]), float(truth[-1, 2])
+        out['final_depth_m'] = x
+        if coeffs is not None:
+            yd = float(np.polynomial.polynomial.polyval(x, np.asarray(coeffs, dtype=float)))
+            out['final_path_error_m'] = y - yd
+        if geo.get('target_m') is not None:
+            tx, ty = (float(v) for v in geo['target_m'])
+            out['final_target_error_m'] = math.hypot(x - tx, y - ty)
+        radius = float(geo.get('obstacle_radius_m', 0.0) or 0.0)
+        center = geo.get('obstacle_center_m')
+        if radius > 0.0 and center is not None:
+            d = np.hypot(truth[:, 1] - float(center[0]), truth[:, 2] - float(center[1])) - radius
+            i = int(np.argmin(d))
+            out['clearance_m'] = float(d[i])
+            out['clearance_at_m'] = (float(truth[i, 1]), float(truth[i, 2]))
+    if truth.size >= 8 and tip.size:
+        order = np.argsort(truth[:, 1])
+        inside = (tip[:, 1] >= truth[order[0], 1]) & (tip[:, 1] <= truth[order[-1], 1])
+        if inside.any():
+            e = tip[inside, 2] - np.interp(tip[inside, 1], truth[order, 1], truth[order, 2])
+            out['tracking_rms_m'] = float(np.sqrt(np.mean(e ** 2)))
+            out['tracking_max_m'] = float(np.max(np.abs(e)))
+            out['tracking_n'] = int(inside.sum())
+    times = run.get('solve_times') or []
+    if times:
+        out['decision_s'] = {'p50': _nearest_rank(times, 0.5), 'p95': _nearest_rank(times, 0.95),
+                             'max': max(times), 'n': len(times)}
+    return out
+
+
+SUMMARY_HEADER = 'from the bag (needle_report):'
+
+
+def format_run_summary(s: dict[str, Any]) -> list[str]:
+    """``run_summary`` as the lines of report.txt's section (mm, ms)."""
+    def mm(v: Optional[float], fmt: str = '.3f') -> str:
+        return 'n/a' if v is None else f'{v * 1e3:{fmt}} mm'
+
+    lines = [SUMMARY_HEADER]
+    if s['final_depth_m'] is not None:
+        lines.append(f"  true final error: {mm(s['final_path_error_m'], '+.3f')} from the "
+                     f"desired path at {s['final_depth_m'] * 1e3:.2f} mm depth, "
+                     f"{mm(s['final_target_error_m'])} from the target")
+    else:
+        lines.append('  true final error: n/a (no sim/tip_truth in the bag)')
+    if s['clearance_m'] is not None:
+        cx, cy = s['clearance_at_m']
+        lines.append(f"  minimum clearance: {mm(s['clearance_m'])} from the obstacle's edge, "
+                     f'at depth {cx * 1e3:.2f} mm (tip y {cy * 1e3:+.3f} mm)')
+    else:
+        lines.append('  minimum clearance: n/a (no obstacle)')
+    flips = s['flips_m']
+    lines.append(f'  rotations: {len(flips)}'
+                 + (' at ' + ', '.join(f'{f * 1e3:.1f}' for f in flips) + ' mm' if flips else ''))
+    if s['tracking_rms_m'] is not None:
+        lines.append(f"  tracking against the truth: RMS {mm(s['tracking_rms_m'])}, max "
+                     f"{mm(s['tracking_max_m'])} ({s['tracking_n']} tips, at the probe depth)")
+    else:
+        lines.append('  tracking against the truth: n/a')
+    d = s['decision_s']
+    if d is not None:
+        lines.append(f"  decision time: p50 {d['p50'] * 1e3:.1f} ms, p95 {d['p95'] * 1e3:.1f} "
+                     f"ms, max {d['max'] * 1e3:.1f} ms ({d['n']} decisions)")
+    else:
+        lines.append('  decision time: n/a (no mpc/solve_time)')
+    return lines
+
+
+def write_run_summary(report_txt: Path, lines: Sequence[str]) -> None:
+    """Append ``lines`` to ``report_txt``, replacing an earlier section of this tool."""
+    old = report_txt.read_text().splitlines() if report_txt.is_file() else []
+    if SUMMARY_HEADER in old:
+        old = old[:old.index(SUMMARY_HEADER)]
+    report_txt.write_text('\n'.join(old + list(lines)) + '\n')
 
 
 def scenario_geometry(bag: Path) -> dict[str, Any]:
@@ -136,7 +256,8 @@ def _run_dir(bag: Path) -> Path:
 def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75,
                  geometry: Optional[dict[str, Any]] = None,
                  origin_px: tuple[float, float] = (U0, V0),
-                 pixel_m: float = PIXEL_M) -> list[Path]:
+                 pixel_m: float = PIXEL_M,
+                 summary_out: Optional[dict[str, Any]] = None) -> list[Path]:
     """
     Write the three PNGs of a run; return their paths.
 
@@ -159,6 +280,9 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
     center = geo.get('obstacle_center_m')
     tip, truth = run['tip'], run['truth']
     flips = executed_flips(run['joints'])
+    summary = run_summary(run, geo)
+    if summary_out is not None:
+        summary_out.update(summary)
     x_end = max([0.14] + [float(a[:, 1].max()) for a in (tip, truth) if a.size])
 
     def desired(x: np.ndarray) -> Optional[np.ndarray]:
@@ -167,9 +291,19 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
         return np.polynomial.polynomial.polyval(x, np.asarray(coeffs, dtype=float))
 
     # 1. trajectories
-    fig, ax = plt.subplots(figsize=(9, 4.5))
+    fig, ax = plt.subplots(figsize=(10, 5))
     xs = np.linspace(0.0, x_end, 300)
     yd = desired(xs)
+    # the y-range from what must be read (true, tracked, desired paths, obstacle, target):
+    # a runaway prediction is clipped, not allowed to squash the rest
+    ys = [a[:, 2] for a in (tip, truth) if a.size] + ([yd] if yd is not None else [])
+    if radius > 0.0 and center is not None:
+        ys.append(np.array([center[1] - radius, center[1] + radius]))
+    if geo.get('target_m') is not None:
+        ys.append(np.array([float(geo['target_m'][1])]))
+    y_all = np.concatenate(ys) if ys else np.array([0.0])
+    y_lo, y_hi = float(np.nanmin(y_all)), float(np.nanmax(y_all))
+    pad = max(0.15 * (y_hi - y_lo), 2e-4)
     if yd is not None:
         ax.plot(xs * 1e3, yd * 1e3, 'k--', lw=1.2, label='desired')
     if truth.size:
@@ -180,7 +314,7 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
     for k, (_, xy) in enumerate(preds[::max(1, len(preds) // 8)]):
         if xy.shape[0]:
             ax.plot(xy[:, 0] * 1e3, xy[:, 1] * 1e3, 'C2-', lw=0.7, alpha=0.35,
-                    label='predictions' if k == 0 else None)
+                    label='predictions (clipped)' if k == 0 else None)
     if preds and preds[-1][1].shape[0]:
         xy = preds[-1][1]
         ax.plot(xy[:, 0] * 1e3, xy[:, 1] * 1e3, 'C2-', lw=1.5, label='last prediction')
@@ -192,57 +326,103 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
                 ax.axvline(f * 1e3, color='C4', lw=0.8, ls='-.',
                            label='last plan' if k == 0 else None)
     if radius > 0.0 and center is not None:
+        # a circle in data units: its true size, drawn on axes that are not to scale
         ax.add_patch(Circle((center[0] * 1e3, center[1] * 1e3), radius * 1e3, color='0.5',
-                            alpha=0.5, label='obstacle'))
+                            alpha=0.5, label=f'obstacle ({2 * radius * 1e3:g} mm)'))
     if geo.get('target_m') is not None:
         tx, ty = geo['target_m']
         ax.plot([tx * 1e3], [ty * 1e3], 'kx', ms=9, label='target')
+    ax.set_xlim(0.0, x_end * 1e3 * 1.02)
+    ax.set_ylim((y_lo - pad) * 1e3, (y_hi + pad) * 1e3)
     ax.set_xlabel('depth x [mm]')
     ax.set_ylabel('deflection y [mm]')
-    ax.set_title(f'tip trajectories ({len(flips)} rotations; axes not to scale)')
+    ax.set_title(f'tip trajectories ({len(flips)} rotations; y stretched'
+                 + (', inset 1:1)' if radius > 0.0 and center is not None else ')'))
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc='best')
+    ax.legend(fontsize=8, loc='lower left')
+    if radius > 0.0 and center is not None:
+        ins = ax.inset_axes([0.64, 0.56, 0.34, 0.40])
+        cx, cy = center[0] * 1e3, center[1] * 1e3
+        half = max(4.0 * radius * 1e3, 4.0)
+        ins.add_patch(Circle((cx, cy), radius * 1e3, color='0.5', alpha=0.5))
+        if yd is not None:
+            ins.plot(xs * 1e3, yd * 1e3, 'k--', lw=1.0)
+        if truth.size:
+            ins.plot(truth[:, 1] * 1e3, truth[:, 2] * 1e3, 'C0-', lw=1.5)
+        ins.set_xlim(cx - 2 * half, cx + 2 * half)
+        ins.set_ylim(cy - half, cy + half)
+        ins.set_aspect('equal')
+        ins.set_title('obstacle region, 1:1 [mm]', fontsize=7)
+        ins.tick_params(labelsize=6)
     fig.tight_layout()
     p = out_dir / 'trajectories.png'
     fig.savefig(p, dpi=110)
     plt.close(fig)
     paths.append(p)
 
-    # 2. targeting error
-    fig, ax = plt.subplots(figsize=(9, 3.8))
-    final = None
+    # 2. path error and tracking error, one panel each
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True)
     if truth.size and coeffs is not None:
-        e = np.abs(truth[:, 2] - desired(truth[:, 1]))
-        ax.plot(truth[:, 1] * 1e3, e * 1e3, 'C0-', label='|true tip - desired|')
-        final = float(e[-1])
+        e = truth[:, 2] - desired(truth[:, 1])
+        ax1.plot(truth[:, 1] * 1e3, e * 1e3, 'C0-', label='true tip - desired path')
+        ax1.set_title(f'path error (true tip minus desired path): final {e[-1] * 1e3:+.3f} mm '
+                      f'at {truth[-1, 1] * 1e3:.1f} mm depth', fontsize=10)
+    else:
+        ax1.set_title('path error: no sim/tip_truth or no desired path', fontsize=10)
+    ax1.axhline(0.0, color='k', lw=0.6)
+    ax1.set_ylabel('y error [mm]')
+    ax1.grid(alpha=0.3)
     if truth.size and tip.size:
         order = np.argsort(truth[:, 1])
         # the tracked cross-section is at the probe plane, behind the tip: compare it with the
         # true tip path at the same depth
         on_path = np.interp(tip[:, 1], truth[order, 1], truth[order, 2])
-        ax.plot(tip[:, 1] * 1e3, np.abs(tip[:, 2] - on_path) * 1e3, 'C1.', ms=2,
-                label='|tracked - true path| at the probe depth')
-    if final is not None:
-        ax.set_title(f'targeting error: final {final * 1e3:.2f} mm')
-    ax.set_xlabel('depth x [mm]')
-    ax.set_ylabel('error [mm]')
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+        et = tip[:, 2] - on_path
+        ax2.plot(tip[:, 1] * 1e3, et * 1e3, 'C1.', ms=2, label='tracked - true, probe depth')
+        rms = summary['tracking_rms_m']
+        ax2.set_title('tracking error (tracked tip minus true tip path at the probe depth)'
+                      + (f': RMS {rms * 1e3:.3f} mm' if rms is not None else ''), fontsize=10)
+    else:
+        ax2.set_title('tracking error: no tracked or no true tip', fontsize=10)
+    ax2.axhline(0.0, color='k', lw=0.6)
+    ax2.set_xlabel('depth x [mm]')
+    ax2.set_ylabel('y error [mm]')
+    ax2.grid(alpha=0.3)
     fig.tight_layout()
     p = out_dir / 'error.png'
     fig.savefig(p, dpi=110)
     plt.close(fig)
     paths.append(p)
 
-    # 3. ultrasound strip
+    # 3. ultrasound strip: frames with the needle in them, large, with a scale bar
     images = run['images']
-    if images:
-        n = min(n_frames, len(images))
-        pick = np.linspace(0, len(images) - 1, n).round().astype(int)
-        fig, axes = plt.subplots(1, n, figsize=(2.6 * n, 2.6), squeeze=False)
+    ut = run['us_truth']
+
+    def has_needle(t: float) -> bool:
+        if ut.size:
+            j = int(np.argmin(np.abs(ut[:, 0] - t)))
+            if abs(ut[j, 0] - t) < 1e-3:
+                return bool(np.isfinite(ut[j, 1]))
+        if tip.size:
+            return bool(np.min(np.abs(tip[:, 0] - t)) < 1e-3)
+        return False
+    with_needle = [im for im in images if has_needle(im[0])]
+    if with_needle:
+        n = min(n_frames, len(with_needle))
+        pick = np.linspace(0, len(with_needle) - 1, n).round().astype(int)
+        cols = min(3, n)
+        rows = int(math.ceil(n / cols))
+        h0, w0 = with_needle[0][1].shape
+        panel_in = 4.8  # inches per frame: 480 px wide at dpi 100
+        fig, axes = plt.subplots(rows, cols, squeeze=False,
+                                 figsize=(panel_in * cols, (panel_in * h0 / w0 + 0.4) * rows))
         t_first = images[0][0]
-        for ax, i in zip(axes[0], pick):
-            t, img = images[i]
+        bar_px = int(round(5e-3 / pixel_m))
+        for k, ax in enumerate(axes.flat):
+            if k >= n:
+                ax.axis('off')
+                continue
+            t, img = with_needle[pick[k]]
             ax.imshow(img, cmap='gray', vmin=0, vmax=255)
             ax.set_xlim(-0.5, img.shape[1] - 0.5)
             ax.set_ylim(img.shape[0] - 0.5, -0.5)
@@ -254,18 +434,22 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
                     v = origin_px[1] + tip[j, 3] / pixel_m
                     ax.add_patch(Rectangle((u - roi_size / 2, v - roi_size / 2), roi_size,
                                            roi_size, fill=False, ec='lime', lw=1.2))
-                    ax.plot([u], [v], '+', color='lime', ms=8)
-                    title += f', x {tip[j, 1] * 1e3:.0f} mm'
+                    ax.plot([u], [v], '+', color='lime', ms=10)
+                    title += f', probe at x {tip[j, 1] * 1e3:.1f} mm'
                 else:
-                    title += ', no tip'
-            ut = run['us_truth']
+                    title += ', not tracked'
             if ut.size:
                 j = int(np.argmin(np.abs(ut[:, 0] - t)))
                 if abs(ut[j, 0] - t) < 1e-3 and np.isfinite(ut[j, 1]):
-                    ax.plot([ut[j, 1]], [ut[j, 2]], 'x', color='red', ms=6)
-            ax.set_title(title, fontsize=8)
+                    ax.plot([ut[j, 1]], [ut[j, 2]], 'x', color='red', ms=7)
+            x0, y0 = img.shape[1] - bar_px - 15, img.shape[0] - 18
+            ax.plot([x0, x0 + bar_px], [y0, y0], '-', color='white', lw=3)
+            ax.text(x0 + bar_px / 2, y0 - 8, '5 mm', color='white', ha='center', va='bottom',
+                    fontsize=8)
+            ax.set_title(title, fontsize=9)
             ax.axis('off')
-        fig.suptitle('ultrasound frames: tracked ROI (green), true centroid (red x)', fontsize=9)
+        fig.suptitle(f'ultrasound frames with the needle ({len(with_needle)} of {len(images)}):'
+                     ' tracked ROI (green), true centroid (red x)', fontsize=10)
         fig.tight_layout()
         p = out_dir / 'us_strip.png'
         fig.savefig(p, dpi=100)
@@ -297,9 +481,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.desired:
         geo['desired_path_coeffs'] = args.desired
     out = args.out if args.out is not None else _run_dir(args.bag)
+    summary: dict[str, Any] = {}
     for p in make_figures(args.bag, out, args.frames, args.roi_size, geo,
-                          tuple(args.origin), args.pixel_size):
+                          tuple(args.origin), args.pixel_size, summary_out=summary):
         print(p)
+    # stdout lists the files written; the figures go to report.txt and stderr
+    lines = format_run_summary(summary)
+    write_run_summary(out / 'report.txt', lines)
+    print('\n'.join(lines), file=sys.stderr)
     return 0
 
 
