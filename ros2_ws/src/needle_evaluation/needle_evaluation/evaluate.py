@@ -7,7 +7,11 @@ robot, FE plant, ultrasound, tracker, controller in the graph's event order; ``-
 and ``--plant model`` select the other chains).  Runs use seeds S, S+1, ..., S+N-1 for every
 scenario and controller (the same perturbed plants for every controller), through an executor
 (``needle_evaluation.executors``): ``--workers`` local processes by default, or the workers of a
-Dask cluster with ``--scheduler tcp://HOST:8786``; a progress bar on stderr.  Printed per
+Dask cluster with ``--scheduler tcp://HOST:8786``; progress on stderr, counting the work done
+inside the runs (each local run reports the fraction of its insertion done through a small file;
+Dask workers on other hosts count when their runs finish): a refreshing bar on a terminal,
+plain lines (one per finished run and at most one per ``PLAIN_EVERY_S`` between) otherwise.
+Printed per
 scenario and controller: max rotations, e_max, e_mean, sigma (sample standard deviation, ddof=1)
 of the targeting error and the minimum obstacle clearance, beside the paper's Table 3.
 
@@ -27,8 +31,10 @@ import math
 import os
 from pathlib import Path
 import sys
+import tempfile
+import threading
 import time
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -41,6 +47,7 @@ from needle_evaluation.harness import (
     run,
     SCENARIO_ALIASES,
     SENSING,
+    set_progress_hook,
 )
 
 # Khadem et al. 2016, Table 3 (experiments): rotations, e_max, e_mean, sigma [mm], clearance
@@ -53,12 +60,110 @@ PAPER_TABLE3 = {
 SCENARIO_NAMES = ('straight', 'obstacle')
 
 
-def run_job(job: tuple[str, str, int, dict]) -> dict:
-    """One evaluation job (scenario, controller, seed, HarnessConfig fields) -> its summary."""
-    scen, ctrl, seed, cfg_kw = job
-    out = run(scen, ctrl, seed, HarnessConfig(**cfg_kw)).summary()
+PLAIN_EVERY_S = 30.0  # progress lines to a non-terminal: at most one per this between runs
+
+
+def run_job(job: tuple) -> dict:
+    """
+    One evaluation job -> its summary.
+
+    ``job`` is (scenario, controller, seed, HarnessConfig fields) and optionally a progress
+    file, where the fraction of the insertion done is written (rounded to 1 %) as it goes.
+    """
+    scen, ctrl, seed, cfg_kw = job[:4]
+    progress_file = job[4] if len(job) > 4 else None
+    if progress_file:
+        set_progress_hook(_file_progress(Path(progress_file)))
+    try:
+        out = run(scen, ctrl, seed, HarnessConfig(**cfg_kw)).summary()
+    finally:
+        if progress_file:
+            set_progress_hook(None)
     out['scenario_name'] = scen  # the name the evaluation asked for (= 'scenario')
     return out
+
+
+def _file_progress(path: Path) -> Callable[[float], None]:
+    last = [-1]
+
+    def hook(fraction: float) -> None:
+        pct = int(fraction * 100)
+        if pct != last[0]:
+            last[0] = pct
+            tmp = path.with_suffix('.tmp')
+            tmp.write_text(str(pct))
+            os.replace(tmp, path)
+    return hook
+
+
+class Progress:
+    """
+    The evaluation's progress: finished runs plus the fractions of those running.
+
+    Parameters
+    ----------
+    total : runs in the evaluation.
+    stream : where to write (stderr).
+    tty : refresh one line (carriage returns: a terminal), else write plain lines.
+    files : directory of the runs' progress files (None: finished runs only).
+
+    """
+
+    def __init__(self, total: int, stream: object, tty: bool,
+                 files: Optional[Path] = None) -> None:
+        self.total = total
+        self.done = 0
+        self.label = ''
+        self._stream = stream
+        self._tty = tty
+        self._files = files
+        self._t0 = time.perf_counter()
+        self._last_plain = -math.inf
+        self._finished: set[str] = set()
+
+    def running(self) -> float:
+        """Runs' worth of work done inside the runs not finished yet."""
+        if self._files is None:
+            return 0.0
+        work = 0.0
+        for f in self._files.glob('*.progress'):
+            if f.stem in self._finished:
+                continue
+            try:
+                work += min(int(f.read_text() or 0), 99) / 100.0
+            except (OSError, ValueError):
+                continue
+        return work
+
+    def work(self) -> float:
+        return min(self.done + self.running(), float(self.total))
+
+    def line(self) -> str:
+        work = self.work()
+        el = time.perf_counter() - self._t0
+        eta = f'{el / work * (self.total - work):5.0f} s' if work > 0 else '    ? s'
+        width = 30
+        k = int(width * work / max(self.total, 1))
+        return (f'[{"#" * k}{"." * (width - k)}] {self.done}/{self.total} runs, '
+                f'{100 * work / max(self.total, 1):5.1f} % of the work, {el:6.0f} s, '
+                f'eta {eta} {self.label[:40]}')
+
+    def finished(self, index: int, label: str) -> None:
+        self.done += 1
+        self._finished.add(str(index))
+        self.label = label
+        self.show(force=True)
+
+    def show(self, force: bool = False) -> None:
+        now = time.perf_counter()
+        if self._tty:
+            self._stream.write('\r' + self.line().ljust(110))
+            if self.done == self.total:
+                self._stream.write('\n')
+        elif force or now - self._last_plain >= PLAIN_EVERY_S:
+            self._stream.write(self.line().rstrip() + '\n')
+            self._last_plain = now
+        self._stream.flush()
 
 
 def summarise(runs: Sequence[dict]) -> dict:
@@ -111,18 +216,6 @@ def format_table(summary: Sequence[dict]) -> str:
     return '\n'.join(lines)
 
 
-def _bar(done: int, total: int, t0: float, label: str) -> None:
-    width = 30
-    k = int(width * done / max(total, 1))
-    el = time.perf_counter() - t0
-    eta = el / done * (total - done) if done else 0.0
-    sys.stderr.write(f'\r[{"#" * k}{"." * (width - k)}] {done}/{total} {el:6.0f} s '
-                     f'eta {eta:5.0f} s {label[:40]:40}')
-    if done == total:
-        sys.stderr.write('\n')
-    sys.stderr.flush()
-
-
 def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, seed: int,
              cfg_kw: dict, workers: int = 1, progress: bool = True,
              partial: Optional[Path] = None, executor: Optional[Executor] = None) -> dict:
@@ -139,15 +232,32 @@ def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, se
     order = sorted(range(len(jobs)), key=lambda i: (jobs[i][2], jobs[i][0] != 'obstacle'))
     results: list[Optional[dict]] = [None] * len(jobs)
     t0 = time.perf_counter()
-    if progress:
-        _bar(0, len(jobs), t0, '')
-    for n, (k, r) in enumerate(executor.map(run_job, [jobs[i] for i in order]), 1):
-        results[order[k]] = r
-        if partial is not None:
-            _write(partial, {'partial': True, 'runs': [r for r in results if r]})
+    with tempfile.TemporaryDirectory(prefix='needle_eval_') as tmp:
+        files = Path(tmp) if progress else None
+        bar = Progress(len(jobs), sys.stderr, sys.stderr.isatty(), files)
+        ordered = [jobs[i] + ((str(Path(tmp) / f'{n}.progress'),) if progress else ())
+                   for n, i in enumerate(order)]
+        stop = threading.Event()
+
+        def tick() -> None:  # the work inside the runs, between finished runs
+            while not stop.wait(1.0):
+                bar.show()
+        ticker = threading.Thread(target=tick, name='progress', daemon=True)
         if progress:
-            _bar(n, len(jobs), t0, f'{r["scenario_name"]} {r["controller"]} '
-                 f'seed {r["seed"]}: {r["error_mm"]:.2f} mm')
+            bar.show(force=True)
+            ticker.start()
+        try:
+            for k, r in executor.map(run_job, ordered):
+                results[order[k]] = r
+                if partial is not None:
+                    _write(partial, {'partial': True, 'runs': [r for r in results if r]})
+                if progress:
+                    bar.finished(k, f'{r["scenario_name"]} {r["controller"]} '
+                                 f'seed {r["seed"]}: {r["error_mm"]:.2f} mm')
+        finally:
+            stop.set()
+            if ticker.is_alive():
+                ticker.join(timeout=2.0)
     done = [r for r in results if r is not None]
     summary = []
     for sc in scenarios:

@@ -46,7 +46,7 @@ import math
 from pathlib import Path
 import sys
 import time
-from typing import Mapping, Optional
+from typing import Callable, Mapping, Optional
 
 import numpy as np
 
@@ -534,6 +534,22 @@ def run_insertion(scenario_name: str = 'straight', controller: str = 'nmpc', see
     return run(scenario_name, controller, seed, config)
 
 
+# Progress of the run going on in this process (``needle_evaluation.evaluate``'s bar): called
+# with the fraction of the insertion done, from the loops; it reads, never changes, the run.
+_progress_hook: Optional[Callable[[float], None]] = None
+
+
+def set_progress_hook(hook: Optional[Callable[[float], None]]) -> None:
+    """Have ``hook(fraction_done)`` called during the runs of this process (None: off)."""
+    global _progress_hook
+    _progress_hook = hook
+
+
+def _progress(depth_m: float, d_end_m: float) -> None:
+    if _progress_hook is not None and d_end_m > 0.0:
+        _progress_hook(min(max(depth_m / d_end_m, 0.0), 1.0))
+
+
 def _depth_end(cfg: HarnessConfig, setup: ControllerSetup) -> float:
     return cfg.max_depth_m if cfg.max_depth_m is not None else setup.problem.target_depth_m
 
@@ -625,6 +641,7 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
         deliver(solve(0.0), 0.0)
     t = 0.0
     while plant.depth < d_end - 1e-9:
+        _progress(plant.depth, d_end)
         t_next = t + sample_s
         # events in (t, t_next]: deliveries due, then the sample
         events = sorted([td for td, _ in deliveries if td <= t_next + 1e-12]) + [t_next]
@@ -733,6 +750,7 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
             late += len(robot.set_plan(p))
             commands.append((t, p))
         s = robot.step(dt)
+        _progress(s.insertion, d_end)
         joint_rows.append((t, s.insertion, s.rotation, s.probe, s.insertion_vel,
                            s.rotation_vel, s.probe_vel))
         if robot.halted and not was_halted:
