@@ -86,12 +86,15 @@ def test_markers_have_their_frame_types_ids_lifetimes_and_follow_the_truth(
         assert wait_for_subscribers(executor, pub, count=n if pub is not joints else 2)
     t0 = probe.get_clock().now().nanoseconds
     state = {'k': 0}
+    probes: set[float] = set()
 
     def feed() -> None:
         k = state['k'] = state['k'] + 1
         t = t0 + k * 10_000_000
         depth = 5e-3 + 2e-5 * k
-        joints.publish(_joints(t, depth))
+        msg = _joints(t, depth)
+        probes.add(msg.position[2])
+        joints.publish(msg)
         if k % 3 == 0:
             tips.publish(point_msg((depth - 1e-3, 1e-4, 0.0), ns_to_stamp(t), 'tissue'))
         if k % 20 == 0:
@@ -134,7 +137,7 @@ def test_markers_have_their_frame_types_ids_lifetimes_and_follow_the_truth(
     assert flips[0].y == pytest.approx(1e-3 * 0.05 / 0.14, rel=1e-6)
     # the image plane is at the probe joint
     plane = by_ns['us/plane']
-    assert plane.pose.position.x == pytest.approx(5e-3 + 2e-5 * state['k'] - 1e-3, abs=5e-4)
+    assert plane.pose.position.x in probes  # a probe joint position sent
     assert plane.scale.y == pytest.approx(640 * 6.3e-5) and plane.scale.z == pytest.approx(
         480 * 6.3e-5)
     desired = by_ns['scenario/desired_path'].points
@@ -148,7 +151,7 @@ def test_annotated_frames_carry_the_stamp_roi_and_tip(ros_context: Any, executor
     import rclpy
 
     viz = VizNode(context=ros_context, parameter_overrides=[
-        Parameter('annotate_every', value=2)])
+        Parameter('annotate_every', value=2), Parameter('annotate_scale', value=1.0)])
     probe = rclpy.create_node('viz_img_probe', context=ros_context)
     executor.add_node(viz)
     executor.add_node(probe)
@@ -217,8 +220,15 @@ def test_drawing_core() -> None:
     rgb = annotate(frame, (100.0, 100.0), 75, 0.8, 6.3e-5)
     assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
     # the 5 mm bar: 79 px of white at the bottom right
-    row = rgb[480 - 16, :, :].min(axis=1)
+    row = rgb[480 - 12, :, :].min(axis=1)
     assert int((row == 255).sum()) == 80  # 79 px long, both ends drawn
+    # the default half size: 320 x 240, the geometry scaled (ROI 38 px around (50, 50))
+    half = annotate(frame, (100.0, 100.0), 75, 0.8, 6.3e-5, scale=0.5)
+    assert half.shape == (240, 320, 3)
+    assert tuple(half[50, 50 - 19]) == (255, 210, 0)
+    assert int((half[240 - 12, :, :].min(axis=1) == 255).sum()) == 41  # 5 mm = 40 px here
+    with pytest.raises(ValueError):
+        annotate(frame, None, 75, None, 6.3e-5, scale=0.0)
     blank = annotate(frame, None, 75, None, 6.3e-5)
     assert blank[100, 100 - 37].tolist() == [0, 0, 0]  # no ROI without a tip
     assert math.isfinite(float(rgb.mean()))

@@ -121,7 +121,8 @@ def scale_bar_px(pixel_m: float, width_px: int, target_frac: float = 0.15) -> tu
 
 
 def annotate(frame: np.ndarray, tip_uv: Optional[tuple[float, float]], roi_size_px: int,
-             confidence: Optional[float], pixel_m: float, label: str = '') -> np.ndarray:
+             confidence: Optional[float], pixel_m: float, label: str = '',
+             scale: float = 1.0) -> np.ndarray:
     """
     Annotate an ultrasound frame: the tracker's ROI, the tip, its confidence, a mm scale bar.
 
@@ -133,36 +134,46 @@ def annotate(frame: np.ndarray, tip_uv: Optional[tuple[float, float]], roi_size_
     confidence : the tracker's detection confidence in [0, 1], or None (unknown).
     pixel_m : pixel size [m].
     label : an extra line (e.g. the frame time).
+    scale : output size over input size, in (0, 1] (the geometry is scaled with it).
 
     Returns
     -------
-    (H, W, 3) uint8, RGB.
+    (round(H scale), round(W scale), 3) uint8, RGB.
 
     """
     import cv2
 
     if frame.ndim != 2 or frame.dtype != np.uint8:
         raise ValueError(f'frame must be (H, W) uint8, got {frame.shape} {frame.dtype}')
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f'scale must be in (0, 1], got {scale}')
+    if scale != 1.0:
+        frame = cv2.resize(frame, (int(round(frame.shape[1] * scale)),
+                                   int(round(frame.shape[0] * scale))),
+                           interpolation=cv2.INTER_AREA)
+        pixel_m = pixel_m / scale
     h, w = frame.shape
     rgb = cv2.cvtColor(frame, cv2.COLOR_GRAY2RGB)
     font = cv2.FONT_HERSHEY_SIMPLEX
+    fs = 0.5 if w >= 480 else 0.4
     if tip_uv is not None:
-        u, v = int(round(tip_uv[0])), int(round(tip_uv[1]))
-        half = roi_size_px // 2
+        u, v = int(round(tip_uv[0] * scale)), int(round(tip_uv[1] * scale))
+        half = int(round(roi_size_px * scale)) // 2
         cv2.rectangle(rgb, (u - half, v - half), (u + half, v + half), (255, 210, 0), 1)
-        cv2.drawMarker(rgb, (u, v), (255, 40, 40), cv2.MARKER_CROSS, 14, 2)
+        cv2.drawMarker(rgb, (u, v), (255, 40, 40), cv2.MARKER_CROSS, max(8, int(14 * scale)),
+                       2 if scale >= 0.75 else 1)
         text = (f'tip u {tip_uv[0]:.1f} v {tip_uv[1]:.1f} px'
                 + (f'  confidence {confidence:.2f}' if confidence is not None else ''))
         colour = (120, 255, 120)
     else:
         text = 'no tip detected in this frame'
         colour = (255, 120, 120)
-    cv2.putText(rgb, text, (8, 20), font, 0.5, colour, 1, cv2.LINE_AA)
+    cv2.putText(rgb, text, (6, 16), font, fs, colour, 1, cv2.LINE_AA)
     if label:
-        cv2.putText(rgb, label, (8, 40), font, 0.45, (220, 220, 220), 1, cv2.LINE_AA)
+        cv2.putText(rgb, label, (6, 32), font, fs * 0.9, (220, 220, 220), 1, cv2.LINE_AA)
     bar_px, bar_mm = scale_bar_px(pixel_m, w)
-    x0, y0 = w - bar_px - 16, h - 16
-    cv2.rectangle(rgb, (x0, y0 - 3), (x0 + bar_px, y0 + 3), (255, 255, 255), -1)
-    cv2.putText(rgb, f'{bar_mm:g} mm', (x0, y0 - 8), font, 0.5, (255, 255, 255), 1,
+    x0, y0 = w - bar_px - 12, h - 12
+    cv2.rectangle(rgb, (x0, y0 - 2), (x0 + bar_px, y0 + 2), (255, 255, 255), -1)
+    cv2.putText(rgb, f'{bar_mm:g} mm', (x0, y0 - 7), font, fs, (255, 255, 255), 1,
                 cv2.LINE_AA)
     return rgb

@@ -25,7 +25,8 @@ nodes stay as they are (docs/visualization.md).
   source stops, instead of showing stale data; scenario markers have lifetime 0 (forever).
   A marker is published only once its source has sent something.
 - ``us/image_annotated`` (sensor_msgs/Image rgb8, frame ``us_probe``, the frame's stamp):
-  every ``annotate_every``-th frame of ``us/image`` with the tracker's ROI around the tip
+  every ``annotate_every``-th frame of ``us/image``, scaled by ``annotate_scale``, with the
+  tracker's ROI around the tip
   tracked in that frame (matched by stamp, as the tracker stamps a tip with its frame's), the
   tip, the tracker's confidence (from its /diagnostics, at most 1 s old) and a mm scale bar;
   0 = off (no ``us/image`` subscription at all).  Built here, in its own process, so the
@@ -96,6 +97,10 @@ class VizNode(Node):
         self._annotate_every = p('annotate_every', 10, 'annotate every N-th us/image frame '
                                  '(30 Hz frames: 10 = 3 Hz); 0 = no annotated stream',
                                  0, 10000)
+        self._annotate_scale = p(
+            'annotate_scale', 0.5, 'annotated image size over the frame size: 0.5 gives 320 x 240 '
+            'rgb8 (230 kB); a full 640 x 480 rgb8 frame (922 kB) exceeds Fast DDS shared-memory '
+            'segments and over UDP most were lost to the recorder (measured)', 0.1, 1.0)
         self._coeffs = [float(c) for c in p('desired_path_coeffs', [0.0, 0.0, 0.0, 0.0],
                                             'desired path y(x) = c0 + c1 x + ... (m)')]
         self._target = [float(v) for v in p('target_m', [0.14, 0.0], 'target (x, y), m')]
@@ -206,7 +211,7 @@ class VizNode(Node):
             confidence = (conf[0] if conf is not None and time.monotonic() - conf[1] <= 1.5
                           else None)
             rgb = annotate(frame, uv, self._roi, confidence, self._geometry.pixel_m,
-                           label=f't {stamp_ns * 1e-9:.2f} s')
+                           label=f't {stamp_ns * 1e-9:.2f} s', scale=self._annotate_scale)
             out = Image(header=Header(stamp=msg.header.stamp, frame_id=PROBE_FRAME),
                         height=rgb.shape[0], width=rgb.shape[1], encoding='rgb8',
                         is_bigendian=0, step=rgb.shape[1] * 3)
