@@ -103,8 +103,9 @@ def test_graph_runs_to_the_end_and_every_process_exits_0(run: dict[str, Any]) ->
     rep = run['report']
     assert rep['end_reason'].startswith('insertion complete'), rep['end_reason']
     procs = {p['name']: p['returncode'] for p in rep['processes']}
+    # (viz: the markers node the launcher adds to a simulated graph, issue 15)
     assert procs == {n: 0 for n in ('plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker',
-                                    'predictor', 'nmpc', 'recorder')}, run['out']
+                                    'predictor', 'nmpc', 'viz', 'recorder')}, run['out']
     assert rep['clean_exit']
     assert (run['dir'] / 'bag' / 'metadata.yaml').exists()
 

@@ -144,6 +144,10 @@ def test_markers_have_their_frame_types_ids_lifetimes_and_follow_the_truth(
     assert desired[0].x == 0.0 and desired[-1].x == pytest.approx(0.14)
     assert max(p.y for p in desired) == pytest.approx(3e-3, rel=1e-3)
     assert len(by_ns['tracking/history'].points) >= 2
+    # the history marker holds the kept tips, oldest first
+    fresh = {m.ns: m for m in viz.build_markers().markers}
+    assert [(p.x, p.y, p.z) for p in fresh['tracking/history'].points] == [
+        tuple(r) for r in viz._history.array()]
 
 
 def test_annotated_frames_carry_the_stamp_roi_and_tip(ros_context: Any, executor: Any) -> None:

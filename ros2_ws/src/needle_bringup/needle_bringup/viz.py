@@ -101,6 +101,17 @@ class History:
                 return
         self._points.append((x, y, z))
 
+    def __len__(self) -> int:
+        return len(self._points)
+
+    @property
+    def maxlen(self) -> int:
+        return int(self._points.maxlen or 0)
+
+    def last(self) -> Optional[tuple[float, float, float]]:
+        """The newest point kept (None: none)."""
+        return self._points[-1] if self._points else None
+
     def array(self) -> np.ndarray:
         """(N, 3) [m], oldest first."""
         return np.array(self._points, dtype=float).reshape(-1, 3)

@@ -43,6 +43,7 @@ from geometry_msgs.msg import Point, PointStamped, PoseArray
 import numpy as np
 from rclpy.duration import Duration
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import ColorRGBA, Float64MultiArray, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -119,12 +120,15 @@ class VizNode(Node):
         self._roi = p('roi_size', 75, "the tracker's ROI side", 1, 1001, 'px')
         self._lifetime = Duration(seconds=LIVE_PERIODS / rate).to_msg()
         self._rejector = InputRejector(self)
-        self._shape: Optional[PoseArray] = None
-        self._truth: Optional[PointStamped] = None
+        self._desired_points = _points(desired_path(self._coeffs, self._depth))
+        self._history_points: deque[Point] = deque(maxlen=self._history.maxlen)
+        self._last_history: Optional[tuple[float, float, float]] = None
+        # the latest serialized message of the fast streams, deserialized at marker time only
+        # (the graph is CPU-bound: a 100 Hz JointState or 30 Hz PoseArray turned into Python
+        # objects for a 2 Hz marker cost more than the markers)
+        self._raw: dict[str, bytes] = {}
         self._tip: Optional[PointStamped] = None
-        self._prediction: Optional[PoseArray] = None
         self._plan: Optional[list[float]] = None
-        self._probe_x: Optional[float] = None
         self._confidence: Optional[tuple[float, float]] = None  # (value, wall s)
         # kept frames waiting for their tip: (stamp ns, msg); tips by stamp ns -> (y, z)
         self._frames: deque[tuple[int, Image]] = deque()
@@ -135,15 +139,15 @@ class VizNode(Node):
         self._pub = self.create_publisher(MarkerArray, MARKERS, STATE_QOS)
         self._img_pub = (self.create_publisher(Image, ANNOTATED, SENSOR_QOS)
                          if self._annotate_every > 0 else None)
-        self.create_subscription(PoseArray, 'sim/needle_shape', self._on_shape, STATE_QOS)
-        self.create_subscription(PointStamped, 'sim/tip_truth', self._on_truth, SENSOR_QOS)
+        for msg_type, topic, qos in ((PoseArray, 'sim/needle_shape', STATE_QOS),
+                                     (PointStamped, 'sim/tip_truth', SENSOR_QOS),
+                                     (PoseArray, 'model/prediction', STATE_QOS),
+                                     (JointState, 'robot/joint_states', STATE_QOS)):
+            self.create_subscription(msg_type, topic, self._keeper(topic), qos, raw=True)
         self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
-        self.create_subscription(PoseArray, 'model/prediction', self._on_prediction,
-                                 STATE_QOS)
         self.create_subscription(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
-        self.create_subscription(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         if self._img_pub is not None:
-            self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS)
+            self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS, raw=True)
             self.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diagnostics,
                                      STATE_QOS)
             self.create_timer(0.1, self._annotate_due)
@@ -154,32 +158,45 @@ class VizNode(Node):
                                   f'{ANNOTATED}' if self._img_pub else 'no annotated stream'))
 
     # -- callbacks store -------------------------------------------------------------------
-    def _on_shape(self, msg: PoseArray) -> None:
-        self._shape = msg
+    def _keeper(self, topic: str) -> Any:
+        def keep(data: bytes) -> None:
+            self._raw[topic] = data
+        return keep
 
-    def _on_truth(self, msg: PointStamped) -> None:
-        self._truth = msg
+    def _latest(self, topic: str, msg_type: Any) -> Any:
+        """The newest message of a raw-subscribed topic (None: none, or undecodable)."""
+        data = self._raw.get(topic)
+        if data is None:
+            return None
+        try:
+            return deserialize_message(data, msg_type)
+        except Exception as exc:  # a malformed message must not stop the markers
+            self._raw.pop(topic, None)
+            self._rejector.reject(topic, f'undecodable: {exc}')
+            return None
 
     def _on_tip(self, msg: PointStamped) -> None:
         self._tip = msg
         pt = msg.point
+        n = len(self._history)
         self._history.add(pt.x, pt.y, pt.z)
+        if len(self._history) != n or self._history.last() != self._last_history:
+            # the marker's points, kept with the history (not rebuilt at each marker)
+            self._last_history = self._history.last()
+            self._history_points.append(Point(x=pt.x, y=pt.y, z=pt.z))
         if self._img_pub is not None:
             self._tips_by_stamp[stamp_to_ns(msg.header.stamp)] = (pt.y, pt.z)
-
-    def _on_prediction(self, msg: PoseArray) -> None:
-        self._prediction = msg
 
     def _on_plan(self, msg: Float64MultiArray) -> None:
         self._plan = list(msg.data)
 
-    def _on_joints(self, msg: JointState) -> None:
-        if 'probe' in msg.name:
-            self._probe_x = float(msg.position[list(msg.name).index('probe')])
-
-    def _on_image(self, msg: Image) -> None:
+    def _on_image(self, data: bytes) -> None:
+        # only the kept frames are deserialized (every annotate_every-th)
         self._frame_count += 1
         if self._frame_count % self._annotate_every == 0:
+            msg = self._latest_image(data)
+            if msg is None:
+                return
             self._frames.append((stamp_to_ns(msg.header.stamp), msg))
             while len(self._frames) > MAX_KEPT_FRAMES:
                 self._frames.popleft()
@@ -190,6 +207,13 @@ class VizNode(Node):
                 for kv in status.values:
                     if kv.key == 'confidence' and kv.value != 'none':
                         self._confidence = (float(kv.value), time.monotonic())
+
+    def _latest_image(self, data: bytes) -> Optional[Image]:
+        try:
+            return deserialize_message(data, Image)
+        except Exception as exc:
+            self._rejector.reject('us/image', f'undecodable: {exc}')
+            return None
 
     # -- timers compute --------------------------------------------------------------------
     def _annotate_due(self) -> None:
@@ -238,30 +262,36 @@ class VizNode(Node):
     def build_markers(self) -> MarkerArray:
         """The markers of everything received so far."""
         out: list[Marker] = []
-        if self._shape is not None and self._shape.poses:
+        shape = self._latest('sim/needle_shape', PoseArray)
+        truth = self._latest('sim/tip_truth', PointStamped)
+        prediction = self._latest('model/prediction', PoseArray)
+        joints = self._latest('robot/joint_states', JointState)
+        probe_x = (float(joints.position[list(joints.name).index('probe')])
+                   if joints is not None and 'probe' in joints.name
+                   and len(joints.position) == len(joints.name) else None)
+        if shape is not None and shape.poses:
             m = self._marker('sim/needle_shape', Marker.LINE_STRIP, (6.35e-4 * 2, 0.0, 0.0),
                              _rgba(0.75, 0.75, 0.8))
             m.points = [Point(x=q.position.x, y=q.position.y, z=q.position.z)
-                        for q in self._shape.poses]
-            m.header.stamp = self._shape.header.stamp  # the plant state it shows
+                        for q in shape.poses]
+            m.header.stamp = shape.header.stamp  # the plant state it shows
             out.append(m)
-        for ns, msg, colour in (('sim/tip_truth', self._truth, _rgba(0.2, 0.9, 0.2)),
+        for ns, msg, colour in (('sim/tip_truth', truth, _rgba(0.2, 0.9, 0.2)),
                                 ('tracking/tip', self._tip, _rgba(1.0, 0.2, 0.2))):
             if msg is not None:
                 m = self._marker(ns, Marker.SPHERE, (1e-3, 1e-3, 1e-3), colour)
                 m.pose.position = Point(x=msg.point.x, y=msg.point.y, z=msg.point.z)
                 m.header.stamp = msg.header.stamp
                 out.append(m)
-        hist = self._history.array()
-        if len(hist) >= 2:
+        if len(self._history_points) >= 2:
             m = self._marker('tracking/history', Marker.LINE_STRIP, (3e-4, 0.0, 0.0),
                              _rgba(1.0, 0.5, 0.3, 0.9))
-            m.points = _points(hist)
+            m.points = list(self._history_points)
             out.append(m)
         pred = None
-        if self._prediction is not None and len(self._prediction.poses) >= 2:
+        if prediction is not None and len(prediction.poses) >= 2:
             try:
-                depths, ys = pose_array_to_path(self._prediction)
+                depths, ys = pose_array_to_path(prediction)
             except ValueError as exc:
                 self._rejector.reject('model/prediction', str(exc))
             else:
@@ -275,15 +305,15 @@ class VizNode(Node):
                              _rgba(1.0, 0.85, 0.1))
             m.points = _points(points_at_depths(self._plan, pred, self._coeffs))
             out.append(m)
-        if self._probe_x is not None:
+        if probe_x is not None:
             y0, y1, z0, z1 = self._geometry.plane_extent_m()
             m = self._marker('us/plane', Marker.CUBE, (2e-4, y1 - y0, z1 - z0),
                              _rgba(0.4, 0.8, 1.0, 0.25))
-            m.pose.position = Point(x=self._probe_x, y=(y0 + y1) / 2, z=(z0 + z1) / 2)
+            m.pose.position = Point(x=probe_x, y=(y0 + y1) / 2, z=(z0 + z1) / 2)
             out.append(m)
         m = self._marker('scenario/desired_path', Marker.LINE_STRIP, (3e-4, 0.0, 0.0),
                          _rgba(1.0, 1.0, 1.0, 0.8), live=False)
-        m.points = _points(desired_path(self._coeffs, self._depth))
+        m.points = self._desired_points  # built once
         out.append(m)
         if self._obstacle_r > 0.0:
             d = 2.0 * self._obstacle_r
