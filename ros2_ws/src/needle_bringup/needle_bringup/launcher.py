@@ -730,7 +730,8 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         why = activate_managed(node, name, progress, ACTIVATE_TIMEOUT_S,
                                lambda: bool(stop_requested) or any(
                                    c.poll() is not None for c in children))
-        if why and not stop_requested:
+        # (a process that died meanwhile is reported by the loop below, by name)
+        if why and not stop_requested and all(c.poll() is None for c in children):
             print(f'launch: {why}; ending the run', file=sys.stderr, flush=True)
             end_reason = why
     tty = sys.stdout.isatty()
