@@ -82,8 +82,8 @@ def test_markers_have_their_frame_types_ids_lifetimes_and_follow_the_truth(
     tips = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
     pred = probe.create_publisher(PoseArray, 'model/prediction', STATE_QOS)
     plan = probe.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
-    for pub, n in ((joints, 3), (tips, 1), (pred, 1), (plan, 1)):
-        assert wait_for_subscribers(executor, pub, count=n if pub is not joints else 2)
+    for pub in (joints, tips, pred, plan):  # joints: the plant's; the others: viz's
+        assert wait_for_subscribers(executor, pub)
     t0 = probe.get_clock().now().nanoseconds
     state = {'k': 0}
     probes: set[float] = set()
@@ -128,6 +128,11 @@ def test_markers_have_their_frame_types_ids_lifetimes_and_follow_the_truth(
         assert (tip.x, tip.y) == pytest.approx((truth.point.x, truth.point.y), abs=1e-12)
         assert shape.points[0].x == pytest.approx(0.0, abs=1e-9)
     by_ns = {m.ns: m for m in last.markers}
+    # the true-tip sphere is the shape's last point, with its stamp
+    tip_m, shape_m = by_ns['sim/tip_truth'], by_ns['sim/needle_shape']
+    assert tip_m.header.stamp == shape_m.header.stamp
+    assert (tip_m.pose.position.x, tip_m.pose.position.y) == (shape_m.points[-1].x,
+                                                              shape_m.points[-1].y)
     ob = by_ns['scenario/obstacle']
     assert (ob.scale.x, ob.scale.y) == (0.004, 0.004)  # true scale: 4 mm diameter
     assert (ob.pose.position.x, ob.pose.position.y) == (0.07, 0.0)
@@ -137,7 +142,7 @@ def test_markers_have_their_frame_types_ids_lifetimes_and_follow_the_truth(
     assert flips[0].y == pytest.approx(1e-3 * 0.05 / 0.14, rel=1e-6)
     # the image plane is at the probe joint
     plane = by_ns['us/plane']
-    assert plane.pose.position.x in probes  # a probe joint position sent
+    assert plane.pose.position.x in probes  # the tracked tip's x: a probe joint position sent
     assert plane.scale.y == pytest.approx(640 * 6.3e-5) and plane.scale.z == pytest.approx(
         480 * 6.3e-5)
     desired = by_ns['scenario/desired_path'].points

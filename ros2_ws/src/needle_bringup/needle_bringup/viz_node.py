@@ -10,12 +10,14 @@ nodes stay as they are (docs/visualization.md).
   namespace                id    type         from                                    lifetime
   ======================== ===== ============ ======================================= ========
   ``sim/needle_shape``     0     LINE_STRIP   sim/needle_shape (the plant's truth)     live
-  ``sim/tip_truth``        0     SPHERE       sim/tip_truth                            live
+  ``sim/tip_truth``        0     SPHERE       the needle shape's last point (the tip)  live
   ``tracking/tip``         0     SPHERE       tracking/tip                             live
   ``tracking/history``     0     LINE_STRIP   the last ``history_length`` tracked tips live
   ``model/prediction``     0     LINE_STRIP   model/prediction (the latest)            live
   ``mpc/flips``            0     SPHERE_LIST  mpc/command depths, on the prediction    live
-  ``us/plane``             0     CUBE         robot/joint_states ``probe``: the image  live
+  ``us/plane``             0     CUBE         the image plane: the tracked tip's x     live
+                                                (= the probe joint), else the driver's
+                                                /diagnostics ``probe [m]``
   ``scenario/desired_path`` 0    LINE_STRIP   ``desired_path_coeffs``                  forever
   ``scenario/obstacle``    0     CYLINDER     ``obstacle_center_m``, ``obstacle_radius_m`` forever
   ``scenario/target``      0     SPHERE       ``target_m``                             forever
@@ -35,6 +37,7 @@ nodes stay as they are (docs/visualization.md).
 
 from array import array
 from collections import deque
+import math
 import time
 from typing import Any, Optional
 
@@ -44,7 +47,7 @@ import numpy as np
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
-from sensor_msgs.msg import Image, JointState
+from sensor_msgs.msg import Image
 from std_msgs.msg import ColorRGBA, Float64MultiArray, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -70,6 +73,7 @@ ANNOTATED = 'us/image_annotated'
 LIVE_PERIODS = 3.0  # lifetime of live markers, in marker periods
 MATCH_WAIT_NS = 300_000_000  # a kept frame waits this long (frame time) for its tip
 MAX_KEPT_FRAMES = 8
+TIP_FRESH_S = 0.5  # a tracked tip this recent (wall) places the image plane
 
 
 def _rgba(r: float, g: float, b: float, a: float = 1.0) -> ColorRGBA:
@@ -130,6 +134,8 @@ class VizNode(Node):
         self._tip: Optional[PointStamped] = None
         self._plan: Optional[list[float]] = None
         self._confidence: Optional[tuple[float, float]] = None  # (value, wall s)
+        self._probe: Optional[tuple[float, float]] = None  # driver's probe [m], wall s
+        self._tip_wall = -math.inf
         # kept frames waiting for their tip: (stamp ns, msg); tips by stamp ns -> (y, z)
         self._frames: deque[tuple[int, Image]] = deque()
         self._tips_by_stamp: dict[int, tuple[float, float]] = {}
@@ -139,17 +145,18 @@ class VizNode(Node):
         self._pub = self.create_publisher(MarkerArray, MARKERS, STATE_QOS)
         self._img_pub = (self.create_publisher(Image, ANNOTATED, SENSOR_QOS)
                          if self._annotate_every > 0 else None)
+        # no robot/joint_states (100 Hz) and no sim/tip_truth: the tip is the shape's last
+        # point, the image plane the tracked tip's x (the probe joint, CONTRACT.md) or the
+        # driver's /diagnostics; every message is a wake-up of this process
         for msg_type, topic, qos in ((PoseArray, 'sim/needle_shape', STATE_QOS),
-                                     (PointStamped, 'sim/tip_truth', SENSOR_QOS),
-                                     (PoseArray, 'model/prediction', STATE_QOS),
-                                     (JointState, 'robot/joint_states', STATE_QOS)):
+                                     (PoseArray, 'model/prediction', STATE_QOS)):
             self.create_subscription(msg_type, topic, self._keeper(topic), qos, raw=True)
         self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
         self.create_subscription(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
+        self.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diagnostics,
+                                 STATE_QOS)
         if self._img_pub is not None:
             self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS, raw=True)
-            self.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diagnostics,
-                                     STATE_QOS)
             self.create_timer(0.1, self._annotate_due)
         self.create_timer(1.0 / rate, self.publish_markers)
         self._diag = NodeDiagnostics(self, self._health, self._rejector)
@@ -177,6 +184,7 @@ class VizNode(Node):
 
     def _on_tip(self, msg: PointStamped) -> None:
         self._tip = msg
+        self._tip_wall = time.monotonic()
         pt = msg.point
         n = len(self._history)
         self._history.add(pt.x, pt.y, pt.z)
@@ -203,10 +211,18 @@ class VizNode(Node):
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
-            if status.name.endswith('/tracker'):
-                for kv in status.values:
-                    if kv.key == 'confidence' and kv.value != 'none':
-                        self._confidence = (float(kv.value), time.monotonic())
+            key = {'/tracker': 'confidence', '/robot_driver': 'probe [m]'}.get(
+                '/' + status.name.rsplit('/', 1)[-1])
+            for kv in status.values if key else ():
+                if kv.key == key and kv.value not in ('none', ''):
+                    try:
+                        value = (float(kv.value), time.monotonic())
+                    except ValueError:
+                        continue
+                    if key == 'confidence':
+                        self._confidence = value
+                    else:
+                        self._probe = value
 
     def _latest_image(self, data: bytes) -> Optional[Image]:
         try:
@@ -263,13 +279,20 @@ class VizNode(Node):
         """The markers of everything received so far."""
         out: list[Marker] = []
         shape = self._latest('sim/needle_shape', PoseArray)
-        truth = self._latest('sim/tip_truth', PointStamped)
         prediction = self._latest('model/prediction', PoseArray)
-        joints = self._latest('robot/joint_states', JointState)
-        probe_x = (float(joints.position[list(joints.name).index('probe')])
-                   if joints is not None and 'probe' in joints.name
-                   and len(joints.position) == len(joints.name) else None)
+        now = time.monotonic()
+        if self._tip is not None and now - self._tip_wall <= TIP_FRESH_S:
+            probe_x: Optional[float] = float(self._tip.point.x)
+        elif self._probe is not None and now - self._probe[1] <= 2.0:
+            probe_x = self._probe[0]
+        else:
+            probe_x = None
+        truth = None
         if shape is not None and shape.poses:
+            # the plant's true tip is the shape's last point (same state, same stamp)
+            truth = PointStamped(header=shape.header)
+            last = shape.poses[-1].position
+            truth.point = Point(x=last.x, y=last.y, z=last.z)
             m = self._marker('sim/needle_shape', Marker.LINE_STRIP, (6.35e-4 * 2, 0.0, 0.0),
                              _rgba(0.75, 0.75, 0.8))
             m.points = [Point(x=q.position.x, y=q.position.y, z=q.position.z)
