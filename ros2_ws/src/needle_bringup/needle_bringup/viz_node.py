@@ -33,11 +33,15 @@ nodes stay as they are (docs/visualization.md).
   tip, the tracker's confidence (from its /diagnostics, at most 1 s old) and a mm scale bar;
   0 = off (no ``us/image`` subscription at all).  Built here, in its own process, so the
   tracker's path to ``tracking/tip`` has no added work.
+
+The process lowers its own priority (``niceness``, default +10): on a CPU-bound machine the
+nodes of the control path get the cores first.
 """
 
 from array import array
 from collections import deque
 import math
+import os
 import time
 from typing import Any, Optional
 
@@ -122,6 +126,8 @@ class VizNode(Node):
             width_px=p('image_width', 640, 'image width (plane marker)', 1, 8192, 'px'),
             height_px=p('image_height', 480, 'image height (plane marker)', 1, 8192, 'px'))
         self._roi = p('roi_size', 75, "the tracker's ROI side", 1, 1001, 'px')
+        self.niceness = p('niceness', 10, 'run as a process: raise its nice value by this at '
+                          'start, so it yields the CPU to the nodes of the control path', 0, 19)
         self._lifetime = Duration(seconds=LIVE_PERIODS / rate).to_msg()
         self._rejector = InputRejector(self)
         self._desired_points = _points(desired_path(self._coeffs, self._depth))
@@ -362,8 +368,16 @@ class VizNode(Node):
             'frames kept': len(self._frames)})
 
 
+def _niced() -> VizNode:
+    node = VizNode()
+    if node.niceness > 0:
+        # not on the control path: on a CPU-bound machine it waits, the graph's nodes do not
+        os.nice(node.niceness)
+    return node
+
+
 def main(args: Optional[list[str]] = None) -> None:
-    run_node(VizNode, args)
+    run_node(_niced, args)
 
 
 if __name__ == '__main__':
