@@ -124,7 +124,31 @@ def test_the_launcher_names_a_refused_activation(ros_context: Any, executor: Any
         progress.status = r.last_status()
         return False
     why = activate_managed(r.operator, 'robot_driver', progress, 3.0, stopped)
-    assert why.startswith('robot_driver not activated (inactive: activation refused: no '
-                          'trusted publisher of a required input'), why
+    assert why.startswith('robot_driver not activated (state inactive; inactive: activation '
+                          'refused: no trusted publisher of a required input'), why
     assert r.driver.lifecycle_state == 'inactive'
     assert all(m.position[0] == 0.0 for m in r.joints)
+
+
+def test_a_transition_the_state_does_not_have_is_refused_through_the_service(
+        ros_context: Any, executor: Any) -> None:
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    r = DriverRig(ros_context, executor, activate=False)
+    client = r.operator.create_client(ChangeState, '/robot_driver/change_state')
+    assert spin_until(executor, client.service_is_ready)
+
+    def call(transition: int) -> bool:
+        future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        assert spin_until(executor, future.done)
+        return bool(future.result().success)
+    # activate while unconfigured: rclpy's service would raise and end the process
+    assert not call(Transition.TRANSITION_ACTIVATE)
+    assert r.driver.lifecycle_state == 'unconfigured'
+    assert call(Transition.TRANSITION_CONFIGURE)
+    assert not call(Transition.TRANSITION_CONFIGURE)  # configured twice: refused
+    assert r.spin(lambda: r.driver.guard.trusted('tracking/tip')
+                  and r.driver.guard.trusted('mpc/command'))
+    assert call(Transition.TRANSITION_ACTIVATE)
+    assert r.spin(lambda: r.running(1e-4))

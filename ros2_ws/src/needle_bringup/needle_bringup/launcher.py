@@ -568,47 +568,62 @@ def activate_managed(node: Any, name: str, progress: Progress, timeout_s: float,
     """
     Configure, then activate the lifecycle node ``name``; '' when active, else why not.
 
-    An activation the node refuses (its joint states not yet matched by the graph, an input
-    without a publisher) is retried every 0.5 s for ``timeout_s`` wall seconds; the node names
-    the reason in robot/status, which is printed when it changes.
+    Driven by the node's state (``get_state``) rather than by the responses alone, so a lost
+    response or a refused transition is retried: unconfigured -> configure, inactive ->
+    activate, every 0.5 s for ``timeout_s`` wall seconds.  The node names why it refuses an
+    activation (its joint states not yet matched by the graph, an input without a publisher)
+    in robot/status, which is printed when it changes.
     """
     from lifecycle_msgs.msg import Transition
-    from lifecycle_msgs.srv import ChangeState
+    from lifecycle_msgs.srv import ChangeState, GetState
 
-    client = node.create_client(ChangeState, f'/{name}/change_state')
+    change = node.create_client(ChangeState, f'/{name}/change_state')
+    get = node.create_client(GetState, f'/{name}/get_state')
     deadline = time.monotonic() + timeout_s
 
-    def call(transition: int) -> Optional[bool]:
+    def call(client: Any, request: Any, wait_s: float = 3.0) -> Any:
+        """The response, or None (no server, no response within ``wait_s``, stopped)."""
+        end = min(deadline, time.monotonic() + wait_s)
         while not client.service_is_ready():
-            if stopped() or time.monotonic() > deadline:
+            if stopped() or time.monotonic() > end:
                 return None
             spin_once(node, timeout_sec=0.05)
-        future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+        future = client.call_async(request)
         while not future.done():
-            if stopped() or time.monotonic() > deadline:
+            if stopped() or time.monotonic() > end:
+                client.remove_pending_request(future)
                 return None
             spin_once(node, timeout_sec=0.05)
-        return bool(future.result().success)
+        return future.result()
 
+    said = ''
+    state = 'unknown (no get_state response)'
     try:
-        if not call(Transition.TRANSITION_CONFIGURE):
-            return f'{name} not configured ({progress.status or "no status"})'
-        said = ''
-        while True:
-            ok = call(Transition.TRANSITION_ACTIVATE)
-            if ok:
+        while not stopped() and time.monotonic() < deadline:
+            got = call(get, GetState.Request())
+            if got is not None:
+                state = got.current_state.label
+            if state == 'active':
                 print(f'launch: {name} activated', flush=True)
                 return ''
-            if ok is None:
-                return f'{name} not activated ({progress.status or "no status"})'
+            if state in ('unconfigured', 'inactive'):
+                transition = (Transition.TRANSITION_CONFIGURE if state == 'unconfigured'
+                              else Transition.TRANSITION_ACTIVATE)
+                res = call(change, ChangeState.Request(transition=Transition(id=transition)))
+                if res is not None and res.success:
+                    continue  # the next state is asked for at once
+            elif got is not None:
+                return f'{name} is {state}, cannot be activated'
             t_retry = time.monotonic() + 0.5
             while time.monotonic() < t_retry and not stopped():
                 spin_once(node, timeout_sec=0.05)
             if progress.status and progress.status != said:
                 said = progress.status
-                print(f'launch: {name} refused the activation: {said}; retrying', flush=True)
+                print(f'launch: {name} not active yet ({state}): {said}; retrying', flush=True)
+        return f'{name} not activated (state {state}; {progress.status or "no status"})'
     finally:
-        node.destroy_client(client)
+        node.destroy_client(change)
+        node.destroy_client(get)
 
 
 def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:

@@ -50,6 +50,7 @@ from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
 from rcl_interfaces.msg import SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -393,6 +394,20 @@ class RobotDriverNode(LifecycleNode):
                 missing.append(f'{topic}: {reason or state}')
         return ('no trusted publisher of a required input (' + '; '.join(missing) + ')'
                 if missing else '')
+
+    def _LifecycleNodeMixin__on_change_state(self, req: Any, resp: Any) -> Any:  # noqa: N802
+        # rclpy's change_state service raises on a transition the current state does not have
+        # (activate while unconfigured, configure twice): that exception would end the
+        # process, stages and all.  Refused instead, with the reason.
+        try:
+            return super()._LifecycleNodeMixin__on_change_state(req, resp)
+        except RCLError:
+            current = self._state_machine.current_state[1]
+            self.get_logger().error(
+                f'transition {req.transition.id} {req.transition.label!r} refused: not '
+                f'available in state {current}')
+            resp.success = False
+            return resp
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         # every parameter, publisher and subscription exists from construction (the guards
