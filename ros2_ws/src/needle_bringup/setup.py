@@ -12,6 +12,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config/scenarios', glob('config/scenarios/*.yaml')),
+        ('share/' + package_name + '/config/foxglove', glob('config/foxglove/*.json')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,
@@ -29,6 +30,7 @@ setup(
             'needle_report = needle_bringup.report:main',
             'needle_soak = needle_bringup.soak:main',
             'needle_ros = needle_bringup.ros_cli:main',
+            'viz = needle_bringup.viz_node:main',
         ],
     },
 )

@@ -324,7 +324,31 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                           'type': 'bool',
                                                           'units': ''}}},
             'robot_driver': {'module': 'needle_robot_sim.robot_driver_node',
-                             'parameters': {'clock_publish_rate_hz': {'choices': [],
+                             'parameters': {'activation_requires_inputs': {'choices': [],
+                                                                           'default': True,
+                                                                           'description': 'refuse '
+                                                                                          'activation '
+                                                                                          'while a '
+                                                                                          'required '
+                                                                                          'input '
+                                                                                          '(tracking/tip, '
+                                                                                          'mpc/command; '
+                                                                                          'none with '
+                                                                                          'watchdog_enabled '
+                                                                                          'false) has no '
+                                                                                          'trusted '
+                                                                                          'publisher; '
+                                                                                          'false: '
+                                                                                          'activate and '
+                                                                                          'wait armed, '
+                                                                                          'the status '
+                                                                                          'naming what '
+                                                                                          'is missing',
+                                                                           'range': None,
+                                                                           'read_only': True,
+                                                                           'type': 'bool',
+                                                                           'units': ''},
+                                            'clock_publish_rate_hz': {'choices': [],
                                                                       'default': 50.0,
                                                                       'description': 'rate of /clock '
                                                                                      '(sim time) when '
@@ -1007,4 +1031,146 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                         'range': [-1.0, 1.0],
                                                         'read_only': True,
                                                         'type': 'double',
-                                                        'units': 'm/m'}}}}
+                                                        'units': 'm/m'}}},
+            'viz': {'module': 'needle_bringup.viz_node',
+                    'parameters': {'annotate_every': {'choices': [],
+                                                      'default': 10,
+                                                      'description': 'annotate every N-th us/image frame '
+                                                                     '(30 Hz frames: 10 = 3 Hz); 0 = no '
+                                                                     'annotated stream',
+                                                      'range': [0, 10000],
+                                                      'read_only': True,
+                                                      'type': 'integer',
+                                                      'units': ''},
+                                   'annotate_scale': {'choices': [],
+                                                      'default': 0.5,
+                                                      'description': 'annotated image size over the '
+                                                                     'frame size: 0.5 gives 320 x 240 '
+                                                                     'rgb8 (230 kB); a full 640 x 480 '
+                                                                     'rgb8 frame (922 kB) exceeds Fast '
+                                                                     'DDS shared-memory segments and '
+                                                                     'over UDP most were lost to the '
+                                                                     'recorder (measured)',
+                                                      'range': [0.1, 1.0],
+                                                      'read_only': True,
+                                                      'type': 'double',
+                                                      'units': ''},
+                                   'desired_path_coeffs': {'choices': [],
+                                                           'default': [0.0, 0.0, 0.0, 0.0],
+                                                           'description': 'desired path y(x) = c0 + c1 x '
+                                                                          '+ ... (m)',
+                                                           'range': None,
+                                                           'read_only': True,
+                                                           'type': 'double_array',
+                                                           'units': ''},
+                                   'history_length': {'choices': [],
+                                                      'default': 400,
+                                                      'description': 'tracked tips kept in the history '
+                                                                     'marker (one per 0.2 mm)',
+                                                      'range': [2, 100000],
+                                                      'read_only': True,
+                                                      'type': 'integer',
+                                                      'units': ''},
+                                   'image_height': {'choices': [],
+                                                    'default': 480,
+                                                    'description': 'image height (plane marker)',
+                                                    'range': [1, 8192],
+                                                    'read_only': True,
+                                                    'type': 'integer',
+                                                    'units': 'px'},
+                                   'image_width': {'choices': [],
+                                                   'default': 640,
+                                                   'description': 'image width (plane marker)',
+                                                   'range': [1, 8192],
+                                                   'read_only': True,
+                                                   'type': 'integer',
+                                                   'units': 'px'},
+                                   'marker_rate_hz': {'choices': [],
+                                                      'default': 2.0,
+                                                      'description': 'viz/markers rate (node clock)',
+                                                      'range': [0.1, 30.0],
+                                                      'read_only': True,
+                                                      'type': 'double',
+                                                      'units': 'Hz'},
+                                   'max_depth_m': {'choices': [],
+                                                   'default': 0.14,
+                                                   'description': 'insertion depth (desired path length)',
+                                                   'range': [0.001, 0.5],
+                                                   'read_only': True,
+                                                   'type': 'double',
+                                                   'units': 'm'},
+                                   'niceness': {'choices': [],
+                                                'default': 10,
+                                                'description': 'run as a process: raise its nice value '
+                                                               'by this at start, so it yields the CPU '
+                                                               'to the nodes of the control path',
+                                                'range': [0, 19],
+                                                'read_only': True,
+                                                'type': 'integer',
+                                                'units': ''},
+                                   'obstacle_center_m': {'choices': [],
+                                                         'default': [0.07, 0.0],
+                                                         'description': 'obstacle centre (x, y), m',
+                                                         'range': None,
+                                                         'read_only': True,
+                                                         'type': 'double_array',
+                                                         'units': ''},
+                                   'obstacle_radius_m': {'choices': [],
+                                                         'default': 0.0,
+                                                         'description': 'obstacle radius; 0: no obstacle',
+                                                         'range': [0.0, 0.05],
+                                                         'read_only': True,
+                                                         'type': 'double',
+                                                         'units': 'm'},
+                                   'origin_u': {'choices': [],
+                                                'default': 320.0,
+                                                'description': 'column of y = 0',
+                                                'range': [-100000.0, 100000.0],
+                                                'read_only': True,
+                                                'type': 'double',
+                                                'units': 'px'},
+                                   'origin_v': {'choices': [],
+                                                'default': 240.0,
+                                                'description': 'row of z = 0',
+                                                'range': [-100000.0, 100000.0],
+                                                'read_only': True,
+                                                'type': 'double',
+                                                'units': 'px'},
+                                   'pixel_size_m': {'choices': [],
+                                                    'default': 6.3e-05,
+                                                    'description': 'image pixel size',
+                                                    'range': [1e-07, 0.01],
+                                                    'read_only': True,
+                                                    'type': 'double',
+                                                    'units': 'm'},
+                                   'roi_size': {'choices': [],
+                                                'default': 75,
+                                                'description': "the tracker's ROI side",
+                                                'range': [1, 1001],
+                                                'read_only': True,
+                                                'type': 'integer',
+                                                'units': 'px'},
+                                   'start_type_description_service': {'choices': [],
+                                                                      'default': True,
+                                                                      'description': 'If enabled, start '
+                                                                                     'the '
+                                                                                     '~/get_type_description '
+                                                                                     'service.',
+                                                                      'range': None,
+                                                                      'read_only': True,
+                                                                      'type': 'bool',
+                                                                      'units': ''},
+                                   'target_m': {'choices': [],
+                                                'default': [0.14, 0.0],
+                                                'description': 'target (x, y), m',
+                                                'range': None,
+                                                'read_only': True,
+                                                'type': 'double_array',
+                                                'units': ''},
+                                   'use_sim_time': {'choices': [],
+                                                    'default': False,
+                                                    'description': '',
+                                                    'range': None,
+                                                    'read_only': False,
+                                                    'type': 'bool',
+                                                    'units': ''}}}}

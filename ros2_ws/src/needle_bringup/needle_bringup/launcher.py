@@ -13,13 +13,15 @@ Usage::
 --contract``) writes ``runs/<timestamp>/bag`` (rosbag2 MCAP with metadata.yaml).  Start order:
 the recorder; every node but the start-last ones (``robot_driver``); once they are up, the
 launcher waits until the recorder has matched every publisher of the contract topics in the
-graph (its ready file), then starts ``robot_driver``, which holds the insertion until its joint
-states have as many subscribers as the graph had.  A single refreshing line shows depth,
-tracked tip, distance to the desired path and rotations so far.  At the end of the insertion
-(joint ``insertion`` >= ``max_depth_m``), on ``duration_s`` or on Ctrl-C, every node gets
-SIGTERM (then SIGKILL if it hangs), the recorder finalises the bag, and ``report.json`` /
-``report.txt`` are written.  A process that dies during the run is reported by name with its
-exit code or signal, and the run stops.
+graph (its ready file), then starts ``robot_driver`` (a lifecycle node: no stage moves until
+activated) and configures and activates it once its joint states have as many subscribers as
+the graph had (the driver refuses the activation, naming why, until then; the launcher retries
+for ``ACTIVATE_TIMEOUT_S``, then ends the run with the driver's reason).  A single refreshing
+line shows depth, tracked tip, distance to the desired path and rotations so far.  At the end
+of the insertion (joint ``insertion`` >= ``max_depth_m``), on ``duration_s`` or on Ctrl-C,
+every node gets SIGTERM (then SIGKILL if it hangs), the recorder finalises the bag, and
+``report.json`` / ``report.txt`` are written.  A process that dies during the run is reported
+by name with its exit code or signal, and the run stops.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ NODE_MODULES: dict[str, str] = {
     'tracker': 'needle_tracking.tracker_node',
     'predictor': 'needle_model.predictor_node',
     'nmpc': 'needle_mpc.nmpc_node',
+    'viz': 'needle_bringup.viz_node',
 }
 DEFAULT_NODES = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
 # The node that owns /clock when the rate is not 1: it gets ``clock_rate_factor:=rate`` and
@@ -61,6 +64,13 @@ CLOCK_NODE = 'robot_driver'
 # insertion does not begin while the tracker or the controller are still importing.
 START_LAST = ('robot_driver',)
 HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
+# Lifecycle nodes: configured and activated by the launcher once started (no stage moves before)
+MANAGED_NODES = ('robot_driver',)
+ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run ends
+# The markers and annotated-image node, added to a simulated graph (plant, tracker and driver
+# started here) unless --no-viz or the scenario names its nodes with viz already
+VIZ_NODE = 'viz'
+VIZ_NEEDS = ('plant', 'tracker', 'robot_driver')
 
 
 # ----------------------------------------------------------------------------------------------
@@ -198,6 +208,16 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
                              is not None else launcher.get('hold_subscribers', 0)),
         end_when_driver_ends=bool(launcher.get('end_when_driver_ends', True)),
         record_raw_images=bool(launcher.get('record_raw_images', False)))
+
+
+def with_viz(cfg: LaunchConfig) -> LaunchConfig:
+    """``cfg`` with the ``viz`` node added when it starts a simulated graph (``VIZ_NEEDS``)."""
+    from dataclasses import replace
+
+    if (VIZ_NODE in cfg.nodes or not set(VIZ_NEEDS) <= set(cfg.nodes)
+            or not module_available(cfg.modules.get(VIZ_NODE, ''))):
+        return cfg
+    return replace(cfg, nodes=cfg.nodes + (VIZ_NODE,))
 
 
 def record_exclude(cfg: LaunchConfig) -> list[str]:
@@ -773,6 +793,69 @@ def settled_count(node: Any, topic: str, quiet_s: float, timeout_s: float) -> in
     return n
 
 
+def activate_managed(node: Any, name: str, progress: Progress, timeout_s: float,
+                     stopped: Any) -> str:
+    """
+    Configure, then activate the lifecycle node ``name``; '' when active, else why not.
+
+    Driven by the node's state (``get_state``) rather than by the responses alone, so a lost
+    response or a refused transition is retried: unconfigured -> configure, inactive ->
+    activate, every 0.5 s for ``timeout_s`` wall seconds.  The node names why it refuses an
+    activation (its joint states not yet matched by the graph, an input without a publisher)
+    in robot/status, which is printed when it changes.
+    """
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    change = node.create_client(ChangeState, f'/{name}/change_state')
+    get = node.create_client(GetState, f'/{name}/get_state')
+    deadline = time.monotonic() + timeout_s
+
+    def call(client: Any, request: Any, wait_s: float = 3.0) -> Any:
+        """The response, or None (no server, no response within ``wait_s``, stopped)."""
+        end = min(deadline, time.monotonic() + wait_s)
+        while not client.service_is_ready():
+            if stopped() or time.monotonic() > end:
+                return None
+            spin_once(node, timeout_sec=0.05)
+        future = client.call_async(request)
+        while not future.done():
+            if stopped() or time.monotonic() > end:
+                client.remove_pending_request(future)
+                return None
+            spin_once(node, timeout_sec=0.05)
+        return future.result()
+
+    said = ''
+    state = 'unknown (no get_state response)'
+    try:
+        while not stopped() and time.monotonic() < deadline:
+            got = call(get, GetState.Request())
+            if got is not None:
+                state = got.current_state.label
+            if state == 'active':
+                print(f'launch: {name} activated', flush=True)
+                return ''
+            if state in ('unconfigured', 'inactive'):
+                transition = (Transition.TRANSITION_CONFIGURE if state == 'unconfigured'
+                              else Transition.TRANSITION_ACTIVATE)
+                res = call(change, ChangeState.Request(transition=Transition(id=transition)))
+                if res is not None and res.success:
+                    continue  # the next state is asked for at once
+            elif got is not None:
+                return f'{name} is {state}, cannot be activated'
+            t_retry = time.monotonic() + 0.5
+            while time.monotonic() < t_retry and not stopped():
+                spin_once(node, timeout_sec=0.05)
+            if progress.status and progress.status != said:
+                said = progress.status
+                print(f'launch: {name} not active yet ({state}): {said}; retrying', flush=True)
+        return f'{name} not activated (state {state}; {progress.status or "no status"})'
+    finally:
+        node.destroy_client(change)
+        node.destroy_client(get)
+
+
 def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
@@ -890,11 +973,19 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         start(name, ['-p', f'hold_until_subscribers:={n_subs}']
               if name == cfg.hold_node and n_subs > 0 else ())
 
+    end_reason = ''
+    for name in (n for n in last if n in MANAGED_NODES and not stop_requested):
+        why = activate_managed(node, name, progress, ACTIVATE_TIMEOUT_S,
+                               lambda: bool(stop_requested) or any(
+                                   c.poll() is not None for c in children))
+        # (a process that died meanwhile is reported by the loop below, by name)
+        if why and not stop_requested and all(c.poll() is None for c in children):
+            print(f'launch: {why}; ending the run', file=sys.stderr, flush=True)
+            end_reason = why
     tty = sys.stdout.isatty()
     t0 = time.monotonic()
     wall_limit = cfg.duration_s / cfg.rate if cfg.duration_s > 0 else math.inf
     last_print = 0.0
-    end_reason = ''
     died: list[Child] = []
     try:
         while not end_reason:
@@ -999,6 +1090,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                         help='the robot holds the insertion until at least N subscribers of '
                         'robot/joint_states have matched (default: as many as the graph has '
                         'when it starts; on a second host give the count of the whole graph)')
+    parser.add_argument('--no-viz', action='store_true',
+                        help='do not add the viz node (markers, annotated image) to the graph')
     parser.add_argument('--list-nodes', action='store_true',
                         help='print the node table and which modules are importable')
     parser.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
@@ -1013,6 +1106,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         prepare_parameters(args, params, launcher_modules(launcher))
         cfg = build_config(path, launcher, params, args)
         cfg = with_launch_options(cfg, args, launcher, ros_args)
+        if not args.no_viz:
+            cfg = with_viz(cfg)
     except (ValueError, yaml.YAMLError) as exc:
         print(f'launch: {exc}', file=sys.stderr)
         return 2
