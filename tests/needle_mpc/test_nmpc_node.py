@@ -92,3 +92,28 @@ def test_messages_are_taken_while_a_solve_runs(ros_context, executor):
     finally:
         gated.gate.set()
     assert spin_until(executor, lambda: node.solve_count > n)
+
+
+def test_adaptation_publishes_the_estimate_with_each_decision(ros_context, executor):
+    from needle_mpc.adaptation import ESTIMATE_LABELS
+
+    off = NmpcNode(context=ros_context)
+    assert off.controller.adaptation is None and off.pub_estimate is None  # the default
+    off.destroy_node()
+    node = NmpcNode(context=ros_context, parameter_overrides=[
+        Parameter('period_s', value=0.1), Parameter('t_max_s', value=0.1),
+        Parameter('adaptation', value=True)])
+    assert node.controller.adaptation is not None
+    io = Node('nmpc_test_io_est', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(io)
+    got: list[Float64MultiArray] = []
+    sub = io.create_subscription(Float64MultiArray, 'model/estimate', got.append, STATE_QOS)
+    assert wait_for_publishers(executor, sub)
+    assert spin_until(executor, lambda: len(got) >= 2)
+    msg = got[-1]
+    assert msg.layout.dim[0].label == ','.join(ESTIMATE_LABELS)
+    theta, std, used, windows, resets, skipped = msg.data
+    # no tracked history yet: the prior, and the nominal model planned with
+    assert (theta, used, windows, resets) == (1.0, 1.0, 0.0, 0.0)
+    assert std == pytest.approx(node.controller.adaptation.config.prior_std)

@@ -7,7 +7,18 @@ fails while this file or docs/parameters.md is stale.
 """
 
 DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
-                     'parameters': {'annealing_budget_s': {'choices': [],
+                     'parameters': {'adaptation': {'choices': [],
+                                                   'default': False,
+                                                   'description': 're-estimate the bevel-force scale '
+                                                                  'from the tracked history and plan '
+                                                                  'with it (needle_mpc.adaptation; model '
+                                                                  "'mechanics' only), published on "
+                                                                  'model/estimate',
+                                                   'range': None,
+                                                   'read_only': True,
+                                                   'type': 'bool',
+                                                   'units': ''},
+                                    'annealing_budget_s': {'choices': [],
                                                            'default': 10.0,
                                                            'description': 'SA time budget t_c',
                                                            'range': [0.01, 60.0],

@@ -34,6 +34,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic('/tracking/tip', 'geometry_msgs/msg/PointStamped', 'sensor'),
     Topic('/tracking/cutting_path', 'geometry_msgs/msg/PoseArray', 'state'),
     Topic('/model/prediction', 'geometry_msgs/msg/PoseArray', 'state'),
+    Topic('/model/estimate', 'std_msgs/msg/Float64MultiArray', 'state'),
     Topic('/mpc/command', 'std_msgs/msg/Float64MultiArray', 'state'),
     Topic('/mpc/solve_time', 'std_msgs/msg/Float64', 'state'),
     Topic('/robot/stop', 'std_msgs/msg/Bool', 'state'),

@@ -42,6 +42,7 @@ import numpy as np
 from needle_model.mechanics import MechanicsModel
 
 REASONS = ('non-finite', 'gap', 'frozen', 'uninformative', 'short')  # skipped-data counters
+ESTIMATE_LABELS = ('theta', 'std', 'used_theta', 'windows', 'resets', 'skipped')  # as_array
 
 
 @dataclass(frozen=True)
@@ -276,4 +277,4 @@ class CurvatureEstimator:
         self._restart_m = depth_m
 
 
-__all__ = ['AdaptationConfig', 'CurvatureEstimator', 'Estimate', 'REASONS']
+__all__ = ['AdaptationConfig', 'CurvatureEstimator', 'Estimate', 'ESTIMATE_LABELS', 'REASONS']

@@ -23,7 +23,7 @@ from typing import Optional
 from geometry_msgs.msg import PointStamped, PoseArray
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
 from needle_common.conversions import joint_positions
 from needle_common.diagnostics import Health, NodeDiagnostics, summary
@@ -31,7 +31,9 @@ from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, Stamp
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_model.mechanics import MechanicsModel
 
+from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
 from .controller import ControllerConfig, make_model, MODELS, NmpcController, scenario
 from .conversions import (
     cutting_path_from_msg,
@@ -85,6 +87,10 @@ class NmpcNode(Node):
                     units='s')
         t_max = dp('t_max_s', 0.5, 'time offset of the solve', lo=0.0, hi=30.0, units='s')
         period = dp('period_s', 0.5, 'solve period', lo=0.01, hi=30.0, units='s')
+        adapt = dp('adaptation', False,
+                   "re-estimate the bevel-force scale from the tracked history and plan with it "
+                   "(needle_mpc.adaptation; model 'mechanics' only), published on "
+                   'model/estimate')
         kw: dict = {'u_max': u_max, 'grid_m': grid, 'speed_mps': speed,
                     'obstacle_margin_m': margin}
         if lam >= 0.0:
@@ -100,8 +106,14 @@ class NmpcNode(Node):
         model = make_model(model_name)
         # fill the model's caches (step maps, impulse-response table) before the first decision
         model.transfer(model.initial_state(), pc.target_depth_m, pc.speed_mps)
+        estimator = None
+        if adapt and isinstance(model, MechanicsModel):
+            estimator = CurvatureEstimator(model, speed_mps=pc.speed_mps)
+        elif adapt:
+            self.get_logger().warning(f"adaptation needs model 'mechanics' (got "
+                                      f"{model_name!r}): planning with the nominal model")
         self.controller = NmpcController(model, solver_obj, desired,
-                                         ControllerConfig(pc, t_max), ob)
+                                         ControllerConfig(pc, t_max), ob, estimator)
         self.rejector = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejector)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejector)
@@ -117,6 +129,8 @@ class NmpcNode(Node):
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
         self.pub_time = self.create_publisher(Float64, 'mpc/solve_time', STATE_QOS)
+        self.pub_estimate = (self.create_publisher(Float64MultiArray, 'model/estimate',
+                                                   STATE_QOS) if estimator else None)
         # the timer only wakes the solver thread (a solve longer than the period runs the next
         # one right after it, never two at once)
         self._wake = threading.Event()
@@ -210,10 +224,21 @@ class NmpcNode(Node):
         self.pub.publish(plan_to_msg(res.plan_m))
         self.pub_time.publish(Float64(data=float(res.wall_s)))
         self.decision_times_s.append(float(res.wall_s))
+        if res.estimate is not None and self.pub_estimate is not None:
+            self.pub_estimate.publish(estimate_to_msg(res.estimate))
         if res.solution is not None and not math.isinf(res.solution.cost):
             self.get_logger().debug(
                 f'depth {depth * 1e3:.1f} mm: plan {[round(r * 1e3, 1) for r in res.plan_m]} '
                 f'mm, cost {res.solution.cost:.4f} mm^2, {res.wall_s * 1e3:.0f} ms')
+
+
+def estimate_to_msg(estimate: Estimate) -> Float64MultiArray:
+    """``model/estimate``: [theta, std, used theta, windows, resets, skipped], labelled."""
+    msg = Float64MultiArray(data=[float(v) for v in estimate.as_array()])
+    msg.layout.dim = [MultiArrayDimension(label=','.join(ESTIMATE_LABELS),
+                                          size=len(ESTIMATE_LABELS),
+                                          stride=len(ESTIMATE_LABELS))]
+    return msg
 
 
 def main(args: Optional[list[str]] = None) -> None:
