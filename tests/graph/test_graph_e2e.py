@@ -254,12 +254,15 @@ def test_replayed_frames_reproduce_the_recorded_tips(run: dict[str, Any], ros_co
     lost = run['report']['recorder']['topics']['/us/image']['lost_in_transport']
     missing = sorted(set(expected) - set(tips))
     assert len(missing) <= (0 if extra == 0 and lost == 0 else 0.03 * len(expected)), missing
-    # y, z come from the image alone: identical for the same frame sequence.  After a frame
-    # that only one side saw (dropped by the live tracker, or lost to the recorder), the ROI
-    # starts elsewhere, which moves the sub-pixel estimate until the track re-converges (seen
-    # under load average 12: 52 of 191 frames, up to 0.10 mm = 1.6 px; in other runs none).
-    same = np.all(d[:, 1:] <= 1e-9, axis=1)
-    assert same.mean() >= (1.0 if extra == 0 and lost == 0 else 0.5), same.mean()
+    # y, z come from the image alone: identical for the same frame sequence.  The tracker
+    # carries its ROI from frame to frame, so after the first frame that only one side saw
+    # (one the live tracker dropped, or a tracked one the recorder lost) the sub-pixel
+    # estimates may differ for the rest of the run (seen: 240 of 389 after 13 dropped frames,
+    # up to 0.04 mm).  Before it they are identical; after it within 3 px.
+    one_sided = (set(tips) - set(expected)) | (set(recorded) - in_bag)
+    first = min(one_sided) if one_sided else None
+    before = np.array([first is None or s < first for s in common])
+    assert np.all(d[before, 1:] <= 1e-9), (int(before.sum()), d[before, 1:].max())
     assert d[:, 1:].max() <= 2e-4  # 3 px; the needle is 20 px across
     # x is the probe joint interpolated at the frame stamp between the two joint samples that
     # bracket it; the tracker waits for the second, so the answer does not depend on which
