@@ -65,7 +65,7 @@ from needle_mpc.inputs import ControllerInputs
 from needle_mpc.problem import ProblemConfig
 from needle_mpc.solvers import make_solver
 from needle_mpc.trajectories import DesiredPath, Obstacle
-from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig
+from needle_robot_sim.plant import check_effects, EFFECTS, Plant, PlantConfig
 from needle_robot_sim.robot import RobotConfig, RobotSim
 from needle_robot_sim.us_sim import UltrasoundSim, UsSimConfig
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
@@ -182,12 +182,8 @@ class HarnessConfig:
     def __post_init__(self) -> None:
         name = type(self).__name__
         if self.plant_effects is not None:
-            effects = tuple(self.plant_effects)
-            bad = [e for e in effects if e not in EFFECTS]
-            if bad or len(set(effects)) != len(effects):
-                raise ValueError(f'{name}.plant_effects must be distinct names of {EFFECTS}, '
-                                 f'got {effects!r}')
-            object.__setattr__(self, 'plant_effects', effects)
+            object.__setattr__(self, 'plant_effects',
+                               check_effects(self.plant_effects, f'{name}.plant_effects'))
         if self.plant not in PLANTS:
             raise ValueError(f'{name}.plant must be one of {PLANTS}, got {self.plant!r}')
         if self.sensing not in SENSING:
@@ -339,9 +335,9 @@ class FePlant:
 
     def __init__(self, seed: int, deviation: float, speed_mps: float, turn_time_s: float,
                  effects: Optional[tuple[str, ...]] = None) -> None:
-        cfg = PlantConfig(deviation=deviation) if effects is None else PlantConfig(
-            deviation=deviation, effects=effects)
-        self.plant = Plant(cfg, seed=seed)
+        self.plant = Plant(PlantConfig(deviation=deviation,
+                                       effects=EFFECTS if effects is None else effects),
+                           seed=seed)
         self.speed = speed_mps
         self.turn = turn_time_s
         self.flip_times: list[float] = []

@@ -131,10 +131,7 @@ class CurvatureEstimator:
 
     def reset(self) -> None:
         """Back to the prior (theta = 1) for a new insertion."""
-        self.phi = 0.0  # theta - 1
-        self.var = self.config.prior_std ** 2
-        self.windows = 0
-        self.outliers = 0
+        self._prior()
         self._next_depth = self.config.min_depth_m
         self._restart_m = -math.inf
         self._last_gap = -math.inf
@@ -269,11 +266,16 @@ class CurvatureEstimator:
             self._frozen_seen = n
         return mask
 
-    def _restart(self, depth_m: float) -> None:
-        self.phi = 0.0
+    def _prior(self) -> None:
+        """The estimate back to the prior (the data already seen stay counted)."""
+        self.phi = 0.0  # theta - 1
         self.var = self.config.prior_std ** 2
         self.windows = 0
         self.outliers = 0
+
+    def _restart(self, depth_m: float) -> None:
+        """Back to the prior, using only the data beyond ``depth_m`` from now on."""
+        self._prior()
         self._restart_m = depth_m
 
 

@@ -71,6 +71,15 @@ _GAUSS_W = 0.5 * _GAUSS_W
 
 
 EFFECTS = ('stiffening', 'torsion', 'inclusions')
+
+
+def check_effects(effects: object, where: str) -> tuple[str, ...]:
+    """``effects`` as a tuple of distinct ``EFFECTS`` names, else ValueError naming ``where``."""
+    out = tuple(effects)  # type: ignore[call-overload]
+    if any(e not in EFFECTS for e in out) or len(set(out)) != len(out):
+        raise ValueError(f'{where} must be distinct names of {EFFECTS}, got {out!r}')
+    return out
+
 MAX_STEP_S = 10.0  # longest step one call integrates (bounds the sub-step count)
 MAX_TURN_RAD = 100.0  # largest rotation change one call accepts
 
@@ -140,7 +149,7 @@ class PlantConfig:
     damping: str = 'material'
     start: str = 'preinserted'
     preinsert_m: float = 5e-3
-    effects: tuple[str, ...] = ('stiffening', 'torsion', 'inclusions')
+    effects: tuple[str, ...] = EFFECTS
     stiffening_m: float = 5e-4
     torsion_freq_hz: float = 2.0
     torsion_zeta0: float = 0.6
@@ -154,12 +163,7 @@ class PlantConfig:
         return cls(**kwargs)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
-        effects = tuple(self.effects)
-        unknown = [e for e in effects if e not in EFFECTS]
-        if unknown or len(set(effects)) != len(effects):
-            raise ValueError(f'PlantConfig.effects must be distinct names of {EFFECTS}, '
-                             f'got {effects!r}')
-        object.__setattr__(self, 'effects', effects)
+        object.__setattr__(self, 'effects', check_effects(self.effects, 'PlantConfig.effects'))
         for name in ('stiffening_m', 'torsion_freq_hz'):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0.0:
