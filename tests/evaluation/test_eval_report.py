@@ -115,7 +115,8 @@ def test_report_writes_nonempty_pngs(tmp_path, capsys):
         '/**:\n  ros__parameters:\n    target_m: [0.14, 0.0]\n'
         '    obstacle_center_m: [0.07, 0.0]\n    obstacle_radius_m: 0.002\n'
         '    desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]\n')
-    assert report.main([str(bag), '--frames', '4', '--roi-size', '31',
+    # a run directory stands for its bag/
+    assert report.main([str(run), '--frames', '4', '--roi-size', '31',
                         '--origin', '80', '60']) == 0
     printed = capsys.readouterr().out.split()
     names = sorted(p.rsplit('/', 1)[-1] for p in printed)
@@ -142,3 +143,9 @@ def test_load_run_and_flips_from_joint_states(tmp_path):
 def test_report_missing_bag_is_an_error(tmp_path, capsys):
     assert report.main([str(tmp_path / 'nope')]) == 2
     assert 'no such bag' in capsys.readouterr().err
+
+
+def test_report_directory_without_a_bag_is_one_line(tmp_path, capsys):
+    assert report.main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f'report: {tmp_path}: no .mcap file found (this tool reads MCAP bags)\n'

@@ -14,7 +14,7 @@ Usage::
 the recorder; every node but the start-last ones (``robot_driver``); once they are up, the
 launcher waits until the recorder has matched every publisher of the contract topics in the
 graph (its ready file), then starts ``robot_driver`` (a lifecycle node: no stage moves until
-activated) and configures and activates it once its joint states have as many subscribers as
+activated), waits for the recorder to match its publishers too, and configures and activates it once its joint states have as many subscribers as
 the graph had (the driver refuses the activation, naming why, until then; the launcher retries
 for ``ACTIVATE_TIMEOUT_S``, then ends the run with the driver's reason).  A single refreshing
 line shows depth, tracked tip, distance to the desired path and rotations so far.  At the end
@@ -973,6 +973,19 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         start(name, ['-p', f'hold_until_subscribers:={n_subs}']
               if name == cfg.hold_node and n_subs > 0 else ())
 
+    if recorder is not None and last and not stop_requested:
+        # The start-last nodes publish from construction (a held driver's joint states and
+        # status): the handshake again, for their publishers, before anything is activated.
+        wait_until_up(node, [c for c in children if c.name in last], cfg.ready_timeout_s,
+                      lambda: bool(stop_requested), node.get_namespace())
+        again = wait_recorder_ready(node, ready_file, recorder, 0.5,
+                                    cfg.recorder_ready_timeout_s, lambda: bool(stop_requested))
+        if not again['ready'] and recorder.poll() is None and not stop_requested:
+            missing = ', '.join(f'{t} {m} of {e}' for t, (m, e) in again['missing'].items())
+            print(f'launch: recorder has not matched {", ".join(last)}: publishers matched '
+                  f'{missing}; activating anyway', file=sys.stderr, flush=True)
+        elif again['ready']:
+            recorder_ready = again
     end_reason = ''
     for name in (n for n in last if n in MANAGED_NODES and not stop_requested):
         why = activate_managed(node, name, progress, ACTIVATE_TIMEOUT_S,

@@ -40,7 +40,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from needle_common.bag import BagReader, resolve_msg_class
+from needle_common.bag import BagError, BagReader, mcap_files, resolve_msg_class
 
 PIXEL_M = 6.3e-5
 U0, V0 = 320.0, 240.0
@@ -460,7 +460,8 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     ap = argparse.ArgumentParser(description='PNG figures of a recorded run.')
-    ap.add_argument('bag', type=Path, help='bag directory or .mcap file')
+    ap.add_argument('bag', type=Path,
+                    help='bag directory or .mcap file, or a run directory holding bag/')
     ap.add_argument('--out', type=Path, default=None, help='default: the run directory')
     ap.add_argument('--frames', type=int, default=6, help='ultrasound frames in the strip')
     ap.add_argument('--roi-size', type=int, default=75, help='tracker ROI side [px]')
@@ -473,6 +474,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     args = ap.parse_args(argv)
     if not args.bag.exists():
         print(f'report: {args.bag}: no such bag', file=sys.stderr)
+        return 2
+    if args.bag.is_dir() and not any(args.bag.glob('*.mcap')) and (args.bag / 'bag').is_dir():
+        args.bag = args.bag / 'bag'  # a run directory: its bag
+    try:
+        mcap_files(args.bag)
+    except BagError as exc:
+        print(f'report: {exc}', file=sys.stderr)
         return 2
     geo: dict[str, Any] = {}
     if args.obstacle:
