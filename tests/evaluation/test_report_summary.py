@@ -136,3 +136,15 @@ def test_summary_without_obstacle_or_truth_says_so() -> None:
                          '  minimum clearance: n/a (no obstacle)', '  rotations: 0',
                          '  tracking against the truth: n/a',
                          '  decision time: n/a (no mpc/solve_time)']
+
+
+def test_report_lists_the_estimates_and_the_depth_limits() -> None:
+    run = {'tip': np.zeros((0, 4)), 'truth': np.zeros((0, 4)), 'joints': np.zeros((0, 4)),
+           'solve_times': [],
+           'estimates': [(1.0, 1.10, 0.20, 1.0), (2.0, 1.08, 0.06, 1.08)],
+           'depth_limits': [(1.0, math.inf), (2.0, 0.0655), (3.0, 0.0652)]}
+    lines = report.format_run_summary(report.run_summary(run, {}))
+    assert ('  bevel-force scale (model/estimate): theta 1.080 +- 0.060 after 2 decisions; '
+            'planned with 1.000 to 1.080 (last 1.080)') in lines
+    assert ('  clearance check (mpc/depth_limit): 2 of 3 decisions limited the depth, lowest '
+            'limit 65.20 mm; the last decision stopped the insertion at 65.20 mm') in lines

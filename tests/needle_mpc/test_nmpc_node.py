@@ -28,9 +28,13 @@ def test_nmpc_publishes_plans_and_survives_bad_input(ros_context, executor):
     times: list[float] = []
     tsub = io.create_subscription(Float64, 'mpc/solve_time', lambda m: times.append(m.data),
                                   STATE_QOS)
+    limits: list[float] = []
+    lsub = io.create_subscription(Float64, 'mpc/depth_limit', lambda m: limits.append(m.data),
+                                  STATE_QOS)
     tip_pub = io.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
     js_pub = io.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
     assert wait_for_publishers(executor, sub) and wait_for_publishers(executor, tsub)
+    assert wait_for_publishers(executor, lsub)
     # the pre-insertion solve: a plan arrives before any joint state
     assert spin_until(executor, lambda: len(got) >= 1)
     assert wait_for_subscribers(executor, tip_pub) and wait_for_subscribers(executor, js_pub)
@@ -55,6 +59,9 @@ def test_nmpc_publishes_plans_and_survives_bad_input(ros_context, executor):
     # every decision also reports its computation time (wall-clock seconds)
     assert spin_until(executor, lambda: len(times) >= 3)
     assert all(0.0 < t < 60.0 for t in times)
+    # scenario I has no obstacle: no depth limit (inf) with every decision
+    assert spin_until(executor, lambda: len(limits) >= 3)
+    assert all(v == float('inf') for v in limits)
 
 
 class _GatedSolver:
@@ -117,3 +124,36 @@ def test_adaptation_publishes_the_estimate_with_each_decision(ros_context, execu
     # no tracked history yet: the prior, and the nominal model planned with
     assert (theta, used, windows, resets) == (1.0, 1.0, 0.0, 0.0)
     assert std == pytest.approx(node.controller.adaptation.config.prior_std)
+
+
+def test_nmpc_publishes_a_depth_limit_before_an_obstacle_no_plan_clears(ros_context, executor):
+    # scenario II, no rotation allowed, the needle measured on a path straight into the
+    # obstacle: each decision says where the insertion must stop, before the obstacle
+    node = NmpcNode(context=ros_context, parameter_overrides=[
+        Parameter('scenario', value='II'), Parameter('u_max', value=0),
+        Parameter('obstacle_depth_m', value=0.04), Parameter('obstacle_y_m', value=0.0),
+        Parameter('period_s', value=0.1), Parameter('t_max_s', value=0.1)])
+    io = Node('nmpc_test_io_limit', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(io)
+    limits: list[float] = []
+    sub = io.create_subscription(Float64, 'mpc/depth_limit', lambda m: limits.append(m.data),
+                                 STATE_QOS)
+    tip_pub = io.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
+    js_pub = io.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    assert wait_for_publishers(executor, sub)
+    assert wait_for_subscribers(executor, tip_pub) and wait_for_subscribers(executor, js_pub)
+    tip = PointStamped()
+    tip.point.x, tip.point.y = 0.029, -0.0005  # bevel +y: the path bends into the obstacle
+
+    def feed() -> None:
+        js_pub.publish(JointState(name=['insertion', 'rotation', 'probe'],
+                                  position=[0.03, 0.0, 0.029]))
+        tip_pub.publish(tip)
+
+    feed()
+    n = len(limits)
+    assert spin_until(executor, lambda: (feed() or True) and len(limits) >= n + 3
+                      and limits[-1] < 0.04)
+    assert limits[-1] < 0.04 - 0.002  # before the obstacle's near edge
+    assert node.last_clearance.startswith('no plan keeps the clearance')

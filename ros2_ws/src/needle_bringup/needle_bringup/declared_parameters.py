@@ -25,6 +25,64 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                            'read_only': True,
                                                            'type': 'double',
                                                            'units': 's'},
+                                    'clearance_check': {'choices': [],
+                                                        'default': True,
+                                                        'description': 'obstacle scenario: check each '
+                                                                       'decision against the true-tip '
+                                                                       'clearance (needle_mpc.clearance) '
+                                                                       'and publish where the insertion '
+                                                                       'must stop on mpc/depth_limit; '
+                                                                       'false: always inf',
+                                                        'range': None,
+                                                        'read_only': True,
+                                                        'type': 'bool',
+                                                        'units': ''},
+                                    'clearance_k': {'choices': [],
+                                                    'default': 2.0,
+                                                    'description': 'standard deviations the clearance is '
+                                                                   'widened by',
+                                                    'range': [0.0, 10.0],
+                                                    'read_only': True,
+                                                    'type': 'double',
+                                                    'units': ''},
+                                    'clearance_required_m': {'choices': [],
+                                                             'default': 0.001,
+                                                             'description': 'clearance from the obstacle '
+                                                                            'boundary the true tip must '
+                                                                            'keep',
+                                                             'range': [0.0, 0.01],
+                                                             'read_only': True,
+                                                             'type': 'double',
+                                                             'units': 'm'},
+                                    'clearance_sigma0_m': {'choices': [],
+                                                           'default': 0.00014,
+                                                           'description': 'std of the tip prediction at '
+                                                                          'zero lookahead (the tip '
+                                                                          'measurement)',
+                                                           'range': [0.0, 0.005],
+                                                           'read_only': True,
+                                                           'type': 'double',
+                                                           'units': 'm'},
+                                    'clearance_sigma_per_m': {'choices': [],
+                                                              'default': 0.02,
+                                                              'description': 'std growth of the tip '
+                                                                             'prediction per metre of '
+                                                                             'lookahead '
+                                                                             '(scripts/calibrate_clearance.py)',
+                                                              'range': [0.0, 0.5],
+                                                              'read_only': True,
+                                                              'type': 'double',
+                                                              'units': 'm/m'},
+                                    'clearance_stop_buffer_m': {'choices': [],
+                                                                'default': 0.0005,
+                                                                'description': 'the insertion stops this '
+                                                                               'far before the first '
+                                                                               'depth that violates the '
+                                                                               'widened clearance',
+                                                                'range': [0.0, 0.01],
+                                                                'read_only': True,
+                                                                'type': 'double',
+                                                                'units': 'm'},
                                     'grid_m': {'choices': [],
                                                'default': 0.001,
                                                'description': 'rotation depth grid',
@@ -522,6 +580,18 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                                 'read_only': True,
                                                                 'type': 'double',
                                                                 'units': 'Hz'},
+                                            'require_depth_limit': {'choices': [],
+                                                                    'default': False,
+                                                                    'description': 'hold the insertion '
+                                                                                   'until the '
+                                                                                   "controller's first "
+                                                                                   'mpc/depth_limit (the '
+                                                                                   'obstacle clearance '
+                                                                                   'check) arrives',
+                                                                    'range': None,
+                                                                    'read_only': True,
+                                                                    'type': 'bool',
+                                                                    'units': ''},
                                             'start_type_description_service': {'choices': [],
                                                                                'default': True,
                                                                                'description': 'If '

@@ -65,6 +65,7 @@ def load_run(bag: Path) -> dict[str, Any]:
     reader = BagReader(bag)
     out: dict[str, Any] = {'tip': [], 'truth': [], 'joints': [], 'predictions': [], 'paths': [],
                            'commands': [], 'images': [], 'us_truth': [], 'solve_times': [],
+                           'estimates': [], 'depth_limits': [],
                            'note': reader.info.note if reader.info.truncated else ''}
     topics = reader.info.topics
     image_topic = '/us/image' if '/us/image' in topics else '/us/image_raw'
@@ -73,7 +74,8 @@ def load_run(bag: Path) -> dict[str, Any]:
         name = m.topic
         if name not in ('/tracking/tip', '/sim/tip_truth', '/robot/joint_states',
                         '/model/prediction', '/tracking/cutting_path', '/mpc/command',
-                        image_topic, '/sim/us_truth', '/mpc/solve_time'):
+                        image_topic, '/sim/us_truth', '/mpc/solve_time', '/model/estimate',
+                        '/mpc/depth_limit'):
             continue
         cls = classes.get(m.msgtype) or resolve_msg_class(m.msgtype)
         if cls is None:
@@ -97,6 +99,10 @@ def load_run(bag: Path) -> dict[str, Any]:
             out['commands'].append((m.log_time_ns * 1e-9, list(msg.data)))
         elif name == '/mpc/solve_time':
             out['solve_times'].append(float(msg.data))
+        elif name == '/model/estimate' and len(msg.data) >= 3:
+            out['estimates'].append((m.log_time_ns * 1e-9, *[float(v) for v in msg.data[:3]]))
+        elif name == '/mpc/depth_limit':
+            out['depth_limits'].append((m.log_time_ns * 1e-9, float(msg.data)))
         elif name == image_topic:
             if msg.encoding not in ('mono8', '8UC1'):
                 continue
@@ -174,6 +180,16 @@ def run_summary(run: dict[str, Any], geo: dict[str, Any]) -> dict[str, Any]:
             out['tracking_rms_m'] = float(np.sqrt(np.mean(e ** 2)))
             out['tracking_max_m'] = float(np.max(np.abs(e)))
             out['tracking_n'] = int(inside.sum())
+    est = run.get('estimates') or []
+    if est:
+        _t, theta, std, used = est[-1]
+        out['estimate'] = {'n': len(est), 'theta': theta, 'std': std, 'used': used,
+                           'used_min': min(e[3] for e in est), 'used_max': max(e[3] for e in est)}
+    limits = [v for _t, v in run.get('depth_limits') or []]
+    if limits:
+        finite = [v for v in limits if math.isfinite(v)]
+        out['depth_limit'] = {'n': len(limits), 'limited': len(finite),
+                              'last': limits[-1], 'lowest': min(finite) if finite else None}
     times = run.get('solve_times') or []
     if times:
         out['decision_s'] = {'p50': _nearest_rank(times, 0.5), 'p95': _nearest_rank(times, 0.95),
@@ -216,6 +232,20 @@ def format_run_summary(s: dict[str, Any]) -> list[str]:
                      f"ms, max {d['max'] * 1e3:.1f} ms ({d['n']} decisions)")
     else:
         lines.append('  decision time: n/a (no mpc/solve_time)')
+    e = s.get('estimate')
+    if e is not None:
+        lines.append(f"  bevel-force scale (model/estimate): theta {e['theta']:.3f} +- "
+                     f"{e['std']:.3f} after {e['n']} decisions; planned with "
+                     f"{e['used_min']:.3f} to {e['used_max']:.3f} (last {e['used']:.3f})")
+    lim = s.get('depth_limit')
+    if lim is not None:
+        text = (f"  clearance check (mpc/depth_limit): {lim['limited']} of {lim['n']} "
+                'decisions limited the depth')
+        if lim['lowest'] is not None:
+            text += f", lowest limit {lim['lowest'] * 1e3:.2f} mm"
+        if math.isfinite(lim['last']):
+            text += f"; the last decision stopped the insertion at {lim['last'] * 1e3:.2f} mm"
+        lines.append(text)
     return lines
 
 

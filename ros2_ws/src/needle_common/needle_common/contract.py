@@ -37,6 +37,7 @@ TOPICS: tuple[Topic, ...] = (
     Topic('/model/estimate', 'std_msgs/msg/Float64MultiArray', 'state'),
     Topic('/mpc/command', 'std_msgs/msg/Float64MultiArray', 'state'),
     Topic('/mpc/solve_time', 'std_msgs/msg/Float64', 'state'),
+    Topic('/mpc/depth_limit', 'std_msgs/msg/Float64', 'state'),
     Topic('/robot/stop', 'std_msgs/msg/Bool', 'state'),
     Topic('/robot/status', 'std_msgs/msg/String', 'state'),
     Topic('/sim/tip_truth', 'geometry_msgs/msg/PointStamped', 'sensor'),

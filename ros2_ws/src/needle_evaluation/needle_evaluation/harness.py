@@ -54,6 +54,7 @@ from needle_bringup.scenarios import scenario_path
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 from needle_mpc.adaptation import CurvatureEstimator
+from needle_mpc.clearance import ClearanceConfig
 from needle_mpc.controller import (
     advance_path,
     ControllerConfig,
@@ -147,6 +148,9 @@ class HarnessConfig:
     watchdog : the robot's watchdog (halts while tracking is lost > 0.5 s).
     max_time_s : give up after this much simulated time.
     record_frames : keep every k-th frame (0: none) with its ROI, for figures.
+    clearance : the controllers' obstacle clearance check and planning tube
+        (``needle_mpc.clearance``; the nmpc node's defaults); None: neither (the plan keeps
+        ``obstacle_margin_m`` only and nothing stops the insertion before the obstacle).
 
     """
 
@@ -178,6 +182,7 @@ class HarnessConfig:
     watchdog: bool = True
     max_time_s: float = 200.0
     record_frames: int = 0
+    clearance: Optional[ClearanceConfig] = field(default_factory=ClearanceConfig)
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -282,7 +287,8 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
     adaptation = None
     if cfg.adaptation and isinstance(model, MechanicsModel):
         adaptation = CurvatureEstimator(model, speed_mps=pc.speed_mps)
-    ctrl = NmpcController(model, solver, desired, ControllerConfig(pc, t_max), obstacle,
+    ctrl = NmpcController(model, solver, desired,
+                          ControllerConfig(pc, t_max, clearance=cfg.clearance), obstacle,
                           adaptation)
     return ControllerSetup(ctrl, pc, desired, obstacle, period, t_max)
 
@@ -412,12 +418,16 @@ class RunResult:
     ``frames`` (t, probe x, image, roi, ok, (u, v), truth) kept for figures (ultrasound);
     ``joints_m`` (N, 7) t, insertion, rotation, probe and their velocities (ultrasound);
     ``tips_m`` (M, 4) t, x, y, z of the tips the controller received;
-    ``predictions`` [(t, depths, tips)] per solve; ``commands`` [(t delivered, plan)].
+    ``predictions`` [(t, depths, tips)] per solve (from d_a under the plan); ``paths`` [(t,
+    measured depth, depths, tips)] per solve, the path predicted from the measured tip (what the
+    clearance check holds); ``commands`` [(t delivered, plan)].
     ``flips_m`` the flips the robot executed; ``flip_lead_m`` (tip sensing) for each how far
     ahead of the needle its command was first delivered; ``lost_frames`` counts frames without a
     tip once the needle was in view; ``lost_episodes`` the lost-track episodes (status 'lost');
     ``halts`` the robot's halts (watchdog); ``completed`` whether the insertion reached its
-    depth (before ``max_time_s``).
+    depth (before ``max_time_s``); ``stopped_at_m`` the depth where the insertion stopped on the
+    controller's depth limit (no plan kept the obstacle clearance; None: it did not);
+    ``limit_decisions`` the decisions whose clearance check failed.
     """
 
     scenario: str
@@ -441,6 +451,8 @@ class RunResult:
     lost_episodes: int = 0
     frames_total: int = 0
     halts: int = 0
+    stopped_at_m: Optional[float] = None
+    limit_decisions: int = 0
     flip_lead_m: list[float] = field(default_factory=list)
     solve_s: list[float] = field(default_factory=list)
     true_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -449,6 +461,7 @@ class RunResult:
     joints_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
     tips_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     predictions: list = field(default_factory=list)
+    paths: list = field(default_factory=list)
     commands: list = field(default_factory=list)
 
     @property
@@ -481,6 +494,8 @@ class RunResult:
             'tracking_max_mm': self.tracking_max_m * 1e3,
             'lost_frames': self.lost_frames, 'lost_episodes': self.lost_episodes,
             'frames': self.frames_total, 'halts': self.halts, 'completed': self.completed,
+            'stopped_at_mm': None if self.stopped_at_m is None else self.stopped_at_m * 1e3,
+            'limit_decisions': self.limit_decisions,
             'sim_time_s': self.sim_time_s, 'wall_s': self.wall_s,
             'solve_mean_ms': float(np.mean(self.solve_s) * 1e3) if self.solve_s else 0.0,
             'solve_max_ms': float(np.max(self.solve_s) * 1e3) if self.solve_s else 0.0,
@@ -606,9 +621,12 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
     deliveries: list[tuple[float, tuple[float, ...]]] = []
     tracked_rows: list[tuple[float, float, float, float]] = []
     predictions: list = []
+    paths: list = []
     commands: list = []
     solve_s: list[float] = []
     late = 0
+    limit = math.inf  # the controller's depth limit the robot has (delivered with the plan)
+    limit_decisions = 0
 
     def sample(t: float) -> None:
         # the tip sensor: the true tip + noise; the measured tips are the cutting path
@@ -619,16 +637,20 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
         inputs.on_tip(plant.depth, y)
         inputs.on_cutting_path((np.array(hist_d), np.array(hist_y)))
 
-    def solve(t: float) -> tuple[float, ...]:
+    def solve(t: float) -> tuple[tuple[float, ...], float]:
+        nonlocal limit_decisions
         res = ctrl.step(inputs.measurement())
         solve_s.append(res.wall_s)
         if res.predicted_depth_m.size:
             predictions.append((t_hand + t, res.predicted_depth_m.copy(),
                                 res.predicted_tip_m.copy()))
-        return res.plan_m
+        limit_decisions += int(res.clearance is not None and not res.clearance.ok)
+        paths.append((t_hand + t, res.measured_depth_m, res.path_depth_m, res.path_tip_m))
+        return res.plan_m, res.depth_limit_m
 
-    def deliver(plan: tuple[float, ...], t: float) -> None:
-        nonlocal late, robot_plan
+    def deliver(decision: tuple[tuple[float, ...], float], t: float) -> None:
+        nonlocal late, robot_plan, limit
+        plan, limit = decision
         commands.append((t_hand + t, plan))
         now = plant.depth
         keep = []
@@ -644,7 +666,7 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
 
     def advance(t0: float, dt: float) -> None:
         nonlocal robot_plan, angle
-        d_to = min(plant.depth + speed * dt, d_end)
+        d_to = max(min(plant.depth + speed * dt, d_end, limit), plant.depth)
         flips = [r for r in robot_plan if plant.depth <= r < d_to]
         plant.advance(t_hand + t0, d_to, flips, dt)
         for r in flips:  # the joint samples at each flip, then at the end of the advance
@@ -658,7 +680,11 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
     if ctrl is not None:  # the solve before the insertion starts (delivered at once)
         deliver(solve(0.0), 0.0)
     t = 0.0
+    stopped_at: Optional[float] = None
     while plant.depth < d_end - 1e-9:
+        if plant.depth >= limit - 1e-9:  # stopped on the depth limit: the run ends there
+            stopped_at = plant.depth
+            break
         _progress(plant.depth, d_end)
         t_next = t + sample_s
         # events in (t, t_next]: deliveries due, then the sample
@@ -682,9 +708,10 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
     return _result(
         run_key, setup, d_end, _rows(plant.path, 3), tracked_m, flips_m=list(executed),
         plans=len(solve_s), late_flips=late, completed=plant.depth >= d_end - 1e-9,
+        stopped_at_m=stopped_at, limit_decisions=limit_decisions,
         sim_time_s=t_hand + t, wall_s=0.0, frames_total=len(tracked_rows), flip_lead_m=lead,
         solve_s=solve_s, tips_m=np.column_stack([tracked_m[:, :3], np.zeros(len(tracked_m))]),
-        predictions=predictions, commands=commands)
+        predictions=predictions, paths=paths, commands=commands)
 
 
 def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: ControllerSetup
@@ -723,18 +750,24 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     tracker = NeedleTracker(TrackerConfig(), init_uv=None)
     path = CuttingPath(CuttingPathConfig())
     inputs = ControllerInputs()
-    pending_plans: list[tuple[float, tuple[float, ...]]] = []
+    pending_plans: list[tuple[float, tuple[tuple[float, ...], float]]] = []
     solve_s: list[float] = []
     late = 0
     predictions: list = []
+    paths: list = []
     commands: list = []
 
+    limit_decisions = 0
+
     def solve(t_now: float) -> None:
+        nonlocal limit_decisions
         res = ctrl.step(inputs.measurement())
         solve_s.append(res.wall_s)
         if res.predicted_depth_m.size:
             predictions.append((t_now, res.predicted_depth_m.copy(), res.predicted_tip_m.copy()))
-        pending_plans.append((t_now + t_max, res.plan_m))
+        limit_decisions += int(res.clearance is not None and not res.clearance.ok)
+        paths.append((t_now, res.measured_depth_m, res.path_depth_m, res.path_tip_m))
+        pending_plans.append((t_now + t_max, (res.plan_m, res.depth_limit_m)))
 
     joint_rows: list[tuple[float, ...]] = []
     tip_rows: list[tuple[float, float, float, float]] = []
@@ -764,7 +797,8 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
         # deliveries due: mpc/command reaches the driver
         due = [p for td, p in pending_plans if td <= t + 1e-9]
         pending_plans = [(td, p) for td, p in pending_plans if td > t + 1e-9]
-        for p in due:
+        for p, lim in due:  # mpc/depth_limit, then mpc/command (the nmpc node's order)
+            robot.set_depth_limit(lim, 'no plan keeps the obstacle clearance')
             late += len(robot.set_plan(p))
             commands.append((t, p))
         s = robot.step(dt)
@@ -812,7 +846,7 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
             samples = path.sample(s.probe) if len(path) else np.zeros((0, 2))
             if samples.shape[0] >= 2:
                 inputs.on_cutting_path((samples[:, 0].copy(), samples[:, 1].copy()))
-        if robot.status.startswith('done') or t > cfg.max_time_s:
+        if robot.status.startswith(('done', 'ended')) or t > cfg.max_time_s:
             break
         if ctrl is not None and t >= next_solve - 1e-9:
             next_solve += period
@@ -821,9 +855,10 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
         run_key, setup, d_end, np.array(true_rows), _rows(tracked_rows, 4),
         flips_m=list(robot.executed_flips), plans=len(solve_s), late_flips=late,
         completed=robot.status.startswith('done'), sim_time_s=t, wall_s=0.0,
+        stopped_at_m=robot.limit_reached_m, limit_decisions=limit_decisions,
         lost_frames=lost_frames, lost_episodes=lost_episodes, frames_total=n_frames,
         halts=halts, solve_s=solve_s, frames=frames, joints_m=_rows(joint_rows, 7),
-        tips_m=_rows(tip_rows, 4), predictions=predictions, commands=commands)
+        tips_m=_rows(tip_rows, 4), predictions=predictions, paths=paths, commands=commands)
 
 
 # -- bag export --------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ from needle_model.params import NeedleParams
 from needle_model.predictor import ModelState, Predictor
 
 from .adaptation import CurvatureEstimator, Estimate
+from .clearance import check_clearance, ClearanceCheck, ClearanceConfig
 from .problem import Problem, ProblemConfig
 from .solution import Solution, Solver
 from .trajectories import cubic_around_obstacle, DesiredPath, Obstacle, straight_line
@@ -40,11 +41,14 @@ class ControllerConfig:
     problem : the optimisation settings; t_max_s : the time offset of the solve [s].
 
     min_lead_m : rotations are planned at least this far beyond d_a [m] (robot reaction).
+    clearance : with an obstacle, the true-tip clearance every decision is checked against
+        (``needle_mpc.clearance``); None: no check, no depth limit.
     """
 
     problem: ProblemConfig = field(default_factory=ProblemConfig)
     t_max_s: float = 0.5
     min_lead_m: float = 0.0
+    clearance: Optional[ClearanceConfig] = field(default_factory=ClearanceConfig)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_max_s) and self.t_max_s >= 0.0):
@@ -85,6 +89,10 @@ class PlanResult:
     predicted_depth_m, predicted_tip_m : the model's tip prediction from d_a under the plan;
     wall_s : the whole step's computation time [s].
     estimate : the adaptation's estimate after this sample's update (None without one).
+    clearance : the obstacle clearance check of the plan, on the path predicted from the
+        measurement (None: no obstacle or no check).
+    path_depth_m, path_tip_m : the tip path predicted from the measured tip (through d_a,
+        then the horizon under the plan) [m]; measured_depth_m : where it starts [m].
     """
 
     plan_m: tuple[float, ...]
@@ -95,6 +103,15 @@ class PlanResult:
     predicted_tip_m: np.ndarray
     wall_s: float
     estimate: Optional[Estimate] = None
+    clearance: Optional[ClearanceCheck] = None
+    path_depth_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    path_tip_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    measured_depth_m: float = 0.0
+
+    @property
+    def depth_limit_m(self) -> float:
+        """Where the insertion must stop under this decision (inf: no limit) [m]."""
+        return self.clearance.depth_limit_m if self.clearance is not None else math.inf
 
 
 def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
@@ -227,6 +244,12 @@ class NmpcController:
         The flips between the measured depth and d_apply are the executed ones after the
         measurement plus the committed (sent, not yet executed) ones.
         """
+        return self._apply_state_and_path(meas, d_apply, committed)[0]
+
+    def _apply_state_and_path(self, meas: Measurement, d_apply: float,
+                              committed: Sequence[float]
+                              ) -> tuple[ModelState, float, np.ndarray, np.ndarray]:
+        """``predict_apply_state`` with the measured depth and the predicted path to d_apply."""
         model = self.model
         speed = self.config.problem.speed_mps
         if meas.tip_depth_m is None or meas.tip_m is None or meas.tip_depth_m <= 0.0:
@@ -240,7 +263,8 @@ class NmpcController:
                                         int(sign_meas), speed)
             replay = after
         replay = sorted([r for r in replay if r > d_meas] + list(committed))
-        return advance_state(model, state, d_apply, speed, replay)
+        end, depths, tips = advance_path(model, state, d_apply, speed, replay)
+        return end, d_meas, depths, tips
 
     def step(self, meas: Measurement) -> PlanResult:
         """One sample of Algorithm 6.1 with delay compensation; updates the sent plan."""
@@ -265,17 +289,32 @@ class NmpcController:
         solution = None
         pdepth, ptip = np.zeros(0), np.zeros(0)
         new: tuple[float, ...] = ()
+        check_cfg = self.config.clearance if self.obstacle is not None else None
+        seg_d, seg_y, d_meas = np.zeros(0), np.zeros(0), 0.0
         if pc.horizon_end(d_apply) > d_apply + pc.grid_m + self.config.min_lead_m:
-            state = self.predict_apply_state(meas, d_apply, committed)
-            problem = Problem(self.model, state, pc, self.desired, self.obstacle)
+            state, d_meas, seg_d, seg_y = self._apply_state_and_path(meas, d_apply, committed)
+            keep_out = None
+            if check_cfg is not None:  # plan inside a tube wider than the check's
+                def keep_out(depths: np.ndarray, c: ClearanceConfig = check_cfg,
+                             d0: float = d_meas) -> np.ndarray:
+                    return c.plan_keep_out(depths - d0)
+            problem = Problem(self.model, state, pc, self.desired, self.obstacle, keep_out)
             if problem.n_candidates:
                 solution = self.solver.solve(problem)
                 new = tuple(r for r in solution.rotations_m
                             if r > d_apply + self.config.min_lead_m - 1e-12)
             pdepth = problem.depths_m
             ptip = problem.tips(problem.indices_of(new)) if new else problem.base_m
+        else:
+            _state, d_meas, seg_d, seg_y = self._apply_state_and_path(meas, d_apply, committed)
         plan = tuple(sorted(committed + new))
         self.sent_plan = plan
         self.solves += 1
+        # the whole path from the measured tip: to d_apply, then the problem's horizon
+        path_d = np.concatenate([seg_d, pdepth[1:]]) if pdepth.size else seg_d
+        path_y = np.concatenate([seg_y, ptip[1:]]) if pdepth.size else seg_y
+        check = None
+        if check_cfg is not None and self.obstacle is not None and path_d.size:
+            check = check_clearance(path_d, path_y, d_meas, self.obstacle, check_cfg)
         return PlanResult(plan, d_apply, committed, solution, pdepth, ptip,
-                          time.perf_counter() - t0, estimate)
+                          time.perf_counter() - t0, estimate, check, path_d, path_y, d_meas)

@@ -173,7 +173,8 @@ class _Window:
 
     Gw : (P, W) rows of G on the window for the first P candidates (the rows of later
     candidates are exactly zero: causality); base : (W,) no-flip tips minus the obstacle's y;
-    dx2 : (W,) squared depth offsets from the centroid; clear : radius + margin [m].
+    dx2 : (W,) squared depth offsets from the centroid; clear : (W,) the distance from the
+    centroid each window node must keep (radius + margin, or the clearance tube) [m].
     """
 
     def __init__(self, pb: Problem) -> None:
@@ -184,7 +185,9 @@ class _Window:
         self.Gw = Gw[:self.P]
         self.base = pb.base_m[win] - ob.y_m
         self.dx2 = (pb.depths_m[win] - ob.depth_m) ** 2
-        self.clear = pb.clear_m
+        self.clear = pb.clear_w
+        self.uniform = bool(np.all(pb.clear_w == pb.clear_m))
+        self.clear_max = pb.clear_m
 
     def min_d2(self, t: np.ndarray) -> np.ndarray:
         """Smallest squared distance to the centroid of window tips - y (..., W) -> (...)."""
@@ -192,7 +195,15 @@ class _Window:
 
     def viol(self, t: np.ndarray) -> np.ndarray:
         """Obstacle intrusion [m] (on the 1 nm grid) of window tips - y (..., W) -> (...)."""
-        return quantize_violation(self.clear - np.sqrt(self.min_d2(t)))
+        if self.uniform:  # one distance for every node: the nearest node decides
+            return quantize_violation(self.clear_max - np.sqrt(self.min_d2(t)))
+        return quantize_violation(np.max(self.clear - np.sqrt(self.dx2 + t * t), axis=-1))
+
+    def intrudes(self, t: np.ndarray) -> np.ndarray:
+        """Whether window tips - y (..., W) violate the constraint (exactly viol > 0)."""
+        if self.uniform:
+            return np.sqrt(self.min_d2(t)) < self.clear_max
+        return np.any(np.sqrt(self.dx2 + t * t) < self.clear, axis=-1)
 
     @staticmethod
     def applies(pb: Problem) -> bool:
@@ -272,7 +283,7 @@ def _sweep(pb: Problem) -> tuple[float, float, tuple[int, ...], int]:
                     blk[v2[:j, j] > 0.0, q:] = np.inf
                     if q > 0:
                         sub = blk[:, :q]
-                        sub[np.sqrt(w.min_d2(t)) < w.clear] = np.inf
+                        sub[w.intrudes(t)] = np.inf
                     offer(0.0, blk, rows)
                     continue
                 V = np.empty((j, nl))

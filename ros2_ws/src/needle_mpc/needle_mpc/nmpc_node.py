@@ -8,7 +8,9 @@ computes (rclpy's MultiThreadedExecutor took twice the CPU on these topics when 
 whole core, falling behind them, beside a graph run; docs/needle_mpc.md), and the solver
 thread publishes
 ``mpc/command`` (Float64MultiArray of planned flip depths, every solve, also as a heartbeat)
-and ``mpc/solve_time`` (Float64: that decision's computation time, wall-clock seconds).
+and ``mpc/solve_time`` (Float64: that decision's computation time, wall-clock seconds),
+preceded by ``mpc/depth_limit`` (Float64: where the insertion must stop, inf when the plan
+keeps the obstacle clearance; ``needle_mpc.clearance``).
 The first solve runs before the insertion starts (no joint state yet, or depth 0).  What the
 callbacks store and the measurement each solve uses are ``needle_mpc.inputs.ControllerInputs``
 (the assembly the in-process harness uses too).  Every parameter is read once at start
@@ -34,6 +36,7 @@ from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_model.mechanics import MechanicsModel
 
 from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
+from .clearance import ClearanceConfig
 from .controller import ControllerConfig, make_model, MODELS, NmpcController, scenario
 from .conversions import (
     cutting_path_from_msg,
@@ -91,6 +94,27 @@ class NmpcNode(Node):
                    "re-estimate the bevel-force scale from the tracked history and plan with it "
                    "(needle_mpc.adaptation; model 'mechanics' only), published on "
                    'model/estimate')
+        check = dp('clearance_check', True,
+                   'obstacle scenario: check each decision against the true-tip clearance '
+                   '(needle_mpc.clearance) and publish where the insertion must stop on '
+                   'mpc/depth_limit; false: always inf')
+        cd = ClearanceConfig()
+        clearance = ClearanceConfig(
+            required_m=dp('clearance_required_m', cd.required_m,
+                          'clearance from the obstacle boundary the true tip must keep',
+                          lo=0.0, hi=0.01, units='m'),
+            sigma0_m=dp('clearance_sigma0_m', cd.sigma0_m,
+                        'std of the tip prediction at zero lookahead (the tip measurement)',
+                        lo=0.0, hi=0.005, units='m'),
+            sigma_per_m=dp('clearance_sigma_per_m', cd.sigma_per_m,
+                           'std growth of the tip prediction per metre of lookahead '
+                           '(scripts/calibrate_clearance.py)', lo=0.0, hi=0.5, units='m/m'),
+            k=dp('clearance_k', cd.k, 'standard deviations the clearance is widened by',
+                 lo=0.0, hi=10.0),
+            stop_buffer_m=dp('clearance_stop_buffer_m', cd.stop_buffer_m,
+                             'the insertion stops this far before the first depth that '
+                             'violates the widened clearance', lo=0.0, hi=0.01, units='m'),
+        ) if check else None
         kw: dict = {'u_max': u_max, 'grid_m': grid, 'speed_mps': speed,
                     'obstacle_margin_m': margin}
         if lam >= 0.0:
@@ -113,7 +137,8 @@ class NmpcNode(Node):
             self.get_logger().warning(f"adaptation needs model 'mechanics' (got "
                                       f"{model_name!r}): planning with the nominal model")
         self.controller = NmpcController(model, solver_obj, desired,
-                                         ControllerConfig(pc, t_max), ob, estimator)
+                                         ControllerConfig(pc, t_max, clearance=clearance),
+                                         ob, estimator)
         self.rejector = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejector)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejector)
@@ -129,6 +154,8 @@ class NmpcNode(Node):
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
         self.pub_time = self.create_publisher(Float64, 'mpc/solve_time', STATE_QOS)
+        self.pub_limit = self.create_publisher(Float64, 'mpc/depth_limit', STATE_QOS)
+        self.last_clearance = ''  # the newest check's verdict, one line
         self.pub_estimate = (self.create_publisher(Float64MultiArray, 'model/estimate',
                                                    STATE_QOS) if estimator else None)
         # the timer only wakes the solver thread (a solve longer than the period runs the next
@@ -208,7 +235,8 @@ class NmpcNode(Node):
             'decision time last [s]': times[-1] if times else None,
             'decision time p50 [s]': stats['p50'], 'decision time p95 [s]': stats['p95'],
             'decision time max [s]': stats['max'],
-            'plan [m]': ', '.join(f'{d:.4f}' for d in plan) if plan else ''})
+            'plan [m]': ', '.join(f'{d:.4f}' for d in plan) if plan else '',
+            'clearance': self.last_clearance})
 
     def _solve(self) -> None:
         with self._lock:
@@ -221,7 +249,16 @@ class NmpcNode(Node):
             return
         self.last_plan = res.plan_m
         self.solve_count += 1
+        # the limit first: the driver must never act on a plan without the limit it came with
+        self.pub_limit.publish(Float64(data=float(res.depth_limit_m)))
         self.pub.publish(plan_to_msg(res.plan_m))
+        if res.clearance is not None:
+            verdict = res.clearance.describe()
+            if not res.clearance.ok and (not self.last_clearance.startswith('no plan')):
+                self.get_logger().warning(f'depth {depth * 1e3:.1f} mm: {verdict}')
+            elif res.clearance.ok and self.last_clearance.startswith('no plan'):
+                self.get_logger().info(f'depth {depth * 1e3:.1f} mm: {verdict} again')
+            self.last_clearance = verdict
         self.pub_time.publish(Float64(data=float(res.wall_s)))
         self.decision_times_s.append(float(res.wall_s))
         if res.estimate is not None and self.pub_estimate is not None:

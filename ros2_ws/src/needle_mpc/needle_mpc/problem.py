@@ -18,12 +18,14 @@ With the superposition basis of the model (``MechanicsModel.rotation_responses``
 schedule is ``base + sum_j c_j G[i_j]``, c_j = -2 s_0 (-1)^(j-1), exactly for the discrete
 model, so J is a quadratic form in the selected rows; the Gram matrix and the cross terms are
 precomputed here.  An optional obstacle is a hard constraint: the predicted tip must keep
-``radius + margin`` from its centroid at every depth node.
+``radius + margin`` from its centroid at every depth node, or ``radius + keep_out(depth)``
+where that is more (the clearance tube of ``needle_mpc.clearance``, widening with the
+lookahead).
 """
 
 from dataclasses import dataclass
 import math
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
@@ -177,7 +179,8 @@ class Problem:
 
     def __init__(self, model: Predictor[Any], state: Optional[ModelState],
                  config: ProblemConfig, desired: DesiredPath,
-                 obstacle: Optional[Obstacle] = None) -> None:
+                 obstacle: Optional[Obstacle] = None,
+                 keep_out: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> None:
         self.model = model
         self.state: ModelState = state if state is not None else model.initial_state()
         self.config = config
@@ -201,13 +204,19 @@ class Problem:
         self.gram = wG @ Gs.T
         self.cross = wG @ err
         self.e0 = float(np.sum(self.weights * err ** 2))
-        # obstacle: the depth nodes where the constraint can bind
+        # obstacle: the depth nodes where the constraint can bind, and the distance from the
+        # centroid each must keep: radius + margin, or radius + keep_out(depth) where larger
         self.clear_m = 0.0
         self.window = np.zeros(0, dtype=int)
+        self.clear_w = np.zeros(0)
         if obstacle is not None:
-            self.clear_m = obstacle.radius_m + config.obstacle_margin_m
-            self.window = np.flatnonzero(np.abs(self.depths_m - obstacle.depth_m)
-                                         < self.clear_m)
+            clear = np.full(self.depths_m.size, obstacle.radius_m + config.obstacle_margin_m)
+            if keep_out is not None:
+                clear = np.maximum(clear, obstacle.radius_m + np.asarray(
+                    keep_out(self.depths_m), dtype=float).reshape(-1))
+            self.clear_m = float(clear.max())
+            self.window = np.flatnonzero(np.abs(self.depths_m - obstacle.depth_m) < clear)
+            self.clear_w = clear[self.window]
 
     @property
     def n_candidates(self) -> int:
@@ -233,7 +242,7 @@ class Problem:
         t = np.asarray(tips_m)[self.window]
         dist = np.hypot(self.depths_m[self.window] - self.obstacle.depth_m,
                         t - self.obstacle.y_m)
-        return float(max(0.0, self.clear_m - float(np.min(dist))))
+        return float(max(0.0, float(np.max(self.clear_w - dist))))
 
     def cost(self, indices: Sequence[int]) -> float:
         """Quadratic-form cost of flips at candidate ``indices`` [mm^2] (O(m^2))."""

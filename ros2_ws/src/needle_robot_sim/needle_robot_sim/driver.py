@@ -31,6 +31,7 @@ from needle_robot_sim.safety import SafetyPolicy
 MAX_STEP_S = 1.0  # a longer gap between cycles (a stalled timer) is stepped as 1 s
 TIP = 'tracking/tip'
 COMMAND = 'mpc/command'
+DEPTH_LIMIT = 'mpc/depth_limit'
 
 
 @dataclass(frozen=True)
@@ -82,14 +83,18 @@ class RobotDriver:
     policy : the fail-safe policy; while it holds (e.g. waiting for inputs) the robot is
         stopped from the start.
     gate : the tip plausibility gates (default bounds when None).
+    require_depth_limit : the insertion waits for the controller's first ``mpc/depth_limit``
+        (an obstacle scenario: the clearance check must be running before anything moves).
 
     """
 
     def __init__(self, robot: RobotSim, policy: SafetyPolicy,
-                 gate: Optional[TipGate] = None) -> None:
+                 gate: Optional[TipGate] = None, require_depth_limit: bool = False) -> None:
         self.robot = robot
         self.policy = policy
         self.gate = gate if gate is not None else TipGate()
+        self.require_depth_limit = bool(require_depth_limit)
+        self.seen_depth_limit = False
         self.plans_refused = 0
         self.plan_refusal = ''  # the reason of the last refused plan, until one is accepted
         self.seen_tip = False
@@ -132,6 +137,8 @@ class RobotDriver:
                              'first tip)')
         if armed and cfg.command_timeout_s > 0.0 and not self.seen_plan:
             items.append('no mpc/command yet')
+        if self.require_depth_limit and not self.seen_depth_limit:
+            items.append(f'no {DEPTH_LIMIT} yet')
         return '; '.join(items)
 
     def cycle(self, dt_s: float, now_s: float, *, subscribers: int = 0,
@@ -141,7 +148,8 @@ class RobotDriver:
               prediction: Optional[tuple[np.ndarray, np.ndarray]] = None,
               faults: Sequence[str] = (), sources: Optional[Mapping[str, Source]] = None,
               faults_active: Sequence[str] = (), refused: int = 0,
-              clock_ok: bool = True) -> DriverCycle:
+              clock_ok: bool = True,
+              depth_limits: Sequence[tuple[float, str]] = ()) -> DriverCycle:
         """
         Run one driver cycle.
 
@@ -161,6 +169,8 @@ class RobotDriver:
         faults_active : faults still present (a release is refused while any).
         refused : inputs the node refused since the last cycle (auto-resume stops applying).
         clock_ok : the node's clock runs (False: sim time and no /clock yet).
+        depth_limits : the controller's depth limits since the last cycle (m, inf: none; with
+            the reason), oldest first, from its trusted publisher; the newest applies.
 
         """
         policy = self.policy
@@ -206,6 +216,9 @@ class RobotDriver:
             self.seen_plan = True
             self.last_plan_s = now_s - dt_s
             self.plan_refusal = ''
+        for limit, reason in depth_limits:
+            robot.set_depth_limit(limit, reason)
+            self.seen_depth_limit = True
         events += policy.note_refused(n_refused, now_s)
         events += policy.note_missing(self.missing(sources, clock_ok))
         self._apply_stop()

@@ -8,7 +8,8 @@ ROS-free and deterministic.  ``RobotSim.step(dt)`` advances the 3-DoF robot at
   output is stale, and an operator stop (``set_stop``) halts it at once (velocity 0 in the same
   step) and holds;
 - limits (here): the insertion runs at constant speed towards the maximum depth, speed and
-  acceleration limited, decelerating to stop exactly there;
+  acceleration limited, decelerating to stop exactly there, or at the controller's depth limit
+  (``set_depth_limit``: before an obstacle no plan clears), which ends the run;
 - the flip plan (``flip_plan.FlipPlan``): each executed plan depth flips the bevel by 180
   degrees (target angle 0, pi, 0, ...); ``check_plan`` says why a plan must be refused
   (``plan_limits``: the lead and spacing a flip needs at the insertion speed, the maximum depth
@@ -32,6 +33,8 @@ from needle_robot_sim.events import Event, InputsFresh
 from needle_robot_sim.flip_plan import FlipPlan, PlanLimits
 from needle_robot_sim.safety import Watchdog
 from needle_robot_sim.stages import clip, RPM_300, SimStages, StageConfig
+
+LIMIT_TOL_M = 1e-5  # the needle is at the depth limit within this [m]
 
 __all__ = ['JointSample', 'RobotConfig', 'RobotSim', 'RPM_300']
 
@@ -163,6 +166,10 @@ class RobotSim:
                                   cfg.watchdog_auto_resume)
         self._t = 0.0
         self._stopped = False
+        # the controller's depth limit (mpc/depth_limit): the insertion stops there, for good
+        self._depth_limit = math.inf
+        self._limit_reason = ''
+        self._limit_reached: Optional[float] = None
         self._max_accel_seen = 0.0
         self._events: list[Event] = []
         self.messages: list[str] = []  # human-readable events (warnings), newest last
@@ -230,6 +237,29 @@ class RobotSim:
         if self._stopped:
             self._act.hold_insertion()
 
+    def set_depth_limit(self, limit_m: float, reason: str = '') -> None:
+        """
+        The deepest insertion allowed now (m; inf: none), e.g. before an obstacle no plan clears.
+
+        The insertion decelerates to stop at the limit (at once if it is behind the needle);
+        once the needle has stopped there the run ends (``status`` ``ended: ...``) whatever
+        later limits say: a needle at rest cannot steer, so nothing would change.
+        """
+        if math.isnan(limit_m):
+            raise ValueError('RobotSim.set_depth_limit: the limit must not be NaN')
+        if self._limit_reached is None:
+            self._depth_limit = float(limit_m)
+            self._limit_reason = reason
+
+    @property
+    def depth_limit_m(self) -> float:
+        return self._depth_limit
+
+    @property
+    def limit_reached_m(self) -> Optional[float]:
+        """The depth at which the insertion stopped on the depth limit (None: it has not)."""
+        return self._limit_reached
+
     def note_tracking(self, t: Optional[float] = None) -> None:
         """Record that a tracker output arrived (heartbeat) at robot time ``t`` (default now)."""
         self._watchdog.note_tracking(self._t if t is None else float(t))
@@ -291,13 +321,18 @@ class RobotSim:
         reason = self._watchdog.halt_reason
         if reason:
             return f'halted: {reason}'
+        if self._limit_reached is not None:
+            why = f' ({self._limit_reason})' if self._limit_reason else ''
+            return (f'ended: stopped on the depth limit at {self._limit_reached * 1e3:.2f} mm'
+                    f'{why}')
         if self._act.read().insertion >= self.config.max_depth_m - 1e-12:
             return f'done: reached maximum depth {self.config.max_depth_m * 1e3:.1f} mm'
         return 'running'
 
     @property
     def halted(self) -> bool:
-        return self._stopped or bool(self._watchdog.halt_reason)
+        return (self._stopped or bool(self._watchdog.halt_reason)
+                or self._limit_reached is not None)
 
     # -- simulation ---------------------------------------------------------------------------
     def step(self, dt: float) -> JointSample:
@@ -326,12 +361,16 @@ class RobotSim:
             now = act.read()
             a_max = cfg.max_accel_mps2
             v_cmd = min(cfg.insertion_speed_mps, cfg.max_speed_mps)
-            remaining = cfg.max_depth_m - now.insertion
+            end = min(cfg.max_depth_m, self._depth_limit)
+            remaining = end - now.insertion
             v_cmd = min(v_cmd, math.sqrt(max(2.0 * a_max * remaining, 0.0)))
             dv = clip(v_cmd - now.insertion_vel, -a_max * h, a_max * h)
             self._max_accel_seen = max(self._max_accel_seen, abs(dv) / h)
             act.drive_insertion(float(now.insertion_vel + dv), h)
         depth = act.read().insertion
+        if (self._limit_reached is None and self._depth_limit < cfg.max_depth_m
+                and depth >= self._depth_limit - LIMIT_TOL_M):
+            self._limit_reached = depth
         self._plan.advance(depth)  # flips due at this depth
         act.drive_rotation(self._plan.rotation_target, h)
         act.drive_probe(depth - cfg.probe_offset_m, h)  # image plane behind the tip

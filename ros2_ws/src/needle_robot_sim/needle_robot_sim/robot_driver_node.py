@@ -25,6 +25,10 @@ Fail safe by default (docs/faults.md, "Robot driver fail-safe policy"):
 - a watchdog halt latches until ``robot/stop`` false arrives with trusted, fresh inputs, or
   after ``watchdog_hold_timeout_s`` on hold the run ends; ``watchdog_auto_resume:=true``
   resumes on fresh inputs instead, but never after a fault or a refused input;
+- ``mpc/depth_limit`` (the controller's obstacle clearance check, ``needle_mpc.clearance``;
+  from its trusted publisher): the insertion stops at the newest limit and the run ends there
+  (``ended: stopped on the depth limit ...``); ``require_depth_limit`` holds the insertion
+  until the first limit arrives; NaN or -inf is refused;
 - ``/clock`` jumping back or a second ``/clock`` source (``needle_common.guards.ClockMonitor``)
   halts the driver;
 - robot/status is published when it changes plus a 1 Hz heartbeat (driver clock);
@@ -57,7 +61,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Bool, Float64MultiArray, String
+from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 
 from needle_common.conversions import ns_to_stamp, pose_array_to_path, stamp_to_ns
 from needle_common.diagnostics import ERROR, Health, NodeDiagnostics, OK, WARN
@@ -74,7 +78,8 @@ from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import joint_state_to_msg
-from needle_robot_sim.driver import COMMAND, RobotDriver, Source, StopRequest, TIP
+from needle_robot_sim.driver import (COMMAND, DEPTH_LIMIT, RobotDriver, Source, StopRequest,
+                                     TIP)
 from needle_robot_sim.events import (
     Event,
     Level,
@@ -212,9 +217,14 @@ class RobotDriverNode(LifecycleNode):
         self._last_clock_ns: Optional[int] = None
         watchdog = p('watchdog_enabled', True, 'watchdog on tracking/tip and mpc/command; '
                      'false: no input is required to move (bench use)')
+        require_limit = bool(p('require_depth_limit', False,
+                               'hold the insertion until the controller\'s first '
+                               'mpc/depth_limit (the obstacle clearance check) arrives',
+                               read_only=True))
         sim = RobotSim(cfg)
         sim.set_watchdog_enabled(bool(watchdog))
-        self._driver = RobotDriver(sim, SafetyPolicy(safety), TipGate(gate))
+        self._driver = RobotDriver(sim, SafetyPolicy(safety), TipGate(gate),
+                                   require_depth_limit=require_limit)
         # lifecycle: 'unconfigured' | 'inactive' | 'active' | 'finalized', and why it holds
         self._lifecycle = 'unconfigured'
         self._lifecycle_note = 'waiting for configure and activate'
@@ -235,6 +245,7 @@ class RobotDriverNode(LifecycleNode):
         self._tips: list[tuple[float, float]] = []
         self._faults: list[str] = []
         self._prediction: Optional[tuple[int, Any, Any]] = None
+        self._limits: list[tuple[float, str]] = []
         self._refused_seen = 0
         self.log_lines: deque[str] = deque(maxlen=2000)  # what was logged (tests, audit)
         self.stop_log: list[tuple[int, bool, str]] = []  # (driver ns, stop, publisher)
@@ -244,6 +255,8 @@ class RobotDriverNode(LifecycleNode):
         self._guard.subscribe(PointStamped, TIP, self._on_tip, SENSOR_QOS,
                               require_release=True)
         self._guard.subscribe(PoseArray, PREDICTION, self._on_prediction, LATCHED_QOS)
+        self._guard.subscribe(Float64, DEPTH_LIMIT, self._on_depth_limit, STATE_QOS,
+                              require_release=True)
         self._stop_sub = self.create_subscription(
             Bool, 'robot/stop', self._on_stop, STOP_QOS,
             event_callbacks=SubscriptionEventCallbacks(matched=self._on_stop_matched))
@@ -254,7 +267,8 @@ class RobotDriverNode(LifecycleNode):
         self._diag = NodeDiagnostics(
             self, self._health, self._rejector,
             inputs={TIP: cfg.tracking_timeout_s, COMMAND: cfg.command_timeout_s,
-                    PREDICTION: self._prediction_timeout_s, 'robot/stop': 0.0},
+                    PREDICTION: self._prediction_timeout_s, 'robot/stop': 0.0,
+                    DEPTH_LIMIT: 0.0},
             now_ns=self._stamp_clock_ns)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
         if self._clock_pub is not None:
@@ -497,7 +511,7 @@ class RobotDriverNode(LifecycleNode):
 
     # -- callbacks store ----------------------------------------------------------------------
     def _on_source_change(self, topic: str, state: str, reason: str) -> None:
-        if topic not in (TIP, COMMAND) or state not in (AMBIGUOUS, CHANGED):
+        if topic not in (TIP, COMMAND, DEPTH_LIMIT) or state not in (AMBIGUOUS, CHANGED):
             return
         fault = f'{topic} untrusted: {reason}'
         self._faults.append(fault)
@@ -512,6 +526,15 @@ class RobotDriverNode(LifecycleNode):
     def _on_command(self, msg: Float64MultiArray) -> None:
         self._diag.touch(COMMAND)
         self._plans.append(msg.data)  # checked (size first) by the driver cycle
+
+    def _on_depth_limit(self, msg: Float64) -> None:
+        self._diag.touch(DEPTH_LIMIT)
+        value = float(msg.data)
+        if value != value or value == float('-inf'):
+            self._rejector.reject(DEPTH_LIMIT, f'depth limit must be a depth or inf, got '
+                                               f'{value}')
+            return
+        self._limits.append((value, 'the controller: no plan keeps the obstacle clearance'))
 
     def _publisher_names(self, topic: str) -> list[str]:
         infos = self.get_publishers_info_by_topic(topic)
@@ -600,6 +623,7 @@ class RobotDriverNode(LifecycleNode):
             # no control cycle: the stages stay held; stops and faults wait for the first
             # cycle (none is lost), tips are dropped (stale by then), the newest plan is kept
             self._tips, self._plans = [], self._plans[-1:]
+            self._limits = self._limits[-1:]
             self._publish_status(f'{self._lifecycle}: {self._lifecycle_note}',
                                  self._sim_ns * 1e-9)
             return
@@ -611,8 +635,10 @@ class RobotDriverNode(LifecycleNode):
         out = driver.cycle(dt, self._sim_ns * 1e-9, subscribers=subscribers,
                            stops=self._stops, tips=self._tips, plans=self._plans,
                            prediction=self._fresh_prediction(), faults=self._faults,
-                           sources=self.sources(), faults_active=active, refused=refused)
+                           sources=self.sources(), faults_active=active, refused=refused,
+                           depth_limits=self._limits)
         self._stops, self._tips, self._plans, self._faults = [], [], [], []
+        self._limits = []
         for event in out.events:
             self._handle(event)
         self._refused_seen = self._rejector.total

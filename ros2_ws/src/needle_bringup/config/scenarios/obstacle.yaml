@@ -45,6 +45,9 @@ robot_driver:
     # fault or a refused input).
     watchdog_auto_resume: false
     watchdog_hold_timeout_s: 10.0
+    # nothing moves before the nmpc's obstacle clearance check runs (its mpc/depth_limit);
+    # the insertion stops where it says (before an obstacle no plan clears) and the run ends
+    require_depth_limit: true
     # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it owns /clock)
 
 plant:
@@ -98,3 +101,10 @@ nmpc:
     solver: exact
     period_s: 1.0                # one decision per second (sim s)
     t_max_s: 1.0                 # delay compensation: d_a = depth + V t_max
+    # the bevel-force scale re-estimated from the tracked history (model/estimate, recorded)
+    adaptation: true
+    # the true tip keeps 1 mm from the obstacle's boundary: each decision is checked against
+    # 1 mm + 2 sigma(L) (sigma calibrated by scripts/calibrate_clearance.py), the plan kept in
+    # a 3-sigma tube, and mpc/depth_limit says where to stop when no plan clears
+    clearance_check: true
+    clearance_required_m: 0.001

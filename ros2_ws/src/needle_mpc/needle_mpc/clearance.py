@@ -1,0 +1,172 @@
+"""
+The obstacle clearance that must hold on the true tip, and where the insertion must stop if not.
+
+The NMPC's obstacle constraint (``ProblemConfig.obstacle_margin_m``) shapes the plan; it does not
+by itself say how close the *true* tip will pass: the prediction it is evaluated on comes from a
+tracked tip (noise) through a model that is not the tissue (plant effects, parameter spread).
+This module checks every decision against the clearance that must hold, ``required_m`` from the
+obstacle's boundary, widened by how far the prediction can be wrong that far ahead:
+
+    distance(tip(x), centre) >= radius + required_m + k * sigma(x - x_meas),
+    sigma(L) = sqrt(sigma0^2 + (sigma_per_m * L)^2 + (theta_std * |dy/dtheta|(L))^2)
+
+``sigma(L)`` is the standard deviation of the model's tip prediction ``L`` metres beyond the
+measured tip: ``sigma0`` the tip measurement's, ``sigma_per_m`` the growth per metre of
+lookahead (measured by ``scripts/calibrate_clearance.py`` on calibration seeds and written into
+``DEFAULT_SIGMA_PER_M``; the evaluation runs on other seeds), and, with the online adaptation,
+the bevel-force scale's remaining uncertainty times the path's sensitivity to it.
+
+The check runs on the path predicted from the *measurement* (the tracked tip, the executed and
+committed flips, then the new plan), so the nearer the needle gets the shorter the lookahead
+and the sharper the check.  Where the predicted path first enters the widened disc the
+insertion must stop (less ``stop_buffer_m`` for the stage's stopping distance): that depth is
+the decision's ``depth_limit_m`` (``inf``: the plan clears).  The nmpc node publishes it on
+``mpc/depth_limit`` and the robot driver holds the insertion there; the in-process evaluation
+applies the same limit.  A limit at the current depth or before it means stop at once.
+"""
+
+from dataclasses import dataclass
+import math
+from typing import Optional
+
+import numpy as np
+
+from .trajectories import Obstacle
+
+# Prediction-error growth: std of (predicted - true) tip per metre of lookahead from the
+# measured tip.  scripts/calibrate_clearance.py on the independent plant, tip sensing, nmpc,
+# obstacle scenario, calibration seeds 0-19 (docs/evaluation.md, "clearance").
+DEFAULT_SIGMA_PER_M = 0.020
+DEFAULT_SIGMA0_M = 1.4e-4
+DEFAULT_PLAN_K = 3.0
+DEFAULT_PLAN_CAP_M = 0.01
+
+
+@dataclass(frozen=True)
+class ClearanceConfig:
+    """
+    The clearance to hold and the prediction uncertainty it is widened by (SI units).
+
+    required_m : true clearance from the obstacle's boundary to keep [m] (the 1.0 mm goal).
+    sigma0_m : std of the prediction at zero lookahead (the tip measurement) [m].
+    sigma_per_m : std growth per metre of lookahead [m/m].
+    k : the number of standard deviations the check widens by (2: about 97.7 % one-sided for
+        a Gaussian).
+    plan_k : the number the planner's constraint widens by (>= k: the tube the plan keeps is
+        wider than the one the check holds it to, so the prediction may move by the
+        difference as the needle approaches before the insertion has to stop).
+    plan_cap_m : the planner's tube stops widening at this lookahead [m]: beyond it later
+        decisions can still correct the path (a flip moves the tip about kappa D^2 within
+        D), so widening the plan for it only costs accuracy.
+    stop_buffer_m : the insertion stops this far before the first violating depth [m].
+    """
+
+    required_m: float = 1e-3
+    sigma0_m: float = DEFAULT_SIGMA0_M
+    sigma_per_m: float = DEFAULT_SIGMA_PER_M
+    k: float = 2.0
+    plan_k: float = DEFAULT_PLAN_K
+    plan_cap_m: float = DEFAULT_PLAN_CAP_M
+    stop_buffer_m: float = 5e-4
+
+    def __post_init__(self) -> None:
+        if self.plan_k < self.k:
+            raise ValueError(f'ClearanceConfig.plan_k ({self.plan_k}) must be >= k ({self.k})')
+        for name in ('required_m', 'sigma0_m', 'sigma_per_m', 'k', 'plan_k', 'plan_cap_m',
+                     'stop_buffer_m'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or v < 0.0:
+                raise ValueError(f'ClearanceConfig.{name} must be a finite number >= 0, '
+                                 f'got {v!r}')
+
+    def keep_out(self, lookahead_m: np.ndarray) -> np.ndarray:
+        """required + k sigma(L) [m]: the clearance the check needs at lookaheads ``L``."""
+        return self.required_m + self.k * self.sigma(lookahead_m)
+
+    def plan_keep_out(self, lookahead_m: np.ndarray) -> np.ndarray:
+        """required + plan_k sigma(min(L, plan_cap_m)) [m]: the planner's constraint."""
+        L = np.minimum(np.asarray(lookahead_m, dtype=float), self.plan_cap_m)
+        return self.required_m + self.plan_k * self.sigma(L)
+
+    def sigma(self, lookahead_m: np.ndarray, extra_m: Optional[np.ndarray] = None
+              ) -> np.ndarray:
+        """sigma(L) [m] at lookaheads ``L`` [m] (negative L count as 0); ``extra_m`` adds in
+        quadrature (e.g. the adaptation's share)."""
+        L = np.maximum(np.asarray(lookahead_m, dtype=float), 0.0)
+        var = self.sigma0_m ** 2 + (self.sigma_per_m * L) ** 2
+        if extra_m is not None:
+            var = var + np.asarray(extra_m, dtype=float) ** 2
+        return np.sqrt(var)
+
+
+@dataclass(frozen=True)
+class ClearanceCheck:
+    """
+    One decision's clearance verdict.
+
+    ok : the predicted path keeps the widened clearance everywhere.
+    depth_limit_m : where the insertion must stop (inf when ok).
+    predicted_clearance_m : the predicted path's least distance to the obstacle boundary [m].
+    needed_m : the clearance needed at that node (required + k sigma) [m].
+    depth_m : the depth of that node, the closest approach [m].
+    lookahead_m : its lookahead from the measured tip [m].
+    """
+
+    ok: bool
+    depth_limit_m: float
+    predicted_clearance_m: float
+    needed_m: float
+    depth_m: float
+    lookahead_m: float
+
+    def describe(self) -> str:
+        """One line: what the check found (for logs and status)."""
+        if self.ok:
+            return (f'clears the obstacle by {self.predicted_clearance_m * 1e3:.2f} mm '
+                    f'(needed {self.needed_m * 1e3:.2f} mm at {self.depth_m * 1e3:.1f} mm)')
+        return (f'no plan keeps the clearance: predicted {self.predicted_clearance_m * 1e3:.2f}'
+                f' mm from the obstacle at {self.depth_m * 1e3:.1f} mm, needed '
+                f'{self.needed_m * 1e3:.2f} mm; insertion limited to '
+                f'{self.depth_limit_m * 1e3:.1f} mm')
+
+
+def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: float,
+                    obstacle: Obstacle, config: ClearanceConfig,
+                    extra_sigma_m: Optional[np.ndarray] = None) -> ClearanceCheck:
+    """
+    Check a predicted tip path (from the measured tip on) against the widened clearance.
+
+    Parameters
+    ----------
+    depths_m, tips_m : (K,) the predicted path, ascending depth [m].
+    measured_depth_m : depth of the measured tip the prediction starts from [m].
+    obstacle : the obstacle (a disc in the steering plane).
+    config : the clearance settings.
+    extra_sigma_m : optional (K,) further prediction std per node [m].
+    """
+    d = np.asarray(depths_m, dtype=float).reshape(-1)
+    y = np.asarray(tips_m, dtype=float).reshape(-1)
+    if d.size == 0 or d.size != y.size or not (np.all(np.isfinite(d)) and np.all(np.isfinite(y))):
+        raise ValueError('check_clearance: the predicted path must be finite, non-empty and '
+                         'of matching lengths')
+    lookahead = d - float(measured_depth_m)
+    needed = config.required_m + config.k * config.sigma(lookahead, extra_sigma_m)
+    # (= config.keep_out(lookahead) without extra_sigma_m)
+    clearance = np.hypot(d - obstacle.depth_m, y - obstacle.y_m) - obstacle.radius_m
+    slack = clearance - needed
+    i = int(np.argmin(clearance))  # the closest approach
+    inside = np.flatnonzero(slack < 0.0)
+    if inside.size == 0:
+        return ClearanceCheck(True, math.inf, float(clearance[i]), float(needed[i]),
+                              float(d[i]), float(lookahead[i]))
+    first = int(inside[0])
+    # the entry into the widened disc, between the last clear node and the first violating one
+    if first > 0:
+        s0, s1 = slack[first - 1], slack[first]
+        entry = d[first - 1] + (d[first] - d[first - 1]) * s0 / (s0 - s1)
+    else:
+        entry = d[0]
+    limit = float(entry - config.stop_buffer_m)
+    return ClearanceCheck(False, limit, float(clearance[i]), float(needed[i]), float(d[i]),
+                          float(lookahead[i]))

@@ -1,0 +1,117 @@
+#!/usr/bin/env python3
+"""
+Calibrate the clearance tube of ``needle_mpc.clearance``: how wrong is the tip prediction L ahead?
+
+Runs seeded in-process insertions (``needle_evaluation.harness``, the obstacle scenario, nmpc)
+and compares, at every decision, the tip path the controller predicted from the measured tip
+(``RunResult.paths``: what the clearance check holds) with the true tip path the plant then
+took.  Prints, per lookahead L from the measured tip, the count, mean, rms, the chosen quantile
+and the maximum of |predicted - true|, and the tube parameters that cover that quantile at
+every L with ``k`` standard deviations:
+
+    k * sqrt(sigma0^2 + (sigma_per_m * L)^2) >= quantile(|error| at L)   for every L,
+
+sigma0 from the lookaheads up to 3 mm, sigma_per_m the smallest growth that satisfies every L.
+Calibrate on seeds you will not evaluate on (docs/evaluation.md names them).
+
+    python scripts/calibrate_clearance.py --seed 0 --runs 20 --sensing tip --period 1.0
+"""
+
+import argparse
+from concurrent.futures import ProcessPoolExecutor
+import json
+import math
+import sys
+from typing import Optional
+
+import numpy as np
+
+LOOKAHEADS_MM = (1, 2, 3, 5, 7, 10, 15, 20, 30, 40, 60)
+
+
+def errors_of(args: tuple) -> tuple[int, dict, float, Optional[float]]:
+    from needle_evaluation.harness import HarnessConfig, run
+
+    seed, cfg_kw = args
+    res = run('obstacle', 'nmpc', seed, HarnessConfig(**cfg_kw))
+    d_true, y_true = res.true_m[:, 1], res.true_m[:, 2]
+    d_max = float(d_true.max())
+    out: dict[int, list[float]] = {L: [] for L in LOOKAHEADS_MM}
+    for _t, d0, pd, pt in res.paths:
+        if pd.size < 2:
+            continue
+        for L in LOOKAHEADS_MM:
+            d = d0 + L * 1e-3
+            if d > pd[-1] or d > d_max:
+                continue
+            out[L].append(float(np.interp(d, pd, pt) - np.interp(d, d_true, y_true)))
+    return seed, out, res.clearance_m, res.stopped_at_m
+
+
+def main(argv: Optional[list] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--seed', type=int, default=0, help='first seed')
+    ap.add_argument('--runs', type=int, default=20)
+    ap.add_argument('--sensing', choices=('tip', 'ultrasound'), default='tip')
+    ap.add_argument('--period', type=float, default=1.0, help='nmpc period = t_max [s]')
+    ap.add_argument('--k', type=float, default=2.0, help='standard deviations of the tube')
+    ap.add_argument('--quantile', type=float, default=0.99,
+                    help='fraction of |error| the tube must cover at every lookahead')
+    ap.add_argument('--twin', action='store_true', help="the model's twin plant")
+    ap.add_argument('--adaptation', action='store_true')
+    ap.add_argument('--workers', type=int, default=2)
+    ap.add_argument('--json', default=None, help='write the table and the fit here')
+    args = ap.parse_args(argv)
+    if not 0.5 < args.quantile < 1.0 or args.k <= 0.0 or args.runs < 1:
+        print('calibrate_clearance: --quantile in (0.5, 1), --k > 0, --runs >= 1',
+              file=sys.stderr)
+        return 2
+    cfg_kw = {'sensing': args.sensing, 'period_s': args.period,
+              'adaptation': args.adaptation}
+    if args.twin:
+        cfg_kw['plant_effects'] = ()
+    jobs = [(s, cfg_kw) for s in range(args.seed, args.seed + args.runs)]
+    with ProcessPoolExecutor(max(1, args.workers)) as ex:
+        results = list(ex.map(errors_of, jobs))
+    rows = []
+    print(f'{"L mm":>5} {"n":>6} {"mean":>7} {"rms":>6} {"q%g" % (100 * args.quantile):>6} '
+          f'{"max":>6}   (|predicted - true| tip, mm)')
+    for L in LOOKAHEADS_MM:
+        e = np.concatenate([np.asarray(r[1][L]) for r in results]) * 1e3
+        if e.size == 0:
+            continue
+        a = np.abs(e)
+        row = {'L_mm': L, 'n': int(e.size), 'mean_mm': float(e.mean()),
+               'rms_mm': float(np.sqrt(np.mean(e ** 2))),
+               'q_mm': float(np.quantile(a, args.quantile)), 'max_mm': float(a.max())}
+        rows.append(row)
+        print(f'{L:5d} {row["n"]:6d} {row["mean_mm"]:+7.3f} {row["rms_mm"]:6.3f} '
+              f'{row["q_mm"]:6.3f} {row["max_mm"]:6.3f}')
+    if not rows:
+        print('calibrate_clearance: no prediction reached any lookahead', file=sys.stderr)
+        return 1
+    # the near field (L <= 3 mm: measurement noise, the tip's lag behind the insertion, a
+    # flip in progress) sets sigma0; the growth beyond it is fitted over every lookahead
+    sigma0 = max(r['q_mm'] for r in rows if r['L_mm'] <= 3) / args.k * 1e-3
+    growth = 0.0
+    for row in rows:
+        need = (row['q_mm'] * 1e-3 / args.k) ** 2 - sigma0 ** 2
+        if need > 0.0:
+            growth = max(growth, math.sqrt(need) / (row['L_mm'] * 1e-3))
+    clear = [r[2] * 1e3 for r in results if math.isfinite(r[2])]
+    stopped = sum(r[3] is not None for r in results)
+    print(f'fit (k = {args.k:g}, covers the q{100 * args.quantile:g} at every L): '
+          f'clearance_sigma0_m {sigma0:.3g}  clearance_sigma_per_m {growth:.4g}')
+    print(f'{len(results)} runs, seeds {args.seed}-{args.seed + args.runs - 1}, '
+          f'{args.sensing} sensing; true clearance min {min(clear):.2f} mm, '
+          f'{stopped} stopped on the depth limit')
+    if args.json:
+        with open(args.json, 'w') as f:
+            json.dump({'args': vars(args), 'rows': rows, 'sigma0_m': sigma0,
+                       'sigma_per_m': growth, 'clearance_mm': clear, 'stopped': stopped}, f,
+                      indent=1)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
