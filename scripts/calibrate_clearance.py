@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """
-Calibrate the clearance tube of ``needle_mpc.clearance``: how wrong is the tip prediction L ahead?
+Calibrate the clearance tube of ``needle_mpc.clearance`` (how wrong is the prediction L ahead).
 
 Runs seeded in-process insertions (``needle_evaluation.harness``, the obstacle scenario, nmpc)
 and compares, at every decision, the tip path the controller predicted from the measured tip

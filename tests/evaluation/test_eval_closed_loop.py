@@ -29,8 +29,9 @@ def test_closed_loop_scenario_two_avoids_the_obstacle():
     res = run_closed_loop('II', ExactSolver(), seed=2,
                           loop=LoopConfig(plant='model', sample_s=2.0))
     assert res.late_flips == 0
-    assert res.clearance_m > 0.0
-    assert res.final_error_m < 3e-3
+    assert res.clearance_m >= 1e-3  # the clearance check's guarantee on the true tip
+    # passing 1 mm + the tube outside the obstacle costs reach (README: the needle's reach)
+    assert res.stopped_at_m is None and res.final_error_m < 3.5e-3
 
 
 def test_closed_loop_controller_options():

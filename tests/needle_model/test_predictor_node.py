@@ -108,7 +108,8 @@ def test_parameters_declared_with_units_the_model_ones_read_only(ros_context: ob
     try:
         ours = set(node._parameters) - {'use_sim_time', 'start_type_description_service'}
         ro = {n for n in ours if node.describe_parameter(n).read_only}
-        assert ro == {'n_modes', 'step_m', 'model', 'params_file'}
+        assert ro == {'n_modes', 'step_m', 'model', 'params_file', 'use_estimate',
+                      'estimate_min', 'estimate_max'}
         assert node.describe_parameter('rate_hz').description == 'prediction rate [Hz]'
         assert node.describe_parameter('step_m').description == 'integration depth step [m]'
         res = node.set_parameters([Parameter('model', value='kinematic')])[0]
@@ -119,3 +120,43 @@ def test_parameters_declared_with_units_the_model_ones_read_only(ros_context: ob
         node.destroy_node()
     with pytest.raises(ValueError, match="'model'"):
         PredictorNode(context=ros_context, parameter_overrides=[Parameter('model', value='fe')])
+
+
+def test_prediction_uses_the_nmpc_estimate_and_refuses_bad_ones(ros_context: object,
+                                                                executor: object) -> None:
+    import rclpy
+
+    from needle_common.qos import SENSOR_QOS, STATE_QOS
+
+    node = PredictorNode(context=ros_context, parameter_overrides=[
+        Parameter('rate_hz', value=20.0), Parameter('max_depth_m', value=0.14)])
+    probe = rclpy.create_node('probe_est', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(probe)
+    got: list[PoseArray] = []
+    probe.create_subscription(PoseArray, 'model/prediction', got.append, 10)
+    pub_tip = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
+    pub_js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
+    pub_est = probe.create_publisher(Float64MultiArray, 'model/estimate', STATE_QOS)
+    for pub in (pub_tip, pub_js, pub_est):
+        assert wait_for_subscribers(executor, pub)
+    tip = PointStamped()
+    tip.header.frame_id = 'tissue'
+    tip.point.x, tip.point.y = 0.03, 1e-3
+    pub_tip.publish(tip)
+    pub_js.publish(_joints(0.031, 0.0))
+    # [theta, std, used theta, windows, resets, skipped]: the nmpc plans with 1.3
+    pub_est.publish(Float64MultiArray(data=[1.31, 0.05, 1.3, 4.0, 0.0, 0.0]))
+    assert spin_until(executor, lambda: node.theta == 1.3 and bool(got)
+                      and node._tip is not None, timeout=20.0)
+    n = len(got)
+    assert spin_until(executor, lambda: len(got) > n + 1)
+    xs, ys = pose_array_to_path(got[-1])
+    scaled = MechanicsModel().with_bevel_force_scale(1.3)
+    ref = scaled.predict(scaled.initial_state(0.03, 1e-3, None, 1, 0.002), 0.14, 0.002, [])
+    np.testing.assert_allclose(ys, np.interp(xs, ref.depth_m, ref.tip_m), atol=1e-12)
+    # out of bounds and malformed: refused, the scale stays
+    pub_est.publish(Float64MultiArray(data=[9.0, 0.01, 9.0]))
+    pub_est.publish(Float64MultiArray(data=[1.0]))
+    assert spin_until(executor, lambda: node.rejects.counts['model/estimate'] >= 2)
+    assert node.theta == 1.3

@@ -1,4 +1,4 @@
-"""The obstacle clearance check, the planning tube and the stop before an obstacle no plan clears."""
+"""The clearance check, the planning tube and the stop before an obstacle no plan clears."""
 
 import math
 

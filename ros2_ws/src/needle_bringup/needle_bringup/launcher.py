@@ -14,8 +14,9 @@ Usage::
 the recorder; every node but the start-last ones (``robot_driver``); once they are up, the
 launcher waits until the recorder has matched every publisher of the contract topics in the
 graph (its ready file), then starts ``robot_driver`` (a lifecycle node: no stage moves until
-activated), waits for the recorder to match its publishers too, and configures and activates it once its joint states have as many subscribers as
-the graph had (the driver refuses the activation, naming why, until then; the launcher retries
+activated), waits for the recorder to match its publishers too, and configures and activates
+it once its joint states have as many subscribers as the graph had (the driver refuses the
+activation, naming why, until then; the launcher retries
 for ``ACTIVATE_TIMEOUT_S``, then ends the run with the driver's reason).  A single refreshing
 line shows depth, tracked tip, distance to the desired path and rotations so far.  At the end
 of the insertion (joint ``insertion`` >= ``max_depth_m``), on ``duration_s`` or on Ctrl-C,
@@ -712,6 +713,35 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
     return sorted(pending)
 
 
+def published_topics(node: Any, children: Sequence[Child], timeout_s: float, cancelled: Any,
+                     namespace: str = '/') -> set[str]:
+    """
+    Spin until every child's node has a publisher of its own in the graph; their topics.
+
+    For the start-last nodes, which publish from construction (a held driver's joint states):
+    the recorder must have matched these before anything is activated.  A child that exited or
+    does not show within ``timeout_s`` adds nothing.
+    """
+    pending = {c.name: c for c in children}
+    topics: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    while pending and time.monotonic() < deadline and not cancelled():
+        for name, c in list(pending.items()):
+            if c.poll() is not None:
+                del pending[name]
+                continue
+            try:
+                pubs = node.get_publisher_names_and_types_by_node(name, namespace)
+            except Exception:  # noqa: BLE001 - the node is not in the graph yet
+                continue
+            own = {t for t, _ in pubs if t not in _STANDARD_TOPICS}
+            if own:
+                topics |= own
+                del pending[name]
+        spin_once(node, timeout_sec=0.1)
+    return topics
+
+
 def _read_json(path: Path) -> Optional[dict[str, Any]]:
     try:
         return json.loads(path.read_text())
@@ -737,7 +767,8 @@ def recorder_shortfall(node: Any, state: dict[str, Any]) -> dict[str, tuple[int,
 
 
 def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: float,
-                        timeout_s: float, cancelled: Any) -> dict[str, Any]:
+                        timeout_s: float, cancelled: Any,
+                        topics: Optional[set[str]] = None) -> dict[str, Any]:
     """
     Spin ``node`` until the recorder has matched every contract publisher, for ``quiet_s``.
 
@@ -746,7 +777,8 @@ def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: f
     publisher it has not matched is one whose messages would not be recorded, so the insertion
     must not start before.  Returns ``{'ready': bool, 'matched': {topic: [matched,
     expected]}, 'missing': {topic: [matched, expected]}, 'waited_s': s}``; ``missing`` is
-    ``{'(no ready file)': [0, 1]}`` if the recorder never wrote it.
+    ``{'(no ready file)': [0, 1]}`` if the recorder never wrote it.  ``topics`` limits the wait
+    to those contract topics (None: all).
     """
     t0 = time.monotonic()
     ok_since: Optional[float] = None
@@ -758,6 +790,8 @@ def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: f
         if state is None:
             continue
         short = recorder_shortfall(node, state)
+        if topics is not None:
+            short = {t: v for t, v in short.items() if t in topics}
         now = time.monotonic()
         if short:
             ok_since = None
@@ -976,16 +1010,17 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     if recorder is not None and last and not stop_requested:
         # The start-last nodes publish from construction (a held driver's joint states and
         # status): the handshake again, for their publishers, before anything is activated.
-        wait_until_up(node, [c for c in children if c.name in last], cfg.ready_timeout_s,
-                      lambda: bool(stop_requested), node.get_namespace())
-        again = wait_recorder_ready(node, ready_file, recorder, 0.5,
-                                    cfg.recorder_ready_timeout_s, lambda: bool(stop_requested))
+        theirs = published_topics(node, [c for c in children if c.name in last], 10.0,
+                                  lambda: bool(stop_requested), node.get_namespace())
+        again = wait_recorder_ready(node, ready_file, recorder, 0.2,
+                                    cfg.recorder_ready_timeout_s, lambda: bool(stop_requested),
+                                    topics=theirs)
         if not again['ready'] and recorder.poll() is None and not stop_requested:
             missing = ', '.join(f'{t} {m} of {e}' for t, (m, e) in again['missing'].items())
             print(f'launch: recorder has not matched {", ".join(last)}: publishers matched '
                   f'{missing}; activating anyway', file=sys.stderr, flush=True)
-        elif again['ready']:
-            recorder_ready = again
+        elif again['ready'] and recorder_ready is not None and recorder_ready['ready']:
+            recorder_ready['matched'].update(again['matched'])
     end_reason = ''
     for name in (n for n in last if n in MANAGED_NODES and not stop_requested):
         why = activate_managed(node, name, progress, ACTIVATE_TIMEOUT_S,

@@ -190,7 +190,17 @@ def summarise(runs: Sequence[dict]) -> dict:
         'halts': int(sum(r['halts'] for r in runs)),
         'incomplete': int(sum(1 for r in runs if not r['completed'])),
         'wall_s_mean': float(np.mean([r['wall_s'] for r in runs])),
+        # runs the clearance check stopped before (or beside) the obstacle, and the errors of
+        # the runs that were not stopped
+        'stopped': int(sum(1 for r in runs if r.get('stopped_at_mm') is not None)),
+        **_reached(runs),
     }
+
+
+def _reached(runs: Sequence[dict]) -> dict:
+    err = np.array([r['error_mm'] for r in runs if r.get('stopped_at_mm') is None], dtype=float)
+    return {'e_max_reached_mm': float(err.max()) if err.size else None,
+            'e_mean_reached_mm': float(err.mean()) if err.size else None}
 
 
 def _fmt(v: Optional[float], spec: str = '.2f') -> str:
@@ -200,8 +210,8 @@ def _fmt(v: Optional[float], spec: str = '.2f') -> str:
 def format_table(summary: Sequence[dict]) -> str:
     """Table 3 columns per scenario and controller, with the paper's row."""
     head = (f'{"scenario":9} {"controller":10} {"runs":>4} {"rot max":>7} {"rot mean":>8} '
-            f'{"e_max":>6} {"e_mean":>6} {"sigma":>6} {"clear min":>9} {"lost":>4} '
-            f'{"track rms":>9}')
+            f'{"e_max":>6} {"e_mean":>6} {"sigma":>6} {"clear min":>9} {"<1mm":>4} '
+            f'{"stop":>4} {"lost":>4} {"track rms":>9}')
     lines = [head, '-' * len(head)]
     for scen in SCENARIO_NAMES:
         rows = [s for s in summary if s['scenario'] == scen]
@@ -212,13 +222,22 @@ def format_table(summary: Sequence[dict]) -> str:
                      f'{p["e_max_mm"]:>6.2f} {p["e_mean_mm"]:>6.2f} {p["e_std_mm"]:>6.2f} '
                      f'{_fmt(p["clearance_min_mm"]):>9}')
         for s in rows:
+            below = s.get('clearance_below_1mm', 0) if s['clearance_min_mm'] is not None else '-'
             lines.append(
                 f'{scen:9} {s["controller"]:10} {s["runs"]:>4} {s["rotations_max"]:>7} '
                 f'{s["rotations_mean"]:>8.1f} {s["e_max_mm"]:>6.2f} {s["e_mean_mm"]:>6.2f} '
                 f'{s["e_std_mm"]:>6.2f} {_fmt(s["clearance_min_mm"]):>9} '
+                f'{below:>4} '
+                f'{s.get("stopped", 0):>4} '
                 f'{s["lost_episodes"]:>4} {s["tracking_rms_mm"]:>9.3f}')
+            if s.get('stopped'):
+                reached = s['runs'] - s['stopped']
+                lines.append(f'{"":20} ({s["stopped"]} stopped on the depth limit; the {reached} '
+                             f'that reached the target: e_max {_fmt(s["e_max_reached_mm"])} '
+                             f'e_mean {_fmt(s["e_mean_reached_mm"])})')
     lines.append('(lengths in mm; e = |true final tip - target| at 140 mm; clearance = true tip '
-                 'path to obstacle boundary; lost = lost-track episodes, all runs)')
+                 'path to obstacle boundary; <1mm = runs with less clearance; stop = runs the '
+                 'clearance check stopped; lost = lost-track episodes, all runs)')
     return '\n'.join(lines)
 
 

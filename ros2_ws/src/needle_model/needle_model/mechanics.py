@@ -251,6 +251,19 @@ class MechanicsModel:
         #: the step maps of all predictions (per speed), see needle_model.step_maps
         self.step_maps = StepMapCache(self._assemble_maps, self.absolute_nodes, self._out_row())
 
+    def with_bevel_force_scale(self, theta: float) -> 'MechanicsModel':
+        """
+        Return this model with the bevel force Q scaled by ``theta``.
+
+        ``theta`` is the online adaptation's estimate (``needle_mpc.adaptation``); the nmpc and
+        the predictor node apply it alike.
+        """
+        if not (math.isfinite(theta) and theta > 0.0):
+            raise ValueError(f'bevel-force scale must be finite and > 0, got {theta}')
+        if theta == 1.0:
+            return self
+        return MechanicsModel(self.params.replace(q_n=self.params.q_n * theta), self.options)
+
     # ------------------------------------------------------------------ assembly
     def _precompute(self) -> None:
         p, n, ell = self.params, self.options.n_modes, self.params.length_m

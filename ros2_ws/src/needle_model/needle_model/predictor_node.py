@@ -4,7 +4,11 @@
 Subscribes ``tracking/tip`` (PointStamped), ``tracking/cutting_path`` (PoseArray),
 ``robot/joint_states`` (JointState) and ``mpc/command`` (Float64MultiArray of planned flip
 depths); publishes ``model/prediction`` (PoseArray: x = depth, y = predicted tip deflection) at
-``rate_hz``.  Callbacks only validate and store; the timer computes.
+``rate_hz``.  With ``use_estimate`` (default) it also takes the nmpc's ``model/estimate`` and
+predicts with the bevel-force scale the nmpc plans with (its ``used_theta``, within
+[``estimate_min``, ``estimate_max``]; ``MechanicsModel.with_bevel_force_scale``), so the
+prediction and the plan come from the same model.  Callbacks only validate and store; the
+timer computes.
 """
 
 import math
@@ -61,6 +65,17 @@ class PredictorNode(Node):
         self._model: Predictor[Any] = (
             MechanicsModel(params, ModelOptions(n_modes=n_modes, step_m=self._step))
             if kind == 'mechanics' else KinematicModel(None, params, self._step))
+        self._use_estimate = declare(self, 'use_estimate', True,
+                                     "predict with the nmpc's model/estimate (the bevel-force "
+                                     'scale it plans with); mechanics model only',
+                                     read_only=True)
+        self._theta_lo = declare(self, 'estimate_min', 0.5, 'smallest accepted bevel-force '
+                                 'scale (a value outside is refused)', lo=0.1, hi=1.0,
+                                 read_only=True)
+        self._theta_hi = declare(self, 'estimate_max', 2.0, 'largest accepted bevel-force '
+                                 'scale', lo=1.0, hi=10.0, read_only=True)
+        self._nominal = self._model
+        self.theta = 1.0  # the bevel-force scale predicted with
         self.add_on_set_parameters_callback(self._on_set)
         self.rejects = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejects)
@@ -77,6 +92,9 @@ class PredictorNode(Node):
         self._sources.subscribe(PoseArray, 'tracking/cutting_path', self._on_path, STATE_QOS)
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self._sources.subscribe(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
+        if self._use_estimate and isinstance(self._model, MechanicsModel):
+            self._sources.subscribe(Float64MultiArray, 'model/estimate', self._on_estimate,
+                                    STATE_QOS)
         self._pub = self.create_publisher(PoseArray, 'model/prediction', LATCHED_QOS)
         self._timer = self.create_timer(1.0 / self._rate_hz, self.step)
         self._diag = NodeDiagnostics(self, self._health, self.rejects, sources=self._sources)
@@ -87,7 +105,8 @@ class PredictorNode(Node):
         else:
             state = 'predicting' + ('' if self._tip is not None else ' (no tracked tip yet)')
         rate = float(self.get_parameter('rate_hz').value)
-        return Health(state=state, values={'planned flips': len(self._plan), 'rate [Hz]': rate})
+        return Health(state=state, values={'planned flips': len(self._plan), 'rate [Hz]': rate,
+                                           'bevel-force scale': self.theta})
 
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
         # n_modes, step_m, model and params_file are read-only: rclpy refuses them before this
@@ -135,6 +154,21 @@ class PredictorNode(Node):
             self._plan = plan_from_array(msg.data)
         except ValueError as exc:
             self.rejects.reject('mpc/command', str(exc))
+
+    def _on_estimate(self, msg: Float64MultiArray) -> None:
+        if len(msg.data) < 3:
+            self.rejects.reject('model/estimate', f'{len(msg.data)} values, expected at least 3 '
+                                '(theta, std, used theta, ...)')
+            return
+        used = float(msg.data[2])
+        if not (math.isfinite(used) and self._theta_lo <= used <= self._theta_hi):
+            self.rejects.reject('model/estimate', f'used theta {used} outside '
+                                f'[{self._theta_lo}, {self._theta_hi}]')
+            return
+        if used != self.theta:
+            assert isinstance(self._nominal, MechanicsModel)
+            self._model = self._nominal.with_bevel_force_scale(used)
+            self.theta = used
 
     def step(self) -> Optional[PoseArray]:
         """Predict from the latest measured state and publish; None until there is a state."""

@@ -168,9 +168,7 @@ class CurvatureEstimator:
         if theta not in self._models:
             if len(self._models) > 16:
                 self._models.clear()
-            p = self.model.params
-            self._models[theta] = MechanicsModel(p.replace(q_n=p.q_n * theta),
-                                                 self.model.options)
+            self._models[theta] = self.model.with_bevel_force_scale(theta)
         return self._models[theta]
 
     # -- updates -----------------------------------------------------------------------------

@@ -81,18 +81,21 @@ class ClearanceConfig:
                                  f'got {v!r}')
 
     def keep_out(self, lookahead_m: np.ndarray) -> np.ndarray:
-        """required + k sigma(L) [m]: the clearance the check needs at lookaheads ``L``."""
+        """The clearance the check needs at lookaheads ``L``: required + k sigma(L) [m]."""
         return self.required_m + self.k * self.sigma(lookahead_m)
 
     def plan_keep_out(self, lookahead_m: np.ndarray) -> np.ndarray:
-        """required + plan_k sigma(min(L, plan_cap_m)) [m]: the planner's constraint."""
+        """The planner's constraint: required + plan_k sigma(min(L, plan_cap_m)) [m]."""
         L = np.minimum(np.asarray(lookahead_m, dtype=float), self.plan_cap_m)
         return self.required_m + self.plan_k * self.sigma(L)
 
     def sigma(self, lookahead_m: np.ndarray, extra_m: Optional[np.ndarray] = None
               ) -> np.ndarray:
-        """sigma(L) [m] at lookaheads ``L`` [m] (negative L count as 0); ``extra_m`` adds in
-        quadrature (e.g. the adaptation's share)."""
+        """
+        The prediction's std [m] at lookaheads ``L`` [m] (negative L count as 0).
+
+        ``extra_m`` adds in quadrature (e.g. the adaptation's share).
+        """
         L = np.maximum(np.asarray(lookahead_m, dtype=float), 0.0)
         var = self.sigma0_m ** 2 + (self.sigma_per_m * L) ** 2
         if extra_m is not None:

@@ -109,8 +109,12 @@ class NmpcNode(Node):
             sigma_per_m=dp('clearance_sigma_per_m', cd.sigma_per_m,
                            'std growth of the tip prediction per metre of lookahead '
                            '(scripts/calibrate_clearance.py)', lo=0.0, hi=0.5, units='m/m'),
-            k=dp('clearance_k', cd.k, 'standard deviations the clearance is widened by',
-                 lo=0.0, hi=10.0),
+            k=dp('clearance_k', cd.k, 'standard deviations the checked clearance is widened '
+                 'by', lo=0.0, hi=10.0),
+            plan_k=dp('clearance_plan_k', cd.plan_k, "standard deviations the planner's "
+                      'constraint is widened by (>= clearance_k)', lo=0.0, hi=10.0),
+            plan_cap_m=dp('clearance_plan_cap_m', cd.plan_cap_m, "lookahead beyond which the "
+                          "planner's tube stops widening", lo=0.0, hi=0.2, units='m'),
             stop_buffer_m=dp('clearance_stop_buffer_m', cd.stop_buffer_m,
                              'the insertion stops this far before the first depth that '
                              'violates the widened clearance', lo=0.0, hi=0.01, units='m'),

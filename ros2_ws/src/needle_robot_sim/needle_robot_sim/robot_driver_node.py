@@ -78,8 +78,7 @@ from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import joint_state_to_msg
-from needle_robot_sim.driver import (COMMAND, DEPTH_LIMIT, RobotDriver, Source, StopRequest,
-                                     TIP)
+from needle_robot_sim.driver import COMMAND, DEPTH_LIMIT, RobotDriver, Source, StopRequest, TIP
 from needle_robot_sim.events import (
     Event,
     Level,
@@ -218,7 +217,7 @@ class RobotDriverNode(LifecycleNode):
         watchdog = p('watchdog_enabled', True, 'watchdog on tracking/tip and mpc/command; '
                      'false: no input is required to move (bench use)')
         require_limit = bool(p('require_depth_limit', False,
-                               'hold the insertion until the controller\'s first '
+                               "hold the insertion until the controller's first "
                                'mpc/depth_limit (the obstacle clearance check) arrives',
                                read_only=True))
         sim = RobotSim(cfg)
