@@ -71,7 +71,8 @@ def replay(node: Any, bag: Path, rate: float = 1.0, topics: Optional[Sequence[st
     remaps : dict, optional
         Recorded topic -> published topic.
     wait_for_subscribers_s : float
-        Before starting, wait up to this long until every publisher has a matched subscriber.
+        Before starting, wait up to this long until every publisher of a topic with messages has
+        a matched subscriber.
     stop : threading.Event, optional
         Set it to end the replay early.
     log : callable
@@ -133,7 +134,9 @@ def replay(node: Any, bag: Path, rate: float = 1.0, topics: Optional[Sequence[st
         return counts
     deadline = time.monotonic() + wait_for_subscribers_s
     while wait_for_subscribers_s > 0 and time.monotonic() < deadline:
-        if all(p.get_subscription_count() > 0 for p in pubs.values()):
+        # a topic without messages (a connection only) has nothing to deliver: not waited for
+        if all(p.get_subscription_count() > 0 for t, p in pubs.items()
+               if info.topics[t].count > 0):
             break
         if stop is not None and stop.is_set():
             return counts
@@ -227,7 +230,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('--topics', nargs='*', help='only these topics (as recorded)')
     parser.add_argument('--remap', nargs='*', default=[], help='from:=to topic remaps')
     parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
-                        help='wait up to S seconds for every topic to have a subscriber')
+                        help='wait up to S seconds for every topic with messages to have a '
+                        'subscriber')
     parser.add_argument('--loop', action='store_true', help='play again and again')
     parser.add_argument('--clock', type=float, nargs='?', const=40.0, default=0.0,
                         metavar='HZ', help='publish the bag time on /clock (default 40 Hz)')
