@@ -163,3 +163,18 @@ def test_evaluation_run_stops_before_an_obstacle_no_plan_can_clear(model):
         sensing='tip', plant='model', period_s=1.0, max_depth_m=0.07,
         problem_overrides={'obstacle': ob, 'u_max': 0}, deviation=0.0, clearance=None))
     assert blind.completed and blind.clearance_m < 0.0
+
+
+def test_only_the_path_still_to_be_cut_is_checked():
+    # the measured tip lags the needle: a too-close stretch behind the needle's depth now
+    # cannot be undone by a stop, so it does not limit the depth
+    d = np.linspace(0.068, 0.08, 121)
+    y = np.where(d < 0.0715, 0.0031, 0.0045)
+    whole = check_clearance(d, y, 0.068, OB, CFG)
+    assert not whole.ok
+    ahead = check_clearance(d, y, 0.068, OB, CFG, from_depth_m=0.0716)
+    assert ahead.ok and math.isinf(ahead.depth_limit_m)
+    # but a too-close stretch ahead of it still stops the needle
+    y2 = np.where(d < 0.0715, 0.0045, 0.0025)
+    assert not check_clearance(d, y2, 0.068, OB, CFG, from_depth_m=0.0716).ok
+    assert check_clearance(d, y, 0.068, OB, CFG, from_depth_m=0.09).ok  # nothing left

@@ -687,6 +687,35 @@ def wait_for_line(path: Path, text: str, child: Child, timeout_s: float) -> bool
 _STANDARD_TOPICS = ('/rosout', '/parameter_events')
 
 
+def _own_endpoints(node: Any, children: Sequence[Child], timeout_s: float, cancelled: Any,
+                   namespace: str, publishers: bool) -> tuple[list[str], set[str]]:
+    """
+    Spin ``node`` until every child's node has a subscription (or a publisher) of its own.
+
+    Returns the names still without one (a child that exited is not waited for) and the topics
+    of the endpoints found.
+    """
+    pending = {c.name: c for c in children}
+    topics: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    while pending and time.monotonic() < deadline and not cancelled():
+        for name, c in list(pending.items()):
+            if c.poll() is not None:
+                del pending[name]
+                continue
+            try:
+                ends = (node.get_publisher_names_and_types_by_node(name, namespace) if publishers
+                        else node.get_subscriber_names_and_types_by_node(name, namespace))
+            except Exception:  # noqa: BLE001 - the node is not in the graph yet
+                continue
+            own = {t for t, _ in ends if t not in _STANDARD_TOPICS}
+            if own:
+                topics |= own
+                del pending[name]
+        spin_once(node, timeout_sec=0.1)
+    return sorted(pending), topics
+
+
 def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
                   cancelled: Any, namespace: str = '/') -> list[str]:
     """
@@ -696,21 +725,7 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
     tracker), so this says it is ready.  Returns the names still not up (empty: all up); a
     child that exited is not waited for (the run loop reports it).
     """
-    pending = {c.name: c for c in children}
-    deadline = time.monotonic() + timeout_s
-    while pending and time.monotonic() < deadline and not cancelled():
-        for name, c in list(pending.items()):
-            if c.poll() is not None:
-                del pending[name]
-                continue
-            try:
-                subs = node.get_subscriber_names_and_types_by_node(name, namespace)
-            except Exception:  # noqa: BLE001 - the node is not in the graph yet
-                continue
-            if any(t not in _STANDARD_TOPICS for t, _ in subs):
-                del pending[name]
-        spin_once(node, timeout_sec=0.1)
-    return sorted(pending)
+    return _own_endpoints(node, children, timeout_s, cancelled, namespace, False)[0]
 
 
 def published_topics(node: Any, children: Sequence[Child], timeout_s: float, cancelled: Any,
@@ -722,24 +737,7 @@ def published_topics(node: Any, children: Sequence[Child], timeout_s: float, can
     the recorder must have matched these before anything is activated.  A child that exited or
     does not show within ``timeout_s`` adds nothing.
     """
-    pending = {c.name: c for c in children}
-    topics: set[str] = set()
-    deadline = time.monotonic() + timeout_s
-    while pending and time.monotonic() < deadline and not cancelled():
-        for name, c in list(pending.items()):
-            if c.poll() is not None:
-                del pending[name]
-                continue
-            try:
-                pubs = node.get_publisher_names_and_types_by_node(name, namespace)
-            except Exception:  # noqa: BLE001 - the node is not in the graph yet
-                continue
-            own = {t for t, _ in pubs if t not in _STANDARD_TOPICS}
-            if own:
-                topics |= own
-                del pending[name]
-        spin_once(node, timeout_sec=0.1)
-    return topics
+    return _own_endpoints(node, children, timeout_s, cancelled, namespace, True)[1]
 
 
 def _read_json(path: Path) -> Optional[dict[str, Any]]:

@@ -18,7 +18,9 @@ the bevel-force scale's remaining uncertainty times the path's sensitivity to it
 
 The check runs on the path predicted from the *measurement* (the tracked tip, the executed and
 committed flips, then the new plan), so the nearer the needle gets the shorter the lookahead
-and the sharper the check.  Where the predicted path first enters the widened disc the
+and the sharper the check.  It covers the path from the needle's depth now on: the stretch
+between the measured tip (the image plane lags the tip) and the tip is already cut, and a stop
+cannot change it.  Where the predicted path first enters the widened disc the
 insertion must stop (less ``stop_buffer_m`` for the stage's stopping distance): that depth is
 the decision's ``depth_limit_m`` (``inf``: the plan clears).  The nmpc node publishes it on
 ``mpc/depth_limit`` and the robot driver holds the insertion there; the in-process evaluation
@@ -136,7 +138,8 @@ class ClearanceCheck:
 
 def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: float,
                     obstacle: Obstacle, config: ClearanceConfig,
-                    extra_sigma_m: Optional[np.ndarray] = None) -> ClearanceCheck:
+                    extra_sigma_m: Optional[np.ndarray] = None,
+                    from_depth_m: Optional[float] = None) -> ClearanceCheck:
     """
     Check a predicted tip path (from the measured tip on) against the widened clearance.
 
@@ -147,6 +150,9 @@ def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: 
     obstacle : the obstacle (a disc in the steering plane).
     config : the clearance settings.
     extra_sigma_m : optional (K,) further prediction std per node [m].
+    from_depth_m : check only the path from this depth on (the insertion depth now: the path
+        between the measured tip and the needle's tip is already cut, and no stop can change
+        it); None: the whole path.
     """
     d = np.asarray(depths_m, dtype=float).reshape(-1)
     y = np.asarray(tips_m, dtype=float).reshape(-1)
@@ -155,6 +161,12 @@ def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: 
                          'of matching lengths')
     lookahead = d - float(measured_depth_m)
     needed = config.required_m + config.k * config.sigma(lookahead, extra_sigma_m)
+    if from_depth_m is not None:
+        ahead = d >= float(from_depth_m) - 1e-9
+        if not np.any(ahead):  # nothing left to cut on this path
+            return ClearanceCheck(True, math.inf, math.inf, float(needed[-1]), float(d[-1]),
+                                  float(lookahead[-1]))
+        d, y, lookahead, needed = d[ahead], y[ahead], lookahead[ahead], needed[ahead]
     # (= config.keep_out(lookahead) without extra_sigma_m)
     clearance = np.hypot(d - obstacle.depth_m, y - obstacle.y_m) - obstacle.radius_m
     slack = clearance - needed

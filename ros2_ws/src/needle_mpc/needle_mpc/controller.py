@@ -315,6 +315,7 @@ class NmpcController:
         path_y = np.concatenate([seg_y, ptip[1:]]) if pdepth.size else seg_y
         check = None
         if check_cfg is not None and self.obstacle is not None and path_d.size:
-            check = check_clearance(path_d, path_y, d_meas, self.obstacle, check_cfg)
+            check = check_clearance(path_d, path_y, d_meas, self.obstacle, check_cfg,
+                                    from_depth_m=d_now)
         return PlanResult(plan, d_apply, committed, solution, pdepth, ptip,
                           time.perf_counter() - t0, estimate, check, path_d, path_y, d_meas)
