@@ -260,6 +260,13 @@ def test_replayed_frames_reproduce_the_recorded_tips(run: dict[str, Any], ros_co
     # estimates may differ for the rest of the run (seen: 240 of 389 after 13 dropped frames,
     # up to 0.04 mm).  Before it they are identical; after it within 3 px.
     one_sided = (set(tips) - set(expected)) | (set(recorded) - in_bag)
+    # Frames the recorder never got (its 'unseen': before its first message and in gaps, from
+    # the publication sequence numbers) may have reached the live tracker without giving a tip,
+    # so no set above holds them and where they fell is unknown: then no identity is claimed
+    # from the first recorded frame on (seen twice in full-suite runs with 2 unseen frames:
+    # the first 1-2 tips 1.25 px apart).
+    if run['report']['recorder']['topics']['/us/image'].get('unseen'):
+        one_sided.add(min(in_bag))
     first = min(one_sided) if one_sided else None
     before = np.array([first is None or s < first for s in common])
     assert np.all(d[before, 1:] <= 1e-9), (int(before.sum()), d[before, 1:].max())
