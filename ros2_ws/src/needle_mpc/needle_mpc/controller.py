@@ -290,9 +290,8 @@ class NmpcController:
         pdepth, ptip = np.zeros(0), np.zeros(0)
         new: tuple[float, ...] = ()
         check_cfg = self.config.clearance if self.obstacle is not None else None
-        seg_d, seg_y, d_meas = np.zeros(0), np.zeros(0), 0.0
+        state, d_meas, seg_d, seg_y = self._apply_state_and_path(meas, d_apply, committed)
         if pc.horizon_end(d_apply) > d_apply + pc.grid_m + self.config.min_lead_m:
-            state, d_meas, seg_d, seg_y = self._apply_state_and_path(meas, d_apply, committed)
             keep_out = None
             if check_cfg is not None:  # plan inside a tube wider than the check's
                 def keep_out(depths: np.ndarray, c: ClearanceConfig = check_cfg,
@@ -305,8 +304,6 @@ class NmpcController:
                             if r > d_apply + self.config.min_lead_m - 1e-12)
             pdepth = problem.depths_m
             ptip = problem.tips(problem.indices_of(new)) if new else problem.base_m
-        else:
-            _state, d_meas, seg_d, seg_y = self._apply_state_and_path(meas, d_apply, committed)
         plan = tuple(sorted(committed + new))
         self.sent_plan = plan
         self.solves += 1
