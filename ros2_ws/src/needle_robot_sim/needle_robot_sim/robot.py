@@ -242,7 +242,7 @@ class RobotSim:
         The deepest insertion allowed now (m; inf: none), e.g. before an obstacle no plan clears.
 
         The insertion decelerates to stop at the limit (at once if it is behind the needle);
-        once the needle has stopped there the run ends (``status`` ``ended: ...``) whatever
+        once the needle reaches it the run ends (``status`` ``ended: ...``) whatever
         later limits say: a needle at rest cannot steer, so nothing would change.
         """
         if math.isnan(limit_m):
@@ -250,10 +250,6 @@ class RobotSim:
         if self._limit_reached is None:
             self._depth_limit = float(limit_m)
             self._limit_reason = reason
-
-    @property
-    def depth_limit_m(self) -> float:
-        return self._depth_limit
 
     @property
     def limit_reached_m(self) -> Optional[float]:
