@@ -46,8 +46,8 @@ TRACKING_TIMEOUT_S = 0.5
 COMMAND_TIMEOUT_S = 3.0
 HOLD_TIMEOUT_S = 2.0
 # The driver's watchdog runs once per tick of its joint-state timer: robot_driver
-# publish_rate_hz 100 in straight.yaml (1x: its node clock is the wall clock).
-CONTROL_PERIOD_S = 0.01
+# publish_rate_hz 30 in straight.yaml (1x: its node clock is the wall clock).
+CONTROL_PERIOD_S = 1.0 / 30.0
 # The driver's timer runs late on this loaded machine: the zero-velocity sample was stamped
 # up to 0.005 s beyond timeout + period (driver clock; docs/faults.md).  1 s keeps the bound
 # robust under load average ~10 and still catches a halt that waits for anything else.

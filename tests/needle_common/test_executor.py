@@ -166,3 +166,54 @@ def test_an_exception_in_a_callback_propagates(ros_context: object, lean: Any) -
     node.create_timer(0.01, boom)
     with pytest.raises(RuntimeError, match='callback failed'):
         spin_until(lean, lambda: False, timeout=2.0)
+
+
+def test_polled_subscriptions_wait_for_drain_in_reception_order_without_wake_ups(
+        ros_context: object, lean: Any) -> None:
+    from needle_common.executor import drain, poll
+    from needle_common.qos import polled
+
+    node = Node('lean_poll', context=ros_context)
+    lean.add_node(node)
+    got: list[str] = []
+    sources = SourceGuard(node, InputRejector(node))
+    # one guarded (it has a matched-event handler) and one plain polled subscription
+    poll(sources.subscribe(String, 'lean/p1', lambda m: got.append('1:' + m.data),
+                           polled(STATE_QOS)))
+    poll(node.create_subscription(String, 'lean/p2', lambda m: got.append('2:' + m.data),
+                                  polled(STATE_QOS)))
+    pub1 = node.create_publisher(String, 'lean/p1', STATE_QOS)
+    pub2 = node.create_publisher(String, 'lean/p2', STATE_QOS)
+    assert spin_until(lean, lambda: pub1.get_subscription_count() == 1
+                      and pub2.get_subscription_count() == 1)
+    spin_until(lean, lambda: sources.state('lean/p1')[0] == 'trusted', timeout=2.0)
+    sent = []
+    for k in range(20):  # interleaved across the two topics
+        (pub1 if k % 2 == 0 else pub2).publish(String(data=str(k)))
+        sent.append(('1:' if k % 2 == 0 else '2:') + str(k))
+        time.sleep(0.002)  # distinct reception times
+    wakeups = lean.wakeups
+    end = time.monotonic() + 0.5
+    while time.monotonic() < end:
+        lean.spin_once(timeout_sec=0.5)
+    assert got == []  # not taken by the executor
+    # the waiting messages do not wake the process: only the 0.1 s polls of the slow set
+    assert lean.wakeups - wakeups <= 10
+    assert drain(node) == 20
+    assert got == sent  # reception order across the subscriptions
+    assert drain(node) == 0
+
+
+def test_polled_subscription_under_rclpy_executor_is_an_ordinary_one(ros_context: object,
+                                                                      executor: Any) -> None:
+    from needle_common.executor import drain, poll
+
+    node = Node('rclpy_poll', context=ros_context)
+    executor.add_node(node)
+    got: list[str] = []
+    poll(node.create_subscription(String, 'rclpy/p', lambda m: got.append(m.data), 10))
+    pub = node.create_publisher(String, 'rclpy/p', 10)
+    assert spin_until(executor, lambda: pub.get_subscription_count() == 1)
+    pub.publish(String(data='a'))
+    assert spin_until(executor, lambda: got == ['a'])
+    assert drain(node) == 0

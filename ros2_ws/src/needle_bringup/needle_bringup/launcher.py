@@ -617,6 +617,7 @@ def make_progress_node(progress: Progress) -> Any:
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray, String
 
+    from needle_common.executor import poll
     from needle_common.guards import InputRejector, SourceGuard
 
     # Best effort matches reliable and best-effort publishers alike.
@@ -639,10 +640,11 @@ def make_progress_node(progress: Progress) -> Any:
 
     # the progress line, the end of the insertion and the driver's 'ended' come from the one
     # identified publisher of each topic (a second one is refused, and said so)
+    # (the two fast streams are polled: taken at each spin_once below, not one wake-up each)
     sources = SourceGuard(node, InputRejector(node))
-    sources.subscribe(JointState, 'robot/joint_states',
-                      lambda m: progress.on_joints(m.name, m.position), qos)
-    sources.subscribe(PointStamped, 'tracking/tip', on_tip, qos)
+    poll(sources.subscribe(JointState, 'robot/joint_states',
+                           lambda m: progress.on_joints(m.name, m.position), qos))
+    poll(sources.subscribe(PointStamped, 'tracking/tip', on_tip, qos))
     sources.subscribe(Float64MultiArray, 'mpc/command', on_cmd, qos)
     sources.subscribe(String, 'robot/status', on_status, qos)
     node.sources = sources  # kept with the node (the guard holds the subscriptions' state)
@@ -656,7 +658,10 @@ def make_progress_node(progress: Progress) -> Any:
 
 def spin_once(node: Any, timeout_sec: float) -> None:
     """Spin the launcher's node once on the executor ``run`` added it to (a LeanExecutor)."""
+    from needle_common.executor import drain
+
     node.executor.spin_once(timeout_sec=timeout_sec)
+    drain(node)
 
 
 def make_run_dir(runs_dir: Path) -> Path:

@@ -50,6 +50,8 @@ from typing import Any, Callable, Optional, Sequence
 from needle_bringup.sequence import SequenceTracker
 from needle_common.bag import BagWriter, resolve_msg_class, type_definition
 from needle_common.contract import CONTRACT_TOPICS
+from needle_common.executor import drain as drain_subscriptions
+from needle_common.executor import poll
 
 # Subscription depths: a reliable stream's messages must not be overwritten in the recorder's
 # queue by a burst (204 robot/stop messages published at once overflowed a depth of 100: the
@@ -393,11 +395,12 @@ class Recorder:
                  match_period_s: float = 0.1, watch_s: float = 0.02,
                  compression: str = 'zstd', max_bag_size: int = 0,
                  max_bag_duration_s: float = 0.0, namespace: str = '',
-                 dedupe_raw: Optional[tuple[str, str]] = None) -> None:
-        if (poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1 or match_period_s <= 0
-                or watch_s <= 0):
-            raise ValueError('poll_s, chunk_interval_s, match_period_s and watch_s must be > 0 '
-                             'and max_queue >= 1')
+                 dedupe_raw: Optional[tuple[str, str]] = None,
+                 drain_s: float = 0.05) -> None:
+        if (drain_s <= 0 or poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1
+                or match_period_s <= 0 or watch_s <= 0):
+            raise ValueError('drain_s, poll_s, chunk_interval_s, match_period_s and watch_s '
+                             'must be > 0 and max_queue >= 1')
         self.node = node
         self.bag_dir = Path(bag_dir)
         self._only = {self._resolve(t) for t in topics} if topics else None
@@ -432,6 +435,7 @@ class Recorder:
                     self._fixed.add(topic)
                     self._subscribe(topic, msgtype, contract_qos(kind), (-1, -1))
         self._timer = node.create_timer(poll_s, self.poll)
+        self._drain_timer = node.create_timer(drain_s, self.drain_polled)
         self.poll()
         self._graph_changed = node.create_guard_condition(self.poll)
         self._watcher = _GraphWatch(node, watch_s, lambda: self._pending,
@@ -441,6 +445,10 @@ class Recorder:
         if on_matches is not None and self._fixed:
             self._match_timer = node.create_timer(match_period_s, self._check_matches)
             self._check_matches()
+
+    def drain_polled(self) -> int:
+        """Record what the (polled) subscriptions hold, oldest reception first."""
+        return drain_subscriptions(self.node)
 
     def contract_matches(self) -> dict[str, tuple[int, int]]:
         """
@@ -576,7 +584,9 @@ class Recorder:
             else:
                 tracker.on_message(seq, matched, gids)
             self.received += 1
-            t_ns = clock.now().nanoseconds
+            # the middleware's reception time (system clock, as the recorder's own clock): the
+            # subscriptions are polled (below), so the callback runs up to drain_s later
+            t_ns = int(info.get('received_timestamp', 0)) or clock.now().nanoseconds
             if role == 'raw':
                 self._write_raw(self._dedupe.raw(t_ns, data))
                 return
@@ -599,6 +609,7 @@ class Recorder:
         except Exception:  # noqa: BLE001 - message_lost unsupported by this rmw
             sub = self.node.create_subscription(
                 resolve_msg_class(msgtype), topic, on_msg, qos, raw=True)
+        poll(sub)  # taken by drain_polled, not one process wake-up per message
         self._subs[topic] = (sub, key)
 
     def _write_raw(self, frames: list[tuple[int, bytes]]) -> None:
@@ -748,6 +759,7 @@ def drain(executor: Any, recorder: Recorder, idle_s: float = 0.5, max_s: float =
     last = recorder.received
     while time.monotonic() < deadline and time.monotonic() - idle_since < idle_s:
         executor.spin_once(timeout_sec=idle_s / 5)
+        recorder.drain_polled()
         if recorder.received != last:
             last = recorder.received
             idle_since = time.monotonic()

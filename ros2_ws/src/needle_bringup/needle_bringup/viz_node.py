@@ -66,6 +66,7 @@ from needle_common.contract import PROBE_FRAME, TISSUE_FRAME
 from needle_common.conversions import pose_array_to_path, stamp_to_ns
 from needle_common.diagnostics import Health, NodeDiagnostics
 from needle_common.diagnostics import TOPIC as DIAGNOSTICS
+from needle_common.executor import drain, poll
 from needle_common.guards import InputRejector
 from needle_common.node import run_node
 from needle_common.parameters import declare
@@ -74,6 +75,7 @@ from needle_tracking.conversions import image_to_mono8
 
 MARKERS = 'viz/markers'
 ANNOTATED = 'us/image_annotated'
+DRAIN_PERIOD_S = 0.1  # the polled subscriptions' callbacks run this often (node clock)
 LIVE_PERIODS = 3.0  # lifetime of live markers, in marker periods
 MATCH_WAIT_NS = 300_000_000  # a kept frame waits this long (frame time) for its tip
 MAX_KEPT_FRAMES = 8
@@ -154,16 +156,24 @@ class VizNode(Node):
         # no robot/joint_states (100 Hz) and no sim/tip_truth: the tip is the shape's last
         # point, the image plane the tracked tip's x (the probe joint, CONTRACT.md) or the
         # driver's /diagnostics; every message is a wake-up of this process
-        for msg_type, topic, qos in ((PoseArray, 'sim/needle_shape', STATE_QOS),
-                                     (PoseArray, 'model/prediction', STATE_QOS)):
-            self.create_subscription(msg_type, topic, self._keeper(topic), qos, raw=True)
-        self.create_subscription(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
-        self.create_subscription(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
-        self.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diagnostics,
-                                 STATE_QOS)
+        subs = [self.create_subscription(msg_type, topic, self._keeper(topic), qos, raw=True)
+                for msg_type, topic, qos in ((PoseArray, 'sim/needle_shape', STATE_QOS),
+                                             (PoseArray, 'model/prediction', STATE_QOS))]
+        subs.append(self.create_subscription(PointStamped, 'tracking/tip', self._on_tip,
+                                             SENSOR_QOS))
+        subs.append(self.create_subscription(Float64MultiArray, 'mpc/command', self._on_plan,
+                                             STATE_QOS))
+        subs.append(self.create_subscription(DiagnosticArray, DIAGNOSTICS,
+                                             self._on_diagnostics, STATE_QOS))
         if self._img_pub is not None:
-            self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS, raw=True)
+            subs.append(self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS,
+                                                 raw=True))
             self.create_timer(0.1, self._annotate_due)
+        # polled: the callbacks run from the 10 Hz drain (needle_common.executor), not one
+        # wake-up of this process per message (the depths hold 0.1 s of every stream)
+        for sub in subs:
+            poll(sub)
+        self.create_timer(DRAIN_PERIOD_S, lambda: drain(self))
         self.create_timer(1.0 / rate, self.publish_markers)
         self._diag = NodeDiagnostics(self, self._health, self._rejector)
         self.get_logger().info(f'viz: markers at {rate:g} Hz on {MARKERS}; '
@@ -240,6 +250,7 @@ class VizNode(Node):
     # -- timers compute --------------------------------------------------------------------
     def _annotate_due(self) -> None:
         """Annotate each kept frame once its tip has arrived or it waited ``MATCH_WAIT_NS``."""
+        drain(self)
         newest = self._frames[-1][0] if self._frames else 0
         while self._frames:
             stamp_ns, msg = self._frames[0]
@@ -357,6 +368,7 @@ class VizNode(Node):
         return MarkerArray(markers=out)
 
     def publish_markers(self) -> None:
+        drain(self)
         self._pub.publish(self.build_markers())
         self.markers_published += 1
 

@@ -10,10 +10,31 @@ subscriber of 100 Hz joint states: about 1 ms of CPU per message (``scripts/benc
 ``LeanExecutor`` keeps the entity lists and the handles between wake-ups (rebuilt only when a
 node gains or loses an entity, or a node is added or removed), refills the same ``WaitSet`` with
 one call per entity, and runs the ready callbacks directly, in the order timers, subscriptions
-(each drained of at most ``max_take`` queued messages), services, clients, waitables, guard
-conditions.  Callbacks run one at a time, so every callback group behaves as mutually exclusive;
-coroutine callbacks are run as tasks.  It is used by ``needle_common.node.run_node`` (every node
-process); in-process tests keep using rclpy's executors, which run the same callbacks.
+(each drained of at most ``max_take`` queued messages), clients, waitables, guard conditions.
+Callbacks run one at a time, so every callback group behaves as mutually exclusive; coroutine
+callbacks are run as tasks.  It is used by ``needle_common.node.run_node`` (every
+node process); in-process tests keep using rclpy's executors, which run the same callbacks.
+
+Entities that need no quick answer are kept out of the wait set every wake-up re-fills: the
+services (parameter, lifecycle and type-description services: a node has 7 or more) and the
+QoS event handlers rclpy adds to every publisher and subscription for its incompatible-QoS and
+incompatible-type warnings (two per endpoint), and every event handler of a polled
+subscription (below).  They are polled in a wait set of their own,
+without blocking, at most ``slow_period_s`` apart (0.1 s), so a wake-up for a message costs one
+entry per subscription, timer, guard condition and matched-event handler instead of all of
+them (measured in ``scripts/bench_executor.py``).  A parameter request or a QoS warning is
+served within ``slow_period_s``.
+
+**Polled subscriptions.**  A node that only uses a topic's messages at its own tick (a timer
+that computes from what the callbacks stored) marks the subscription with ``poll(sub)`` and
+calls ``drain(node)`` at the start of that tick.  ``LeanExecutor`` leaves polled subscriptions
+out of its wait set, so their messages wait in the middleware's history (its QoS depth) and
+the process is not woken for each of them; ``drain`` then runs their callbacks, oldest
+reception first across the node's polled subscriptions.  Under any other executor a polled
+subscription is an ordinary one and ``drain`` finds nothing to do, so the callbacks see the
+same messages in either case, only later.  Every process wake-up costs CPU (about 0.3-0.6 ms
+of a Python process here, most of it the cold path of waking, taking and converting one
+message), so this is the executor's main saving for nodes fed faster than they compute.
 """
 
 from __future__ import annotations
@@ -21,22 +42,87 @@ from __future__ import annotations
 from contextlib import ExitStack
 import inspect
 import threading
+import time
 from typing import Any, Optional
 
 from rclpy.context import Context
+from rclpy.event_handler import EventHandler, QoSPublisherEventType, QoSSubscriptionEventType
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import Executor, ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.subscription import Subscription
 from rclpy.task import Task
 
+#: QoS events that only log a warning: polled with the services (``slow_period_s``)
+SLOW_EVENTS = frozenset({
+    QoSPublisherEventType.RCL_PUBLISHER_OFFERED_INCOMPATIBLE_QOS,
+    QoSPublisherEventType.RCL_PUBLISHER_INCOMPATIBLE_TYPE,
+    QoSSubscriptionEventType.RCL_SUBSCRIPTION_REQUESTED_INCOMPATIBLE_QOS,
+    QoSSubscriptionEventType.RCL_SUBSCRIPTION_INCOMPATIBLE_TYPE,
+})
+
+
+POLLED = '_needle_polled'
+DRAINED = '_needle_drained'  # set by a LeanExecutor that leaves the subscription to drain()
+
+
+def poll(sub: Subscription) -> Subscription:
+    """Mark ``sub`` as polled: its callback runs from ``drain`` (see the module docstring)."""
+    setattr(sub, POLLED, True)
+    return sub
+
+
+def drain(node: Any, max_take: int = 1000) -> int:
+    """
+    Run the callbacks of ``node``'s polled subscriptions for every message waiting.
+
+    Only subscriptions a ``LeanExecutor`` left out of its wait set are taken (under another
+    executor their callbacks have already run).  Messages are delivered oldest reception first
+    across the subscriptions; returns how many were delivered.
+    """
+    waiting: list[tuple[int, int, Any, Any, Any]] = []
+    for sub in list(node.subscriptions):
+        if not getattr(sub, DRAINED, False):
+            continue
+        for _ in range(max_take):
+            try:
+                with sub.handle:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            except InvalidHandle:
+                break
+            if taken is None:
+                break
+            msg, info = taken
+            waiting.append((int(info.get('received_timestamp', 0)), len(waiting), sub, msg,
+                            info))
+    waiting.sort(key=lambda w: (w[0], w[1]))
+    for _, _, sub, msg, info in waiting:
+        if sub._callback_type is Subscription.CallbackType.MessageOnly:
+            result = sub.callback(msg)
+        else:
+            result = sub.callback(msg, info)
+        if inspect.iscoroutine(result):
+            result.close()
+            raise TypeError(f'drain: coroutine callback on polled {sub.topic_name} is not '
+                            'supported')
+    return len(waiting)
+
+
+def _is_slow(waitable: Any) -> bool:
+    return isinstance(waitable, EventHandler) and waitable.event_type in SLOW_EVENTS
+
 
 class LeanExecutor(Executor):
     """Single-threaded executor with a persistent wait set (see the module docstring)."""
 
-    def __init__(self, *, context: Optional[Context] = None, max_take: int = 10) -> None:
+    def __init__(self, *, context: Optional[Context] = None, max_take: int = 10,
+                 slow_period_s: float = 0.1) -> None:
         super().__init__(context=context)
         self._max_take = max(1, int(max_take))
+        self._slow_period = max(float(slow_period_s), 0.0)
+        self._next_slow = 0.0
+        self._slow_set: Any = None
+        self._slow_waitables: list[Any] = []
         self._signature: Optional[tuple[Any, ...]] = None
         self._stack: Optional[ExitStack] = None
         self._wait_set: Any = None
@@ -66,6 +152,7 @@ class LeanExecutor(Executor):
             self._stack.close()
         self._stack = None
         self._wait_set = None
+        self._slow_set = None
 
     def _rebuild(self) -> None:
         self._release()
@@ -83,6 +170,9 @@ class LeanExecutor(Executor):
 
         for node in nodes:
             for s in node.subscriptions:
+                if getattr(s, POLLED, False):
+                    setattr(s, DRAINED, True)  # drain() takes its messages
+                    continue
                 enter(s, s.handle, subs)
             for t in node.timers:
                 enter(t, t.handle, timers)
@@ -99,9 +189,24 @@ class LeanExecutor(Executor):
             if g is not None:
                 enter(g, g.handle, own)
         stack.enter_context(self._context.handle)
+        # a polled subscription's event handlers go with the slow entities: in the wait set,
+        # they make the wait return at once while the subscription holds messages
+        of_polled = {id(h) for node in nodes for s in node.subscriptions
+                     if getattr(s, POLLED, False) for h in getattr(s, 'event_handlers', ())}
+        slow = [w for w in waitables if _is_slow(w) or id(w) in of_polled]
+        fast = [w for w in waitables if not (_is_slow(w) or id(w) in of_polled)]
+        self._wait_set = self._make_wait_set(len(subs), len(guards) + len(own), len(timers),
+                                             len(clients), 0, fast)
+        self._slow_set = self._make_wait_set(0, 0, 0, 0, len(services), slow)
+        self._stack = stack
+        self._subs, self._timers, self._services = subs, timers, services
+        self._clients, self._guards, self._waitables = clients, guards + own, fast
+        self._slow_waitables = slow
+        self._signature = self._current_signature()
+
+    def _make_wait_set(self, n_subs: int, n_guards: int, n_timers: int, n_clients: int,
+                       n_services: int, waitables: list[Any]) -> Any:
         n_events = 0
-        n_subs, n_guards, n_timers = len(subs), len(guards) + len(own), len(timers)
-        n_clients, n_services = len(clients), len(services)
         for w in waitables:
             n = w.get_num_entities()
             n_subs += n.num_subscriptions
@@ -110,12 +215,8 @@ class LeanExecutor(Executor):
             n_clients += n.num_clients
             n_services += n.num_services
             n_events += n.num_events
-        self._wait_set = _rclpy.WaitSet(n_subs, n_guards, n_timers, n_clients, n_services,
-                                        n_events, self._context.handle)
-        self._stack = stack
-        self._subs, self._timers, self._services = subs, timers, services
-        self._clients, self._guards, self._waitables = clients, guards + own, waitables
-        self._signature = self._current_signature()
+        return _rclpy.WaitSet(n_subs, n_guards, n_timers, n_clients, n_services, n_events,
+                              self._context.handle)
 
     # -- spinning -----------------------------------------------------------------------------
     def spin_once(self, timeout_sec: Optional[float] = None) -> None:
@@ -143,18 +244,17 @@ class LeanExecutor(Executor):
             ws.add_subscription(s.handle)
         for t in self._timers:
             ws.add_timer(t.handle)
-        for s in self._services:
-            ws.add_service(s.handle)
         for c in self._clients:
             ws.add_client(c.handle)
         for g in self._guards:
             ws.add_guard_condition(g.handle)
         for w in self._waitables:
             w.add_to_wait_set(ws)
-        if timeout_sec is None or timeout_sec < 0:
-            timeout_ns = -1
-        else:
-            timeout_ns = int(float(timeout_sec) * 1e9)
+        timeout_ns = -1 if timeout_sec is None or timeout_sec < 0 else int(timeout_sec * 1e9)
+        if self._services or self._slow_waitables:
+            # the wait ends by the next poll of the slow entities at the latest
+            to_slow = int(max(self._next_slow - time.monotonic(), 0.0) * 1e9)
+            timeout_ns = to_slow if timeout_ns < 0 else min(timeout_ns, to_slow)
         ws.wait(timeout_ns)
         self.wakeups += 1
         if self._is_shutdown:
@@ -165,7 +265,6 @@ class LeanExecutor(Executor):
         guards_ready = set(ws.get_ready_entities('guard_condition'))
         timers_ready = set(ws.get_ready_entities('timer'))
         subs_ready = set(ws.get_ready_entities('subscription'))
-        services_ready = set(ws.get_ready_entities('service'))
         clients_ready = set(ws.get_ready_entities('client'))
         ready_waitables = [w for w in self._waitables if w.is_ready(ws)]
         if self._sigint_gc is not None and self._sigint_gc.handle.pointer in guards_ready:
@@ -187,17 +286,6 @@ class LeanExecutor(Executor):
         for s in self._subs:
             if s.handle.pointer in subs_ready:
                 self._take_messages(s)
-        for s in self._services:
-            if s.handle.pointer in services_ready:
-                try:
-                    with s.handle:
-                        request, header = s.handle.service_take_request(s.srv_type.Request)
-                except InvalidHandle:
-                    continue
-                if header is None:
-                    continue
-                response = self._call(s.callback, request, s.srv_type.Response())
-                s.send_response(response, header)
         for c in self._clients:
             if c.handle.pointer in clients_ready:
                 try:
@@ -222,7 +310,36 @@ class LeanExecutor(Executor):
             if (g is not self._guard and g is not self._sigint_gc
                     and g.handle.pointer in guards_ready and g.callback is not None):
                 self._call(g.callback)
+        if time.monotonic() >= self._next_slow and self._signature is not None:
+            self._poll_slow()
         self._run_tasks()
+
+    def _poll_slow(self) -> None:
+        """Serve the services and the warning-only QoS events that are ready (no blocking)."""
+        self._next_slow = time.monotonic() + self._slow_period
+        ws = self._slow_set
+        if ws is None or not (self._services or self._slow_waitables):
+            return
+        ws.clear_entities()
+        for s in self._services:
+            ws.add_service(s.handle)
+        for w in self._slow_waitables:
+            w.add_to_wait_set(ws)
+        ws.wait(0)
+        services_ready = set(ws.get_ready_entities('service'))
+        for s in self._services:
+            if s.handle.pointer in services_ready:
+                try:
+                    with s.handle:
+                        request, header = s.handle.service_take_request(s.srv_type.Request)
+                except InvalidHandle:
+                    continue
+                if header is None:
+                    continue
+                response = self._call(s.callback, request, s.srv_type.Response())
+                s.send_response(response, header)
+        for w in [w for w in self._slow_waitables if w.is_ready(ws)]:
+            self._call(w.execute, w.take_data())
 
     def _take_messages(self, s: Subscription) -> None:
         message_only = s._callback_type is Subscription.CallbackType.MessageOnly

@@ -28,3 +28,15 @@ LATCHED_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=1,
 )
+
+
+def polled(profile: QoSProfile, depth: int = 100) -> QoSProfile:
+    """
+    ``profile`` with a history deep enough for a polled subscription (needle_common.executor).
+
+    A polled subscription's messages wait in the middleware until the node drains them at its
+    own tick, so its KEEP_LAST depth must hold a tick's worth at the fastest rate (100 covers
+    30 Hz for 3 s).  Depth is a local setting: it does not affect QoS compatibility.
+    """
+    return QoSProfile(reliability=profile.reliability, durability=profile.durability,
+                      history=HistoryPolicy.KEEP_LAST, depth=max(int(depth), profile.depth))

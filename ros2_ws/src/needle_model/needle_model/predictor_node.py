@@ -29,10 +29,11 @@ from needle_common.conversions import (
     pose_array_to_path,
 )
 from needle_common.diagnostics import Health, NodeDiagnostics
+from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
+from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_model.bevel import bevel_sign
 
 from .kinematic import KinematicModel
@@ -88,9 +89,13 @@ class PredictorNode(Node):
         self._plan: list[float] = []
         self.last_prediction = None
         # one identified publisher per input: a second one makes the input untrusted (refused)
-        self._sources.subscribe(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
-        self._sources.subscribe(PoseArray, 'tracking/cutting_path', self._on_path, STATE_QOS)
-        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        # the fast inputs are polled: taken at the start of each prediction (step)
+        poll(self._sources.subscribe(PointStamped, 'tracking/tip', self._on_tip,
+                                     polled(SENSOR_QOS)))
+        poll(self._sources.subscribe(PoseArray, 'tracking/cutting_path', self._on_path,
+                                     polled(STATE_QOS)))
+        poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
+                                     polled(STATE_QOS)))
         self._sources.subscribe(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
         if self._use_estimate and isinstance(self._model, MechanicsModel):
             self._sources.subscribe(Float64MultiArray, 'model/estimate', self._on_estimate,
@@ -172,6 +177,7 @@ class PredictorNode(Node):
 
     def step(self) -> Optional[PoseArray]:
         """Predict from the latest measured state and publish; None until there is a state."""
+        drain(self)
         if self._joints is None:
             return None
         depth = self._joints['insertion'][0]

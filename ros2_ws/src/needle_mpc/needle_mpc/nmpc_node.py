@@ -29,10 +29,11 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
 from needle_common.conversions import joint_positions
 from needle_common.diagnostics import Health, NodeDiagnostics, summary
+from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
 from needle_model.mechanics import MechanicsModel
 
 from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
@@ -153,9 +154,14 @@ class NmpcNode(Node):
         self.last_plan: Optional[tuple[float, ...]] = None
         self.solve_count = 0
         # one identified publisher per input: a second one makes the input untrusted (refused)
-        self._sources.subscribe(PointStamped, 'tracking/tip', self._on_tip, SENSOR_QOS)
-        self._sources.subscribe(PoseArray, 'tracking/cutting_path', self._on_cp, STATE_QOS)
-        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        # polled (needle_common.executor): taken in reception order at each period, before the
+        # solver thread is woken; the depths hold a period of each stream
+        poll(self._sources.subscribe(PointStamped, 'tracking/tip', self._on_tip,
+                                     polled(SENSOR_QOS, 200)))
+        poll(self._sources.subscribe(PoseArray, 'tracking/cutting_path', self._on_cp,
+                                     polled(STATE_QOS, 200)))
+        poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
+                                     polled(STATE_QOS, 200)))
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
         self.pub_time = self.create_publisher(Float64, 'mpc/solve_time', STATE_QOS)
         self.pub_limit = self.create_publisher(Float64, 'mpc/depth_limit', STATE_QOS)
@@ -166,7 +172,7 @@ class NmpcNode(Node):
         # one right after it, never two at once)
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self.timer = self.create_timer(period, self._wake.set)
+        self.timer = self.create_timer(period, self._on_period)
         self._worker = threading.Thread(target=self._work, name='nmpc-solver', daemon=True)
         self._worker.start()
         self.decision_times_s: deque[float] = deque(maxlen=200)  # the last 200 decisions
@@ -205,6 +211,10 @@ class NmpcNode(Node):
         with self._lock:
             if self._joint_stamps.accept(msg.header.stamp):
                 self.inputs.on_joints(depth, angle)
+
+    def _on_period(self) -> None:
+        drain(self)  # the inputs, stored under the lock by the callbacks
+        self._wake.set()
 
     def _work(self) -> None:
         while True:

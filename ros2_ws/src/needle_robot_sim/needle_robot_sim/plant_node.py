@@ -15,10 +15,11 @@ from sensor_msgs.msg import JointState
 
 from needle_common.conversions import joint_positions, ns_to_stamp, stamp_to_ns
 from needle_common.diagnostics import Health, NodeDiagnostics
+from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import point_msg, shape_to_msg
 from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig
 
@@ -65,7 +66,9 @@ class PlantNode(Node):
         self._rotation = 0.0
         self._tip_pub = self.create_publisher(PointStamped, 'sim/tip_truth', SENSOR_QOS)
         self._shape_pub = self.create_publisher(PoseArray, 'sim/needle_shape', STATE_QOS)
-        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        # polled: the samples wait in the middleware until the timer drains them
+        poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
+                                     polled(STATE_QOS)))
         self.create_timer(1.0 / rate, self._on_timer)
         self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
         f = self._plant.factors
@@ -108,6 +111,7 @@ class PlantNode(Node):
         self._queue.append((t_ns, ins, self._rotation))
 
     def _on_timer(self) -> None:
+        drain(self)
         stepped = False
         while self._queue:
             t_ns, ins, rot = self._queue.popleft()

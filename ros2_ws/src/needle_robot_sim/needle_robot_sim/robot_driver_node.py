@@ -65,6 +65,7 @@ from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 
 from needle_common.conversions import ns_to_stamp, pose_array_to_path, stamp_to_ns
 from needle_common.diagnostics import ERROR, Health, NodeDiagnostics, OK, WARN
+from needle_common.executor import drain, poll
 from needle_common.guards import (
     AMBIGUOUS,
     CHANGED,
@@ -76,7 +77,7 @@ from needle_common.guards import (
 )
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
+from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import joint_state_to_msg
 from needle_robot_sim.driver import COMMAND, DEPTH_LIMIT, RobotDriver, Source, StopRequest, TIP
 from needle_robot_sim.events import (
@@ -251,9 +252,11 @@ class RobotDriverNode(LifecycleNode):
         self.fault_log: list[tuple[int, str]] = []  # (driver ns, fault)
         self._guard.subscribe(Float64MultiArray, COMMAND, self._on_command, STATE_QOS,
                               require_release=True)
-        self._guard.subscribe(PointStamped, TIP, self._on_tip, SENSOR_QOS,
-                              require_release=True)
-        self._guard.subscribe(PoseArray, PREDICTION, self._on_prediction, LATCHED_QOS)
+        # the two fast inputs are polled: taken at the start of each control cycle
+        poll(self._guard.subscribe(PointStamped, TIP, self._on_tip, polled(SENSOR_QOS),
+                                   require_release=True))
+        poll(self._guard.subscribe(PoseArray, PREDICTION, self._on_prediction,
+                                   polled(LATCHED_QOS, 10)))
         self._guard.subscribe(Float64, DEPTH_LIMIT, self._on_depth_limit, STATE_QOS,
                               require_release=True)
         self._stop_sub = self.create_subscription(
@@ -616,6 +619,7 @@ class RobotDriverNode(LifecycleNode):
         return None
 
     def _on_timer(self) -> None:
+        drain(self)
         dt = self._advance()
         driver = self._driver
         if self._lifecycle in ('unconfigured', 'finalized'):

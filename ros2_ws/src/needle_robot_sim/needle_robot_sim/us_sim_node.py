@@ -1,24 +1,29 @@
 """
 us_sim: transverse B-mode frames at the probe plane, from the true needle shape.
 
-Subscribes sim/needle_shape (the plant) and robot/joint_states (the probe joint); a timer at
-``frame_rate_hz`` publishes us/image_raw (mono8, frame ``us_probe``) and sim/us_truth (same
-stamp; point.x = u, point.y = v in px, frame ``us_probe_px``; NaN when no needle is in the frame).
-Dropped frames publish neither.
+Subscribes sim/needle_shape (the plant) and robot/joint_states (the probe joint).  A frame is
+acquired at a joint sample, at most ``frame_rate_hz`` (a sample at least 0.75 of a frame
+period after the previous frame's), with that sample's probe position and stamp: the frame's
+stamp is the instant its probe position is known for (so the tracker finds the joint sample of
+its frame at once instead of waiting for the next one), and the graph's sim time needs no
+frame timer.  It publishes us/image_raw (mono8, frame ``us_probe``) and sim/us_truth (same
+stamp; point.x = u, point.y = v in px, frame ``us_probe_px``; NaN when no needle is in the
+frame).  Dropped frames publish neither.  The needle shape is polled (taken at each frame).
 """
 
-from typing import Optional
+from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 
-from needle_common.conversions import joint_positions
+from needle_common.conversions import joint_positions, stamp_to_ns
 from needle_common.diagnostics import Health, NodeDiagnostics
+from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import (
     image_to_msg,
     point_msg,
@@ -44,7 +49,8 @@ class UsSimNode(Node):
             return declare(self, name, default, desc, lo=lo, hi=hi, units=units, read_only=True)
 
         seed = ip('seed', 0, 'speckle, clutter, noise and fault draws', 0, 2 ** 31 - 1)
-        rate = fp('frame_rate_hz', 30.0, 'frame rate', 1.0, 200.0, 'Hz')
+        rate = fp('frame_rate_hz', 30.0, 'frame rate (at most: frames are taken at joint samples)',
+                  1.0, 200.0, 'Hz')
         t_oov = fp('out_of_view_start_s', -1.0,
                    'needle out of view from this time (since the first frame); < 0: never',
                    -1.0, 1e6, 's')
@@ -90,9 +96,11 @@ class UsSimNode(Node):
         self.frames_published = 0
         self._img_pub = self.create_publisher(Image, 'us/image_raw', SENSOR_QOS)
         self._truth_pub = self.create_publisher(PointStamped, 'sim/us_truth', SENSOR_QOS)
-        self._sources.subscribe(PoseArray, 'sim/needle_shape', self._on_shape, STATE_QOS)
+        self._period_ns = int(1e9 / rate)
+        self._last_frame_ns: Optional[int] = None
+        poll(self._sources.subscribe(PoseArray, 'sim/needle_shape', self._on_shape,
+                                     polled(STATE_QOS)))
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
-        self.create_timer(1.0 / rate, self._on_timer)
         self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
 
     def _health(self) -> Health:
@@ -117,20 +125,24 @@ class UsSimNode(Node):
         except ValueError as exc:
             self._rejector.reject('robot/joint_states', str(exc))
             return
-        if self._joint_stamps.accept(msg.header.stamp):
-            self._probe_x = pos['probe'][0]
-
-    def _on_timer(self) -> None:
-        if self._probe_x is None:
+        if not self._joint_stamps.accept(msg.header.stamp):
             return
-        now = self.get_clock().now()
+        self._probe_x = pos['probe'][0]
+        t_ns = stamp_to_ns(msg.header.stamp)
+        if (self._last_frame_ns is None
+                or t_ns - self._last_frame_ns >= 0.75 * self._period_ns):
+            self._last_frame_ns = t_ns
+            self._acquire(t_ns, msg.header.stamp)
+
+    def _acquire(self, t_ns: int, stamp: Any) -> None:
+        """Render and publish the frame at the joint sample of ``t_ns`` (its stamp)."""
+        drain(self)  # the newest needle shape
         if self._t0_ns is None:
-            self._t0_ns = now.nanoseconds
-        t = (now.nanoseconds - self._t0_ns) * 1e-9
+            self._t0_ns = t_ns
+        t = (t_ns - self._t0_ns) * 1e-9
         frame = self._sim.frame(t, self._probe_x, self._shape)
         if frame.image is None:
             return
-        stamp = now.to_msg()
         self._img_pub.publish(image_to_msg(frame.image, stamp))
         self._truth_pub.publish(point_msg(truth_px(frame.truth), stamp, 'us_probe_px'))
         self.frames_published += 1

@@ -27,10 +27,11 @@ from needle_common.conversions import (
     stamp_to_ns,
 )
 from needle_common.diagnostics import Health, NodeDiagnostics, WARN
+from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
 from needle_tracking.conversions import image_to_mono8, tip_to_point
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
 from needle_tracking.geometry import ImageGeometry, ProbeHistory
@@ -114,7 +115,10 @@ class TrackerNode(Node):
         self._tip_pub = self.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
         self._path_pub = self.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
         self._sources.subscribe(Image, 'us/image', self._on_image, SENSOR_QOS)
-        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
+        # polled: the joint samples are taken when a frame arrives (its sample came first: the
+        # frame is stamped with it and took two more hops) and at the path timer
+        poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
+                                     polled(STATE_QOS)))
         self.create_timer(1.0 / path_rate, self._publish_path)
         self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
         self.get_logger().info(
@@ -156,6 +160,7 @@ class TrackerNode(Node):
             self._flush_pending()
 
     def _on_image(self, msg: Image) -> None:
+        drain(self)
         try:
             frame = image_to_mono8(msg)
         except ValueError as exc:
@@ -213,6 +218,7 @@ class TrackerNode(Node):
                 self._last_stamp = stamp
 
     def _publish_path(self) -> None:
+        drain(self)
         if not self._path_dirty or self._last_stamp is None:
             return
         self._path_dirty = False

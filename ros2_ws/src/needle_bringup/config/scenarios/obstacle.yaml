@@ -30,7 +30,7 @@ launcher:
 
 robot_driver:
   ros__parameters:
-    publish_rate_hz: 100.0       # joint_states, sim time
+    publish_rate_hz: 30.0        # joint_states and control cycle, sim time
     probe_offset_m: 0.001        # image plane 1 mm behind the tip
     tracking_timeout_s: 0.5      # halt when tracking/tip is older (sim s)
     command_timeout_s: 3.0       # halt when mpc/command is older (sim s); nmpc heartbeat 1 s
