@@ -107,13 +107,14 @@ def configured_rates(params: dict[str, Any], rate: float) -> dict[str, float]:
     frames = p('us_sim', 'frame_rate_hz', 30.0)
     joints = p('robot_driver', 'publish_rate_hz', 100.0)
     rates = {'/us/image_raw': frames, '/us/image': frames, '/sim/us_truth': frames,
-             '/robot/joint_states': joints, '/sim/tip_truth': p('plant', 'update_rate_hz', 100.0),
+             '/robot/joint_states': joints,
+             '/sim/tip_truth': min(p('plant', 'update_rate_hz', 30.0), joints),
              '/sim/needle_shape': p('plant', 'shape_rate_hz', 30.0),
              '/tracking/cutting_path': p('tracker', 'path_rate_hz', 5.0),
              '/model/prediction': p('predictor', 'rate_hz', 5.0),
              '/mpc/command': 1.0 / p('nmpc', 'period_s', 1.0)}
     if rate != 1.0:
-        rates['/clock'] = p('robot_driver', 'clock_publish_rate_hz', 50.0)
+        rates['/clock'] = p('robot_driver', 'clock_publish_rate_hz', 10.0)
     return rates
 
 

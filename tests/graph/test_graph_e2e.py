@@ -42,7 +42,7 @@ TIP_TOL_M = 2e-3  # "target region": within 2 mm of the desired path at the fina
 SLOW, FAST = 6.0, 1.5
 EXPECTED_HZ = {
     '/us/image': 30.0, '/sim/us_truth': 30.0,
-    '/robot/joint_states': 30.0, '/clock': 30.0, '/sim/tip_truth': 30.0,
+    '/robot/joint_states': 30.0, '/clock': 10.0, '/sim/tip_truth': 30.0,
     '/sim/needle_shape': 30.0, '/tracking/cutting_path': 5.0, '/model/prediction': 5.0,
     '/mpc/command': 1.0,
 }

@@ -319,9 +319,9 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                  'units': ''},
                                      'update_rate_hz': {'choices': [],
                                                         'default': 30.0,
-                                                        'description': 'integration timer rate (each '
-                                                                       'tick integrates every queued '
-                                                                       'joint sample and publishes '
+                                                        'description': 'update rate, at most (an update '
+                                                                       'integrates every queued joint '
+                                                                       'sample and publishes '
                                                                        'sim/tip_truth)',
                                                         'range': [1.0, 1000.0],
                                                         'read_only': True,
@@ -463,17 +463,21 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                                            'type': 'bool',
                                                                            'units': ''},
                                             'clock_publish_rate_hz': {'choices': [],
-                                                                      'default': 50.0,
+                                                                      'default': 10.0,
                                                                       'description': 'rate of /clock '
                                                                                      '(sim time) when '
                                                                                      'this node owns it: '
                                                                                      'every node of the '
                                                                                      'graph wakes for '
                                                                                      'each /clock '
-                                                                                     'message, and the '
+                                                                                     'message; the '
                                                                                      'fastest sim-time '
-                                                                                     'timer of the graph '
-                                                                                     'is 30 Hz',
+                                                                                     'timers of the '
+                                                                                     'graph are 10 Hz '
+                                                                                     '(plant and us_sim '
+                                                                                     'run on joint '
+                                                                                     'samples, not '
+                                                                                     'timers)',
                                                                       'range': [1.0, 1000.0],
                                                                       'read_only': True,
                                                                       'type': 'double',

@@ -6,6 +6,7 @@ message, so a node can reject it with that reason and keep running.
 """
 
 import math
+import struct
 from typing import Optional, Sequence
 
 from geometry_msgs.msg import Pose, PoseArray
@@ -116,3 +117,48 @@ def ns_to_stamp(ns: int) -> object:
 
 def all_finite(values: Sequence[float]) -> bool:
     return all(math.isfinite(float(v)) for v in values)
+
+
+# -- PoseArray of positions as CDR bytes (the needle shape, 30 messages/s of ~140 poses) -------
+# rclpy builds or parses a PoseArray one Python object per pose (Pose, Point, Quaternion): for
+# 140 poses about 0.4 ms to serialize and 1.2 ms to deserialize.  These two functions write and
+# read the same bytes with numpy (XCDR1 little endian, as rmw_fastrtps and rclpy's
+# serialize_message do; tested byte for byte against serialize_message).
+_CDR_LE = b'\x00\x01\x00\x00'
+
+
+def pose_array_cdr(xy: np.ndarray, sec: int, nanosec: int, frame_id: str) -> bytes:
+    """Serialized geometry_msgs/PoseArray: positions (x, y, 0), identity orientations."""
+    pts = np.asarray(xy, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] < 2:
+        raise ValueError(f'pose_array_cdr: xy must have shape (N, 2), got {pts.shape}')
+    name = frame_id.encode() + b'\x00'
+    head = struct.pack('<iiI', int(sec), int(nanosec), len(name)) + name
+    head += b'\x00' * (-len(head) % 4)
+    head += struct.pack('<I', pts.shape[0])
+    head += b'\x00' * (-len(head) % 8)  # doubles align to 8 (from the data start)
+    poses = np.zeros((pts.shape[0], 7), dtype='<f8')
+    poses[:, :2] = pts[:, :2]
+    poses[:, 6] = 1.0  # w
+    return _CDR_LE + head + poses.tobytes()
+
+
+def pose_array_xy_from_cdr(data: bytes) -> tuple[int, int, str, np.ndarray]:
+    """(sec, nanosec, frame_id, positions (N, 2)) of a serialized PoseArray; ValueError if bad."""
+    buf = memoryview(data)
+    if len(buf) < 16 or bytes(buf[:4]) != _CDR_LE:
+        raise ValueError('PoseArray: not little-endian CDR or too short '
+                         f'({len(buf)} bytes)')
+    sec, nanosec, n_name = struct.unpack_from('<iiI', buf, 4)
+    off = 16 + n_name
+    if n_name < 1 or off + 4 > len(buf):
+        raise ValueError('PoseArray: frame_id runs past the end of the message')
+    frame_id = bytes(buf[16:off - 1]).decode(errors='replace')
+    off += -(off - 4) % 4
+    (count,) = struct.unpack_from('<I', buf, off)
+    off += 4
+    off += -(off - 4) % 8
+    if off + 56 * count != len(buf):
+        raise ValueError(f'PoseArray: {count} poses do not fit {len(buf) - off} bytes')
+    poses = np.frombuffer(buf, dtype='<f8', count=7 * count, offset=off).reshape(count, 7)
+    return sec, nanosec, frame_id, poses[:, :2].copy()

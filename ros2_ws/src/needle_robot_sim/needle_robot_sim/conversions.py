@@ -13,6 +13,7 @@ import numpy as np
 from sensor_msgs.msg import Image, JointState
 
 from needle_common.contract import JOINTS
+from needle_common.conversions import pose_array_cdr, pose_array_xy_from_cdr
 from needle_robot_sim.actuators import JointSample
 
 
@@ -43,11 +44,26 @@ def shape_to_msg(shape: np.ndarray, stamp: object, frame_id: str = 'tissue') -> 
     return msg
 
 
+def shape_cdr(shape: np.ndarray, stamp: object, frame_id: str = 'tissue') -> bytes:
+    """``shape_to_msg`` as serialized bytes, built with numpy (publish them as they are)."""
+    return pose_array_cdr(np.asarray(shape, dtype=float)[:, :2], stamp.sec, stamp.nanosec,
+                          frame_id)
+
+
+def shape_from_cdr(data: bytes) -> np.ndarray:
+    """``shape_from_msg`` of a serialized PoseArray (no Python object per pose)."""
+    return _checked_shape(pose_array_xy_from_cdr(data)[3])
+
+
 def shape_from_msg(msg: PoseArray) -> np.ndarray:
     """PoseArray -> (N, 2) (x, y) in m; ValueError if empty, non-finite or x not ascending."""
-    if not msg.poses:
+    return _checked_shape(np.array([[p.position.x, p.position.y] for p in msg.poses],
+                                   dtype=float).reshape(-1, 2))
+
+
+def _checked_shape(arr: np.ndarray) -> np.ndarray:
+    if len(arr) == 0:
         raise ValueError('needle shape has no poses')
-    arr = np.array([[p.position.x, p.position.y] for p in msg.poses], dtype=float)
     if not np.all(np.isfinite(arr)):
         raise ValueError('needle shape contains NaN/inf')
     if len(arr) > 1 and np.any(np.diff(arr[:, 0]) < 0.0):

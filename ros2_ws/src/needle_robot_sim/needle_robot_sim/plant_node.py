@@ -2,8 +2,11 @@
 plant: the needle-tissue plant (finite-element beam) driven by robot/joint_states.
 
 Publishes the ground truth for evaluation: sim/tip_truth (every update) and sim/needle_shape
-(at ``shape_rate_hz``).  Joint samples are queued by the subscription and integrated by the
-timer in stamp order, so the plant sees the whole rotation profile of each turn.
+(at ``shape_rate_hz``).  Joint samples are queued by the subscription and integrated in stamp
+order, so the plant sees the whole rotation profile of each turn; an update runs when a sample
+arrives at least 0.75 of an update period (``update_rate_hz``) after the last one integrated.
+The plant keeps no timer: it runs on the driver's samples, so it needs no /clock tick of its
+own (with /clock at 10 Hz a 30 Hz sim-time timer would fire three at a time).
 """
 
 from collections import deque
@@ -15,12 +18,11 @@ from sensor_msgs.msg import JointState
 
 from needle_common.conversions import joint_positions, ns_to_stamp, stamp_to_ns
 from needle_common.diagnostics import Health, NodeDiagnostics
-from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
-from needle_robot_sim.conversions import point_msg, shape_to_msg
+from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_robot_sim.conversions import point_msg, shape_cdr
 from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig
 
 MAX_FUTURE_NS = 1_000_000_000  # joint states stamped further ahead of the clock are rejected
@@ -40,7 +42,7 @@ class PlantNode(Node):
         ne = declare(self, 'n_elements', 60, 'beam elements (>= 40)', lo=40, hi=400,
                      read_only=True)
         rate = declare(self, 'update_rate_hz', 30.0,
-                       'integration timer rate (each tick integrates every queued joint sample '
+                       'update rate, at most (an update integrates every queued joint sample '
                        'and publishes sim/tip_truth)', lo=1.0, hi=1000.0, units='Hz',
                        read_only=True)
         shape_rate = declare(self, 'shape_rate_hz', 30.0, 'sim/needle_shape publication rate',
@@ -66,10 +68,8 @@ class PlantNode(Node):
         self._rotation = 0.0
         self._tip_pub = self.create_publisher(PointStamped, 'sim/tip_truth', SENSOR_QOS)
         self._shape_pub = self.create_publisher(PoseArray, 'sim/needle_shape', STATE_QOS)
-        # polled: the samples wait in the middleware until the timer drains them
-        poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
-                                     polled(STATE_QOS)))
-        self.create_timer(1.0 / rate, self._on_timer)
+        self._update_ns = int(0.75e9 / rate)
+        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
         f = self._plant.factors
         self.get_logger().info(
@@ -109,9 +109,10 @@ class PlantNode(Node):
         t_ns = stamp_to_ns(msg.header.stamp)
         self._rotation = pos['rotation'][0]
         self._queue.append((t_ns, ins, self._rotation))
+        if self._last_ns is None or t_ns - self._last_ns >= self._update_ns:
+            self._update()
 
-    def _on_timer(self) -> None:
-        drain(self)
+    def _update(self) -> None:
         stepped = False
         while self._queue:
             t_ns, ins, rot = self._queue.popleft()
@@ -139,7 +140,7 @@ class PlantNode(Node):
         self._tip_pub.publish(point_msg(self._plant.tip(), stamp, 'tissue'))
         if (self._last_shape_ns is None
                 or self._last_ns - self._last_shape_ns >= self._shape_period_ns):
-            self._shape_pub.publish(shape_to_msg(self._plant.shape(), stamp))
+            self._shape_pub.publish(shape_cdr(self._plant.shape(), stamp))
             self._last_shape_ns = self._last_ns
 
 

@@ -209,10 +209,10 @@ class RobotDriverNode(LifecycleNode):
         self._rate_factor = p('clock_rate_factor', 0.0,
                               '> 0: publish /clock running this many times faster than wall '
                               'time; 0: follow the node clock', 0.0, 100.0, read_only=True)
-        clock_hz = p('clock_publish_rate_hz', 50.0, 'rate of /clock (sim time) when this node '
-                     'owns it: every node of the graph wakes for each /clock message, and the '
-                     'fastest sim-time timer of the graph is 30 Hz', 1.0, 1000.0, 'Hz',
-                     read_only=True)
+        clock_hz = p('clock_publish_rate_hz', 10.0, 'rate of /clock (sim time) when this node '
+                     'owns it: every node of the graph wakes for each /clock message; the '
+                     'fastest sim-time timers of the graph are 10 Hz (plant and us_sim run on '
+                     'joint samples, not timers)', 1.0, 1000.0, 'Hz', read_only=True)
         self._clock_period_ns = int(1e9 / clock_hz - 0.5e9 / self._rate_hz)
         self._last_clock_ns: Optional[int] = None
         watchdog = p('watchdog_enabled', True, 'watchdog on tracking/tip and mpc/command; '

@@ -27,7 +27,7 @@ from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import (
     image_to_msg,
     point_msg,
-    shape_from_msg,
+    shape_from_cdr,
     truth_px,
 )
 from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
@@ -98,8 +98,10 @@ class UsSimNode(Node):
         self._truth_pub = self.create_publisher(PointStamped, 'sim/us_truth', SENSOR_QOS)
         self._period_ns = int(1e9 / rate)
         self._last_frame_ns: Optional[int] = None
+        # raw: only the newest shape is decoded, at a frame (numpy, not a Python object per pose)
+        self._shape_raw: Optional[bytes] = None
         poll(self._sources.subscribe(PoseArray, 'sim/needle_shape', self._on_shape,
-                                     polled(STATE_QOS)))
+                                     polled(STATE_QOS), raw=True))
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
 
@@ -113,9 +115,15 @@ class UsSimNode(Node):
     def rejected(self) -> int:
         return self._rejector.total
 
-    def _on_shape(self, msg: PoseArray) -> None:
+    def _on_shape(self, data: bytes) -> None:
+        self._shape_raw = data
+
+    def _decode_shape(self) -> None:
+        data, self._shape_raw = self._shape_raw, None
+        if data is None:
+            return
         try:
-            self._shape = shape_from_msg(msg)
+            self._shape = shape_from_cdr(data)
         except ValueError as exc:
             self._rejector.reject('sim/needle_shape', str(exc))
 
@@ -137,6 +145,7 @@ class UsSimNode(Node):
     def _acquire(self, t_ns: int, stamp: Any) -> None:
         """Render and publish the frame at the joint sample of ``t_ns`` (its stamp)."""
         drain(self)  # the newest needle shape
+        self._decode_shape()
         if self._t0_ns is None:
             self._t0_ns = t_ns
         t = (t_ns - self._t0_ns) * 1e-9

@@ -1,0 +1,50 @@
+"""Tier A: the numpy PoseArray codec is rclpy's serialization of the same message."""
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import PoseArray
+import numpy as np
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+
+from needle_common.conversions import pose_array_cdr, pose_array_xy_from_cdr
+from needle_robot_sim.conversions import shape_cdr, shape_from_cdr, shape_from_msg, shape_to_msg
+
+pytestmark = pytest.mark.core
+
+
+@pytest.mark.parametrize('n, frame_id', [(0, 'tissue'), (1, 't'), (3, 'abc'), (7, 'ab'),
+                                         (5, ''), (140, 'tissue')])
+def test_pose_array_cdr_round_trips_through_rclpy(n: int, frame_id: str) -> None:
+    xy = np.random.default_rng(n).normal(size=(n, 2))
+    msg = shape_to_msg(xy, Time(sec=12, nanosec=345), frame_id)
+    # ours -> rclpy: the same message (padding bytes aside, rclpy leaves them uninitialised)
+    assert deserialize_message(pose_array_cdr(xy, 12, 345, frame_id), PoseArray) == msg
+    # rclpy -> ours
+    sec, nanosec, fid, back = pose_array_xy_from_cdr(serialize_message(msg))
+    assert (sec, nanosec, fid) == (12, 345, frame_id)
+    assert np.array_equal(back, xy.reshape(-1, 2))
+
+
+def test_shape_codec_validates_as_the_message_path() -> None:
+    stamp = Time(sec=1, nanosec=2)
+    good = np.array([[0.0, 0.0], [0.001, 1e-5], [0.002, 3e-5]])
+    assert np.array_equal(shape_from_cdr(shape_cdr(good, stamp)), good)
+    for bad, why in ((np.zeros((0, 2)), 'no poses'), (good[::-1], 'not ascending'),
+                     (np.array([[0.0, np.nan]]), 'NaN')):
+        with pytest.raises(ValueError, match=why):
+            shape_from_cdr(shape_cdr(bad, stamp))
+        with pytest.raises(ValueError, match=why):
+            shape_from_msg(shape_to_msg(bad, stamp))
+
+
+@pytest.mark.parametrize('data', [b'', b'\x00\x01\x00\x00' + b'\x00' * 8,
+                                  b'\x00\x00\x00\x00' + b'\x00' * 20])
+def test_truncated_or_big_endian_pose_array_is_refused(data: bytes) -> None:
+    with pytest.raises(ValueError, match='PoseArray'):
+        pose_array_xy_from_cdr(data)
+
+
+def test_a_count_beyond_the_bytes_is_refused() -> None:
+    data = bytearray(pose_array_cdr(np.zeros((3, 2)), 0, 0, 'tissue'))
+    with pytest.raises(ValueError, match='do not fit'):
+        pose_array_xy_from_cdr(bytes(data[:-8]))
