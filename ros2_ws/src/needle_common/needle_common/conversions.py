@@ -7,7 +7,7 @@ message, so a node can reject it with that reason and keep running.
 
 import math
 import struct
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 from geometry_msgs.msg import Pose, PoseArray
 import numpy as np
@@ -162,3 +162,78 @@ def pose_array_xy_from_cdr(data: bytes) -> tuple[int, int, str, np.ndarray]:
         raise ValueError(f'PoseArray: {count} poses do not fit {len(buf) - off} bytes')
     poses = np.frombuffer(buf, dtype='<f8', count=7 * count, offset=off).reshape(count, 7)
     return sec, nanosec, frame_id, poses[:, :2].copy()
+
+
+# -- sensor_msgs/Image as CDR bytes (30 frames/s of 300 KB through two hops) -----------------
+class ImageView(NamedTuple):
+    """The fields of a serialized sensor_msgs/Image; ``data`` is a zero-copy memoryview."""
+
+    sec: int
+    nanosec: int
+    frame_id: str
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: memoryview
+
+
+def _cdr_string(s: str, offset: int) -> bytes:
+    """A CDR string (uint32 length with the NUL, the bytes, the NUL) at ``offset``, padded."""
+    pad = b'\x00' * (-offset % 4)
+    raw = s.encode() + b'\x00'
+    return pad + struct.pack('<I', len(raw)) + raw
+
+
+def image_cdr(image: np.ndarray, sec: int, nanosec: int, frame_id: str,
+              encoding: str = 'mono8') -> bytes:
+    """Serialized sensor_msgs/Image of a uint8 (H, W) array (step = W, little endian)."""
+    img = np.ascontiguousarray(image)
+    if img.dtype != np.uint8 or img.ndim != 2:
+        raise ValueError(f'image_cdr: need uint8 (H, W), got {img.dtype} {img.shape}')
+    h, w = img.shape
+    head = struct.pack('<iI', int(sec), int(nanosec))
+    head += _cdr_string(frame_id, len(head))
+    head += b'\x00' * (-len(head) % 4) + struct.pack('<II', h, w)
+    head += _cdr_string(encoding, len(head))
+    head += b'\x00'  # is_bigendian
+    head += b'\x00' * (-len(head) % 4) + struct.pack('<II', w, h * w)
+    return b''.join((_CDR_LE, head, memoryview(img).cast('B')))  # one copy of the pixels
+
+
+def image_view_from_cdr(data: bytes) -> ImageView:
+    """Parse a serialized sensor_msgs/Image (no copy of the pixels); ValueError if malformed."""
+    buf = memoryview(data)
+    n = len(buf)
+
+    def u32(off: int) -> int:
+        if off + 4 > n:
+            raise ValueError(f'Image: truncated at byte {off} of {n}')
+        return struct.unpack_from('<I', buf, off)[0]
+
+    def string(off: int) -> tuple[str, int]:
+        off += -(off - 4) % 4
+        size = u32(off)
+        if size < 1 or off + 4 + size > n:
+            raise ValueError(f'Image: a string of {size} bytes runs past byte {n}')
+        return bytes(buf[off + 4:off + 3 + size]).decode(errors='replace'), off + 4 + size
+
+    if n < 12 or bytes(buf[:4]) != _CDR_LE:
+        raise ValueError(f'Image: not little-endian CDR or too short ({n} bytes)')
+    sec, nanosec = struct.unpack_from('<iI', buf, 4)
+    frame_id, off = string(12)
+    off += -(off - 4) % 4
+    height, width = u32(off), u32(off + 4)
+    encoding, off = string(off + 8)
+    if off + 1 > n:
+        raise ValueError(f'Image: truncated at byte {off} of {n}')
+    is_bigendian = buf[off]
+    off += 1
+    off += -(off - 4) % 4
+    step, size = u32(off), u32(off + 4)
+    off += 8
+    if off + size != n:
+        raise ValueError(f'Image: data of {size} bytes does not fit the {n - off} left')
+    return ImageView(sec, nanosec, frame_id, height, width, encoding, is_bigendian, step,
+                     buf[off:])

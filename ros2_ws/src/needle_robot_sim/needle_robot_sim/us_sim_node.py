@@ -17,7 +17,7 @@ from geometry_msgs.msg import PointStamped, PoseArray
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 
-from needle_common.conversions import joint_positions, stamp_to_ns
+from needle_common.conversions import image_cdr, joint_positions, stamp_to_ns
 from needle_common.diagnostics import Health, NodeDiagnostics
 from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
@@ -25,7 +25,6 @@ from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import (
-    image_to_msg,
     point_msg,
     shape_from_cdr,
     truth_px,
@@ -152,7 +151,8 @@ class UsSimNode(Node):
         frame = self._sim.frame(t, self._probe_x, self._shape)
         if frame.image is None:
             return
-        self._img_pub.publish(image_to_msg(frame.image, stamp))
+        # serialized with numpy (one copy of the pixels; rclpy's conversion costs ~0.5 ms)
+        self._img_pub.publish(image_cdr(frame.image, stamp.sec, stamp.nanosec, 'us_probe'))
         self._truth_pub.publish(point_msg(truth_px(frame.truth), stamp, 'us_probe_px'))
         self.frames_published += 1
 

@@ -11,6 +11,7 @@ import numpy as np
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
+from needle_common.conversions import image_view_from_cdr, ImageView
 from needle_tracking.frames import decode_image
 
 
@@ -30,6 +31,19 @@ def image_to_mono8(msg: Image) -> np.ndarray:
     """
     return decode_image(msg.width, msg.height, msg.step, msg.encoding, msg.data,
                         msg.is_bigendian)
+
+
+def cdr_to_mono8(data: bytes) -> tuple[ImageView, np.ndarray]:
+    """
+    A serialized sensor_msgs/Image, validated, and its pixels as mono8 (see image_to_mono8).
+
+    The nodes subscribe to the images raw: parsing the bytes here (numpy, no copy for mono8)
+    costs a few microseconds, where rclpy's conversion to a Python Image costs about 0.1-0.2 ms
+    per frame and publishing one back as much again.
+    """
+    view = image_view_from_cdr(data)
+    return view, decode_image(view.width, view.height, view.step, view.encoding, view.data,
+                              view.is_bigendian)
 
 
 def mono8_to_image(img: np.ndarray, header: Header) -> Image:

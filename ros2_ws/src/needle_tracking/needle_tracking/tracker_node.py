@@ -15,6 +15,7 @@ takes about a millisecond per frame (scripts/bench_tracker.py), well below the f
 from collections import deque
 from typing import Any, Optional
 
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped, PoseArray
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
@@ -32,7 +33,7 @@ from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, Stamp
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
-from needle_tracking.conversions import image_to_mono8, tip_to_point
+from needle_tracking.conversions import cdr_to_mono8, tip_to_point
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
 from needle_tracking.geometry import ImageGeometry, ProbeHistory
 from needle_tracking.tracker import NeedleTracker, TrackerConfig, TrackResult
@@ -114,7 +115,8 @@ class TrackerNode(Node):
 
         self._tip_pub = self.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
         self._path_pub = self.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
-        self._sources.subscribe(Image, 'us/image', self._on_image, SENSOR_QOS)
+        # raw: the frame is parsed with numpy (needle_tracking.conversions.cdr_to_mono8)
+        self._sources.subscribe(Image, 'us/image', self._on_image, SENSOR_QOS, raw=True)
         # polled: the joint samples are taken when a frame arrives (its sample came first: the
         # frame is stamped with it and took two more hops) and at the path timer
         poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
@@ -159,10 +161,10 @@ class TrackerNode(Node):
             self._probe.add(stamp_to_ns(msg.header.stamp), x)
             self._flush_pending()
 
-    def _on_image(self, msg: Image) -> None:
+    def _on_image(self, data: bytes) -> None:
         drain(self)
         try:
-            frame = image_to_mono8(msg)
+            view, frame = cdr_to_mono8(data)
         except ValueError as exc:
             self._rejector.reject('us/image', str(exc))
             return
@@ -171,7 +173,8 @@ class TrackerNode(Node):
             self._rejector.reject('us/image', f'image {frame.shape[1]}x{frame.shape[0]} '
                                   f'smaller than roi_size {n}')
             return
-        if not self._image_stamps.accept(msg.header.stamp):
+        stamp = Time(sec=view.sec, nanosec=view.nanosec)
+        if not self._image_stamps.accept(stamp):
             return
         self.frames += 1
         result = self._tracker.update(frame)
@@ -185,8 +188,7 @@ class TrackerNode(Node):
             self.get_logger().info(f'track re-acquired at ({result.u:.1f}, {result.v:.1f}) px')
         if not result.ok:
             return
-        self._pending.append((stamp_to_ns(msg.header.stamp), msg.header.stamp, result.u,
-                              result.v))
+        self._pending.append((stamp_to_ns(stamp), stamp, result.u, result.v))
         self._flush_pending()
 
     def _flush_pending(self) -> None:

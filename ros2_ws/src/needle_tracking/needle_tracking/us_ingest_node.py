@@ -15,6 +15,7 @@ tracker's ``pixel_size_m`` must be set to the same value.
 
 from typing import Optional
 
+from builtin_interfaces.msg import Time
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
@@ -24,7 +25,7 @@ from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, Stamp
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import SENSOR_QOS
-from needle_tracking.conversions import image_to_mono8, mono8_to_image
+from needle_tracking.conversions import cdr_to_mono8, mono8_to_image
 from needle_tracking.frames import FileSource, FileSourceConfig
 
 
@@ -55,7 +56,8 @@ class UsIngestNode(Node):
         self._pub = self.create_publisher(Image, 'us/image', SENSOR_QOS)
         self._file: Optional[FileSource] = None
         if self._source == 'topic':
-            self._sources.subscribe(Image, 'us/image_raw', self._on_raw, SENSOR_QOS)
+            # raw: parsed here with numpy; a frame already mono8 goes out as the same bytes
+            self._sources.subscribe(Image, 'us/image_raw', self._on_raw, SENSOR_QOS, raw=True)
         else:
             self._file = FileSource(FileSourceConfig(path=path, loop=loop))
             self._timer = self.create_timer(1.0 / rate, self._on_file_timer)
@@ -73,18 +75,19 @@ class UsIngestNode(Node):
     def rejected(self) -> int:
         return self._rejector.total
 
-    def _on_raw(self, msg: Image) -> None:
+    def _on_raw(self, data: bytes) -> None:
         try:
-            img = image_to_mono8(msg)
+            view, img = cdr_to_mono8(data)
         except ValueError as exc:
             self._rejector.reject('us/image_raw', str(exc))
             return
-        if not self._raw_stamps.accept(msg.header.stamp):
+        stamp = Time(sec=view.sec, nanosec=view.nanosec)
+        if not self._raw_stamps.accept(stamp):
             return
-        if msg.encoding == 'mono8' and msg.step == msg.width:
-            out = msg  # already normalised: republish as is (no copy)
+        if view.encoding == 'mono8' and view.step == view.width:
+            out: object = data  # already normalised: republish the same bytes
         else:
-            out = mono8_to_image(img, msg.header)
+            out = mono8_to_image(img, Header(stamp=stamp, frame_id=view.frame_id))
         self._pub.publish(out)
         self.published += 1
 
