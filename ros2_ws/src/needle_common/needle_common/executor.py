@@ -19,11 +19,13 @@ Entities that need no quick answer are kept out of the wait set every wake-up re
 services (parameter, lifecycle and type-description services: a node has 7 or more) and the
 QoS event handlers rclpy adds to every publisher and subscription for its incompatible-QoS and
 incompatible-type warnings (two per endpoint), and every event handler of a polled
-subscription (below).  They are polled in a wait set of their own,
-without blocking, at most ``slow_period_s`` apart (0.1 s), so a wake-up for a message costs one
-entry per subscription, timer, guard condition and matched-event handler instead of all of
-them (measured in ``scripts/bench_executor.py``).  A parameter request or a QoS warning is
-served within ``slow_period_s``.
+subscription (below).  They are polled in a wait set of their own, without blocking, after a
+wake-up at least ``slow_period_s`` (0.1 s) after the previous poll, and the wait ends for a
+poll ``slow_max_s`` (1 s) after it at the latest: a node woken often anyway (every node of the
+graph) polls them with no wake-up of its own, and a wake-up for a message costs one entry per
+subscription, timer, guard condition and matched-event handler instead of all of them.  A
+parameter request or a QoS warning is served within ``slow_period_s`` of a busy node's next
+wake-up, within ``slow_max_s`` on an idle one.
 
 **Polled subscriptions.**  A node that only uses a topic's messages at its own tick (a timer
 that computes from what the callbacks stored) marks the subscription with ``poll(sub)`` and
@@ -116,10 +118,11 @@ class LeanExecutor(Executor):
     """Single-threaded executor with a persistent wait set (see the module docstring)."""
 
     def __init__(self, *, context: Optional[Context] = None, max_take: int = 10,
-                 slow_period_s: float = 0.1) -> None:
+                 slow_period_s: float = 0.1, slow_max_s: float = 1.0) -> None:
         super().__init__(context=context)
         self._max_take = max(1, int(max_take))
         self._slow_period = max(float(slow_period_s), 0.0)
+        self._slow_max = max(float(slow_max_s), self._slow_period)
         self._next_slow = 0.0
         self._slow_set: Any = None
         self._slow_waitables: list[Any] = []
@@ -252,8 +255,9 @@ class LeanExecutor(Executor):
             w.add_to_wait_set(ws)
         timeout_ns = -1 if timeout_sec is None or timeout_sec < 0 else int(timeout_sec * 1e9)
         if self._services or self._slow_waitables:
-            # the wait ends by the next poll of the slow entities at the latest
-            to_slow = int(max(self._next_slow - time.monotonic(), 0.0) * 1e9)
+            # the wait ends for a poll of the slow entities slow_max_s after the last at most
+            due = self._next_slow - self._slow_period + self._slow_max
+            to_slow = int(max(due - time.monotonic(), 0.0) * 1e9)
             timeout_ns = to_slow if timeout_ns < 0 else min(timeout_ns, to_slow)
         ws.wait(timeout_ns)
         self.wakeups += 1
