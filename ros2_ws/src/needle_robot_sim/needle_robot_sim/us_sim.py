@@ -26,6 +26,9 @@ import cv2
 import numpy as np
 from scipy.signal import hilbert
 
+#: image rows rendered at a time (a band's intermediate arrays stay in the cache between steps)
+_BAND_ROWS = 64
+
 
 @dataclass(frozen=True)
 class UsFaults:
@@ -283,6 +286,31 @@ class UltrasoundSim:
         self._offset = np.float32(-cfg.floor_db * 255.0 / cfg.dynamic_range_db)
         self.gain = cfg.gain
         self._gain_changed = False
+        # -- for render: the boundary echo times the gain (made again when the gain changes)
+        self._boundary_gain = self._boundary
+        self._boundary_gain_of = 1.0
+        # Every envelope term is >= 0, so the envelope is >= the noise; when the noise is
+        # above the log floor everywhere, the floor (np.maximum) changes nothing.
+        self._floor = np.float32(1e-6)
+        self._floor_needed = bool(self._noise.min() < self._floor)
+        # Bands of rows rendered one after the other, each in one layer mix (gel only, both
+        # layers at the boundary, tissue only): (first row, end row, tissue, gel, first and
+        # end row in the band with a boundary echo that is not 0, the others need no sum).
+        bnd_rows = np.flatnonzero(np.any(self._boundary != 0.0, axis=1))
+        cuts = sorted({0, h, min(self._r_split_lo, h), min(max(self._r_split_hi, 0), h)})
+        self._bands: list[tuple[int, int, bool, bool, int, int]] = []
+        for lo, hi in zip(cuts[:-1], cuts[1:]):
+            for r0 in range(lo, hi, _BAND_ROWS):
+                r1 = min(r0 + _BAND_ROWS, hi)
+                rows_b = bnd_rows[(bnd_rows >= r0) & (bnd_rows < r1)]
+                b0, b1 = (int(rows_b[0]), int(rows_b[-1]) + 1) if rows_b.size else (r0, r0)
+                self._bands.append((r0, r1, r0 >= self._r_split_lo, r0 < self._r_split_hi,
+                                    b0, b1))
+        # scratch buffers of one band: the mixed analytic signal (interleaved re, im), the
+        # second layer / the logarithm
+        self._mix = np.empty((_BAND_ROWS, 2 * w), dtype=np.float32)
+        self._mix_c = self._mix.view(np.complex64)
+        self._scratch = np.empty((_BAND_ROWS, w), dtype=np.float32)
         #: envelope of the last rendered frame (float32, H x W), before log compression
         self.last_envelope: Optional[np.ndarray] = None
 
@@ -322,67 +350,111 @@ class UltrasoundSim:
         return u, v
 
     # -- rendering ----------------------------------------------------------------------------
-    def _speckle(self, probe_x: float) -> np.ndarray:
+    def _slices(self, probe_x: float
+                ) -> tuple[tuple[int, int, int, int], np.float32, np.float32, float]:
+        """
+        The two elevation slices around ``probe_x`` and their power-preserving weights.
+
+        Returns the texture crop origins (row k, interleaved column k, row k + 1, interleaved
+        column k + 1) of slices k and k + 1, their weights cos and sin (float32) and the
+        fraction f of the way from slice k to k + 1.
+        """
         cfg = self.config
-        h, w = cfg.height, cfg.width
         pos = max(probe_x, 0.0) / cfg.slice_thickness_m
         k = int(math.floor(pos))
         f = pos - k
         k0, k1 = k % len(self._off_r), (k + 1) % len(self._off_r)
         a, b = np.float32(math.cos(0.5 * math.pi * f)), np.float32(math.sin(0.5 * math.pi * f))
-        env = np.empty((h, w), dtype=np.float32)
-        lo, hi = self._r_split_lo, self._r_split_hi
-        for tex, weight, r0, r1 in ((self._tex_tissue, self._w_tissue, lo, h),
-                                    (self._tex_gel, self._w_gel, 0, hi)):
-            if r1 <= r0:
-                continue
-            c0 = tex[self._off_r[k0] + r0:self._off_r[k0] + r1,
-                     self._off_c[k0]:self._off_c[k0] + w]
-            c1 = tex[self._off_r[k1] + r0:self._off_r[k1] + r1,
-                     self._off_c[k1]:self._off_c[k1] + w]
-            mag = np.abs(a * c0 + b * c1) if f > 1e-6 else np.abs(c0)
-            mag *= weight[r0:r1]
-            if tex is self._tex_tissue:
-                env[r0:r1] = mag
-                env[:r0] = 0.0
-            else:
-                env[r0:r1] += mag
-        return env
+        crops = (int(self._off_r[k0]), 2 * int(self._off_c[k0]),
+                 int(self._off_r[k1]), 2 * int(self._off_c[k1]))
+        return crops, a, b, f
 
-    def _add_needle(self, env: np.ndarray, u: float, v: float) -> None:
+    def _layer_rows(self, tex: np.ndarray, weight: np.ndarray,
+                    crops: tuple[int, int, int, int], r0: int, r1: int, a: np.float32,
+                    b: np.float32, mix: bool, out: np.ndarray) -> None:
+        """
+        One layer's weighted speckle envelope of image rows r0..r1, written to ``out``.
+
+        ``|a * c0 + b * c1| * weight`` for the crops c0, c1 of the complex texture ``tex`` at
+        ``crops`` (``|c0| * weight`` when ``mix`` is False).  The mix runs on the interleaved
+        float32 view (re, im, re, im, ...) of the texture with the same float32 products and
+        sum as the complex64 expression, and the magnitude is numpy's complex absolute value:
+        the result is bit-identical to ``np.abs(a * c0 + b * c1) * weight``.
+        """
+        n, w2 = r1 - r0, 2 * self.config.width
+        flat = tex.view(np.float32)
+        row0, col0, row1, col1 = crops
+        crop0 = flat[row0 + r0:row0 + r1, col0:col0 + w2]
+        if mix:
+            x = self._mix[:n]
+            np.multiply(crop0, a, out=x)
+            # fma(x, 1, fl(b * c1)) = fl(x + fl(b * c1)), the sum numpy rounds
+            cv2.addWeighted(x, 1.0, flat[row1 + r0:row1 + r1, col1:col1 + w2], float(b), 0.0,
+                            dst=x)
+            np.abs(self._mix_c[:n], out=out)
+        else:
+            np.abs(crop0.view(np.complex64), out=out)
+        cv2.multiply(out, weight[r0:r1], dst=out)
+
+    def _needle_patch(self, u: float, v: float
+                      ) -> Optional[tuple[int, int, int, int, np.ndarray]]:
+        """
+        Needle echo and comet tail at centroid (u, v) px, to be added to the envelope.
+
+        Returns (v_lo, v_hi, u_lo, u_hi, patch), the patch float32 of shape
+        (v_hi - v_lo, u_hi - u_lo) for ``env[v_lo:v_hi, u_lo:u_hi]``, or None when the window
+        is empty.
+        """
         cfg = self.config
         r = 0.5 * cfg.needle_diameter_m / cfg.pixel_size_m
         tail = cfg.comet_length_m / cfg.pixel_size_m
         u_lo, u_hi = max(int(u - r - 6), 0), min(int(u + r + 7), cfg.width)
         v_lo, v_hi = max(int(v - r - 6), 0), min(int(v + r + tail + 6), cfg.height)
         if u_hi <= u_lo or v_hi <= v_lo:
-            return
+            return None
         dv = np.arange(v_lo, v_hi, dtype=np.float32)[:, None] - np.float32(v)
         du = np.arange(u_lo, u_hi, dtype=np.float32)[None, :] - np.float32(u)
-        rr = np.sqrt(du * du + dv * dv)
-        disc = 1.0 / (1.0 + np.exp((rr - r) / 1.2))  # edge blurred by about the PSF
-        top = 1.0 + 0.5 * np.clip(-dv / r, -1.0, 1.0)  # specular: brighter upper wall
-        echo = cfg.needle_brightness * disc * top
-        # comet tail: decaying reverberation bands below the needle, about its width
+        # float32 throughout, in place where the expression allows (the same roundings)
+        echo = du * du + dv * dv
+        np.sqrt(echo, out=echo)
+        echo -= r
+        echo /= 1.2
+        np.exp(echo, out=echo)
+        echo += 1.0
+        np.divide(1.0, echo, out=echo)  # the disc, edge blurred by about the PSF
+        echo *= cfg.needle_brightness
+        echo *= 1.0 + 0.5 * np.minimum(np.maximum(-dv / r, -1.0), 1.0)  # brighter upper wall
+        # comet tail: decaying reverberation bands below the needle, about its width; 0 (and
+        # not computed) outside the rows 0 < below < tail
         below = dv - r
-        period = cfg.comet_period_m / cfg.pixel_size_m
-        width = r * (0.9 - 0.4 * np.clip(below / max(tail, 1.0), 0.0, 1.0))
-        lateral = 1.0 / (1.0 + np.exp((np.abs(du) - width) / 1.5))
-        bands = 0.55 + 0.45 * np.cos(2.0 * math.pi * below / period)
-        decay = np.exp(-np.clip(below, 0.0, None) / max(0.35 * tail, 1.0))
-        comet = (cfg.comet_brightness * cfg.needle_brightness * lateral * bands * decay
-                 * (below > 0) * (below < tail))
+        rows = np.flatnonzero((below > 0) & (below < tail))
+        if rows.size:
+            below = below[rows[0]:rows[-1] + 1]
+            period = cfg.comet_period_m / cfg.pixel_size_m
+            width = r * (0.9 - 0.4 * np.minimum(np.maximum(below / max(tail, 1.0), 0.0), 1.0))
+            comet = np.abs(du) - width
+            comet /= 1.5
+            np.exp(comet, out=comet)
+            comet += 1.0
+            np.divide(1.0, comet, out=comet)  # lateral profile
+            comet *= cfg.comet_brightness * cfg.needle_brightness
+            comet *= 0.55 + 0.45 * np.cos(2.0 * math.pi * below / period)  # bands
+            comet *= np.exp(-np.maximum(below, 0.0) / max(0.35 * tail, 1.0))  # decay
+            echo[rows[0]:rows[-1] + 1] += comet
         atten = math.exp(-cfg.attenuation_per_m * v * cfg.pixel_size_m)
-        env[v_lo:v_hi, u_lo:u_hi] += (self.gain * atten * (echo + comet)).astype(np.float32)
+        echo *= self.gain * atten
+        return v_lo, v_hi, u_lo, u_hi, echo
 
-    def _add_clutter(self, env: np.ndarray, probe_x: float) -> None:
+    def _clutter_patches(self, probe_x: float) -> list[tuple[int, int, int, int, np.ndarray]]:
+        """The clutter echoes of the elevation slice at ``probe_x``, as ``_needle_patch``."""
         cfg = self.config
         n = cfg.faults.clutter_count
         if n <= 0:
-            return
+            return []
         k = int(math.floor(max(probe_x, 0.0) / (4.0 * cfg.slice_thickness_m)))
         rng = np.random.default_rng([self._clutter_seed, k])
         r = 0.5 * cfg.needle_diameter_m / cfg.pixel_size_m
+        patches = []
         for _ in range(n):
             cu = rng.uniform(40, cfg.width - 40)
             cv = rng.uniform(self._r_split_hi + 20, cfg.height - 40)
@@ -393,12 +465,17 @@ class UltrasoundSim:
             dv = np.arange(v_lo, v_hi, dtype=np.float32)[:, None] - np.float32(cv)
             du = np.arange(u_lo, u_hi, dtype=np.float32)[None, :] - np.float32(cu)
             blob = amp * np.exp(-0.5 * (du * du / (size * size) + dv * dv / (0.5 * size) ** 2))
-            env[v_lo:v_hi, u_lo:u_hi] += (self.gain * blob).astype(np.float32)
+            patches.append((v_lo, v_hi, u_lo, u_hi, (self.gain * blob).astype(np.float32)))
+        return patches
 
     def render(self, probe_x: float, needle_shape: Optional[np.ndarray],
                show_needle: bool = True) -> tuple[np.ndarray, Optional[tuple[float, float]]]:
         """
         Render one frame at probe position ``probe_x`` (m).
+
+        The envelope is (speckle * gain + boundaries * gain + noise), plus the needle and the
+        clutter echoes, then log-compressed; it is computed in bands of rows that stay in the
+        cache, each band taken through every step before the next one.
 
         Parameters
         ----------
@@ -418,18 +495,56 @@ class UltrasoundSim:
         if not math.isfinite(probe_x):
             raise ValueError(f'render: probe_x must be finite, got {probe_x}')
         cfg = self.config
-        env = self._speckle(probe_x)
-        env *= np.float32(self.gain)
-        env += self._boundary * np.float32(self.gain)
+        h, w = cfg.height, cfg.width
+        crops, a, b, f = self._slices(probe_x)
+        mix = f > 1e-6
+        gain = np.float32(self.gain)
+        if self._boundary_gain_of != self.gain:
+            self._boundary_gain = self._boundary * gain
+            self._boundary_gain_of = self.gain
         dr, dc = self._rng.integers(0, 64, size=2)
-        env += self._noise[dr:dr + cfg.height, dc:dc + cfg.width]
+        noise = self._noise[dr:dr + h, dc:dc + w]
         truth = self.needle_truth(probe_x, needle_shape) if show_needle else None
+        patches = []
         if truth is not None:
-            self._add_needle(env, truth[0], truth[1])
-        self._add_clutter(env, probe_x)
+            needle = self._needle_patch(truth[0], truth[1])
+            if needle is not None:
+                patches.append(needle)
+        patches += self._clutter_patches(probe_x)
+        env = np.empty((h, w), dtype=np.float32)
+        img = np.empty((h, w), dtype=np.uint8)
+        alpha, beta = float(self._scale), float(self._offset)
+        for r0, r1, tissue, gel, b0, b1 in self._bands:
+            band = env[r0:r1]
+            if tissue:
+                self._layer_rows(self._tex_tissue, self._w_tissue, crops, r0, r1, a, b, mix,
+                                 band)
+                if gel:
+                    second = self._scratch[:r1 - r0]
+                    self._layer_rows(self._tex_gel, self._w_gel, crops, r0, r1, a, b, mix,
+                                     second)
+                    np.add(band, second, out=band)
+            elif gel:
+                self._layer_rows(self._tex_gel, self._w_gel, crops, r0, r1, a, b, mix, band)
+            else:
+                band[:] = 0.0
+            if gain != 1.0:  # (x * 1 = x)
+                np.multiply(band, gain, out=band)
+            if b1 > b0:
+                np.add(env[b0:b1], self._boundary_gain[b0:b1], out=env[b0:b1])
+            np.add(band, noise[r0:r1], out=band)
+            for v_lo, v_hi, u_lo, u_hi, patch in patches:
+                p0, p1 = max(v_lo, r0), min(v_hi, r1)
+                if p0 < p1:
+                    env[p0:p1, u_lo:u_hi] += patch[p0 - v_lo:p1 - v_lo]
+            logged = self._scratch[:r1 - r0]
+            if self._floor_needed:
+                cv2.max(band, float(self._floor), dst=logged)
+                cv2.log(logged, dst=logged)
+            else:
+                cv2.log(band, dst=logged)
+            cv2.convertScaleAbs(logged, dst=img[r0:r1], alpha=alpha, beta=beta)
         self.last_envelope = env
-        logged = cv2.log(np.maximum(env, np.float32(1e-6)))
-        img = cv2.convertScaleAbs(logged, alpha=float(self._scale), beta=float(self._offset))
         return img, truth
 
     def frame(self, t: float, probe_x: float, needle_shape: Optional[np.ndarray]) -> UsFrame:
