@@ -329,6 +329,13 @@ def main() -> int:
         f'{k} {v:.3f} ms' for k, v in result['core_costs_ms'].items()))
     print(f'compute floor {result["floor_pct"]:.1f} % of a core; graph {total:.1f} %: '
           f'{total / max(result["floor_pct"], 1e-9):.1f}x the floor')
+    stops = {p['name']: p.get('stop_s') for p in report.get('processes', [])
+             if p.get('stop_s') is not None}
+    result['stop_s'] = stops
+    if stops:
+        slow = max(stops, key=stops.get)
+        print(f'stop on SIGTERM: every process within {stops[slow]:.2f} s (slowest {slow}); '
+              + ', '.join(f'{n} {t:.2f}' for n, t in sorted(stops.items(), key=lambda kv: kv[1])))
     print(f'insertion halts: {len(halts)}' + (' (' + '; '.join(halts[:4]) + ')' if halts else ''))
     if figs['latency_note']:
         print(f'note: {figs["latency_note"]}')

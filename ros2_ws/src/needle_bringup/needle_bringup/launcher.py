@@ -496,6 +496,7 @@ class Child:
     returncode: Optional[int] = None
     died_during_run: bool = False
     escalation: str = ''  # '', 'SIGTERM', 'SIGKILL': what it took to stop it
+    stop_s: Optional[float] = None  # wall s from the SIGTERM to its exit
 
     def start(self, env: dict[str, str]) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -521,7 +522,7 @@ class Child:
         return {'name': self.name, 'pid': self.proc.pid if self.proc else None,
                 'returncode': self.returncode, 'how': describe_exit(self.returncode),
                 'died_during_run': self.died_during_run, 'escalation': self.escalation,
-                'log': str(self.log_path)}
+                'stop_s': self.stop_s, 'log': str(self.log_path)}
 
 
 def stop_children(children: Sequence[Child], timeout_s: float) -> None:
@@ -534,6 +535,7 @@ def stop_children(children: Sequence[Child], timeout_s: float) -> None:
     tracker while frames were arriving).
     """
     live = [c for c in children if c.proc is not None and c.poll() is None]
+    t0 = time.monotonic()
     for sig, label in ((signal.SIGTERM, ''), (signal.SIGKILL, 'SIGKILL')):
         if not live:
             return
@@ -546,8 +548,12 @@ def stop_children(children: Sequence[Child], timeout_s: float) -> None:
                 pass
         deadline = time.monotonic() + (timeout_s if sig != signal.SIGKILL else 5.0)
         while live and time.monotonic() < deadline:
-            time.sleep(0.05)
-            live = [c for c in live if c.poll() is None]
+            time.sleep(0.01)  # polling the exits (no event to wait on for several children)
+            still = [c for c in live if c.poll() is None]
+            for c in live:
+                if c not in still:
+                    c.stop_s = time.monotonic() - t0
+            live = still
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1110,7 +1116,8 @@ def write_report(cfg: LaunchConfig, run_dir: Path, end_reason: str, children: li
                      f"distance to desired path {s['path_error_m'] * 1e3:.3f} mm")
     for p in procs:
         extra = f" (needed {p['escalation']})" if p['escalation'] else ''
-        lines.append(f"  {p['name']:14s} pid {p['pid']}: {p['how']}{extra}")
+        took = f" {p['stop_s']:.2f} s after SIGTERM" if p.get('stop_s') is not None else ''
+        lines.append(f"  {p['name']:14s} pid {p['pid']}: {p['how']}{took}{extra}")
     rec = report.get('recorder')
     if rec:
         lines.append(f"  bag {report['bag']}: {rec['messages']} messages on "
