@@ -23,12 +23,16 @@ state machine that chains them frame to frame is ``needle_tracking.tracker``):
 - ``roi_origin``: where a ROI centred on a point lies, clamped inside the image.
 """
 
+import bisect
 from dataclasses import dataclass
+import functools
 import math
 from typing import Optional
 
 import cv2
 import numpy as np
+
+_LEVELS = np.arange(256, dtype=np.float64)  # the gray levels of a uint8 histogram
 
 
 @dataclass(frozen=True)
@@ -82,15 +86,19 @@ def isodata_threshold(img: np.ndarray, tol: float = 0.5, max_iter: int = 64) -> 
         The threshold; pixels > T are foreground.
 
     """
-    hist = np.bincount(img.ravel(), minlength=256).astype(np.float64)
-    levels = np.arange(256, dtype=np.float64)
-    csum = np.cumsum(hist)
-    cmom = np.cumsum(hist * levels)
-    total, mom = csum[-1], cmom[-1]
+    return _isodata_hist(_histogram(img), tol, max_iter)
+
+
+def _isodata_hist(hist: np.ndarray, tol: float = 0.5, max_iter: int = 64) -> float:
+    """``isodata_threshold`` from the image's gray-level histogram (float64 counts)."""
+    # exact integer counts and moments (float64), read as Python floats in the scalar loop
+    csum = hist.cumsum()
+    cmom = (hist * _LEVELS).cumsum()
+    total, mom = float(csum[-1]), float(cmom[-1])
     t = mom / max(total, 1.0)
     for _ in range(max_iter):
         k = int(math.floor(t))
-        n_lo, m_lo = csum[k], cmom[k]
+        n_lo, m_lo = float(csum[k]), float(cmom[k])
         n_hi, m_hi = total - n_lo, mom - m_lo
         if n_lo == 0 or n_hi == 0:
             break
@@ -127,10 +135,32 @@ def susan_usan_area(binary: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return area * binary
 
 
-def _median_u8(values: np.ndarray) -> float:
-    """Median (lower) of non-negative integer values < 256 by histogram, O(n)."""
-    counts = np.bincount(values.ravel(), minlength=256)
-    return float(np.searchsorted(np.cumsum(counts), (values.size + 1) // 2))
+def _histogram(img: np.ndarray) -> np.ndarray:
+    """Counts of the 256 gray levels of a uint8 array (float64, exact)."""
+    if img.ndim == 2:
+        return cv2.calcHist([img], [0], None, [256], [0, 256]).ravel().astype(np.float64)
+    return np.bincount(img.ravel(), minlength=256).astype(np.float64)
+
+
+def _median_cum(cum: list, size: int) -> float:
+    """Median (lower) of ``size`` integer values from their cumulative histogram ``cum``."""
+    return float(bisect.bisect_left(cum, (size + 1) // 2))
+
+
+def _mad_cum(cum: list, size: int, center: int) -> float:
+    """
+    Median (lower) of ``|value - center|`` from the cumulative uint8 histogram ``cum``.
+
+    The smallest k with at least half the values in [center - k, center + k]: the median of
+    the distances, as from their own histogram.
+    """
+    half = (size + 1) // 2
+    top = len(cum) - 1
+    for k in range(top + 1):
+        inside = cum[min(center + k, top)] - (cum[center - k - 1] if center - k > 0 else 0)
+        if inside >= half:
+            return float(k)
+    return float(top)
 
 
 def ssd(a: np.ndarray, b: np.ndarray) -> float:
@@ -181,7 +211,7 @@ def fast_ssd_search(prev: np.ndarray, prev_center: tuple[int, int], cur: np.ndar
     if tpl.shape != (template_size, template_size):
         return (int(start[0]), int(start[1])), math.inf
     tpl = tpl.astype(np.float32)
-    energy = float(np.sum((tpl - tpl.mean()) ** 2)) + 1e-6
+    energy = float(((tpl - tpl.mean()) ** 2).sum()) + 1e-6
     h, w = cur.shape
     # Every displacement the search can visit lies within +-reach of the start, so the SSD of
     # all of them is computed at once (cv2.matchTemplate TM_SQDIFF, eq. (21)) and the search
@@ -204,31 +234,31 @@ def fast_ssd_search(prev: np.ndarray, prev_center: tuple[int, int], cur: np.ndar
     region = cur[cv0:cv1, cu0:cu1].astype(np.float32)
     table = cv2.matchTemplate(region, tpl, cv2.TM_SQDIFF)
 
+    # The table padded with inf to every displacement within +-reach of the start (those the
+    # region clipped at the image border has no SSD for), flattened: displacement (du, dv) is
+    # at (dv - sv + reach) * side + du - su + reach, and each step below is one lookup.
     th, tw = table.shape
-    ou, ov = pu - half - cu0, pv - half - cv0  # table index of displacement (0, 0)
-
-    def cost(d: np.ndarray) -> np.ndarray:
-        iu, iv = d[:, 0] + ou, d[:, 1] + ov
-        ok = (iu >= 0) & (iv >= 0) & (iu < tw) & (iv < th)
-        out = np.full(d.shape[0], np.inf)
-        out[ok] = table[iv[ok], iu[ok]]
-        return out
-
-    best = np.array([su, sv])
-    best_cost = float(cost(best[None, :])[0])
+    side = 2 * reach + 1
+    costs = np.full((side, side), np.inf)
+    costs[cv0 - rv0:cv0 - rv0 + th, cu0 - ru0:cu0 - ru0 + tw] = table
+    costs = costs.ravel()
+    stride = np.array([1, side])
+    best = reach * side + reach
+    best_cost = float(costs[best])
     s = s0
     while True:
-        # ``points`` random neighbours within +-s of the current centre; keep the minimum.
-        cand = best[None, :] + rng.integers(-s, s + 1, size=(points, 2))
-        c = cost(cand)
-        j = int(np.argmin(c))
+        # ``points`` random neighbours (du, dv) within +-s of the current centre; keep the
+        # minimum.
+        cand = rng.integers(-s, s + 1, size=(points, 2)).dot(stride) + best
+        c = costs[cand]
+        j = int(c.argmin())
         if c[j] < best_cost:
-            best, best_cost = cand[j], float(c[j])
+            best, best_cost = int(cand[j]), float(c[j])
         if s == 1:
             break
         s //= 2
-    best = (int(best[0]), int(best[1]))
-    return best, best_cost / energy
+    dv, du = divmod(best, side)
+    return (du - reach + su, dv - reach + sv), best_cost / energy
 
 
 def roi_origin(center: tuple[float, float], shape: tuple[int, int],
@@ -239,6 +269,20 @@ def roi_origin(center: tuple[float, float], shape: tuple[int, int],
     u0 = int(round(center[0])) - n // 2
     v0 = int(round(center[1])) - n // 2
     return min(max(u0, 0), w - n), min(max(v0, 0), h - n)
+
+
+def _median_blur(img: np.ndarray, ksize: int) -> np.ndarray:
+    """
+    ``cv2.medianBlur(img, ksize)`` of a uint8 image (``img`` itself for ksize 1).
+
+    For ksize 5 OpenCV takes a histogram method for uint8 and a sorting network for uint16,
+    the latter about twice as fast on a ROI: the same medians (and replicated border).
+    """
+    if ksize == 1:
+        return img
+    if ksize == 5:
+        return cv2.medianBlur(img.astype(np.uint16), 5).astype(np.uint8)
+    return cv2.medianBlur(img, ksize)
 
 
 def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
@@ -273,18 +317,19 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     n = roi_size
     u0, v0 = roi_origin(center, frame.shape, n)
     roi = frame[v0:v0 + n, u0:u0 + n]
-    filt = cv2.medianBlur(roi, median_ksize) if median_ksize > 1 else roi
-    thr = isodata_threshold(filt)
+    filt = _median_blur(roi, median_ksize)
+    hist_roi = _histogram(filt)
+    thr = _isodata_hist(hist_roi)
     binary = (filt > thr).astype(np.float32)
     area = susan_usan_area(binary, mask)
     amax = float(area.max())
     if amax <= 0.0:
         return None
     # Nucleus: maximum USAN; among (near-)ties the one closest to the prediction.
-    cand = np.argwhere(area >= amax - 0.5)
+    cand_v, cand_u = np.divmod((area >= amax - 0.5).ravel().nonzero()[0], n)
     cu, cv = center[0] - u0, center[1] - v0
-    j = int(np.argmin((cand[:, 1] - cu) ** 2 + (cand[:, 0] - cv) ** 2))
-    nv, nu = int(cand[j, 0]), int(cand[j, 1])
+    j = int(((cand_u - cu) ** 2 + (cand_v - cv) ** 2).argmin()) if cand_v.size > 1 else 0
+    nv, nu = int(cand_v[j]), int(cand_u[j])
     # Sub-pixel refinement of the integer nucleus, two estimates:
     # (a) the peak of the USAN map: centroid of (area - 0.9 max) in a 7x7 window; it depends
     #     on the blob's outline only, not on the brightness inside (a brighter upper wall);
@@ -292,22 +337,24 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     #     the threshold if ``intensity_weighted``), the mask following the centroid.
     # ``subpixel`` = 'usan' (a), 'centroid' (b), or 'mean' of both (the default: lowest
     # error on both simulators, scripts/eval_tracker.py).
+    # Pixel coordinates are a row (xx) and a column (yy) broadcast against the windows: the
+    # same values, products and sums as full coordinate grids.
     r = mask.shape[0] / 2.0  # the mask diameter / 2
     mask_area = float(mask.sum())
     lo_u, hi_u = max(0, nu - int(r) - 3), min(n, nu + int(r) + 4)
     lo_v, hi_v = max(0, nv - int(r) - 3), min(n, nv + int(r) + 4)
-    yy, xx = np.mgrid[lo_v:hi_v, lo_u:hi_u].astype(np.float32)
+    xx = np.arange(lo_u, hi_u, dtype=np.float32)[None, :]
+    yy = np.arange(lo_v, hi_v, dtype=np.float32)[:, None]
     bwin = binary[lo_v:hi_v, lo_u:hi_u]
     pu, pv = float(nu), float(nv)
     if subpixel != 'centroid':
         a0v, a0u = max(0, nv - 3), max(0, nu - 3)
         win = area[a0v:nv + 4, a0u:nu + 4]
-        wgt = np.clip(win - 0.9 * amax, 0.0, None)
+        wgt = np.maximum(win - 0.9 * amax, 0.0)
         sw = float(wgt.sum())
         if sw > 0:
-            wy, wx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
-            pu = a0u + float((wgt * wx).sum() / sw)
-            pv = a0v + float((wgt * wy).sum() / sw)
+            pu = a0u + float((wgt * np.arange(win.shape[1])[None, :]).sum() / sw)
+            pv = a0v + float((wgt * np.arange(win.shape[0])[:, None]).sum() / sw)
     fu, fv = float(nu), float(nv)
     if subpixel != 'usan':
         wwin = bwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr) \
@@ -327,40 +374,59 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     fill = min(1.0, float((bwin * disc).sum()) / mask_area)
     # Contrast: needle vs ROI background (outside a 2r-radius disc) in robust units (median
     # and MAD), so a bright structure elsewhere in the ROI does not mask the needle.
-    inner = float(filt[lo_v:hi_v, lo_u:hi_u][disc].mean())
-    gy, gx = np.ogrid[0:n, 0:n]
-    bg_mask = (gx - fu) ** 2 + (gy - fv) ** 2 > (2.0 * r) ** 2
-    bg = filt[bg_mask]
-    if bg.size < 16:
-        bg = filt.ravel()
-    bg_med = _median_u8(bg)
-    bg_sigma = 1.4826 * _median_u8(np.abs(bg.astype(np.int16) - int(bg_med)))
+    disc_px = filt[lo_v:hi_v, lo_u:hi_u][disc]  # mean: exact integer sum / count
+    inner = int(disc_px.sum(dtype=np.int64)) / disc_px.size if disc_px.size else math.nan
+    # Offsets from the centroid (float64, a row and a column) and their squared distances;
+    # every pixel within 2.5r lies in the box around the centroid, those outside are beyond
+    # 2.5r: the background and far histograms are the ROI's minus the box's pixels nearer.
+    du = np.arange(n) - fu
+    dv = np.arange(n) - fv
+    reach = 2.5 * r + 2.0
+    bu0, bu1 = max(0, int(fu - reach)), min(n, int(fu + reach) + 1)
+    bv0, bv1 = max(0, int(fv - reach)), min(n, int(fv + reach) + 1)
+    rr2 = du[None, bu0:bu1] ** 2 + dv[bv0:bv1, None] ** 2
+    fbox = filt[bv0:bv1, bu0:bu1]
+    near = fbox[rr2 <= (2.0 * r) ** 2]  # the complement of the background rr2 > (2r)^2
+    if n * n - near.size >= 16:
+        cum, size = (hist_roi - _histogram(near)).cumsum().tolist(), n * n - near.size
+    else:
+        cum, size = hist_roi.cumsum().tolist(), n * n
+    bg_med = _median_cum(cum, size)
+    bg_sigma = 1.4826 * _mad_cum(cum, size, int(bg_med))
     contrast = (inner - bg_med) / (bg_sigma + 1.0)
     # Shape: mean gray level of a ring 1.5r..1.9r around the centroid, in 45-degree sectors,
     # above the background beyond 2.5r, relative to the needle's own contrast.  An elongated
     # blob (tissue boundary, clutter) brightens two opposite sectors; a needle with clutter
     # touching one side does not.  The vertical pair is skipped: the comet tail is below.
-    du_, dv_ = gx - fu, gy - fv
-    rr2 = du_ ** 2 + dv_ ** 2
-    ring = (rr2 >= (1.5 * r) ** 2) & (rr2 < (1.9 * r) ** 2)
-    far = rr2 >= (2.5 * r) ** 2
-    far_mean = _median_u8(filt[far]) if far.any() else bg_med
+    near = fbox[rr2 < (2.5 * r) ** 2]  # the complement of far, rr2 >= (2.5r)^2
+    far_mean = (_median_cum((hist_roi - _histogram(near)).cumsum().tolist(), n * n - near.size)
+                if near.size < n * n else bg_med)
     scale = max(inner - far_mean, 1.0)
-    sector = (np.round(np.arctan2(dv_, du_) / (math.pi / 4.0)).astype(int)) % 8
-    sector = np.broadcast_to(sector, (n, n))
-    cnt = np.bincount(sector[ring], minlength=8)
-    tot = np.bincount(sector[ring], weights=filt[ring].astype(np.float64), minlength=8)
+    # the sector of each ring pixel, in row-major order
+    ring = ((rr2 >= (1.5 * r) ** 2) & (rr2 < (1.9 * r) ** 2)).ravel().nonzero()[0]
+    ring_v, ring_u = np.divmod(ring, bu1 - bu0)
+    sector = (np.rint(np.arctan2(dv[bv0 + ring_v], du[bu0 + ring_u]) / (math.pi / 4.0))
+              .astype(int)) % 8
+    cnt = np.bincount(sector, minlength=8)
+    tot = np.bincount(sector, weights=fbox.ravel()[ring].astype(np.float64), minlength=8)
     excess = [(tot[k] / cnt[k] - far_mean) / scale if cnt[k] else 0.0 for k in range(8)]
     ring_excess = max(min(excess[0], excess[4]), min(excess[1], excess[5]),
                       min(excess[3], excess[7]))
     # Comet tail: the reverberation echoes below the needle (rows r+2 .. 3r under the
     # centroid, within 0.7r of its column), above the same rows beside it (1.2r..2.2r off
-    # the column), relative to the needle's contrast.
-    rows = (dv_ > r + 2.0) & (dv_ < 3.0 * r)
-    tail = rows & (np.abs(du_) < 0.7 * r)
-    side = rows & (np.abs(du_) > 1.2 * r) & (np.abs(du_) < 2.2 * r)
-    tail_excess = ((float(filt[tail].mean()) - float(filt[side].mean())) / scale
-                   if tail.any() and side.any() else 0.0)
+    # the column), relative to the needle's contrast.  The offsets increase along the rows
+    # and columns, so these are blocks, found by bisection (the same comparisons), and their
+    # means are exact integer sums / counts.
+    r0, r1 = int(dv.searchsorted(r + 2.0, 'right')), int(dv.searchsorted(3.0 * r, 'left'))
+    t0, c00, c10 = du.searchsorted([-0.7 * r, -2.2 * r, 1.2 * r], 'right').tolist()  # > bound
+    t1, c01, c11 = du.searchsorted([0.7 * r, -1.2 * r, 2.2 * r], 'left').tolist()  # < bound
+    cols = [(c00, c01), (c10, c11)]
+    side_n = sum(max(0, c1 - c0) for c0, c1 in cols)
+    tail_excess = 0.0
+    if r1 > r0 and t1 > t0 and side_n:
+        tail_mean = cv2.sumElems(filt[r0:r1, t0:t1])[0] / ((r1 - r0) * (t1 - t0))
+        side_sum = sum(cv2.sumElems(filt[r0:r1, c0:c1])[0] for c0, c1 in cols if c1 > c0)
+        tail_excess = (tail_mean - side_sum / ((r1 - r0) * side_n)) / scale
     return Detection(u=fu + u0, v=fv + v0, nucleus=(nu + u0, nv + v0), fill=fill,
                      contrast=contrast, threshold=thr, ring_excess=ring_excess,
                      tail_excess=tail_excess)
@@ -385,6 +451,21 @@ def detection_confidence(det: Detection, ssd_norm: float = 0.0, shape: bool = Fa
             roundness *= min(1.0, max(0.0, (det.tail_excess - 0.1) / 0.12))
     match = 1.0 / (1.0 + max(0.0, ssd_norm)) if math.isfinite(ssd_norm) else 0.0
     return float(fill * contrast * roundness * (0.7 + 0.3 * match))
+
+
+@functools.lru_cache(maxsize=8)
+def _matched_filter(mask_diameter_px: int, downsample: int) -> np.ndarray:
+    """The zero-mean disc-minus-ring kernel of ``global_search`` (read-only, cached)."""
+    r = mask_diameter_px / (2.0 * downsample)
+    k = int(math.ceil(2.0 * r)) * 2 + 1
+    c = k // 2
+    yy, xx = np.mgrid[0:k, 0:k]
+    d2 = (xx - c) ** 2 + (yy - c) ** 2
+    inner = (d2 <= r * r).astype(np.float32)
+    ring = ((d2 > (1.3 * r) ** 2) & (d2 <= (2.0 * r) ** 2)).astype(np.float32)
+    kern = inner / inner.sum() - ring / max(ring.sum(), 1.0)
+    kern.flags.writeable = False
+    return kern
 
 
 def global_search(frame: np.ndarray, mask_diameter_px: int, downsample: int = 4,
@@ -431,14 +512,8 @@ def global_search(frame: np.ndarray, mask_diameter_px: int, downsample: int = 4,
     sub = frame[v0:v1, u0:u1]
     small = cv2.resize(sub, ((u1 - u0) // f, (v1 - v0) // f),
                        interpolation=cv2.INTER_AREA).astype(np.float32)
-    r = mask_diameter_px / (2.0 * f)
-    k = int(math.ceil(2.0 * r)) * 2 + 1
-    c = k // 2
-    yy, xx = np.mgrid[0:k, 0:k]
-    d2 = (xx - c) ** 2 + (yy - c) ** 2
-    inner = (d2 <= r * r).astype(np.float32)
-    ring = ((d2 > (1.3 * r) ** 2) & (d2 <= (2.0 * r) ** 2)).astype(np.float32)
-    kern = inner / inner.sum() - ring / max(ring.sum(), 1.0)
+    kern = _matched_filter(mask_diameter_px, f)
+    k = kern.shape[0]
     resp = cv2.filter2D(small, cv2.CV_32F, kern, borderType=cv2.BORDER_REPLICATE)
     # Local maxima (non-maximum suppression over a needle diameter), best first.
     peaks = (resp >= cv2.dilate(resp, np.ones((k, k), np.uint8))) & (resp > 0)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import math
 from typing import Optional
 
+import cv2
 import numpy as np
 
 from needle_tracking.detection import (
@@ -43,6 +44,19 @@ from needle_tracking.detection import (
 STATUS_OK = 'ok'
 STATUS_MISS = 'miss'
 STATUS_LOST = 'lost'
+
+
+def _std_below(img: np.ndarray, limit: float) -> bool:
+    """
+    ``float(img.std()) < limit`` for a uint8 image, by cv2.meanStdDev (a fraction of the time).
+
+    Both standard deviations are within 1e-11 of the exact one (integer sums), so they are
+    on the same side of ``limit`` unless it is within 1e-6; then numpy's decides.
+    """
+    std = float(cv2.meanStdDev(img)[1][0, 0])
+    if abs(std - limit) > 1e-6:
+        return std < limit
+    return float(img.std()) < limit
 
 
 @dataclass(frozen=True)
@@ -340,7 +354,7 @@ class NeedleTracker:
         assert self._pred is not None
         u0, v0 = self._roi_origin(self._pred, frame.shape)
         roi = (u0, v0, n)
-        if float(frame[v0:v0 + n, u0:u0 + n].std()) < cfg.blank_std:
+        if _std_below(frame[v0:v0 + n, u0:u0 + n], cfg.blank_std):
             return self._miss('blank', roi, 0.0)
         det = self.detect(frame, self._pred)
         if det is None:
@@ -401,7 +415,7 @@ class NeedleTracker:
         n = cfg.roi_size
         self._lost_frames += 1
         self._frames_since_ok += 1
-        if float(frame.std()) < cfg.blank_std:
+        if _std_below(frame, cfg.blank_std):
             return self._result(STATUS_LOST, 'blank frame', (0, 0, n))
         around = self._last if self._last is not None else self._pred
         half = None
