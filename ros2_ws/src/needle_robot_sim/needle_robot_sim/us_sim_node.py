@@ -15,7 +15,6 @@ from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile
 from sensor_msgs.msg import Image, JointState
 
 from needle_common.conversions import image_cdr, joint_positions, stamp_to_ns
@@ -31,9 +30,6 @@ from needle_robot_sim.conversions import (
     truth_px,
 )
 from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
-
-LATEST_QOS = QoSProfile(reliability=STATE_QOS.reliability, durability=STATE_QOS.durability,
-                        history=HistoryPolicy.KEEP_LAST, depth=1)
 
 
 class UsSimNode(Node):
@@ -105,9 +101,7 @@ class UsSimNode(Node):
         self._shape_raw: Optional[bytes] = None
         poll(self._sources.subscribe(PoseArray, 'sim/needle_shape', self._on_shape,
                                      polled(STATE_QOS), raw=True))
-        # depth 1: a camera takes its frame now; behind on a loaded machine, it renders for the
-        # newest sample, not for each one of a backlog
-        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, LATEST_QOS)
+        self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
         self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
 
     def _health(self) -> Health:
