@@ -48,6 +48,7 @@ from typing import Any, Optional
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PointStamped, PoseArray
 import numpy as np
+from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
@@ -75,7 +76,7 @@ from needle_tracking.conversions import image_to_mono8
 
 MARKERS = 'viz/markers'
 ANNOTATED = 'us/image_annotated'
-DRAIN_PERIOD_S = 0.1  # the polled subscriptions' callbacks run this often (node clock)
+DRAIN_PERIOD_S = 0.1  # the polled subscriptions' callbacks run this often (wall clock)
 LIVE_PERIODS = 3.0  # lifetime of live markers, in marker periods
 MATCH_WAIT_NS = 300_000_000  # a kept frame waits this long (frame time) for its tip
 MAX_KEPT_FRAMES = 8
@@ -102,7 +103,7 @@ class VizNode(Node):
             return declare(self, name, default, desc, lo=lo, hi=hi, units=units,
                            read_only=True)
 
-        rate = p('marker_rate_hz', 2.0, 'viz/markers rate (node clock)', 0.1, 30.0, 'Hz')
+        rate = p('marker_rate_hz', 2.0, 'viz/markers rate (wall clock)', 0.1, 30.0, 'Hz')
         self._history = History(p('history_length', 400, 'tracked tips kept in the history '
                                   'marker (one per 0.2 mm)', 2, 100000))
         self._annotate_every = p('annotate_every', 10, 'annotate every N-th us/image frame '
@@ -156,6 +157,9 @@ class VizNode(Node):
         # no robot/joint_states (100 Hz) and no sim/tip_truth: the tip is the shape's last
         # point, the image plane the tracked tip's x (the probe joint, CONTRACT.md) or the
         # driver's /diagnostics; every message is a wake-up of this process
+        # the timers run on the wall clock: a display's rates, not the scenario's (at --rate 4
+        # sim-time timers made this process 4x as busy for nobody)
+        wall = Clock(clock_type=ClockType.STEADY_TIME)
         subs = [self.create_subscription(msg_type, topic, self._keeper(topic), qos, raw=True)
                 for msg_type, topic, qos in ((PoseArray, 'sim/needle_shape', STATE_QOS),
                                              (PoseArray, 'model/prediction', STATE_QOS))]
@@ -168,13 +172,13 @@ class VizNode(Node):
         if self._img_pub is not None:
             subs.append(self.create_subscription(Image, 'us/image', self._on_image, SENSOR_QOS,
                                                  raw=True))
-            self.create_timer(0.1, self._annotate_due)
+            self.create_timer(0.1, self._annotate_due, clock=wall)
         # polled: the callbacks run from the 10 Hz drain (needle_common.executor), not one
         # wake-up of this process per message (the depths hold 0.1 s of every stream)
         for sub in subs:
             poll(sub)
-        self.create_timer(DRAIN_PERIOD_S, lambda: drain(self))
-        self.create_timer(1.0 / rate, self.publish_markers)
+        self.create_timer(DRAIN_PERIOD_S, lambda: drain(self), clock=wall)
+        self.create_timer(1.0 / rate, self.publish_markers, clock=wall)
         self._diag = NodeDiagnostics(self, self._health, self._rejector)
         self.get_logger().info(f'viz: markers at {rate:g} Hz on {MARKERS}; '
                                + (f'every {self._annotate_every}th frame annotated on '
