@@ -107,6 +107,11 @@ def test_graph_runs_to_the_end_and_every_process_exits_0(run: dict[str, Any]) ->
     assert procs == {n: 0 for n in ('plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker',
                                     'predictor', 'nmpc', 'viz', 'recorder')}, run['out']
     assert rep['clean_exit']
+    # each child's stop time after SIGTERM is reported (the 2 s goal is a figure, printed by
+    # scripts/bench_graph.py: docs/performance.md; not asserted on a shared machine)
+    stops = {p['name']: p['stop_s'] for p in rep['processes']}
+    assert all(t is not None and t >= 0.0 for t in stops.values()), stops
+    assert 'after SIGTERM' in run['out']
     assert (run['dir'] / 'bag' / 'metadata.yaml').exists()
 
 
