@@ -127,16 +127,45 @@ def all_finite(values: Sequence[float]) -> bool:
 _CDR_LE = b'\x00\x01\x00\x00'
 
 
+# Offsets below count from the start of the buffer; CDR aligns from the data start (byte 4).
+def _cdr_string(s: str, offset: int) -> bytes:
+    """A CDR string (uint32 length with the NUL, the bytes, the NUL) at data ``offset``."""
+    pad = b'\x00' * (-offset % 4)
+    raw = s.encode() + b'\x00'
+    return pad + struct.pack('<I', len(raw)) + raw
+
+
+def _cdr_stamp(buf: memoryview, what: str, min_len: int) -> tuple[int, int]:
+    """The header stamp (sec, nanosec) of a little-endian CDR message ``what``."""
+    if len(buf) < min_len or bytes(buf[:4]) != _CDR_LE:
+        raise ValueError(f'{what}: not little-endian CDR or too short ({len(buf)} bytes)')
+    return struct.unpack_from('<iI', buf, 4)
+
+
+def _cdr_u32(buf: memoryview, off: int, what: str) -> int:
+    if off + 4 > len(buf):
+        raise ValueError(f'{what}: truncated at byte {off} of {len(buf)}')
+    return struct.unpack_from('<I', buf, off)[0]
+
+
+def _cdr_read_string(buf: memoryview, off: int, what: str) -> tuple[str, int]:
+    """(the string at ``off``, aligned, and the offset after it)."""
+    off += -(off - 4) % 4
+    size = _cdr_u32(buf, off, what)
+    if size < 1 or off + 4 + size > len(buf):
+        raise ValueError(f'{what}: a string of {size} bytes runs past byte {len(buf)}')
+    return bytes(buf[off + 4:off + 3 + size]).decode(errors='replace'), off + 4 + size
+
+
 def pose_array_cdr(xy: np.ndarray, sec: int, nanosec: int, frame_id: str) -> bytes:
     """Serialized geometry_msgs/PoseArray: positions (x, y, 0), identity orientations."""
     pts = np.asarray(xy, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] < 2:
         raise ValueError(f'pose_array_cdr: xy must have shape (N, 2), got {pts.shape}')
-    name = frame_id.encode() + b'\x00'
-    head = struct.pack('<iiI', int(sec), int(nanosec), len(name)) + name
-    head += b'\x00' * (-len(head) % 4)
-    head += struct.pack('<I', pts.shape[0])
-    head += b'\x00' * (-len(head) % 8)  # doubles align to 8 (from the data start)
+    head = struct.pack('<iI', int(sec), int(nanosec))
+    head += _cdr_string(frame_id, len(head))
+    head += b'\x00' * (-len(head) % 4) + struct.pack('<I', pts.shape[0])
+    head += b'\x00' * (-len(head) % 8)  # doubles align to 8
     poses = np.zeros((pts.shape[0], 7), dtype='<f8')
     poses[:, :2] = pts[:, :2]
     poses[:, 6] = 1.0  # w
@@ -146,16 +175,10 @@ def pose_array_cdr(xy: np.ndarray, sec: int, nanosec: int, frame_id: str) -> byt
 def pose_array_xy_from_cdr(data: bytes) -> tuple[int, int, str, np.ndarray]:
     """(sec, nanosec, frame_id, positions (N, 2)) of a serialized PoseArray; ValueError if bad."""
     buf = memoryview(data)
-    if len(buf) < 16 or bytes(buf[:4]) != _CDR_LE:
-        raise ValueError('PoseArray: not little-endian CDR or too short '
-                         f'({len(buf)} bytes)')
-    sec, nanosec, n_name = struct.unpack_from('<iiI', buf, 4)
-    off = 16 + n_name
-    if n_name < 1 or off + 4 > len(buf):
-        raise ValueError('PoseArray: frame_id runs past the end of the message')
-    frame_id = bytes(buf[16:off - 1]).decode(errors='replace')
+    sec, nanosec = _cdr_stamp(buf, 'PoseArray', 16)
+    frame_id, off = _cdr_read_string(buf, 12, 'PoseArray')
     off += -(off - 4) % 4
-    (count,) = struct.unpack_from('<I', buf, off)
+    count = _cdr_u32(buf, off, 'PoseArray')
     off += 4
     off += -(off - 4) % 8
     if off + 56 * count != len(buf):
@@ -179,13 +202,6 @@ class ImageView(NamedTuple):
     data: memoryview
 
 
-def _cdr_string(s: str, offset: int) -> bytes:
-    """A CDR string (uint32 length with the NUL, the bytes, the NUL) at ``offset``, padded."""
-    pad = b'\x00' * (-offset % 4)
-    raw = s.encode() + b'\x00'
-    return pad + struct.pack('<I', len(raw)) + raw
-
-
 def image_cdr(image: np.ndarray, sec: int, nanosec: int, frame_id: str,
               encoding: str = 'mono8') -> bytes:
     """Serialized sensor_msgs/Image of a uint8 (H, W) array (step = W, little endian)."""
@@ -206,32 +222,17 @@ def image_view_from_cdr(data: bytes) -> ImageView:
     """Parse a serialized sensor_msgs/Image (no copy of the pixels); ValueError if malformed."""
     buf = memoryview(data)
     n = len(buf)
-
-    def u32(off: int) -> int:
-        if off + 4 > n:
-            raise ValueError(f'Image: truncated at byte {off} of {n}')
-        return struct.unpack_from('<I', buf, off)[0]
-
-    def string(off: int) -> tuple[str, int]:
-        off += -(off - 4) % 4
-        size = u32(off)
-        if size < 1 or off + 4 + size > n:
-            raise ValueError(f'Image: a string of {size} bytes runs past byte {n}')
-        return bytes(buf[off + 4:off + 3 + size]).decode(errors='replace'), off + 4 + size
-
-    if n < 12 or bytes(buf[:4]) != _CDR_LE:
-        raise ValueError(f'Image: not little-endian CDR or too short ({n} bytes)')
-    sec, nanosec = struct.unpack_from('<iI', buf, 4)
-    frame_id, off = string(12)
+    sec, nanosec = _cdr_stamp(buf, 'Image', 12)
+    frame_id, off = _cdr_read_string(buf, 12, 'Image')
     off += -(off - 4) % 4
-    height, width = u32(off), u32(off + 4)
-    encoding, off = string(off + 8)
+    height, width = _cdr_u32(buf, off, 'Image'), _cdr_u32(buf, off + 4, 'Image')
+    encoding, off = _cdr_read_string(buf, off + 8, 'Image')
     if off + 1 > n:
         raise ValueError(f'Image: truncated at byte {off} of {n}')
     is_bigendian = buf[off]
     off += 1
     off += -(off - 4) % 4
-    step, size = u32(off), u32(off + 4)
+    step, size = _cdr_u32(buf, off, 'Image'), _cdr_u32(buf, off + 4, 'Image')
     off += 8
     if off + size != n:
         raise ValueError(f'Image: data of {size} bytes does not fit the {n - off} left')

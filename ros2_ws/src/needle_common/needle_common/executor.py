@@ -196,8 +196,9 @@ class LeanExecutor(Executor):
         # they make the wait return at once while the subscription holds messages
         of_polled = {id(h) for node in nodes for s in node.subscriptions
                      if getattr(s, POLLED, False) for h in getattr(s, 'event_handlers', ())}
-        slow = [w for w in waitables if _is_slow(w) or id(w) in of_polled]
-        fast = [w for w in waitables if not (_is_slow(w) or id(w) in of_polled)]
+        slow, fast = [], []
+        for w in waitables:
+            (slow if _is_slow(w) or id(w) in of_polled else fast).append(w)
         self._wait_set = self._make_wait_set(len(subs), len(guards) + len(own), len(timers),
                                              len(clients), 0, fast)
         self._slow_set = self._make_wait_set(0, 0, 0, 0, len(services), slow)
