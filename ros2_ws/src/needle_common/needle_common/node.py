@@ -1,5 +1,6 @@
 """The Jazzy ``main()`` idiom shared by every node."""
 
+import os
 import sys
 import time
 from typing import Callable, Optional
@@ -12,6 +13,27 @@ from needle_common.executor import LeanExecutor
 from needle_common.parameters import ParameterError
 
 
+def single_threaded_kernels() -> None:
+    """
+    Run OpenCV's kernels on the calling thread only (``cv2.setNumThreads(1)``).
+
+    A node is one of ten processes on a machine of a few cores: its parallelism is the
+    processes.  OpenCV's pthreads pool would split a frame's small per-band calls over the
+    cores, and its worker then spins in ``sched_yield`` waiting for the next call (``perf record
+    -a`` of a real-time graph run: one worker thread, 9.6 % of a core, most of it in
+    ``sched_yield``; us_sim took 8-12 % of a core less without the pool, docs/performance.md).
+    A user who sets ``OPENCV_FOR_THREADS_NUM`` keeps that setting.
+    """
+    if os.environ.get('OPENCV_FOR_THREADS_NUM'):
+        return
+    cv2 = sys.modules.get('cv2')
+    if cv2 is None:
+        # not imported (yet): OpenCV reads this when it loads (no import, no 15 MB, here)
+        os.environ['OPENCV_FOR_THREADS_NUM'] = '1'
+        return
+    cv2.setNumThreads(1)
+
+
 def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> None:
     """
     Jazzy ``main()`` idiom: init, spin, clean shutdown on Ctrl-C or external shutdown.
@@ -20,6 +42,7 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
     rclpy's single-threaded executor, ``scripts/bench_executor.py``).  A parameter of the
     wrong type or out of range ends the process with one line and exit code 2.
     """
+    single_threaded_kernels()
     rclpy.init(args=args)
     node = None
     code = 0
