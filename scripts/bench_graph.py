@@ -10,8 +10,9 @@ duration, samples every process's CPU time and RSS from /proc once a second, and
 - frame -> tip and frame -> next decision latency p50/p95/max (wall ms), decision compute
   p50/p95/max (the nmpc node's own ``mpc/solve_time``), frames published / turned into a tip;
 - the compute floor: the per-call cost of each node's core measured in this same process after
-  the run (ultrasound frame, tracker frame, plant step, prediction; the decisions' measured
-  compute from the bag), times the rates of the run, beside the graph's CPU as a ratio.
+  the run (ultrasound frame, tracker frame, plant step, prediction, robot control cycle; the
+  decisions' measured compute from the bag), times the rates of the run, beside the graph's
+  CPU as a ratio.
 
     python scripts/bench_graph.py [--rate 1] [--duration 60] [--scenario straight]
         [--busy 1] [--json out.json] [--keep]
@@ -216,6 +217,20 @@ def core_costs(params: dict[str, Any]) -> dict[str, float]:
         state = model.initial_state(d0, 0.0, None, 1, speed)
         model.predict(state, 0.14, speed, [])
     out['prediction'] = (time.perf_counter() - t0) / n
+    # the driver's core: one control cycle of RobotSim (its 1 kHz stage ticks), heartbeats fresh
+    from needle_robot_sim.robot import RobotConfig, RobotSim
+
+    robot = RobotSim(RobotConfig())
+    robot.set_plan([0.03, 0.06])
+    cycle = 1.0 / float(params.get('robot_driver', {}).get('ros__parameters', {}).get(
+        'publish_rate_hz', 30.0))
+    n = 300
+    t0 = time.perf_counter()
+    for _ in range(n):
+        robot.note_tracking()
+        robot.note_command()
+        robot.step(cycle)
+    out['robot_cycle'] = (time.perf_counter() - t0) / n
     return out
 
 
@@ -290,7 +305,8 @@ def main() -> int:
     rates = configured_rates(params, args.rate)
     floor = args.rate * (rates['/us/image'] * (costs['us_frame'] + costs['tracker_frame'])
                          + rates['/sim/tip_truth'] * costs['plant_step']
-                         + rates['/model/prediction'] * costs['prediction'])
+                         + rates['/model/prediction'] * costs['prediction']
+                         + rates['/robot/joint_states'] * costs['robot_cycle'])
     wall = max(t_end - t_start, 1e-9)
     floor += args.rate * figs['solve_total_s'] / max(figs['sim_span_s'], 1e-9)
     result = {'rate': args.rate, 'busy': args.busy, 'scenario': args.scenario,

@@ -337,9 +337,101 @@ class RobotSim:
             raise ValueError(f'RobotSim.step: dt must be finite and >= 0, got {dt}')
         h_max = 1.0 / self.config.control_rate_hz
         n = int(math.ceil(dt / h_max - 1e-9)) if dt > 0.0 else 0
-        for _ in range(n):
-            self._tick(dt / n)
+        if n and self._quiet_ticks(n, dt / n):
+            self._run_ticks(n, dt / n)
+        else:
+            for _ in range(n):
+                self._tick(dt / n)
         return self.sample
+
+    def _quiet_ticks(self, n: int, h: float) -> bool:
+        """
+        Whether ``n`` ticks of ``h`` can run fused (``_run_ticks``).
+
+        They can on the simulated stages, while inserting, with the watchdog fresh at the last
+        tick's time.  A watchdog fresh at the last tick is fresh at every earlier one (the ages only grow), so
+        none of the ticks would report an event or hold the insertion.
+        """
+        if not self._own_stages or self._stopped or self._watchdog.halt_reason:
+            return False
+        t = self._t
+        for _ in range(n):
+            t += h
+        return not self._watchdog.reason(t)
+
+    def _run_ticks(self, n: int, h: float) -> None:
+        """
+        ``n`` calls of ``_tick(h)`` on the simulated stages with nothing to report, fused.
+
+        The same floating-point operations in the same order as ``_tick`` and
+        ``SimStages.drive_*``, on local variables instead of attribute and method look-ups:
+        the result is bit-identical (tests/needle_robot_sim/test_sim_robot_fused.py), at a
+        fraction of the Python calls (the 1 kHz loop was 9.3 us per tick).
+        """
+        cfg = self.config
+        st: SimStages = self._act  # type: ignore[assignment]
+        sc = st.config
+        plan = self._plan
+        pending = plan._pending
+        travel = sc.travel_m
+        a_max = cfg.max_accel_mps2
+        v_cmd0 = min(cfg.insertion_speed_mps, cfg.max_speed_mps)
+        end = min(cfg.max_depth_m, self._depth_limit)
+        limit = self._depth_limit
+        limit_armed = self._limit_reached is None and limit < cfg.max_depth_m
+        offset = cfg.probe_offset_m
+        w_max = sc.max_rotation_rate_rad_s
+        rot_kp, rot_ki, rot_kd, rot_kv = sc.rot_kp, sc.rot_ki, sc.rot_kd, sc.rot_kv
+        tq_max, rot_fr, inertia = sc.rot_max_torque_nm, sc.rot_friction_nms, sc.rot_inertia_kg_m2
+        p_kp, p_ki, p_kd = sc.probe_kp, sc.probe_ki, sc.probe_kd
+        f_max, p_fr, mass = sc.probe_max_force_n, sc.probe_friction_ns_m, sc.probe_mass_kg
+        pv_max = sc.probe_max_speed_mps
+        t, x, v, max_acc = self._t, st._x, st._v, self._max_accel_seen
+        th, om, rot_int = st._th, st._om, st._rot_int
+        p, pv, p_int, p_prev = st._p, st._pv, st._p_int, st._p_prev_err
+        target = plan.rotation_target
+        sqrt = math.sqrt
+        for _ in range(n):
+            t += h
+            # insertion (RobotSim._tick, SimStages.drive_insertion)
+            remaining = end - x
+            v_cmd = min(v_cmd0, sqrt(max(2.0 * a_max * remaining, 0.0)))
+            dv = clip(v_cmd - v, -a_max * h, a_max * h)
+            max_acc = max(max_acc, abs(dv) / h)
+            v = float(v + dv)
+            x = min(x + v * h, travel)
+            if x >= travel:
+                v = 0.0
+            if limit_armed and x >= limit - LIMIT_TOL_M:
+                self._limit_reached = x
+                limit_armed = False
+            if pending and x >= pending[0]:
+                plan.advance(x)
+                target = plan.rotation_target
+            # rotation (SimStages.drive_rotation)
+            err = target - th
+            w_unsat = rot_kp * err + rot_ki * rot_int - rot_kd * om
+            w_set = clip(w_unsat, -w_max, w_max)
+            if w_set == w_unsat:
+                rot_int += err * h
+            torque = clip(rot_kv * (w_set - om), -tq_max, tq_max)
+            alpha = (torque - rot_fr * om) / inertia
+            om = clip(om + alpha * h, -w_max, w_max)
+            th += om * h
+            # probe (SimStages.drive_probe)
+            perr = (x - offset) - p
+            derr = 0.0 if p_prev is None else (perr - p_prev) / h
+            p_prev = perr
+            f_unsat = p_kp * perr + p_ki * p_int + p_kd * derr
+            force = clip(f_unsat, -f_max, f_max)
+            if force == f_unsat:
+                p_int += perr * h
+            acc = (force - p_fr * pv) / mass
+            pv = clip(pv + acc * h, -pv_max, pv_max)
+            p += pv * h
+        self._t, st._x, st._v, self._max_accel_seen = t, x, v, max_acc
+        st._th, st._om, st._rot_int = th, om, rot_int
+        st._p, st._pv, st._p_int, st._p_prev_err = p, pv, p_int, p_prev
 
     def _tick(self, h: float) -> None:
         cfg = self.config
