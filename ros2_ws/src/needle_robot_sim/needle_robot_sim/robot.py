@@ -349,8 +349,8 @@ class RobotSim:
         Whether ``n`` ticks of ``h`` can run fused (``_run_ticks``).
 
         They can on the simulated stages, while inserting, with the watchdog fresh at the last
-        tick's time.  A watchdog fresh at the last tick is fresh at every earlier one (the ages only grow), so
-        none of the ticks would report an event or hold the insertion.
+        tick's time.  A watchdog fresh at the last tick is fresh at every earlier one (the ages
+        only grow), so none of the ticks would report an event or hold the insertion.
         """
         if not self._own_stages or self._stopped or self._watchdog.halt_reason:
             return False
