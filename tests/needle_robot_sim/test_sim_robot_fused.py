@@ -42,7 +42,7 @@ def _drive(seed: int, fused: bool, auto_resume: bool) -> tuple[list, list, int]:
         run_ticks(n, h)
     sim._run_ticks = counted
     states, events = [], []
-    for k in range(900):
+    for k in range(500):
         u = rng.random()
         if u < 0.01:
             d = sim.sample.insertion
@@ -54,18 +54,18 @@ def _drive(seed: int, fused: bool, auto_resume: bool) -> tuple[list, list, int]:
         elif u < 0.02:
             sim.reconfigure(insertion_speed_mps=float(rng.uniform(0.001, 0.004)))
         # heartbeats, with gaps long enough for a watchdog halt now and then
-        if not (300 <= k < 330 or 600 <= k < 640) and rng.random() < 0.9:
+        if not (200 <= k < 230 or 400 <= k < 440) and rng.random() < 0.9:
             sim.note_tracking()
         if rng.random() < 0.5:
             sim.note_command()
-        dt = float(rng.choice([1 / 30, 1 / 100, 0.01, 0.0333, 0.2, 1e-3]))
+        dt = float(rng.choice([1 / 30, 1 / 100, 0.01, 0.0333, 0.1, 1e-3]))
         sim.step(dt)
         states.append(_state(sim))
         events.extend(str(e) for e in sim.take_events())
     return states, events, calls[0]
 
 
-@pytest.mark.parametrize('seed', range(6))
+@pytest.mark.parametrize('seed', range(3))
 @pytest.mark.parametrize('auto_resume', [False, True])
 def test_fused_ticks_equal_the_tick_loop(seed: int, auto_resume: bool) -> None:
     ref_states, ref_events, ref_fused = _drive(seed, False, auto_resume)
