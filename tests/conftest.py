@@ -13,6 +13,7 @@ module's imports; collection stops with the list of tests that have none, so ``-
 skips a module silently.
 """
 
+import gc
 import os
 import socket
 import subprocess
@@ -71,8 +72,26 @@ def ros_context(ros_domain_id: int) -> Iterator[object]:
     try:
         yield ctx
     finally:
-        rclpy.try_shutdown(context=ctx)
-        ctx.destroy()
+        close_context(ctx)
+
+
+def close_context(ctx: object) -> None:
+    """
+    Shut ``ctx`` down and destroy it, after collecting the nodes its test left behind.
+
+    A node a test did not destroy (one whose ``__init__`` raised on a refused parameter, one
+    in a reference cycle with its callbacks) keeps its context's DDS participant and threads
+    alive until the garbage collector finalizes it, at whatever line of a later test
+    allocates then.  Destroying its DDS entities there raced that test's discovery and
+    deadlocked the suite inside Fast DDS (``PDP::removeReaderProxyData``, waiting on a mutex,
+    from ``gc_collect_main`` in a yaml parse): collected here, at the test's end with its
+    context still up, they go while nothing else runs.
+    """
+    import rclpy
+
+    gc.collect()
+    rclpy.try_shutdown(context=ctx)
+    ctx.destroy()
 
 
 def _managed(ex: object) -> Iterator[object]:

@@ -216,6 +216,7 @@ def test_recorder_reports_the_contract_publishers_it_has_matched(ros_context, ex
 @pytest.fixture
 def other_node(ros_domain_id):
     """A node in a second context: its own DDS participant, as another process would have."""
+    from conftest import close_context
     import rclpy
     from rclpy.context import Context
 
@@ -226,8 +227,7 @@ def other_node(ros_domain_id):
         yield node
     finally:
         node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-        ctx.destroy()
+        close_context(ctx)
 
 
 def _stops_from_bag(bag: Path) -> list[bool]:
