@@ -33,13 +33,13 @@ def _drive(seed: int, fused: bool, auto_resume: bool) -> tuple[list, list, int]:
                       watchdog_auto_resume=auto_resume)
     sim = RobotSim(cfg)
     if not fused:
-        sim._quiet_ticks = lambda n, h: False  # the per-tick reference
+        sim._quiet_until = lambda n, h: None  # the per-tick reference
     calls = [0]
     run_ticks = sim._run_ticks
 
-    def counted(n: int, h: float) -> None:
+    def counted(n: int, h: float, t_end: float) -> None:
         calls[0] += 1
-        run_ticks(n, h)
+        run_ticks(n, h, t_end)
     sim._run_ticks = counted
     states, events = [], []
     for k in range(500):

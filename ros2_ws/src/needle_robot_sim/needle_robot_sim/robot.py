@@ -337,36 +337,39 @@ class RobotSim:
             raise ValueError(f'RobotSim.step: dt must be finite and >= 0, got {dt}')
         h_max = 1.0 / self.config.control_rate_hz
         n = int(math.ceil(dt / h_max - 1e-9)) if dt > 0.0 else 0
-        if n and self._quiet_ticks(n, dt / n):
-            self._run_ticks(n, dt / n)
+        t_end = self._quiet_until(n, dt / n) if n else None
+        if t_end is not None:
+            self._run_ticks(n, dt / n, t_end)
         else:
             for _ in range(n):
                 self._tick(dt / n)
         return self.sample
 
-    def _quiet_ticks(self, n: int, h: float) -> bool:
+    def _quiet_until(self, n: int, h: float) -> Optional[float]:
         """
-        Whether ``n`` ticks of ``h`` can run fused (``_run_ticks``).
+        The last tick's time if ``n`` ticks of ``h`` can run fused (``_run_ticks``), else None.
 
         They can on the simulated stages, while inserting, with the watchdog fresh at the last
         tick's time.  A watchdog fresh at the last tick is fresh at every earlier one (the ages
-        only grow), so none of the ticks would report an event or hold the insertion.
+        only grow), so none of the ticks would report an event or hold the insertion.  The time
+        is summed tick by tick, as ``_tick`` advances the clock.
         """
         if not self._own_stages or self._stopped or self._watchdog.halt_reason:
-            return False
+            return None
         t = self._t
         for _ in range(n):
             t += h
-        return not self._watchdog.reason(t)
+        return None if self._watchdog.reason(t) else t
 
-    def _run_ticks(self, n: int, h: float) -> None:
+    def _run_ticks(self, n: int, h: float, t_end: float) -> None:
         """
         ``n`` calls of ``_tick(h)`` on the simulated stages with nothing to report, fused.
 
-        The same floating-point operations in the same order as ``_tick`` and
-        ``SimStages.drive_*``, on local variables instead of attribute and method look-ups:
-        the result is bit-identical (tests/needle_robot_sim/test_sim_robot_fused.py), at a
-        fraction of the Python calls (the 1 kHz loop was 9.3 us per tick).
+        ``t_end`` is the clock after them (``_quiet_until``).  The same floating-point
+        operations in the same order as ``_tick`` and ``SimStages.drive_*``, on local variables
+        instead of attribute and method look-ups: the result is bit-identical
+        (tests/needle_robot_sim/test_sim_robot_fused.py), at a fraction of the Python calls
+        (the 1 kHz loop was 9.3 us per tick).
         """
         cfg = self.config
         st: SimStages = self._act  # type: ignore[assignment]
@@ -386,13 +389,12 @@ class RobotSim:
         p_kp, p_ki, p_kd = sc.probe_kp, sc.probe_ki, sc.probe_kd
         f_max, p_fr, mass = sc.probe_max_force_n, sc.probe_friction_ns_m, sc.probe_mass_kg
         pv_max = sc.probe_max_speed_mps
-        t, x, v, max_acc = self._t, st._x, st._v, self._max_accel_seen
+        x, v, max_acc = st._x, st._v, self._max_accel_seen
         th, om, rot_int = st._th, st._om, st._rot_int
         p, pv, p_int, p_prev = st._p, st._pv, st._p_int, st._p_prev_err
         target = plan.rotation_target
         sqrt = math.sqrt
         for _ in range(n):
-            t += h
             # insertion (RobotSim._tick, SimStages.drive_insertion)
             remaining = end - x
             v_cmd = min(v_cmd0, sqrt(max(2.0 * a_max * remaining, 0.0)))
@@ -429,7 +431,7 @@ class RobotSim:
             acc = (force - p_fr * pv) / mass
             pv = clip(pv + acc * h, -pv_max, pv_max)
             p += pv * h
-        self._t, st._x, st._v, self._max_accel_seen = t, x, v, max_acc
+        self._t, st._x, st._v, self._max_accel_seen = t_end, x, v, max_acc
         st._th, st._om, st._rot_int = th, om, rot_int
         st._p, st._pv, st._p_int, st._p_prev_err = p, pv, p_int, p_prev
 
