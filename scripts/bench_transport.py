@@ -96,6 +96,11 @@ def payloads(bag: str) -> dict[str, bytes]:
     return out
 
 
+def _payload_file(payload_dir: Path, topic: str) -> Path:
+    """Where the master leaves a topic's recorded message for the workers."""
+    return payload_dir / topic.strip('/').replace('/', '__')
+
+
 def _msg_class(typ: str) -> Any:
     import importlib
 
@@ -130,7 +135,7 @@ def run_worker(names: list[str], payload_dir: Path, seconds: float, rate: float)
         pubs = []
         for topic, hz in PUBS[name]:
             typ, q = types[topic]
-            data = (payload_dir / topic.strip('/').replace('/', '__')).read_bytes()
+            data = _payload_file(payload_dir, topic).read_bytes()
             pubs.append((node.create_publisher(_msg_class(typ), topic, qos[q]), data,
                          max(1, round(TICK_HZ / hz))))
         tick = [0]
@@ -205,9 +210,10 @@ def main() -> int:
 
     with tempfile.TemporaryDirectory(prefix='bench_transport_') as tmp:
         payload_dir = Path(tmp)
-        for topic, data in payloads(args.bag).items():
-            (payload_dir / topic.strip('/').replace('/', '__')).write_bytes(data)
-        sizes = ', '.join(f'{t} {len(d)} B' for t, d in sorted(payloads(args.bag).items()))
+        recorded = payloads(args.bag)
+        for topic, data in recorded.items():
+            _payload_file(payload_dir, topic).write_bytes(data)
+        sizes = ', '.join(f'{t} {len(d)} B' for t, d in sorted(recorded.items()))
         print(f'bench_transport: payloads {sizes}')
         for layout in args.layout:
             r = run_layout(layout, payload_dir, args.seconds, args.warmup, args.rate)
