@@ -2,12 +2,12 @@
 """
 Record, inspect and recover bags.
 
-A thin entry point: ``needle_bringup.bag_cli`` (installed as ``needle_bag``).
+A thin entry point: ``needle_tools.bag_cli`` (installed as ``needle_bag``).
 """
 
 import sys
 
-from needle_bringup.bag_cli import main
+from needle_tools.bag_cli import main
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -125,8 +125,8 @@ def bag_figures(bag: Path, params: dict[str, Any], rate: float) -> dict[str, Any
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import Image, JointState
 
-    from needle_bringup.latency import bag_latencies, percentiles
-    from needle_common.bag import BagReader
+    from needle_tools.bag import BagReader
+    from needle_tools.latency import bag_latencies, percentiles
 
     reader = BagReader(str(bag))
     counts = {t: i.count for t, i in reader.info.topics.items()}
@@ -172,8 +172,8 @@ def core_costs(params: dict[str, Any]) -> dict[str, float]:
 
     from needle_model.mechanics import MechanicsModel, ModelOptions
     from needle_model.params import NeedleParams
-    from needle_robot_sim.plant import Plant, PlantConfig
-    from needle_robot_sim.us_sim import UltrasoundSim, UsSimConfig
+    from needle_sim.plant import Plant, PlantConfig
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
     from needle_tracking.tracker import NeedleTracker, TrackerConfig
 
     cv2.setNumThreads(1)
@@ -218,7 +218,7 @@ def core_costs(params: dict[str, Any]) -> dict[str, float]:
         model.predict(state, 0.14, speed, [])
     out['prediction'] = (time.perf_counter() - t0) / n
     # the driver's core: one control cycle of RobotSim (its 1 kHz stage ticks), heartbeats fresh
-    from needle_robot_sim.robot import RobotConfig, RobotSim
+    from needle_robot.robot import RobotConfig, RobotSim
 
     robot = RobotSim(RobotConfig())
     robot.set_plan([0.03, 0.06])

@@ -35,7 +35,7 @@ def render(n: int) -> tuple[str, list[np.ndarray], tuple[float, float]]:
     try:
         from needle_evaluation.eval_tracker import sim_sequences
         name, frames = next(iter(sim_sequences(n, 0)))
-        label = f'needle_robot_sim.us_sim ({name})'
+        label = f'needle_sim.us_sim ({name})'
     except ImportError:
         seq = SyntheticSequence(SyntheticConfig(noise=0.7), seed=0)
         frames = [seq.frame(k) for k in range(n)]

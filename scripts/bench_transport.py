@@ -82,7 +82,7 @@ def _types() -> dict[str, tuple[str, str]]:
 
 def payloads(bag: str) -> dict[str, bytes]:
     """The largest recorded message of each published topic (``/us/image`` for the raw one)."""
-    from needle_common.bag import BagReader
+    from needle_tools.bag import BagReader
 
     want = set(_types()) - {'/us/image_raw'}
     out: dict[str, bytes] = {}

@@ -20,7 +20,7 @@ os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 import cv2
 import numpy as np
 
-from needle_robot_sim.us_sim import speckle_texture, UltrasoundSim, UsSimConfig
+from needle_sim.us_sim import speckle_texture, UltrasoundSim, UsSimConfig
 
 
 def main() -> None:

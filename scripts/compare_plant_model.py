@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig, simulate_insertion
+from needle_sim.plant import EFFECTS, Plant, PlantConfig, simulate_insertion
 
 NOMINAL_TWIN, NOMINAL_INDEPENDENT = -1, -2
 

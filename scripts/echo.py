@@ -2,12 +2,12 @@
 """
 Echo, list and hz of live topics.
 
-A thin entry point: ``needle_bringup.echo`` (installed as ``needle_echo``).
+A thin entry point: ``needle_tools.echo`` (installed as ``needle_echo``).
 """
 
 import sys
 
-from needle_bringup.echo import main
+from needle_tools.echo import main
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -2,12 +2,12 @@
 """
 Latency figures of a recorded run.
 
-A thin entry point: ``needle_bringup.latency`` (installed as ``needle_latency``).
+A thin entry point: ``needle_tools.latency`` (installed as ``needle_latency``).
 """
 
 import sys
 
-from needle_bringup.latency import main
+from needle_tools.latency import main
 
 if __name__ == '__main__':
     sys.exit(main())

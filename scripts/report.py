@@ -2,12 +2,12 @@
 """
 Figures and report of a recorded run.
 
-A thin entry point: ``needle_bringup.report`` (installed as ``needle_report``).
+A thin entry point: ``needle_tools.report`` (installed as ``needle_report``).
 """
 
 import sys
 
-from needle_bringup.report import main
+from needle_tools.report import main
 
 if __name__ == '__main__':
     sys.exit(main())

@@ -21,6 +21,28 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
     "$VENV/bin/python" -m pip install --quiet --no-deps --no-build-isolation -e "$src" || return 1
   done
   echo "$WANT" > "$STAMP"
+  # A package that moved or was renamed (issue 24 split needle_robot_sim and needle_bringup)
+  # leaves its development install behind: drop egg-links, .pth lines, egg-info and ament
+  # markers of needle packages no longer in ros2_ws/src.
+  for link in "$VENV"/lib/python3*/site-packages/needle*.egg-link; do
+    [ -f "$link" ] || continue
+    src="$(head -n 1 "$link")"
+    if [ ! -f "$src/package.xml" ] || [ ! -d "$src/$(basename "$src")" ] \
+        || [ "$(basename "$link" .egg-link | tr - _)" != "$(basename "$src")" ]; then
+      rm -f "$link"
+      [ -f "$src/package.xml" ] || sed -i "\|^$src\$|d" "$(dirname "$link")/easy-install.pth"
+    fi
+  done
+  for src in "$ROOT"/ros2_ws/src/*/; do
+    for info in "$src"*.egg-info; do
+      [ -d "$info" ] && [ "$(basename "$info")" != "$(basename "$src").egg-info" ] && rm -rf "$info"
+    done
+  done
+  for marker in "$VENV"/share/ament_index/resource_index/packages/needle_*; do
+    [ -e "$marker" ] || continue
+    pkg="$(basename "$marker")"
+    [ -f "$ROOT/ros2_ws/src/$pkg/package.xml" ] || rm -rf "$marker" "$VENV/share/$pkg"
+  done
 fi
 # The ament index of the development install, as colcon build --symlink-install lays it out:
 # a resource marker per package and share/<pkg>/ linking package.xml and config/ to the source,

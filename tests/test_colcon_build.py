@@ -23,9 +23,12 @@ EXECUTABLES = {
     'needle_model': ['predictor'],
     'needle_tracking': ['us_ingest', 'tracker'],
     'needle_mpc': ['nmpc'],
-    'needle_robot_sim': ['robot_driver', 'plant', 'us_sim'],
-    'needle_bringup': ['needle_launch', 'needle_bag', 'needle_replay', 'needle_echo',
-                       'needle_latency', 'needle_report', 'needle_soak'],
+    'needle_robot': ['robot_driver'],
+    'needle_sim': ['plant', 'us_sim'],
+    'needle_tools': ['needle_bag', 'needle_replay', 'needle_echo', 'needle_latency',
+                     'needle_report', 'needle_ros'],
+    'needle_viz': ['viz'],
+    'needle_bringup': ['needle_launch', 'needle_soak'],
     'needle_evaluation': ['needle_evaluate', 'needle_sim_loop', 'needle_eval_tracker'],
 }
 

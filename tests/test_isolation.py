@@ -44,7 +44,7 @@ def test_a_node_whose_init_raised_goes_with_its_context(ros_domain_id: int) -> N
     from rclpy.exceptions import InvalidParameterValueException
     from rclpy.parameter import Parameter
 
-    from needle_robot_sim.robot_driver_node import RobotDriverNode
+    from needle_robot.robot_driver_node import RobotDriverNode
 
     gc.collect()
     before = _threads()

@@ -3,9 +3,9 @@ Tier A: the packages as installed, and what the tree must not do.
 
 Read with ``ast`` (no regular expressions over source): no ``sys.path`` edits in ros2_ws, scripts
 or tests; every first-party import inside ``ros2_ws/src/<pkg>`` is declared in that package's
-package.xml; needle_mpc does not import needle_robot_sim; no rerun or flaky markers; every test
-module has one tier marker; every ``console_scripts`` entry of every setup.py resolves to an
-importable function of the installed package.
+package.xml; needle_mpc imports neither needle_robot nor needle_sim; no rerun or flaky markers;
+every test module has one tier marker; every ``console_scripts`` entry of every setup.py
+resolves to an importable function of the installed package.
 """
 
 import ast
@@ -154,9 +154,10 @@ def test_controller_does_not_import_the_simulator() -> None:
     found = [(str(path.relative_to(SRC)), module)
              for path in _py_files(SRC / 'needle_mpc')
              for module in imported_modules(_parse(path))
-             if module.split('.')[0] == 'needle_robot_sim']
+             if module.split('.')[0] in ('needle_robot', 'needle_sim')]
     assert not found, found
-    assert 'needle_robot_sim' not in declared_depends(SRC / 'needle_mpc' / 'package.xml')
+    declared = declared_depends(SRC / 'needle_mpc' / 'package.xml')
+    assert 'needle_robot' not in declared and 'needle_sim' not in declared
 
 
 def _marks(node: ast.AST) -> Iterator[str]:

@@ -6,10 +6,10 @@ Moved from tests/needle_mpc/test_mpc_core.py (the loop lives in needle_evaluatio
 
 import pytest
 
-from needle_bringup import report
 from needle_evaluation.closed_loop import LoopConfig, run_closed_loop
 from needle_evaluation.harness import HarnessConfig, run, write_bag
 from needle_mpc.solvers import ExactSolver
+from needle_tools import report
 
 pytestmark = pytest.mark.core
 

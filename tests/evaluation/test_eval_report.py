@@ -10,7 +10,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray
 
-from needle_bringup import report
+from needle_tools import report
 
 pytestmark = pytest.mark.core
 
@@ -53,7 +53,7 @@ def write_bag(path, flip_depth=0.02):
     """A 40 mm run at 2 mm/s: truth, tracked tip, joints with one flip, plans, frames."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from needle_common.bag import type_definition
+    from needle_tools.bag import type_definition
 
     topics = {'/sim/tip_truth': 'geometry_msgs/msg/PointStamped',
               '/tracking/tip': 'geometry_msgs/msg/PointStamped',

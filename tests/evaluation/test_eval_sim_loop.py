@@ -5,7 +5,6 @@ import math
 import numpy as np
 import pytest
 
-from needle_bringup import report
 from needle_bringup.scenarios import scenario_path
 from needle_evaluation.harness import (
     HarnessConfig,
@@ -19,6 +18,7 @@ from needle_evaluation.harness import (
 from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel
 from needle_mpc.solvers import ExactSolver, SimulatedAnnealing
+from needle_tools import report
 
 pytestmark = pytest.mark.core
 

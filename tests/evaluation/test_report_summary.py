@@ -19,7 +19,7 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
-from needle_bringup import report
+from needle_tools import report
 
 pytestmark = pytest.mark.core
 
@@ -45,7 +45,7 @@ def y_true(x: float) -> float:
 def write_bag(path: Path) -> dict[str, np.ndarray]:
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from needle_common.bag import type_definition
+    from needle_tools.bag import type_definition
 
     topics = {'/sim/tip_truth': 'geometry_msgs/msg/PointStamped',
               '/tracking/tip': 'geometry_msgs/msg/PointStamped',

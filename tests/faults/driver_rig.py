@@ -26,7 +26,7 @@ from std_msgs.msg import Bool, Float64MultiArray, String
 
 from needle_common.conversions import ns_to_stamp, stamp_to_ns
 from needle_common.qos import SENSOR_QOS, STATE_QOS
-from needle_robot_sim.robot_driver_node import RobotDriverNode
+from needle_robot.robot_driver_node import RobotDriverNode
 
 CYCLE_S = 0.01  # the driver's control period (publish_rate_hz 100)
 

@@ -25,17 +25,17 @@ def make_node(kind: str, ctx: object, overrides: Optional[list] = None) -> objec
         from helpers import activate_driver
         from rclpy.parameter import Parameter
 
-        from needle_robot_sim.robot_driver_node import RobotDriverNode
+        from needle_robot.robot_driver_node import RobotDriverNode
         # a lifecycle node: activated here, armed (its inputs are what the tests send)
         kw['parameter_overrides'].insert(0, Parameter('activation_requires_inputs', value=False))
         node = RobotDriverNode(**kw)
         activate_driver(node)
         return node
     if kind == 'plant':
-        from needle_robot_sim.plant_node import PlantNode
+        from needle_sim.plant_node import PlantNode
         return PlantNode(**kw)
     if kind == 'us_sim':
-        from needle_robot_sim.us_sim_node import UsSimNode
+        from needle_sim.us_sim_node import UsSimNode
         return UsSimNode(**kw)
     raise ValueError(f'unknown node kind {kind!r}')
 

@@ -24,7 +24,7 @@ RATED = {topic for pubs in bench.PUBS.values() for topic, _hz in pubs}
 
 def _build(kind: str, ctx: object) -> object:
     if kind == 'viz':
-        from needle_bringup.viz_node import VizNode
+        from needle_viz.viz_node import VizNode
         return VizNode(context=ctx)
     return make_node(kind, ctx)
 

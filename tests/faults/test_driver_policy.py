@@ -17,7 +17,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, String
 
 from needle_common.qos import SENSOR_QOS, STATE_QOS
-from needle_robot_sim.robot_driver_node import RobotDriverNode
+from needle_robot.robot_driver_node import RobotDriverNode
 
 pytestmark = pytest.mark.node
 

@@ -14,7 +14,7 @@ from driver_rig import CYCLE_S, DriverRig, stamp_ns
 import pytest
 from rclpy.parameter import Parameter
 
-from needle_robot_sim.robot_driver_node import RobotDriverNode
+from needle_robot.robot_driver_node import RobotDriverNode
 
 pytestmark = pytest.mark.node
 

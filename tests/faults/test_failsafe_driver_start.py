@@ -64,7 +64,7 @@ def test_under_sim_time_no_clock_means_no_cycle_and_the_status_says_so(
     from std_msgs.msg import String
 
     from needle_common.qos import STATE_QOS
-    from needle_robot_sim.robot_driver_node import RobotDriverNode
+    from needle_robot.robot_driver_node import RobotDriverNode
 
     driver = RobotDriverNode(context=ros_context, parameter_overrides=[
         Parameter('use_sim_time', value=True),

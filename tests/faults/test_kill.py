@@ -34,7 +34,7 @@ from std_msgs.msg import String
 import yaml
 
 from needle_bringup.scenarios import scenario_path
-from needle_common.bag import BagReader
+from needle_tools.bag import BagReader
 
 pytestmark = pytest.mark.graph
 
@@ -281,7 +281,7 @@ def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
     assert not (bag / 'metadata.yaml').exists()
     assert info.truncated and 'recovered' in info.note, info.note
     assert info.topics['/robot/joint_states'].count > 100
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.replay', str(bag),
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.replay', str(bag),
                           '--topics', '/robot/status', '--rate', '100'],
                          capture_output=True, text=True, timeout=60, env=dict(os.environ))
     assert out.returncode == 0, out.stdout + out.stderr

@@ -47,7 +47,7 @@ def test_every_node_process_exits_0_on_the_signal(tmp_path: Path, ros_context: o
                  '-r', f'__node:={name}'], stdout=logs[name], stderr=subprocess.STDOUT, env=env)
         logs['recorder'] = open(tmp_path / 'recorder.log', 'w')
         procs['recorder'] = subprocess.Popen(
-            [sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(tmp_path / 'bag'),
+            [sys.executable, '-m', 'needle_tools.bag_cli', 'record', str(tmp_path / 'bag'),
              '--name', 'sig_recorder', '--contract'], stdout=logs['recorder'],
             stderr=subprocess.STDOUT, env=env)
         probe = Node('signal_probe', context=ros_context)

@@ -1,5 +1,5 @@
 """
-The ``scripts/ros.py`` verbs against a live robot driver (``needle_bringup.ros_cli``).
+The ``scripts/ros.py`` verbs against a live robot driver (``needle_tools.ros_cli``).
 
 ``pub robot/stop`` resumes a latched halt (the only way to resume under the fail-safe
 defaults); ``param set`` changes a running node's value and is refused out of range (the old
@@ -22,7 +22,7 @@ pytestmark = pytest.mark.graph
 
 def _verb(rig: DriverRig, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     """Run one verb while the rig is spun and fed; return its completed process."""
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.ros_cli', *args],
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.ros_cli', *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ)
     try:
@@ -50,7 +50,7 @@ def test_pub_resumes_a_latched_driver(ros_context: Any, executor: Any) -> None:
 
 
 def test_pub_refuses_a_field_the_type_does_not_have(ros_context: Any) -> None:
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.ros_cli', 'pub', 'robot/stop',
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.ros_cli', 'pub', 'robot/stop',
                           'std_msgs/msg/Bool', '{dta: false}'], capture_output=True, text=True,
                          timeout=60, env=os.environ)
     assert out.returncode == 2

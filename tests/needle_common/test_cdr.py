@@ -7,7 +7,7 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
 from needle_common.conversions import pose_array_cdr, pose_array_xy_from_cdr
-from needle_robot_sim.conversions import shape_cdr, shape_from_cdr, shape_from_msg, shape_to_msg
+from needle_sim.conversions import shape_cdr, shape_from_cdr, shape_from_msg, shape_to_msg
 
 pytestmark = pytest.mark.core
 
@@ -56,7 +56,7 @@ def test_image_cdr_round_trips_through_rclpy(h: int, w: int, frame_id: str) -> N
     from sensor_msgs.msg import Image
 
     from needle_common.conversions import image_cdr, image_view_from_cdr
-    from needle_robot_sim.conversions import image_to_msg
+    from needle_sim.conversions import image_to_msg
 
     img = np.random.default_rng(h * w).integers(0, 256, (h, w), dtype=np.uint8)
     msg = image_to_msg(img, Time(sec=5, nanosec=7), frame_id)

@@ -12,7 +12,7 @@ from needle_mpc.controller import ControllerConfig, Measurement, NmpcController,
 from needle_mpc.problem import Problem
 from needle_mpc.solvers import make_solver
 from needle_mpc.trajectories import Obstacle
-from needle_robot_sim.robot import RobotConfig, RobotSim
+from needle_robot.robot import RobotConfig, RobotSim
 
 pytestmark = pytest.mark.core
 

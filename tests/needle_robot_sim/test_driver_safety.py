@@ -14,7 +14,7 @@ from typing import Any, Optional
 import numpy as np
 import pytest
 
-from needle_robot_sim.driver import (
+from needle_robot.driver import (
     COMMAND,
     DriverCycle,
     MAX_STEP_S,
@@ -23,7 +23,7 @@ from needle_robot_sim.driver import (
     StopRequest,
     TIP,
 )
-from needle_robot_sim.events import (
+from needle_robot.events import (
     AutoResumeOff,
     FaultHalt,
     InputsArrived,
@@ -44,10 +44,10 @@ from needle_robot_sim.events import (
     Waiting,
     WatchdogHalt,
 )
-from needle_robot_sim.flip_plan import FlipPlan, PlanLimits
-from needle_robot_sim.plausibility import TipGate, TipGateConfig
-from needle_robot_sim.robot import RobotConfig, RobotSim
-from needle_robot_sim.safety import SafetyConfig, SafetyPolicy, Watchdog
+from needle_robot.flip_plan import FlipPlan, PlanLimits
+from needle_robot.plausibility import TipGate, TipGateConfig
+from needle_robot.robot import RobotConfig, RobotSim
+from needle_robot.safety import SafetyConfig, SafetyPolicy, Watchdog
 
 pytestmark = pytest.mark.core
 

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig, simulate_insertion, TissueLayer
+from needle_sim.plant import EFFECTS, Plant, PlantConfig, simulate_insertion, TissueLayer
 
 pytestmark = pytest.mark.core
 

@@ -9,10 +9,10 @@ from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, Float64MultiArray, String
 
 from needle_common.qos import SENSOR_QOS, STATE_QOS
-from needle_robot_sim.conversions import image_from_msg
-from needle_robot_sim.plant_node import PlantNode
-from needle_robot_sim.robot_driver_node import RobotDriverNode
-from needle_robot_sim.us_sim_node import UsSimNode
+from needle_robot.robot_driver_node import RobotDriverNode
+from needle_sim.conversions import image_from_msg
+from needle_sim.plant_node import PlantNode
+from needle_sim.us_sim_node import UsSimNode
 
 pytestmark = pytest.mark.node
 

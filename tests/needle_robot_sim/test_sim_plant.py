@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from needle_robot_sim.params import NeedleParams
-from needle_robot_sim.plant import Plant, PlantConfig, simulate_insertion, TissueLayer
+from needle_sim.params import NeedleParams
+from needle_sim.plant import Plant, PlantConfig, simulate_insertion, TissueLayer
 
 pytestmark = pytest.mark.core
 

@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from needle_robot_sim.actuators import Actuators, JointReading
-from needle_robot_sim.events import FlipDropped, InputsFresh, WatchdogHalt
-from needle_robot_sim.flip_plan import FlipPlan
-from needle_robot_sim.robot import RobotConfig, RobotSim, RPM_300
-from needle_robot_sim.stages import SimStages
+from needle_robot.actuators import Actuators, JointReading
+from needle_robot.events import FlipDropped, InputsFresh, WatchdogHalt
+from needle_robot.flip_plan import FlipPlan
+from needle_robot.robot import RobotConfig, RobotSim, RPM_300
+from needle_sim.stages import SimStages
 
 pytestmark = pytest.mark.core
 

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from needle_robot_sim.robot import RobotConfig, RobotSim
+from needle_robot.robot import RobotConfig, RobotSim
 
 pytestmark = pytest.mark.core
 

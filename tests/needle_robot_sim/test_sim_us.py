@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from needle_robot_sim.plant import Plant, PlantConfig
-from needle_robot_sim.trackers import brightest_pixel, template_match
-from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsFrame, UsSimConfig
+from needle_sim.plant import Plant, PlantConfig
+from needle_sim.trackers import brightest_pixel, template_match
+from needle_sim.us_sim import UltrasoundSim, UsFaults, UsFrame, UsSimConfig
 
 pytestmark = pytest.mark.core
 

@@ -163,7 +163,7 @@ def test_cli_bad_roi(bags: dict) -> None:
 def test_bag_reader_gives_nothing_for_a_topic_the_bag_lacks(bags: dict, storage: str) -> None:
     # rosbags reads every connection when given an empty list: a topic the bag lacks (e.g.
     # us/image_raw, recorded only on request) must give no messages, not the whole bag
-    from needle_common.bag import BagReader
+    from needle_tools.bag import BagReader
 
     reader = BagReader(str(bags[storage]))
     assert list(reader.messages(['/us/image_raw'])) == []

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
+from needle_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
 from needle_tracking import tracker as tracker_module
 from needle_tracking.detection import Detection, roi_origin, susan_usan_area
 from needle_tracking.synthetic import default_sequences, SyntheticSequence

@@ -3,7 +3,7 @@
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import pytest
 
-from needle_bringup.echo import format_diagnostics
+from needle_tools.echo import format_diagnostics
 
 pytestmark = pytest.mark.core
 

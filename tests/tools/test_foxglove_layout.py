@@ -12,8 +12,8 @@ import re
 
 import pytest
 
-from needle_common.bag import resolve_msg_class
 from needle_common.contract import CONTRACT_TOPICS
+from needle_tools.bag import resolve_msg_class
 
 pytestmark = pytest.mark.core
 

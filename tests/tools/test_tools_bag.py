@@ -22,10 +22,10 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool
 
-from needle_bringup.recorder import format_matches, format_summary, Recorder, write_ready_file
-from needle_common.bag import BagReader, recover_bag, resolve_msg_class
 from needle_common.contract import CONTRACT_TOPICS
 from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_tools.bag import BagReader, recover_bag, resolve_msg_class
+from needle_tools.recorder import format_matches, format_summary, Recorder, write_ready_file
 
 pytestmark = pytest.mark.graph
 
@@ -54,7 +54,7 @@ def _write_rosbags_bag(path: Path, n_images: int = 12, n_tips: int = 10,
     """Write a bag with the rosbags Writer (no ROS graph); return (topic, t, data) in order."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from needle_common.bag import type_definition
+    from needle_tools.bag import type_definition
 
     written = []
     writer = Writer(path, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -161,7 +161,7 @@ def test_recorder_keeps_raw_frames_only_where_they_differ(ros_context, executor,
 
 
 def test_image_content_ignores_the_cdr_padding():
-    from needle_bringup.recorder import image_content
+    from needle_tools.recorder import image_content
 
     a = bytearray(serialize_message(_image(3, width=8, height=2)))
     b = bytearray(a)
@@ -328,7 +328,7 @@ def test_recorder_process_reports_unseen_stops_of_a_late_publisher(ros_context, 
     bag = tmp_path / 'bag'
     ready = tmp_path / 'ready.json'
     stats = tmp_path / 'stats.json'
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.bag_cli', 'record', str(bag),
                              '--contract', '--exclude', '^/us/', '--ready-file', str(ready),
                              '--stats', str(stats)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -414,7 +414,7 @@ def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp
     import rclpy
 
     bag = tmp_path / 'bag'
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.bag_cli', 'record', str(bag),
                              '--chunk-interval', '0.2', '--topics', '/robot/joint_states']
                             + (['--max-bag-duration', '0.3'] if split else []),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=os.environ)
@@ -442,7 +442,7 @@ def test_recorder_process_sigkill_leaves_readable_bag(ros_context, executor, tmp
     assert len(msgs) >= 1
     positions = [deserialize_message(m.data, JointState).position[0] for m in msgs]
     assert positions == pytest.approx([0.001 * k for k in range(len(positions))])
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.replay', str(bag)],
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.replay', str(bag)],
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
     assert f'bag truncated: recovered {len(msgs)} messages' in out.stdout
@@ -459,7 +459,7 @@ def test_recorder_process_splits_and_compresses(ros_context, executor, tmp_path)
     import yaml
 
     bag = tmp_path / 'bag'
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.bag_cli', 'record', str(bag),
                              '--topics', '/robot/joint_states', '--max-bag-duration', '0.3',
                              '--compression', 'zstd'],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=os.environ)
@@ -502,7 +502,7 @@ def test_replay_timing_and_remap_into_subscriber(ros_context, executor, tmp_path
     node.create_subscription(PointStamped, 'replayed/tip',
                              lambda m: got.append((time.monotonic(), m)), STATE_QOS)
     proc = subprocess.Popen(
-        [sys.executable, '-m', 'needle_bringup.replay', str(bag), '--rate', '2',
+        [sys.executable, '-m', 'needle_tools.replay', str(bag), '--rate', '2',
          '--topics', '/tracking/tip', '--remap', '/tracking/tip:=/replayed/tip',
          '--wait-for-subscribers', '20'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ)
@@ -538,7 +538,7 @@ def test_replay_start_offset_duration_clock_and_progress(ros_context, executor, 
     node.create_subscription(PointStamped, 'tracking/tip', got.append, STATE_QOS)
     node.create_subscription(Clock, '/clock', lambda m: clock.append(stamp_to_ns(m.clock)), 10)
     proc = subprocess.Popen(
-        [sys.executable, '-m', 'needle_bringup.replay', str(bag), '--start-offset', '0.3',
+        [sys.executable, '-m', 'needle_tools.replay', str(bag), '--start-offset', '0.3',
          '--duration', '0.45', '--clock', '50', '--wait-for-subscribers', '20'],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=os.environ)
     try:
@@ -570,12 +570,12 @@ def test_replay_says_unknown_type(tmp_path):
             writer.write(conn, 1000 + k, store.serialize_cdr(Thing(level=k, label='x'),
                                                              'fake_msgs/msg/Thing'))
     assert resolve_msg_class('fake_msgs/msg/Thing') is None
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.replay', str(bag)],
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.replay', str(bag)],
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
     assert 'type fake_msgs/msg/Thing unknown' in out.stdout
     assert 'topic /thing skipped (3 messages)' in out.stdout
-    info = subprocess.run([sys.executable, '-m', 'needle_bringup.bag_cli', 'info', str(bag)],
+    info = subprocess.run([sys.executable, '-m', 'needle_tools.bag_cli', 'info', str(bag)],
                           capture_output=True, text=True, timeout=60)
     assert '(type unknown here)' in info.stdout
     shutil.rmtree(bag)
@@ -586,8 +586,8 @@ def test_latency_figures_from_bag(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from std_msgs.msg import Float64, Float64MultiArray
 
-    from needle_bringup.latency import bag_latencies
-    from needle_common.bag import type_definition
+    from needle_tools.bag import type_definition
+    from needle_tools.latency import bag_latencies
 
     bag = tmp_path / 'bag'
     writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -621,7 +621,7 @@ def test_latency_figures_from_bag(tmp_path):
     assert res['next_decision_s'] == pytest.approx([0.05, 0.15] * 9 + [0.05])
     assert res['decision_age_s'] == pytest.approx([0.05] * 10)
     assert res['solve_s'] == pytest.approx([0.004 + 0.001 * k for k in range(10)])
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.latency', str(bag)],
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.latency', str(bag)],
                          capture_output=True, text=True, timeout=60)
     assert 'frame stamp -> tip estimate: n 20, p50 20.0 ms, p95 20.0 ms' in out.stdout
     assert 'frame stamp -> next decision: n 19, p50 50.0 ms' in out.stdout
@@ -635,8 +635,8 @@ def test_latency_in_sim_time_maps_stamps_through_clock(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosgraph_msgs.msg import Clock
 
-    from needle_bringup.latency import bag_latencies
-    from needle_common.bag import type_definition
+    from needle_tools.bag import type_definition
+    from needle_tools.latency import bag_latencies
 
     bag = tmp_path / 'bag'
     writer = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
@@ -661,7 +661,7 @@ def test_latency_in_sim_time_maps_stamps_through_clock(tmp_path):
     res = bag_latencies(str(bag))
     assert res['rate'] == pytest.approx(2.0)
     assert res['tip_s'] == pytest.approx([0.02] * 19)
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.latency', str(bag)],
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.latency', str(bag)],
                          capture_output=True, text=True, timeout=60)
     assert ('frame stamp -> tip estimate: n 19, p50 20.0 ms, p95 20.0 ms, max 20.0 ms wall '
             '(sim: p50 40.0 ms, p95 40.0 ms)') in out.stdout

@@ -1,5 +1,5 @@
 """
-Compressed and split bags (``needle_common.bag.BagWriter``, the recorder's writer).
+Compressed and split bags (``needle_tools.bag.BagWriter``, the recorder's writer).
 
 A split bag (1 s pieces) and a compressed bag are read independently by rosbags' AnyReader (the
 whole bag through metadata.yaml) and by the ``mcap`` library (every file on its own), and by
@@ -24,8 +24,8 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
 import yaml
 
-from needle_bringup.bag_cli import info_lines
-from needle_common.bag import BagReader, BagWriter, mcap_files, recover_bag, type_definition
+from needle_tools.bag import BagReader, BagWriter, mcap_files, recover_bag, type_definition
+from needle_tools.bag_cli import info_lines
 from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
 
 pytestmark = pytest.mark.core
@@ -165,7 +165,7 @@ def test_info_lists_files_sizes_times_and_rates(bags):
 
 
 def test_the_tools_read_split_and_compressed_bags(bags, frames):
-    from needle_bringup.latency import bag_latencies
+    from needle_tools.latency import bag_latencies
 
     u0, v0 = frames[0][1]
     env = dict(os.environ)

@@ -1,4 +1,4 @@
-"""needle_bringup.echo: field-by-field formatting, echo/list of a live topic, hz statistics."""
+"""needle_tools.echo: field-by-field formatting, echo/list of a live topic, hz statistics."""
 
 import os
 import subprocess
@@ -9,8 +9,8 @@ from helpers import spin_until
 import pytest
 from sensor_msgs.msg import JointState
 
-from needle_bringup.echo import format_message, format_sequence, hz_stats
 from needle_common.qos import SENSOR_QOS
+from needle_tools.echo import format_message, format_sequence, hz_stats
 
 pytestmark = pytest.mark.graph
 
@@ -41,7 +41,7 @@ def test_hz_stats():
 
 
 def _run_while_publishing(executor, pub, msg, cmd):
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.echo'] + cmd,
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.echo'] + cmd,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ)
     try:
@@ -80,7 +80,7 @@ def test_echo_list_and_hz_of_live_topic(ros_context, executor, ros_domain_id):
 
 
 def test_echo_times_out_on_missing_topic(ros_domain_id):
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.echo', 'echo', '/no/such/topic',
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.echo', 'echo', '/no/such/topic',
                           '--timeout', '0.5'], capture_output=True, text=True, timeout=60,
                          env=os.environ)
     assert out.returncode == 1

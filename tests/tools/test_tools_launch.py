@@ -22,7 +22,7 @@ import yaml
 
 from needle_bringup.launcher import apply_overrides, load_scenario, Progress
 from needle_bringup.scenarios import scenario_path
-from needle_common.bag import BagReader, chunk_compression
+from needle_tools.bag import BagReader, chunk_compression
 
 pytestmark = pytest.mark.graph
 

@@ -156,7 +156,7 @@ def test_a_node_given_a_wrong_value_exits_with_one_line(module, ros_args, line,
 
 
 def test_bag_info_into_a_closed_pipe_ends_quietly(tmp_path) -> None:
-    from needle_common.bag import BagWriter, type_definition
+    from needle_tools.bag import BagWriter, type_definition
 
     bag = tmp_path / 'bag'
     w = BagWriter(bag)
@@ -166,7 +166,7 @@ def test_bag_info_into_a_closed_pipe_ends_quietly(tmp_path) -> None:
         conn = w.add_connection(f'/t{k}', 'std_msgs/msg/Bool', msgdef=msgdef, rihs01=digest)
         w.write(conn, 10**9 + k, b'\x00\x01\x00\x00\x01')
     w.close()
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.bag_cli', 'info', str(bag)],
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.bag_cli', 'info', str(bag)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=os.environ)
     proc.stdout.close()  # what `| head` does once it has its lines
     err = proc.stderr.read().decode()

@@ -6,7 +6,7 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray
 
-from needle_bringup.ros_cli import bw_text, coerce, describe_text, fill_message, parse_value
+from needle_tools.ros_cli import bw_text, coerce, describe_text, fill_message, parse_value
 
 pytestmark = pytest.mark.core
 

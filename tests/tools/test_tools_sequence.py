@@ -7,7 +7,7 @@ so the probe counts here are the graph queries the recorder would make.
 
 import pytest
 
-from needle_bringup.sequence import SequenceTracker
+from needle_tools.sequence import SequenceTracker
 
 pytestmark = pytest.mark.core
 

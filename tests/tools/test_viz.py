@@ -21,12 +21,12 @@ from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
-from needle_bringup.viz import annotate, desired_path, History, points_at_depths, scale_bar_px
-from needle_bringup.viz_node import VizNode
 from needle_common.conversions import ns_to_stamp, stamp_to_ns
 from needle_common.qos import SENSOR_QOS, STATE_QOS
-from needle_robot_sim.conversions import image_to_msg, point_msg
-from needle_robot_sim.plant_node import PlantNode
+from needle_sim.conversions import image_to_msg, point_msg
+from needle_sim.plant_node import PlantNode
+from needle_viz.viz import annotate, desired_path, History, points_at_depths, scale_bar_px
+from needle_viz.viz_node import VizNode
 
 pytestmark = pytest.mark.node
 

@@ -3,7 +3,7 @@
 <package format="3">
   <name>needle_bringup</name>
   <version>0.1.0</version>
-  <description>Launcher, MCAP recorder, bag reader and recovery, replay, echo, bag info, latency and run report of the needle-steering graph, with the scenario files.</description>
+  <description>Bring-up of the needle-steering graph: the launcher, the scenario files, the declared-parameter table and the soak runs.</description>
   <maintainer email="needle-steering@example.org">Needle steering developers</maintainer>
   <license>Apache-2.0</license>
 
@@ -11,7 +11,10 @@
   <exec_depend>needle_model</exec_depend>
   <exec_depend>needle_tracking</exec_depend>
   <exec_depend>needle_mpc</exec_depend>
-  <exec_depend>needle_robot_sim</exec_depend>
+  <exec_depend>needle_robot</exec_depend>
+  <exec_depend>needle_sim</exec_depend>
+  <exec_depend>needle_tools</exec_depend>
+  <exec_depend>needle_viz</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>

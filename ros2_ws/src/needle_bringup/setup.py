@@ -18,19 +18,12 @@ setup(
     zip_safe=True,
     maintainer='Needle steering developers',
     maintainer_email='needle-steering@example.org',
-    description='Launcher, recorder, bag tools, replay, echo, latency and report of the graph.',
+    description='Launcher, scenarios, parameter table and soak runs of the graph.',
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
             'needle_launch = needle_bringup.launcher:main',
-            'needle_bag = needle_bringup.bag_cli:main',
-            'needle_replay = needle_bringup.replay:main',
-            'needle_echo = needle_bringup.echo:main',
-            'needle_latency = needle_bringup.latency:main',
-            'needle_report = needle_bringup.report:main',
             'needle_soak = needle_bringup.soak:main',
-            'needle_ros = needle_bringup.ros_cli:main',
-            'viz = needle_bringup.viz_node:main',
         ],
     },
 )

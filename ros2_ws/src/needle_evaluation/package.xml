@@ -12,7 +12,9 @@
   <exec_depend>needle_model</exec_depend>
   <exec_depend>needle_tracking</exec_depend>
   <exec_depend>needle_mpc</exec_depend>
-  <exec_depend>needle_robot_sim</exec_depend>
+  <exec_depend>needle_robot</exec_depend>
+  <exec_depend>needle_sim</exec_depend>
+  <exec_depend>needle_tools</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>

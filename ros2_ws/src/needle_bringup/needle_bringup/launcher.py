@@ -43,19 +43,19 @@ from typing import Any, Optional, Sequence
 
 import yaml
 
-from needle_bringup.rosargs import split_ros_args
 from needle_bringup.scenarios import known_scenarios, scenario_path
+from needle_tools.rosargs import split_ros_args
 
 # The node table of docs/CONTRACT.md: launcher name -> python module.
 NODE_MODULES: dict[str, str] = {
-    'us_sim': 'needle_robot_sim.us_sim_node',
-    'plant': 'needle_robot_sim.plant_node',
-    'robot_driver': 'needle_robot_sim.robot_driver_node',
+    'us_sim': 'needle_sim.us_sim_node',
+    'plant': 'needle_sim.plant_node',
+    'robot_driver': 'needle_robot.robot_driver_node',
     'us_ingest': 'needle_tracking.us_ingest_node',
     'tracker': 'needle_tracking.tracker_node',
     'predictor': 'needle_model.predictor_node',
     'nmpc': 'needle_mpc.nmpc_node',
-    'viz': 'needle_bringup.viz_node',
+    'viz': 'needle_viz.viz_node',
 }
 DEFAULT_NODES = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
 # The node that owns /clock when the rate is not 1: it gets ``clock_rate_factor:=rate`` and
@@ -929,7 +929,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     ready_file = run_dir / 'recorder_ready.json'
     recorder_ready: Optional[dict[str, Any]] = None
     if cfg.record:
-        recorder = Child('recorder', [sys.executable, '-m', 'needle_bringup.bag_cli', 'record',
+        recorder = Child('recorder', [sys.executable, '-m', 'needle_tools.bag_cli', 'record',
                                       str(run_dir / 'bag'), '--stats',
                                       str(run_dir / 'recorder.json'),
                                       '--name', f'recorder_{os.getpid()}', '--contract',

@@ -5,7 +5,7 @@ A thin front end of ``needle_evaluation.harness`` (sensing ``'tip'``): every ``s
 tip is measured (true tip + Gaussian noise), the controller solves from the measurement, and its
 plan reaches the robot ``t_max`` later; the insertion starts at 5 mm (inserted by hand in the
 paper) after one solve before the insertion.  Plants: 'model' (the mechanics model with Ks, Cs,
-Q, P perturbed by up to +-25 %, seeded) or 'fe' (needle_robot_sim's finite-element plant; flips
+Q, P perturbed by up to +-25 %, seeded) or 'fe' (needle_sim's finite-element plant; flips
 are 180-degree turns of ``turn_time_s``).  Solvers by name as ``needle_mpc.solvers.make_solver``
 ('paper-sa': Algorithm 6.2 with the paper's settings, t_c <= 10 s wall clock, seeded with the
 run's seed, t_max 10 s) or as an object.

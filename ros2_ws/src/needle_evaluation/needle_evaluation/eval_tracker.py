@@ -2,7 +2,7 @@
 """
 Accuracy of the Algorithm 5.1 tracker against ground truth, next to baselines (same frames).
 
-Generators: the project's ultrasound simulator (``needle_robot_sim.us_sim.UltrasoundSim``) when
+Generators: the project's ultrasound simulator (``needle_sim.us_sim.UltrasoundSim``) when
 it is importable, and the package's own synthetic generator (``needle_tracking.synthetic``);
 each table says which one made its frames.  Sequences: several noise levels, fast lateral
 motion, then clutter, gain jumps, blank frames and the needle out of view.
@@ -62,7 +62,7 @@ def synthetic_sequences(n: int, seed: int) -> Iterator[tuple[str, list[Frame]]]:
 
 
 def sim_sequences(n: int, seed: int) -> Iterator[tuple[str, list[Frame]]]:
-    from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
+    from needle_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
 
     fps = 30.0
     speed = 2e-3  # m/s insertion (docs/CONTRACT.md)
@@ -161,8 +161,8 @@ def main() -> int:
     gens = []
     if args.generator in ('all', 'sim'):
         try:
-            import needle_robot_sim.us_sim  # noqa: F401
-            gens.append(('needle_robot_sim.us_sim.UltrasoundSim (project simulator)',
+            import needle_sim.us_sim  # noqa: F401
+            gens.append(('needle_sim.us_sim.UltrasoundSim (project simulator)',
                          sim_sequences))
         except ImportError as exc:
             print(f'project simulator not importable ({exc}); skipped')

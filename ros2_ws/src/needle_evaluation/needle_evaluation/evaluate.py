@@ -5,7 +5,7 @@ Evaluation of seeded closed-loop insertions: the paper's Table 3 columns per con
 Each run is ``needle_evaluation.harness.run`` (in-process, no ROS; by default the full system:
 robot, FE plant, ultrasound, tracker, controller in the graph's event order; ``--sensing tip``
 and ``--plant model`` select the other chains).  The FE plant is the independent one: every
-effect beyond the controller model's physics is on (``needle_robot_sim.plant`` module doc);
+effect beyond the controller model's physics is on (``needle_sim.plant`` module doc);
 ``--no-stiffening``, ``--no-torsion``, ``--no-inclusions`` switch one off and ``--twin`` all
 (the model's twin, the plant of the figures before issue 12); ``config.plant_effects`` in the
 JSON lists those that were on.  Runs use seeds S, S+1, ..., S+N-1 for every

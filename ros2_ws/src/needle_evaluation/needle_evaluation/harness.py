@@ -7,7 +7,7 @@ One seeded insertion of a scenario under a controller, on a plant, through a sen
 - scenarios: ``straight`` and ``obstacle`` (the paper's scenarios I and II, accepted as aliases
   'I' / 'II'), built by ``needle_mpc.controller.scenario``;
 - plants (``HarnessConfig.plant``): ``'model'`` (the 4-mode mechanics model with Ks, Cs, Q, P
-  perturbed by up to +-25 %, seeded) or ``'fe'`` (needle_robot_sim's finite-element plant with
+  perturbed by up to +-25 %, seeded) or ``'fe'`` (needle_sim's finite-element plant with
   its own seeded perturbations, gelatin entry layer and inhomogeneity);
 - sensing (``HarnessConfig.sensing``): ``'tip'`` (the true tip plus Gaussian noise every
   controller period, the measured tips as the cutting path, an ideal robot: constant speed,
@@ -66,9 +66,9 @@ from needle_mpc.inputs import ControllerInputs
 from needle_mpc.problem import ProblemConfig
 from needle_mpc.solvers import make_solver
 from needle_mpc.trajectories import DesiredPath, Obstacle
-from needle_robot_sim.plant import check_effects, EFFECTS, Plant, PlantConfig
-from needle_robot_sim.robot import RobotConfig, RobotSim
-from needle_robot_sim.us_sim import UltrasoundSim, UsSimConfig
+from needle_robot.robot import RobotConfig, RobotSim
+from needle_sim.plant import check_effects, EFFECTS, Plant, PlantConfig
+from needle_sim.us_sim import UltrasoundSim, UsSimConfig
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
 from needle_tracking.frames import decode_image
 from needle_tracking.geometry import ImageGeometry
@@ -119,7 +119,7 @@ class HarnessConfig:
         ultrasound chain images the plant's needle shape, so it needs the 'fe' plant).
     deviation : plant parameter spread (+-25 %).
     plant_effects : the FE plant's effects beyond the model's physics
-        (``needle_robot_sim.plant.EFFECTS``); None: all of them (the independent plant, the
+        (``needle_sim.plant.EFFECTS``); None: all of them (the independent plant, the
         default), (): the model's twin.
     adaptation : the mechanics-model controllers (nmpc, paper-sa) re-estimate the bevel-force
         scale from the tracked history (``needle_mpc.adaptation``).
@@ -333,7 +333,7 @@ class ModelPlant:
 
 class FePlant:
     """
-    needle_robot_sim's FE plant: driven by joint values (``step``) or by an ideal robot.
+    needle_sim's FE plant: driven by joint values (``step``) or by an ideal robot.
 
     ``advance`` (tip sensing) performs each flip as a 180-degree turn of ``turn_time_s``
     starting when the needle reaches its depth and records (t, depth, tip) in ``path``.
@@ -878,11 +878,11 @@ def write_bag(result: RunResult, bag_dir: Path, scenario_file: Optional[Path] = 
     from std_msgs.msg import Header
     import yaml
 
-    from needle_common.bag import type_definition
     from needle_common.conversions import ns_to_stamp, path_to_pose_array
     from needle_mpc.conversions import plan_to_msg
-    from needle_robot_sim.conversions import joint_state_to_msg, point_msg, truth_px
-    from needle_robot_sim.robot import JointSample
+    from needle_robot.robot import JointSample
+    from needle_sim.conversions import joint_state_to_msg, point_msg, truth_px
+    from needle_tools.bag import type_definition
     from needle_tracking.conversions import mono8_to_image, tip_to_point
 
     def stamp(t: float) -> object:

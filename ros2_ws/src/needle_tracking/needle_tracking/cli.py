@@ -2,7 +2,7 @@
 Command line: ``python -m needle_tracking track BAG --topic /us/image --roi U V``.
 
 Reads a rosbag2 bag (MCAP or sqlite3) of ``sensor_msgs/Image`` frames through
-``needle_common.bag.BagReader`` (the reader of replay: a truncated or unfinished MCAP bag is read
+``needle_tools.bag.BagReader`` (the reader of replay: a truncated or unfinished MCAP bag is read
 up to its last complete record, said on stderr), runs the Algorithm 5.1 tracker (ROS-free) and
 writes CSV to stdout: ``stamp_ns,u_px,v_px,confidence,status,reason``, one row per frame; u/v
 are empty and the confidence 0 where the track is lost.  A missing or unreadable bag, a corrupt
@@ -37,7 +37,7 @@ def iter_bag_images(bag: str, topic: str, err: Optional[TextIO] = None
     """
     Open a rosbag2 bag and return an iterator of (stamp_ns, Image) of ``topic``.
 
-    The bag is read by ``needle_common.bag.BagReader``, the reader of replay and the other
+    The bag is read by ``needle_tools.bag.BagReader``, the reader of replay and the other
     tools: a complete bag through rosbags' AnyReader, a truncated or unfinished MCAP bag (no
     footer, no metadata.yaml, e.g. a SIGKILLed recorder) up to its last complete record, with
     a note on ``err`` saying what was recovered.  The bag and topic are checked before this
@@ -51,7 +51,7 @@ def iter_bag_images(bag: str, topic: str, err: Optional[TextIO] = None
         once), or a corrupt message (while iterating).
 
     """
-    from needle_common.bag import BagError, BagReader, jazzy_typestore
+    from needle_tools.bag import BagError, BagReader, jazzy_typestore
 
     path = Path(bag)
     if not path.exists():

@@ -2,7 +2,7 @@
 Small synthetic B-mode generator of transverse needle images, for tests and benchmarks.
 
 ROS-free.  It is a stand-in until (or alongside) the project's ultrasound simulator
-(``needle_robot_sim.us_sim``); it models what matters to the tracker of Algorithm 5.1:
+(``needle_sim.us_sim``); it models what matters to the tracker of Algorithm 5.1:
 
 - fully developed speckle: a complex Gaussian scatterer field convolved with an anisotropic
   Gaussian point-spread function, envelope-detected and log-compressed (Rayleigh-like

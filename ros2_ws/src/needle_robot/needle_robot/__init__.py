@@ -1,0 +1,1 @@
+"""needle_robot package."""

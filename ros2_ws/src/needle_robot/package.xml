@@ -1,0 +1,27 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>needle_robot</name>
+  <version>0.1.0</version>
+  <description>The robot driver: the driver core (insertion, rotation and probe axes through the Actuators protocol, limits, flip plan, watchdog), the fail-safe policy, tip plausibility, typed events and the robot_driver node. Hardware backends implement its Actuators protocol; it imports no simulator.</description>
+  <maintainer email="needle-steering@example.org">Needle steering developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>needle_common</exec_depend>
+  <exec_depend>needle_sim</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

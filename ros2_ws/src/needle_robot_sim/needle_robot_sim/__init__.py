@@ -1,1 +1,0 @@
-"""needle_robot_sim package."""

@@ -1,0 +1,24 @@
+from setuptools import find_packages, setup
+
+package_name = 'needle_viz'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+    ],
+    install_requires=['setuptools'],
+    zip_safe=True,
+    maintainer='Needle steering developers',
+    maintainer_email='needle-steering@example.org',
+    description='The viz node: markers and the annotated ultrasound image.',
+    license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'viz = needle_viz.viz_node:main',
+        ],
+    },
+)
