@@ -217,10 +217,12 @@ def core_costs(params: dict[str, Any]) -> dict[str, float]:
         state = model.initial_state(d0, 0.0, None, 1, speed)
         model.predict(state, 0.14, speed, [])
     out['prediction'] = (time.perf_counter() - t0) / n
-    # the driver's core: one control cycle of RobotSim (its 1 kHz stage ticks), heartbeats fresh
-    from needle_robot.robot import RobotConfig, RobotSim
+    # the driver's core: one control cycle of RobotDriverCore
+    # (its 1 kHz stage ticks), heartbeats fresh
+    from needle_robot.robot import RobotConfig, RobotDriverCore
+    from needle_sim.stages import SimStages
 
-    robot = RobotSim(RobotConfig())
+    robot = RobotDriverCore(RobotConfig(), SimStages(RobotConfig()))
     robot.set_plan([0.03, 0.06])
     cycle = 1.0 / float(params.get('robot_driver', {}).get('ros__parameters', {}).get(
         'publish_rate_hz', 30.0))

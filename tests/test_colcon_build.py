@@ -71,3 +71,11 @@ def test_colcon_build_installs_every_node_tool_and_scenario(tmp_path: Path) -> N
     module, found = out.stdout.split('\n')
     assert Path(module).is_relative_to(install), module
     assert Path(found) == scenarios / 'obstacle.yaml'
+    # the launcher's declared-parameter table is a data file of the install, found the same way
+    code = ('import needle_bringup.launcher as m, sys; '
+            "sys.stdout.write(str(len(m.declared_table()['robot_driver']['parameters'])))")
+    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
+                         text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout) > 30
+    assert (scenarios.parent / 'declared_parameters.json').exists()

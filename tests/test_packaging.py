@@ -160,6 +160,15 @@ def test_controller_does_not_import_the_simulator() -> None:
     assert 'needle_robot' not in declared and 'needle_sim' not in declared
 
 
+def test_launcher_and_parameter_table_do_not_import_each_other() -> None:
+    # param_table (the generator) imports the launcher's node table; the launcher reads the
+    # generated data file, never the generator
+    bringup = SRC / 'needle_bringup' / 'needle_bringup'
+    assert 'needle_bringup.launcher' in imported_modules(_parse(bringup / 'param_table.py'))
+    launcher = imported_modules(_parse(bringup / 'launcher.py'))
+    assert not {m for m in launcher if m.startswith('needle_bringup.param_table')}
+
+
 def _marks(node: ast.AST) -> Iterator[str]:
     """The dotted names of every ``pytest.mark.X`` reached from ``node``."""
     for sub in ast.walk(node):

@@ -12,9 +12,15 @@ from needle_mpc.controller import ControllerConfig, Measurement, NmpcController,
 from needle_mpc.problem import Problem
 from needle_mpc.solvers import make_solver
 from needle_mpc.trajectories import Obstacle
-from needle_robot.robot import RobotConfig, RobotSim
+from needle_robot.robot import RobotConfig, RobotDriverCore
+from needle_sim.stages import SimStages
 
 pytestmark = pytest.mark.core
+
+
+def _core(cfg: RobotConfig) -> RobotDriverCore:
+    return RobotDriverCore(cfg, SimStages(cfg))
+
 
 OB = Obstacle(0.07, 0.0, 0.002)
 CFG = ClearanceConfig(required_m=1e-3, sigma0_m=1e-4, sigma_per_m=0.02, k=2.0, plan_k=3.0,
@@ -118,7 +124,7 @@ def test_controller_limits_the_depth_before_an_obstacle_no_plan_clears(model):
 
 
 def test_robot_stops_on_the_depth_limit_and_the_run_ends_there():
-    robot = RobotSim(RobotConfig(max_depth_m=0.14))
+    robot = _core(RobotConfig(max_depth_m=0.14))
     robot.set_watchdog_enabled(False)
     robot.set_depth_limit(0.01, 'no plan keeps the obstacle clearance')
     for _ in range(800):  # 8 s at 2 mm/s: far past 10 mm if nothing stopped it
@@ -131,11 +137,11 @@ def test_robot_stops_on_the_depth_limit_and_the_run_ends_there():
     robot.step(1.0)
     assert robot.sample.insertion == pytest.approx(0.01, abs=2e-5)
     with pytest.raises(ValueError, match='NaN'):
-        RobotSim().set_depth_limit(float('nan'))
+        _core(RobotConfig()).set_depth_limit(float('nan'))
 
 
 def test_a_limit_behind_the_needle_stops_it_at_once():
-    robot = RobotSim(RobotConfig(max_depth_m=0.14))
+    robot = _core(RobotConfig(max_depth_m=0.14))
     robot.set_watchdog_enabled(False)
     robot.step(5.0)  # 10 mm
     d0 = robot.sample.insertion

@@ -46,8 +46,9 @@ from needle_robot.events import (
 )
 from needle_robot.flip_plan import FlipPlan, PlanLimits
 from needle_robot.plausibility import TipGate, TipGateConfig
-from needle_robot.robot import RobotConfig, RobotSim
+from needle_robot.robot import RobotConfig, RobotDriverCore
 from needle_robot.safety import SafetyConfig, SafetyPolicy, Watchdog
+from needle_sim.stages import SimStages
 
 pytestmark = pytest.mark.core
 
@@ -65,7 +66,8 @@ class Rig:
         safety.setdefault('stop_min_hold_s', 0.0)
         cfg = dict(tracking_timeout_s=0.3, command_timeout_s=0.0)
         cfg.update(robot or {})
-        robot_sim = RobotSim(RobotConfig(**cfg))
+        robot_cfg = RobotConfig(**cfg)
+        robot_sim = RobotDriverCore(robot_cfg, SimStages(robot_cfg))
         self.driver = RobotDriver(robot_sim, SafetyPolicy(SafetyConfig(**safety)))
         self.k = 0
         self.events: list = []

@@ -1,6 +1,7 @@
 """Tier A: the robot driver core (rotation PID, probe tracking, limits, stop, watchdog, plan)."""
 
 import math
+from typing import Optional
 
 import numpy as np
 import pytest
@@ -8,19 +9,24 @@ import pytest
 from needle_robot.actuators import Actuators, JointReading
 from needle_robot.events import FlipDropped, InputsFresh, WatchdogHalt
 from needle_robot.flip_plan import FlipPlan
-from needle_robot.robot import RobotConfig, RobotSim, RPM_300
+from needle_robot.robot import RobotConfig, RobotDriverCore, RPM_300
 from needle_sim.stages import SimStages
 
 pytestmark = pytest.mark.core
 
 
-def _run(sim: RobotSim, seconds: float, dt: float = 1e-3) -> list:
+def _core(cfg: Optional[RobotConfig] = None) -> RobotDriverCore:
+    cfg = cfg if cfg is not None else RobotConfig()
+    return RobotDriverCore(cfg, SimStages(cfg))
+
+
+def _run(sim: RobotDriverCore, seconds: float, dt: float = 1e-3) -> list:
     return [sim.step(dt) for _ in range(int(round(seconds / dt)))]
 
 
 @pytest.mark.parametrize('depth', [0.0, 0.05])
 def test_rotation_step_180_degrees_within_0p2_s_small_overshoot(depth: float) -> None:
-    sim = RobotSim(RobotConfig(insertion_speed_mps=0.002))
+    sim = _core(RobotConfig(insertion_speed_mps=0.002))
     while sim.sample.insertion < depth:
         sim.step(0.01)
     sim.set_plan([sim.sample.insertion])  # due now: flip to pi
@@ -42,7 +48,7 @@ def test_rotation_step_180_degrees_within_0p2_s_small_overshoot(depth: float) ->
 
 def test_probe_follows_tip_with_bounded_error() -> None:
     cfg = RobotConfig()
-    sim = RobotSim(cfg)
+    sim = _core(cfg)
     errs = []
     for _ in range(3000):  # 30 s at 2 mm/s
         s = sim.step(0.01)
@@ -55,7 +61,7 @@ def test_probe_follows_tip_with_bounded_error() -> None:
 def test_limits_hold_whatever_it_is_told() -> None:
     cfg = RobotConfig(insertion_speed_mps=0.05, max_speed_mps=0.005, max_accel_mps2=0.02,
                       max_depth_m=0.03)
-    sim = RobotSim(cfg)
+    sim = _core(cfg)
     samples = _run(sim, 8.0, dt=0.005)
     v = np.array([s.insertion_vel for s in samples])
     x = np.array([s.insertion for s in samples])
@@ -71,7 +77,7 @@ def test_limits_hold_whatever_it_is_told() -> None:
 
 
 def test_stop_halts_at_once_and_holds_then_resumes() -> None:
-    sim = RobotSim()
+    sim = _core()
     _run(sim, 2.0, dt=0.01)
     sim.set_stop(True)
     x_stop = sim.sample.insertion
@@ -85,7 +91,7 @@ def test_stop_halts_at_once_and_holds_then_resumes() -> None:
 
 
 def test_watchdog_halts_when_tracking_stale_and_says_why() -> None:
-    sim = RobotSim(RobotConfig(tracking_timeout_s=0.5, command_timeout_s=2.0))
+    sim = _core(RobotConfig(tracking_timeout_s=0.5, command_timeout_s=2.0))
     _run(sim, 1.0, dt=0.01)  # not armed yet: no message seen
     assert sim.status == 'running'
     for _ in range(100):
@@ -112,7 +118,7 @@ def test_watchdog_halts_when_tracking_stale_and_says_why() -> None:
 
 
 def test_watchdog_can_be_disabled() -> None:
-    sim = RobotSim(RobotConfig(tracking_timeout_s=0.2))
+    sim = _core(RobotConfig(tracking_timeout_s=0.2))
     sim.set_watchdog_enabled(False)
     sim.note_tracking()
     _run(sim, 1.0, dt=0.01)
@@ -120,7 +126,7 @@ def test_watchdog_can_be_disabled() -> None:
 
 
 def test_plan_flips_at_depths_once_passed_ones_dropped_never_late() -> None:
-    sim = RobotSim(RobotConfig(insertion_speed_mps=0.005, command_timeout_s=0.0))
+    sim = _core(RobotConfig(insertion_speed_mps=0.005, command_timeout_s=0.0))
     sim.set_plan([0.004, 0.010])
     while sim.sample.insertion < 0.0045:
         sim.step(0.01)
@@ -143,7 +149,7 @@ def test_plan_flips_at_depths_once_passed_ones_dropped_never_late() -> None:
 
 
 def test_core_events_are_typed_and_messages_keep_their_text() -> None:
-    sim = RobotSim(RobotConfig(tracking_timeout_s=0.5, command_timeout_s=0.0))
+    sim = _core(RobotConfig(tracking_timeout_s=0.5, command_timeout_s=0.0))
     sim.note_tracking()
     _run(sim, 1.0, dt=0.01)
     sim.note_tracking()
@@ -190,8 +196,8 @@ class Recording:
 def test_the_core_drives_any_actuators_through_the_protocol_per_tick() -> None:
     cfg = RobotConfig(max_depth_m=0.01, insertion_speed_mps=0.004, max_accel_mps2=0.01,
                       command_timeout_s=0.0)
-    rec = Recording(SimStages(cfg.stages(), probe_m=-cfg.probe_offset_m))
-    sim, ref = RobotSim(cfg, actuators=rec), RobotSim(cfg)
+    rec = Recording(SimStages(cfg))
+    sim, ref = RobotDriverCore(cfg, rec), _core(cfg)
     for s in (sim, ref):
         s.set_plan([0.002])
     rec.calls.clear()

@@ -1,8 +1,8 @@
 """
-Tier A: the fused 1 kHz ticks of RobotSim.step are the per-tick loop, bit for bit.
+Tier A: the fused 1 kHz ticks of RobotDriverCore.step are the per-tick loop, bit for bit.
 
-``RobotSim.step`` runs a step's ticks fused (``_run_ticks``) when nothing can happen in it; the
-reference here is the same robot with the fused path switched off, driven through the same
+``RobotDriverCore.step`` runs a step's ticks fused (``_run_ticks``) when nothing can happen in
+it; the reference here is the same robot with the fused path switched off, driven through the same
 random sequence of plans, depth limits, heartbeats with gaps (watchdog halts and resumes),
 stops, run-time changes and step lengths.  Every sample, the whole stage and robot state, the
 events and the status must be equal, not close.
@@ -13,12 +13,13 @@ import math
 import numpy as np
 import pytest
 
-from needle_robot.robot import RobotConfig, RobotSim
+from needle_robot.robot import RobotConfig, RobotDriverCore
+from needle_sim.stages import SimStages
 
 pytestmark = pytest.mark.core
 
 
-def _state(sim: RobotSim) -> tuple:
+def _state(sim: RobotDriverCore) -> tuple:
     st = sim._act
     return (sim.time_s, sim.sample, sim.max_accel_seen, sim.status, sim.executed_flips,
             sim.pending_flips, sim.limit_reached_m, sim.rotation_target, st._x, st._v, st._th,
@@ -31,7 +32,7 @@ def _drive(seed: int, fused: bool, auto_resume: bool) -> tuple[list, list, int]:
                       max_depth_m=float(rng.uniform(0.03, 0.06)),
                       tracking_timeout_s=0.5, command_timeout_s=1.5,
                       watchdog_auto_resume=auto_resume)
-    sim = RobotSim(cfg)
+    sim = RobotDriverCore(cfg, SimStages(cfg))
     if not fused:
         sim._quiet_until = lambda n, h: None  # the per-tick reference
     calls = [0]

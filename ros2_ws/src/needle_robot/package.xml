@@ -8,7 +8,6 @@
   <license>Apache-2.0</license>
 
   <exec_depend>needle_common</exec_depend>
-  <exec_depend>needle_sim</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>

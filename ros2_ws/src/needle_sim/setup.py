@@ -21,5 +21,9 @@ setup(
             'plant = needle_sim.plant_node:main',
             'us_sim = needle_sim.us_sim_node:main',
         ],
+        # the simulated stages as the robot driver's actuators (its `actuators` parameter)
+        'needle_robot.actuators': [
+            'sim = needle_sim.stages:SimStages',
+        ],
     },
 )

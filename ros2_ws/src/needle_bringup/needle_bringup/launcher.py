@@ -43,7 +43,7 @@ from typing import Any, Optional, Sequence
 
 import yaml
 
-from needle_bringup.scenarios import known_scenarios, scenario_path
+from needle_bringup.scenarios import known_scenarios, scenario_path, scenarios_dir
 from needle_tools.rosargs import split_ros_args
 
 # The node table of docs/CONTRACT.md: launcher name -> python module.
@@ -304,10 +304,26 @@ def derive_geometry(params: dict[str, Any]) -> None:
 
 
 def declared_table() -> dict[str, dict[str, Any]]:
-    """The generated table of declared parameters (``scripts/gen_parameters.py``)."""
-    from needle_bringup.declared_parameters import DECLARED
+    """
+    The generated table of declared parameters (``scripts/gen_parameters.py``).
 
-    return DECLARED
+    A data file, ``share/needle_bringup/config/declared_parameters.json``, found through the
+    ament index as the scenario files are.
+    """
+    path = scenarios_dir().parent / 'declared_parameters.json'
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ValueError(f'{path}: cannot read the declared-parameter table ({exc}); run '
+                         'python scripts/gen_parameters.py') from None
+
+
+def nearest(name: str, candidates: Sequence[str]) -> Optional[str]:
+    """The candidate closest to ``name`` (difflib), or None when nothing is close."""
+    import difflib
+
+    found = difflib.get_close_matches(name, list(candidates), n=1, cutoff=0.5)
+    return found[0] if found else None
 
 
 def check_parameters(params: dict[str, Any], modules: dict[str, str],
@@ -320,8 +336,6 @@ def check_parameters(params: dict[str, Any], modules: dict[str, str],
     node (or be the scenario geometry).  Each error names the key and the nearest declared one.
     Nodes of other modules (``launcher.modules`` replacements) are not checked.
     """
-    from needle_bringup.param_table import nearest
-
     table = declared_table() if table is None else table
     every = sorted({p for t in table.values() for p in t['parameters']} | set(GEOMETRY_KEYS)
                    | set(LAUNCHER_KEYS))

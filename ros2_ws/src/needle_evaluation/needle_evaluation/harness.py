@@ -11,9 +11,10 @@ One seeded insertion of a scenario under a controller, on a plant, through a sen
   its own seeded perturbations, gelatin entry layer and inhomogeneity);
 - sensing (``HarnessConfig.sensing``): ``'tip'`` (the true tip plus Gaussian noise every
   controller period, the measured tips as the cutting path, an ideal robot: constant speed,
-  each flip at its planned depth) or ``'ultrasound'`` (``RobotSim`` on a fixed joint tick,
-  ``UltrasoundSim`` at the probe plane, the ``us_ingest`` mono8 conversion, the tracker core of
-  Algorithm 5.1 and the cutting-path cubic, in the node graph's event order);
+  each flip at its planned depth) or ``'ultrasound'`` (``RobotDriverCore`` over ``SimStages``
+  on a fixed joint tick, ``UltrasoundSim`` at the probe plane, the ``us_ingest`` mono8
+  conversion, the tracker core of Algorithm 5.1 and the cutting-path cubic, in the node
+  graph's event order);
 - controllers (``make_controller``): ``nmpc`` (exact solver on the 4-mode mechanics model),
   ``kinematic`` (exact solver on ``needle_model.kinematic.KinematicModel``, curvature fitted to
   the nominal mechanics model), ``paper-sa`` (Algorithm 6.2 through the exact superposition map;
@@ -66,8 +67,9 @@ from needle_mpc.inputs import ControllerInputs
 from needle_mpc.problem import ProblemConfig
 from needle_mpc.solvers import make_solver
 from needle_mpc.trajectories import DesiredPath, Obstacle
-from needle_robot.robot import RobotConfig, RobotSim
+from needle_robot.robot import RobotConfig, RobotDriverCore
 from needle_sim.plant import check_effects, EFFECTS, Plant, PlantConfig
+from needle_sim.stages import SimStages
 from needle_sim.us_sim import UltrasoundSim, UsSimConfig
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
 from needle_tracking.frames import decode_image
@@ -719,8 +721,8 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     """
     The full system on the driver's joint tick (``joint_dt_s``), in the graph's event order.
 
-    1. ``RobotSim.step`` (insertion at 2 mm/s, rotation PID executing the plan's flips, probe
-       PID keeping the image plane 1 mm behind the tip, watchdog);
+    1. ``RobotDriverCore.step`` (insertion at 2 mm/s, rotation PID executing the plan's flips,
+       probe PID keeping the image plane 1 mm behind the tip, watchdog);
     2. ``FePlant.step`` with the joint values;
     3. the controller inputs' joint-state sample (depth, bevel sign, executed flips);
     4. at the frame rate: ``UltrasoundSim.frame`` at the probe plane with the plant's true
@@ -731,7 +733,7 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     5. at the cutting-path rate (5 Hz, as ``tracker_node``): the sampled cubic becomes the
        controller's cutting path;
     6. at the controller period: ``NmpcController.step`` from the controller inputs'
-       measurement; the plan reaches ``RobotSim.set_plan`` ``t_max`` later (the delay
+       measurement; the plan reaches ``RobotDriverCore.set_plan`` ``t_max`` later (the delay
        compensation assumes exactly that).  One solve runs before the insertion starts.
     """
     _scen, _name, seed, cfg = run_key
@@ -739,8 +741,9 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     d_end = _depth_end(cfg, setup)
     # the driver's controller watchdog must outlast the controller period (as a graph run with
     # the paper's 10 s period would configure it): 2 s or two periods
-    robot = RobotSim(RobotConfig(max_depth_m=d_end, control_rate_hz=cfg.robot_rate_hz,
-                                 command_timeout_s=max(2.0, 2.0 * period)))
+    robot_cfg = RobotConfig(max_depth_m=d_end, control_rate_hz=cfg.robot_rate_hz,
+                            command_timeout_s=max(2.0, 2.0 * period))
+    robot = RobotDriverCore(robot_cfg, SimStages(robot_cfg))
     robot.set_watchdog_enabled(cfg.watchdog)
     plant = make_plant(cfg.plant, seed, cfg, np.random.default_rng(seed),
                        robot.config.insertion_speed_mps)
@@ -880,8 +883,9 @@ def write_bag(result: RunResult, bag_dir: Path, scenario_file: Optional[Path] = 
 
     from needle_common.conversions import ns_to_stamp, path_to_pose_array
     from needle_mpc.conversions import plan_to_msg
+    from needle_robot.conversions import joint_state_to_msg
     from needle_robot.robot import JointSample
-    from needle_sim.conversions import joint_state_to_msg, point_msg, truth_px
+    from needle_sim.conversions import point_msg, truth_px
     from needle_tools.bag import type_definition
     from needle_tracking.conversions import mono8_to_image, tip_to_point
 

@@ -1,8 +1,8 @@
 """
 The hardware seam of the robot driver: the three axes as an ``Actuators`` protocol.
 
-ROS-free.  The driver core (``robot.RobotSim``) runs its limits, flip plan and watchdog at every
-control tick and drives the axes through this protocol, in this order within one tick:
+ROS-free.  The driver core (``robot.RobotDriverCore``) runs its limits, flip plan and watchdog at
+every control tick and drives the axes through this protocol, in this order within one tick:
 
 1. ``read()`` for the insertion state, then either ``hold_insertion()`` (halted) or
    ``drive_insertion(velocity_mps, h_s)`` with the speed-, acceleration- and depth-limited
@@ -11,13 +11,28 @@ control tick and drives the axes through this protocol, in this order within one
 3. ``drive_rotation(angle_rad, h_s)`` with the bevel angle the flip plan asks for (0, pi, ...);
 4. ``drive_probe(position_m, h_s)`` with the image plane ``probe_offset_m`` behind the tip.
 
-``stages.SimStages`` (motor and stage models under their PIDs) is the simulated implementation;
-a hardware backend (e.g. a serial motion controller) is another class with these five methods,
-passed as ``RobotSim(config, actuators=...)`` (see docs/needle_robot_sim.md).
+A backend is a class called with the driver's ``RobotConfig`` that has these five methods;
+optionally ``reconfigured(config)`` (the run-time settings changed, e.g. ``max_depth_m``) and
+``run_ticks`` (several quiet ticks at once, ``RobotDriverCore._run_ticks``).  The
+``robot_driver`` node loads it by its ``actuators`` parameter (``load_actuators``: an entry
+point of the ``needle_robot.actuators`` group or ``module:Class``); ``needle_sim.stages.SimStages``
+is the simulated one.  ``needle_robot.contract.check_actuators`` is the contract every backend
+passes (docs/architecture.md, "A hardware backend").
 """
 
 from dataclasses import dataclass
-from typing import Protocol
+import importlib
+import importlib.metadata
+import math
+from typing import Any, Callable, Protocol
+
+ENTRY_POINTS = 'needle_robot.actuators'  # entry-point group of the actuator backends
+RPM_300 = 300.0 * 2.0 * math.pi / 60.0  # rad/s, the rotation speed limit
+
+
+def clip(value: float, lo: float, hi: float) -> float:
+    """``value`` limited to [lo, hi] (the same float as numpy.clip, without its overhead)."""
+    return lo if value < lo else hi if value > hi else value
 
 
 @dataclass(frozen=True)
@@ -69,3 +84,36 @@ class Actuators(Protocol):
 
     def drive_probe(self, position_m: float, h_s: float) -> None:
         """Drive the probe stage towards ``position_m`` for one tick."""
+
+
+def load_actuators(spec: str) -> Callable[[Any], Actuators]:
+    """
+    The backend class named by ``spec`` (entry point of needle_robot.actuators, or module:Class).
+
+    Raises ``ValueError`` with a one-line reason when it cannot be found or loaded.
+    """
+    spec = spec.strip()
+    found = [ep for ep in importlib.metadata.entry_points(group=ENTRY_POINTS)
+             if ep.name == spec]
+    target = found[0].value if found else spec
+    module_name, sep, attr = target.partition(':')
+    if not sep or not module_name or not attr:
+        names = sorted(ep.name for ep in importlib.metadata.entry_points(group=ENTRY_POINTS))
+        raise ValueError(f"actuators '{spec}': not an entry point of {ENTRY_POINTS} "
+                         f'({", ".join(names) or "none installed"}) nor module:Class')
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"actuators '{spec}': cannot import {module_name} ({exc}); install "
+                         'the package of the backend or name another one') from None
+    obj = module
+    for part in attr.split('.'):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            raise ValueError(f"actuators '{spec}': {module_name} has no {attr}")
+    missing = [m for m in ('read', 'hold_insertion', 'drive_insertion', 'drive_rotation',
+                           'drive_probe') if not callable(getattr(obj, m, None))]
+    if not callable(obj) or missing:
+        raise ValueError(f"actuators '{spec}': {target} is no Actuators backend (lacks "
+                         f'{", ".join(missing) or "a constructor"})')
+    return obj

@@ -5,7 +5,7 @@ The robot driver's cycle: the robot core under the fail-safe policy (ROS-free).
 already converted and their publishers identified: the start wait, the publisher states of the
 inputs, new faults, every stop request in order, the tips and the plans go in; tips pass the
 plausibility gates (``plausibility.TipGate``) and plans the plan checks
-(``RobotSim.check_plan``) before they count as heartbeats; the robot steps, its events pass
+(``RobotDriverCore.check_plan``) before they count as heartbeats; the robot steps, its events pass
 through the ``SafetyPolicy`` (which may latch a halt, release it, or end the run), and the joint
 sample, the status text and the events of the cycle come out.  The policy's ``hold`` is
 applied to the robot as its stop before and after the step.
@@ -25,7 +25,7 @@ import numpy as np
 from needle_robot.actuators import JointSample
 from needle_robot.events import Event, PlanRefused, TipRefused
 from needle_robot.plausibility import TipGate
-from needle_robot.robot import RobotSim
+from needle_robot.robot import RobotDriverCore
 from needle_robot.safety import SafetyPolicy
 
 MAX_STEP_S = 1.0  # a longer gap between cycles (a stalled timer) is stepped as 1 s
@@ -75,7 +75,7 @@ class DriverCycle:
 
 class RobotDriver:
     """
-    The robot core (``RobotSim``, any actuators) driven under a ``SafetyPolicy``.
+    The robot core (``RobotDriverCore``, any actuators) driven under a ``SafetyPolicy``.
 
     Parameters
     ----------
@@ -88,7 +88,7 @@ class RobotDriver:
 
     """
 
-    def __init__(self, robot: RobotSim, policy: SafetyPolicy,
+    def __init__(self, robot: RobotDriverCore, policy: SafetyPolicy,
                  gate: Optional[TipGate] = None, require_depth_limit: bool = False) -> None:
         self.robot = robot
         self.policy = policy

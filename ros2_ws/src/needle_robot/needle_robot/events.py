@@ -2,11 +2,12 @@
 Typed events of the robot driver core (ROS-free).
 
 The cores emit these instead of log lines; a node logs ``str(event)`` at ``event.level`` and
-nothing parses the text.  Robot core (``robot.RobotSim``, every control tick): ``WatchdogHalt``,
-``InputsFresh``, ``FlipDropped``.  Fail-safe policy (``safety.SafetyPolicy``, every driver
-cycle): ``WaitEnded``, ``Waiting``, ``InputsArrived``, ``StopChanged``, ``StopRepeated``,
-``ReleasePending``, ``ReleaseIgnored``, ``ReleaseByOther``, ``Latched``, ``FaultHalt``,
-``AutoResumeOff``, ``PublisherReleased``, ``ResumeRefused``, ``Resumed``, ``RunEnded``.
+nothing parses the text.  Robot core (``robot.RobotDriverCore``, every control tick):
+``WatchdogHalt``, ``InputsFresh``, ``FlipDropped``.  Fail-safe policy (``safety.SafetyPolicy``,
+every driver cycle): ``WaitEnded``, ``Waiting``, ``InputsArrived``, ``StopChanged``,
+``StopRepeated``, ``ReleasePending``, ``ReleaseIgnored``, ``ReleaseByOther``, ``Latched``,
+``FaultHalt``, ``AutoResumeOff``, ``PublisherReleased``, ``ResumeRefused``, ``Resumed``,
+``RunEnded``.
 Driver cycle (``driver.RobotDriver``): ``PlanRefused``, ``TipRefused``.
 """
 

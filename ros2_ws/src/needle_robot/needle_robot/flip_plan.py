@@ -163,3 +163,8 @@ class FlipPlan:
     def pending(self) -> tuple[float, ...]:
         """Plan depths still to execute (m), ascending."""
         return tuple(self._pending)
+
+    @property
+    def next_m(self) -> float:
+        """Depth of the next flip to execute (m; inf: none pending)."""
+        return self._pending[0] if self._pending else math.inf

@@ -1,7 +1,8 @@
 """
 Robot driver core: insertion stage, bevel rotation and ultrasound-probe stage (paper Sec. 7).
 
-ROS-free and deterministic.  ``RobotSim.step(dt)`` advances the 3-DoF robot at
+ROS-free and deterministic; imports no simulator.  ``RobotDriverCore.step(dt)`` advances the
+3-DoF robot at
 ``control_rate_hz``; each control tick runs three parts, each in its own module:
 
 - safety (``safety.Watchdog``): halts the insertion when the tracker's or the controller's
@@ -15,10 +16,10 @@ ROS-free and deterministic.  ``RobotSim.step(dt)`` advances the 3-DoF robot at
   (``plan_limits``: the lead and spacing a flip needs at the insertion speed, the maximum depth
   and count), and a flip the insertion has passed is dropped and reported, never executed late;
 
-and drives the axes through the ``actuators.Actuators`` protocol: by default the simulated
-stages (``stages.SimStages``: rotation motor under a cascaded PID, probe stage under a PID
-keeping the image plane ``probe_offset_m`` behind the tip); a hardware backend is another
-``Actuators`` passed as ``RobotSim(config, actuators=...)``.  The driver node's fail-safe
+and drives the axes through the ``actuators.Actuators`` protocol it is given: the simulated
+stages (``needle_sim.stages.SimStages``: rotation motor under a cascaded PID, probe stage under
+a PID keeping the image plane ``probe_offset_m`` behind the tip) or a hardware backend, as
+``RobotDriverCore(config, SimStages(config))``.  The driver node's fail-safe
 latch/hold/resume policy on top of this core is ``safety.SafetyPolicy`` (``driver.py``).
 ``reconfigure`` applies the settings that may change at run time (limits, timeouts, plan
 checks).
@@ -28,15 +29,14 @@ from dataclasses import dataclass, replace
 import math
 from typing import Optional, Sequence
 
-from needle_robot.actuators import Actuators, JointSample
+from needle_robot.actuators import Actuators, clip, JointSample, RPM_300
 from needle_robot.events import Event, InputsFresh
 from needle_robot.flip_plan import FlipPlan, PlanLimits
 from needle_robot.safety import Watchdog
-from needle_sim.stages import clip, RPM_300, SimStages, StageConfig
 
 LIMIT_TOL_M = 1e-5  # the needle is at the depth limit within this [m]
 
-__all__ = ['JointSample', 'RobotConfig', 'RobotSim', 'RPM_300']
+__all__ = ['JointSample', 'RobotConfig', 'RobotDriverCore', 'RPM_300']
 
 
 @dataclass(frozen=True)
@@ -51,12 +51,7 @@ class RobotConfig:
     max_speed_mps, max_accel_mps2 : insertion stage limits.
     max_rotation_rate_rad_s : rotation speed limit (rad/s), <= 300 rpm.
     control_rate_hz : internal loop rate of the three joint loops (Hz).
-    rot_inertia_kg_m2, rot_friction_nms, rot_max_torque_nm : rotation motor model.
-    rot_kp, rot_ki, rot_kd : outer position PID (rad/s per rad, per rad s, per rad/s).
-    rot_kv : inner velocity loop gain (N m per rad/s).
     probe_offset_m : image plane this far behind the tip (m).
-    probe_mass_kg, probe_friction_ns_m, probe_max_force_n, probe_max_speed_mps : probe stage.
-    probe_kp, probe_ki, probe_kd : probe PID (N/m, N/(m s), N s/m).
     flip_same_tol_m : a plan depth within this of an executed or pending flip is that flip (an
         executed one is not repeated).
     flip_time_s : time a 180-degree flip takes (s; 0.2 s bounds the simulated stage's step
@@ -72,23 +67,9 @@ class RobotConfig:
     max_depth_m: float = 0.14
     max_speed_mps: float = 0.01
     max_accel_mps2: float = 0.05
-    max_rotation_rate_rad_s: float = StageConfig.max_rotation_rate_rad_s
+    max_rotation_rate_rad_s: float = RPM_300
     control_rate_hz: float = 1000.0
-    rot_inertia_kg_m2: float = StageConfig.rot_inertia_kg_m2
-    rot_friction_nms: float = StageConfig.rot_friction_nms
-    rot_max_torque_nm: float = StageConfig.rot_max_torque_nm
-    rot_kp: float = StageConfig.rot_kp
-    rot_ki: float = StageConfig.rot_ki
-    rot_kd: float = StageConfig.rot_kd
-    rot_kv: float = StageConfig.rot_kv
     probe_offset_m: float = 1e-3
-    probe_mass_kg: float = StageConfig.probe_mass_kg
-    probe_friction_ns_m: float = StageConfig.probe_friction_ns_m
-    probe_max_force_n: float = StageConfig.probe_max_force_n
-    probe_max_speed_mps: float = StageConfig.probe_max_speed_mps
-    probe_kp: float = StageConfig.probe_kp
-    probe_ki: float = StageConfig.probe_ki
-    probe_kd: float = StageConfig.probe_kd
     flip_same_tol_m: float = 5e-4
     flip_time_s: float = 0.2
     max_plan_flips: int = 20
@@ -102,15 +83,11 @@ class RobotConfig:
                 continue
             if not math.isfinite(value):
                 raise ValueError(f'RobotConfig.{name} must be finite, got {value}')
-        positive = ('max_depth_m', 'max_speed_mps', 'max_accel_mps2', 'max_rotation_rate_rad_s',
-                    'rot_inertia_kg_m2', 'rot_max_torque_nm', 'rot_kp', 'rot_kv',
-                    'probe_mass_kg', 'probe_max_force_n', 'probe_max_speed_mps', 'probe_kp')
+        positive = ('max_depth_m', 'max_speed_mps', 'max_accel_mps2', 'max_rotation_rate_rad_s')
         for name in positive:
             if getattr(self, name) <= 0.0:
                 raise ValueError(f'RobotConfig.{name} must be > 0, got {getattr(self, name)}')
-        nonneg = ('insertion_speed_mps', 'rot_friction_nms', 'rot_ki', 'rot_kd',
-                  'probe_offset_m', 'probe_friction_ns_m', 'probe_ki', 'probe_kd',
-                  'flip_same_tol_m', 'flip_time_s')
+        nonneg = ('insertion_speed_mps', 'probe_offset_m', 'flip_same_tol_m', 'flip_time_s')
         for name in nonneg:
             if getattr(self, name) < 0.0:
                 raise ValueError(f'RobotConfig.{name} must be >= 0, got {getattr(self, name)}')
@@ -125,22 +102,10 @@ class RobotConfig:
             raise ValueError(f'RobotConfig.max_rotation_rate_rad_s must be <= {RPM_300:.4f} '
                              f'(300 rpm), got {self.max_rotation_rate_rad_s}')
 
-    def stages(self) -> StageConfig:
-        """The simulated stages' part of this config (travel = ``max_depth_m``)."""
-        return StageConfig(
-            travel_m=self.max_depth_m, max_rotation_rate_rad_s=self.max_rotation_rate_rad_s,
-            rot_inertia_kg_m2=self.rot_inertia_kg_m2, rot_friction_nms=self.rot_friction_nms,
-            rot_max_torque_nm=self.rot_max_torque_nm, rot_kp=self.rot_kp, rot_ki=self.rot_ki,
-            rot_kd=self.rot_kd, rot_kv=self.rot_kv, probe_mass_kg=self.probe_mass_kg,
-            probe_friction_ns_m=self.probe_friction_ns_m,
-            probe_max_force_n=self.probe_max_force_n,
-            probe_max_speed_mps=self.probe_max_speed_mps, probe_kp=self.probe_kp,
-            probe_ki=self.probe_ki, probe_kd=self.probe_kd)
 
-
-class RobotSim:
+class RobotDriverCore:
     """
-    The robot driver core over its actuators (the simulated stages unless given).
+    The robot driver core over its actuators (the simulated stages or a hardware backend).
 
     Time is the robot's own clock (``time_s``), advanced by ``step``; heartbeat times given to
     ``note_tracking``/``note_command`` are on the same clock (default: now).  Events (typed,
@@ -149,18 +114,19 @@ class RobotSim:
     Parameters
     ----------
     config : the driver settings (limits, plan tolerances, watchdog, simulated stages).
-    actuators : the axes to drive; None: ``SimStages(config.stages())`` with the probe starting
-        ``probe_offset_m`` behind the entry point.
+    actuators : the axes to drive (``actuators.Actuators``), e.g.
+        ``needle_sim.stages.SimStages(config)``.  Its optional ``reconfigured(config)`` is
+        called after ``reconfigure``, its optional ``run_ticks`` runs quiet ticks fused
+        (``_run_ticks``).
 
     """
 
-    def __init__(self, config: Optional[RobotConfig] = None,
-                 actuators: Optional[Actuators] = None) -> None:
-        self.config = config if config is not None else RobotConfig()
+    def __init__(self, config: RobotConfig, actuators: Actuators) -> None:
+        self.config = config
         cfg = self.config
-        self._act: Actuators = (actuators if actuators is not None
-                                else SimStages(cfg.stages(), probe_m=-cfg.probe_offset_m))
-        self._own_stages = actuators is None
+        self._act: Actuators = actuators
+        self._reconfigured = getattr(actuators, 'reconfigured', None)
+        self._fused = getattr(actuators, 'run_ticks', None)
         self._plan = FlipPlan(cfg.flip_same_tol_m)
         self._watchdog = Watchdog(cfg.tracking_timeout_s, cfg.command_timeout_s,
                                   cfg.watchdog_auto_resume)
@@ -184,17 +150,18 @@ class RobotSim:
         Apply new values of the ``RUNTIME`` settings now (validated as a whole first).
 
         Raises ``ValueError`` (nothing changed) for an invalid value or another setting.  A new
-        ``max_depth_m`` also moves the end of the simulated insertion travel.
+        ``max_depth_m`` also moves the end of the simulated insertion travel (the actuators'
+        ``reconfigured``).
         """
         other = sorted(set(changes) - set(self.RUNTIME))
         if other:
-            raise ValueError(f'RobotSim.reconfigure: {other} cannot change at run time')
+            raise ValueError(f'RobotDriverCore.reconfigure: {other} cannot change at run time')
         cfg = replace(self.config, **changes)  # validates
         self._watchdog.set_timeouts(cfg.tracking_timeout_s, cfg.command_timeout_s)
         self._plan.same_tol_m = cfg.flip_same_tol_m
         self.config = cfg
-        if self._own_stages and isinstance(self._act, SimStages):
-            self._act.config = cfg.stages()
+        if self._reconfigured is not None:
+            self._reconfigured(cfg)
 
     @property
     def speed_mps(self) -> float:
@@ -246,7 +213,7 @@ class RobotSim:
         later limits say: a needle at rest cannot steer, so nothing would change.
         """
         if math.isnan(limit_m):
-            raise ValueError('RobotSim.set_depth_limit: the limit must not be NaN')
+            raise ValueError('RobotDriverCore.set_depth_limit: the limit must not be NaN')
         if self._limit_reached is None:
             self._depth_limit = float(limit_m)
             self._limit_reason = reason
@@ -334,7 +301,7 @@ class RobotSim:
     def step(self, dt: float) -> JointSample:
         """Advance ``dt`` seconds (internally at ``control_rate_hz``); return the new sample."""
         if not math.isfinite(dt) or dt < 0.0:
-            raise ValueError(f'RobotSim.step: dt must be finite and >= 0, got {dt}')
+            raise ValueError(f'RobotDriverCore.step: dt must be finite and >= 0, got {dt}')
         h_max = 1.0 / self.config.control_rate_hz
         n = int(math.ceil(dt / h_max - 1e-9)) if dt > 0.0 else 0
         t_end = self._quiet_until(n, dt / n) if n else None
@@ -349,12 +316,12 @@ class RobotSim:
         """
         The last tick's time if ``n`` ticks of ``h`` can run fused (``_run_ticks``), else None.
 
-        They can on the simulated stages, while inserting, with the watchdog fresh at the last
-        tick's time.  A watchdog fresh at the last tick is fresh at every earlier one (the ages
-        only grow), so none of the ticks would report an event or hold the insertion.  The time
-        is summed tick by tick, as ``_tick`` advances the clock.
+        They can on actuators with a ``run_ticks`` (the simulated stages), while inserting, with
+        the watchdog fresh at the last tick's time.  A watchdog fresh at the last tick is fresh
+        at every earlier one (the ages only grow), so none of the ticks would report an event or
+        hold the insertion.  The time is summed tick by tick, as ``_tick`` advances the clock.
         """
-        if not self._own_stages or self._stopped or self._watchdog.halt_reason:
+        if self._fused is None or self._stopped or self._watchdog.halt_reason:
             return None
         t = self._t
         for _ in range(n):
@@ -363,77 +330,23 @@ class RobotSim:
 
     def _run_ticks(self, n: int, h: float, t_end: float) -> None:
         """
-        ``n`` calls of ``_tick(h)`` on the simulated stages with nothing to report, fused.
+        ``n`` calls of ``_tick(h)`` with nothing to report, fused by the actuators' ``run_ticks``.
 
-        ``t_end`` is the clock after them (``_quiet_until``).  The same floating-point
-        operations in the same order as ``_tick`` and ``SimStages.drive_*``, on local variables
-        instead of attribute and method look-ups: the result is bit-identical
-        (tests/needle_robot_sim/test_sim_robot_fused.py), at a fraction of the Python calls
-        (the 1 kHz loop was 9.3 us per tick).
+        ``t_end`` is the clock after them (``_quiet_until``).  The backend runs the same
+        floating-point operations in the same order as ``_tick`` and its ``drive_*`` methods
+        (``needle_sim.stages.SimStages.run_ticks``; bit-identical,
+        tests/needle_robot_sim/test_sim_robot_fused.py) and returns the largest commanded
+        acceleration and the depth at which the depth limit was reached (None: not in these
+        ticks).
         """
         cfg = self.config
-        st: SimStages = self._act  # type: ignore[assignment]
-        sc = st.config
-        plan = self._plan
-        pending = plan._pending
-        travel = sc.travel_m
-        a_max = cfg.max_accel_mps2
-        v_cmd0 = min(cfg.insertion_speed_mps, cfg.max_speed_mps)
-        end = min(cfg.max_depth_m, self._depth_limit)
         limit = self._depth_limit
-        limit_armed = self._limit_reached is None and limit < cfg.max_depth_m
-        offset = cfg.probe_offset_m
-        w_max = sc.max_rotation_rate_rad_s
-        rot_kp, rot_ki, rot_kd, rot_kv = sc.rot_kp, sc.rot_ki, sc.rot_kd, sc.rot_kv
-        tq_max, rot_fr, inertia = sc.rot_max_torque_nm, sc.rot_friction_nms, sc.rot_inertia_kg_m2
-        p_kp, p_ki, p_kd = sc.probe_kp, sc.probe_ki, sc.probe_kd
-        f_max, p_fr, mass = sc.probe_max_force_n, sc.probe_friction_ns_m, sc.probe_mass_kg
-        pv_max = sc.probe_max_speed_mps
-        x, v, max_acc = st._x, st._v, self._max_accel_seen
-        th, om, rot_int = st._th, st._om, st._rot_int
-        p, pv, p_int, p_prev = st._p, st._pv, st._p_int, st._p_prev_err
-        target = plan.rotation_target
-        sqrt = math.sqrt
-        for _ in range(n):
-            # insertion (RobotSim._tick, SimStages.drive_insertion)
-            remaining = end - x
-            v_cmd = min(v_cmd0, sqrt(max(2.0 * a_max * remaining, 0.0)))
-            dv = clip(v_cmd - v, -a_max * h, a_max * h)
-            max_acc = max(max_acc, abs(dv) / h)
-            v = float(v + dv)
-            x = min(x + v * h, travel)
-            if x >= travel:
-                v = 0.0
-            if limit_armed and x >= limit - LIMIT_TOL_M:
-                self._limit_reached = x
-                limit_armed = False
-            if pending and x >= pending[0]:
-                plan.advance(x)
-                target = plan.rotation_target
-            # rotation (SimStages.drive_rotation)
-            err = target - th
-            w_unsat = rot_kp * err + rot_ki * rot_int - rot_kd * om
-            w_set = clip(w_unsat, -w_max, w_max)
-            if w_set == w_unsat:
-                rot_int += err * h
-            torque = clip(rot_kv * (w_set - om), -tq_max, tq_max)
-            alpha = (torque - rot_fr * om) / inertia
-            om = clip(om + alpha * h, -w_max, w_max)
-            th += om * h
-            # probe (SimStages.drive_probe)
-            perr = (x - offset) - p
-            derr = 0.0 if p_prev is None else (perr - p_prev) / h
-            p_prev = perr
-            f_unsat = p_kp * perr + p_ki * p_int + p_kd * derr
-            force = clip(f_unsat, -f_max, f_max)
-            if force == f_unsat:
-                p_int += perr * h
-            acc = (force - p_fr * pv) / mass
-            pv = clip(pv + acc * h, -pv_max, pv_max)
-            p += pv * h
-        self._t, st._x, st._v, self._max_accel_seen = t_end, x, v, max_acc
-        st._th, st._om, st._rot_int = th, om, rot_int
-        st._p, st._pv, st._p_int, st._p_prev_err = p, pv, p_int, p_prev
+        max_acc, reached = self._fused(
+            n, h, self._plan, cfg, min(cfg.max_depth_m, limit), limit,
+            self._limit_reached is None and limit < cfg.max_depth_m, self._max_accel_seen)
+        self._t, self._max_accel_seen = t_end, max_acc
+        if reached is not None:
+            self._limit_reached = reached
 
     def _tick(self, h: float) -> None:
         cfg = self.config

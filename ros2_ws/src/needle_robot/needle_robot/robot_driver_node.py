@@ -1,11 +1,16 @@
 """
-robot_driver: the simulated 3-DoF needle robot (insertion, rotation, probe) as a ROS node.
+robot_driver: the 3-DoF needle robot (insertion, rotation, probe) as a ROS node.
+
+The axes are the ``Actuators`` backend named by the read-only ``actuators`` parameter (default
+``needle_sim.stages:SimStages``, the simulated stages; an entry point of the
+``needle_robot.actuators`` group or ``module:Class``, ``actuators.load_actuators``); a name that
+cannot be loaded is refused at start with a one-line reason.  This package imports no simulator.
 
 Publishes robot/joint_states and robot/status, executes mpc/command flips, obeys robot/stop,
 runs the watchdog on tracking/tip and mpc/command.  The node converts and checks messages,
 identifies their publishers and runs ``driver.RobotDriver.cycle`` (robot core
-``robot.RobotSim`` under ``safety.SafetyPolicy``, tips through ``plausibility.TipGate``) on its
-timer, logs the typed events the cycle returns and publishes its sample and status.
+``robot.RobotDriverCore`` under ``safety.SafetyPolicy``, tips through ``plausibility.TipGate``)
+on its timer, logs the typed events the cycle returns and publishes its sample and status.
 
 Fail safe by default (docs/faults.md, "Robot driver fail-safe policy"):
 
@@ -17,7 +22,7 @@ Fail safe by default (docs/faults.md, "Robot driver fail-safe policy"):
   while a second publisher is matched the input is refused and the driver halts at once
   (latched); a changed publisher (a restarted tracker) is accepted only after that halt and an
   explicit release (``robot/stop`` false), never by auto-resume;
-- plans are checked before they count (``RobotSim.check_plan``): a refused plan is logged,
+- plans are checked before they count (``RobotDriverCore.check_plan``): a refused plan is logged,
   counted, named in robot/status and is no controller heartbeat; tips pass a depth and an
   innovation gate (against a fresh ``model/prediction``), a run of implausible ones halts;
 - stops cannot be lost: ``robot/stop`` is reliable and keeps all; each ``true`` holds at least
@@ -76,8 +81,11 @@ from needle_common.guards import (
     TRUSTED,
 )
 from needle_common.node import run_node
-from needle_common.parameters import declare
+from needle_common.parameters import declare, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
+from needle_robot.actuators import ENTRY_POINTS as ACTUATOR_ENTRY_POINTS
+from needle_robot.actuators import load_actuators
+from needle_robot.conversions import joint_state_to_msg
 from needle_robot.driver import COMMAND, DEPTH_LIMIT, RobotDriver, Source, StopRequest, TIP
 from needle_robot.events import (
     Event,
@@ -88,18 +96,18 @@ from needle_robot.events import (
     TipRefused,
 )
 from needle_robot.plausibility import TipGate, TipGateConfig
-from needle_robot.robot import RobotConfig, RobotSim, RPM_300
+from needle_robot.robot import RobotConfig, RobotDriverCore, RPM_300
 from needle_robot.safety import SafetyConfig, SafetyPolicy
-from needle_sim.conversions import joint_state_to_msg
 
 PREDICTION = 'model/prediction'
+DEFAULT_ACTUATORS = 'needle_sim.stages:SimStages'  # the simulated stages (package needle_sim)
 # robot/stop: reliable and keep-all, so no stop is overwritten in the reader's history
 STOP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL)
 STATUS_HEARTBEAT_S = 1.0
 CLOCK_CHECK_S = 0.2  # period of the /clock publisher count (a second clock source)
 # run-time parameters -> the field they set
-ROBOT_RUNTIME = set(RobotSim.RUNTIME)
+ROBOT_RUNTIME = set(RobotDriverCore.RUNTIME)
 SAFETY_RUNTIME = {'watchdog_auto_resume': 'auto_resume',
                   'watchdog_hold_timeout_s': 'hold_timeout_s',
                   'stop_min_hold_s': 'stop_min_hold_s',
@@ -221,7 +229,16 @@ class RobotDriverNode(LifecycleNode):
                                "hold the insertion until the controller's first "
                                'mpc/depth_limit (the obstacle clearance check) arrives',
                                read_only=True))
-        sim = RobotSim(cfg)
+        spec = p('actuators', DEFAULT_ACTUATORS, 'the axes: an Actuators backend, entry point '
+                 f'of {ACTUATOR_ENTRY_POINTS} or module:Class, called with the driver config',
+                 read_only=True)
+        try:
+            backend = load_actuators(str(spec))
+        except ValueError as exc:
+            raise ParameterError(f'{self.get_name()}: parameter {"actuators"!r} refused: '
+                                 f'{exc}') from None
+        sim = RobotDriverCore(cfg, backend(cfg))
+        self._actuators = str(spec)
         sim.set_watchdog_enabled(bool(watchdog))
         self._driver = RobotDriver(sim, SafetyPolicy(safety), TipGate(gate),
                                    require_depth_limit=require_limit)
@@ -292,11 +309,12 @@ class RobotDriverNode(LifecycleNode):
                 'before the first tip is required')
         self.get_logger().info(
             f'robot_driver: {cfg.insertion_speed_mps * 1e3:.2f} mm/s to '
-            f'{cfg.max_depth_m * 1e3:.1f} mm, clock_rate_factor {self._rate_factor}; '
+            f'{cfg.max_depth_m * 1e3:.1f} mm, actuators {self._actuators}, '
+            f'clock_rate_factor {self._rate_factor}; '
             'unconfigured: no stage moves until configured and activated')
 
     @property
-    def sim(self) -> RobotSim:
+    def sim(self) -> RobotDriverCore:
         return self._driver.robot
 
     @property

@@ -3,7 +3,7 @@ The robot driver's safety: the input watchdog and the fail-safe hold/resume poli
 
 Two layers, each a small state machine emitting typed events (``events.py``):
 
-- ``Watchdog`` (every control tick, inside ``robot.RobotSim``): each stream is armed by its
+- ``Watchdog`` (every control tick, inside ``robot.RobotDriverCore``): each stream is armed by its
   first heartbeat; the insertion halts while ``tracking/tip`` is older than
   ``tracking_timeout_s`` or ``mpc/command`` older than ``command_timeout_s`` (<= 0 disables a
   check).  ``WatchdogHalt(reason)`` when a halt starts (the reason keeps the age at that

@@ -1,5 +1,5 @@
 """
-Message <-> numpy conversions for the needle_robot and needle_sim nodes (only place for msgs).
+Message <-> numpy conversions of the needle_sim nodes (the only place touching msgs).
 
 Every ``*_from_msg`` raises ``ValueError`` naming what is wrong with a malformed message.
 """
@@ -10,23 +10,9 @@ from typing import Optional, Sequence
 
 from geometry_msgs.msg import Point, PointStamped, Pose, PoseArray
 import numpy as np
-from sensor_msgs.msg import Image, JointState
+from sensor_msgs.msg import Image
 
-from needle_common.contract import JOINTS
 from needle_common.conversions import pose_array_cdr, pose_array_xy_from_cdr
-from needle_robot.actuators import JointSample
-
-
-def joint_state_to_msg(sample: JointSample, stamp: object) -> JointState:
-    """JointSample -> sensor_msgs/JointState with joints insertion, rotation, probe."""
-    msg = JointState()
-    msg.header.stamp = stamp
-    msg.name = list(JOINTS)
-    msg.position = [float(sample.insertion), float(sample.rotation), float(sample.probe)]
-    msg.velocity = [float(sample.insertion_vel), float(sample.rotation_vel),
-                    float(sample.probe_vel)]
-    return msg
-
 
 
 def shape_to_msg(shape: np.ndarray, stamp: object, frame_id: str = 'tissue') -> PoseArray:
@@ -102,15 +88,6 @@ def image_from_msg(msg: Image) -> np.ndarray:
         raise ValueError(f'data length {len(msg.data)} too short for {msg.height} x {msg.step}')
     buf = np.frombuffer(msg.data, dtype=np.uint8, count=msg.step * msg.height)
     return buf.reshape(msg.height, msg.step)[:, :msg.width]
-
-
-def plan_from_msg(data: Sequence[float]) -> list[float]:
-    """Float64MultiArray.data -> planned rotation depths (m); ValueError if any is NaN/inf."""
-    out = [float(v) for v in data]
-    bad = [v for v in out if not math.isfinite(v)]
-    if bad:
-        raise ValueError(f'planned rotation depths contain {bad[0]}')
-    return out
 
 
 def truth_px(truth: Optional[tuple[float, float]]) -> tuple[float, float, float]:

@@ -1,5 +1,8 @@
 """
-The simulated joint stages (paper Sec. 7): the ``Actuators`` implementation of the simulator.
+The simulated joint stages (paper Sec. 7): an ``Actuators`` backend of ``needle_robot``.
+
+The driver's ``actuators`` parameter names it ``needle_sim.stages:SimStages`` (or the entry
+point ``sim``).
 
 ROS-free and deterministic.  Per control tick:
 
@@ -11,24 +14,24 @@ ROS-free and deterministic.  Per control tick:
   position.
 """
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 import math
 from typing import Optional
 
-from needle_robot.actuators import JointReading
+from needle_robot.actuators import clip, JointReading, RPM_300
+from needle_robot.flip_plan import FlipPlan
+from needle_robot.robot import LIMIT_TOL_M, RobotConfig
 
-RPM_300 = 300.0 * 2.0 * math.pi / 60.0  # rad/s
-
-
-def clip(value: float, lo: float, hi: float) -> float:
-    """``value`` limited to [lo, hi] (the same float as numpy.clip, without its overhead)."""
-    return lo if value < lo else hi if value > hi else value
+__all__ = ['clip', 'RPM_300', 'SimStages', 'StageConfig']
 
 
 @dataclass(frozen=True)
 class StageConfig:
     """
-    The simulated stages (SI units); ``RobotConfig.stages()`` builds it from the driver's config.
+    The simulated stages (SI units).
+
+    ``SimStages`` takes the travel and the rotation speed limit from the driver's
+    ``RobotConfig`` (``max_depth_m``, ``max_rotation_rate_rad_s``).
 
     Attributes
     ----------
@@ -77,22 +80,34 @@ class SimStages:
 
     Parameters
     ----------
-    config : the stage models and loop gains.
-    probe_m : initial probe position (m).
+    driver : the driver's settings: the insertion travel ends at ``max_depth_m``, the rotation
+        speed limit is ``max_rotation_rate_rad_s``, the probe starts ``probe_offset_m`` behind
+        the entry point.
+    stages : the stage models and loop gains (their travel and rotation limit are the
+        driver's).
 
     """
 
-    def __init__(self, config: StageConfig, probe_m: float = 0.0) -> None:
-        self.config = config
+    def __init__(self, driver: RobotConfig, stages: Optional[StageConfig] = None) -> None:
+        self._base = stages if stages is not None else StageConfig()
+        self.config = self._for(driver)
         self._x = 0.0
         self._v = 0.0
         self._th = 0.0
         self._om = 0.0
         self._rot_int = 0.0
-        self._p = float(probe_m)
+        self._p = float(-driver.probe_offset_m)
         self._pv = 0.0
         self._p_int = 0.0
         self._p_prev_err: Optional[float] = None
+
+    def _for(self, driver: RobotConfig) -> StageConfig:
+        return replace(self._base, travel_m=driver.max_depth_m,
+                       max_rotation_rate_rad_s=driver.max_rotation_rate_rad_s)
+
+    def reconfigured(self, driver: RobotConfig) -> None:
+        """The driver's run-time settings changed: a new ``max_depth_m`` moves the travel end."""
+        self.config = self._for(driver)
 
     def read(self) -> JointReading:
         return JointReading(self._x, self._th, self._p, self._v, self._om, self._pv)
@@ -135,3 +150,78 @@ class SimStages:
         self._pv = clip(self._pv + acc * h_s, -cfg.probe_max_speed_mps,
                          cfg.probe_max_speed_mps)
         self._p += self._pv * h_s
+
+    def run_ticks(self, n: int, h: float, plan: FlipPlan, driver: RobotConfig, end: float,
+                  limit: float, limit_armed: bool, max_acc: float
+                  ) -> tuple[float, Optional[float]]:
+        """
+        ``n`` quiet control ticks of ``h`` of the driver core, fused (``_run_ticks``).
+
+        The same floating-point operations in the same order as ``RobotDriverCore._tick`` and
+        ``drive_*`` here, on local variables instead of attribute and method look-ups: the
+        result is bit-identical (tests/needle_robot_sim/test_sim_robot_fused.py), at a fraction
+        of the Python calls (the 1 kHz loop was 9.3 us per tick).  ``end`` = min(max depth,
+        depth limit); ``limit_armed``: the depth limit is not reached yet and ends the run
+        when it is.  Returns the largest commanded acceleration and the depth at which the
+        limit was reached (None: not in these ticks).
+        """
+        sc = self.config
+        travel = sc.travel_m
+        a_max = driver.max_accel_mps2
+        v_cmd0 = min(driver.insertion_speed_mps, driver.max_speed_mps)
+        offset = driver.probe_offset_m
+        reached: Optional[float] = None
+        w_max = sc.max_rotation_rate_rad_s
+        rot_kp, rot_ki, rot_kd, rot_kv = sc.rot_kp, sc.rot_ki, sc.rot_kd, sc.rot_kv
+        tq_max, rot_fr, inertia = sc.rot_max_torque_nm, sc.rot_friction_nms, sc.rot_inertia_kg_m2
+        p_kp, p_ki, p_kd = sc.probe_kp, sc.probe_ki, sc.probe_kd
+        f_max, p_fr, mass = sc.probe_max_force_n, sc.probe_friction_ns_m, sc.probe_mass_kg
+        pv_max = sc.probe_max_speed_mps
+        x, v = self._x, self._v
+        th, om, rot_int = self._th, self._om, self._rot_int
+        p, pv, p_int, p_prev = self._p, self._pv, self._p_int, self._p_prev_err
+        target = plan.rotation_target
+        next_flip = plan.next_m
+        sqrt = math.sqrt
+        for _ in range(n):
+            # insertion (RobotDriverCore._tick, drive_insertion)
+            remaining = end - x
+            v_cmd = min(v_cmd0, sqrt(max(2.0 * a_max * remaining, 0.0)))
+            dv = clip(v_cmd - v, -a_max * h, a_max * h)
+            max_acc = max(max_acc, abs(dv) / h)
+            v = float(v + dv)
+            x = min(x + v * h, travel)
+            if x >= travel:
+                v = 0.0
+            if limit_armed and x >= limit - LIMIT_TOL_M:
+                reached = x
+                limit_armed = False
+            if x >= next_flip:
+                plan.advance(x)
+                target = plan.rotation_target
+                next_flip = plan.next_m
+            # rotation (drive_rotation)
+            err = target - th
+            w_unsat = rot_kp * err + rot_ki * rot_int - rot_kd * om
+            w_set = clip(w_unsat, -w_max, w_max)
+            if w_set == w_unsat:
+                rot_int += err * h
+            torque = clip(rot_kv * (w_set - om), -tq_max, tq_max)
+            alpha = (torque - rot_fr * om) / inertia
+            om = clip(om + alpha * h, -w_max, w_max)
+            th += om * h
+            # probe (drive_probe)
+            perr = (x - offset) - p
+            derr = 0.0 if p_prev is None else (perr - p_prev) / h
+            p_prev = perr
+            f_unsat = p_kp * perr + p_ki * p_int + p_kd * derr
+            force = clip(f_unsat, -f_max, f_max)
+            if force == f_unsat:
+                p_int += perr * h
+            acc = (force - p_fr * pv) / mass
+            pv = clip(pv + acc * h, -pv_max, pv_max)
+            p += pv * h
+        self._x, self._v = x, v
+        self._th, self._om, self._rot_int = th, om, rot_int
+        self._p, self._pv, self._p_int, self._p_prev_err = p, pv, p_int, p_prev
+        return max_acc, reached
