@@ -9,6 +9,7 @@ resolves to an importable function of the installed package.
 """
 
 import ast
+import configparser
 import importlib
 import importlib.metadata
 from pathlib import Path
@@ -148,6 +149,72 @@ def test_first_party_imports_are_declared(pkg: str) -> None:
             if top in PACKAGES and top != pkg and top not in declared:
                 missing.setdefault(top, set()).add(str(path.relative_to(SRC)))
     assert not missing, f'{pkg}/package.xml lacks <exec_depend> on: {missing}'
+
+
+# Third-party import name -> its rosdep key (a ROS package imports under its own name).
+ROSDEP_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'cv2': 'python3-opencv',
+               'yaml': 'python3-yaml', 'matplotlib': 'python3-matplotlib',
+               'rosbags': 'python3-rosbags', 'mcap': 'python3-mcap',
+               'zstandard': 'python3-zstandard', 'lz4': 'python3-lz4',
+               'distributed': 'python3-distributed'}
+ROS_PACKAGES = {'rclpy', 'rcl_interfaces', 'builtin_interfaces', 'std_msgs', 'geometry_msgs',
+                'sensor_msgs', 'visualization_msgs', 'diagnostic_msgs', 'rosgraph_msgs',
+                'lifecycle_msgs', 'ament_index_python'}
+
+
+@pytest.mark.parametrize('pkg', PACKAGES)
+def test_third_party_imports_are_declared(pkg: str) -> None:
+    # what rosdep installs: every module a package imports that is neither the standard
+    # library nor one of ours is an <exec_depend> under its rosdep key (setup.py excluded)
+    declared = declared_depends(SRC / pkg / 'package.xml')
+    missing: dict[str, set[str]] = {}
+    for path in _py_files(SRC / pkg):
+        if path.name == 'setup.py':
+            continue
+        for module in imported_modules(_parse(path)):
+            top = module.split('.')[0]
+            if top in sys.stdlib_module_names or top in PACKAGES:
+                continue
+            assert top in ROSDEP_KEYS or top in ROS_PACKAGES, (
+                f'{path.relative_to(SRC)} imports {top}: add its rosdep key to ROSDEP_KEYS')
+            key = ROSDEP_KEYS.get(top, top)
+            if key not in declared:
+                missing.setdefault(key, set()).add(str(path.relative_to(SRC)))
+    assert not missing, f'{pkg}/package.xml lacks <exec_depend> on: {missing}'
+
+
+def _pytest_options(path: Path, section: str) -> dict[str, str]:
+    cfg = configparser.ConfigParser(interpolation=None)
+    cfg.read(path)
+    return {k: ' '.join(v.split()) for k, v in cfg[section].items()}
+
+
+REPO_TESTS = {'test_packaging.py', 'test_colcon_build.py'}  # the repository's, not a package's
+
+
+def test_colcon_test_runs_every_test_module_once_with_the_suites_options() -> None:
+    # colcon test runs pytest in each package directory: its setup.cfg [tool:pytest] names
+    # the package's tests in tests/ and carries pytest.ini's options (markers, addopts, ...)
+    suite = _pytest_options(ROOT / 'pytest.ini', 'pytest')
+    owner: dict[Path, list[str]] = {}
+    for pkg in PACKAGES:
+        opts = _pytest_options(SRC / pkg / 'setup.cfg', 'tool:pytest')
+        assert {k: v for k, v in opts.items() if k != 'testpaths'} == {
+            k: v for k, v in suite.items() if k != 'testpaths'}, pkg
+        setup = ast.unparse(_parse(SRC / pkg / 'setup.py'))
+        assert "tests_require=['pytest']" in setup, f'{pkg}: colcon matches pytest by it'
+        for pattern in opts['testpaths'].split():
+            found = sorted((SRC / pkg).glob(pattern)) if '*' in pattern else [
+                (SRC / pkg / pattern)]
+            assert found and all(f.exists() for f in found), (pkg, pattern)
+            for f in found:
+                files = sorted(f.rglob('test_*.py')) if f.is_dir() else [f]
+                for m in files:
+                    owner.setdefault(m.resolve(), []).append(pkg)
+    every = {m.resolve() for m in (ROOT / 'tests').rglob('test_*.py')
+             if m.name not in REPO_TESTS}
+    assert sorted(every - set(owner)) == [], 'test modules no package runs'
+    assert {str(m): o for m, o in owner.items() if len(o) > 1} == {}, 'run twice'
 
 
 def test_controller_does_not_import_the_simulator() -> None:

@@ -16,6 +16,7 @@ setup(
         ('share/' + package_name + '/config/foxglove', glob('config/foxglove/*.json')),
     ],
     install_requires=['setuptools'],
+    tests_require=['pytest'],  # colcon test runs pytest (setup.cfg [tool:pytest])
     zip_safe=True,
     maintainer='Needle steering developers',
     maintainer_email='needle-steering@example.org',

@@ -20,6 +20,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-distributed</exec_depend>
+  <exec_depend>python3-rosbags</exec_depend>
   <!-- from pip (requirements.txt): rosbags (bag export), dask[distributed] (the Dask executor,
        imported only with a scheduler address) -->
 

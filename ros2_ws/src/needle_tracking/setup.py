@@ -11,6 +11,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
     ],
     install_requires=['setuptools'],
+    tests_require=['pytest'],  # colcon test runs pytest (setup.cfg [tool:pytest])
     zip_safe=True,
     maintainer='Needle steering developers',
     maintainer_email='needle-steering@example.org',

@@ -3,7 +3,7 @@ The contract every ``Actuators`` backend passes (simulated stages, a hardware po
 
 ROS-free.  ``check_actuators(Backend)`` drives a fresh backend through the protocol and then under
 the driver core, and raises ``AssertionError`` naming the first clause it breaks.  A backend's
-package calls it from one test (tests/needle_robot_sim/test_actuators_contract.py does for
+package calls it from one test (tests/needle_robot/test_actuators_contract.py does for
 ``needle_sim.stages.SimStages``); on hardware, run it on the bench with the axes free to move.
 
 The clauses (``h`` = one control tick of ``control_rate_hz``):

@@ -335,7 +335,7 @@ class RobotDriverCore:
         ``t_end`` is the clock after them (``_quiet_until``).  The backend runs the same
         floating-point operations in the same order as ``_tick`` and its ``drive_*`` methods
         (``needle_sim.stages.SimStages.run_ticks``; bit-identical,
-        tests/needle_robot_sim/test_sim_robot_fused.py) and returns the largest commanded
+        tests/needle_robot/test_sim_robot_fused.py) and returns the largest commanded
         acceleration and the depth at which the depth limit was reached (None: not in these
         ticks).
         """

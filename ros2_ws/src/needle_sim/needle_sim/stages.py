@@ -159,7 +159,7 @@ class SimStages:
 
         The same floating-point operations in the same order as ``RobotDriverCore._tick`` and
         ``drive_*`` here, on local variables instead of attribute and method look-ups: the
-        result is bit-identical (tests/needle_robot_sim/test_sim_robot_fused.py), at a fraction
+        result is bit-identical (tests/needle_robot/test_sim_robot_fused.py), at a fraction
         of the Python calls (the 1 kHz loop was 9.3 us per tick).  ``end`` = min(max depth,
         depth limit); ``limit_armed``: the depth limit is not reached yet and ends the run
         when it is.  Returns the largest commanded acceleration and the depth at which the
