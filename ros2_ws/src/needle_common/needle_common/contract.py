@@ -7,6 +7,7 @@ matters: images and tip estimates) or 'state' (reliable: robot state, commands, 
 """
 
 from dataclasses import dataclass
+import math
 
 # Joints of robot/joint_states, in this order: insertion [m], rotation [rad], probe [m].
 JOINTS = ('insertion', 'rotation', 'probe')
@@ -16,6 +17,16 @@ JOINTS = ('insertion', 'rotation', 'probe')
 TISSUE_FRAME = 'tissue'
 # The transverse image plane: image columns grow with y, rows with z.
 PROBE_FRAME = 'us_probe'
+
+
+def bevel_sign(rotation_rad: float) -> int:
+    """
+    Bevel direction from the rotation joint angle [rad] (the one definition every package uses).
+
+    +1 while cos(angle) >= 0 (the bevel force points to +y, the direction the needle bends
+    before any rotation), -1 otherwise.  ``needle_model.bevel`` re-exports it.
+    """
+    return 1 if math.cos(rotation_rad) >= 0.0 else -1
 
 
 @dataclass(frozen=True)
@@ -40,6 +51,9 @@ TOPICS: tuple[Topic, ...] = (
     Topic('/mpc/depth_limit', 'std_msgs/msg/Float64', 'state'),
     Topic('/robot/stop', 'std_msgs/msg/Bool', 'state'),
     Topic('/robot/status', 'std_msgs/msg/String', 'state'),
+    # owned by the driver (issue 24), latched: the speed it inserts at, the flips it executed
+    Topic('/robot/insertion_speed', 'std_msgs/msg/Float64', 'state'),
+    Topic('/robot/flips', 'std_msgs/msg/Float64MultiArray', 'state'),
     Topic('/sim/tip_truth', 'geometry_msgs/msg/PointStamped', 'sensor'),
     Topic('/sim/needle_shape', 'geometry_msgs/msg/PoseArray', 'state'),
     Topic('/sim/us_truth', 'geometry_msgs/msg/PointStamped', 'sensor'),

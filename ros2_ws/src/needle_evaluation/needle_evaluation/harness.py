@@ -140,7 +140,8 @@ class HarnessConfig:
         None: the scenario's (1.25 mm).
     rotation_penalty_mm2 : Lambda of eq. 23 (None: the scenario's default).
     problem_overrides : further keyword arguments of ``needle_mpc.controller.scenario``
-        (ProblemConfig fields, target).
+        (ProblemConfig fields, target); ``speed_mps`` there is the run's insertion speed, the
+        robot's and the controller's (default: the driver's, ``RobotConfig``).
     noise_m : tip sensing: the tip measurement noise (std); start_depth_m : the depth inserted
         by hand before the first solve; turn_time_s : duration of a flip on the 'fe' plant.
     frame_rate_hz : ultrasound frame rate (the graph's 30 Hz default).
@@ -261,6 +262,9 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
     scen = resolve_scenario(scenario)
     cfg = config if config is not None else HarnessConfig()
     kw = dict(cfg.problem_overrides)
+    # one owner of the insertion speed: the driver's (RobotConfig), unless the run overrides
+    # it; the plant, the robot and the controller all take it from here
+    kw.setdefault('speed_mps', RobotConfig().insertion_speed_mps)
     if scen.has_obstacle and cfg.obstacle_margin_m is not None:
         kw['obstacle_margin_m'] = cfg.obstacle_margin_m
     if cfg.rotation_penalty_mm2 is not None:
@@ -742,7 +746,8 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     # the driver's controller watchdog must outlast the controller period (as a graph run with
     # the paper's 10 s period would configure it): 2 s or two periods
     robot_cfg = RobotConfig(max_depth_m=d_end, control_rate_hz=cfg.robot_rate_hz,
-                            command_timeout_s=max(2.0, 2.0 * period))
+                            command_timeout_s=max(2.0, 2.0 * period),
+                            insertion_speed_mps=setup.problem.speed_mps)
     robot = RobotDriverCore(robot_cfg, SimStages(robot_cfg))
     robot.set_watchdog_enabled(cfg.watchdog)
     plant = make_plant(cfg.plant, seed, cfg, np.random.default_rng(seed),

@@ -1,13 +1,5 @@
-"""The bevel direction from the rotation joint (the one definition every package uses)."""
+"""The bevel direction from the rotation joint (``needle_common.contract.bevel_sign``)."""
 
-import math
+from needle_common.contract import bevel_sign
 
-
-def bevel_sign(rotation_rad: float) -> int:
-    """
-    Bevel direction from the rotation joint angle [rad].
-
-    +1 while cos(angle) >= 0 (the bevel force points to +y, the direction the needle bends
-    before any rotation), -1 otherwise.
-    """
-    return 1 if math.cos(rotation_rad) >= 0.0 else -1
+__all__ = ['bevel_sign']

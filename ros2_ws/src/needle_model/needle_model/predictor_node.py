@@ -7,8 +7,9 @@ depths); publishes ``model/prediction`` (PoseArray: x = depth, y = predicted tip
 ``rate_hz``.  With ``use_estimate`` (default) it also takes the nmpc's ``model/estimate`` and
 predicts with the bevel-force scale the nmpc plans with (its ``used_theta``, within
 [``estimate_min``, ``estimate_max``]; ``MechanicsModel.with_bevel_force_scale``), so the
-prediction and the plan come from the same model.  Callbacks only validate and store; the
-timer computes.
+prediction and the plan come from the same model.  The insertion speed is the driver's
+(``robot/insertion_speed``, latched; a run-time change applies to the next prediction).
+Callbacks only validate and store; the timer computes.
 """
 
 import math
@@ -19,7 +20,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64, Float64MultiArray
 
 from needle_common.conversions import (
     finite_point,
@@ -41,15 +42,19 @@ from .mechanics import MechanicsModel, ModelOptions
 from .params import NeedleParams
 from .predictor import Predictor
 
+SPEED = 'robot/insertion_speed'  # the driver's insertion speed (m/s, latched)
+NOMINAL_SPEED_MPS = 2e-3  # until the driver's arrives (the paper's 2 mm/s)
+
 
 class PredictorNode(Node):
     def __init__(self, **kwargs: object) -> None:
         super().__init__('predictor', **kwargs)
-        # applied at run time (``_on_set``): the rate, the speed, the depth and the spacing
+        # applied at run time (``_on_set``): the rate, the depth and the spacing
         self._rate_hz = declare(self, 'rate_hz', 10.0, 'prediction rate', lo=0.1, hi=200.0,
                                 units='Hz')
-        self._speed = declare(self, 'insertion_speed_mps', 0.002, 'insertion speed', lo=1e-4,
-                              hi=0.05, units='m/s')
+        # the insertion speed is the driver's (robot/insertion_speed, latched): the nominal
+        # 2 mm/s until it arrives
+        self._speed = NOMINAL_SPEED_MPS
         self._depth_end = declare(self, 'max_depth_m', 0.14, 'predict to this depth', lo=0.01,
                                   hi=0.2, units='m')
         self._sample = declare(self, 'output_spacing_m', 1e-3, 'spacing of published samples',
@@ -97,6 +102,7 @@ class PredictorNode(Node):
         poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
                                      polled(STATE_QOS)))
         self._sources.subscribe(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
+        self._sources.subscribe(Float64, SPEED, self._on_speed, LATCHED_QOS)
         if self._use_estimate and isinstance(self._model, MechanicsModel):
             self._sources.subscribe(Float64MultiArray, 'model/estimate', self._on_estimate,
                                     STATE_QOS)
@@ -119,13 +125,19 @@ class PredictorNode(Node):
             if p.name == 'rate_hz':
                 self._timer.cancel()
                 self._timer = self.create_timer(1.0 / float(p.value), self.step)
-            elif p.name == 'insertion_speed_mps':
-                self._speed = float(p.value)
             elif p.name == 'max_depth_m':
                 self._depth_end = float(p.value)
             elif p.name == 'output_spacing_m':
                 self._sample = float(p.value)
         return SetParametersResult(successful=True)
+
+    def _on_speed(self, msg: Float64) -> None:
+        speed = float(msg.data)
+        if not (math.isfinite(speed) and speed > 0.0):
+            self.rejects.reject(SPEED, f'insertion speed {speed} m/s (the driver is stopped or '
+                                f'it is not a speed): predicting at {self._speed * 1e3:.2f} mm/s')
+            return
+        self._speed = speed
 
     def _on_tip(self, msg: PointStamped) -> None:
         bad = finite_point(msg.point.x, msg.point.y, msg.point.z)

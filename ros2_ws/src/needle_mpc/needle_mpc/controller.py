@@ -224,6 +224,22 @@ class NmpcController:
         self.sent_plan: tuple[float, ...] = ()
         self.solves = 0
 
+    def set_speed(self, speed_mps: float) -> None:
+        """
+        Plan for the insertion speed the driver runs at (m/s; its ``robot/insertion_speed``).
+
+        The predictions and the delay compensation (``apply_depth``) use it from the next
+        step; the online adaptation's predictions too.  ``ValueError`` unless finite and > 0.
+        """
+        if not (math.isfinite(speed_mps) and speed_mps > 0.0):
+            raise ValueError(f'insertion speed must be finite and > 0, got {speed_mps} m/s')
+        if speed_mps == self.config.problem.speed_mps:
+            return
+        self.config = replace(self.config,
+                              problem=replace(self.config.problem, speed_mps=float(speed_mps)))
+        if self.adaptation is not None:
+            self.adaptation.speed = float(speed_mps)
+
     def reset(self) -> None:
         self.sent_plan = ()
         self.solves = 0

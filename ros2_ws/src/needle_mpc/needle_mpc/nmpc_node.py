@@ -14,7 +14,9 @@ keeps the obstacle clearance; ``needle_mpc.clearance``).
 The first solve runs before the insertion starts (no joint state yet, or depth 0).  What the
 callbacks store and the measurement each solve uses are ``needle_mpc.inputs.ControllerInputs``
 (the assembly the in-process harness uses too).  Every parameter is read once at start
-(read-only).
+(read-only).  The insertion speed is not one of them: it is the driver's, taken from
+``robot/insertion_speed`` (latched; a run-time change re-plans from the next solve), the
+nominal 2 mm/s of ``ProblemConfig`` until the first value arrives.
 """
 
 from collections import deque
@@ -33,7 +35,7 @@ from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
-from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
+from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_model.mechanics import MechanicsModel
 
 from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
@@ -47,6 +49,8 @@ from .conversions import (
 from .inputs import ControllerInputs
 from .solvers import make_solver
 from .trajectories import Obstacle
+
+SPEED = 'robot/insertion_speed'  # the driver's insertion speed (m/s, latched)
 
 SCENARIO_IDS = ('I', 'II')  # needle_mpc.controller.scenario's names (the paper's)
 SOLVER_NAMES = ('exact', 'annealing', 'paper-sa', 'none')  # make_solver's names
@@ -83,8 +87,6 @@ class NmpcNode(Node):
                 hi=1.0)
         margin = dp('obstacle_margin_m', 1.25e-3, 'obstacle margin', lo=0.0, hi=0.01,
                     units='m')
-        speed = dp('insertion_speed_mps', 2e-3, 'insertion speed', lo=1e-4, hi=0.01,
-                   units='m/s')
         solver = dp('solver', 'exact', 'the solver', choices=SOLVER_NAMES)
         model_name = dp('model', 'mechanics', 'the predictor', choices=MODELS)
         budget = dp('annealing_budget_s', 10.0, 'SA time budget t_c', lo=0.01, hi=60.0,
@@ -120,8 +122,9 @@ class NmpcNode(Node):
                              'the insertion stops this far before the first depth that '
                              'violates the widened clearance', lo=0.0, hi=0.01, units='m'),
         ) if check else None
-        kw: dict = {'u_max': u_max, 'grid_m': grid, 'speed_mps': speed,
-                    'obstacle_margin_m': margin}
+        # the insertion speed is the driver's (robot/insertion_speed, latched): the nominal
+        # 2 mm/s of ProblemConfig until it arrives, then whatever the driver runs at
+        kw: dict = {'u_max': u_max, 'grid_m': grid, 'obstacle_margin_m': margin}
         if lam >= 0.0:
             kw['rotation_penalty_mm2'] = lam
         if horizon >= 0.0:
@@ -162,6 +165,8 @@ class NmpcNode(Node):
                                      polled(STATE_QOS, 200)))
         poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
                                      polled(STATE_QOS, 200)))
+        self._speed: Optional[float] = None  # the driver's, guarded by self._lock
+        self._sources.subscribe(Float64, SPEED, self._on_speed, LATCHED_QOS)
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
         self.pub_time = self.create_publisher(Float64, 'mpc/solve_time', STATE_QOS)
         self.pub_limit = self.create_publisher(Float64, 'mpc/depth_limit', STATE_QOS)
@@ -212,6 +217,16 @@ class NmpcNode(Node):
             if self._joint_stamps.accept(msg.header.stamp):
                 self.inputs.on_joints(depth, angle)
 
+    def _on_speed(self, msg: Float64) -> None:
+        speed = float(msg.data)
+        if not (math.isfinite(speed) and speed > 0.0):
+            self.rejector.reject(SPEED, f'insertion speed {speed} m/s (the driver is stopped or '
+                                 'it is not a speed): planning keeps '
+                                 f'{self.controller.config.problem.speed_mps * 1e3:.2f} mm/s')
+            return
+        with self._lock:
+            self._speed = speed
+
     def _on_period(self) -> None:
         drain(self)  # the inputs, stored under the lock by the callbacks
         self._wake.set()
@@ -250,11 +265,17 @@ class NmpcNode(Node):
             'decision time p50 [s]': stats['p50'], 'decision time p95 [s]': stats['p95'],
             'decision time max [s]': stats['max'],
             'plan [m]': ', '.join(f'{d:.4f}' for d in plan) if plan else '',
+            'insertion speed [m/s]': self.controller.config.problem.speed_mps,
             'clearance': self.last_clearance})
 
     def _solve(self) -> None:
         with self._lock:
             meas = self.inputs.measurement()
+            speed = self._speed
+        if speed is not None and speed != self.controller.config.problem.speed_mps:
+            self.controller.set_speed(speed)  # the driver's speed, changed at run time
+            self.get_logger().info(f'planning for the insertion speed {speed * 1e3:.2f} mm/s '
+                                   f'({SPEED})')
         depth = meas.depth_m
         try:
             res = self.controller.step(meas)

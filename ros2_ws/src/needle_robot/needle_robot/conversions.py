@@ -8,6 +8,7 @@ import math
 from typing import Sequence
 
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from needle_common.contract import JOINTS
 from needle_robot.actuators import JointSample
@@ -31,3 +32,10 @@ def plan_from_msg(data: Sequence[float]) -> list[float]:
     if bad:
         raise ValueError(f'planned rotation depths contain {bad[0]}')
     return out
+
+
+def flips_to_msg(depths_m: Sequence[float]) -> Float64MultiArray:
+    """robot/flips: the executed flip depths (m, execution order), labelled 'flip_depth_m'."""
+    msg = Float64MultiArray(data=[float(d) for d in depths_m])
+    msg.layout.dim = [MultiArrayDimension(label='flip_depth_m', size=len(msg.data), stride=1)]
+    return msg

@@ -6,8 +6,10 @@ The axes are the ``Actuators`` backend named by the read-only ``actuators`` para
 ``needle_robot.actuators`` group or ``module:Class``, ``actuators.load_actuators``); a name that
 cannot be loaded is refused at start with a one-line reason.  This package imports no simulator.
 
-Publishes robot/joint_states and robot/status, executes mpc/command flips, obeys robot/stop,
-runs the watchdog on tracking/tip and mpc/command.  The node converts and checks messages,
+Publishes robot/joint_states and robot/status, and the values it owns for the graph (latched):
+robot/insertion_speed (the speed it inserts at, which the predictor and the nmpc use) and
+robot/flips (the flip depths it executed); executes mpc/command flips, obeys robot/stop, runs
+the watchdog on tracking/tip and mpc/command.  The node converts and checks messages,
 identifies their publishers and runs ``driver.RobotDriver.cycle`` (robot core
 ``robot.RobotDriverCore`` under ``safety.SafetyPolicy``, tips through ``plausibility.TipGate``)
 on its timer, logs the typed events the cycle returns and publishes its sample and status.
@@ -85,7 +87,7 @@ from needle_common.parameters import declare, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_robot.actuators import ENTRY_POINTS as ACTUATOR_ENTRY_POINTS
 from needle_robot.actuators import load_actuators
-from needle_robot.conversions import joint_state_to_msg
+from needle_robot.conversions import flips_to_msg, joint_state_to_msg
 from needle_robot.driver import COMMAND, DEPTH_LIMIT, RobotDriver, Source, StopRequest, TIP
 from needle_robot.events import (
     Event,
@@ -100,6 +102,8 @@ from needle_robot.robot import RobotConfig, RobotDriverCore, RPM_300
 from needle_robot.safety import SafetyConfig, SafetyPolicy
 
 PREDICTION = 'model/prediction'
+SPEED = 'robot/insertion_speed'  # the commanded speed, min(insertion_speed_mps, max_speed_mps)
+FLIPS = 'robot/flips'  # the executed flip depths, in execution order
 DEFAULT_ACTUATORS = 'needle_sim.stages:SimStages'  # the simulated stages (package needle_sim)
 # robot/stop: reliable and keep-all, so no stop is overwritten in the reader's history
 STOP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
@@ -254,6 +258,12 @@ class RobotDriverNode(LifecycleNode):
                                       now_ns=self._stamp_clock_ns)
         self._joint_pub = self.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
         self._status_pub = self.create_publisher(String, 'robot/status', STATE_QOS)
+        # the values this node owns for the graph (latched): the insertion speed it runs at
+        # (the predictor's and the nmpc's) and the flips it executed (recorded; the report)
+        self._speed_pub = self.create_publisher(Float64, SPEED, LATCHED_QOS)
+        self._flips_pub = self.create_publisher(Float64MultiArray, FLIPS, LATCHED_QOS)
+        self._speed_sent: Optional[float] = None
+        self._flips_sent = -1  # published at start (no flips yet), then on each flip
         self._clock_pub = (self.create_publisher(ClockMsg, '/clock', 10)
                            if self._rate_factor > 0.0 else None)
         # per-cycle inputs, in arrival order (callbacks store, the timer computes)
@@ -302,6 +312,7 @@ class RobotDriverNode(LifecycleNode):
         self._t_node: Optional[int] = None
         self._sim_ns = 0
         self.add_on_set_parameters_callback(self._on_set)
+        self._publish_owned()
         if safety.first_tip_depth_m <= cfg.probe_offset_m:
             self.get_logger().warning(
                 f'first_tip_depth_m {safety.first_tip_depth_m * 1e3:.1f} mm <= probe_offset_m '
@@ -525,6 +536,7 @@ class RobotDriverNode(LifecycleNode):
             driver.robot.set_watchdog_enabled(watchdog)
         if prediction_timeout is not None:
             self._prediction_timeout_s = prediction_timeout
+        self._publish_owned()
         names = ', '.join(f'{prm.name}={prm.value!r}' for prm in params)
         self.get_logger().info(f'parameters applied at run time: {names}')
         return SetParametersResult(successful=True)
@@ -664,9 +676,23 @@ class RobotDriverNode(LifecycleNode):
             self._handle(event)
         self._refused_seen = self._rejector.total
         self._joint_pub.publish(joint_state_to_msg(out.sample, ns_to_stamp(self._sim_ns)))
+        if len(driver.robot.executed_flips) != self._flips_sent:
+            self._publish_owned()
         self._cycles += 1
         self._last_cycle_wall = time.monotonic()
         self._publish_status(out.status, self._sim_ns * 1e-9)
+
+    def _publish_owned(self) -> None:
+        """robot/insertion_speed and robot/flips, when they changed (both latched)."""
+        core = self._driver.robot
+        speed = min(core.config.insertion_speed_mps, core.config.max_speed_mps)
+        if speed != self._speed_sent:
+            self._speed_pub.publish(Float64(data=float(speed)))
+            self._speed_sent = speed
+        flips = core.executed_flips
+        if len(flips) != self._flips_sent:
+            self._flips_pub.publish(flips_to_msg(flips))
+            self._flips_sent = len(flips)
 
     def _publish_status(self, status: str, t: float) -> None:
         since = t - self._last_status_pub

@@ -10,8 +10,9 @@ is called ``bag``, else the bag directory) and prints each path:
 - ``trajectories.png``: tracked tip (``tracking/tip``), true tip (``sim/tip_truth``), desired
   path (``desired_path_coeffs`` of the run's scenario/params file), the last and earlier model
   predictions (``model/prediction``, clipped: the y-range comes from the true, tracked and
-  desired paths and the obstacle), the executed rotation depths (sign changes of
-  cos(``rotation``) in ``robot/joint_states``), the last plan (``mpc/command``), the obstacle
+  desired paths and the obstacle), the executed rotation depths (the driver's
+  ``robot/flips``; a bag without it: where ``contract.bevel_sign`` of the
+  ``robot/joint_states`` rotation changed), the last plan (``mpc/command``), the obstacle
   and the target; the main axes are not to scale, so an inset shows the obstacle region 1:1;
 - ``error.png``: two panels, the path error (true tip minus desired path against depth, with
   the final value) and the tracking error (tracked minus true tip at the probe depth, RMS);
@@ -40,6 +41,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from needle_common.contract import bevel_sign
 from needle_tools.bag import BagError, BagReader, mcap_files, resolve_msg_class
 
 PIXEL_M = 6.3e-5
@@ -58,14 +60,16 @@ def load_run(bag: Path) -> dict[str, Any]:
     -------
     dict with 'tip' (N, 4: t, x, y, z), 'truth' (N, 4), 'joints' (N, 4: t, insertion, rotation,
     probe), 'predictions' [(t, (M, 2))], 'paths' [(t, (M, 2))], 'commands' [(t, depths)],
-    'images' [(t, uint8 HxW)], 'us_truth' (N, 4: t, u, v, -), 'note' (truncation note or '').
+    'images' [(t, uint8 HxW)], 'us_truth' (N, 4: t, u, v, -), 'flips' (the driver's executed
+    flip depths, its last ``robot/flips``; None when the bag has none), 'note' (truncation note
+    or '').
     """
     from rclpy.serialization import deserialize_message
 
     reader = BagReader(bag)
     out: dict[str, Any] = {'tip': [], 'truth': [], 'joints': [], 'predictions': [], 'paths': [],
                            'commands': [], 'images': [], 'us_truth': [], 'solve_times': [],
-                           'estimates': [], 'depth_limits': [],
+                           'estimates': [], 'depth_limits': [], 'flips': None,
                            'note': reader.info.note if reader.info.truncated else ''}
     topics = reader.info.topics
     image_topic = '/us/image' if '/us/image' in topics else '/us/image_raw'
@@ -75,7 +79,7 @@ def load_run(bag: Path) -> dict[str, Any]:
         if name not in ('/tracking/tip', '/sim/tip_truth', '/robot/joint_states',
                         '/model/prediction', '/tracking/cutting_path', '/mpc/command',
                         image_topic, '/sim/us_truth', '/mpc/solve_time', '/model/estimate',
-                        '/mpc/depth_limit'):
+                        '/mpc/depth_limit', '/robot/flips'):
             continue
         cls = classes.get(m.msgtype) or resolve_msg_class(m.msgtype)
         if cls is None:
@@ -97,6 +101,8 @@ def load_run(bag: Path) -> dict[str, Any]:
             out[key].append((_stamp(msg), xy))
         elif name == '/mpc/command':
             out['commands'].append((m.log_time_ns * 1e-9, list(msg.data)))
+        elif name == '/robot/flips':
+            out['flips'] = [float(d) for d in msg.data]  # cumulative: the last one counts
         elif name == '/mpc/solve_time':
             out['solve_times'].append(float(msg.data))
         elif name == '/model/estimate' and len(msg.data) >= 3:
@@ -116,12 +122,18 @@ def load_run(bag: Path) -> dict[str, Any]:
 
 
 def executed_flips(joints: np.ndarray) -> list[float]:
-    """Insertion depths [m] where the bevel sign (sign of cos(rotation)) changed."""
+    """Insertion depths [m] where the bevel sign (``contract.bevel_sign``) changed."""
     if joints.shape[0] < 2:
         return []
-    sign = np.where(np.cos(joints[:, 2]) > 0.0, 1, -1)
+    sign = np.array([bevel_sign(float(r)) for r in joints[:, 2]])
     idx = np.nonzero(np.diff(sign))[0] + 1
     return [float(joints[i, 1]) for i in idx]
+
+
+def run_flips(run: dict[str, Any]) -> list[float]:
+    """The executed flip depths [m]: the driver's (``robot/flips``), else from the joints."""
+    flips = run.get('flips')
+    return list(flips) if flips is not None else executed_flips(run['joints'])
 
 
 def _nearest_rank(values: Sequence[float], q: float) -> float:
@@ -153,7 +165,7 @@ def run_summary(run: dict[str, Any], geo: dict[str, Any]) -> dict[str, Any]:
     coeffs = geo.get('desired_path_coeffs')
     out: dict[str, Any] = {'final_depth_m': None, 'final_path_error_m': None,
                            'final_target_error_m': None, 'clearance_m': None,
-                           'clearance_at_m': None, 'flips_m': executed_flips(run['joints']),
+                           'clearance_at_m': None, 'flips_m': run_flips(run),
                            'tracking_rms_m': None, 'tracking_max_m': None, 'tracking_n': 0,
                            'decision_s': None}
     if truth.size:
@@ -309,7 +321,7 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
     radius = float(geo.get('obstacle_radius_m', 0.0) or 0.0)
     center = geo.get('obstacle_center_m')
     tip, truth = run['tip'], run['truth']
-    flips = executed_flips(run['joints'])
+    flips = run_flips(run)
     summary = run_summary(run, geo)
     if summary_out is not None:
         summary_out.update(summary)

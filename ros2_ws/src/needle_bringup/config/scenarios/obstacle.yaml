@@ -17,7 +17,7 @@ launcher:
 /**:
   ros__parameters:
     use_sim_time: false          # the launcher sets it from `rate`
-    insertion_speed_mps: 0.002   # 2 mm/s (robot_driver, predictor, nmpc)
+    insertion_speed_mps: 0.002   # 2 mm/s: the driver's (robot/insertion_speed to the others)
     max_depth_m: 0.14            # total insertion depth, m (robot_driver, predictor)
     # the scenario geometry, given once: the launcher derives the nmpc's target_depth_m,
     # target_y_m, obstacle_depth_m, obstacle_y_m from it (obstacle_radius_m is the nmpc's)
