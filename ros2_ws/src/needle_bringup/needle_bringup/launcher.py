@@ -917,7 +917,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from needle_common.executor import LeanExecutor
+    from needle_common.executor import make_executor
 
     missing = [(n, cfg.modules[n]) for n in cfg.nodes if not module_available(cfg.modules[n])]
     if missing:
@@ -969,7 +969,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
                signal_handler_options=SignalHandlerOptions.NO)
     progress = Progress(coeffs=cfg.desired_path_coeffs)
     node = make_progress_node(progress)
-    executor = LeanExecutor()
+    executor = make_executor()
     executor.add_node(node)  # held here: node.executor is a weak reference
 
     def start(name: str, extra: Sequence[str] = ()) -> Child:

@@ -49,7 +49,7 @@ def _plain(value: Any) -> Any:
 def describe_node(node: Any) -> dict[str, dict[str, Any]]:
     """Every declared parameter of a live node object: name -> row (see module docstring)."""
     rows = {}
-    for name in sorted(node._parameters):
+    for name in sorted(node.list_parameters([], 0).names):  # every declared one
         param = node.get_parameter(name)
         desc = node.describe_parameter(name)
         m = _UNITS.match(desc.description)

@@ -37,23 +37,82 @@ subscription is an ordinary one and ``drain`` finds nothing to do, so the callba
 same messages in either case, only later.  Every process wake-up costs CPU (about 0.3-0.6 ms
 of a Python process here, most of it the cold path of waking, taking and converting one
 message), so this is the executor's main saving for nodes fed faster than they compute.
+
+**rclpy's private internals live here, and only here** (tests/test_packaging.py checks it):
+``LeanExecutor`` uses ``Node._subscriptions`` / ``_timers`` / ... (the entity lists),
+``Executor._guard`` / ``_sigint_gc`` / ``_tasks`` and the ``rclpy.impl`` ``WaitSet``;
+``RCLError`` and ``parameter_override`` wrap the two other private names the nodes need.  They
+are written against rclpy ``TESTED_RCLPY``: ``make_executor`` returns a ``LeanExecutor`` on
+that version and rclpy's public ``SingleThreadedExecutor``, with a warning, on any other (or
+when the internals are missing), which runs the same callbacks (polled subscriptions become
+ordinary ones, above).
 """
 
 from __future__ import annotations
 
 from contextlib import ExitStack
+import importlib.metadata
 import inspect
 import threading
 import time
 from typing import Any, Optional
+import warnings
 
 from rclpy.context import Context
 from rclpy.event_handler import EventHandler, QoSPublisherEventType, QoSSubscriptionEventType
 from rclpy.exceptions import InvalidHandle
-from rclpy.executors import Executor, ExternalShutdownException
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.subscription import Subscription
 from rclpy.task import Task
+
+try:  # private: the C extension's WaitSet (LeanExecutor) and RCLError
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+except ImportError:  # pragma: no cover - another rclpy layout: make_executor falls back
+    _rclpy = None
+
+#: the rclpy release whose private internals this module is written against
+TESTED_RCLPY = '7.1.6'
+_RCLPY_DISTS = ('ros-jazzy-rclpy', 'ros-rclpy', 'rclpy')  # the PyPI wheel first (README)
+#: rclpy's error of a failed rcl call (a publish on a shut-down context, ...)
+RCLError: type = getattr(_rclpy, 'RCLError', RuntimeError)
+
+
+def rclpy_version() -> str:
+    """The installed rclpy's version ('' when no distribution says)."""
+    for dist in _RCLPY_DISTS:
+        try:
+            return importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return ''
+
+
+def internals_missing() -> list[str]:
+    """The private rclpy names this module imports that this rclpy lacks (none: all there)."""
+    return [] if _rclpy is not None and hasattr(_rclpy, 'WaitSet') else ['rclpy.impl WaitSet']
+
+
+def make_executor(*, context: Optional[Context] = None, version: Optional[str] = None,
+                  **kw: Any) -> Executor:
+    """
+    ``LeanExecutor`` on the tested rclpy, else rclpy's ``SingleThreadedExecutor`` and a warning.
+
+    ``version`` overrides the installed rclpy's (tests); ``kw`` go to ``LeanExecutor``.
+    """
+    found = rclpy_version() if version is None else version
+    missing = internals_missing()
+    if found == TESTED_RCLPY and not missing:
+        return LeanExecutor(context=context, **kw)
+    why = (f'rclpy {found or "(unknown version)"}, not the tested {TESTED_RCLPY}'
+           if found != TESTED_RCLPY else f'rclpy lacks {", ".join(missing)}')
+    warnings.warn(f"needle_common.executor: {why}: using rclpy's SingleThreadedExecutor "
+                  '(the same callbacks, more CPU per message)', RuntimeWarning, stacklevel=2)
+    return SingleThreadedExecutor(context=context)
+
+
+def parameter_override(node: Any, name: str) -> Any:
+    """The value ``node`` was given for parameter ``name`` at construction (None: none)."""
+    return getattr(node, '_parameter_overrides', {}).get(name)  # private, no public accessor
 
 #: QoS events that only log a warning: polled with the services (``slow_period_s``)
 SLOW_EVENTS = frozenset({

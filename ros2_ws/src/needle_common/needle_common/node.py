@@ -9,7 +9,7 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from needle_common.executor import LeanExecutor
+from needle_common.executor import make_executor
 from needle_common.parameters import ParameterError
 
 
@@ -39,14 +39,16 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
     Jazzy ``main()`` idiom: init, spin, clean shutdown on Ctrl-C or external shutdown.
 
     The node is spun by ``needle_common.executor.LeanExecutor`` (half the CPU per message of
-    rclpy's single-threaded executor, ``scripts/bench_executor.py``).  A parameter of the
+    rclpy's single-threaded executor, ``scripts/bench_executor.py``), or by rclpy's
+    ``SingleThreadedExecutor`` with a warning on an rclpy other than the tested one
+    (``make_executor``).  A parameter of the
     wrong type or out of range ends the process with one line and exit code 2.
     """
     single_threaded_kernels()
     rclpy.init(args=args)
     node = None
     code = 0
-    executor = LeanExecutor()
+    executor = make_executor()
     try:
         node = factory()
         executor.add_node(node)

@@ -6,6 +6,8 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 
+from needle_common.executor import parameter_override
+
 
 class ParameterError(InvalidParameterValueException, InvalidParameterTypeException, ValueError):
     """
@@ -103,7 +105,7 @@ def declare(node: Node, name: str, default: Any, description: str, *,
     naming the node, the parameter, the value given, its type and what is accepted.
     """
     wanted = _wanted(default, lo, hi, units, choices)
-    given = getattr(node, '_parameter_overrides', {}).get(name)  # what the node was given
+    given = parameter_override(node, name)  # what the node was given
     try:
         value = node.declare_parameter(
             name, default,

@@ -61,7 +61,6 @@ from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
 from rcl_interfaces.msg import SetParametersResult
-from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -72,7 +71,7 @@ from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 
 from needle_common.conversions import ns_to_stamp, pose_array_to_path, stamp_to_ns
 from needle_common.diagnostics import ERROR, Health, NodeDiagnostics, OK, WARN
-from needle_common.executor import drain, poll
+from needle_common.executor import drain, poll, RCLError
 from needle_common.guards import (
     AMBIGUOUS,
     CHANGED,

@@ -137,6 +137,7 @@ class BagError(RuntimeError):
 # ----------------------------------------------------------------------------------------------
 
 COMPRESSIONS = ('zstd', 'lz4', 'none')
+TESTED_ROSBAGS = '0.11.9'  # the rosbags whose McapWriter fields _mcap_file_writer sets
 ZSTD_LEVEL = 1  # 2.2x on the project's chunks at about 950 MB/s (level 3: a few % more, slower)
 CHUNK_BYTES = 2**20  # an MCAP chunk is closed when it holds this much (rosbags' choice)
 
@@ -158,7 +159,13 @@ def _compressor(compression: str) -> tuple[str, Any]:
 
 
 def _mcap_file_writer(file: Path, compression: str) -> Any:
-    """One MCAP file of a bag: rosbags' McapWriter on ``file``, chunks compressed as chosen."""
+    """
+    One MCAP file of a bag: rosbags' McapWriter on ``file``, chunks compressed as chosen.
+
+    The one adapter over rosbags' private writer fields (its constructor takes a directory and
+    offers no zstd level nor lz4); tests/tools/test_tools_bag_adapter.py pins it to rosbags
+    ``TESTED_ROSBAGS``: the same attributes, values and header as ``McapWriter.__init__``.
+    """
     from collections import defaultdict
     from importlib.metadata import version
 

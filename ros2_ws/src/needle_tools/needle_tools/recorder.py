@@ -771,7 +771,7 @@ def record_main(args: argparse.Namespace) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from needle_common.executor import LeanExecutor
+    from needle_common.executor import make_executor
 
     bag = Path(args.bag)
     rclpy.init(args=args.ros_args, signal_handler_options=SignalHandlerOptions.NO)
@@ -783,7 +783,7 @@ def record_main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     node = rclpy.create_node(args.name)
-    executor = LeanExecutor()
+    executor = make_executor()
     executor.add_node(node)
     ready_file = Path(args.ready_file) if getattr(args, 'ready_file', None) else None
 
