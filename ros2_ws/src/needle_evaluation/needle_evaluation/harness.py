@@ -51,6 +51,7 @@ from typing import Callable, Mapping, Optional
 import numpy as np
 
 from needle_bringup.scenarios import scenario_path
+from needle_model.calibration import apply_values
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 from needle_mpc.adaptation import CurvatureEstimator
@@ -151,6 +152,11 @@ class HarnessConfig:
     clearance : the controllers' obstacle clearance check and planning tube
         (``needle_mpc.clearance``; the nmpc node's defaults); None: neither (the plan keeps
         ``obstacle_margin_m`` only and nothing stops the insertion before the obstacle).
+    model_params : the controller model's calibrated parameters, the ``model_*`` values of a
+        ``needle_calibrate`` params file (``needle_model.calibration.apply_values``; negative:
+        Table 1); None: Table 1.  Not the 'model' plant's.
+    planned_flips_m : with controller 'none', the robot executes these flips (a calibration
+        insertion, ``needle_evaluation.calibration``); ignored with a controller.
 
     """
 
@@ -183,9 +189,12 @@ class HarnessConfig:
     max_time_s: float = 200.0
     record_frames: int = 0
     clearance: Optional[ClearanceConfig] = field(default_factory=ClearanceConfig)
+    model_params: Optional[Mapping[str, float]] = None
+    planned_flips_m: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         name = type(self).__name__
+        _check_calibration_fields(self, name)
         if self.plant_effects is not None:
             object.__setattr__(self, 'plant_effects',
                                check_effects(self.plant_effects, f'{name}.plant_effects'))
@@ -225,6 +234,27 @@ class HarnessConfig:
 
 
 SimConfig = HarnessConfig  # the name run_insertion's callers use
+
+
+def _check_calibration_fields(cfg: HarnessConfig, name: str) -> None:
+    """The calibration fields (issue 28): a valid model, finite ascending planned flips."""
+    if cfg.model_params is not None:
+        try:
+            apply_values(cfg.model_params)
+        except ValueError as exc:
+            raise ValueError(f'{name}.model_params: {exc}') from exc
+    flips = tuple(float(r) for r in cfg.planned_flips_m)
+    if any(not math.isfinite(r) or r <= 0.0 for r in flips) or list(flips) != sorted(flips):
+        raise ValueError(f'{name}.planned_flips_m must be finite depths > 0 in ascending order, '
+                         f'got {cfg.planned_flips_m!r}')
+    object.__setattr__(cfg, 'planned_flips_m', flips)
+
+
+def controller_model_params(cfg: HarnessConfig) -> tuple[NeedleParams, ModelOptions]:
+    """The controller model's parameters and options: Table 1, or ``cfg.model_params``."""
+    if cfg.model_params is None:
+        return NeedleParams(), _model_options(cfg)
+    return apply_values(cfg.model_params, NeedleParams(), _model_options(cfg))
 
 
 # -- controller factory ------------------------------------------------------------------------
@@ -274,7 +304,7 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
             raise ValueError("controller 'none' takes no solver")
         return ControllerSetup(None, pc, desired, obstacle, period, t_max)
     predictor = cfg.predictor or ('kinematic' if name == 'kinematic' else 'mechanics')
-    model = make_model(predictor, NeedleParams(), _model_options(cfg))
+    model = make_model(predictor, *controller_model_params(cfg))
     if solver is None:
         if name == 'paper-sa':
             sa: dict = {'time_budget_s': cfg.sa_budget_s,
@@ -679,6 +709,8 @@ def _run_tip(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Controlle
     sample(0.0)
     if ctrl is not None:  # the solve before the insertion starts (delivered at once)
         deliver(solve(0.0), 0.0)
+    elif cfg.planned_flips_m:  # a calibration insertion: the planned schedule, no controller
+        robot_plan = [r for r in cfg.planned_flips_m if r >= plant.depth]
     t = 0.0
     stopped_at: Optional[float] = None
     while plant.depth < d_end - 1e-9:
@@ -790,6 +822,9 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     was_halted = False
     if ctrl is not None:
         solve(0.0)  # the solve before the insertion starts
+    planned = list(cfg.planned_flips_m) if ctrl is None else []
+    if planned:  # a calibration insertion: the schedule, re-sent every period as a heartbeat
+        robot.set_plan(planned)
     t = 0.0
     while True:
         k_tick += 1
@@ -851,6 +886,9 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
         if ctrl is not None and t >= next_solve - 1e-9:
             next_solve += period
             solve(t)
+        elif planned and t >= next_solve - 1e-9:
+            next_solve += period
+            robot.set_plan([r for r in planned if r > s.insertion])
     return _result(
         run_key, setup, d_end, np.array(true_rows), _rows(tracked_rows, 4),
         flips_m=list(robot.executed_flips), plans=len(solve_s), late_flips=late,

@@ -172,6 +172,7 @@ class _PathModel:
         self.params = params
         self.options = options
         self._cache: dict[tuple, list[np.ndarray]] = {}
+        self._base: Optional[MechanicsModel] = None
         self.builds = 0
 
     def values(self, names: Sequence[str], x: np.ndarray, scales: Mapping[str, float]
@@ -191,7 +192,12 @@ class _PathModel:
             return got
         p = self.params.replace(ks_n_m2=v['ks_n_m2'], cs_ns_m2=v['cs_ns_m2'], p_n=v['p_n'],
                                 q_n=1.0)
-        model = MechanicsModel(p, replace(self.options, preinsert_m=v['preinsert_m']))
+        opts = replace(self.options, preinsert_m=v['preinsert_m'])
+        if self._base is None:
+            self._base = MechanicsModel(p, opts)
+            model = self._base
+        else:
+            model = self._base.with_tissue(p, opts)
         self.builds += 1
         out = []
         d0 = model.options.preinsert_m
@@ -449,7 +455,7 @@ def _solve(pm: _PathModel, names: Sequence[str], scales: Mapping[str, float],
         return _residuals(pm, names, x, scales, y)
 
     sol = least_squares(fun, x0, bounds=(lo, hi), loss=loss, f_scale=f_scale_m * 1e3,
-                        diff_step=1e-3, x_scale=1.0, xtol=1e-6, ftol=1e-8, max_nfev=200)
+                        diff_step=1e-3, x_scale=1.0, xtol=1e-5, ftol=1e-6, max_nfev=200)
     J = _jacobian(pm, names, sol.x, scales, y, sol.fun)
     return sol, _covariance(J, sol.fun, loss, f_scale_m * 1e3)
 

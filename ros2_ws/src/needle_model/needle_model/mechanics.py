@@ -264,6 +264,34 @@ class MechanicsModel:
             return self
         return MechanicsModel(self.params.replace(q_n=self.params.q_n * theta), self.options)
 
+    def with_tissue(self, params: NeedleParams, options: Optional[ModelOptions] = None
+                    ) -> 'MechanicsModel':
+        """
+        This model with other tissue and cutting-force parameters, sharing its integral tables.
+
+        The tables of ``_precompute`` depend on the needle (E, I, rho, A, length) and the modes
+        only, so a model that differs in Ks, Cs, P, Q, the bevel-independent options or the
+        pre-insertion is built without them (the calibration's many models,
+        ``needle_model.calibration``).  ValueError when the needle or the modes differ.
+        """
+        options = options if options is not None else self.options
+        same = ('E_pa', 'length_m', 'rho_kg_m3', 'area_m2', 'inertia_m4', 'bevel_deg',
+                'diameter_m')
+        if any(getattr(params, f) != getattr(self.params, f) for f in same) or (
+                options.n_modes, options.step_m, options.axial_load) != (
+                self.options.n_modes, self.options.step_m, self.options.axial_load):
+            raise ValueError('with_tissue: only Ks, Cs, P, Q and the start, damping, ramp and '
+                             'reinit options may differ')
+        if not options.preinsert_m < params.length_m:
+            raise ValueError(f'preinsert_m = {options.preinsert_m} m must be below the '
+                             f'needle length {params.length_m} m')
+        other = object.__new__(MechanicsModel)
+        other.__dict__.update(self.__dict__)
+        other.params, other.options = params, options
+        other.step_maps = StepMapCache(other._assemble_maps, other.absolute_nodes,
+                                       other._out_row())
+        return other
+
     # ------------------------------------------------------------------ assembly
     def _precompute(self) -> None:
         p, n, ell = self.params, self.options.n_modes, self.params.length_m
