@@ -46,7 +46,7 @@ from needle_model.calibration import (
 )
 from needle_model.mechanics import MechanicsModel
 
-from .harness import HarnessConfig, run, RunResult, write_bag
+from .harness import controller_model_params, HarnessConfig, run, RunResult, write_bag
 
 PROTOCOL_SCENARIO = 'calibration'
 LOOKAHEAD_M = 0.06
@@ -187,6 +187,65 @@ def prediction_errors(result: RunResult, models: Mapping[str, MechanicsModel],
     return out
 
 
+def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessConfig,
+                   n: int, protocol: Optional[Protocol] = None) -> dict:
+    """
+    ``evaluate.py --calibration N``: n calibration insertions, the fit, the steered insertion.
+
+    The steered run's summary plus ``calibration`` (the fitted values, relative standard errors,
+    held quantities, residual rms per insertion, wall times; or ``error`` when the fit refused:
+    the run then steers with the nominal model) and ``pred_err_60mm_nominal_mm`` /
+    ``pred_err_60mm_calibrated_mm`` (``prediction_errors`` at the same points of the steered
+    run) with their signed means.
+    """
+    t0 = time.perf_counter()
+    info: dict = {'insertions': n}
+    values = None
+    try:
+        cal, runs = calibrate(seed, n, config, protocol)
+        values = model_param_values(cal)
+        info.update({'values': cal.values, 'rel_std': {k: cal.rel_std(k) for k in cal.names},
+                     'held': cal.held, 'rms_mm': [r * 1e3 for r in cal.rms_m],
+                     'rms_prior_mm': [r * 1e3 for r in cal.rms_prior_m],
+                     'flips_mm': [[f * 1e3 for f in r.flips_m] for r in runs],
+                     'fit_wall_s': cal.wall_s})
+    except CalibrationError as exc:
+        info['error'] = str(exc)
+    info['protocol_wall_s'] = time.perf_counter() - t0
+    cfg = replace(config, model_params=values)
+    res = run(scenario, controller, seed, cfg)
+    out = res.summary()
+    nominal_p, nominal_o = controller_model_params(replace(config, model_params=None))
+    cal_p, cal_o = controller_model_params(cfg)
+    nominal = MechanicsModel(nominal_p, nominal_o)
+    models = {'nominal': nominal, 'calibrated': nominal.with_tissue(cal_p, cal_o)}
+    errs = prediction_errors(res, models)
+    for k, e in errs.items():
+        out[f'pred_err_60mm_{k}_mm'] = e['mean_abs_m'] * 1e3
+        out[f'pred_bias_60mm_{k}_mm'] = e['mean_m'] * 1e3
+    out['pred_err_60mm_points'] = errs['nominal']['n']
+    out['calibration'] = info
+    out['wall_s'] = time.perf_counter() - t0
+    return out
+
+
+def calibration_summary(runs: Sequence[dict]) -> dict:
+    """The calibration columns of a list of run summaries (empty without calibrated runs)."""
+    cal = [r for r in runs if 'calibration' in r]
+    if not cal:
+        return {}
+    out: dict = {'calibration_insertions': cal[0]['calibration'].get('insertions'),
+                 'calibration_refused': sum(1 for r in cal if 'error' in r['calibration'])}
+    for k in ('nominal', 'calibrated'):
+        v = [r[f'pred_err_60mm_{k}_mm'] for r in cal]
+        b = [r[f'pred_bias_60mm_{k}_mm'] for r in cal]
+        out[f'pred_err_60mm_{k}_mm'] = float(np.nanmean(v))
+        out[f'pred_bias_60mm_{k}_mm'] = float(np.nanmean(b))
+    fits = [r['calibration']['fit_wall_s'] for r in cal if 'fit_wall_s' in r['calibration']]
+    out['fit_wall_s_mean'] = float(np.mean(fits)) if fits else None
+    return out
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     ap = argparse.ArgumentParser(description='Run the calibration protocol in process and '
                                  'write one bag per insertion (for needle_calibrate).')
@@ -225,9 +284,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     return 0
 
 
-__all__ = ['calibrate', 'insertion_of', 'load_protocol', 'model_param_values',
-           'prediction_errors', 'Protocol', 'run_protocol', 'synthesize_joints',
-           'CalibrationError']
+__all__ = ['calibrate', 'calibrated_run', 'calibration_summary', 'CalibrationError',
+           'insertion_of', 'load_protocol', 'model_param_values', 'prediction_errors',
+           'Protocol', 'run_protocol', 'synthesize_joints']
 
 if __name__ == '__main__':
     sys.exit(main())

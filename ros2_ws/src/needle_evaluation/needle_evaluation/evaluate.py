@@ -42,6 +42,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from needle_evaluation.calibration import calibrated_run, calibration_summary
 from needle_evaluation.executors import Executor, LocalExecutor, make_executor
 from needle_evaluation.harness import (
     add_plant_effect_arguments,
@@ -80,13 +81,23 @@ def run_job(job: tuple) -> dict:
     progress_file = job[4] if len(job) > 4 else None
     if progress_file:
         set_progress_hook(_file_progress(Path(progress_file)))
+    cfg_kw, n_cal = _split_calibration(cfg_kw)
     try:
-        out = run(scen, ctrl, seed, HarnessConfig(**cfg_kw)).summary()
+        if n_cal:  # issue 28: calibration insertions, the fit, then the steered run
+            out = calibrated_run(scen, ctrl, seed, HarnessConfig(**cfg_kw), n_cal)
+        else:
+            out = run(scen, ctrl, seed, HarnessConfig(**cfg_kw)).summary()
     finally:
         if progress_file:
             set_progress_hook(None)
     out['scenario_name'] = scen  # the name the evaluation asked for (= 'scenario')
     return out
+
+
+def _split_calibration(cfg_kw: dict) -> tuple[dict, int]:
+    """The HarnessConfig fields and the calibration insertions per seed (``--calibration``)."""
+    kw = dict(cfg_kw)
+    return kw, int(kw.pop('calibration_insertions', 0) or 0)
 
 
 def _file_progress(path: Path) -> Callable[[float], None]:
@@ -230,6 +241,11 @@ def format_table(summary: Sequence[dict]) -> str:
                 f'{below:>4} '
                 f'{s.get("stopped", 0):>4} '
                 f'{s["lost_episodes"]:>4} {s["tracking_rms_mm"]:>9.3f}')
+            if s.get('pred_err_60mm_nominal_mm') is not None:
+                lines.append(f'{"":20} (calibrated on {s["calibration_insertions"]} insertions '
+                             f'per seed, {s["calibration_refused"]} refused; 60 mm prediction '
+                             f'error nominal {s["pred_err_60mm_nominal_mm"]:.2f} mm, '
+                             f'calibrated {s["pred_err_60mm_calibrated_mm"]:.2f} mm)')
             if s.get('stopped'):
                 reached = s['runs'] - s['stopped']
                 lines.append(f'{"":20} ({s["stopped"]} stopped on the depth limit; the {reached} '
@@ -289,7 +305,8 @@ def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, se
         for c in controllers:
             rs = [r for r in done if r['scenario_name'] == sc and r['controller'] == c]
             if rs:
-                summary.append({'scenario': sc, 'controller': c, **summarise(rs)})
+                summary.append({'scenario': sc, 'controller': c, **summarise(rs),
+                                **calibration_summary(rs)})
     return {'config': {'runs': runs, 'seed': seed, 'workers': workers,
                        'executor': executor.describe(),
                        'wall_s': time.perf_counter() - t0, **cfg_kw},
@@ -340,6 +357,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help='nmpc and paper-sa re-estimate the bevel-force scale online '
                     '(needle_mpc.adaptation)')
     add_plant_effect_arguments(ap)
+    add_calibration_arguments(ap)
     args = ap.parse_args(argv)
     if args.runs < 1:
         ap.error('--runs must be >= 1')
@@ -355,7 +373,8 @@ def main(argv: Optional[list[str]] = None) -> int:
               'plant_effects': list(plant_effects_from_args(args)),
               'adaptation': args.adaptation}
     try:
-        HarnessConfig(**cfg_kw)  # validate before starting workers
+        cfg_kw.update(calibration_config(args))
+        HarnessConfig(**_split_calibration(cfg_kw)[0])  # validate before starting workers
     except ValueError as exc:
         ap.error(str(exc))
     executor = make_executor(args.workers, args.scheduler)
@@ -375,6 +394,35 @@ def main(argv: Optional[list[str]] = None) -> int:
         _write(args.json, doc)
         print(f'wrote {args.json}')
     return 0
+
+
+def add_calibration_arguments(ap: argparse.ArgumentParser) -> None:
+    """Issue 28: ``--calibration N`` and ``--model-params FILE``."""
+    g = ap.add_argument_group('calibration (docs/needle_model.md, "Calibrating the model")')
+    g.add_argument('--calibration', type=int, default=0, metavar='N',
+                   help='per seed, N insertions of the calibration protocol '
+                   "(config/scenarios/calibration.yaml) into that seed's tissue, fit, then the "
+                   'steered insertion with the fitted model')
+    g.add_argument('--model-params', type=Path, default=None, metavar='FILE',
+                   help='the controller model from a needle_calibrate params file')
+
+
+def calibration_config(args: argparse.Namespace) -> dict:
+    """The cfg_kw items of the calibration arguments (ValueError for a bad file or N)."""
+    from needle_model.calibration import load_params_file, model_values, PARAM_NAMES
+
+    out: dict = {}
+    if args.calibration < 0:
+        raise ValueError('--calibration must be >= 0')
+    if args.calibration and args.model_params is not None:
+        raise ValueError('--calibration and --model-params exclude each other')
+    if args.calibration:
+        out['calibration_insertions'] = int(args.calibration)
+    if args.model_params is not None:
+        params, options = load_params_file(str(args.model_params))
+        out['model_params'] = {PARAM_NAMES[k]: v
+                               for k, v in model_values(params, options).items()}
+    return out
 
 
 def _json_default(o: object) -> object:

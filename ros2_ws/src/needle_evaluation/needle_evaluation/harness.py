@@ -1024,7 +1024,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     return 0
 
 
-__all__ = ['add_plant_effect_arguments', 'CONTROLLERS', 'ControllerSetup', 'FePlant',
+__all__ = ['add_plant_effect_arguments', 'CONTROLLERS', 'controller_model_params',
+           'ControllerSetup', 'FePlant',
            'HarnessConfig', 'make_controller', 'plant_effects_from_args',
            'make_plant', 'ModelPlant', 'PLANTS', 'resolve_scenario', 'run', 'run_insertion',
            'RunResult', 'Scenario', 'SCENARIO_ALIASES', 'SCENARIOS', 'SENSING', 'SimConfig',
