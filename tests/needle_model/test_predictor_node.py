@@ -109,7 +109,8 @@ def test_parameters_declared_with_units_the_model_ones_read_only(ros_context: ob
         ours = set(node._parameters) - {'use_sim_time', 'start_type_description_service'}
         ro = {n for n in ours if node.describe_parameter(n).read_only}
         assert ro == {'n_modes', 'step_m', 'model', 'params_file', 'use_estimate',
-                      'estimate_min', 'estimate_max'}
+                      'estimate_min', 'estimate_max', 'model_ks_n_m2', 'model_q_n',
+                      'model_cs_ns_m2', 'model_p_n', 'model_preinsert_m'}
         assert node.describe_parameter('rate_hz').description == 'prediction rate [Hz]'
         assert node.describe_parameter('step_m').description == 'integration depth step [m]'
         res = node.set_parameters([Parameter('model', value='kinematic')])[0]
@@ -160,3 +161,15 @@ def test_prediction_uses_the_nmpc_estimate_and_refuses_bad_ones(ros_context: obj
     pub_est.publish(Float64MultiArray(data=[1.0]))
     assert spin_until(executor, lambda: node.rejects.counts['model/estimate'] >= 2)
     assert node.theta == 1.3
+
+
+def test_calibrated_model_parameters_are_applied(ros_context: object) -> None:
+    node = PredictorNode(context=ros_context, parameter_overrides=[
+        Parameter('model_ks_n_m2', value=2.5e5), Parameter('model_q_n', value=0.9),
+        Parameter('model_preinsert_m', value=0.007)])
+    try:
+        p, o = node._model.params, node._model.options
+        assert (p.ks_n_m2, p.q_n, o.preinsert_m) == (2.5e5, 0.9, 0.007)
+        assert (p.cs_ns_m2, p.p_n) == (9.6e4, 0.29)  # negative: Table 1
+    finally:
+        node.destroy_node()

@@ -21,6 +21,7 @@ setup(
             'needle_evaluate = needle_evaluation.evaluate:main',
             'needle_sim_loop = needle_evaluation.harness:main',
             'needle_eval_tracker = needle_evaluation.eval_tracker:main',
+            'needle_calibration_run = needle_evaluation.calibration:main',
         ],
     },
 )

@@ -102,13 +102,21 @@ def synthesize_joints(result: RunResult) -> np.ndarray:
     Joint samples of a tip-sensing run (ideal robot: none recorded): (N, 7) like ``joints_m``.
 
     At every true-path row: the insertion depth and the rotation 0 / pi, switched at each
-    executed flip (the ideal robot's flip is a step), velocities 0.
+    executed flip (the ideal robot's flip is a step, written as two samples at the flip's
+    depth, before and after it), velocities 0.
     """
     t, d = result.true_m[:, 0], result.true_m[:, 1]
-    n_flips = np.searchsorted(np.asarray(sorted(result.flips_m)), d, side='right')
-    rot = np.where(n_flips % 2 == 1, math.pi, 0.0)
-    z = np.zeros_like(t)
-    return np.column_stack([t, d, rot, z, z, z, z])
+    flips = np.asarray(sorted(result.flips_m), dtype=float)
+    t_f = np.interp(flips, d, t) if flips.size else flips
+    k = np.arange(flips.size)
+    tt = np.concatenate([t, t_f, t_f])
+    dd = np.concatenate([d, flips, flips])
+    done = np.concatenate([np.searchsorted(flips, d, side='left'), k, k + 1])  # flips so far
+    order = np.lexsort((done, dd))
+    tt, dd, done = tt[order], dd[order], done[order]
+    rot = np.where(done % 2 == 1, math.pi, 0.0)
+    z = np.zeros_like(tt)
+    return np.column_stack([tt, dd, rot, z, z, z, z])
 
 
 def insertion_of(result: RunResult, name: str, truth: bool = False) -> Insertion:

@@ -38,6 +38,7 @@ from needle_model.bevel import bevel_sign
 
 from .kinematic import KinematicModel
 from .mechanics import MechanicsModel, ModelOptions
+from .model_params import declare_model_params
 from .params import NeedleParams
 from .predictor import Predictor
 
@@ -63,8 +64,11 @@ class PredictorNode(Node):
         params_file = declare(self, 'params_file', '',
                               'YAML of needle/tissue parameters (empty: Table 1)', read_only=True)
         params = NeedleParams.from_yaml(params_file) if params_file else NeedleParams()
+        # a needle_calibrate params file's model_* parameters (negative: unchanged)
+        params, options = declare_model_params(
+            self, params, ModelOptions(n_modes=n_modes, step_m=self._step))
         self._model: Predictor[Any] = (
-            MechanicsModel(params, ModelOptions(n_modes=n_modes, step_m=self._step))
+            MechanicsModel(params, options)
             if kind == 'mechanics' else KinematicModel(None, params, self._step))
         self._use_estimate = declare(self, 'use_estimate', True,
                                      "predict with the nmpc's model/estimate (the bevel-force "

@@ -34,7 +34,9 @@ from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, Stamp
 from needle_common.node import run_node
 from needle_common.parameters import declare
 from needle_common.qos import polled, SENSOR_QOS, STATE_QOS
-from needle_model.mechanics import MechanicsModel
+from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_model.model_params import declare_model_params
+from needle_model.params import NeedleParams
 
 from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
 from .clearance import ClearanceConfig
@@ -132,7 +134,9 @@ class NmpcNode(Node):
         pc, desired, ob = scenario(sc, target_depth, target_y, ob, dist, **kw)
         solver_obj = make_solver(solver, time_budget_s=budget) \
             if solver in ('annealing', 'paper-sa') else make_solver(solver)
-        model = make_model(model_name)
+        # a needle_calibrate params file's model_* parameters (negative: Table 1)
+        model = make_model(model_name, *declare_model_params(
+            self, NeedleParams(), ModelOptions(n_modes=4, step_m=5e-4)))
         # fill the model's caches (step maps, impulse-response table) before the first decision
         model.transfer(model.initial_state(), pc.target_depth_m, pc.speed_mps)
         estimator = None

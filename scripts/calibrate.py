@@ -1,0 +1,13 @@
+#!/usr/bin/env python3
+"""
+Fit the mechanics model to recorded insertions and write a params file.
+
+A thin entry point: ``needle_bringup.calibrate`` (installed as ``needle_calibrate``).
+"""
+
+import sys
+
+from needle_bringup.calibrate import main
+
+if __name__ == '__main__':
+    sys.exit(main())

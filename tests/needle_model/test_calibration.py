@@ -1,0 +1,111 @@
+"""The calibration core: recovery on the model's twin, refusals, identifiability, params file."""
+
+import math
+
+import numpy as np
+import pytest
+
+from needle_model.calibration import (
+    apply_values,
+    CalibrationError,
+    fit,
+    flips_from_joints,
+    Insertion,
+    insertion_from_samples,
+    load_params_file,
+    write_params_file,
+)
+from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_model.params import NeedleParams
+
+pytestmark = pytest.mark.core
+
+SCHEDULES = ((), (0.045,), (0.045, 0.085))  # the protocol's first three insertions
+TRUE = NeedleParams().replace(ks_n_m2=3.2e5 * 1.2, q_n=0.798 * 0.85, cs_ns_m2=9.6e4 * 0.9,
+                              p_n=0.29 * 1.1)
+
+
+def _twin_insertions(schedules=SCHEDULES, seed: int = 1) -> list[Insertion]:
+    """Insertions of the model with TRUE parameters, tracker-like noise, dropouts, outliers."""
+    model = MechanicsModel(TRUE, ModelOptions())
+    rng = np.random.default_rng(seed)
+    out = []
+    for k, flips in enumerate(schedules):
+        pred = model.predict(None, 0.14, 0.002, flips)
+        x = np.arange(0.006, 0.140, 4e-4)  # a tip every 0.4 mm (5 Hz at 2 mm/s)
+        y = np.interp(x, pred.depth_m, pred.tip_m) + rng.normal(0.0, 4e-5, x.size)
+        y[rng.random(x.size) < 0.03] = np.nan  # dropouts
+        wild = rng.random(x.size) < 0.02  # outliers of a wrong detection
+        y[wild] += rng.normal(0.0, 2e-3, int(wild.sum()))
+        t = x / 0.002
+        rot = math.pi * np.searchsorted(np.asarray(flips), x, side='right')  # the robot's
+        out.append(insertion_from_samples(f'twin {k}', t, x, rot, x, y))
+    return out
+
+
+def test_three_insertions_recover_ks_and_q_within_3_percent_on_the_twin() -> None:
+    data = _twin_insertions()
+    assert [len(d.flips_m) for d in data] == [0, 1, 2]
+    assert sum(d.dropped for d in data) > 0
+    for names in (('ks_n_m2', 'q_n'), ('ks_n_m2', 'q_n', 'cs_ns_m2', 'p_n', 'preinsert_m')):
+        res = fit(data, names=names)
+        assert abs(res.values['ks_n_m2'] / TRUE.ks_n_m2 - 1.0) < 0.03, (names, res.values)
+        assert abs(res.values['q_n'] / TRUE.q_n - 1.0) < 0.03, (names, res.values)
+        assert res.rel_std('ks_n_m2') < 0.03 and res.rel_std('q_n') < 0.03
+        assert all(m < 1e-4 for m in res.median_abs_m)  # the robust fit ignores the outliers
+        assert res.wall_s < 30.0  # a guard against a runaway fit, not a speed goal
+    assert 'p_n' in res.held  # P is collinear with Q from these data: held at Table 1
+
+
+def test_straight_insertions_alone_cannot_separate_ks_from_q() -> None:
+    straight = fit(_twin_insertions(((),)), names=('ks_n_m2', 'q_n'))
+    rotated = fit(_twin_insertions(), names=('ks_n_m2', 'q_n'))
+    c_straight = abs(straight.corr[0, 1])
+    assert c_straight > 0.99
+    assert abs(rotated.corr[0, 1]) < c_straight
+    assert straight.rel_std('ks_n_m2') > 3 * rotated.rel_std('ks_n_m2')
+
+
+def test_refusals_say_what_is_missing() -> None:
+    x = np.linspace(0.006, 0.1, 100)
+    with pytest.raises(CalibrationError, match='no robot/joint_states'):
+        insertion_from_samples('b', [], [], [], x, x)
+    with pytest.raises(CalibrationError, match='no tracking/tip samples'):
+        insertion_from_samples('b', [0, 1], [0, 0.1], [0, 0], [], [])
+    with pytest.raises(CalibrationError, match='too short'):
+        insertion_from_samples('b', [0, 1], [0, 0.1], [0, 0], [0.006, 0.01], [0.0, 1e-5])
+    with pytest.raises(CalibrationError, match='no insertion'):
+        fit([])
+
+
+def test_flips_from_joints_at_the_sign_changes() -> None:
+    d = np.linspace(0.0, 0.1, 101)
+    rot = np.where(d < 0.0405, 0.0, np.where(d < 0.0805, math.pi, 2 * math.pi))
+    assert np.allclose(flips_from_joints(d, rot), [0.0405, 0.0805], atol=6e-4)
+    assert flips_from_joints([0.0], [0.0]) == ()
+
+
+def test_params_file_round_trip_and_overrides(tmp_path) -> None:
+    res = fit(_twin_insertions(), names=('ks_n_m2', 'q_n'))
+    path = tmp_path / 'calib.yaml'
+    write_params_file(res, str(path))
+    params, options = load_params_file(str(path))
+    assert params.ks_n_m2 == pytest.approx(res.values['ks_n_m2'], rel=1e-5)
+    assert params.q_n == pytest.approx(res.values['q_n'], rel=1e-5)
+    assert options.preinsert_m == pytest.approx(0.005)
+    assert apply_values({'model_q_n': -1.0})[0] == NeedleParams()
+    with pytest.raises(ValueError, match='model_ks_n_m2'):
+        apply_values({'model_ks_n_m2': 'soft'})
+    (tmp_path / 'empty.yaml').write_text('nmpc:\n  ros__parameters: {period_s: 1.0}\n')
+    with pytest.raises(ValueError, match='no model parameter'):
+        load_params_file(str(tmp_path / 'empty.yaml'))
+
+
+def test_with_tissue_is_the_fresh_model() -> None:
+    p = NeedleParams().replace(ks_n_m2=2e5, cs_ns_m2=5e5, p_n=0.4, q_n=1.1)
+    o = ModelOptions(preinsert_m=0.007)
+    a = MechanicsModel(p, o).predict(None, 0.14, 0.002, [0.05]).tip_m
+    b = MechanicsModel().with_tissue(p, o).predict(None, 0.14, 0.002, [0.05]).tip_m
+    assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match='only Ks'):
+        MechanicsModel().with_tissue(NeedleParams(length_m=0.25))
