@@ -130,6 +130,51 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                               'read_only': True,
                                               'type': 'string',
                                               'units': ''},
+                                    'model_cs_ns_m2': {'choices': [],
+                                                       'default': -1.0,
+                                                       'description': 'tissue damping Cs of the '
+                                                                      'controller model; < 0: Table 1 '
+                                                                      '(needle_calibrate)',
+                                                       'range': [-1.0, 1000000000.0],
+                                                       'read_only': True,
+                                                       'type': 'double',
+                                                       'units': 'N s/m^2'},
+                                    'model_ks_n_m2': {'choices': [],
+                                                      'default': -1.0,
+                                                      'description': 'tissue stiffness Ks of the '
+                                                                     'controller model; < 0: Table 1 '
+                                                                     '(needle_calibrate)',
+                                                      'range': [-1.0, 1000000000.0],
+                                                      'read_only': True,
+                                                      'type': 'double',
+                                                      'units': 'N/m^2'},
+                                    'model_p_n': {'choices': [],
+                                                  'default': -1.0,
+                                                  'description': 'axial cutting force P of the '
+                                                                 'controller model; < 0: Table 1 '
+                                                                 '(needle_calibrate)',
+                                                  'range': [-1.0, 1000000000.0],
+                                                  'read_only': True,
+                                                  'type': 'double',
+                                                  'units': 'N'},
+                                    'model_preinsert_m': {'choices': [],
+                                                          'default': -1.0,
+                                                          'description': 'straight pre-insertion of the '
+                                                                         'controller model; < 0: 5 mm '
+                                                                         '(needle_calibrate)',
+                                                          'range': [-1.0, 1000000000.0],
+                                                          'read_only': True,
+                                                          'type': 'double',
+                                                          'units': 'm'},
+                                    'model_q_n': {'choices': [],
+                                                  'default': -1.0,
+                                                  'description': 'transverse cutting force Q of the '
+                                                                 'controller model; < 0: Table 1 '
+                                                                 '(needle_calibrate)',
+                                                  'range': [-1.0, 1000000000.0],
+                                                  'read_only': True,
+                                                  'type': 'double',
+                                                  'units': 'N'},
                                     'obstacle_depth_m': {'choices': [],
                                                          'default': 0.07,
                                                          'description': 'obstacle centroid x',
@@ -373,6 +418,52 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                    'read_only': True,
                                                    'type': 'string',
                                                    'units': ''},
+                                         'model_cs_ns_m2': {'choices': [],
+                                                            'default': -1.0,
+                                                            'description': 'tissue damping Cs of the '
+                                                                           'controller model; < 0: Table '
+                                                                           '1 (needle_calibrate)',
+                                                            'range': [-1.0, 1000000000.0],
+                                                            'read_only': True,
+                                                            'type': 'double',
+                                                            'units': 'N s/m^2'},
+                                         'model_ks_n_m2': {'choices': [],
+                                                           'default': -1.0,
+                                                           'description': 'tissue stiffness Ks of the '
+                                                                          'controller model; < 0: Table '
+                                                                          '1 (needle_calibrate)',
+                                                           'range': [-1.0, 1000000000.0],
+                                                           'read_only': True,
+                                                           'type': 'double',
+                                                           'units': 'N/m^2'},
+                                         'model_p_n': {'choices': [],
+                                                       'default': -1.0,
+                                                       'description': 'axial cutting force P of the '
+                                                                      'controller model; < 0: Table 1 '
+                                                                      '(needle_calibrate)',
+                                                       'range': [-1.0, 1000000000.0],
+                                                       'read_only': True,
+                                                       'type': 'double',
+                                                       'units': 'N'},
+                                         'model_preinsert_m': {'choices': [],
+                                                               'default': -1.0,
+                                                               'description': 'straight pre-insertion of '
+                                                                              'the controller model; < '
+                                                                              '0: 5 mm '
+                                                                              '(needle_calibrate)',
+                                                               'range': [-1.0, 1000000000.0],
+                                                               'read_only': True,
+                                                               'type': 'double',
+                                                               'units': 'm'},
+                                         'model_q_n': {'choices': [],
+                                                       'default': -1.0,
+                                                       'description': 'transverse cutting force Q of the '
+                                                                      'controller model; < 0: Table 1 '
+                                                                      '(needle_calibrate)',
+                                                       'range': [-1.0, 1000000000.0],
+                                                       'read_only': True,
+                                                       'type': 'double',
+                                                       'units': 'N'},
                                          'n_modes': {'choices': [],
                                                      'default': 4,
                                                      'description': 'Galerkin modes',
