@@ -98,7 +98,7 @@ class Launcher:
 
 
 def test_scenario_files_load_and_progress_math():
-    for name in ('straight', 'obstacle', 'custom_example'):
+    for name in ('straight', 'obstacle', 'custom_example', 'calibration'):
         launcher, params = load_scenario(scenario_path(name))
         assert launcher['max_depth_m'] > 0
         assert params['/**']['ros__parameters']['insertion_speed_mps'] == 0.002

@@ -102,7 +102,7 @@ def test_params_files_layer_over_the_scenario_and_the_geometry_is_given_once(tmp
     assert (nmpc['obstacle_depth_m'], nmpc['obstacle_y_m']) == (0.07, 0.0)
     assert params['tracker']['ros__parameters']['roi_size'] == 61
     assert check_parameters(params, dict(NODE_MODULES)) == []
-    for name in ('straight', 'obstacle', 'custom_example'):
+    for name in ('straight', 'obstacle', 'custom_example', 'calibration'):
         _, p = load_scenario(scenario_path(name))
         derive_geometry(p)
         assert check_parameters(p, dict(NODE_MODULES)) == [], name
