@@ -157,3 +157,24 @@ def test_nmpc_publishes_a_depth_limit_before_an_obstacle_no_plan_clears(ros_cont
                       and limits[-1] < 0.04)
     assert limits[-1] < 0.04 - 0.002  # before the obstacle's near edge
     assert node.last_clearance.startswith('no plan keeps the clearance')
+
+
+def test_nmpc_plans_with_a_calibrated_model_from_its_parameters(ros_context, tmp_path):
+    import yaml
+
+    from needle_model.calibration import load_params_file
+
+    calib = tmp_path / 'calib.yaml'
+    calib.write_text(yaml.safe_dump({'/**': {'ros__parameters': {
+        'model_ks_n_m2': 2.0e5, 'model_q_n': 1.1, 'model_cs_ns_m2': 5.0e5,
+        'model_p_n': -1.0, 'model_preinsert_m': 0.006}}}))
+    values = yaml.safe_load(calib.read_text())['/**']['ros__parameters']
+    node = NmpcNode(context=ros_context, parameter_overrides=[
+        Parameter(k, value=float(v)) for k, v in values.items()])
+    try:
+        model = node.controller.model
+        want_p, want_o = load_params_file(str(calib))
+        assert model.params == want_p and model.options.preinsert_m == want_o.preinsert_m
+        assert model.params.p_n == 0.29  # negative: Table 1
+    finally:
+        node.destroy_node()
