@@ -243,7 +243,7 @@ class CalibrationResult:
     ones; corr : (p, p) correlation matrix of the fitted ones; held : quantities requested but
     held at the prior, with why; rms_m : residual rms per insertion (calibrated), rms_prior_m
     (the prior model); median_abs_m : median |residual| per insertion; n_samples; wall_s;
-    builds : model builds; success, message : the optimiser's; identifiability : the relative
+    cpu_s : its CPU time (the machine is shared); builds : model builds; success, message : the optimiser's; identifiability : the relative
     standard errors and correlations had every quantity of FIT_NAMES been fitted (from the
     Jacobian at the solution).
     """
@@ -260,6 +260,7 @@ class CalibrationResult:
     median_abs_m: list[float]
     n_samples: int
     wall_s: float
+    cpu_s: float
     builds: int
     success: bool
     message: str
@@ -279,8 +280,8 @@ class CalibrationResult:
     def report(self) -> str:
         """The printed report: estimates, standard errors, correlations, rms per insertion."""
         lines = [f'fitted {len(self.names)} parameters on {len(self.insertions)} insertions, '
-                 f'{self.n_samples} tip samples, in {self.wall_s:.2f} s ({self.builds} model '
-                 f'builds; {self.message})']
+                 f'{self.n_samples} tip samples, in {self.wall_s:.2f} s wall, {self.cpu_s:.2f} s '
+                 f'CPU ({self.builds} model builds; {self.message})']
         lines.append(f'{"parameter":22} {"estimate":>11} {"std err":>10} {"rel":>7} '
                      f'{"prior":>11} {"ratio":>7}')
         for n in FIT_NAMES:
@@ -350,13 +351,27 @@ def fit(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
     if unknown:
         raise CalibrationError(f'unknown parameter(s) {unknown}; known: {list(FIT_NAMES)}')
     want = [n for n in FIT_NAMES if n in set(names) | set(REQUIRED)]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     pm = _PathModel(insertions, prior, options)
     scales = _scales(prior, options)
     p0 = model_values(prior, options)
     y = np.concatenate([ins.tip_m for ins in insertions])
     held: dict[str, str] = {}
     x_warm = {n: p0[n] / scales[n] for n in FIT_NAMES}
+    if auto and len(want) > len(REQUIRED):
+        # screen: fit Ks and Q (cheap: Q costs no model build), then hold what the Jacobian
+        # there says the data cannot determine at all (+-100 %: the residuals there still
+        # hold the misfit of the others, so the 25 % rule is left to the full fit), before
+        # the expensive fit of everything
+        sol0 = _fit_only(pm, list(REQUIRED), scales, x_warm, y, loss, f_scale_m, prior)
+        x_warm.update({n: float(xi) for n, xi in zip(REQUIRED, sol0.x)})
+        x = np.array([x_warm[n] for n in want])
+        r0 = _residuals(pm, want, x, scales, y)
+        J = _jacobian(pm, want, x, scales, y, r0)
+        for n, why in _screen(J, r0, want, loss, f_scale_m * 1e3, x, max(1.0, max_rel_se),
+                              max_corr).items():
+            held[n] = why
+            want.remove(n)
     while True:
         sol, cov = _solve(pm, want, scales, x_warm, y, loss, f_scale_m, prior)
         x_warm.update({n: float(xi) for n, xi in zip(want, sol.x)})
@@ -400,7 +415,7 @@ def fit(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
         std={n: float(s * scales[n]) for n, s in zip(want, std)},
         corr=corr, held=held, rms_m=rms, rms_prior_m=rms0,
         insertions=[ins.name for ins in insertions], median_abs_m=med, n_samples=int(y.size),
-        wall_s=time.perf_counter() - t0, builds=pm.builds, success=bool(sol.success),
+        wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, builds=pm.builds, success=bool(sol.success),
         message=str(sol.message).rstrip('.'), identifiability=ident)
 
 
@@ -445,17 +460,47 @@ def _covariance(J: np.ndarray, r: np.ndarray, loss: str, f_scale_mm: float) -> n
     return np.linalg.pinv(J.T @ JW) * s2
 
 
+def _screen(J: np.ndarray, r: np.ndarray, names: Sequence[str], loss: str, f_scale_mm: float,
+            x: np.ndarray, max_rel_se: float, max_corr: float) -> dict[str, str]:
+    """Quantities (not Ks, Q) to hold, worst first, from the Jacobian's columns (no builds)."""
+    keep = list(range(len(names)))
+    held: dict[str, str] = {}
+    while True:
+        cov = _covariance(J[:, keep], r, loss, f_scale_mm)
+        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        rel = std / np.maximum(np.abs(x[keep]), 1e-12)
+        d = np.where(std > 0, std, 1.0)
+        corr = cov / np.outer(d, d)
+        worst, drop, why = -1.0, None, ''
+        for i, k in enumerate(keep):
+            if names[k] in REQUIRED:
+                continue
+            others = [abs(corr[i, j]) for j in range(len(keep)) if j != i]
+            c = max(others) if others else 0.0
+            if (rel[i] > max_rel_se or c > max_corr) and rel[i] > worst:
+                worst, drop = rel[i], i
+                why = (f'not determined by these data: +-{100 * rel[i]:.0f} %'
+                       if rel[i] > max_rel_se else f'collinear with another (|corr| {c:.3f})')
+        if drop is None:
+            return held
+        held[names[keep[drop]]] = why
+        keep.pop(drop)
+
+
+def _fit_only(pm: _PathModel, names: Sequence[str], scales: Mapping[str, float],
+              x_warm: Mapping[str, float], y: np.ndarray, loss: str, f_scale_m: float,
+              prior: NeedleParams) -> Any:
+    lo, hi = zip(*(_bounds(n, scales[n], prior) for n in names))
+    x0 = np.clip([x_warm[n] for n in names], np.array(lo) + 1e-9, np.array(hi) - 1e-9)
+    return least_squares(lambda x: _residuals(pm, names, x, scales, y), x0, bounds=(lo, hi),
+                         loss=loss, f_scale=f_scale_m * 1e3, diff_step=1e-3, x_scale=1.0,
+                         xtol=1e-5, ftol=1e-6, max_nfev=200)
+
+
 def _solve(pm: _PathModel, names: Sequence[str], scales: Mapping[str, float],
            x_warm: Mapping[str, float], y: np.ndarray, loss: str, f_scale_m: float,
            prior: NeedleParams) -> tuple[Any, np.ndarray]:
-    lo, hi = zip(*(_bounds(n, scales[n], prior) for n in names))
-    x0 = np.clip([x_warm[n] for n in names], np.array(lo) + 1e-9, np.array(hi) - 1e-9)
-
-    def fun(x: np.ndarray) -> np.ndarray:
-        return _residuals(pm, names, x, scales, y)
-
-    sol = least_squares(fun, x0, bounds=(lo, hi), loss=loss, f_scale=f_scale_m * 1e3,
-                        diff_step=1e-3, x_scale=1.0, xtol=1e-5, ftol=1e-6, max_nfev=200)
+    sol = _fit_only(pm, names, scales, x_warm, y, loss, f_scale_m, prior)
     J = _jacobian(pm, names, sol.x, scales, y, sol.fun)
     return sol, _covariance(J, sol.fun, loss, f_scale_m * 1e3)
 
