@@ -243,9 +243,9 @@ class CalibrationResult:
     ones; corr : (p, p) correlation matrix of the fitted ones; held : quantities requested but
     held at the prior, with why; rms_m : residual rms per insertion (calibrated), rms_prior_m
     (the prior model); median_abs_m : median |residual| per insertion; n_samples; wall_s;
-    cpu_s : its CPU time (the machine is shared); builds : model builds; success, message : the optimiser's; identifiability : the relative
-    standard errors and correlations had every quantity of FIT_NAMES been fitted (from the
-    Jacobian at the solution).
+    cpu_s : its CPU time (the machine is shared); builds : model builds; success, message :
+    the optimiser's; identifiability : the relative standard errors and correlations had every
+    quantity of FIT_NAMES been fitted (from the Jacobian at the solution).
     """
 
     names: tuple[str, ...]
@@ -415,7 +415,8 @@ def fit(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
         std={n: float(s * scales[n]) for n, s in zip(want, std)},
         corr=corr, held=held, rms_m=rms, rms_prior_m=rms0,
         insertions=[ins.name for ins in insertions], median_abs_m=med, n_samples=int(y.size),
-        wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, builds=pm.builds, success=bool(sol.success),
+        wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, builds=pm.builds,
+        success=bool(sol.success),
         message=str(sol.message).rstrip('.'), identifiability=ident)
 
 
