@@ -318,6 +318,11 @@ class CalibrationResult:
         return '\n'.join(lines)
 
 
+def _pct(rel: float) -> str:
+    """A relative standard error as a percentage (huge ones as '> 1000 %')."""
+    return f'{100 * rel:.0f} %' if rel < 10.0 else '> 1000 %'
+
+
 def _short(s: str, n: int) -> str:
     return s if len(s) <= n else '...' + s[-(n - 3):]
 
@@ -392,7 +397,7 @@ def fit(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
         if drop is None:
             break
         i = want.index(drop)
-        held[drop] = (f'not determined by these data: +-{100 * rel[i]:.0f} %'
+        held[drop] = (f'not determined by these data: +-{_pct(rel[i])}'
                       if rel[i] > max_rel_se else
                       f'collinear with another (|corr| {max(abs(corr[i, j]) for j in range(len(want)) if j != i):.3f})')  # noqa: E501
         want.remove(drop)
@@ -480,7 +485,7 @@ def _screen(J: np.ndarray, r: np.ndarray, names: Sequence[str], loss: str, f_sca
             c = max(others) if others else 0.0
             if (rel[i] > max_rel_se or c > max_corr) and rel[i] > worst:
                 worst, drop = rel[i], i
-                why = (f'not determined by these data: +-{100 * rel[i]:.0f} %'
+                why = (f'not determined by these data: +-{_pct(rel[i])}'
                        if rel[i] > max_rel_se else f'collinear with another (|corr| {c:.3f})')
         if drop is None:
             return held
