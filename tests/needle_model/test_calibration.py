@@ -12,6 +12,7 @@ from needle_model.calibration import (
     flips_from_joints,
     Insertion,
     insertion_from_samples,
+    leave_one_out,
     load_params_file,
     write_params_file,
 )
@@ -109,3 +110,10 @@ def test_with_tissue_is_the_fresh_model() -> None:
     assert np.array_equal(a, b)
     with pytest.raises(ValueError, match='only Ks'):
         MechanicsModel().with_tissue(NeedleParams(length_m=0.25))
+
+
+def test_leave_one_out_predicts_the_left_out_insertion_better_than_table_1() -> None:
+    rows = leave_one_out(_twin_insertions(), names=('ks_n_m2', 'q_n'))
+    assert len(rows) == 3
+    for row in rows:  # the rms includes the outliers, so the fit's is not near zero
+        assert row['rms_calibrated_m'] < 0.5 * row['rms_nominal_m'], row

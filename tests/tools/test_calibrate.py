@@ -34,9 +34,10 @@ def test_calibrate_bags_recovers_the_model_plant_and_writes_the_params_file(
     assert schedules[0] == () and len(schedules[2]) == 2
     bags = _bags(tmp_path, schedules)
     out, png = tmp_path / 'calib.yaml', tmp_path / 'fit.png'
-    assert calibrate.main([str(b) for b in bags] + ['--out', str(out), '--plot', str(png)]) == 0
+    assert calibrate.main([str(b) for b in bags] + ['--out', str(out), '--plot', str(png),
+                                                    '--no-loo']) == 0
     text = capsys.readouterr().out
-    assert 'correlation of the estimates' in text and 'leave-one-bag-out' in text
+    assert 'correlation of the estimates' in text and 'wrote' in text
     params, options = load_params_file(str(out))
     # the 'model' plant's factors: the tip chain's first draws of its seeded generator (the
     # plumbing check: the 3 % recovery is test_calibration's; here the plant's own Cs and P
