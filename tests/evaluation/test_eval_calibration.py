@@ -1,0 +1,51 @@
+"""evaluate.py --calibration / --model-params on the 'model' plant (tip sensing: cheap)."""
+
+import json
+
+import pytest
+
+from needle_evaluation import evaluate
+from needle_model.calibration import CalibrationResult, write_params_file
+
+pytestmark = pytest.mark.core
+
+ARGS = ['--scenario', 'straight', '--controller', 'nmpc', '--runs', '1', '--seed', '3',
+        '--plant', 'model', '--sensing', 'tip', '--period', '1.0', '--workers', '1',
+        '--no-progress']
+
+
+def test_calibration_fits_each_seed_and_reports_both_prediction_errors(tmp_path, capsys):
+    out = tmp_path / 'cal.json'
+    assert evaluate.main(ARGS + ['--calibration', '2', '--json', str(out)]) == 0
+    assert '60 mm prediction error nominal' in capsys.readouterr().out
+    doc = json.loads(out.read_text())
+    run = doc['runs'][0]
+    cal = run['calibration']
+    assert 'error' not in cal and cal['insertions'] == 2
+    assert cal['flips_mm'] == [[], [pytest.approx(45.0)]]  # the protocol's first two
+    assert run['pred_err_60mm_points'] > 10
+    # the 'model' plant is the model with other Ks, Cs, Q, P: the fit predicts it far better
+    assert run['pred_err_60mm_calibrated_mm'] < 0.5 * run['pred_err_60mm_nominal_mm']
+    s = doc['summary'][0]
+    assert s['pred_err_60mm_calibrated_mm'] == pytest.approx(run['pred_err_60mm_calibrated_mm'])
+    assert s['calibration_refused'] == 0
+
+
+def test_model_params_file_steers_every_run_and_bad_files_are_refused(tmp_path, capsys):
+    res = CalibrationResult(
+        names=('ks_n_m2', 'q_n'), values={'ks_n_m2': 2.5e5, 'q_n': 0.9, 'cs_ns_m2': 9.6e4,
+                                          'p_n': 0.29, 'preinsert_m': 0.005},
+        prior={}, std={'ks_n_m2': 1.0, 'q_n': 0.01}, corr=None, held={}, rms_m=[],
+        rms_prior_m=[], insertions=['x'], median_abs_m=[], n_samples=0, wall_s=0.0,
+        cpu_s=0.0, builds=0, success=True, message='')
+    path = tmp_path / 'calib.yaml'
+    write_params_file(res, str(path))
+    out = tmp_path / 'mp.json'
+    assert evaluate.main(ARGS + ['--model-params', str(path), '--json', str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc['config']['model_params']['model_q_n'] == 0.9
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('nmpc:\n  ros__parameters: {period_s: 1.0}\n')
+    with pytest.raises(SystemExit):
+        evaluate.main(ARGS + ['--model-params', str(bad)])
+    assert 'no model parameter' in capsys.readouterr().err
