@@ -5,11 +5,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from needle_bringup import calibrate
 from needle_evaluation.calibration import load_protocol, run_protocol, synthesize_joints
 from needle_evaluation.harness import HarnessConfig, write_bag
 from needle_model.calibration import load_params_file
 from needle_model.params import NeedleParams
+from needle_tools import calibrate
 
 pytestmark = pytest.mark.core
 
