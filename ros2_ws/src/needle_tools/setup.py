@@ -25,6 +25,7 @@ setup(
             'needle_latency = needle_tools.latency:main',
             'needle_report = needle_tools.report:main',
             'needle_ros = needle_tools.ros_cli:main',
+            'needle_calibrate = needle_tools.calibrate:main',
         ],
     },
 )
