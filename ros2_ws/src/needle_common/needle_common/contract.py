@@ -31,6 +31,8 @@ TOPICS: tuple[Topic, ...] = (
     Topic('/us/image_raw', 'sensor_msgs/msg/Image', 'sensor'),
     Topic('/us/image', 'sensor_msgs/msg/Image', 'sensor'),
     Topic('/robot/joint_states', 'sensor_msgs/msg/JointState', 'state'),
+    # the probe's pose when no robot holds it (issue 27: a tracked probe, needle_igtl)
+    Topic('/probe/pose', 'geometry_msgs/msg/PoseStamped', 'state'),
     Topic('/tracking/tip', 'geometry_msgs/msg/PointStamped', 'sensor'),
     Topic('/tracking/cutting_path', 'geometry_msgs/msg/PoseArray', 'state'),
     Topic('/model/prediction', 'geometry_msgs/msg/PoseArray', 'state'),

@@ -1,8 +1,12 @@
 """
 Node ``tracker``: Algorithm 5.1 on ``us/image``, tip and cutting path in ``tissue``.
 
-Subscribes ``us/image`` (mono8; other common encodings are converted) and
-``robot/joint_states`` (the ``probe`` joint gives the image plane's depth at the frame stamp,
+Subscribes ``us/image`` (mono8; other common encodings are converted) and the probe position:
+``robot/joint_states`` (``probe_source: joint_states``, the default, a robot holds the probe) or
+``probe/pose`` (``probe_source: pose``, geometry_msgs/PoseStamped in ``tissue`` whose position.x
+is the image plane's depth: a free or fixed probe tracked by the lab, e.g. needle_igtl's
+igtl_source from a PLUS Server's ProbeToReference).  The probe position gives the image plane's
+depth at the frame stamp (
 interpolated between the two joint samples that bracket it: a tracked frame's tip waits, at most
 ``probe_wait_s`` of frame time, for the first joint sample at or after its stamp, so the tip is
 the same whichever of the two messages arrived first, live or replayed from a bag; no tip is
@@ -16,7 +20,7 @@ from collections import deque
 from typing import Any, Optional
 
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import PointStamped, PoseArray
+from geometry_msgs.msg import PointStamped, PoseArray, PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Header
@@ -93,6 +97,13 @@ class TrackerNode(Node):
         self._probe_wait_ns = int(1e9 * p(
             'probe_wait_s', 0.5, 'longest a tracked frame waits for a joint sample at or after '
             'its stamp (frame time); older frames are dropped with a warning', 0.0, 10.0, 's'))
+        self._probe_source = declare(
+            self, 'probe_source', 'joint_states', "where the image plane's depth comes from: "
+            "'joint_states' (the probe joint of robot/joint_states) or 'pose' (position.x of "
+            'probe/pose, a PoseStamped in tissue: a probe tracked without a robot)',
+            choices=('joint_states', 'pose'), read_only=True)
+        self._probe_topic = 'robot/joint_states' if self._probe_source == 'joint_states' \
+            else 'probe/pose'
         init = (roi_u, roi_v) if roi_u >= 0.0 and roi_v >= 0.0 else None
 
         self._tracker = NeedleTracker(self._config, init_uv=init)
@@ -100,7 +111,7 @@ class TrackerNode(Node):
         self._probe = ProbeHistory()
         self._rejector = InputRejector(self)
         self._image_stamps = StampGuard(self, 'us/image', self._rejector)
-        self._joint_stamps = StampGuard(self, 'robot/joint_states', self._rejector)
+        self._joint_stamps = StampGuard(self, self._probe_topic, self._rejector)
         self._sources = SourceGuard(self, self._rejector)
         self._clock_monitor = ClockMonitor(self)
         self._path_dirty = False
@@ -119,14 +130,19 @@ class TrackerNode(Node):
         self._sources.subscribe(Image, 'us/image', self._on_image, SENSOR_QOS, raw=True)
         # polled: the joint samples are taken when a frame arrives (its sample came first: the
         # frame is stamped with it and took two more hops) and at the path timer
-        poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
-                                     polled(STATE_QOS)))
+        if self._probe_source == 'joint_states':
+            poll(self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints,
+                                         polled(STATE_QOS)))
+        else:
+            poll(self._sources.subscribe(PoseStamped, 'probe/pose', self._on_pose,
+                                         polled(STATE_QOS)))
         self.create_timer(1.0 / path_rate, self._publish_path)
         self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
         self.get_logger().info(
             f'tracker: ROI {self._config.roi_size} px at '
             f'{"automatic search" if init is None else init}, mask '
-            f'{self._config.mask_diameter_px} px, pixel {self._geometry.pixel_size_m} m')
+            f'{self._config.mask_diameter_px} px, pixel {self._geometry.pixel_size_m} m, '
+            f'probe position from {self._probe_topic}')
 
     @property
     def rejected(self) -> int:
@@ -159,6 +175,16 @@ class TrackerNode(Node):
             return
         if self._joint_stamps.accept(msg.header.stamp):
             self._probe.add(stamp_to_ns(msg.header.stamp), x)
+            self._flush_pending()
+
+    def _on_pose(self, msg: PoseStamped) -> None:
+        p = msg.pose.position
+        if not all_finite((p.x, p.y, p.z)):
+            self._rejector.reject('probe/pose', f'position has a non-finite value '
+                                  f'({p.x}, {p.y}, {p.z})')
+            return
+        if self._joint_stamps.accept(msg.header.stamp):
+            self._probe.add(stamp_to_ns(msg.header.stamp), float(p.x))
             self._flush_pending()
 
     def _on_image(self, data: bytes) -> None:
@@ -200,9 +226,9 @@ class TrackerNode(Node):
             if probe_x is None:
                 oldest = self._probe.oldest_ns()
                 if oldest is not None and stamp_ns < oldest:
-                    reason = 'is older than every robot/joint_states sample kept'
+                    reason = f'is older than every {self._probe_topic} sample kept'
                 elif newest - stamp_ns > self._probe_wait_ns:
-                    reason = (f'had no robot/joint_states sample at or after it within '
+                    reason = (f'had no {self._probe_topic} sample at or after it within '
                               f'{self._probe_wait_ns / 1e9:g} s of frame time')
                 else:
                     return  # wait for the next joint sample
