@@ -12,6 +12,7 @@
   <exec_depend>needle_tracking</exec_depend>
   <exec_depend>needle_mpc</exec_depend>
   <exec_depend>needle_robot_sim</exec_depend>
+  <exec_depend>needle_igtl</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>

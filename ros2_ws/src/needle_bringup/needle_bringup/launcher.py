@@ -56,6 +56,10 @@ NODE_MODULES: dict[str, str] = {
     'predictor': 'needle_model.predictor_node',
     'nmpc': 'needle_mpc.nmpc_node',
     'viz': 'needle_bringup.viz_node',
+    # a real lab (issue 27): OpenIGTLink in (PLUS Server) and out (3D Slicer), a video source
+    'igtl_source': 'needle_igtl.igtl_source_node',
+    'igtl_sink': 'needle_igtl.igtl_sink_node',
+    'video_source': 'needle_igtl.video_source_node',
 }
 DEFAULT_NODES = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
 # The node that owns /clock when the rate is not 1: it gets ``clock_rate_factor:=rate`` and
@@ -72,6 +76,8 @@ ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run 
 # started here) unless --no-viz or the scenario names its nodes with viz already
 VIZ_NODE = 'viz'
 VIZ_NEEDS = ('plant', 'tracker', 'robot_driver')
+# Source nodes: no subscription of their own, so they are up once they have a publisher
+SOURCE_NODES = ('igtl_source', 'video_source')
 
 
 # ----------------------------------------------------------------------------------------------
@@ -733,10 +739,32 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
     Spin ``node`` until every child's node has a subscription of its own in the graph.
 
     A node subscribes its inputs at the end of its constructor (after building its model or
-    tracker), so this says it is ready.  Returns the names still not up (empty: all up); a
+    tracker), so this says it is ready; a source node (``SOURCE_NODES``, no input topic) is
+    ready once it has a publisher of its own.  Returns the names still not up (empty: all up); a
     child that exited is not waited for (the run loop reports it).
     """
-    return _own_endpoints(node, children, timeout_s, cancelled, namespace, False)[0]
+    subs = [c for c in children if c.name not in SOURCE_NODES]
+    sources = [c for c in children if c.name in SOURCE_NODES]
+    waiting = _own_endpoints(node, subs, timeout_s, cancelled, namespace, False)[0]
+    if sources:
+        pending = {c.name for c in sources}
+        deadline = time.monotonic() + timeout_s
+        while pending and time.monotonic() < deadline and not cancelled():
+            for c in sources:
+                if c.name in pending and (c.poll() is not None or any(
+                        t not in _STANDARD_TOPICS for t, _ in _publishers_of(node, c.name,
+                                                                              namespace))):
+                    pending.discard(c.name)
+            spin_once(node, timeout_sec=0.1)
+        waiting += sorted(pending)
+    return waiting
+
+
+def _publishers_of(node: Any, name: str, namespace: str) -> list[Any]:
+    try:
+        return node.get_publisher_names_and_types_by_node(name, namespace)
+    except Exception:  # noqa: BLE001 - the node is not in the graph yet
+        return []
 
 
 def published_topics(node: Any, children: Sequence[Child], timeout_s: float, cancelled: Any,

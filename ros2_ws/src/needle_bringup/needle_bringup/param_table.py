@@ -84,7 +84,12 @@ def collect(nodes: dict[str, str]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     try:
         for name, module in nodes.items():
-            node = node_class(module)(context=ctx)
+            cls = node_class(module)
+            # a node that opens a device, a file or a port takes describe_only: it declares its
+            # parameters and opens nothing (the needle_igtl nodes)
+            extra = ({'describe_only': True}
+                     if 'describe_only' in inspect.signature(cls.__init__).parameters else {})
+            node = cls(context=ctx, **extra)
             try:
                 out[name] = {'module': module, 'parameters': describe_node(node)}
             finally:

@@ -21,7 +21,7 @@ and keeps running.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 import math
 import struct
 from typing import Optional, Sequence
@@ -284,7 +284,7 @@ class TissueToRas:
     steering plane, the image rows) on S, with the entry point at the RAS origin.
     """
 
-    matrix: np.ndarray = np.eye(4)
+    matrix: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     def points(self, xyz_m: np.ndarray) -> np.ndarray:
         """(N, 3) tissue points [m] -> (N, 3) RAS [mm]."""

@@ -52,7 +52,8 @@ DEVICES = ('NeedleTip', 'NeedleShape', 'PredictedPath', 'DesiredPath', 'Target',
 class IgtlSinkNode(Node):
     """Contract topics -> OpenIGTLink POINT / POLYDATA / TRANSFORM for 3D Slicer."""
 
-    def __init__(self, **kwargs: object) -> None:
+    def __init__(self, describe_only: bool = False, **kwargs: object) -> None:
+        # describe_only: parameters declared, no port bound (needle_bringup.param_table)
         super().__init__('igtl_sink', **kwargs)
 
         def p(name: str, default: object, description: str, lo: Optional[float] = None,
@@ -84,8 +85,8 @@ class IgtlSinkNode(Node):
         self._needle_length = p('needle_length_m', 0.2, 'needle length from base to tip', 0.0,
                                 2.0, 'm')
         static_period = p('static_period_s', 1.0, 'period of the static items', 0.05, 60.0, 's')
-        self._server = IgtlServer(port=port, host=host)
-        self.port = self._server.port
+        self._server = None if describe_only else IgtlServer(port=port, host=host)
+        self.port = self._server.port if self._server is not None else port
         self._rejector = InputRejector(self)
         self._sources = SourceGuard(self, self._rejector)
         self.sent = {d: 0 for d in DEVICES}
@@ -97,12 +98,15 @@ class IgtlSinkNode(Node):
                                 lambda m: self._on_path(m, 'PredictedPath', 'model/prediction'),
                                 STATE_QOS)
         self._sources.subscribe(JointState, 'robot/joint_states', self._on_joints, STATE_QOS)
-        self.create_timer(static_period, self._send_static)
         self._diag = NodeDiagnostics(self, self._health, self._rejector, sources=self._sources)
+        if self._server is None:
+            return
+        self.create_timer(static_period, self._send_static)
         self.get_logger().info(f'igtl_sink: serving OpenIGTLink on {self._server.host}:'
                                f'{self.port} (devices {", ".join(DEVICES)}, mm in RAS)')
 
     def _health(self) -> Health:
+        assert self._server is not None
         clients = self._server.clients
         state = f'{clients} client(s) on port {self.port}' if clients else \
             f'waiting for a client (3D Slicer) on port {self.port}'
@@ -117,6 +121,8 @@ class IgtlSinkNode(Node):
         return self._rejector.total
 
     def _send(self, device: str, data: bytes) -> None:
+        if self._server is None:
+            return
         self._server.send(data)
         self.sent[device] += 1
 
@@ -170,7 +176,8 @@ class IgtlSinkNode(Node):
                 rgba=(255, 128, 0, 255), diameter_mm=2000.0 * self._radius))
 
     def destroy_node(self) -> None:
-        self._server.close()
+        if self._server is not None:
+            self._server.close()
         super().destroy_node()
 
 

@@ -69,7 +69,8 @@ KNOWN_TYPES = ('IMAGE', 'TRANSFORM', 'STRING', 'STATUS', 'POINT', 'POSITION', 'P
 class IgtlSourceNode(Node):
     """OpenIGTLink IMAGE -> us/image_raw, TRANSFORM -> probe/pose."""
 
-    def __init__(self, **kwargs: object) -> None:
+    def __init__(self, describe_only: bool = False, **kwargs: object) -> None:
+        # describe_only: parameters declared, no connection (needle_bringup.param_table)
         super().__init__('igtl_source', **kwargs)
 
         def p(name: str, default: object, description: str, lo: Optional[float] = None,
@@ -136,7 +137,8 @@ class IgtlSourceNode(Node):
                else f'fixed probe at x = {self._fixed_x} m -> probe/pose')
             + f', pixel {self.pixel_size_m} m (spacing {self._spacing_check}), stamps from '
             f'the {self._stamp_source}')
-        self._client.start()
+        if not describe_only:
+            self._client.start()
 
     # -- status --------------------------------------------------------------------------------
     @property

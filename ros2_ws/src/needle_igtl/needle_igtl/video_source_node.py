@@ -33,7 +33,8 @@ from needle_igtl.video import VideoConfig, VideoSource
 class VideoSourceNode(Node):
     """OpenCV VideoCapture -> us/image_raw (mono8)."""
 
-    def __init__(self, **kwargs: object) -> None:
+    def __init__(self, describe_only: bool = False, **kwargs: object) -> None:
+        # describe_only: parameters declared, nothing opened (needle_bringup.param_table)
         super().__init__('video_source', **kwargs)
 
         def p(name: str, default: object, description: str, lo: Optional[float] = None,
@@ -57,6 +58,8 @@ class VideoSourceNode(Node):
                              'publish a fixed probe pose (probe_x_m) with each frame')
         self._probe_x = p('probe_x_m', 0.0, 'image plane depth of the fixed probe', -10.0,
                           10.0, 'm')
+        if describe_only:
+            return
         try:
             self._source = VideoSource(VideoConfig(path=path, device=device,
                                                    crop=tuple(int(v) for v in crop),
@@ -104,7 +107,8 @@ class VideoSourceNode(Node):
         self.published += 1
 
     def destroy_node(self) -> None:
-        self._source.close()
+        if hasattr(self, '_source'):
+            self._source.close()
         super().destroy_node()
 
 
