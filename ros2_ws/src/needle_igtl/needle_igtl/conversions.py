@@ -80,7 +80,7 @@ def check_crc(header: Header, body: bytes) -> None:
     crc = CRC64(bytes(body))
     if crc != header.crc:
         raise Refused(f'{header.msg_type} {header.device!r}: CRC-64 {crc:#018x} of the '
-                      f'{len(body)}-byte body is not the header\'s {header.crc:#018x} '
+                      f"{len(body)}-byte body is not the header's {header.crc:#018x} "
                       '(corrupt message)')
 
 

@@ -5,15 +5,15 @@ Node ``igtl_sink``: the tracked needle to 3D Slicer over OpenIGTLink (an OpenIGT
 PLUS Server can keep 18944 on the same machine) and gets, in millimetres in Slicer's RAS
 (``tissue_to_ras``, below):
 
-| device | message | from | Slicer node |
-|---|---|---|---|
-| ``NeedleTip`` | POINT | tracking/tip, each tip | markups fiducial |
-| ``NeedleShape`` | POLYDATA (one line) | tracking/cutting_path (the fitted path to the current depth) | model |
-| ``PredictedPath`` | POLYDATA (one line) | model/prediction | model |
-| ``DesiredPath`` | POLYDATA (one line) | ``desired_path_coeffs`` from 0 to ``max_depth_m`` | model |
-| ``Target`` | POINT | ``target_m`` | markups fiducial |
-| ``Obstacle`` | POINT (diameter 2 ``obstacle_radius_m``) | ``obstacle_center_m`` | markups fiducial |
-| ``NeedleBase`` | TRANSFORM | robot/joint_states: x = insertion - ``needle_length_m``, rotated about x by the rotation joint | linear transform |
+- ``NeedleTip``: POINT, each tracking/tip (a markups fiducial in Slicer);
+- ``NeedleShape``: POLYDATA, one line, tracking/cutting_path, the fitted path to the current
+  depth (a model);
+- ``PredictedPath``: POLYDATA, one line, model/prediction (a model);
+- ``DesiredPath``: POLYDATA, one line, ``desired_path_coeffs`` from 0 to ``max_depth_m``;
+- ``Target``: POINT, ``target_m``; ``Obstacle``: POINT of diameter 2 ``obstacle_radius_m`` at
+  ``obstacle_center_m`` (sent only with a radius > 0);
+- ``NeedleBase``: TRANSFORM, robot/joint_states: x = insertion - ``needle_length_m``, rotated
+  about x by the rotation joint (a linear transform).
 
 Frames: a tissue point p (m) is sent as ``R (1000 p) + t`` (mm) with ``tissue_to_ras`` = [R t; 0
 1] (16 row-major values).  The default, the identity, puts depth x on R, deflection y on A and

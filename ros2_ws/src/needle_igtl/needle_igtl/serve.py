@@ -129,7 +129,7 @@ def serve(server: IgtlServer, bag: Path, rate: float = 1.0, image_topic: str = '
 def main(argv: Optional[list[str]] = None) -> int:
     parser = argparse.ArgumentParser(
         prog='needle_igtl_serve',
-        description='Serve a bag\'s frames and probe positions over OpenIGTLink (a PLUS '
+        description="Serve a bag's frames and probe positions over OpenIGTLink (a PLUS "
         'Server replaying a recording).')
     parser.add_argument('bag', help='bag directory or .mcap file')
     parser.add_argument('--port', type=int, default=18944, help='TCP port (0: any free one)')

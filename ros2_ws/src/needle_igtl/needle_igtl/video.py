@@ -20,6 +20,8 @@ import numpy as np
 @dataclass(frozen=True)
 class VideoConfig:
     """
+    Where the frames come from and what is kept of them.
+
     Attributes
     ----------
     path : a video file ('' when ``device`` is given).
