@@ -34,6 +34,7 @@ ROOT = Path(__file__).resolve().parents[2]
 RATE = 1.5        # real-time factor of the run (faster than real time, with margin under load)
 DEPTH_M = 0.04    # shortened insertion: 20 s of sim time at 2 mm/s, 13 s of wall time
 TIP_TOL_M = 2e-3  # "target region": within 2 mm of the desired path at the final depth
+SERVE_S = 6.0     # sim seconds of the run's bag served over OpenIGTLink (issue 27), real time
 
 # Configured rates (Hz of sim time) from the scenario file and the node defaults.  The bag must
 # show each within [rate / SLOW, rate * FAST]: this 2-core machine is shared with other jobs,
@@ -289,3 +290,108 @@ def test_replayed_frames_reproduce_the_recorded_tips(run: dict[str, Any], ros_co
     # The replay itself is deterministic: a second fresh tracker gives the same tips.
     again = _replay(run, ros_context, executor, 'bag_feeder_2')
     assert again == tips
+
+
+def test_the_bag_served_over_openigtlink_into_the_igtl_scenario_reproduces_its_tips(
+        run: dict[str, Any], tmp_path: Path) -> None:
+    """
+    ``needle_igtl_serve`` of the run's bag into ``--scenario igtl --set igtl_source.port=N``.
+
+    The frames go out as IMAGE ``Image_Reference``, the probe joint as TRANSFORM
+    ``ProbeToReference`` (mm, float32 as the protocol has it), paced by their stamps in real
+    time (the first ``SERVE_S`` seconds of the run's sim time), through igtl_source, us_ingest and
+    a tracker whose probe position is the TRANSFORM.  The run's tips come back as the replay
+    test above has them.
+    """
+    import signal
+    import socket
+    import threading
+    import time
+
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ)
+    launcher = subprocess.Popen(
+        [sys.executable, '-m', 'needle_bringup.launcher', '--scenario', 'igtl', '--set',
+         f'igtl_source.port={port}', '--set', 'igtl_sink.port=0', '--set',
+         'igtl_source.spacing_check=check', '--set', 'tracker.roi_u=320.0', '--set',
+         'tracker.roi_v=240.0', '--runs-dir', str(tmp_path / 'runs')],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines: list[str] = []
+    ready = threading.Event()
+
+    def read() -> None:
+        for line in launcher.stdout:
+            lines.append(line)
+            if 'recorder ready' in line or 'recorder not ready' in line:
+                ready.set()
+        ready.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert ready.wait(120), ''.join(lines)
+        assert launcher.poll() is None, ''.join(lines)
+        # the server comes up after the graph: igtl_source keeps reconnecting until it does
+        served = subprocess.run(
+            [sys.executable, '-m', 'needle_igtl.serve', str(run['dir'] / 'bag'), '--port',
+             str(port), '--wait-for-client', '60', '--duration', str(SERVE_S)], capture_output=True, text=True, env=env, timeout=180)
+        assert served.returncode == 0, served.stdout + served.stderr
+        n = re.search(r'served (\d+) frames', served.stdout)
+        assert n, served.stdout
+        # the frames served: the bag's first n (it is sent in the bag's order)
+        in_bag = {_ns(f.header.stamp) for _, f in run['msgs']['/us/image'][:int(n.group(1))]}
+        assert len(in_bag) > 0.25 * len(run['msgs']['/us/image'])
+        # the graph has taken the last frames once the launcher shows the last tip's depth
+        last = max((t for _, t in run['msgs']['/tracking/tip']
+                    if _ns(t.header.stamp) <= max(in_bag)), key=lambda t: _ns(t.header.stamp))
+        want = f'tip x {last.point.x * 1e3:.1f}'
+        deadline = time.monotonic() + 20
+        while not any(want in t for t in lines[-3:]) and time.monotonic() < deadline:
+            time.sleep(0.1)  # polling the launcher's once-a-second progress line
+    finally:
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+        launcher.wait(60)
+        reader.join(10)
+    out = ''.join(lines)
+    assert launcher.returncode == 0, out
+    m = re.search(r'^run (\S+)$', out, re.M)
+    assert m, out
+    msgs: dict[str, list[Any]] = {}
+    with AnyReader([Path(m.group(1)) / 'bag']) as bag:
+        for conn, _, raw in bag.messages():
+            msgs.setdefault(conn.topic, []).append(bag.deserialize(raw, conn.msgtype))
+    tips = {_ns(t.header.stamp): (t.point.x, t.point.y, t.point.z)
+            for t in msgs.get('/tracking/tip', [])}
+    got_frames = {_ns(f.header.stamp) for f in msgs.get('/us/image', [])}
+    recorded = {_ns(t.header.stamp): (t.point.x, t.point.y, t.point.z)
+                for _, t in run['msgs']['/tracking/tip'] if _ns(t.header.stamp) <= max(in_bag)}
+    expected = {s for s in recorded if s in in_bag}
+    common = sorted(expected & set(tips))
+    d = np.array([np.abs(np.subtract(tips[s], recorded[s])) for s in common])
+    print(f'served {len(in_bag)} frames: {len(got_frames)} reached us/image, {len(tips)} tips; '
+          f'{len(expected)} recorded tips with their frame, {len(common)} reproduced; max |dx| '
+          f'{d[:, 0].max():.3g} m, |dy| {d[:, 1].max():.3g} m, |dz| {d[:, 2].max():.3g} m; '
+          f'y, z identical in {int((d[:, 1:].max(axis=1) == 0).sum())}')
+    # frames lost on a best-effort hop (here or in the live run) leave their tips out: on
+    # this loaded 2-core machine up to a tenth of them (seen: 388 of 442 when the bag was
+    # served at its receive times, in the recorder's bursts; paced by the stamps, fewer)
+    assert len(common) >= 0.8 * len(expected), (len(common), len(expected))
+    # y, z come from the image alone: identical until the first frame only one side saw (one
+    # this graph lost, one the live tracker never took, one the recorder missed), then within
+    # 3 px (the tracker carries its ROI, the replay test above says why)
+    one_sided = (in_bag - got_frames) | (set(tips) ^ expected) | (set(recorded) - in_bag)
+    if run['report']['recorder']['topics']['/us/image'].get('unseen'):
+        one_sided.add(min(in_bag))
+    first = min(one_sided) if one_sided else None
+    before = np.array([first is None or s < first for s in common])
+    assert np.all(d[before, 1:] == 0.0), d[before, 1:].max()
+    assert d[:, 1:].max() <= 2e-4
+    # x is the TRANSFORM's probe depth (float32 mm: about 4e-9 m at 40 mm) where the live
+    # tracker interpolated the joint samples: as in the replay test, most agree to that, all
+    # within 2 mm
+    assert np.median(d[:, 0]) <= 1e-8
+    assert np.percentile(d[:, 0], 95) <= 1e-3
+    assert d[:, 0].max() <= 2e-3

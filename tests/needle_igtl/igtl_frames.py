@@ -11,7 +11,7 @@ from typing import Optional
 
 import numpy as np
 
-N_FRAMES = 40
+N_FRAMES = 30
 PERIOD_NS = 31_250_000  # 32 Hz
 T0_NS = 1_700_000_000 * 1_000_000_000
 PIXEL_MM = 0.063

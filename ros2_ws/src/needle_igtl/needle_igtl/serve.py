@@ -7,14 +7,17 @@ Usage::
     needle_igtl_serve BAG [--port 18944] [--host 127.0.0.1] [--rate 1.0] [--loop]
         [--wait-for-client S] [--image-topic /us/image] [--joint-topic /robot/joint_states]
         [--image-device Image_Reference] [--probe-device ProbeToReference]
-        [--pixel-size 6.3e-5] [--origin 320 240] [--restamp]
+        [--pixel-size 6.3e-5] [--origin 320 240] [--pace stamps|log] [--duration S]
+        [--restamp]
 
 Every frame of ``--image-topic`` (mono8 or mono16) becomes an IMAGE message of
 ``--image-device`` (uint8 / uint16, spacing ``--pixel-size`` in mm, placed in the transverse
 plane at the probe's depth: columns along y, rows along z, pixel ``--origin`` at y = z = 0), and
 every sample of ``--joint-topic`` a TRANSFORM of ``--probe-device`` (ProbeToReference with the
 Reference = the tissue frame in mm: identity rotation, translation (1000 probe, 0, 0)).  They go
-out in the bag's receive order at the recorded rate (``--rate`` scales it), each stamped with
+out in the bag's order at the recorded rate: when their header stamps are due (``--pace
+stamps``, the acquisition clock, steady however the recorder received them; ``--pace log``:
+the receive times), ``--rate`` scales it, each stamped with
 its message's header stamp (exact to the nanosecond; ``--restamp``: the wall clock now, the
 recorded intervals kept).  ``--wait-for-client S`` holds the start until a client connected
 (0: start at once, as PLUS does).  Any OpenIGTLink client can connect: igtl_source, 3D Slicer.
@@ -73,8 +76,16 @@ def serve(server: IgtlServer, bag: Path, rate: float = 1.0, image_topic: str = '
           joint_topic: str = '/robot/joint_states', image_device: str = 'Image_Reference',
           probe_device: str = 'ProbeToReference', pixel_size_m: float = 6.3e-5,
           origin_px: tuple[float, float] = (320.0, 240.0), restamp: bool = False,
-          stop: Optional[threading.Event] = None, log: Any = print) -> dict[str, int]:
-    """Send the bag's frames and probe positions to ``server``'s clients; counts per kind."""
+          stop: Optional[threading.Event] = None, log: Any = print, pace: str = 'stamps',
+          duration_s: float = 0.0) -> dict[str, int]:
+    """
+    Send the bag's frames and probe positions to ``server``'s clients; counts per kind.
+
+    ``pace`` 'stamps' sends each message when its header stamp is due (the acquisition clock:
+    a steady 30 frames/s however the recorder received them), 'log' when its receive time is;
+    a message older than the last one sent goes at once.  ``duration_s`` > 0 serves only that
+    much (of the pacing clock) from the first message.
+    """
     reader = BagReader(bag)
     if reader.info.note:
         log(reader.info.note)
@@ -84,16 +95,12 @@ def serve(server: IgtlServer, bag: Path, rate: float = 1.0, image_topic: str = '
     counts = {'frames': 0, 'transforms': 0, 'skipped': 0}
     spacing_mm = pixel_size_m * 1000.0
     probe_mm = 0.0
+    if pace not in ('stamps', 'log'):
+        raise ValueError(f"pace must be 'stamps' or 'log', got {pace!r}")
     t0_wall = t0_bag = None
     shift_ns = 0
     for msg in reader.messages(topics):
         if stop is not None and stop.is_set():
-            break
-        if t0_wall is None:
-            t0_wall, t0_bag = time.monotonic(), msg.log_time_ns
-        due = t0_wall + (msg.log_time_ns - t0_bag) * 1e-9 / rate
-        delay = due - time.monotonic()
-        if delay > 0 and (stop.wait(delay) if stop is not None else time.sleep(delay)):
             break
         try:
             if msg.topic == image_topic:
@@ -108,6 +115,15 @@ def serve(server: IgtlServer, bag: Path, rate: float = 1.0, image_topic: str = '
             counts['skipped'] += 1
             log(f'needle_igtl_serve: {msg.topic} message at {msg.log_time_ns}: {exc}; skipped')
             continue
+        clock = stamp if pace == 'stamps' else msg.log_time_ns
+        if t0_wall is None:
+            t0_wall, t0_bag = time.monotonic(), clock
+        if duration_s > 0 and clock - t0_bag > duration_s * 1e9:
+            break
+        due = t0_wall + (clock - t0_bag) * 1e-9 / rate
+        delay = due - time.monotonic()
+        if delay > 0 and (stop.wait(delay) if stop is not None else time.sleep(delay)):
+            break
         if restamp:
             if not shift_ns and not counts['frames'] and not counts['transforms']:
                 shift_ns = time.time_ns() - stamp
@@ -147,6 +163,11 @@ def main(argv: Optional[list[str]] = None) -> int:
                         help='pixel spacing sent with the frames, m (default 6.3e-5)')
     parser.add_argument('--origin', type=float, nargs=2, default=(320.0, 240.0),
                         metavar=('U', 'V'), help='pixel of y = z = 0 (default 320 240)')
+    parser.add_argument('--pace', choices=('stamps', 'log'), default='stamps',
+                        help="send at the header stamps' rate (the acquisition, default) or at "
+                        'the recorded receive times')
+    parser.add_argument('--duration', type=float, default=0.0, metavar='S',
+                        help='serve only S seconds from the start (0: all)')
     parser.add_argument('--restamp', action='store_true',
                         help='stamp with the wall clock now (recorded intervals kept)')
     args = parser.parse_args(argv)
@@ -175,7 +196,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             counts = serve(server, Path(args.bag), args.rate, args.image_topic,
                            args.joint_topic, args.image_device, args.probe_device,
                            args.pixel_size, tuple(args.origin), args.restamp, stop,
-                           log=lambda s: print(s, flush=True))
+                           log=lambda s: print(s, flush=True), pace=args.pace,
+                           duration_s=args.duration)
             print(f'needle_igtl_serve: served {counts["frames"]} frames, '
                   f'{counts["transforms"]} transforms ({counts["skipped"]} skipped) to '
                   f'{server.accepted} client(s)', flush=True)
