@@ -6,7 +6,8 @@ time on the conftest domain id.  Its bag is read back with rosbags (AnyReader): 
 topic is present at a plausible rate in sim time, the tip ends near the desired path, every
 process exited 0.  Then the bag's ``us/image`` and ``robot/joint_states`` are replayed, in the
 order the recorder received them, into a fresh in-process tracker with the run's parameters,
-which must reproduce the recorded ``tracking/tip``.
+which must reproduce the recorded ``tracking/tip``; and the bag is served over OpenIGTLink by
+``needle_igtl_serve`` into the launcher's ``igtl`` scenario, whose tips must reproduce it too.
 """
 
 import array
@@ -299,8 +300,8 @@ def test_the_bag_served_over_openigtlink_into_the_igtl_scenario_reproduces_its_t
 
     The frames go out as IMAGE ``Image_Reference``, the probe joint as TRANSFORM
     ``ProbeToReference`` (mm, float32 as the protocol has it), paced by their stamps in real
-    time (the first ``SERVE_S`` seconds of the run's sim time), through igtl_source, us_ingest and
-    a tracker whose probe position is the TRANSFORM.  The run's tips come back as the replay
+    time (the first ``SERVE_S`` seconds of the run's sim time), through igtl_source, us_ingest
+    and a tracker whose probe position is the TRANSFORM.  The run's tips come back as the replay
     test above has them.
     """
     import signal
@@ -336,7 +337,8 @@ def test_the_bag_served_over_openigtlink_into_the_igtl_scenario_reproduces_its_t
         # the server comes up after the graph: igtl_source keeps reconnecting until it does
         served = subprocess.run(
             [sys.executable, '-m', 'needle_igtl.serve', str(run['dir'] / 'bag'), '--port',
-             str(port), '--wait-for-client', '60', '--duration', str(SERVE_S)], capture_output=True, text=True, env=env, timeout=180)
+             str(port), '--wait-for-client', '60', '--duration', str(SERVE_S)],
+            capture_output=True, text=True, env=env, timeout=180)
         assert served.returncode == 0, served.stdout + served.stderr
         n = re.search(r'served (\d+) frames', served.stdout)
         assert n, served.stdout
