@@ -27,6 +27,7 @@ EXECUTABLES = {
     'needle_bringup': ['needle_launch', 'needle_bag', 'needle_replay', 'needle_echo',
                        'needle_latency', 'needle_report', 'needle_soak'],
     'needle_evaluation': ['needle_evaluate', 'needle_sim_loop', 'needle_eval_tracker'],
+    'needle_igtl': ['igtl_source', 'igtl_sink', 'video_source', 'needle_igtl_serve'],
 }
 
 
