@@ -344,7 +344,7 @@ def test_the_bag_served_over_openigtlink_into_the_igtl_scenario_reproduces_its_t
         assert n, served.stdout
         # the frames served: the bag's first n (it is sent in the bag's order)
         in_bag = {_ns(f.header.stamp) for _, f in run['msgs']['/us/image'][:int(n.group(1))]}
-        assert len(in_bag) > 0.25 * len(run['msgs']['/us/image'])
+        assert len(in_bag) >= SERVE_S * EXPECTED_HZ['/us/image'] / SLOW, len(in_bag)
         # the graph has taken the last frames once the launcher shows the last tip's depth
         last = max((t for _, t in run['msgs']['/tracking/tip']
                     if _ns(t.header.stamp) <= max(in_bag)), key=lambda t: _ns(t.header.stamp))
