@@ -55,7 +55,8 @@ def _launch(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:
      "(nearest declared: 'period_s')"),
     (['--set', 'nmcp.period_s=0.1'],
      "launch: unknown node 'nmcp' (parameters period_s) (nearest node: 'nmpc'); nodes: "
-     'us_sim, plant, robot_driver, us_ingest, tracker, predictor, nmpc, viz'),
+     'us_sim, plant, robot_driver, us_ingest, tracker, predictor, nmpc, viz, igtl_source, '
+     'igtl_sink, video_source'),
     (['--set', '/**.insertion_sped_mps=0.003'],
      "launch: unknown parameter '/**.insertion_sped_mps': no node declares "
      "'insertion_sped_mps' (nearest declared: 'insertion_speed_mps')"),
