@@ -11,11 +11,14 @@ here and by scripts/bench_graph.py, not asserted on a shared machine.
 import os
 from pathlib import Path
 import signal
+import socket
 import subprocess
 import sys
 import time
 
+import cv2
 from helpers import spin_until
+import numpy as np
 import pytest
 from rclpy.node import Node
 import yaml
@@ -39,12 +42,25 @@ def test_every_node_process_exits_0_on_the_signal(tmp_path: Path, ros_context: o
     env = dict(os.environ)
     procs: dict[str, subprocess.Popen] = {}
     logs = {}
+    # the lab's nodes (issue 27): a video to play, an ephemeral port, a port nobody serves
+    video = tmp_path / 'frames.avi'
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*'MJPG'), 30.0, (64, 48),
+                             isColor=False)
+    for k in range(3):
+        writer.write(np.full((48, 64), 40 * k, np.uint8))
+    writer.release()
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        unserved = s.getsockname()[1]
+    extra = {'video_source': ['-p', f'path:={video}', '-p', 'at_end:=loop'],
+             'igtl_sink': ['-p', 'port:=0'], 'igtl_source': ['-p', f'port:={unserved}']}
     try:
         for name, module in NODE_MODULES.items():
             logs[name] = open(tmp_path / f'{name}.log', 'w')
             procs[name] = subprocess.Popen(
                 [sys.executable, '-m', module, '--ros-args', '--params-file', str(params_file),
-                 '-r', f'__node:={name}'], stdout=logs[name], stderr=subprocess.STDOUT, env=env)
+                 '-r', f'__node:={name}', *extra.get(name, [])], stdout=logs[name],
+                stderr=subprocess.STDOUT, env=env)
         logs['recorder'] = open(tmp_path / 'recorder.log', 'w')
         procs['recorder'] = subprocess.Popen(
             [sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(tmp_path / 'bag'),
