@@ -348,6 +348,14 @@ def test_a_pyigtl_client_receives_the_sinks_points_lines_and_transforms(
         assert np.allclose(m.points[0], (10.0, 20.0, 30.0), atol=1e-4)
         assert np.allclose(m.points[-1], (150.0, 20.0 + 14.0, 30.0), atol=1e-3)
         assert sink.rejected == 0
+        # 3D Slicer disconnects and connects again: the static items come again
+        client.stop()
+        assert spin_until(executor, lambda: sink._server.clients == 0)
+        client = pyigtl.OpenIGTLinkClient(host='127.0.0.1', port=sink.port)
+        assert spin_until(executor, lambda: sink._server.clients == 1)
+        m = wait('Target')
+        assert np.allclose(m.positions[0], (150.0, 22.0, 30.0), atol=1e-4)
+        assert sink._server.accepted == 2
     finally:
         client.stop()
         _teardown(executor, sink, pub_node)

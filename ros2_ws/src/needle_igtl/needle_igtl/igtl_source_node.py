@@ -204,7 +204,11 @@ class IgtlSourceNode(Node):
                          f'{header.msg_type} {header.device!r}: {type(exc).__name__}: {exc}')
 
     def _handle(self, header: Header, body: bytes) -> None:
-        if header.msg_type not in KNOWN_TYPES:
+        base = header.msg_type
+        for prefix in ('GET_', 'STT_', 'STP_', 'RTS_'):  # the protocol's query/stream forms
+            if base.startswith(prefix):
+                base = base[len(prefix):]
+        if base not in KNOWN_TYPES:
             raise Refused(f'unknown message type {header.msg_type!r} (device '
                           f'{header.device!r})')
         wanted = ((header.msg_type == 'IMAGE' and header.device == self._image_device)

@@ -232,6 +232,7 @@ class IgtlServer:
     _writing = False
 
     def _drop(self, sock: socket.socket, why: str) -> None:
+        """Forget a client and close its socket (the accept thread only: it owns the selector)."""
         with self._lock:
             if sock in self._clients:
                 self._clients.remove(sock)
@@ -273,7 +274,8 @@ class IgtlServer:
                     self._drop(sock, f'client error: {exc}')
                     continue
                 if not data:
-                    self._drop(sock, 'client disconnected')
+                    self._drop(sock, self.last_error if sock not in self._clients
+                               and self.last_error else 'client disconnected')
 
     def _write_loop(self) -> None:
         while not self._stop.is_set():
@@ -291,7 +293,16 @@ class IgtlServer:
                 try:
                     sock.sendall(data)
                 except OSError as exc:
-                    self._drop(sock, f'send failed: {exc}')
+                    # the accept thread owns the selector: it closes the socket once it reads
+                    # the end of the connection this shutdown makes
+                    with self._lock:
+                        if sock in self._clients:
+                            self._clients.remove(sock)
+                    self.last_error = f'send failed: {exc}'
+                    try:
+                        sock.shutdown(socket.SHUT_RDWR)
+                    except OSError:
+                        pass
             self.sent += 1
             with self._cond:
                 self._writing = False
