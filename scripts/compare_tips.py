@@ -18,7 +18,7 @@ from geometry_msgs.msg import PointStamped
 import numpy as np
 from rclpy.serialization import deserialize_message
 
-from needle_common.bag import BagReader
+from needle_tools.bag import BagReader
 from needle_common.conversions import image_view_from_cdr
 
 

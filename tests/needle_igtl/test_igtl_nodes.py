@@ -33,7 +33,7 @@ import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from needle_common.bag import BagReader
+from needle_tools.bag import BagReader
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 
 pytestmark = pytest.mark.node

@@ -35,7 +35,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from needle_common.bag import BagError, BagReader
+from needle_tools.bag import BagError, BagReader
 from needle_common.conversions import image_view_from_cdr
 from needle_igtl.conversions import image_message, transform_message
 from needle_igtl.transport import IgtlServer
