@@ -18,8 +18,8 @@ from geometry_msgs.msg import PointStamped
 import numpy as np
 from rclpy.serialization import deserialize_message
 
-from needle_tools.bag import BagReader
 from needle_common.conversions import image_view_from_cdr
+from needle_tools.bag import BagReader
 
 
 def tips(bag: str) -> dict[int, tuple[float, float, float]]:

@@ -52,8 +52,8 @@ def write_bag(path: Path, imgs: list[np.ndarray],
     from rosbags.rosbag2 import StoragePlugin, Writer
     from sensor_msgs.msg import JointState
 
-    from needle_tools.bag import type_definition
     from needle_common.conversions import image_cdr, ns_to_stamp
+    from needle_tools.bag import type_definition
 
     writer = Writer(path, version=8, storage_plugin=StoragePlugin.MCAP)
     writer.open()

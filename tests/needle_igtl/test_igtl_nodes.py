@@ -33,8 +33,8 @@ import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from needle_tools.bag import BagReader
 from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_tools.bag import BagReader
 
 pytestmark = pytest.mark.node
 

@@ -35,10 +35,10 @@ from typing import Any, Optional
 
 import numpy as np
 
-from needle_tools.bag import BagError, BagReader
 from needle_common.conversions import image_view_from_cdr
 from needle_igtl.conversions import image_message, transform_message
 from needle_igtl.transport import IgtlServer
+from needle_tools.bag import BagError, BagReader
 
 
 def frame_of(data: bytes) -> tuple[int, np.ndarray]:
