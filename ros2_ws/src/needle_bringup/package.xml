@@ -15,6 +15,7 @@
   <exec_depend>needle_sim</exec_depend>
   <exec_depend>needle_tools</exec_depend>
   <exec_depend>needle_viz</exec_depend>
+  <exec_depend>needle_igtl</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
