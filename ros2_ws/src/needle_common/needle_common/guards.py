@@ -14,6 +14,14 @@ from typing import Any, Callable, Optional
 from rclpy.node import Node
 
 from needle_common.conversions import stamp_to_ns
+from needle_common.identity import (
+    child_of,
+    describe,
+    gid_host,
+    layout_holds,
+    own_host,
+    pid_matches,
+)
 
 _NUMBER = re.compile(r'[-+]?(?:\d+\.?\d*(?:e[-+]?\d+)?|nan|inf)', re.IGNORECASE)
 _DIGITS = re.compile(r'[-+]?\d+\.?\d*(?:e[-+]?\d+)?', re.IGNORECASE)  # nan/inf kept as words
@@ -35,6 +43,15 @@ class InputRejector:
         # per topic and kind of reason ('topic: reason', digits as '#'), for /diagnostics
         self.by_reason: Counter[str] = Counter()
         self.logged = 0  # error lines written (the rest were rate-limited)
+        # distinct impostor publishers seen per topic (a process not pinned for it), and the
+        # last one's description, for /diagnostics
+        self.impostors: Counter[str] = Counter()
+        self.last_impostor: dict[str, str] = {}
+
+    def note_impostor(self, topic: str, who: str) -> None:
+        self.impostors[topic] += 1
+        self.last_impostor[topic] = who
+        self._node.get_logger().error(f'impostor on {topic}: {who}')
 
     def reject(self, topic: str, reason: str) -> bool:
         # rate-limited per kind of reason: the numbers in it (stamps, sizes, values) vary
@@ -123,6 +140,81 @@ TRUSTED = 'trusted'
 NO_PUBLISHER = 'no publisher'
 AMBIGUOUS = 'ambiguous'
 CHANGED = 'changed'
+IMPOSTOR = 'impostor'  # a publisher from a process not pinned for the topic
+UNIDENTIFIED = 'unidentified'  # matched, not yet in the graph: its process is unknown
+
+PINS_PARAM = 'pinned_publishers'
+PARENT_PARAM = 'pinned_parent_pid'
+
+
+class Pins:
+    """
+    Which processes may publish each guarded input (issue 25): pids per topic, or a parent.
+
+    ``by_topic``: topic (relative, as subscribed) -> pids; ``parent``: for a topic without its
+    own pids, any live child process of this pid (the launcher) may publish it; 0: none.  A
+    topic with neither is unpinned (any process; the guard warns at start).  The process of a
+    publisher is read from its GID (``needle_common.identity``).
+    """
+
+    def __init__(self, by_topic: Optional[dict[str, list[int]]] = None, parent: int = 0) -> None:
+        self.by_topic = {k.lstrip('/'): list(v) for k, v in (by_topic or {}).items()}
+        self.parent = int(parent)
+
+    @classmethod
+    def parse(cls, items: list[str], parent: int = 0) -> 'Pins':
+        """From ``['tracking/tip=1234', 'mpc/command=1240,1241']`` (the parameter's form)."""
+        by_topic: dict[str, list[int]] = {}
+        for item in items:
+            if not item.strip():
+                continue
+            topic, sep, pids = item.partition('=')
+            try:
+                values = [int(p) for p in pids.split(',') if p.strip()]
+            except ValueError:
+                values = []
+            if not sep or not topic.strip() or not values:
+                raise ValueError(f'{PINS_PARAM}: {item!r} is not topic=pid[,pid...]')
+            by_topic.setdefault(topic.strip().lstrip('/'), []).extend(values)
+        return cls(by_topic, parent)
+
+    def pinned(self, topic: str) -> bool:
+        return topic.lstrip('/') in self.by_topic or self.parent > 0
+
+    def describe(self, topic: str) -> str:
+        pids = self.by_topic.get(topic.lstrip('/'))
+        if pids:
+            return 'pinned pid ' + ', '.join(str(p) for p in pids)
+        if self.parent > 0:
+            return f'pinned: children of pid {self.parent}'
+        return 'unpinned'
+
+    def allows(self, topic: str, gid: bytes) -> bool:
+        pids = self.by_topic.get(topic.lstrip('/'))
+        if pids:
+            return any(pid_matches(gid, p) for p in pids)
+        if self.parent > 0:
+            return child_of(gid, self.parent)
+        return True
+
+
+def node_pins(node: Node) -> Pins:
+    """The node's pins from its (read-only) parameters, declared here if not yet."""
+    from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+
+    if not node.has_parameter(PINS_PARAM):
+        node.declare_parameter(PINS_PARAM, [''], ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
+            description='processes allowed to publish each guarded input, as topic=pid[,pid]; '
+                        'a publisher from any other process is an impostor (refused, halts '
+                        'the robot driver); the launcher sets it'))
+    if not node.has_parameter(PARENT_PARAM):
+        node.declare_parameter(PARENT_PARAM, 0, ParameterDescriptor(
+            type=ParameterType.PARAMETER_INTEGER, read_only=True,
+            description='> 0: an input without its own pinned_publishers entry may be '
+                        'published only by a child process of this pid (the launcher)'))
+    items = [str(v) for v in (node.get_parameter(PINS_PARAM).value or [])]
+    return Pins.parse(items, int(node.get_parameter(PARENT_PARAM).value or 0))
 
 
 class _Stream:
@@ -140,6 +232,7 @@ class _Stream:
         self.transients = 0  # publishers that matched and left between two matched events
         self.accepted = 0
         self.last_admit_ns: Optional[int] = None  # time.monotonic_ns() of the last admitted
+        self.impostors: set[bytes] = set()  # GIDs of the impostors seen
 
 
 class SourceGuard:
@@ -168,11 +261,32 @@ class SourceGuard:
     """
 
     def __init__(self, node: Node, rejector: 'InputRejector',
-                 on_change: Optional[Callable[[str, str, str], None]] = None) -> None:
+                 on_change: Optional[Callable[[str, str, str], None]] = None,
+                 pins: Optional[Pins] = None) -> None:
         self._node = node
         self._rejector = rejector
         self._on_change = on_change
         self._streams: dict[str, _Stream] = {}
+        self.pins = pins if pins is not None else node_pins(node)
+        self._host: Optional[bytes] = None
+        self._layout: Optional[bool] = None
+
+    def _allowed(self, topic: str, gid: bytes) -> bool:
+        """The publisher ``gid`` is from a process pinned for ``topic`` (True: unpinned)."""
+        if not self.pins.pinned(topic):
+            return True
+        if self._layout is None:
+            self._layout = layout_holds(self._node)
+            self._host = own_host(self._node)
+            if not self._layout:
+                self._node.get_logger().error(
+                    'the Fast DDS GID layout does not carry the pid (needle_common.identity): '
+                    'no publisher of a pinned input can be identified; all are refused')
+        if not self._layout:
+            return False
+        if self._host is not None and gid_host(gid) != self._host:
+            return False  # another host's process: not one this launcher started
+        return self.pins.allows(topic, gid)
 
     def subscribe(self, msg_type: Any, topic: str, callback: Callable[[Any], None], qos: Any,
                   require_release: bool = False, **kwargs: Any) -> Any:
@@ -181,6 +295,10 @@ class SourceGuard:
 
         stream = _Stream(topic, require_release)
         self._streams[topic] = stream
+        if not self.pins.pinned(topic) and topic.lstrip('/') != 'robot/stop':
+            self._node.get_logger().warning(
+                f'{topic}: unpinned: a publisher from any process is accepted (set '
+                f'{PINS_PARAM} or {PARENT_PARAM} to pin it; the launcher does)')
 
         def on_message(msg: Any, info: Any) -> None:
             if self.admit(topic, info):
@@ -218,34 +336,51 @@ class SourceGuard:
                 self._on_change(stream.topic, AMBIGUOUS, reason)
 
     def refresh(self, topic: str) -> None:
-        """Re-derive a topic's state from its matched count and the graph."""
+        """Re-derive a topic's state from its matched count, the graph and the pins."""
         stream = self._streams[topic]
         stream.publishers = self._graph_publishers(stream)
         count = stream.matched
-        names = ', '.join(n for n, _ in stream.publishers) or 'unnamed'
-        if count <= 0:
+        names = ', '.join(describe(n, g) for n, g in stream.publishers) or 'unnamed'
+        impostors = [(n, g) for n, g in stream.publishers if not self._allowed(topic, g)]
+        for n, g in impostors:
+            if g not in stream.impostors:
+                stream.impostors.add(g)
+                self._rejector.note_impostor(
+                    topic, f'{describe(n, g)} is not a process pinned for it '
+                    f'({self.pins.describe(topic)})')
+        if impostors and count > 0:
+            who = '; '.join(describe(n, g) for n, g in impostors)
+            self._set(stream, IMPOSTOR, f'impostor {who} (not a pinned process: '
+                      f'{self.pins.describe(topic)}); {count} publisher(s) matched')
+        elif count <= 0:
             self._set(stream, NO_PUBLISHER, 'no publisher matched')
         elif count > 1:
             self._set(stream, AMBIGUOUS, f'{count} publishers matched ({names}); expected 1')
+        elif len(stream.publishers) != 1 and self.pins.pinned(topic):
+            # matched, not (or not only) in the graph yet: its process is unknown
+            self._set(stream, UNIDENTIFIED, f'1 publisher matched, {len(stream.publishers)} '
+                      f'in the graph ({names}): its process is not known yet')
         else:
             # the matched one; a QoS-incompatible extra publisher in the graph cannot deliver
             ident = (stream.publishers[0] if len(stream.publishers) == 1
                      else (names, b''.join(g for _, g in stream.publishers)))
+            label = describe(*ident)
             if stream.trusted is None:
                 stream.trusted = ident
-                self._set(stream, TRUSTED, f'trusting {ident[0]}')
+                self._set(stream, TRUSTED, f'trusting {label}')
             elif ident[1] == stream.trusted[1]:
                 # the same writer; its node name may have been unknown when it matched
                 stream.trusted = ident
-                self._set(stream, TRUSTED, f'trusting {ident[0]}')
+                self._set(stream, TRUSTED, f'trusting {label}')
             elif stream.require_release:
-                self._set(stream, CHANGED, f'publisher changed from {stream.trusted[0]} to '
-                          f'{ident[0]}: refused until a halt and an explicit release')
+                self._set(stream, CHANGED, f'publisher changed from '
+                          f'{describe(*stream.trusted)} to {label}: refused until a halt '
+                          'and an explicit release')
             else:
-                old = stream.trusted[0]
+                old = describe(*stream.trusted)
                 stream.trusted = ident
                 stream.last_seq = None  # the new writer counts from 1
-                self._set(stream, TRUSTED, f'publisher changed from {old} to {ident[0]}; '
+                self._set(stream, TRUSTED, f'publisher changed from {old} to {label}; '
                           'trusting the new one')
 
     def _set(self, stream: _Stream, state: str, reason: str) -> None:
@@ -271,7 +406,8 @@ class SourceGuard:
         if count != stream.matched:
             stream.matched = count
             self.refresh(topic)
-        elif stream.trusted is not None and '_UNKNOWN_' in stream.trusted[0]:
+        elif stream.state == UNIDENTIFIED or (stream.trusted is not None
+                                             and '_UNKNOWN_' in stream.trusted[0]):
             # the writer matched before discovery gave its node name: ask the graph again
             # (the same GID stays trusted; the log then names the node)
             self.refresh(topic)
@@ -329,6 +465,10 @@ class SourceGuard:
 
     def gaps(self, topic: str) -> int:
         return self._streams[topic].gaps
+
+    def publishers(self, topic: str) -> list[tuple[str, bytes]]:
+        """(node name, GID) of the publishers in the graph at the last refresh."""
+        return list(self._streams[topic].publishers)
 
 
 class ClockMonitor:

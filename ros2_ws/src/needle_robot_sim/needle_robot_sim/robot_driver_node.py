@@ -41,8 +41,10 @@ Fail safe by default (docs/faults.md, "Robot driver fail-safe policy"):
   (``tracking/tip``, ``mpc/command``) without a trusted publisher (unless
   ``activation_requires_inputs`` is false), or the run has ended.  Deactivate halts and holds.
 
-Parameters that can change at run time are applied (``add_on_set_parameters_callback``); the
-others are read-only.  With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock
+No parameter changes while the driver is configured or active (every one is a safety setting,
+issue 25): a set is refused with the reason; they come from the params file at start, or are
+set after a cleanup transition and applied (logged) at the next configure.
+With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock
 advancing ``clock_rate_factor`` times faster than wall time (the other nodes then run with
 ``use_sim_time:=true``; this node must not).
 """
@@ -70,6 +72,7 @@ from needle_common.guards import (
     AMBIGUOUS,
     CHANGED,
     ClockMonitor,
+    IMPOSTOR,
     InputRejector,
     SourceGuard,
     StampGuard,
@@ -200,7 +203,7 @@ class RobotDriverNode(LifecycleNode):
             'clock) is not used by the innovation gate', 0.0, 60.0, 's'))
         self._requires_inputs = bool(p(
             'activation_requires_inputs', True, 'refuse activation while a required input '
-            '(tracking/tip, mpc/command; none with watchdog_enabled false) has no trusted '
+            '(tracking/tip, mpc/command, whatever the watchdog settings) has no trusted '
             'publisher; false: activate and wait armed, the status naming what is missing',
             read_only=True))
         self._hold_subscribers = safety.hold_until_subscribers
@@ -284,6 +287,9 @@ class RobotDriverNode(LifecycleNode):
         self._t_wall: Optional[float] = None
         self._t_node: Optional[int] = None
         self._sim_ns = 0
+        # safety settings: from the params file; changed only through the lifecycle
+        self._settable = False  # True only while cleaned up (after a cleanup transition)
+        self._pending: dict[str, Any] = {}
         self.add_on_set_parameters_callback(self._on_set)
         if safety.first_tip_depth_m <= cfg.probe_offset_m:
             self.get_logger().warning(
@@ -399,14 +405,14 @@ class RobotDriverNode(LifecycleNode):
         if need and have < need:
             return (f'graph not matched: {have} of {need} robot/joint_states subscribers '
                     '(hold_until_subscribers)')
-        robot = self._driver.robot
-        if not (self._requires_inputs and robot.watchdog_enabled):
+        # the input check depends on no setting that can change after start: every required
+        # input needs its trusted publisher, whatever the watchdog and its timeouts say
+        if not self._requires_inputs:
             return ''
         missing = []
-        for topic, timeout in ((TIP, robot.config.tracking_timeout_s),
-                               (COMMAND, robot.config.command_timeout_s)):
+        for topic in (TIP, COMMAND):
             state, reason = self._guard.state(topic)
-            if timeout > 0.0 and state != TRUSTED:
+            if state != TRUSTED:
                 missing.append(f'{topic}: {reason or state}')
         return ('no trusted publisher of a required input (' + '; '.join(missing) + ')'
                 if missing else '')
@@ -428,6 +434,8 @@ class RobotDriverNode(LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         # every parameter, publisher and subscription exists from construction (the guards
         # watch the inputs from the start); configuring lets the held control cycle run
+        self._settable = False
+        self._apply_pending()
         self._hold('inactive', 'configured, waiting for activation')
         self.get_logger().info('configured: the control cycle runs with the stages held')
         return TransitionCallbackReturn.SUCCESS
@@ -452,6 +460,9 @@ class RobotDriverNode(LifecycleNode):
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._hold('unconfigured', 'cleaned up, waiting for configure and activate')
+        self._settable = True
+        self.get_logger().warning('cleaned up: safety settings may be set until the next '
+                                  'configure')
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -474,11 +485,40 @@ class RobotDriverNode(LifecycleNode):
 
     # -- parameters ---------------------------------------------------------------------------
     def _on_set(self, params: list) -> SetParametersResult:
+        """
+        Safety settings are not run-time parameters: a set is refused while configured/active.
+
+        Every setting of this node bounds motion or decides when to halt (issue 25).  They
+        come from the params file at start; to change one, take the driver through the
+        lifecycle: deactivate, cleanup, set it (accepted only while cleaned up), configure
+        (applied and logged there), activate.  A set before the first configure is refused
+        too, so the values the launcher configures are the params file's.
+        """
+        names = ', '.join(f'{prm.name}={prm.value!r}' for prm in params)
+        if not self._settable:
+            state = ('unconfigured (not yet configured with the start-up values)'
+                     if self._lifecycle == 'unconfigured' else self._lifecycle)
+            reason = (f'{", ".join(prm.name for prm in params)}: safety settings are '
+                      f'read-only while the driver is {state}; change them through the '
+                      'lifecycle (deactivate, cleanup, set, configure)')
+            self.get_logger().error(f'parameter set refused: {names}: {reason}')
+            return SetParametersResult(successful=False, reason=reason)
+        why = self._check_params(params)
+        if why:
+            return SetParametersResult(successful=False, reason=why)
+        for prm in params:
+            self._pending[prm.name] = prm
+        self.get_logger().warning(f'safety settings set while cleaned up: {names} (applied '
+                                  'at the next configure)')
+        return SetParametersResult(successful=True)
+
+    @staticmethod
+    def _split(params: list) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any],
+                                      dict[str, Any]]:
         robot_ch: dict[str, Any] = {}
         safety_ch: dict[str, Any] = {}
         gate_ch: dict[str, Any] = {}
-        watchdog = None
-        prediction_timeout = None
+        other: dict[str, Any] = {}
         for prm in params:
             if prm.name in ROBOT_RUNTIME:
                 robot_ch[prm.name] = prm.value
@@ -486,34 +526,52 @@ class RobotDriverNode(LifecycleNode):
                 safety_ch[SAFETY_RUNTIME[prm.name]] = prm.value
             elif prm.name in GATE_RUNTIME:
                 gate_ch[GATE_RUNTIME[prm.name]] = prm.value
-            elif prm.name == 'watchdog_enabled':
-                watchdog = bool(prm.value)
-            elif prm.name == 'prediction_timeout_s':
-                prediction_timeout = float(prm.value)
+            else:
+                other[prm.name] = prm.value
+        return robot_ch, safety_ch, gate_ch, other
+
+    def _check_params(self, params: list) -> str:
+        """Why the set breaks the config ('' when it does not): validated as a whole."""
+        robot_ch, safety_ch, gate_ch, other = self._split(list(self._pending.values())
+                                                          + list(params))
         driver = self._driver
-        try:  # validate everything before applying anything
+        try:
             replace(driver.robot.config, **robot_ch)
-            safety = replace(driver.policy.config, **safety_ch)
-            gate = replace(driver.gate.config, **gate_ch)
+            replace(driver.policy.config, **safety_ch)
+            replace(driver.gate.config, **gate_ch)
         except (ValueError, TypeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+            return str(exc)
+        unknown = sorted(set(other) - {'watchdog_enabled', 'prediction_timeout_s'})
+        if unknown:
+            return f'{", ".join(unknown)}: cannot be changed after start'
+        return ''
+
+    def _apply_pending(self) -> None:
+        """Apply the settings set while cleaned up (at configure), and log them."""
+        if not self._pending:
+            return
+        params = list(self._pending.values())
+        self._pending = {}
+        robot_ch, safety_ch, gate_ch, other = self._split(params)
+        driver = self._driver
         if robot_ch:
             driver.robot.reconfigure(**robot_ch)
         if safety_ch:
-            for event in driver.policy.reconfigure(safety, self.now_ns() * 1e-9):
+            for event in driver.policy.reconfigure(replace(driver.policy.config, **safety_ch),
+                                                   self.now_ns() * 1e-9):
                 self._log(event)
-        driver.gate.config = gate
-        if watchdog is not None:
-            driver.robot.set_watchdog_enabled(watchdog)
-        if prediction_timeout is not None:
-            self._prediction_timeout_s = prediction_timeout
+        driver.gate.config = replace(driver.gate.config, **gate_ch)
+        if 'watchdog_enabled' in other:
+            driver.robot.set_watchdog_enabled(bool(other['watchdog_enabled']))
+        if 'prediction_timeout_s' in other:
+            self._prediction_timeout_s = float(other['prediction_timeout_s'])
         names = ', '.join(f'{prm.name}={prm.value!r}' for prm in params)
-        self.get_logger().info(f'parameters applied at run time: {names}')
-        return SetParametersResult(successful=True)
+        self.get_logger().warning(f'configured with changed safety settings: {names}')
 
     # -- callbacks store ----------------------------------------------------------------------
     def _on_source_change(self, topic: str, state: str, reason: str) -> None:
-        if topic not in (TIP, COMMAND, DEPTH_LIMIT) or state not in (AMBIGUOUS, CHANGED):
+        if topic not in (TIP, COMMAND, DEPTH_LIMIT) or state not in (AMBIGUOUS, CHANGED,
+                                                                      IMPOSTOR):
             return
         fault = f'{topic} untrusted: {reason}'
         self._faults.append(fault)
@@ -605,7 +663,7 @@ class RobotDriverNode(LifecycleNode):
         for topic in (TIP, COMMAND):
             state, reason = self._guard.state(topic)
             out[topic] = Source(trusted=state == TRUSTED, reason=reason,
-                                conflict=state in (AMBIGUOUS, CHANGED),
+                                conflict=state in (AMBIGUOUS, CHANGED, IMPOSTOR),
                                 releasable=state == CHANGED)
         return out
 
