@@ -8,6 +8,7 @@ publisher on ``mpc/command`` halts it likewise; tips implausible against the dep
 prediction are refused and counted, and a run of them halts.
 """
 
+import re
 from typing import Any
 
 from driver_rig import CYCLE_S, DriverRig, stamp_ns
@@ -71,14 +72,16 @@ def test_a_spoofer_after_the_tracker_is_gone_is_refused_until_released_even_with
     r.tip_y = 2.5e-3
     # (the latch is the watchdog's or the identity fault's, whichever came first; the status
     # names the changed publisher either way)
+    # (each publisher named with its GID and pid, issue 25)
+    changed = re.compile(r'publisher changed from /tracker \(gid [0-9a-f]+, pid \d+\) to '
+                         r'/spoofer \(gid [0-9a-f]+, pid \d+\)')
     assert r.spin(lambda: 'tracking/tip untrusted' in r.last_status()
-                  and 'publisher changed from /tracker to /spoofer' in r.last_status())
+                  and changed.search(r.last_status()) is not None)
     held = r.depth()
     r.spin_for(1.5)  # fresh tips from the spoofer all along, auto-resume on
     assert r.depth() == held
     assert sum(t == 'tracking/tip' for t, _ in reasons) >= 100
-    assert any('refused: publisher changed from /tracker to /spoofer' in why
-               for _, why in reasons)
+    assert any('refused: publisher changed' in why and changed.search(why) for _, why in reasons)
     assert 'holding until robot/stop false' in r.last_status()
     # the explicit release accepts it; its tips must be fresh (and plausible) for a
     # minimum hold before the insertion resumes

@@ -1,26 +1,46 @@
 """
-Tier B, issue 16 line 5: the driver's parameters do not lie.
+Tier B, issue 16 line 5 and issue 25 F1: the driver's safety settings, and nobody switches them.
 
-Each run-time parameter set on the running driver is applied to the core it configures (one
-test each), and the four named in the issue change the behaviour: ``max_depth_m`` stops the
-insertion there, ``watchdog_enabled`` false lets tracking go stale without a halt (true again
-halts), ``tracking_timeout_s`` and ``command_timeout_s`` move the halt.  The parameters fixed
-at start are read-only: a set is refused with a reason and the value stays.
+Every setting that bounds motion or decides when to halt is refused by ``SetParameters`` while
+the driver is configured or active, and before its first configure (a one-line reason naming
+it; the value stays); it changes only through the lifecycle: deactivate, cleanup, set,
+configure (applied to the core there, and logged).  The parameters fixed at start stay
+read-only.  Through the lifecycle, ``max_depth_m`` stops the insertion at the new depth and a
+new ``tracking_timeout_s`` / ``command_timeout_s`` moves the halt.
 """
 
 from typing import Any, Callable
 
 from driver_rig import CYCLE_S, DriverRig, stamp_ns
+from helpers import activate_driver
 import pytest
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 
 from needle_robot_sim.robot_driver_node import RobotDriverNode
 
 pytestmark = pytest.mark.node
 
+OK = TransitionCallbackReturn.SUCCESS
+
 
 def _set(node: RobotDriverNode, name: str, value: object) -> Any:
     return node.set_parameters([Parameter(name, value=value)])[0]
+
+
+def _through_lifecycle(node: RobotDriverNode, params: dict[str, object],
+                       activate: bool = True) -> None:
+    """Deactivate (if active), clean up, set ``params``, configure (and activate)."""
+    if node.lifecycle_state == 'active':
+        assert node.trigger_deactivate() == OK
+    assert node.trigger_cleanup() == OK
+    for name, value in params.items():
+        res = _set(node, name, value)
+        assert res.successful, res.reason
+    assert node.trigger_configure() == OK
+    if activate:
+        res = node.trigger_activate()
+        assert res == OK, node.lifecycle_note
 
 
 # (parameter, new value, where the running core holds it)
@@ -48,18 +68,47 @@ RUNTIME: list[tuple[str, object, Callable[[RobotDriverNode], object]]] = [
 ]
 
 
-@pytest.mark.parametrize(('name', 'value', 'applied'), RUNTIME, ids=[c[0] for c in RUNTIME])
-def test_each_runtime_parameter_is_applied_to_the_running_core(
-        name: str, value: object, applied: Callable, ros_context: Any, executor: Any) -> None:
-    node = RobotDriverNode(context=ros_context)
-    executor.add_node(node)
-    executor.spin_once(timeout_sec=0.05)
-    old = node.get_parameter(name).value
-    assert old != pytest.approx(value)
-    res = _set(node, name, value)
-    assert res.successful, res.reason
-    assert node.get_parameter(name).value == value
-    assert applied(node) == pytest.approx(value)
+@pytest.mark.parametrize('state', ['unconfigured', 'inactive', 'active'])
+def test_every_safety_setting_is_refused_while_not_cleaned_up(state: str,
+                                                              ros_context: Any) -> None:
+    node = RobotDriverNode(context=ros_context, parameter_overrides=[
+        Parameter('activation_requires_inputs', value=False)])
+    try:
+        if state != 'unconfigured':
+            assert node.trigger_configure() == OK
+        if state == 'active':
+            assert node.trigger_activate() == OK
+        before = {name: node.get_parameter(name).value for name, _, _ in RUNTIME}
+        for name, value, applied in RUNTIME:
+            old = applied(node)
+            res = _set(node, name, value)
+            assert not res.successful, name
+            assert res.reason.startswith(f'{name}: safety settings are read-only while the '
+                                         f'driver is {state}'), res.reason
+            assert 'lifecycle (deactivate, cleanup, set, configure)' in res.reason
+            assert '\n' not in res.reason
+            assert node.get_parameter(name).value == before[name]
+            assert applied(node) == old
+        # use_sim_time would switch the driver's clock: refused the same way
+        assert not _set(node, 'use_sim_time', True).successful
+    finally:
+        node.destroy_node()
+
+
+def test_each_safety_setting_changes_through_the_lifecycle_and_is_logged(
+        ros_context: Any) -> None:
+    node = RobotDriverNode(context=ros_context, parameter_overrides=[
+        Parameter('activation_requires_inputs', value=False)])
+    try:
+        activate_driver(node)
+        _through_lifecycle(node, {name: value for name, value, _ in RUNTIME})
+        for name, value, applied in RUNTIME:
+            assert node.get_parameter(name).value == value, name
+            assert applied(node) == pytest.approx(value), name
+        # and read-only again once configured
+        assert not _set(node, 'max_depth_m', 0.05).successful
+    finally:
+        node.destroy_node()
 
 
 @pytest.mark.parametrize(('name', 'value'), [
@@ -77,6 +126,7 @@ def test_start_only_parameters_are_read_only(name: str, value: object,
 
 def test_a_set_that_breaks_the_config_is_refused_and_nothing_changes(ros_context: Any) -> None:
     node = RobotDriverNode(context=ros_context)
+    assert node.trigger_configure() == OK and node.trigger_cleanup() == OK
     res = node.set_parameters_atomically([Parameter('max_depth_m', value=0.05),
                                           Parameter('max_plan_flips', value=0)])
     assert not res.successful
@@ -84,39 +134,26 @@ def test_a_set_that_breaks_the_config_is_refused_and_nothing_changes(ros_context
     node.destroy_node()
 
 
-def test_max_depth_set_at_run_time_stops_the_insertion_there(ros_context: Any,
-                                                             executor: Any) -> None:
+def test_max_depth_changed_through_the_lifecycle_stops_the_insertion_there(
+        ros_context: Any, executor: Any) -> None:
     r = DriverRig(ros_context, executor)
     assert r.spin(lambda: r.running(1e-3))
     limit = round(r.depth() + 1e-3, 4)
-    assert _set(r.driver, 'max_depth_m', limit).successful
+    _through_lifecycle(r.driver, {'max_depth_m': limit})
     assert r.spin(lambda: r.last_status() == f'done: reached maximum depth {limit * 1e3:.1f} mm')
     r.spin_for(0.3)
     assert r.depth() == pytest.approx(limit, abs=1e-9)
-    # and deeper again: the stage travel follows
-    assert _set(r.driver, 'max_depth_m', limit + 1e-3).successful
-    assert r.spin(lambda: r.running(limit + 1e-4))
-
-
-def test_watchdog_enabled_set_at_run_time_is_applied(ros_context: Any, executor: Any) -> None:
-    r = DriverRig(ros_context, executor, tracking_timeout_s=0.3)
-    assert r.spin(lambda: r.running(1e-3))
-    assert _set(r.driver, 'watchdog_enabled', False).successful
-    r.feed_tips = False
-    d = r.depth()
-    r.spin_for(1.0)  # > tracking_timeout_s without a tip
-    assert r.running(d)
-    assert _set(r.driver, 'watchdog_enabled', True).successful
-    assert r.spin(lambda: r.last_status().startswith('halted: tracking lost'))
 
 
 @pytest.mark.parametrize('kind', ['tracking', 'command'])
-def test_a_timeout_set_at_run_time_moves_the_halt(kind: str, ros_context: Any,
-                                                  executor: Any) -> None:
+def test_a_timeout_changed_through_the_lifecycle_moves_the_halt(kind: str, ros_context: Any,
+                                                                executor: Any) -> None:
     r = DriverRig(ros_context, executor, tracking_timeout_s=0.3, command_timeout_s=0.5)
     assert r.spin(lambda: r.running(1e-3))
     timeout = 1.2
-    assert _set(r.driver, f'{kind}_timeout_s', timeout).successful
+    _through_lifecycle(r.driver, {f'{kind}_timeout_s': timeout})
+    held = r.depth()
+    assert r.spin(lambda: r.running(held))
     if kind == 'tracking':
         r.feed_tips = False
     else:
@@ -130,6 +167,6 @@ def test_a_timeout_set_at_run_time_moves_the_halt(kind: str, ros_context: Any,
     t_last = int((core.last_tip_s if kind == 'tracking' else core.last_plan_s) * 1e9)
     assert r.spin(lambda: r.first_zero_after(t_last) is not None)
     dt = (stamp_ns(r.first_zero_after(t_last)) - t_last) * 1e-9
-    print(f'\n{kind}_timeout_s set to {timeout} s at run time: halt {dt:.3f} s after the last '
-          'message (driver clock)')
+    print(f'\n{kind}_timeout_s set to {timeout} s through the lifecycle: halt {dt:.3f} s '
+          'after the last message (driver clock)')
     assert timeout <= dt <= timeout + 2 * CYCLE_S + 0.05
