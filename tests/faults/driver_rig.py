@@ -196,6 +196,14 @@ class DriverRig:
     def running(self, depth_m: float = 0.0) -> bool:
         return self.last_status() == 'running' and self.depth() > depth_m
 
+    def label(self, topic: str, name: str) -> str:
+        """How the driver names the publisher ``name`` of ``topic``: node name, GID and pid."""
+        from needle_common.identity import describe
+
+        info = next(i for i in self.driver.get_publishers_info_by_topic(topic)
+                    if i.node_name == name)
+        return describe(f'/{name}', bytes(info.endpoint_gid))
+
     def stop(self, value: bool) -> None:
         self.stop_pub.publish(Bool(data=value))
 

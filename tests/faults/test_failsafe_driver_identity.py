@@ -87,7 +87,8 @@ def test_a_spoofer_after_the_tracker_is_gone_is_refused_until_released_even_with
     # minimum hold before the insertion resumes
     r.stop(False)
     assert r.spin(lambda: r.running(held))
-    assert any(s.startswith('explicit release by /operator: the new publisher of '
+    assert any(s.startswith(f'explicit release by {r.label("/robot/stop", "operator")}: the '
+                            'new publisher of '
                             'tracking/tip is trusted') for s in r.driver.log_lines)
 
 

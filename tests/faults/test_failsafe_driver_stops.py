@@ -7,6 +7,8 @@ pairs in a burst all arrive (reliable, keep-all) and hold; a release by another 
 the one that stopped is logged as such and waits for the minimum hold.
 """
 
+import os
+import re
 from typing import Any
 
 from driver_rig import CYCLE_S, DriverRig, stamp_ns
@@ -51,10 +53,11 @@ def test_stop_true_then_false_within_one_control_step_holds_for_the_minimum_hold
     assert span >= HOLD_S - CYCLE_S  # sample stamps are one period apart
     assert 0 <= delay_ns * 1e-9 <= 2 * CYCLE_S + 0.05  # the next cycle (+ a late timer)
     lines = list(r.driver.log_lines)
-    assert 'operator stop by /operator: insertion held (at least 0.5 s)' in lines
-    assert any(s.startswith('release by /operator requested: takes effect after the minimum '
+    op = r.label('/robot/stop', 'operator')
+    assert f'operator stop by {op}: insertion held (at least 0.5 s)' in lines
+    assert any(s.startswith(f'release by {op} requested: takes effect after the minimum '
                             'hold') for s in lines)
-    assert 'operator stop released by /operator' in lines
+    assert f'operator stop released by {op}' in lines
 
 
 def test_a_burst_of_100_stop_release_pairs_is_not_lost(ros_context: Any,
@@ -74,28 +77,60 @@ def test_a_burst_of_100_stop_release_pairs_is_not_lost(ros_context: Any,
     assert [s for _, s, _ in r.driver.stop_log] == [True, False] * 100  # all 200 received
 
 
-def test_a_release_by_another_publisher_is_logged_and_waits_the_minimum_hold(
-        ros_context: Any, executor: Any) -> None:
-    r = DriverRig(ros_context, executor, stop_min_hold_s=HOLD_S)
-    assert r.spin(lambda: r.running(1e-3))
+def _stop_then_leave(r: DriverRig, executor: Any) -> tuple[int, Any]:
+    """The operator stops and leaves; ``someone_else`` (a new publisher) is matched."""
     t_stop = r.now_ns()
     r.stop(True)
     assert r.spin(lambda: r.first_zero_after(t_stop) is not None)
-    # the operator leaves; someone else releases at once
     r.operator.destroy_publisher(r.stop_pub)
     sub = next(s for s in r.driver.subscriptions if s.topic_name == '/robot/stop')
     assert spin_until(executor, lambda: sub.get_publisher_count() == 0)
     other = r._node('someone_else')
     pub = other.create_publisher(Bool, 'robot/stop', STATE_QOS)
     assert wait_for_subscribers(executor, pub)
+    return t_stop, pub
+
+
+def test_a_release_by_another_publisher_is_refused_and_named(ros_context: Any,
+                                                            executor: Any) -> None:
+    r = DriverRig(ros_context, executor, stop_min_hold_s=HOLD_S)
+    assert r.spin(lambda: r.running(1e-3))
+    _, pub = _stop_then_leave(r, executor)
+    held = r.depth()
+    pub.publish(Bool(data=False))
+    assert r.spin(lambda: any(line.startswith('release refused') for line in r.driver.log_lines))
+    r.spin_for(2 * HOLD_S + 0.5)
+    assert r.depth() == held and r.last_status() == 'halted: stop requested'
+    line = next(x for x in r.driver.log_lines if x.startswith('release refused'))
+    print(f'\n{line}')
+    # each publisher named on its own, with its GID and pid: the release came within
+    # STOP_DEPARTED_S of the operator leaving (both candidates), or later (someone_else alone,
+    # not the issuer)
+    who = r'/{} \(gid [0-9a-f]{{32}}, pid \d+\)'
+    assert (re.search(r'from an unattributed publisher \(candidates: ' + who.format('operator')
+                      + '; ' + who.format('someone_else') + r'\)', line)
+            or re.search(r'from ' + who.format('someone_else') + r': not the issuer of the stop '
+                         r'\(' + who.format('operator') + r'\)', line)), line
+    assert 'one of' not in line
+
+
+def test_an_operator_identity_may_release_another_publishers_stop(ros_context: Any,
+                                                                  executor: Any) -> None:
+    # in-process every node is this pid: someone_else is then an operator identity
+    r = DriverRig(ros_context, executor, stop_min_hold_s=HOLD_S, operator_pids=str(os.getpid()))
+    assert r.spin(lambda: r.running(1e-3))
+    t_stop, pub = _stop_then_leave(r, executor)
     pub.publish(Bool(data=False))
     held = r.depth()
     assert r.spin(lambda: r.running(held))
     span, _ = _zero_span_s(r, t_stop)
-    print(f'\nstop by /operator, release by /someone_else: held {span:.3f} s')
+    print(f'\nstop by /operator, release by the operator identity /someone_else: held '
+          f'{span:.3f} s')
     assert span >= HOLD_S - CYCLE_S
-    assert r.driver.stop_log[1][1:] == (False, '/someone_else')
-    lines = list(r.driver.log_lines)
-    assert ('release by /someone_else of a stop by /operator (another publisher): it waits '
-            'for the minimum hold') in lines
-    assert 'operator stop released by /someone_else' in lines
+    # named alone, or (the operator left within STOP_DEPARTED_S) as the operator process
+    pid = os.getpid()
+    assert r.driver.stop_log[1][2].startswith(('/someone_else (gid ',
+                                               f'the operator identity pid {pid & 0xFFFF} ('))
+    assert any(x.startswith(('operator stop released by /someone_else (gid ',
+                             f'operator stop released by the operator identity pid {pid & 0xFFFF}'))
+               for x in r.driver.log_lines)

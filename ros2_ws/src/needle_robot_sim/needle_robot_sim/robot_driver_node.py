@@ -78,8 +78,9 @@ from needle_common.guards import (
     StampGuard,
     TRUSTED,
 )
+from needle_common.identity import describe, gid_pid, pid_matches
 from needle_common.node import run_node
-from needle_common.parameters import declare
+from needle_common.parameters import declare, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_robot_sim.conversions import joint_state_to_msg
 from needle_robot_sim.driver import COMMAND, DEPTH_LIMIT, RobotDriver, Source, StopRequest, TIP
@@ -101,6 +102,9 @@ STOP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL)
 STATUS_HEARTBEAT_S = 1.0
 CLOCK_CHECK_S = 0.2  # period of the /clock publisher count (a second clock source)
+# a robot/stop publisher that left this recently is still a candidate sender of a message taken
+# now (one of its messages may still be queued; stops are taken every control cycle)
+STOP_DEPARTED_S = 2.0
 # run-time parameters -> the field they set
 ROBOT_RUNTIME = set(RobotSim.RUNTIME)
 SAFETY_RUNTIME = {'watchdog_auto_resume': 'auto_resume',
@@ -262,6 +266,17 @@ class RobotDriverNode(LifecycleNode):
                                    polled(LATCHED_QOS, 10)))
         self._guard.subscribe(Float64, DEPTH_LIMIT, self._on_depth_limit, STATE_QOS,
                               require_release=True)
+        self._stop_seen: dict[bytes, tuple[str, float]] = {}  # gid -> (name, last seen, mono)
+        self._stop_total = 0  # publishers the robot/stop reader has matched so far
+        self._stop_issuers: set[bytes] = set()  # GIDs whose stops hold (b'': unattributed)
+        ops = str(declare(self, 'operator_pids', '', 'pids of the processes that may release '
+                          'any robot/stop (comma-separated); a stop is otherwise released '
+                          'only by the publisher that sent it', read_only=True))
+        try:
+            self._operator_pids = [int(v) for v in ops.split(',') if v.strip()]
+        except ValueError:
+            raise ParameterError(f'operator_pids: {ops!r} is not a comma-separated list of '
+                                 'pids') from None
         self._stop_sub = self.create_subscription(
             Bool, 'robot/stop', self._on_stop, STOP_QOS,
             event_callbacks=SubscriptionEventCallbacks(matched=self._on_stop_matched))
@@ -600,24 +615,110 @@ class RobotDriverNode(LifecycleNode):
         infos = self.get_publishers_info_by_topic(topic)
         return sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos)
 
-    def _stop_source(self) -> str:
-        names = self._publisher_names(self._stop_sub.topic_name)
-        if len(names) == 1:
-            return names[0]
-        if names:
-            return f'one of {", ".join(names)} ({len(names)} publishers matched)'
-        return 'an unknown publisher (no longer in the graph)'
+    # -- robot/stop: who sent it ------------------------------------------------------------------
+    def _stop_matched_status(self) -> Any:
+        """The robot/stop reader's matched status, read now (not when the executor gets to it)."""
+        from rclpy.event_handler import QoSSubscriptionEventType
+
+        for handler in self._stop_sub.event_handlers:
+            if handler.event_type == QoSSubscriptionEventType.RCL_SUBSCRIPTION_MATCHED:
+                event = handler._EventHandler__event  # noqa: SLF001 - rclpy keeps it private
+                with event:
+                    return event.take_event()
+        return None
+
+    def _stop_candidates(self) -> list[tuple[str, bytes]]:
+        """
+        Every publisher a robot/stop message taken now may come from, (name, GID) each.
+
+        MessageInfo carries no publisher GID, so a message is attributed from what the graph
+        shows: the publishers matched now, those that left within ``STOP_DEPARTED_S`` (a
+        message of theirs may still be queued), and one unnamed candidate per publisher the
+        reader matched (cumulative count, read now) that the graph never showed.
+        """
+        now = time.monotonic()
+        for info in self.get_publishers_info_by_topic(self._stop_sub.topic_name):
+            name = f'{info.node_namespace.rstrip("/")}/{info.node_name}'
+            gid = bytes(info.endpoint_gid)
+            old = self._stop_seen.get(gid)
+            # a name learnt later (discovery gives the GID before the node name) replaces it
+            keep = name if old is None or '_UNKNOWN_' in old[0] else old[0]
+            self._stop_seen[gid] = (keep, now)
+        status = self._stop_matched_status()
+        if status is not None:
+            self._stop_total = max(self._stop_total, int(status.total_count))
+        out = [(name, gid) for gid, (name, seen) in sorted(self._stop_seen.items())
+               if now - seen <= STOP_DEPARTED_S]
+        unseen = self._stop_total - len(self._stop_seen)
+        out += [('an unidentified publisher (matched and left before the graph named it)',
+                 b'')] * max(unseen, 0)
+        return out
+
+    def _is_operator(self, gid: bytes) -> bool:
+        return any(pid_matches(gid, p) for p in self._operator_pids)
 
     def _on_stop_matched(self, event: Any) -> None:
-        names = ', '.join(self._publisher_names(self._stop_sub.topic_name)) or 'none'
-        self.get_logger().info(f'robot/stop: {event.current_count} publisher(s) matched '
-                               f'({names})')
+        cands = self._stop_candidates()
+        self.get_logger().info(f'robot/stop: {event.current_count} publisher(s) matched ('
+                               + ('; '.join(describe(n, g) for n, g in cands) or 'none') + ')')
 
     def _on_stop(self, msg: Bool) -> None:
         self._diag.touch('robot/stop')
-        source = self._stop_source()
-        self._stops.append(StopRequest(bool(msg.data), source))
-        self.stop_log.append((self.now_ns(), bool(msg.data), source))
+        stop = bool(msg.data)
+        cands = self._stop_candidates()
+        one = cands[0] if len(cands) == 1 and cands[0][1] else None
+        named = '; '.join(describe(n, g) for n, g in cands) or 'none in the graph'
+        source = (describe(*one) if one is not None
+                  else f'an unattributed publisher (candidates: {named})')
+        if stop:
+            # a stop from anyone is honoured; its issuer (if known) may release it
+            self._stop_issuers.add(one[1] if one is not None else b'')
+            self._stops.append(StopRequest(True, source))
+            self.stop_log.append((self.now_ns(), True, source))
+            return
+        if one is None and cands and all(g and self._is_operator(g) for _, g in cands) \
+                and len({gid_pid(g) for _, g in cands}) == 1:
+            # several endpoints, one process, and that process is an operator identity: the
+            # release is that process's (the identity is the process, not the endpoint)
+            source = f'the operator identity pid {gid_pid(cands[0][1])} (endpoints: {named})'
+            one = cands[0]
+        why = self._release_refusal(one)
+        if why:
+            self.stop_log.append((self.now_ns(), False, f'REFUSED {source}: {why}'))
+            line = f'release refused: robot/stop false from {source}: {why}'
+            self.log_lines.append(line)
+            self._rejector.reject('robot/stop', line)
+            return
+        if one is not None and self._is_operator(one[1]):
+            self._stop_issuers.clear()
+        elif one is not None:
+            self._stop_issuers.discard(one[1])
+        if self._stop_issuers:
+            left = '; '.join(describe(self._stop_seen.get(g, ('?', 0.0))[0], g) if g else
+                             'an unattributed publisher' for g in sorted(self._stop_issuers))
+            line = (f'release by {source} accepted for its own stop; still held by the stop '
+                    f'of {left}')
+            self.log_lines.append(line)
+            self.get_logger().warning(line)
+            self.stop_log.append((self.now_ns(), False, f'PARTIAL {source}'))
+            return
+        self._stops.append(StopRequest(False, source))
+        self.stop_log.append((self.now_ns(), False, source))
+
+    def _release_refusal(self, one: Optional[tuple[str, bytes]]) -> str:
+        """Why a robot/stop false cannot release ('' when it can)."""
+        if one is None:
+            return ("a release must be attributed to one publisher, the stop's issuer or an "
+                    f'operator identity (a publisher that left within {STOP_DEPARTED_S:g} s is '
+                    'still a candidate)')
+        gid = one[1]
+        if self._is_operator(gid) or not self._stop_issuers or gid in self._stop_issuers:
+            return ''
+        issuers = '; '.join(describe(self._stop_seen.get(g, ('?', 0.0))[0], g) if g else
+                            'an unattributed publisher' for g in sorted(self._stop_issuers))
+        ops = (f'operator pids {", ".join(map(str, self._operator_pids))}'
+               if self._operator_pids else 'no operator identity (operator_pids) is set')
+        return f'not the issuer of the stop ({issuers}) nor an operator identity ({ops})'
 
     def _on_tip(self, msg: PointStamped) -> None:
         self._diag.touch(TIP)
