@@ -128,9 +128,9 @@ def test_an_operator_identity_may_release_another_publishers_stop(ros_context: A
           f'{span:.3f} s')
     assert span >= HOLD_S - CYCLE_S
     # named alone, or (the operator left within STOP_DEPARTED_S) as the operator process
-    pid = os.getpid()
+    pid = os.getpid() & 0xFFFF
     assert r.driver.stop_log[1][2].startswith(('/someone_else (gid ',
-                                               f'the operator identity pid {pid & 0xFFFF} ('))
+                                               f'the operator identity pid {pid} ('))
     assert any(x.startswith(('operator stop released by /someone_else (gid ',
-                             f'operator stop released by the operator identity pid {pid & 0xFFFF}'))
+                             f'operator stop released by the operator identity pid {pid}'))
                for x in r.driver.log_lines)

@@ -44,6 +44,8 @@ TOPICS: tuple[Topic, ...] = (
     Topic('/sim/needle_shape', 'geometry_msgs/msg/PoseArray', 'state'),
     Topic('/sim/us_truth', 'geometry_msgs/msg/PointStamped', 'sensor'),
     Topic('/clock', 'rosgraph_msgs/msg/Clock', 'state'),
+    # a clock fault a sim-time node saw (issue 25): the robot driver halts and holds on it
+    Topic('/clock/fault', 'std_msgs/msg/String', 'state'),
     # looking at a run (issue 15): every node's health, the viz node's markers and images
     Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'state'),
     Topic('/viz/markers', 'visualization_msgs/msg/MarkerArray', 'state'),

@@ -471,28 +471,42 @@ class SourceGuard:
         return list(self._streams[topic].publishers)
 
 
+CLOCK_FAULT_TOPIC = 'clock/fault'  # a sim-time node's clock fault, for the robot driver
+
+
 class ClockMonitor:
     """
     Watches the node's ROS clock: a jump backwards and a second ``/clock`` source, in words.
 
     A backward jump (a restarted or replayed clock source) is caught at once by an rcl jump
-    callback on the node's clock; a second publisher on ``/clock`` by a graph count every
-    ``check_period_s`` (two interleaved clock sources also make the clock jump back, which is
-    caught at once; the count names them, without a second subscription to the 500 Hz clock).
-    Each is logged as an error, counted, kept in ``fault`` (cleared by ``clear``) and passed to
-    ``on_fault(reason)`` (the driver halts).
+    callback on the node's clock.  A second publisher on ``/clock`` is caught by the matched
+    event of a ``/clock`` subscription of its own (issue 25): at once, and also when it matched
+    and left before the event was handled (the cumulative count says so: a burst of tens of
+    ms is seen), with a graph count every ``check_period_s`` as a fallback.  Each is logged as
+    an error naming the publishers (node, GID, pid), counted, kept in ``fault`` (cleared by
+    ``clear``), passed to ``on_fault(reason)`` (the driver halts) and, with ``report``,
+    published on ``clock/fault`` (std_msgs/String, reliable), which the robot driver watches:
+    a fault any sim-time node sees halts the robot.
     """
 
     def __init__(self, node: Node, on_fault: Optional[Callable[[str], None]] = None,
-                 min_backward_s: float = 0.0, check_period_s: float = 1.0) -> None:
+                 min_backward_s: float = 0.0, check_period_s: float = 1.0,
+                 report: bool = True) -> None:
         from rclpy.clock import Clock, ClockType, JumpThreshold
         from rclpy.duration import Duration
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock as ClockMsg
+        from std_msgs.msg import String
 
         self._node = node
         self._on_fault = on_fault
         self.fault = ''
         self.jumps = 0
         self.sources = 0
+        self.transients = 0
+        self.reports: list[str] = []
+        self._seen: dict[bytes, str] = {}
         self._handle = node.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None,
                           min_backward=Duration(nanoseconds=-max(int(min_backward_s * 1e9), 1)),
@@ -501,6 +515,32 @@ class ClockMonitor:
         self._timer = node.create_timer(
             check_period_s, lambda: self._on_sources(node.count_publishers('/clock')),
             clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # best effort matches any writer; the messages themselves are not used (depth 1)
+        self._sub = node.create_subscription(
+            ClockMsg, '/clock', lambda _msg: None,
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
+            event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched))
+        self._report_pub = (node.create_publisher(String, CLOCK_FAULT_TOPIC, 10)
+                            if report else None)
+
+    def _publishers(self) -> str:
+        for info in self._node.get_publishers_info_by_topic('/clock'):
+            name = f'{info.node_namespace.rstrip("/")}/{info.node_name}'
+            self._seen[bytes(info.endpoint_gid)] = name
+        return '; '.join(describe(n, g) for g, n in sorted(self._seen.items())) or 'unnamed'
+
+    def _on_matched(self, ev: Any) -> None:
+        count = int(ev.current_count)
+        new = int(getattr(ev, 'total_count_change', 0))
+        net = int(getattr(ev, 'current_count_change', 0))
+        gone = new - max(net, 0)  # matched and left before this event was handled
+        names = self._publishers()
+        if gone > 0:
+            self.transients += gone
+            self._report(f'{gone} /clock publisher(s) matched and left before the matched '
+                         f'event was handled (a short-lived second clock source; seen: '
+                         f'{names})')
+        self._on_sources(max(count, self._node.count_publishers('/clock')), names)
 
     def _on_jump(self, jump: Any) -> None:
         delta_s = jump.delta.nanoseconds * 1e-9
@@ -509,16 +549,23 @@ class ClockMonitor:
             self._report(f'/clock jumped back {-delta_s:.3f} s (a restarted or second clock '
                          'source?)')
 
-    def _on_sources(self, count: int) -> None:
+    def _on_sources(self, count: int, names: str = '') -> None:
         was, self.sources = self.sources, count
         if count > 1 and was <= 1:
-            names = ', '.join(i.node_name for i in
-                              self._node.get_publishers_info_by_topic('/clock'))
-            self._report(f'{count} publishers on /clock ({names}); expected 1')
+            self._report(f'{count} publishers on /clock ({names or self._publishers()}); '
+                         'expected 1')
 
     def _report(self, reason: str) -> None:
         self.fault = reason
+        self.reports.append(reason)
         self._node.get_logger().error(reason)
+        if self._report_pub is not None:
+            from std_msgs.msg import String
+
+            try:
+                self._report_pub.publish(String(data=reason))
+            except Exception:  # noqa: BLE001 - a shutting-down context: the log has it
+                pass
         if self._on_fault is not None:
             self._on_fault(reason)
 

@@ -71,6 +71,7 @@ from needle_common.executor import drain, poll
 from needle_common.guards import (
     AMBIGUOUS,
     CHANGED,
+    CLOCK_FAULT_TOPIC,
     ClockMonitor,
     IMPOSTOR,
     InputRejector,
@@ -281,7 +282,13 @@ class RobotDriverNode(LifecycleNode):
             Bool, 'robot/stop', self._on_stop, STOP_QOS,
             event_callbacks=SubscriptionEventCallbacks(matched=self._on_stop_matched))
         self._clock_mon = ClockMonitor(self, on_fault=self._on_clock_fault,
-                                   check_period_s=CLOCK_CHECK_S)
+                                       check_period_s=CLOCK_CHECK_S, report=False)
+        # a clock fault any sim-time node saw (its ClockMonitor reports it): halt and hold.
+        # Anyone may report one: a report only ever halts (like a stop), and names its sender
+        self._clock_reports = self.create_subscription(
+            String, CLOCK_FAULT_TOPIC, self._on_clock_report,
+            QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL))
         self._last_status = ''
         self._last_status_pub = -1e18
         self._diag = NodeDiagnostics(
@@ -597,6 +604,15 @@ class RobotDriverNode(LifecycleNode):
         fault = f'clock: {reason}'
         self._faults.append(fault)
         self.fault_log.append((self.now_ns(), fault))
+
+    def _on_clock_report(self, msg: String) -> None:
+        infos = self.get_publishers_info_by_topic(self._clock_reports.topic_name)
+        who = '; '.join(describe(f'{i.node_namespace.rstrip("/")}/{i.node_name}',
+                                 bytes(i.endpoint_gid)) for i in infos) or 'unknown'
+        text = str(msg.data)[:300]
+        reporter = (who if len(infos) == 1
+                    else f'an unattributed reporter (candidates: {who})')
+        self._on_clock_fault(f'{text} (reported by {reporter})')
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         self._diag.touch(COMMAND)
