@@ -30,6 +30,7 @@ setup(
             'needle_report = needle_bringup.report:main',
             'needle_soak = needle_bringup.soak:main',
             'needle_ros = needle_bringup.ros_cli:main',
+            'needle_stop = needle_bringup.stop_tool:main',
             'viz = needle_bringup.viz_node:main',
         ],
     },

@@ -68,6 +68,20 @@ HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
 # Lifecycle nodes: configured and activated by the launcher once started (no stage moves before)
 MANAGED_NODES = ('robot_driver',)
 ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run ends
+# Who publishes what (docs/CONTRACT.md): each node is told, for every input, the pid of the
+# process started here that publishes it (``pinned_publishers``) once that process exists, and
+# for the rest (a node started before its publisher, e.g. robot/joint_states for the nodes
+# started before the driver) that only a child of this launcher may (``pinned_parent_pid``).
+# A publisher from any other process is an impostor (issue 25, docs/faults.md "Trust model").
+PUBLISHERS: dict[str, tuple[str, ...]] = {
+    'us_sim': ('us/image_raw', 'sim/us_truth'),
+    'plant': ('sim/tip_truth', 'sim/needle_shape'),
+    'robot_driver': ('robot/joint_states', 'robot/status', '/clock'),
+    'us_ingest': ('us/image',),
+    'tracker': ('tracking/tip', 'tracking/cutting_path'),
+    'predictor': ('model/prediction',),
+    'nmpc': ('mpc/command', 'mpc/solve_time', 'mpc/depth_limit', 'model/estimate'),
+}
 # The markers and annotated-image node, added to a simulated graph (plant, tracker and driver
 # started here) unless --no-viz or the scenario names its nodes with viz already
 VIZ_NODE = 'viz'
@@ -466,6 +480,21 @@ def module_available(module: str) -> bool:
 # ----------------------------------------------------------------------------------------------
 
 
+def pin_args(started: dict[str, int], launcher_pid: Optional[int] = None) -> list[str]:
+    """
+    ``-p`` items pinning a node's inputs to the processes started so far (``PUBLISHERS``).
+
+    ``started``: launcher node name -> pid.  Every topic a started node publishes gets its pid;
+    any other input may come only from a child of this launcher (``pinned_parent_pid``).
+    """
+    items = [f'{topic.lstrip("/")}={pid}' for name, pid in started.items()
+             for topic in PUBLISHERS.get(name, ())]
+    out = ['-p', f'pinned_parent_pid:={launcher_pid or os.getpid()}']
+    if items:
+        out += ['-p', 'pinned_publishers:=[' + ','.join(f'"{i}"' for i in items) + ']']
+    return out
+
+
 def _die_with_parent() -> None:
     """Child preexec: get SIGTERM if the launcher dies (Linux prctl PR_SET_PDEATHSIG)."""
     try:
@@ -624,7 +653,7 @@ def make_progress_node(progress: Progress) -> Any:
     from std_msgs.msg import Float64MultiArray, String
 
     from needle_common.executor import poll
-    from needle_common.guards import InputRejector, SourceGuard
+    from needle_common.guards import InputRejector, Pins, SourceGuard
 
     # Best effort matches reliable and best-effort publishers alike.
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -647,7 +676,8 @@ def make_progress_node(progress: Progress) -> Any:
     # the progress line, the end of the insertion and the driver's 'ended' come from the one
     # identified publisher of each topic (a second one is refused, and said so)
     # (the two fast streams are polled: taken at each spin_once below, not one wake-up each)
-    sources = SourceGuard(node, InputRejector(node))
+    # pinned to the processes this launcher starts (its children), issue 25
+    sources = SourceGuard(node, InputRejector(node), pins=Pins(parent=os.getpid()))
     poll(sources.subscribe(JointState, 'robot/joint_states',
                            lambda m: progress.on_joints(m.name, m.position), qos))
     poll(sources.subscribe(PointStamped, 'tracking/tip', on_tip, qos))
@@ -961,7 +991,9 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     def start(name: str, extra: Sequence[str] = ()) -> Child:
         cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
                '--params-file', str(params_file), '-r', f'__node:={name}',
-               *namespace_args(cfg.namespace), *extra, *node_ros_args(cfg)]
+               *namespace_args(cfg.namespace), *extra,
+               *pin_args({c.name: c.proc.pid for c in children if c.proc is not None}),
+               *node_ros_args(cfg)]
         if cfg.rate != 1.0 and name == cfg.clock_node:
             cmd += ['-p', 'use_sim_time:=false', '-p', f'clock_rate_factor:={cfg.rate!r}']
         elif cfg.rate != 1.0:
