@@ -16,7 +16,8 @@ Usage::
 
 With ``--release`` it then waits for a line on stdin (Enter; or stdin closed), sends
 ``robot/stop`` false from the same publisher (the driver accepts a release only from the stop's
-issuer or an operator identity) and confirms that the driver's status no longer holds the stop.
+issuer or an operator identity, attributed to it alone), again every second until the driver's
+status no longer holds the stop, and exits 0 then.
 """
 
 import argparse
@@ -30,6 +31,7 @@ from needle_bringup.rosargs import split_ros_args
 
 STOP_TOPIC = 'robot/stop'
 STATUS_TOPIC = 'robot/status'
+RESEND_S = 1.0  # the release is sent again this often until the driver confirms it
 
 
 def _full(namespace: str, name: str) -> str:
@@ -146,13 +148,20 @@ class StopTool:
         t_rel = self.send(False)
         print('needle_stop: release sent', flush=True)
         released: list[str] = []
+        sent = [t_rel]
 
         def free() -> bool:
             text = self.confirmed(t_rel, lambda s: 'stop requested' not in s
                                   and 'release pending' not in s)
             if text:
                 released.append(text)
-            return bool(text)
+                return True
+            if time.monotonic() - sent[-1] >= RESEND_S:
+                # refused while it cannot be attributed to this tool alone (another robot/stop
+                # publisher matched, or left within the driver's window): the same again
+                sent.append(self.send(False))
+                print(f'needle_stop: release sent again ({len(sent)})', flush=True)
+            return False
         if not self.spin_until(free, self.timeout_s):
             seen = self.statuses[-1][1] if self.statuses else 'no robot/status received'
             print(f'needle_stop: release NOT confirmed within {self.timeout_s:g} s (last '

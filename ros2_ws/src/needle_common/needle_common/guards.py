@@ -343,7 +343,8 @@ class SourceGuard:
         names = ', '.join(describe(n, g) for n, g in stream.publishers) or 'unnamed'
         impostors = [(n, g) for n, g in stream.publishers if not self._allowed(topic, g)]
         for n, g in impostors:
-            if g not in stream.impostors:
+            # counted and logged once per publisher, once the graph names its node
+            if g not in stream.impostors and '_UNKNOWN_' not in n:
                 stream.impostors.add(g)
                 self._rejector.note_impostor(
                     topic, f'{describe(n, g)} is not a process pinned for it '
@@ -406,8 +407,10 @@ class SourceGuard:
         if count != stream.matched:
             stream.matched = count
             self.refresh(topic)
-        elif stream.state == UNIDENTIFIED or (stream.trusted is not None
-                                             and '_UNKNOWN_' in stream.trusted[0]):
+        elif stream.state in (UNIDENTIFIED, IMPOSTOR) or (
+                stream.trusted is not None and '_UNKNOWN_' in stream.trusted[0]):
+            # not identified yet, or an impostor matched: ask the graph again (the node name
+            # comes with discovery after the GID; a refusal path, so the cost is the attack's)
             # the writer matched before discovery gave its node name: ask the graph again
             # (the same GID stays trusted; the log then names the node)
             self.refresh(topic)
