@@ -79,11 +79,21 @@ def test_f1_f2_no_setting_switched_off_and_no_impostor_tracker_trusted(
         # the impostor leaves: the pinned tracker is trusted, activation succeeds, it inserts
         assert imp.stop() is not None
         assert rig.spin(lambda: rig.activate(), timeout=60.0)
-        assert rig.spin(lambda: rig.last_status() == 'running' and rig.depth() > 1e-3)
+        # the impostor's fault latched: held until an explicit release (here the operator's)
+        assert rig.spin(lambda: rig.last_status().startswith('halted: tracking/tip untrusted: '
+                                                             'impostor /tracker')), rig.status[-3:]
+        rig.spin_for(0.3)
+        assert rig.depth() == 0.0
+        rig.stop(False)
+        assert rig.spin(lambda: rig.last_status() == 'running' and rig.depth() > 1e-3), \
+            rig.status[-3:]
         # F2 (after): a same-named impostor started while the real tracker runs halts it
         t_imp = time.monotonic()
         imp2 = rig.rogue('tips', 'tracker', 1.5)
-        assert rig.spin(lambda: 'tracking/tip untrusted: impostor /tracker' in rig.last_status())
+        # (the latch keeps the first reason: the node name may not be known yet, the pid is)
+        assert rig.spin(lambda: 'tracking/tip untrusted: impostor ' in rig.last_status()), \
+            rig.status[-3:]
+        assert re.search(_named(imp2.pid), rig.last_status()), rig.last_status()
         held = rig.depth()
         assert imp2.wait_line('ready', executor)
         rig.spin_for(0.5)
