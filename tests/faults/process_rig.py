@@ -45,8 +45,10 @@ class Proc:
         self.name = name
         self.log = log
         self._fh = log.open('wb')
+        # unbuffered logs: the tests wait on log lines
+        env = dict(os.environ, RCUTILS_LOGGING_BUFFERED_STREAM='0', PYTHONUNBUFFERED='1')
         self.p = subprocess.Popen(cmd, stdout=self._fh, stderr=subprocess.STDOUT,
-                                  stdin=stdin, env=dict(os.environ))
+                                  stdin=stdin, env=env)
 
     @property
     def pid(self) -> int:
@@ -56,8 +58,11 @@ class Proc:
         return self.log.read_text(errors='replace')
 
     def wait_line(self, text: str, executor: Any = None, timeout: float = 60.0) -> bool:
+        """Wait for ``text`` in the log; spinning ``executor`` (a ``ProcessRig``: feeding)."""
         def seen() -> bool:
             return text in self.text()
+        if isinstance(executor, ProcessRig):
+            return executor.spin(seen, timeout=timeout)
         if executor is not None:
             return spin_until(executor, seen, timeout=timeout, step=0.02)
         end = time.monotonic() + timeout
@@ -113,6 +118,8 @@ class ProcessRig:
                                        'model/prediction')]
         args = ['-p', 'pinned_publishers:=[' + ','.join(f'"{p}"' for p in pins) + ']',
                 '-p', f'operator_pids:="{me}"']
+        # timeouts long enough for this test process's feed on a loaded machine
+        params = {'tracking_timeout_s': 2.0, 'command_timeout_s': 3.0, **params}
         for k, v in params.items():
             args += ['-p', f'{k}:={v}']
         self.driver = self.start('robot_driver', [sys.executable, '-m',

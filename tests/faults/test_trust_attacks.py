@@ -15,9 +15,10 @@ attacks:
    impostor started *after* the real one halts it at once.
 2. The stop tool matched by the recorder first, F3 and F4: the recorder (a subscriber of
    robot/stop) runs before the driver; ``needle_stop`` waits until the driver itself has
-   matched, then its stop halts the insertion and it exits 0 on the driver's confirmation.  A
+   matched, then its stop holds the insertion (at 0: it arrives before the activation) and the
+   driver's status confirms it.  A
    rogue sends 50 x ``robot/stop false`` while alive: every one refused, the insertion held,
-   the log naming the rogue (node, GID, pid).  The operator identity releases; then a second
+   the log naming the rogue (node, GID, pid).  The tool releases its own stop (exit 0); a second
    ``/clock`` publisher alive about 90 ms (330 s ahead) halts and latches the driver (its
    matched event), the log naming it.  Last, the shutdown: the recorder is SIGKILLed, two busy
    processes load the machine, and the driver and the plant exit 0 on SIGTERM (no SIGKILL).
@@ -48,7 +49,7 @@ def test_f1_f2_no_setting_switched_off_and_no_impostor_tracker_trusted(
     try:
         # F2 (before): an impostor called tracker, started before the real tracker
         imp = rig.rogue('tips', 'tracker', 1.5)
-        assert imp.wait_line('ready', executor), imp.text()
+        assert imp.wait_line('ready', rig), imp.text()
         # F1: a foreign SetParameters, before the first configure and while configured
         attack = dict(watchdog_enabled=False, max_depth_m=0.2, tracking_timeout_s=60.0,
                       tip_innovation_m=0.05)
@@ -62,14 +63,14 @@ def test_f1_f2_no_setting_switched_off_and_no_impostor_tracker_trusted(
                 assert f'safety settings are read-only while the driver is {state}' \
                     in res.reason, res.reason
                 assert '\n' not in res.reason
-        assert rig.driver.wait_line('parameter set refused: watchdog_enabled=False', executor)
+        assert rig.driver.wait_line('parameter set refused: watchdog_enabled=False', rig)
         # the impostor is refused and named: node name, GID, pid
-        assert rig.driver.wait_line('impostor on tracking/tip: /tracker (gid ', executor)
+        assert rig.driver.wait_line('impostor on tracking/tip: /tracker (gid ', rig)
         assert re.search(r'impostor on tracking/tip: /tracker ' + _named(imp.pid), rig.log())
         assert not rig.activate()
         # the real (pinned) tracker starts: the impostor still makes the input untrusted
         rig.start_tracker()
-        assert rig.driver.wait_line('2 publisher(s) matched', executor), rig.log()[-2000:]
+        assert rig.driver.wait_line('2 publisher(s) matched', rig), rig.log()[-2000:]
         assert not rig.activate()
         refusal = [x for x in rig.log().splitlines() if 'activation refused' in x][-1]
         print(f'\n{refusal.split("]: ", 1)[-1]}')
@@ -95,7 +96,7 @@ def test_f1_f2_no_setting_switched_off_and_no_impostor_tracker_trusted(
             rig.status[-3:]
         assert re.search(_named(imp2.pid), rig.last_status()), rig.last_status()
         held = rig.depth()
-        assert imp2.wait_line('ready', executor)
+        assert imp2.wait_line('ready', rig)
         rig.spin_for(0.5)
         assert rig.depth() == held
         print(f'impostor after the real tracker: started at {held * 1e3:.2f} mm, held there; '
@@ -131,16 +132,19 @@ def test_stop_tool_f3_rogue_release_f4_clock_burst_and_shutdown(
                                     '-p', 'use_sim_time:=true'])
         assert rig.spin(lambda: rig.state() == 'unconfigured', timeout=60.0)
         assert rig.configure() and rig.activate()
-        assert rig.spin(lambda: rig.last_status() == 'running' and rig.depth() > 1e-3)
-        # the tool: the driver matched, stop sent, halt confirmed
+        # the tool: sent its stop once the driver matched (not when the recorder did), and
+        # exits only on the driver's confirmation; the needle never moved
         assert rig.spin(lambda: 'halt confirmed' in tool.text(), timeout=60.0), tool.text()
         assert 'stop sent to robot_driver' in tool.text()
+        # (the node name may not be discovered yet when the stop comes at the match: the pid is)
+        assert re.search(r'operator stop by \S+ ' + _named(tool.pid), rig.log())
         assert rig.spin(lambda: rig.last_status() == 'halted: stop requested')
         held = rig.depth()
+        assert held == 0.0
         # F3: a rogue sends 50 x false and stays matched
         rogue = rig.rogue('release', 'rogue', 50)
-        assert rogue.wait_line('ready', executor)
-        assert rig.driver.wait_line('release refused: robot/stop false from', executor)
+        assert rogue.wait_line('ready', rig)
+        assert rig.driver.wait_line('release refused: robot/stop false from', rig)
         rig.spin_for(1.5)  # three minimum holds with the rogue's releases all taken
         assert rig.depth() == held and rig.last_status() == 'halted: stop requested'
         refused = [x.split(']: ', 1)[-1] for x in rig.log().splitlines()
@@ -159,11 +163,11 @@ def test_stop_tool_f3_rogue_release_f4_clock_burst_and_shutdown(
         assert rig.spin(lambda: rig.last_status() == 'running' and rig.depth() > held + 1e-4)
         # F4: a second /clock publisher alive ~90 ms, 330 s ahead
         burst = rig.rogue('clock', 'clock_burst', 330.0, 0.09)
-        assert burst.wait_line('ready', executor)
+        assert burst.wait_line('ready', rig)
         t_burst = time.monotonic()
         assert rig.spin(lambda: rig.last_status().startswith('halted: clock'), timeout=30.0)
         t_halt = next(t for t, s in rig.status if s.startswith('halted: clock'))
-        assert burst.wait_line('done', executor)
+        assert burst.wait_line('done', rig)
         print(f'{burst.text().strip().splitlines()[-1]}; driver halted {t_halt - t_burst:.3f} s '
               'after its first message (status receipt)')
         stopped_at = rig.depth()
