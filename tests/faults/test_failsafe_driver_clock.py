@@ -1,6 +1,9 @@
 """
 Tier B, issue 16 line 6 (the driver's part): clock faults halt, robot/status does not flood.
 
+Issue 25: a clock fault another (sim-time) node's ClockMonitor sees is reported on
+clock/fault, and the driver halts and holds on the report.
+
 Under ``use_sim_time`` a /clock that jumps back 10 s halts the driver in the next cycle, said
 in words; a second /clock source beside the driver's own (``clock_rate_factor`` > 0) halts it
 within the publisher-count period; while halted, robot/status is published on change plus a
@@ -79,3 +82,38 @@ def test_status_while_halted_is_published_on_change_plus_1_hz(
     # nothing changes while it holds: one text (no ages in it), the 1 Hz heartbeat only
     assert changes == 0, {s for _, s in window}
     assert len(window) <= changes + seconds * 1.0 + 1
+
+
+def test_a_clock_fault_another_node_reports_halts_and_holds_the_driver(ros_context: Any,
+                                                                       executor: Any) -> None:
+    # issue 25: the driver (clock owner, not on sim time) cannot see a fault of the others'
+    # clock; a sim-time node's ClockMonitor reports it on clock/fault
+    from rclpy.clock import ClockType
+    from rclpy.parameter import Parameter
+    from rclpy.time import Time
+    from std_msgs.msg import String
+
+    from needle_common.guards import CLOCK_FAULT_TOPIC, ClockMonitor
+
+    r = DriverRig(ros_context, executor, clock_rate_factor=1.0)
+    assert r.spin(lambda: r.running(1e-3))
+    # a sim-time node with a ClockMonitor (as every node has): its clock jumps back
+    plant = r._node('plant')
+    plant.set_parameters([Parameter('use_sim_time', value=True)])
+    monitor = ClockMonitor(plant)
+    seen: list[str] = []
+    watcher = r._node('fault_watcher')
+    watcher.create_subscription(String, CLOCK_FAULT_TOPIC, lambda m: seen.append(m.data), 10)
+    assert r.spin(lambda: r.driver.count_subscribers(CLOCK_FAULT_TOPIC) >= 1
+                  and r.driver.count_publishers(CLOCK_FAULT_TOPIC) >= 1)
+    clock = plant.get_clock()
+    assert clock.clock_type == ClockType.ROS_TIME and clock.ros_time_is_active
+    clock.set_ros_time_override(Time(seconds=500))
+    clock.set_ros_time_override(Time(seconds=170))  # 330 s back
+    assert monitor.jumps == 1
+    assert r.spin(lambda: r.last_status().startswith('halted: clock: /clock jumped back 330.000'))
+    assert 'reported by /plant (gid ' in r.last_status()
+    assert r.spin(lambda: bool(seen)) and seen[0].startswith('/clock jumped back 330.000 s')
+    held = r.depth()
+    r.spin_for(0.5)
+    assert r.depth() == held and 'holding until robot/stop false' in r.last_status()
