@@ -68,6 +68,7 @@ HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
 # Lifecycle nodes: configured and activated by the launcher once started (no stage moves before)
 MANAGED_NODES = ('robot_driver',)
 ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run ends
+QUIT_WAIT_S = 3.0  # after SIGQUIT (stacks dumped, default action) before SIGKILL
 # Who publishes what (docs/CONTRACT.md): each node is told, for every input, the pid of the
 # process started here that publishes it (``pinned_publishers``) once that process exists, and
 # for the rest (a node started before its publisher, e.g. robot/joint_states for the nodes
@@ -556,16 +557,21 @@ class Child:
 
 def stop_children(children: Sequence[Child], timeout_s: float) -> None:
     """
-    SIGTERM every live child, then SIGKILL whatever is still alive after ``timeout_s``.
+    SIGTERM every live child; SIGQUIT what is alive after ``timeout_s``; SIGKILL last.
 
     SIGTERM, not SIGINT: rclpy's SIGTERM handler shuts the context down and ``spin`` returns
     (the node exits 0), whereas SIGINT raises KeyboardInterrupt asynchronously, which can land
     inside rclpy's C++ message take and end the process with a RuntimeError (seen once in the
-    tracker while frames were arriving).
+    tracker while frames were arriving).  A node that ignores SIGTERM (issue 25: blocked in a
+    C call) gets SIGQUIT: faulthandler (``needle_common.node.arm_stop_watchdogs``) writes every
+    thread's stack into its log and the default action ends it, without the GIL; SIGKILL only
+    if even that fails (a process that is not one of our nodes).
     """
     live = [c for c in children if c.proc is not None and c.poll() is None]
     t0 = time.monotonic()
-    for sig, label in ((signal.SIGTERM, ''), (signal.SIGKILL, 'SIGKILL')):
+    for sig, label, wait_s in ((signal.SIGTERM, '', timeout_s),
+                               (signal.SIGQUIT, 'SIGQUIT', QUIT_WAIT_S),
+                               (signal.SIGKILL, 'SIGKILL', 5.0)):
         if not live:
             return
         for c in live:
@@ -575,7 +581,7 @@ def stop_children(children: Sequence[Child], timeout_s: float) -> None:
                 c.proc.send_signal(sig)
             except ProcessLookupError:
                 pass
-        deadline = time.monotonic() + (timeout_s if sig != signal.SIGKILL else 5.0)
+        deadline = time.monotonic() + wait_s
         while live and time.monotonic() < deadline:
             time.sleep(0.01)  # polling the exits (no event to wait on for several children)
             still = [c for c in live if c.poll() is None]

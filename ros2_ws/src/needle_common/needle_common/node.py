@@ -1,6 +1,8 @@
 """The Jazzy ``main()`` idiom shared by every node."""
 
+import faulthandler
 import os
+import signal
 import sys
 import time
 from typing import Callable, Optional
@@ -11,6 +13,26 @@ from rclpy.node import Node
 
 from needle_common.executor import LeanExecutor
 from needle_common.parameters import ParameterError
+
+# Once the node is stopping, its cleanup (executor, node, context, interpreter exit) gets this
+# long; if it hangs (issue 25: a writer towards a peer that was SIGKILLed, a thread inside a
+# C call), faulthandler dumps every thread's stack into the log and the process exits 1, so the
+# launcher never needs SIGKILL and the log says where it hung.
+STOP_GRACE_S = 5.0
+
+
+def arm_stop_watchdogs() -> None:
+    """
+    SIGQUIT dumps every thread's stack, then ends the process (no GIL needed for either).
+
+    faulthandler's handler is C: it runs even while the main thread is blocked in a C call
+    holding the GIL, where no Python signal handler (and none of rclpy's shutdown) can run.
+    The launcher sends SIGQUIT when SIGTERM did not end a node within its stop stage.
+    """
+    try:
+        faulthandler.register(signal.SIGQUIT, all_threads=True, chain=True)
+    except (AttributeError, RuntimeError, ValueError):  # no SIGQUIT (not Linux)
+        pass
 
 
 def single_threaded_kernels() -> None:
@@ -43,6 +65,7 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
     wrong type or out of range ends the process with one line and exit code 2.
     """
     single_threaded_kernels()
+    arm_stop_watchdogs()
     rclpy.init(args=args)
     node = None
     code = 0
@@ -69,6 +92,8 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
         if rclpy.ok():
             raise
     finally:
+        # from here on the process must end within STOP_GRACE_S (stacks dumped if it hangs)
+        faulthandler.dump_traceback_later(STOP_GRACE_S, exit=True)
         # the executor holds the node's handles between wake-ups: release them first, so the
         # node's entities are destroyed now rather than at interpreter exit
         executor.shutdown(timeout_sec=1.0)

@@ -20,7 +20,7 @@ callbacks store and the measurement each solve uses are ``needle_mpc.inputs.Cont
 from collections import deque
 import math
 import threading
-from typing import Optional
+from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
 from rclpy.node import Node
@@ -150,6 +150,7 @@ class NmpcNode(Node):
         self._sources = SourceGuard(self, self.rejector)
         self._clock_monitor = ClockMonitor(self)
         self._lock = threading.Lock()
+        self._pub_lock = threading.Lock()  # the solver thread's publishes vs destroy_node
         self.inputs = ControllerInputs()  # guarded by self._lock
         self.last_plan: Optional[tuple[float, ...]] = None
         self.solve_count = 0
@@ -230,7 +231,11 @@ class NmpcNode(Node):
                 self.rejector.reject('nmpc solve', f'{type(exc).__name__}: {exc}')
 
     def destroy_node(self) -> None:
-        self._stop.set()
+        # issue 25: no publish from the solver thread once this returns (a publish racing the
+        # destruction of its publisher and context can hang in the middleware); a publish in
+        # progress is short, a solve in progress is not waited for here
+        with self._pub_lock:
+            self._stop.set()
         self._wake.set()
         if self._worker.is_alive() and self._worker is not threading.current_thread():
             # a solve in progress is not interrupted: wait at most 1.5 s (a stop must take
@@ -263,6 +268,12 @@ class NmpcNode(Node):
             return
         self.last_plan = res.plan_m
         self.solve_count += 1
+        with self._pub_lock:
+            if self._stop.is_set():
+                return  # stopping: the node's publishers and context are being destroyed
+            self._publish(res, depth)
+
+    def _publish(self, res: Any, depth: float) -> None:
         # the limit first: the driver must never act on a plan without the limit it came with
         self.pub_limit.publish(Float64(data=float(res.depth_limit_m)))
         self.pub.publish(plan_to_msg(res.plan_m))
