@@ -173,6 +173,30 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                  'read_only': True,
                                                  'type': 'double',
                                                  'units': 's'},
+                                    'pinned_parent_pid': {'choices': [],
+                                                          'default': 0,
+                                                          'description': '> 0: an input without its own '
+                                                                         'pinned_publishers entry may be '
+                                                                         'published only by a child '
+                                                                         'process of this pid (the '
+                                                                         'launcher)',
+                                                          'range': None,
+                                                          'read_only': True,
+                                                          'type': 'integer',
+                                                          'units': ''},
+                                    'pinned_publishers': {'choices': [],
+                                                          'default': [''],
+                                                          'description': 'processes allowed to publish '
+                                                                         'each guarded input, as '
+                                                                         'topic=pid[,pid]; a publisher '
+                                                                         'from any other process is an '
+                                                                         'impostor (refused, halts the '
+                                                                         'robot driver); the launcher '
+                                                                         'sets it',
+                                                          'range': None,
+                                                          'read_only': True,
+                                                          'type': 'string_array',
+                                                          'units': ''},
                                     'rotation_penalty_mm2': {'choices': [],
                                                              'default': -1.0,
                                                              'description': 'Lambda; -1: the scenario '
@@ -274,6 +298,30 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                     'read_only': True,
                                                     'type': 'integer',
                                                     'units': ''},
+                                     'pinned_parent_pid': {'choices': [],
+                                                           'default': 0,
+                                                           'description': '> 0: an input without its own '
+                                                                          'pinned_publishers entry may '
+                                                                          'be published only by a child '
+                                                                          'process of this pid (the '
+                                                                          'launcher)',
+                                                           'range': None,
+                                                           'read_only': True,
+                                                           'type': 'integer',
+                                                           'units': ''},
+                                     'pinned_publishers': {'choices': [],
+                                                           'default': [''],
+                                                           'description': 'processes allowed to publish '
+                                                                          'each guarded input, as '
+                                                                          'topic=pid[,pid]; a publisher '
+                                                                          'from any other process is an '
+                                                                          'impostor (refused, halts the '
+                                                                          'robot driver); the launcher '
+                                                                          'sets it',
+                                                           'range': None,
+                                                           'read_only': True,
+                                                           'type': 'string_array',
+                                                           'units': ''},
                                      'seed': {'choices': [],
                                               'default': 0,
                                               'description': 'per-run parameter deviations and '
@@ -396,6 +444,33 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                          'read_only': True,
                                                          'type': 'string',
                                                          'units': ''},
+                                         'pinned_parent_pid': {'choices': [],
+                                                               'default': 0,
+                                                               'description': '> 0: an input without its '
+                                                                              'own pinned_publishers '
+                                                                              'entry may be published '
+                                                                              'only by a child process '
+                                                                              'of this pid (the '
+                                                                              'launcher)',
+                                                               'range': None,
+                                                               'read_only': True,
+                                                               'type': 'integer',
+                                                               'units': ''},
+                                         'pinned_publishers': {'choices': [],
+                                                               'default': [''],
+                                                               'description': 'processes allowed to '
+                                                                              'publish each guarded '
+                                                                              'input, as '
+                                                                              'topic=pid[,pid]; a '
+                                                                              'publisher from any other '
+                                                                              'process is an impostor '
+                                                                              '(refused, halts the robot '
+                                                                              'driver); the launcher '
+                                                                              'sets it',
+                                                               'range': None,
+                                                               'read_only': True,
+                                                               'type': 'string_array',
+                                                               'units': ''},
                                          'rate_hz': {'choices': [],
                                                      'default': 10.0,
                                                      'description': 'prediction rate',
@@ -446,11 +521,11 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                                                           'required '
                                                                                           'input '
                                                                                           '(tracking/tip, '
-                                                                                          'mpc/command; '
-                                                                                          'none with '
-                                                                                          'watchdog_enabled '
-                                                                                          'false) has no '
-                                                                                          'trusted '
+                                                                                          'mpc/command, '
+                                                                                          'whatever the '
+                                                                                          'watchdog '
+                                                                                          'settings) has '
+                                                                                          'no trusted '
                                                                                           'publisher; '
                                                                                           'false: '
                                                                                           'activate and '
@@ -601,6 +676,47 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                               'read_only': False,
                                                               'type': 'double',
                                                               'units': 'm/s'},
+                                            'operator_pids': {'choices': [],
+                                                              'default': '',
+                                                              'description': 'pids of the processes that '
+                                                                             'may release any robot/stop '
+                                                                             '(comma-separated); a stop '
+                                                                             'is otherwise released only '
+                                                                             'by the publisher that sent '
+                                                                             'it',
+                                                              'range': None,
+                                                              'read_only': True,
+                                                              'type': 'string',
+                                                              'units': ''},
+                                            'pinned_parent_pid': {'choices': [],
+                                                                  'default': 0,
+                                                                  'description': '> 0: an input without '
+                                                                                 'its own '
+                                                                                 'pinned_publishers '
+                                                                                 'entry may be published '
+                                                                                 'only by a child '
+                                                                                 'process of this pid '
+                                                                                 '(the launcher)',
+                                                                  'range': None,
+                                                                  'read_only': True,
+                                                                  'type': 'integer',
+                                                                  'units': ''},
+                                            'pinned_publishers': {'choices': [],
+                                                                  'default': [''],
+                                                                  'description': 'processes allowed to '
+                                                                                 'publish each guarded '
+                                                                                 'input, as '
+                                                                                 'topic=pid[,pid]; a '
+                                                                                 'publisher from any '
+                                                                                 'other process is an '
+                                                                                 'impostor (refused, '
+                                                                                 'halts the robot '
+                                                                                 'driver); the launcher '
+                                                                                 'sets it',
+                                                                  'range': None,
+                                                                  'read_only': True,
+                                                                  'type': 'string_array',
+                                                                  'units': ''},
                                             'prediction_timeout_s': {'choices': [],
                                                                      'default': 1.0,
                                                                      'description': 'a model/prediction '
@@ -858,6 +974,31 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                        'read_only': True,
                                                        'type': 'double',
                                                        'units': 'm'},
+                                       'pinned_parent_pid': {'choices': [],
+                                                             'default': 0,
+                                                             'description': '> 0: an input without its '
+                                                                            'own pinned_publishers entry '
+                                                                            'may be published only by a '
+                                                                            'child process of this pid '
+                                                                            '(the launcher)',
+                                                             'range': None,
+                                                             'read_only': True,
+                                                             'type': 'integer',
+                                                             'units': ''},
+                                       'pinned_publishers': {'choices': [],
+                                                             'default': [''],
+                                                             'description': 'processes allowed to '
+                                                                            'publish each guarded input, '
+                                                                            'as topic=pid[,pid]; a '
+                                                                            'publisher from any other '
+                                                                            'process is an impostor '
+                                                                            '(refused, halts the robot '
+                                                                            'driver); the launcher sets '
+                                                                            'it',
+                                                             'range': None,
+                                                             'read_only': True,
+                                                             'type': 'string_array',
+                                                             'units': ''},
                                        'pixel_size_m': {'choices': [],
                                                         'default': 6.3e-05,
                                                         'description': 'pixel size',
@@ -977,6 +1118,33 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                   'read_only': True,
                                                   'type': 'string',
                                                   'units': ''},
+                                         'pinned_parent_pid': {'choices': [],
+                                                               'default': 0,
+                                                               'description': '> 0: an input without its '
+                                                                              'own pinned_publishers '
+                                                                              'entry may be published '
+                                                                              'only by a child process '
+                                                                              'of this pid (the '
+                                                                              'launcher)',
+                                                               'range': None,
+                                                               'read_only': True,
+                                                               'type': 'integer',
+                                                               'units': ''},
+                                         'pinned_publishers': {'choices': [],
+                                                               'default': [''],
+                                                               'description': 'processes allowed to '
+                                                                              'publish each guarded '
+                                                                              'input, as '
+                                                                              'topic=pid[,pid]; a '
+                                                                              'publisher from any other '
+                                                                              'process is an impostor '
+                                                                              '(refused, halts the robot '
+                                                                              'driver); the launcher '
+                                                                              'sets it',
+                                                               'range': None,
+                                                               'read_only': True,
+                                                               'type': 'string_array',
+                                                               'units': ''},
                                          'pixel_size_m': {'choices': [],
                                                           'default': 6.3e-05,
                                                           'description': 'pixel size of the source; set '
@@ -1103,6 +1271,30 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                               'read_only': True,
                                                               'type': 'double',
                                                               'units': 's'},
+                                      'pinned_parent_pid': {'choices': [],
+                                                            'default': 0,
+                                                            'description': '> 0: an input without its '
+                                                                           'own pinned_publishers entry '
+                                                                           'may be published only by a '
+                                                                           'child process of this pid '
+                                                                           '(the launcher)',
+                                                            'range': None,
+                                                            'read_only': True,
+                                                            'type': 'integer',
+                                                            'units': ''},
+                                      'pinned_publishers': {'choices': [],
+                                                            'default': [''],
+                                                            'description': 'processes allowed to publish '
+                                                                           'each guarded input, as '
+                                                                           'topic=pid[,pid]; a publisher '
+                                                                           'from any other process is an '
+                                                                           'impostor (refused, halts the '
+                                                                           'robot driver); the launcher '
+                                                                           'sets it',
+                                                            'range': None,
+                                                            'read_only': True,
+                                                            'type': 'string_array',
+                                                            'units': ''},
                                       'pixel_size_m': {'choices': [],
                                                        'default': 6.3e-05,
                                                        'description': 'pixel size',
