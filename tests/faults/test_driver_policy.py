@@ -28,8 +28,11 @@ class Rig:
     def __init__(self, ctx: Any, ex: Any, **params: Any) -> None:
         import rclpy
 
+        # no controller: activation would be refused (issue 25: it requires a trusted
+        # mpc/command publisher whatever command_timeout_s says), so it is not required here
         over = [Parameter('tracking_timeout_s', value=0.3),
-                Parameter('command_timeout_s', value=0.0)]
+                Parameter('command_timeout_s', value=0.0),
+                Parameter('activation_requires_inputs', value=False)]
         over += [Parameter(k, value=v) for k, v in params.items()]
         self.driver = RobotDriverNode(context=ctx, parameter_overrides=over)
         self.probe = rclpy.create_node('policy_probe', context=ctx)

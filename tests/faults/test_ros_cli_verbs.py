@@ -2,7 +2,8 @@
 The ``scripts/ros.py`` verbs against a live robot driver (``needle_bringup.ros_cli``).
 
 ``pub robot/stop`` resumes a latched halt (the only way to resume under the fail-safe
-defaults); ``param set`` changes a running node's value and is refused out of range (the old
+defaults); ``param set`` is refused on an active driver's safety setting (issue 25), changes it
+once the driver is cleaned up and is refused out of range (the old
 value stays); ``param get/list/describe/dump``, ``node list``, ``topic info -v`` and ``bw`` name
 the right nodes, endpoints and QoS.  Each verb runs as its own process while the test spins the
 driver and its probes (the rig waits on matched counts, never on fixed sleeps).
@@ -15,9 +16,12 @@ from typing import Any
 
 from driver_rig import DriverRig
 import pytest
+from rclpy.lifecycle import TransitionCallbackReturn
 import yaml
 
 pytestmark = pytest.mark.graph
+
+OK = TransitionCallbackReturn.SUCCESS
 
 
 def _verb(rig: DriverRig, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
@@ -60,8 +64,15 @@ def test_pub_refuses_a_field_the_type_does_not_have(ros_context: Any) -> None:
 def test_param_set_changes_a_running_value_and_is_refused_out_of_range(
         ros_context: Any, executor: Any) -> None:
     r = DriverRig(ros_context, executor)
-    name = 'tip_innovation_m'  # not read-only: applied at run time, range [0, 0.05] m
+    name = 'tip_innovation_m'  # a safety setting, range [0, 0.05] m
     old = r.driver.get_parameter(name).value
+    # issue 25: refused while the driver is active, the reason printed
+    out = _verb(r, 'param', 'set', 'robot_driver', name, '0.003')
+    assert out.returncode == 1
+    assert 'safety settings are read-only while the driver is active' in out.stderr, out.stderr
+    assert r.driver.get_parameter(name).value == old
+    # through the lifecycle (cleaned up) the verb sets it; out of range is refused
+    assert r.driver.trigger_deactivate() == OK and r.driver.trigger_cleanup() == OK
     out = _verb(r, 'param', 'set', 'robot_driver', name, '0.003')
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == 'Set parameter successful'
