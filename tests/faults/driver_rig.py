@@ -45,7 +45,8 @@ class DriverRig:
     """
 
     def __init__(self, ctx: Any, ex: Any, tracker: bool = True, controller: bool = True,
-                 sim_clock: bool = False, activate: bool = True, **params: Any) -> None:
+                 sim_clock: bool = False, activate: bool = True, operator: bool = True,
+                 **params: Any) -> None:
         self.ctx = ctx
         self.ex = ex
         if not (tracker and controller):
@@ -69,7 +70,10 @@ class DriverRig:
         s2 = self.rec.create_subscription(JointState, 'robot/joint_states', self.joints.append,
                                           STATE_QOS)
         self.operator = self._node('operator')
-        self.stop_pub = self.operator.create_publisher(Bool, 'robot/stop', STATE_QOS)
+        # (operator False: no robot/stop publisher here, so another process's release is the
+        # only candidate and can be attributed, issue 25)
+        self.stop_pub = (self.operator.create_publisher(Bool, 'robot/stop', STATE_QOS)
+                         if operator else None)
         self.tip_pub = self.cmd_pub = None
         self.tracker_node = self.nmpc_node = None
         if tracker:
@@ -88,7 +92,8 @@ class DriverRig:
             assert wait_for_subscribers(ex, self.clock_pub)
             self.tick_clock()
         assert wait_for_publishers(ex, s1) and wait_for_publishers(ex, s2)
-        assert wait_for_subscribers(ex, self.stop_pub)
+        if self.stop_pub is not None:
+            assert wait_for_subscribers(ex, self.stop_pub)
         if activate:
             self.activate()
 

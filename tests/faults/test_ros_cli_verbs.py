@@ -39,10 +39,14 @@ def _verb(rig: DriverRig, *args: str, timeout: float = 60.0) -> subprocess.Compl
 
 
 def test_pub_resumes_a_latched_driver(ros_context: Any, executor: Any) -> None:
-    r = DriverRig(ros_context, executor)
+    # a watchdog latch (no stop held): a release from the verb's process, the only robot/stop
+    # publisher (issue 25: a release must be attributable to one publisher)
+    r = DriverRig(ros_context, executor, operator=False, tracking_timeout_s=0.3)
     assert r.spin(lambda: r.running(1e-3))
-    r.stop(True)
-    assert r.spin(lambda: r.last_status().startswith('halted'))
+    r.feed_tips = False
+    assert r.spin(lambda: r.last_status().startswith('halted: tracking lost'))
+    r.feed_tips = True
+    r.spin_for(0.3)  # (the samples of the halt's own cycle arrive)
     held = r.depth()
     r.spin_for(0.3)
     assert r.last_status().startswith('halted') and r.depth() == held  # latched
