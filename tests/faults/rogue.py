@@ -6,7 +6,7 @@ Modes (each prints ``ready`` once its attack is under way, then ``done`` when fi
 - ``tips NAME Y_MM``: a node called NAME publishing plausible tips on tracking/tip (x = the
   probe joint of robot/joint_states, y = Y_MM mm, the driver's clock from the joint stamps)
   at 50 Hz, until killed.
-- ``release NAME N``: once robot/stop has a matched subscriber, publishes N x ``false`` and
+- ``release NAME N``: once the driver's robot/stop reader has matched, publishes N x ``false`` and
   stays alive (matched) until killed.
 - ``clock NAME AHEAD_S LIFE_S``: a second /clock publisher: once it has matched a reader,
   publishes /clock AHEAD_S seconds ahead of the newest /clock it saw, every 5 ms for LIFE_S
@@ -58,9 +58,18 @@ def tips(node: object, y_mm: float) -> None:
         pub.publish(msg)
 
 
+def _driver_matched(node: object, pub: object) -> bool:
+    """The robot driver's reader is in the graph and every reader there is matched."""
+    readers = node.get_subscriptions_info_by_topic(pub.topic_name)
+    return (any(i.node_name == 'robot_driver' for i in readers)
+            and pub.get_subscription_count() >= len(readers))
+
+
 def release(node: object, n: int) -> None:
     pub = node.create_publisher(Bool, 'robot/stop', STATE_QOS)
-    assert _spin_until(node, lambda: pub.get_subscription_count() > 0)
+    # (not just any reader: the recorder's matches first, and its messages would miss the
+    # driver, the very mistake needle_stop avoids)
+    assert _spin_until(node, lambda: _driver_matched(node, pub))
     for _ in range(n):
         pub.publish(Bool(data=False))
     print('ready', flush=True)
