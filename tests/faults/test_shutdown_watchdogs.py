@@ -17,7 +17,8 @@ import time
 import pytest
 
 from needle_bringup.launcher import Child, stop_children
-from needle_common.node import STOP_GRACE_S
+
+GRACE_S = 2  # NEEDLE_STOP_GRACE_S for the hanging node (the default is 8 s)
 
 pytestmark = pytest.mark.node
 
@@ -63,22 +64,23 @@ def test_a_cleanup_that_hangs_after_sigterm_ends_the_process_with_its_stacks(
     log = tmp_path / 'node.log'
     with log.open('wb') as fh:
         proc = subprocess.Popen([sys.executable, '-c', HANGING_NODE], stdout=fh,
-                                stderr=subprocess.STDOUT)
+                                stderr=subprocess.STDOUT,
+                                env=dict(os.environ, NEEDLE_STOP_GRACE_S=str(GRACE_S)))
     try:
         _wait_for(log, 'up', proc)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        code = proc.wait(timeout=STOP_GRACE_S + 10.0)
+        code = proc.wait(timeout=GRACE_S + 10.0)
         took = time.monotonic() - t0
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     text = log.read_text(errors='replace')
-    print(f'\ncleanup hung: exit {code} {took:.2f} s after SIGTERM (STOP_GRACE_S '
-          f'{STOP_GRACE_S:g} s)')
+    print(f'\ncleanup hung: exit {code} {took:.2f} s after SIGTERM (NEEDLE_STOP_GRACE_S '
+          f'{GRACE_S} s)')
     assert code == 1
-    assert f'Timeout (0:00:0{int(STOP_GRACE_S)})!' in text, text
+    assert f'Timeout (0:00:{GRACE_S:02d})!' in text, text
     assert 'in destroy_node' in text  # the stack says where it hung
 
 

@@ -17,8 +17,10 @@ from needle_common.parameters import ParameterError
 # Once the node is stopping, its cleanup (executor, node, context, interpreter exit) gets this
 # long; if it hangs (issue 25: a writer towards a peer that was SIGKILLed, a thread inside a
 # C call), faulthandler dumps every thread's stack into the log and the process exits 1, so the
-# launcher never needs SIGKILL and the log says where it hung.
-STOP_GRACE_S = 5.0
+# launcher never needs SIGKILL and the log says where it hung.  8 s: under the launcher's 10 s
+# stop stage, above the slowest clean exit seen (viz at load average 20: over 5 s, with no
+# Python frame, i.e. in the interpreter's finalization).  NEEDLE_STOP_GRACE_S overrides it.
+STOP_GRACE_S = float(os.environ.get('NEEDLE_STOP_GRACE_S', '8.0'))
 
 
 def arm_stop_watchdogs() -> None:
