@@ -21,9 +21,11 @@ def test_driver_publishes_joints_obeys_stop_and_rejects_nan(ros_context, executo
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    # no watchdog: the driver moves without a tracker and a controller (bench use)
+    # no watchdog: the driver moves without a tracker and a controller (bench use; both set at
+    # start: activation requires the inputs whatever the watchdog says, issue 25)
     driver = RobotDriverNode(context=ros_context, parameter_overrides=[
-        Parameter('watchdog_enabled', value=False)])
+        Parameter('watchdog_enabled', value=False),
+        Parameter('activation_requires_inputs', value=False)])
     activate_driver(driver)  # a lifecycle node
     probe = Node('probe_driver', context=ros_context)
     executor.add_node(driver)
@@ -76,7 +78,8 @@ def test_plant_and_us_sim_chain_publish_truth_and_frames(ros_context, executor) 
     from rclpy.parameter import Parameter
 
     driver = RobotDriverNode(context=ros_context, parameter_overrides=[
-        Parameter('watchdog_enabled', value=False)])
+        Parameter('watchdog_enabled', value=False),
+        Parameter('activation_requires_inputs', value=False)])
     activate_driver(driver)  # a lifecycle node
     plant = PlantNode(context=ros_context)
     us = UsSimNode(context=ros_context)
