@@ -69,11 +69,11 @@ HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
 MANAGED_NODES = ('robot_driver',)
 ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run ends
 QUIT_WAIT_S = 3.0  # after SIGQUIT (stacks dumped, default action) before SIGKILL
-# Who publishes what (docs/CONTRACT.md): each node is told, for every input, the pid of the
-# process started here that publishes it (``pinned_publishers``) once that process exists, and
-# for the rest (a node started before its publisher, e.g. robot/joint_states for the nodes
-# started before the driver) that only a child of this launcher may (``pinned_parent_pid``).
-# A publisher from any other process is an impostor (issue 25, docs/faults.md "Trust model").
+# Who publishes what (docs/CONTRACT.md): each node is told, for every input a node of this
+# launcher publishes, the pid of that process once it is started (``pinned_publishers``
+# ``topic=pid``), and before that (robot/joint_states for the nodes started before the
+# driver) that only a child of this launcher may (``topic=parent:<launcher pid>``).  A
+# publisher from any other process is an impostor (issue 25, docs/faults.md "Trust model").
 PUBLISHERS: dict[str, tuple[str, ...]] = {
     'us_sim': ('us/image_raw', 'sim/us_truth'),
     'plant': ('sim/tip_truth', 'sim/needle_shape'),
@@ -481,19 +481,33 @@ def module_available(module: str) -> bool:
 # ----------------------------------------------------------------------------------------------
 
 
-def pin_args(started: dict[str, int], launcher_pid: Optional[int] = None) -> list[str]:
+def pin_topics(nodes: Sequence[str], started: dict[str, int],
+               launcher_pid: Optional[int] = None) -> dict[str, str]:
     """
-    ``-p`` items pinning a node's inputs to the processes started so far (``PUBLISHERS``).
+    The pins of this launcher's graph: topic -> ``pid`` or ``parent:<launcher pid>``.
 
-    ``started``: launcher node name -> pid.  Every topic a started node publishes gets its pid;
-    any other input may come only from a child of this launcher (``pinned_parent_pid``).
+    ``nodes``: the nodes this launcher starts; ``started``: those started so far (name ->
+    pid).  A topic a started node publishes (``PUBLISHERS``) is pinned to its pid; one a node
+    of this launcher will publish, to this launcher's children.  Topics no node of this
+    launcher publishes (another launcher's, a node started by hand) stay unpinned.
     """
-    items = [f'{topic.lstrip("/")}={pid}' for name, pid in started.items()
-             for topic in PUBLISHERS.get(name, ())]
-    out = ['-p', f'pinned_parent_pid:={launcher_pid or os.getpid()}']
-    if items:
-        out += ['-p', 'pinned_publishers:=[' + ','.join(f'"{i}"' for i in items) + ']']
+    parent = f'parent:{launcher_pid or os.getpid()}'
+    out: dict[str, str] = {}
+    for name in nodes:
+        for topic in PUBLISHERS.get(name, ()):
+            key = topic.lstrip('/')
+            out[key] = str(started[name]) if name in started else out.get(key, parent)
     return out
+
+
+def pin_args(nodes: Sequence[str], started: dict[str, int],
+             launcher_pid: Optional[int] = None) -> list[str]:
+    """The ``-p pinned_publishers:=[...]`` items of ``pin_topics`` (none when empty)."""
+    pins = pin_topics(nodes, started, launcher_pid)
+    if not pins:
+        return []
+    return ['-p', 'pinned_publishers:=[' + ','.join(f'"{t}={v}"' for t, v in pins.items())
+            + ']']
 
 
 def _die_with_parent() -> None:
@@ -651,7 +665,7 @@ class Progress:
                 'last_plan_m': self.plan, 'status': self.status, 'counts': dict(self.counts)}
 
 
-def make_progress_node(progress: Progress) -> Any:
+def make_progress_node(progress: Progress, nodes: Sequence[str] = ()) -> Any:
     from geometry_msgs.msg import PointStamped
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -683,7 +697,8 @@ def make_progress_node(progress: Progress) -> Any:
     # identified publisher of each topic (a second one is refused, and said so)
     # (the two fast streams are polled: taken at each spin_once below, not one wake-up each)
     # pinned to the processes this launcher starts (its children), issue 25
-    sources = SourceGuard(node, InputRejector(node), pins=Pins(parent=os.getpid()))
+    sources = SourceGuard(node, InputRejector(node), pins=Pins.parse(
+        [f'{t}={v}' for t, v in pin_topics(nodes, {}).items()]))
     poll(sources.subscribe(JointState, 'robot/joint_states',
                            lambda m: progress.on_joints(m.name, m.position), qos))
     poll(sources.subscribe(PointStamped, 'tracking/tip', on_tip, qos))
@@ -990,7 +1005,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     rclpy.init(args=['launch'] + (['--ros-args', *ns_args] if ns_args else []),
                signal_handler_options=SignalHandlerOptions.NO)
     progress = Progress(coeffs=cfg.desired_path_coeffs)
-    node = make_progress_node(progress)
+    node = make_progress_node(progress, cfg.nodes)
     executor = LeanExecutor()
     executor.add_node(node)  # held here: node.executor is a weak reference
 
@@ -998,7 +1013,8 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
                '--params-file', str(params_file), '-r', f'__node:={name}',
                *namespace_args(cfg.namespace), *extra,
-               *pin_args({c.name: c.proc.pid for c in children if c.proc is not None}),
+               *pin_args(cfg.nodes, {c.name: c.proc.pid for c in children
+                                     if c.proc is not None}),
                *node_ros_args(cfg)]
         if cfg.rate != 1.0 and name == cfg.clock_node:
             cmd += ['-p', 'use_sim_time:=false', '-p', f'clock_rate_factor:={cfg.rate!r}']

@@ -151,50 +151,66 @@ class Pins:
     """
     Which processes may publish each guarded input (issue 25): pids per topic, or a parent.
 
-    ``by_topic``: topic (relative, as subscribed) -> pids; ``parent``: for a topic without its
-    own pids, any live child process of this pid (the launcher) may publish it; 0: none.  A
-    topic with neither is unpinned (any process; the guard warns at start).  The process of a
+    ``by_topic``: topic (relative, as subscribed) -> pids; ``parents``: topic -> a pid whose
+    live child processes may publish it (the launcher, for a publisher it has not started
+    yet); ``parent``: the same for every topic without an entry of its own; 0: none.  A topic
+    with none of these is unpinned (any process; the guard warns at start).  The process of a
     publisher is read from its GID (``needle_common.identity``).
     """
 
-    def __init__(self, by_topic: Optional[dict[str, list[int]]] = None, parent: int = 0) -> None:
+    def __init__(self, by_topic: Optional[dict[str, list[int]]] = None, parent: int = 0,
+                 parents: Optional[dict[str, int]] = None) -> None:
         self.by_topic = {k.lstrip('/'): list(v) for k, v in (by_topic or {}).items()}
+        self.parents = {k.lstrip('/'): int(v) for k, v in (parents or {}).items()}
         self.parent = int(parent)
 
     @classmethod
     def parse(cls, items: list[str], parent: int = 0) -> 'Pins':
-        """From ``['tracking/tip=1234', 'mpc/command=1240,1241']`` (the parameter's form)."""
+        """
+        From ``['tracking/tip=1234', 'mpc/command=1240,1241', 'robot/joint_states=parent:1200']``.
+
+        (the parameter's form: ``topic=pid[,pid...]`` or ``topic=parent:pid``).
+        """
         by_topic: dict[str, list[int]] = {}
+        parents: dict[str, int] = {}
         for item in items:
             if not item.strip():
                 continue
             topic, sep, pids = item.partition('=')
+            topic = topic.strip().lstrip('/')
             try:
+                if pids.strip().startswith('parent:'):
+                    parents[topic] = int(pids.strip()[len('parent:'):])
+                    continue
                 values = [int(p) for p in pids.split(',') if p.strip()]
             except ValueError:
                 values = []
-            if not sep or not topic.strip() or not values:
-                raise ValueError(f'{PINS_PARAM}: {item!r} is not topic=pid[,pid...]')
-            by_topic.setdefault(topic.strip().lstrip('/'), []).extend(values)
-        return cls(by_topic, parent)
+            if not sep or not topic or not values:
+                raise ValueError(f'{PINS_PARAM}: {item!r} is not topic=pid[,pid...] or '
+                                 'topic=parent:pid')
+            by_topic.setdefault(topic, []).extend(values)
+        return cls(by_topic, parent, parents)
+
+    def _parent(self, topic: str) -> int:
+        return self.parents.get(topic.lstrip('/'), self.parent)
 
     def pinned(self, topic: str) -> bool:
-        return topic.lstrip('/') in self.by_topic or self.parent > 0
+        return topic.lstrip('/') in self.by_topic or self._parent(topic) > 0
 
     def describe(self, topic: str) -> str:
         pids = self.by_topic.get(topic.lstrip('/'))
         if pids:
             return 'pinned pid ' + ', '.join(str(p) for p in pids)
-        if self.parent > 0:
-            return f'pinned: children of pid {self.parent}'
+        if self._parent(topic) > 0:
+            return f'pinned: children of pid {self._parent(topic)}'
         return 'unpinned'
 
     def allows(self, topic: str, gid: bytes) -> bool:
         pids = self.by_topic.get(topic.lstrip('/'))
         if pids:
             return any(pid_matches(gid, p) for p in pids)
-        if self.parent > 0:
-            return child_of(gid, self.parent)
+        if self._parent(topic) > 0:
+            return child_of(gid, self._parent(topic))
         return True
 
 
