@@ -81,8 +81,10 @@ def test_f1_f2_no_setting_switched_off_and_no_impostor_tracker_trusted(
         assert imp.stop() is not None
         assert rig.spin(lambda: rig.activate(), timeout=60.0)
         # the impostor's fault latched: held until an explicit release (here the operator's)
+        # (the latch keeps its first reason: named by pid, the node name perhaps not yet known)
         assert rig.spin(lambda: rig.last_status().startswith('halted: tracking/tip untrusted: '
-                                                             'impostor /tracker')), rig.status[-3:]
+                                                             'impostor ')), rig.status[-3:]
+        assert re.search(_named(imp.pid), rig.last_status()), rig.last_status()
         rig.spin_for(0.3)
         assert rig.depth() == 0.0
         rig.stop(False)
