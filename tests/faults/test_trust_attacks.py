@@ -24,6 +24,7 @@ attacks:
    processes load the machine, and the driver and the plant exit 0 on SIGTERM (no SIGKILL).
 """
 
+import os
 from pathlib import Path
 import re
 import signal
@@ -64,6 +65,10 @@ def test_f1_f2_no_setting_switched_off_and_no_impostor_tracker_trusted(
                     in res.reason, res.reason
                 assert '\n' not in res.reason
         assert rig.driver.wait_line('parameter set refused: watchdog_enabled=False', rig)
+        # the culprit named: the service's client (this test process's probe), GID and pid
+        for name, value in attack.items():
+            assert re.search(rf'parameter set refused: {name}={value!r}, from /probe '
+                             + _named(os.getpid()), rig.log()), rig.log()[-3000:]
         # the impostor is refused and named: node name, GID, pid
         assert rig.driver.wait_line('impostor on tracking/tip: /tracker (gid ', rig)
         assert re.search(r'impostor on tracking/tip: /tracker ' + _named(imp.pid), rig.log())

@@ -88,6 +88,30 @@ def describe(name: str, gid: bytes) -> str:
             f'pid {pid if pid is not None else "unknown"})')
 
 
+def service_callers(node: Any, service: str) -> str:
+    """
+    Who may have sent a request to ``node``'s ``service`` (issue 25), each named, in words.
+
+    rclpy hands a service callback no requester identity (its ``rmw_request_id_t`` carries only
+    the sequence number), so the candidates are the service's clients in the graph: the
+    writers of its request topic (``rq/<node>/<service>Request`` in rmw_fastrtps), each with
+    node name, GID and pid.
+    """
+    ns = node.get_namespace().rstrip('/')
+    topic = f'rq{ns}/{node.get_name()}/{service}Request'
+    try:
+        infos = node.get_publishers_info_by_topic(topic, no_mangle=True)
+    except Exception:  # noqa: BLE001 - a graph query on a closing node
+        infos = []
+    named = [describe(f'{i.node_namespace.rstrip("/")}/{i.node_name}', bytes(i.endpoint_gid))
+             for i in infos]
+    if not named:
+        return 'no client of the service in the graph (a call from inside the process?)'
+    if len(named) == 1:
+        return named[0]
+    return 'one of the service clients: ' + '; '.join(named)
+
+
 def own_host(node: Any) -> Optional[bytes]:
     """The host id of the node's own participant (from its /rosout publisher), or None."""
     for info in node.get_publishers_info_by_topic('/rosout'):

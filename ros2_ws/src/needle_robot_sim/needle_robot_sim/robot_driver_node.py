@@ -79,7 +79,7 @@ from needle_common.guards import (
     StampGuard,
     TRUSTED,
 )
-from needle_common.identity import describe, gid_pid, pid_matches
+from needle_common.identity import describe, gid_pid, pid_matches, service_callers
 from needle_common.node import run_node
 from needle_common.parameters import declare, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
@@ -443,6 +443,9 @@ class RobotDriverNode(LifecycleNode):
         # rclpy's change_state service raises on a transition the current state does not have
         # (activate while unconfigured, configure twice): that exception would end the
         # process, stages and all.  Refused instead, with the reason.
+        self.get_logger().warning(
+            f'lifecycle transition {req.transition.label or req.transition.id!r} requested by '
+            f'{service_callers(self, "change_state")} in state {self._lifecycle}')
         try:
             return super()._LifecycleNodeMixin__on_change_state(req, resp)
         except RCLError:
@@ -523,15 +526,17 @@ class RobotDriverNode(LifecycleNode):
             reason = (f'{", ".join(prm.name for prm in params)}: safety settings are '
                       f'read-only while the driver is {state}; change them through the '
                       'lifecycle (deactivate, cleanup, set, configure)')
-            self.get_logger().error(f'parameter set refused: {names}: {reason}')
+            self.get_logger().error(f'parameter set refused: {names}, from '
+                                    f'{service_callers(self, "set_parameters")}: {reason}')
             return SetParametersResult(successful=False, reason=reason)
         why = self._check_params(params)
         if why:
             return SetParametersResult(successful=False, reason=why)
         for prm in params:
             self._pending[prm.name] = prm
-        self.get_logger().warning(f'safety settings set while cleaned up: {names} (applied '
-                                  'at the next configure)')
+        self.get_logger().warning(f'safety settings set while cleaned up: {names}, by '
+                                  f'{service_callers(self, "set_parameters")} (applied at the '
+                                  'next configure)')
         return SetParametersResult(successful=True)
 
     @staticmethod
