@@ -109,7 +109,7 @@ def service_callers(node: Any, service: str) -> str:
         return 'no client of the service in the graph (a call from inside the process?)'
     if len(named) == 1:
         return named[0]
-    return 'one of the service clients: ' + '; '.join(named)
+    return 'an unattributed client (candidates: ' + '; '.join(named) + ')'
 
 
 def own_host(node: Any) -> Optional[bytes]:

@@ -106,6 +106,8 @@ CLOCK_CHECK_S = 0.2  # period of the /clock publisher count (a second clock sour
 # a robot/stop publisher that left this recently is still a candidate sender of a message taken
 # now (one of its messages may still be queued; stops are taken every control cycle)
 STOP_DEPARTED_S = 2.0
+# lifecycle_msgs/Transition ids -> names (a change_state request usually has no label)
+TRANSITIONS = {1: 'configure', 2: 'cleanup', 3: 'activate', 4: 'deactivate', 5: 'shutdown'}
 # run-time parameters -> the field they set
 ROBOT_RUNTIME = set(RobotSim.RUNTIME)
 SAFETY_RUNTIME = {'watchdog_auto_resume': 'auto_resume',
@@ -443,8 +445,9 @@ class RobotDriverNode(LifecycleNode):
         # rclpy's change_state service raises on a transition the current state does not have
         # (activate while unconfigured, configure twice): that exception would end the
         # process, stages and all.  Refused instead, with the reason.
+        label = req.transition.label or TRANSITIONS.get(req.transition.id, req.transition.id)
         self.get_logger().warning(
-            f'lifecycle transition {req.transition.label or req.transition.id!r} requested by '
+            f'lifecycle transition {label!r} requested by '
             f'{service_callers(self, "change_state")} in state {self._lifecycle}')
         try:
             return super()._LifecycleNodeMixin__on_change_state(req, resp)
