@@ -1,7 +1,7 @@
 """
 The robot driver as a real process, with this test process as its pinned tracker and controller.
 
-``ProcessRig`` starts ``python -m needle_robot_sim.robot_driver_node`` with its inputs pinned to
+``ProcessRig`` starts ``python -m needle_robot.robot_driver_node`` with its inputs pinned to
 this process (``pinned_publishers``: tracking/tip, mpc/command, mpc/depth_limit,
 model/prediction = this pid) and this process as the operator identity (``operator_pids``),
 then runs probe nodes here, as ``driver_rig.DriverRig`` does in-process: a ``tracker``
@@ -123,7 +123,7 @@ class ProcessRig:
         for k, v in params.items():
             args += ['-p', f'{k}:={v}']
         self.driver = self.start('robot_driver', [sys.executable, '-m',
-                                                  'needle_robot_sim.robot_driver_node',
+                                                  'needle_robot.robot_driver_node',
                                                   '--ros-args', *args])
         self._last_tip_stamp = 0
         self._last_plan = 0.0

@@ -17,7 +17,7 @@ import pytest
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 
-from needle_robot_sim.robot_driver_node import RobotDriverNode
+from needle_robot.robot_driver_node import RobotDriverNode
 
 pytestmark = pytest.mark.node
 

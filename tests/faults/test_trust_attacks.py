@@ -118,7 +118,7 @@ def test_stop_tool_f3_rogue_release_f4_clock_burst_and_shutdown(
     from needle_bringup.launcher import NODE_MODULES
 
     # the recorder first: a robot/stop subscriber that is not the driver
-    rec_cmd = [sys.executable, '-m', 'needle_bringup.bag_cli', 'record', str(tmp_path / 'bag'),
+    rec_cmd = [sys.executable, '-m', 'needle_tools.bag_cli', 'record', str(tmp_path / 'bag'),
                '--name', 'trust_recorder', '--contract']
     rig = None
     procs: list[Proc] = []
@@ -126,7 +126,7 @@ def test_stop_tool_f3_rogue_release_f4_clock_burst_and_shutdown(
         recorder = Proc('recorder', rec_cmd, tmp_path / 'recorder.log')
         procs.append(recorder)
         assert recorder.wait_line('recording to', executor)
-        tool = Proc('needle_stop', [sys.executable, '-m', 'needle_bringup.stop_tool',
+        tool = Proc('needle_stop', [sys.executable, '-m', 'needle_tools.stop_tool',
                                     '--timeout', '120', '--release'],
                     tmp_path / 'needle_stop.log', stdin=subprocess.PIPE)
         procs.append(tool)

@@ -7,13 +7,14 @@ One seeded insertion of a scenario under a controller, on a plant, through a sen
 - scenarios: ``straight`` and ``obstacle`` (the paper's scenarios I and II, accepted as aliases
   'I' / 'II'), built by ``needle_mpc.controller.scenario``;
 - plants (``HarnessConfig.plant``): ``'model'`` (the 4-mode mechanics model with Ks, Cs, Q, P
-  perturbed by up to +-25 %, seeded) or ``'fe'`` (needle_robot_sim's finite-element plant with
+  perturbed by up to +-25 %, seeded) or ``'fe'`` (needle_sim's finite-element plant with
   its own seeded perturbations, gelatin entry layer and inhomogeneity);
 - sensing (``HarnessConfig.sensing``): ``'tip'`` (the true tip plus Gaussian noise every
   controller period, the measured tips as the cutting path, an ideal robot: constant speed,
-  each flip at its planned depth) or ``'ultrasound'`` (``RobotSim`` on a fixed joint tick,
-  ``UltrasoundSim`` at the probe plane, the ``us_ingest`` mono8 conversion, the tracker core of
-  Algorithm 5.1 and the cutting-path cubic, in the node graph's event order);
+  each flip at its planned depth) or ``'ultrasound'`` (``RobotDriverCore`` over ``SimStages``
+  on a fixed joint tick, ``UltrasoundSim`` at the probe plane, the ``us_ingest`` mono8
+  conversion, the tracker core of Algorithm 5.1 and the cutting-path cubic, in the node
+  graph's event order);
 - controllers (``make_controller``): ``nmpc`` (exact solver on the 4-mode mechanics model),
   ``kinematic`` (exact solver on ``needle_model.kinematic.KinematicModel``, curvature fitted to
   the nominal mechanics model), ``paper-sa`` (Algorithm 6.2 through the exact superposition map;
@@ -66,9 +67,10 @@ from needle_mpc.inputs import ControllerInputs
 from needle_mpc.problem import ProblemConfig
 from needle_mpc.solvers import make_solver
 from needle_mpc.trajectories import DesiredPath, Obstacle
-from needle_robot_sim.plant import check_effects, EFFECTS, Plant, PlantConfig
-from needle_robot_sim.robot import RobotConfig, RobotSim
-from needle_robot_sim.us_sim import UltrasoundSim, UsSimConfig
+from needle_robot.robot import RobotConfig, RobotDriverCore
+from needle_sim.plant import check_effects, EFFECTS, Plant, PlantConfig
+from needle_sim.stages import SimStages
+from needle_sim.us_sim import UltrasoundSim, UsSimConfig
 from needle_tracking.cutting_path import CuttingPath, CuttingPathConfig
 from needle_tracking.frames import decode_image
 from needle_tracking.geometry import ImageGeometry
@@ -119,7 +121,7 @@ class HarnessConfig:
         ultrasound chain images the plant's needle shape, so it needs the 'fe' plant).
     deviation : plant parameter spread (+-25 %).
     plant_effects : the FE plant's effects beyond the model's physics
-        (``needle_robot_sim.plant.EFFECTS``); None: all of them (the independent plant, the
+        (``needle_sim.plant.EFFECTS``); None: all of them (the independent plant, the
         default), (): the model's twin.
     adaptation : the mechanics-model controllers (nmpc, paper-sa) re-estimate the bevel-force
         scale from the tracked history (``needle_mpc.adaptation``).
@@ -333,7 +335,7 @@ class ModelPlant:
 
 class FePlant:
     """
-    needle_robot_sim's FE plant: driven by joint values (``step``) or by an ideal robot.
+    needle_sim's FE plant: driven by joint values (``step``) or by an ideal robot.
 
     ``advance`` (tip sensing) performs each flip as a 180-degree turn of ``turn_time_s``
     starting when the needle reaches its depth and records (t, depth, tip) in ``path``.
@@ -719,8 +721,8 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     """
     The full system on the driver's joint tick (``joint_dt_s``), in the graph's event order.
 
-    1. ``RobotSim.step`` (insertion at 2 mm/s, rotation PID executing the plan's flips, probe
-       PID keeping the image plane 1 mm behind the tip, watchdog);
+    1. ``RobotDriverCore.step`` (insertion at 2 mm/s, rotation PID executing the plan's flips,
+       probe PID keeping the image plane 1 mm behind the tip, watchdog);
     2. ``FePlant.step`` with the joint values;
     3. the controller inputs' joint-state sample (depth, bevel sign, executed flips);
     4. at the frame rate: ``UltrasoundSim.frame`` at the probe plane with the plant's true
@@ -731,7 +733,7 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     5. at the cutting-path rate (5 Hz, as ``tracker_node``): the sampled cubic becomes the
        controller's cutting path;
     6. at the controller period: ``NmpcController.step`` from the controller inputs'
-       measurement; the plan reaches ``RobotSim.set_plan`` ``t_max`` later (the delay
+       measurement; the plan reaches ``RobotDriverCore.set_plan`` ``t_max`` later (the delay
        compensation assumes exactly that).  One solve runs before the insertion starts.
     """
     _scen, _name, seed, cfg = run_key
@@ -739,8 +741,9 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
     d_end = _depth_end(cfg, setup)
     # the driver's controller watchdog must outlast the controller period (as a graph run with
     # the paper's 10 s period would configure it): 2 s or two periods
-    robot = RobotSim(RobotConfig(max_depth_m=d_end, control_rate_hz=cfg.robot_rate_hz,
-                                 command_timeout_s=max(2.0, 2.0 * period)))
+    robot_cfg = RobotConfig(max_depth_m=d_end, control_rate_hz=cfg.robot_rate_hz,
+                            command_timeout_s=max(2.0, 2.0 * period))
+    robot = RobotDriverCore(robot_cfg, SimStages(robot_cfg))
     robot.set_watchdog_enabled(cfg.watchdog)
     plant = make_plant(cfg.plant, seed, cfg, np.random.default_rng(seed),
                        robot.config.insertion_speed_mps)
@@ -878,11 +881,12 @@ def write_bag(result: RunResult, bag_dir: Path, scenario_file: Optional[Path] = 
     from std_msgs.msg import Header
     import yaml
 
-    from needle_common.bag import type_definition
     from needle_common.conversions import ns_to_stamp, path_to_pose_array
     from needle_mpc.conversions import plan_to_msg
-    from needle_robot_sim.conversions import joint_state_to_msg, point_msg, truth_px
-    from needle_robot_sim.robot import JointSample
+    from needle_robot.conversions import joint_state_to_msg
+    from needle_robot.robot import JointSample
+    from needle_sim.conversions import point_msg, truth_px
+    from needle_tools.bag import type_definition
     from needle_tracking.conversions import mono8_to_image, tip_to_point
 
     def stamp(t: float) -> object:
