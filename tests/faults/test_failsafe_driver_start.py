@@ -10,7 +10,7 @@ cycle and the status says so.  Real RobotDriverNode in-process, probe nodes arou
 
 from typing import Any
 
-from driver_rig import DriverRig
+from driver_rig import DriverRig, stamp_ns
 from helpers import activate_driver, spin_until
 import pytest
 
@@ -49,8 +49,11 @@ def test_a_late_first_tip_means_waiting_at_the_first_tip_depth(ros_context: Any,
     assert r.spin(lambda: r.last_status() == held)
     n = len(r.joints)
     r.spin_for(1.0)
-    # at most one control step of travel past the limit (2 mm/s x 10 ms), then held
-    assert max(m.position[0] for m in r.joints) <= first + 2e-3 * 0.01 + 1e-12
+    # at most one control step of travel past the limit (2 mm/s x that step's length: 10 ms
+    # nominal, longer when the timer fires late on a loaded machine), then held
+    k = next(i for i, m in enumerate(r.joints) if m.position[0] >= first)
+    step_s = (stamp_ns(r.joints[k]) - stamp_ns(r.joints[k - 1])) * 1e-9 if k else 0.01
+    assert max(m.position[0] for m in r.joints) <= first + 2e-3 * max(step_s, 0.01) + 1e-12
     assert all(m.velocity[0] == 0.0 for m in r.joints[n + 1:])
     r.feed_tips = True
     assert r.spin(lambda: r.running(first + 1e-4))

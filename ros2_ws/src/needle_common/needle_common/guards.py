@@ -538,7 +538,10 @@ class ClockMonitor:
         self._sub = node.create_subscription(
             ClockMsg, '/clock', lambda _msg: None,
             QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
-            event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched))
+            # (no default QoS-warning handlers: a best-effort volatile reader matches any
+            # writer, and each handler is one more entity every executor wake-up looks at)
+            event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched,
+                                                       use_default_callbacks=False))
         self._report_pub = (node.create_publisher(String, CLOCK_FAULT_TOPIC, 10)
                             if report else None)
 

@@ -307,7 +307,8 @@ class RobotDriverNode(LifecycleNode):
         self._clock_reports = self.create_subscription(
             String, CLOCK_FAULT_TOPIC, self._on_clock_report,
             QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL))
+                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL),
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         self._last_status = ''
         self._last_status_pub = -1e18
         self._diag = NodeDiagnostics(
