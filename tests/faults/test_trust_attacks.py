@@ -138,6 +138,9 @@ def test_stop_tool_f3_rogue_release_f4_clock_burst_and_shutdown(
         plant = rig.start('plant', [sys.executable, '-m', NODE_MODULES['plant'], '--ros-args',
                                     '-p', 'use_sim_time:=true'])
         assert rig.spin(lambda: rig.state() == 'unconfigured', timeout=60.0)
+        # the tool sends once the driver's reader matched (reliable: it is delivered and taken
+        # by the driver's first cycle, none is lost while unconfigured)
+        assert tool.wait_line('stop sent to robot_driver', rig), tool.text()
         assert rig.configure() and rig.activate()
         # the tool: sent its stop once the driver matched (not when the recorder did), and
         # exits only on the driver's confirmation; the needle never moved
