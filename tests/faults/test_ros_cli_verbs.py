@@ -2,7 +2,8 @@
 The ``scripts/ros.py`` verbs against a live robot driver (``needle_tools.ros_cli``).
 
 ``pub robot/stop`` resumes a latched halt (the only way to resume under the fail-safe
-defaults); ``param set`` changes a running node's value and is refused out of range (the old
+defaults); ``param set`` is refused on an active driver's safety setting (issue 25), changes it
+once the driver is cleaned up and is refused out of range (the old
 value stays); ``param get/list/describe/dump``, ``node list``, ``topic info -v`` and ``bw`` name
 the right nodes, endpoints and QoS.  Each verb runs as its own process while the test spins the
 driver and its probes (the rig waits on matched counts, never on fixed sleeps).
@@ -15,9 +16,12 @@ from typing import Any
 
 from driver_rig import DriverRig
 import pytest
+from rclpy.lifecycle import TransitionCallbackReturn
 import yaml
 
 pytestmark = pytest.mark.graph
+
+OK = TransitionCallbackReturn.SUCCESS
 
 
 def _verb(rig: DriverRig, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
@@ -35,10 +39,14 @@ def _verb(rig: DriverRig, *args: str, timeout: float = 60.0) -> subprocess.Compl
 
 
 def test_pub_resumes_a_latched_driver(ros_context: Any, executor: Any) -> None:
-    r = DriverRig(ros_context, executor)
+    # a watchdog latch (no stop held): a release from the verb's process, the only robot/stop
+    # publisher (issue 25: a release must be attributable to one publisher)
+    r = DriverRig(ros_context, executor, operator=False, tracking_timeout_s=0.3)
     assert r.spin(lambda: r.running(1e-3))
-    r.stop(True)
-    assert r.spin(lambda: r.last_status().startswith('halted'))
+    r.feed_tips = False
+    assert r.spin(lambda: r.last_status().startswith('halted: tracking lost'))
+    r.feed_tips = True
+    r.spin_for(0.3)  # (the samples of the halt's own cycle arrive)
     held = r.depth()
     r.spin_for(0.3)
     assert r.last_status().startswith('halted') and r.depth() == held  # latched
@@ -60,8 +68,15 @@ def test_pub_refuses_a_field_the_type_does_not_have(ros_context: Any) -> None:
 def test_param_set_changes_a_running_value_and_is_refused_out_of_range(
         ros_context: Any, executor: Any) -> None:
     r = DriverRig(ros_context, executor)
-    name = 'tip_innovation_m'  # not read-only: applied at run time, range [0, 0.05] m
+    name = 'tip_innovation_m'  # a safety setting, range [0, 0.05] m
     old = r.driver.get_parameter(name).value
+    # issue 25: refused while the driver is active, the reason printed
+    out = _verb(r, 'param', 'set', 'robot_driver', name, '0.003')
+    assert out.returncode == 1
+    assert 'safety settings are read-only while the driver is active' in out.stderr, out.stderr
+    assert r.driver.get_parameter(name).value == old
+    # through the lifecycle (cleaned up) the verb sets it; out of range is refused
+    assert r.driver.trigger_deactivate() == OK and r.driver.trigger_cleanup() == OK
     out = _verb(r, 'param', 'set', 'robot_driver', name, '0.003')
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == 'Set parameter successful'

@@ -26,6 +26,7 @@ setup(
             'needle_report = needle_tools.report:main',
             'needle_ros = needle_tools.ros_cli:main',
             'needle_calibrate = needle_tools.calibrate:main',
+            'needle_stop = needle_tools.stop_tool:main',
         ],
     },
 )

@@ -72,6 +72,24 @@ HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
 # Lifecycle nodes: configured and activated by the launcher once started (no stage moves before)
 MANAGED_NODES = ('robot_driver',)
 ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run ends
+QUIT_WAIT_S = 3.0  # after SIGQUIT (stacks dumped, default action) before SIGKILL
+# Who publishes what (docs/CONTRACT.md): each node is told, for every input a node of this
+# launcher publishes, the pid of that process once it is started (``pinned_publishers``
+# ``topic=pid``), and before that (robot/joint_states for the nodes started before the
+# driver) that only a child of this launcher may (``topic=parent:<launcher pid>``).  A
+# publisher from any other process is an impostor (issue 25, docs/faults.md "Trust model").
+PUBLISHERS: dict[str, tuple[str, ...]] = {
+    'us_sim': ('us/image_raw', 'sim/us_truth'),
+    'plant': ('sim/tip_truth', 'sim/needle_shape'),
+    'robot_driver': ('robot/joint_states', 'robot/status', 'robot/insertion_speed',
+                     'robot/flips', '/clock'),
+    'igtl_source': ('us/image_raw', 'probe/pose'),
+    'video_source': ('us/image_raw', 'probe/pose'),
+    'us_ingest': ('us/image',),
+    'tracker': ('tracking/tip', 'tracking/cutting_path'),
+    'predictor': ('model/prediction',),
+    'nmpc': ('mpc/command', 'mpc/solve_time', 'mpc/depth_limit', 'model/estimate'),
+}
 # The markers and annotated-image node, added to a simulated graph (plant, tracker and driver
 # started here) unless --no-viz or the scenario names its nodes with viz already
 VIZ_NODE = 'viz'
@@ -486,6 +504,35 @@ def module_available(module: str) -> bool:
 # ----------------------------------------------------------------------------------------------
 
 
+def pin_topics(nodes: Sequence[str], started: dict[str, int],
+               launcher_pid: Optional[int] = None) -> dict[str, str]:
+    """
+    The pins of this launcher's graph: topic -> ``pid`` or ``parent:<launcher pid>``.
+
+    ``nodes``: the nodes this launcher starts; ``started``: those started so far (name ->
+    pid).  A topic a started node publishes (``PUBLISHERS``) is pinned to its pid; one a node
+    of this launcher will publish, to this launcher's children.  Topics no node of this
+    launcher publishes (another launcher's, a node started by hand) stay unpinned.
+    """
+    parent = f'parent:{launcher_pid or os.getpid()}'
+    out: dict[str, str] = {}
+    for name in nodes:
+        for topic in PUBLISHERS.get(name, ()):
+            key = topic.lstrip('/')
+            out[key] = str(started[name]) if name in started else out.get(key, parent)
+    return out
+
+
+def pin_args(nodes: Sequence[str], started: dict[str, int],
+             launcher_pid: Optional[int] = None) -> list[str]:
+    """The ``-p pinned_publishers:=[...]`` items of ``pin_topics`` (none when empty)."""
+    pins = pin_topics(nodes, started, launcher_pid)
+    if not pins:
+        return []
+    return ['-p', 'pinned_publishers:=[' + ','.join(f'"{t}={v}"' for t, v in pins.items())
+            + ']']
+
+
 def _die_with_parent() -> None:
     """Child preexec: get SIGTERM if the launcher dies (Linux prctl PR_SET_PDEATHSIG)."""
     try:
@@ -547,16 +594,21 @@ class Child:
 
 def stop_children(children: Sequence[Child], timeout_s: float) -> None:
     """
-    SIGTERM every live child, then SIGKILL whatever is still alive after ``timeout_s``.
+    SIGTERM every live child; SIGQUIT what is alive after ``timeout_s``; SIGKILL last.
 
     SIGTERM, not SIGINT: rclpy's SIGTERM handler shuts the context down and ``spin`` returns
     (the node exits 0), whereas SIGINT raises KeyboardInterrupt asynchronously, which can land
     inside rclpy's C++ message take and end the process with a RuntimeError (seen once in the
-    tracker while frames were arriving).
+    tracker while frames were arriving).  A node that ignores SIGTERM (issue 25: blocked in a
+    C call) gets SIGQUIT: faulthandler (``needle_common.node.arm_stop_watchdogs``) writes every
+    thread's stack into its log and the default action ends it, without the GIL; SIGKILL only
+    if even that fails (a process that is not one of our nodes).
     """
     live = [c for c in children if c.proc is not None and c.poll() is None]
     t0 = time.monotonic()
-    for sig, label in ((signal.SIGTERM, ''), (signal.SIGKILL, 'SIGKILL')):
+    for sig, label, wait_s in ((signal.SIGTERM, '', timeout_s),
+                               (signal.SIGQUIT, 'SIGQUIT', QUIT_WAIT_S),
+                               (signal.SIGKILL, 'SIGKILL', 5.0)):
         if not live:
             return
         for c in live:
@@ -566,7 +618,7 @@ def stop_children(children: Sequence[Child], timeout_s: float) -> None:
                 c.proc.send_signal(sig)
             except ProcessLookupError:
                 pass
-        deadline = time.monotonic() + (timeout_s if sig != signal.SIGKILL else 5.0)
+        deadline = time.monotonic() + wait_s
         while live and time.monotonic() < deadline:
             time.sleep(0.01)  # polling the exits (no event to wait on for several children)
             still = [c for c in live if c.poll() is None]
@@ -636,7 +688,7 @@ class Progress:
                 'last_plan_m': self.plan, 'status': self.status, 'counts': dict(self.counts)}
 
 
-def make_progress_node(progress: Progress) -> Any:
+def make_progress_node(progress: Progress, nodes: Sequence[str] = ()) -> Any:
     from geometry_msgs.msg import PointStamped
     import rclpy
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -644,7 +696,7 @@ def make_progress_node(progress: Progress) -> Any:
     from std_msgs.msg import Float64MultiArray, String
 
     from needle_common.executor import poll
-    from needle_common.guards import InputRejector, SourceGuard
+    from needle_common.guards import InputRejector, Pins, SourceGuard
 
     # Best effort matches reliable and best-effort publishers alike.
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -667,7 +719,9 @@ def make_progress_node(progress: Progress) -> Any:
     # the progress line, the end of the insertion and the driver's 'ended' come from the one
     # identified publisher of each topic (a second one is refused, and said so)
     # (the two fast streams are polled: taken at each spin_once below, not one wake-up each)
-    sources = SourceGuard(node, InputRejector(node))
+    # pinned to the processes this launcher starts (its children), issue 25
+    sources = SourceGuard(node, InputRejector(node), pins=Pins.parse(
+        [f'{t}={v}' for t, v in pin_topics(nodes, {}).items()]))
     poll(sources.subscribe(JointState, 'robot/joint_states',
                            lambda m: progress.on_joints(m.name, m.position), qos))
     poll(sources.subscribe(PointStamped, 'tracking/tip', on_tip, qos))
@@ -996,14 +1050,17 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     rclpy.init(args=['launch'] + (['--ros-args', *ns_args] if ns_args else []),
                signal_handler_options=SignalHandlerOptions.NO)
     progress = Progress(coeffs=cfg.desired_path_coeffs)
-    node = make_progress_node(progress)
+    node = make_progress_node(progress, cfg.nodes)
     executor = make_executor()
     executor.add_node(node)  # held here: node.executor is a weak reference
 
     def start(name: str, extra: Sequence[str] = ()) -> Child:
         cmd = [sys.executable, '-m', cfg.modules[name], '--ros-args',
                '--params-file', str(params_file), '-r', f'__node:={name}',
-               *namespace_args(cfg.namespace), *extra, *node_ros_args(cfg)]
+               *namespace_args(cfg.namespace), *extra,
+               *pin_args(cfg.nodes, {c.name: c.proc.pid for c in children
+                                     if c.proc is not None}),
+               *node_ros_args(cfg)]
         if cfg.rate != 1.0 and name == cfg.clock_node:
             cmd += ['-p', 'use_sim_time:=false', '-p', f'clock_rate_factor:={cfg.rate!r}']
         elif cfg.rate != 1.0:

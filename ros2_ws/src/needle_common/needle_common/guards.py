@@ -14,6 +14,14 @@ from typing import Any, Callable, Optional
 from rclpy.node import Node
 
 from needle_common.conversions import stamp_to_ns
+from needle_common.identity import (
+    child_of,
+    describe,
+    gid_host,
+    layout_holds,
+    own_host,
+    pid_matches,
+)
 
 _NUMBER = re.compile(r'[-+]?(?:\d+\.?\d*(?:e[-+]?\d+)?|nan|inf)', re.IGNORECASE)
 _DIGITS = re.compile(r'[-+]?\d+\.?\d*(?:e[-+]?\d+)?', re.IGNORECASE)  # nan/inf kept as words
@@ -35,6 +43,15 @@ class InputRejector:
         # per topic and kind of reason ('topic: reason', digits as '#'), for /diagnostics
         self.by_reason: Counter[str] = Counter()
         self.logged = 0  # error lines written (the rest were rate-limited)
+        # distinct impostor publishers seen per topic (a process not pinned for it), and the
+        # last one's description, for /diagnostics
+        self.impostors: Counter[str] = Counter()
+        self.last_impostor: dict[str, str] = {}
+
+    def note_impostor(self, topic: str, who: str) -> None:
+        self.impostors[topic] += 1
+        self.last_impostor[topic] = who
+        self._node.get_logger().error(f'impostor on {topic}: {who}')
 
     def reject(self, topic: str, reason: str) -> bool:
         # rate-limited per kind of reason: the numbers in it (stamps, sizes, values) vary
@@ -123,6 +140,97 @@ TRUSTED = 'trusted'
 NO_PUBLISHER = 'no publisher'
 AMBIGUOUS = 'ambiguous'
 CHANGED = 'changed'
+IMPOSTOR = 'impostor'  # a publisher from a process not pinned for the topic
+UNIDENTIFIED = 'unidentified'  # matched, not yet in the graph: its process is unknown
+
+PINS_PARAM = 'pinned_publishers'
+PARENT_PARAM = 'pinned_parent_pid'
+
+
+class Pins:
+    """
+    Which processes may publish each guarded input (issue 25): pids per topic, or a parent.
+
+    ``by_topic``: topic (relative, as subscribed) -> pids; ``parents``: topic -> a pid whose
+    live child processes may publish it (the launcher, for a publisher it has not started
+    yet); ``parent``: the same for every topic without an entry of its own; 0: none.  A topic
+    with none of these is unpinned (any process; the guard warns at start).  The process of a
+    publisher is read from its GID (``needle_common.identity``).
+    """
+
+    def __init__(self, by_topic: Optional[dict[str, list[int]]] = None, parent: int = 0,
+                 parents: Optional[dict[str, int]] = None) -> None:
+        self.by_topic = {k.lstrip('/'): list(v) for k, v in (by_topic or {}).items()}
+        self.parents = {k.lstrip('/'): int(v) for k, v in (parents or {}).items()}
+        self.parent = int(parent)
+
+    @classmethod
+    def parse(cls, items: list[str], parent: int = 0) -> 'Pins':
+        """
+        From ``['tracking/tip=1234', 'mpc/command=1240,1241', 'robot/joint_states=parent:1200']``.
+
+        (the parameter's form: ``topic=pid[,pid...]`` or ``topic=parent:pid``).
+        """
+        by_topic: dict[str, list[int]] = {}
+        parents: dict[str, int] = {}
+        for item in items:
+            if not item.strip():
+                continue
+            topic, sep, pids = item.partition('=')
+            topic = topic.strip().lstrip('/')
+            try:
+                if pids.strip().startswith('parent:'):
+                    parents[topic] = int(pids.strip()[len('parent:'):])
+                    continue
+                values = [int(p) for p in pids.split(',') if p.strip()]
+            except ValueError:
+                values = []
+            if not sep or not topic or not values:
+                raise ValueError(f'{PINS_PARAM}: {item!r} is not topic=pid[,pid...] or '
+                                 'topic=parent:pid')
+            by_topic.setdefault(topic, []).extend(values)
+        return cls(by_topic, parent, parents)
+
+    def _parent(self, topic: str) -> int:
+        return self.parents.get(topic.lstrip('/'), self.parent)
+
+    def pinned(self, topic: str) -> bool:
+        return topic.lstrip('/') in self.by_topic or self._parent(topic) > 0
+
+    def describe(self, topic: str) -> str:
+        pids = self.by_topic.get(topic.lstrip('/'))
+        if pids:
+            return 'pinned pid ' + ', '.join(str(p) for p in pids)
+        if self._parent(topic) > 0:
+            return f'pinned: children of pid {self._parent(topic)}'
+        return 'unpinned'
+
+    def allows(self, topic: str, gid: bytes) -> bool:
+        pids = self.by_topic.get(topic.lstrip('/'))
+        if pids:
+            return any(pid_matches(gid, p) for p in pids)
+        if self._parent(topic) > 0:
+            return child_of(gid, self._parent(topic))
+        return True
+
+
+def node_pins(node: Node) -> Pins:
+    """The node's pins from its (read-only) parameters, declared here if not yet."""
+    from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+
+    if not node.has_parameter(PINS_PARAM):
+        node.declare_parameter(PINS_PARAM, [''], ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING_ARRAY, read_only=True,
+            description='processes allowed to publish each guarded input, as topic=pid[,pid]; '
+                        'a publisher from any other process is an impostor (refused, halts '
+                        'the robot driver); the launcher sets it'))
+    if not node.has_parameter(PARENT_PARAM):
+        node.declare_parameter(PARENT_PARAM, 0, ParameterDescriptor(
+            type=ParameterType.PARAMETER_INTEGER, read_only=True,
+            description='> 0: an input without its own pinned_publishers entry may be '
+                        'published only by a child process of this pid (the launcher)'))
+    items = [str(v) for v in (node.get_parameter(PINS_PARAM).value or [])]
+    return Pins.parse(items, int(node.get_parameter(PARENT_PARAM).value or 0))
 
 
 class _Stream:
@@ -140,6 +248,7 @@ class _Stream:
         self.transients = 0  # publishers that matched and left between two matched events
         self.accepted = 0
         self.last_admit_ns: Optional[int] = None  # time.monotonic_ns() of the last admitted
+        self.impostors: set[bytes] = set()  # GIDs of the impostors seen
 
 
 class SourceGuard:
@@ -168,11 +277,32 @@ class SourceGuard:
     """
 
     def __init__(self, node: Node, rejector: 'InputRejector',
-                 on_change: Optional[Callable[[str, str, str], None]] = None) -> None:
+                 on_change: Optional[Callable[[str, str, str], None]] = None,
+                 pins: Optional[Pins] = None) -> None:
         self._node = node
         self._rejector = rejector
         self._on_change = on_change
         self._streams: dict[str, _Stream] = {}
+        self.pins = pins if pins is not None else node_pins(node)
+        self._host: Optional[bytes] = None
+        self._layout: Optional[bool] = None
+
+    def _allowed(self, topic: str, gid: bytes) -> bool:
+        """The publisher ``gid`` is from a process pinned for ``topic`` (True: unpinned)."""
+        if not self.pins.pinned(topic):
+            return True
+        if self._layout is None:
+            self._layout = layout_holds(self._node)
+            self._host = own_host(self._node)
+            if not self._layout:
+                self._node.get_logger().error(
+                    'the Fast DDS GID layout does not carry the pid (needle_common.identity): '
+                    'no publisher of a pinned input can be identified; all are refused')
+        if not self._layout:
+            return False
+        if self._host is not None and gid_host(gid) != self._host:
+            return False  # another host's process: not one this launcher started
+        return self.pins.allows(topic, gid)
 
     def subscribe(self, msg_type: Any, topic: str, callback: Callable[[Any], None], qos: Any,
                   require_release: bool = False, **kwargs: Any) -> Any:
@@ -181,6 +311,10 @@ class SourceGuard:
 
         stream = _Stream(topic, require_release)
         self._streams[topic] = stream
+        if not self.pins.pinned(topic) and topic.lstrip('/') != 'robot/stop':
+            self._node.get_logger().warning(
+                f'{topic}: unpinned: a publisher from any process is accepted (set '
+                f'{PINS_PARAM} or {PARENT_PARAM} to pin it; the launcher does)')
 
         def on_message(msg: Any, info: Any) -> None:
             if self.admit(topic, info):
@@ -218,34 +352,52 @@ class SourceGuard:
                 self._on_change(stream.topic, AMBIGUOUS, reason)
 
     def refresh(self, topic: str) -> None:
-        """Re-derive a topic's state from its matched count and the graph."""
+        """Re-derive a topic's state from its matched count, the graph and the pins."""
         stream = self._streams[topic]
         stream.publishers = self._graph_publishers(stream)
         count = stream.matched
-        names = ', '.join(n for n, _ in stream.publishers) or 'unnamed'
-        if count <= 0:
+        names = ', '.join(describe(n, g) for n, g in stream.publishers) or 'unnamed'
+        impostors = [(n, g) for n, g in stream.publishers if not self._allowed(topic, g)]
+        for n, g in impostors:
+            # counted and logged once per publisher, once the graph names its node
+            if g not in stream.impostors and '_UNKNOWN_' not in n:
+                stream.impostors.add(g)
+                self._rejector.note_impostor(
+                    topic, f'{describe(n, g)} is not a process pinned for it '
+                    f'({self.pins.describe(topic)})')
+        if impostors and count > 0:
+            who = '; '.join(describe(n, g) for n, g in impostors)
+            self._set(stream, IMPOSTOR, f'impostor {who} (not a pinned process: '
+                      f'{self.pins.describe(topic)}); {count} publisher(s) matched')
+        elif count <= 0:
             self._set(stream, NO_PUBLISHER, 'no publisher matched')
         elif count > 1:
             self._set(stream, AMBIGUOUS, f'{count} publishers matched ({names}); expected 1')
+        elif len(stream.publishers) != 1 and self.pins.pinned(topic):
+            # matched, not (or not only) in the graph yet: its process is unknown
+            self._set(stream, UNIDENTIFIED, f'1 publisher matched, {len(stream.publishers)} '
+                      f'in the graph ({names}): its process is not known yet')
         else:
             # the matched one; a QoS-incompatible extra publisher in the graph cannot deliver
             ident = (stream.publishers[0] if len(stream.publishers) == 1
                      else (names, b''.join(g for _, g in stream.publishers)))
+            label = describe(*ident)
             if stream.trusted is None:
                 stream.trusted = ident
-                self._set(stream, TRUSTED, f'trusting {ident[0]}')
+                self._set(stream, TRUSTED, f'trusting {label}')
             elif ident[1] == stream.trusted[1]:
                 # the same writer; its node name may have been unknown when it matched
                 stream.trusted = ident
-                self._set(stream, TRUSTED, f'trusting {ident[0]}')
+                self._set(stream, TRUSTED, f'trusting {label}')
             elif stream.require_release:
-                self._set(stream, CHANGED, f'publisher changed from {stream.trusted[0]} to '
-                          f'{ident[0]}: refused until a halt and an explicit release')
+                self._set(stream, CHANGED, f'publisher changed from '
+                          f'{describe(*stream.trusted)} to {label}: refused until a halt '
+                          'and an explicit release')
             else:
-                old = stream.trusted[0]
+                old = describe(*stream.trusted)
                 stream.trusted = ident
                 stream.last_seq = None  # the new writer counts from 1
-                self._set(stream, TRUSTED, f'publisher changed from {old} to {ident[0]}; '
+                self._set(stream, TRUSTED, f'publisher changed from {old} to {label}; '
                           'trusting the new one')
 
     def _set(self, stream: _Stream, state: str, reason: str) -> None:
@@ -271,7 +423,10 @@ class SourceGuard:
         if count != stream.matched:
             stream.matched = count
             self.refresh(topic)
-        elif stream.trusted is not None and '_UNKNOWN_' in stream.trusted[0]:
+        elif stream.state in (UNIDENTIFIED, IMPOSTOR) or (
+                stream.trusted is not None and '_UNKNOWN_' in stream.trusted[0]):
+            # not identified yet, or an impostor matched: ask the graph again (the node name
+            # comes with discovery after the GID; a refusal path, so the cost is the attack's)
             # the writer matched before discovery gave its node name: ask the graph again
             # (the same GID stays trusted; the log then names the node)
             self.refresh(topic)
@@ -330,29 +485,47 @@ class SourceGuard:
     def gaps(self, topic: str) -> int:
         return self._streams[topic].gaps
 
+    def publishers(self, topic: str) -> list[tuple[str, bytes]]:
+        """(node name, GID) of the publishers in the graph at the last refresh."""
+        return list(self._streams[topic].publishers)
+
+
+CLOCK_FAULT_TOPIC = 'clock/fault'  # a sim-time node's clock fault, for the robot driver
+
 
 class ClockMonitor:
     """
     Watches the node's ROS clock: a jump backwards and a second ``/clock`` source, in words.
 
     A backward jump (a restarted or replayed clock source) is caught at once by an rcl jump
-    callback on the node's clock; a second publisher on ``/clock`` by a graph count every
-    ``check_period_s`` (two interleaved clock sources also make the clock jump back, which is
-    caught at once; the count names them, without a second subscription to the 500 Hz clock).
-    Each is logged as an error, counted, kept in ``fault`` (cleared by ``clear``) and passed to
-    ``on_fault(reason)`` (the driver halts).
+    callback on the node's clock.  A second publisher on ``/clock`` is caught by the matched
+    event of a ``/clock`` subscription of its own (issue 25): at once, and also when it matched
+    and left before the event was handled (the cumulative count says so: a burst of tens of
+    ms is seen), with a graph count every ``check_period_s`` as a fallback.  Each is logged as
+    an error naming the publishers (node, GID, pid), counted, kept in ``fault`` (cleared by
+    ``clear``), passed to ``on_fault(reason)`` (the driver halts) and, with ``report``,
+    published on ``clock/fault`` (std_msgs/String, reliable), which the robot driver watches:
+    a fault any sim-time node sees halts the robot.
     """
 
     def __init__(self, node: Node, on_fault: Optional[Callable[[str], None]] = None,
-                 min_backward_s: float = 0.0, check_period_s: float = 1.0) -> None:
+                 min_backward_s: float = 0.0, check_period_s: float = 1.0,
+                 report: bool = True) -> None:
         from rclpy.clock import Clock, ClockType, JumpThreshold
         from rclpy.duration import Duration
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from rosgraph_msgs.msg import Clock as ClockMsg
+        from std_msgs.msg import String
 
         self._node = node
         self._on_fault = on_fault
         self.fault = ''
         self.jumps = 0
         self.sources = 0
+        self.transients = 0
+        self.reports: list[str] = []
+        self._seen: dict[bytes, str] = {}
         self._handle = node.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None,
                           min_backward=Duration(nanoseconds=-max(int(min_backward_s * 1e9), 1)),
@@ -361,6 +534,35 @@ class ClockMonitor:
         self._timer = node.create_timer(
             check_period_s, lambda: self._on_sources(node.count_publishers('/clock')),
             clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # best effort matches any writer; the messages themselves are not used (depth 1)
+        self._sub = node.create_subscription(
+            ClockMsg, '/clock', lambda _msg: None,
+            QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT),
+            # (no default QoS-warning handlers: a best-effort volatile reader matches any
+            # writer, and each handler is one more entity every executor wake-up looks at)
+            event_callbacks=SubscriptionEventCallbacks(matched=self._on_matched,
+                                                       use_default_callbacks=False))
+        self._report_pub = (node.create_publisher(String, CLOCK_FAULT_TOPIC, 10)
+                            if report else None)
+
+    def _publishers(self) -> str:
+        for info in self._node.get_publishers_info_by_topic('/clock'):
+            name = f'{info.node_namespace.rstrip("/")}/{info.node_name}'
+            self._seen[bytes(info.endpoint_gid)] = name
+        return '; '.join(describe(n, g) for g, n in sorted(self._seen.items())) or 'unnamed'
+
+    def _on_matched(self, ev: Any) -> None:
+        count = int(ev.current_count)
+        new = int(getattr(ev, 'total_count_change', 0))
+        net = int(getattr(ev, 'current_count_change', 0))
+        gone = new - max(net, 0)  # matched and left before this event was handled
+        names = self._publishers()
+        if gone > 0:
+            self.transients += gone
+            self._report(f'{gone} /clock publisher(s) matched and left before the matched '
+                         f'event was handled (a short-lived second clock source; seen: '
+                         f'{names})')
+        self._on_sources(max(count, self._node.count_publishers('/clock')), names)
 
     def _on_jump(self, jump: Any) -> None:
         delta_s = jump.delta.nanoseconds * 1e-9
@@ -369,16 +571,23 @@ class ClockMonitor:
             self._report(f'/clock jumped back {-delta_s:.3f} s (a restarted or second clock '
                          'source?)')
 
-    def _on_sources(self, count: int) -> None:
+    def _on_sources(self, count: int, names: str = '') -> None:
         was, self.sources = self.sources, count
         if count > 1 and was <= 1:
-            names = ', '.join(i.node_name for i in
-                              self._node.get_publishers_info_by_topic('/clock'))
-            self._report(f'{count} publishers on /clock ({names}); expected 1')
+            self._report(f'{count} publishers on /clock ({names or self._publishers()}); '
+                         'expected 1')
 
     def _report(self, reason: str) -> None:
         self.fault = reason
+        self.reports.append(reason)
         self._node.get_logger().error(reason)
+        if self._report_pub is not None:
+            from std_msgs.msg import String
+
+            try:
+                self._report_pub.publish(String(data=reason))
+            except Exception:  # noqa: BLE001 - a shutting-down context: the log has it
+                pass
         if self._on_fault is not None:
             self._on_fault(reason)
 

@@ -48,8 +48,10 @@ Fail safe by default (docs/faults.md, "Robot driver fail-safe policy"):
   (``tracking/tip``, ``mpc/command``) without a trusted publisher (unless
   ``activation_requires_inputs`` is false), or the run has ended.  Deactivate halts and holds.
 
-Parameters that can change at run time are applied (``add_on_set_parameters_callback``); the
-others are read-only.  With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock
+No parameter changes while the driver is configured or active (every one is a safety setting,
+issue 25): a set is refused with the reason; they come from the params file at start, or are
+set after a cleanup transition and applied (logged) at the next configure.
+With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock
 advancing ``clock_rate_factor`` times faster than wall time (the other nodes then run with
 ``use_sim_time:=true``; this node must not).
 """
@@ -75,12 +77,15 @@ from needle_common.executor import drain, poll, RCLError
 from needle_common.guards import (
     AMBIGUOUS,
     CHANGED,
+    CLOCK_FAULT_TOPIC,
     ClockMonitor,
+    IMPOSTOR,
     InputRejector,
     SourceGuard,
     StampGuard,
     TRUSTED,
 )
+from needle_common.identity import describe, gid_pid, pid_matches, service_callers
 from needle_common.node import run_node
 from needle_common.parameters import declare, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
@@ -109,6 +114,11 @@ STOP_QOS = QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL)
 STATUS_HEARTBEAT_S = 1.0
 CLOCK_CHECK_S = 0.2  # period of the /clock publisher count (a second clock source)
+# a robot/stop publisher that left this recently is still a candidate sender of a message taken
+# now (one of its messages may still be queued; stops are taken every control cycle)
+STOP_DEPARTED_S = 2.0
+# lifecycle_msgs/Transition ids -> names (a change_state request usually has no label)
+TRANSITIONS = {1: 'configure', 2: 'cleanup', 3: 'activate', 4: 'deactivate', 5: 'shutdown'}
 # run-time parameters -> the field they set
 ROBOT_RUNTIME = set(RobotDriverCore.RUNTIME)
 SAFETY_RUNTIME = {'watchdog_auto_resume': 'auto_resume',
@@ -211,7 +221,7 @@ class RobotDriverNode(LifecycleNode):
             'clock) is not used by the innovation gate', 0.0, 60.0, 's'))
         self._requires_inputs = bool(p(
             'activation_requires_inputs', True, 'refuse activation while a required input '
-            '(tracking/tip, mpc/command; none with watchdog_enabled false) has no trusted '
+            '(tracking/tip, mpc/command, whatever the watchdog settings) has no trusted '
             'publisher; false: activate and wait armed, the status naming what is missing',
             read_only=True))
         self._hold_subscribers = safety.hold_until_subscribers
@@ -285,11 +295,29 @@ class RobotDriverNode(LifecycleNode):
                                    polled(LATCHED_QOS, 10)))
         self._guard.subscribe(Float64, DEPTH_LIMIT, self._on_depth_limit, STATE_QOS,
                               require_release=True)
+        self._stop_seen: dict[bytes, tuple[str, float]] = {}  # gid -> (name, last seen, mono)
+        self._stop_total = 0  # publishers the robot/stop reader has matched so far
+        self._stop_issuers: set[bytes] = set()  # GIDs whose stops hold (b'': unattributed)
+        ops = str(declare(self, 'operator_pids', '', 'pids of the processes that may release '
+                          'any robot/stop (comma-separated); a stop is otherwise released '
+                          'only by the publisher that sent it', read_only=True))
+        try:
+            self._operator_pids = [int(v) for v in ops.split(',') if v.strip()]
+        except ValueError:
+            raise ParameterError(f'operator_pids: {ops!r} is not a comma-separated list of '
+                                 'pids') from None
         self._stop_sub = self.create_subscription(
             Bool, 'robot/stop', self._on_stop, STOP_QOS,
             event_callbacks=SubscriptionEventCallbacks(matched=self._on_stop_matched))
         self._clock_mon = ClockMonitor(self, on_fault=self._on_clock_fault,
-                                   check_period_s=CLOCK_CHECK_S)
+                                       check_period_s=CLOCK_CHECK_S, report=False)
+        # a clock fault any sim-time node saw (its ClockMonitor reports it): halt and hold.
+        # Anyone may report one: a report only ever halts (like a stop), and names its sender
+        self._clock_reports = self.create_subscription(
+            String, CLOCK_FAULT_TOPIC, self._on_clock_report,
+            QoSProfile(reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_ALL),
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         self._last_status = ''
         self._last_status_pub = -1e18
         self._diag = NodeDiagnostics(
@@ -310,6 +338,9 @@ class RobotDriverNode(LifecycleNode):
         self._t_wall: Optional[float] = None
         self._t_node: Optional[int] = None
         self._sim_ns = 0
+        # safety settings: from the params file; changed only through the lifecycle
+        self._settable = False  # True only while cleaned up (after a cleanup transition)
+        self._pending: dict[str, Any] = {}
         self.add_on_set_parameters_callback(self._on_set)
         self._publish_owned()
         if safety.first_tip_depth_m <= cfg.probe_offset_m:
@@ -427,14 +458,14 @@ class RobotDriverNode(LifecycleNode):
         if need and have < need:
             return (f'graph not matched: {have} of {need} robot/joint_states subscribers '
                     '(hold_until_subscribers)')
-        robot = self._driver.robot
-        if not (self._requires_inputs and robot.watchdog_enabled):
+        # the input check depends on no setting that can change after start: every required
+        # input needs its trusted publisher, whatever the watchdog and its timeouts say
+        if not self._requires_inputs:
             return ''
         missing = []
-        for topic, timeout in ((TIP, robot.config.tracking_timeout_s),
-                               (COMMAND, robot.config.command_timeout_s)):
+        for topic in (TIP, COMMAND):
             state, reason = self._guard.state(topic)
-            if timeout > 0.0 and state != TRUSTED:
+            if state != TRUSTED:
                 missing.append(f'{topic}: {reason or state}')
         return ('no trusted publisher of a required input (' + '; '.join(missing) + ')'
                 if missing else '')
@@ -443,6 +474,10 @@ class RobotDriverNode(LifecycleNode):
         # rclpy's change_state service raises on a transition the current state does not have
         # (activate while unconfigured, configure twice): that exception would end the
         # process, stages and all.  Refused instead, with the reason.
+        label = req.transition.label or TRANSITIONS.get(req.transition.id, req.transition.id)
+        self.get_logger().warning(
+            f'lifecycle transition {label!r} requested by '
+            f'{service_callers(self, "change_state")} in state {self._lifecycle}')
         try:
             return super()._LifecycleNodeMixin__on_change_state(req, resp)
         except RCLError:
@@ -456,6 +491,8 @@ class RobotDriverNode(LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         # every parameter, publisher and subscription exists from construction (the guards
         # watch the inputs from the start); configuring lets the held control cycle run
+        self._settable = False
+        self._apply_pending()
         self._hold('inactive', 'configured, waiting for activation')
         self.get_logger().info('configured: the control cycle runs with the stages held')
         return TransitionCallbackReturn.SUCCESS
@@ -480,6 +517,9 @@ class RobotDriverNode(LifecycleNode):
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._hold('unconfigured', 'cleaned up, waiting for configure and activate')
+        self._settable = True
+        self.get_logger().warning('cleaned up: safety settings may be set until the next '
+                                  'configure')
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -502,11 +542,42 @@ class RobotDriverNode(LifecycleNode):
 
     # -- parameters ---------------------------------------------------------------------------
     def _on_set(self, params: list) -> SetParametersResult:
+        """
+        Safety settings are not run-time parameters: a set is refused while configured/active.
+
+        Every setting of this node bounds motion or decides when to halt (issue 25).  They
+        come from the params file at start; to change one, take the driver through the
+        lifecycle: deactivate, cleanup, set it (accepted only while cleaned up), configure
+        (applied and logged there), activate.  A set before the first configure is refused
+        too, so the values the launcher configures are the params file's.
+        """
+        names = ', '.join(f'{prm.name}={prm.value!r}' for prm in params)
+        if not self._settable:
+            state = ('unconfigured (not yet configured with the start-up values)'
+                     if self._lifecycle == 'unconfigured' else self._lifecycle)
+            reason = (f'{", ".join(prm.name for prm in params)}: safety settings are '
+                      f'read-only while the driver is {state}; change them through the '
+                      'lifecycle (deactivate, cleanup, set, configure)')
+            self.get_logger().error(f'parameter set refused: {names}, from '
+                                    f'{service_callers(self, "set_parameters")}: {reason}')
+            return SetParametersResult(successful=False, reason=reason)
+        why = self._check_params(params)
+        if why:
+            return SetParametersResult(successful=False, reason=why)
+        for prm in params:
+            self._pending[prm.name] = prm
+        self.get_logger().warning(f'safety settings set while cleaned up: {names}, by '
+                                  f'{service_callers(self, "set_parameters")} (applied at the '
+                                  'next configure)')
+        return SetParametersResult(successful=True)
+
+    @staticmethod
+    def _split(params: list) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any],
+                                      dict[str, Any]]:
         robot_ch: dict[str, Any] = {}
         safety_ch: dict[str, Any] = {}
         gate_ch: dict[str, Any] = {}
-        watchdog = None
-        prediction_timeout = None
+        other: dict[str, Any] = {}
         for prm in params:
             if prm.name in ROBOT_RUNTIME:
                 robot_ch[prm.name] = prm.value
@@ -514,35 +585,53 @@ class RobotDriverNode(LifecycleNode):
                 safety_ch[SAFETY_RUNTIME[prm.name]] = prm.value
             elif prm.name in GATE_RUNTIME:
                 gate_ch[GATE_RUNTIME[prm.name]] = prm.value
-            elif prm.name == 'watchdog_enabled':
-                watchdog = bool(prm.value)
-            elif prm.name == 'prediction_timeout_s':
-                prediction_timeout = float(prm.value)
+            else:
+                other[prm.name] = prm.value
+        return robot_ch, safety_ch, gate_ch, other
+
+    def _check_params(self, params: list) -> str:
+        """Why the set breaks the config ('' when it does not): validated as a whole."""
+        robot_ch, safety_ch, gate_ch, other = self._split(list(self._pending.values())
+                                                          + list(params))
         driver = self._driver
-        try:  # validate everything before applying anything
+        try:
             replace(driver.robot.config, **robot_ch)
-            safety = replace(driver.policy.config, **safety_ch)
-            gate = replace(driver.gate.config, **gate_ch)
+            replace(driver.policy.config, **safety_ch)
+            replace(driver.gate.config, **gate_ch)
         except (ValueError, TypeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+            return str(exc)
+        unknown = sorted(set(other) - {'watchdog_enabled', 'prediction_timeout_s'})
+        if unknown:
+            return f'{", ".join(unknown)}: cannot be changed after start'
+        return ''
+
+    def _apply_pending(self) -> None:
+        """Apply the settings set while cleaned up (at configure), and log them."""
+        if not self._pending:
+            return
+        params = list(self._pending.values())
+        self._pending = {}
+        robot_ch, safety_ch, gate_ch, other = self._split(params)
+        driver = self._driver
         if robot_ch:
             driver.robot.reconfigure(**robot_ch)
         if safety_ch:
-            for event in driver.policy.reconfigure(safety, self.now_ns() * 1e-9):
+            for event in driver.policy.reconfigure(replace(driver.policy.config, **safety_ch),
+                                                   self.now_ns() * 1e-9):
                 self._log(event)
-        driver.gate.config = gate
-        if watchdog is not None:
-            driver.robot.set_watchdog_enabled(watchdog)
-        if prediction_timeout is not None:
-            self._prediction_timeout_s = prediction_timeout
+        driver.gate.config = replace(driver.gate.config, **gate_ch)
+        if 'watchdog_enabled' in other:
+            driver.robot.set_watchdog_enabled(bool(other['watchdog_enabled']))
+        if 'prediction_timeout_s' in other:
+            self._prediction_timeout_s = float(other['prediction_timeout_s'])
         self._publish_owned()
         names = ', '.join(f'{prm.name}={prm.value!r}' for prm in params)
-        self.get_logger().info(f'parameters applied at run time: {names}')
-        return SetParametersResult(successful=True)
+        self.get_logger().warning(f'configured with changed safety settings: {names}')
 
     # -- callbacks store ----------------------------------------------------------------------
     def _on_source_change(self, topic: str, state: str, reason: str) -> None:
-        if topic not in (TIP, COMMAND, DEPTH_LIMIT) or state not in (AMBIGUOUS, CHANGED):
+        if topic not in (TIP, COMMAND, DEPTH_LIMIT) or state not in (AMBIGUOUS, CHANGED,
+                                                                      IMPOSTOR):
             return
         fault = f'{topic} untrusted: {reason}'
         self._faults.append(fault)
@@ -553,6 +642,15 @@ class RobotDriverNode(LifecycleNode):
         fault = f'clock: {reason}'
         self._faults.append(fault)
         self.fault_log.append((self.now_ns(), fault))
+
+    def _on_clock_report(self, msg: String) -> None:
+        infos = self.get_publishers_info_by_topic(self._clock_reports.topic_name)
+        who = '; '.join(describe(f'{i.node_namespace.rstrip("/")}/{i.node_name}',
+                                 bytes(i.endpoint_gid)) for i in infos) or 'unknown'
+        text = str(msg.data)[:300]
+        reporter = (who if len(infos) == 1
+                    else f'an unattributed reporter (candidates: {who})')
+        self._on_clock_fault(f'{text} (reported by {reporter})')
 
     def _on_command(self, msg: Float64MultiArray) -> None:
         self._diag.touch(COMMAND)
@@ -571,24 +669,110 @@ class RobotDriverNode(LifecycleNode):
         infos = self.get_publishers_info_by_topic(topic)
         return sorted(f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in infos)
 
-    def _stop_source(self) -> str:
-        names = self._publisher_names(self._stop_sub.topic_name)
-        if len(names) == 1:
-            return names[0]
-        if names:
-            return f'one of {", ".join(names)} ({len(names)} publishers matched)'
-        return 'an unknown publisher (no longer in the graph)'
+    # -- robot/stop: who sent it ------------------------------------------------------------------
+    def _stop_matched_status(self) -> Any:
+        """The robot/stop reader's matched status, read now (not when the executor gets to it)."""
+        from rclpy.event_handler import QoSSubscriptionEventType
+
+        for handler in self._stop_sub.event_handlers:
+            if handler.event_type == QoSSubscriptionEventType.RCL_SUBSCRIPTION_MATCHED:
+                event = handler._EventHandler__event  # noqa: SLF001 - rclpy keeps it private
+                with event:
+                    return event.take_event()
+        return None
+
+    def _stop_candidates(self) -> list[tuple[str, bytes]]:
+        """
+        Every publisher a robot/stop message taken now may come from, (name, GID) each.
+
+        MessageInfo carries no publisher GID, so a message is attributed from what the graph
+        shows: the publishers matched now, those that left within ``STOP_DEPARTED_S`` (a
+        message of theirs may still be queued), and one unnamed candidate per publisher the
+        reader matched (cumulative count, read now) that the graph never showed.
+        """
+        now = time.monotonic()
+        for info in self.get_publishers_info_by_topic(self._stop_sub.topic_name):
+            name = f'{info.node_namespace.rstrip("/")}/{info.node_name}'
+            gid = bytes(info.endpoint_gid)
+            old = self._stop_seen.get(gid)
+            # a name learnt later (discovery gives the GID before the node name) replaces it
+            keep = name if old is None or '_UNKNOWN_' in old[0] else old[0]
+            self._stop_seen[gid] = (keep, now)
+        status = self._stop_matched_status()
+        if status is not None:
+            self._stop_total = max(self._stop_total, int(status.total_count))
+        out = [(name, gid) for gid, (name, seen) in sorted(self._stop_seen.items())
+               if now - seen <= STOP_DEPARTED_S]
+        unseen = self._stop_total - len(self._stop_seen)
+        out += [('an unidentified publisher (matched and left before the graph named it)',
+                 b'')] * max(unseen, 0)
+        return out
+
+    def _is_operator(self, gid: bytes) -> bool:
+        return any(pid_matches(gid, p) for p in self._operator_pids)
 
     def _on_stop_matched(self, event: Any) -> None:
-        names = ', '.join(self._publisher_names(self._stop_sub.topic_name)) or 'none'
-        self.get_logger().info(f'robot/stop: {event.current_count} publisher(s) matched '
-                               f'({names})')
+        cands = self._stop_candidates()
+        self.get_logger().info(f'robot/stop: {event.current_count} publisher(s) matched ('
+                               + ('; '.join(describe(n, g) for n, g in cands) or 'none') + ')')
 
     def _on_stop(self, msg: Bool) -> None:
         self._diag.touch('robot/stop')
-        source = self._stop_source()
-        self._stops.append(StopRequest(bool(msg.data), source))
-        self.stop_log.append((self.now_ns(), bool(msg.data), source))
+        stop = bool(msg.data)
+        cands = self._stop_candidates()
+        one = cands[0] if len(cands) == 1 and cands[0][1] else None
+        named = '; '.join(describe(n, g) for n, g in cands) or 'none in the graph'
+        source = (describe(*one) if one is not None
+                  else f'an unattributed publisher (candidates: {named})')
+        if stop:
+            # a stop from anyone is honoured; its issuer (if known) may release it
+            self._stop_issuers.add(one[1] if one is not None else b'')
+            self._stops.append(StopRequest(True, source))
+            self.stop_log.append((self.now_ns(), True, source))
+            return
+        if one is None and cands and all(g and self._is_operator(g) for _, g in cands) \
+                and len({gid_pid(g) for _, g in cands}) == 1:
+            # several endpoints, one process, and that process is an operator identity: the
+            # release is that process's (the identity is the process, not the endpoint)
+            source = f'the operator identity pid {gid_pid(cands[0][1])} (endpoints: {named})'
+            one = cands[0]
+        why = self._release_refusal(one)
+        if why:
+            self.stop_log.append((self.now_ns(), False, f'REFUSED {source}: {why}'))
+            line = f'release refused: robot/stop false from {source}: {why}'
+            self.log_lines.append(line)
+            self._rejector.reject('robot/stop', line)
+            return
+        if one is not None and self._is_operator(one[1]):
+            self._stop_issuers.clear()
+        elif one is not None:
+            self._stop_issuers.discard(one[1])
+        if self._stop_issuers:
+            left = '; '.join(describe(self._stop_seen.get(g, ('?', 0.0))[0], g) if g else
+                             'an unattributed publisher' for g in sorted(self._stop_issuers))
+            line = (f'release by {source} accepted for its own stop; still held by the stop '
+                    f'of {left}')
+            self.log_lines.append(line)
+            self.get_logger().warning(line)
+            self.stop_log.append((self.now_ns(), False, f'PARTIAL {source}'))
+            return
+        self._stops.append(StopRequest(False, source))
+        self.stop_log.append((self.now_ns(), False, source))
+
+    def _release_refusal(self, one: Optional[tuple[str, bytes]]) -> str:
+        """Why a robot/stop false cannot release ('' when it can)."""
+        if one is None:
+            return ("a release must be attributed to one publisher, the stop's issuer or an "
+                    f'operator identity (a publisher that left within {STOP_DEPARTED_S:g} s is '
+                    'still a candidate)')
+        gid = one[1]
+        if self._is_operator(gid) or not self._stop_issuers or gid in self._stop_issuers:
+            return ''
+        issuers = '; '.join(describe(self._stop_seen.get(g, ('?', 0.0))[0], g) if g else
+                            'an unattributed publisher' for g in sorted(self._stop_issuers))
+        ops = (f'operator pids {", ".join(map(str, self._operator_pids))}'
+               if self._operator_pids else 'no operator identity (operator_pids) is set')
+        return f'not the issuer of the stop ({issuers}) nor an operator identity ({ops})'
 
     def _on_tip(self, msg: PointStamped) -> None:
         self._diag.touch(TIP)
@@ -634,7 +818,7 @@ class RobotDriverNode(LifecycleNode):
         for topic in (TIP, COMMAND):
             state, reason = self._guard.state(topic)
             out[topic] = Source(trusted=state == TRUSTED, reason=reason,
-                                conflict=state in (AMBIGUOUS, CHANGED),
+                                conflict=state in (AMBIGUOUS, CHANGED, IMPOSTOR),
                                 releasable=state == CHANGED)
         return out
 
