@@ -95,7 +95,7 @@ def recover_main(args: argparse.Namespace) -> int:
 
 @quiet_pipe
 def main(argv: Optional[list[str]] = None) -> int:
-    argv, ros_args = split_ros_args(argv)
+    argv, ros_args = split_ros_args(argv, 'needle_bag')
     parser = argparse.ArgumentParser(description='Record, inspect and recover rosbag2 MCAP bags.')
     sub = parser.add_subparsers(dest='cmd', required=True)
     rec = sub.add_parser('record', help='record topics to a rosbag2 MCAP bag')
@@ -124,7 +124,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                      help='record a frame of RAW only where it differs from the NORMALISED '
                      'frame of the same stamp, e.g. /us/image_raw:/us/image')
     rec.add_argument('--namespace', default='',
-                     help="with --contract: the namespace of the graph's topics")
+                     help="the namespace of the graph: relative topic names (--topics, "
+                     "--dedupe-raw, the contract's) resolve in it, absolute ones stay")
     rec.add_argument('--ready-file',
                      help='with --contract: JSON file of the publishers matched per contract '
                      'topic, rewritten when they change (the launcher waits on it)')

@@ -267,7 +267,7 @@ def cmd_hz(s: _Session, args: argparse.Namespace) -> int:
 
 @quiet_pipe
 def main(argv: Optional[list[str]] = None) -> int:
-    argv, ros_args = split_ros_args(argv)
+    argv, ros_args = split_ros_args(argv, 'echo')
     parser = argparse.ArgumentParser(description='echo / list / hz of the live graph')
     sub = parser.add_subparsers(dest='cmd', required=True)
     e = sub.add_parser('echo', help='print messages field by field')

@@ -310,6 +310,52 @@ def declared_table() -> dict[str, dict[str, Any]]:
     return DECLARED
 
 
+def yaml_type(value: Any) -> str:
+    """
+    The ROS parameter type rcl gives a YAML value: ``double``, ``integer_array``, ...
+
+    As rcl's YAML parser: ``1`` is an integer, ``1.0`` a double, a list takes the type of its
+    items (``mixed`` when they differ: rcl refuses such a list; ``array`` when empty).
+    """
+    if isinstance(value, bool):
+        return 'bool'
+    if isinstance(value, int):
+        return 'integer'
+    if isinstance(value, float):
+        return 'double'
+    if isinstance(value, str):
+        return 'string'
+    if isinstance(value, list):
+        inner = {yaml_type(v) for v in value}
+        if not inner:
+            return 'array'
+        return f'{inner.pop()}_array' if len(inner) == 1 else 'mixed'
+    return type(value).__name__
+
+
+def type_error(where: str, value: Any, declared: str) -> Optional[str]:
+    """
+    Why rclpy would refuse ``value`` for a parameter declared ``declared``, or None.
+
+    ros2's behaviour, kept here: no coercion.  rclpy (like rclcpp) refuses an integer for a
+    double at declaration (``Trying to set parameter 'x' to '1' of type 'INTEGER', expecting
+    type 'DOUBLE'``); the launcher says so before any node starts instead of the node 15 s
+    into the run.  An empty list passes for any array type.
+    """
+    given = yaml_type(value)
+    if given == declared or (given == 'array' and declared.endswith('_array')):
+        return None
+    hint = ''
+    if declared == 'double' and given == 'integer':
+        hint = f' (write {value}.0: ros2 takes no integer for a double)'
+    elif declared == 'double_array' and given in ('integer_array', 'mixed'):
+        hint = ' (write every item with a decimal point: ros2 takes no integer for a double)'
+    elif given == 'mixed':
+        hint = ' (the items of a list must all have one type)'
+    return (f"parameter '{where}' = {value!r} ({given.replace('_', ' ')}) refused: declared "
+            f"{'an' if declared[0] in 'aeiou' else 'a'} {declared.replace('_', ' ')}{hint}")
+
+
 def check_parameters(params: dict[str, Any], modules: dict[str, str],
                      table: Optional[dict[str, dict[str, Any]]] = None) -> list[str]:
     """
@@ -318,6 +364,7 @@ def check_parameters(params: dict[str, Any], modules: dict[str, str],
     A section must name a node the launcher knows; a key of a node whose module is the one
     the table was made from must be declared by it; a ``/**`` key must be declared by some
     node (or be the scenario geometry).  Each error names the key and the nearest declared one.
+    A declared key's value must have the declared type (``type_error``: no coercion, as ros2).
     Nodes of other modules (``launcher.modules`` replacements) are not checked.
     """
     from needle_bringup.param_table import nearest
@@ -326,14 +373,24 @@ def check_parameters(params: dict[str, Any], modules: dict[str, str],
     every = sorted({p for t in table.values() for p in t['parameters']} | set(GEOMETRY_KEYS)
                    | set(LAUNCHER_KEYS))
     errors = []
+    checked = {n: t for n, t in table.items() if modules.get(n) == t['module']}
     for section, body in params.items():
-        keys = list((body or {}).get('ros__parameters', {}))
+        values = (body or {}).get('ros__parameters', {})
+        keys = list(values)
         if section == '/**':
             for key in keys:
                 if key not in every:
                     near = nearest(key, every)
                     errors.append(f"unknown parameter '/**.{key}': no node declares '{key}'"
                                   + (f" (nearest declared: '{near}')" if near else ''))
+                    continue
+                # every node that declares it takes it: each checks its type
+                for node, entry in sorted(checked.items()):
+                    row = entry['parameters'].get(key)
+                    why = row and type_error(f'/**.{key}', values[key], row['type'])
+                    if why:
+                        errors.append(f'{why} by {node}')
+                        break
             continue
         node = _node_of(section)
         if node not in modules:
@@ -350,6 +407,10 @@ def check_parameters(params: dict[str, Any], modules: dict[str, str],
                 near = nearest(key, list(entry['parameters']))
                 errors.append(f"unknown parameter '{node}.{key}': {node} declares no '{key}'"
                               + (f" (nearest declared: '{near}')" if near else ''))
+                continue
+            why = type_error(f'{node}.{key}', values[key], entry['parameters'][key]['type'])
+            if why:
+                errors.append(why)
     return errors
 
 
@@ -1156,7 +1217,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                         help='override a node parameter of the scenario (repeatable), e.g. '
                         '--set nmpc.period_s=0.1 --set nmpc.t_max_s=0.1')
     add_launch_arguments(parser)
-    argv, ros_args = split_ros_args(argv)
+    argv, ros_args = split_ros_args(argv, 'launch')
     args = parser.parse_args(argv)
     try:
         path = scenario_path(args.scenario)

@@ -49,7 +49,7 @@ from typing import Any, Callable, Optional, Sequence
 
 from needle_bringup.sequence import SequenceTracker
 from needle_common.bag import BagWriter, resolve_msg_class, type_definition
-from needle_common.contract import CONTRACT_TOPICS
+from needle_common.contract import CONTRACT_TOPICS, resolve_topic
 from needle_common.executor import drain as drain_subscriptions
 from needle_common.executor import poll
 
@@ -380,7 +380,9 @@ class Recorder:
     max_bag_duration_s : float
         Split the bag into a new file every this many seconds of log time (0: never).
     namespace : str
-        With ``contract``: the graph's namespace (the contract topics are subscribed in it).
+        The graph's namespace: relative names (``topics``, ``dedupe_raw``, the contract's
+        relative topics) are resolved in it as ROS resolves a node's names; absolute ones
+        (``/diagnostics``, ``/clock``) stay.
     dedupe_raw : (str, str), optional
         ``(raw_topic, normalised_topic)``: record a raw frame only where it differs from the
         normalised frame of the same stamp (:class:`RawImageDedupe`).
@@ -403,6 +405,7 @@ class Recorder:
                              'must be > 0 and max_queue >= 1')
         self.node = node
         self.bag_dir = Path(bag_dir)
+        self._namespace = namespace
         self._only = {self._resolve(t) for t in topics} if topics else None
         self._exclude = re.compile(exclude) if exclude else None
         self._thread = _BagWriterThread(self.bag_dir, chunk_interval_s, max_queue, compression,
@@ -424,9 +427,8 @@ class Recorder:
         self._dedupe = RawImageDedupe()
         self._last_matches: Optional[dict[str, tuple[int, int]]] = None
         if contract:
-            ns = '/' + namespace.strip('/') if namespace.strip('/') else ''
             for topic, (msgtype, kind) in CONTRACT_TOPICS.items():
-                topic = topic if topic == '/clock' else ns + topic
+                topic = resolve_topic(topic, namespace)  # /diagnostics, /clock stay absolute
                 if self._only is not None and topic not in self._only:
                     continue
                 if self._exclude is not None and self._exclude.search(topic):
@@ -472,7 +474,11 @@ class Recorder:
             self._on_matches(matches)
 
     def _resolve(self, topic: str) -> str:
-        return topic if topic.startswith('/') else '/' + topic
+        """A topic name as ROS resolves it for nodes in the namespace: relative ones go in it."""
+        if topic.startswith('/'):
+            return topic
+        ns = self._namespace.strip().strip('/')
+        return f'/{ns}/{topic}' if ns else '/' + topic
 
     def _choose_qos(self, topic: str) -> Optional[tuple[Any, list[Any]]]:
         from rclpy.qos import ReliabilityPolicy

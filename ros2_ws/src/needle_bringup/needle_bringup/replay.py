@@ -5,8 +5,13 @@ Publish a bag's messages with their original timing (or a rate factor).
 Usage::
 
     python scripts/replay.py BAG [--rate 2.0] [--topics /us/image ...]
-        [--remap /us/image:=/us/image_raw ...] [--wait-for-subscribers 5] [--loop]
+        [--remap /us/image:=/us/image_raw ...] [--wait-for-subscribers 5] [--loop [--keep-stamps]]
         [--clock [HZ]] [--start-offset S] [--duration S] [--no-progress]
+
+``--loop`` plays the bag again and again; each pass shifts the stamps of stamped messages (a
+``std_msgs/Header`` first, or a ``Time``: ``/clock``) past every stamp of the pass before
+(:class:`LoopStamps`), so nodes that refuse a stamp not newer than the last take the looped
+messages (``--keep-stamps``: the recorded stamps, as ``ros2 bag play --loop``).
 
 A progress line (bag seconds played, percent, messages) goes to stderr, refreshed in place on
 a terminal and once a second otherwise.
@@ -48,13 +53,73 @@ def parse_remaps(remaps: Sequence[str]) -> dict[str, str]:
     return out
 
 
+def stamped(cls: Any) -> bool:
+    """
+    Whether a message class starts with a stamp (a ``std_msgs/Header`` or a ``Time``).
+
+    Its serialized form then holds the stamp right after the CDR encapsulation (sec int32,
+    nanosec uint32 at bytes 4-12), which :class:`LoopStamps` rewrites.
+    """
+    fields = cls.get_fields_and_field_types()
+    first = next(iter(fields.values()), '')
+    return first in ('std_msgs/Header', 'builtin_interfaces/Time')
+
+
+class LoopStamps:
+    """
+    Fresh stamps for ``--loop``: each pass's stamps after every stamp of the pass before.
+
+    A pass shifts the stamp of every stamped message (header stamps, ``/clock``) by
+    ``offset_ns``; ``next_pass()`` moves the offset on by the stamps' span in the bag plus
+    their mean interval, so the first stamp of a pass follows the last of the previous one by
+    about one message interval, and every topic keeps its stamps' relations (a frame and the
+    joint sample of its stamp stay paired).  Without it, a node that refuses stamps that are
+    not newer than the last (us_ingest, the tracker) refuses every looped message.
+    """
+
+    def __init__(self) -> None:
+        self.offset_ns = 0
+        self.passes = 0
+        self._lo: Optional[int] = None
+        self._hi: Optional[int] = None
+        self._n = 0
+
+    def shift(self, data: bytes) -> bytes:
+        """``data`` (CDR of a stamped message) with its stamp moved by ``offset_ns``."""
+        import struct
+
+        fmt = '<iI' if data[1] == 1 else '>iI'
+        sec, nsec = struct.unpack_from(fmt, data, 4)
+        t = sec * 1_000_000_000 + nsec
+        self._lo = t if self._lo is None else min(self._lo, t)
+        self._hi = t if self._hi is None else max(self._hi, t)
+        self._n += 1
+        if not self.offset_ns:
+            return data
+        out = bytearray(data)
+        sec, nsec = divmod(t + self.offset_ns, 1_000_000_000)
+        struct.pack_into(fmt, out, 4, sec, nsec)
+        return bytes(out)
+
+    def next_pass(self) -> None:
+        """Move the offset past the stamps seen in this pass (none seen: unchanged)."""
+        self.passes += 1
+        if self._lo is None or self._hi is None:
+            return
+        span = self._hi - self._lo
+        self.offset_ns += span + max(1_000_000, span // max(1, self._n - 1))
+        self._lo = self._hi = None
+        self._n = 0
+
+
 def replay(node: Any, bag: Path, rate: float = 1.0, topics: Optional[Sequence[str]] = None,
            remaps: Optional[dict[str, str]] = None, wait_for_subscribers_s: float = 0.0,
            stop: Optional[threading.Event] = None, log: Any = print,
            publishers: Optional[dict[str, Any]] = None, clock_hz: float = 0.0,
            start_offset_s: float = 0.0, duration_s: float = 0.0,
            progress: Optional[Callable[[float, float, int], None]] = None,
-           progress_period_s: float = 1.0) -> dict[str, int]:
+           progress_period_s: float = 1.0,
+           loop_stamps: Optional[LoopStamps] = None) -> dict[str, int]:
     """
     Publish the messages of ``bag`` on ``node``.
 
@@ -89,6 +154,9 @@ def replay(node: Any, bag: Path, rate: float = 1.0, topics: Optional[Sequence[st
     progress : callable, optional
         Called about every ``progress_period_s`` (wall) with (bag seconds played, bag seconds
         to play, messages published), and once at the end.
+    loop_stamps : LoopStamps, optional
+        Shift the stamps of stamped messages (and of ``/clock``) by its offset, and note them
+        for the next pass (``--loop``: call its ``next_pass()`` between passes).
 
     Returns
     -------
@@ -110,6 +178,7 @@ def replay(node: Any, bag: Path, rate: float = 1.0, topics: Optional[Sequence[st
     for t in missing:
         log(f'topic {t} is not in the bag (it has: {", ".join(sorted(info.topics))})')
     pubs: dict[str, Any] = {}
+    restamp: set[str] = set()
     for topic in wanted:
         if topic in missing:
             continue
@@ -128,6 +197,8 @@ def replay(node: Any, bag: Path, rate: float = 1.0, topics: Optional[Sequence[st
         if out not in cache:
             cache[out] = node.create_publisher(cls, out, qos)
         pubs[topic] = cache[out]
+        if loop_stamps is not None and stamped(cls):
+            restamp.add(topic)
     counts = {remaps.get(t, t): 0 for t in pubs}
     if not pubs:
         log('nothing to replay')
@@ -163,7 +234,8 @@ def replay(node: Any, bag: Path, rate: float = 1.0, topics: Optional[Sequence[st
         if clock_pub is not None:
             from needle_common.conversions import ns_to_stamp
 
-            clock_pub.publish(Clock(clock=ns_to_stamp(bag_now_ns())))
+            shift = loop_stamps.offset_ns if loop_stamps is not None else 0
+            clock_pub.publish(Clock(clock=ns_to_stamp(bag_now_ns() + shift)))
 
     def report(force: bool = False) -> None:
         nonlocal last_progress
@@ -204,7 +276,8 @@ def replay(node: Any, bag: Path, rate: float = 1.0, topics: Optional[Sequence[st
         due = t0_wall + (msg.log_time_ns - t0_bag) * 1e-9 / rate
         if not wait_until(due):
             break
-        pubs[msg.topic].publish(msg.data)
+        pubs[msg.topic].publish(loop_stamps.shift(msg.data) if msg.topic in restamp
+                                else msg.data)
         counts[remaps.get(msg.topic, msg.topic)] += 1
         sent += 1
         report()
@@ -223,7 +296,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    argv, ros_args = split_ros_args(argv)
+    argv, ros_args = split_ros_args(argv, 'replay')
     parser = argparse.ArgumentParser(description='Publish a bag with its original timing.')
     parser.add_argument('bag', help='bag directory or .mcap file')
     parser.add_argument('--rate', type=float, default=1.0, help='time scale (2 = twice as fast)')
@@ -232,7 +305,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='S',
                         help='wait up to S seconds for every topic with messages to have a '
                         'subscriber')
-    parser.add_argument('--loop', action='store_true', help='play again and again')
+    parser.add_argument('--loop', action='store_true',
+                        help='play again and again, each pass with fresh stamps (after every '
+                        'stamp of the pass before)')
+    parser.add_argument('--keep-stamps', action='store_true',
+                        help='with --loop: publish the recorded stamps in every pass')
     parser.add_argument('--clock', type=float, nargs='?', const=40.0, default=0.0,
                         metavar='HZ', help='publish the bag time on /clock (default 40 Hz)')
     parser.add_argument('--start-offset', type=float, default=0.0, metavar='S',
@@ -258,6 +335,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     node = rclpy.create_node('replay')
     cache: dict[str, Any] = {}
     tty = sys.stderr.isatty()
+    loop_stamps = LoopStamps() if args.loop and not args.keep_stamps else None
 
     def show(played: float, total: float, sent: int) -> None:
         line = progress_line(played, total, sent)
@@ -270,12 +348,15 @@ def main(argv: Optional[list[str]] = None) -> int:
                             args.wait_for_subscribers, stop, log=lambda s: print(s, flush=True),
                             publishers=cache, clock_hz=args.clock,
                             start_offset_s=args.start_offset, duration_s=args.duration,
-                            progress=None if args.no_progress else show)
+                            progress=None if args.no_progress else show,
+                            loop_stamps=loop_stamps)
             if tty and not args.no_progress:
                 print(file=sys.stderr)
             print('replayed ' + ', '.join(f'{t}: {n}' for t, n in counts.items()), flush=True)
             if not args.loop or stop.is_set():
                 break
+            if loop_stamps is not None:
+                loop_stamps.next_pass()
         # Give reliable subscribers a moment to receive the last messages before leaving.
         time.sleep(0.2)
     finally:

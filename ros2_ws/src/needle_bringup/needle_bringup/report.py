@@ -40,7 +40,13 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from needle_common.bag import BagError, BagReader, mcap_files, resolve_msg_class
+from needle_common.bag import (
+    bag_directory,
+    BagError,
+    BagReader,
+    mcap_files,
+    resolve_msg_class,
+)
 
 PIXEL_M = 6.3e-5
 U0, V0 = 320.0, 240.0
@@ -262,6 +268,7 @@ def scenario_geometry(bag: Path) -> dict[str, Any]:
     import yaml
 
     geo: dict[str, Any] = {}
+    bag = bag_directory(bag)
     for d in (bag, bag.parent):
         for fname in ('params.yaml', 'scenario.yaml'):
             f = d / fname
@@ -280,7 +287,8 @@ def scenario_geometry(bag: Path) -> dict[str, Any]:
 
 
 def _run_dir(bag: Path) -> Path:
-    return bag.parent if bag.name == 'bag' else (bag if bag.is_dir() else bag.parent)
+    bag = bag_directory(bag)
+    return bag.parent if bag.name == 'bag' else bag
 
 
 def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75,

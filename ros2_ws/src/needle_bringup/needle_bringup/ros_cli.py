@@ -399,7 +399,7 @@ def cmd_bw(s: _Session, args: argparse.Namespace) -> int:
 
 @quiet_pipe
 def main(argv: Optional[list[str]] = None) -> int:
-    argv, ros_args = split_ros_args(argv)
+    argv, ros_args = split_ros_args(argv, 'ros')
     parser = argparse.ArgumentParser(description='pub / param / node / topic info / bw')
     sub = parser.add_subparsers(dest='cmd', required=True)
     p = sub.add_parser('pub', help='publish a message once or at a rate')

@@ -6,13 +6,48 @@ import sys
 from typing import Callable, Optional
 
 
-def split_ros_args(argv: Optional[list[str]]) -> tuple[list[str], list[str]]:
-    """Split a command line (default sys.argv[1:]) at ``--ros-args``: (ours, ROS's)."""
+def ros_args_error(ros_args: list[str]) -> Optional[str]:
+    """
+    None when rcl parses ``ros_args`` (``--ros-args ...``), else one line saying why not.
+
+    rcl's own parser (``rclpy.utilities.remove_ros_args``: no context, no DDS participant),
+    its message without the C source locations it appends (``..., at
+    /project/src/rcl/arguments.c:380``).
+    """
+    if not ros_args:
+        return None
+    from rclpy.utilities import remove_ros_args
+
+    try:
+        remove_ros_args(['x', *ros_args])
+    except Exception as exc:  # noqa: BLE001 - RCLInvalidROSArgsError, UnknownROSArgsError
+        text = str(exc).split(', at /')[0].strip()
+        if type(exc).__name__ == 'UnknownROSArgsError':
+            text = f'unknown ROS arguments {text}'
+        return f'--ros-args: {text}'
+    return None
+
+
+def split_ros_args(argv: Optional[list[str]],
+                   tool: str = '') -> tuple[list[str], list[str]]:
+    """
+    Split a command line (default sys.argv[1:]) at ``--ros-args``: (ours, ROS's).
+
+    Malformed ROS arguments end the tool with one line naming them and exit code 2
+    (``TOOL: --ros-args: Failed to parse ROS arguments: Couldn't parse remap rule: ...``),
+    before anything starts: not an rcl traceback, and not one per node started.
+    """
     argv = sys.argv[1:] if argv is None else list(argv)
-    if '--ros-args' in argv:
-        i = argv.index('--ros-args')
-        return argv[:i], argv[i:]
-    return argv, []
+    if '--ros-args' not in argv:
+        return argv, []
+    i = argv.index('--ros-args')
+    ours, ros = argv[:i], argv[i:]
+    why = ros_args_error(ros)
+    if why:
+        name = tool or os.path.basename(sys.argv[0] or 'tool')
+        print(f'{name}: {why}', file=sys.stderr)
+        raise SystemExit(2)
+    return ours, ros
 
 
 def quiet_pipe(main: Callable[..., int]) -> Callable[..., int]:

@@ -377,6 +377,39 @@ def mcap_files(path: Path) -> list[Path]:
     return files
 
 
+def _whole_bag_of(file: Path) -> Optional[Path]:
+    """
+    The bag directory of ``file`` when it is the only file of a bag with metadata.yaml.
+
+    ``runs/<ts>/bag/bag_0.mcap`` of an unsplit bag is then the same as ``runs/<ts>/bag``.
+    None for a directory, a file without metadata.yaml beside it, or one split of several.
+    """
+    if not file.is_file():
+        return None
+    meta = file.parent / 'metadata.yaml'
+    if not meta.is_file():
+        return None
+    try:
+        import yaml
+
+        doc = (yaml.safe_load(meta.read_text()) or {}).get('rosbag2_bagfile_information', {})
+    except Exception:  # noqa: BLE001 - an unreadable metadata.yaml: the file alone
+        return None
+    names = [Path(n).name for n in doc.get('relative_file_paths') or []]
+    return file.parent if names == [file.name] else None
+
+
+def bag_directory(path: str | os.PathLike[str]) -> Path:
+    """
+    The directory a bag path stands for: the path itself, or the folder of a ``.mcap`` file.
+
+    Tools that look beside the bag (``params.yaml``, ``scenario.yaml``, a run directory) use
+    it, so a path to the ``.mcap`` file works wherever the bag directory does.
+    """
+    p = Path(path)
+    return p.parent if p.is_file() else p
+
+
 def _find_mcap(path: Path) -> Path:
     return mcap_files(path)[0]
 
@@ -522,8 +555,14 @@ class BagReader:
         self.path = Path(path)
         if not self.path.exists():
             raise BagError(f'{self.path}: no such bag')
+        if _whole_bag_of(self.path) is not None:
+            self.path = self.path.parent  # the .mcap file of a one-file bag: read the bag
         self._use_anyreader = False
         self.info = BagInfo(path=self.path)
+        if self.path.is_file():
+            # one MCAP file (one split of a bag, or a file alone): complete needs no note
+            self._info_scan('')
+            return
         if self.path.is_dir() and (self.path / 'metadata.yaml').exists():
             try:
                 self._info_anyreader()
@@ -595,11 +634,13 @@ class BagReader:
         names = ', '.join(f.name for f in files)
         if cut:
             last = cut[0]
+            why = why or f'read as a single MCAP file ({self.path.name})'
+
             info.note = (f'bag truncated: recovered {n} messages up to t={rel:.3f} s '
                          f'({last.file.name}: last complete record ends at byte '
                          f'{last.good_bytes} of {last.size}; {last.stop_reason}; {why}; '
                          f'files {names})')
-        else:
+        elif why:
             info.note = f'{why}: read {n} messages from {names} (MCAP files complete)'
 
     def messages(self, topics: Optional[Sequence[str]] = None) -> Iterator[BagMessage]:

@@ -51,3 +51,19 @@ TOPICS: tuple[Topic, ...] = (
 )
 # name -> (type, kind), the form the recorder subscribes from
 CONTRACT_TOPICS: dict[str, tuple[str, str]] = {t.name: (t.msgtype, t.kind) for t in TOPICS}
+# The topics the nodes name absolutely (``/clock``, ``/diagnostics``: rclpy's clock and
+# ``needle_common.diagnostics.TOPIC``): a namespace does not move them.
+ABSOLUTE_TOPICS = frozenset({'/clock', '/diagnostics'})
+
+
+def resolve_topic(name: str, namespace: str = '') -> str:
+    """
+    The graph name of contract topic ``name`` (a table key) for nodes in ``namespace``.
+
+    As ROS resolves the nodes' own names: a relative topic (``us/image``) goes into the
+    namespace (``/lab1/us/image``); an absolute one (``ABSOLUTE_TOPICS``) stays.
+    """
+    ns = namespace.strip().strip('/')
+    if name in ABSOLUTE_TOPICS or not ns:
+        return name
+    return f'/{ns}/{name.lstrip("/")}'
