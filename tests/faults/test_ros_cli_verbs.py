@@ -2,10 +2,13 @@
 The ``scripts/ros.py`` verbs against a live robot driver (``needle_bringup.ros_cli``).
 
 ``pub robot/stop`` resumes a latched halt (the only way to resume under the fail-safe
-defaults); ``param set`` changes a running node's value and is refused out of range (the old
-value stays); ``param get/list/describe/dump``, ``node list``, ``topic info -v`` and ``bw`` name
-the right nodes, endpoints and QoS.  Each verb runs as its own process while the test spins the
-driver and its probes (the rig waits on matched counts, never on fixed sleeps).
+defaults) and repeats at its rate like ros2's (``--once``, ``--times``); ``node info``,
+``service list/type/call`` and ``lifecycle nodes/get/list/set`` (configuring and activating
+an unconfigured driver) answer as ros2's do; ``param set`` changes a running node's value and
+is refused out of range (the old value stays); ``param get/list/describe/dump``, ``node
+list``, ``topic info -v`` and ``bw`` name the right nodes, endpoints and QoS.  Each verb runs
+as its own process while the test spins the driver and its probes (the rig waits on matched
+counts, never on fixed sleeps).
 """
 
 import os
@@ -42,7 +45,7 @@ def test_pub_resumes_a_latched_driver(ros_context: Any, executor: Any) -> None:
     held = r.depth()
     r.spin_for(0.3)
     assert r.last_status().startswith('halted') and r.depth() == held  # latched
-    out = _verb(r, 'pub', 'robot/stop', 'std_msgs/msg/Bool', '{data: false}')
+    out = _verb(r, 'pub', 'robot/stop', 'std_msgs/msg/Bool', '{data: false}', '--once')
     assert out.returncode == 0, out.stderr
     assert 'publishing #1: Bool(data=False)' in out.stdout
     assert r.spin(lambda: r.running(held))
@@ -105,3 +108,80 @@ def test_node_list_topic_info_and_bw_name_the_right_endpoints(ros_context: Any,
     out = _verb(r, 'bw', 'robot/joint_states', '--count', '2')
     assert out.returncode == 0, out.stderr
     assert 'B/s from' in out.stdout and 'Message size mean:' in out.stdout
+
+
+def test_pub_repeats_at_its_rate_until_stopped_or_times(ros_context: Any, executor: Any) -> None:
+    from std_msgs.msg import Bool
+
+    from needle_common.qos import STATE_QOS
+
+    r = DriverRig(ros_context, executor)
+    got: list[bool] = []
+    r.rec.create_subscription(Bool, 'robot/stop', lambda m: got.append(m.data), STATE_QOS)
+    out = _verb(r, 'pub', 'robot/stop', 'std_msgs/msg/Bool', '{data: false}', '--times', '3',
+                '--rate', '20')
+    assert out.returncode == 0, out.stderr
+    assert [ln.split(':')[0] for ln in out.stdout.splitlines()] == [
+        'publishing #1', 'publishing #2', 'publishing #3']
+    assert r.spin(lambda: len(got) == 3)
+    # no option: ros2's default, 1 Hz until Ctrl-C (here SIGTERM: a quiet exit 0)
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.ros_cli', 'pub', 'robot/stop',
+                             'std_msgs/msg/Bool', 'false', '-r', '10'], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=os.environ)
+    try:
+        assert r.spin(lambda: len(got) >= 5, timeout=60.0)
+        proc.terminate()
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert 'publishing #2: Bool(data=False)' in out and err == ''
+
+
+def test_node_info_and_services_of_a_live_driver(ros_context: Any, executor: Any) -> None:
+    r = DriverRig(ros_context, executor)
+    out = _verb(r, 'node', 'info', '/robot_driver')
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == '/robot_driver' and lines[1] == '  Subscribers:'
+    sub_part = lines[:lines.index('  Publishers:')]
+    pub_part = lines[lines.index('  Publishers:'):lines.index('  Service Servers:')]
+    srv_part = lines[lines.index('  Service Servers:'):lines.index('  Service Clients:')]
+    assert '    /robot/stop: std_msgs/msg/Bool' in sub_part
+    assert '    /robot/joint_states: sensor_msgs/msg/JointState' in pub_part
+    assert '    /robot_driver/change_state: lifecycle_msgs/srv/ChangeState' in srv_part
+    out = _verb(r, 'service', 'list', '-t')
+    assert '/robot_driver/get_state [lifecycle_msgs/srv/GetState]' in out.stdout.splitlines()
+    out = _verb(r, 'service', 'type', '/robot_driver/get_state')
+    assert out.stdout.strip() == 'lifecycle_msgs/srv/GetState'
+    out = _verb(r, 'service', 'call', '/robot_driver/get_state')
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith('requester: making request: lifecycle_msgs.srv.GetState_'
+                                 'Request()\n\nresponse:\nlifecycle_msgs.srv.GetState_Response(')
+    assert "label='active'" in out.stdout
+    out = _verb(r, 'node', 'info', '/no_such_node', '--spin-time', '1')
+    assert out.returncode == 1 and out.stderr.startswith('node: /no_such_node not in the graph')
+
+
+def test_lifecycle_verbs_configure_and_activate_the_driver(ros_context: Any,
+                                                          executor: Any) -> None:
+    r = DriverRig(ros_context, executor, activate=False)
+    out = _verb(r, 'lifecycle', 'nodes')
+    assert out.stdout.split() == ['/robot_driver']
+    out = _verb(r, 'lifecycle', 'get', 'robot_driver')
+    assert out.stdout.strip() == 'unconfigured [1]'
+    out = _verb(r, 'lifecycle', 'list', 'robot_driver')
+    assert out.stdout.splitlines()[:3] == ['- configure [1]', '\tStart: unconfigured',
+                                           '\tGoal: configuring']
+    out = _verb(r, 'lifecycle', 'set', 'robot_driver', 'activate')
+    assert out.returncode == 1
+    assert out.stderr.strip() == ("lifecycle set: transition 'activate' not available now "
+                                  '(available: configure, shutdown)')
+    out = _verb(r, 'lifecycle', 'set', 'robot_driver', 'configure')
+    assert (out.returncode, out.stdout.strip()) == (0, 'Transitioning successful'), out.stderr
+    out = _verb(r, 'lifecycle', 'set', 'robot_driver', 'activate')
+    assert (out.returncode, out.stdout.strip()) == (0, 'Transitioning successful'), out.stderr
+    out = _verb(r, 'lifecycle', 'get', 'robot_driver')
+    assert out.stdout.strip() == 'active [3]'
+    assert r.spin(lambda: r.running(1e-4))

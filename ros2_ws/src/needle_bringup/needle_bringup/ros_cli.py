@@ -4,18 +4,22 @@ The ``ros2`` verbs a user reaches for first, against the live graph: pub, param,
 
 Usage::
 
-    python scripts/ros.py pub TOPIC TYPE [VALUE] [--file F.yaml] [--rate HZ | --times N]
+    python scripts/ros.py pub TOPIC TYPE [VALUE] [--file F.yaml] [--rate HZ] [--once | --times N]
         [--wait-subscribers N] [--best-effort] [--transient-local]
     python scripts/ros.py param list NODE | get NODE NAME | set NODE NAME VALUE
         | describe NODE NAME | dump NODE
-    python scripts/ros.py node list
+    python scripts/ros.py node list | info NODE
+    python scripts/ros.py service list [-t] | type SRV | call SRV [TYPE] [VALUE]
+    python scripts/ros.py lifecycle nodes | get NODE | list NODE | set NODE TRANSITION
     python scripts/ros.py topic info TOPIC [-v]
     python scripts/ros.py bw TOPIC [--window N] [--count N]
 
 VALUE is YAML (``'{data: false}'``, ``'data: false'``, ``false`` for a one-field message), as
-``ros2 topic pub`` takes it.  ``pub`` publishes once by default (waiting until a subscriber
-has matched and, for a reliable publisher, until it has acknowledged), or at ``--rate`` until
-Ctrl-C or ``--times``.  ``param`` uses the node's rcl_interfaces services (list_parameters,
+``ros2 topic pub`` takes it.  ``pub`` publishes at ``--rate`` (1 Hz) until Ctrl-C, as ros2 does;
+``--once`` or ``--times N`` publish that many (first waiting until a subscriber has matched
+and, for a reliable publisher, until it has acknowledged).  ``service call`` fills the request
+from YAML the same way; ``lifecycle set`` takes a transition's label or id.  ``param`` uses
+the node's rcl_interfaces services (list_parameters,
 get_parameters, set_parameters, describe_parameters); a refused ``set`` prints the node's
 reason and exits 1.  Every verb ends quietly on Ctrl-C or a closed pipe.
 """
@@ -149,6 +153,7 @@ class _Session:
         signal.signal(signal.SIGINT, lambda *_: self.stop.set())
         signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
         self.node = rclpy.create_node(f'ros_cli_{os.getpid()}')
+        self.discovered = False  # True in the discovery daemon: no discovery to wait for
 
     def spin_until(self, cond: Callable[[], bool], timeout: float = math.inf) -> bool:
         deadline = time.monotonic() + timeout
@@ -192,14 +197,18 @@ def cmd_pub(s: _Session, args: argparse.Namespace) -> int:
         durability=DurabilityPolicy.TRANSIENT_LOCAL if args.transient_local
         else DurabilityPolicy.VOLATILE)
     pub = s.node.create_publisher(cls, args.topic, qos)
-    if args.wait_subscribers > 0 and not s.spin_until(
-            lambda: pub.get_subscription_count() >= args.wait_subscribers, args.timeout):
-        print(f'pub: {pub.get_subscription_count()} of {args.wait_subscribers} subscribers of '
+    times = 1 if args.once else args.times  # 0: until Ctrl-C
+    wait = args.wait_subscribers if args.wait_subscribers is not None else (1 if times else 0)
+    if wait > 0 and not s.spin_until(
+            lambda: pub.get_subscription_count() >= wait, args.timeout):
+        print(f'pub: {pub.get_subscription_count()} of {wait} subscribers of '
               f'{pub.topic_name} matched within {args.timeout:g} s; not published',
               file=sys.stderr)
         return 1
-    times = args.times if args.times else (0 if args.rate else 1)
-    period = 1.0 / args.rate if args.rate else 0.0
+    if not args.rate > 0:
+        print(f'pub: --rate must be > 0, got {args.rate:g}', file=sys.stderr)
+        return 2
+    period = 1.0 / args.rate
     sent = 0
     due = time.monotonic()
     while not s.stop.is_set() and (not times or sent < times):
@@ -276,23 +285,234 @@ def cmd_param(s: _Session, args: argparse.Namespace) -> int:
 
 
 def cmd_node(s: _Session, args: argparse.Namespace) -> int:
-    def names() -> list[str]:
-        return sorted(f'{ns.rstrip("/")}/{n}' for n, ns in
-                      s.node.get_node_names_and_namespaces() if n != s.node.get_name())
-
+    if args.action == 'info':
+        if not args.name:
+            print('node info: give the NODE', file=sys.stderr)
+            return 2
+        return cmd_node_info(s, args)
     # discovery: until the list has not changed for ``--quiet`` s (at most ``--spin-time``)
-    seen = {'names': names(), 'since': time.monotonic()}
-
-    def settled() -> bool:
-        now = names()
-        if now != seen['names']:
-            seen.update(names=now, since=time.monotonic())
-        return bool(now) and time.monotonic() - seen['since'] >= args.quiet
-
-    s.spin_until(settled, args.spin_time)
-    for name in seen['names']:
+    for name in settle(s, lambda: _node_names(s), args.quiet, args.spin_time):
         print(name)
     return 0
+
+
+def _split_name(full: str) -> tuple[str, str]:
+    """``/ns/name`` -> (``name``, ``/ns``); ``name`` -> (``name``, ``/``)."""
+    full = _abs(full)
+    ns, _, name = full.rpartition('/')
+    return name, ns or '/'
+
+
+def node_info_lines(node: Any, full: str) -> list[str]:
+    """``ros2 node info``: the node's subscribers, publishers, service servers and clients."""
+    name, ns = _split_name(full)
+    lines = [_abs(full)]
+    for title, query in (('Subscribers', node.get_subscriber_names_and_types_by_node),
+                         ('Publishers', node.get_publisher_names_and_types_by_node),
+                         ('Service Servers', node.get_service_names_and_types_by_node),
+                         ('Service Clients', node.get_client_names_and_types_by_node)):
+        lines.append(f'  {title}:')
+        lines += [f'    {t}: {", ".join(types)}' for t, types in sorted(query(name, ns))]
+    lines += ['  Action Servers:', '  Action Clients:']
+    return lines
+
+
+def _node_endpoints(node: Any, full: str) -> Optional[tuple[int, ...]]:
+    """How many endpoints of each kind the graph has for ``full`` (None: not in the graph)."""
+    name, ns = _split_name(full)
+    if (name, ns) not in set(node.get_node_names_and_namespaces()):
+        return None
+    try:
+        return tuple(len(q(name, ns)) for q in (
+            node.get_subscriber_names_and_types_by_node,
+            node.get_publisher_names_and_types_by_node,
+            node.get_service_names_and_types_by_node,
+            node.get_client_names_and_types_by_node))
+    except Exception:  # noqa: BLE001 - the node left the graph meanwhile
+        return None
+
+
+def settle(s: '_Session', look: Callable[[], Any], quiet_s: float, limit_s: float) -> Any:
+    """
+    Spin until ``look()`` gave one (truthy) answer for ``quiet_s``; return the last answer.
+
+    At most ``limit_s``.
+    Discovery of a fresh participant is what is waited for; a session of the discovery daemon
+    (``s.discovered``: its participant has long been in the graph) answers at once.
+    """
+    if s.discovered:
+        return look()
+    seen = {'v': look(), 'since': time.monotonic()}
+
+    def settled() -> bool:
+        now = look()
+        if now != seen['v']:
+            seen.update(v=now, since=time.monotonic())
+        return bool(now) and time.monotonic() - seen['since'] >= quiet_s
+
+    s.spin_until(settled, limit_s)
+    return seen['v']
+
+
+def cmd_node_info(s: '_Session', args: argparse.Namespace) -> int:
+    full = _abs(args.name)
+    ends = settle(s, lambda: _node_endpoints(s.node, full), args.quiet, args.spin_time)
+    if ends is None:
+        print(f'node: {full} not in the graph (nodes: {", ".join(_node_names(s)) or "none"})',
+              file=sys.stderr)
+        return 1
+    print('\n'.join(node_info_lines(s.node, full)))
+    return 0
+
+
+def _node_names(s: '_Session') -> list[str]:
+    return sorted(f'{ns.rstrip("/")}/{n}' for n, ns in s.node.get_node_names_and_namespaces()
+                  if n != s.node.get_name())
+
+
+# -- services ---------------------------------------------------------------------------------
+
+
+def resolve_srv_class(type_name: str) -> Optional[type]:
+    """The rclpy service class of ``pkg/srv/Type`` (or ``pkg/Type``); None if not importable."""
+    import importlib
+
+    parts = type_name.strip().split('/')
+    if len(parts) == 2:
+        parts = [parts[0], 'srv', parts[1]]
+    if len(parts) != 3 or not all(parts):
+        return None
+    try:
+        cls = getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2], None)
+    except ImportError:
+        return None
+    return cls if isinstance(cls, type) and hasattr(cls, 'Request') else None
+
+
+def _services(s: '_Session') -> list[tuple[str, list[str]]]:
+    mine = {n for n, _ in s.node.get_service_names_and_types_by_node(
+        s.node.get_name(), s.node.get_namespace())}
+    return sorted((n, t) for n, t in s.node.get_service_names_and_types() if n not in mine)
+
+
+def cmd_service(s: '_Session', args: argparse.Namespace) -> int:
+    if args.action == 'list':
+        for name, types in settle(s, lambda: _services(s), args.quiet, args.spin_time):
+            print(f'{name} [{", ".join(types)}]' if args.show_types else name)
+        return 0
+    name = _abs(args.service)
+
+    def types() -> list[str]:
+        return dict(s.node.get_service_names_and_types()).get(name, [])
+
+    if args.action == 'type':
+        found = types() or (s.spin_until(lambda: bool(types()), args.timeout) and types())
+        if not found:
+            print(f'service: {name} not in the graph within {args.timeout:g} s',
+                  file=sys.stderr)
+            return 1
+        print('\n'.join(found))
+        return 0
+    type_name = args.type or next(iter(types() or (
+        s.spin_until(lambda: bool(types()), args.timeout) and types()) or []), None)
+    if not type_name:
+        print(f'service: {name} not in the graph within {args.timeout:g} s (give its type to '
+              'wait for it)', file=sys.stderr)
+        return 1
+    cls = resolve_srv_class(type_name)
+    if cls is None:
+        print(f'service: type {type_name} unknown (not importable here)', file=sys.stderr)
+        return 2
+    try:
+        request = fill_message(cls.Request(), parse_value(args.value, None))
+    except (ValueError, yaml.YAMLError) as exc:
+        print(f'service: {exc}', file=sys.stderr)
+        return 2
+    try:
+        response = call_service(s, cls, name, request, args.timeout)
+    except TimeoutError as exc:
+        print(f'service: {exc}', file=sys.stderr)
+        return 1
+    print(f'requester: making request: {request!r}\n\nresponse:\n{response!r}')
+    return 0
+
+
+def call_service(s: '_Session', cls: type, name: str, request: Any, timeout: float) -> Any:
+    """Call service ``name`` once; its response (TimeoutError naming what did not come)."""
+    client = s.node.create_client(cls, name)
+    try:
+        if not s.spin_until(client.service_is_ready, timeout):
+            raise TimeoutError(f'{name} not available within {timeout:g} s')
+        future = client.call_async(request)
+        if not s.spin_until(future.done, timeout):
+            client.remove_pending_request(future)
+            raise TimeoutError(f'no response from {name} within {timeout:g} s')
+        return future.result()
+    finally:
+        s.node.destroy_client(client)
+
+
+# -- lifecycle --------------------------------------------------------------------------------
+
+
+def _lifecycle_nodes(s: '_Session') -> list[str]:
+    return sorted(n[:-len('/get_state')] for n, t in s.node.get_service_names_and_types()
+                  if n.endswith('/get_state') and 'lifecycle_msgs/srv/GetState' in t)
+
+
+def transition_lines(transitions: Any) -> list[str]:
+    """``ros2 lifecycle list``: each available transition with its start and goal state."""
+    lines = []
+    for d in transitions:
+        lines += [f'- {d.transition.label} [{d.transition.id}]',
+                  f'\tStart: {d.start_state.label}', f'\tGoal: {d.goal_state.label}']
+    return lines
+
+
+def cmd_lifecycle(s: '_Session', args: argparse.Namespace) -> int:
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
+
+    if args.action == 'nodes':
+        for name in settle(s, lambda: _lifecycle_nodes(s), args.quiet, args.spin_time):
+            print(name)
+        return 0
+    if not args.node:
+        print(f'lifecycle {args.action}: give the NODE', file=sys.stderr)
+        return 2
+    node = _abs(args.node)
+    try:
+        if args.action == 'get':
+            st = call_service(s, GetState, f'{node}/get_state', GetState.Request(),
+                              args.timeout).current_state
+            print(f'{st.label} [{st.id}]')
+            return 0
+        available = call_service(s, GetAvailableTransitions,
+                                 f'{node}/get_available_transitions',
+                                 GetAvailableTransitions.Request(),
+                                 args.timeout).available_transitions
+        if args.action == 'list':
+            print('\n'.join(transition_lines(available)))
+            return 0
+        want = str(args.transition or '')
+        match = [d.transition for d in available
+                 if want in (d.transition.label, str(d.transition.id))]
+        if not match:
+            names = ', '.join(d.transition.label for d in available) or 'none'
+            print(f'lifecycle set: transition {want!r} not available now (available: {names})',
+                  file=sys.stderr)
+            return 1
+        res = call_service(s, ChangeState, f'{node}/change_state',
+                           ChangeState.Request(transition=Transition(id=match[0].id)),
+                           args.timeout)
+    except TimeoutError as exc:
+        print(f'lifecycle: {exc}', file=sys.stderr)
+        return 1
+    if res.success:
+        print('Transitioning successful')
+        return 0
+    print('Transitioning failed', file=sys.stderr)
+    return 1
 
 
 def _qos_text(q: Any) -> list[str]:
@@ -397,6 +617,12 @@ def cmd_bw(s: _Session, args: argparse.Namespace) -> int:
     return 0
 
 
+def _discovery_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument('--spin-time', type=float, default=5.0, help='longest discovery time, s')
+    p.add_argument('--quiet', type=float, default=1.0,
+                   help='answer once the graph has not changed for this long, s')
+
+
 @quiet_pipe
 def main(argv: Optional[list[str]] = None) -> int:
     argv, ros_args = split_ros_args(argv, 'ros')
@@ -407,11 +633,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument('type', help='message type, e.g. std_msgs/msg/Bool')
     p.add_argument('value', nargs='?', help="YAML value, e.g. '{data: false}'")
     p.add_argument('--file', help='YAML file of the value')
-    p.add_argument('--rate', type=float, default=0.0, help='publish at this rate, Hz')
-    p.add_argument('--times', type=int, default=0, help='publish N times (default 1, or '
-                   'until Ctrl-C with --rate)')
-    p.add_argument('--wait-subscribers', type=int, default=1, metavar='N',
-                   help='publish once N subscribers have matched (default 1; 0: at once)')
+    p.add_argument('-r', '--rate', type=float, default=1.0,
+                   help='publish at this rate, Hz (default 1, as ros2 topic pub)')
+    p.add_argument('-1', '--once', action='store_true', help='publish one message and exit')
+    p.add_argument('-t', '--times', type=int, default=0,
+                   help='publish N times and exit (default: until Ctrl-C)')
+    p.add_argument('-w', '--wait-subscribers', type=int, default=None, metavar='N',
+                   help='publish once N subscribers have matched (default 1 with --once or '
+                   '--times, else 0, as ros2)')
     p.add_argument('--timeout', type=float, default=10.0, help='for the subscribers, s')
     p.add_argument('--best-effort', action='store_true', help='BEST_EFFORT (default RELIABLE)')
     p.add_argument('--transient-local', action='store_true', help='TRANSIENT_LOCAL durability')
@@ -422,10 +651,24 @@ def main(argv: Optional[list[str]] = None) -> int:
     pa.add_argument('value', nargs='?', help='YAML value (set)')
     pa.add_argument('--timeout', type=float, default=10.0, help='for the node, s')
     n = sub.add_parser('node', help='nodes of the graph')
-    n.add_argument('action', choices=('list',))
-    n.add_argument('--spin-time', type=float, default=5.0, help='longest discovery time, s')
-    n.add_argument('--quiet', type=float, default=1.0,
-                   help='list once the names have not changed for this long, s')
+    n.add_argument('action', choices=('list', 'info'))
+    n.add_argument('name', nargs='?', help='info: the node')
+    _discovery_options(n)
+    sv = sub.add_parser('service', help='services of the graph: list, type, call')
+    sv.add_argument('action', choices=('list', 'type', 'call'))
+    sv.add_argument('service', nargs='?')
+    sv.add_argument('type', nargs='?', help='call: service type, e.g. std_srvs/srv/Trigger '
+                    '(default: from the graph)')
+    sv.add_argument('value', nargs='?', help="call: YAML request, e.g. '{data: true}'")
+    sv.add_argument('-t', '--show-types', action='store_true', help='list: with their types')
+    sv.add_argument('--timeout', type=float, default=10.0, help='for the service, s')
+    _discovery_options(sv)
+    lc = sub.add_parser('lifecycle', help='lifecycle nodes: nodes, get, list, set')
+    lc.add_argument('action', choices=('nodes', 'get', 'list', 'set'))
+    lc.add_argument('node', nargs='?')
+    lc.add_argument('transition', nargs='?', help='set: configure, activate, ... (or its id)')
+    lc.add_argument('--timeout', type=float, default=10.0, help='for the node, s')
+    _discovery_options(lc)
     t = sub.add_parser('topic', help='publishers, subscriptions and QoS of a topic')
     t.add_argument('action', choices=('info',))
     t.add_argument('topic')
@@ -439,6 +682,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     b.add_argument('--count', type=int, default=0, help='exit after N reports (1 per second)')
     b.add_argument('--timeout', type=float, default=10.0, help='wait for the topic, s')
     args = parser.parse_args(argv)
+    if args.cmd == 'service' and args.action != 'list' and not args.service:
+        parser.error(f'service {args.action} takes SERVICE')
+    if args.cmd == 'lifecycle' and args.action == 'set' and not args.transition:
+        parser.error('lifecycle set takes NODE TRANSITION')
     if args.cmd == 'param':
         need = {'list': 0, 'dump': 0, 'get': 1, 'describe': 1, 'set': 2}[args.action]
         given = (args.name is not None) + (args.value is not None)
@@ -448,7 +695,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     session = _Session(ros_args)
     try:
         return {'pub': cmd_pub, 'param': cmd_param, 'node': cmd_node, 'topic': cmd_topic,
-                'bw': cmd_bw}[args.cmd](session, args)
+                'bw': cmd_bw, 'service': cmd_service,
+                'lifecycle': cmd_lifecycle}[args.cmd](session, args)
     finally:
         session.close()
 
