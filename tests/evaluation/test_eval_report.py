@@ -117,11 +117,18 @@ def test_report_writes_nonempty_pngs(tmp_path, capsys):
         '    desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]\n')
     # a run directory stands for its bag/
     assert report.main([str(run), '--frames', '4', '--roi-size', '31',
-                        '--origin', '80', '60']) == 0
+                        '--origin', '80', '60', '--format', 'png,svg,pdf']) == 0
     printed = capsys.readouterr().out.split()
     names = sorted(p.rsplit('/', 1)[-1] for p in printed)
-    assert names == ['error.png', 'trajectories.png', 'us_strip.png']
+    assert names == sorted(f'{stem}.{fmt}' for stem in ('error', 'trajectories', 'us_strip')
+                           for fmt in ('png', 'svg', 'pdf'))
     for p in printed:
+        if p.endswith('.svg'):
+            assert '<svg' in open(p).read(2000)
+        elif p.endswith('.pdf'):
+            assert open(p, 'rb').read(5) == b'%PDF-'
+    assert report.main([str(run), '--format', 'png,tiff']) == 2
+    for p in (p for p in printed if p.endswith('.png')):
         assert p.startswith(str(run))  # default output: the run directory
         img = mpimg.imread(p)
         assert img.shape[0] > 200 and img.shape[1] > 400
@@ -149,3 +156,21 @@ def test_report_directory_without_a_bag_is_one_line(tmp_path, capsys):
     assert report.main([str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err == f'report: {tmp_path}: no .mcap file found (this tool reads MCAP bags)\n'
+
+
+def test_the_obstacle_view_does_not_cover_the_end_of_the_path() -> None:
+    """The 1:1 view is a panel beside the trajectories, not an inset over depths 85-140 mm."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, ax, zoom = report.trajectory_axes(True)
+    fig.tight_layout()
+    main_box, zoom_box = ax.get_position(), zoom.get_position()
+    assert zoom_box.x0 >= main_box.x1  # wholly to the right: no part of the main axes hidden
+    assert not main_box.overlaps(zoom_box)
+    plt.close(fig)
+    fig, ax, zoom = report.trajectory_axes(False)
+    assert zoom is None and len(fig.axes) == 1
+    plt.close(fig)

@@ -1,10 +1,11 @@
 """
-``needle_bag``: the record, info, recover and bench verbs on rosbag2 MCAP bags.
+``needle_bag``: the record, info, export, recover and bench verbs on rosbag2 MCAP bags.
 
     needle_bag record OUT_BAG_DIR [--stats FILE] [--topics T ...] [--exclude REGEX]
         [--compression zstd|lz4|none] [--max-bag-size BYTES] [--max-bag-duration S]
         [--contract] [--ready-file FILE] [--watch S] [--poll S] ...
     needle_bag info BAG
+    needle_bag export BAG --csv DIR [--topics T ...]
     needle_bag recover BAG OUT_BAG_DIR [--compression zstd|lz4|none]
     needle_bag bench [--frames N]
 """
@@ -93,6 +94,21 @@ def recover_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def export_main(args: argparse.Namespace) -> int:
+    from needle_bringup.export import export_csv
+
+    try:
+        written = export_csv(args.bag, args.csv, topics=args.topics or None,
+                             max_items=args.max_items,
+                             log=lambda s: print(s, file=sys.stderr))
+    except BagError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    for topic, (path, rows) in written.items():
+        print(f'{path}  {rows} rows  ({topic})')
+    return 0 if written else 1
+
+
 @quiet_pipe
 def main(argv: Optional[list[str]] = None) -> int:
     argv, ros_args = split_ros_args(argv, 'needle_bag')
@@ -131,6 +147,12 @@ def main(argv: Optional[list[str]] = None) -> int:
                      'topic, rewritten when they change (the launcher waits on it)')
     inf = sub.add_parser('info', help='print what a bag holds (recovering a truncated bag)')
     inf.add_argument('bag')
+    exp = sub.add_parser('export', help='one CSV per topic: flat columns, stamps in seconds')
+    exp.add_argument('bag', help='bag directory or .mcap file')
+    exp.add_argument('--csv', required=True, metavar='DIR', help='write the tables here')
+    exp.add_argument('--topics', nargs='*', help='only these topics (default: all)')
+    exp.add_argument('--max-items', type=int, default=512, metavar='N',
+                     help='sequence items spread over columns, per sequence (default 512)')
     rcv = sub.add_parser('recover', help='rewrite a truncated bag into a complete one')
     rcv.add_argument('bag')
     rcv.add_argument('out')
@@ -141,7 +163,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = parser.parse_args(argv)
     args.ros_args = ['bagtools'] + ros_args
     cmds = {'record': record_main, 'info': info_main, 'recover': recover_main,
-            'bench': bench_main}
+            'bench': bench_main, 'export': export_main}
     return cmds[args.cmd](args)
 
 

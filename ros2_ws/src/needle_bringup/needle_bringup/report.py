@@ -1,8 +1,10 @@
 #!/usr/bin/env python3
 """
-PNG figures of a recorded run (a rosbag2 bag of the contract topics, docs/CONTRACT.md).
+Figures of a recorded run (a rosbag2 bag of the contract topics, docs/CONTRACT.md).
 
-    python scripts/report.py runs/<ts>/bag [--out DIR] [--frames 6]
+    python scripts/report.py runs/<ts>/bag [--out DIR] [--frames 6] [--format png,svg,pdf]
+
+Each figure in each ``--format`` (default png; svg and pdf are vector, for a paper).
 
 Writes into ``--out`` (default: the run directory, i.e. the bag's parent when the bag directory
 is called ``bag``, else the bag directory) and prints each path:
@@ -12,7 +14,8 @@ is called ``bag``, else the bag directory) and prints each path:
   predictions (``model/prediction``, clipped: the y-range comes from the true, tracked and
   desired paths and the obstacle), the executed rotation depths (sign changes of
   cos(``rotation``) in ``robot/joint_states``), the last plan (``mpc/command``), the obstacle
-  and the target; the main axes are not to scale, so an inset shows the obstacle region 1:1;
+  and the target; the main axes are not to scale, so a panel beside them shows the obstacle
+  region 1:1 (beside, not over them: an inset hid depths 85-140 mm, the end of the path);
 - ``error.png``: two panels, the path error (true tip minus desired path against depth, with
   the final value) and the tracking error (tracked minus true tip at the probe depth, RMS);
 - ``us_strip.png``: ultrasound frames (``us/image``, else ``us/image_raw``) in which the needle
@@ -291,13 +294,35 @@ def _run_dir(bag: Path) -> Path:
     return bag.parent if bag.name == 'bag' else bag
 
 
+FORMATS = ('png', 'svg', 'pdf')
+
+
+def trajectory_axes(zoom: bool) -> tuple[Any, Any, Any]:
+    """
+    The trajectories figure's axes: ``(fig, main, zoom_axes or None)``.
+
+    The 1:1 view of the obstacle region is a panel of its own beside the main axes, not an
+    inset over them: the inset used to cover the main axes' upper right, i.e. depths
+    85-140 mm, where scenario II's path ends and its final miss is read.
+    """
+    import matplotlib.pyplot as plt
+
+    if not zoom:
+        fig, ax = plt.subplots(figsize=(10, 5))
+        return fig, ax, None
+    fig, (ax, ins) = plt.subplots(1, 2, figsize=(13, 5),
+                                  gridspec_kw={'width_ratios': [3.2, 1.0]})
+    return fig, ax, ins
+
+
 def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75,
                  geometry: Optional[dict[str, Any]] = None,
                  origin_px: tuple[float, float] = (U0, V0),
                  pixel_m: float = PIXEL_M,
-                 summary_out: Optional[dict[str, Any]] = None) -> list[Path]:
+                 summary_out: Optional[dict[str, Any]] = None,
+                 formats: Sequence[str] = ('png',)) -> list[Path]:
     """
-    Write the three PNGs of a run; return their paths.
+    Write the three figures of a run in each of ``formats``; return their paths.
 
     ``origin_px`` is the pixel (u0, v0) of y = z = 0 and ``pixel_m`` the pixel size [m]
     (docs/CONTRACT.md defaults), used to draw the tracked ROI into the frames.
@@ -328,8 +353,17 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
             return None
         return np.polynomial.polynomial.polyval(x, np.asarray(coeffs, dtype=float))
 
+    zoom = radius > 0.0 and center is not None
+
+    def save(fig: Any, stem: str, dpi: int) -> None:
+        for fmt in formats:
+            p = out_dir / f'{stem}.{fmt}'
+            fig.savefig(p, dpi=dpi)
+            paths.append(p)
+        plt.close(fig)
+
     # 1. trajectories
-    fig, ax = plt.subplots(figsize=(10, 5))
+    fig, ax, ins = trajectory_axes(zoom)
     xs = np.linspace(0.0, x_end, 300)
     yd = desired(xs)
     # the y-range from what must be read (true, tracked, desired paths, obstacle, target):
@@ -375,11 +409,10 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
     ax.set_xlabel('depth x [mm]')
     ax.set_ylabel('deflection y [mm]')
     ax.set_title(f'tip trajectories ({len(flips)} rotations; y stretched'
-                 + (', inset 1:1)' if radius > 0.0 and center is not None else ')'))
+                 + ('; right: the obstacle region 1:1)' if zoom else ')'))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc='lower left')
-    if radius > 0.0 and center is not None:
-        ins = ax.inset_axes([0.64, 0.56, 0.34, 0.40])
+    if ins is not None:
         cx, cy = center[0] * 1e3, center[1] * 1e3
         half = max(4.0 * radius * 1e3, 4.0)
         ins.add_patch(Circle((cx, cy), radius * 1e3, color='0.5', alpha=0.5))
@@ -390,13 +423,12 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
         ins.set_xlim(cx - 2 * half, cx + 2 * half)
         ins.set_ylim(cy - half, cy + half)
         ins.set_aspect('equal')
-        ins.set_title('obstacle region, 1:1 [mm]', fontsize=7)
-        ins.tick_params(labelsize=6)
+        ins.set_title('obstacle region, 1:1 [mm]', fontsize=8)
+        ins.set_xlabel('depth x [mm]', fontsize=8)
+        ins.tick_params(labelsize=7)
+        ins.grid(alpha=0.3)
     fig.tight_layout()
-    p = out_dir / 'trajectories.png'
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    save(fig, 'trajectories', 110)
 
     # 2. path error and tracking error, one panel each
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 5.5), sharex=True)
@@ -427,10 +459,7 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
     ax2.set_ylabel('y error [mm]')
     ax2.grid(alpha=0.3)
     fig.tight_layout()
-    p = out_dir / 'error.png'
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    save(fig, 'error', 110)
 
     # 3. ultrasound strip: frames with the needle in them, large, with a scale bar
     images = run['images']
@@ -489,10 +518,7 @@ def make_figures(bag: Path, out_dir: Path, n_frames: int = 6, roi_size: int = 75
         fig.suptitle(f'ultrasound frames with the needle ({len(with_needle)} of {len(images)}):'
                      ' tracked ROI (green), true centroid (red x)', fontsize=10)
         fig.tight_layout()
-        p = out_dir / 'us_strip.png'
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        paths.append(p)
+        save(fig, 'us_strip', 100)
     return paths
 
 
@@ -509,7 +535,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument('--obstacle', type=float, nargs=3, metavar=('X', 'Y', 'R'), default=None)
     ap.add_argument('--desired', type=float, nargs=4, metavar='C', default=None,
                     help='desired path coefficients c0..c3 [m]')
+    ap.add_argument('--format', default='png', metavar='png,svg,pdf',
+                    help='figure formats, comma-separated (default png; svg and pdf are '
+                    'vector: for a paper)')
     args = ap.parse_args(argv)
+    formats = [f.strip().lower() for f in args.format.split(',') if f.strip()]
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        print(f'report: --format {args.format!r}: choose from {", ".join(FORMATS)}',
+              file=sys.stderr)
+        return 2
     if not args.bag.exists():
         print(f'report: {args.bag}: no such bag', file=sys.stderr)
         return 2
@@ -529,7 +564,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     out = args.out if args.out is not None else _run_dir(args.bag)
     summary: dict[str, Any] = {}
     for p in make_figures(args.bag, out, args.frames, args.roi_size, geo,
-                          tuple(args.origin), args.pixel_size, summary_out=summary):
+                          tuple(args.origin), args.pixel_size, summary_out=summary,
+                          formats=formats):
         print(p)
     # stdout lists the files written; the figures go to report.txt and stderr
     lines = format_run_summary(summary)

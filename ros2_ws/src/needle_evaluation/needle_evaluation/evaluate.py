@@ -25,6 +25,8 @@ of the targeting error and the minimum obstacle clearance, beside the paper's Ta
 JSON: ``{"config": {...}, "summary": [{"scenario", "controller", "runs", "e_max_mm",
 "e_mean_mm", "e_std_mm", "rotations_max", "rotations_mean", "clearance_min_mm", ...}],
 "runs": [per-run summaries]}`` (lengths in mm; clearance null without an obstacle).
+``--csv FILE``: the per-run table (:func:`run_table`, one row per insertion), for a paper's
+tables; ``--from-json FILE --csv OUT`` writes it from an earlier ``--json`` without running.
 """
 
 from __future__ import annotations
@@ -296,6 +298,56 @@ def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, se
             'paper_table3': PAPER_TABLE3, 'summary': summary, 'runs': done}
 
 
+def run_table(runs: Sequence[dict]) -> tuple[list[str], list[dict]]:
+    """
+    The per-run table of an evaluation: ``(columns, rows)``, one row per insertion.
+
+    A scalar stays one column; a list that has one length in every run is spread over indexed
+    columns (``final_tip_mm[0]``, ``final_tip_mm[1]``); a list whose length varies
+    (``flips_mm``) is one cell of space-separated values; None is an empty cell.
+    """
+    columns: dict[str, None] = {}
+    lengths: dict[str, set[int]] = {}
+    for r in runs:
+        for k, v in r.items():
+            columns.setdefault(k, None)
+            if isinstance(v, (list, tuple)):
+                lengths.setdefault(k, set()).add(len(v))
+    spread = {k for k, n in lengths.items() if len(n) == 1 and all(
+        not isinstance(v, (list, tuple)) for r in runs for v in (r.get(k) or []))}
+    out_cols: list[str] = []
+    for k in columns:
+        if k in spread:
+            out_cols += [f'{k}[{i}]' for i in range(next(iter(lengths[k])))]
+        else:
+            out_cols.append(k)
+    rows = []
+    for r in runs:
+        row: dict[str, object] = {}
+        for k in columns:
+            v = r.get(k)
+            if k in spread:
+                row.update({f'{k}[{i}]': x for i, x in enumerate(v or [])})
+            elif isinstance(v, (list, tuple)):
+                row[k] = ' '.join(str(x) for x in v)
+            else:
+                row[k] = '' if v is None else v
+        rows.append(row)
+    return out_cols, rows
+
+
+def write_runs_csv(path: Path, runs: Sequence[dict]) -> None:
+    """Write :func:`run_table` of ``runs`` as CSV (header, one row per insertion)."""
+    import csv
+
+    cols, rows = run_table(runs)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open('w', newline='') as f:
+        w = csv.DictWriter(f, fieldnames=cols, restval='')
+        w.writeheader()
+        w.writerows(rows)
+
+
 def _write(path: Path, doc: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + '.tmp')
@@ -312,6 +364,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument('--runs', type=int, default=20, help='seeds per scenario and controller')
     ap.add_argument('--seed', type=int, default=0, help='first seed')
     ap.add_argument('--json', type=Path, default=None, help='write the results here')
+    ap.add_argument('--csv', type=Path, default=None,
+                    help='write the per-run table here (one row per insertion)')
+    ap.add_argument('--from-json', type=Path, default=None, metavar='FILE',
+                    help='no runs: print the summary of an earlier --json file (and write '
+                    'its --csv table)')
     ap.add_argument('--workers', type=int, default=min(2, os.cpu_count() or 1),
                     help='local worker processes (without --scheduler)')
     ap.add_argument('--scheduler', default=None, metavar='tcp://HOST:8786',
@@ -341,6 +398,18 @@ def main(argv: Optional[list[str]] = None) -> int:
                     '(needle_mpc.adaptation)')
     add_plant_effect_arguments(ap)
     args = ap.parse_args(argv)
+    if args.from_json is not None:
+        try:
+            doc = json.loads(args.from_json.read_text())
+        except (OSError, ValueError) as exc:
+            print(f'evaluate: --from-json {args.from_json}: {exc}', file=sys.stderr)
+            return 2
+        if doc.get('summary'):
+            print(format_table(doc['summary']))
+        if args.csv is not None:
+            write_runs_csv(args.csv, doc.get('runs') or [])
+            print(f'wrote {args.csv}')
+        return 0
     if args.runs < 1:
         ap.error('--runs must be >= 1')
     scenarios = list(SCENARIO_NAMES) if 'all' in args.scenario else list(dict.fromkeys(
@@ -374,6 +443,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.json is not None:
         _write(args.json, doc)
         print(f'wrote {args.json}')
+    if args.csv is not None:
+        write_runs_csv(args.csv, doc['runs'])
+        print(f'wrote {args.csv}')
     return 0
 
 
