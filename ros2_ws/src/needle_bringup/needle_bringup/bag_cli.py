@@ -6,6 +6,7 @@
         [--contract] [--ready-file FILE] [--watch S] [--poll S] ...
     needle_bag info BAG
     needle_bag export BAG --csv DIR [--topics T ...]
+    needle_bag archive BAG OUT_BAG_DIR [--image-format png|jpeg[:Q]] [--image-every N]
     needle_bag recover BAG OUT_BAG_DIR [--compression zstd|lz4|none]
     needle_bag bench [--frames N]
 """
@@ -57,6 +58,12 @@ def info_lines(reader: BagReader) -> list[str]:
     lines.append(f'Files:             {len(info.files)}, {_size(sum(sizes))} in all')
     lines += [f'                   {f.name}  {_size(n)}' for f, n in zip(info.files, sizes)]
     lines.append(f'Storage id:        {info.storage_id}')
+    for stored, e in sorted(info.archive.items()):
+        how = {'png': 'PNG (lossless)', 'raw': 'as recorded',
+               'jpeg': f'JPEG quality {e.get("quality", "?")}'}.get(e.get('format'),
+                                                                    str(e.get('format')))
+        lines.append(f'Archive:           {e["topic"]} stored {how} on {stored}, every '
+                     f'{e.get("every", 1)} frame(s) (readers decode it)')
     lines.append('Compression:       ' + (', '.join(f'{k} ({n} chunks)' for k, n in
                                                   sorted(comp.items())) or 'no chunks'))
     lines.append(f'Duration:          {span:.3f} s')
@@ -74,7 +81,7 @@ def info_lines(reader: BagReader) -> list[str]:
 
 def info_main(args: argparse.Namespace) -> int:
     try:
-        reader = BagReader(args.bag)
+        reader = BagReader(args.bag, decode=False)  # what is stored
     except BagError as exc:
         print(exc, file=sys.stderr)
         return 2
@@ -91,6 +98,24 @@ def recover_main(args: argparse.Namespace) -> int:
         return 2
     print(info.note or 'bag was complete')
     print(f'wrote {info.message_count} messages to {args.out}')
+    return 0
+
+
+def archive_main(args: argparse.Namespace) -> int:
+    from needle_common.image_archive import archive_bag
+
+    if not (args.image_format or args.image_every > 1):
+        print('needle_bag archive: give --image-format and/or --image-every N > 1',
+              file=sys.stderr)
+        return 2
+    try:
+        got = archive_bag(args.bag, args.out, args.image_format or '', args.image_every,
+                          compression=args.compression)
+    except (BagError, ValueError, FileExistsError) as exc:
+        print(f'needle_bag archive: {exc}', file=sys.stderr)
+        return 2
+    print(f'wrote {args.out}: {got["frames_out"]} of {got["frames_in"]} frames, compressed in '
+          f'{got["compress_s"]:.1f} s of CPU')
     return 0
 
 
@@ -139,6 +164,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     rec.add_argument('--dedupe-raw', metavar='RAW:NORMALISED',
                      help='record a frame of RAW only where it differs from the NORMALISED '
                      'frame of the same stamp, e.g. /us/image_raw:/us/image')
+    rec.add_argument('--image-format', metavar='png|jpeg[:Q]',
+                     help='archive bag: store the frames of every Image topic T as '
+                     'sensor_msgs/CompressedImage on T/compressed, PNG (lossless) or JPEG '
+                     '(quality Q, default 90); every other message as it came')
+    rec.add_argument('--image-every', type=int, default=1, metavar='N',
+                     help='archive bag: store every N-th frame of each Image topic (default 1)')
     rec.add_argument('--namespace', default='',
                      help="the namespace of the graph: relative topic names (--topics, "
                      "--dedupe-raw, the contract's) resolve in it, absolute ones stay")
@@ -153,6 +184,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     exp.add_argument('--topics', nargs='*', help='only these topics (default: all)')
     exp.add_argument('--max-items', type=int, default=512, metavar='N',
                      help='sequence items spread over columns, per sequence (default 512)')
+    arc = sub.add_parser('archive', help='rewrite a bag as an archive bag (frames as '
+                         'CompressedImage and/or every N-th), as record --image-format does')
+    arc.add_argument('bag')
+    arc.add_argument('out')
+    arc.add_argument('--image-format', metavar='png|jpeg[:Q]')
+    arc.add_argument('--image-every', type=int, default=1, metavar='N')
+    arc.add_argument('--compression', choices=COMPRESSIONS, default='zstd')
     rcv = sub.add_parser('recover', help='rewrite a truncated bag into a complete one')
     rcv.add_argument('bag')
     rcv.add_argument('out')
@@ -163,7 +201,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = parser.parse_args(argv)
     args.ros_args = ['bagtools'] + ros_args
     cmds = {'record': record_main, 'info': info_main, 'recover': recover_main,
-            'bench': bench_main, 'export': export_main}
+            'bench': bench_main, 'export': export_main, 'archive': archive_main}
     return cmds[args.cmd](args)
 
 

@@ -123,6 +123,8 @@ class TopicStats:
     unseen_note: str = ''
     # raw frames not written because the normalised frame of the same stamp was identical
     deduplicated: int = 0
+    # frames not written by an archive bag's --image-every N (received, deliberately left out)
+    thinned: int = 0
     # most publishers seen at a graph poll: matched by the recorder's subscription / in the
     # graph (a difference that stays says the middleware did not match an existing publisher)
     publishers_matched: int = 0
@@ -243,6 +245,32 @@ class _BagWriterThread(threading.Thread):
         self.error: Optional[BaseException] = None
         self.incremental = True
         self.chunks_flushed = 0
+        self.image_format = ('', 0)  # (png|jpeg, quality): frames as CompressedImage
+        self.frames_compressed = 0
+        self.frames_uncompressible = 0  # another encoding: stored as it came
+        self.compress_s = 0.0
+        self._qos: dict[str, Any] = {}
+        self._raw_conns: dict[str, Any] = {}
+
+    def _write_frame(self, conns: dict[str, Any], topic: str, t_ns: int, data: bytes) -> None:
+        """Compress one frame into the topic's CompressedImage connection (or store it)."""
+        from needle_common.image_archive import compress_image_cdr
+
+        t = time.perf_counter()
+        packed = compress_image_cdr(data, *self.image_format)
+        self.compress_s += time.perf_counter() - t
+        if packed is not None:
+            self.frames_compressed += 1
+            self.writer.write(conns[topic], t_ns, packed)
+            return
+        self.frames_uncompressible += 1
+        conn = self._raw_conns.get(topic)
+        if conn is None:
+            msgdef, digest = type_definition('sensor_msgs/msg/Image')
+            conn = self._raw_conns[topic] = self.writer.add_connection(
+                topic, 'sensor_msgs/msg/Image', msgdef=msgdef, rihs01=digest,
+                offered_qos_profiles=self._qos.get(topic, []))
+        self.writer.write(conn, t_ns, data)
 
     def _flush_chunk(self) -> None:
         self.chunks_flushed += self.writer.flush()
@@ -260,10 +288,14 @@ class _BagWriterThread(threading.Thread):
                     if item[0] == 'msg':
                         _, topic, t_ns, data = item
                         self.writer.write(conns[topic], t_ns, data)
+                    elif item[0] == 'img':
+                        self._write_frame(conns, *item[1:])
                     elif item[0] == 'conn':
-                        _, topic, msgtype, msgdef, digest, qos = item
+                        _, topic, msgtype, msgdef, digest, qos = item[:6]
+                        stored = item[6] if len(item) > 6 else topic
+                        self._qos[topic] = qos
                         conns[topic] = self.writer.add_connection(
-                            topic, msgtype, msgdef=msgdef, rihs01=digest,
+                            stored, msgtype, msgdef=msgdef, rihs01=digest,
                             offered_qos_profiles=qos)
                     elif item[0] == 'stop':
                         break
@@ -398,11 +430,19 @@ class Recorder:
                  compression: str = 'zstd', max_bag_size: int = 0,
                  max_bag_duration_s: float = 0.0, namespace: str = '',
                  dedupe_raw: Optional[tuple[str, str]] = None,
-                 drain_s: float = 0.05) -> None:
+                 drain_s: float = 0.05, image_format: str = '',
+                 image_every: int = 1) -> None:
         if (drain_s <= 0 or poll_s <= 0 or chunk_interval_s <= 0 or max_queue < 1
                 or match_period_s <= 0 or watch_s <= 0):
             raise ValueError('drain_s, poll_s, chunk_interval_s, match_period_s and watch_s '
                              'must be > 0 and max_queue >= 1')
+        if image_every < 1:
+            raise ValueError(f'image_every must be >= 1, got {image_every}')
+        from needle_common.image_archive import parse_image_format
+
+        self._image_format = parse_image_format(image_format) if image_format else ('', 0)
+        self._image_every = int(image_every)
+        self._archive: dict[str, dict[str, Any]] = {}  # stored topic -> entry (metadata)
         self.node = node
         self.bag_dir = Path(bag_dir)
         self._namespace = namespace
@@ -410,6 +450,7 @@ class Recorder:
         self._exclude = re.compile(exclude) if exclude else None
         self._thread = _BagWriterThread(self.bag_dir, chunk_interval_s, max_queue, compression,
                                         max_bag_size, max_bag_duration_s)
+        self._thread.image_format = self._image_format
         self._thread.start()
         self._subs: dict[str, tuple[Any, tuple[int, int]]] = {}
         self.stats: dict[str, TopicStats] = {}
@@ -425,6 +466,7 @@ class Recorder:
         self._dedupe_topics = (tuple(self._resolve(t) for t in dedupe_raw) if dedupe_raw
                                else None)
         self._dedupe = RawImageDedupe()
+        self._frames: dict[str, int] = {}  # archived image topic -> frames received
         self._last_matches: Optional[dict[str, tuple[int, int]]] = None
         if contract:
             for topic, (msgtype, kind) in CONTRACT_TOPICS.items():
@@ -552,8 +594,50 @@ class Recorder:
         qos = [_qos_to_rosbags(i.qos_profile) for i in infos[:1]]
         if not qos and offered is not None:
             qos = [_qos_to_rosbags(offered)]
+        if msgtype == 'sensor_msgs/msg/Image' and (self._image_format[0]
+                                                   or self._image_every > 1):
+            self._add_archived(topic, qos)
+            return True
         self._thread.queue.put(('conn', topic, msgtype, definition[0], definition[1], qos))
         return True
+
+    def _add_archived(self, topic: str, qos: list[Any]) -> None:
+        """An image topic of an archive bag: its connection and its entry in the metadata."""
+        from needle_common.image_archive import (
+            archive_metadata,
+            COMPRESSED_TYPE,
+            METADATA_KEY,
+            stored_topic,
+        )
+
+        fmt, quality = self._image_format
+        stored, msgtype = (stored_topic(topic), COMPRESSED_TYPE) if fmt else (
+            topic, 'sensor_msgs/msg/Image')
+        msgdef, digest = type_definition(msgtype)
+        self._archive[stored] = {'topic': topic, 'format': fmt or 'raw',
+                                 **({'quality': quality} if fmt == 'jpeg' else {}),
+                                 'every': self._image_every}
+        self._frames[topic] = 0
+        self._thread.writer.custom_data[METADATA_KEY] = archive_metadata(self._archive)
+        self._thread.queue.put(('conn', topic, msgtype, msgdef, digest, qos, stored))
+
+    def _put(self, topic: str, t_ns: int, data: bytes, stats: TopicStats) -> None:
+        """Queue one message for the writer: a frame of an archived topic thinned or packed."""
+        if topic in self._frames:
+            k = self._frames[topic]
+            self._frames[topic] = k + 1
+            if k % self._image_every:
+                stats.thinned += 1
+                return
+            item: tuple[Any, ...] = (('img' if self._image_format[0] else 'msg'), topic, t_ns,
+                                     data)
+        else:
+            item = ('msg', topic, t_ns, data)
+        try:
+            self._thread.queue.put_nowait(item)
+            stats.count += 1
+        except queue.Full:
+            stats.dropped_queue += 1
 
     def _matched(self, topic: str) -> int:
         """Publishers the topic's subscription has matched now (no graph query)."""
@@ -570,7 +654,7 @@ class Recorder:
 
         stats = self.stats[topic]
         tracker = self._trackers[topic]
-        q = self._thread.queue
+        put = self._put
         clock = self.node.get_clock()
 
         roles = dict(zip(self._dedupe_topics or (), ('raw', 'normalised')))
@@ -596,11 +680,7 @@ class Recorder:
             if role == 'raw':
                 self._write_raw(self._dedupe.raw(t_ns, data))
                 return
-            try:
-                q.put_nowait(('msg', topic, t_ns, data))
-                stats.count += 1
-            except queue.Full:
-                stats.dropped_queue += 1
+            put(topic, t_ns, data, stats)
             if role == 'normalised':
                 self._write_raw(self._dedupe.normalised(data))
 
@@ -626,11 +706,7 @@ class Recorder:
             return
         stats.deduplicated = self._dedupe.deduplicated
         for t_ns, data in frames:
-            try:
-                self._thread.queue.put_nowait(('msg', raw, t_ns, data))
-                stats.count += 1
-            except queue.Full:
-                stats.dropped_queue += 1
+            self._put(raw, t_ns, data, stats)
 
     def close(self, timeout_s: float = 30.0) -> dict[str, Any]:
         """Stop subscribing, write what is queued, finalise the bag; return the statistics."""
@@ -675,6 +751,14 @@ class Recorder:
             'files': [f.path for f in self._thread.writer.files],
             'cpu_s': round(_cpu_s(), 3),
             'incremental_chunks': self._thread.incremental,
+            'archive': {'image_format': self._image_format[0] or None,
+                        'jpeg_quality': self._image_format[1] or None,
+                        'image_every': self._image_every,
+                        'stored': dict(self._archive),
+                        'frames_compressed': self._thread.frames_compressed,
+                        'frames_uncompressible': self._thread.frames_uncompressible,
+                        'compress_cpu_s': round(self._thread.compress_s, 3)}
+            if self._archive else None,
             'writer_error': repr(self._thread.error) if self._thread.error else None,
         }
 
@@ -706,6 +790,8 @@ def format_summary(summary: dict[str, Any]) -> str:
                 f"dropped {s['dropped_queue']} lost {s['lost_in_transport']}")
         if s.get('deduplicated'):
             line += f" deduplicated {s['deduplicated']}"
+        if s.get('thinned'):
+            line += f" thinned {s['thinned']}"
         if 'unseen' in s:
             line += ' ' + _unseen_text(s['unseen'], s['unseen_exact'])
         if 'publishers_in_graph' in s:
@@ -808,7 +894,9 @@ def record_main(args: argparse.Namespace) -> int:
                             max_bag_duration_s=args.max_bag_duration,
                             namespace=args.namespace,
                             dedupe_raw=tuple(args.dedupe_raw.split(':', 1))
-                            if args.dedupe_raw else None)
+                            if args.dedupe_raw else None,
+                            image_format=args.image_format or '',
+                            image_every=args.image_every)
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
         node.destroy_node()

@@ -126,6 +126,9 @@ class BagInfo:
     storage_file: Optional[Path] = None
     files: list[Path] = field(default_factory=list)  # every MCAP file, in split order
     storage_id: str = 'mcap'
+    # an archive bag's stored image topics: {stored topic: {'topic': T, 'format', 'every'}}
+    archive: dict[str, dict[str, Any]] = field(default_factory=dict)
+    custom_data: dict[str, Any] = field(default_factory=dict)
 
 
 class BagError(RuntimeError):
@@ -226,6 +229,7 @@ class BagWriter:
         self.files: list[_FileStats] = []
         self._storage: Any = None
         self.chunks_closed = 0
+        self.custom_data: dict[str, str] = {}  # beside chunk_compression (e.g. an archive's)
 
     # -- files -------------------------------------------------------------------------------
     def open(self) -> None:
@@ -347,7 +351,7 @@ class BagWriter:
                        'starting_time': {'nanoseconds_since_epoch': f.start_ns if f.count else 0},
                        'duration': {'nanoseconds': max(0, f.end_ns - f.start_ns)},
                        'message_count': f.count} for f in files],
-            'custom_data': {'chunk_compression': self.compression},
+            'custom_data': {'chunk_compression': self.compression, **self.custom_data},
             'ros_distro': 'rosbags',
         }
         if wrap:
@@ -551,8 +555,9 @@ class BagReader:
     complete record and ``info.truncated`` / ``info.note`` say what was recovered.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], decode: bool = True) -> None:
         self.path = Path(path)
+        self.decode = decode
         if not self.path.exists():
             raise BagError(f'{self.path}: no such bag')
         if _whole_bag_of(self.path) is not None:
@@ -562,17 +567,39 @@ class BagReader:
         if self.path.is_file():
             # one MCAP file (one split of a bag, or a file alone): complete needs no note
             self._info_scan('')
-            return
-        if self.path.is_dir() and (self.path / 'metadata.yaml').exists():
-            try:
-                self._info_anyreader()
-                self._use_anyreader = True
-                return
-            except Exception as exc:  # noqa: BLE001 - fall back to the record scan
-                fallback = f'complete-bag reader failed ({type(exc).__name__}: {exc})'
         else:
             fallback = 'metadata.yaml missing'
-        self._info_scan(fallback)
+            if self.path.is_dir() and (self.path / 'metadata.yaml').exists():
+                try:
+                    self._info_anyreader()
+                    self._use_anyreader = True
+                    fallback = ''
+                except Exception as exc:  # noqa: BLE001 - fall back to the record scan
+                    fallback = f'complete-bag reader failed ({type(exc).__name__}: {exc})'
+            if fallback:
+                self._info_scan(fallback)
+        self._archive_info()
+
+    # -- archive bags (needle_common.image_archive) ------------------------------------------
+    def _archive_info(self) -> None:
+        """Name the stored image topics; with ``decode``, list them as the Image topics."""
+        from needle_common.image_archive import archived_topics, COMPRESSED_TYPE, IMAGE_TYPE
+
+        info = self.info
+        info.archive = archived_topics(info.custom_data,
+                                       {t: ti.msgtype for t, ti in info.topics.items()})
+        self._stored: dict[str, str] = {}  # original topic -> stored topic
+        if not self.decode:
+            return
+        known = type_definition(IMAGE_TYPE)
+        for stored, entry in info.archive.items():
+            if info.topics[stored].msgtype != COMPRESSED_TYPE:
+                continue  # frames only thinned (every N-th), stored as they came
+            ti = info.topics.pop(stored)
+            info.topics[entry['topic']] = TopicInfo(
+                msgtype=IMAGE_TYPE, count=ti.count, durability=ti.durability,
+                msgdef=known[0] if known else '', msgdef_encoding='ros2msg')
+            self._stored[entry['topic']] = stored
 
     # -- complete bags -----------------------------------------------------------------------
     def _info_anyreader(self) -> None:
@@ -596,6 +623,7 @@ class BagReader:
             meta = yaml.safe_load((self.path / 'metadata.yaml').read_text()) or {}
             meta = meta.get('rosbag2_bagfile_information', {})
             info.storage_id = str(meta.get('storage_identifier', 'mcap'))
+            info.custom_data = dict(meta.get('custom_data') or {})
             names = meta.get('relative_file_paths') or []
             info.files = [self.path / Path(n).name for n in names
                           if (self.path / Path(n).name).exists()]
@@ -644,7 +672,27 @@ class BagReader:
             info.note = f'{why}: read {n} messages from {names} (MCAP files complete)'
 
     def messages(self, topics: Optional[Sequence[str]] = None) -> Iterator[BagMessage]:
-        """Yield the bag's messages (only ``topics`` if given) as serialized ``BagMessage``."""
+        """
+        Yield the bag's messages (only ``topics`` if given) as serialized ``BagMessage``.
+
+        An archive bag's frames come decoded (``sensor_msgs/Image`` on the original topic)
+        unless the reader was made with ``decode=False``.
+        """
+        if not self._stored:
+            yield from self._messages(topics)
+            return
+        from needle_common.image_archive import decompress_image_cdr, IMAGE_TYPE
+
+        back = {v: k for k, v in self._stored.items()}
+        wanted = None if not topics else [self._stored.get(t, t) for t in topics]
+        for m in self._messages(wanted):
+            if m.topic in back:
+                yield BagMessage(back[m.topic], IMAGE_TYPE, m.log_time_ns,
+                                 decompress_image_cdr(m.data))
+            else:
+                yield m
+
+    def _messages(self, topics: Optional[Sequence[str]] = None) -> Iterator[BagMessage]:
         wanted = set(topics) if topics else None
         if self._use_anyreader:
             from rosbags.highlevel import AnyReader
@@ -670,7 +718,7 @@ def recover_bag(src: str | os.PathLike[str], dst: str | os.PathLike[str],
     """Rewrite what is readable of ``src`` into a complete new bag ``dst`` (with metadata.yaml)."""
     from rosbags.typesys import get_types_from_msg
 
-    reader = BagReader(src)
+    reader = BagReader(src, decode=False)  # an archive bag stays one
     writer = BagWriter(Path(dst), compression=compression)
     writer.open()
     conns = {}
