@@ -31,6 +31,7 @@ setup(
             'needle_soak = needle_bringup.soak:main',
             'needle_ros = needle_bringup.ros_cli:main',
             'viz = needle_bringup.viz_node:main',
+            'foxglove_bridge = needle_bringup.foxglove_bridge:main',
         ],
     },
 )

@@ -441,6 +441,14 @@ def record_options(args: argparse.Namespace, launcher: dict[str, Any]) -> tuple[
            else launcher.get('max_bag_duration_s'))
     if dur:
         out += ['--max-bag-duration', str(float(dur))]
+    # an archive bag (frames as CompressedImage and/or every N-th); lossless by default
+    image_format = getattr(args, 'record_image_format', None) or launcher.get(
+        'record_image_format')
+    if image_format:
+        out += ['--image-format', str(image_format)]
+    every = getattr(args, 'record_image_every', None) or launcher.get('record_image_every')
+    if every and int(every) > 1:
+        out += ['--image-every', str(int(every))]
     return tuple(out)
 
 
@@ -478,6 +486,11 @@ def add_launch_arguments(parser: argparse.ArgumentParser) -> None:
                         help='split the bag into files of about BYTES')
     parser.add_argument('--max-bag-duration', type=float, metavar='S',
                         help='split the bag every S seconds')
+    parser.add_argument('--record-image-format', metavar='png|jpeg[:Q]',
+                        help='an archive bag: frames stored as CompressedImage (default: '
+                        'lossless sensor_msgs/Image)')
+    parser.add_argument('--record-image-every', type=int, metavar='N',
+                        help='an archive bag: every N-th frame of each image topic')
 
 
 def prepare_parameters(args: argparse.Namespace, params: dict[str, Any],
