@@ -1,14 +1,14 @@
 """
 Node ``foxglove_bridge``: the running graph in Foxglove, live (the shipped layout works on it).
 
-The Foxglove SDK's WebSocket server (``foxglove-sdk`` 0.30, subprotocol ``foxglove.sdk.v1``:
-the SDK's name for ``foxglove.websocket.v1``, the same messages) runs in this process; every contract topic (docs/CONTRACT.md: images, markers, diagnostics, tips,
-paths, joint states, plans, ...) is advertised as a channel with the ROS 2 schema
-(``ros2msg``, the message definition of rosbags' Jazzy typestore, as a bag's MCAP schema) and
-the messages go out as their CDR bytes, which Foxglove decodes itself: nothing is deserialized
-here.  A channel is named by its root topic (``/us/image``) also when the graph runs in a
-namespace (``/lab1/us/image`` is subscribed), so the layout
-``config/foxglove/needle_steering.json`` shows any namespace.
+The Foxglove SDK's WebSocket server (``foxglove-sdk`` 0.30, subprotocol ``foxglove.sdk.v1``: the
+SDK's name for ``foxglove.websocket.v1``, the same messages) runs in this process; every
+contract topic (docs/CONTRACT.md: images, markers, diagnostics, tips, paths, joint states,
+plans, ...) is advertised as a channel with the ROS 2 schema (``ros2msg``, the message
+definition of rosbags' Jazzy typestore, as a bag's MCAP schema) and the messages go out as their
+CDR bytes, which Foxglove decodes itself: nothing is deserialized here. A channel is named by
+its root topic (``/us/image``) also when the graph runs in a namespace (``/lab1/us/image`` is
+subscribed), so the layout ``config/foxglove/needle_steering.json`` shows any namespace.
 
 Nothing is taken from the graph for nobody: a topic is subscribed only while a Foxglove
 client subscribes its channel (the server listener's ``on_subscribe`` / ``on_unsubscribe``,
