@@ -23,6 +23,14 @@ import yaml
 pytestmark = pytest.mark.graph
 
 
+@pytest.fixture(autouse=True, scope='module')
+def _daemon_stopped_after() -> Any:
+    """The verbs ask the discovery daemon (started on first use): stopped after the module."""
+    yield
+    subprocess.run([sys.executable, '-m', 'needle_bringup.ros_cli', 'daemon', 'stop'],
+                   capture_output=True, timeout=60, env=os.environ)
+
+
 def _verb(rig: DriverRig, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     """Run one verb while the rig is spun and fed; return its completed process."""
     proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.ros_cli', *args],

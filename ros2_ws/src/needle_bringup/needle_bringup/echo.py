@@ -26,7 +26,6 @@ import threading
 import time
 from typing import Any, Callable, Optional
 
-from needle_bringup.recorder import adaptive_qos
 from needle_bringup.rosargs import quiet_pipe, split_ros_args
 from needle_common.bag import resolve_msg_class
 
@@ -205,6 +204,8 @@ def cmd_echo(s: _Session, args: argparse.Namespace) -> int:
         received[0] += 1
         print('\n'.join(text) + '\n---', flush=True)
 
+    from needle_bringup.recorder import adaptive_qos
+
     qos = adaptive_qos(s.node.get_publishers_info_by_topic(topic), depth=10)
     s.node.create_subscription(cls, topic, on_msg, qos)
     s.spin_until(lambda: bool(limit) and received[0] >= limit)
@@ -212,7 +213,14 @@ def cmd_echo(s: _Session, args: argparse.Namespace) -> int:
 
 
 def cmd_list(s: _Session, args: argparse.Namespace) -> int:
-    if args.wait_for:
+    if getattr(s, 'discovered', False):
+        # the discovery daemon: its graph is complete once steady
+        if args.wait_for:
+            topic = _abs(args.wait_for)
+            s.spin_until(lambda: any(n == topic for n, _ in
+                                     s.node.get_topic_names_and_types()), args.spin_time)
+        s.wait_quiet(1.0, args.spin_time)
+    elif args.wait_for:
         topic = _abs(args.wait_for)
         s.spin_until(lambda: any(n == topic for n, _ in s.node.get_topic_names_and_types()),
                      args.spin_time)
@@ -247,6 +255,8 @@ def cmd_hz(s: _Session, args: argparse.Namespace) -> int:
         arrivals.append(time.monotonic())
         del arrivals[:-(args.window + 1)]
 
+    from needle_bringup.recorder import adaptive_qos
+
     qos = adaptive_qos(s.node.get_publishers_info_by_topic(topic), depth=100)
     s.node.create_subscription(cls, topic, on_msg, qos, raw=True)
     reports = 0
@@ -265,10 +275,12 @@ def cmd_hz(s: _Session, args: argparse.Namespace) -> int:
     return 0
 
 
-@quiet_pipe
-def main(argv: Optional[list[str]] = None) -> int:
-    argv, ros_args = split_ros_args(argv, 'echo')
-    parser = argparse.ArgumentParser(description='echo / list / hz of the live graph')
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='needle_echo',
+                                     description='echo / list / hz of the live graph')
+    parser.add_argument('--no-daemon', action='store_true',
+                        help='list: a participant of its own instead of asking the discovery '
+                        'daemon (needle_bringup.daemon)')
     sub = parser.add_subparsers(dest='cmd', required=True)
     e = sub.add_parser('echo', help='print messages field by field')
     e.add_argument('topic')
@@ -292,10 +304,33 @@ def main(argv: Optional[list[str]] = None) -> int:
     h.add_argument('--window', type=int, default=100, help='periods in the statistics window')
     h.add_argument('--count', type=int, default=0, help='exit after N reports (1 per second)')
     h.add_argument('--timeout', type=float, default=10.0, help='wait for the topic, s')
-    args = parser.parse_args(argv)
+    return parser
+
+
+def dispatch(session: Any, args: argparse.Namespace) -> int:
+    return {'echo': cmd_echo, 'list': cmd_list, 'hz': cmd_hz}[args.cmd](session, args)
+
+
+def run_in(session: Any, argv: list[str]) -> int:
+    """Run a command line on ``session`` (the discovery daemon's)."""
+    return dispatch(session, build_parser().parse_args(argv))
+
+
+@quiet_pipe
+def main(argv: Optional[list[str]] = None) -> int:
+    argv, ros_args = split_ros_args(argv, 'echo')
+    args = build_parser().parse_args(argv)
+    if args.cmd == 'list' and not args.no_daemon and not ros_args:
+        from needle_bringup import daemon
+
+        reply = daemon.ask('echo', argv)
+        if reply is not None:
+            sys.stdout.write(reply['stdout'])
+            sys.stderr.write(reply['stderr'])
+            return int(reply['code'])
     session = _Session(ros_args)
     try:
-        return {'echo': cmd_echo, 'list': cmd_list, 'hz': cmd_hz}[args.cmd](session, args)
+        return dispatch(session, args)
     finally:
         session.close()
 

@@ -256,9 +256,9 @@ class _BagWriterThread(threading.Thread):
         """Compress one frame into the topic's CompressedImage connection (or store it)."""
         from needle_common.image_archive import compress_image_cdr
 
-        t = time.perf_counter()
+        t = time.thread_time()  # CPU, not wall: the machine may be busy
         packed = compress_image_cdr(data, *self.image_format)
-        self.compress_s += time.perf_counter() - t
+        self.compress_s += time.thread_time() - t
         if packed is not None:
             self.frames_compressed += 1
             self.writer.write(conns[topic], t_ns, packed)

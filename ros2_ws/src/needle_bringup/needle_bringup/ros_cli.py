@@ -27,6 +27,7 @@ reason and exits 1.  Every verb ends quietly on Ctrl-C or a closed pipe.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import signal
@@ -228,10 +229,11 @@ def msg_summary(msg: Any) -> str:
     return ', '.join(f'{k}={getattr(msg, k)!r}' for k in msg.get_fields_and_field_types())[:200]
 
 
-def _param_client(s: _Session, node_name: str, timeout: float) -> Any:
+def _param_client(s: _Session, node_name: str, timeout: float, made: list[Any]) -> Any:
     from rclpy.parameter_client import AsyncParameterClient
 
     client = AsyncParameterClient(s.node, _abs(node_name))
+    made.append(client)
     if not s.spin_until(client.services_are_ready, timeout):
         raise TimeoutError(f'node {_abs(node_name)} not found (its parameter services did not '
                            f'appear within {timeout:g} s)')
@@ -239,10 +241,23 @@ def _param_client(s: _Session, node_name: str, timeout: float) -> Any:
 
 
 def cmd_param(s: _Session, args: argparse.Namespace) -> int:
+    made: list[Any] = []
+    try:
+        return _cmd_param(s, args, made)
+    finally:
+        # the daemon's node lives on: the parameter client's service clients go with the verb
+        if made:
+            prefix = _abs(args.node) + '/'
+            for c in list(s.node.clients):
+                if c.srv_name.startswith(prefix):
+                    s.node.destroy_client(c)
+
+
+def _cmd_param(s: _Session, args: argparse.Namespace, made: list[Any]) -> int:
     from rclpy.parameter import Parameter
 
     try:
-        client = _param_client(s, args.node, args.timeout)
+        client = _param_client(s, args.node, args.timeout, made)
         if args.action == 'list':
             names = s.wait_future(client.list_parameters(), args.timeout).result.names
             for name in sorted(names):
@@ -341,6 +356,7 @@ def settle(s: '_Session', look: Callable[[], Any], quiet_s: float, limit_s: floa
     (``s.discovered``: its participant has long been in the graph) answers at once.
     """
     if s.discovered:
+        s.wait_quiet(quiet_s, limit_s)
         return look()
     seen = {'v': look(), 'since': time.monotonic()}
 
@@ -356,6 +372,8 @@ def settle(s: '_Session', look: Callable[[], Any], quiet_s: float, limit_s: floa
 
 def cmd_node_info(s: '_Session', args: argparse.Namespace) -> int:
     full = _abs(args.name)
+    if s.discovered:  # a node just started may not be discovered yet: wait for it by name
+        s.spin_until(lambda: _node_endpoints(s.node, full) is not None, args.spin_time)
     ends = settle(s, lambda: _node_endpoints(s.node, full), args.quiet, args.spin_time)
     if ends is None:
         print(f'node: {full} not in the graph (nodes: {", ".join(_node_names(s)) or "none"})',
@@ -366,8 +384,9 @@ def cmd_node_info(s: '_Session', args: argparse.Namespace) -> int:
 
 
 def _node_names(s: '_Session') -> list[str]:
+    """The graph's node names, without this one and hidden ones (``_name``, as ros2)."""
     return sorted(f'{ns.rstrip("/")}/{n}' for n, ns in s.node.get_node_names_and_namespaces()
-                  if n != s.node.get_name())
+                  if n != s.node.get_name() and not n.startswith('_'))
 
 
 # -- services ---------------------------------------------------------------------------------
@@ -554,7 +573,8 @@ def cmd_topic(s: _Session, args: argparse.Namespace) -> int:
                         args.timeout):
         print(f'topic: {topic} not in the graph within {args.timeout:g} s', file=sys.stderr)
         return 1
-    s.spin_until(lambda: False, args.spin_time)  # the rest of its endpoints
+    if not s.discovered:
+        s.spin_until(lambda: False, args.spin_time)  # the rest of its endpoints
     print('\n'.join(topic_info_lines(s.node, topic, args.verbose)))
     return 0
 
@@ -623,10 +643,15 @@ def _discovery_options(p: argparse.ArgumentParser) -> None:
                    help='answer once the graph has not changed for this long, s')
 
 
-@quiet_pipe
-def main(argv: Optional[list[str]] = None) -> int:
-    argv, ros_args = split_ros_args(argv, 'ros')
-    parser = argparse.ArgumentParser(description='pub / param / node / topic info / bw')
+# the verbs the discovery daemon answers (graph queries and service calls: no data stream)
+DAEMON_VERBS = ('node', 'topic', 'service', 'lifecycle', 'param')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='needle_ros', description='pub / param / node / '
+                                     'topic info / bw / service / lifecycle / daemon')
+    parser.add_argument('--no-daemon', action='store_true',
+                        help='a participant of its own instead of asking the discovery daemon')
     sub = parser.add_subparsers(dest='cmd', required=True)
     p = sub.add_parser('pub', help='publish a message once or at a rate')
     p.add_argument('topic')
@@ -681,6 +706,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     b.add_argument('--window', type=int, default=100, help='messages in the window')
     b.add_argument('--count', type=int, default=0, help='exit after N reports (1 per second)')
     b.add_argument('--timeout', type=float, default=10.0, help='wait for the topic, s')
+    d = sub.add_parser('daemon', help='the discovery daemon the verbs ask: start, stop, status')
+    d.add_argument('action', choices=('start', 'stop', 'status'))
+    return parser
+
+
+def parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """The verb's arguments, checked (parser.error on a wrong combination)."""
     args = parser.parse_args(argv)
     if args.cmd == 'service' and args.action != 'list' and not args.service:
         parser.error(f'service {args.action} takes SERVICE')
@@ -692,11 +724,54 @@ def main(argv: Optional[list[str]] = None) -> int:
         if given != need:
             parser.error(f'param {args.action} takes NODE' + (' NAME' if need else '')
                          + (' VALUE' if need == 2 else ''))
+    return args
+
+
+def dispatch(session: Any, args: argparse.Namespace) -> int:
+    return {'pub': cmd_pub, 'param': cmd_param, 'node': cmd_node, 'topic': cmd_topic,
+            'bw': cmd_bw, 'service': cmd_service,
+            'lifecycle': cmd_lifecycle}[args.cmd](session, args)
+
+
+def run_in(session: Any, argv: list[str]) -> int:
+    """Run a verb's command line on ``session`` (the discovery daemon's)."""
+    return dispatch(session, parse(build_parser(), argv))
+
+
+def cmd_daemon(action: str) -> int:
+    from needle_bringup import daemon
+
+    if action == 'start':
+        if not daemon.start():
+            print('daemon: did not start', file=sys.stderr)
+            return 1
+        print(f'daemon running: {json.dumps(daemon.status())}')
+        return 0
+    if action == 'stop':
+        print('daemon stopped' if daemon.stop() else 'daemon: none running')
+        return 0
+    st = daemon.status()
+    print(f'daemon running: {json.dumps(st)}' if st else 'daemon: none running')
+    return 0 if st else 1
+
+
+@quiet_pipe
+def main(argv: Optional[list[str]] = None) -> int:
+    argv, ros_args = split_ros_args(argv, 'ros')
+    args = parse(build_parser(), argv)
+    if args.cmd == 'daemon':
+        return cmd_daemon(args.action)
+    if args.cmd in DAEMON_VERBS and not args.no_daemon and not ros_args:
+        from needle_bringup import daemon
+
+        reply = daemon.ask('ros', argv)
+        if reply is not None:
+            sys.stdout.write(reply['stdout'])
+            sys.stderr.write(reply['stderr'])
+            return int(reply['code'])
     session = _Session(ros_args)
     try:
-        return {'pub': cmd_pub, 'param': cmd_param, 'node': cmd_node, 'topic': cmd_topic,
-                'bw': cmd_bw, 'service': cmd_service,
-                'lifecycle': cmd_lifecycle}[args.cmd](session, args)
+        return dispatch(session, args)
     finally:
         session.close()
 

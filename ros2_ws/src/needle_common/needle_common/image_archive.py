@@ -201,9 +201,9 @@ def archive_bag(src: Any, dst: Any, image_format: str = '', image_every: int = 1
             if k % image_every:
                 continue
             if fmt:
-                t = time.perf_counter()
+                t = time.thread_time()
                 packed = compress_image_cdr(data, fmt, quality)
-                spent += time.perf_counter() - t
+                spent += time.thread_time() - t
                 if packed is None:
                     raise ValueError(f'{m.topic}: a frame of an encoding not archived here')
                 data = packed
