@@ -1,0 +1,102 @@
+"""
+Inspection never disturbs a run: every verb, round after round, during a real-time run.
+
+Issue 30: two verbs (``echo.py list -t``, ``ros.py node list``) during a real-time run starved
+the tracker until its watchdog halted the insertion.  Here the launcher runs scenario I at real
+time to ``DEPTH_M``; from the moment the driver is active until the run ends every verb runs in
+turn (the graph verbs through the discovery daemon, ``echo`` and ``hz`` with their own
+participant), round after round.  The run must end on ``insertion complete`` with no halt, every
+verb must answer (exit 0), and every ``node list`` must give the whole graph.
+"""
+
+import os
+from pathlib import Path
+import subprocess
+import sys
+import threading
+
+import pytest
+import yaml
+
+from needle_bringup.scenarios import scenario_path
+
+pytestmark = pytest.mark.graph
+
+DEPTH_M = 0.04  # 20 s of insertion at 2 mm/s, real time: two rounds of the verbs or more
+NODES = ['/nmpc', '/plant', '/predictor', '/robot_driver', '/tracker', '/us_ingest', '/us_sim']
+VERBS = [
+    ('ros', 'node', 'list'),
+    ('ros', 'node', 'info', '/tracker'),
+    ('ros', 'topic', 'info', '/us/image', '-v'),
+    ('ros', 'service', 'list', '-t'),
+    ('ros', 'service', 'call', '/robot_driver/get_state'),
+    ('ros', 'lifecycle', 'nodes'),
+    ('ros', 'lifecycle', 'get', 'robot_driver'),
+    ('ros', 'param', 'get', 'tracker', 'min_confidence'),
+    ('echo', 'list', '-t'),
+    ('echo', 'echo', 'tracking/tip', '--once'),
+    ('echo', 'hz', 'us/image', '--count', '1'),
+]
+MODULES = {'ros': 'needle_bringup.ros_cli', 'echo': 'needle_bringup.echo'}
+
+
+def _verb(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    tool, rest = args[0], list(args[1:])
+    try:
+        return subprocess.run([sys.executable, '-m', MODULES[tool], *rest],
+                              capture_output=True, text=True, timeout=timeout, env=os.environ)
+    except subprocess.TimeoutExpired as exc:  # echo --once of a graph that just ended
+        return subprocess.CompletedProcess(exc.cmd, -1, exc.stdout or '', 'timed out')
+
+
+def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None:
+    data = yaml.safe_load(scenario_path('straight').read_text())
+    data['launcher'].update(max_depth_m=DEPTH_M, duration_s=120.0, rate=1.0)
+    scenario = tmp_path / 'straight.yaml'
+    scenario.write_text(yaml.safe_dump(data))
+    assert _verb('ros', 'daemon', 'start').returncode == 0
+    launch = subprocess.Popen([sys.executable, '-m', 'needle_bringup.launcher', '--scenario',
+                               str(scenario), '--no-record', '--no-viz', '--runs-dir',
+                               str(tmp_path / 'runs')], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, env=os.environ)
+    lines: list[str] = []
+    active = threading.Event()
+
+    def read() -> None:
+        for line in launch.stdout:
+            lines.append(line.rstrip())
+            if 'robot_driver activated' in line:
+                active.set()
+        active.set()  # ended (the assertions below say why)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    answers: list[tuple[tuple[str, ...], subprocess.CompletedProcess]] = []
+    try:
+        assert active.wait(180), 'the launcher did not activate the driver'
+        rounds = 0
+        while launch.poll() is None:
+            for verb in VERBS:
+                if launch.poll() is not None:
+                    break
+                answers.append((verb, _verb(*verb, timeout=30.0)))
+            rounds += 1
+        launch.wait(60)
+        reader.join(30)
+    finally:
+        if launch.poll() is None:
+            launch.kill()
+        _verb('ros', 'daemon', 'stop')
+    text = '\n'.join(lines)
+    tail = '\n'.join(ln for ln in lines if not ln.startswith('t ')) [-3000:]
+    assert launch.returncode == 0, tail
+    assert 'launch: insertion complete (depth ' in text, tail
+    assert 'halted' not in text, [ln for ln in lines if 'halted' in ln][:5]
+    assert rounds >= 2 and len(answers) >= len(VERBS)
+    # the graph ended while the last round ran: only what ran before its end must answer
+    during = answers[:len(answers) - len(VERBS)] if len(answers) > len(VERBS) else answers[:1]
+    for verb, out in during:
+        assert out.returncode == 0, (verb, out.stderr)
+    for verb, out in during:
+        if verb[1:] == ('node', 'list'):
+            assert [n for n in out.stdout.split() if not n.startswith('/launcher_')] == NODES
