@@ -231,7 +231,9 @@ def serve(path: Optional[Path] = None, idle_s: float = IDLE_S) -> int:
 
     path = path or socket_path()
     rclpy.init(args=['needle_ros_daemon'], signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node(NODE_NAME, start_parameter_services=False)
+    from needle_bringup.rosargs import verb_node
+
+    node = verb_node(NODE_NAME)
     session = DaemonSession(rclpy, node)
     stopping = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stopping.set())

@@ -26,7 +26,7 @@ import threading
 import time
 from typing import Any, Callable, Optional
 
-from needle_bringup.rosargs import quiet_pipe, split_ros_args
+from needle_bringup.rosargs import quiet_pipe, split_ros_args, verb_node
 from needle_common.bag import resolve_msg_class
 
 
@@ -146,7 +146,7 @@ class _Session:
         self.stop = threading.Event()
         signal.signal(signal.SIGINT, lambda *_: self.stop.set())
         signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
-        self.node = rclpy.create_node(f'echo_{os.getpid()}')
+        self.node = verb_node(f'echo_{os.getpid()}')
 
     def spin_until(self, cond: Callable[[], bool], timeout: float = math.inf) -> bool:
         deadline = time.monotonic() + timeout

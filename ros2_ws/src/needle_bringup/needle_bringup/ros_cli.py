@@ -38,7 +38,7 @@ from typing import Any, Callable, Optional
 
 import yaml
 
-from needle_bringup.rosargs import quiet_pipe, split_ros_args
+from needle_bringup.rosargs import quiet_pipe, split_ros_args, verb_node
 from needle_common.bag import resolve_msg_class
 
 # ----------------------------------------------------------------------------------------------
@@ -153,7 +153,7 @@ class _Session:
         self.stop = threading.Event()
         signal.signal(signal.SIGINT, lambda *_: self.stop.set())
         signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
-        self.node = rclpy.create_node(f'ros_cli_{os.getpid()}')
+        self.node = verb_node(f'ros_cli_{os.getpid()}')
         self.discovered = False  # True in the discovery daemon: no discovery to wait for
 
     def spin_until(self, cond: Callable[[], bool], timeout: float = math.inf) -> bool:

@@ -6,6 +6,25 @@ import sys
 from typing import Callable, Optional
 
 
+def verb_node(name: str, **kwargs: object) -> object:
+    """
+    The node of a verb (or of the discovery daemon): no endpoint the graph need discover.
+
+    Every endpoint of a joining participant is discovered and matched by every participant of
+    the graph (SEDP in Fast DDS's threads of each process).  A default rclpy node brings 15 a
+    verb never uses: 6 parameter services and the type-description service (a request and a
+    reply endpoint each) and the /rosout publisher.  A verb has none of them (its output is
+    its stdout); the /parameter_events publisher stays (rclpy always creates it).
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    return rclpy.create_node(
+        name, start_parameter_services=False, enable_rosout=False,
+        parameter_overrides=[Parameter('start_type_description_service', value=False)],
+        **kwargs)
+
+
 def ros_args_error(ros_args: list[str]) -> Optional[str]:
     """
     None when rcl parses ``ros_args`` (``--ros-args ...``), else one line saying why not.
