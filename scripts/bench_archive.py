@@ -75,6 +75,39 @@ def track_errors(bag: Path, truth: dict[int, tuple[float, float]]) -> dict[str, 
             'p95_px': float(np.percentile(a, 95)) if a.size else math.nan}
 
 
+def plot(rows: list[tuple[str, float, float]], title: str, out: Path) -> None:
+    """A bar chart of MiB per minute per mode, each bar labelled with the tracking RMS."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    names = [r[0] for r in rows]
+    ax.barh(names, [r[1] for r in rows], color=['0.4'] + ['C0'] * (len(rows) - 1))
+    for k, (_, mib, rms) in enumerate(rows):
+        ax.text(mib, k, f' {mib:.0f} MiB/min, tracking RMS {rms:.2f} px', va='center',
+                fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, max(r[1] for r in rows) * 1.6)
+    ax.set_xlabel('MiB per minute of run')
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+
+
+def rows_of(table: str) -> list[tuple[str, float, float]]:
+    """(mode, MiB/min, RMS px) of a table this script printed."""
+    out = []
+    for line in table.splitlines():
+        f = line.split()
+        if len(f) == 9 and f[0] != 'mode':
+            out.append((f[0], float(f[1]), float(f[6])))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     from needle_common.bag import BagReader
     from needle_common.image_archive import archive_bag
@@ -82,7 +115,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('bag', type=Path)
     ap.add_argument('--modes', nargs='+', default=list(MODES))
+    ap.add_argument('--plot', type=Path, metavar='PNG', help='also draw the MiB/min chart')
+    ap.add_argument('--from-table', type=Path, metavar='TXT',
+                    help='no run: draw --plot from the output of an earlier run')
     args = ap.parse_args(argv)
+    if args.from_table is not None:
+        text = args.from_table.read_text()
+        plot(rows_of(text), text.splitlines()[0].split(': ', 1)[-1], args.plot)
+        return 0
+    printed: list[str] = []
     info = BagReader(args.bag).info
     minutes = (info.end_ns - info.start_ns) * 1e-9 / 60.0
     truth = truth_px(args.bag)
@@ -109,13 +150,17 @@ def main(argv: list[str] | None = None) -> int:
             size = bag_bytes(bag)
             base = base or size
             err = track_errors(bag, truth)
-            print(f'{mode:18s} {size / 2**20 / minutes:8.1f} {base / size:9.2f} {cpu_ms:12.2f} '
-                  f'{err["frames"]:7d} {err["lost"]:5d} {err["rms_px"]:7.2f} '
-                  f'{err["p95_px"]:7.2f} {err["rms_px"] * PIXEL_MM:7.3f}', flush=True)
+            line = (f'{mode:18s} {size / 2**20 / minutes:8.1f} {base / size:9.2f} '
+                    f'{cpu_ms:12.2f} {err["frames"]:7d} {err["lost"]:5d} {err["rms_px"]:7.2f} '
+                    f'{err["p95_px"]:7.2f} {err["rms_px"] * PIXEL_MM:7.3f}')
+            printed.append(line)
+            print(line, flush=True)
             if bag != args.bag:
                 shutil.rmtree(bag)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    if args.plot is not None:
+        plot(rows_of('\n'.join(printed)), f'{args.bag}', args.plot)
     return 0
 
 
