@@ -15,6 +15,14 @@ from needle_common.qos import SENSOR_QOS
 pytestmark = pytest.mark.graph
 
 
+@pytest.fixture(autouse=True, scope='module')
+def _daemon_stopped_after():
+    """``echo list`` asks the discovery daemon (started on first use): stopped after."""
+    yield
+    subprocess.run([sys.executable, '-m', 'needle_bringup.ros_cli', 'daemon', 'stop'],
+                   capture_output=True, timeout=60, env=os.environ)
+
+
 def test_format_message_nested_and_shortened():
     msg = JointState(name=['insertion', 'rotation'], position=[0.5, 1.0, 2.0, 3.0, 4.0])
     msg.header.frame_id = 'tissue'

@@ -48,7 +48,8 @@ NODE_NAME = '_needle_ros_daemon'
 SETTLE_S = 1.0
 SETTLE_MAX_S = 6.0
 START_TIMEOUT_S = 30.0
-IDLE_S = 2 * 3600.0  # a daemon nobody asked for this long exits (ros2's: 2 h)
+# a daemon nobody asked for this long exits (ros2's: 2 h); NEEDLE_ROS_DAEMON_IDLE_S sets it
+IDLE_S = float(os.environ.get('NEEDLE_ROS_DAEMON_IDLE_S', 2 * 3600.0))
 
 
 def socket_path(domain: Optional[str] = None) -> Path:
