@@ -2,11 +2,11 @@
 Inspection never disturbs a run: every verb, round after round, during a real-time run.
 
 Issue 30: two verbs (``echo.py list -t``, ``ros.py node list``) during a real-time run starved
-the tracker until its watchdog halted the insertion.  Here the launcher runs scenario I at real
-time to ``DEPTH_M``; from the moment the driver is active until the run ends every verb runs in
-turn (the graph verbs through the discovery daemon, ``echo`` and ``hz`` with their own
-participant), round after round.  The run must end on ``insertion complete`` with no halt, every
-verb must answer (exit 0), and every ``node list`` must give the whole graph.
+the tracker until its watchdog halted the insertion. Here the launcher runs scenario I at real
+time for ``DURATION_S``; from the moment the driver is active until the run ends every verb
+runs in turn (the graph verbs through the discovery daemon, ``echo`` and ``hz`` with their own
+participant), round after round. The run must reach its duration with no halt, every verb must
+answer (exit 0), and every ``node list`` must give the whole graph.
 """
 
 import os
@@ -22,7 +22,9 @@ from needle_bringup.scenarios import scenario_path
 
 pytestmark = pytest.mark.graph
 
-DEPTH_M = 0.04  # 20 s of insertion at 2 mm/s, real time: two rounds of the verbs or more
+# the run ends on its duration, not on a shortened depth: a plan flipping beyond a shortened
+# max_depth_m is refused and the driver then halts on the silent controller (seen at 30 mm)
+DURATION_S = 22.0  # 44 mm at 2 mm/s, real time: two rounds of the verbs or more
 NODES = ['/nmpc', '/plant', '/predictor', '/robot_driver', '/tracker', '/us_ingest', '/us_sim']
 VERBS = [
     ('ros', 'node', 'list'),
@@ -51,7 +53,7 @@ def _verb(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 
 def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None:
     data = yaml.safe_load(scenario_path('straight').read_text())
-    data['launcher'].update(max_depth_m=DEPTH_M, duration_s=120.0, rate=1.0)
+    data['launcher'].update(duration_s=DURATION_S, rate=1.0)
     scenario = tmp_path / 'straight.yaml'
     scenario.write_text(yaml.safe_dump(data))
     assert _verb('ros', 'daemon', 'start').returncode == 0
@@ -90,7 +92,7 @@ def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None
     text = '\n'.join(lines)
     tail = '\n'.join(ln for ln in lines if not ln.startswith('t ')) [-3000:]
     assert launch.returncode == 0, tail
-    assert 'launch: insertion complete (depth ' in text, tail
+    assert f'launch: duration limit {DURATION_S:g} s reached' in text, tail
     assert 'halted' not in text, [ln for ln in lines if 'halted' in ln][:5]
     assert rounds >= 2 and len(answers) >= len(VERBS)
     # the graph ended while the last round ran: only what ran before its end must answer
