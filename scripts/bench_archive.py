@@ -5,7 +5,7 @@ What an archive bag costs and saves: MiB per minute of run and tracking accuracy
     python scripts/bench_archive.py runs/<stamp>/bag [--modes png jpeg:90 every:3 ...]
 
 Each mode rewrites the (lossless) bag as ``needle_bag record --image-format/--image-every``
-would have written it (``needle_common.image_archive.archive_bag``: the same codec on the
+would have written it (``needle_tools.image_archive.archive_bag``: the same codec on the
 same frames), then prints its size per minute of bag (log time), the compression CPU per
 frame, and the accuracy cost: the offline tracker (``python -m needle_tracking track``, the
 Algorithm 5.1 tracker on the frames as a reader decodes them) against the bag's truth
@@ -41,7 +41,7 @@ def truth_px(bag: Path) -> dict[int, tuple[float, float]]:
     from geometry_msgs.msg import PointStamped
     from rclpy.serialization import deserialize_message
 
-    from needle_common.bag import BagReader
+    from needle_tools.bag import BagReader
 
     out = {}
     for m in BagReader(bag).messages(['/sim/us_truth']):
@@ -109,8 +109,8 @@ def rows_of(table: str) -> list[tuple[str, float, float]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from needle_common.bag import BagReader
-    from needle_common.image_archive import archive_bag
+    from needle_tools.bag import BagReader
+    from needle_tools.image_archive import archive_bag
 
     ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     ap.add_argument('bag', type=Path)

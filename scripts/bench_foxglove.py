@@ -4,7 +4,7 @@ The CPU the live view costs: the ``foxglove_bridge`` process at 30 frames/s.
 
     python scripts/bench_foxglove.py [--seconds 15] [--frame-rate 30]
 
-Starts ``python -m needle_bringup.foxglove_bridge`` (port 0), publishes from this process what
+Starts ``python -m needle_tools.foxglove_bridge`` (port 0), publishes from this process what
 the graph publishes to it at the contract's rates (us/image 640x480 mono8 and the annotated
 rgb8 image at the frame rate, tracking/tip and sim/tip_truth at the frame rate, the markers,
 the prediction and the cutting path at 10 Hz, /diagnostics at 1 Hz), and reads the bridge's
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--frame-rate', type=float, default=30.0)
     args = ap.parse_args(argv)
     log = tempfile.NamedTemporaryFile('w+', suffix='.log', delete=False)
-    bridge = subprocess.Popen([sys.executable, '-m', 'needle_bringup.foxglove_bridge',
+    bridge = subprocess.Popen([sys.executable, '-m', 'needle_tools.foxglove_bridge',
                                '--ros-args', '-p', 'port:=0'], stdout=log,
                               stderr=subprocess.STDOUT, env=os.environ)
     port = 0

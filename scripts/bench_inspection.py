@@ -37,7 +37,7 @@ PARTICIPANT = """
 import sys, time, rclpy
 rclpy.init()
 if sys.argv[1] == 'lean':
-    from needle_bringup.rosargs import verb_node
+    from needle_tools.rosargs import verb_node
     node = verb_node('bench_verb')
 else:
     node = rclpy.create_node('bench_verb')
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             time.sleep(0.5)
         pids = [launch.pid] + [int(p) for p in re.findall(r'\(pid (\d+)\)', log.read_text())]
-        subprocess.run([py, '-m', 'needle_bringup.ros_cli', 'daemon', 'start'],
+        subprocess.run([py, '-m', 'needle_tools.ros_cli', 'daemon', 'start'],
                        capture_output=True, env=os.environ)
         time.sleep(3.0)  # the graph settles after the daemon joined (once)
         c0, bt0 = total(pids), by_thread(pids)
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         modes = {
             'participant, default node (before)': [py, '-c', PARTICIPANT, 'default'],
             'participant, lean node (--no-daemon)': [py, '-c', PARTICIPANT, 'lean'],
-            'daemon (needle_ros node list)': [py, '-m', 'needle_bringup.ros_cli', 'node',
+            'daemon (needle_ros node list)': [py, '-m', 'needle_tools.ros_cli', 'node',
                                               'list'],
         }
         names = dict(re.findall(r'started (\w+) \(pid (\d+)\)', log.read_text()))
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         c0 = cpu_s(frames.pid)
         time.sleep(args.window)
         alone = (cpu_s(frames.pid) - c0) / args.window
-        hz = subprocess.Popen([py, '-m', 'needle_bringup.echo', 'hz', '/bench/image'],
+        hz = subprocess.Popen([py, '-m', 'needle_tools.echo', 'hz', '/bench/image'],
                               stdout=subprocess.DEVNULL, env=os.environ)
         time.sleep(4.0)
         c0, h0 = cpu_s(frames.pid), cpu_s(hz.pid)
@@ -179,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
               f'alone, {100 * watched:.1f} % with echo hz subscribed; the hz process '
               f'{100 * hz_cpu:.1f} %')
     finally:
-        subprocess.run([py, '-m', 'needle_bringup.ros_cli', 'daemon', 'stop'],
+        subprocess.run([py, '-m', 'needle_tools.ros_cli', 'daemon', 'stop'],
                        capture_output=True, env=os.environ)
         launch.terminate()
         launch.wait(60)

@@ -1,5 +1,5 @@
 """
-The ``scripts/ros.py`` verbs against a live robot driver (``needle_bringup.ros_cli``).
+The ``scripts/ros.py`` verbs against a live robot driver (``needle_tools.ros_cli``).
 
 ``pub robot/stop`` resumes a latched halt (the only way to resume under the fail-safe
 defaults) and repeats at its rate like ros2's (``--once``, ``--times``); ``node info``,
@@ -27,13 +27,13 @@ pytestmark = pytest.mark.graph
 def _daemon_stopped_after() -> Any:
     """The verbs ask the discovery daemon (started on first use): stopped after the module."""
     yield
-    subprocess.run([sys.executable, '-m', 'needle_bringup.ros_cli', 'daemon', 'stop'],
+    subprocess.run([sys.executable, '-m', 'needle_tools.ros_cli', 'daemon', 'stop'],
                    capture_output=True, timeout=60, env=os.environ)
 
 
 def _verb(rig: DriverRig, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     """Run one verb while the rig is spun and fed; return its completed process."""
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.ros_cli', *args],
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.ros_cli', *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ)
     try:
@@ -61,7 +61,7 @@ def test_pub_resumes_a_latched_driver(ros_context: Any, executor: Any) -> None:
 
 
 def test_pub_refuses_a_field_the_type_does_not_have(ros_context: Any) -> None:
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.ros_cli', 'pub', 'robot/stop',
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.ros_cli', 'pub', 'robot/stop',
                           'std_msgs/msg/Bool', '{dta: false}'], capture_output=True, text=True,
                          timeout=60, env=os.environ)
     assert out.returncode == 2
@@ -98,6 +98,9 @@ def test_param_set_changes_a_running_value_and_is_refused_out_of_range(
 def test_node_list_topic_info_and_bw_name_the_right_endpoints(ros_context: Any,
                                                               executor: Any) -> None:
     r = DriverRig(ros_context, executor)
+    # the daemon lists what it has discovered: the rig's participant, created an instant ago,
+    # may not be yet (as with ros2's daemon); a verb naming a node waits for it
+    assert _verb(r, 'node', 'info', '/operator').returncode == 0
     out = _verb(r, 'node', 'list')
     nodes = out.stdout.split()
     for name in ('/robot_driver', '/operator', '/tracker', '/nmpc', '/recorder_probe'):
@@ -133,7 +136,7 @@ def test_pub_repeats_at_its_rate_until_stopped_or_times(ros_context: Any, execut
         'publishing #1', 'publishing #2', 'publishing #3']
     assert r.spin(lambda: len(got) == 3)
     # no option: ros2's default, 1 Hz until Ctrl-C (here SIGTERM: a quiet exit 0)
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.ros_cli', 'pub', 'robot/stop',
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.ros_cli', 'pub', 'robot/stop',
                              'std_msgs/msg/Bool', 'false', '-r', '10'], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=os.environ)
     try:
@@ -148,17 +151,32 @@ def test_pub_repeats_at_its_rate_until_stopped_or_times(ros_context: Any, execut
 
 
 def test_node_info_and_services_of_a_live_driver(ros_context: Any, executor: Any) -> None:
+    import rclpy
+    from std_msgs.msg import Bool
+    from std_srvs.srv import Trigger
+
+    from needle_common.qos import STATE_QOS
+
     r = DriverRig(ros_context, executor)
-    out = _verb(r, 'node', 'info', '/robot_driver')
+    # node info of a node named once in the graph: a namesake of an earlier test (the rig's
+    # names are every test's) can linger in the graph, and node info, as ros2's, shows one
+    name = f'info_probe_{os.getpid()}'
+    probe = rclpy.create_node(name, context=ros_context)
+    executor.add_node(probe)
+    probe.create_subscription(Bool, 'robot/stop', lambda _m: None, STATE_QOS)
+    probe.create_publisher(Bool, 'robot/stop', STATE_QOS)
+    probe.create_service(Trigger, f'{name}/check', lambda _q, res: res)
+    out = _verb(r, 'node', 'info', f'/{name}')
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
-    assert lines[0] == '/robot_driver' and lines[1] == '  Subscribers:'
+    assert lines[0] == f'/{name}' and lines[1] == '  Subscribers:'
     sub_part = lines[:lines.index('  Publishers:')]
     pub_part = lines[lines.index('  Publishers:'):lines.index('  Service Servers:')]
     srv_part = lines[lines.index('  Service Servers:'):lines.index('  Service Clients:')]
     assert '    /robot/stop: std_msgs/msg/Bool' in sub_part
-    assert '    /robot/joint_states: sensor_msgs/msg/JointState' in pub_part
-    assert '    /robot_driver/change_state: lifecycle_msgs/srv/ChangeState' in srv_part
+    assert '    /robot/stop: std_msgs/msg/Bool' in pub_part
+    assert f'    /{name}/check: std_srvs/srv/Trigger' in srv_part
+    assert f'    /{name}/get_parameters: rcl_interfaces/srv/GetParameters' in srv_part
     out = _verb(r, 'service', 'list', '-t')
     assert '/robot_driver/get_state [lifecycle_msgs/srv/GetState]' in out.stdout.splitlines()
     out = _verb(r, 'service', 'type', '/robot_driver/get_state')
@@ -175,10 +193,10 @@ def test_node_info_and_services_of_a_live_driver(ros_context: Any, executor: Any
 def test_lifecycle_verbs_configure_and_activate_the_driver(ros_context: Any,
                                                           executor: Any) -> None:
     r = DriverRig(ros_context, executor, activate=False)
+    out = _verb(r, 'lifecycle', 'get', 'robot_driver')  # (waits for the node's service)
+    assert out.stdout.strip() == 'unconfigured [1]'
     out = _verb(r, 'lifecycle', 'nodes')
     assert out.stdout.split() == ['/robot_driver']
-    out = _verb(r, 'lifecycle', 'get', 'robot_driver')
-    assert out.stdout.strip() == 'unconfigured [1]'
     out = _verb(r, 'lifecycle', 'list', 'robot_driver')
     assert out.stdout.splitlines()[:3] == ['- configure [1]', '\tStart: unconfigured',
                                            '\tGoal: configuring']

@@ -39,7 +39,7 @@ VERBS = [
     ('echo', 'echo', 'tracking/tip', '--once'),
     ('echo', 'hz', 'us/image', '--count', '1'),
 ]
-MODULES = {'ros': 'needle_bringup.ros_cli', 'echo': 'needle_bringup.echo'}
+MODULES = {'ros': 'needle_tools.ros_cli', 'echo': 'needle_tools.echo'}
 
 
 def _verb(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:

@@ -88,7 +88,7 @@ class Client(threading.Thread):
 def test_a_foxglove_client_receives_every_kind_of_contract_topic(ros_context, executor) -> None:
     import rclpy
 
-    from needle_bringup.foxglove_bridge import FoxgloveBridgeNode
+    from needle_tools.foxglove_bridge import FoxgloveBridgeNode
 
     bridge = FoxgloveBridgeNode(context=ros_context,
                                 parameter_overrides=[Parameter('port', value=0)])

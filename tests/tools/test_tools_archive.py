@@ -18,15 +18,15 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import CompressedImage, Image, JointState
 
-from needle_bringup.recorder import Recorder
-from needle_common.bag import BagReader
-from needle_common.image_archive import (
+from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_tools.bag import BagReader
+from needle_tools.image_archive import (
     archive_bag,
     compress_image_cdr,
     decompress_image_cdr,
     parse_image_format,
 )
-from needle_common.qos import SENSOR_QOS, STATE_QOS
+from needle_tools.recorder import Recorder
 
 pytestmark = pytest.mark.node
 
@@ -106,7 +106,7 @@ def test_the_recorder_archives_frames_and_the_readers_decode_them(ros_context, e
     frames = [m.data for m in reader.messages(['/us/image'])]
     assert [_content(f) for f in frames] == [_content(_frame(k)) for k in (0, 2, 4)]
     assert reader.info.topics['/robot/joint_states'].count == 6  # every other message kept
-    info = subprocess.run([sys.executable, '-m', 'needle_bringup.bag_cli', 'info', str(bag)],
+    info = subprocess.run([sys.executable, '-m', 'needle_tools.bag_cli', 'info', str(bag)],
                           capture_output=True, text=True, timeout=60, env=os.environ)
     assert ('Archive:           /us/image stored PNG (lossless) on /us/image/compressed, '
             'every 2 frame(s) (readers decode it)') in info.stdout.splitlines()
@@ -116,7 +116,7 @@ def test_the_recorder_archives_frames_and_the_readers_decode_them(ros_context, e
     sink = rclpy.create_node('sink', context=ros_context)
     executor.add_node(sink)
     sink.create_subscription(Image, 'us/image', got.append, SENSOR_QOS)
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.replay', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.replay', str(bag),
                              '--topics', '/us/image', '--wait-for-subscribers', '30',
                              '--no-progress'], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=os.environ)
@@ -131,7 +131,7 @@ def test_the_recorder_archives_frames_and_the_readers_decode_them(ros_context, e
 
 
 def test_an_existing_bag_archived_offline(tmp_path: Path) -> None:
-    from needle_common.bag import BagWriter, type_definition
+    from needle_tools.bag import BagWriter, type_definition
 
     src = tmp_path / 'bag'
     w = BagWriter(src)
@@ -141,7 +141,7 @@ def test_an_existing_bag_archived_offline(tmp_path: Path) -> None:
     for k in range(4):
         w.write(conn, 10**9 * (k + 1), _frame(k))
     w.close()
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.bag_cli', 'archive', str(src),
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.bag_cli', 'archive', str(src),
                           str(tmp_path / 'jpeg'), '--image-format', 'jpeg:80'],
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr

@@ -17,10 +17,10 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image
 
-from needle_bringup.recorder import Recorder
-from needle_bringup.replay import LoopStamps
-from needle_common.bag import BagWriter, type_definition
 from needle_common.conversions import stamp_to_ns
+from needle_tools.bag import BagWriter, type_definition
+from needle_tools.recorder import Recorder
+from needle_tools.replay import LoopStamps
 
 pytestmark = pytest.mark.node
 
@@ -67,7 +67,7 @@ def test_us_ingest_takes_every_looped_frame(ros_context, executor, tmp_path) -> 
     bag = _frames_bag(tmp_path / 'bag')
     ingest = UsIngestNode(context=ros_context)
     executor.add_node(ingest)
-    proc = subprocess.Popen([sys.executable, '-m', 'needle_bringup.replay', str(bag), '--loop',
+    proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.replay', str(bag), '--loop',
                              '--rate', '4', '--wait-for-subscribers', '30', '--no-progress'],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=os.environ)

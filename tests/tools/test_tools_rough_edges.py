@@ -14,10 +14,10 @@ import sys
 import pytest
 
 from needle_bringup.launcher import check_parameters, NODE_MODULES, type_error, yaml_type
-from needle_bringup.report import _run_dir, scenario_geometry
-from needle_bringup.rosargs import ros_args_error
-from needle_common.bag import bag_directory, BagReader, BagWriter, type_definition
 from needle_common.contract import resolve_topic
+from needle_tools.bag import bag_directory, BagReader, BagWriter, type_definition
+from needle_tools.report import _run_dir, scenario_geometry
+from needle_tools.rosargs import ros_args_error
 
 pytestmark = pytest.mark.core
 
@@ -47,7 +47,7 @@ def test_a_path_to_the_mcap_file_is_the_bag(tmp_path: Path) -> None:
     assert bag_directory(file) == bag == bag_directory(bag)
     assert _run_dir(file) == run == _run_dir(bag)  # the report writes beside the run
     assert scenario_geometry(file) == {'target_m': [0.14, 0.0]}
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.bag_cli', 'info', str(file)],
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.bag_cli', 'info', str(file)],
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
     assert 'metadata' not in out.stdout and 'Messages:          6' in out.stdout
@@ -118,8 +118,8 @@ def test_malformed_ros_args_are_one_line(args, line) -> None:
 def test_every_tool_refuses_malformed_ros_args_in_one_line(tmp_path: Path) -> None:
     for module, tool, extra in (
             ('needle_bringup.launcher', 'launch', ['--runs-dir', str(tmp_path / 'runs')]),
-            ('needle_bringup.ros_cli', 'ros', ['node', 'list']),
-            ('needle_bringup.echo', 'echo', ['list'])):
+            ('needle_tools.ros_cli', 'ros', ['node', 'list']),
+            ('needle_tools.echo', 'echo', ['list'])):
         out = subprocess.run([sys.executable, '-m', module, *extra, '--ros-args', '-r', 'foo'],
                              capture_output=True, text=True, timeout=120, env=os.environ)
         assert out.returncode == 2, (module, out.stderr)

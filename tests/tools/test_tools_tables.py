@@ -18,10 +18,10 @@ import pytest
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image, JointState
 
-from needle_bringup.export import csv_name, export_csv
-from needle_common.bag import BagWriter, type_definition
 from needle_evaluation.evaluate import main as evaluate_main
 from needle_evaluation.evaluate import run_table
+from needle_tools.bag import BagWriter, type_definition
+from needle_tools.export import csv_name, export_csv
 
 pytestmark = pytest.mark.core
 
@@ -66,7 +66,7 @@ def _read(path: Path) -> list[dict[str, str]]:
 def test_bag_export_writes_one_flat_table_per_topic(tmp_path: Path) -> None:
     bag = tmp_path / 'bag'
     _write(bag)
-    out = subprocess.run([sys.executable, '-m', 'needle_bringup.bag_cli', 'export', str(bag),
+    out = subprocess.run([sys.executable, '-m', 'needle_tools.bag_cli', 'export', str(bag),
                           '--csv', str(tmp_path / 'csv')], capture_output=True, text=True,
                          timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
