@@ -148,7 +148,7 @@ def test_an_existing_bag_archived_offline(tmp_path: Path) -> None:
     assert out.stdout.startswith(f'wrote {tmp_path / "jpeg"}: 4 of 4 frames')
     got = archive_bag(src, tmp_path / 'every3', '', 3)
     assert (got['frames_in'], got['frames_out']) == (4, 2)
-    assert [m.data for m in BagReader(tmp_path / 'every3').messages()] == [_frame(0),
-                                                                           _frame(3)]
+    assert [_content(m.data) for m in BagReader(tmp_path / 'every3').messages()] == [
+        _content(_frame(0)), _content(_frame(3))]
     jpeg = [deserialize_message(m.data, Image) for m in BagReader(tmp_path / 'jpeg').messages()]
     assert [m.header.stamp.sec for m in jpeg] == [100, 101, 102, 103]
