@@ -50,11 +50,12 @@ def _frames_bag(path: Path) -> Path:
 
 def test_loop_stamps_follow_the_previous_pass() -> None:
     loop = LoopStamps()
-    first = [loop.shift(_frame(k)) for k in range(N_FRAMES)]
+    frames = [_frame(k) for k in range(N_FRAMES)]
+    first = [loop.shift(f) for f in frames]
     loop.next_pass()
-    second = [loop.shift(_frame(k)) for k in range(N_FRAMES)]
+    second = [loop.shift(f) for f in frames]
     stamps = [stamp_to_ns(deserialize_message(d, Image).header.stamp) for d in first + second]
-    assert first == [_frame(k) for k in range(N_FRAMES)]  # the first pass as recorded
+    assert first == frames  # the first pass as recorded
     assert stamps == sorted(set(stamps))  # strictly increasing over both passes
     # one mean interval (0.1 s) between the passes, the bag's own spacing kept
     assert stamps[N_FRAMES] - stamps[N_FRAMES - 1] == 100_000_000
