@@ -27,6 +27,7 @@ setup(
             'needle_ros = needle_tools.ros_cli:main',
             'needle_calibrate = needle_tools.calibrate:main',
             'needle_stop = needle_tools.stop_tool:main',
+            'foxglove_bridge = needle_tools.foxglove_bridge:main',
         ],
     },
 )
