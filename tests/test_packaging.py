@@ -156,7 +156,9 @@ ROSDEP_KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'cv2': 'pytho
                'yaml': 'python3-yaml', 'matplotlib': 'python3-matplotlib',
                'rosbags': 'python3-rosbags', 'mcap': 'python3-mcap',
                'zstandard': 'python3-zstandard', 'lz4': 'python3-lz4',
-               'distributed': 'python3-distributed'}
+               'distributed': 'python3-distributed',
+               # from PyPI (rosdep's -pip keys): OpenIGTLink, the Foxglove SDK
+               'pyigtl': 'python3-pyigtl-pip', 'foxglove': 'python3-foxglove-sdk-pip'}
 ROS_PACKAGES = {'rclpy', 'rcl_interfaces', 'builtin_interfaces', 'std_msgs', 'geometry_msgs',
                 'sensor_msgs', 'visualization_msgs', 'diagnostic_msgs', 'rosgraph_msgs',
                 'lifecycle_msgs', 'ament_index_python'}
