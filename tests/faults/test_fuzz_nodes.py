@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Bool, Float64MultiArray
+from std_msgs.msg import Bool, Float64, Float64MultiArray
 
 pytestmark = pytest.mark.node
 
@@ -57,21 +57,26 @@ def _fuzz(node: object, probe: object, executor: object, seed: int) -> int:
 
 
 def _check_predictor(node: object, probe: object, ex: object) -> None:
-    from needle_common.qos import STATE_QOS
+    from needle_common.qos import LATCHED_QOS, STATE_QOS
     from needle_model.mechanics import MechanicsModel
     got: list = []
     probe.create_subscription(PoseArray, 'model/prediction', got.append, 10)
     pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
     plan = probe.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
-    assert wait_for_subscribers(ex, pub) and wait_for_subscribers(ex, plan)
+    # the driver's insertion speed: a fuzzed one may be a valid-looking speed too
+    speed = probe.create_publisher(Float64, 'robot/insertion_speed', LATCHED_QOS)
+    assert (wait_for_subscribers(ex, pub) and wait_for_subscribers(ex, plan)
+            and wait_for_subscribers(ex, speed))
     node._tip = None  # fuzzed tips may be valid-looking; restart from a fresh insertion
     node._path = None
+    speed.publish(Float64(data=0.002))
     plan.publish(Float64MultiArray(data=[0.06]))
     js = _joints(0.0, 0.0)
     js.header.stamp = node.get_clock().now().to_msg()  # good data: stamped now
     pub.publish(js)
     assert spin_until(ex, lambda: node._plan == [0.06] and node._joints is not None
-                      and node._joints['insertion'][0] == 0.0, timeout=10.0)
+                      and node._joints['insertion'][0] == 0.0 and node._speed == 0.002,
+                      timeout=10.0)
     n0 = len(got)
     assert spin_until(ex, lambda: len(got) > n0 + 1, timeout=10.0)
     ys = np.array([p.position.y for p in got[-1].poses])
