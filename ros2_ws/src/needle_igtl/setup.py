@@ -12,6 +12,7 @@ setup(
     ],
     install_requires=['setuptools'],
     zip_safe=True,
+    tests_require=['pytest'],  # colcon test runs pytest (setup.cfg [tool:pytest])
     maintainer='Needle steering developers',
     maintainer_email='needle-steering@example.org',
     description='OpenIGTLink in (PLUS Server) and out (3D Slicer), a video source, a bag served '
