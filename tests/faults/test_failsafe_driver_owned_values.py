@@ -2,8 +2,8 @@
 Tier B: the values the driver owns reach the nodes that use them (issue 24).
 
 The driver publishes its insertion speed (``robot/insertion_speed``, latched, again after a
-run-time ``param set``) and the flips it executed (``robot/flips``, latched); the predictor and
-the nmpc declare no speed of their own and take the driver's, a run-time change included.
+change through the lifecycle) and the flips it executed (``robot/flips``, latched); the
+predictor and the nmpc declare no speed of their own and take the driver's, a change included.
 """
 
 from typing import Any
@@ -12,6 +12,7 @@ from driver_rig import DriverRig
 from faults_nodes import make_node, record_reasons
 from helpers import spin_until, wait_for_subscribers
 import pytest
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -20,6 +21,7 @@ from needle_common.qos import LATCHED_QOS
 pytestmark = pytest.mark.node
 
 SPEED = 'robot/insertion_speed'
+OK = TransitionCallbackReturn.SUCCESS
 
 
 def test_the_driver_publishes_its_speed_and_its_executed_flips(ros_context: Any,
@@ -33,11 +35,16 @@ def test_the_driver_publishes_its_speed_and_its_executed_flips(ros_context: Any,
                                  lambda m: flips.append(list(m.data)), LATCHED_QOS)
     assert r.spin(lambda: bool(speeds and flips))  # latched: a late joiner gets both
     assert speeds[-1] == pytest.approx(0.002) and flips[-1] == []
-    assert r.driver.set_parameters([Parameter('insertion_speed_mps', value=0.003)])[0].successful
-    assert r.spin(lambda: speeds[-1] == pytest.approx(0.003))
-    # clamped to max_speed_mps: the speed it really inserts at
-    assert r.driver.set_parameters([Parameter('max_speed_mps', value=0.0025)])[0].successful
-    assert r.spin(lambda: speeds[-1] == pytest.approx(0.0025))
+    # a safety setting changes only through the lifecycle (issue 25): the speed is published
+    # again at the configure that applies it, clamped to max_speed_mps (the speed it really
+    # inserts at)
+    for name, value, published in (('insertion_speed_mps', 0.003, 0.003),
+                                   ('max_speed_mps', 0.0025, 0.0025)):
+        d = r.driver
+        assert d.trigger_deactivate() == OK and d.trigger_cleanup() == OK
+        assert d.set_parameters([Parameter(name, value=value)])[0].successful
+        r.activate()
+        assert r.spin(lambda p=published: speeds[-1] == pytest.approx(p))
     # a flip the driver executes is published, at the depth it was executed for
     assert r.spin(lambda: r.running(1e-3))
     r.plan = [r.depth() + 1.5e-3]

@@ -88,7 +88,7 @@ def test_types_are_checked_against_the_declared_table_before_anything_starts(
               '/**': {'ros__parameters': {'insertion_speed_mps': 0}}}
     errors = sorted(check_parameters(params, dict(NODE_MODULES)))
     assert errors[0] == ("parameter '/**.insertion_speed_mps' = 0 (integer) refused: declared "
-                         'a double (write 0.0: ros2 takes no integer for a double) by nmpc')
+                         'a double (write 0.0: ros2 takes no integer for a double) by robot_driver')
     assert errors[1:] == [
         "parameter 'tracker.min_confidence' = 1 (integer) refused: declared a double "
         '(write 1.0: ros2 takes no integer for a double)']
@@ -99,7 +99,7 @@ def test_types_are_checked_against_the_declared_table_before_anything_starts(
     assert out.returncode == 2
     assert out.stderr.strip() == (
         "launch: parameter '/**.insertion_speed_mps' = 0 (integer) refused: declared a double "
-        '(write 0.0: ros2 takes no integer for a double) by nmpc')
+        '(write 0.0: ros2 takes no integer for a double) by robot_driver')
     assert not (tmp_path / 'runs').exists()  # refused before anything started
 
 
