@@ -31,13 +31,20 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from needle_tracking.appearance import (
+    CentreFit,
+    contrast_search,
+    echo_contrast,
+    fit_centre,
+    template_half,
+)
 from needle_tracking.detection import (
+    _median_blur,
     detect_needle,
     Detection,
     detection_confidence,
     disc_mask,
     fast_ssd_search,
-    global_search,
     roi_origin,
 )
 
@@ -104,6 +111,19 @@ class TrackerConfig:
         Sub-pixel refinement: 'usan' (USAN-map peak), 'centroid', or 'mean' of both.
     seed : int
         Seed of the fast search's random neighbours (deterministic runs).
+    needle_diameter_px : float
+        The needle's outer diameter (px) the appearance fit draws its templates with (0: the
+        SUSAN mask's diameter).
+    min_contrast : float
+        Echo contrast (in units of the surrounding speckle's robust spread) at which the
+        contrast term of the confidence starts; it is 1 at twice this.
+    min_shape : float
+        NCC of the best appearance template at which the shape term starts (1 at
+        ``min_shape + 0.3``).
+    learn_rate : float
+        Weight of a confident frame in the track's learned template and contrast.
+    search_px : float
+        Half-size (px) of the appearance fit's search around the predicted centre.
 
     """
 
@@ -120,12 +140,17 @@ class TrackerConfig:
     blank_std: float = 2.0
     reacquire_window_px: float = 60.0
     downsample: int = 4
-    reacquire_candidates: int = 5
+    reacquire_candidates: int = 8
     reacquire_tail: bool = True
     validate_after: int = 10
     intensity_weighted: bool = True
     subpixel: str = 'mean'
     seed: int = 0
+    needle_diameter_px: float = 0.0
+    min_contrast: float = 2.5
+    min_shape: float = 0.4
+    learn_rate: float = 0.1
+    search_px: float = 14.0
 
     def __post_init__(self) -> None:
         if not 5 <= self.mask_diameter_px <= 101:
@@ -164,6 +189,22 @@ class TrackerConfig:
                              f'{self.subpixel!r}')
         if not 1 <= self.downsample <= 8:
             raise ValueError(f'downsample must be in [1, 8], got {self.downsample}')
+        if not (self.needle_diameter_px == 0.0 or 5.0 <= self.needle_diameter_px <= 101.0):
+            raise ValueError(f'needle_diameter_px must be 0 or in [5, 101], got '
+                             f'{self.needle_diameter_px}')
+        if not 0.0 < self.min_contrast <= 50.0:
+            raise ValueError(f'min_contrast must be in (0, 50], got {self.min_contrast}')
+        if not 0.0 <= self.min_shape < 0.7:
+            raise ValueError(f'min_shape must be in [0, 0.7), got {self.min_shape}')
+        if not 0.0 < self.learn_rate <= 1.0:
+            raise ValueError(f'learn_rate must be in (0, 1], got {self.learn_rate}')
+        if not 1.0 <= self.search_px <= 100.0:
+            raise ValueError(f'search_px must be in [1, 100], got {self.search_px}')
+
+    @property
+    def diameter_px(self) -> float:
+        """The needle diameter of the appearance fit (px)."""
+        return float(self.needle_diameter_px or self.mask_diameter_px)
 
 
 @dataclass(frozen=True)
@@ -174,7 +215,7 @@ class TrackResult:
     Attributes
     ----------
     u, v : float
-        Centroid of the needle cross-section (px, column and row); NaN unless status is 'ok'.
+        Centre of the needle cross-section (px, column and row); NaN unless status is 'ok'.
     confidence : float
         In [0, 1]; 0 when lost.
     status : str
@@ -184,6 +225,15 @@ class TrackResult:
         that resumed tracking).
     roi : tuple of int
         (u0, v0, size) of the ROI used (top-left corner, px).
+    appearance : str
+        The needle echo the centre was fitted to (one of ``appearance.APPEARANCES``; '' when
+        no tip).
+    offset_u, offset_v : float
+        The reported centre minus the Algorithm 5.1 blob centroid (px): about (0, 0) for a
+        filled disc, about (0, +0.6 radius) for an upper arc; NaN when no tip.
+    contrast : float
+        The echo's contrast to the surrounding speckle in units of its robust spread (NaN when
+        no candidate was measured).
 
     """
 
@@ -193,10 +243,37 @@ class TrackResult:
     status: str
     reason: str
     roi: tuple[int, int, int]
+    appearance: str = ''
+    offset_u: float = math.nan
+    offset_v: float = math.nan
+    contrast: float = math.nan
 
     @property
     def ok(self) -> bool:
         return self.status == STATUS_OK
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A measured needle candidate: Algorithm 5.1 blob, fitted centre and evidence."""
+
+    det: Detection
+    fit: CentreFit
+    contrast: float
+    likeness: float  # NCC with the track's learned template (1 before one is learned)
+    parts: dict
+    confidence: float
+    u: float  # the reported centre (px)
+    v: float
+    filt: np.ndarray  # the median-filtered ROI
+    origin: tuple[int, int]  # its top-left corner in the frame
+
+
+def _ramp(x: float, lo: float, hi: float) -> float:
+    """0 at or below ``lo``, 1 at or above ``hi``, linear between."""
+    if not math.isfinite(x):
+        return 0.0
+    return min(1.0, max(0.0, (x - lo) / (hi - lo)))
 
 
 class NeedleTracker:
@@ -212,6 +289,7 @@ class NeedleTracker:
         self.config = config
         self._mask = disc_mask(config.mask_diameter_px)
         self._rng = np.random.default_rng(config.seed)
+        self._half = template_half(config.diameter_px)
         self.reset(init_uv)
 
     def reset(self, init_uv: Optional[tuple[float, float]] = None) -> None:
@@ -233,6 +311,11 @@ class NeedleTracker:
         self._pending: Optional[tuple[float, float]] = None
         self._weak = 0
         self._ever_ok = False
+        # what the track has learned: the echo's template (median-filtered patch around the
+        # centre), its contrast and its usual NCC with the template
+        self._template: Optional[np.ndarray] = None
+        self._track_contrast = math.nan
+        self._track_likeness = math.nan
         self.frame_index = -1
 
     @property
@@ -267,12 +350,122 @@ class NeedleTracker:
 
     def confidence(self, det: Detection, ssd_norm: float = 0.0, shape: bool = False) -> float:
         """
-        Confidence in [0, 1] of a detection (``detection.detection_confidence``).
+        The Algorithm 5.1 blob score of a detection (``detection.detection_confidence``).
 
-        ``shape`` (re-acquisition) adds the roundness and, if ``reacquire_tail``, the comet
-        tail to the blob fill, contrast and SSD match quality.
+        Kept for comparison: the tracker's own confidence is ``measure``'s, from the frame's
+        statistics and the track (issue 26).
         """
         return detection_confidence(det, ssd_norm, shape, self.config.reacquire_tail)
+
+    def measure(self, frame: np.ndarray, center: tuple[float, float],
+                half_search: Optional[float] = None, ssd_norm: float = 0.0,
+                predicted: Optional[tuple[float, float]] = None
+                ) -> tuple[Optional[Candidate], str]:
+        """
+        Measure the needle candidate in the ROI around ``center``.
+
+        Algorithm 5.1's blob (median filter, isodata threshold, SUSAN), then the needle's
+        circle fitted to the appearance around ``center`` (``appearance.fit_centre``), its
+        contrast to the surrounding speckle (``appearance.echo_contrast``), its likeness to
+        the track's learned template, and the confidence from these and the SSD match.
+
+        Returns
+        -------
+        (Candidate or None, reason)
+            None with the reason when nothing could be measured.
+
+        """
+        cfg = self.config
+        det = self.detect(frame, center)
+        if det is None:
+            return None, 'no bright blob in the ROI'
+        n = cfg.roi_size
+        u0, v0 = self._roi_origin(center, frame.shape)
+        filt = _median_blur(frame[v0:v0 + n, u0:u0 + n], cfg.median_ksize)
+        half = cfg.search_px if half_search is None else half_search
+        fit = fit_centre(filt, (center[0] - u0, center[1] - v0), cfg.diameter_px, half,
+                         (u0, v0))
+        if fit is None:
+            return None, 'flat ROI'
+        z, _, _ = echo_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px, fit.appearance)
+        likeness = 1.0
+        if self._template is not None:
+            patch = self._patch(filt, fit.u - u0, fit.v - v0)
+            likeness = (float(cv2.matchTemplate(patch, self._template,
+                                                cv2.TM_CCOEFF_NORMED)[0, 0])
+                        if patch is not None else -1.0)
+            if not math.isfinite(likeness):
+                likeness = -1.0
+        parts = {
+            'contrast': _ramp(z, cfg.min_contrast, 2.0 * cfg.min_contrast),
+            'shape': _ramp(fit.score, cfg.min_shape, cfg.min_shape + 0.3),
+            # better fitted by the needle's circle than by a blob of another size or shape
+            'unlike clutter': _ramp(fit.margin, 0.0, 0.1),
+        }
+        if predicted is not None:
+            # motion consistency: within a third of a diameter of the prediction
+            innov = math.hypot(fit.u - predicted[0], fit.v - predicted[1])
+            parts['motion'] = _ramp(-innov, -0.6 * cfg.diameter_px, -0.35 * cfg.diameter_px)
+        if self._template is not None:
+            # like the track's own echo: its template and its contrast (a drop to under a
+            # third of the learned contrast is not the same echo)
+            ref = self._track_likeness if math.isfinite(self._track_likeness) else 0.9
+            parts['likeness'] = _ramp(likeness, 0.5 * ref, 0.8 * ref)
+            parts['contrast vs track'] = _ramp(z / max(self._track_contrast, 1e-6),
+                                               0.2, 0.4)
+        match = 1.0 / (1.0 + max(0.0, ssd_norm)) if math.isfinite(ssd_norm) else 0.0
+        conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
+        # The reported centre: for a filled disc the Algorithm 5.1 centroid (the paper's
+        # estimate; it follows a brighter upper wall less than the symmetric template),
+        # unless the two disagree by more than a quarter diameter; else the fitted circle.
+        u, v = fit.u, fit.v
+        if fit.appearance == 'disc' and math.hypot(det.u - u, det.v - v) <= 0.25 * cfg.diameter_px:
+            u, v = det.u, det.v
+        return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0)), ''
+
+    def _patch(self, filt: np.ndarray, u: float, v: float) -> Optional[np.ndarray]:
+        """The (2h + 1)-square patch of ``filt`` around (u, v) (ROI px), float32, or None."""
+        h = self._half
+        iu, iv = int(round(u)), int(round(v))
+        if iu - h < 0 or iv - h < 0 or iu + h + 1 > filt.shape[1] or iv + h + 1 > filt.shape[0]:
+            return None
+        return filt[iv - h:iv + h + 1, iu - h:iu + h + 1].astype(np.float32)
+
+    def _learn(self, frame: np.ndarray, cand: Candidate) -> None:
+        """Update the track's template and contrast from a confident frame."""
+        cfg = self.config
+        u0, v0 = cand.origin
+        patch = self._patch(cand.filt, cand.fit.u - u0, cand.fit.v - v0)
+        if patch is None or float(patch.std()) < 1e-3:
+            return
+        a = cfg.learn_rate
+        if self._template is None:
+            self._template = patch
+            self._track_contrast = cand.contrast
+            return
+        self._template = ((1.0 - a) * self._template + a * patch).astype(np.float32)
+        self._track_contrast = (1.0 - a) * self._track_contrast + a * cand.contrast
+        like = cand.likeness
+        self._track_likeness = like if not math.isfinite(self._track_likeness) \
+            else (1.0 - a) * self._track_likeness + a * like
+
+    def _why(self, cand: Candidate) -> str:
+        """The weakest confidence term, for a miss's or a loss's reason."""
+        name = min(cand.parts, key=cand.parts.get)
+        if name == 'contrast':
+            value = f'{cand.contrast:.1f} sigma'
+        elif name == 'shape':
+            value = f'NCC {cand.fit.score:.2f}'
+        elif name == 'unlike clutter':
+            value = f'a {cand.fit.alt} fits as well'
+        elif name == 'motion':
+            value = (f'{math.hypot(cand.u - self._pred[0], cand.v - self._pred[1]):.1f} px '
+                     'from the prediction') if self._pred is not None else ''
+        elif name == 'likeness':
+            value = f"NCC {cand.likeness:.2f} with the track's template"
+        else:
+            value = f"{cand.contrast:.1f} of the track's {self._track_contrast:.1f} sigma"
+        return f'{name}: {value}'
 
     # --- global search (first frame, re-acquisition) ----------------------------------------
 
@@ -281,25 +474,28 @@ class NeedleTracker:
                       half_window: Optional[float] = None,
                       candidates: int = 1) -> list[tuple[float, float]]:
         """
-        Candidate needle positions (u, v) px, best first (``detection.global_search``).
+        Candidate needle positions (u, v) px, best first (``appearance.contrast_search``).
 
-        The whole frame when ``around`` is None, else the window of ``half_window`` px around
-        it; at most ``candidates`` local maxima of the matched filter.
+        Ranked by the matched filter's response in units of the local spread; the whole frame
+        when ``around`` is None, else the window of ``half_window`` px around it.
         """
         cfg = self.config
-        return global_search(frame, cfg.mask_diameter_px, cfg.downsample, around, half_window,
-                             candidates)
+        return [(u, v) for u, v, _ in contrast_search(frame, cfg.diameter_px, cfg.downsample,
+                                                       around, half_window, candidates)]
 
     # --- per-frame update -------------------------------------------------------------------
 
     def _result(self, status: str, reason: str, roi: tuple[int, int, int],
-                det: Optional[Detection] = None, conf: float = 0.0) -> TrackResult:
-        if det is None or status != STATUS_OK:
+                cand: Optional[Candidate] = None, conf: float = 0.0) -> TrackResult:
+        z = cand.contrast if cand is not None else math.nan
+        if cand is None or status != STATUS_OK:
             return TrackResult(math.nan, math.nan, 0.0 if status == STATUS_LOST else conf,
-                               status, reason, roi)
-        return TrackResult(det.u, det.v, conf, status, reason, roi)
+                               status, reason, roi, contrast=z)
+        return TrackResult(cand.u, cand.v, conf, status, reason, roi, cand.fit.appearance,
+                           cand.u - cand.det.u, cand.v - cand.det.v, z)
 
-    def _miss(self, reason: str, roi: tuple[int, int, int], conf: float) -> TrackResult:
+    def _miss(self, reason: str, roi: tuple[int, int, int], conf: float,
+              cand: Optional[Candidate] = None) -> TrackResult:
         self._misses += 1
         self._frames_since_ok += 1
         self._velocity = (0.0, 0.0)
@@ -308,22 +504,24 @@ class NeedleTracker:
             self._lost_frames = 0
             self._weak = 0
             self._prev_img = None
-            return self._result(STATUS_LOST, reason, roi)
-        return self._result(STATUS_MISS, reason, roi, conf=conf)
+            return self._result(STATUS_LOST, reason, roi, cand)
+        return self._result(STATUS_MISS, reason, roi, cand, conf=conf)
 
-    def _accept(self, frame: np.ndarray, det: Detection, conf: float, reason: str,
+    def _accept(self, frame: np.ndarray, cand: Candidate, conf: float, reason: str,
                 roi: tuple[int, int, int], motion: Optional[tuple[float, float]]) -> TrackResult:
         if motion is None and self._last is not None and self._frames_since_ok == 0:
-            motion = (det.u - self._last[0], det.v - self._last[1])
+            motion = (cand.u - self._last[0], cand.v - self._last[1])
         self._velocity = motion if motion is not None else (0.0, 0.0)
-        self._last = (det.u, det.v)
-        self._pred = (det.u + self._velocity[0], det.v + self._velocity[1])
+        self._last = (cand.u, cand.v)
+        self._pred = (cand.u + self._velocity[0], cand.v + self._velocity[1])
         self._prev_img = frame
         self._misses = 0
         self._frames_since_ok = 0
         self._lost = False
         self._ever_ok = True
-        return self._result(STATUS_OK, reason, roi, det, conf)
+        if conf >= self.config.reacquire_confidence or self._template is None:
+            self._learn(frame, cand)
+        return self._result(STATUS_OK, reason, roi, cand, conf)
 
     def update(self, frame: np.ndarray) -> TrackResult:
         """
@@ -356,9 +554,6 @@ class NeedleTracker:
         roi = (u0, v0, n)
         if _std_below(frame[v0:v0 + n, u0:u0 + n], cfg.blank_std):
             return self._miss('blank', roi, 0.0)
-        det = self.detect(frame, self._pred)
-        if det is None:
-            return self._miss('no bright blob in the ROI', roi, 0.0)
         motion = None
         ssd_norm = 0.0
         if self._prev_img is not None and self._last is not None:
@@ -368,47 +563,56 @@ class NeedleTracker:
                                           cfg.search_step, cfg.search_points, self._rng)
             if math.isfinite(ssd_norm) and ssd_norm < 1.0:
                 motion = (float(d[0]), float(d[1]))
-        conf = self.confidence(det, ssd_norm)
+        # the first frame: the operator's pixel may be anywhere on the echo
+        half = cfg.search_px if self._ever_ok else max(cfg.search_px, 1.5 * cfg.diameter_px)
+        cand, why = self.measure(frame, self._pred, half, ssd_norm,
+                                 self._pred if self._ever_ok else None)
+        if cand is None:
+            return self._miss(why, roi, 0.0)
+        conf = cand.confidence
         if conf < cfg.min_confidence:
-            return self._miss(f'low confidence {conf:.2f}', roi, conf)
+            return self._miss(f'low confidence {conf:.2f} ({self._why(cand)})', roi, conf,
+                              cand)
         if self._last is not None:
-            jump = math.hypot(det.u - self._last[0], det.v - self._last[1])
+            jump = math.hypot(cand.u - self._last[0], cand.v - self._last[1])
             if jump > cfg.max_jump_px * (1 + self._frames_since_ok):
-                return self._miss(f'jump of {jump:.1f} px', roi, conf)
+                return self._miss(f'jump of {jump:.1f} px', roi, conf, cand)
         if cfg.validate_after > 0:
-            # Track validation: a track that has not looked like a needle (round, with a comet
-            # tail) for validate_after frames, e.g. clutter taken while the needle was out of
-            # view, is checked against a global search and moved to a clearly better candidate.
-            now = self.confidence(det, ssd_norm, shape=True)
-            # leaky count: a single needle-like frame does not clear a long unlike-needle run
-            self._weak = self._weak + 1 if now < cfg.reacquire_confidence \
+            # Track validation: a track that has not looked like a needle for validate_after
+            # frames (e.g. clutter taken while the needle was out of view) is checked against
+            # a global search and moved to a clearly better candidate.
+            self._weak = self._weak + 1 if conf < cfg.reacquire_confidence \
                 else max(0, self._weak - 2)
             if self._weak >= cfg.validate_after:
                 self._weak = 0
-                alt, alt_conf = self._best_candidate(frame, None, None)
-                if (alt is not None and alt_conf >= cfg.reacquire_confidence
-                        and alt_conf > now + 0.2
-                        and math.hypot(alt.u - det.u, alt.v - det.v) > cfg.mask_diameter_px):
+                alt = self._best_candidate(frame, None, None)
+                if (alt is not None and alt.confidence >= cfg.reacquire_confidence
+                        and alt.confidence > conf + 0.2
+                        and math.hypot(alt.u - cand.u, alt.v - cand.v) > cfg.mask_diameter_px):
                     self._frames_since_ok = 1  # no motion vector across the switch
                     u0, v0 = self._roi_origin((alt.u, alt.v), frame.shape)
-                    return self._accept(frame, alt, alt_conf, 'switched', (u0, v0, n), None)
-        return self._accept(frame, det, conf, '', roi, motion)
+                    return self._accept(frame, alt, alt.confidence, 'switched', (u0, v0, n),
+                                        None)
+        return self._accept(frame, cand, conf, '', roi, motion)
 
     def _best_candidate(self, frame: np.ndarray, around: Optional[tuple[float, float]],
-                        half: Optional[float]) -> tuple[Optional[Detection], float]:
-        """Global-search candidates through the ROI pipeline; the best by shape confidence."""
-        best: Optional[Detection] = None
-        conf = -1.0
-        for cand in self.global_search(frame, around, half, self.config.reacquire_candidates):
-            d = self.detect(frame, cand)
-            if d is None:
+                        half: Optional[float]) -> Optional[Candidate]:
+        """Global-search candidates measured in their ROI; the most confident."""
+        best: Optional[Candidate] = None
+        reach = 2.0 * self.config.downsample + 0.5 * self.config.diameter_px
+        points = self.global_search(frame, around, half, self.config.reacquire_candidates)
+        if around is not None:
+            points.insert(0, around)  # the needle often comes back where it left
+        for cu, cv in points:
+            cand, _ = self.measure(frame, (cu, cv), reach)
+            if cand is None:
                 continue
-            # Second pass centred on the detection, so the whole blob is inside the ROI.
-            d = self.detect(frame, (d.u, d.v)) or d
-            c = self.confidence(d, shape=True)
-            if c > conf:
-                best, conf = d, c
-        return best, conf
+            # Second pass centred on the fitted centre, so the whole echo is inside the ROI.
+            again, _ = self.measure(frame, (cand.u, cand.v), 3.0)
+            cand = again or cand
+            if best is None or cand.confidence > best.confidence:
+                best = cand
+        return best
 
     def _reacquire(self, frame: np.ndarray) -> TrackResult:
         cfg = self.config
@@ -421,25 +625,27 @@ class NeedleTracker:
         half = None
         if around is not None:
             half = cfg.reacquire_window_px * self._lost_frames
-        best, conf = self._best_candidate(frame, around, half)
+        best = self._best_candidate(frame, around, half)
         if best is None:
             return self._result(STATUS_LOST, 'no candidate', (0, 0, n))
-        det = best
-        u0, v0 = self._roi_origin((det.u, det.v), frame.shape)
-        need = cfg.reacquire_confidence if self._ever_ok else cfg.min_confidence
+        conf = best.confidence
+        u0, v0 = self._roi_origin((best.u, best.v), frame.shape)
+        need = cfg.reacquire_confidence
         if conf < need:
             self._pending = None
-            return self._result(STATUS_LOST, f'candidate confidence {conf:.2f}', (u0, v0, n))
+            return self._result(STATUS_LOST, f'best candidate confidence {conf:.2f} < '
+                                f'{need:.2f} ({self._why(best)})', (u0, v0, n), best)
         first = self._ever_ok is False
-        near = (self._last is not None and math.hypot(det.u - self._last[0], det.v - self._last[1])
+        near = (self._last is not None and math.hypot(best.u - self._last[0],
+                                                      best.v - self._last[1])
                 <= cfg.max_jump_px * (1 + self._frames_since_ok))
         if not first and not near:
             # A far candidate must repeat on two consecutive frames (speckle rarely does).
             pend = self._pending
-            self._pending = (det.u, det.v)
-            if pend is None or math.hypot(det.u - pend[0], det.v - pend[1]) > 2 * cfg.max_jump_px:
-                return self._result(STATUS_LOST, 'confirming candidate', (u0, v0, n))
+            self._pending = (best.u, best.v)
+            if pend is None or math.hypot(best.u - pend[0], best.v - pend[1]) > \
+                    2 * cfg.max_jump_px:
+                return self._result(STATUS_LOST, 'confirming candidate', (u0, v0, n), best)
         self._pending = None
-        return self._accept(frame, det, conf, 'initialised' if first else 'reacquired',
+        return self._accept(frame, best, conf, 'initialised' if first else 'reacquired',
                             (u0, v0, n), None)
-
