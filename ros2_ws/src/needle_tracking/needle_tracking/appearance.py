@@ -388,3 +388,37 @@ def contrast_search(frame: np.ndarray, diameter_px: float, downsample: int = 4,
     order = np.argsort(-z[pv, pu])[:max(1, candidates)]
     return [(u0 + (pu[i] + 0.5) * f - 0.5, v0 + (pv[i] + 0.5) * f - 0.5, float(z[pv[i], pu[i]]))
             for i in order]
+
+
+def template_search(frame: np.ndarray, template: np.ndarray, downsample: int = 4,
+                    around: Optional[tuple[float, float]] = None,
+                    half_window: Optional[float] = None,
+                    candidates: int = 5) -> list[tuple[float, float]]:
+    """
+    Candidate positions of a learned echo template, by NCC on a downsampled frame.
+
+    ``template`` is centred on the needle (odd size, px of the full-resolution frame).
+    Returns the centres (u, v) px of the best local maxima of the NCC, best first.
+    """
+    f = int(downsample)
+    h, w = frame.shape
+    u0, v0, u1, v1 = 0, 0, w, h
+    if around is not None and half_window is not None:
+        u0 = max(0, int(around[0] - half_window))
+        v0 = max(0, int(around[1] - half_window))
+        u1 = min(w, int(around[0] + half_window) + 1)
+        v1 = min(h, int(around[1] + half_window) + 1)
+    ts = max(3, template.shape[0] // f)
+    if (u1 - u0) // f <= ts or (v1 - v0) // f <= ts:
+        return []
+    small = cv2.resize(frame[v0:v1, u0:u1], ((u1 - u0) // f, (v1 - v0) // f),
+                       interpolation=cv2.INTER_AREA).astype(np.float32)
+    tpl = cv2.resize(template, (ts, ts), interpolation=cv2.INTER_AREA)
+    score = np.nan_to_num(cv2.matchTemplate(small, tpl, cv2.TM_CCOEFF_NORMED), nan=-1.0)
+    k = max(3, ts // 2) | 1
+    peaks = (score >= cv2.dilate(score, np.ones((k, k), np.uint8))) & (score > 0)
+    pv, pu = np.nonzero(peaks)
+    order = np.argsort(-score[pv, pu])[:max(1, candidates)]
+    off = (ts - 1) / 2.0
+    return [(u0 + (pu[i] + off + 0.5) * f - 0.5, v0 + (pv[i] + off + 0.5) * f - 0.5)
+            for i in order]

@@ -37,6 +37,7 @@ from needle_tracking.appearance import (
     echo_contrast,
     fit_centre,
     template_half,
+    template_search,
 )
 from needle_tracking.detection import (
     _median_blur,
@@ -316,6 +317,9 @@ class NeedleTracker:
         self._template: Optional[np.ndarray] = None
         self._track_contrast = math.nan
         self._track_likeness = math.nan
+        # RMS distance of the tips from their prediction (px), learned from the track; the
+        # prior before any is a quarter of the largest plausible motion per frame
+        self._innov_rms = 0.25 * self.config.max_jump_px
         self.frame_index = -1
 
     @property
@@ -399,13 +403,19 @@ class NeedleTracker:
         parts = {
             'contrast': _ramp(z, cfg.min_contrast, 2.0 * cfg.min_contrast),
             'shape': _ramp(fit.score, cfg.min_shape, cfg.min_shape + 0.3),
-            # better fitted by the needle's circle than by a blob of another size or shape
-            'unlike clutter': _ramp(fit.margin, 0.0, 0.1),
         }
-        if predicted is not None:
-            # motion consistency: within a third of a diameter of the prediction
+        if predicted is None or self._template is None or self._frames_since_ok > 0:
+            # acquiring (no track to follow, or the last frame gave no tip): better fitted by
+            # the needle's circle than by a blob of another size or shape
+            parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
+        if predicted is not None and self._template is not None:
+            # tracking: motion consistency.  The distance from the prediction (the
+            # innovation) within 4 of the track's own RMS innovations (at least a tenth of a
+            # diameter), per frame since the last tip; 0 at twice that.  (Clutter touching
+            # the needle may fit a wider blob, so the shape test is left to acquisition.)
             innov = math.hypot(fit.u - predicted[0], fit.v - predicted[1])
-            parts['motion'] = _ramp(-innov, -0.6 * cfg.diameter_px, -0.35 * cfg.diameter_px)
+            gate = max(4.0 * self._innov_rms, 0.1 * cfg.diameter_px) * (1 + self._frames_since_ok)
+            parts['motion'] = _ramp(-innov, -2.0 * gate, -gate)
         if self._template is not None:
             # like the track's own echo: its template and its contrast (a drop to under a
             # third of the learned contrast is not the same echo)
@@ -417,9 +427,10 @@ class NeedleTracker:
         conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
         # The reported centre: for a filled disc the Algorithm 5.1 centroid (the paper's
         # estimate; it follows a brighter upper wall less than the symmetric template),
-        # unless the two disagree by more than a quarter diameter; else the fitted circle.
+        # unless the two disagree by more than a tenth of a diameter (a bright structure
+        # touching the needle pulls the centroid); else the fitted circle.
         u, v = fit.u, fit.v
-        if fit.appearance == 'disc' and math.hypot(det.u - u, det.v - v) <= 0.25 * cfg.diameter_px:
+        if fit.appearance == 'disc' and math.hypot(det.u - u, det.v - v) <= 0.1 * cfg.diameter_px:
             u, v = det.u, det.v
         return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0)), ''
 
@@ -509,6 +520,10 @@ class NeedleTracker:
 
     def _accept(self, frame: np.ndarray, cand: Candidate, conf: float, reason: str,
                 roi: tuple[int, int, int], motion: Optional[tuple[float, float]]) -> TrackResult:
+        if 'motion' in cand.parts and self._pred is not None and self._frames_since_ok == 0:
+            a = self.config.learn_rate
+            innov2 = (cand.u - self._pred[0]) ** 2 + (cand.v - self._pred[1]) ** 2
+            self._innov_rms = math.sqrt((1.0 - a) * self._innov_rms ** 2 + a * innov2)
         if motion is None and self._last is not None and self._frames_since_ok == 0:
             motion = (cand.u - self._last[0], cand.v - self._last[1])
         self._velocity = motion if motion is not None else (0.0, 0.0)
@@ -600,9 +615,20 @@ class NeedleTracker:
         """Global-search candidates measured in their ROI; the most confident."""
         best: Optional[Candidate] = None
         reach = 2.0 * self.config.downsample + 0.5 * self.config.diameter_px
-        points = self.global_search(frame, around, half, self.config.reacquire_candidates)
+        k = self.config.reacquire_candidates
+        points = self.global_search(frame, around, half, k)
+        if self._template is not None:
+            # the track's own echo, searched by NCC with its learned template
+            points = template_search(frame, self._template, self.config.downsample, around,
+                                     half, k) + points
         if around is not None:
             points.insert(0, around)  # the needle often comes back where it left
+        kept: list[tuple[float, float]] = []
+        for p in points:  # one candidate per needle-sized neighbourhood
+            if all(math.hypot(p[0] - q[0], p[1] - q[1]) > 0.5 * self.config.diameter_px
+                   for q in kept):
+                kept.append(p)
+        points = kept
         for cu, cv in points:
             cand, _ = self.measure(frame, (cu, cv), reach)
             if cand is None:
