@@ -75,24 +75,29 @@ def variations(n: int, seeds: int, only: list[str]) -> int:
           'init at the first true centre); errors to the needle centre over the frames with '
           'a tip')
     head = (f'{"variation":20s} {"RMS px":>6s} {"max px":>6s} {"lost":>9s} {"lost %":>6s} '
-            f'{"false":>9s} {"ms mean":>7s} {"ms p95":>6s}')
+            f'{"false":>9s} {"cpu ms":>6s} {"cpu p95":>7s} {"wall ms":>7s}')
     print(head)
     print('-' * len(head))
-    worst = {'rms': 0.0, 'max': 0.0, 'lost_pct': 0.0, 'false': 0, 'ms_mean': 0.0}
+    worst = {'rms': 0.0, 'max': 0.0, 'lost_pct': 0.0, 'false': 0, 'cpu_ms_mean': 0.0,
+             'ms_mean': 0.0}
     for var, seqs in iter_variations(n, seeds, only):
         m = pooled([run_variation(frames, make) for frames in seqs])
         print(f'{var.name:20s} {m["rms"]:6.2f} {m["max"]:6.2f} '
               f'{m["lost"]:4d}/{m["visible"]:<4d} {m["lost_pct"]:6.1f} '
-              f'{m["false"]:4d}/{m["hidden"]:<4d} {m["ms_mean"]:7.3f} {m["ms_p95"]:6.3f}')
+              f'{m["false"]:4d}/{m["hidden"]:<4d} {m["cpu_ms_mean"]:6.3f} {m["cpu_ms_p95"]:7.3f} '
+              f'{m["ms_mean"]:7.3f}')
         for k in worst:
             val = m[k]
             worst[k] = max(worst[k], val if math.isfinite(val) else math.inf)
     print('-' * len(head))
     print(f'{"worst":20s} {worst["rms"]:6.2f} {worst["max"]:6.2f} {"":9s} '
-          f'{worst["lost_pct"]:6.1f} {worst["false"]:9d} {worst["ms_mean"]:7.3f}')
+          f'{worst["lost_pct"]:6.1f} {worst["false"]:9d} {worst["cpu_ms_mean"]:6.3f} '
+          f'{"":7s} {worst["ms_mean"]:7.3f}')
     print('lost = visible frames (after the first) with no tip; false = tips on frames with '
           'no visible needle (blank, saturated, out of view: tissue and clutter only) / those '
-          'frames; goals: RMS <= 1.5, max <= 4, lost <= 2 %, false 0, <= 2 ms')
+          'frames;\ncpu = the thread\'s CPU time per update, wall = elapsed (with the wait for '
+          'a core on a shared machine); goals: RMS <= 1.5, max <= 4, lost <= 2 %, false 0, '
+          '<= 2 ms per frame')
     return 0
 
 

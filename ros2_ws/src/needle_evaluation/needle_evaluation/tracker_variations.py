@@ -10,7 +10,8 @@ the needle's centre.  ``run_variation`` tracks a sequence and measures, per vari
 and maximum error to the centre (px, over the frames with a reported tip), the visible frames
 without a tip (``lost``, after the first), the tips reported on frames without a visible
 needle (``false``: blank, saturated or out-of-view frames, where only clutter and tissue are
-left), and the mean time of ``NeedleTracker.update``.
+left), and the mean time of ``NeedleTracker.update``: wall and the thread's CPU time (on a
+shared machine the wall time mostly measures the wait for a core).
 
 ROS-free; the command is ``scripts/bench_tracker.py --variations``.
 """
@@ -98,10 +99,12 @@ def run_variation(frames: list[Frame], make: Callable[[Optional[tuple[float, flo
     err: list[float] = []
     lost = false = visible = 0
     times = np.empty(len(frames))
+    cpu = np.empty(len(frames))
     for k, (img, truth) in enumerate(frames):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         r = tracker.update(img)
         times[k] = time.perf_counter() - t0
+        cpu[k] = time.thread_time() - c0
         if truth is None:
             false += int(r.ok)
             continue
@@ -111,13 +114,14 @@ def run_variation(frames: list[Frame], make: Callable[[Optional[tuple[float, flo
         elif k > 0:
             lost += 1
     return {'err': err, 'lost': lost, 'visible': visible, 'false': false,
-            'hidden': len(frames) - visible, 'times': times}
+            'hidden': len(frames) - visible, 'times': times, 'cpu': cpu}
 
 
 def pooled(runs: list[dict]) -> dict:
     """Pool the figures of several seeds."""
     err = [e for r in runs for e in r['err']]
     times = np.concatenate([r['times'] for r in runs])
+    cpu = np.concatenate([r['cpu'] for r in runs])
     visible = sum(r['visible'] for r in runs)
     lost = sum(r['lost'] for r in runs)
     return {
@@ -127,6 +131,8 @@ def pooled(runs: list[dict]) -> dict:
         'lost_pct': 100.0 * lost / max(visible, 1),
         'false': sum(r['false'] for r in runs), 'hidden': sum(r['hidden'] for r in runs),
         'ms_mean': 1e3 * float(times.mean()), 'ms_p95': 1e3 * float(np.percentile(times, 95)),
+        'cpu_ms_mean': 1e3 * float(cpu.mean()),
+        'cpu_ms_p95': 1e3 * float(np.percentile(cpu, 95)),
     }
 
 

@@ -140,13 +140,20 @@ def _parabola(m: float, lo: float, hi: float) -> float:
     return float(min(0.5, max(-0.5, 0.5 * (lo - hi) / den)))
 
 
+def _ncc(region: np.ndarray, tpl: np.ndarray) -> np.ndarray:
+    """``cv2.matchTemplate`` TM_CCOEFF_NORMED, NaN (a flat window) read as -1."""
+    m = cv2.matchTemplate(region, tpl, cv2.TM_CCOEFF_NORMED)
+    cv2.patchNaNs(m, -1.0)
+    return m
+
+
 def _score_maps(region: np.ndarray, tpls: tuple[np.ndarray, ...],
                 names: tuple[str, ...]) -> list[tuple[str, np.ndarray]]:
-    out = []
-    for name, tpl in zip(APPEARANCES, tpls):
-        if name in names:
-            out.append((name, cv2.matchTemplate(region, tpl, cv2.TM_CCOEFF_NORMED)))
-    return out
+    return [(name, _ncc(region, tpl)) for name, tpl in zip(APPEARANCES, tpls) if name in names]
+
+
+def _flat(img: np.ndarray) -> bool:
+    return float(cv2.meanStdDev(img)[1][0, 0]) < 1e-3
 
 
 #: a fit above the best one (within the needle's column) is preferred when it scores at least
@@ -156,7 +163,8 @@ TOPMOST_FRACTION = 0.8
 
 def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float,
                half_search: float, origin: tuple[int, int] = (0, 0),
-               appearances: Optional[tuple[str, ...]] = None) -> Optional[CentreFit]:
+               appearances: Optional[tuple[str, ...]] = None,
+               alternatives: bool = True) -> Optional[CentreFit]:
     """
     Fit the needle's circle to the median-filtered ROI ``filt`` around ``anchor``.
 
@@ -181,6 +189,8 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
         The ROI's top-left (u0, v0) in the frame; added to the returned centre.
     appearances : tuple of str, optional
         The templates to try (default all of ``APPEARANCES``).
+    alternatives : bool
+        Also fit the not-needle blobs of ``ALTERNATIVES`` there (``alt_score``; else -1).
 
     Returns
     -------
@@ -204,7 +214,7 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
     if cu1 < cu0 or cv1 < cv0:
         return None
     region = small[cv0 - h2:cv1 + h2 + 1, cu0 - h2:cu1 + h2 + 1].astype(np.float32)
-    if float(region.std()) < 1e-3:
+    if _flat(region):
         return None
     maps = _score_maps(region, tpls2, names)
     if not maps:
@@ -212,7 +222,6 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
     # the best per map and overall
     peaks = []
     for name, m in maps:
-        m = np.nan_to_num(m, nan=-1.0)
         j = int(m.argmax())
         jv, ju = divmod(j, m.shape[1])
         peaks.append((float(m[jv, ju]), ju, jv, name, m))
@@ -235,12 +244,13 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
     # the not-needle blobs at that place (+-1 coarse px)
     alt_score, alt = -1.0, ''
     a0u, a0v = cu0 + ju - 1 - h2, cv0 + jv - 1 - h2
-    if a0u >= 0 and a0v >= 0 and a0u + 2 * h2 + 3 <= c2 and a0v + 2 * h2 + 3 <= r2:
+    if (alternatives and a0u >= 0 and a0v >= 0 and a0u + 2 * h2 + 3 <= c2
+            and a0v + 2 * h2 + 3 <= r2):
         near = small[a0v:a0v + 2 * h2 + 3, a0u:a0u + 2 * h2 + 3].astype(np.float32)
         for aname, tpl in zip(ALTERNATIVES, alternative_templates(0.5 * d)):
-            m = np.nan_to_num(cv2.matchTemplate(near, tpl, cv2.TM_CCOEFF_NORMED), nan=-1.0)
-            if float(m.max()) > alt_score:
-                alt_score, alt = float(m.max()), aname
+            best_alt = float(_ncc(near, tpl).max())
+            if best_alt > alt_score:
+                alt_score, alt = best_alt, aname
     coarse = val
     cu = 2.0 * (cu0 + ju) + 0.5
     cv = 2.0 * (cv0 + jv) + 0.5
@@ -253,7 +263,7 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
     if fu1 < fu0 or fv1 < fv0:
         return CentreFit(origin[0] + cu, origin[1] + cv, name, val, alt_score, alt, coarse)
     fine = filt[fv0 - h:fv1 + h + 1, fu0 - h:fu1 + h + 1].astype(np.float32)
-    m = np.nan_to_num(cv2.matchTemplate(fine, tpl, cv2.TM_CCOEFF_NORMED), nan=-1.0)
+    m = _ncc(fine, tpl)
     j = int(m.argmax())
     jv, ju = divmod(j, m.shape[1])
     val = float(m[jv, ju])
@@ -325,10 +335,16 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     b = win[annulus[sl]]
     if e.size < 4 or b.size < 0.5 * annulus.sum():
         return 0.0, 0.0, 0.0
-    med = float(np.median(b))
-    sigma = 1.4826 * float(np.median(np.abs(b.astype(np.float32) - med)))
+    med = _median_u8(b)
+    sigma = 1.4826 * _median_u8(np.abs(b.astype(np.int16) - int(med)).astype(np.uint8))
     z = (float(e.mean()) - med) / max(sigma, SIGMA_FLOOR)
     return z, med, sigma
+
+
+def _median_u8(values: np.ndarray) -> float:
+    """The (lower) median of uint8 values, from their histogram."""
+    cum = np.bincount(values, minlength=256).cumsum()
+    return float(cum.searchsorted((values.size + 1) // 2))
 
 
 @functools.lru_cache(maxsize=8)
@@ -414,7 +430,7 @@ def template_search(frame: np.ndarray, template: np.ndarray, downsample: int = 4
     small = cv2.resize(frame[v0:v1, u0:u1], ((u1 - u0) // f, (v1 - v0) // f),
                        interpolation=cv2.INTER_AREA).astype(np.float32)
     tpl = cv2.resize(template, (ts, ts), interpolation=cv2.INTER_AREA)
-    score = np.nan_to_num(cv2.matchTemplate(small, tpl, cv2.TM_CCOEFF_NORMED), nan=-1.0)
+    score = _ncc(small, tpl)
     k = max(3, ts // 2) | 1
     peaks = (score >= cv2.dilate(score, np.ones((k, k), np.uint8))) & (score > 0)
     pv, pu = np.nonzero(peaks)

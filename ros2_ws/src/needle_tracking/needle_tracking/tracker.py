@@ -141,7 +141,7 @@ class TrackerConfig:
     blank_std: float = 2.0
     reacquire_window_px: float = 60.0
     downsample: int = 4
-    reacquire_candidates: int = 8
+    reacquire_candidates: int = 8  # half from each search
     reacquire_tail: bool = True
     validate_after: int = 10
     intensity_weighted: bool = True
@@ -258,7 +258,7 @@ class TrackResult:
 class Candidate:
     """A measured needle candidate: Algorithm 5.1 blob, fitted centre and evidence."""
 
-    det: Detection
+    det: Optional[Detection]  # None when measured only far enough to reject it
     fit: CentreFit
     contrast: float
     likeness: float  # NCC with the track's learned template (1 before one is learned)
@@ -363,15 +363,18 @@ class NeedleTracker:
 
     def measure(self, frame: np.ndarray, center: tuple[float, float],
                 half_search: Optional[float] = None, ssd_norm: float = 0.0,
-                predicted: Optional[tuple[float, float]] = None
+                predicted: Optional[tuple[float, float]] = None, need: float = 0.0
                 ) -> tuple[Optional[Candidate], str]:
         """
         Measure the needle candidate in the ROI around ``center``.
 
-        Algorithm 5.1's blob (median filter, isodata threshold, SUSAN), then the needle's
-        circle fitted to the appearance around ``center`` (``appearance.fit_centre``), its
-        contrast to the surrounding speckle (``appearance.echo_contrast``), its likeness to
-        the track's learned template, and the confidence from these and the SSD match.
+        The needle's circle fitted to the appearance around ``center`` in the median-filtered
+        ROI (``appearance.fit_centre``), its contrast to the surrounding speckle
+        (``appearance.echo_contrast``), its likeness to the track's learned template, its
+        distance from the ``predicted`` centre, the confidence from these and the SSD match,
+        and Algorithm 5.1's blob (median filter, isodata threshold, SUSAN), which gives the
+        centre of a filled disc.  A candidate whose confidence is below ``need`` is returned
+        without the Algorithm 5.1 blob (``det`` None; it cannot be accepted anyway).
 
         Returns
         -------
@@ -380,15 +383,13 @@ class NeedleTracker:
 
         """
         cfg = self.config
-        det = self.detect(frame, center)
-        if det is None:
-            return None, 'no bright blob in the ROI'
         n = cfg.roi_size
         u0, v0 = self._roi_origin(center, frame.shape)
         filt = _median_blur(frame[v0:v0 + n, u0:u0 + n], cfg.median_ksize)
         half = cfg.search_px if half_search is None else half_search
+        acquiring = predicted is None or self._template is None or self._frames_since_ok > 0
         fit = fit_centre(filt, (center[0] - u0, center[1] - v0), cfg.diameter_px, half,
-                         (u0, v0))
+                         (u0, v0), alternatives=acquiring)
         if fit is None:
             return None, 'flat ROI'
         z, _, _ = echo_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px, fit.appearance)
@@ -404,7 +405,7 @@ class NeedleTracker:
             'contrast': _ramp(z, cfg.min_contrast, 2.0 * cfg.min_contrast),
             'shape': _ramp(fit.score, cfg.min_shape, cfg.min_shape + 0.3),
         }
-        if predicted is None or self._template is None or self._frames_since_ok > 0:
+        if acquiring:
             # acquiring (no track to follow, or the last frame gave no tip): better fitted by
             # the needle's circle than by a blob of another size or shape
             parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
@@ -425,6 +426,12 @@ class NeedleTracker:
                                                0.2, 0.4)
         match = 1.0 / (1.0 + max(0.0, ssd_norm)) if math.isfinite(ssd_norm) else 0.0
         conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
+        if conf < need:
+            return Candidate(None, fit, z, likeness, parts, conf, fit.u, fit.v, filt,
+                             (u0, v0)), ''
+        det = self.detect(frame, center)
+        if det is None:
+            return None, 'no bright blob in the ROI'
         # The reported centre: for a filled disc the Algorithm 5.1 centroid (the paper's
         # estimate; it follows a brighter upper wall less than the symmetric template),
         # unless the two disagree by more than a tenth of a diameter (a bright structure
@@ -502,8 +509,10 @@ class NeedleTracker:
         if cand is None or status != STATUS_OK:
             return TrackResult(math.nan, math.nan, 0.0 if status == STATUS_LOST else conf,
                                status, reason, roi, contrast=z)
+        du = cand.u - cand.det.u if cand.det is not None else math.nan
+        dv = cand.v - cand.det.v if cand.det is not None else math.nan
         return TrackResult(cand.u, cand.v, conf, status, reason, roi, cand.fit.appearance,
-                           cand.u - cand.det.u, cand.v - cand.det.v, z)
+                           du, dv, z)
 
     def _miss(self, reason: str, roi: tuple[int, int, int], conf: float,
               cand: Optional[Candidate] = None) -> TrackResult:
@@ -581,7 +590,7 @@ class NeedleTracker:
         # the first frame: the operator's pixel may be anywhere on the echo
         half = cfg.search_px if self._ever_ok else max(cfg.search_px, 1.5 * cfg.diameter_px)
         cand, why = self.measure(frame, self._pred, half, ssd_norm,
-                                 self._pred if self._ever_ok else None)
+                                 self._pred if self._ever_ok else None, cfg.min_confidence)
         if cand is None:
             return self._miss(why, roi, 0.0)
         conf = cand.confidence
@@ -600,7 +609,7 @@ class NeedleTracker:
                 else max(0, self._weak - 2)
             if self._weak >= cfg.validate_after:
                 self._weak = 0
-                alt = self._best_candidate(frame, None, None)
+                alt = self._best_candidate(frame, None, None, cfg.reacquire_confidence)
                 if (alt is not None and alt.confidence >= cfg.reacquire_confidence
                         and alt.confidence > conf + 0.2
                         and math.hypot(alt.u - cand.u, alt.v - cand.v) > cfg.mask_diameter_px):
@@ -611,33 +620,32 @@ class NeedleTracker:
         return self._accept(frame, cand, conf, '', roi, motion)
 
     def _best_candidate(self, frame: np.ndarray, around: Optional[tuple[float, float]],
-                        half: Optional[float]) -> Optional[Candidate]:
+                        half: Optional[float], need: float = 0.0) -> Optional[Candidate]:
         """Global-search candidates measured in their ROI; the most confident."""
+        cfg = self.config
         best: Optional[Candidate] = None
-        reach = 2.0 * self.config.downsample + 0.5 * self.config.diameter_px
-        k = self.config.reacquire_candidates
+        reach = 2.0 * cfg.downsample + 0.5 * cfg.diameter_px
+        k = max(1, cfg.reacquire_candidates // 2)
         points = self.global_search(frame, around, half, k)
         if self._template is not None:
             # the track's own echo, searched by NCC with its learned template
-            points = template_search(frame, self._template, self.config.downsample, around,
+            points = template_search(frame, self._template, cfg.downsample, around,
                                      half, k) + points
         if around is not None:
             points.insert(0, around)  # the needle often comes back where it left
         kept: list[tuple[float, float]] = []
         for p in points:  # one candidate per needle-sized neighbourhood
-            if all(math.hypot(p[0] - q[0], p[1] - q[1]) > 0.5 * self.config.diameter_px
+            if all(math.hypot(p[0] - q[0], p[1] - q[1]) > 0.5 * cfg.diameter_px
                    for q in kept):
                 kept.append(p)
-        points = kept
-        for cu, cv in points:
-            cand, _ = self.measure(frame, (cu, cv), reach)
-            if cand is None:
-                continue
-            # Second pass centred on the fitted centre, so the whole echo is inside the ROI.
-            again, _ = self.measure(frame, (cand.u, cand.v), 3.0)
-            cand = again or cand
-            if best is None or cand.confidence > best.confidence:
+        for cu, cv in kept:
+            cand, _ = self.measure(frame, (cu, cv), reach, need=need)
+            if cand is not None and (best is None or cand.confidence > best.confidence):
                 best = cand
+        if best is not None and best.confidence >= need:
+            # Second pass centred on the fitted centre, so the whole echo is inside the ROI.
+            again, _ = self.measure(frame, (best.u, best.v), 3.0)
+            best = again or best
         return best
 
     def _reacquire(self, frame: np.ndarray) -> TrackResult:
@@ -651,7 +659,7 @@ class NeedleTracker:
         half = None
         if around is not None:
             half = cfg.reacquire_window_px * self._lost_frames
-        best = self._best_candidate(frame, around, half)
+        best = self._best_candidate(frame, around, half, cfg.reacquire_confidence)
         if best is None:
             return self._result(STATUS_LOST, 'no candidate', (0, 0, n))
         conf = best.confidence
