@@ -113,7 +113,11 @@ def _ref_fast_ssd_search(prev: np.ndarray, prev_center: tuple[int, int], cur: np
 
 def _ref_detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
                        mask: np.ndarray, median_ksize: int = 5, subpixel: str = 'mean',
-                       intensity_weighted: bool = True) -> Optional[Detection]:
+                       intensity_weighted: bool = True, figures: bool = True
+                       ) -> Optional[Detection]:
+    # ``figures`` (issue 26): the tracker asks for the blob only; the reference computes
+    # every figure anyway and the tracker reads only the centroid and fill
+    del figures
     n = roi_size
     u0, v0 = roi_origin(center, frame.shape, n)
     roi = frame[v0:v0 + n, u0:u0 + n]

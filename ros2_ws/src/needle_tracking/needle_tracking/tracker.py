@@ -352,6 +352,12 @@ class NeedleTracker:
         return detect_needle(frame, center, cfg.roi_size, self._mask, cfg.median_ksize,
                              cfg.subpixel, cfg.intensity_weighted)
 
+    def _blob(self, frame: np.ndarray, center: tuple[float, float]) -> Optional[Detection]:
+        """``detect`` without the figures the tracker does not use (faster)."""
+        cfg = self.config
+        return detect_needle(frame, center, cfg.roi_size, self._mask, cfg.median_ksize,
+                             cfg.subpixel, cfg.intensity_weighted, figures=False)
+
     def confidence(self, det: Detection, ssd_norm: float = 0.0, shape: bool = False) -> float:
         """
         The Algorithm 5.1 blob score of a detection (``detection.detection_confidence``).
@@ -429,7 +435,7 @@ class NeedleTracker:
         if conf < need:
             return Candidate(None, fit, z, likeness, parts, conf, fit.u, fit.v, filt,
                              (u0, v0)), ''
-        det = self.detect(frame, center)
+        det = self._blob(frame, center)
         if det is None:
             return None, 'no bright blob in the ROI'
         # The reported centre: for a filled disc the Algorithm 5.1 centroid (the paper's
