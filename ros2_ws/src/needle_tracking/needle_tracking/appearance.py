@@ -24,7 +24,7 @@ diameter).  So the centre is found by fitting the known circle:
   candidates are ranked by contrast in speckle units, not by gray level).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import functools
 import math
 from typing import Optional
@@ -163,8 +163,7 @@ TOPMOST_FRACTION = 0.8
 
 def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float,
                half_search: float, origin: tuple[int, int] = (0, 0),
-               appearances: Optional[tuple[str, ...]] = None,
-               alternatives: bool = True) -> Optional[CentreFit]:
+               appearances: Optional[tuple[str, ...]] = None) -> Optional[CentreFit]:
     """
     Fit the needle's circle to the median-filtered ROI ``filt`` around ``anchor``.
 
@@ -189,8 +188,6 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
         The ROI's top-left (u0, v0) in the frame; added to the returned centre.
     appearances : tuple of str, optional
         The templates to try (default all of ``APPEARANCES``).
-    alternatives : bool
-        Also fit the not-needle blobs of ``ALTERNATIVES`` there (``alt_score``; else -1).
 
     Returns
     -------
@@ -241,16 +238,7 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
         kv, ku = divmod(k, sub.shape[1])
         if float(sub[kv, ku]) >= TOPMOST_FRACTION * val and float(sub[kv, ku]) > 0.0:
             val, ju, jv, name = float(sub[kv, ku]), lo_u + ku, lo_v + kv, pname
-    # the not-needle blobs at that place (+-1 coarse px)
     alt_score, alt = -1.0, ''
-    a0u, a0v = cu0 + ju - 1 - h2, cv0 + jv - 1 - h2
-    if (alternatives and a0u >= 0 and a0v >= 0 and a0u + 2 * h2 + 3 <= c2
-            and a0v + 2 * h2 + 3 <= r2):
-        near = small[a0v:a0v + 2 * h2 + 3, a0u:a0u + 2 * h2 + 3].astype(np.float32)
-        for aname, tpl in zip(ALTERNATIVES, alternative_templates(0.5 * d)):
-            best_alt = float(_ncc(near, tpl).max())
-            if best_alt > alt_score:
-                alt_score, alt = best_alt, aname
     coarse = val
     cu = 2.0 * (cu0 + ju) + 0.5
     cv = 2.0 * (cv0 + jv) + 0.5
@@ -275,6 +263,59 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
     return CentreFit(u=origin[0] + fu0 + ju + du, v=origin[1] + fv0 + jv + dv,
                      appearance=name, score=val, alt_score=alt_score, alt=alt,
                      coarse_score=coarse)
+
+
+def fit_alternatives(filt: np.ndarray, fit: CentreFit, diameter_px: float,
+                     origin: tuple[int, int] = (0, 0)) -> CentreFit:
+    """
+    ``fit`` with the best not-needle blob (``ALTERNATIVES``) fitted at its place.
+
+    At half resolution like the fit's coarse stage, within +-1 coarse px of its centre; the
+    result's ``margin`` says how much better the needle's appearance fits.
+    """
+    d = float(diameter_px)
+    rows, cols = filt.shape
+    tpls = alternative_templates(0.5 * d)
+    h2 = tpls[0].shape[0] // 2
+    small = cv2.resize(filt, (cols // 2, rows // 2), interpolation=cv2.INTER_AREA)
+    ju = int(round((fit.u - origin[0] - 0.5) / 2.0))
+    jv = int(round((fit.v - origin[1] - 0.5) / 2.0))
+    a0u, a0v = ju - 1 - h2, jv - 1 - h2
+    r2, c2 = small.shape
+    if a0u < 0 or a0v < 0 or a0u + 2 * h2 + 3 > c2 or a0v + 2 * h2 + 3 > r2:
+        return fit
+    near = small[a0v:a0v + 2 * h2 + 3, a0u:a0u + 2 * h2 + 3].astype(np.float32)
+    alt_score, alt = -1.0, ''
+    for aname, tpl in zip(ALTERNATIVES, tpls):
+        score = float(_ncc(near, tpl).max())
+        if score > alt_score:
+            alt_score, alt = score, aname
+    return replace(fit, alt_score=alt_score, alt=alt)
+
+
+def tail_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float) -> float:
+    """
+    The comet tail's contrast: below the centre against beside it, in units of the spread.
+
+    Rows r + 2 .. 3 r below the centre (u, v): the column within 0.7 r of it against the
+    columns 1.2 r .. 2.2 r beside it, (mean - mean) / max(std beside, 1 gray level); 0 when
+    the boxes leave the image.
+    """
+    r = _radius(diameter_px)
+    rows, cols = filt.shape
+    r0, r1 = int(v + r + 2.0), int(v + 3.0 * r)
+    if r0 < 0 or r1 > rows or r1 <= r0:
+        return 0.0
+    t0, t1 = int(round(u - 0.7 * r)), int(round(u + 0.7 * r)) + 1
+    left = (int(round(u - 2.2 * r)), int(round(u - 1.2 * r)))
+    right = (int(round(u + 1.2 * r)) + 1, int(round(u + 2.2 * r)) + 1)
+    if left[0] < 0 or right[1] > cols:
+        return 0.0
+    tail = filt[r0:r1, t0:t1]
+    side = np.concatenate([filt[r0:r1, left[0]:left[1]].ravel(),
+                           filt[r0:r1, right[0]:right[1]].ravel()]).astype(np.float32)
+    mean, sd = cv2.meanStdDev(side)
+    return (float(cv2.mean(tail)[0]) - float(mean[0, 0])) / max(float(sd[0, 0]), SIGMA_FLOOR)
 
 
 @functools.lru_cache(maxsize=64)

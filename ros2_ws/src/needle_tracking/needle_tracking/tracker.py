@@ -35,7 +35,9 @@ from needle_tracking.appearance import (
     CentreFit,
     contrast_search,
     echo_contrast,
+    fit_alternatives,
     fit_centre,
+    tail_contrast,
     template_half,
     template_search,
 )
@@ -101,9 +103,14 @@ class TrackerConfig:
     downsample : int
         Downsampling factor of the global matched-filter search.
     reacquire_candidates : int
-        Local maxima of the global search checked by the ROI pipeline.
+        Candidates of the global search measured per lost frame (with a learned template:
+        all but one from the template search, one from the contrast search).
+    search_every : int
+        After ``2 * search_every`` lost frames the global search runs on every
+        ``search_every``-th frame (the last position is measured on every frame).
     reacquire_tail : bool
-        Re-acquire only a blob with a comet tail below it (the needle's reverberation).
+        Re-acquire only a blob with a comet tail below it when the track's echo had one
+        (learned: its tail contrast >= 2 sigma; images without tails are not affected).
     validate_after : int
         Frames a track may look unlike a needle before a global search checks it (0 = never).
     intensity_weighted : bool
@@ -141,14 +148,15 @@ class TrackerConfig:
     blank_std: float = 2.0
     reacquire_window_px: float = 60.0
     downsample: int = 4
-    reacquire_candidates: int = 8  # half from each search
+    reacquire_candidates: int = 4
+    search_every: int = 3
     reacquire_tail: bool = True
     validate_after: int = 10
     intensity_weighted: bool = True
     subpixel: str = 'mean'
     seed: int = 0
     needle_diameter_px: float = 0.0
-    min_contrast: float = 2.5
+    min_contrast: float = 1.5
     min_shape: float = 0.4
     learn_rate: float = 0.1
     search_px: float = 14.0
@@ -182,6 +190,8 @@ class TrackerConfig:
             raise ValueError(f'reacquire_window_px must be > 0, got {self.reacquire_window_px}')
         if self.validate_after < 0:
             raise ValueError(f'validate_after must be >= 0, got {self.validate_after}')
+        if not 1 <= self.search_every <= 30:
+            raise ValueError(f'search_every must be in [1, 30], got {self.search_every}')
         if not 1 <= self.reacquire_candidates <= 50:
             raise ValueError(f'reacquire_candidates must be in [1, 50], got '
                              f'{self.reacquire_candidates}')
@@ -268,6 +278,7 @@ class Candidate:
     v: float
     filt: np.ndarray  # the median-filtered ROI
     origin: tuple[int, int]  # its top-left corner in the frame
+    tail: float = math.nan  # comet-tail contrast (appearance.tail_contrast), when measured
 
 
 def _ramp(x: float, lo: float, hi: float) -> float:
@@ -317,6 +328,7 @@ class NeedleTracker:
         self._template: Optional[np.ndarray] = None
         self._track_contrast = math.nan
         self._track_likeness = math.nan
+        self._track_tail = math.nan  # the echo's comet-tail contrast (0 when it has none)
         # RMS distance of the tips from their prediction (px), learned from the track; the
         # prior before any is a quarter of the largest plausible motion per frame
         self._innov_rms = 0.25 * self.config.max_jump_px
@@ -395,7 +407,7 @@ class NeedleTracker:
         half = cfg.search_px if half_search is None else half_search
         acquiring = predicted is None or self._template is None or self._frames_since_ok > 0
         fit = fit_centre(filt, (center[0] - u0, center[1] - v0), cfg.diameter_px, half,
-                         (u0, v0), alternatives=acquiring)
+                         (u0, v0))
         if fit is None:
             return None, 'flat ROI'
         z, _, _ = echo_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px, fit.appearance)
@@ -411,10 +423,6 @@ class NeedleTracker:
             'contrast': _ramp(z, cfg.min_contrast, 2.0 * cfg.min_contrast),
             'shape': _ramp(fit.score, cfg.min_shape, cfg.min_shape + 0.3),
         }
-        if acquiring:
-            # acquiring (no track to follow, or the last frame gave no tip): better fitted by
-            # the needle's circle than by a blob of another size or shape
-            parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
         if predicted is not None and self._template is not None:
             # tracking: motion consistency.  The distance from the prediction (the
             # innovation) within 4 of the track's own RMS innovations (at least a tenth of a
@@ -432,9 +440,20 @@ class NeedleTracker:
                                                0.2, 0.4)
         match = 1.0 / (1.0 + max(0.0, ssd_norm)) if math.isfinite(ssd_norm) else 0.0
         conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
+        tail = math.nan
+        if acquiring and conf >= need:
+            # acquiring (no track to follow, or the last frame gave no tip): better fitted by
+            # the needle's circle than by a blob of another size or shape ...
+            fit = fit_alternatives(filt, fit, cfg.diameter_px, (u0, v0))
+            parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
+            # ... and with a comet tail below it if the track's echo had one (learned)
+            tail = tail_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px)
+            if cfg.reacquire_tail and self._track_tail >= 2.0:
+                parts['tail'] = _ramp(tail / self._track_tail, 0.2, 0.5)
+            conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
         if conf < need:
             return Candidate(None, fit, z, likeness, parts, conf, fit.u, fit.v, filt,
-                             (u0, v0)), ''
+                             (u0, v0), tail), ''
         det = self._blob(frame, center)
         if det is None:
             return None, 'no bright blob in the ROI'
@@ -445,7 +464,7 @@ class NeedleTracker:
         u, v = fit.u, fit.v
         if fit.appearance == 'disc' and math.hypot(det.u - u, det.v - v) <= 0.1 * cfg.diameter_px:
             u, v = det.u, det.v
-        return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0)), ''
+        return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0), tail), ''
 
     def _patch(self, filt: np.ndarray, u: float, v: float) -> Optional[np.ndarray]:
         """The (2h + 1)-square patch of ``filt`` around (u, v) (ROI px), float32, or None."""
@@ -463,10 +482,14 @@ class NeedleTracker:
         if patch is None or float(patch.std()) < 1e-3:
             return
         a = cfg.learn_rate
+        tail = cand.tail if math.isfinite(cand.tail) else tail_contrast(
+            cand.filt, cand.fit.u - u0, cand.fit.v - v0, cfg.diameter_px)
         if self._template is None:
             self._template = patch
             self._track_contrast = cand.contrast
+            self._track_tail = tail
             return
+        self._track_tail = (1.0 - a) * self._track_tail + a * tail
         self._template = ((1.0 - a) * self._template + a * patch).astype(np.float32)
         self._track_contrast = (1.0 - a) * self._track_contrast + a * cand.contrast
         like = cand.likeness
@@ -485,6 +508,8 @@ class NeedleTracker:
         elif name == 'motion':
             value = (f'{math.hypot(cand.u - self._pred[0], cand.v - self._pred[1]):.1f} px '
                      'from the prediction') if self._pred is not None else ''
+        elif name == 'tail':
+            value = f"{cand.tail:.1f} of the track's {self._track_tail:.1f} sigma"
         elif name == 'likeness':
             value = f"NCC {cand.likeness:.2f} with the track's template"
         else:
@@ -600,13 +625,13 @@ class NeedleTracker:
         if cand is None:
             return self._miss(why, roi, 0.0)
         conf = cand.confidence
-        if conf < cfg.min_confidence:
-            return self._miss(f'low confidence {conf:.2f} ({self._why(cand)})', roi, conf,
-                              cand)
         if self._last is not None:
             jump = math.hypot(cand.u - self._last[0], cand.v - self._last[1])
             if jump > cfg.max_jump_px * (1 + self._frames_since_ok):
                 return self._miss(f'jump of {jump:.1f} px', roi, conf, cand)
+        if conf < cfg.min_confidence:
+            return self._miss(f'low confidence {conf:.2f} ({self._why(cand)})', roi, conf,
+                              cand)
         if cfg.validate_after > 0:
             # Track validation: a track that has not looked like a needle for validate_after
             # frames (e.g. clutter taken while the needle was out of view) is checked against
@@ -626,17 +651,27 @@ class NeedleTracker:
         return self._accept(frame, cand, conf, '', roi, motion)
 
     def _best_candidate(self, frame: np.ndarray, around: Optional[tuple[float, float]],
-                        half: Optional[float], need: float = 0.0) -> Optional[Candidate]:
-        """Global-search candidates measured in their ROI; the most confident."""
+                        half: Optional[float], need: float = 0.0, search: bool = True
+                        ) -> Optional[Candidate]:
+        """
+        Global-search candidates measured in their ROI; the most confident.
+
+        Without ``search`` only the ROI around ``around`` is measured.
+        """
         cfg = self.config
         best: Optional[Candidate] = None
         reach = 2.0 * cfg.downsample + 0.5 * cfg.diameter_px
-        k = max(1, cfg.reacquire_candidates // 2)
-        points = self.global_search(frame, around, half, k)
-        if self._template is not None:
-            # the track's own echo, searched by NCC with its learned template
-            points = template_search(frame, self._template, cfg.downsample, around,
-                                     half, k) + points
+        k = cfg.reacquire_candidates
+        if (search is False and around is not None):
+            points: list[tuple[float, float]] = []
+        elif self._template is not None:
+            # the track's own echo, searched by NCC with its learned template, and the best
+            # by contrast
+            points = (template_search(frame, self._template, cfg.downsample, around, half,
+                                      max(1, k - 1))
+                      + self.global_search(frame, around, half, 1))
+        else:
+            points = self.global_search(frame, around, half, k)
         if around is not None:
             points.insert(0, around)  # the needle often comes back where it left
         kept: list[tuple[float, float]] = []
@@ -665,7 +700,11 @@ class NeedleTracker:
         half = None
         if around is not None:
             half = cfg.reacquire_window_px * self._lost_frames
-        best = self._best_candidate(frame, around, half, cfg.reacquire_confidence)
+        # Lost for long (the needle out of view): the global search on every
+        # ``search_every``-th frame only, the last position on every frame.
+        search = (self._lost_frames <= 2 * cfg.search_every or self._pending is not None
+                  or self._lost_frames % cfg.search_every == 0)
+        best = self._best_candidate(frame, around, half, cfg.reacquire_confidence, search)
         if best is None:
             return self._result(STATUS_LOST, 'no candidate', (0, 0, n))
         conf = best.confidence
