@@ -65,7 +65,7 @@ def time_per_frame(fn: Callable[[int], object], n: int, repeat: int) -> np.ndarr
     return best * 1e3
 
 
-def variations(n: int, seeds: int, only: list[str]) -> int:
+def variations(n: int, seeds: int, only: list[str], repeat: int) -> int:
     from needle_evaluation.tracker_variations import iter_variations, pooled, run_variation
 
     def make(init: object) -> NeedleTracker:
@@ -73,7 +73,7 @@ def variations(n: int, seeds: int, only: list[str]) -> int:
 
     print(f'variation test bed: {seeds} seed(s) x {n} frames per variation (30 frames/s, '
           'init at the first true centre); errors to the needle centre over the frames with '
-          'a tip')
+          f'a tip; times: the least-CPU of {repeat} runs')
     head = (f'{"variation":20s} {"RMS px":>6s} {"max px":>6s} {"lost":>9s} {"lost %":>6s} '
             f'{"false":>9s} {"cpu ms":>6s} {"cpu p95":>7s} {"wall ms":>7s}')
     print(head)
@@ -81,7 +81,7 @@ def variations(n: int, seeds: int, only: list[str]) -> int:
     worst = {'rms': 0.0, 'max': 0.0, 'lost_pct': 0.0, 'false': 0, 'cpu_ms_mean': 0.0,
              'ms_mean': 0.0}
     for var, seqs in iter_variations(n, seeds, only):
-        m = pooled([run_variation(frames, make) for frames in seqs])
+        m = pooled([run_variation(frames, make, repeat) for frames in seqs])
         print(f'{var.name:20s} {m["rms"]:6.2f} {m["max"]:6.2f} '
               f'{m["lost"]:4d}/{m["visible"]:<4d} {m["lost_pct"]:6.1f} '
               f'{m["false"]:4d}/{m["hidden"]:<4d} {m["cpu_ms_mean"]:6.3f} {m["cpu_ms_p95"]:7.3f} '
@@ -113,7 +113,7 @@ def main() -> int:
                     help='only these variations')
     args = ap.parse_args()
     if args.variations:
-        return variations(args.frames or 150, args.seeds, args.only)
+        return variations(args.frames or 150, args.seeds, args.only, args.repeat)
     args.frames = args.frames or 500
     label, frames, init = render(args.frames)
     n = len(frames)

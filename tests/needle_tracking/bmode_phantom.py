@@ -38,7 +38,7 @@ class PhantomConfig:
     wavelength_px: float = 4.05  # 1540 m/s / 7.6 MHz / 50 um
     psf_axial_px: float = 1.6
     psf_lateral_px: float = 2.8
-    wall_amp: float = 8.0  # needle wall reflector amplitude (per reflector)
+    wall_amp: float = 20.0  # needle wall reflector amplitude (per reflector)
     wall_floor: float = 0.5  # reflectivity of the wall away from the top (0: upper arc only)
     wall_power: float = 2.0  # specular fall-off, cos(theta) ** power
     lumen_amp: float = 0.0  # scatterers filling the lumen (a filled disc), relative to tissue
@@ -74,19 +74,18 @@ class Phantom:
         ref = np.abs(np.fft.ifft2(np.fft.fft2(self._scat) * self._psf_f)).mean()
         self._ref = float(ref)
         self._phase = self._rng.uniform(0, 2 * math.pi, 2)
-        self._start = (0.45 * n + self._rng.uniform(-8, 8), 0.5 * n + self._rng.uniform(-8, 8))
+        self._start = (0.5 * n + self._rng.uniform(-8, 8), 0.5 * n + self._rng.uniform(-8, 8))
 
     def _fresh(self) -> np.ndarray:
         n = self.cfg.size
         return (self._rng.standard_normal((n, n)) + 1j * self._rng.standard_normal((n, n)))
 
     def centre(self, k: int) -> tuple[float, float]:
-        """The needle's centre (u, v) px at frame ``k``: a drift with a slow wobble."""
+        """The needle's centre (u, v) px at frame ``k``: an oscillation, peak speed speed_px."""
         c = self.cfg
-        u = self._start[0] + c.speed_px * k * math.cos(0.3) \
-            + 4.0 * math.sin(0.07 * k + self._phase[0])
-        v = self._start[1] + 0.4 * c.speed_px * k * math.sin(0.3) \
-            + 3.0 * math.sin(0.05 * k + self._phase[1])
+        amp = c.speed_px * 60.0 / (2.0 * math.pi)  # a 60-frame period
+        u = self._start[0] + amp * math.sin(2.0 * math.pi * k / 60.0 + self._phase[0])
+        v = self._start[1] + 0.4 * amp * math.sin(2.0 * math.pi * k / 85.0 + self._phase[1])
         return u, v
 
     def _splat(self, img: np.ndarray, pts: np.ndarray, amps: np.ndarray) -> None:

@@ -91,9 +91,24 @@ def variation_frames(var: Variation, n: int, seed: int) -> list[Frame]:
     return frames
 
 
-def run_variation(frames: list[Frame], make: Callable[[Optional[tuple[float, float]]], object]
-                  ) -> dict:
-    """Track ``frames`` (init at the first true centre) and return the test-bed figures."""
+def run_variation(frames: list[Frame], make: Callable[[Optional[tuple[float, float]]], object],
+                  repeat: int = 1) -> dict:
+    """
+    Track ``frames`` (init at the first true centre) and return the test-bed figures.
+
+    The tracking is deterministic; with ``repeat`` > 1 it is run that many times and the
+    run with the least CPU time gives the times (the machine may be shared).
+    """
+    best = None
+    for _ in range(max(1, repeat)):
+        out = _run_once(frames, make)
+        if best is None or out['cpu'].sum() < best['cpu'].sum():
+            best = out
+    return best
+
+
+def _run_once(frames: list[Frame], make: Callable[[Optional[tuple[float, float]]], object]
+              ) -> dict:
     first = next((t for _, t in frames if t is not None), None)
     tracker = make(first)
     err: list[float] = []

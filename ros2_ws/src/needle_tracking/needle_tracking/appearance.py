@@ -358,7 +358,8 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     Returns
     -------
     (z, background median, background sigma)
-        z = (mean echo - median of the annulus) / max(1.4826 MAD of the annulus, 1 gray level);
+        z = (mean of the echo's brighter half - median of the annulus) / max(1.4826 MAD of
+        the annulus, 1 gray level);
         z is 0 when too little of the annulus lies in the image.
 
     """
@@ -378,7 +379,9 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
         return 0.0, 0.0, 0.0
     med = _median_u8(b)
     sigma = 1.4826 * _median_u8(np.abs(b.astype(np.int16) - int(med)).astype(np.uint8))
-    z = (float(e.mean()) - med) / max(sigma, SIGMA_FLOOR)
+    # the echo's brighter half (an appearance only approximates where its bright part is)
+    top = np.partition(e, e.size // 2)[e.size // 2:]
+    z = (float(top.mean()) - med) / max(sigma, SIGMA_FLOOR)
     return z, med, sigma
 
 

@@ -435,7 +435,7 @@ class NeedleTracker:
             # like the track's own echo: its template and its contrast (a drop to under a
             # third of the learned contrast is not the same echo)
             ref = self._track_likeness if math.isfinite(self._track_likeness) else 0.9
-            parts['likeness'] = _ramp(likeness, 0.5 * ref, 0.8 * ref)
+            parts['likeness'] = _ramp(likeness, 0.35 * ref, 0.65 * ref)
             parts['contrast vs track'] = _ramp(z / max(self._track_contrast, 1e-6),
                                                0.2, 0.4)
         match = 1.0 / (1.0 + max(0.0, ssd_norm)) if math.isfinite(ssd_norm) else 0.0
