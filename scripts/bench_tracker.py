@@ -95,7 +95,7 @@ def variations(n: int, seeds: int, only: list[str], repeat: int) -> int:
           f'{"":7s} {worst["ms_mean"]:7.3f}')
     print('lost = visible frames (after the first) with no tip; false = tips on frames with '
           'no visible needle (blank, saturated, out of view: tissue and clutter only) / those '
-          'frames;\ncpu = the thread\'s CPU time per update, wall = elapsed (with the wait for '
+          "frames;\ncpu = the thread's CPU time per update, wall = elapsed (with the wait for "
           'a core on a shared machine); goals: RMS <= 1.5, max <= 4, lost <= 2 %, false 0, '
           '<= 2 ms per frame')
     return 0
