@@ -106,7 +106,7 @@ class TrackerConfig:
         Candidates of the global search measured per lost frame (with a learned template:
         all but one from the template search, one from the contrast search).
     search_every : int
-        After ``2 * search_every`` lost frames the global search runs on every
+        After ``search_every`` lost frames the global search runs on every
         ``search_every``-th frame (the last position is measured on every frame).
     reacquire_tail : bool
         Re-acquire only a blob with a comet tail below it when the track's echo had one
@@ -148,7 +148,7 @@ class TrackerConfig:
     blank_std: float = 2.0
     reacquire_window_px: float = 60.0
     downsample: int = 4
-    reacquire_candidates: int = 4
+    reacquire_candidates: int = 3
     search_every: int = 3
     reacquire_tail: bool = True
     validate_after: int = 10
@@ -702,7 +702,7 @@ class NeedleTracker:
             half = cfg.reacquire_window_px * self._lost_frames
         # Lost for long (the needle out of view): the global search on every
         # ``search_every``-th frame only, the last position on every frame.
-        search = (self._lost_frames <= 2 * cfg.search_every or self._pending is not None
+        search = (self._lost_frames <= cfg.search_every or self._pending is not None
                   or self._lost_frames % cfg.search_every == 0)
         best = self._best_candidate(frame, around, half, cfg.reacquire_confidence, search)
         if best is None:
