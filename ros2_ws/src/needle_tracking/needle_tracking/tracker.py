@@ -149,7 +149,7 @@ class TrackerConfig:
     reacquire_window_px: float = 60.0
     downsample: int = 4
     reacquire_candidates: int = 3
-    search_every: int = 3
+    search_every: int = 2
     reacquire_tail: bool = True
     validate_after: int = 10
     intensity_weighted: bool = True
