@@ -23,9 +23,12 @@ EXECUTABLES = {
     'needle_model': ['predictor'],
     'needle_tracking': ['us_ingest', 'tracker'],
     'needle_mpc': ['nmpc'],
-    'needle_robot_sim': ['robot_driver', 'plant', 'us_sim'],
-    'needle_bringup': ['needle_launch', 'needle_bag', 'needle_replay', 'needle_echo',
-                       'needle_latency', 'needle_report', 'needle_soak'],
+    'needle_robot': ['robot_driver'],
+    'needle_sim': ['plant', 'us_sim'],
+    'needle_tools': ['needle_bag', 'needle_replay', 'needle_echo', 'needle_latency',
+                     'needle_report', 'needle_ros'],
+    'needle_viz': ['viz'],
+    'needle_bringup': ['needle_launch', 'needle_soak'],
     'needle_evaluation': ['needle_evaluate', 'needle_sim_loop', 'needle_eval_tracker'],
 }
 
@@ -68,3 +71,11 @@ def test_colcon_build_installs_every_node_tool_and_scenario(tmp_path: Path) -> N
     module, found = out.stdout.split('\n')
     assert Path(module).is_relative_to(install), module
     assert Path(found) == scenarios / 'obstacle.yaml'
+    # the launcher's declared-parameter table is a data file of the install, found the same way
+    code = ('import needle_bringup.launcher as m, sys; '
+            "sys.stdout.write(str(len(m.declared_table()['robot_driver']['parameters'])))")
+    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
+                         text=True, timeout=60, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout) > 30
+    assert (scenarios.parent / 'declared_parameters.json').exists()

@@ -217,7 +217,7 @@ def test_the_centre_of_each_appearance_and_its_offset(kw: dict, appearance: str,
                                                       offset: Optional[float]) -> None:
     # issue 26: the tip is the needle's centre whatever its echo, with the appearance and the
     # offset from the Algorithm 5.1 blob centroid (an upper arc's centroid lies above it)
-    from needle_robot_sim.us_sim import UltrasoundSim, UsSimConfig
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
 
     sim = UltrasoundSim(UsSimConfig(**kw), seed=8)
     xs = np.linspace(0.0, 0.03, 40)

@@ -75,7 +75,7 @@ VARIATIONS: tuple[Variation, ...] = (
 
 def variation_frames(var: Variation, n: int, seed: int) -> list[Frame]:
     """The ``n`` frames (image, truth centre or None) of ``var`` for ``seed``."""
-    from needle_robot_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
+    from needle_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
 
     cfg = replace(UsSimConfig(**var.sim), faults=UsFaults(**var.faults))
     sim = UltrasoundSim(cfg, seed=300 + 7919 * seed + sum(map(ord, var.name)))
