@@ -108,6 +108,9 @@ class TrackerConfig:
     search_every : int
         After ``search_every`` lost frames the global search runs on every
         ``search_every``-th frame (the last position is measured on every frame).
+    forget_after : int
+        Lost frames after which the learned template, contrast and motion are forgotten (the
+        tail expectation is kept).
     reacquire_tail : bool
         Re-acquire only a blob with a comet tail below it when the track's echo had one
         (learned: its tail contrast >= 2 sigma; images without tails are not affected).
@@ -150,6 +153,7 @@ class TrackerConfig:
     downsample: int = 4
     reacquire_candidates: int = 3
     search_every: int = 2
+    forget_after: int = 60
     reacquire_tail: bool = True
     validate_after: int = 10
     intensity_weighted: bool = True
@@ -190,6 +194,8 @@ class TrackerConfig:
             raise ValueError(f'reacquire_window_px must be > 0, got {self.reacquire_window_px}')
         if self.validate_after < 0:
             raise ValueError(f'validate_after must be >= 0, got {self.validate_after}')
+        if self.forget_after < 1:
+            raise ValueError(f'forget_after must be >= 1, got {self.forget_after}')
         if not 1 <= self.search_every <= 30:
             raise ValueError(f'search_every must be in [1, 30], got {self.search_every}')
         if not 1 <= self.reacquire_candidates <= 50:
@@ -448,7 +454,11 @@ class NeedleTracker:
             parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
             # ... and with a comet tail below it if the track's echo had one (learned)
             tail = tail_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px)
-            if cfg.reacquire_tail and self._track_tail >= 2.0:
+            if cfg.reacquire_tail and self._template is None and not self._ever_ok:
+                # automatic initialisation (no ROI, nothing learned): only a blob with a
+                # comet tail, as before issue 26 (tissue boundaries and clutter have none)
+                parts['tail'] = _ramp(tail, 1.0, 2.0)
+            elif cfg.reacquire_tail and self._track_tail >= 2.0:
                 parts['tail'] = _ramp(tail / self._track_tail, 0.2, 0.5)
             conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
         if conf < need:
@@ -694,6 +704,12 @@ class NeedleTracker:
         n = cfg.roi_size
         self._lost_frames += 1
         self._frames_since_ok += 1
+        if self._lost_frames == cfg.forget_after and self._template is not None:
+            # lost for long: what the track learned may be stale (or learned from a wrong
+            # lock), so it no longer decides; re-acquisition by the image's evidence alone
+            self._template = None
+            self._track_contrast = self._track_likeness = math.nan
+            self._innov_rms = 0.25 * cfg.max_jump_px
         if _std_below(frame, cfg.blank_std):
             return self._result(STATUS_LOST, 'blank frame', (0, 0, n))
         around = self._last if self._last is not None else self._pred
