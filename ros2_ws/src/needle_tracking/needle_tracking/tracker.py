@@ -334,7 +334,10 @@ class NeedleTracker:
         self._template: Optional[np.ndarray] = None
         self._track_contrast = math.nan
         self._track_likeness = math.nan
-        self._track_tail = math.nan  # the echo's comet-tail contrast (0 when it has none)
+        self._track_tail = 0.0  # how much the echo has a comet tail (0..1, see _learn)
+        self._track_tail_excess = 0.0
+        self._tail_samples = 0
+        self._auto_init = init_uv is None
         # RMS distance of the tips from their prediction (px), learned from the track; the
         # prior before any is a quarter of the largest plausible motion per frame
         self._innov_rms = 0.25 * self.config.max_jump_px
@@ -454,12 +457,19 @@ class NeedleTracker:
             parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
             # ... and with a comet tail below it if the track's echo had one (learned)
             tail = tail_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px)
-            if cfg.reacquire_tail and self._template is None and not self._ever_ok:
-                # automatic initialisation (no ROI, nothing learned): only a blob with a
-                # comet tail, as before issue 26 (tissue boundaries and clutter have none)
-                parts['tail'] = _ramp(tail, 1.0, 2.0)
-            elif cfg.reacquire_tail and self._track_tail >= 2.0:
-                parts['tail'] = _ramp(tail / self._track_tail, 0.2, 0.5)
+            if cfg.reacquire_tail and ((self._auto_init and not self._ever_ok)
+                                       or self._track_tail >= 0.5):
+                # automatic initialisation (no ROI, nothing learned), or a track whose echo
+                # had a comet tail (learned): only a blob with a comet tail below it (tissue
+                # boundaries, calcifications, round clutter have none).  The tail term of
+                # Algorithm 5.1's blob figures (detection_confidence), relative to the
+                # echo's own contrast.
+                full = self.detect(frame, (fit.u, fit.v))
+                excess = full.tail_excess if full is not None else 0.0
+                if self._track_tail >= 0.5:  # half to 0.8 of the track's own tail
+                    parts['tail'] = _ramp(excess / max(self._track_tail_excess, 0.22), 0.5, 0.8)
+                else:
+                    parts['tail'] = _ramp(excess, 0.1, 0.22)
             conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
         if conf < need:
             return Candidate(None, fit, z, likeness, parts, conf, fit.u, fit.v, filt,
@@ -492,14 +502,22 @@ class NeedleTracker:
         if patch is None or float(patch.std()) < 1e-3:
             return
         a = cfg.learn_rate
-        tail = cand.tail if math.isfinite(cand.tail) else tail_contrast(
-            cand.filt, cand.fit.u - u0, cand.fit.v - v0, cfg.diameter_px)
+        if self._tail_samples < 10:
+            # does the track's echo have a comet tail?  (the mean of the Algorithm 5.1 tail
+            # term over its first 10 confident frames; >= 0.5: the tail is required on
+            # re-acquisition)
+            full = self.detect(frame, (cand.u, cand.v))
+            term = _ramp(full.tail_excess, 0.1, 0.22) if full is not None else 0.0
+            n = self._tail_samples
+            excess = full.tail_excess if full is not None else 0.0
+            self._track_tail = (term if n == 0 else (n * self._track_tail + term) / (n + 1))
+            self._track_tail_excess = (excess if n == 0
+                                       else (n * self._track_tail_excess + excess) / (n + 1))
+            self._tail_samples = n + 1
         if self._template is None:
             self._template = patch
             self._track_contrast = cand.contrast
-            self._track_tail = tail
             return
-        self._track_tail = (1.0 - a) * self._track_tail + a * tail
         self._template = ((1.0 - a) * self._template + a * patch).astype(np.float32)
         self._track_contrast = (1.0 - a) * self._track_contrast + a * cand.contrast
         like = cand.likeness
@@ -519,7 +537,7 @@ class NeedleTracker:
             value = (f'{math.hypot(cand.u - self._pred[0], cand.v - self._pred[1]):.1f} px '
                      'from the prediction') if self._pred is not None else ''
         elif name == 'tail':
-            value = f"{cand.tail:.1f} of the track's {self._track_tail:.1f} sigma"
+            value = 'no comet tail below it'
         elif name == 'likeness':
             value = f"NCC {cand.likeness:.2f} with the track's template"
         else:
