@@ -466,8 +466,8 @@ class NeedleTracker:
                 # echo's own contrast.
                 full = self.detect(frame, (fit.u, fit.v))
                 excess = full.tail_excess if full is not None else 0.0
-                if self._track_tail >= 0.5:  # half to 0.8 of the track's own tail
-                    parts['tail'] = _ramp(excess / max(self._track_tail_excess, 0.22), 0.5, 0.8)
+                if self._track_tail >= 0.5:  # 0.3 to 0.6 of the track's own tail
+                    parts['tail'] = _ramp(excess / max(self._track_tail_excess, 0.22), 0.3, 0.6)
                 else:
                     parts['tail'] = _ramp(excess, 0.1, 0.22)
             conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
@@ -502,9 +502,11 @@ class NeedleTracker:
         if patch is None or float(patch.std()) < 1e-3:
             return
         a = cfg.learn_rate
-        if self._tail_samples < 10:
+        if self._tail_samples < 10 and cand.fit.appearance == 'disc':
+            # (the figure is measured around the Algorithm 5.1 centroid, the centre only for a
+            # filled disc: a ring's or arc's track does not learn it)
             # does the track's echo have a comet tail?  (the mean of the Algorithm 5.1 tail
-            # term over its first 10 confident frames; >= 0.5: the tail is required on
+            # term over its first 10 confident disc frames; >= 0.5: the tail is required on
             # re-acquisition)
             full = self.detect(frame, (cand.u, cand.v))
             term = _ramp(full.tail_excess, 0.1, 0.22) if full is not None else 0.0
