@@ -464,12 +464,12 @@ class NeedleTracker:
                 # boundaries, calcifications, round clutter have none).  The tail term of
                 # Algorithm 5.1's blob figures (detection_confidence), relative to the
                 # echo's own contrast.
-                full = self.detect(frame, (fit.u, fit.v))
-                excess = full.tail_excess if full is not None else 0.0
                 if self._track_tail >= 0.5:  # 0.3 to 0.6 of the track's own tail
+                    full = self.detect(frame, (fit.u, fit.v))
+                    excess = full.tail_excess if full is not None else 0.0
                     parts['tail'] = _ramp(excess / max(self._track_tail_excess, 0.22), 0.3, 0.6)
-                else:
-                    parts['tail'] = _ramp(excess, 0.1, 0.22)
+                else:  # automatic initialisation: the tail's contrast in speckle units
+                    parts['tail'] = _ramp(tail, 1.0, 2.0)
             conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
         if conf < need:
             return Candidate(None, fit, z, likeness, parts, conf, fit.u, fit.v, filt,
