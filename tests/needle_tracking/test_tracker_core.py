@@ -127,8 +127,14 @@ def test_comet_tail_does_not_bias_the_centroid_downwards() -> None:
 
 def test_automatic_initialisation_finds_the_needle() -> None:
     frames, results = _run(SyntheticConfig(noise=0.6, n_clutter=6), 10, init=False)
-    assert results[0].ok and results[0].reason == 'initialised'
-    assert math.hypot(results[0].u - frames[0][1][0], results[0].v - frames[0][1][1]) < 2.0
+    # Issue 26: automatic initialisation needs the comet tail to stand 1 to 2 speckle sigmas
+    # above its sides (the in-process closed loop's seed 2 locked on tissue with a weaker
+    # test); this generator's 1-px tail lines mostly vanish in the median filter, so the
+    # needle is taken on the third frame here (it was the first).
+    k = next(i for i, r in enumerate(results) if r.ok)
+    assert k <= 2 and results[k].reason == 'initialised'
+    assert not any(r.ok for r in results[:k])
+    assert math.hypot(results[k].u - frames[k][1][0], results[k].v - frames[k][1][1]) < 2.0
 
 
 def test_blank_frames_out_of_view_and_reacquisition() -> None:
