@@ -174,7 +174,15 @@ def test_only_the_path_still_to_be_cut_is_checked():
     assert not whole.ok
     ahead = check_clearance(d, y, 0.068, OB, CFG, from_depth_m=0.0716)
     assert ahead.ok and math.isinf(ahead.depth_limit_m)
-    # but a too-close stretch ahead of it still stops the needle
+    # a too-close stretch ahead that moves away from the obstacle fails the check, but a stop
+    # there would not keep the needle any farther: no limit
     y2 = np.where(d < 0.0715, 0.0045, 0.0025)
-    assert not check_clearance(d, y2, 0.068, OB, CFG, from_depth_m=0.0716).ok
+    away = check_clearance(d, y2, 0.068, OB, CFG, from_depth_m=0.0716)
+    assert not away.ok and math.isinf(away.depth_limit_m)
+    assert 'does not come closer' in away.describe()
+    # but a too-close stretch ahead that comes closer still stops the needle before it
+    d3 = np.linspace(0.062, 0.08, 181)
+    y3 = np.where(d3 < 0.0675, 0.0045, 0.0025)
+    near = check_clearance(d3, y3, 0.062, OB, CFG, from_depth_m=0.064)
+    assert not near.ok and 0.064 < near.depth_limit_m < 0.0675
     assert check_clearance(d, y, 0.068, OB, CFG, from_depth_m=0.09).ok  # nothing left

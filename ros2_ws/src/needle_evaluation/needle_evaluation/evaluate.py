@@ -243,13 +243,19 @@ def format_table(summary: Sequence[dict]) -> str:
 
 def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, seed: int,
              cfg_kw: dict, workers: int = 1, progress: bool = True,
-             partial: Optional[Path] = None, executor: Optional[Executor] = None) -> dict:
+             partial: Optional[Path] = None, executor: Optional[Executor] = None,
+             oracle: bool = False) -> dict:
     """
     Run every (scenario, controller, seed); return the JSON document (config, summary, runs).
 
     Jobs go through ``executor`` (default: ``LocalExecutor(workers)``).  With ``partial`` the
-    runs finished so far are rewritten there after each run.
+    runs finished so far are rewritten there after each run.  With ``oracle`` each job also
+    computes its run's reachability oracle (``needle_evaluation.oracle``; the same task).
     """
+    job_fn: Callable[[tuple], dict] = run_job
+    if oracle:
+        from needle_evaluation.oracle import run_job_with_oracle
+        job_fn = run_job_with_oracle
     executor = executor if executor is not None else LocalExecutor(max(1, workers))
     jobs = [(sc, c, seed + k, cfg_kw) for sc in scenarios for c in controllers
             for k in range(runs)]
@@ -272,7 +278,7 @@ def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, se
             bar.show(force=True)
             ticker.start()
         try:
-            for k, r in executor.map(run_job, ordered):
+            for k, r in executor.map(job_fn, ordered):
                 results[order[k]] = r
                 if partial is not None:
                     _write(partial, {'partial': True, 'runs': [r for r in results if r]})
@@ -289,11 +295,39 @@ def evaluate(scenarios: Sequence[str], controllers: Sequence[str], runs: int, se
         for c in controllers:
             rs = [r for r in done if r['scenario_name'] == sc and r['controller'] == c]
             if rs:
-                summary.append({'scenario': sc, 'controller': c, **summarise(rs)})
-    return {'config': {'runs': runs, 'seed': seed, 'workers': workers,
+                summary.append({'scenario': sc, 'controller': c, **summarise(rs),
+                                **(_oracle_columns(rs) if oracle else {})})
+    return {'config': {'runs': runs, 'seed': seed, 'workers': workers, 'oracle': oracle,
                        'executor': executor.describe(),
                        'wall_s': time.perf_counter() - t0, **cfg_kw},
             'paper_table3': PAPER_TABLE3, 'summary': summary, 'runs': done}
+
+
+def _oracle_columns(runs: Sequence[dict]) -> dict:
+    from needle_evaluation.oracle import summarise_oracle
+    return summarise_oracle(runs)
+
+
+def format_oracle_table(summary: Sequence[dict]) -> str:
+    """The oracle's columns per cell that has them ('' when none has)."""
+    rows = [s for s in summary if s.get('oracle_mean_mm') is not None]
+    if not rows:
+        return ''
+    head = (f'{"scenario":9} {"controller":10} {"e_mean":>6} {"oracle":>6} {"regret":>6} '
+            f'{"reg max":>7} {"beaten":>6} {"oracle s":>8} {"sims":>5}')
+    lines = [head, '-' * len(head)]
+    for s in rows:
+        lines.append(f'{s["scenario"]:9} {s["controller"]:10} {s["e_mean_mm"]:>6.2f} '
+                     f'{s["oracle_mean_mm"]:>6.2f} {_fmt(s["regret_median_mm"]):>6} '
+                     f'{_fmt(s["regret_max_mm"]):>7} {s["oracle_beaten"]:>6} '
+                     f'{_fmt(s["oracle_wall_s_mean"], ".0f"):>8} '
+                     f'{_fmt(s["oracle_sims_mean"], ".1f"):>5}')
+    lines.append("(oracle = mean over runs of the best final error reachable on the run's true "
+                 'plant with >= 1.0 mm true clearance and <= U_max flips; regret = error - '
+                 'oracle, median and max; beaten = runs that kept the clearance and ended '
+                 'below their oracle (a bug); oracle s / sims = its mean wall time and plant '
+                 'simulations per run)')
+    return '\n'.join(lines)
 
 
 def _write(path: Path, doc: dict) -> None:
@@ -339,6 +373,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument('--adaptation', action='store_true',
                     help='nmpc and paper-sa re-estimate the bevel-force scale online '
                     '(needle_mpc.adaptation)')
+    ap.add_argument('--oracle', action='store_true',
+                    help="each obstacle run's reachability oracle on its true plant and the "
+                    'regret (needle_evaluation.oracle; about a minute per run)')
     add_plant_effect_arguments(ap)
     args = ap.parse_args(argv)
     if args.runs < 1:
@@ -362,8 +399,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     doc = evaluate(scenarios, controllers, args.runs, args.seed, cfg_kw,
                    workers=max(1, args.workers), progress=not args.no_progress,
                    partial=args.json.with_suffix('.partial.json') if args.json else None,
-                   executor=executor)
+                   executor=executor, oracle=args.oracle)
     print(format_table(doc['summary']))
+    if args.oracle:
+        print(format_oracle_table(doc['summary']))
     chain = (f'{args.frame_rate:g} frames/s' if args.sensing == 'ultrasound'
              else f'{args.sensing} sensing, {args.plant} plant')
     if args.plant == 'fe':

@@ -61,6 +61,10 @@ class ClearanceConfig:
         decisions can still correct the path (a flip moves the tip about kappa D^2 within
         D), so widening the plan for it only costs accuracy.
     stop_buffer_m : the insertion stops this far before the first violating depth [m].
+    escape_within_m : when a decision's depth limit is closer than this ahead of the needle,
+        the controller first re-plans with the check's own tube as the constraint (the
+        escape plan) and takes it if it keeps the clearance (or moves the limit deeper); the
+        stop stays for when no plan does [m].
     """
 
     required_m: float = 1e-3
@@ -70,12 +74,13 @@ class ClearanceConfig:
     plan_k: float = DEFAULT_PLAN_K
     plan_cap_m: float = DEFAULT_PLAN_CAP_M
     stop_buffer_m: float = 5e-4
+    escape_within_m: float = 6e-3
 
     def __post_init__(self) -> None:
         if self.plan_k < self.k:
             raise ValueError(f'ClearanceConfig.plan_k ({self.plan_k}) must be >= k ({self.k})')
         for name in ('required_m', 'sigma0_m', 'sigma_per_m', 'k', 'plan_k', 'plan_cap_m',
-                     'stop_buffer_m'):
+                     'stop_buffer_m', 'escape_within_m'):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v < 0.0:
@@ -130,10 +135,12 @@ class ClearanceCheck:
         if self.ok:
             return (f'clears the obstacle by {self.predicted_clearance_m * 1e3:.2f} mm '
                     f'(needed {self.needed_m * 1e3:.2f} mm at {self.depth_m * 1e3:.1f} mm)')
-        return (f'no plan keeps the clearance: predicted {self.predicted_clearance_m * 1e3:.2f}'
+        head = (f'no plan keeps the clearance: predicted {self.predicted_clearance_m * 1e3:.2f}'
                 f' mm from the obstacle at {self.depth_m * 1e3:.1f} mm, needed '
-                f'{self.needed_m * 1e3:.2f} mm; insertion limited to '
-                f'{self.depth_limit_m * 1e3:.1f} mm')
+                f'{self.needed_m * 1e3:.2f} mm; ')
+        if math.isinf(self.depth_limit_m):
+            return head + 'no limit: the path ahead does not come closer'
+        return head + f'insertion limited to {self.depth_limit_m * 1e3:.1f} mm'
 
 
 def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: float,
@@ -175,13 +182,23 @@ def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: 
     if inside.size == 0:
         return ClearanceCheck(True, math.inf, float(clearance[i]), float(needed[i]),
                               float(d[i]), float(lookahead[i]))
-    first = int(inside[0])
-    # the entry into the widened disc, between the last clear node and the first violating one
-    if first > 0:
-        s0, s1 = slack[first - 1], slack[first]
+    # a stop keeps the needle from coming closer: only a violating node that is a new closest
+    # approach (nearer than every node before it, the needle's depth now included) limits the
+    # depth; a path already inside the widened disc that moves away gets no limit (the part
+    # already cut cannot be undone, and stopping there would end the insertion for nothing)
+    prior_min = np.minimum.accumulate(np.concatenate([[np.inf], clearance[:-1]]))
+    closer = np.flatnonzero((slack < 0.0) & (clearance < prior_min) & (np.arange(d.size) > 0))
+    if closer.size == 0:
+        return ClearanceCheck(False, math.inf, float(clearance[i]), float(needed[i]),
+                              float(d[i]), float(lookahead[i]))
+    first = int(closer[0])
+    # the entry into the widened disc, between the last clear node and the first violating
+    # one; already inside: stop before coming closer
+    s0, s1 = slack[first - 1], slack[first]
+    if s0 >= 0.0:
         entry = d[first - 1] + (d[first] - d[first - 1]) * s0 / (s0 - s1)
     else:
-        entry = d[0]
+        entry = d[first - 1]
     limit = float(entry - config.stop_buffer_m)
     return ClearanceCheck(False, limit, float(clearance[i]), float(needed[i]), float(d[i]),
                           float(lookahead[i]))

@@ -223,10 +223,12 @@ class NmpcController:
         self.obstacle = obstacle
         self.sent_plan: tuple[float, ...] = ()
         self.solves = 0
+        self.escapes = 0  # decisions that took the escape plan (clearance check near a limit)
 
     def reset(self) -> None:
         self.sent_plan = ()
         self.solves = 0
+        self.escapes = 0
         self.model = self.nominal_model
         if self.adaptation is not None:
             self.adaptation.reset()
@@ -291,6 +293,7 @@ class NmpcController:
         new: tuple[float, ...] = ()
         check_cfg = self.config.clearance if self.obstacle is not None else None
         state, d_meas, seg_d, seg_y = self._apply_state_and_path(meas, d_apply, committed)
+        problem: Optional[Problem] = None
         if pc.horizon_end(d_apply) > d_apply + pc.grid_m + self.config.min_lead_m:
             keep_out = None
             if check_cfg is not None:  # plan inside a tube wider than the check's
@@ -304,15 +307,45 @@ class NmpcController:
                             if r > d_apply + self.config.min_lead_m - 1e-12)
             pdepth = problem.depths_m
             ptip = problem.tips(problem.indices_of(new)) if new else problem.base_m
-        plan = tuple(sorted(committed + new))
-        self.sent_plan = plan
-        self.solves += 1
-        # the whole path from the measured tip: to d_apply, then the problem's horizon
-        path_d = np.concatenate([seg_d, pdepth[1:]]) if pdepth.size else seg_d
-        path_y = np.concatenate([seg_y, ptip[1:]]) if pdepth.size else seg_y
         check = None
+        path_d, path_y = self._whole_path(seg_d, seg_y, pdepth, ptip)
         if check_cfg is not None and self.obstacle is not None and path_d.size:
             check = check_clearance(path_d, path_y, d_meas, self.obstacle, check_cfg,
                                     from_depth_m=d_now)
+            if not check.ok and check.depth_limit_m < d_now + check_cfg.escape_within_m \
+                    and problem is not None and problem.n_candidates:
+                # the limit is near: before stopping, the plan that keeps the check's own
+                # clearance (uncapped, k sigma) if one does, the cheapest of those
+                esc, e_sol = self._escape(state, d_meas, check_cfg)
+                e_new = tuple(r for r in e_sol.rotations_m
+                              if r > d_apply + self.config.min_lead_m - 1e-12)
+                e_tip = esc.tips(esc.indices_of(e_new)) if e_new else esc.base_m
+                e_d, e_y = self._whole_path(seg_d, seg_y, esc.depths_m, e_tip)
+                e_check = check_clearance(e_d, e_y, d_meas, self.obstacle, check_cfg,
+                                          from_depth_m=d_now)
+                if e_check.ok or e_check.depth_limit_m > check.depth_limit_m:
+                    self.escapes += 1
+                    new, solution, check = e_new, e_sol, e_check
+                    pdepth, ptip, path_d, path_y = esc.depths_m, e_tip, e_d, e_y
+        plan = tuple(sorted(committed + new))
+        self.sent_plan = plan
+        self.solves += 1
         return PlanResult(plan, d_apply, committed, solution, pdepth, ptip,
                           time.perf_counter() - t0, estimate, check, path_d, path_y, d_meas)
+
+    @staticmethod
+    def _whole_path(seg_d: np.ndarray, seg_y: np.ndarray, pdepth: np.ndarray,
+                    ptip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The path from the measured tip: to d_apply, then the problem's horizon."""
+        if not pdepth.size:
+            return seg_d, seg_y
+        return np.concatenate([seg_d, pdepth[1:]]), np.concatenate([seg_y, ptip[1:]])
+
+    def _escape(self, state: ModelState, d_meas: float, check_cfg: ClearanceConfig
+                ) -> tuple[Problem, Solution]:
+        """The problem with the check's tube as its constraint, solved (least violation)."""
+        def keep_out(depths: np.ndarray) -> np.ndarray:
+            return check_cfg.keep_out(depths - d_meas)
+        pb = Problem(self.model, state, self.config.problem, self.desired, self.obstacle,
+                     keep_out)
+        return pb, self.solver.solve(pb)
