@@ -129,7 +129,8 @@ def _nearest_rank(values: Sequence[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, max(0, math.ceil(q * len(ordered)) - 1))]
 
 
-def run_summary(run: dict[str, Any], geo: dict[str, Any]) -> dict[str, Any]:
+def run_summary(run: dict[str, Any], geo: dict[str, Any], with_floor: bool = True
+                ) -> dict[str, Any]:
     """
     The run's figures from the bag's truth (SI units).
 
@@ -147,7 +148,9 @@ def run_summary(run: dict[str, Any], geo: dict[str, Any]) -> dict[str, Any]:
     (least distance of the true tip path to the obstacle's edge; < 0 inside) with
     ``clearance_at_m`` (x, y of the tip there), ``flips_m`` (executed rotation depths),
     ``tracking_rms_m`` / ``tracking_max_m`` / ``tracking_n`` (tracked tip y minus the true tip
-    path at the same depth), ``decision_s`` ({'p50', 'p95', 'max', 'n'}).
+    path at the same depth), ``decision_s`` ({'p50', 'p95', 'max', 'n'}), and with
+    ``with_floor`` ``floor`` (``reach_floor_of``: the final error reachable on the calibrated
+    or nominal model, None without an obstacle scenario's geometry).
     """
     truth, tip = run['truth'], run['tip']
     coeffs = geo.get('desired_path_coeffs')
@@ -194,7 +197,43 @@ def run_summary(run: dict[str, Any], geo: dict[str, Any]) -> dict[str, Any]:
     if times:
         out['decision_s'] = {'p50': _nearest_rank(times, 0.5), 'p95': _nearest_rank(times, 0.95),
                              'max': max(times), 'n': len(times)}
+    if with_floor:
+        out['floor'] = reach_floor_of(geo, out.get('estimate'))
     return out
+
+
+def reach_floor_of(geo: dict[str, Any], estimate: Optional[dict[str, Any]] = None
+                   ) -> Optional[dict[str, Any]]:
+    """
+    The run's reachability floor on a model (``needle_mpc.reach``), or None.
+
+    The best final error any schedule of <= 3 flips reaches from the start with the true path
+    1.0 mm from the obstacle's edge.  The true plant of a recorded run is unknown, so the floor
+    is computed on the calibrated model (the nominal model with the last bevel-force scale the
+    nmpc planned with, ``model/estimate``) when the bag has one, else on the nominal model;
+    ``model`` says which.  None without an obstacle, a desired path or a target.
+    """
+    coeffs, center = geo.get('desired_path_coeffs'), geo.get('obstacle_center_m')
+    radius, target = geo.get('obstacle_radius_m'), geo.get('target_m')
+    if coeffs is None or center is None or not radius or target is None:
+        return None
+    from needle_model.mechanics import MechanicsModel, ModelOptions
+    from needle_mpc.reach import reach_floor
+    from needle_mpc.trajectories import DesiredPath, Obstacle
+
+    depth = float(target[0])
+    xs = np.linspace(0.0, depth, 281)
+    desired = DesiredPath(xs, np.polynomial.polynomial.polyval(xs, np.asarray(coeffs, float)))
+    ob = Obstacle(float(center[0]), float(center[1]), float(radius))
+    model = MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
+    theta, which = 1.0, 'nominal model'
+    if estimate is not None and estimate.get('used', 1.0) != 1.0:
+        theta = float(estimate['used'])
+        which = f'calibrated model (bevel-force scale {theta:.3f} from model/estimate)'
+        model = model.with_bevel_force_scale(theta)
+    f = reach_floor(model, desired, ob, depth)
+    return {'error_m': f.error_m if math.isfinite(f.error_m) else None, 'flips_m': f.flips_m,
+            'clearance_m': f.clearance_m, 'model': which, 'theta': theta}
 
 
 SUMMARY_HEADER = 'from the bag (needle_report):'
@@ -212,6 +251,15 @@ def format_run_summary(s: dict[str, Any]) -> list[str]:
                      f"{mm(s['final_target_error_m'])} from the target")
     else:
         lines.append('  true final error: n/a (no sim/tip_truth in the bag)')
+    fl = s.get('floor')
+    if fl is not None:
+        text = (f"  reachability floor: {mm(fl['error_m'])} (the best final error of <= 3 "
+                f"rotations with the path 1.0 mm from the obstacle, on the {fl['model']}; "
+                'the true plant is unknown)')
+        if fl['error_m'] is not None and s['final_target_error_m'] is not None:
+            text += (f"; this run: {mm(s['final_target_error_m'])}, "
+                     f"{mm(s['final_target_error_m'] - fl['error_m'], '+.3f')} from the floor")
+        lines.append(text)
     if s['clearance_m'] is not None:
         cx, cy = s['clearance_at_m']
         lines.append(f"  minimum clearance: {mm(s['clearance_m'])} from the obstacle's edge, "

@@ -22,7 +22,9 @@ How, by plant (``OracleResult.method``):
   is a search *evaluated on the plant* (the plant never shares the controller's equations):
   (1) the exact optimum on the mechanics model with the seed's Ks, Cs, Q, P factors, corrected
   by the defect (plant path minus model path) of the last schedule simulated on the plant,
-  iterated (``iterations``) from the controller's own schedule and from no flip; (2) a
+  iterated (``iterations``) from the controller's own schedule, from no flip, from the model
+  optimum with a 0.15 mm wider margin and from the model optimum of the scenario's
+  path-tracking cost (schedules of other shapes: a wide swing, a jog beside the obstacle); (2) a
   coordinate search on the plant (each flip moved by +-1, +-2 mm, a flip removed) from the best
   feasible schedule found, until no move improves. Every candidate's figures are the plant's.
   The run's own executed schedule, replayed on the oracle's actuation, is always one of the
@@ -50,6 +52,7 @@ from needle_model.params import NeedleParams
 from needle_mpc.controller import advance_path
 from needle_mpc.exact import ExactSolver
 from needle_mpc.problem import MM, Problem, ProblemConfig
+from needle_mpc.reach import reach_problem
 from needle_mpc.trajectories import DesiredPath, Obstacle
 from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig
 
@@ -248,10 +251,8 @@ def _evaluate(depths: np.ndarray, tips: np.ndarray, target: tuple[float, float],
 def _oracle_problem(model: MechanicsModel, desired: DesiredPath, obstacle: Optional[Obstacle],
                     depth_end_m: float, speed_mps: float, cfg: OracleConfig) -> Problem:
     """Pure targeting from the fresh start, the requirement as the obstacle margin."""
-    pc = ProblemConfig(horizon_m=0.0, target_depth_m=depth_end_m, u_max=cfg.u_max,
-                       rotation_penalty_mm2=1e-9, grid_m=cfg.grid_m, target_weight=1.0,
-                       obstacle_margin_m=cfg.required_m, speed_mps=speed_mps)
-    return Problem(model, model.initial_state(), pc, desired, obstacle)
+    return reach_problem(model, desired, obstacle, depth_end_m, speed_mps, cfg.u_max,
+                         cfg.grid_m, cfg.required_m)
 
 
 def _shift_base(pb: Problem, delta_m: np.ndarray) -> None:
@@ -275,12 +276,14 @@ def fe_oracle(seed: int, desired: DesiredPath, obstacle: Optional[Obstacle],
               start_depth_m: float = 5e-3, plant_config: Optional[PlantConfig] = None,
               run_flips_m: Optional[Sequence[float]] = None,
               config: Optional[OracleConfig] = None,
-              model_options: Optional[ModelOptions] = None) -> OracleResult:
+              model_options: Optional[ModelOptions] = None,
+              tracking: Optional[ProblemConfig] = None) -> OracleResult:
     """
     The oracle of a run on the FE plant of ``seed`` (module doc, method 'search').
 
     ``run_flips_m``: the run's executed flips, replayed as a candidate and the first start of
-    the defect iteration.
+    the defect iteration.  ``tracking``: the scenario's problem (path tracking), whose model
+    optimum is one more start.
     """
     cfg = config if config is not None else OracleConfig()
     t0 = time.perf_counter()
@@ -319,6 +322,17 @@ def fe_oracle(seed: int, desired: DesiredPath, obstacle: Optional[Obstacle],
     solver = ExactSolver()
     starts = [replay.flips_m] if replay is not None and len(replay.flips_m) <= cfg.u_max else []
     starts.append(())
+    # the model optima of other shapes: a wider margin, and the path-tracking cost of the
+    # scenario (its plans jog beside the obstacle rather than swing wide)
+    wide = reach_problem(model, desired, obstacle, depth_end_m, speed_mps, cfg.u_max,
+                         cfg.grid_m, cfg.required_m + 1.5e-4)
+    starts.append(key(solver.solve(wide).rotations_m))
+    if tracking is not None:
+        pc = replace(tracking, u_max=cfg.u_max, obstacle_margin_m=cfg.required_m,
+                     target_depth_m=depth_end_m, horizon_m=0.0, grid_m=cfg.grid_m)
+        starts.append(key(solver.solve(Problem(model, model.initial_state(), pc, desired,
+                                               obstacle)).rotations_m))
+    starts = list(dict.fromkeys(starts))
     for start in starts:
         s = start
         for _ in range(cfg.iterations):
@@ -453,7 +467,7 @@ def oracle_for_run(summary: dict, cfg_kw: dict, config: Optional[OracleConfig] =
         res = fe_oracle(summary['seed'], setup.desired, setup.obstacle, depth_end, speed,
                         hc.turn_time_s, hc.start_depth_m,
                         PlantConfig(deviation=hc.deviation, effects=effects), flips, ocfg,
-                        hc.model_options)
+                        hc.model_options, setup.problem)
     out.update(res.summary())
     err = summary['error_mm']
     if out['oracle_error_mm'] is not None:

@@ -19,7 +19,7 @@ The controller is typed against two seams: the model is a ``needle_model.predict
 from dataclasses import dataclass, field, replace
 import math
 import time
-from typing import Any, Optional, Sequence, TypeVar
+from typing import Any, Callable, Optional, Sequence, TypeVar
 
 import numpy as np
 
@@ -43,12 +43,23 @@ class ControllerConfig:
     min_lead_m : rotations are planned at least this far beyond d_a [m] (robot reaction).
     clearance : with an obstacle, the true-tip clearance every decision is checked against
         (``needle_mpc.clearance``); None: no check, no depth limit.
+    robust_z : with an obstacle and the mechanics model, plan against bevel-force scale
+        scenarios theta (1 + z sigma) for each z here besides z = 0 (the model planned with),
+        sigma the adaptation's std (``robust_prior_std`` without one): the cost is the
+        scenarios' weighted mean and the obstacle constraint must hold in every scenario, so
+        the side, the margin and the first flips are chosen for the whole remaining path's
+        uncertainty from the start (empty: the nominal plan only).
+    robust_weight : the weight of each extra scenario (the nominal one has the rest).
+    robust_prior_std : sigma of theta without an adaptation, or before it is trusted.
     """
 
     problem: ProblemConfig = field(default_factory=ProblemConfig)
     t_max_s: float = 0.5
     min_lead_m: float = 0.0
     clearance: Optional[ClearanceConfig] = field(default_factory=ClearanceConfig)
+    robust_z: tuple[float, ...] = ()
+    robust_weight: float = 0.25
+    robust_prior_std: float = 0.2
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_max_s) and self.t_max_s >= 0.0):
@@ -57,6 +68,16 @@ class ControllerConfig:
         if not (math.isfinite(self.min_lead_m) and self.min_lead_m >= 0.0):
             raise ValueError(f'ControllerConfig.min_lead_m must be finite and >= 0, '
                              f'got {self.min_lead_m}')
+        object.__setattr__(self, 'robust_z', tuple(float(z) for z in self.robust_z))
+        if not all(math.isfinite(z) and z != 0.0 and abs(z) <= 4.0 for z in self.robust_z):
+            raise ValueError(f'ControllerConfig.robust_z must be non-zero numbers in [-4, 4], '
+                             f'got {self.robust_z}')
+        if not 0.0 <= self.robust_weight * len(self.robust_z) < 1.0:
+            raise ValueError(f'ControllerConfig.robust_weight times the scenarios must be in '
+                             f'[0, 1), got {self.robust_weight} x {len(self.robust_z)}')
+        if not (math.isfinite(self.robust_prior_std) and 0.0 <= self.robust_prior_std <= 1.0):
+            raise ValueError(f'ControllerConfig.robust_prior_std must be in [0, 1], '
+                             f'got {self.robust_prior_std}')
 
 
 @dataclass(frozen=True)
@@ -197,6 +218,33 @@ def advance_path(model: Predictor[S], state: S, depth_to_m: float, speed_mps: fl
     return replace(end, bevel_sign=sign), np.asarray(pred.depth_m), np.asarray(pred.tip_m)
 
 
+def stack_problems(parts: Sequence[tuple[Problem, float]]) -> Problem:
+    """
+    One problem whose nodes are those of ``parts`` (problems on one candidate grid, weights).
+
+    Its cost is the weighted sum of the parts' costs and its obstacle constraint is every
+    part's (the exact solvers need only the stacked arrays).  Its ``tips`` are the stacked
+    tips: use the parts' own for a path.
+    """
+    first = parts[0][0]
+    out = object.__new__(Problem)
+    out.__dict__.update(first.__dict__)
+    sizes = [p.depths_m.size for p, _w in parts]
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    out.depths_m = np.concatenate([p.depths_m for p, _w in parts])
+    out.base_m = np.concatenate([p.base_m for p, _w in parts])
+    out.G_m = np.ascontiguousarray(np.hstack([p.G_m for p, _w in parts]))
+    out.desired_m = np.concatenate([p.desired_m for p, _w in parts])
+    out.weights = np.concatenate([p.weights * w for p, w in parts])
+    out.gram = sum(p.gram * w for p, w in parts)
+    out.cross = sum(p.cross * w for p, w in parts)
+    out.e0 = float(sum(p.e0 * w for p, w in parts))
+    out.window = np.concatenate([p.window + o for (p, _w), o in zip(parts, offsets)])
+    out.clear_w = np.concatenate([p.clear_w for p, _w in parts])
+    out.clear_m = max(p.clear_m for p, _w in parts)
+    return out
+
+
 class NmpcController:
     """
     Receding-horizon controller with delay compensation.
@@ -224,6 +272,7 @@ class NmpcController:
         self.sent_plan: tuple[float, ...] = ()
         self.solves = 0
         self.escapes = 0  # decisions that took the escape plan (clearance check near a limit)
+        self._scenario_models: dict[float, MechanicsModel] = {}
 
     def reset(self) -> None:
         self.sent_plan = ()
@@ -249,10 +298,10 @@ class NmpcController:
         return self._apply_state_and_path(meas, d_apply, committed)[0]
 
     def _apply_state_and_path(self, meas: Measurement, d_apply: float,
-                              committed: Sequence[float]
+                              committed: Sequence[float], model: Optional[Predictor[Any]] = None
                               ) -> tuple[ModelState, float, np.ndarray, np.ndarray]:
         """``predict_apply_state`` with the measured depth and the predicted path to d_apply."""
-        model = self.model
+        model = model if model is not None else self.model
         speed = self.config.problem.speed_mps
         if meas.tip_depth_m is None or meas.tip_m is None or meas.tip_depth_m <= 0.0:
             d_meas, state = 0.0, model.initial_state(bevel_sign=1)
@@ -302,7 +351,9 @@ class NmpcController:
                     return c.plan_keep_out(depths - d0)
             problem = Problem(self.model, state, pc, self.desired, self.obstacle, keep_out)
             if problem.n_candidates:
-                solution = self.solver.solve(problem)
+                robust = self._robust_problem(problem, meas, d_apply, committed, keep_out,
+                                              estimate)
+                solution = self.solver.solve(robust if robust is not None else problem)
                 new = tuple(r for r in solution.rotations_m
                             if r > d_apply + self.config.min_lead_m - 1e-12)
             pdepth = problem.depths_m
@@ -332,6 +383,42 @@ class NmpcController:
         self.solves += 1
         return PlanResult(plan, d_apply, committed, solution, pdepth, ptip,
                           time.perf_counter() - t0, estimate, check, path_d, path_y, d_meas)
+
+    def _robust_problem(self, nominal: Problem, meas: Measurement, d_apply: float,
+                        committed: Sequence[float],
+                        keep_out: Optional[Callable[[np.ndarray], np.ndarray]],
+                        estimate: Optional[Estimate]) -> Optional[Problem]:
+        """
+        The bevel-force scenarios' problem (``ControllerConfig.robust_z``), or None.
+
+        Each scenario's model predicts its own state at d_apply from the measurement and its
+        own horizon; the problems share the candidate grid, so they stack into one problem
+        whose nodes are every scenario's nodes (the weights scaled by the scenario's weight):
+        its cost is the weighted mean, its obstacle constraint holds in each scenario, and
+        the exact solver takes it as it is.
+        """
+        cfg = self.config
+        base = self.nominal_model
+        if not cfg.robust_z or self.obstacle is None or not isinstance(base, MechanicsModel):
+            return None
+        theta = estimate.used_theta if estimate is not None else 1.0
+        std = cfg.robust_prior_std
+        if estimate is not None and estimate.used_theta != 1.0:
+            std = min(std, estimate.std)
+        parts = [(nominal, 1.0 - cfg.robust_weight * len(cfg.robust_z))]
+        for z in cfg.robust_z:
+            th = round(min(max(theta * (1.0 + z * std), 0.5), 2.0) / 0.01) * 0.01
+            model = self._scenario_models.get(th)
+            if model is None:
+                if len(self._scenario_models) > 32:
+                    self._scenario_models.clear()
+                model = self._scenario_models[th] = base.with_bevel_force_scale(th)
+            st = self._apply_state_and_path(meas, d_apply, committed, model)[0]
+            pb = Problem(model, st, cfg.problem, self.desired, self.obstacle, keep_out)
+            if pb.n_candidates != nominal.n_candidates:
+                return None
+            parts.append((pb, cfg.robust_weight))
+        return stack_problems(parts)
 
     @staticmethod
     def _whole_path(seg_d: np.ndarray, seg_y: np.ndarray, pdepth: np.ndarray,
