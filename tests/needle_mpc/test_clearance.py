@@ -1,5 +1,6 @@
 """The clearance check, the planning tube and the stop before an obstacle no plan clears."""
 
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -18,7 +19,7 @@ pytestmark = pytest.mark.core
 
 OB = Obstacle(0.07, 0.0, 0.002)
 CFG = ClearanceConfig(required_m=1e-3, sigma0_m=1e-4, sigma_per_m=0.02, k=2.0, plan_k=3.0,
-                      plan_cap_m=0.01, stop_buffer_m=5e-4)
+                      plan_cap_m=0.01, stop_buffer_m=5e-4, stop_on_growth=False)
 
 
 @pytest.fixture(scope='module')
@@ -186,3 +187,20 @@ def test_only_the_path_still_to_be_cut_is_checked():
     near = check_clearance(d3, y3, 0.062, OB, CFG, from_depth_m=0.064)
     assert not near.ok and 0.064 < near.depth_limit_m < 0.0675
     assert check_clearance(d, y, 0.068, OB, CFG, from_depth_m=0.09).ok  # nothing left
+
+
+def test_the_stop_counts_only_the_uncertainty_added_beyond_the_needle():
+    # beside the obstacle, 1.23-1.25 mm from its edge on a path that comes 0.02 mm closer within
+    # 0.3 mm: the whole tube (1 + 2 sigma0 = 1.28 mm here) would stop the needle for the
+    # uncertainty of where its tip already is; the added uncertainty does not
+    cfg = ClearanceConfig(required_m=1e-3, sigma0_m=1.4e-4, sigma_per_m=0.02, k=2.0)
+    d = np.linspace(0.069, 0.075, 61)
+    y = 0.00325 - 2e-5 * np.clip((d - 0.069) / 3e-4, 0.0, 1.0)
+    assert not check_clearance(d, y, 0.069, OB, replace(cfg, stop_on_growth=False),
+                               from_depth_m=0.069).ok
+    grown = check_clearance(d, y, 0.069, OB, cfg, from_depth_m=0.069)
+    assert grown.ok and math.isinf(grown.depth_limit_m)
+    # a path heading into the obstacle still stops the needle before it
+    y2 = 0.00325 - 0.5 * (d - 0.069)
+    into = check_clearance(d, y2, 0.069, OB, cfg, from_depth_m=0.069)
+    assert not into.ok and into.depth_limit_m < 0.0705

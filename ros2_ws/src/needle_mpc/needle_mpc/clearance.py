@@ -61,6 +61,11 @@ class ClearanceConfig:
         decisions can still correct the path (a flip moves the tip about kappa D^2 within
         D), so widening the plan for it only costs accuracy.
     stop_buffer_m : the insertion stops this far before the first violating depth [m].
+    stop_on_growth : the stop's widening counts only the uncertainty the prediction adds
+        beyond the needle's depth now, k sqrt(sigma(L)^2 - sigma(L_now)^2) (given
+        ``from_depth_m``): where the tip already is, is as uncertain whether the needle stops
+        or not, so that part cannot justify a stop (it stopped needles beside the obstacle
+        with 1.2-1.3 mm of true clearance); the planning tube still counts all of it.
     escape_within_m : when a decision's depth limit is closer than this ahead of the needle,
         the controller first re-plans with the check's own tube as the constraint (the
         escape plan) and takes it if it keeps the clearance (or moves the limit deeper); the
@@ -74,6 +79,7 @@ class ClearanceConfig:
     plan_k: float = DEFAULT_PLAN_K
     plan_cap_m: float = DEFAULT_PLAN_CAP_M
     stop_buffer_m: float = 5e-4
+    stop_on_growth: bool = True
     escape_within_m: float = 6e-3
 
     def __post_init__(self) -> None:
@@ -167,7 +173,11 @@ def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: 
         raise ValueError('check_clearance: the predicted path must be finite, non-empty and '
                          'of matching lengths')
     lookahead = d - float(measured_depth_m)
-    needed = config.required_m + config.k * config.sigma(lookahead, extra_sigma_m)
+    sig = config.sigma(lookahead, extra_sigma_m)
+    if from_depth_m is not None and config.stop_on_growth:
+        sunk = config.sigma(np.array([float(from_depth_m) - float(measured_depth_m)]))[0]
+        sig = np.sqrt(np.maximum(sig ** 2 - sunk ** 2, 0.0))
+    needed = config.required_m + config.k * sig
     if from_depth_m is not None:
         ahead = d >= float(from_depth_m) - 1e-9
         if not np.any(ahead):  # nothing left to cut on this path
