@@ -55,7 +55,7 @@ DECLARED = {'nmpc': {'module': 'needle_mpc.nmpc_node',
                                                              'type': 'double',
                                                              'units': 'm'},
                                     'clearance_plan_k': {'choices': [],
-                                                         'default': 3.0,
+                                                         'default': 2.5,
                                                          'description': 'standard deviations the '
                                                                         "planner's constraint is widened "
                                                                         'by (>= clearance_k)',

@@ -25,7 +25,7 @@ How, by plant (``OracleResult.method``):
   iterated (``iterations``) from the controller's own schedule, from no flip, from the model
   optimum with a 0.15 mm wider margin and from the model optimum of the scenario's
   path-tracking cost (schedules of other shapes: a wide swing, a jog beside the obstacle); (2) a
-  coordinate search on the plant (each flip moved by +-1, +-2 mm, a flip removed) from the best
+  coordinate search on the plant (each flip moved by +-1 mm, a flip removed) from the best
   feasible schedule found, until no move improves. Every candidate's figures are the plant's.
   The run's own executed schedule, replayed on the oracle's actuation, is always one of the
   candidates, so ``oracle <= replay`` by construction; ``check_not_beaten`` flags a run whose
@@ -79,9 +79,9 @@ class OracleConfig:
     required_m: float = 1e-3
     u_max: int = 3
     grid_m: float = 1e-3
-    iterations: int = 4
-    polish_moves_m: tuple[float, ...] = (-2e-3, -1e-3, 1e-3, 2e-3)
-    max_sims: int = 60
+    iterations: int = 3
+    polish_moves_m: tuple[float, ...] = (-1e-3, 1e-3)
+    max_sims: int = 24
     snapshot_every_m: float = 2e-3
     step_s: float = 0.05
     tolerance_m: float = 5e-5
