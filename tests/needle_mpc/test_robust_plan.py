@@ -1,0 +1,62 @@
+"""Bevel-force scenarios in the planner (ControllerConfig.robust_z) and stacked problems."""
+
+import numpy as np
+import pytest
+
+from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_mpc.controller import (
+    ControllerConfig,
+    Measurement,
+    NmpcController,
+    scenario,
+    stack_problems,
+)
+from needle_mpc.problem import Problem
+from needle_mpc.solvers import make_solver
+
+pytestmark = pytest.mark.core
+
+
+@pytest.fixture(scope='module')
+def model() -> MechanicsModel:
+    return MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
+
+
+def test_a_problem_stacked_with_itself_has_its_optimum_and_cost(model):
+    pc, desired, ob = scenario('II')
+    st = model.initial_state(0.03, 8e-4, None, 1, pc.speed_mps)
+    pb = Problem(model, st, pc, desired, ob)
+    both = stack_problems([(pb, 0.5), (pb, 0.5)])
+    a, b = make_solver('exact').solve(pb), make_solver('exact').solve(both)
+    assert a.rotations_m == b.rotations_m and b.cost == pytest.approx(a.cost, rel=1e-9)
+    assert both.window.size == 2 * pb.window.size
+
+
+def test_the_stacked_constraint_holds_in_every_scenario(model):
+    pc, desired, ob = scenario('II')
+    st = model.initial_state(0.03, 8e-4, None, 1, pc.speed_mps)
+    strong = model.with_bevel_force_scale(1.3)
+    parts = [(Problem(model, st, pc, desired, ob), 0.5),
+             (Problem(strong, strong.initial_state(0.03, 8e-4, None, 1, pc.speed_mps), pc,
+                      desired, ob), 0.5)]
+    sol = make_solver('exact').solve(stack_problems(parts))
+    if sol.feasible:
+        for pb, _w in parts:
+            assert pb.violation_of_tips(pb.tips(pb.indices_of(sol.rotations_m))) == 0.0
+
+
+def test_the_controller_plans_against_the_scenarios(model):
+    pc, desired, ob = scenario('II')
+    meas = Measurement(depth_m=0.02, tip_depth_m=0.019, tip_m=4e-4,
+                       cutting_path=(np.linspace(0.0, 0.019, 20),
+                                     np.linspace(0.0, 4e-4, 20)))
+    plain = NmpcController(model, make_solver('exact'), desired, ControllerConfig(pc, 1.0),
+                           ob).step(meas)
+    robust = NmpcController(model, make_solver('exact'), desired,
+                            ControllerConfig(pc, 1.0, robust_z=(-1.5, 1.5)), ob).step(meas)
+    assert plain.plan_m and robust.plan_m
+    assert robust.path_tip_m.size == plain.path_tip_m.size  # the nominal path is checked
+    with pytest.raises(ValueError, match='robust_z'):
+        ControllerConfig(pc, 1.0, robust_z=(0.0,))
+    with pytest.raises(ValueError, match='robust_weight'):
+        ControllerConfig(pc, 1.0, robust_z=(-1.0, 1.0, 2.0, -2.0), robust_weight=0.3)
