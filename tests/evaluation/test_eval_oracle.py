@@ -117,3 +117,25 @@ def test_evaluate_oracle_columns_on_the_model_plant(tmp_path, capsys):
     assert s['oracle_mean_mm'] == pytest.approx(run['oracle_error_mm'])
     assert s['regret_median_mm'] == pytest.approx(run['regret_mm'])
     assert s['oracle_beaten'] == 0 and doc['config']['oracle'] is True
+
+
+def test_the_oracle_runs_in_the_runs_dask_task_with_the_local_figures():
+    from distributed import Client, LocalCluster
+
+    from needle_evaluation.executors import DaskExecutor, LocalExecutor
+
+    cfg = {'plant': 'model', 'sensing': 'tip', 'max_depth_m': 0.03, 'period_s': 1.0}
+    args = (['obstacle'], ['nmpc'], 1, 930990, cfg)
+    local = evaluate.evaluate(*args, progress=False, executor=LocalExecutor(1), oracle=True)
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                           dashboard_address=None)
+    try:
+        with Client(cluster) as client:
+            dask = evaluate.evaluate(*args, progress=False, oracle=True,
+                                     executor=DaskExecutor(client=client))
+    finally:
+        cluster.close()
+    keys = ('oracle_error_mm', 'oracle_flips_mm', 'regret_mm', 'oracle_ok', 'error_mm')
+    assert [{k: r[k] for k in keys} for r in dask['runs']] == [
+        {k: r[k] for k in keys} for r in local['runs']]
+    assert dask['runs'][0]['oracle_error_mm'] is not None
