@@ -125,8 +125,8 @@ def bag_figures(bag: Path, params: dict[str, Any], rate: float) -> dict[str, Any
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import Image, JointState
 
-    from needle_bringup.latency import bag_latencies, percentiles
-    from needle_common.bag import BagReader
+    from needle_tools.bag import BagReader
+    from needle_tools.latency import bag_latencies, percentiles
 
     reader = BagReader(str(bag))
     counts = {t: i.count for t, i in reader.info.topics.items()}
@@ -172,8 +172,8 @@ def core_costs(params: dict[str, Any]) -> dict[str, float]:
 
     from needle_model.mechanics import MechanicsModel, ModelOptions
     from needle_model.params import NeedleParams
-    from needle_robot_sim.plant import Plant, PlantConfig
-    from needle_robot_sim.us_sim import UltrasoundSim, UsSimConfig
+    from needle_sim.plant import Plant, PlantConfig
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
     from needle_tracking.tracker import NeedleTracker, TrackerConfig
 
     cv2.setNumThreads(1)
@@ -217,10 +217,12 @@ def core_costs(params: dict[str, Any]) -> dict[str, float]:
         state = model.initial_state(d0, 0.0, None, 1, speed)
         model.predict(state, 0.14, speed, [])
     out['prediction'] = (time.perf_counter() - t0) / n
-    # the driver's core: one control cycle of RobotSim (its 1 kHz stage ticks), heartbeats fresh
-    from needle_robot_sim.robot import RobotConfig, RobotSim
+    # the driver's core: one control cycle of RobotDriverCore
+    # (its 1 kHz stage ticks), heartbeats fresh
+    from needle_robot.robot import RobotConfig, RobotDriverCore
+    from needle_sim.stages import SimStages
 
-    robot = RobotSim(RobotConfig())
+    robot = RobotDriverCore(RobotConfig(), SimStages(RobotConfig()))
     robot.set_plan([0.03, 0.06])
     cycle = 1.0 / float(params.get('robot_driver', {}).get('ros__parameters', {}).get(
         'publish_rate_hz', 30.0))

@@ -14,7 +14,7 @@ import functools
 import pytest
 
 from needle_evaluation import harness
-from needle_robot_sim.plant import DEFAULT_LAYERS, PlantConfig, TissueLayer
+from needle_sim.plant import DEFAULT_LAYERS, PlantConfig, TissueLayer
 
 pytestmark = pytest.mark.core
 

@@ -19,7 +19,7 @@ from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 from needle_mpc.controller import advance_path, scenario
 from needle_mpc.trajectories import Obstacle
-from needle_robot_sim.plant import Plant, PlantConfig
+from needle_sim.plant import Plant, PlantConfig
 
 pytestmark = pytest.mark.core
 

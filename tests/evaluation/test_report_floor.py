@@ -5,10 +5,10 @@ import re
 import numpy as np
 import pytest
 
-from needle_bringup import report
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_mpc.controller import scenario
 from needle_mpc.reach import reach_floor
+from needle_tools import report
 
 pytestmark = pytest.mark.core
 

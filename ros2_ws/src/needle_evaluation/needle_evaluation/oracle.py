@@ -54,7 +54,7 @@ from needle_mpc.exact import ExactSolver
 from needle_mpc.problem import MM, Problem, ProblemConfig
 from needle_mpc.reach import reach_problem
 from needle_mpc.trajectories import DesiredPath, Obstacle
-from needle_robot_sim.plant import EFFECTS, Plant, PlantConfig
+from needle_sim.plant import EFFECTS, Plant, PlantConfig
 
 METHODS = ('superposition', 'search')
 
