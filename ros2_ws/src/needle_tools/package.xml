@@ -9,6 +9,7 @@
 
   <exec_depend>needle_common</exec_depend>
   <exec_depend>needle_model</exec_depend>
+  <exec_depend>needle_mpc</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>

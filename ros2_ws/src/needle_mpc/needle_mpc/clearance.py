@@ -40,7 +40,7 @@ from .trajectories import Obstacle
 # obstacle scenario, calibration seeds 0-19 (docs/evaluation.md, "clearance").
 DEFAULT_SIGMA_PER_M = 0.020
 DEFAULT_SIGMA0_M = 1.4e-4
-DEFAULT_PLAN_K = 3.0
+DEFAULT_PLAN_K = 2.5
 DEFAULT_PLAN_CAP_M = 0.01
 
 
@@ -61,6 +61,15 @@ class ClearanceConfig:
         decisions can still correct the path (a flip moves the tip about kappa D^2 within
         D), so widening the plan for it only costs accuracy.
     stop_buffer_m : the insertion stops this far before the first violating depth [m].
+    stop_on_growth : the stop's widening counts only the uncertainty the prediction adds
+        beyond the needle's depth now, k sqrt(sigma(L)^2 - sigma(L_now)^2) (given
+        ``from_depth_m``): where the tip already is, is as uncertain whether the needle stops
+        or not, so that part cannot justify a stop (it stopped needles beside the obstacle
+        with 1.2-1.3 mm of true clearance); the planning tube still counts all of it.
+    escape_within_m : when a decision's depth limit is closer than this ahead of the needle,
+        the controller first re-plans with the check's own tube as the constraint (the
+        escape plan) and takes it if it keeps the clearance (or moves the limit deeper); the
+        stop stays for when no plan does [m].
     """
 
     required_m: float = 1e-3
@@ -70,12 +79,14 @@ class ClearanceConfig:
     plan_k: float = DEFAULT_PLAN_K
     plan_cap_m: float = DEFAULT_PLAN_CAP_M
     stop_buffer_m: float = 5e-4
+    stop_on_growth: bool = True
+    escape_within_m: float = 6e-3
 
     def __post_init__(self) -> None:
         if self.plan_k < self.k:
             raise ValueError(f'ClearanceConfig.plan_k ({self.plan_k}) must be >= k ({self.k})')
         for name in ('required_m', 'sigma0_m', 'sigma_per_m', 'k', 'plan_k', 'plan_cap_m',
-                     'stop_buffer_m'):
+                     'stop_buffer_m', 'escape_within_m'):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v < 0.0:
@@ -130,10 +141,12 @@ class ClearanceCheck:
         if self.ok:
             return (f'clears the obstacle by {self.predicted_clearance_m * 1e3:.2f} mm '
                     f'(needed {self.needed_m * 1e3:.2f} mm at {self.depth_m * 1e3:.1f} mm)')
-        return (f'no plan keeps the clearance: predicted {self.predicted_clearance_m * 1e3:.2f}'
+        head = (f'no plan keeps the clearance: predicted {self.predicted_clearance_m * 1e3:.2f}'
                 f' mm from the obstacle at {self.depth_m * 1e3:.1f} mm, needed '
-                f'{self.needed_m * 1e3:.2f} mm; insertion limited to '
-                f'{self.depth_limit_m * 1e3:.1f} mm')
+                f'{self.needed_m * 1e3:.2f} mm; ')
+        if math.isinf(self.depth_limit_m):
+            return head + 'no limit: the path ahead does not come closer'
+        return head + f'insertion limited to {self.depth_limit_m * 1e3:.1f} mm'
 
 
 def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: float,
@@ -160,7 +173,11 @@ def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: 
         raise ValueError('check_clearance: the predicted path must be finite, non-empty and '
                          'of matching lengths')
     lookahead = d - float(measured_depth_m)
-    needed = config.required_m + config.k * config.sigma(lookahead, extra_sigma_m)
+    sig = config.sigma(lookahead, extra_sigma_m)
+    if from_depth_m is not None and config.stop_on_growth:
+        sunk = config.sigma(np.array([float(from_depth_m) - float(measured_depth_m)]))[0]
+        sig = np.sqrt(np.maximum(sig ** 2 - sunk ** 2, 0.0))
+    needed = config.required_m + config.k * sig
     if from_depth_m is not None:
         ahead = d >= float(from_depth_m) - 1e-9
         if not np.any(ahead):  # nothing left to cut on this path
@@ -175,13 +192,23 @@ def check_clearance(depths_m: np.ndarray, tips_m: np.ndarray, measured_depth_m: 
     if inside.size == 0:
         return ClearanceCheck(True, math.inf, float(clearance[i]), float(needed[i]),
                               float(d[i]), float(lookahead[i]))
-    first = int(inside[0])
-    # the entry into the widened disc, between the last clear node and the first violating one
-    if first > 0:
-        s0, s1 = slack[first - 1], slack[first]
+    # a stop keeps the needle from coming closer: only a violating node that is a new closest
+    # approach (nearer than every node before it, the needle's depth now included) limits the
+    # depth; a path already inside the widened disc that moves away gets no limit (the part
+    # already cut cannot be undone, and stopping there would end the insertion for nothing)
+    prior_min = np.minimum.accumulate(np.concatenate([[np.inf], clearance[:-1]]))
+    closer = np.flatnonzero((slack < 0.0) & (clearance < prior_min) & (np.arange(d.size) > 0))
+    if closer.size == 0:
+        return ClearanceCheck(False, math.inf, float(clearance[i]), float(needed[i]),
+                              float(d[i]), float(lookahead[i]))
+    first = int(closer[0])
+    # the entry into the widened disc, between the last clear node and the first violating
+    # one; already inside: stop before coming closer
+    s0, s1 = slack[first - 1], slack[first]
+    if s0 >= 0.0:
         entry = d[first - 1] + (d[first] - d[first - 1]) * s0 / (s0 - s1)
     else:
-        entry = d[0]
+        entry = d[first - 1]
     limit = float(entry - config.stop_buffer_m)
     return ClearanceCheck(False, limit, float(clearance[i]), float(needed[i]), float(d[i]),
                           float(lookahead[i]))
