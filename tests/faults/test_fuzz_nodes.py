@@ -144,14 +144,17 @@ def _check_tracker(node: object, probe: object, ex: object) -> None:
 
 def _check_nmpc(node: object, probe: object, ex: object) -> None:
     from needle_common.conversions import path_to_pose_array
-    from needle_common.qos import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
     got: list = []
     probe.create_subscription(Float64MultiArray, 'mpc/command', got.append, STATE_QOS)
     tip_pub = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
     js_pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
     cp_pub = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
-    for p in (tip_pub, js_pub, cp_pub):
+    # the driver's insertion speed: a fuzzed one may be a valid-looking speed too
+    speed = probe.create_publisher(Float64, 'robot/insertion_speed', LATCHED_QOS)
+    for p in (tip_pub, js_pub, cp_pub, speed):
         assert wait_for_subscribers(ex, p)
+    speed.publish(Float64(data=0.002))  # latched: applied at the solver's next step
     xs = np.linspace(0, 0.03, 31)
     n0 = len(got)
 
