@@ -111,6 +111,16 @@ def ask(tool: str, argv: list[str], timeout: float = 60.0) -> Optional[dict[str,
     return reply
 
 
+def relay(tool: str, argv: list[str]) -> Optional[int]:
+    """Run ``argv`` in the daemon and print its output here: its exit code, None if none ran."""
+    reply = ask(tool, argv)
+    if reply is None:
+        return None
+    sys.stdout.write(reply['stdout'])
+    sys.stderr.write(reply['stderr'])
+    return int(reply['code'])
+
+
 def stop() -> bool:
     """Stop the daemon of this domain; False when none ran."""
     return _request({'op': 'stop'}, 10.0) is not None

@@ -323,11 +323,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.cmd == 'list' and not args.no_daemon and not ros_args:
         from needle_tools import daemon
 
-        reply = daemon.ask('echo', argv)
-        if reply is not None:
-            sys.stdout.write(reply['stdout'])
-            sys.stderr.write(reply['stderr'])
-            return int(reply['code'])
+        code = daemon.relay('echo', argv)
+        if code is not None:
+            return code
     session = _Session(ros_args)
     try:
         return dispatch(session, args)

@@ -780,11 +780,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.cmd in DAEMON_VERBS and not args.no_daemon and not ros_args:
         from needle_tools import daemon
 
-        reply = daemon.ask('ros', argv)
-        if reply is not None:
-            sys.stdout.write(reply['stdout'])
-            sys.stderr.write(reply['stderr'])
-            return int(reply['code'])
+        code = daemon.relay('ros', argv)
+        if code is not None:
+            return code
     session = _Session(ros_args)
     try:
         return dispatch(session, args)
