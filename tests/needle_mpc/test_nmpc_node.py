@@ -10,6 +10,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
+from needle_common.parameters import ParameterError
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_mpc.nmpc_node import NmpcNode
 
@@ -178,3 +179,34 @@ def test_nmpc_plans_with_a_calibrated_model_from_its_parameters(ros_context, tmp
         assert model.params.p_n == 0.29  # negative: Table 1
     finally:
         node.destroy_node()
+
+
+def test_nmpc_with_a_fixed_schedule_publishes_that_plan_and_solves_nothing(ros_context,
+                                                                          executor):
+    # issue 28: a calibration insertion through the launcher (no controller, planned flips)
+    node = NmpcNode(context=ros_context, parameter_overrides=[
+        Parameter('period_s', value=0.05),
+        Parameter('fixed_schedule_m', value=[0.0, 0.045, 0.085])])
+    solves: list[object] = []
+    node.controller.step = solves.append  # before the first period: nothing may solve
+    io = Node('nmpc_fixed_io', context=ros_context)
+    executor.add_node(node)
+    executor.add_node(io)
+    got: list[list[float]] = []
+    sub = io.create_subscription(Float64MultiArray, 'mpc/command',
+                                 lambda m: got.append(list(m.data)), STATE_QOS)
+    limits: list[float] = []
+    io.create_subscription(Float64, 'mpc/depth_limit', lambda m: limits.append(m.data),
+                           STATE_QOS)
+    assert wait_for_publishers(executor, sub)
+    assert spin_until(executor, lambda: len(got) >= 3 and len(limits) >= 3)
+    assert all(p == [0.045, 0.085] for p in got)  # the 0.0 is dropped: [0.0] = no flip
+    assert all(v == float('inf') for v in limits)
+    assert solves == [] and node.solve_count >= 3
+    assert node.fixed_plan == (0.045, 0.085)
+    # read-only: a run-time change is refused
+    assert not node.set_parameters([Parameter('fixed_schedule_m', value=[0.05])])[0].successful
+    # not ascending: refused in one line naming the parameter
+    with pytest.raises(ParameterError, match='fixed_schedule_m.*strictly ascending'):
+        NmpcNode(context=ros_context, parameter_overrides=[
+            Parameter('fixed_schedule_m', value=[0.08, 0.05])])

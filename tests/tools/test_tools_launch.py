@@ -20,7 +20,7 @@ import time
 import pytest
 import yaml
 
-from needle_bringup.launcher import apply_overrides, load_scenario, Progress
+from needle_bringup.launcher import apply_overrides, load_scenario, pin_topics, Progress
 from needle_bringup.scenarios import scenario_path
 from needle_tools.bag import BagReader, chunk_compression
 
@@ -102,6 +102,12 @@ def test_scenario_files_load_and_progress_math():
         launcher, params = load_scenario(scenario_path(name))
         assert launcher['max_depth_m'] > 0
         assert params['/**']['ros__parameters']['insertion_speed_mps'] == 0.002
+    # issue 28: the calibration protocol's planned flips come from the nmpc's fixed schedule,
+    # the publisher the launcher pins mpc/command to
+    launcher, params = load_scenario(scenario_path('calibration'))
+    assert 'nmpc' in launcher['nodes']
+    assert params['nmpc']['ros__parameters']['fixed_schedule_m'] == [0.045]
+    assert pin_topics(launcher['nodes'], {'nmpc': 4242})['mpc/command'] == '4242'
     _, params = load_scenario(scenario_path('obstacle'))
     p = Progress(coeffs=tuple(params['/**']['ros__parameters']['desired_path_coeffs']))
     p.tip = (0.07, 0.0, 0.0)  # at the obstacle centroid: 3 mm from the desired path's apex

@@ -49,9 +49,15 @@ def _plain(value: Any) -> Any:
 def describe_node(node: Any) -> dict[str, dict[str, Any]]:
     """Every declared parameter of a live node object: name -> row (see module docstring)."""
     rows = {}
+    from rclpy.exceptions import ParameterUninitializedException
+
     for name in sorted(node.list_parameters([], 0).names):  # every declared one
-        param = node.get_parameter(name)
         desc = node.describe_parameter(name)
+        try:
+            param = node.get_parameter(name)
+            value, type_id = param.value, int(param.type_.value)
+        except ParameterUninitializedException:  # declared without a default (not set)
+            value, type_id = None, 0
         m = _UNITS.match(desc.description)
         text, units = (m.group(1), m.group(2)) if m else (desc.description, '')
         lo = hi = None
@@ -61,8 +67,9 @@ def describe_node(node: Any) -> dict[str, dict[str, Any]]:
             lo, hi = desc.integer_range[0].from_value, desc.integer_range[0].to_value
         choices = desc.additional_constraints
         rows[name] = {
-            'type': TYPE_NAMES.get(int(param.type_.value), 'not set'),
-            'default': _plain(param.value),
+            # a parameter without a default (not set) has the type its descriptor declares
+            'type': TYPE_NAMES.get(type_id or int(desc.type), 'not set'),
+            'default': _plain(value),
             'range': None if lo is None else [lo, hi],
             'units': units,
             'description': text,
@@ -109,6 +116,8 @@ def table_json(table: dict[str, dict[str, Any]]) -> str:
 
 
 def _fmt(value: Any) -> str:
+    if value is None:
+        return 'not set'
     if isinstance(value, float):
         return f'{value:g}' if math.isfinite(value) else str(value)
     if isinstance(value, str):

@@ -17,15 +17,27 @@ callbacks store and the measurement each solve uses are ``needle_mpc.inputs.Cont
 (read-only).  The insertion speed is not one of them: it is the driver's, taken from
 ``robot/insertion_speed`` (latched; a run-time change re-plans from the next solve), the
 nominal 2 mm/s of ``ProblemConfig`` until the first value arrives.
+
+A fixed plan instead of the controller (issue 28, a calibration insertion with a planned
+rotation schedule and no controller): ``fixed_schedule_m`` set to a list of flip depths makes
+every period publish that plan on ``mpc/command`` (after ``mpc/depth_limit`` inf, with its
+``mpc/solve_time``) instead of solving; the measurements are not used.  The robot driver
+executes a re-sent plan's flips once each (``needle_robot.flip_plan``).  Depths <= 0 are
+dropped, so ``[0.0]`` is the planned straight insertion (rclpy reads an empty list as not set,
+which is the default: the controller solves).
 """
 
 from collections import deque
 import math
 import threading
+import time
 from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
+from rcl_interfaces.msg import ParameterType
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
@@ -34,7 +46,7 @@ from needle_common.diagnostics import Health, NodeDiagnostics, summary
 from needle_common.executor import drain, poll
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
-from needle_common.parameters import declare
+from needle_common.parameters import declare, descriptor, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.model_params import declare_model_params
@@ -54,6 +66,7 @@ from .trajectories import Obstacle
 
 SPEED = 'robot/insertion_speed'  # the driver's insertion speed (m/s, latched)
 
+FIXED_SCHEDULE = 'fixed_schedule_m'
 SCENARIO_IDS = ('I', 'II')  # needle_mpc.controller.scenario's names (the paper's)
 SOLVER_NAMES = ('exact', 'annealing', 'paper-sa', 'none')  # make_solver's names
 
@@ -151,6 +164,7 @@ class NmpcNode(Node):
         self.controller = NmpcController(model, solver_obj, desired,
                                          ControllerConfig(pc, t_max, clearance=clearance),
                                          ob, estimator)
+        self.fixed_plan = fixed_schedule(self, target_depth)  # None: the controller solves
         self.rejector = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejector)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejector)
@@ -188,8 +202,14 @@ class NmpcNode(Node):
         self.decision_times_s: deque[float] = deque(maxlen=200)  # the last 200 decisions
         self._solver_name = solver
         self._diag = NodeDiagnostics(self, self._health, self.rejector, sources=self._sources)
-        self.get_logger().info(f'nmpc: scenario {sc}, solver {solver}, period {period:g} s: '
-                               'subscribed')
+        if self.fixed_plan is not None:
+            self._solver_name = 'fixed schedule'
+            self.get_logger().info(
+                f'nmpc: fixed schedule {[round(r * 1e3, 1) for r in self.fixed_plan]} mm (no '
+                f'solve), period {period:g} s')
+        else:
+            self.get_logger().info(f'nmpc: scenario {sc}, solver {solver}, period {period:g} '
+                                   's: subscribed')
 
     # subscription callbacks: validate and store
     def _on_tip(self, msg: PointStamped) -> None:
@@ -278,6 +298,9 @@ class NmpcNode(Node):
             'clearance': self.last_clearance})
 
     def _solve(self) -> None:
+        if self.fixed_plan is not None:
+            self._publish_fixed(self.fixed_plan)
+            return
         with self._lock:
             meas = self.inputs.measurement()
             speed = self._speed
@@ -298,6 +321,20 @@ class NmpcNode(Node):
                 return  # stopping: the node's publishers and context are being destroyed
             self._publish(res, depth)
 
+    def _publish_fixed(self, plan: tuple[float, ...]) -> None:
+        t0 = time.perf_counter()
+        msg = plan_to_msg(plan)
+        self.last_plan = plan
+        self.solve_count += 1
+        with self._pub_lock:
+            if self._stop.is_set():
+                return
+            self.pub_limit.publish(Float64(data=math.inf))  # no obstacle check: no limit
+            self.pub.publish(msg)
+            wall = time.perf_counter() - t0
+            self.pub_time.publish(Float64(data=wall))
+            self.decision_times_s.append(wall)
+
     def _publish(self, res: Any, depth: float) -> None:
         # the limit first: the driver must never act on a plan without the limit it came with
         self.pub_limit.publish(Float64(data=float(res.depth_limit_m)))
@@ -317,6 +354,35 @@ class NmpcNode(Node):
             self.get_logger().debug(
                 f'depth {depth * 1e3:.1f} mm: plan {[round(r * 1e3, 1) for r in res.plan_m]} '
                 f'mm, cost {res.solution.cost:.4f} mm^2, {res.wall_s * 1e3:.0f} ms')
+
+
+def fixed_schedule(node: Node, max_depth_m: float) -> Optional[tuple[float, ...]]:
+    """
+    Declare ``fixed_schedule_m`` (read-only, a double array, not set by default) and check it.
+
+    Returns None (not set: the controller solves) or the plan: the depths > 0, which must be
+    finite, strictly ascending and at most ``max_depth_m`` (ParameterError in one line).
+    """
+    desc = descriptor('a fixed plan instead of the controller: these flip depths are published '
+                      'on mpc/command every period and nothing is solved (a calibration '
+                      'insertion); depths <= 0 are dropped, [0.0] = no flip; not set: solve',
+                      None, units='m', read_only=True)
+    desc.type = ParameterType.PARAMETER_DOUBLE_ARRAY
+    try:
+        value = node.declare_parameter(FIXED_SCHEDULE, Parameter.Type.DOUBLE_ARRAY, desc).value
+    except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
+        raise ParameterError(f'{node.get_name()}: parameter {FIXED_SCHEDULE!r} refused: '
+                             f'expected a double array [m] ({exc})') from exc
+    if value is None:
+        return None
+    depths = [float(v) for v in value]
+    plan = tuple(d for d in depths if not d <= 0.0)
+    bad = [d for d in plan if not math.isfinite(d) or d > max_depth_m]
+    if bad or any(b <= a for a, b in zip(plan, plan[1:])):
+        raise ParameterError(
+            f'{node.get_name()}: parameter {FIXED_SCHEDULE!r} = {depths} refused: expected '
+            f'finite flip depths, strictly ascending, in (0, {max_depth_m:g}] m')
+    return plan
 
 
 def estimate_to_msg(estimate: Estimate) -> Float64MultiArray:

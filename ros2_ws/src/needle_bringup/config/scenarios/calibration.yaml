@@ -7,11 +7,15 @@
 #
 # In process (fast, one bag per insertion):
 #   needle_calibration_run --seed 1 --out runs/calib [--sensing tip] [--insertions 3]
-# Through the launcher (the graph without a controller: one straight insertion per launch;
-# the rotation schedules need the in-process runner, see docs/needle_model.md):
-#   needle_launch --scenario calibration
+# Through the launcher, one insertion per launch: the nmpc node with `fixed_schedule_m`
+# publishes that planned schedule on mpc/command and solves nothing (no controller); [0.0] is
+# the straight insertion (ROS reads an empty list as not set).  One bag per launch:
+#   needle_launch --scenario calibration --set nmpc.fixed_schedule_m=[0.0]
+#   needle_launch --scenario calibration --set nmpc.fixed_schedule_m=[0.045]
+#   needle_launch --scenario calibration --set nmpc.fixed_schedule_m=[0.045,0.085]
+#   needle_calibrate runs/<run>/bag ... --out calib.yaml
 launcher:
-  nodes: [plant, us_sim, robot_driver, us_ingest, tracker, predictor]
+  nodes: [plant, us_sim, robot_driver, us_ingest, tracker, predictor, nmpc]
   rate: 1.0
   max_depth_m: 0.14
   duration_s: 200.0
@@ -45,7 +49,6 @@ robot_driver:
     publish_rate_hz: 30.0
     probe_offset_m: 0.001
     tracking_timeout_s: 0.5
-    command_timeout_s: 0.0       # no controller: no mpc/command heartbeat to wait for
     watchdog_enabled: true
     watchdog_auto_resume: false
     watchdog_hold_timeout_s: 10.0
@@ -82,6 +85,11 @@ tracker:
     origin_u: 320.0
     origin_v: 240.0
     path_rate_hz: 5.0
+
+nmpc:
+  ros__parameters:
+    period_s: 0.5
+    fixed_schedule_m: [0.045]    # the planned flips of this launch (--set nmpc.fixed_schedule_m=...)
 
 predictor:
   ros__parameters:
