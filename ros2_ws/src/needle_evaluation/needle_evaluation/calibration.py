@@ -37,11 +37,13 @@ import yaml
 
 from needle_bringup.scenarios import scenario_path
 from needle_model.calibration import (
+    CALIBRATION_MODES,
     CalibrationError,
     CalibrationResult,
     fit,
     Insertion,
     insertion_from_samples,
+    MODES_PARAM,
     PARAM_NAMES,
 )
 from needle_model.mechanics import MechanicsModel
@@ -59,6 +61,7 @@ class Protocol:
     schedules: tuple[tuple[float, ...], ...]
     depth_m: float = 0.14
     fit: tuple[str, ...] = ('ks_n_m2', 'q_n', 'cs_ns_m2', 'p_n', 'preinsert_m')
+    n_modes: int = CALIBRATION_MODES
 
     def take(self, n: int) -> tuple[tuple[float, ...], ...]:
         """The first ``n`` schedules (cycling when n exceeds them)."""
@@ -78,12 +81,15 @@ def load_protocol(name_or_path: str = PROTOCOL_SCENARIO) -> Protocol:
         schedules = tuple(tuple(float(r) for r in (s or ())) for s in sec['insertions'])
         depth = float(sec.get('depth_m', 0.14))
         names = tuple(str(n) for n in sec.get('fit', Protocol.fit))
+        n_modes = int(sec.get('n_modes', CALIBRATION_MODES))
+        if not 1 <= n_modes <= 24:
+            raise ValueError(f'n_modes must be in [1, 24], got {n_modes}')
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f'{path}: launcher.calibration needs insertions: a list of rotation '
                          f'schedules (lists of depths in m): {exc}') from exc
     if not schedules:
         raise ValueError(f'{path}: launcher.calibration.insertions is empty')
-    return Protocol(schedules, depth, names)
+    return Protocol(schedules, depth, names, n_modes)
 
 
 def run_protocol(seed: int, schedules: Sequence[Sequence[float]], config: HarnessConfig
@@ -140,12 +146,16 @@ def calibrate(seed: int, n: int, config: HarnessConfig, protocol: Optional[Proto
     cfg = replace(config, max_depth_m=protocol.depth_m)
     runs = run_protocol(seed, protocol.take(n), cfg)
     data = [insertion_of(r, f'seed {seed} insertion {k}') for k, r in enumerate(runs)]
-    return fit(data, names=protocol.fit), runs
+    options = replace(controller_model_params(replace(config, model_params=None))[1],
+                      n_modes=protocol.n_modes)
+    return fit(data, options=options, names=protocol.fit), runs
 
 
 def model_param_values(result: CalibrationResult) -> dict[str, float]:
     """The ``model_*`` values of a calibration (``HarnessConfig.model_params``)."""
-    return {PARAM_NAMES[n]: float(v) for n, v in result.values.items()}
+    out: dict = {PARAM_NAMES[n]: float(v) for n, v in result.values.items()}
+    out[MODES_PARAM] = int(result.n_modes)
+    return out
 
 
 def prediction_errors(result: RunResult, models: Mapping[str, MechanicsModel],
@@ -216,7 +226,7 @@ def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessCon
                      'held': cal.held, 'rms_mm': [r * 1e3 for r in cal.rms_m],
                      'rms_prior_mm': [r * 1e3 for r in cal.rms_prior_m],
                      'flips_mm': [[f * 1e3 for f in r.flips_m] for r in runs],
-                     'fit_wall_s': cal.wall_s})
+                     'fit_wall_s': cal.wall_s, 'n_modes': cal.n_modes})
     except CalibrationError as exc:
         info['error'] = str(exc)
     info['protocol_wall_s'] = time.perf_counter() - t0
@@ -226,7 +236,9 @@ def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessCon
     nominal_p, nominal_o = controller_model_params(replace(config, model_params=None))
     cal_p, cal_o = controller_model_params(cfg)
     nominal = MechanicsModel(nominal_p, nominal_o)
-    models = {'nominal': nominal, 'calibrated': nominal.with_tissue(cal_p, cal_o)}
+    calibrated = (nominal.with_tissue(cal_p, cal_o) if cal_o.n_modes == nominal_o.n_modes
+                  else MechanicsModel(cal_p, cal_o))
+    models = {'nominal': nominal, 'calibrated': calibrated}
     errs = prediction_errors(res, models)
     for k, e in errs.items():
         out[f'pred_err_60mm_{k}_mm'] = e['mean_abs_m'] * 1e3

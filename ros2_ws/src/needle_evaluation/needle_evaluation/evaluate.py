@@ -520,7 +520,12 @@ def add_calibration_arguments(ap: argparse.ArgumentParser) -> None:
 
 def calibration_config(args: argparse.Namespace) -> dict:
     """The cfg_kw items of the calibration arguments (ValueError for a bad file or N)."""
-    from needle_model.calibration import load_params_file, model_values, PARAM_NAMES
+    from needle_model.calibration import (
+        load_params_file,
+        model_values,
+        MODES_PARAM,
+        PARAM_NAMES,
+    )
 
     out: dict = {}
     if args.calibration < 0:
@@ -533,6 +538,7 @@ def calibration_config(args: argparse.Namespace) -> dict:
         params, options = load_params_file(str(args.model_params))
         out['model_params'] = {PARAM_NAMES[k]: v
                                for k, v in model_values(params, options).items()}
+        out['model_params'][MODES_PARAM] = int(options.n_modes)
     return out
 
 

@@ -50,6 +50,13 @@ LABELS = {'ks_n_m2': 'Ks [N/m^2]', 'q_n': 'Q [N]', 'cs_ns_m2': 'Cs [N s/m^2]', '
           'preinsert_m': 'pre-insertion [m]'}
 #: ROS parameter name of each fitted quantity (the nodes declare these; -1: Table 1)
 PARAM_NAMES = {name: f'model_{name}' for name in FIT_NAMES}
+#: the model's resolution the calibration was fitted with (an integer; -1: the node's own)
+MODES_PARAM = 'model_n_modes'
+#: Galerkin modes of the calibrated model (docs/needle_model.md, "What a calibration can fit"):
+#: with the paper's 4 the fit to this plant's long bends took a 6-10x Table 1 damping and half
+#: its stiffness to make up for the missing shapes; with 8 it keeps Cs and fits a Ks near the
+#: tissue's own.  The controller and the predictor load it with the params file.
+CALIBRATION_MODES = 8
 MIN_SPAN_M = 0.02  # an insertion must have tips over at least this depth beyond the start
 MIN_SAMPLES = 10
 DEFAULT_SPEED_MPS = 0.002
@@ -265,6 +272,7 @@ class CalibrationResult:
     success: bool
     message: str
     identifiability: dict[str, Any] = field(default_factory=dict)
+    n_modes: int = 4
 
     def params(self, base: Optional[NeedleParams] = None) -> NeedleParams:
         base = base if base is not None else NeedleParams()
@@ -272,15 +280,15 @@ class CalibrationResult:
 
     def options(self, base: Optional[ModelOptions] = None) -> ModelOptions:
         base = base if base is not None else ModelOptions()
-        return replace(base, preinsert_m=self.values['preinsert_m'])
+        return replace(base, preinsert_m=self.values['preinsert_m'], n_modes=self.n_modes)
 
     def rel_std(self, name: str) -> float:
         return self.std[name] / abs(self.values[name]) if self.values[name] else math.inf
 
     def report(self) -> str:
         """The printed report: estimates, standard errors, correlations, rms per insertion."""
-        lines = [f'fitted {len(self.names)} parameters on {len(self.insertions)} insertions, '
-                 f'{self.n_samples} tip samples, in {self.wall_s:.2f} s wall, {self.cpu_s:.2f} s '
+        lines = [f'fitted {len(self.names)} parameters of the {self.n_modes}-mode model on '
+                 f'{len(self.insertions)} insertions, {self.n_samples} tip samples, in {self.wall_s:.2f} s wall, {self.cpu_s:.2f} s '
                  f'CPU ({self.builds} model builds; {self.message})']
         lines.append(f'{"parameter":22} {"estimate":>11} {"std err":>10} {"rel":>7} '
                      f'{"prior":>11} {"ratio":>7}')
@@ -422,7 +430,7 @@ def fit(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
         insertions=[ins.name for ins in insertions], median_abs_m=med, n_samples=int(y.size),
         wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, builds=pm.builds,
         success=bool(sol.success),
-        message=str(sol.message).rstrip('.'), identifiability=ident)
+        message=str(sol.message).rstrip('.'), identifiability=ident, n_modes=options.n_modes)
 
 
 def _residuals(pm: _PathModel, names: Sequence[str], x: np.ndarray,
@@ -561,7 +569,9 @@ def leave_one_out(insertions: Sequence[Insertion], prior: Optional[NeedleParams]
 # -- the params file ---------------------------------------------------------------------------
 def params_file_text(result: CalibrationResult, header: str = '') -> str:
     """A ROS 2 params file (``/**`` section) with the calibrated model's parameters."""
-    values = {PARAM_NAMES[n]: float(f'{result.values[n]:.6g}') for n in FIT_NAMES}
+    values: dict[str, Any] = {PARAM_NAMES[n]: float(f'{result.values[n]:.6g}')
+                              for n in FIT_NAMES}
+    values[MODES_PARAM] = int(result.n_modes)
     lines = ['# needle_calibrate: the mechanics model fitted to recorded insertions',
              '# (docs/needle_model.md, "Calibrating the model").  ROS 2 params file: the',
              '# predictor and nmpc nodes load it with --params-file, the evaluation with',
@@ -592,6 +602,12 @@ def apply_values(values: Mapping[str, Any], params: Optional[NeedleParams] = Non
     options = options if options is not None else ModelOptions()
     change: dict[str, float] = {}
     pre = None
+    if MODES_PARAM in values:
+        m = values[MODES_PARAM]
+        if isinstance(m, bool) or not isinstance(m, int) or not (m < 0 or 1 <= m <= 24):
+            raise ValueError(f'{MODES_PARAM} must be an integer in [1, 24] (or -1), got {m!r}')
+        if m > 0:
+            options = replace(options, n_modes=int(m))
     for n, key in PARAM_NAMES.items():
         if key not in values:
             continue
@@ -628,7 +644,8 @@ def load_params_file(path: str, params: Optional[NeedleParams] = None,
         if key != '/**' and not str(key).endswith(('nmpc', 'predictor')):
             continue
         rp = section.get('ros__parameters', {}) if isinstance(section, Mapping) else {}
-        found.update({k: v for k, v in (rp or {}).items() if k in PARAM_NAMES.values()})
+        found.update({k: v for k, v in (rp or {}).items()
+                      if k in PARAM_NAMES.values() or k == MODES_PARAM})
     if not found:
         raise ValueError(f'{path}: no model parameter ({", ".join(PARAM_NAMES.values())}) '
                          f'in a /**, nmpc or predictor section')
@@ -640,5 +657,5 @@ def load_params_file(path: str, params: Optional[NeedleParams] = None,
 
 __all__ = ['apply_values', 'CalibrationError', 'CalibrationResult', 'fit', 'FIT_NAMES',
            'flips_from_joints', 'Insertion', 'insertion_from_samples', 'leave_one_out',
-           'load_params_file', 'model_values', 'PARAM_NAMES', 'params_file_text',
+           'load_params_file', 'model_values', 'MODES_PARAM', 'PARAM_NAMES', 'params_file_text',
            'predict_insertions', 'REQUIRED', 'write_params_file']

@@ -12,7 +12,7 @@ from rclpy.node import Node
 
 from needle_common.parameters import declare
 
-from .calibration import apply_values, PARAM_NAMES
+from .calibration import apply_values, MODES_PARAM, PARAM_NAMES
 from .mechanics import ModelOptions
 from .params import NeedleParams
 
@@ -33,6 +33,9 @@ def declare_model_params(node: Node, params: NeedleParams, options: ModelOptions
         desc, units = _DESCRIPTIONS[name]
         values[key] = declare(node, key, -1.0, desc + ' (needle_calibrate)', lo=-1.0, hi=1e9,
                               units=units, read_only=True)
+    values[MODES_PARAM] = declare(node, MODES_PARAM, -1, 'Galerkin modes of the controller '
+                                  "model; < 0: the node's own (needle_calibrate)", lo=-1, hi=24,
+                                  read_only=True)
     try:
         return apply_values(values, params, options)
     except ValueError as exc:

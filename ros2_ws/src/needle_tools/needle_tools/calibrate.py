@@ -4,6 +4,7 @@ needle_calibrate: fit the mechanics model to recorded insertions (bags) and writ
 
     needle_calibrate BAG [BAG ...] [--truth] [--fit ks_n_m2 q_n cs_ns_m2 p_n preinsert_m]
         [--out calib.yaml] [--plot fit.png] [--loss soft_l1] [--f-scale-mm 0.2] [--no-loo]
+        [--modes 8]
 
 From each bag: ``robot/joint_states`` (insertion depth and rotation: the executed flip depths,
 the insertion speed) and ``tracking/tip`` (``--truth``: ``sim/tip_truth``).  A bag without one
@@ -27,7 +28,9 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from needle_model.mechanics import ModelOptions
 from needle_model.calibration import (
+    CALIBRATION_MODES,
     CalibrationError,
     CalibrationResult,
     fit,
@@ -125,7 +128,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument('--out', type=Path, default=None, help='write the ROS 2 params file here')
     ap.add_argument('--plot', type=Path, default=None, help='write a figure of the fit here')
     ap.add_argument('--no-loo', action='store_true', help='skip the leave-one-bag-out check')
+    ap.add_argument('--modes', type=int, default=CALIBRATION_MODES,
+                    help='Galerkin modes of the calibrated model (written to the params file as '
+                    'model_n_modes; docs/needle_model.md: the 4 of the paper cannot fit this '
+                    'plant without a distorted damping)')
     args = ap.parse_args(argv)
+    if not 1 <= args.modes <= 24:
+        ap.error('--modes must be in [1, 24]')
     if not (math.isfinite(args.f_scale_mm) and args.f_scale_mm > 0):
         ap.error('--f-scale-mm must be > 0')
     data: list[Insertion] = []
@@ -144,7 +153,7 @@ def main(argv: Optional[list[str]] = None) -> int:
               f'{ins.depth_end_m * 1e3:.1f} mm ({ins.dropped} dropped), flips '
               f'{[round(f * 1e3, 1) for f in ins.flips_m]} mm, {ins.speed_mps * 1e3:.2f} mm/s')
     kw = dict(names=args.fit, loss=args.loss, f_scale_m=args.f_scale_mm * 1e-3,
-              auto=not args.no_auto)
+              auto=not args.no_auto, options=ModelOptions(n_modes=args.modes))
     try:
         result = fit(data, **kw)
     except CalibrationError as exc:
