@@ -288,8 +288,9 @@ class CalibrationResult:
     def report(self) -> str:
         """The printed report: estimates, standard errors, correlations, rms per insertion."""
         lines = [f'fitted {len(self.names)} parameters of the {self.n_modes}-mode model on '
-                 f'{len(self.insertions)} insertions, {self.n_samples} tip samples, in {self.wall_s:.2f} s wall, {self.cpu_s:.2f} s '
-                 f'CPU ({self.builds} model builds; {self.message})']
+                 f'{len(self.insertions)} insertions, {self.n_samples} tip samples, in '
+                 f'{self.wall_s:.2f} s wall, {self.cpu_s:.2f} s CPU ({self.builds} model builds; '
+                 f'{self.message})']
         lines.append(f'{"parameter":22} {"estimate":>11} {"std err":>10} {"rel":>7} '
                      f'{"prior":>11} {"ratio":>7}')
         for n in FIT_NAMES:

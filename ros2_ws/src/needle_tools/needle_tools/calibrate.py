@@ -28,7 +28,6 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from needle_model.mechanics import ModelOptions
 from needle_model.calibration import (
     CALIBRATION_MODES,
     CalibrationError,
@@ -41,6 +40,7 @@ from needle_model.calibration import (
     predict_insertions,
     write_params_file,
 )
+from needle_model.mechanics import ModelOptions
 from needle_tools.bag import BagError, BagReader, resolve_msg_class
 
 TIP_TOPIC, TRUTH_TOPIC, JOINT_TOPIC = '/tracking/tip', '/sim/tip_truth', '/robot/joint_states'
