@@ -1,10 +1,11 @@
 """evaluate.py --calibration / --model-params on the 'model' plant (tip sensing: cheap)."""
 
+from dataclasses import replace
 import json
 
 import pytest
 
-from needle_evaluation import evaluate
+from needle_evaluation import calibration, evaluate
 from needle_model.calibration import CalibrationResult, write_params_file
 
 pytestmark = pytest.mark.core
@@ -14,14 +15,20 @@ ARGS = ['--scenario', 'straight', '--controller', 'nmpc', '--runs', '1', '--seed
         '--no-progress']
 
 
-def test_calibration_fits_each_seed_and_reports_both_prediction_errors(tmp_path, capsys):
+def test_calibration_fits_each_seed_and_reports_both_prediction_errors(tmp_path, capsys,
+                                                                        monkeypatch):
+    # the 'model' plant is the 4-mode model: calibrate that model (the protocol's is 8 modes,
+    # for the FE plant; --workers 1 runs in this process)
+    protocol = calibration.load_protocol()
+    assert protocol.n_modes == 8
+    monkeypatch.setattr(calibration, 'load_protocol', lambda: replace(protocol, n_modes=4))
     out = tmp_path / 'cal.json'
     assert evaluate.main(ARGS + ['--calibration', '2', '--json', str(out)]) == 0
     assert '60 mm prediction error nominal' in capsys.readouterr().out
     doc = json.loads(out.read_text())
     run = doc['runs'][0]
     cal = run['calibration']
-    assert 'error' not in cal and cal['insertions'] == 2
+    assert 'error' not in cal and cal['insertions'] == 2 and cal['n_modes'] == 4
     assert cal['flips_mm'] == [[], [pytest.approx(45.0)]]  # the protocol's first two
     assert run['pred_err_60mm_points'] > 10
     # the 'model' plant is the model with other Ks, Cs, Q, P: the fit predicts it far better

@@ -34,8 +34,9 @@ def test_calibrate_bags_recovers_the_model_plant_and_writes_the_params_file(
     assert schedules[0] == () and len(schedules[2]) == 2
     bags = _bags(tmp_path, schedules)
     out, png = tmp_path / 'calib.yaml', tmp_path / 'fit.png'
+    # the 'model' plant is the 4-mode mechanics model: fit that model (default: 8 modes)
     assert calibrate.main([str(b) for b in bags] + ['--out', str(out), '--plot', str(png),
-                                                    '--no-loo']) == 0
+                                                    '--no-loo', '--modes', '4']) == 0
     text = capsys.readouterr().out
     assert 'correlation of the estimates' in text and 'wrote' in text
     params, options = load_params_file(str(out))
@@ -47,6 +48,7 @@ def test_calibrate_bags_recovers_the_model_plant_and_writes_the_params_file(
     assert params.ks_n_m2 == pytest.approx(nominal.ks_n_m2 * f[0], rel=0.05)
     assert params.q_n == pytest.approx(nominal.q_n * f[2], rel=0.05)
     assert options.preinsert_m == pytest.approx(0.005, rel=0.05)
+    assert options.n_modes == 4  # model_n_modes: the model the controller loads
     assert png.stat().st_size > 10_000
 
 
