@@ -509,7 +509,7 @@ def _fit_only(pm: _PathModel, names: Sequence[str], scales: Mapping[str, float],
     x0 = np.clip([x_warm[n] for n in names], np.array(lo) + 1e-9, np.array(hi) - 1e-9)
     return least_squares(lambda x: _residuals(pm, names, x, scales, y), x0, bounds=(lo, hi),
                          loss=loss, f_scale=f_scale_m * 1e3, diff_step=1e-3, x_scale=1.0,
-                         xtol=1e-5, ftol=1e-6, max_nfev=200)
+                         xtol=1e-4, ftol=1e-5, max_nfev=200)
 
 
 def _solve(pm: _PathModel, names: Sequence[str], scales: Mapping[str, float],
