@@ -45,6 +45,7 @@ from needle_model.calibration import (
     insertion_from_samples,
     MODES_PARAM,
     PARAM_NAMES,
+    prediction_tube,
 )
 from needle_model.mechanics import MechanicsModel
 
@@ -214,14 +215,27 @@ def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessCon
     held quantities, residual rms per insertion, wall times; or ``error`` when the fit refused:
     the run then steers with the nominal model) and ``pred_err_60mm_nominal_mm`` /
     ``pred_err_60mm_calibrated_mm`` (``prediction_errors`` at the same points of the steered
-    run) with their signed means.
+    run) with their signed means.  The steered run's clearance tube is the one sized for the
+    calibrated model (``needle_model.calibration.prediction_tube`` on the calibration
+    insertions; ``tube`` in ``calibration``).
     """
     t0 = time.perf_counter()
     info: dict = {'insertions': n}
     values = None
+    clearance = config.clearance
     try:
         cal, runs = calibrate(seed, n, config, protocol)
         values = model_param_values(cal)
+        # the clearance tube sized for the calibrated model, from its predictions along the
+        # calibration insertions (the nominal tube was sized on Table 1's errors)
+        t1 = time.perf_counter()
+        tube = prediction_tube([insertion_of(r, f'{k}') for k, r in enumerate(runs)],
+                               cal.params(), cal.options())
+        info['tube'] = {'sigma0_m': tube.sigma0_m, 'sigma_per_m': tube.sigma_per_m,
+                        'wall_s': time.perf_counter() - t1}
+        if clearance is not None:
+            clearance = replace(clearance, sigma0_m=tube.sigma0_m,
+                                sigma_per_m=tube.sigma_per_m)
         info.update({'values': cal.values, 'rel_std': {k: cal.rel_std(k) for k in cal.names},
                      'held': cal.held, 'rms_mm': [r * 1e3 for r in cal.rms_m],
                      'rms_prior_mm': [r * 1e3 for r in cal.rms_prior_m],
@@ -230,7 +244,7 @@ def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessCon
     except CalibrationError as exc:
         info['error'] = str(exc)
     info['protocol_wall_s'] = time.perf_counter() - t0
-    cfg = replace(config, model_params=values)
+    cfg = replace(config, model_params=values, clearance=clearance)
     res = run(scenario, controller, seed, cfg)
     out = res.summary()
     nominal_p, nominal_o = controller_model_params(replace(config, model_params=None))

@@ -538,6 +538,81 @@ def _identifiability(pm: _PathModel, scales: Mapping[str, float], v: Mapping[str
             'max_corr': out_corr, 'corr': corr.tolist(), 'names': list(FIT_NAMES)}
 
 
+#: lookaheads of the prediction tube [mm] (scripts/calibrate_clearance.py's)
+TUBE_LOOKAHEADS_MM = (1, 2, 3, 5, 7, 10, 15, 20, 30, 40, 60)
+
+
+@dataclass(frozen=True)
+class PredictionTube:
+    """
+    How wrong a model's prediction L ahead is on recorded insertions (``prediction_tube``).
+
+    sigma0_m, sigma_per_m : the clearance tube (``needle_mpc.clearance.ClearanceConfig``) that
+    covers the ``quantile`` of |error| at every lookahead with ``k`` standard deviations,
+    k sqrt(sigma0^2 + (sigma_per_m L)^2) >= q(L); rows : per lookahead (L_mm, n, rms_mm, q_mm).
+    """
+
+    sigma0_m: float
+    sigma_per_m: float
+    k: float
+    quantile: float
+    rows: tuple[tuple[int, int, float, float], ...]
+
+
+def prediction_tube(insertions: Sequence[Insertion], params: NeedleParams,
+                    options: ModelOptions, k: float = 2.0, quantile: float = 0.99,
+                    every_m: float = 2e-3) -> PredictionTube:
+    """
+    The clearance tube a model needs, from its predictions along recorded insertions.
+
+    At tip samples about ``every_m`` apart, the model is re-initialised as the controller does
+    (the measured tip, the measured tips so far as the cutting path, the bevel after the
+    executed flips) and predicts up to 60 mm ahead with the flips executed there; the error at
+    each lookahead L is the prediction minus the measured tip at d + L.  The tube is fitted as
+    ``scripts/calibrate_clearance.py`` fits it to closed-loop runs: sigma0 from the
+    lookaheads up to 3 mm, sigma_per_m the smallest growth that covers every L.  The measured
+    tip's noise is in both the start and the reference, so the tube errs wide by about it.
+    """
+    model = MechanicsModel(params, options)
+    errs: dict[int, list[float]] = {L: [] for L in TUBE_LOOKAHEADS_MM}
+    d_first = options.preinsert_m + 2 * options.step_m
+    for ins in insertions:
+        x, y = ins.depth_m, ins.tip_m
+        nxt = -math.inf
+        for i in range(1, x.size):
+            d0 = float(x[i])
+            if d0 < nxt or d0 < d_first or d0 + 1e-3 > x[-1]:
+                continue
+            nxt = d0 + every_m
+            end = min(d0 + TUBE_LOOKAHEADS_MM[-1] * 1e-3, float(x[-1]), params.length_m - 1e-9)
+            sign = -1 if sum(1 for r in ins.flips_m if r <= d0) % 2 else 1
+            state = model.initial_state(d0, float(y[i]), (x[:i + 1], y[:i + 1]), sign,
+                                        ins.speed_mps)
+            pred = model.predict(state, end, ins.speed_mps,
+                                 [r for r in ins.flips_m if d0 < r < end])
+            for L in TUBE_LOOKAHEADS_MM:
+                d = d0 + L * 1e-3
+                if d <= end:
+                    errs[L].append(float(np.interp(d, pred.depth_m, pred.tip_m)
+                                         - np.interp(d, x, y)))
+    rows = []
+    for L in TUBE_LOOKAHEADS_MM:
+        if errs[L]:
+            a = np.abs(np.asarray(errs[L]))
+            rows.append((L, int(a.size), float(np.sqrt(np.mean(a * a))),
+                         float(np.quantile(a, quantile))))
+    near = [q for L, _, _, q in rows if L <= 3]
+    if not near:
+        raise CalibrationError('refused: the insertions are too short for a prediction tube')
+    sigma0 = max(near) / k
+    growth = 0.0
+    for L, _, _, q in rows:
+        need = (q / k) ** 2 - sigma0 ** 2
+        if need > 0.0:
+            growth = max(growth, math.sqrt(need) / (L * 1e-3))
+    return PredictionTube(sigma0, growth, k, quantile, tuple(rows))
+
+
 def leave_one_out(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
                   options: Optional[ModelOptions] = None, **kw: Any) -> list[dict[str, float]]:
     """
@@ -568,8 +643,14 @@ def leave_one_out(insertions: Sequence[Insertion], prior: Optional[NeedleParams]
 
 
 # -- the params file ---------------------------------------------------------------------------
-def params_file_text(result: CalibrationResult, header: str = '') -> str:
-    """A ROS 2 params file (``/**`` section) with the calibrated model's parameters."""
+def params_file_text(result: CalibrationResult, header: str = '',
+                     tube: Optional[PredictionTube] = None) -> str:
+    """
+    A ROS 2 params file (``/**`` section) with the calibrated model's parameters.
+
+    With ``tube``: an ``nmpc`` section with the clearance tube sized for this model
+    (``clearance_sigma0_m``, ``clearance_sigma_per_m``).
+    """
     values: dict[str, Any] = {PARAM_NAMES[n]: float(f'{result.values[n]:.6g}')
                               for n in FIT_NAMES}
     values[MODES_PARAM] = int(result.n_modes)
@@ -583,13 +664,24 @@ def params_file_text(result: CalibrationResult, header: str = '') -> str:
     lines.append('#   insertions: ' + ', '.join(result.insertions))
     if header:
         lines.extend('# ' + h for h in header.splitlines())
-    doc = {'/**': {'ros__parameters': values}}
+    doc: dict[str, Any] = {'/**': {'ros__parameters': values}}
+    if tube is not None:
+        lines.append(f"#   clearance tube from the calibrated model's predictions along these "
+                     f'insertions (q{100 * tube.quantile:g}, k = {tube.k:g})')
+        doc['nmpc'] = {'ros__parameters': tube_params(tube)}
     return '\n'.join(lines) + '\n' + yaml.safe_dump(doc, sort_keys=False)
 
 
-def write_params_file(result: CalibrationResult, path: str, header: str = '') -> None:
+def tube_params(tube: PredictionTube) -> dict[str, float]:
+    """The nmpc's clearance parameters of a prediction tube."""
+    return {'clearance_sigma0_m': float(f'{tube.sigma0_m:.4g}'),
+            'clearance_sigma_per_m': float(f'{tube.sigma_per_m:.4g}')}
+
+
+def write_params_file(result: CalibrationResult, path: str, header: str = '',
+                      tube: Optional[PredictionTube] = None) -> None:
     with open(path, 'w', encoding='utf-8') as fh:
-        fh.write(params_file_text(result, header))
+        fh.write(params_file_text(result, header, tube))
 
 
 def apply_values(values: Mapping[str, Any], params: Optional[NeedleParams] = None,
@@ -659,4 +751,5 @@ def load_params_file(path: str, params: Optional[NeedleParams] = None,
 __all__ = ['apply_values', 'CalibrationError', 'CalibrationResult', 'fit', 'FIT_NAMES',
            'flips_from_joints', 'Insertion', 'insertion_from_samples', 'leave_one_out',
            'load_params_file', 'model_values', 'MODES_PARAM', 'PARAM_NAMES', 'params_file_text',
-           'predict_insertions', 'REQUIRED', 'write_params_file']
+           'predict_insertions', 'prediction_tube', 'PredictionTube', 'REQUIRED',
+           'tube_params', 'write_params_file']

@@ -38,6 +38,7 @@ from needle_model.calibration import (
     insertion_from_samples,
     leave_one_out,
     predict_insertions,
+    prediction_tube,
     write_params_file,
 )
 from needle_model.mechanics import ModelOptions
@@ -173,8 +174,14 @@ def main(argv: Optional[list[str]] = None) -> int:
             print(f'  {row["name"]}: nominal {row["rms_nominal_m"] * 1e3:.3f}  calibrated '
                   f'{row["rms_calibrated_m"] * 1e3:.3f}{extra}')
         print(f'  ({time.perf_counter() - t0:.1f} s)')
+    t0 = time.perf_counter()
+    tube = prediction_tube(data, result.params(), result.options())
+    print(f'clearance tube for the calibrated model (its predictions along these insertions, '
+          f'q{100 * tube.quantile:g} at every lookahead, k = {tube.k:g}): clearance_sigma0_m '
+          f'{tube.sigma0_m:.3g}, clearance_sigma_per_m {tube.sigma_per_m:.3g} '
+          f'({time.perf_counter() - t0:.1f} s)')
     if args.out is not None:
-        write_params_file(result, str(args.out))
+        write_params_file(result, str(args.out), tube=tube)
         print(f'wrote {args.out} (load with --params-file / evaluate.py --model-params)')
     if args.plot is not None:
         plot_fit(data, result, args.plot)
