@@ -14,6 +14,7 @@ from needle_model.calibration import (
     insertion_from_samples,
     leave_one_out,
     load_params_file,
+    prediction_tube,
     write_params_file,
 )
 from needle_model.mechanics import MechanicsModel, ModelOptions
@@ -97,6 +98,10 @@ def test_params_file_round_trip_and_overrides(tmp_path) -> None:
     assert apply_values({'model_q_n': -1.0})[0] == NeedleParams()
     with pytest.raises(ValueError, match='model_ks_n_m2'):
         apply_values({'model_ks_n_m2': 'soft'})
+    assert options.n_modes == res.n_modes == 4  # model_n_modes: the fitted model's
+    assert apply_values({'model_n_modes': 8})[1].n_modes == 8
+    with pytest.raises(ValueError, match='model_n_modes'):
+        apply_values({'model_n_modes': 0})
     (tmp_path / 'empty.yaml').write_text('nmpc:\n  ros__parameters: {period_s: 1.0}\n')
     with pytest.raises(ValueError, match='no model parameter'):
         load_params_file(str(tmp_path / 'empty.yaml'))
@@ -117,3 +122,24 @@ def test_leave_one_out_predicts_the_left_out_insertion_better_than_table_1() -> 
     assert len(rows) == 3
     for row in rows:  # the rms includes the outliers, so the fit's is not near zero
         assert row['rms_calibrated_m'] < 0.5 * row['rms_nominal_m'], row
+
+
+def test_the_prediction_tube_of_the_fitted_model_is_narrower_than_table_1s(tmp_path) -> None:
+    import yaml
+
+    data = _twin_insertions()
+    res = fit(data, names=('ks_n_m2', 'q_n'))
+    # q90: 2 % outliers at the start or at the end spoil about 4 % of the predictions
+    fitted = prediction_tube(data, res.params(), res.options(), quantile=0.9, every_m=4e-3)
+    nominal = prediction_tube(data, NeedleParams(), ModelOptions(), quantile=0.9, every_m=4e-3)
+    assert fitted.rows[-1][0] == 60 and fitted.rows[-1][1] > 50
+    # the re-initialised state (eta = 0) errs even on the twin: the tube narrows, not to zero
+    assert 0.0 < fitted.sigma_per_m < nominal.sigma_per_m
+    assert fitted.rows[-1][3] < 0.7 * nominal.rows[-1][3]  # |error| q90 at 60 mm
+    assert fitted.sigma0_m < 1.5e-4  # the noise of start and end (0.04 mm each), widened
+    path = tmp_path / 'calib.yaml'
+    write_params_file(res, str(path), tube=fitted)
+    nmpc = yaml.safe_load(path.read_text())['nmpc']['ros__parameters']
+    assert nmpc['clearance_sigma_per_m'] == pytest.approx(fitted.sigma_per_m, rel=1e-3)
+    assert nmpc['clearance_sigma0_m'] == pytest.approx(fitted.sigma0_m, rel=1e-3)
+    assert load_params_file(str(path))[0].q_n == pytest.approx(res.values['q_n'], rel=1e-5)
