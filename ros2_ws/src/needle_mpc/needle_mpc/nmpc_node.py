@@ -34,7 +34,6 @@ import time
 from typing import Any, Optional
 
 from geometry_msgs.msg import PointStamped, PoseArray
-from rcl_interfaces.msg import ParameterType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -367,7 +366,7 @@ def fixed_schedule(node: Node, max_depth_m: float) -> Optional[tuple[float, ...]
                       'on mpc/command every period and nothing is solved (a calibration '
                       'insertion); depths <= 0 are dropped, [0.0] = no flip; not set: solve',
                       None, units='m', read_only=True)
-    desc.type = ParameterType.PARAMETER_DOUBLE_ARRAY
+    desc.type = Parameter.Type.DOUBLE_ARRAY.value
     try:
         value = node.declare_parameter(FIXED_SCHEDULE, Parameter.Type.DOUBLE_ARRAY, desc).value
     except (InvalidParameterTypeException, InvalidParameterValueException) as exc:
