@@ -23,6 +23,7 @@ setup(
             'needle_sim_loop = needle_evaluation.harness:main',
             'needle_eval_tracker = needle_evaluation.eval_tracker:main',
             'needle_calibration_run = needle_evaluation.calibration:main',
+            'needle_dump_runs = needle_evaluation.dump:main',
         ],
     },
 )
