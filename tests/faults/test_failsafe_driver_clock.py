@@ -15,7 +15,12 @@ from typing import Any
 
 from driver_rig import CYCLE_S, DriverRig, stamp_ns
 import pytest
+from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
+
+from needle_common.parameters import ParameterError
+from needle_robot.robot_driver_node import RobotDriverNode
+from needle_sim.stages import SimStages
 
 pytestmark = pytest.mark.node
 
@@ -117,3 +122,16 @@ def test_a_clock_fault_another_node_reports_halts_and_holds_the_driver(ros_conte
     held = r.depth()
     r.spin_for(0.5)
     assert r.depth() == held and 'holding until robot/stop false' in r.last_status()
+
+
+class WallOnly(SimStages):
+    sim_clock = None  # as a hardware backend: no simulated clock
+
+
+def test_a_backend_without_a_simulated_clock_refuses_a_rate(ros_context: Any) -> None:
+    # /clock is the simulator's (SimStages.sim_clock): a hardware backend runs on wall time
+    over = [Parameter('actuators', value=f'{__name__}:WallOnly'),
+            Parameter('clock_rate_factor', value=2.0)]
+    with pytest.raises(ParameterError, match=r"clock_rate_factor 2.0 refused: the actuators "
+                       r"'.*:WallOnly' have no simulated clock"):
+        RobotDriverNode(context=ros_context, parameter_overrides=over)

@@ -72,3 +72,15 @@ def test_needle_robot_imports_no_simulator() -> None:
                      else [])
             found += [(path.name, n) for n in names if n.split('.')[0] == 'needle_sim']
     assert not found, found
+
+
+def test_the_simulated_clock_belongs_to_the_simulated_stages() -> None:
+    # needle_sim owns /clock's time: rate x wall time, advanced per driver tick (issue 24)
+    clk = SimStages(RobotConfig()).sim_clock(2.0, 10.0, 100.0)
+    assert not clk.started and clk.now_ns == 0
+    assert clk.advance(5.0) == 0.0 and clk.started
+    assert clk.advance(5.25) == 0.5 and clk.now_ns == 500_000_000
+    assert clk.publish_due() and not clk.publish_due()  # at most one per 0.1 s - half a tick
+    clk.advance(5.3)
+    assert clk.publish_due()
+    assert clk.tick_period_s == 1.0 / 200.0  # 100 Hz ticks of scenario time, twice as fast

@@ -62,8 +62,11 @@ NODE_MODULES: dict[str, str] = {
     'video_source': 'needle_igtl.video_source_node',
 }
 DEFAULT_NODES = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
-# The node that owns /clock when the rate is not 1: it gets ``clock_rate_factor:=rate`` and
-# ``use_sim_time:=false``; every other node gets ``use_sim_time:=true``.
+# The node that publishes /clock when the rate is not 1: the driver, whose process runs the
+# simulated stages and so their simulated clock (``needle_sim.clock``, the ``sim_clock`` hook of
+# ``SimStages``; a hardware backend has none and refuses a rate).  It gets
+# ``clock_rate_factor:=rate`` and ``use_sim_time:=false``; every other node
+# ``use_sim_time:=true``.
 CLOCK_NODE = 'robot_driver'
 # Started after every other node of this launcher is up (has its subscriptions), so the
 # insertion does not begin while the tracker or the controller are still importing.
@@ -81,6 +84,7 @@ QUIT_WAIT_S = 3.0  # after SIGQUIT (stacks dumped, default action) before SIGKIL
 PUBLISHERS: dict[str, tuple[str, ...]] = {
     'us_sim': ('us/image_raw', 'sim/us_truth'),
     'plant': ('sim/tip_truth', 'sim/needle_shape'),
+    # /clock (rate != 1): the simulated stages' clock, published from the driver's process
     'robot_driver': ('robot/joint_states', 'robot/status', 'robot/insertion_speed',
                      'robot/flips', '/clock'),
     'igtl_source': ('us/image_raw', 'probe/pose'),

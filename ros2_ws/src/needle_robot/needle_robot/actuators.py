@@ -13,7 +13,12 @@ every control tick and drives the axes through this protocol, in this order with
 
 A backend is a class called with the driver's ``RobotConfig`` that has these five methods;
 optionally ``reconfigured(config)`` (the run-time settings changed, e.g. ``max_depth_m``) and
-``run_ticks`` (several quiet ticks at once, ``RobotDriverCore._run_ticks``).  The
+``run_ticks`` (several quiet ticks at once, ``RobotDriverCore._run_ticks``), and, for a
+simulation only, ``sim_clock(rate_factor, publish_hz, tick_hz)``: the simulated clock the
+stages run on when the run is not at wall time (an object with ``advance(wall_s) -> dt_s``,
+``now_ns``, ``started``, ``publish_due()`` and ``tick_period_s``, as
+``needle_sim.clock.SimClock``), which the node publishes on /clock; a hardware backend has
+none, and the node refuses ``clock_rate_factor`` > 0 with it.  The
 ``robot_driver`` node loads it by its ``actuators`` parameter (``load_actuators``: an entry
 point of the ``needle_robot.actuators`` group or ``module:Class``); ``needle_sim.stages.SimStages``
 is the simulated one.  ``needle_robot.contract.check_actuators`` is the contract every backend

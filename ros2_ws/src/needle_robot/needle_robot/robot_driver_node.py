@@ -51,9 +51,11 @@ Fail safe by default (docs/faults.md, "Robot driver fail-safe policy"):
 No parameter changes while the driver is configured or active (every one is a safety setting,
 issue 25): a set is refused with the reason; they come from the params file at start, or are
 set after a cleanup transition and applied (logged) at the next configure.
-With ``clock_rate_factor`` > 0 it is the sim clock: it publishes /clock
-advancing ``clock_rate_factor`` times faster than wall time (the other nodes then run with
-``use_sim_time:=true``; this node must not).
+With ``clock_rate_factor`` > 0 it runs on its backend's simulated clock (the optional
+``sim_clock`` hook of ``Actuators``: ``needle_sim.clock.SimClock`` of ``SimStages``), advancing
+``clock_rate_factor`` times faster than wall time at each control tick, and publishes it on
+/clock (the other nodes then run with ``use_sim_time:=true``; this node must not).  A backend
+without the hook (hardware) refuses a rate at start: a real robot runs on wall time.
 """
 
 from collections import deque
@@ -228,14 +230,15 @@ class RobotDriverNode(LifecycleNode):
         self._rate_hz = p('publish_rate_hz', 100.0, 'joint_states rate (sim time)', 1.0, 1000.0,
                           'Hz', read_only=True)
         self._rate_factor = p('clock_rate_factor', 0.0,
-                              '> 0: publish /clock running this many times faster than wall '
-                              'time; 0: follow the node clock', 0.0, 100.0, read_only=True)
+                              "> 0: run on the actuators' simulated clock (SimStages.sim_clock) "
+                              'this many times faster than wall time and publish it on /clock '
+                              '(refused by a backend without one); 0: follow the node clock',
+                              0.0, 100.0, read_only=True)
         clock_hz = p('clock_publish_rate_hz', 10.0, 'rate of /clock (sim time) when this node '
-                     'owns it: every node of the graph wakes for each /clock message; the '
-                     'fastest sim-time timers of the graph are 10 Hz (plant and us_sim run on '
-                     'joint samples, not timers)', 1.0, 1000.0, 'Hz', read_only=True)
-        self._clock_period_ns = int(1e9 / clock_hz - 0.5e9 / self._rate_hz)
-        self._last_clock_ns: Optional[int] = None
+                     'publishes the simulated clock: every node of the graph wakes for each '
+                     '/clock message; the fastest sim-time timers of the graph are 10 Hz '
+                     '(plant and us_sim run on joint samples, not timers)', 1.0, 1000.0, 'Hz',
+                     read_only=True)
         watchdog = p('watchdog_enabled', True, 'watchdog on tracking/tip and mpc/command; '
                      'false: no input is required to move (bench use)')
         require_limit = bool(p('require_depth_limit', False,
@@ -250,7 +253,18 @@ class RobotDriverNode(LifecycleNode):
         except ValueError as exc:
             raise ParameterError(f'{self.get_name()}: parameter {"actuators"!r} refused: '
                                  f'{exc}') from None
-        sim = RobotDriverCore(cfg, backend(cfg))
+        stages = backend(cfg)
+        # the simulated clock is the backend's (needle_sim), asked for only off wall time
+        self._sim_clock: Any = None
+        if self._rate_factor > 0.0:
+            hook = getattr(stages, 'sim_clock', None)
+            if not callable(hook):
+                raise ParameterError(
+                    f'{self.get_name()}: parameter clock_rate_factor {self._rate_factor} '
+                    f'refused: the actuators {str(spec)!r} have no simulated clock (no '
+                    "'sim_clock'); a hardware backend runs on wall time (0)")
+            self._sim_clock = hook(self._rate_factor, clock_hz, self._rate_hz)
+        sim = RobotDriverCore(cfg, stages)
         self._actuators = str(spec)
         sim.set_watchdog_enabled(bool(watchdog))
         self._driver = RobotDriver(sim, SafetyPolicy(safety), TipGate(gate),
@@ -274,7 +288,7 @@ class RobotDriverNode(LifecycleNode):
         self._speed_sent: Optional[float] = None
         self._flips_sent = -1  # published at start (no flips yet), then on each flip
         self._clock_pub = (self.create_publisher(ClockMsg, '/clock', 10)
-                           if self._rate_factor > 0.0 else None)
+                           if self._sim_clock is not None else None)
         # per-cycle inputs, in arrival order (callbacks store, the timer computes)
         self._plans: list[Any] = []
         self._stops: list[StopRequest] = []
@@ -327,15 +341,14 @@ class RobotDriverNode(LifecycleNode):
                     DEPTH_LIMIT: 0.0},
             now_ns=self._stamp_clock_ns)
         wall = Clock(clock_type=ClockType.STEADY_TIME)
-        if self._clock_pub is not None:
-            period = 1.0 / min(self._rate_hz * self._rate_factor, 500.0)
-            self._timer = self.create_timer(period, self._on_timer, clock=wall)
+        if self._sim_clock is not None:
+            self._timer = self.create_timer(self._sim_clock.tick_period_s, self._on_timer,
+                                            clock=wall)
         else:
             self._timer = self.create_timer(1.0 / self._rate_hz, self._on_timer)
         self._last_cycle_wall = -1e18
         self._cycles = 0
         self._heartbeat = self.create_timer(STATUS_HEARTBEAT_S, self._on_heartbeat, clock=wall)
-        self._t_wall: Optional[float] = None
         self._t_node: Optional[int] = None
         self._sim_ns = 0
         # safety settings: from the params file; changed only through the lifecycle
@@ -531,13 +544,13 @@ class RobotDriverNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def now_ns(self) -> int:
-        """The driver clock (ns): the sim clock it publishes, or the node clock."""
+        """The driver clock (ns): the backend's simulated clock it publishes, or the node clock."""
         return self._stamp_clock_ns()
 
     def _stamp_clock_ns(self) -> int:
-        # stamps of the graph are on the sim clock this node publishes (if it owns /clock)
-        if self._rate_factor > 0.0:
-            return self._sim_ns if self._t_wall is not None else 0
+        # stamps of the graph are on the simulated clock this node publishes (rate != 1)
+        if self._sim_clock is not None:
+            return self._sim_clock.now_ns if self._sim_clock.started else 0
         return self.get_clock().now().nanoseconds
 
     # -- parameters ---------------------------------------------------------------------------
@@ -796,15 +809,12 @@ class RobotDriverNode(LifecycleNode):
     # -- timer computes -----------------------------------------------------------------------
     def _advance(self) -> float:
         """Sim seconds elapsed since the last tick (and /clock publication)."""
-        if self._clock_pub is not None:
-            now = time.monotonic()
-            dt = 0.0 if self._t_wall is None else (now - self._t_wall) * self._rate_factor
-            self._t_wall = now
-            self._sim_ns += int(dt * 1e9)
-            if (self._last_clock_ns is None
-                    or self._sim_ns - self._last_clock_ns >= self._clock_period_ns):
-                self._clock_pub.publish(ClockMsg(clock=ns_to_stamp(self._sim_ns)))
-                self._last_clock_ns = self._sim_ns
+        clk = self._sim_clock
+        if clk is not None:
+            dt = clk.advance(time.monotonic())
+            self._sim_ns = clk.now_ns
+            if clk.publish_due():
+                self._clock_pub.publish(ClockMsg(clock=ns_to_stamp(clk.now_ns)))
             return dt
         now_ns = self.get_clock().now().nanoseconds
         dt = 0.0 if self._t_node is None else max(now_ns - self._t_node, 0) * 1e-9

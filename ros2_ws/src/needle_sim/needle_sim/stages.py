@@ -21,8 +21,9 @@ from typing import Optional
 from needle_robot.actuators import clip, JointReading, RPM_300
 from needle_robot.flip_plan import FlipPlan
 from needle_robot.robot import LIMIT_TOL_M, RobotConfig
+from needle_sim.clock import SimClock
 
-__all__ = ['clip', 'RPM_300', 'SimStages', 'StageConfig']
+__all__ = ['clip', 'RPM_300', 'SimClock', 'SimStages', 'StageConfig']
 
 
 @dataclass(frozen=True)
@@ -104,6 +105,11 @@ class SimStages:
     def _for(self, driver: RobotConfig) -> StageConfig:
         return replace(self._base, travel_m=driver.max_depth_m,
                        max_rotation_rate_rad_s=driver.max_rotation_rate_rad_s)
+
+    @staticmethod
+    def sim_clock(rate_factor: float, publish_hz: float, tick_hz: float) -> SimClock:
+        """The simulated clock these stages run on when not at wall time (``needle_sim.clock``)."""
+        return SimClock(rate_factor, publish_hz, tick_hz)
 
     def reconfigured(self, driver: RobotConfig) -> None:
         """The driver's run-time settings changed: a new ``max_depth_m`` moves the travel end."""

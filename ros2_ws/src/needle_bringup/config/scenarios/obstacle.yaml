@@ -48,7 +48,8 @@ robot_driver:
     # nothing moves before the nmpc's obstacle clearance check runs (its mpc/depth_limit);
     # the insertion stops where it says (before an obstacle no plan clears) and the run ends
     require_depth_limit: true
-    # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it owns /clock)
+    # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it then publishes
+    # the simulated stages' clock, needle_sim.clock, on /clock)
 
 plant:
   ros__parameters:

@@ -46,7 +46,8 @@ robot_driver:
     # fault or a refused input).
     watchdog_auto_resume: false
     watchdog_hold_timeout_s: 10.0
-    # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it owns /clock)
+    # clock_rate_factor: set by the launcher to `rate` when rate != 1 (it then publishes
+    # the simulated stages' clock, needle_sim.clock, on /clock)
 
 plant:
   ros__parameters:
