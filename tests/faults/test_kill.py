@@ -68,7 +68,6 @@ def _scenario(tmp: Path) -> Path:
                             end_when_driver_ends=False)
     common = data['/**']['ros__parameters']
     common.update(max_depth_m=DEPTH_M, target_m=[DEPTH_M, 0.0])
-    data['nmpc']['ros__parameters']['target_depth_m'] = DEPTH_M
     data['robot_driver']['ros__parameters'].update(
         watchdog_auto_resume=False, watchdog_hold_timeout_s=HOLD_TIMEOUT_S,
         tracking_timeout_s=TRACKING_TIMEOUT_S, command_timeout_s=COMMAND_TIMEOUT_S)

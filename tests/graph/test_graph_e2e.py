@@ -62,7 +62,6 @@ def _scenario(tmp: Path) -> Path:
     data['launcher']['duration_s'] = 60.0
     data['/**']['ros__parameters']['max_depth_m'] = DEPTH_M
     data['/**']['ros__parameters']['target_m'] = [DEPTH_M, 0.0]
-    data['nmpc']['ros__parameters']['target_depth_m'] = DEPTH_M
     # this test checks the graph's data, not the driver's latch: on a loaded machine the
     # accelerated run has tracking gaps (the plant lags, the probe plane passes its needle
     # tip), and without an operator a latched halt would end the run (docs/faults.md)

@@ -296,8 +296,7 @@ def test_a_pyigtl_client_receives_the_sinks_points_lines_and_transforms(
         Parameter('port', value=0), Parameter('host', value='127.0.0.1'),
         Parameter('tissue_to_ras', value=ras), Parameter('target_m', value=[0.14, 0.002]),
         Parameter('obstacle_center_m', value=[0.07, 0.0]),
-        Parameter('obstacle_radius_m', value=0.002), Parameter('static_period_s', value=0.1),
-        Parameter('desired_path_coeffs', value=[0.0, 0.1, 0.0, 0.0])])
+        Parameter('obstacle_radius_m', value=0.002), Parameter('static_period_s', value=0.1)])
     pub_node = Node('sink_feeder', context=ros_context)
     executor.add_node(sink)
     executor.add_node(pub_node)
@@ -346,7 +345,8 @@ def test_a_pyigtl_client_receives_the_sinks_points_lines_and_transforms(
         assert m.diameters[0] == pytest.approx(4.0)
         m = wait('DesiredPath')
         assert np.allclose(m.points[0], (10.0, 20.0, 30.0), atol=1e-4)
-        assert np.allclose(m.points[-1], (150.0, 20.0 + 14.0, 30.0), atol=1e-3)
+        # the geometry's desired path (needle_common.geometry) ends at the target
+        assert np.allclose(m.points[-1], (150.0, 20.0 + 2.0, 30.0), atol=1e-3)
         assert sink.rejected == 0
         # 3D Slicer disconnects and connects again: the static items come again
         client.stop()

@@ -131,7 +131,7 @@ def test_nmpc_publishes_a_depth_limit_before_an_obstacle_no_plan_clears(ros_cont
     # obstacle: each decision says where the insertion must stop, before the obstacle
     node = NmpcNode(context=ros_context, parameter_overrides=[
         Parameter('scenario', value='II'), Parameter('u_max', value=0),
-        Parameter('obstacle_depth_m', value=0.04), Parameter('obstacle_y_m', value=0.0),
+        Parameter('obstacle_center_m', value=[0.04, 0.0]),
         Parameter('period_s', value=0.1), Parameter('t_max_s', value=0.1)])
     io = Node('nmpc_test_io_limit', context=ros_context)
     executor.add_node(node)

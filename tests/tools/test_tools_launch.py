@@ -22,6 +22,7 @@ import yaml
 
 from needle_bringup.launcher import apply_overrides, load_scenario, Progress
 from needle_bringup.scenarios import scenario_path
+from needle_common.geometry import ScenarioGeometry
 from needle_tools.bag import BagReader, chunk_compression
 
 pytestmark = pytest.mark.graph
@@ -43,7 +44,6 @@ def _scenario(tmp_path: Path, max_depth: float, speed: float = 0.01) -> Path:
   ros__parameters:
     insertion_speed_mps: {speed}
     max_depth_m: {max_depth}
-    desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]
 """)
     return path
 
@@ -103,7 +103,8 @@ def test_scenario_files_load_and_progress_math():
         assert launcher['max_depth_m'] > 0
         assert params['/**']['ros__parameters']['insertion_speed_mps'] == 0.002
     _, params = load_scenario(scenario_path('obstacle'))
-    p = Progress(coeffs=tuple(params['/**']['ros__parameters']['desired_path_coeffs']))
+    geo = ScenarioGeometry.from_params(params['/**']['ros__parameters'])
+    p = Progress(coeffs=geo.path_coeffs)
     p.tip = (0.07, 0.0, 0.0)  # at the obstacle centroid: 3 mm from the desired path's apex
     assert abs(p.path_error_m() - 0.003) < 1e-6
     for r in (0.0, 3.14159, 0.0, 3.14159):

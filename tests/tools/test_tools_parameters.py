@@ -18,8 +18,8 @@ import pytest
 import yaml
 
 from needle_bringup.launcher import (
+    check_geometry,
     check_parameters,
-    derive_geometry,
     load_scenario,
     merge_params_file,
     NODE_MODULES,
@@ -60,9 +60,9 @@ def _launch(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:
     (['--set', '/**.insertion_sped_mps=0.003'],
      "launch: unknown parameter '/**.insertion_sped_mps': no node declares "
      "'insertion_sped_mps' (nearest declared: 'insertion_speed_mps')"),
-    (['--set', 'nmpc.target_depth_m=0.1'],
-     'launch: nmpc.target_depth_m = 0.1 contradicts /**.target_m = [0.14, 0.0]: give the '
-     'scenario geometry once, in /**.target_m'),
+    (['--set', 'nmpc.target_m=[0.1, 0.0]'],
+     'launch: nmpc.target_m: give the scenario geometry once, in /**.target_m '
+     '(needle_common.geometry; the desired path is derived from it)'),
 ])
 def test_the_launcher_refuses_unknown_keys_naming_the_nearest(args, message, tmp_path) -> None:
     out = _launch('--scenario', 'obstacle', *args, tmp_path=tmp_path)
@@ -90,23 +90,29 @@ def test_a_scenario_file_and_a_params_file_are_checked_too(tmp_path) -> None:
 
 def test_params_files_layer_over_the_scenario_and_the_geometry_is_given_once(tmp_path) -> None:
     _, params = load_scenario(scenario_path('obstacle'))
-    assert 'target_depth_m' not in params['nmpc']['ros__parameters']  # one definition: /**
+    assert 'obstacle_distance_m' not in params['nmpc']['ros__parameters']  # given once: /**
     pf = tmp_path / 'over.yaml'
     pf.write_text('/**:\n  ros__parameters:\n    target_m: [0.12, 0.001]\n'
                   '/nmpc:\n  ros__parameters:\n    period_s: 0.2\n'
                   '/ns/tracker:\n  ros__parameters:\n    roi_size: 61\n')
     merge_params_file(params, pf)
-    derive_geometry(params)
+    geo = check_geometry(params)  # needle_common.geometry: no key renamed, the path derived
     nmpc = params['nmpc']['ros__parameters']
     assert (nmpc['period_s'], nmpc['u_max']) == (0.2, 3)  # layered: the rest stays
-    assert (nmpc['target_depth_m'], nmpc['target_y_m']) == (0.12, 0.001)
-    assert (nmpc['obstacle_depth_m'], nmpc['obstacle_y_m']) == (0.07, 0.0)
+    assert geo.target_m == (0.12, 0.001) and geo.obstacle_center_m == (0.07, 0.0)
+    c = geo.path_coeffs  # the cubic: at the target, apex 3 mm from the centroid at 70 mm
+    assert sum(ci * 0.12 ** i for i, ci in enumerate(c)) == pytest.approx(0.001, abs=1e-12)
+    assert sum(ci * 0.07 ** i for i, ci in enumerate(c)) == pytest.approx(0.003, abs=1e-12)
     assert params['tracker']['ros__parameters']['roi_size'] == 61
     assert check_parameters(params, dict(NODE_MODULES)) == []
     for name in ('straight', 'obstacle', 'custom_example', 'calibration'):
         _, p = load_scenario(scenario_path(name))
-        derive_geometry(p)
+        check_geometry(p)
         assert check_parameters(p, dict(NODE_MODULES)) == [], name
+    with pytest.raises(ValueError, match=r'/\*\*\.desired_path_coeffs: the desired path is '):
+        check_geometry({'/**': {'ros__parameters': {'desired_path_coeffs': [0.0]}}})
+    with pytest.raises(ValueError, match='nmpc.obstacle_distance_m: give the scenario geometry'):
+        check_geometry({'nmpc': {'ros__parameters': {'obstacle_distance_m': 0.004}}})
 
 
 def test_recording_namespace_and_ros_args_reach_the_processes(tmp_path) -> None:

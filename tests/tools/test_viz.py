@@ -65,8 +65,7 @@ def test_markers_have_their_frame_types_ids_lifetimes_and_follow_the_truth(
 
     viz = VizNode(context=ros_context, parameter_overrides=[
         Parameter('marker_rate_hz', value=RATE_HZ), Parameter('annotate_every', value=0),
-        Parameter('obstacle_radius_m', value=0.002),
-        Parameter('desired_path_coeffs', value=[0.0, 0.08571429, -0.6122449, 0.0])])
+        Parameter('obstacle_radius_m', value=0.002)])  # the desired path: the geometry's
     plant = PlantNode(context=ros_context)
     probe = rclpy.create_node('viz_probe', context=ros_context)
     for n in (viz, plant, probe):

@@ -44,6 +44,9 @@ from typing import Any, Optional, Sequence
 import yaml
 
 from needle_bringup.scenarios import known_scenarios, scenario_path, scenarios_dir
+from needle_common.geometry import DERIVED as DERIVED_GEOMETRY
+from needle_common.geometry import KEYS as GEOMETRY_KEYS
+from needle_common.geometry import ScenarioGeometry
 from needle_tools.rosargs import split_ros_args
 
 # The node table of docs/CONTRACT.md: launcher name -> python module.
@@ -218,7 +221,7 @@ def build_config(path: Path, launcher: dict[str, Any], params: dict[str, Any],
     unknown = [n for n in nodes if n not in modules]
     if unknown:
         raise ValueError(f'unknown node(s) {", ".join(unknown)} (known: {", ".join(modules)})')
-    coeffs = common.get('desired_path_coeffs', [0.0])
+    coeffs = ScenarioGeometry.from_params(common).path_coeffs  # the progress line's path
     return LaunchConfig(
         scenario=str(path), nodes=tuple(nodes), modules=modules,
         rate=float(args.rate if args.rate is not None else launcher.get('rate', 1.0)),
@@ -269,11 +272,9 @@ def record_exclude(cfg: LaunchConfig) -> list[str]:
 # Parameters: params files, the scenario geometry, checks against the declared parameters
 # ----------------------------------------------------------------------------------------------
 
-# The scenario geometry, given once under ``/**``: the launcher's progress line and the report
-# read it, and the nmpc's own keys are derived from it (GEOMETRY_TO_NMPC).
-GEOMETRY_KEYS = ('target_m', 'obstacle_center_m', 'obstacle_radius_m', 'desired_path_coeffs')
-GEOMETRY_TO_NMPC = {'target_m': ('target_depth_m', 'target_y_m'),
-                    'obstacle_center_m': ('obstacle_depth_m', 'obstacle_y_m')}
+# The scenario geometry, given once under ``/**`` (``needle_common.geometry.KEYS``): every node
+# that needs it (nmpc, viz, igtl_sink) declares these names, the progress line and the report
+# read them; nobody renames them or derives the desired path a second way (GEOMETRY_KEYS).
 # set by the launcher itself after the checks (run(), start())
 LAUNCHER_KEYS = ('real_time_factor',)
 
@@ -304,31 +305,23 @@ def merge_params_file(params: dict[str, Any], path: Path) -> None:
         target.setdefault('ros__parameters', {}).update(section['ros__parameters'])
 
 
-def derive_geometry(params: dict[str, Any]) -> None:
+def check_geometry(params: dict[str, Any]) -> ScenarioGeometry:
     """
-    Give the nmpc the scenario geometry of ``/**`` (its one definition) in its own keys.
+    The scenario geometry of ``/**`` (its one definition), checked.
 
-    ``target_m`` [x, y] becomes ``target_depth_m``, ``target_y_m``; ``obstacle_center_m`` [x, y]
-    ``obstacle_depth_m``, ``obstacle_y_m`` (``obstacle_radius_m`` the nmpc declares under that
-    name).  A value the nmpc's section also gives must agree, else ValueError naming both.
+    ValueError naming the key: a malformed value (``needle_common.geometry``), the derived
+    ``desired_path_coeffs``, or a geometry key in a node's section (give it once, in ``/**``).
     """
     common = params.get('/**', {}).get('ros__parameters', {})
-    nmpc = None
-    for key, names in GEOMETRY_TO_NMPC.items():
-        if key not in common:
-            continue
-        value = common[key]
-        if not (isinstance(value, list) and len(value) == 2
-                and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                        for v in value)):
-            raise ValueError(f'/**.{key}: expected [x, y] in m, got {value!r}')
-        if nmpc is None:
-            nmpc = params.setdefault('nmpc', {'ros__parameters': {}})['ros__parameters']
-        for name, v in zip(names, value):
-            if name in nmpc and nmpc[name] != v:
-                raise ValueError(f'nmpc.{name} = {nmpc[name]!r} contradicts /**.{key} = '
-                                 f'{value!r}: give the scenario geometry once, in /**.{key}')
-            nmpc[name] = float(v)
+    geometry = ScenarioGeometry.from_params(common)
+    for section, body in params.items():
+        values = (body or {}).get('ros__parameters', {}) if section != '/**' else {}
+        for key in (*GEOMETRY_KEYS, DERIVED_GEOMETRY):
+            if key in values:
+                raise ValueError(f'{section}.{key}: give the scenario geometry once, in '
+                                 f'/**.{key} (needle_common.geometry; the desired path is '
+                                 'derived from it)')
+    return geometry
 
 
 def declared_table() -> dict[str, dict[str, Any]]:
@@ -541,7 +534,7 @@ def prepare_parameters(args: argparse.Namespace, params: dict[str, Any],
     for f in args.params_file:
         merge_params_file(params, Path(f))
     apply_overrides(params, args.set)
-    derive_geometry(params)
+    check_geometry(params)
     errors = check_parameters(params, modules)
     if errors:
         raise ValueError('\nlaunch: '.join(errors))

@@ -6,7 +6,10 @@ development install ``scripts/setup_env.sh`` links the source directory into the
 ``share/`` the way ``colcon build --symlink-install`` does, so both are found the same way.
 """
 
+from functools import lru_cache
 from pathlib import Path
+
+from needle_common.geometry import ScenarioGeometry
 
 PACKAGE = 'needle_bringup'
 
@@ -37,3 +40,22 @@ def scenario_path(name_or_path: str) -> Path:
     if p.suffix in ('.yaml', '.yml') or p.exists():
         return p
     return scenarios_dir() / f'{name_or_path}.yaml'
+
+
+@lru_cache(maxsize=32)
+def scenario_geometry(name_or_path: str) -> ScenarioGeometry:
+    """
+    The scenario geometry of a scenario file (its ``/**`` keys, ``needle_common.geometry``).
+
+    The in-process harness takes its scenarios' target, obstacle and desired path from here,
+    so a launched graph and the harness run the same geometry.  ValueError naming the file.
+    """
+    import yaml
+
+    path = scenario_path(name_or_path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+        common = (data.get('/**') or {}).get('ros__parameters') or {}
+        return ScenarioGeometry.from_params(common, where=f'{path.name}: /**')
+    except (OSError, AttributeError, yaml.YAMLError, ValueError) as exc:
+        raise ValueError(f'{path}: no scenario geometry ({exc})') from None

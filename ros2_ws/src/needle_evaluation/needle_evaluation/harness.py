@@ -51,7 +51,7 @@ from typing import Callable, Mapping, Optional
 
 import numpy as np
 
-from needle_bringup.scenarios import scenario_path
+from needle_bringup.scenarios import scenario_geometry, scenario_path
 from needle_model.calibration import apply_values
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
@@ -299,7 +299,9 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
         kw['obstacle_margin_m'] = cfg.obstacle_margin_m
     if cfg.rotation_penalty_mm2 is not None:
         kw['rotation_penalty_mm2'] = cfg.rotation_penalty_mm2
-    pc, desired, obstacle = build_scenario(scen.paper_id, **kw)
+    # the geometry is the scenario file's (straight.yaml, obstacle.yaml), as in a launched graph
+    pc, desired, obstacle = build_scenario(scen.paper_id, geometry=scenario_geometry(scen.name),
+                                           **kw)
     if name == 'paper-sa':
         period, t_max = cfg.sa_period_s, cfg.sa_t_max_s
     else:

@@ -9,7 +9,8 @@ PLUS Server can keep 18944 on the same machine) and gets, in millimetres in Slic
 - ``NeedleShape``: POLYDATA, one line, tracking/cutting_path, the fitted path to the current
   depth (a model);
 - ``PredictedPath``: POLYDATA, one line, model/prediction (a model);
-- ``DesiredPath``: POLYDATA, one line, ``desired_path_coeffs`` from 0 to ``max_depth_m``;
+- ``DesiredPath``: POLYDATA, one line, the geometry's desired path (``needle_common.geometry``)
+  from 0 to ``max_depth_m``;
 - ``Target``: POINT, ``target_m``; ``Obstacle``: POINT of diameter 2 ``obstacle_radius_m`` at
   ``obstacle_center_m`` (sent only with a radius > 0);
 - ``NeedleBase``: TRANSFORM, robot/joint_states: x = insertion - ``needle_length_m``, rotated
@@ -31,6 +32,7 @@ from sensor_msgs.msg import JointState
 
 from needle_common.conversions import all_finite, joint_positions, stamp_to_ns
 from needle_common.diagnostics import Health, NodeDiagnostics, OK, WARN
+from needle_common.geometry import ScenarioGeometry
 from needle_common.guards import InputRejector, SourceGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare, ParameterError
@@ -72,16 +74,25 @@ class IgtlSinkNode(Node):
                 'igtl_sink: tissue_to_ras'))
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
-        self._coeffs = [float(c) for c in p('desired_path_coeffs', [0.0, 0.0, 0.0, 0.0],
-                                            'desired path y(x) = sum c_i x^i (m)')]
         self._max_depth = p('max_depth_m', 0.14, 'desired path drawn to this depth', 1e-3, 2.0,
                             'm')
-        self._target = [float(v) for v in p('target_m', [0.14, 0.0],
-                                             'target (x depth, y) in tissue (m)')]
-        self._obstacle = [float(v) for v in p('obstacle_center_m', [0.07, 0.0],
-                                              'obstacle centre (x, y) in tissue (m)')]
-        self._radius = p('obstacle_radius_m', 0.0, 'obstacle radius (0: no obstacle sent)', 0.0,
-                         0.1, 'm')
+        # the scenario geometry (/** keys; needle_common.geometry derives the desired path)
+        try:
+            geo = ScenarioGeometry.from_params({
+                'target_m': p('target_m', [0.14, 0.0], 'target (x depth, y) in tissue (m)'),
+                'obstacle_center_m': p('obstacle_center_m', [0.07, 0.0],
+                                       'obstacle centre (x, y) in tissue (m)'),
+                'obstacle_radius_m': p('obstacle_radius_m', 0.0,
+                                       'obstacle radius (0: no obstacle sent)', 0.0, 0.1, 'm'),
+                'obstacle_distance_m': p('obstacle_distance_m', 3e-3, 'desired path distance '
+                                         'from the obstacle centroid', 1e-4, 0.05, 'm'),
+            }, where=self.get_name())
+        except ValueError as exc:
+            raise ParameterError(f'parameter refused: {exc}') from None
+        self._coeffs = list(geo.path_coeffs)  # desired path y(x) = sum c_i x^i (m)
+        self._target = list(geo.target_m)
+        self._obstacle = list(geo.obstacle_center_m)
+        self._radius = geo.obstacle_radius_m
         self._needle_length = p('needle_length_m', 0.2, 'needle length from base to tip', 0.0,
                                 2.0, 'm')
         static_period = p('static_period_s', 1.0, 'period of the static items', 0.05, 60.0, 's')

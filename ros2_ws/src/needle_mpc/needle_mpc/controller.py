@@ -23,6 +23,7 @@ from typing import Any, Callable, Optional, Sequence, TypeVar
 
 import numpy as np
 
+from needle_common.geometry import ScenarioGeometry
 from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
@@ -32,7 +33,13 @@ from .adaptation import CurvatureEstimator, Estimate
 from .clearance import check_clearance, ClearanceCheck, ClearanceConfig
 from .problem import Problem, ProblemConfig
 from .solution import Solution, Solver
-from .trajectories import cubic_around_obstacle, DesiredPath, Obstacle, straight_line
+from .trajectories import (
+    cubic_around_obstacle,
+    DesiredPath,
+    Obstacle,
+    obstacle_of,
+    straight_line,
+)
 
 
 @dataclass(frozen=True)
@@ -135,22 +142,34 @@ class PlanResult:
         return self.clearance.depth_limit_m if self.clearance is not None else math.inf
 
 
-def scenario(name: str, target_depth_m: float = 0.14, target_y_m: float = 0.0,
-             obstacle: Optional[Obstacle] = None, distance_m: float = 3e-3,
+# the paper's geometry (Sec. 7.2): target at 140 mm, a 4 mm obstacle at 70 mm, the path 3 mm
+# from its centroid (scenario I ignores the obstacle); the scenario files give the same numbers
+PAPER = ScenarioGeometry(obstacle_radius_m=0.002)
+
+
+def scenario(name: str, target_depth_m: Optional[float] = None,
+             target_y_m: Optional[float] = None, obstacle: Optional[Obstacle] = None,
+             distance_m: Optional[float] = None, geometry: Optional[ScenarioGeometry] = None,
              **problem_kw: Any) -> tuple[ProblemConfig, DesiredPath, Optional[Obstacle]]:
     """
     Build the paper's scenarios (Sec. 7.2) as (problem config, desired path, obstacle).
 
     'I': straight line to the target, horizon 20 mm, path tracking.  'II': cubic around a 4 mm
     obstacle at 70 mm (3 mm from its centroid), the whole insertion as horizon, half the weight
-    on the target, the obstacle as a hard constraint.  ``problem_kw`` overrides ProblemConfig.
+    on the target, the obstacle as a hard constraint.  The target, obstacle and path distance
+    are ``geometry``'s (a scenario file's, ``needle_common.geometry``; default ``PAPER``, the
+    paper's numbers) unless given as arguments.  ``problem_kw`` overrides ProblemConfig.
     """
+    geo = geometry if geometry is not None else PAPER
+    target_depth_m = geo.target_m[0] if target_depth_m is None else target_depth_m
+    target_y_m = geo.target_m[1] if target_y_m is None else target_y_m
+    distance_m = geo.obstacle_distance_m if distance_m is None else distance_m
     if name == 'I':
         cfg = ProblemConfig(horizon_m=0.02, target_depth_m=target_depth_m, u_max=3,
                             target_weight=0.0)
         return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
     if name == 'II':
-        ob = obstacle if obstacle is not None else Obstacle(0.07, 0.0, 0.002)
+        ob = obstacle if obstacle is not None else obstacle_of(geo)
         # Lambda 0.5 mm^2: tuned on 20 seeded closed loops (0.05 / 0.3 / 0.5 / 1.0 gave at most
         # 13 / 7 / 6 / 6 rotations with e_max 0.51 / 0.79 / 1.07 / 1.40 mm; docs/evaluation.md)
         cfg = ProblemConfig(horizon_m=0.0, target_depth_m=target_depth_m, u_max=3,

@@ -32,9 +32,10 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from needle_common.conversions import joint_positions
 from needle_common.diagnostics import Health, NodeDiagnostics, summary
 from needle_common.executor import drain, poll
+from needle_common.geometry import ScenarioGeometry
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
-from needle_common.parameters import declare
+from needle_common.parameters import declare, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.model_params import declare_model_params
@@ -42,7 +43,14 @@ from needle_model.params import NeedleParams
 
 from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
 from .clearance import ClearanceConfig
-from .controller import ControllerConfig, make_model, MODELS, NmpcController, scenario
+from .controller import (
+    ControllerConfig,
+    make_model,
+    MODELS,
+    NmpcController,
+    PAPER,
+    scenario,
+)
 from .conversions import (
     cutting_path_from_msg,
     plan_to_msg,
@@ -50,7 +58,6 @@ from .conversions import (
 )
 from .inputs import ControllerInputs
 from .solvers import make_solver
-from .trajectories import Obstacle
 
 SPEED = 'robot/insertion_speed'  # the driver's insertion speed (m/s, latched)
 
@@ -68,15 +75,25 @@ class NmpcNode(Node):
 
         sc = dp('scenario', 'I', "the paper's scenario (I: straight, II: obstacle)",
                 choices=SCENARIO_IDS)
-        target_depth = dp('target_depth_m', 0.14, 'target depth', lo=0.01, hi=0.2, units='m')
-        target_y = dp('target_y_m', 0.0, 'target deflection', lo=-0.05, hi=0.05, units='m')
-        ob_depth = dp('obstacle_depth_m', 0.07, 'obstacle centroid x', lo=0.001, hi=0.2,
-                      units='m')
-        ob_y = dp('obstacle_y_m', 0.0, 'obstacle centroid y', lo=-0.05, hi=0.05, units='m')
-        ob_r = dp('obstacle_radius_m', 0.002, 'obstacle radius', lo=1e-4, hi=0.02, units='m')
-        dist = dp('obstacle_distance_m', 0.003,
-                  'desired path distance from the obstacle centroid', lo=1e-4, hi=0.05,
-                  units='m')
+        # the scenario geometry: the scenario file's /** keys, by their names (one owner,
+        # needle_common.geometry: it checks them and derives the desired path)
+        paper = PAPER  # the defaults: the paper's scenario II
+        geo_values = {
+            'target_m': dp('target_m', list(paper.target_m),
+                           'target (x depth, y deflection) in tissue, m'),
+            'obstacle_center_m': dp('obstacle_center_m', list(paper.obstacle_center_m),
+                                    'obstacle centroid (x, y) in tissue, m (scenario II)'),
+            'obstacle_radius_m': dp('obstacle_radius_m', paper.obstacle_radius_m,
+                                    'obstacle radius (scenario II)', lo=1e-4, hi=0.02,
+                                    units='m'),
+            'obstacle_distance_m': dp('obstacle_distance_m', paper.obstacle_distance_m,
+                                      'desired path distance from the obstacle centroid',
+                                      lo=1e-4, hi=0.05, units='m'),
+        }
+        try:
+            geometry = ScenarioGeometry.from_params(geo_values, where=self.get_name())
+        except ValueError as exc:
+            raise ParameterError(f'parameter refused: {exc}') from None
         horizon = dp('horizon_m', -1.0,
                      'horizon in depth; 0: to the target; -1: the scenario default',
                      lo=-1.0, hi=0.2, units='m')
@@ -133,8 +150,7 @@ class NmpcNode(Node):
             kw['horizon_m'] = horizon
         if tw >= 0.0:
             kw['target_weight'] = tw
-        ob = Obstacle(ob_depth, ob_y, ob_r) if sc == 'II' else None
-        pc, desired, ob = scenario(sc, target_depth, target_y, ob, dist, **kw)
+        pc, desired, ob = scenario(sc, geometry=geometry, **kw)
         solver_obj = make_solver(solver, time_budget_s=budget) \
             if solver in ('annealing', 'paper-sa') else make_solver(solver)
         # a needle_calibrate params file's model_* parameters (negative: Table 1)

@@ -14,6 +14,8 @@ from typing import Sequence
 
 import numpy as np
 
+from needle_common.geometry import cubic_coeffs, ScenarioGeometry
+
 
 @dataclass(frozen=True)
 class Obstacle:
@@ -111,14 +113,27 @@ def cubic_around_obstacle(obstacle: Obstacle, distance_m: float = 3e-3,
     if not (math.isfinite(distance_m) and distance_m > obstacle.radius_m):
         raise ValueError(f'distance_m must exceed the obstacle radius {obstacle.radius_m} m, '
                          f'got {distance_m}')
-    xo, xt = obstacle.depth_m, target_depth_m
-    yo = obstacle.y_m + side * distance_m
-    lhs = np.array([[xo, xo ** 2, xo ** 3],
-                    [1.0, 2 * xo, 3 * xo ** 2],
-                    [xt, xt ** 2, xt ** 3]])
-    a, b, c = np.linalg.solve(lhs, np.array([yo, 0.0, target_y_m]))
+    xt = target_depth_m
+    # the coefficients are the scenario geometry's (needle_common.geometry, their one owner)
+    a, b, c = cubic_coeffs(obstacle.depth_m, obstacle.y_m + side * distance_m, xt, target_y_m)
     x = np.linspace(0.0, xt, max(2, int(samples)))
     return DesiredPath(x, a * x + b * x ** 2 + c * x ** 3)
+
+
+def desired_path(geometry: ScenarioGeometry, samples: int = 281) -> DesiredPath:
+    """The desired path of a scenario geometry, sampled: the straight line or the cubic."""
+    xt, yt = geometry.target_m
+    if not geometry.has_obstacle:
+        return straight_line(xt, yt, samples=samples)
+    return cubic_around_obstacle(obstacle_of(geometry), geometry.obstacle_distance_m, xt, yt,
+                                 samples=samples)
+
+
+def obstacle_of(geometry: ScenarioGeometry) -> Obstacle:
+    """The geometry's obstacle (ValueError without one)."""
+    if not geometry.has_obstacle:
+        raise ValueError('the scenario has no obstacle (obstacle_radius_m 0)')
+    return Obstacle(*geometry.obstacle_center_m, geometry.obstacle_radius_m)
 
 
 def path_from_samples(depths_m: Sequence[float], ys_m: Sequence[float]) -> DesiredPath:

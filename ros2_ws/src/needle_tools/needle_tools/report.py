@@ -45,6 +45,9 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from needle_common.contract import bevel_sign
+from needle_common.geometry import DERIVED as DERIVED_GEOMETRY
+from needle_common.geometry import KEYS as GEOMETRY_KEYS
+from needle_common.geometry import ScenarioGeometry
 from needle_tools.bag import (
     bag_directory,
     BagError,
@@ -342,11 +345,28 @@ def scenario_geometry(bag: Path) -> dict[str, Any]:
             except yaml.YAMLError:
                 continue
             common = (doc.get('/**') or {}).get('ros__parameters', {}) or {}
-            for key in ('obstacle_center_m', 'obstacle_radius_m', 'desired_path_coeffs',
-                        'target_m'):
-                if key in common and key not in geo:
-                    geo[key] = common[key]
+            for key, value in _geometry_of(common).items():
+                geo.setdefault(key, value)
     return geo
+
+
+def _geometry_of(common: dict[str, Any]) -> dict[str, Any]:
+    """The geometry of a ``/**`` section as the report's keys (needle_common.geometry)."""
+    if DERIVED_GEOMETRY in common:  # a run from before the geometry had one owner: as given
+        return {k: common[k] for k in ('obstacle_center_m', 'obstacle_radius_m',
+                                       DERIVED_GEOMETRY, 'target_m') if k in common}
+    if not any(k in common for k in GEOMETRY_KEYS):
+        return {}
+    try:
+        g = ScenarioGeometry.from_params(common)
+    except ValueError:
+        return {}
+    out: dict[str, Any] = {'target_m': list(g.target_m),
+                           DERIVED_GEOMETRY: list(g.path_coeffs)}
+    if g.has_obstacle:
+        out['obstacle_center_m'] = list(g.obstacle_center_m)
+        out['obstacle_radius_m'] = g.obstacle_radius_m
+    return out
 
 
 def _run_dir(bag: Path) -> Path:

@@ -18,7 +18,7 @@ nodes stay as they are (docs/visualization.md).
   ``us/plane``             0     CUBE         the image plane: the tracked tip's x     live
                                                 (= the probe joint), else the driver's
                                                 /diagnostics ``probe [m]``
-  ``scenario/desired_path`` 0    LINE_STRIP   ``desired_path_coeffs``                  forever
+  ``scenario/desired_path`` 0    LINE_STRIP   the geometry's path (``target_m``, ...)  forever
   ``scenario/obstacle``    0     CYLINDER     ``obstacle_center_m``, ``obstacle_radius_m`` forever
   ``scenario/target``      0     SPHERE       ``target_m``                             forever
   ======================== ===== ============ ======================================= ========
@@ -61,9 +61,10 @@ from needle_common.conversions import pose_array_to_path, stamp_to_ns
 from needle_common.diagnostics import Health, NodeDiagnostics
 from needle_common.diagnostics import TOPIC as DIAGNOSTICS
 from needle_common.executor import drain, poll
+from needle_common.geometry import ScenarioGeometry
 from needle_common.guards import InputRejector
 from needle_common.node import run_node
-from needle_common.parameters import declare
+from needle_common.parameters import declare, ParameterError
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_tracking.conversions import image_to_mono8
 from needle_viz.viz import (
@@ -113,13 +114,23 @@ class VizNode(Node):
             'annotate_scale', 0.5, 'annotated image size over the frame size: 0.5 gives 320 x 240 '
             'rgb8 (230 kB); a full 640 x 480 rgb8 frame (922 kB) exceeds Fast DDS shared-memory '
             'segments and over UDP most were lost to the recorder (measured)', 0.1, 1.0)
-        self._coeffs = [float(c) for c in p('desired_path_coeffs', [0.0, 0.0, 0.0, 0.0],
-                                            'desired path y(x) = c0 + c1 x + ... (m)')]
-        self._target = [float(v) for v in p('target_m', [0.14, 0.0], 'target (x, y), m')]
-        self._obstacle = [float(v) for v in p('obstacle_center_m', [0.07, 0.0],
-                                              'obstacle centre (x, y), m')]
-        self._obstacle_r = p('obstacle_radius_m', 0.0, 'obstacle radius; 0: no obstacle',
-                             0.0, 0.05, 'm')
+        # the scenario geometry (/** keys; needle_common.geometry derives the desired path)
+        try:
+            geo = ScenarioGeometry.from_params({
+                'target_m': p('target_m', [0.14, 0.0], 'target (x, y), m'),
+                'obstacle_center_m': p('obstacle_center_m', [0.07, 0.0],
+                                       'obstacle centre (x, y), m'),
+                'obstacle_radius_m': p('obstacle_radius_m', 0.0,
+                                       'obstacle radius; 0: no obstacle', 0.0, 0.05, 'm'),
+                'obstacle_distance_m': p('obstacle_distance_m', 3e-3, 'desired path distance '
+                                         'from the obstacle centroid', 1e-4, 0.05, 'm'),
+            }, where=self.get_name())
+        except ValueError as exc:
+            raise ParameterError(f'parameter refused: {exc}') from None
+        self._coeffs = list(geo.path_coeffs)  # desired path y(x) = c0 + c1 x + ... (m)
+        self._target = list(geo.target_m)
+        self._obstacle = list(geo.obstacle_center_m)
+        self._obstacle_r = geo.obstacle_radius_m
         self._depth = p('max_depth_m', 0.14, 'insertion depth (desired path length)',
                         1e-3, 0.5, 'm')
         self._geometry = ImageGeometry(

@@ -38,7 +38,6 @@ launcher:
     max_depth_m: 0.14
     target_m: [0.14, 0.0]
     obstacle_center_m: [0.07, 0.0]
-    desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]
 
 robot_driver:
   ros__parameters:

@@ -22,7 +22,6 @@ launcher:
     # the planned geometry, drawn by viz and sent to Slicer by igtl_sink (tissue frame, m)
     target_m: [0.14, 0.0]
     obstacle_center_m: [0.07, 0.0]
-    desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]
 
 igtl_source:
   ros__parameters:

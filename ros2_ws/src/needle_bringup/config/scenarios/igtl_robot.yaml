@@ -21,7 +21,7 @@ launcher:
     target_m: [0.14, 0.0]
     obstacle_center_m: [0.07, 0.0]
     obstacle_radius_m: 0.002
-    desired_path_coeffs: [0.0, 0.08571429, -0.6122449, 0.0]
+    obstacle_distance_m: 0.003   # the desired path (needle_common.geometry) 3 mm from it
 
 igtl_source:
   ros__parameters:
@@ -69,7 +69,6 @@ predictor:
 nmpc:
   ros__parameters:
     scenario: 'II'
-    obstacle_distance_m: 0.003
     obstacle_margin_m: 0.00125
     rotation_penalty_mm2: 0.5
     u_max: 3

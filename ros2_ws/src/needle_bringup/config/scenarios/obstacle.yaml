@@ -19,14 +19,15 @@ launcher:
     use_sim_time: false          # the launcher sets it from `rate`
     insertion_speed_mps: 0.002   # 2 mm/s: the driver's (robot/insertion_speed to the others)
     max_depth_m: 0.14            # total insertion depth, m (robot_driver, predictor)
-    # the scenario geometry, given once: the launcher derives the nmpc's target_depth_m,
-    # target_y_m, obstacle_depth_m, obstacle_y_m from it (obstacle_radius_m is the nmpc's)
+    # the scenario geometry, given once (needle_common.geometry): the nmpc, viz, igtl_sink,
+    # the launcher's progress line, the report and the harness read these keys; the desired
+    # path y(x) is derived from them (the straight line to the target, or around an obstacle
+    # the cubic with its apex obstacle_distance_m from the centroid)
     target_m: [0.14, 0.0]        # target (x depth, y deflection) in `tissue`, m
     obstacle_center_m: [0.07, 0.0]
     obstacle_radius_m: 0.002     # 4 mm diameter
-    # desired tip path y(x) = c0 + c1 x + c2 x^2 + c3 x^3 (x, y in m):
-    # y = 0.6122449 x (0.14 - x): y(0) = 0, y(0.14) = 0, apex y(0.07) = 3.0 mm
-    desired_path_coeffs: [0.0, 0.08571429, -0.6122449, 0.0]
+    obstacle_distance_m: 0.003   # the desired path's apex 3 mm from the centroid: the cubic
+    # y = 0.6122449 x (0.14 - x) (c3 = 0): y(0) = 0, y(0.14) = 0, apex y(0.07) = 3.0 mm
 
 robot_driver:
   ros__parameters:
@@ -94,7 +95,6 @@ predictor:
 nmpc:
   ros__parameters:
     scenario: 'II'
-    obstacle_distance_m: 0.003   # the desired path's apex 3 mm from the centroid
     obstacle_margin_m: 0.00125      # predicted tip path kept radius + 1.25 mm from the centroid
     rotation_penalty_mm2: 0.5       # Lambda of eq. 23 (tuned, docs/evaluation.md)
     u_max: 3

@@ -21,13 +21,13 @@ launcher:
     use_sim_time: false          # the launcher sets it from `rate`
     insertion_speed_mps: 0.002   # 2 mm/s: the driver's (robot/insertion_speed to the others)
     max_depth_m: 0.14            # total insertion depth, m (robot_driver, predictor)
-    # the scenario geometry, given once: the launcher derives the nmpc's target_depth_m,
-    # target_y_m, obstacle_depth_m, obstacle_y_m from it (obstacle_radius_m is the nmpc's)
+    # the scenario geometry, given once (needle_common.geometry): the nmpc, viz, igtl_sink,
+    # the launcher's progress line, the report and the harness read these keys; the desired
+    # path y(x) is derived from them (the straight line to the target, or around an obstacle
+    # the cubic with its apex obstacle_distance_m from the centroid)
     target_m: [0.14, 0.0]        # target (x depth, y deflection) in `tissue`, m
     obstacle_center_m: [0.07, 0.0]
-    # desired tip path y(x) = c0 + c1 x + c2 x^2 + c3 x^3 (x, y in m): the straight line y = 0
-    # (the launcher's progress line and report measure the distance to it)
-    desired_path_coeffs: [0.0, 0.0, 0.0, 0.0]
+    # no obstacle_radius_m: no obstacle, the desired path is the straight line y = 0
 
 robot_driver:
   ros__parameters:
