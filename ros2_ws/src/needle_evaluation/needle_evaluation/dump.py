@@ -9,7 +9,7 @@ of every recorded trajectory (true and tracked tips, joints, frames, predictions
 commands, flips), so two dumps are equal exactly when the runs are.  No figure is computed
 here: the dump only compares code versions (``diff`` or ``md5sum`` two outputs).
 
-Usage: ``needle_dump_runs OUT.json [--workers N]`` (``scripts/dump_runs.py``).
+Usage: ``python scripts/dump_runs.py OUT.json [--workers N]`` (installed as ``needle_dump_runs``).
 """
 
 import argparse
