@@ -264,3 +264,27 @@ def test_every_model_by_name_is_a_predictor_the_controller_continues(name):
     rest = m.predict(mid, 0.04, 2e-3, [])
     np.testing.assert_allclose(rest.depth_m, full.depth_m[k:], atol=1e-12)
     np.testing.assert_allclose(rest.tip_m, full.tip_m[k:], atol=1e-12)
+
+
+def test_the_scenario_geometry_has_one_owner_and_the_nmpc_samples_its_path() -> None:
+    # needle_common.geometry parses the /** keys once and derives the desired path (issue 24)
+    import numpy as np
+
+    from needle_bringup.scenarios import scenario_geometry
+    from needle_common.geometry import ScenarioGeometry
+    from needle_mpc.controller import PAPER
+
+    geo = scenario_geometry('obstacle')
+    assert geo == PAPER and scenario_geometry('straight').has_obstacle is False
+    _pc, path, ob = scenario('II', geometry=geo)
+    assert ob == OB
+    x = np.linspace(0.0, 0.14, 29)
+    y = sum(c * x ** i for i, c in enumerate(geo.path_coeffs))
+    assert np.allclose(path(x), y, rtol=0.0, atol=1e-15)  # the same cubic, apex 3 mm at 70 mm
+    assert float(path(np.array([0.07]))[0]) == pytest.approx(3e-3, abs=1e-15)
+    for bad, msg in [({'target_m': [0.14]}, r'/\*\*\.target_m: expected \[x, y\]'),
+                     ({'obstacle_radius_m': 0.002, 'obstacle_center_m': [0.2, 0.0]},
+                      'obstacle depth 0.2 m must lie between'),
+                     ({'desired_path_coeffs': [0.0]}, 'derived from target_m')]:
+        with pytest.raises(ValueError, match=msg):
+            ScenarioGeometry.from_params(bad)
