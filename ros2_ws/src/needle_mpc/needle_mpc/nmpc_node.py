@@ -90,6 +90,8 @@ class NmpcNode(Node):
                                       'desired path distance from the obstacle centroid',
                                       lo=1e-4, hi=0.05, units='m'),
         }
+        if sc != 'II':
+            geo_values['obstacle_radius_m'] = 0.0  # scenario I has no obstacle (not checked)
         try:
             geometry = ScenarioGeometry.from_params(geo_values, where=self.get_name())
         except ValueError as exc:
