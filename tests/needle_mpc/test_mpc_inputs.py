@@ -46,3 +46,21 @@ def test_the_tip_is_used_only_within_a_millimetre_ahead_of_the_depth():
     assert inp.measurement().tip_depth_m == 0.008
     inp.on_cutting_path(None)
     assert inp.measurement().cutting_path is None
+
+
+def test_the_drivers_flips_cross_check_the_turns_the_joints_show():
+    # robot/flips (the driver's plan depths) against the bevel-sign changes: the plan keeps the
+    # measured turns, a disagreement is said (issue 24)
+    inp = ControllerInputs()
+    assert inp.flip_check() == ''  # nothing from the driver yet
+    inp.on_driver_flips([0.050])
+    for depth, angle in [(0.0499, 0.0), (0.0500, 0.3), (0.05012, 2.0), (0.0505, math.pi)]:
+        inp.on_joints(depth, angle)
+    assert inp.flip_check() == ''  # the turn is not yet 1 mm behind
+    inp.on_joints(0.0520, math.pi)
+    assert inp.flip_check() == '' and inp.measurement().executed_flips_m == (0.05012,)
+    inp.on_driver_flips([0.050, 0.0505])  # a flip the joints never showed
+    inp.on_joints(0.0530, math.pi)
+    assert inp.flip_check() == ('robot/flips reports flips at [50.000, 50.500] mm, the joints '
+                                'turned the bevel at [50.120] mm (up to 52.0 mm)')
+    assert inp.measurement().executed_flips_m == (0.05012,)  # the plan keeps the measured

@@ -11,10 +11,14 @@ samples:
   an executed flip, recorded at the depth of the sample that shows it;
 - the latest tracked tip (x = probe-plane depth, y) and the latest cutting path;
 - ``measurement()``: the depth now (0 before any joint state), the bevel sign, the tip when it
-  lies in (0, depth + 1 mm] (at most at the depth now), the cutting path and the executed flips.
+  lies in (0, depth + 1 mm] (at most at the depth now), the cutting path and the executed flips;
+- the driver's executed flips (``robot/flips``, the plan depths it started each turn at): a
+  cross-check only (``flip_check``).  The model needs the depth from which the bevel force has
+  its new sign, where the joints' bevel sign changed (0.122 mm after the plan depth in the
+  harness, docs/architecture.md), so the flips the controller plans from stay the measured ones.
 """
 
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -23,6 +27,7 @@ from needle_model.bevel import bevel_sign
 from .controller import Measurement
 
 TIP_AHEAD_TOL_M = 1e-3  # a tip further ahead of the insertion depth is not used [m]
+FLIP_CHECK_M = 1e-3  # a driver's flip shows as a bevel-sign change within this depth [m]
 
 CuttingPathSamples = Optional[tuple[np.ndarray, np.ndarray]]
 
@@ -46,6 +51,7 @@ class ControllerInputs:
         self.executed_flips_m: list[float] = []
         self.tip_m: Optional[tuple[float, float]] = None
         self.cutting_path: CuttingPathSamples = None
+        self.driver_flips_m: Optional[tuple[float, ...]] = None  # robot/flips (None: none yet)
 
     def on_joints(self, insertion_m: float, rotation_rad: float) -> None:
         """Take one joint-state sample (insertion [m], rotation [rad])."""
@@ -62,6 +68,30 @@ class ControllerInputs:
         """Take the latest cutting path (depths, deflections) [m], or None."""
         self.cutting_path = path
 
+    def on_driver_flips(self, depths_m: Sequence[float]) -> None:
+        """Take the driver's executed flips (``robot/flips``, plan depths [m])."""
+        self.driver_flips_m = tuple(float(d) for d in depths_m)
+
+    def flip_check(self) -> str:
+        """
+        Why the driver's flips and the turns the joints show disagree ('' when they agree).
+
+        Judged only for flips at least ``FLIP_CHECK_M`` behind the depth now (a turn takes time,
+        and the two topics arrive apart): each such driver flip must show as a bevel-sign change
+        within ``FLIP_CHECK_M`` after it, and no such change may lack a driver flip.
+        """
+        driver, depth = self.driver_flips_m, self.depth_m
+        if driver is None or depth is None:
+            return ''
+        settled = depth - FLIP_CHECK_M
+        due = [d for d in driver if d <= settled]
+        seen = [s for s in self.executed_flips_m if s <= settled]
+        if len(due) != len(seen) or any(not 0.0 <= s - d <= FLIP_CHECK_M
+                                        for d, s in zip(due, seen)):
+            return (f'robot/flips reports flips at {_mm(due)} mm, the joints turned the bevel '
+                    f'at {_mm(seen)} mm (up to {settled * 1e3:.1f} mm)')
+        return ''
+
     def measurement(self) -> Measurement:
         """The controller's ``Measurement`` from the latest samples."""
         depth = 0.0 if self.depth_m is None else self.depth_m
@@ -73,4 +103,8 @@ class ControllerInputs:
                            executed_flips_m=tuple(self.executed_flips_m))
 
 
-__all__ = ['ControllerInputs', 'TIP_AHEAD_TOL_M']
+def _mm(depths_m: Sequence[float]) -> str:
+    return '[' + ', '.join(f'{d * 1e3:.3f}' for d in depths_m) + ']'
+
+
+__all__ = ['ControllerInputs', 'FLIP_CHECK_M', 'TIP_AHEAD_TOL_M']

@@ -16,7 +16,9 @@ callbacks store and the measurement each solve uses are ``needle_mpc.inputs.Cont
 (the assembly the in-process harness uses too).  Every parameter is read once at start
 (read-only).  The insertion speed is not one of them: it is the driver's, taken from
 ``robot/insertion_speed`` (latched; a run-time change re-plans from the next solve), the
-nominal 2 mm/s of ``ProblemConfig`` until the first value arrives.
+nominal 2 mm/s of ``ProblemConfig`` until the first value arrives.  The driver's executed flips
+(``robot/flips``, latched) cross-check the flips the joints show (``ControllerInputs.flip_check``:
+a disagreement is logged and in the diagnostics); the plan keeps the measured ones.
 """
 
 from collections import deque
@@ -60,6 +62,7 @@ from .inputs import ControllerInputs
 from .solvers import make_solver
 
 SPEED = 'robot/insertion_speed'  # the driver's insertion speed (m/s, latched)
+FLIPS = 'robot/flips'  # the driver's executed flips (plan depths, m, latched)
 
 SCENARIO_IDS = ('I', 'II')  # needle_mpc.controller.scenario's names (the paper's)
 SOLVER_NAMES = ('exact', 'annealing', 'paper-sa', 'none')  # make_solver's names
@@ -190,6 +193,9 @@ class NmpcNode(Node):
                                      polled(STATE_QOS, 200)))
         self._speed: Optional[float] = None  # the driver's, guarded by self._lock
         self._sources.subscribe(Float64, SPEED, self._on_speed, LATCHED_QOS)
+        # the driver's executed flips (latched): cross-checked against the joints' turns
+        self._sources.subscribe(Float64MultiArray, FLIPS, self._on_flips, LATCHED_QOS)
+        self.flip_note = ''  # the newest flip_check verdict ('' = agree)
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
         self.pub_time = self.create_publisher(Float64, 'mpc/solve_time', STATE_QOS)
         self.pub_limit = self.create_publisher(Float64, 'mpc/depth_limit', STATE_QOS)
@@ -250,6 +256,15 @@ class NmpcNode(Node):
         with self._lock:
             self._speed = speed
 
+    def _on_flips(self, msg: Float64MultiArray) -> None:
+        depths = [float(v) for v in msg.data]
+        if not all(math.isfinite(d) and d >= 0.0 for d in depths) or depths != sorted(depths):
+            self.rejector.reject(FLIPS, f'flips {depths[:5]} m: not finite, ascending depths '
+                                 '>= 0 (the cross-check keeps the last good list)')
+            return
+        with self._lock:
+            self.inputs.on_driver_flips(depths)
+
     def _on_period(self) -> None:
         drain(self)  # the inputs, stored under the lock by the callbacks
         self._wake.set()
@@ -293,12 +308,21 @@ class NmpcNode(Node):
             'decision time max [s]': stats['max'],
             'plan [m]': ', '.join(f'{d:.4f}' for d in plan) if plan else '',
             'insertion speed [m/s]': self.controller.config.problem.speed_mps,
-            'clearance': self.last_clearance})
+            'clearance': self.last_clearance,
+            'executed flips': self.flip_note or 'no disagreement with robot/flips'})
 
     def _solve(self) -> None:
         with self._lock:
             meas = self.inputs.measurement()
             speed = self._speed
+            flip_note = self.inputs.flip_check()
+        if flip_note != self.flip_note:
+            # the plan uses the joints' turns (the physical bevel flips); a mismatch is said
+            if flip_note:
+                self.get_logger().warning(f'executed flips disagree: {flip_note}')
+            else:
+                self.get_logger().info('executed flips agree with robot/flips again')
+            self.flip_note = flip_note
         if speed is not None and speed != self.controller.config.problem.speed_mps:
             self.controller.set_speed(speed)  # the driver's speed, changed at run time
             self.get_logger().info(f'planning for the insertion speed {speed * 1e3:.2f} mm/s '
