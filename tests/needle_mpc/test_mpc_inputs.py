@@ -48,19 +48,32 @@ def test_the_tip_is_used_only_within_a_millimetre_ahead_of_the_depth():
     assert inp.measurement().cutting_path is None
 
 
-def test_the_drivers_flips_cross_check_the_turns_the_joints_show():
-    # robot/flips (the driver's plan depths) against the bevel-sign changes: the plan keeps the
-    # measured turns, a disagreement is said (issue 24)
+def test_the_drivers_flips_count_in_progress_and_cross_check_the_turns_the_joints_show():
+    # robot/flips (the driver's plan depths) and the bevel-sign changes: a started turn counts
+    # at once, a shown one at its measured depth, a disagreement is said (issue 24)
     inp = ControllerInputs()
     assert inp.flip_check() == ''  # nothing from the driver yet
+    inp.on_joints(0.0499, 0.0)
     inp.on_driver_flips([0.050])
-    for depth, angle in [(0.0499, 0.0), (0.0500, 0.3), (0.05012, 2.0), (0.0505, math.pi)]:
+    assert inp.measurement().executed_flips_m == ()  # not reached: not started
+    inp.on_joints(0.0500, 0.3)
+    meas = inp.measurement()  # started, the joints do not show it yet: in progress
+    assert (meas.executed_flips_m, meas.bevel_sign) == ((0.050,), -1)
+    for depth, angle in [(0.05012, 2.0), (0.0505, math.pi)]:
         inp.on_joints(depth, angle)
+    meas = inp.measurement()  # shown: at the depth the bevel sign changed
+    assert (meas.executed_flips_m, meas.bevel_sign) == ((0.05012,), -1)
     assert inp.flip_check() == ''  # the turn is not yet 1 mm behind
     inp.on_joints(0.0520, math.pi)
     assert inp.flip_check() == '' and inp.measurement().executed_flips_m == (0.05012,)
-    inp.on_driver_flips([0.050, 0.0505])  # a flip the joints never showed
-    inp.on_joints(0.0530, math.pi)
-    assert inp.flip_check() == ('robot/flips reports flips at [50.000, 50.500] mm, the joints '
-                                'turned the bevel at [50.120] mm (up to 52.0 mm)')
-    assert inp.measurement().executed_flips_m == (0.05012,)  # the plan keeps the measured
+    inp.on_driver_flips([0.050, 0.0515])  # the next flip, its turn shown 0.15 mm later:
+    inp.on_joints(0.05165, 0.0)  # agree while the insertion is less than 1 mm past it
+    for depth in (0.0525, 0.0530):
+        inp.on_joints(depth, 0.0)
+        assert inp.flip_check() == ''
+    inp.on_driver_flips([0.050, 0.0515, 0.0520])  # a flip the joints never showed
+    inp.on_joints(0.0531, 0.0)
+    assert inp.flip_check() == ('robot/flips reports flips at [50.000, 51.500, 52.000] mm, the '
+                                'joints turned the bevel at [50.120, 51.650] mm (at 53.1 mm)')
+    meas = inp.measurement()  # the plan keeps the measured turns
+    assert (meas.executed_flips_m, meas.bevel_sign) == ((0.05012, 0.05165), 1)

@@ -857,6 +857,7 @@ def _run_ultrasound(run_key: tuple[Scenario, str, int, HarnessConfig], setup: Co
         tip = plant.tip_xy()
         true_rows.append((t, float(tip[0]), float(tip[1])))
         inputs.on_joints(s.insertion, s.rotation)  # the controller's joint-state callback
+        inputs.on_driver_flips(robot.executed_flips)  # and its robot/flips (latched)
         # ultrasound frame -> ingest -> tracker
         if t >= next_frame - 1e-9:
             next_frame += frame_dt

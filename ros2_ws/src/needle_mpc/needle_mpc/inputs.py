@@ -12,12 +12,16 @@ samples:
 - the latest tracked tip (x = probe-plane depth, y) and the latest cutting path;
 - ``measurement()``: the depth now (0 before any joint state), the bevel sign, the tip when it
   lies in (0, depth + 1 mm] (at most at the depth now), the cutting path and the executed flips;
-- the driver's executed flips (``robot/flips``, the plan depths it started each turn at): a
-  cross-check only (``flip_check``).  The model needs the depth from which the bevel force has
-  its new sign, where the joints' bevel sign changed (0.122 mm after the plan depth in the
-  harness, docs/architecture.md), so the flips the controller plans from stay the measured ones.
+- the driver's executed flips (``robot/flips``, the plan depths it started each turn at).  The
+  model needs the depth from which the bevel force has its new sign, where the joints' bevel
+  sign changed (0.122 mm after the plan depth in the harness, docs/architecture.md), so a flip
+  the joints show counts at that depth.  A flip the driver has started that the joints do not
+  show yet (the turn takes about 60 ms) is in progress and cannot be undone: the measurement
+  counts it executed at its plan depth, with the bevel sign after it (before, a decision in
+  that window forgot the flip and planned a new one).  ``flip_check`` cross-checks the two.
 """
 
+import math
 from typing import Optional, Sequence
 
 import numpy as np
@@ -84,12 +88,13 @@ class ControllerInputs:
         if driver is None or depth is None:
             return ''
         settled = depth - FLIP_CHECK_M
-        due = [d for d in driver if d <= settled]
-        seen = [s for s in self.executed_flips_m if s <= settled]
-        if len(due) != len(seen) or any(not 0.0 <= s - d <= FLIP_CHECK_M
-                                        for d, s in zip(due, seen)):
-            return (f'robot/flips reports flips at {_mm(due)} mm, the joints turned the bevel '
-                    f'at {_mm(seen)} mm (up to {settled * 1e3:.1f} mm)')
+        due = [d for d in driver if d <= settled]  # each must have shown by now
+        seen = self.executed_flips_m
+        unmatched = sum(1 for s in seen[len(driver):] if s <= settled)  # turns nobody ordered
+        if (len(seen) < len(due) or unmatched
+                or any(not 0.0 <= s - d <= FLIP_CHECK_M for d, s in zip(due, seen))):
+            return (f'robot/flips reports flips at {_mm(driver)} mm, the joints turned the '
+                    f'bevel at {_mm(seen)} mm (at {depth * 1e3:.1f} mm)')
         return ''
 
     def measurement(self) -> Measurement:
@@ -97,10 +102,34 @@ class ControllerInputs:
         depth = 0.0 if self.depth_m is None else self.depth_m
         tip = self.tip_m
         use_tip = tip is not None and 0.0 < tip[0] <= depth + TIP_AHEAD_TOL_M
-        return Measurement(depth_m=depth, bevel_sign=self.bevel_sign,
+        flips, sign = list(self.executed_flips_m), self.bevel_sign
+        for d in self.in_progress_flips():
+            flips.append(d)
+            sign = -sign
+        return Measurement(depth_m=depth, bevel_sign=sign,
                            tip_depth_m=min(tip[0], depth) if use_tip else None,
                            tip_m=tip[1] if use_tip else None, cutting_path=self.cutting_path,
-                           executed_flips_m=tuple(self.executed_flips_m))
+                           executed_flips_m=tuple(flips))
+
+    def in_progress_flips(self) -> list[float]:
+        """
+        The driver's flips the joints do not show yet: started within ``FLIP_CHECK_M`` [m].
+
+        The driver's flips after as many as the joints showed, at most ``FLIP_CHECK_M`` behind
+        the depth now (an older one the joints never showed is a disagreement, ``flip_check``).
+        """
+        driver, depth = self.driver_flips_m, self.depth_m
+        seen = self.executed_flips_m
+        if driver is None or depth is None or len(driver) <= len(seen):
+            return []
+        last = seen[-1] if seen else -math.inf
+        out = []
+        for d in driver[len(seen):]:
+            if not (depth - FLIP_CHECK_M <= d <= depth and d > last):
+                return []  # not a turn in progress: the cross-check says what is wrong
+            out.append(d)
+            last = d
+        return out
 
 
 def _mm(depths_m: Sequence[float]) -> str:
