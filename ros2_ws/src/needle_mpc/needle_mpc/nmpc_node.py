@@ -17,8 +17,9 @@ callbacks store and the measurement each solve uses are ``needle_mpc.inputs.Cont
 (read-only).  The insertion speed is not one of them: it is the driver's, taken from
 ``robot/insertion_speed`` (latched; a run-time change re-plans from the next solve), the
 nominal 2 mm/s of ``ProblemConfig`` until the first value arrives.  The driver's executed flips
-(``robot/flips``, latched) cross-check the flips the joints show (``ControllerInputs.flip_check``:
-a disagreement is logged and in the diagnostics); the plan keeps the measured ones.
+(``robot/flips``, latched): a started turn the joints do not show yet counts as executed
+(``ControllerInputs``), and the two lists are cross-checked (``flip_check``: a disagreement is
+logged and in the diagnostics).
 """
 
 from collections import deque
