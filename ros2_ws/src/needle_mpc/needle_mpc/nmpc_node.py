@@ -318,7 +318,7 @@ class NmpcNode(Node):
             speed = self._speed
             flip_note = self.inputs.flip_check()
         if flip_note != self.flip_note:
-            # the plan counts the started and the shown turns (ControllerInputs); a mismatch is said
+            # the plan counts the started and the shown turns (ControllerInputs); say a mismatch
             if flip_note:
                 self.get_logger().warning(f'executed flips disagree: {flip_note}')
             else:
