@@ -16,7 +16,10 @@ callbacks store and the measurement each solve uses are ``needle_mpc.inputs.Cont
 (the assembly the in-process harness uses too).  Every parameter is read once at start
 (read-only).  The insertion speed is not one of them: it is the driver's, taken from
 ``robot/insertion_speed`` (latched; a run-time change re-plans from the next solve), the
-nominal 2 mm/s of ``ProblemConfig`` until the first value arrives.
+nominal 2 mm/s of ``ProblemConfig`` until the first value arrives.  The driver's executed flips
+(``robot/flips``, latched): a started turn the joints do not show yet counts as executed
+(``ControllerInputs``), and the two lists are cross-checked (``flip_check``: a disagreement is
+logged and in the diagnostics).
 
 A fixed plan instead of the controller (issue 28, a calibration insertion with a planned
 rotation schedule and no controller): ``fixed_schedule_m`` set to a list of flip depths makes
@@ -43,6 +46,7 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from needle_common.conversions import joint_positions
 from needle_common.diagnostics import Health, NodeDiagnostics, summary
 from needle_common.executor import drain, poll
+from needle_common.geometry import ScenarioGeometry
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare, descriptor, ParameterError
@@ -53,7 +57,14 @@ from needle_model.params import NeedleParams
 
 from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
 from .clearance import ClearanceConfig
-from .controller import ControllerConfig, make_model, MODELS, NmpcController, scenario
+from .controller import (
+    ControllerConfig,
+    make_model,
+    MODELS,
+    NmpcController,
+    PAPER,
+    scenario,
+)
 from .conversions import (
     cutting_path_from_msg,
     plan_to_msg,
@@ -61,9 +72,9 @@ from .conversions import (
 )
 from .inputs import ControllerInputs
 from .solvers import make_solver
-from .trajectories import Obstacle
 
 SPEED = 'robot/insertion_speed'  # the driver's insertion speed (m/s, latched)
+FLIPS = 'robot/flips'  # the driver's executed flips (plan depths, m, latched)
 
 FIXED_SCHEDULE = 'fixed_schedule_m'
 SCENARIO_IDS = ('I', 'II')  # needle_mpc.controller.scenario's names (the paper's)
@@ -80,15 +91,27 @@ class NmpcNode(Node):
 
         sc = dp('scenario', 'I', "the paper's scenario (I: straight, II: obstacle)",
                 choices=SCENARIO_IDS)
-        target_depth = dp('target_depth_m', 0.14, 'target depth', lo=0.01, hi=0.2, units='m')
-        target_y = dp('target_y_m', 0.0, 'target deflection', lo=-0.05, hi=0.05, units='m')
-        ob_depth = dp('obstacle_depth_m', 0.07, 'obstacle centroid x', lo=0.001, hi=0.2,
-                      units='m')
-        ob_y = dp('obstacle_y_m', 0.0, 'obstacle centroid y', lo=-0.05, hi=0.05, units='m')
-        ob_r = dp('obstacle_radius_m', 0.002, 'obstacle radius', lo=1e-4, hi=0.02, units='m')
-        dist = dp('obstacle_distance_m', 0.003,
-                  'desired path distance from the obstacle centroid', lo=1e-4, hi=0.05,
-                  units='m')
+        # the scenario geometry: the scenario file's /** keys, by their names (one owner,
+        # needle_common.geometry: it checks them and derives the desired path)
+        paper = PAPER  # the defaults: the paper's scenario II
+        geo_values = {
+            'target_m': dp('target_m', list(paper.target_m),
+                           'target (x depth, y deflection) in tissue, m'),
+            'obstacle_center_m': dp('obstacle_center_m', list(paper.obstacle_center_m),
+                                    'obstacle centroid (x, y) in tissue, m (scenario II)'),
+            'obstacle_radius_m': dp('obstacle_radius_m', paper.obstacle_radius_m,
+                                    'obstacle radius (scenario II)', lo=1e-4, hi=0.02,
+                                    units='m'),
+            'obstacle_distance_m': dp('obstacle_distance_m', paper.obstacle_distance_m,
+                                      'desired path distance from the obstacle centroid',
+                                      lo=1e-4, hi=0.05, units='m'),
+        }
+        if sc != 'II':
+            geo_values['obstacle_radius_m'] = 0.0  # scenario I has no obstacle (not checked)
+        try:
+            geometry = ScenarioGeometry.from_params(geo_values, where=self.get_name())
+        except ValueError as exc:
+            raise ParameterError(f'parameter refused: {exc}') from None
         horizon = dp('horizon_m', -1.0,
                      'horizon in depth; 0: to the target; -1: the scenario default',
                      lo=-1.0, hi=0.2, units='m')
@@ -145,8 +168,7 @@ class NmpcNode(Node):
             kw['horizon_m'] = horizon
         if tw >= 0.0:
             kw['target_weight'] = tw
-        ob = Obstacle(ob_depth, ob_y, ob_r) if sc == 'II' else None
-        pc, desired, ob = scenario(sc, target_depth, target_y, ob, dist, **kw)
+        pc, desired, ob = scenario(sc, geometry=geometry, **kw)
         solver_obj = make_solver(solver, time_budget_s=budget) \
             if solver in ('annealing', 'paper-sa') else make_solver(solver)
         # a needle_calibrate params file's model_* parameters (negative: Table 1)
@@ -163,7 +185,7 @@ class NmpcNode(Node):
         self.controller = NmpcController(model, solver_obj, desired,
                                          ControllerConfig(pc, t_max, clearance=clearance),
                                          ob, estimator)
-        self.fixed_plan = fixed_schedule(self, target_depth)  # None: the controller solves
+        self.fixed_plan = fixed_schedule(self, geometry.target_m[0])  # None: the controller solves
         self.rejector = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejector)
         self._joint_stamps = StampGuard(self, 'robot/joint_states', self.rejector)
@@ -185,6 +207,9 @@ class NmpcNode(Node):
                                      polled(STATE_QOS, 200)))
         self._speed: Optional[float] = None  # the driver's, guarded by self._lock
         self._sources.subscribe(Float64, SPEED, self._on_speed, LATCHED_QOS)
+        # the driver's executed flips (latched): cross-checked against the joints' turns
+        self._sources.subscribe(Float64MultiArray, FLIPS, self._on_flips, LATCHED_QOS)
+        self.flip_note = ''  # the newest flip_check verdict ('' = agree)
         self.pub = self.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
         self.pub_time = self.create_publisher(Float64, 'mpc/solve_time', STATE_QOS)
         self.pub_limit = self.create_publisher(Float64, 'mpc/depth_limit', STATE_QOS)
@@ -251,6 +276,15 @@ class NmpcNode(Node):
         with self._lock:
             self._speed = speed
 
+    def _on_flips(self, msg: Float64MultiArray) -> None:
+        depths = [float(v) for v in msg.data]
+        if not all(math.isfinite(d) and d >= 0.0 for d in depths) or depths != sorted(depths):
+            self.rejector.reject(FLIPS, f'flips {depths[:5]} m: not finite, ascending depths '
+                                 '>= 0 (the cross-check keeps the last good list)')
+            return
+        with self._lock:
+            self.inputs.on_driver_flips(depths)
+
     def _on_period(self) -> None:
         drain(self)  # the inputs, stored under the lock by the callbacks
         self._wake.set()
@@ -294,7 +328,8 @@ class NmpcNode(Node):
             'decision time max [s]': stats['max'],
             'plan [m]': ', '.join(f'{d:.4f}' for d in plan) if plan else '',
             'insertion speed [m/s]': self.controller.config.problem.speed_mps,
-            'clearance': self.last_clearance})
+            'clearance': self.last_clearance,
+            'executed flips': self.flip_note or 'no disagreement with robot/flips'})
 
     def _solve(self) -> None:
         if self.fixed_plan is not None:
@@ -303,6 +338,14 @@ class NmpcNode(Node):
         with self._lock:
             meas = self.inputs.measurement()
             speed = self._speed
+            flip_note = self.inputs.flip_check()
+        if flip_note != self.flip_note:
+            # the plan counts the started and the shown turns (ControllerInputs); say a mismatch
+            if flip_note:
+                self.get_logger().warning(f'executed flips disagree: {flip_note}')
+            else:
+                self.get_logger().info('executed flips agree with robot/flips again')
+            self.flip_note = flip_note
         if speed is not None and speed != self.controller.config.problem.speed_mps:
             self.controller.set_speed(speed)  # the driver's speed, changed at run time
             self.get_logger().info(f'planning for the insertion speed {speed * 1e3:.2f} mm/s '
