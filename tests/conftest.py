@@ -90,6 +90,11 @@ def close_context(ctx: object) -> None:
     import rclpy
 
     gc.collect()
+    # What survived is alive now (imported modules, fixtures, caches): frozen, the next test's
+    # collection scans only what that test allocated, not the whole session's heap again
+    # (0.1 s a test on this machine, some 300 tests).  What was still referenced here and
+    # is garbage later is collected at the module's end (``_collect_after_module``).
+    gc.freeze()
     rclpy.try_shutdown(context=ctx)
     ctx.destroy()
 
@@ -142,6 +147,15 @@ def wait_for_publishers(executor: object, subscription: object, count: int = 1,
                         timeout: float = 10.0) -> bool:
     """Spin until ``subscription`` has matched ``count`` publishers."""
     return spin_until(executor, lambda: subscription.get_publisher_count() >= count, timeout)
+
+
+@pytest.fixture(scope='module', autouse=True)
+def _collect_after_module() -> Iterator[None]:
+    """After a module (its fixtures closed, nothing running), collect what was frozen."""
+    yield
+    gc.unfreeze()
+    gc.collect()
+    gc.freeze()
 
 
 @pytest.fixture(scope='session', autouse=True)
