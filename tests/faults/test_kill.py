@@ -44,7 +44,7 @@ DEPTH_M = 0.06        # long enough that the kill happens mid-insertion
 KILL_AT_M = 0.004     # kill once the insertion passed this depth
 TRACKING_TIMEOUT_S = 0.5
 COMMAND_TIMEOUT_S = 3.0
-HOLD_TIMEOUT_S = 2.0
+HOLD_TIMEOUT_S = 1.0  # held this long after the halt, then the run ends
 # The driver's watchdog runs once per tick of its joint-state timer: robot_driver
 # publish_rate_hz 30 in straight.yaml (1x: its node clock is the wall clock).
 CONTROL_PERIOD_S = 1.0 / 30.0

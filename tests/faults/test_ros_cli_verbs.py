@@ -143,8 +143,10 @@ def test_pub_repeats_at_its_rate_until_stopped_or_times(ros_context: Any, execut
     r = DriverRig(ros_context, executor)
     got: list[bool] = []
     r.rec.create_subscription(Bool, 'robot/stop', lambda m: got.append(m.data), STATE_QOS)
+    # -w 2: the driver and the probe above (by default the verb waits for one subscriber, and
+    # the probe, matched second under load, missed the three: seen at load average 9)
     out = _verb(r, 'pub', 'robot/stop', 'std_msgs/msg/Bool', '{data: false}', '--times', '3',
-                '--rate', '20')
+                '--rate', '20', '-w', '2')
     assert out.returncode == 0, out.stderr
     assert [ln.split(':')[0] for ln in out.stdout.splitlines()] == [
         'publishing #1', 'publishing #2', 'publishing #3']

@@ -3,17 +3,20 @@ Inspection never disturbs a run: every verb, round after round, during a real-ti
 
 Issue 30: two verbs (``echo.py list -t``, ``ros.py node list``) during a real-time run starved
 the tracker until its watchdog halted the insertion. Here the launcher runs scenario I at real
-time for ``DURATION_S``; from the moment the driver is active until the run ends every verb
-runs in turn (the graph verbs through the discovery daemon, ``echo`` and ``hz`` with their own
-participant), round after round. The run must reach its duration with no halt, every verb must
-answer (exit 0), and every ``node list`` must give the whole graph.
+time; from the moment the driver is active every verb runs in turn (the graph verbs through the
+discovery daemon, ``echo`` and ``hz`` with their own participant), ``ROUNDS`` rounds, and the
+run goes on for two more progress lines (a starved tracker's watchdog halts within its 0.5 s).
+The run must still be going then with no halt (the test ends it with SIGINT, exit 0), every
+verb must answer (exit 0), and every ``node list`` must give the whole graph.
 """
 
 import os
 from pathlib import Path
+import signal
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 import yaml
@@ -22,9 +25,10 @@ from needle_bringup.scenarios import scenario_path
 
 pytestmark = pytest.mark.graph
 
-# the run ends on its duration, not on a shortened depth: a plan flipping beyond a shortened
-# max_depth_m is refused and the driver then halts on the silent controller (seen at 30 mm)
-DURATION_S = 22.0  # 44 mm at 2 mm/s, real time: two rounds of the verbs or more
+# the test ends the run after the rounds (SIGINT), not a shortened depth: a plan flipping
+# beyond a shortened max_depth_m is refused and the driver then halts on the silent controller
+# (seen at 30 mm); the scenario's 140 mm (70 s) are far more than two rounds take (about 12 s)
+ROUNDS = 2
 NODES = ['/nmpc', '/plant', '/predictor', '/robot_driver', '/tracker', '/us_ingest', '/us_sim']
 VERBS = [
     ('ros', 'node', 'list'),
@@ -53,7 +57,7 @@ def _verb(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
 
 def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None:
     data = yaml.safe_load(scenario_path('straight').read_text())
-    data['launcher'].update(duration_s=DURATION_S, rate=1.0)
+    data['launcher'].update(rate=1.0)
     scenario = tmp_path / 'straight.yaml'
     scenario.write_text(yaml.safe_dump(data))
     assert _verb('ros', 'daemon', 'start').returncode == 0
@@ -76,13 +80,20 @@ def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None
     answers: list[tuple[tuple[str, ...], subprocess.CompletedProcess]] = []
     try:
         assert active.wait(180), 'the launcher did not activate the driver'
-        rounds = 0
-        while launch.poll() is None:
+        t0 = time.monotonic()
+        for _ in range(ROUNDS):
             for verb in VERBS:
                 if launch.poll() is not None:
                     break
                 answers.append((verb, _verb(*verb, timeout=30.0)))
-            rounds += 1
+        print(f'{ROUNDS} rounds of {len(VERBS)} verbs in {time.monotonic() - t0:.1f} s')
+        n = len(lines)  # then two more progress lines (about 2 s) of the undisturbed run
+        deadline = time.monotonic() + 30.0
+        while len(lines) < n + 2 and launch.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)  # polling the reader's lines (the launcher prints once a second)
+        running = launch.poll() is None
+        if running:
+            launch.send_signal(signal.SIGINT)
         launch.wait(60)
         reader.join(30)
     finally:
@@ -91,14 +102,13 @@ def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None
         _verb('ros', 'daemon', 'stop')
     text = '\n'.join(lines)
     tail = '\n'.join(ln for ln in lines if not ln.startswith('t ')) [-3000:]
+    assert running, tail  # nothing ended the run during the rounds
     assert launch.returncode == 0, tail
-    assert f'launch: duration limit {DURATION_S:g} s reached' in text, tail
+    assert 'launch: stopped by SIGINT' in text, tail
     assert 'halted' not in text, [ln for ln in lines if 'halted' in ln][:5]
-    assert rounds >= 2 and len(answers) >= len(VERBS)
-    # the graph ended while the last round ran: only what ran before its end must answer
-    during = answers[:len(answers) - len(VERBS)] if len(answers) > len(VERBS) else answers[:1]
-    for verb, out in during:
+    assert len(answers) == ROUNDS * len(VERBS)
+    for verb, out in answers:  # every verb ran while the graph was up: each answers
         assert out.returncode == 0, (verb, out.stderr)
-    for verb, out in during:
+    for verb, out in answers:
         if verb[1:] == ('node', 'list'):
             assert [n for n in out.stdout.split() if not n.startswith('/launcher_')] == NODES

@@ -55,7 +55,7 @@ class Client(threading.Thread):
             # the same messages (the Foxglove app offers both)
             with connect(f'ws://127.0.0.1:{self.port}', proxy=None, compression=None,
                          subprotocols=['foxglove.sdk.v1', 'foxglove.websocket.v1'],
-                         max_size=2**24) as ws:
+                         max_size=2**24, close_timeout=2.0) as ws:
                 self.subprotocol = ws.subprotocol
                 by_sub: dict[int, str] = {}
                 while not self.done.is_set():
@@ -137,7 +137,9 @@ def test_a_foxglove_client_receives_every_kind_of_contract_topic(ros_context, ex
             assert deserialize_message(client.got[t], cls) == msgs[t], t
     finally:
         client.done.set()
-        client.join(10)
+        # spun while the client closes (the bridge's unsubscribe wakes the executor)
+        spin_until(executor, lambda: not client.is_alive(), timeout=10.0)
+        client.join(1)
     # the client left: the bridge drops its subscriptions
     assert spin_until(executor, lambda: bridge.subscribed_topics() == [], timeout=20.0)
     assert bridge.sent >= len(WATCHED)
