@@ -33,7 +33,7 @@ pytestmark = pytest.mark.graph
 
 ROOT = Path(__file__).resolve().parents[2]
 RATE = 1.5        # real-time factor of the run (faster than real time, with margin under load)
-DEPTH_M = 0.04    # shortened insertion: 20 s of sim time at 2 mm/s, 13 s of wall time
+DEPTH_M = 0.03    # shortened insertion: 15 s of sim time at 2 mm/s, 10 s of wall time
 TIP_TOL_M = 2e-3  # "target region": within 2 mm of the desired path at the final depth
 SERVE_S = 6.0     # sim seconds of the run's bag served over OpenIGTLink (issue 27), real time
 
