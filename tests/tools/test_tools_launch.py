@@ -146,7 +146,7 @@ def test_missing_module_is_refused(tmp_path):
 
 
 def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
-    scen = str(_scenario(tmp_path, max_depth=0.05, speed=0.01))  # 5 s insertion
+    scen = str(_scenario(tmp_path, max_depth=0.03, speed=0.01))  # 3 s insertion
     runs = str(tmp_path / 'runs')
     # B: the "tracker host", recording; A: the "robot host", no recording
     b = Launcher(['--scenario', scen, '--nodes', 'fake_tracker', '--runs-dir', runs])
@@ -164,7 +164,7 @@ def test_two_launchers_one_graph_end_of_insertion_and_sigint(tmp_path):
         try:
             # B sees tracked tips, which its tracker only publishes on A's joint states
             b.wait_for(r'tip x \d')
-            b.wait_for(r'depth +(2[5-9]|[34]\d)\.\d\d mm')  # give the recorder time to record
+            b.wait_for(r'depth +[12]\d\.\d\d mm')  # give the recorder time to record
             b.proc.send_signal(signal.SIGINT)  # Ctrl-C on the tracker host
             assert b.finish() == 0, b.text
             a.wait_for(r'insertion complete', timeout=60)  # the robot host runs to the end
