@@ -52,9 +52,10 @@ def test_straight_insertion_bends_towards_plus_y_and_records_cutting_path() -> N
 
 def test_flip_reverses_bending_and_half_turn_is_between() -> None:
     runs = {}
+    inserted = Plant(NOMINAL, seed=0)
+    simulate_insertion(inserted, 0.05, 0.005)  # the shared first 50 mm, once
     for name, angle in (('none', 0.0), ('half', math.pi / 2), ('flip', math.pi)):
-        plant = Plant(NOMINAL, seed=0)
-        simulate_insertion(plant, 0.05, 0.005)
+        plant = copy.deepcopy(inserted)  # (the same state as a fresh plant inserted again)
         for k in range(1, 401):  # 40 mm more at a fixed bevel angle
             plant.step(0.02, 0.05 + k * 1e-4, angle)
         runs[name] = plant.tip()[1]
