@@ -38,8 +38,19 @@ def _py_files(*roots: Path) -> Iterator[Path]:
                 yield path
 
 
+_TREES: dict[Path, ast.Module] = {}  # each file parsed once for the module's tests (read only)
+
+
+@pytest.fixture(autouse=True, scope='module')
+def _trees_dropped_after() -> Iterator[None]:
+    yield
+    _TREES.clear()
+
+
 def _parse(path: Path) -> ast.Module:
-    return ast.parse(path.read_text(), filename=str(path))
+    if path not in _TREES:
+        _TREES[path] = ast.parse(path.read_text(), filename=str(path))
+    return _TREES[path]
 
 
 def _is_sys_path(node: ast.AST) -> bool:
