@@ -41,6 +41,7 @@ run_node(Hangs)
 IGNORES_SIGTERM = """
 import signal, time
 from needle_common.node import arm_stop_watchdogs
+signal.signal(signal.SIGQUIT, signal.SIG_IGN)  # as a background job of a script inherits it
 arm_stop_watchdogs()
 signal.signal(signal.SIGTERM, signal.SIG_IGN)
 print('up', flush=True)

@@ -29,9 +29,13 @@ def arm_stop_watchdogs() -> None:
 
     faulthandler's handler is C: it runs even while the main thread is blocked in a C call
     holding the GIL, where no Python signal handler (and none of rclpy's shutdown) can run.
-    The launcher sends SIGQUIT when SIGTERM did not end a node within its stop stage.
+    The launcher sends SIGQUIT when SIGTERM did not end a node within its stop stage.  The
+    chained action is the default one even where SIGQUIT came ignored: a background job of a
+    shell without job control (``nohup launcher ... &`` in a script) inherits SIG_IGN for it,
+    and then the stack was dumped but the node lived on until the launcher's SIGKILL.
     """
     try:
+        signal.signal(signal.SIGQUIT, signal.SIG_DFL)
         faulthandler.register(signal.SIGQUIT, all_threads=True, chain=True)
     except (AttributeError, RuntimeError, ValueError):  # no SIGQUIT (not Linux)
         pass
