@@ -27,7 +27,7 @@ pytestmark = pytest.mark.graph
 
 # the test ends the run after the rounds (SIGINT), not a shortened depth: a plan flipping
 # beyond a shortened max_depth_m is refused and the driver then halts on the silent controller
-# (seen at 30 mm); the scenario's 140 mm (70 s) are far more than two rounds take (about 12 s)
+# (seen at 30 mm); the scenario's 140 mm (70 s) outlast two rounds (28 s at load average 10)
 ROUNDS = 2
 NODES = ['/nmpc', '/plant', '/predictor', '/robot_driver', '/tracker', '/us_ingest', '/us_sim']
 VERBS = [
