@@ -46,7 +46,9 @@ def test_a_path_to_the_mcap_file_is_the_bag(tmp_path: Path) -> None:
     assert [m.log_time_ns for m in reader.messages()] == [10**9 + k * 10**8 for k in range(6)]
     assert bag_directory(file) == bag == bag_directory(bag)
     assert _run_dir(file) == run == _run_dir(bag)  # the report writes beside the run
-    assert scenario_geometry(file) == {'target_m': [0.14, 0.0]}
+    # the geometry's one owner (needle_common.geometry) derives the desired path: straight here
+    assert scenario_geometry(file) == {'target_m': [0.14, 0.0],
+                                       'desired_path_coeffs': [0.0, 0.0, 0.0, 0.0]}
     out = subprocess.run([sys.executable, '-m', 'needle_tools.bag_cli', 'info', str(file)],
                          capture_output=True, text=True, timeout=60, env=os.environ)
     assert out.returncode == 0, out.stderr
