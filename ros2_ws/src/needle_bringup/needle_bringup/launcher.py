@@ -65,6 +65,8 @@ NODE_MODULES: dict[str, str] = {
     'video_source': 'needle_igtl.video_source_node',
 }
 DEFAULT_NODES = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
+# The thread-count variables of the BLAS libraries numpy and scipy load (OpenBLAS, OpenMP).
+BLAS_THREAD_VARS = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS')
 # The node that publishes /clock when the rate is not 1: the driver, whose process runs the
 # simulated stages and so their simulated clock (``needle_sim.clock``, the ``sim_clock`` hook of
 # ``SimStages``; a hardware backend has none and refuses a rate).  It gets
@@ -1090,6 +1092,11 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     Path(run_dir / 'scenario.yaml').write_text(Path(cfg.scenario).read_text())
     env = dict(os.environ)
     env.setdefault('PYTHONUNBUFFERED', '1')
+    # one BLAS thread per node (unless the user says otherwise): the nodes' matrices are small,
+    # and a graph of ~8 processes each with OpenBLAS's spinning worker threads oversubscribes
+    # the cores (docs/performance.md, 'One BLAS thread per process')
+    for var in BLAS_THREAD_VARS:
+        env.setdefault(var, '1')
 
     children: list[Child] = []
     recorder: Optional[Child] = None
