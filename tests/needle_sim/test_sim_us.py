@@ -282,3 +282,30 @@ def test_render_matches_the_reference_for_other_configs(kw: dict) -> None:
         assert got[1] == want[1]
         assert np.array_equal(got[0], want[0])
         assert np.array_equal(sim.last_envelope, ref.last_envelope)
+
+
+def _echo(**kw: object) -> tuple[np.ndarray, tuple[int, int]]:
+    sim = UltrasoundSim(UsSimConfig(**kw), seed=2)
+    img, truth = sim.render(0.03, SHAPE)
+    return cv2.medianBlur(img, 5), (int(round(truth[0])), int(round(truth[1])))
+
+
+def test_needle_echo_variations_ring_arc_display_gain_and_saturated_frames() -> None:
+    # issue 26: the needle echo model and the display of the tracker's variation test bed
+    r = 10  # 1.27 mm / 63 um / 2
+    img, (u, v) = _echo(needle_fill=0.0, comet_brightness=0.0)  # hollow ring
+    assert img[v, u] + 40 < min(img[v - r, u], img[v + r, u], img[v, u - r], img[v, u + r])
+    img, (u, v) = _echo(needle_fill=0.0, needle_arc_deg=180.0, comet_brightness=0.0)
+    assert img[v - r, u] > img[v + r, u] + 40  # the upper arc only
+    assert img[v, u - r] > img[v + r, u]  # its ends reach the sides
+    base, _ = _echo()
+    up, _ = _echo(display_gain_db=10.0)
+    shift = up.astype(int) - base.astype(int)
+    assert np.median(shift[base < 150]) == pytest.approx(10.0 * 255 / 55, abs=1.0)
+    deep, _ = _echo(tgc_slope_db_per_m=300.0)  # deeper brighter, the top rows as before
+    assert np.median(deep[400:460].astype(int) - base[400:460]) > 10
+    sim = UltrasoundSim(UsSimConfig(faults=UsFaults(saturated_prob=1.0)), seed=2)
+    f = sim.frame(0.0, 0.03, SHAPE)
+    assert f.truth is None and 'saturated' in f.flags and np.mean(f.image == 255) > 0.8
+    with pytest.raises(ValueError, match='needle_arc_deg'):
+        UsSimConfig(needle_arc_deg=0.0)

@@ -1,6 +1,7 @@
 """Tier A: the ROS-free Algorithm 5.1 core against analytic answers and synthetic truth."""
 
 import math
+from typing import Optional
 
 import numpy as np
 import pytest
@@ -126,8 +127,14 @@ def test_comet_tail_does_not_bias_the_centroid_downwards() -> None:
 
 def test_automatic_initialisation_finds_the_needle() -> None:
     frames, results = _run(SyntheticConfig(noise=0.6, n_clutter=6), 10, init=False)
-    assert results[0].ok and results[0].reason == 'initialised'
-    assert math.hypot(results[0].u - frames[0][1][0], results[0].v - frames[0][1][1]) < 2.0
+    # Issue 26: automatic initialisation needs the comet tail to stand 1 to 2 speckle sigmas
+    # above its sides (the in-process closed loop's seed 2 locked on tissue with a weaker
+    # test); this generator's 1-px tail lines mostly vanish in the median filter, so the
+    # needle is taken on the third frame here (it was the first).
+    k = next(i for i, r in enumerate(results) if r.ok)
+    assert k <= 2 and results[k].reason == 'initialised'
+    assert not any(r.ok for r in results[:k])
+    assert math.hypot(results[k].u - frames[k][1][0], results[k].v - frames[k][1][1]) < 2.0
 
 
 def test_blank_frames_out_of_view_and_reacquisition() -> None:
@@ -201,3 +208,44 @@ def test_without_the_tail_requirement_round_clutter_can_be_taken() -> None:
     results = [tracker.update(seq.frame(k)[0]) for k in range(25)]
     # documents why reacquire_tail exists: a tail-less disc passes the other tests
     assert any(r.ok for r in results[10:25])
+
+
+@pytest.mark.parametrize('kw, appearance, offset', [
+    (dict(), 'disc', 0.0),
+    (dict(needle_fill=0.0, comet_brightness=0.0), 'ring', None),
+    (dict(needle_fill=0.0, needle_arc_deg=180.0, needle_top_boost=0.6, comet_brightness=0.0),
+     'arc', 3.0),
+    # with a comet tail the biggest blob (SUSAN) is the tail, below the centre
+    (dict(needle_fill=0.0, needle_arc_deg=180.0, needle_top_boost=0.6, comet_brightness=0.5),
+     'arc', None),
+])
+def test_the_centre_of_each_appearance_and_its_offset(kw: dict, appearance: str,
+                                                      offset: Optional[float]) -> None:
+    # issue 26: the tip is the needle's centre whatever its echo, with the appearance and the
+    # offset from the Algorithm 5.1 blob centroid (an upper arc's centroid lies above it)
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
+
+    sim = UltrasoundSim(UsSimConfig(**kw), seed=8)
+    xs = np.linspace(0.0, 0.03, 40)
+    frames = [sim.render(0.025 + 1e-4 * k, np.column_stack([xs, 0.5 * xs ** 2 + 2e-5 * k]))
+              for k in range(20)]
+    tracker = NeedleTracker(TrackerConfig(), init_uv=frames[0][1])
+    results = [tracker.update(img) for img, _ in frames]
+    assert all(r.ok for r in results), [r.reason for r in results if not r.ok]
+    err = [math.hypot(r.u - t[0], r.v - t[1]) for r, (_, t) in zip(results, frames)]
+    assert max(err) < 2.0
+    assert {r.appearance for r in results[5:]} == {appearance}
+    if offset is not None:
+        assert np.median([r.offset_v for r in results]) >= offset
+    assert all(r.contrast > 3.0 for r in results)
+
+
+def test_lost_says_why_nothing_qualifies() -> None:
+    seq = SyntheticSequence(SyntheticConfig(noise=0.6, out_of_view=((5, 30),)), seed=5)
+    tracker = NeedleTracker(TrackerConfig(), init_uv=seq.frame(0)[1])
+    results = [tracker.update(seq.frame(k)[0]) for k in range(14)]
+    lost = [r for r in results if r.status == STATUS_LOST]
+    assert lost and all(r.reason for r in lost)
+    # the weakest evidence is named, e.g. 'best candidate confidence 0.00 < 0.60 (contrast: ...)'
+    assert any(r.reason.startswith('best candidate confidence') and '(' in r.reason
+               for r in lost)

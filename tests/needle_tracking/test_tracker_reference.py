@@ -113,7 +113,11 @@ def _ref_fast_ssd_search(prev: np.ndarray, prev_center: tuple[int, int], cur: np
 
 def _ref_detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
                        mask: np.ndarray, median_ksize: int = 5, subpixel: str = 'mean',
-                       intensity_weighted: bool = True) -> Optional[Detection]:
+                       intensity_weighted: bool = True, figures: bool = True
+                       ) -> Optional[Detection]:
+    # ``figures`` (issue 26): the tracker asks for the blob only; the reference computes
+    # every figure anyway and the tracker reads only the centroid and fill
+    del figures
     n = roi_size
     u0, v0 = roi_origin(center, frame.shape, n)
     roi = frame[v0:v0 + n, u0:u0 + n]
@@ -247,8 +251,10 @@ def _ref_std_below(img: np.ndarray, limit: float) -> bool:
     return float(img.std()) < limit
 
 
+# The tracker's candidate search is ``appearance.contrast_search`` since issue 26;
+# ``detection.global_search`` stays a primitive and is compared with its reference directly.
 _REFERENCE = {'detect_needle': _ref_detect_needle, 'fast_ssd_search': _ref_fast_ssd_search,
-              'global_search': _ref_global_search, '_std_below': _ref_std_below}
+              '_std_below': _ref_std_below}
 
 
 def _sim_frames(faults: UsFaults, n: int, seed: int, sway_m: float) -> list:
@@ -311,3 +317,13 @@ def test_tracker_matches_the_reference_primitives(sequences: dict, kw: dict, ini
             statuses.add((a.status, a.reason.split(' ')[0]))
         assert got._rng.bit_generator.state == want._rng.bit_generator.state, name
     assert {'ok', 'miss'} <= {s for s, _ in statuses}
+
+
+def test_global_search_matches_the_reference(sequences: dict) -> None:
+    from needle_tracking.detection import global_search
+
+    for frames in sequences.values():
+        for img, truth in frames[::10]:
+            for kw in ({}, {'around': truth or (320.0, 240.0), 'half_window': 90.0}):
+                assert global_search(img, 21, 4, candidates=5, **kw) == \
+                    _ref_global_search(img, 21, 4, candidates=5, **kw)

@@ -56,9 +56,10 @@ class UsFaults:
     out_of_view: tuple[tuple[float, float], ...] = ()
     clutter_count: int = 0
     clutter_brightness: float = 1.0
+    saturated_prob: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ('drop_prob', 'blank_prob'):
+        for name in ('drop_prob', 'blank_prob', 'saturated_prob'):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f'UsFaults.{name} must be in [0, 1], got {value}')
@@ -102,6 +103,16 @@ class UsSimConfig:
     needle_brightness : needle echo amplitude (tissue mean = 1).
     comet_length_m, comet_period_m : comet-tail reverberation length and band spacing (m).
     comet_brightness : comet-tail amplitude at its start, relative to the needle echo.
+    needle_fill : amplitude of the needle's interior relative to its wall: 1 is the filled disc
+        (the default, the image the graph and the evaluation use), 0 a hollow lumen (a ring).
+    needle_arc_deg : angular extent of the wall echo, centred on the top (360: the whole
+        circle; 180: the upper half, the usual specular arc; < 180: a partial arc).
+    needle_wall_px : Gaussian sigma (px) of the wall echo across the wall (ring, arcs).
+    needle_top_boost : how much brighter the upper wall is (x (1 + boost) at the top,
+        x (1 - boost) at the bottom).
+    display_gain_db : display gain added after log compression (dB; shifts every gray level).
+    tgc_slope_db_per_m : residual depth gain of a mis-set TGC (dB per m of depth; > 0 deeper
+        brighter), on top of ``attenuation_per_m``.
     z_drift_per_m : out-of-plane drift of the needle, z = drift * probe x (m per m).
     texture_rows, texture_cols : size of the precomputed speckle textures (px).
     faults : UsFaults.
@@ -135,6 +146,12 @@ class UsSimConfig:
     comet_length_m: float = 3.5e-3
     comet_period_m: float = 4.5e-4
     comet_brightness: float = 0.35
+    needle_fill: float = 1.0
+    needle_arc_deg: float = 360.0
+    needle_wall_px: float = 1.5
+    needle_top_boost: float = 0.5
+    display_gain_db: float = 0.0
+    tgc_slope_db_per_m: float = 0.0
     z_drift_per_m: float = 0.0
     texture_rows: int = 1024
     texture_cols: int = 1024
@@ -157,14 +174,33 @@ class UsSimConfig:
                 raise ValueError(f'UsSimConfig.{name} must be finite and > 0, got {value}')
         nonneg = ('gel_depth_m', 'boundary_wave_px', 'gel_echogenicity', 'tissue_echogenicity',
                   'boundary_brightness', 'attenuation_per_m', 'noise_level',
-                  'needle_brightness', 'comet_length_m', 'comet_brightness', 'rf_cycles_per_px')
+                  'needle_brightness', 'comet_length_m', 'comet_brightness', 'rf_cycles_per_px',
+                  'needle_fill', 'needle_wall_px')
         for name in nonneg:
             value = getattr(self, name)
             if not math.isfinite(value) or value < 0.0:
                 raise ValueError(f'UsSimConfig.{name} must be finite and >= 0, got {value}')
-        for name in ('u0', 'v0', 'floor_db', 'z_drift_per_m', 'fascia_depth_m'):
+        for name in ('u0', 'v0', 'floor_db', 'z_drift_per_m', 'fascia_depth_m',
+                     'display_gain_db', 'tgc_slope_db_per_m'):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f'UsSimConfig.{name} must be finite')
+        if not 0.0 < self.needle_arc_deg <= 360.0:
+            raise ValueError(f'UsSimConfig.needle_arc_deg must be in (0, 360], '
+                             f'got {self.needle_arc_deg}')
+        if not 0.0 <= self.needle_top_boost <= 1.0:
+            raise ValueError(f'UsSimConfig.needle_top_boost must be in [0, 1], '
+                             f'got {self.needle_top_boost}')
+
+    @property
+    def attenuation_net_per_m(self) -> float:
+        """Envelope attenuation (1/m) with the TGC's residual slope (the same when it is 0)."""
+        return self.attenuation_per_m - self.tgc_slope_db_per_m * math.log(10.0) / 20.0
+
+    @property
+    def filled_disc(self) -> bool:
+        """True for the default needle echo (filled disc, upper wall x 1.5)."""
+        return (self.needle_fill == 1.0 and self.needle_arc_deg == 360.0
+                and self.needle_top_boost == 0.5)
 
 
 @dataclass(frozen=True)
@@ -265,7 +301,7 @@ class UltrasoundSim:
                  + 0.4 * cfg.boundary_wave_px * np.sin(2 * math.pi * cols / 71.0 + 2 * phase))
         tissue_mask = 1.0 / (1.0 + np.exp(-(rows - b_row) / 1.5))  # smooth step
         depth_m = rows * cfg.pixel_size_m
-        atten = np.exp(-cfg.attenuation_per_m * depth_m)
+        atten = np.exp(-cfg.attenuation_net_per_m * depth_m)
         self._w_tissue = (cfg.tissue_echogenicity * tissue_mask * atten).astype(np.float32)
         self._w_gel = (cfg.gel_echogenicity * (1.0 - tissue_mask) * atten).astype(np.float32)
         self._r_split_lo = int(max(0, math.floor(b_row.min() - 12)))
@@ -283,7 +319,8 @@ class UltrasoundSim:
         self._noise = (cfg.noise_level * np.hypot(noise[0], noise[1]) / math.sqrt(2.0)
                        ).astype(np.float32)
         self._scale = np.float32(20.0 / math.log(10.0) * 255.0 / cfg.dynamic_range_db)
-        self._offset = np.float32(-cfg.floor_db * 255.0 / cfg.dynamic_range_db)
+        self._offset = np.float32(-(cfg.floor_db - cfg.display_gain_db) * 255.0
+                                  / cfg.dynamic_range_db)
         self.gain = cfg.gain
         self._gain_changed = False
         # -- for render: the boundary echo times the gain (made again when the gain changes)
@@ -422,8 +459,11 @@ class UltrasoundSim:
         np.exp(echo, out=echo)
         echo += 1.0
         np.divide(1.0, echo, out=echo)  # the disc, edge blurred by about the PSF
+        if not cfg.filled_disc:
+            echo = self._wall_echo(du, dv, r, echo)
         echo *= cfg.needle_brightness
-        echo *= 1.0 + 0.5 * np.minimum(np.maximum(-dv / r, -1.0), 1.0)  # brighter upper wall
+        echo *= 1.0 + np.float32(cfg.needle_top_boost) * np.minimum(np.maximum(-dv / r, -1.0),
+                                                                     1.0)  # brighter top
         # comet tail: decaying reverberation bands below the needle, about its width; 0 (and
         # not computed) outside the rows 0 < below < tail
         below = dv - r
@@ -441,9 +481,26 @@ class UltrasoundSim:
             comet *= 0.55 + 0.45 * np.cos(2.0 * math.pi * below / period)  # bands
             comet *= np.exp(-np.maximum(below, 0.0) / max(0.35 * tail, 1.0))  # decay
             echo[rows[0]:rows[-1] + 1] += comet
-        atten = math.exp(-cfg.attenuation_per_m * v * cfg.pixel_size_m)
+        atten = math.exp(-cfg.attenuation_net_per_m * v * cfg.pixel_size_m)
         echo *= self.gain * atten
         return v_lo, v_hi, u_lo, u_hi, echo
+
+    def _wall_echo(self, du: np.ndarray, dv: np.ndarray, r: float, disc: np.ndarray
+                   ) -> np.ndarray:
+        """
+        A needle echo other than the filled disc: ``needle_fill`` x the disc plus the wall.
+
+        The wall is a Gaussian ridge (sigma ``needle_wall_px``) on the circle of radius r,
+        kept within ``needle_arc_deg`` / 2 of the top (a smooth 10-degree taper at the ends).
+        """
+        cfg = self.config
+        d = np.sqrt(du * du + dv * dv)
+        wall = np.exp(-0.5 * ((d - r) / cfg.needle_wall_px) ** 2)
+        if cfg.needle_arc_deg < 360.0:
+            ang = np.degrees(np.abs(np.arctan2(du, -dv)))  # 0 at the top, 180 at the bottom
+            half = 0.5 * cfg.needle_arc_deg
+            wall = wall * np.clip((half - ang) / 10.0 + 0.5, 0.0, 1.0)
+        return (cfg.needle_fill * disc + wall).astype(np.float32)
 
     def _clutter_patches(self, probe_x: float) -> list[tuple[int, int, int, int, np.ndarray]]:
         """The clutter echoes of the elevation slice at ``probe_x``, as ``_needle_patch``."""
@@ -566,6 +623,11 @@ class UltrasoundSim:
         if faults.blank_prob > 0.0 and self._rng.random() < faults.blank_prob:
             blank = np.zeros((self.config.height, self.config.width), dtype=np.uint8)
             return UsFrame(t, blank, None, tuple(flags + ['blank']))
+        if faults.saturated_prob > 0.0 and self._rng.random() < faults.saturated_prob:
+            img, _ = self.render(probe_x, needle_shape)
+            shift = 40.0 * 255.0 / self.config.dynamic_range_db
+            img = cv2.convertScaleAbs(img, alpha=1.0, beta=shift)
+            return UsFrame(t, img, None, tuple(flags + ['saturated']))
         hidden = any(a <= t <= b for a, b in faults.out_of_view)
         if hidden:
             flags.append('out_of_view')

@@ -4,9 +4,13 @@ Command line: ``python -m needle_tracking track BAG --topic /us/image --roi U V`
 Reads a rosbag2 bag (MCAP or sqlite3) of ``sensor_msgs/Image`` frames through
 ``needle_tools.bag.BagReader`` (the reader of replay: a truncated or unfinished MCAP bag is read
 up to its last complete record, said on stderr), runs the Algorithm 5.1 tracker (ROS-free) and
-writes CSV to stdout: ``stamp_ns,u_px,v_px,confidence,status,reason``, one row per frame; u/v
-are empty and the confidence 0 where the track is lost.  A missing or unreadable bag, a corrupt
-message, or a missing topic or one of another type, is reported on stderr with exit code 2.
+writes CSV to stdout: ``stamp_ns,u_px,v_px,confidence,status,reason,appearance,offset_u_px,
+offset_v_px,contrast``, one row per frame; u/v (the needle's centre) are empty and the
+confidence 0 where the track is lost; ``appearance`` is the echo the centre was fitted to
+(disc, ring, arc, partial_arc), the offsets the centre minus the Algorithm 5.1 blob centroid,
+``contrast`` the echo's contrast in units of the surrounding speckle's spread.  A missing or
+unreadable bag, a corrupt message, or a missing topic or one of another type, is reported on
+stderr with exit code 2.
 """
 
 import argparse
@@ -20,7 +24,8 @@ from needle_tracking.frames import decode_image
 from needle_tracking.tracker import NeedleTracker, STATUS_LOST, TrackerConfig
 
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
-COLUMNS = ('stamp_ns', 'u_px', 'v_px', 'confidence', 'status', 'reason')
+COLUMNS = ('stamp_ns', 'u_px', 'v_px', 'confidence', 'status', 'reason', 'appearance',
+           'offset_u_px', 'offset_v_px', 'contrast')
 EXIT_USAGE = 2
 
 
@@ -111,11 +116,12 @@ def track_bag(bag: str, topic: str, roi: Optional[tuple[float, float]], config: 
             bad += 1
             if bad <= 5:
                 print(f'warning: frame {rows - 1} (stamp {stamp_ns}) rejected: {exc}', file=err)
-            writer.writerow((stamp_ns, '', '', '0', 'invalid', str(exc)))
+            writer.writerow((stamp_ns, '', '', '0', 'invalid', str(exc), '', '', '', ''))
             continue
         r = tracker.update(frame)
         conf = 0.0 if r.status == STATUS_LOST or not r.ok else r.confidence
-        writer.writerow((stamp_ns, _fmt(r.u), _fmt(r.v), f'{conf:.3f}', r.status, r.reason))
+        writer.writerow((stamp_ns, _fmt(r.u), _fmt(r.v), f'{conf:.3f}', r.status, r.reason,
+                         r.appearance, _fmt(r.offset_u), _fmt(r.offset_v), _fmt(r.contrast)))
     if bad:
         print(f'warning: {bad} of {rows} frames rejected', file=err)
     return rows
@@ -132,7 +138,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument('--roi', nargs=2, type=float, metavar=('U', 'V'),
                    help='needle pixel (column, row) in the first frame; automatic if omitted')
     t.add_argument('--roi-size', type=int, default=75, help='ROI side (px)')
-    t.add_argument('--mask-diameter', type=int, default=21, help='SUSAN mask diameter (px)')
+    t.add_argument('--mask-diameter', type=int, default=21,
+                   help='SUSAN mask diameter (px), about the needle diameter')
+    t.add_argument('--needle-diameter', type=float, default=0.0,
+                   help='the needle outer diameter (px) for the appearance fit '
+                        '(default: the mask diameter)')
     t.add_argument('--max-jump', type=float, default=12.0,
                    help='largest plausible motion (px per frame)')
     t.add_argument('--output', '-o', help='CSV file (default stdout)')
@@ -143,7 +153,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         config = TrackerConfig(roi_size=args.roi_size, mask_diameter_px=args.mask_diameter,
-                               max_jump_px=args.max_jump)
+                               max_jump_px=args.max_jump,
+                               needle_diameter_px=args.needle_diameter)
         roi = None
         if args.roi is not None:
             roi = (float(args.roi[0]), float(args.roi[1]))

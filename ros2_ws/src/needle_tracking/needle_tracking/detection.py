@@ -287,7 +287,7 @@ def _median_blur(img: np.ndarray, ksize: int) -> np.ndarray:
 
 def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
                   mask: np.ndarray, median_ksize: int = 5, subpixel: str = 'mean',
-                  intensity_weighted: bool = True) -> Optional[Detection]:
+                  intensity_weighted: bool = True, figures: bool = True) -> Optional[Detection]:
     """
     Run median filter, isodata threshold and SUSAN in the ROI around ``center``.
 
@@ -307,6 +307,9 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
         Sub-pixel refinement: 'usan' (USAN-map peak), 'centroid', or 'mean' of both.
     intensity_weighted : bool
         Sub-pixel centroid weighted by gray level above the threshold (else binary shape).
+    figures : bool
+        Also compute the figures ``detection_confidence`` scores (contrast, ring and tail
+        excess); without them they are NaN (the tracker measures its own evidence, issue 26).
 
     Returns
     -------
@@ -372,6 +375,10 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
         fu, fv = 0.5 * (fu + pu), 0.5 * (fv + pv)
     disc = (xx - fu) ** 2 + (yy - fv) ** 2 <= r * r
     fill = min(1.0, float((bwin * disc).sum()) / mask_area)
+    if not figures:
+        return Detection(u=fu + u0, v=fv + v0, nucleus=(nu + u0, nv + v0), fill=fill,
+                         contrast=math.nan, threshold=thr, ring_excess=math.nan,
+                         tail_excess=math.nan)
     # Contrast: needle vs ROI background (outside a 2r-radius disc) in robust units (median
     # and MAD), so a bright structure elsewhere in the ROI does not mask the needle.
     disc_px = filt[lo_v:hi_v, lo_u:hi_u][disc]  # mean: exact integer sum / count

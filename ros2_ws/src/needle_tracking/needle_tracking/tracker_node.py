@@ -17,6 +17,7 @@ takes about a millisecond per frame (scripts/bench_tracker.py), well below the f
 """
 
 from collections import deque
+import math
 from typing import Any, Optional
 
 from builtin_interfaces.msg import Time
@@ -158,6 +159,13 @@ class TrackerNode(Node):
             state, level = ('tracking' if res.status == 'ok' else f'miss: {res.reason}'), 0
         return Health(state=state, level=level, values={
             'confidence': float(res.confidence) if res is not None else None,
+            'appearance': res.appearance if res is not None and res.ok else None,
+            'centre offset u px': (float(res.offset_u) if res is not None and res.ok
+                                   else None),
+            'centre offset v px': (float(res.offset_v) if res is not None and res.ok
+                                   else None),
+            'echo contrast sigma': (float(res.contrast) if res is not None
+                                    and math.isfinite(res.contrast) else None),
             'track losses': self.lost_events, 'frames': self.frames, 'tips': self.tips,
             'tips waiting for a joint sample': len(self._pending)})
 
