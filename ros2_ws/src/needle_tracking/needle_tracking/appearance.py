@@ -265,13 +265,18 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
                      coarse_score=coarse)
 
 
+#: how far (in radii) above the centre each appearance's bright part reaches
+_ECHO_RISE = {'arc': 1.0, 'partial_arc': 1.0}
+
+
 def fit_alternatives(filt: np.ndarray, fit: CentreFit, diameter_px: float,
                      origin: tuple[int, int] = (0, 0)) -> CentreFit:
     """
     ``fit`` with the best not-needle blob (``ALTERNATIVES``) fitted at its place.
 
-    At half resolution like the fit's coarse stage, within +-1 coarse px of its centre; the
-    result's ``margin`` says how much better the needle's appearance fits.
+    At half resolution like the fit's coarse stage, within +-1 coarse px of its centre (for
+    an arc, from there up to its bright part a radius above); the result's ``margin`` says
+    how much better the needle's appearance fits.
     """
     d = float(diameter_px)
     rows, cols = filt.shape
@@ -280,11 +285,18 @@ def fit_alternatives(filt: np.ndarray, fit: CentreFit, diameter_px: float,
     small = cv2.resize(filt, (cols // 2, rows // 2), interpolation=cv2.INTER_AREA)
     ju = int(round((fit.u - origin[0] - 0.5) / 2.0))
     jv = int(round((fit.v - origin[1] - 0.5) / 2.0))
-    a0u, a0v = ju - 1 - h2, jv - 1 - h2
+    # the window of the centre +-1 coarse px, clipped to the ROI (near the image's border the
+    # needle's own fit was restricted the same way); the centre itself must be in it
     r2, c2 = small.shape
-    if a0u < 0 or a0v < 0 or a0u + 2 * h2 + 3 > c2 or a0v + 2 * h2 + 3 > r2:
-        return fit
-    near = small[a0v:a0v + 2 * h2 + 3, a0u:a0u + 2 * h2 + 3].astype(np.float32)
+    # an arc's bright part lies above the centre (by up to a radius): the blobs are fitted
+    # where the echo is, from the centre up to it
+    up = int(math.ceil(0.25 * d * _ECHO_RISE.get(fit.appearance, 0.0)))
+    a0u, a0v = max(0, ju - 1 - h2), max(0, jv - 1 - up - h2)
+    a1u, a1v = min(c2, ju + 2 + h2), min(r2, jv + 2 + h2)
+    if a1u - a0u < 2 * h2 + 1 or a1v - a0v < 2 * h2 + 1:
+        # not measurable: no evidence that it is unlike clutter (margin 0)
+        return replace(fit, alt_score=fit.coarse_score, alt='unmeasured')
+    near = small[a0v:a1v, a0u:a1u].astype(np.float32)
     alt_score, alt = -1.0, ''
     for aname, tpl in zip(ALTERNATIVES, tpls):
         score = float(_ncc(near, tpl).max())
@@ -339,7 +351,7 @@ def _contrast_masks(diameter_px: float, appearance: str, frac_u: int, frac_v: in
 
 
 def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
-                  appearance: str) -> tuple[float, float, float]:
+                  appearance: str) -> tuple[float, float, float, float]:
     """
     The echo's contrast to the surrounding speckle, in units of the speckle's spread.
 
@@ -357,10 +369,16 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
 
     Returns
     -------
-    (z, background median, background sigma)
+    (z, background median, background sigma, z of the bright tail)
         z = (mean of the echo's brighter half - median of the annulus) / max(1.4826 MAD of
-        the annulus, 1 gray level);
-        z is 0 when too little of the annulus lies in the image.
+        the annulus, 1 gray level).  The last is the same contrast in units of the annulus's
+        spread measured on its bright tail, max(1.4826 MAD, (95th percentile - median) /
+        1.645): the two agree on fully developed speckle (both are the standard deviation of a
+        normal law), but where the background is not a speckle of that kind (sparse
+        scatterers on an anechoic background: a gel, a fluid, a cyst's edge, or bright clutter
+        next to the echo), the MAD measures the dark gaps and calls any bright grain an
+        outlier; the tail's spread does not (``NeedleTracker.measure`` judges acquisitions by
+        it).  Both are 0 when too little of the annulus lies in the image.
 
     """
     iu, iv = int(math.floor(u)), int(math.floor(v))
@@ -370,19 +388,23 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     u0, v0, u1, v1 = iu - h, iv - h, iu + h + 1, iv + h + 1
     cu0, cv0, cu1, cv1 = max(u0, 0), max(v0, 0), min(u1, cols), min(v1, rows)
     if cu1 <= cu0 or cv1 <= cv0:
-        return 0.0, 0.0, 0.0
+        return 0.0, 0.0, 0.0, 0.0
     win = filt[cv0:cv1, cu0:cu1]
     sl = (slice(cv0 - v0, cv1 - v0), slice(cu0 - u0, cu1 - u0))
     e = win[echo[sl]]
     b = win[annulus[sl]]
     if e.size < 4 or b.size < 0.5 * annulus.sum():
-        return 0.0, 0.0, 0.0
-    med = _median_u8(b)
+        return 0.0, 0.0, 0.0, 0.0
+    cum = np.bincount(b, minlength=256).cumsum()
+    med = float(cum.searchsorted((b.size + 1) // 2))
+    q95 = float(cum.searchsorted(int(math.ceil(0.95 * b.size))))
     sigma = 1.4826 * _median_u8(np.abs(b.astype(np.int16) - int(med)).astype(np.uint8))
     # the echo's brighter half (an appearance only approximates where its bright part is)
     top = np.partition(e, e.size // 2)[e.size // 2:]
-    z = (float(top.mean()) - med) / max(sigma, SIGMA_FLOOR)
-    return z, med, sigma
+    lift = float(top.mean()) - med
+    z = lift / max(sigma, SIGMA_FLOOR)
+    z_tail = lift / max(sigma, (q95 - med) / 1.645, SIGMA_FLOOR)
+    return z, med, sigma, z_tail
 
 
 def _median_u8(values: np.ndarray) -> float:

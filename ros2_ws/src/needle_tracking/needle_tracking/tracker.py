@@ -285,6 +285,7 @@ class Candidate:
     filt: np.ndarray  # the median-filtered ROI
     origin: tuple[int, int]  # its top-left corner in the frame
     tail: float = math.nan  # comet-tail contrast (appearance.tail_contrast), when measured
+    contrast_tail: float = math.nan  # the contrast in units of the bright tail's spread
 
 
 def _ramp(x: float, lo: float, hi: float) -> float:
@@ -419,7 +420,8 @@ class NeedleTracker:
                          (u0, v0))
         if fit is None:
             return None, 'flat ROI'
-        z, _, _ = echo_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px, fit.appearance)
+        z, _, _, z_tail = echo_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px,
+                                        fit.appearance)
         likeness = 1.0
         if self._template is not None:
             patch = self._patch(filt, fit.u - u0, fit.v - v0)
@@ -455,6 +457,10 @@ class NeedleTracker:
             # the needle's circle than by a blob of another size or shape ...
             fit = fit_alternatives(filt, fit, cfg.diameter_px, (u0, v0))
             parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
+            # ... brighter than the surroundings' bright tail, not only than their median
+            # (a cluster of sparse scatterers on a dark gel or fluid, or a bright grain next
+            # to clutter, is far above the median of its dark gaps; see echo_contrast)
+            parts['contrast'] = _ramp(z_tail, cfg.min_contrast, 2.0 * cfg.min_contrast)
             # ... and with a comet tail below it if the track's echo had one (learned)
             tail = tail_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px)
             if cfg.reacquire_tail and ((self._auto_init and not self._ever_ok)
@@ -473,7 +479,7 @@ class NeedleTracker:
             conf = float(np.prod(list(parts.values()))) * (0.7 + 0.3 * match)
         if conf < need:
             return Candidate(None, fit, z, likeness, parts, conf, fit.u, fit.v, filt,
-                             (u0, v0), tail), ''
+                             (u0, v0), tail, z_tail), ''
         det = self._blob(frame, center)
         if det is None:
             return None, 'no bright blob in the ROI'
@@ -484,7 +490,8 @@ class NeedleTracker:
         u, v = fit.u, fit.v
         if fit.appearance == 'disc' and math.hypot(det.u - u, det.v - v) <= 0.1 * cfg.diameter_px:
             u, v = det.u, det.v
-        return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0), tail), ''
+        return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0), tail,
+                         z_tail), ''
 
     def _patch(self, filt: np.ndarray, u: float, v: float) -> Optional[np.ndarray]:
         """The (2h + 1)-square patch of ``filt`` around (u, v) (ROI px), float32, or None."""
@@ -531,6 +538,8 @@ class NeedleTracker:
         name = min(cand.parts, key=cand.parts.get)
         if name == 'contrast':
             value = f'{cand.contrast:.1f} sigma'
+            if 'unlike clutter' in cand.parts:  # acquisition: the bright tail's spread
+                value = f"{cand.contrast_tail:.1f} sigma of the surroundings' bright tail"
         elif name == 'shape':
             value = f'NCC {cand.fit.score:.2f}'
         elif name == 'unlike clutter':
@@ -735,7 +744,11 @@ class NeedleTracker:
         around = self._last if self._last is not None else self._pred
         half = None
         if around is not None:
-            half = cfg.reacquire_window_px * self._lost_frames
+            # The window grows with the time lost (the needle moves while out of view), but
+            # not before the first tip: the operator's ROI says where the needle will be (it
+            # may not have reached the image plane yet), and a search of the whole frame
+            # would only find the best of the speckle's and tissue's many needle-sized blobs.
+            half = cfg.reacquire_window_px * (self._lost_frames if self._ever_ok else 1)
         # Lost for long (the needle out of view): the global search on every
         # ``search_every``-th frame only, the last position on every frame.
         search = (self._lost_frames <= cfg.search_every or self._pending is not None
