@@ -167,6 +167,19 @@ def test_tip_reaches_the_target_region(run: dict[str, Any]) -> None:
     assert len(msgs['/mpc/command']) > 0
 
 
+def test_no_tip_on_frames_without_the_needle(run: dict[str, Any]) -> None:
+    # The operator's ROI is given before the needle reaches the image plane (1 mm ahead of
+    # the tip at the start): those frames show tissue only (sim/us_truth NaN), and the tracker
+    # must report nothing on them, not the best of the speckle (issue 26).
+    hidden = {_ns(m.header.stamp) for _, m in run['msgs']['/sim/us_truth']
+              if not np.isfinite(m.point.x)}
+    assert hidden, 'the run shows the needle from its first frame'
+    tips = [_ns(m.header.stamp) for _, m in run['msgs']['/tracking/tip']]
+    assert tips
+    false = sorted(s for s in tips if s in hidden)
+    assert not false, f'{len(false)} tips on frames without the needle, first at {false[0]} ns'
+
+
 def _ns(stamp: Any) -> int:
     return stamp.sec * 10**9 + stamp.nanosec
 

@@ -266,7 +266,7 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
 
 
 #: how far (in radii) above the centre each appearance's bright part reaches
-_ECHO_RISE = {'arc': 1.0, 'partial_arc': 1.0}
+_ECHO_RISE = {'partial_arc': 1.0}
 
 
 def fit_alternatives(filt: np.ndarray, fit: CentreFit, diameter_px: float,

@@ -457,10 +457,12 @@ class NeedleTracker:
             # the needle's circle than by a blob of another size or shape ...
             fit = fit_alternatives(filt, fit, cfg.diameter_px, (u0, v0))
             parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
-            # ... brighter than the surroundings' bright tail, not only than their median
-            # (a cluster of sparse scatterers on a dark gel or fluid, or a bright grain next
-            # to clutter, is far above the median of its dark gaps; see echo_contrast)
-            parts['contrast'] = _ramp(z_tail, cfg.min_contrast, 2.0 * cfg.min_contrast)
+            if self._template is None:
+                # ... and, with nothing learned to vouch for it (no template: the first
+                # acquisition, or lost for long), brighter than the surroundings' bright
+                # tail, not only than their median (a cluster of sparse scatterers on a dark
+                # gel or fluid is far above the median of its dark gaps; see echo_contrast)
+                parts['contrast'] = _ramp(z_tail, cfg.min_contrast, 2.0 * cfg.min_contrast)
             # ... and with a comet tail below it if the track's echo had one (learned)
             tail = tail_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px)
             if cfg.reacquire_tail and ((self._auto_init and not self._ever_ok)
@@ -538,7 +540,7 @@ class NeedleTracker:
         name = min(cand.parts, key=cand.parts.get)
         if name == 'contrast':
             value = f'{cand.contrast:.1f} sigma'
-            if 'unlike clutter' in cand.parts:  # acquisition: the bright tail's spread
+            if 'unlike clutter' in cand.parts and 'likeness' not in cand.parts:
                 value = f"{cand.contrast_tail:.1f} sigma of the surroundings' bright tail"
         elif name == 'shape':
             value = f'NCC {cand.fit.score:.2f}'
