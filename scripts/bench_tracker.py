@@ -32,6 +32,7 @@ import sys
 import time
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from needle_evaluation.eval_tracker import baseline_brightest, baseline_template
@@ -73,7 +74,7 @@ def variations(n: int, seeds: int, only: list[str], repeat: int) -> int:
 
     print(f'variation test bed: {seeds} seed(s) x {n} frames per variation (30 frames/s, '
           'init at the first true centre); errors to the needle centre over the frames with '
-          f'a tip; times: the least-CPU of {repeat} runs')
+          f'a tip; times: per frame the least of {repeat} runs')
     head = (f'{"variation":20s} {"RMS px":>6s} {"max px":>6s} {"lost":>9s} {"lost %":>6s} '
             f'{"false":>9s} {"cpu ms":>6s} {"cpu p95":>7s} {"wall ms":>7s}')
     print(head)
@@ -102,6 +103,10 @@ def variations(n: int, seeds: int, only: list[str], repeat: int) -> int:
 
 
 def main() -> int:
+    # as the nodes run (needle_common.node): OpenCV's kernels on the calling thread only, so
+    # the thread's CPU time is the whole cost (a second OpenCV thread would not be counted,
+    # and on a shared machine it mostly waits)
+    cv2.setNumThreads(1)
     ap = argparse.ArgumentParser(description='Tracker per-frame timing with baselines.')
     ap.add_argument('--frames', type=int, default=None,
                     help='frames per sequence (500; 150 with --variations)')

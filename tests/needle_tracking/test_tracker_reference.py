@@ -113,15 +113,18 @@ def _ref_fast_ssd_search(prev: np.ndarray, prev_center: tuple[int, int], cur: np
 
 def _ref_detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
                        mask: np.ndarray, median_ksize: int = 5, subpixel: str = 'mean',
-                       intensity_weighted: bool = True, figures: bool = True
-                       ) -> Optional[Detection]:
+                       intensity_weighted: bool = True, figures: bool = True,
+                       filt: Optional[np.ndarray] = None) -> Optional[Detection]:
     # ``figures`` (issue 26): the tracker asks for the blob only; the reference computes
     # every figure anyway and the tracker reads only the centroid and fill
     del figures
     n = roi_size
     u0, v0 = roi_origin(center, frame.shape, n)
     roi = frame[v0:v0 + n, u0:u0 + n]
+    given = filt
     filt = cv2.medianBlur(roi, median_ksize) if median_ksize > 1 else roi
+    # the tracker passes the ROI it filtered itself: it must be this ROI's median
+    assert given is None or np.array_equal(given, filt)
     thr = _ref_isodata_threshold(filt)
     binary = (filt > thr).astype(np.float32)
     area = susan_usan_area(binary, mask)

@@ -96,14 +96,19 @@ def run_variation(frames: list[Frame], make: Callable[[Optional[tuple[float, flo
     """
     Track ``frames`` (init at the first true centre) and return the test-bed figures.
 
-    The tracking is deterministic; with ``repeat`` > 1 it is run that many times and the
-    run with the least CPU time gives the times (the machine may be shared).
+    The tracking is deterministic (the same work on every run); with ``repeat`` > 1 it is
+    run that many times and each frame's time is its least over the runs: on a shared
+    machine a frame's CPU time grows with the other jobs (caches, a sibling hardware thread),
+    so the least of a few runs is the nearest to the cost on an idle machine.
     """
     best = None
     for _ in range(max(1, repeat)):
         out = _run_once(frames, make)
-        if best is None or out['cpu'].sum() < best['cpu'].sum():
+        if best is None:
             best = out
+        else:
+            best['cpu'] = np.minimum(best['cpu'], out['cpu'])
+            best['times'] = np.minimum(best['times'], out['times'])
     return best
 
 

@@ -131,8 +131,10 @@ def susan_usan_area(binary: np.ndarray, mask: np.ndarray) -> np.ndarray:
         Number of bright pixels under the mask centred on each bright pixel (0 elsewhere).
 
     """
-    area = cv2.filter2D(binary, cv2.CV_32F, mask, borderType=cv2.BORDER_CONSTANT)
-    return area * binary
+    # (on 8-bit input into 16-bit integers: the same counts, exact, in 2/3 of the time)
+    area = cv2.filter2D(binary.astype(np.uint8), cv2.CV_16S, mask,
+                        borderType=cv2.BORDER_CONSTANT)
+    return area.astype(np.float32) * binary
 
 
 def _histogram(img: np.ndarray) -> np.ndarray:
@@ -287,7 +289,8 @@ def _median_blur(img: np.ndarray, ksize: int) -> np.ndarray:
 
 def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
                   mask: np.ndarray, median_ksize: int = 5, subpixel: str = 'mean',
-                  intensity_weighted: bool = True, figures: bool = True) -> Optional[Detection]:
+                  intensity_weighted: bool = True, figures: bool = True,
+                  filt: Optional[np.ndarray] = None) -> Optional[Detection]:
     """
     Run median filter, isodata threshold and SUSAN in the ROI around ``center``.
 
@@ -310,6 +313,9 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     figures : bool
         Also compute the figures ``detection_confidence`` scores (contrast, ring and tail
         excess); without them they are NaN (the tracker measures its own evidence, issue 26).
+    filt : ndarray, optional
+        The ROI already median-filtered with ``median_ksize`` (the caller's; not filtered
+        again).
 
     Returns
     -------
@@ -319,8 +325,10 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     """
     n = roi_size
     u0, v0 = roi_origin(center, frame.shape, n)
-    roi = frame[v0:v0 + n, u0:u0 + n]
-    filt = _median_blur(roi, median_ksize)
+    if filt is None:
+        filt = _median_blur(frame[v0:v0 + n, u0:u0 + n], median_ksize)
+    elif filt.shape != (n, n):
+        raise ValueError(f'detect_needle: filt must be the {n}x{n} ROI, got {filt.shape}')
     hist_roi = _histogram(filt)
     thr = _isodata_hist(hist_roi)
     binary = (filt > thr).astype(np.float32)

@@ -374,11 +374,12 @@ class NeedleTracker:
         return detect_needle(frame, center, cfg.roi_size, self._mask, cfg.median_ksize,
                              cfg.subpixel, cfg.intensity_weighted)
 
-    def _blob(self, frame: np.ndarray, center: tuple[float, float]) -> Optional[Detection]:
-        """``detect`` without the figures the tracker does not use (faster)."""
+    def _blob(self, frame: np.ndarray, center: tuple[float, float],
+              filt: Optional[np.ndarray] = None) -> Optional[Detection]:
+        """``detect`` without the figures the tracker does not use (faster), on ``filt``."""
         cfg = self.config
         return detect_needle(frame, center, cfg.roi_size, self._mask, cfg.median_ksize,
-                             cfg.subpixel, cfg.intensity_weighted, figures=False)
+                             cfg.subpixel, cfg.intensity_weighted, figures=False, filt=filt)
 
     def confidence(self, det: Detection, ssd_norm: float = 0.0, shape: bool = False) -> float:
         """
@@ -416,6 +417,14 @@ class NeedleTracker:
         filt = _median_blur(frame[v0:v0 + n, u0:u0 + n], cfg.median_ksize)
         half = cfg.search_px if half_search is None else half_search
         acquiring = predicted is None or self._template is None or self._frames_since_ok > 0
+        gate = math.inf
+        if predicted is not None and self._template is not None:
+            # tracking: the motion gate (below); a centre more than two gates from the
+            # prediction gets a motion term of 0, so when the search is centred on the
+            # prediction it need not reach farther (a third of the fit's time in the track)
+            gate = max(4.0 * self._innov_rms, 0.1 * cfg.diameter_px) * (1 + self._frames_since_ok)
+            if tuple(center) == tuple(predicted):
+                half = min(half, 2.0 * gate + 1.0)
         fit = fit_centre(filt, (center[0] - u0, center[1] - v0), cfg.diameter_px, half,
                          (u0, v0))
         if fit is None:
@@ -440,7 +449,6 @@ class NeedleTracker:
             # diameter), per frame since the last tip; 0 at twice that.  (Clutter touching
             # the needle may fit a wider blob, so the shape test is left to acquisition.)
             innov = math.hypot(fit.u - predicted[0], fit.v - predicted[1])
-            gate = max(4.0 * self._innov_rms, 0.1 * cfg.diameter_px) * (1 + self._frames_since_ok)
             parts['motion'] = _ramp(-innov, -2.0 * gate, -gate)
         if self._template is not None:
             # like the track's own echo: its template and its contrast (a drop to under a
@@ -482,7 +490,7 @@ class NeedleTracker:
         if conf < need:
             return Candidate(None, fit, z, likeness, parts, conf, fit.u, fit.v, filt,
                              (u0, v0), tail, z_tail), ''
-        det = self._blob(frame, center)
+        det = self._blob(frame, center, filt)  # the same ROI, already filtered
         if det is None:
             return None, 'no bright blob in the ROI'
         # The reported centre: for a filled disc the Algorithm 5.1 centroid (the paper's
