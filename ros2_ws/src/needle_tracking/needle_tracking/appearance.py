@@ -332,7 +332,7 @@ def tail_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float) -> f
 
 @functools.lru_cache(maxsize=64)
 def _contrast_masks(diameter_px: float, appearance: str, frac_u: int, frac_v: int
-                    ) -> tuple[np.ndarray, np.ndarray, int]:
+                    ) -> tuple[np.ndarray, np.ndarray, int, np.ndarray]:
     """Echo and annulus masks around a centre at sub-pixel (frac / 4) for ``echo_contrast``."""
     r = _radius(diameter_px)
     h = int(math.ceil(2.6 * r)) + 1
@@ -347,7 +347,12 @@ def _contrast_masks(diameter_px: float, appearance: str, frac_u: int, frac_v: in
         band = np.abs(d - r) <= max(1.0, 0.2 * r)
         echo = band & (ang <= _ARC_HALF_DEG.get(appearance, 180.0))
     annulus = (d >= 1.5 * r) & (d <= 2.6 * r) & (ang <= 135.0)  # not the tail below
-    return echo, annulus, h
+    # the annulus's six 45-degree sectors (0 .. 5 from the left around the top to the right)
+    sector = np.clip(((np.degrees(np.arctan2(xx, -yy)) + 135.0) // 45.0).astype(np.int64),
+                     0, 5)
+    sector[~annulus] = -1
+    sector.flags.writeable = False
+    return echo, annulus, h, sector
 
 
 def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
@@ -371,7 +376,9 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     -------
     (z, background median, background sigma, z of the bright tail)
         z = (mean of the echo's brighter half - median of the annulus) / max(1.4826 MAD of
-        the annulus, 1 gray level).  The last is the same contrast in units of the annulus's
+        the annulus, 1 gray level); the annulus is the half of its six sectors that are the
+        darkest (clutter touching the needle fills a few of them).  The last is the same
+        contrast in units of the annulus's
         spread measured on its bright tail, max(1.4826 MAD, (95th percentile - median) /
         1.645): the two agree on fully developed speckle (both are the standard deviation of a
         normal law), but where the background is not a speckle of that kind (sparse
@@ -383,7 +390,7 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     """
     iu, iv = int(math.floor(u)), int(math.floor(v))
     fu, fv = int((u - iu) * 4.0), int((v - iv) * 4.0)
-    echo, annulus, h = _contrast_masks(float(diameter_px), appearance, fu, fv)
+    echo, annulus, h, sector = _contrast_masks(float(diameter_px), appearance, fu, fv)
     rows, cols = filt.shape
     u0, v0, u1, v1 = iu - h, iv - h, iu + h + 1, iv + h + 1
     cu0, cv0, cu1, cv1 = max(u0, 0), max(v0, 0), min(u1, cols), min(v1, rows)
@@ -392,9 +399,20 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     win = filt[cv0:cv1, cu0:cu1]
     sl = (slice(cv0 - v0, cv1 - v0), slice(cu0 - u0, cu1 - u0))
     e = win[echo[sl]]
-    b = win[annulus[sl]]
+    ann = annulus[sl]
+    b = win[ann]
     if e.size < 4 or b.size < 0.5 * annulus.sum():
         return 0.0, 0.0, 0.0, 0.0
+    # Clutter touching the needle (an elongated blob across it, a tissue boundary) fills a
+    # few sectors of the annulus: the background is the sectors no brighter than the median
+    # sector (at least half of them), so it is the speckle's, not the clutter's.
+    sec = sector[sl][ann]
+    cnt = np.bincount(sec, minlength=6)
+    mean = np.bincount(sec, weights=b, minlength=6) / np.maximum(cnt, 1)
+    full = cnt > 0
+    if full.sum() >= 2:
+        keep = full & (mean <= np.median(mean[full]))
+        b = b[keep[sec]]
     cum = np.bincount(b, minlength=256).cumsum()
     med = float(cum.searchsorted((b.size + 1) // 2))
     q95 = float(cum.searchsorted(int(math.ceil(0.95 * b.size))))

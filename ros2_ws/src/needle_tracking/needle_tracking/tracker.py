@@ -392,8 +392,8 @@ class NeedleTracker:
 
     def measure(self, frame: np.ndarray, center: tuple[float, float],
                 half_search: Optional[float] = None, ssd_norm: float = 0.0,
-                predicted: Optional[tuple[float, float]] = None, need: float = 0.0
-                ) -> tuple[Optional[Candidate], str]:
+                predicted: Optional[tuple[float, float]] = None, need: float = 0.0,
+                searched: bool = False) -> tuple[Optional[Candidate], str]:
         """
         Measure the needle candidate in the ROI around ``center``.
 
@@ -404,6 +404,9 @@ class NeedleTracker:
         and Algorithm 5.1's blob (median filter, isodata threshold, SUSAN), which gives the
         centre of a filled disc.  A candidate whose confidence is below ``need`` is returned
         without the Algorithm 5.1 blob (``det`` None; it cannot be accepted anyway).
+        ``searched``: a re-acquisition's candidate, the best of many trials (a search of the
+        frame, or the last position measured again on every lost frame), not the operator's
+        pixel on the first frames or the track's prediction.
 
         Returns
         -------
@@ -465,11 +468,13 @@ class NeedleTracker:
             # the needle's circle than by a blob of another size or shape ...
             fit = fit_alternatives(filt, fit, cfg.diameter_px, (u0, v0))
             parts['unlike clutter'] = _ramp(fit.margin, 0.0, 0.1)
-            if self._template is None:
-                # ... and, with nothing learned to vouch for it (no template: the first
-                # acquisition, or lost for long), brighter than the surroundings' bright
-                # tail, not only than their median (a cluster of sparse scatterers on a dark
-                # gel or fluid is far above the median of its dark gaps; see echo_contrast)
+            if self._template is None and searched:
+                # ... and, found by a search with nothing learned to vouch for it (no
+                # template: the first acquisition, or lost for long), brighter than the
+                # surroundings' bright tail, not only than their median: the best of the
+                # many blobs a search looks at passes a test a blob at a given place rarely
+                # does (a cluster of sparse scatterers on a dark gel or fluid is far above the
+                # median of its dark gaps; see echo_contrast)
                 parts['contrast'] = _ramp(z_tail, cfg.min_contrast, 2.0 * cfg.min_contrast)
             # ... and with a comet tail below it if the track's echo had one (learned)
             tail = tail_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px)
@@ -496,10 +501,15 @@ class NeedleTracker:
         # The reported centre: for a filled disc the Algorithm 5.1 centroid (the paper's
         # estimate; it follows a brighter upper wall less than the symmetric template),
         # unless the two disagree by more than a tenth of a diameter (a bright structure
-        # touching the needle pulls the centroid); else the fitted circle.
+        # touching the needle pulls one of them: the centroid or the template's fit); then,
+        # when tracking, the one nearer the track's prediction, else the fitted circle.
         u, v = fit.u, fit.v
-        if fit.appearance == 'disc' and math.hypot(det.u - u, det.v - v) <= 0.1 * cfg.diameter_px:
-            u, v = det.u, det.v
+        if fit.appearance == 'disc':
+            apart = math.hypot(det.u - u, det.v - v) > 0.1 * cfg.diameter_px
+            if not apart or (predicted is not None and self._template is not None
+                             and math.hypot(det.u - predicted[0], det.v - predicted[1])
+                             < math.hypot(u - predicted[0], v - predicted[1])):
+                u, v = det.u, det.v
         return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0), tail,
                          z_tail), ''
 
@@ -728,13 +738,15 @@ class NeedleTracker:
             if all(math.hypot(p[0] - q[0], p[1] - q[1]) > 0.5 * cfg.diameter_px
                    for q in kept):
                 kept.append(p)
+        # (every one is searched: the frame's candidates, and the last position measured
+        # again on every lost frame, a trial per frame)
         for cu, cv in kept:
-            cand, _ = self.measure(frame, (cu, cv), reach, need=need)
+            cand, _ = self.measure(frame, (cu, cv), reach, need=need, searched=True)
             if cand is not None and (best is None or cand.confidence > best.confidence):
                 best = cand
         if best is not None and best.confidence >= need:
             # Second pass centred on the fitted centre, so the whole echo is inside the ROI.
-            again, _ = self.measure(frame, (best.u, best.v), 3.0)
+            again, _ = self.measure(frame, (best.u, best.v), 3.0, searched=True)
             best = again or best
         return best
 
