@@ -356,7 +356,7 @@ def _contrast_masks(diameter_px: float, appearance: str, frac_u: int, frac_v: in
 
 
 def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
-                  appearance: str) -> tuple[float, float, float, float]:
+                  appearance: str, trim: bool = False) -> tuple[float, float, float, float]:
     """
     The echo's contrast to the surrounding speckle, in units of the speckle's spread.
 
@@ -376,15 +376,15 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     -------
     (z, background median, background sigma, z of the bright tail)
         z = (mean of the echo's brighter half - median of the annulus) / max(1.4826 MAD of
-        the annulus, 1 gray level); the annulus is the half of its six sectors that are the
-        darkest (clutter touching the needle fills a few of them).  The last is the same
-        contrast in units of the annulus's
-        spread measured on its bright tail, max(1.4826 MAD, (95th percentile - median) /
-        1.645): the two agree on fully developed speckle (both are the standard deviation of a
-        normal law), but where the background is not a speckle of that kind (sparse
-        scatterers on an anechoic background: a gel, a fluid, a cyst's edge, or bright clutter
-        next to the echo), the MAD measures the dark gaps and calls any bright grain an
-        outlier; the tail's spread does not (``NeedleTracker.measure`` judges acquisitions by
+        the annulus, 1 gray level); with ``trim`` the annulus is the half of its six sectors
+        that are the darkest (clutter touching the needle fills a few of them).  The last is
+        the same contrast in units of the annulus's spread measured on its bright tail,
+        max(1.4826 MAD, (95th percentile - median) / 1.645): the two agree on fully
+        developed speckle (both are the standard deviation of a normal law), but where the
+        background is not a speckle of that kind (sparse scatterers on an anechoic
+        background: a gel, a fluid, a cyst's edge, or bright clutter next to the echo), the
+        MAD measures the dark gaps and calls any bright grain an outlier; the tail's spread
+        does not (``NeedleTracker.measure`` judges re-acquisitions with nothing learned by
         it).  Both are 0 when too little of the annulus lies in the image.
 
     """
@@ -403,14 +403,16 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     b = win[ann]
     if e.size < 4 or b.size < 0.5 * annulus.sum():
         return 0.0, 0.0, 0.0, 0.0
-    # Clutter touching the needle (an elongated blob across it, a tissue boundary) fills a
-    # few sectors of the annulus: the background is the sectors no brighter than the median
-    # sector (at least half of them), so it is the speckle's, not the clutter's.
+    # With ``trim``: clutter touching the needle (an elongated blob across it, a tissue
+    # boundary) fills a few sectors of the annulus: the background is the sectors no brighter
+    # than the median sector (at least half of them), so it is the speckle's, not the
+    # clutter's.  (For a track's own echo: the darker half lowers the background of pure
+    # speckle too, so acquisitions, which must not take speckle, use the whole annulus.)
     sec = sector[sl][ann]
     cnt = np.bincount(sec, minlength=6)
     mean = np.bincount(sec, weights=b, minlength=6) / np.maximum(cnt, 1)
     full = cnt > 0
-    if full.sum() >= 2:
+    if trim and full.sum() >= 2:
         keep = full & (mean <= np.median(mean[full]))
         b = b[keep[sec]]
     cum = np.bincount(b, minlength=256).cumsum()

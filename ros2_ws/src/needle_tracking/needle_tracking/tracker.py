@@ -432,8 +432,9 @@ class NeedleTracker:
                          (u0, v0))
         if fit is None:
             return None, 'flat ROI'
+        # (against the darker sectors around a track's echo: clutter may touch it)
         z, _, _, z_tail = echo_contrast(filt, fit.u - u0, fit.v - v0, cfg.diameter_px,
-                                        fit.appearance)
+                                        fit.appearance, trim=self._template is not None)
         likeness = 1.0
         if self._template is not None:
             patch = self._patch(filt, fit.u - u0, fit.v - v0)
