@@ -240,6 +240,34 @@ def test_the_centre_of_each_appearance_and_its_offset(kw: dict, appearance: str,
     assert all(r.contrast > 3.0 for r in results)
 
 
+@pytest.mark.parametrize('seed', [0, 1])
+def test_no_tip_before_the_needle_reaches_the_image_plane(seed: int) -> None:
+    # issue 26: the graph's start.  The operator's ROI (the image centre) is given while the
+    # probe's plane is still ahead of the tip: the frames show gel and tissue only, and the
+    # tracker must say why it has nothing, never report the best of the speckle (it did, in
+    # the gel's sparse scatterers at the top of the frame).  Then the needle arrives there.
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
+
+    sim = UltrasoundSim(UsSimConfig(), seed=seed)
+    hidden = 40
+    frames = []
+    for k in range(hidden + 12):
+        # the plane sweeps 0.1 mm per frame (new speckle every 4 frames), the tip catches up
+        # from 2 mm behind it and crosses it at frame 40
+        plane, tip = 0.01 + 1e-4 * k, 0.008 + 1.5e-4 * k
+        xs = np.linspace(0.0, tip, 30)
+        frames.append(sim.render(plane, np.column_stack([xs, 0.0 * xs])))
+    tracker = NeedleTracker(TrackerConfig(), init_uv=(320.0, 240.0))
+    results = [tracker.update(img) for img, _ in frames]
+    before = [r for r, (_, t) in zip(results, frames) if t is None]
+    assert len(before) >= hidden - 1
+    assert not any(r.ok for r in before), [(r.u, r.v, r.reason) for r in before if r.ok]
+    assert all(r.status in (STATUS_MISS, STATUS_LOST) and r.reason for r in before)
+    after = [(r, t) for r, (_, t) in zip(results, frames) if t is not None]
+    found = [math.hypot(r.u - t[0], r.v - t[1]) for r, t in after[4:] if r.ok]
+    assert len(found) == len(after) - 4 and max(found) < 2.0
+
+
 def test_lost_says_why_nothing_qualifies() -> None:
     seq = SyntheticSequence(SyntheticConfig(noise=0.6, out_of_view=((5, 30),)), seed=5)
     tracker = NeedleTracker(TrackerConfig(), init_uv=seq.frame(0)[1])
