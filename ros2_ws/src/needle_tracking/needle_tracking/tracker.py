@@ -502,15 +502,12 @@ class NeedleTracker:
         # The reported centre: for a filled disc the Algorithm 5.1 centroid (the paper's
         # estimate; it follows a brighter upper wall less than the symmetric template),
         # unless the two disagree by more than a tenth of a diameter (a bright structure
-        # touching the needle pulls one of them: the centroid or the template's fit); then,
-        # when tracking, the one nearer the track's prediction, else the fitted circle.
+        # touching the needle pulls the centroid); else the fitted circle.  (Taking, then,
+        # the one nearer the track's prediction was tried: the prediction follows the
+        # reported centre, so a centroid pulled by clutter drifts with it.)
         u, v = fit.u, fit.v
-        if fit.appearance == 'disc':
-            apart = math.hypot(det.u - u, det.v - v) > 0.1 * cfg.diameter_px
-            if not apart or (predicted is not None and self._template is not None
-                             and math.hypot(det.u - predicted[0], det.v - predicted[1])
-                             < math.hypot(u - predicted[0], v - predicted[1])):
-                u, v = det.u, det.v
+        if fit.appearance == 'disc' and math.hypot(det.u - u, det.v - v) <= 0.1 * cfg.diameter_px:
+            u, v = det.u, det.v
         return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0), tail,
                          z_tail), ''
 
