@@ -33,6 +33,7 @@ import numpy as np
 
 from needle_tracking.appearance import (
     CentreFit,
+    circle_support,
     contrast_search,
     echo_contrast,
     fit_alternatives,
@@ -506,8 +507,12 @@ class NeedleTracker:
         # the one nearer the track's prediction was tried: the prediction follows the
         # reported centre, so a centroid pulled by clutter drifts with it.)
         u, v = fit.u, fit.v
-        if fit.appearance == 'disc' and math.hypot(det.u - u, det.v - v) <= 0.1 * cfg.diameter_px:
-            u, v = det.u, det.v
+        if fit.appearance == 'disc':
+            if math.hypot(det.u - u, det.v - v) <= 0.1 * cfg.diameter_px:
+                u, v = det.u, det.v
+            elif (circle_support(filt, det.u - u0, det.v - v0, cfg.diameter_px)
+                  > circle_support(filt, fit.u - u0, fit.v - v0, cfg.diameter_px)):
+                u, v = det.u, det.v
         return Candidate(det, fit, z, likeness, parts, conf, u, v, filt, (u0, v0), tail,
                          z_tail), ''
 
