@@ -163,7 +163,8 @@ TOPMOST_FRACTION = 0.8
 
 def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float,
                half_search: float, origin: tuple[int, int] = (0, 0),
-               appearances: Optional[tuple[str, ...]] = None) -> Optional[CentreFit]:
+               appearances: Optional[tuple[str, ...]] = None, above: bool = True
+               ) -> Optional[CentreFit]:
     """
     Fit the needle's circle to the median-filtered ROI ``filt`` around ``anchor``.
 
@@ -188,6 +189,9 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
         The ROI's top-left (u0, v0) in the frame; added to the returned centre.
     appearances : tuple of str, optional
         The templates to try (default all of ``APPEARANCES``).
+    above : bool
+        Whether the search reaches a diameter above the anchor (the anchor may be on an
+        upper wall's echo); False: within +-half_search only.
 
     Returns
     -------
@@ -202,7 +206,7 @@ def fit_centre(filt: np.ndarray, anchor: tuple[float, float], diameter_px: float
     tpls2 = appearance_templates(0.5 * d)
     h2 = tpls2[0].shape[0] // 2
     s2 = int(math.ceil(0.5 * half_search))
-    up2 = int(math.ceil(0.5 * d))
+    up2 = int(math.ceil(0.5 * d)) if above else 0
     au2, av2 = int(round(0.5 * anchor[0])), int(round(0.5 * anchor[1]))
     small = cv2.resize(filt, (cols // 2, rows // 2), interpolation=cv2.INTER_AREA)
     r2, c2 = small.shape

@@ -394,7 +394,8 @@ class NeedleTracker:
     def measure(self, frame: np.ndarray, center: tuple[float, float],
                 half_search: Optional[float] = None, ssd_norm: float = 0.0,
                 predicted: Optional[tuple[float, float]] = None, need: float = 0.0,
-                searched: bool = False) -> tuple[Optional[Candidate], str]:
+                searched: bool = False, above: bool = True
+                ) -> tuple[Optional[Candidate], str]:
         """
         Measure the needle candidate in the ROI around ``center``.
 
@@ -407,7 +408,8 @@ class NeedleTracker:
         without the Algorithm 5.1 blob (``det`` None; it cannot be accepted anyway).
         ``searched``: a re-acquisition's candidate, the best of many trials (a search of the
         frame, or the last position measured again on every lost frame), not the operator's
-        pixel on the first frames or the track's prediction.
+        pixel on the first frames or the track's prediction.  ``above``: the fit's search
+        reaches a diameter above ``center`` (``appearance.fit_centre``).
 
         Returns
         -------
@@ -430,7 +432,7 @@ class NeedleTracker:
             if tuple(center) == tuple(predicted):
                 half = min(half, 2.0 * gate + 1.0)
         fit = fit_centre(filt, (center[0] - u0, center[1] - v0), cfg.diameter_px, half,
-                         (u0, v0))
+                         (u0, v0), above=above)
         if fit is None:
             return None, 'flat ROI'
         # (against the darker sectors around a track's echo: clutter may touch it)
@@ -628,6 +630,12 @@ class NeedleTracker:
             self._innov_rms = math.sqrt((1.0 - a) * self._innov_rms ** 2 + a * innov2)
         if motion is None and self._last is not None and self._frames_since_ok == 0:
             motion = (cand.u - self._last[0], cand.v - self._last[1])
+        elif motion is not None and self._frames_since_ok > 0:
+            # the SSD motion is from the last tip's frame to this one, over 1 + the frames
+            # missed since: the velocity is per frame (a miss's 3-frame displacement taken as
+            # one frame's put the next prediction far ahead and the motion term at 0)
+            k = 1.0 + self._frames_since_ok
+            motion = (motion[0] / k, motion[1] / k)
         self._velocity = motion if motion is not None else (0.0, 0.0)
         self._last = (cand.u, cand.v)
         self._pred = (cand.u + self._velocity[0], cand.v + self._velocity[1])
@@ -686,6 +694,19 @@ class NeedleTracker:
                                  self._pred if self._ever_ok else None, cfg.min_confidence)
         if cand is None:
             return self._miss(why, roi, 0.0)
+        if (self._ever_ok and self._template is not None
+                and not self._plausible(cand, cfg.min_confidence)):
+            # Tracking, and the circle fitted around the prediction fails (a bright structure
+            # next to a faint needle drew the fit onto it): the Algorithm 5.1 blob of the same
+            # ROI is a second, independent estimate of the centre; measured there (the fit
+            # within a tenth of a diameter of it), with the same terms, it is taken if better.
+            det = self._blob(frame, self._pred, cand.filt)
+            if (det is not None and math.hypot(det.u - cand.fit.u, det.v - cand.fit.v)
+                    > 0.1 * cfg.diameter_px):
+                again, _ = self.measure(frame, (det.u, det.v), 0.1 * cfg.diameter_px, ssd_norm,
+                                        self._pred, cfg.min_confidence, above=False)
+                if again is not None and again.confidence > cand.confidence:
+                    cand = again
         conf = cand.confidence
         if self._last is not None:
             jump = math.hypot(cand.u - self._last[0], cand.v - self._last[1])
@@ -711,6 +732,16 @@ class NeedleTracker:
                     return self._accept(frame, alt, alt.confidence, 'switched', (u0, v0, n),
                                         None)
         return self._accept(frame, cand, conf, '', roi, motion)
+
+    def _plausible(self, cand: Candidate, need: float) -> bool:
+        """Whether ``cand`` passes ``update``'s jump and confidence tests."""
+        cfg = self.config
+        if cand.confidence < need:
+            return False
+        if self._last is None:
+            return True
+        jump = math.hypot(cand.u - self._last[0], cand.v - self._last[1])
+        return jump <= cfg.max_jump_px * (1 + self._frames_since_ok)
 
     def _best_candidate(self, frame: np.ndarray, around: Optional[tuple[float, float]],
                         half: Optional[float], need: float = 0.0, search: bool = True
