@@ -277,3 +277,49 @@ def test_lost_says_why_nothing_qualifies() -> None:
     # the weakest evidence is named, e.g. 'best candidate confidence 0.00 < 0.60 (contrast: ...)'
     assert any(r.reason.startswith('best candidate confidence') and '(' in r.reason
                for r in lost)
+
+
+def test_a_bright_streak_above_a_faint_needle_does_not_pull_its_centre() -> None:
+    # issue 26 (third pass): the synthetic `clutter` set's worst frames (eval_tracker, seed 0,
+    # frames 135-149): an elongated bright blob a radius above a faint needle drew the fitted
+    # disc 8 px up onto it (4.4, 8.9, 4.3 px, then a miss); the Algorithm 5.1 centroid was
+    # right.  The centre is now the one of the two whose circle the image's edge supports
+    # (appearance.circle_support).
+    from needle_tracking.appearance import circle_support
+    from needle_tracking.synthetic import default_sequences
+
+    sets = default_sequences()
+    seq = SyntheticSequence(sets['clutter'], seed=100 + list(sets).index('clutter'))
+    frames = [seq.frame(k) for k in range(135, 150)]
+    tracker = NeedleTracker(TrackerConfig(), init_uv=frames[0][1])
+    results = [tracker.update(img) for img, _ in frames]
+    assert all(r.ok for r in results), [r.reason for r in results if not r.ok]
+    err = [math.hypot(r.u - t[0], r.v - t[1]) for r, (_, t) in zip(results, frames)]
+    assert max(err) < 3.0, err
+    # the support itself: the true centre's circle against one 8 px above it (on the streak)
+    img, (u, v) = frames[11]
+    filt = np.asarray(img)
+    assert circle_support(filt, u, v, 21.0) > circle_support(filt, u, v - 8.0, 21.0)
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_the_velocity_after_missed_frames_is_per_frame(seed: int) -> None:
+    # issue 26 (third pass): after two blank frames the SSD motion spans three frames; taken
+    # as one frame's velocity it put the next prediction 3 steps ahead (eval_tracker's
+    # sim_all_faults: the motion term at 0, two misses).  The needle moves 3.2 px per frame.
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
+
+    sim = UltrasoundSim(UsSimConfig(), seed=seed)
+    xs = np.linspace(0.0, 0.03, 30)
+    frames = []
+    for k in range(16):
+        img, truth = sim.render(0.029, np.column_stack([xs, 0.0 * xs + 2e-4 * (k - 10)]))
+        frames.append((np.zeros_like(img), None) if k in (12, 13) else (img, truth))
+    tracker = NeedleTracker(TrackerConfig(), init_uv=frames[0][1])
+    results = [tracker.update(img) for img, _ in frames]
+    assert [r.reason for r in results[12:14]] == ['blank', 'blank']
+    assert all(r.ok for k, r in enumerate(results) if k not in (12, 13))
+    u0, _, n = results[15].roi  # the ROI is centred on the prediction from frame 14
+    truth = frames[15][1]
+    assert abs(u0 + n // 2 - truth[0]) <= 2.0
+    assert math.hypot(results[15].u - truth[0], results[15].v - truth[1]) < 1.5
