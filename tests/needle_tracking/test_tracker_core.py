@@ -1,6 +1,7 @@
 """Tier A: the ROS-free Algorithm 5.1 core against analytic answers and synthetic truth."""
 
 import math
+from typing import Optional
 
 import numpy as np
 import pytest
@@ -126,8 +127,14 @@ def test_comet_tail_does_not_bias_the_centroid_downwards() -> None:
 
 def test_automatic_initialisation_finds_the_needle() -> None:
     frames, results = _run(SyntheticConfig(noise=0.6, n_clutter=6), 10, init=False)
-    assert results[0].ok and results[0].reason == 'initialised'
-    assert math.hypot(results[0].u - frames[0][1][0], results[0].v - frames[0][1][1]) < 2.0
+    # Issue 26: automatic initialisation needs the comet tail to stand 1 to 2 speckle sigmas
+    # above its sides (the in-process closed loop's seed 2 locked on tissue with a weaker
+    # test); this generator's 1-px tail lines mostly vanish in the median filter, so the
+    # needle is taken on the third frame here (it was the first).
+    k = next(i for i, r in enumerate(results) if r.ok)
+    assert k <= 2 and results[k].reason == 'initialised'
+    assert not any(r.ok for r in results[:k])
+    assert math.hypot(results[k].u - frames[k][1][0], results[k].v - frames[k][1][1]) < 2.0
 
 
 def test_blank_frames_out_of_view_and_reacquisition() -> None:
@@ -201,3 +208,118 @@ def test_without_the_tail_requirement_round_clutter_can_be_taken() -> None:
     results = [tracker.update(seq.frame(k)[0]) for k in range(25)]
     # documents why reacquire_tail exists: a tail-less disc passes the other tests
     assert any(r.ok for r in results[10:25])
+
+
+@pytest.mark.parametrize('kw, appearance, offset', [
+    (dict(), 'disc', 0.0),
+    (dict(needle_fill=0.0, comet_brightness=0.0), 'ring', None),
+    (dict(needle_fill=0.0, needle_arc_deg=180.0, needle_top_boost=0.6, comet_brightness=0.0),
+     'arc', 3.0),
+    # with a comet tail the biggest blob (SUSAN) is the tail, below the centre
+    (dict(needle_fill=0.0, needle_arc_deg=180.0, needle_top_boost=0.6, comet_brightness=0.5),
+     'arc', None),
+])
+def test_the_centre_of_each_appearance_and_its_offset(kw: dict, appearance: str,
+                                                      offset: Optional[float]) -> None:
+    # issue 26: the tip is the needle's centre whatever its echo, with the appearance and the
+    # offset from the Algorithm 5.1 blob centroid (an upper arc's centroid lies above it)
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
+
+    sim = UltrasoundSim(UsSimConfig(**kw), seed=8)
+    xs = np.linspace(0.0, 0.03, 40)
+    frames = [sim.render(0.025 + 1e-4 * k, np.column_stack([xs, 0.5 * xs ** 2 + 2e-5 * k]))
+              for k in range(20)]
+    tracker = NeedleTracker(TrackerConfig(), init_uv=frames[0][1])
+    results = [tracker.update(img) for img, _ in frames]
+    assert all(r.ok for r in results), [r.reason for r in results if not r.ok]
+    err = [math.hypot(r.u - t[0], r.v - t[1]) for r, (_, t) in zip(results, frames)]
+    assert max(err) < 2.0
+    assert {r.appearance for r in results[5:]} == {appearance}
+    if offset is not None:
+        assert np.median([r.offset_v for r in results]) >= offset
+    assert all(r.contrast > 3.0 for r in results)
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_no_tip_before_the_needle_reaches_the_image_plane(seed: int) -> None:
+    # issue 26: the graph's start.  The operator's ROI (the image centre) is given while the
+    # probe's plane is still ahead of the tip: the frames show gel and tissue only, and the
+    # tracker must say why it has nothing, never report the best of the speckle (it did, in
+    # the gel's sparse scatterers at the top of the frame).  Then the needle arrives there.
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
+
+    sim = UltrasoundSim(UsSimConfig(), seed=seed)
+    hidden = 40
+    frames = []
+    for k in range(hidden + 12):
+        # the plane sweeps 0.1 mm per frame (new speckle every 4 frames), the tip catches up
+        # from 2 mm behind it and crosses it at frame 40
+        plane, tip = 0.01 + 1e-4 * k, 0.008 + 1.5e-4 * k
+        xs = np.linspace(0.0, tip, 30)
+        frames.append(sim.render(plane, np.column_stack([xs, 0.0 * xs])))
+    tracker = NeedleTracker(TrackerConfig(), init_uv=(320.0, 240.0))
+    results = [tracker.update(img) for img, _ in frames]
+    before = [r for r, (_, t) in zip(results, frames) if t is None]
+    assert len(before) >= hidden - 1
+    assert not any(r.ok for r in before), [(r.u, r.v, r.reason) for r in before if r.ok]
+    assert all(r.status in (STATUS_MISS, STATUS_LOST) and r.reason for r in before)
+    after = [(r, t) for r, (_, t) in zip(results, frames) if t is not None]
+    found = [math.hypot(r.u - t[0], r.v - t[1]) for r, t in after[4:] if r.ok]
+    assert len(found) == len(after) - 4 and max(found) < 2.0
+
+
+def test_lost_says_why_nothing_qualifies() -> None:
+    seq = SyntheticSequence(SyntheticConfig(noise=0.6, out_of_view=((5, 30),)), seed=5)
+    tracker = NeedleTracker(TrackerConfig(), init_uv=seq.frame(0)[1])
+    results = [tracker.update(seq.frame(k)[0]) for k in range(14)]
+    lost = [r for r in results if r.status == STATUS_LOST]
+    assert lost and all(r.reason for r in lost)
+    # the weakest evidence is named, e.g. 'best candidate confidence 0.00 < 0.60 (contrast: ...)'
+    assert any(r.reason.startswith('best candidate confidence') and '(' in r.reason
+               for r in lost)
+
+
+def test_a_bright_streak_above_a_faint_needle_does_not_pull_its_centre() -> None:
+    # issue 26 (third pass): the synthetic `clutter` set's worst frames (eval_tracker, seed 0,
+    # frames 135-149): an elongated bright blob a radius above a faint needle drew the fitted
+    # disc 8 px up onto it (4.4, 8.9, 4.3 px, then a miss); the Algorithm 5.1 centroid was
+    # right.  The centre is now the one of the two whose circle the image's edge supports
+    # (appearance.circle_support).
+    from needle_tracking.appearance import circle_support
+    from needle_tracking.synthetic import default_sequences
+
+    sets = default_sequences()
+    seq = SyntheticSequence(sets['clutter'], seed=100 + list(sets).index('clutter'))
+    frames = [seq.frame(k) for k in range(135, 150)]
+    tracker = NeedleTracker(TrackerConfig(), init_uv=frames[0][1])
+    results = [tracker.update(img) for img, _ in frames]
+    assert all(r.ok for r in results), [r.reason for r in results if not r.ok]
+    err = [math.hypot(r.u - t[0], r.v - t[1]) for r, (_, t) in zip(results, frames)]
+    assert max(err) < 3.0, err
+    # the support itself: the true centre's circle against one 8 px above it (on the streak)
+    img, (u, v) = frames[11]
+    filt = np.asarray(img)
+    assert circle_support(filt, u, v, 21.0) > circle_support(filt, u, v - 8.0, 21.0)
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_the_velocity_after_missed_frames_is_per_frame(seed: int) -> None:
+    # issue 26 (third pass): after two blank frames the SSD motion spans three frames; taken
+    # as one frame's velocity it put the next prediction 3 steps ahead (eval_tracker's
+    # sim_all_faults: the motion term at 0, two misses).  The needle moves 3.2 px per frame.
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
+
+    sim = UltrasoundSim(UsSimConfig(), seed=seed)
+    xs = np.linspace(0.0, 0.03, 30)
+    frames = []
+    for k in range(16):
+        img, truth = sim.render(0.029, np.column_stack([xs, 0.0 * xs + 2e-4 * (k - 10)]))
+        frames.append((np.zeros_like(img), None) if k in (12, 13) else (img, truth))
+    tracker = NeedleTracker(TrackerConfig(), init_uv=frames[0][1])
+    results = [tracker.update(img) for img, _ in frames]
+    assert [r.reason for r in results[12:14]] == ['blank', 'blank']
+    assert all(r.ok for k, r in enumerate(results) if k not in (12, 13))
+    u0, _, n = results[15].roi  # the ROI is centred on the prediction from frame 14
+    truth = frames[15][1]
+    assert abs(u0 + n // 2 - truth[0]) <= 2.0
+    assert math.hypot(results[15].u - truth[0], results[15].v - truth[1]) < 1.5

@@ -131,8 +131,10 @@ def susan_usan_area(binary: np.ndarray, mask: np.ndarray) -> np.ndarray:
         Number of bright pixels under the mask centred on each bright pixel (0 elsewhere).
 
     """
-    area = cv2.filter2D(binary, cv2.CV_32F, mask, borderType=cv2.BORDER_CONSTANT)
-    return area * binary
+    # (on 8-bit input into 16-bit integers: the same counts, exact, in 2/3 of the time)
+    area = cv2.filter2D(binary.astype(np.uint8), cv2.CV_16S, mask,
+                        borderType=cv2.BORDER_CONSTANT)
+    return area.astype(np.float32) * binary
 
 
 def _histogram(img: np.ndarray) -> np.ndarray:
@@ -287,7 +289,8 @@ def _median_blur(img: np.ndarray, ksize: int) -> np.ndarray:
 
 def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
                   mask: np.ndarray, median_ksize: int = 5, subpixel: str = 'mean',
-                  intensity_weighted: bool = True) -> Optional[Detection]:
+                  intensity_weighted: bool = True, figures: bool = True,
+                  filt: Optional[np.ndarray] = None) -> Optional[Detection]:
     """
     Run median filter, isodata threshold and SUSAN in the ROI around ``center``.
 
@@ -307,6 +310,12 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
         Sub-pixel refinement: 'usan' (USAN-map peak), 'centroid', or 'mean' of both.
     intensity_weighted : bool
         Sub-pixel centroid weighted by gray level above the threshold (else binary shape).
+    figures : bool
+        Also compute the figures ``detection_confidence`` scores (contrast, ring and tail
+        excess); without them they are NaN (the tracker measures its own evidence, issue 26).
+    filt : ndarray, optional
+        The ROI already median-filtered with ``median_ksize`` (the caller's; not filtered
+        again).
 
     Returns
     -------
@@ -316,8 +325,10 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     """
     n = roi_size
     u0, v0 = roi_origin(center, frame.shape, n)
-    roi = frame[v0:v0 + n, u0:u0 + n]
-    filt = _median_blur(roi, median_ksize)
+    if filt is None:
+        filt = _median_blur(frame[v0:v0 + n, u0:u0 + n], median_ksize)
+    elif filt.shape != (n, n):
+        raise ValueError(f'detect_needle: filt must be the {n}x{n} ROI, got {filt.shape}')
     hist_roi = _histogram(filt)
     thr = _isodata_hist(hist_roi)
     binary = (filt > thr).astype(np.float32)
@@ -372,6 +383,10 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
         fu, fv = 0.5 * (fu + pu), 0.5 * (fv + pv)
     disc = (xx - fu) ** 2 + (yy - fv) ** 2 <= r * r
     fill = min(1.0, float((bwin * disc).sum()) / mask_area)
+    if not figures:
+        return Detection(u=fu + u0, v=fv + v0, nucleus=(nu + u0, nv + v0), fill=fill,
+                         contrast=math.nan, threshold=thr, ring_excess=math.nan,
+                         tail_excess=math.nan)
     # Contrast: needle vs ROI background (outside a 2r-radius disc) in robust units (median
     # and MAD), so a bright structure elsewhere in the ROI does not mask the needle.
     disc_px = filt[lo_v:hi_v, lo_u:hi_u][disc]  # mean: exact integer sum / count
