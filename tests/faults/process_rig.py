@@ -89,6 +89,10 @@ class Proc:
         self._fh.close()
 
 
+class ReplyLost(AssertionError):
+    """A service request was taken but its reply did not arrive within the timeout."""
+
+
 class ProcessRig:
     """The driver process and the probes (see the module docstring)."""
 
@@ -161,7 +165,8 @@ class ProcessRig:
         try:
             assert spin_until(self.ex, client.service_is_ready, timeout=timeout), name
             future = client.call_async(request)
-            assert spin_until(self.ex, future.done, timeout=timeout), name
+            if not spin_until(self.ex, future.done, timeout=timeout):
+                raise ReplyLost(name)
             return future.result()
         finally:
             self.probe.destroy_client(client)
@@ -172,8 +177,16 @@ class ProcessRig:
         return self.call(SetParameters, '/robot_driver/set_parameters', req).results
 
     def state(self) -> str:
-        return self.call(GetState, '/robot_driver/get_state',
-                         GetState.Request()).current_state.label
+        # get_state is idempotent, so a lost reply is asked again: a client made for the call
+        # is 'ready' once its request reaches the server, which may not have matched the
+        # client's reply reader yet (Fast DDS then drops the reply; seen once under colcon test)
+        for attempt in range(6):
+            try:
+                return self.call(GetState, '/robot_driver/get_state', GetState.Request(),
+                                 timeout=30.0 if attempt == 0 else 5.0).current_state.label
+            except ReplyLost:
+                continue
+        raise AssertionError('/robot_driver/get_state: no reply to 6 requests')
 
     def transition(self, tid: int) -> bool:
         return self.call(ChangeState, '/robot_driver/change_state',

@@ -45,9 +45,10 @@ def test_no_stage_moves_before_activation_it_moves_after_and_halts_on_deactivate
     depth = r.driver.sim.sample.insertion
     assert r.spin(lambda: r.last_status().startswith('inactive: deactivated at'))
     n = len(r.joints)
-    r.spin_for(1.0)
+    # ~1 s of the 100 Hz joint states, held (counted, not timed: a loaded machine delivers
+    # fewer per wall second; 66 in one second were seen under colcon test)
+    assert r.spin(lambda: len(r.joints) - n >= 90)
     held = r.joints[n:]
-    assert len(held) >= 90
     assert all(m.velocity[0] == 0.0 for m in held)
     assert max(m.position[0] for m in held) == min(m.position[0] for m in held)
     # the stop is applied in the transition: at most the step already under way (10 ms at

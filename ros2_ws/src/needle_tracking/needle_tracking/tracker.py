@@ -820,9 +820,16 @@ class NeedleTracker:
             return self._result(STATUS_LOST, f'best candidate confidence {conf:.2f} < '
                                 f'{need:.2f} ({self._why(best)})', (u0, v0, n), best)
         first = self._ever_ok is False
+        # near: within a frame's jump of the last tip plus a drift of a quarter of a jump per
+        # frame since (the default spread of the motion, as ``_innov_rms`` before a track has
+        # its own; a lost track's velocity is 0).  Farther, a candidate must repeat on two
+        # frames.  (A whole jump per frame let a long-lost track accept, unconfirmed, the best
+        # of the many speckle blobs of a wide region: a false tip 150 px away after 12 frames
+        # out of view, tests/faults/test_track_loss.py.)
+        drift = 0.25 * cfg.max_jump_px
         near = (self._last is not None and math.hypot(best.u - self._last[0],
                                                       best.v - self._last[1])
-                <= cfg.max_jump_px * (1 + self._frames_since_ok))
+                <= cfg.max_jump_px + drift * self._frames_since_ok)
         if not first and not near:
             # A far candidate must repeat on two consecutive frames (speckle rarely does).
             pend = self._pending
