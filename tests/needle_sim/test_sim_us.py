@@ -7,9 +7,17 @@ import cv2
 import numpy as np
 import pytest
 
+from needle_sim import us_sim
 from needle_sim.plant import Plant, PlantConfig
 from needle_sim.trackers import brightest_pixel, template_match
-from needle_sim.us_sim import UltrasoundSim, UsFaults, UsFrame, UsSimConfig
+from needle_sim.us_sim import (
+    analytic_signal_rows,
+    speckle_texture,
+    UltrasoundSim,
+    UsFaults,
+    UsFrame,
+    UsSimConfig,
+)
 
 pytestmark = pytest.mark.core
 
@@ -54,6 +62,23 @@ def test_truth_follows_contract_geometry_and_tip_visibility(sim: UltrasoundSim) 
     assert below > beside + 10
     _, none = sim.render(0.0605, SHAPE)  # probe plane ahead of the tip
     assert none is None
+
+
+def test_analytic_signal_is_scipys_hilbert_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    # us_sim's own FFT Hilbert transform (no scipy.signal import at start-up) must leave every
+    # frame as it was: the same complex64 values as scipy.signal.hilbert, for even and odd rows
+    from scipy.signal import hilbert
+
+    rng = np.random.default_rng(3)
+    for rows, cols in ((64, 9), (63, 9), (1, 4), (2, 3)):
+        rf = rng.standard_normal((rows, cols)).astype(np.float32)
+        got, want = analytic_signal_rows(rf), hilbert(rf, axis=0)
+        assert got.dtype == want.dtype == np.complex64
+        assert np.array_equal(got, want)
+    tex = speckle_texture(128, 96, UsSimConfig(), 1.0, np.random.default_rng(4))
+    monkeypatch.setattr(us_sim, 'analytic_signal_rows', lambda rf: hilbert(rf, axis=0))
+    want = speckle_texture(128, 96, UsSimConfig(), 1.0, np.random.default_rng(4))
+    assert tex.dtype == np.complex64 and np.isfinite(tex).all() and np.array_equal(tex, want)
 
 
 def test_speckle_moves_with_the_probe_and_is_reproducible() -> None:

@@ -24,7 +24,7 @@ from typing import Optional
 
 import cv2
 import numpy as np
-from scipy.signal import hilbert
+from scipy import fft as sp_fft
 
 #: image rows rendered at a time (a band's intermediate arrays stay in the cache between steps)
 _BAND_ROWS = 64
@@ -182,6 +182,22 @@ class UsFrame:
     flags: tuple[str, ...]
 
 
+def analytic_signal_rows(rf: np.ndarray) -> np.ndarray:
+    """
+    Analytic signal of each column of ``rf`` (along axis 0): ``scipy.signal.hilbert(rf, axis=0)``.
+
+    The same FFT calls and spectrum weights as scipy's (1.17), so the values are the same bit
+    for bit (tests/needle_sim/test_sim_us.py compares them).  ``scipy.signal`` is not imported:
+    it pulls in scipy.stats, scipy.optimize and more, 1.0 s of CPU at every us_sim start-up
+    against 0.25 s for ``scipy.fft`` (``python -X importtime``).
+    """
+    n = rf.shape[0]
+    spectrum = sp_fft.fft(rf, n, axis=0)
+    spectrum[1:(n + 1) // 2] *= 2.0
+    spectrum[n // 2 + 1:] = 0.0
+    return sp_fft.ifft(spectrum, axis=0)
+
+
 def speckle_texture(rows: int, cols: int, cfg: UsSimConfig, density: float,
                     rng: np.random.Generator, reference_density: Optional[float] = None
                     ) -> np.ndarray:
@@ -222,7 +238,7 @@ def speckle_texture(rows: int, cols: int, cfg: UsSimConfig, density: float,
     psf_l = np.exp(-0.5 * (yl / cfg.psf_lateral_px) ** 2)
     rf = cv2.sepFilter2D(amp.astype(np.float32), cv2.CV_32F, psf_l.astype(np.float32),
                          psf_a.astype(np.float32), borderType=cv2.BORDER_REFLECT)
-    analytic = hilbert(rf, axis=0)
+    analytic = analytic_signal_rows(rf)
     power = float(np.mean(np.abs(analytic) ** 2))
     if reference_density is not None:
         power *= reference_density / density
