@@ -28,6 +28,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 os.environ.setdefault('RCUTILS_LOGGING_BUFFERED_STREAM', '1')
+# OpenBLAS on one thread, in this process and every process a test starts (set before numpy
+# is imported: OpenBLAS reads it when it loads; nothing imports numpy before this conftest).
+# With its default two threads on this 2-core machine, each of the many small LAPACK calls
+# waits for a second thread that shares the cores with other processes: the two
+# plant-vs-fe_reference tests took 1.3 + 1.6 s on one thread and 14.1 + 11.4 s on two (load
+# average 3), 31.6 + 31.5 s in a whole-suite run; tests/needle_sim 32 vs 57 s, tests/evaluation
+# 42 vs 53 s (``OPENBLAS_NUM_THREADS=1|2 python -m pytest tests/<dir>``).
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
 TIERS = ('core', 'node', 'graph')
 
