@@ -39,7 +39,7 @@ import signal
 import subprocess
 import sys
 import time
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import yaml
 
@@ -826,9 +826,11 @@ def make_run_dir(runs_dir: Path) -> Path:
     return run
 
 
-def wait_for_line(path: Path, text: str, child: Child, timeout_s: float) -> bool:
+def wait_for_line(path: Path, text: str, child: Child, timeout_s: float,
+                  cancelled: Callable[[], bool] = lambda: False) -> bool:
+    """True once ``text`` is in ``path``; False if ``child`` exits, on a timeout or cancel."""
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not cancelled():
         if child.poll() is not None:
             return False
         try:
@@ -844,12 +846,13 @@ _STANDARD_TOPICS = ('/rosout', '/parameter_events')
 
 
 def _own_endpoints(node: Any, children: Sequence[Child], timeout_s: float, cancelled: Any,
-                   namespace: str, publishers: bool) -> tuple[list[str], set[str]]:
+                   namespace: str, publishers: bool,
+                   tick: Optional[Callable[[], None]] = None) -> tuple[list[str], set[str]]:
     """
     Spin ``node`` until every child's node has a subscription (or a publisher) of its own.
 
     Returns the names still without one (a child that exited is not waited for) and the topics
-    of the endpoints found.
+    of the endpoints found.  ``tick`` (if given) is called after every spin.
     """
     pending = {c.name: c for c in children}
     topics: set[str] = set()
@@ -869,22 +872,26 @@ def _own_endpoints(node: Any, children: Sequence[Child], timeout_s: float, cance
                 topics |= own
                 del pending[name]
         spin_once(node, timeout_sec=0.1)
+        if tick is not None:
+            tick()
     return sorted(pending), topics
 
 
 def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
-                  cancelled: Any, namespace: str = '/') -> list[str]:
+                  cancelled: Any, namespace: str = '/',
+                  tick: Optional[Callable[[], None]] = None) -> list[str]:
     """
     Spin ``node`` until every child's node has a subscription of its own in the graph.
 
     A node subscribes its inputs at the end of its constructor (after building its model or
     tracker), so this says it is ready; a source node (``SOURCE_NODES``, no input topic) is
     ready once it has a publisher of its own.  Returns the names still not up (empty: all up); a
-    child that exited is not waited for (the run loop reports it).
+    child that exited is not waited for (the run loop reports it).  ``tick`` (if given) is
+    called after every spin.
     """
     subs = [c for c in children if c.name not in SOURCE_NODES]
     sources = [c for c in children if c.name in SOURCE_NODES]
-    waiting = _own_endpoints(node, subs, timeout_s, cancelled, namespace, False)[0]
+    waiting = _own_endpoints(node, subs, timeout_s, cancelled, namespace, False, tick)[0]
     if sources:
         pending = {c.name for c in sources}
         deadline = time.monotonic() + timeout_s
@@ -895,6 +902,8 @@ def wait_until_up(node: Any, children: Sequence[Child], timeout_s: float,
                                                                               namespace))):
                     pending.discard(c.name)
             spin_once(node, timeout_sec=0.1)
+            if tick is not None:
+                tick()
         waiting += sorted(pending)
     return waiting
 
@@ -944,7 +953,8 @@ def recorder_shortfall(node: Any, state: dict[str, Any]) -> dict[str, tuple[int,
 
 def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: float,
                         timeout_s: float, cancelled: Any,
-                        topics: Optional[set[str]] = None) -> dict[str, Any]:
+                        topics: Optional[set[str]] = None,
+                        tick: Optional[Callable[[], None]] = None) -> dict[str, Any]:
     """
     Spin ``node`` until the recorder has matched every contract publisher, for ``quiet_s``.
 
@@ -954,7 +964,7 @@ def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: f
     must not start before.  Returns ``{'ready': bool, 'matched': {topic: [matched,
     expected]}, 'missing': {topic: [matched, expected]}, 'waited_s': s}``; ``missing`` is
     ``{'(no ready file)': [0, 1]}`` if the recorder never wrote it.  ``topics`` limits the wait
-    to those contract topics (None: all).
+    to those contract topics (None: all).  ``tick`` (if given) is called after every spin.
     """
     t0 = time.monotonic()
     ok_since: Optional[float] = None
@@ -962,6 +972,8 @@ def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: f
     short: dict[str, tuple[int, int]] = {'(no ready file)': (0, 1)}
     while time.monotonic() - t0 < timeout_s and not cancelled() and recorder.poll() is None:
         spin_once(node, timeout_sec=0.05)
+        if tick is not None:
+            tick()
         state = _read_json(ready_file) or state
         if state is None:
             continue
@@ -985,22 +997,44 @@ def wait_recorder_ready(node: Any, ready_file: Path, recorder: Child, quiet_s: f
             'waited_s': round(time.monotonic() - t0, 3)}
 
 
-def settled_count(node: Any, topic: str, quiet_s: float, timeout_s: float) -> int:
+class SubscriberWatch:
+    """
+    The subscriber count of ``topic`` in ``node``'s graph and when it last changed.
+
+    ``sample`` is called after every spin of the start-up's waits (their ``tick``), from the
+    moment the first nodes are started: the quiet period ``settled_count`` asks for then runs
+    during those waits instead of after them.
+    """
+
+    def __init__(self, node: Any, topic: str) -> None:
+        self.node, self.topic = node, topic
+        self.count = node.count_subscribers(topic)
+        self.since = time.monotonic()
+
+    def sample(self) -> None:
+        m = self.node.count_subscribers(self.topic)
+        if m != self.count:
+            self.count, self.since = m, time.monotonic()
+
+
+def settled_count(node: Any, topic: str, quiet_s: float, timeout_s: float,
+                  watch: Optional[SubscriberWatch] = None) -> int:
     """
     Spin until the subscriber count of ``topic`` has not changed for ``quiet_s`` seconds.
 
     A node's subscriptions appear in the graph one after another, so the count seen the moment
-    the node is up can still be short by one.
+    the node is up can still be short by one.  With ``watch`` (the same topic, sampled during
+    the waits before) the time it has already been unchanged counts: the count returned has
+    not changed for ``quiet_s`` either way, the time since this call began may be shorter.
     """
-    n = node.count_subscribers(topic)
-    since = time.monotonic()
-    deadline = since + timeout_s
-    while time.monotonic() - since < quiet_s and time.monotonic() < deadline:
+    if watch is None:
+        watch = SubscriberWatch(node, topic)
+    watch.sample()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() - watch.since < quiet_s and time.monotonic() < deadline:
         spin_once(node, timeout_sec=0.05)
-        m = node.count_subscribers(topic)
-        if m != n:
-            n, since = m, time.monotonic()
-    return n
+        watch.sample()
+    return watch.count
 
 
 def activate_managed(node: Any, name: str, progress: Progress, timeout_s: float,
@@ -1105,11 +1139,8 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         recorder.start(env)
         print(f'launch: started recorder (pid {recorder.proc.pid}) -> {run_dir / "bag"}',
               flush=True)
-        if not wait_for_line(recorder.log_path, 'recording to', recorder, 30.0):
-            print(f'launch: recorder failed to start ({describe_exit(recorder.poll())})\n'
-                  f'{recorder.tail()}', file=sys.stderr)
-            stop_children([recorder], cfg.stop_timeout_s)
-            return 1
+        # (its 'recording to' line is awaited once the first nodes are started, below: the
+        # recorder's start-up then runs beside theirs instead of before them)
     stop_requested: list[str] = []
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -1147,9 +1178,23 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     last = [n for n in cfg.nodes if n in cfg.start_last]
     for name in first:
         start(name)
+    if recorder is not None and not wait_for_line(
+            recorder.log_path, 'recording to', recorder, 30.0,
+            lambda: bool(stop_requested)) and not stop_requested:
+        # no bag (e.g. it exists): nothing moves; the nodes started so far are stopped
+        print(f'launch: recorder failed to start ({describe_exit(recorder.poll())})\n'
+              f'{recorder.tail()}', file=sys.stderr, flush=True)
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        stop_children(list(reversed(children)) + [recorder], cfg.stop_timeout_s)
+        return 1
+    # the joint-state subscribers counted for the held start (below), watched from now on
+    joint_subs = SubscriberWatch(node, 'robot/joint_states')
     if first and (last or recorder is not None):
         waiting = wait_until_up(node, [c for c in children], cfg.ready_timeout_s,
-                                lambda: bool(stop_requested), node.get_namespace())
+                                lambda: bool(stop_requested), node.get_namespace(),
+                                tick=joint_subs.sample)
         if waiting:
             print(f'launch: not up after {cfg.ready_timeout_s:g} s: {", ".join(waiting)}; '
                   'starting the rest anyway', file=sys.stderr, flush=True)
@@ -1161,7 +1206,8 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         # only to the readers it has matched; under load discovery takes seconds).
         recorder_ready = wait_recorder_ready(node, ready_file, recorder, 0.5,
                                              cfg.recorder_ready_timeout_s,
-                                             lambda: bool(stop_requested))
+                                             lambda: bool(stop_requested),
+                                             tick=joint_subs.sample)
         topics = recorder_ready['matched']
         detail = ', '.join(f'{t} {m}/{e}' for t, (m, e) in topics.items())
         if recorder_ready['ready']:
@@ -1176,8 +1222,9 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
     # The robot holds the insertion until every subscriber of its joint states seen now (these
     # nodes, the recorder, the progress node, nodes of other launchers) has matched it, or as
     # many as --hold-subscribers says (another host's processes may not be discovered yet).
-    n_subs = (max(settled_count(node, 'robot/joint_states', 1.0, 15.0), cfg.hold_subscribers)
-              if last else 0)
+    # (settled for 1 s: counted from the last change seen during the waits above)
+    n_subs = (max(settled_count(node, 'robot/joint_states', 1.0, 15.0, joint_subs),
+                  cfg.hold_subscribers) if last else 0)
     if last and not stop_requested:
         hold = (f' ({cfg.hold_node} holds the insertion until {n_subs} subscribers of '
                 'robot/joint_states have matched)' if cfg.hold_node in last and n_subs else '')
