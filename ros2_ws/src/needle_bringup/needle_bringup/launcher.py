@@ -78,6 +78,10 @@ HOLD_NODE = 'robot_driver'  # takes hold_until_subscribers
 # Lifecycle nodes: configured and activated by the launcher once started (no stage moves before)
 MANAGED_NODES = ('robot_driver',)
 ACTIVATE_TIMEOUT_S = 60.0  # wall seconds of refused activations before the run ends
+# A refused activation is asked again this much later: the refusals wait on discovery (the
+# driver's joint states matched by the graph, its inputs' publishers matched), which ends at
+# no moment the launcher can see; 0.2 s (was 0.5) wastes on average 0.1 s after it ended.
+ACTIVATE_RETRY_S = 0.2
 QUIT_WAIT_S = 3.0  # after SIGQUIT (stacks dumped, default action) before SIGKILL
 # Who publishes what (docs/CONTRACT.md): each node is told, for every input a node of this
 # launcher publishes, the pid of that process once it is started (``pinned_publishers``
@@ -1044,9 +1048,9 @@ def activate_managed(node: Any, name: str, progress: Progress, timeout_s: float,
 
     Driven by the node's state (``get_state``) rather than by the responses alone, so a lost
     response or a refused transition is retried: unconfigured -> configure, inactive ->
-    activate, every 0.5 s for ``timeout_s`` wall seconds.  The node names why it refuses an
-    activation (its joint states not yet matched by the graph, an input without a publisher)
-    in robot/status, which is printed when it changes.
+    activate, every ``ACTIVATE_RETRY_S`` for ``timeout_s`` wall seconds.  The node names why it
+    refuses an activation (its joint states not yet matched by the graph, an input without a
+    publisher) in robot/status, which is printed when it changes.
     """
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
@@ -1088,7 +1092,7 @@ def activate_managed(node: Any, name: str, progress: Progress, timeout_s: float,
                     continue  # the next state is asked for at once
             elif got is not None:
                 return f'{name} is {state}, cannot be activated'
-            t_retry = time.monotonic() + 0.5
+            t_retry = time.monotonic() + ACTIVATE_RETRY_S
             while time.monotonic() < t_retry and not stopped():
                 spin_once(node, timeout_sec=0.05)
             if progress.status and progress.status != said:
