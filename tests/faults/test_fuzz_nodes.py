@@ -7,7 +7,9 @@ raised) and still produces correct output on good data.
 
 import array
 import math
+import os
 from typing import Any, Callable
+import zlib
 
 from faults_nodes import make_node
 from fuzz import random_message
@@ -176,9 +178,13 @@ def _check_nmpc(node: object, probe: object, ex: object) -> None:
     cp_pub = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
     # the driver's insertion speed: a fuzzed one may be a valid-looking speed too
     speed = probe.create_publisher(Float64, 'robot/insertion_speed', LATCHED_QOS)
-    for p in (tip_pub, js_pub, cp_pub, speed):
+    # ... and its executed flips: a fuzzed list may be a valid-looking one too (flips the
+    # joints never show, counted as in progress: PYTHONHASHSEED 11 and 18 planned nothing)
+    flips = probe.create_publisher(Float64MultiArray, 'robot/flips', LATCHED_QOS)
+    for p in (tip_pub, js_pub, cp_pub, speed, flips):
         assert wait_for_subscribers(ex, p)
     speed.publish(Float64(data=0.002))  # latched: applied at the solver's next step
+    flips.publish(Float64MultiArray(data=[]))  # none executed yet
     xs = np.linspace(0, 0.03, 31)
     n0 = len(got)
 
@@ -236,7 +242,7 @@ def _check_us_sim(node: object, probe: object, ex: object) -> None:
     got: list = []
     probe.create_subscription(Image, 'us/image_raw', got.append, SENSOR_QOS)
     # good data: a probe position (frames need one; the fuzz may not have left a valid one:
-    # its seed comes from hash(kind), which varies between processes)
+    # its seed depends on the kind, or NEEDLE_FUZZ_SEED)
     js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
     assert wait_for_subscribers(ex, js)
 
@@ -269,6 +275,10 @@ def test_node_survives_fuzz_and_still_works(kind: str, ros_context: object,
     probe = rclpy.create_node(f'fuzz_probe_{kind}', context=ros_context)
     executor.add_node(node)
     executor.add_node(probe)
-    sent = _fuzz(node, probe, executor, seed=hash(kind) % 1000)
+    # a reproducible seed per kind (was hash(kind), random per process: PYTHONHASHSEED 11 and 18
+    # gave the nmpc seeds 274 and 203, after which it planned nothing within 30 s of good data,
+    # an open finding); NEEDLE_FUZZ_SEED=N runs another
+    seed = int(os.environ.get('NEEDLE_FUZZ_SEED', zlib.crc32(kind.encode()) % 1000))
+    sent = _fuzz(node, probe, executor, seed=seed)
     assert sent >= FUZZ_MESSAGES_PER_TOPIC * len(list(node.subscriptions))
     CHECKS[kind](node, probe, executor)

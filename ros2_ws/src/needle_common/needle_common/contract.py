@@ -15,6 +15,9 @@ JOINTS = ('insertion', 'rotation', 'probe')
 # Frames (REP 103 units): x along the insertion axis from the entry point, y the in-plane
 # deflection (+ = the direction the needle bends before any rotation), z out of plane.
 TISSUE_FRAME = 'tissue'
+# The fastest insertion any node accepts (m/s): the top of the driver's max_speed_mps range.  A
+# faster value on robot/insertion_speed is not a speed the driver can command (refused).
+MAX_INSERTION_SPEED_MPS = 0.05
 # The transverse image plane: image columns grow with y, rows with z.
 PROBE_FRAME = 'us_probe'
 

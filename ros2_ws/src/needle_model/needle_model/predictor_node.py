@@ -22,6 +22,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
+from needle_common.contract import MAX_INSERTION_SPEED_MPS
 from needle_common.conversions import (
     finite_point,
     joint_positions,
@@ -137,9 +138,10 @@ class PredictorNode(Node):
 
     def _on_speed(self, msg: Float64) -> None:
         speed = float(msg.data)
-        if not (math.isfinite(speed) and speed > 0.0):
+        if not (math.isfinite(speed) and 0.0 < speed <= MAX_INSERTION_SPEED_MPS):
             self.rejects.reject(SPEED, f'insertion speed {speed} m/s (the driver is stopped or '
-                                f'it is not a speed): predicting at {self._speed * 1e3:.2f} mm/s')
+                                f'it is not a speed in (0, {MAX_INSERTION_SPEED_MPS}]): '
+                                f'predicting at {self._speed * 1e3:.2f} mm/s')
             return
         self._speed = speed
 

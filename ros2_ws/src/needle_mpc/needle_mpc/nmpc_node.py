@@ -43,6 +43,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
+from needle_common.contract import MAX_INSERTION_SPEED_MPS
 from needle_common.conversions import joint_positions
 from needle_common.diagnostics import Health, NodeDiagnostics, summary
 from needle_common.executor import drain, poll
@@ -268,9 +269,10 @@ class NmpcNode(Node):
 
     def _on_speed(self, msg: Float64) -> None:
         speed = float(msg.data)
-        if not (math.isfinite(speed) and speed > 0.0):
+        if not (math.isfinite(speed) and 0.0 < speed <= MAX_INSERTION_SPEED_MPS):
             self.rejector.reject(SPEED, f'insertion speed {speed} m/s (the driver is stopped or '
-                                 'it is not a speed): planning keeps '
+                                 f'it is not a speed in (0, {MAX_INSERTION_SPEED_MPS}]): '
+                                 'planning keeps '
                                  f'{self.controller.config.problem.speed_mps * 1e3:.2f} mm/s')
             return
         with self._lock:
