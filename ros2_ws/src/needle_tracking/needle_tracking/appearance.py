@@ -32,6 +32,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
+from needle_tracking.detection import centre_surround_kernel
+
 #: the appearances ``fit_centre`` chooses from, in template order
 APPEARANCES = ('disc', 'ring', 'arc', 'partial_arc')
 
@@ -493,21 +495,6 @@ def _median_u8(values: np.ndarray) -> float:
     return float(cum.searchsorted((values.size + 1) // 2))
 
 
-@functools.lru_cache(maxsize=8)
-def _search_kernel(diameter_px: float, downsample: int) -> np.ndarray:
-    """Zero-mean centre-surround kernel of ``contrast_search`` (read-only, cached)."""
-    r = diameter_px / (2.0 * downsample)
-    k = int(math.ceil(2.2 * r)) * 2 + 1
-    c = k // 2
-    yy, xx = np.mgrid[0:k, 0:k]
-    d2 = (xx - c) ** 2 + (yy - c) ** 2
-    inner = (d2 <= (1.1 * r) ** 2).astype(np.float32)
-    ring = ((d2 > (1.5 * r) ** 2) & (d2 <= (2.2 * r) ** 2)).astype(np.float32)
-    kern = inner / inner.sum() - ring / max(ring.sum(), 1.0)
-    kern.flags.writeable = False
-    return kern
-
-
 def contrast_search(frame: np.ndarray, diameter_px: float, downsample: int = 4,
                     around: Optional[tuple[float, float]] = None,
                     half_window: Optional[float] = None,
@@ -538,7 +525,8 @@ def contrast_search(frame: np.ndarray, diameter_px: float, downsample: int = 4,
         return []
     small = cv2.resize(frame[v0:v1, u0:u1], ((u1 - u0) // f, (v1 - v0) // f),
                        interpolation=cv2.INTER_AREA).astype(np.float32)
-    kern = _search_kernel(float(diameter_px), f)
+    # a disc of 1.1 radii (wide enough for a ring's wall) minus the ring from 1.5 to 2.2
+    kern = centre_surround_kernel(float(diameter_px) / (2.0 * f), 1.1, 1.5, 2.2)
     k = kern.shape[0]
     resp = cv2.filter2D(small, cv2.CV_32F, kern, borderType=cv2.BORDER_REPLICATE)
     mean = cv2.blur(small, (k, k), borderType=cv2.BORDER_REPLICATE)

@@ -468,17 +468,23 @@ def detection_confidence(det: Detection, ssd_norm: float = 0.0, shape: bool = Fa
     return float(fill * contrast * roundness * (0.7 + 0.3 * match))
 
 
-@functools.lru_cache(maxsize=8)
-def _matched_filter(mask_diameter_px: int, downsample: int) -> np.ndarray:
-    """The zero-mean disc-minus-ring kernel of ``global_search`` (read-only, cached)."""
-    r = mask_diameter_px / (2.0 * downsample)
-    k = int(math.ceil(2.0 * r)) * 2 + 1
+@functools.lru_cache(maxsize=16)
+def centre_surround_kernel(radius_px: float, inner: float, ring_from: float,
+                           ring_to: float) -> np.ndarray:
+    """
+    A zero-mean disc-minus-ring kernel (read-only, cached).
+
+    The disc of ``inner`` radii minus the ring from ``ring_from`` to ``ring_to`` radii, each
+    normalised to unit sum, on a square of odd side 2 ceil(``ring_to`` r) + 1.
+    """
+    r = radius_px
+    k = int(math.ceil(ring_to * r)) * 2 + 1
     c = k // 2
     yy, xx = np.mgrid[0:k, 0:k]
     d2 = (xx - c) ** 2 + (yy - c) ** 2
-    inner = (d2 <= r * r).astype(np.float32)
-    ring = ((d2 > (1.3 * r) ** 2) & (d2 <= (2.0 * r) ** 2)).astype(np.float32)
-    kern = inner / inner.sum() - ring / max(ring.sum(), 1.0)
+    disc = (d2 <= (inner * r) ** 2).astype(np.float32)
+    ring = ((d2 > (ring_from * r) ** 2) & (d2 <= (ring_to * r) ** 2)).astype(np.float32)
+    kern = disc / disc.sum() - ring / max(ring.sum(), 1.0)
     kern.flags.writeable = False
     return kern
 
@@ -527,7 +533,8 @@ def global_search(frame: np.ndarray, mask_diameter_px: int, downsample: int = 4,
     sub = frame[v0:v1, u0:u1]
     small = cv2.resize(sub, ((u1 - u0) // f, (v1 - v0) // f),
                        interpolation=cv2.INTER_AREA).astype(np.float32)
-    kern = _matched_filter(mask_diameter_px, f)
+    # the disc minus the ring from 1.3 to 2 radii
+    kern = centre_surround_kernel(mask_diameter_px / (2.0 * f), 1.0, 1.3, 2.0)
     k = kern.shape[0]
     resp = cv2.filter2D(small, cv2.CV_32F, kern, borderType=cv2.BORDER_REPLICATE)
     # Local maxima (non-maximum suppression over a needle diameter), best first.
