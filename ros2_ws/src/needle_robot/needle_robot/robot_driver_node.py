@@ -73,6 +73,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 
+from needle_common.contract import MAX_INSERTION_SPEED_MPS
 from needle_common.conversions import ns_to_stamp, pose_array_to_path, stamp_to_ns
 from needle_common.diagnostics import ERROR, Health, NodeDiagnostics, OK, WARN
 from needle_common.executor import drain, poll, RCLError
@@ -148,11 +149,12 @@ class RobotDriverNode(LifecycleNode):
         # applied at run time (the callback below): limits, timeouts, plan and tip checks
         cfg = RobotConfig(
             insertion_speed_mps=p('insertion_speed_mps', d.insertion_speed_mps,
-                                  'insertion speed, clamped to max_speed_mps', 0.0, 0.05, 'm/s'),
+                                  'insertion speed, clamped to max_speed_mps', 0.0,
+                                  MAX_INSERTION_SPEED_MPS, 'm/s'),
             max_depth_m=p('max_depth_m', d.max_depth_m, 'insertion stops at this depth',
                           1e-3, 0.2, 'm'),
             max_speed_mps=p('max_speed_mps', d.max_speed_mps, 'insertion speed limit',
-                            1e-4, 0.05, 'm/s'),
+                            1e-4, MAX_INSERTION_SPEED_MPS, 'm/s'),
             max_accel_mps2=p('max_accel_mps2', d.max_accel_mps2,
                              'insertion acceleration limit', 1e-3, 1.0, 'm/s^2'),
             flip_same_tol_m=p('flip_same_tol_m', d.flip_same_tol_m,
