@@ -77,3 +77,9 @@ def test_the_predictor_and_the_nmpc_take_the_drivers_speed(kind: str, ros_contex
     pub.publish(Float64(data=0.0))  # stopped: not a speed to plan with, kept and said
     assert spin_until(executor, lambda: any(t == SPEED for t, _ in reasons))
     assert speed() == pytest.approx(0.0035)
+    # faster than the driver can command (its max_speed_mps range): refused, the speed kept
+    n = sum(t == SPEED for t, _ in reasons)
+    pub.publish(Float64(data=0.088))
+    assert spin_until(executor, lambda: sum(t == SPEED for t, _ in reasons) > n)
+    assert '0.05' in [r for t, r in reasons if t == SPEED][-1]
+    assert speed() == pytest.approx(0.0035)
