@@ -211,3 +211,13 @@ def test_nmpc_with_a_fixed_schedule_publishes_that_plan_and_solves_nothing(ros_c
     with pytest.raises(ParameterError, match='fixed_schedule_m.*strictly ascending'):
         NmpcNode(context=ros_context, parameter_overrides=[
             Parameter('fixed_schedule_m', value=[0.08, 0.05])])
+
+
+def test_scenario_ii_without_an_obstacle_is_refused_in_one_line(ros_context) -> None:
+    """The geometry's shared range allows radius 0 (no obstacle); the nmpc's scenario II not."""
+    with pytest.raises(ParameterError, match='scenario II needs an obstacle'):
+        NmpcNode(context=ros_context, parameter_overrides=[
+            Parameter('scenario', value='II'), Parameter('obstacle_radius_m', value=0.0)])
+    with pytest.raises(ParameterError, match=r"'obstacle_radius_m' = 0.06 .*refused"):
+        NmpcNode(context=ros_context, parameter_overrides=[
+            Parameter('scenario', value='II'), Parameter('obstacle_radius_m', value=0.06)])

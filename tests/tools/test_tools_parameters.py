@@ -9,6 +9,7 @@ scenario file), a typo in a node name, a geometry given twice and contradicting,
 with a string for a double, an out-of-range value, an unknown choice.
 """
 
+import json
 import os
 from pathlib import Path
 import subprocess
@@ -27,6 +28,7 @@ from needle_bringup.launcher import (
 )
 from needle_bringup.param_table import outputs
 from needle_bringup.scenarios import scenario_path
+from needle_common.geometry import PARAMETERS as GEOMETRY_PARAMETERS
 
 pytestmark = pytest.mark.node
 
@@ -41,6 +43,22 @@ def test_generated_parameter_table_and_docs_are_fresh() -> None:
     docs = (ROOT / 'docs' / 'parameters.md').read_text()
     assert ('| period_s | double | 0.5 | [0.01, 30] | s | solve period (read-only) |'
             in docs)
+
+
+def test_every_node_declares_the_geometry_the_same_way() -> None:
+    """The nmpc, viz and igtl_sink take the geometry keys with one description and one range."""
+    table = json.loads((ROOT / 'ros2_ws/src/needle_bringup/config/declared_parameters.json')
+                       .read_text())
+    for key, (desc, lo, hi, units) in GEOMETRY_PARAMETERS.items():
+        rows = {node: {f: t['parameters'][key][f] for f in ('description', 'range', 'units',
+                                                             'read_only', 'type')}
+                for node, t in table.items() if key in t['parameters']}
+        assert set(rows) == {'nmpc', 'viz', 'igtl_sink'}, key
+        assert len({json.dumps(r, sort_keys=True) for r in rows.values()}) == 1, (key, rows)
+        row = rows['nmpc']
+        assert row['description'].startswith(desc) and row['read_only'], (key, row)
+        assert row['units'] == units, (key, row)
+        assert row['range'] == ([lo, hi] if lo is not None else None), (key, row)
 
 
 def _launch(*args: str, tmp_path: Path) -> subprocess.CompletedProcess:

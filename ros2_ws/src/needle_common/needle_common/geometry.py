@@ -23,6 +23,17 @@ import numpy as np
 KEYS = ('target_m', 'obstacle_center_m', 'obstacle_radius_m', 'obstacle_distance_m')
 # no longer given: the desired path is derived here (an old run's params file still has it)
 DERIVED = 'desired_path_coeffs'
+# how every node that reads the geometry declares each key: (description, lo, hi, units).  One
+# table, so that the nmpc, viz and igtl_sink accept the same values with the same words
+# (needle_common.parameters.declare_geometry); the checks across keys are ScenarioGeometry's.
+PARAMETERS: dict[str, tuple[str, Optional[float], Optional[float], str]] = {
+    'target_m': ('target [x depth, y deflection] in the tissue frame, m', None, None, ''),
+    'obstacle_center_m': ('obstacle centroid [x depth, y deflection] in the tissue frame, m',
+                          None, None, ''),
+    'obstacle_radius_m': ('obstacle radius; 0: no obstacle', 0.0, 0.05, 'm'),
+    'obstacle_distance_m': ('how far from the obstacle centroid the desired path passes',
+                            1e-4, 0.05, 'm'),
+}
 
 
 def cubic_coeffs(obstacle_depth_m: float, path_y_m: float, target_depth_m: float,

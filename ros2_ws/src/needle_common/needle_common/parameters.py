@@ -7,6 +7,8 @@ from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValu
 from rclpy.node import Node
 
 from needle_common.executor import parameter_override
+from needle_common.geometry import PARAMETERS as GEOMETRY_PARAMETERS
+from needle_common.geometry import ScenarioGeometry
 
 
 class ParameterError(InvalidParameterValueException, InvalidParameterTypeException, ValueError):
@@ -120,3 +122,20 @@ def declare(node: Node, name: str, default: Any, description: str, *,
                              f'({_type_name(value)}) refused: '
                              f'expected {wanted}')
     return value
+
+
+def declare_geometry(node: Node, defaults: Optional[ScenarioGeometry] = None,
+                     read_only: bool = True) -> dict[str, Any]:
+    """
+    Declare the scenario geometry's ``/**`` keys on ``node`` and return their values.
+
+    The descriptions and ranges are ``needle_common.geometry.PARAMETERS`` (one table for every
+    node that reads the geometry); the defaults are ``defaults`` (``ScenarioGeometry()``: no
+    obstacle).  Build the geometry with ``ScenarioGeometry.from_params`` (it checks the keys
+    together).
+    """
+    values = (defaults or ScenarioGeometry()).as_params()
+    return {key: declare(node, key, values[key], desc, lo=lo, hi=hi, units=units,
+                         read_only=read_only)
+            for key, (desc, lo, hi, units) in GEOMETRY_PARAMETERS.items()}
+

@@ -50,7 +50,7 @@ from needle_common.executor import drain, poll
 from needle_common.geometry import ScenarioGeometry
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
-from needle_common.parameters import declare, descriptor, ParameterError
+from needle_common.parameters import declare, declare_geometry, descriptor, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.model_params import declare_model_params
@@ -94,25 +94,17 @@ class NmpcNode(Node):
                 choices=SCENARIO_IDS)
         # the scenario geometry: the scenario file's /** keys, by their names (one owner,
         # needle_common.geometry: it checks them and derives the desired path)
-        paper = PAPER  # the defaults: the paper's scenario II
-        geo_values = {
-            'target_m': dp('target_m', list(paper.target_m),
-                           'target (x depth, y deflection) in tissue, m'),
-            'obstacle_center_m': dp('obstacle_center_m', list(paper.obstacle_center_m),
-                                    'obstacle centroid (x, y) in tissue, m (scenario II)'),
-            'obstacle_radius_m': dp('obstacle_radius_m', paper.obstacle_radius_m,
-                                    'obstacle radius (scenario II)', lo=1e-4, hi=0.02,
-                                    units='m'),
-            'obstacle_distance_m': dp('obstacle_distance_m', paper.obstacle_distance_m,
-                                      'desired path distance from the obstacle centroid',
-                                      lo=1e-4, hi=0.05, units='m'),
-        }
+        # the defaults: the paper's scenario II (ranges and words: needle_common.geometry)
+        geo_values = declare_geometry(self, PAPER)
         if sc != 'II':
             geo_values['obstacle_radius_m'] = 0.0  # scenario I has no obstacle (not checked)
         try:
             geometry = ScenarioGeometry.from_params(geo_values, where=self.get_name())
         except ValueError as exc:
             raise ParameterError(f'parameter refused: {exc}') from None
+        if sc == 'II' and not geometry.has_obstacle:
+            raise ParameterError(f'{self.get_name()}: parameter refused: scenario II needs an '
+                                 'obstacle (obstacle_radius_m > 0)')
         horizon = dp('horizon_m', -1.0,
                      'horizon in depth; 0: to the target; -1: the scenario default',
                      lo=-1.0, hi=0.2, units='m')

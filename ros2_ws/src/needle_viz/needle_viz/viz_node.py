@@ -64,7 +64,7 @@ from needle_common.executor import drain, poll
 from needle_common.geometry import ScenarioGeometry
 from needle_common.guards import InputRejector
 from needle_common.node import run_node
-from needle_common.parameters import declare, ParameterError
+from needle_common.parameters import declare, declare_geometry, ParameterError
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_tracking.conversions import image_to_mono8
 from needle_viz.viz import (
@@ -116,15 +116,7 @@ class VizNode(Node):
             'segments and over UDP most were lost to the recorder (measured)', 0.1, 1.0)
         # the scenario geometry (/** keys; needle_common.geometry derives the desired path)
         try:
-            geo = ScenarioGeometry.from_params({
-                'target_m': p('target_m', [0.14, 0.0], 'target (x, y), m'),
-                'obstacle_center_m': p('obstacle_center_m', [0.07, 0.0],
-                                       'obstacle centre (x, y), m'),
-                'obstacle_radius_m': p('obstacle_radius_m', 0.0,
-                                       'obstacle radius; 0: no obstacle', 0.0, 0.05, 'm'),
-                'obstacle_distance_m': p('obstacle_distance_m', 3e-3, 'desired path distance '
-                                         'from the obstacle centroid', 1e-4, 0.05, 'm'),
-            }, where=self.get_name())
+            geo = ScenarioGeometry.from_params(declare_geometry(self), where=self.get_name())
         except ValueError as exc:
             raise ParameterError(f'parameter refused: {exc}') from None
         self._coeffs = list(geo.path_coeffs)  # desired path y(x) = c0 + c1 x + ... (m)
