@@ -15,6 +15,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Header
 
+from needle_common.diagnostics import OK, WARN
 from needle_common.qos import SENSOR_QOS, STATE_QOS
 from needle_tracking.geometry import ImageGeometry
 from needle_tracking.synthetic import SyntheticConfig, SyntheticSequence
@@ -244,9 +245,15 @@ def test_us_ingest_converts_encodings_keeps_stamps_and_drops_malformed(
     odd.encoding = 'yuv422'
     raw_pub.publish(odd)
     assert spin_until(executor, lambda: node.rejected == 2)
+    # its diagnostics say it refuses what comes (the tracker gets nothing): WARN, with the count
+    health = node._health()
+    assert health.level == WARN
+    assert health.state == 'refusing frames (topic): 2 refused since the last frame published'
     raw_pub.publish(_img_msg(gray, 62))
     assert spin_until(executor, lambda: len(out) == len(cases) + 1)
     assert out[-1].header.stamp.sec == 62
+    health = node._health()  # a frame out again: OK
+    assert (health.level, health.state) == (OK, 'normalising frames (topic)')
 
 
 def test_us_ingest_file_source(ros_context: object, executor: object, tmp_path: object) -> None:

@@ -20,7 +20,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
-from needle_common.diagnostics import Health, NodeDiagnostics
+from needle_common.diagnostics import Health, NodeDiagnostics, OK, WARN
 from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, StampGuard
 from needle_common.node import run_node
 from needle_common.parameters import declare
@@ -53,6 +53,7 @@ class UsIngestNode(Node):
         self._sources = SourceGuard(self, self._rejector)
         self._clock_monitor = ClockMonitor(self)
         self.published = 0
+        self._rejected_at_publish = 0
         self._pub = self.create_publisher(Image, 'us/image', SENSOR_QOS)
         self._file: Optional[FileSource] = None
         if self._source == 'topic':
@@ -66,10 +67,23 @@ class UsIngestNode(Node):
                                f'{self.pixel_size_m} m')
 
     def _health(self) -> Health:
-        state = f'normalising frames ({self._source})' if self.published else \
-            f'waiting for frames ({self._source})'
-        return Health(state=state, values={'frames published': self.published,
-                                           'source': self._source})
+        # refusals since the last frame went out: the tracker gets nothing, so WARN (the counts
+        # by reason follow under 'rejected ...')
+        refused = self._rejector.total - self._rejected_at_publish
+        if refused:
+            state = (f'refusing frames ({self._source}): {refused} refused since the last '
+                     f'frame published')
+            level = WARN
+        else:
+            state = f'normalising frames ({self._source})' if self.published else \
+                f'waiting for frames ({self._source})'
+            level = OK
+        return Health(state=state, level=level,
+                      values={'frames published': self.published, 'source': self._source})
+
+    def _published(self) -> None:
+        self.published += 1
+        self._rejected_at_publish = self._rejector.total
 
     @property
     def rejected(self) -> int:
@@ -89,7 +103,7 @@ class UsIngestNode(Node):
         else:
             out = mono8_to_image(img, Header(stamp=stamp, frame_id=view.frame_id))
         self._pub.publish(out)
-        self.published += 1
+        self._published()
 
     def _on_file_timer(self) -> None:
         assert self._file is not None
@@ -105,7 +119,7 @@ class UsIngestNode(Node):
             return
         header = Header(stamp=self.get_clock().now().to_msg(), frame_id=self._frame_id)
         self._pub.publish(mono8_to_image(img, header))
-        self.published += 1
+        self._published()
 
     def destroy_node(self) -> None:
         if self._file is not None:
