@@ -21,6 +21,7 @@ import yaml
 from needle_bringup.launcher import (
     check_geometry,
     check_parameters,
+    check_pixel_size,
     load_scenario,
     merge_params_file,
     NODE_MODULES,
@@ -131,6 +132,33 @@ def test_params_files_layer_over_the_scenario_and_the_geometry_is_given_once(tmp
         check_geometry({'/**': {'ros__parameters': {'desired_path_coeffs': [0.0]}}})
     with pytest.raises(ValueError, match='nmpc.obstacle_distance_m: give the scenario geometry'):
         check_geometry({'nmpc': {'ros__parameters': {'obstacle_distance_m': 0.004}}})
+
+
+def test_the_image_nodes_agree_on_the_pixel_size_or_the_launch_is_refused() -> None:
+    """Source, tracker and viz must use one pixel size: sensor_msgs/Image cannot carry it."""
+    for name in ('straight', 'obstacle', 'custom_example', 'calibration', 'igtl', 'igtl_robot'):
+        launcher, p = load_scenario(scenario_path(name))
+        nodes = list(launcher.get('nodes') or NODE_MODULES)
+        assert check_pixel_size(nodes + ['viz'], p) == pytest.approx(6.3e-5), name
+    _, p = load_scenario(scenario_path('igtl'))
+    p['tracker']['ros__parameters']['pixel_size_m'] = 1e-4  # a new probe, set on one node
+    with pytest.raises(ValueError) as err:
+        check_pixel_size(['igtl_source', 'us_ingest', 'tracker', 'igtl_sink'], p)
+    assert str(err.value) == (
+        'pixel_size_m differs between the image nodes: igtl_source 6.3e-05 m '
+        '(igtl_source.pixel_size_m), tracker 0.0001 m (tracker.pixel_size_m); one image, one '
+        'pixel size: give it once, in /**.pixel_size_m')
+    # given once in /**: every node takes it; the viz node, not given one, takes the tracker's
+    p = {'/**': {'ros__parameters': {'pixel_size_m': 1e-4}}, 'us_sim': {'ros__parameters': {}}}
+    assert check_pixel_size(['us_sim', 'tracker', 'viz'], p) == 1e-4
+    p = {'tracker': {'ros__parameters': {'pixel_size_m': 8e-5}},
+         'us_ingest': {'ros__parameters': {'source': 'file', 'pixel_size_m': 8e-5}}}
+    assert check_pixel_size(['us_ingest', 'tracker', 'viz'], p) == 8e-5
+    assert p['viz']['ros__parameters']['pixel_size_m'] == 8e-5
+    p['viz']['ros__parameters']['pixel_size_m'] = 6.3e-5  # given, and different: refused
+    with pytest.raises(ValueError, match=r'viz 6.3e-05 m \(viz.pixel_size_m\)'):
+        check_pixel_size(['us_ingest', 'tracker', 'viz'], p)
+    assert check_pixel_size(['robot_driver', 'plant'], {}) is None
 
 
 def test_recording_namespace_and_ros_args_reach_the_processes(tmp_path) -> None:

@@ -330,6 +330,58 @@ def check_geometry(params: dict[str, Any]) -> ScenarioGeometry:
     return geometry
 
 
+# The image's pixel size: the node that makes the frames (or reads them from a machine or a
+# file) and the nodes that turn pixels into metres must agree, or every tip is scaled wrongly
+# without an error.  ``sensor_msgs/Image`` cannot carry it, so the launcher checks it.
+PIXEL_SOURCES = ('us_sim', 'igtl_source', 'video_source')
+PIXEL_READERS = ('tracker',)
+PIXEL_DISPLAY = 'viz'  # draws the tracker's tips on the frames: takes the tracker's when not given
+
+
+def check_pixel_size(nodes: Sequence[str], params: dict[str, Any],
+                     table: Optional[dict[str, dict[str, Any]]] = None) -> Optional[float]:
+    """
+    The one ``pixel_size_m`` of the launched image nodes (None: no image node), checked.
+
+    Each node's value is its section's, else ``/**``'s, else its declared default.  The
+    sources (``PIXEL_SOURCES``, and ``us_ingest`` with ``source: file``) and the tracker must
+    agree: ValueError naming each node's value and where it came from.  The viz node, when
+    not given one, is given the tracker's (set in ``params``).
+    """
+    table = declared_table() if table is None else table
+    common = params.get('/**', {}).get('ros__parameters', {})
+
+    def own(node: str) -> dict[str, Any]:
+        return (params.get(node) or {}).get('ros__parameters', {}) or {}
+
+    def value(node: str) -> tuple[float, str]:
+        if 'pixel_size_m' in own(node):
+            return float(own(node)['pixel_size_m']), f'{node}.pixel_size_m'
+        if 'pixel_size_m' in common:
+            return float(common['pixel_size_m']), '/**.pixel_size_m'
+        return float(table[node]['parameters']['pixel_size_m']['default']), 'default'
+
+    sources = [n for n in PIXEL_SOURCES if n in nodes]
+    if 'us_ingest' in nodes and own('us_ingest').get('source', common.get('source')) == 'file':
+        sources.append('us_ingest')
+    checked = sources + [n for n in PIXEL_READERS if n in nodes]
+    if PIXEL_DISPLAY in nodes and ('pixel_size_m' in own(PIXEL_DISPLAY)
+                                   or 'pixel_size_m' in common or not checked):
+        checked.append(PIXEL_DISPLAY)
+    values = {n: value(n) for n in checked if n in table}
+    if not values:
+        return None
+    first = next(iter(values.values()))[0]
+    if any(not math.isclose(v, first, rel_tol=1e-9) for v, _ in values.values()):
+        shown = ', '.join(f'{n} {v:g} m ({where})' for n, (v, where) in values.items())
+        raise ValueError(f'pixel_size_m differs between the image nodes: {shown}; one image, '
+                         'one pixel size: give it once, in /**.pixel_size_m')
+    if PIXEL_DISPLAY in nodes and PIXEL_DISPLAY not in values:
+        params.setdefault(PIXEL_DISPLAY, {'ros__parameters': {}}).setdefault(
+            'ros__parameters', {})['pixel_size_m'] = first
+    return first
+
+
 def declared_table() -> dict[str, dict[str, Any]]:
     """
     The generated table of declared parameters (``scripts/gen_parameters.py``).
@@ -1394,6 +1446,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         cfg = with_launch_options(cfg, args, launcher, ros_args)
         if not args.no_viz:
             cfg = with_viz(cfg)
+        check_pixel_size(cfg.nodes, params)
     except (ValueError, yaml.YAMLError) as exc:
         print(f'launch: {exc}', file=sys.stderr)
         return 2
