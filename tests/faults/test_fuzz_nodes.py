@@ -8,7 +8,7 @@ raised) and still produces correct output on good data.
 import array
 import math
 import os
-from typing import Callable
+from typing import Any, Callable
 import zlib
 
 from faults_nodes import make_node
@@ -18,6 +18,7 @@ from helpers import spin_until, wait_for_subscribers
 import numpy as np
 import pytest
 from rclpy.qos import QoSProfile
+from rclpy.subscription import Subscription
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, Float64, Float64MultiArray
 
@@ -34,15 +35,33 @@ def _joints(insertion: float = 0.03, rotation: float = 0.0) -> JointState:
     return msg
 
 
+def _noting(sub: Any, k: int, done: set[int]) -> Callable:
+    """``sub``'s callback, which also notes (in ``done``) when the fuzz's last message came."""
+    original = sub.callback
+    with_info = sub._callback_type is not Subscription.CallbackType.MessageOnly
+
+    def callback(msg: Any, info: Any) -> Any:
+        result = original(msg, info) if with_info else original(msg)
+        # the last message of its publisher (the probe's is the topic's only one here)
+        if info.get('publication_sequence_number') == FUZZ_MESSAGES_PER_TOPIC:
+            done.add(k)
+        return result
+    return callback
+
+
 def _fuzz(node: object, probe: object, executor: object, seed: int) -> int:
     """Publish random messages on every topic the node subscribes to; return how many."""
     rng = np.random.default_rng(seed)
     pubs = []
-    for sub in node.subscriptions:
+    originals = []
+    done: set[int] = set()
+    for k, sub in enumerate(node.subscriptions):
         qos = QoSProfile(depth=100, reliability=sub.qos_profile.reliability,
                          durability=sub.qos_profile.durability)
         pub = probe.create_publisher(sub.msg_type, sub.topic_name, qos)
         pubs.append((pub, sub.msg_type))
+        originals.append((sub, sub.callback))
+        sub.callback = _noting(sub, k, done)
     for pub, _ in pubs:
         assert wait_for_subscribers(executor, pub)
     sent = 0
@@ -51,8 +70,13 @@ def _fuzz(node: object, probe: object, executor: object, seed: int) -> int:
             pub.publish(random_message(cls, rng))
             sent += 1
         executor.spin_once(timeout_sec=0.0)
-    # let every queued message be delivered (any exception in a callback propagates here)
-    spin_until(executor, lambda: False, timeout=1.0)
+    # let every queued message be delivered (any exception in a callback propagates here):
+    # until each subscription has taken its publisher's last message (the messages of one
+    # publisher arrive in order, so the earlier ones were taken or dropped by the queue), at
+    # most 1 s (a message a node drops before its callback, e.g. best effort, is not waited for)
+    spin_until(executor, lambda: len(done) == len(pubs), timeout=1.0)
+    for sub, callback in originals:
+        sub.callback = callback
     for pub, _ in pubs:
         probe.destroy_publisher(pub)
     return sent

@@ -1,5 +1,7 @@
 """needle_common.guards: one identified publisher per input, and the clock monitor (in-process)."""
 
+import os
+
 from builtin_interfaces.msg import Time
 from conftest import spin_until
 import pytest
@@ -14,25 +16,37 @@ from needle_common.guards import (
     ClockMonitor,
     InputRejector,
     NO_PUBLISHER,
+    Pins,
     SourceGuard,
     TRUSTED,
+    UNIDENTIFIED,
 )
-from needle_common.qos import STATE_QOS
+from needle_common.qos import LATCHED_QOS, STATE_QOS
 
 pytestmark = pytest.mark.node
 
 
 class _Consumer:
-    def __init__(self, ctx: object, executor: object, require_release: bool = False) -> None:
+    def __init__(self, ctx: object, executor: object, require_release: bool = False,
+                 qos: object = STATE_QOS, pins: Pins | None = None) -> None:
         self.node = Node('consumer', context=ctx)
         self.rejector = InputRejector(self.node)
         self.changes: list[tuple[str, str]] = []
         self.got: list[int] = []
         self.guard = SourceGuard(self.node, self.rejector,
-                                 on_change=lambda t, s, r: self.changes.append((s, r)))
+                                 on_change=lambda t, s, r: self.changes.append((s, r)),
+                                 pins=pins)
         self.sub = self.guard.subscribe(Int32, 'input', lambda m: self.got.append(m.data),
-                                        STATE_QOS, require_release=require_release)
+                                        qos, require_release=require_release)
         executor.add_node(self.node)
+
+    def graph_lags(self) -> dict:
+        """Make the guard's graph look behind the middleware: it shows ``lag['shown']``."""
+        real = self.guard._graph_publishers
+        lag: dict = {'shown': None}
+        self.guard._graph_publishers = (
+            lambda stream: real(stream) if lag['shown'] is None else list(lag['shown']))
+        return lag
 
 
 def _publisher(ctx: object, executor: object, name: str) -> tuple[Node, object]:
@@ -85,6 +99,85 @@ def test_foreign_writer_refused_by_sequence_number_before_its_match_is_handled(
     assert c.guard.gaps('input') == 0
     assert c.guard.admit('input', {'publication_sequence_number': 14})
     assert c.guard.gaps('input') == 2
+
+
+def test_a_latched_message_of_a_publisher_the_graph_does_not_name_yet_is_held_not_lost(
+        ros_context: object, executor: object) -> None:
+    # pinned to this process; the graph lags the match (as discovery can): the one latched
+    # message arrives while the publisher is matched but unnamed, and must not be dropped
+    c = _Consumer(ros_context, executor, qos=LATCHED_QOS,
+                  pins=Pins({'input': [os.getpid()]}))
+    lag = c.graph_lags()
+    lag['shown'] = []
+    p_node = Node('latched_driver', context=ros_context)
+    executor.add_node(p_node)
+    p = p_node.create_publisher(Int32, 'input', LATCHED_QOS)
+    p.publish(Int32(data=7))
+    stream = c.guard._streams['input']
+    assert spin_until(executor, lambda: bool(stream.held) or c.rejector.total > 0)
+    assert c.guard.state('input')[0] == UNIDENTIFIED
+    assert c.got == [] and c.rejector.total == 0 and c.guard.held('input') == 1
+    lag['shown'] = None  # the graph catches up: the held message is delivered, once
+    assert spin_until(executor, lambda: c.got == [7])
+    assert c.guard.trusted('input') and c.guard.held('input') == 0
+    assert c.rejector.total == 0
+
+
+def test_a_new_writers_message_before_the_graph_shows_it_is_held_then_judged(
+        ros_context: object, executor: object) -> None:
+    c = _Consumer(ros_context, executor, qos=LATCHED_QOS)
+    a_node = Node('driver', context=ros_context)
+    executor.add_node(a_node)
+    a = a_node.create_publisher(Int32, 'input', LATCHED_QOS)
+    assert spin_until(executor, lambda: c.guard.trusted('input'))
+    for v in range(1, 6):
+        _send(executor, c, a, [v])  # (one at a time: the latched depth is 1)
+    assert c.got == [1, 2, 3, 4, 5]
+    lag = c.graph_lags()
+    lag['shown'] = c.guard.publishers('input')  # still the old writer
+    # the successor's first message (sequence number 1) taken before the graph shows it
+    # (and before the matched events are handled): held, not refused
+    c.sub.callback(Int32(data=42), {'publication_sequence_number': 1})
+    assert c.got == [1, 2, 3, 4, 5] and c.guard.held('input') == 1 and c.rejector.total == 0
+    a_node.destroy_publisher(a)
+    b_node = Node('driver_restarted', context=ros_context)
+    executor.add_node(b_node)
+    b = b_node.create_publisher(Int32, 'input', LATCHED_QOS)
+    assert spin_until(executor, lambda: b.get_subscription_count() == 1)
+    lag['shown'] = None  # the graph shows the successor: it is trusted, its message delivered
+    assert spin_until(executor, lambda: 42 in c.got)
+    assert c.got[:6] == [1, 2, 3, 4, 5, 42] and c.rejector.total == 0
+    assert 'driver_restarted' in c.guard.state('input')[1]
+    # a foreign writer's message (its sequence number not the trusted stream's) that came and
+    # went: held until the matched event shows it gone, then refused (never delivered)
+    n = len(c.got)
+    c.sub.callback(Int32(data=99), {'publication_sequence_number': 1})
+    assert c.guard.held('input') == 1
+    stream = c.guard._streams['input']
+    c.guard._on_matched(stream, 1, 1, 0)  # one matched and left; the trusted one stayed
+    assert c.guard.held('input') == 0 and 99 not in c.got and len(c.got) == n
+    assert c.rejector.total == 1
+    assert 'not the trusted stream' in list(c.rejector.by_reason)[-1]
+
+
+def test_a_replaced_writer_is_no_short_lived_second_publisher(ros_context: object,
+                                                               executor: object) -> None:
+    # the old writer's unmatched and the new one's matched event handled as one event
+    c = _Consumer(ros_context, executor)
+    a_node, a = _publisher(ros_context, executor, 'tracker')
+    assert spin_until(executor, lambda: c.guard.trusted('input'))
+    lag = c.graph_lags()
+    a_node.destroy_publisher(a)
+    b_node, b = _publisher(ros_context, executor, 'tracker_restarted')
+    # the graph shows the new writer only (not spun: its events not handled)
+    lag['shown'] = [(f'/{i.node_name}', bytes(i.endpoint_gid))
+                    for i in c.node.get_publishers_info_by_topic('/input')
+                    if i.node_name == 'tracker_restarted']
+    assert len(lag['shown']) == 1
+    c.guard._on_matched(c.guard._streams['input'], 1, 1, 0)
+    assert c.guard.trusted('input') and 'tracker_restarted' in c.guard.state('input')[1]
+    assert c.guard._streams['input'].transients == 0
+    assert not any(s == AMBIGUOUS for s, _ in c.changes)
 
 
 def test_changed_publisher_needs_an_explicit_release(ros_context: object,

@@ -5,7 +5,7 @@ Every node handles bad input the same way: a rejected message is counted per top
 with its reason at most once per period per kind of reason, and the node keeps running.
 """
 
-from collections import Counter
+from collections import Counter, deque
 import math
 import re
 import time
@@ -143,6 +143,15 @@ CHANGED = 'changed'
 IMPOSTOR = 'impostor'  # a publisher from a process not pinned for the topic
 UNIDENTIFIED = 'unidentified'  # matched, not yet in the graph: its process is unknown
 
+# A message whose publisher the guard cannot name yet (matched, not yet in the graph; or a new
+# writer's sequence numbers while the graph still shows the old one) is held, not dropped, until
+# the graph says who sent it: a latched message is sent once, so a refusal would lose it for
+# good.  Held at most HOLD_S (then refused, as before), at most HOLD_MAX per topic; while any is
+# held the graph is asked again every RECHECK_S (and at every matched event and message).
+HOLD_S = 2.0
+HOLD_MAX = 100
+RECHECK_S = 0.05
+
 PINS_PARAM = 'pinned_publishers'
 PARENT_PARAM = 'pinned_parent_pid'
 
@@ -233,6 +242,9 @@ def node_pins(node: Node) -> Pins:
     return Pins.parse(items, int(node.get_parameter(PARENT_PARAM).value or 0))
 
 
+_ADMIT, _HOLD, _REFUSE = 'admit', 'hold', 'refuse'  # verdicts on one message
+
+
 class _Stream:
     def __init__(self, topic: str, require_release: bool) -> None:
         self.topic = topic
@@ -249,6 +261,11 @@ class _Stream:
         self.accepted = 0
         self.last_admit_ns: Optional[int] = None  # time.monotonic_ns() of the last admitted
         self.impostors: set[bytes] = set()  # GIDs of the impostors seen
+        self.callback: Optional[Callable[[Any], None]] = None
+        # (message, info, time.monotonic() it was held) of messages whose publisher is not
+        # identified yet, oldest first
+        self.held: deque[tuple[Any, Any, float]] = deque()
+        self.held_total = 0  # messages ever held (admitted or refused later)
 
 
 class SourceGuard:
@@ -263,6 +280,14 @@ class SourceGuard:
     while exactly one publisher is matched and it is the trusted one, and only if its
     publication sequence number is after the previous admitted one (a new writer starts at 1,
     so a short-lived foreign publisher is refused even before its matched event is handled).
+    A message the guard cannot attribute yet is held, not dropped: one from a matched publisher
+    the graph does not name yet (``unidentified``), and one whose sequence number is not the
+    trusted stream's while the graph still shows only the trusted writer (a foreign writer, or
+    the trusted one's successor not yet in the graph).  Held messages are judged again, in
+    order, at every matched event, every message and every ``RECHECK_S`` while any is held:
+    delivered once the graph names their writer as the trusted one, refused once it names
+    another (or after ``HOLD_S``).  A latched input is sent once: dropping it for want of a
+    graph update would lose it for good.
 
     States per topic: ``trusted``; ``no publisher``; ``ambiguous`` (more than one matched:
     refused until only one is left; its identity is checked again then; the matched count is
@@ -286,6 +311,7 @@ class SourceGuard:
         self.pins = pins if pins is not None else node_pins(node)
         self._host: Optional[bytes] = None
         self._layout: Optional[bool] = None
+        self._recheck: Any = None  # the timer that asks the graph again while a message is held
 
     def _allowed(self, topic: str, gid: bytes) -> bool:
         """The publisher ``gid`` is from a process pinned for ``topic`` (True: unpinned)."""
@@ -310,6 +336,7 @@ class SourceGuard:
         from rclpy.event_handler import SubscriptionEventCallbacks
 
         stream = _Stream(topic, require_release)
+        stream.callback = callback
         self._streams[topic] = stream
         if not self.pins.pinned(topic) and topic.lstrip('/') != 'robot/stop':
             self._node.get_logger().warning(
@@ -317,8 +344,7 @@ class SourceGuard:
                 f'{PINS_PARAM} or {PARENT_PARAM} to pin it; the launcher does)')
 
         def on_message(msg: Any, info: Any) -> None:
-            if self.admit(topic, info):
-                callback(msg)
+            self._on_message(stream, msg, info)
 
         stream.sub = self._node.create_subscription(
             msg_type, topic, on_message, qos,
@@ -339,10 +365,17 @@ class SourceGuard:
                     net_change: int = 0) -> None:
         stream.matched = count
         before = stream.state
+        before_gid = stream.trusted[1] if stream.trusted is not None else None
         self.refresh(stream.topic)
         # more publishers matched than are left: one came and went before this event was
-        # handled (a short-lived publisher; its messages are refused by sequence number)
+        # handled (a short-lived publisher; its messages are refused by sequence number) ...
         transient = new_matches - max(net_change, 0)
+        if (before_gid is not None and stream.trusted is not None
+                and stream.trusted[1] != before_gid
+                and all(g != before_gid for _, g in stream.publishers)):
+            # ... unless the one that left is the trusted writer, replaced by the new one
+            # (its unmatched and the new one's matched event handled as one)
+            transient -= 1
         if transient > 0 and before == TRUSTED and stream.state == TRUSTED:
             stream.transients += transient
             reason = (f'{transient} other publisher(s) matched and left before the matched '
@@ -350,6 +383,10 @@ class SourceGuard:
             self._node.get_logger().warning(f'{stream.topic}: {reason}')
             if self._on_change is not None:
                 self._on_change(stream.topic, AMBIGUOUS, reason)
+        # a publisher that came and went while the trusted one stayed: the held messages not
+        # of the trusted stream were its (refused now)
+        self._release_held(stream, final=transient > 0 and stream.state == TRUSTED
+                           and stream.trusted is not None and stream.trusted[1] == before_gid)
 
     def refresh(self, topic: str) -> None:
         """Re-derive a topic's state from its matched count, the graph and the pins."""
@@ -416,6 +453,75 @@ class SourceGuard:
 
     def admit(self, topic: str, info: Any) -> bool:
         """True for a message of the trusted stream; refuses (with the reason) otherwise."""
+        verdict, reason = self._judge(topic, info)
+        if verdict == _ADMIT:
+            return True
+        return self._rejector.reject(topic, f'refused: {reason}')
+
+    def _on_message(self, stream: _Stream, msg: Any, info: Any) -> None:
+        """Deliver, hold or refuse one message (the held ones are looked at first)."""
+        if stream.held:
+            self._release_held(stream)
+        if stream.held and stream.state == UNIDENTIFIED:
+            self._hold(stream, msg, info)  # behind the held ones: they keep their order
+            return
+        verdict, reason = self._judge(stream.topic, info)
+        if verdict == _ADMIT:
+            stream.callback(msg)
+        elif verdict == _HOLD:
+            self._hold(stream, msg, info)
+        else:
+            self._rejector.reject(stream.topic, f'refused: {reason}')
+
+    def _hold(self, stream: _Stream, msg: Any, info: Any) -> None:
+        if len(stream.held) >= HOLD_MAX:
+            stream.held.popleft()
+            self._rejector.reject(stream.topic, f'refused: more than {HOLD_MAX} messages '
+                                  'of publishers not identified yet')
+        stream.held.append((msg, info, time.monotonic()))
+        stream.held_total += 1
+        if self._recheck is None:
+            from rclpy.clock import Clock, ClockType
+            self._recheck = self._node.create_timer(
+                RECHECK_S, self._recheck_held, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        elif self._recheck.is_canceled():
+            self._recheck.reset()
+
+    def _recheck_held(self) -> None:
+        for stream in self._streams.values():
+            if stream.held:
+                self._release_held(stream)
+        if not any(s.held for s in self._streams.values()) and self._recheck is not None:
+            self._recheck.cancel()
+
+    def held(self, topic: str) -> int:
+        """Messages of ``topic`` held now (their publisher not identified yet)."""
+        return len(self._streams[topic].held)
+
+    def _release_held(self, stream: _Stream, final: bool = False) -> None:
+        """
+        Deliver the held messages the graph now names the trusted publisher of, in order.
+
+        Refuses those it names another publisher of, those held ``HOLD_S``, and with ``final``
+        every one not of the trusted stream.
+        """
+        while stream.held:
+            msg, info, since = stream.held[0]
+            verdict, reason = self._judge(stream.topic, info)
+            waited = time.monotonic() - since
+            if verdict == _HOLD and waited < HOLD_S and not final:
+                return  # not named yet: it and the later held ones wait (in order)
+            stream.held.popleft()
+            if verdict == _ADMIT:
+                stream.callback(msg)
+            elif verdict == _HOLD:
+                self._rejector.reject(stream.topic, f'refused: {reason} (held {waited:.1f} s: '
+                                      'the graph did not name it as the trusted one)')
+            else:
+                self._rejector.reject(stream.topic, f'refused: {reason}')
+
+    def _judge(self, topic: str, info: Any) -> tuple[str, str]:
+        """(_ADMIT, '') for a message of the trusted stream (booked); else why not."""
         stream = self._streams[topic]
         # the matched count from the middleware, now: a message can be taken before the
         # matched event that announced its publisher has been handled by the executor
@@ -430,8 +536,10 @@ class SourceGuard:
             # the writer matched before discovery gave its node name: ask the graph again
             # (the same GID stays trusted; the log then names the node)
             self.refresh(topic)
+        if stream.state == UNIDENTIFIED:
+            return _HOLD, stream.reason  # matched, the graph does not name it yet
         if stream.state != TRUSTED:
-            return self._rejector.reject(topic, f'refused: {stream.reason}')
+            return _REFUSE, stream.reason
         seq = info.get('publication_sequence_number') if isinstance(info, dict) else None
         if seq is not None and seq > 0:
             last = stream.last_seq
@@ -439,19 +547,23 @@ class SourceGuard:
                 # a publisher that left and another that came between two messages leave the
                 # matched count at 1: the graph tells whether the writer changed
                 self.refresh(topic)
+                if stream.state == UNIDENTIFIED:
+                    return _HOLD, stream.reason
                 if stream.state != TRUSTED:
-                    return self._rejector.reject(topic, f'refused: {stream.reason}')
+                    return _REFUSE, stream.reason
                 last = stream.last_seq
             if last is not None and seq <= last:
-                return self._rejector.reject(
-                    topic, f'refused: publication sequence number {seq} after {last} '
-                    '(not the trusted stream)')
+                # another writer than the trusted one: a short-lived foreign one, or the
+                # trusted one's successor that the graph does not show yet (held: the graph
+                # decides; the messages of the trusted writer are not held up meanwhile)
+                return _HOLD, (f'publication sequence number {seq} after {last} (not the '
+                               'trusted stream)')
             if last is not None and seq > last + 1:
                 stream.gaps += seq - last - 1
             stream.last_seq = seq
         stream.accepted += 1
         stream.last_admit_ns = time.monotonic_ns()
-        return True
+        return _ADMIT, ''
 
     def release(self, topic: str) -> bool:
         """Accept the single matched publisher of a ``changed`` topic as the trusted one."""
