@@ -186,7 +186,7 @@ def _check_nmpc(node: object, probe: object, ex: object) -> None:
     speed.publish(Float64(data=0.002))  # latched: applied at the solver's next step
     flips.publish(Float64MultiArray(data=[]))  # none executed yet
     xs = np.linspace(0, 0.03, 31)
-    n0 = len(got)
+    mark: list[int] = []  # the plans published by the time every good input was taken
 
     def fed() -> bool:
         js = _joints(0.03)
@@ -198,7 +198,16 @@ def _check_nmpc(node: object, probe: object, ex: object) -> None:
         tip_pub.publish(tip)
         cp_pub.publish(path_to_pose_array(xs, 1.5e-3 * (xs / 0.03) ** 2, 'tissue',
                                           probe.get_clock().now().to_msg()))
-        return len(got) > n0 + 1
+        with node._lock:
+            taken = (node._speed == 0.002 and node.inputs.driver_flips_m == ()
+                     and node.inputs.depth_m == 0.03 and node.inputs.tip_m == (0.03, 1.5e-3)
+                     and node.inputs.cutting_path is not None
+                     and np.array_equal(node.inputs.cutting_path[0], xs))
+        if taken and not mark:
+            mark.append(len(got))
+        # the second plan after that: the first may come from a solve that started before
+        # (on the fuzz's inputs); the solves are sequential, so the second started after
+        return bool(mark) and len(got) > mark[0] + 1
     assert spin_until(ex, fed, timeout=30.0)
     plan = list(got[-1].data)
     assert all(math.isfinite(v) for v in plan) and plan == sorted(plan)
