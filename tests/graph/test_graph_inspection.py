@@ -55,6 +55,12 @@ def _verb(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
         return subprocess.CompletedProcess(exc.cmd, -1, exc.stdout or '', 'timed out')
 
 
+def _whole_graph(out: subprocess.CompletedProcess) -> bool:
+    """``node list`` gave every node of the graph (the launcher's own node aside)."""
+    return (out.returncode == 0
+            and [n for n in out.stdout.split() if not n.startswith('/launcher_')] == NODES)
+
+
 def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None:
     data = yaml.safe_load(scenario_path('straight').read_text())
     data['launcher'].update(rate=1.0)
@@ -80,6 +86,14 @@ def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None
     answers: list[tuple[tuple[str, ...], subprocess.CompletedProcess]] = []
     try:
         assert active.wait(180), 'the launcher did not activate the driver'
+        # the daemon discovers the graph on its own: the driver (started last) may reach the
+        # launcher before it reaches the daemon (seen at load 6: the first `node list` lacked
+        # /robot_driver); the rounds start once the daemon has the whole graph, and every
+        # `node list` of the rounds must then give it
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and launch.poll() is None and not _whole_graph(
+                _verb('ros', 'node', 'list', timeout=30.0)):
+            pass
         t0 = time.monotonic()
         for _ in range(ROUNDS):
             for verb in VERBS:
@@ -111,4 +125,4 @@ def test_every_verb_during_a_real_time_run_halts_nothing(tmp_path: Path) -> None
         assert out.returncode == 0, (verb, out.stderr)
     for verb, out in answers:
         if verb[1:] == ('node', 'list'):
-            assert [n for n in out.stdout.split() if not n.startswith('/launcher_')] == NODES
+            assert _whole_graph(out), out.stdout
