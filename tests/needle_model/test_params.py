@@ -75,7 +75,9 @@ def test_yaml_loader(tmp_path) -> None:
     ({'axial_load': 'sideways'}, 'axial_load'), ({'reinit': 'guess'}, 'reinit'),
     ({'damping': 'viscous'}, 'damping'), ({'start': 'ramp'}, 'start'),
     ({'preinsert_m': 0.0}, 'preinsert_m'), ({'preinsert_m': float('inf')}, 'preinsert_m'),
-    ({'bevel_ramp': 1}, 'bevel_ramp'),
+    ({'bevel_ramp': 1}, 'bevel_ramp'), ({'observer_force_sd': -0.1}, 'observer_force_sd'),
+    ({'observer_w0_sd_m': float('nan')}, 'observer_w0_sd_m'),
+    ({'observer_tip_sd_m': 0.0}, 'observer_tip_sd_m'),
 ])
 def test_model_options_validated(kw: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):

@@ -245,6 +245,42 @@ def test_reinitialisation_from_measurements_only() -> None:
     assert np.abs(rest.tip_m - full.tip_m[k:]).max() < 0.5e-3
 
 
+def test_the_observer_keeps_the_state_the_paper_rule_discards() -> None:
+    """
+    reinit='observer' on the model's twin: the filtered state predicts on, the paper's does not.
+
+    The twin is the model itself (a different Ks and Q, so the nominal model is wrong), its
+    tips every 2 mm with 0.03 mm noise.  The observer with the twin's own parameters recovers
+    its state (it trusts the model); the paper's rule loses it at every re-initialisation.
+    """
+    twin = MechanicsModel(NeedleParams(ks_n_m2=2.6e5, q_n=0.9))
+    flips = [0.02, 0.035, 0.05, 0.07, 0.085, 0.1]
+    truth = twin.predict(None, DEPTH, SPEED, flips)
+    x = np.arange(0.007, 0.09, 0.002)
+    y = np.interp(x, truth.depth_m, truth.tip_m) + np.random.default_rng(3).normal(0, 3e-5,
+                                                                                   x.size)
+    obs = twin.with_tissue(twin.params, ModelOptions(reinit='observer'))
+    err = {'paper': [], 'observer': []}
+    for k in range(10, x.size - 1, 6):
+        d0, done = float(x[k]), [r for r in flips if r <= x[k]]
+        sign = (-1) ** len(done)
+        true_end = float(np.interp(d0 + 0.04, truth.depth_m, truth.tip_m))
+        for name, m in (('paper', twin), ('observer', obs)):
+            st = m.initial_state(d0, float(y[k]), (x[:k + 1], y[:k + 1]), sign, SPEED, done)
+            assert st.depth_m == d0 and st.bevel_sign == sign
+            pred = m.predict(st, d0 + 0.04, SPEED, [r for r in flips if r > d0])
+            err[name].append(abs(pred.tip_m[-1] - true_end))
+    assert np.mean(err['observer']) < 0.25 * np.mean(err['paper'])
+    assert np.mean(err['observer']) < 0.03e-3
+    # the flips are needed; the other rules ignore them; the fresh start is the same
+    with pytest.raises(ValueError, match='flips_m'):
+        obs.initial_state(0.05, 1e-4, None, 1, SPEED)
+    assert obs.initial_state().depth_m == twin.initial_state().depth_m
+    a = twin.initial_state(0.05, 1e-4, None, 1, SPEED, [0.02])
+    b = twin.initial_state(0.05, 1e-4, None, 1, SPEED)
+    np.testing.assert_array_equal(a.phi, b.phi)
+
+
 # implementation equivalences ---------------------------------------------------------------
 @pytest.mark.parametrize('options', [ModelOptions(), ModelOptions(damping='needle_frame',
                                                                  start='zero')])

@@ -38,6 +38,7 @@ import yaml
 from needle_bringup.scenarios import scenario_path
 from needle_model.calibration import (
     CALIBRATION_MODES,
+    CALIBRATION_REINIT,
     CalibrationError,
     CalibrationResult,
     fit,
@@ -46,13 +47,18 @@ from needle_model.calibration import (
     MODES_PARAM,
     PARAM_NAMES,
     prediction_tube,
+    REINIT_PARAM,
 )
-from needle_model.mechanics import MechanicsModel
+from needle_model.mechanics import MechanicsModel, REINITS
 
 from .harness import controller_model_params, HarnessConfig, run, RunResult, write_bag
 
 PROTOCOL_SCENARIO = 'calibration'
 LOOKAHEAD_M = 0.06
+#: the models of ``pred_err_60mm_<model>_mm``: the nominal and the calibrated model with their
+#: own re-initialisation, and each with the other rule (``<model>_paper``, ``<model>_observer``)
+PRED_MODELS = ('nominal', 'calibrated', 'nominal_paper', 'nominal_observer', 'calibrated_paper',
+               'calibrated_observer')
 
 
 @dataclass(frozen=True)
@@ -63,6 +69,7 @@ class Protocol:
     depth_m: float = 0.14
     fit: tuple[str, ...] = ('ks_n_m2', 'q_n', 'cs_ns_m2', 'p_n', 'preinsert_m')
     n_modes: int = CALIBRATION_MODES
+    reinit: str = CALIBRATION_REINIT
 
     def take(self, n: int) -> tuple[tuple[float, ...], ...]:
         """The first ``n`` schedules (cycling when n exceeds them)."""
@@ -85,12 +92,15 @@ def load_protocol(name_or_path: str = PROTOCOL_SCENARIO) -> Protocol:
         n_modes = int(sec.get('n_modes', CALIBRATION_MODES))
         if not 1 <= n_modes <= 24:
             raise ValueError(f'n_modes must be in [1, 24], got {n_modes}')
+        reinit = str(sec.get('reinit', CALIBRATION_REINIT))
+        if reinit not in REINITS:
+            raise ValueError(f'reinit must be one of {REINITS}, got {reinit!r}')
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f'{path}: launcher.calibration needs insertions: a list of rotation '
                          f'schedules (lists of depths in m): {exc}') from exc
     if not schedules:
         raise ValueError(f'{path}: launcher.calibration.insertions is empty')
-    return Protocol(schedules, depth, names, n_modes)
+    return Protocol(schedules, depth, names, n_modes, reinit)
 
 
 def run_protocol(seed: int, schedules: Sequence[Sequence[float]], config: HarnessConfig
@@ -149,13 +159,14 @@ def calibrate(seed: int, n: int, config: HarnessConfig, protocol: Optional[Proto
     data = [insertion_of(r, f'seed {seed} insertion {k}') for k, r in enumerate(runs)]
     options = replace(controller_model_params(replace(config, model_params=None))[1],
                       n_modes=protocol.n_modes)
-    return fit(data, options=options, names=protocol.fit), runs
+    return fit(data, options=options, names=protocol.fit, reinit=protocol.reinit), runs
 
 
 def model_param_values(result: CalibrationResult) -> dict[str, float]:
     """The ``model_*`` values of a calibration (``HarnessConfig.model_params``)."""
     out: dict = {PARAM_NAMES[n]: float(v) for n, v in result.values.items()}
     out[MODES_PARAM] = int(result.n_modes)
+    out[REINIT_PARAM] = str(result.reinit)
     return out
 
 
@@ -193,7 +204,7 @@ def prediction_errors(result: RunResult, models: Mapping[str, MechanicsModel],
         truth = float(np.interp(end, d_true, y_true))
         for name, model in models.items():
             state = model.initial_state(d0, float(y[k]), (x[:k + 1], y[:k + 1]), int(sign),
-                                        speed_mps)
+                                        speed_mps, [r for r in flips if r <= d0])
             pred = model.predict(state, end, speed_mps, future)
             errs[name].append(float(pred.tip_m[-1]) - truth)
     out = {}
@@ -253,6 +264,12 @@ def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessCon
     calibrated = (nominal.with_tissue(cal_p, cal_o) if cal_o.n_modes == nominal_o.n_modes
                   else MechanicsModel(cal_p, cal_o))
     models = {'nominal': nominal, 'calibrated': calibrated}
+    # the other re-initialisation of each model, at the same points: how much of the change
+    # is the calibration and how much the re-initialisation (docs/needle_model.md)
+    for name, m in (('nominal', nominal), ('calibrated', calibrated)):
+        for r in ('paper', 'observer'):
+            if r != m.options.reinit:
+                models[f'{name}_{r}'] = m.with_tissue(m.params, replace(m.options, reinit=r))
     errs = prediction_errors(res, models)
     for k, e in errs.items():
         out[f'pred_err_60mm_{k}_mm'] = e['mean_abs_m'] * 1e3
@@ -270,7 +287,9 @@ def calibration_summary(runs: Sequence[dict]) -> dict:
         return {}
     out: dict = {'calibration_insertions': cal[0]['calibration'].get('insertions'),
                  'calibration_refused': sum(1 for r in cal if 'error' in r['calibration'])}
-    for k in ('nominal', 'calibrated'):
+    for k in PRED_MODELS:
+        if any(f'pred_err_60mm_{k}_mm' not in r for r in cal):
+            continue
         v = [r[f'pred_err_60mm_{k}_mm'] for r in cal]
         b = [r[f'pred_bias_60mm_{k}_mm'] for r in cal]
         out[f'pred_err_60mm_{k}_mm'] = float(np.nanmean(v))
@@ -318,7 +337,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     return 0
 
 
-__all__ = ['calibrate', 'calibrated_run', 'calibration_summary', 'CalibrationError',
+__all__ = ['calibrate', 'calibrated_run', 'calibration_summary', 'CalibrationError', 'PRED_MODELS',
            'insertion_of', 'load_protocol', 'model_param_values', 'prediction_errors',
            'Protocol', 'run_protocol', 'synthesize_joints']
 

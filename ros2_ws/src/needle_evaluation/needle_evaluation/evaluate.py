@@ -44,7 +44,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from needle_evaluation.calibration import calibrated_run, calibration_summary
+from needle_evaluation.calibration import calibrated_run, calibration_summary, PRED_MODELS
 from needle_evaluation.executors import Executor, LocalExecutor, make_executor
 from needle_evaluation.harness import (
     add_plant_effect_arguments,
@@ -248,6 +248,11 @@ def format_table(summary: Sequence[dict]) -> str:
                              f'per seed, {s["calibration_refused"]} refused; 60 mm prediction '
                              f'error nominal {s["pred_err_60mm_nominal_mm"]:.2f} mm, '
                              f'calibrated {s["pred_err_60mm_calibrated_mm"]:.2f} mm)')
+                other = [(k, s[f'pred_err_60mm_{k}_mm']) for k in PRED_MODELS[2:]
+                         if s.get(f'pred_err_60mm_{k}_mm') is not None]
+                if other:
+                    lines.append(f'{"":20} (the other re-initialisation, same points: '
+                                 + ', '.join(f'{k} {v:.2f} mm' for k, v in other) + ')')
             if s.get('stopped'):
                 reached = s['runs'] - s['stopped']
                 lines.append(f'{"":20} ({s["stopped"]} stopped on the depth limit; the {reached} '
@@ -525,6 +530,7 @@ def calibration_config(args: argparse.Namespace) -> dict:
         model_values,
         MODES_PARAM,
         PARAM_NAMES,
+        REINIT_PARAM,
     )
 
     out: dict = {}
@@ -539,6 +545,7 @@ def calibration_config(args: argparse.Namespace) -> dict:
         out['model_params'] = {PARAM_NAMES[k]: v
                                for k, v in model_values(params, options).items()}
         out['model_params'][MODES_PARAM] = int(options.n_modes)
+        out['model_params'][REINIT_PARAM] = options.reinit
     return out
 
 

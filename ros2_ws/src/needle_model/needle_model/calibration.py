@@ -40,7 +40,7 @@ from scipy.optimize import least_squares
 import yaml
 
 from .bevel import bevel_sign
-from .mechanics import MechanicsModel, ModelOptions
+from .mechanics import MechanicsModel, ModelOptions, REINITS
 from .params import NeedleParams
 
 #: the parameters a calibration can fit, in report order, with their unit scale (the nominal)
@@ -57,6 +57,12 @@ MODES_PARAM = 'model_n_modes'
 #: its stiffness to make up for the missing shapes; with 8 it keeps Cs and fits a Ks near the
 #: tissue's own.  The controller and the predictor load it with the params file.
 CALIBRATION_MODES = 8
+#: the calibrated model's re-initialisation from image feedback (a string; '': the node's own)
+REINIT_PARAM = 'model_reinit'
+#: the calibrated model re-initialises with the observer (``ModelOptions.reinit``,
+#: docs/needle_model.md, "The observer"): the fit makes the model's open-loop path from the
+#: fresh start good, and the observer keeps that state instead of resetting eta to 0.
+CALIBRATION_REINIT = 'observer'
 MIN_SPAN_M = 0.02  # an insertion must have tips over at least this depth beyond the start
 MIN_SAMPLES = 10
 DEFAULT_SPEED_MPS = 0.002
@@ -273,6 +279,7 @@ class CalibrationResult:
     message: str
     identifiability: dict[str, Any] = field(default_factory=dict)
     n_modes: int = 4
+    reinit: str = 'paper'
 
     def params(self, base: Optional[NeedleParams] = None) -> NeedleParams:
         base = base if base is not None else NeedleParams()
@@ -280,7 +287,8 @@ class CalibrationResult:
 
     def options(self, base: Optional[ModelOptions] = None) -> ModelOptions:
         base = base if base is not None else ModelOptions()
-        return replace(base, preinsert_m=self.values['preinsert_m'], n_modes=self.n_modes)
+        return replace(base, preinsert_m=self.values['preinsert_m'], n_modes=self.n_modes,
+                       reinit=self.reinit)
 
     def rel_std(self, name: str) -> float:
         return self.std[name] / abs(self.values[name]) if self.values[name] else math.inf
@@ -340,7 +348,8 @@ def _short(s: str, n: int) -> str:
 def fit(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
         options: Optional[ModelOptions] = None, names: Sequence[str] = REQUIRED,
         loss: str = 'soft_l1', f_scale_m: float = 2e-4, auto: bool = True,
-        max_rel_se: float = 0.25, max_corr: float = 0.995) -> CalibrationResult:
+        max_rel_se: float = 0.25, max_corr: float = 0.995,
+        reinit: str = CALIBRATION_REINIT) -> CalibrationResult:
     """
     Fit the model's parameters ``names`` (of FIT_NAMES) to recorded insertions.
 
@@ -354,11 +363,15 @@ def fit(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
     auto : hold a requested quantity other than Ks and Q at the prior when the data determine
         it worse than ``max_rel_se`` (relative standard error) or it is almost collinear with
         another (|corr| > ``max_corr``), then refit.
+    reinit : the calibrated model's re-initialisation (``ModelOptions.reinit``; the fit itself
+        predicts from the fresh start and does not use it).
 
     Raises CalibrationError when there are no insertions or Ks and Q are not determined.
     """
     if not insertions:
         raise CalibrationError('no insertion to calibrate on')
+    if reinit not in REINITS:
+        raise ValueError(f'reinit must be one of {REINITS}, got {reinit!r}')
     prior = prior if prior is not None else NeedleParams()
     options = options if options is not None else ModelOptions()
     unknown = [n for n in names if n not in FIT_NAMES]
@@ -431,7 +444,8 @@ def fit(insertions: Sequence[Insertion], prior: Optional[NeedleParams] = None,
         insertions=[ins.name for ins in insertions], median_abs_m=med, n_samples=int(y.size),
         wall_s=time.perf_counter() - t0, cpu_s=time.process_time() - c0, builds=pm.builds,
         success=bool(sol.success),
-        message=str(sol.message).rstrip('.'), identifiability=ident, n_modes=options.n_modes)
+        message=str(sol.message).rstrip('.'), identifiability=ident, n_modes=options.n_modes,
+        reinit=reinit)
 
 
 def _residuals(pm: _PathModel, names: Sequence[str], x: np.ndarray,
@@ -587,7 +601,7 @@ def prediction_tube(insertions: Sequence[Insertion], params: NeedleParams,
             end = min(d0 + TUBE_LOOKAHEADS_MM[-1] * 1e-3, float(x[-1]), params.length_m - 1e-9)
             sign = -1 if sum(1 for r in ins.flips_m if r <= d0) % 2 else 1
             state = model.initial_state(d0, float(y[i]), (x[:i + 1], y[:i + 1]), sign,
-                                        ins.speed_mps)
+                                        ins.speed_mps, [r for r in ins.flips_m if r <= d0])
             pred = model.predict(state, end, ins.speed_mps,
                                  [r for r in ins.flips_m if d0 < r < end])
             for L in TUBE_LOOKAHEADS_MM:
@@ -654,6 +668,7 @@ def params_file_text(result: CalibrationResult, header: str = '',
     values: dict[str, Any] = {PARAM_NAMES[n]: float(f'{result.values[n]:.6g}')
                               for n in FIT_NAMES}
     values[MODES_PARAM] = int(result.n_modes)
+    values[REINIT_PARAM] = str(result.reinit)
     lines = ['# needle_calibrate: the mechanics model fitted to recorded insertions',
              '# (docs/needle_model.md, "Calibrating the model").  ROS 2 params file: the',
              '# predictor and nmpc nodes load it with --params-file, the evaluation with',
@@ -701,6 +716,11 @@ def apply_values(values: Mapping[str, Any], params: Optional[NeedleParams] = Non
             raise ValueError(f'{MODES_PARAM} must be an integer in [1, 24] (or -1), got {m!r}')
         if m > 0:
             options = replace(options, n_modes=int(m))
+    if values.get(REINIT_PARAM, ''):
+        r = values[REINIT_PARAM]
+        if r not in REINITS:
+            raise ValueError(f"{REINIT_PARAM} must be one of {REINITS} (or ''), got {r!r}")
+        options = replace(options, reinit=r)
     for n, key in PARAM_NAMES.items():
         if key not in values:
             continue
@@ -738,7 +758,7 @@ def load_params_file(path: str, params: Optional[NeedleParams] = None,
             continue
         rp = section.get('ros__parameters', {}) if isinstance(section, Mapping) else {}
         found.update({k: v for k, v in (rp or {}).items()
-                      if k in PARAM_NAMES.values() or k == MODES_PARAM})
+                      if k in PARAM_NAMES.values() or k in (MODES_PARAM, REINIT_PARAM)})
     if not found:
         raise ValueError(f'{path}: no model parameter ({", ".join(PARAM_NAMES.values())}) '
                          f'in a /**, nmpc or predictor section')
@@ -751,5 +771,5 @@ def load_params_file(path: str, params: Optional[NeedleParams] = None,
 __all__ = ['apply_values', 'CalibrationError', 'CalibrationResult', 'fit', 'FIT_NAMES',
            'flips_from_joints', 'Insertion', 'insertion_from_samples', 'leave_one_out',
            'load_params_file', 'model_values', 'MODES_PARAM', 'PARAM_NAMES', 'params_file_text',
-           'predict_insertions', 'prediction_tube', 'PredictionTube', 'REQUIRED',
-           'tube_params', 'write_params_file']
+           'predict_insertions', 'prediction_tube', 'PredictionTube', 'REINIT_PARAM',
+           'REQUIRED', 'tube_params', 'write_params_file']

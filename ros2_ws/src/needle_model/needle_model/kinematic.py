@@ -102,7 +102,8 @@ class KinematicModel:
 
     def initial_state(self, depth_m: float = 0.0, tip_m: float = 0.0,
                       cutting_path: CuttingPath = None, bevel_sign: int = 1,
-                      speed_mps: float = 0.002) -> KinematicState:
+                      speed_mps: float = 0.002,
+                      flips_m: Optional[Sequence[float]] = None) -> KinematicState:
         """Return the state from feedback: the heading is the slope of the cutting path at d0."""
         if not (math.isfinite(depth_m) and math.isfinite(tip_m)):
             raise ValueError('depth_m and tip_m must be finite')

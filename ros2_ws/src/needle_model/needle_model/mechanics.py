@@ -43,6 +43,23 @@ Reduction (eqs. 10-20): ``w = eta + lambda(x) w0`` with ``lambda = (x/l)^2`` and
 enters through lambda; the measured cutting path CP over [0, d0] anchors the initial tissue
 springs (eq. 6, phase 1) and the tip's own path beyond d0 anchors the rest (eq. 7, phase 2).
 
+Observer (``reinit='observer'``).  The paper re-initialises the model at every measurement
+with eta = 0: the needle's bending state is discarded and the whole deflection is put into the
+lambda(x) w0 shape, which the prediction then carries unchanged.  The needle in the tissue is
+quasi-static (the damping time Cs / Ks is 0.3 s, 0.6 mm of insertion), so its state is set by
+the forces it felt along the path it cut; eta = 0 is not such a state, and its relaxation
+toward one differs from the tissue's (truncated modes, the persistent lambda shape).  The
+observer keeps the model's own state: from the fresh start it propagates the augmented state
+z with the step maps and the executed flips (the bevel sign on each step), and at each
+measured tip y (the cutting-path samples and the tip, binned per model step) it corrects z by
+the Kalman gain of the measurement y = tip(z) + v.  Its process noise is an unmodelled tip
+force along the bevel force's own input direction, sd ``observer_force_sd`` x Q per step, and
+a random walk of w0 (``observer_w0_sd_m`` per mm); v has sd ``observer_tip_sd_m``.  The state
+at d0 is the filtered z: its modes, their previous step, w0, and the filtered tip path as the
+cutting path.  A small force noise trusts the model (right for a model fitted to this tissue's
+insertions from the fresh start, ``needle_model.calibration``), a large one follows the
+measurements.  It needs the executed flips (``initial_state(..., flips_m=...)``).
+
 Numerics: depth steps of ``step_m``, BDF2 in time (L-stable: the undamped part of the needle
 outside the tissue is quasi-static, the inertia term is orders of magnitude below the others at
 these time scales), and the cutting-path memory integral evaluated by the trapezoidal rule on
@@ -66,6 +83,7 @@ from .step_maps import forward_responses, StepMapCache
 
 DAMPING = ('material', 'needle_frame')  # ModelOptions.damping
 STARTS = ('preinserted', 'zero')  # ModelOptions.start
+REINITS = ('paper', 'equilibrium', 'observer')  # ModelOptions.reinit
 
 CuttingPath = Union[None, Callable[[np.ndarray], np.ndarray], tuple[Sequence[float],
                                                                      Sequence[float]]]
@@ -91,9 +109,18 @@ class ModelOptions:
     axial_load : 'follower' (the paper's P w'' term; the force turns with the tip) or 'fixed'
         (a conservative axial load of fixed direction, for comparison with the classical
         buckling-corrected cantilever).
-    reinit : how the needle shape is initialised from (d0, w0, CP): 'paper' (default; eta = 0,
-        the shape lambda(x) w0 of eq. 10 alone) or 'equilibrium' (the needle at rest in its
-        channel with the tip at w0: a static solve with the measured CP).
+    reinit : how the needle state is initialised from image feedback (d0, w0, CP): 'paper'
+        (default; eta = 0, the shape lambda(x) w0 of eq. 10 alone), 'equilibrium' (the needle
+        at rest in its channel with the tip at w0: a static solve with the measured CP) or
+        'observer' (the model's own state, propagated from the fresh start with the executed
+        flips and corrected by every measured tip: a Kalman filter; module doc, "Observer").
+    observer_force_sd : the observer's process noise: the standard deviation of an unmodelled
+        tip force, white over each model step, as a fraction of Q (the bevel force's own
+        direction in the state space).
+    observer_w0_sd_m : the observer's random walk of the lambda-shift amplitude w0, its
+        standard deviation per millimetre of insertion [m] (a slow, unmodelled offset).
+    observer_tip_sd_m : the observer's measurement noise: the standard deviation of one
+        measured tip [m].
     """
 
     n_modes: int = 4
@@ -104,6 +131,9 @@ class ModelOptions:
     bevel_ramp: bool = True
     axial_load: str = 'follower'
     reinit: str = 'paper'
+    observer_force_sd: float = 0.03
+    observer_w0_sd_m: float = 1e-5
+    observer_tip_sd_m: float = 6e-5
 
     def __post_init__(self) -> None:
         if isinstance(self.n_modes, bool) or not isinstance(self.n_modes, int) \
@@ -124,8 +154,17 @@ class ModelOptions:
             raise ValueError(f'bevel_ramp must be True or False, got {self.bevel_ramp!r}')
         if self.axial_load not in ('follower', 'fixed'):
             raise ValueError(f"axial_load must be 'follower' or 'fixed', got {self.axial_load!r}")
-        if self.reinit not in ('equilibrium', 'paper'):
-            raise ValueError(f"reinit must be 'equilibrium' or 'paper', got {self.reinit!r}")
+        if self.reinit not in REINITS:
+            raise ValueError(f'reinit must be one of {REINITS}, got {self.reinit!r}')
+        for name in ('observer_force_sd', 'observer_w0_sd_m'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v)
+                                           and v >= 0.0):
+                raise ValueError(f'{name} must be a finite number >= 0, got {v!r}')
+        v = self.observer_tip_sd_m
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v)
+                                       and v > 0.0):
+            raise ValueError(f'observer_tip_sd_m must be a finite number > 0 m, got {v!r}')
 
 
 @dataclass(frozen=True)
@@ -501,7 +540,8 @@ class MechanicsModel:
     # ------------------------------------------------------------------ states
     def initial_state(self, depth_m: float = 0.0, tip_m: float = 0.0,
                       cutting_path: CuttingPath = None, bevel_sign: int = 1,
-                      speed_mps: float = 0.002) -> NeedleState:
+                      speed_mps: float = 0.002,
+                      flips_m: Optional[Sequence[float]] = None) -> NeedleState:
         """
         State from image feedback: insertion depth d0, measured tip deflection w0, cutting path.
 
@@ -518,7 +558,10 @@ class MechanicsModel:
             depth X [m], or (depths, deflections) samples; it is resampled on the step grid
             and its last node is set to w0 (the tip is where it cuts).
         bevel_sign : +1 or -1, the current bevel direction.
-        speed_mps : used by reinit='equilibrium' only to place the previous step.
+        speed_mps : used by reinit='equilibrium' to place the previous step, and by
+            'observer' for its step maps.
+        flips_m : the depths of the flips executed so far [m] (those beyond d0 are ignored);
+            needed by reinit='observer' (ValueError without them), unused by the others.
         """
         for name, v in (('depth_m', depth_m), ('tip_m', tip_m), ('speed_mps', speed_mps)):
             if not math.isfinite(float(v)):
@@ -536,14 +579,80 @@ class MechanicsModel:
             nodes = self._history_nodes(d0)
             return NeedleState(d0, 0.0, np.zeros(n), np.zeros(n), nodes, np.zeros(nodes.size),
                                bevel_sign)
+        if self.options.reinit == 'observer' and depth_m > self.options.preinsert_m + 1e-12:
+            if flips_m is None:
+                raise ValueError("reinit='observer' needs the executed flips (flips_m)")
+            return self._observer_state(float(depth_m), float(tip_m), cutting_path,
+                                        bevel_sign, float(speed_mps), flips_m)
         nodes = self._history_nodes(depth_m)
         cp = self._eval_cp(cutting_path, nodes, depth_m, tip_m)
         w0 = float(tip_m)
-        if self.options.reinit == 'paper':
+        if self.options.reinit in ('paper', 'observer'):
             phi = np.zeros(n)
         else:
             phi = self._equilibrium_phi(depth_m, w0, nodes, cp, bevel_sign)
         return NeedleState(float(depth_m), w0, phi, phi.copy(), nodes, cp, bevel_sign)
+
+    def _observer_state(self, d0: float, tip: float, cutting_path: CuttingPath, s_now: int,
+                        speed: float, flips_m: Sequence[float]) -> NeedleState:
+        """The filtered model state at d0 (reinit='observer', module doc)."""
+        o, n = self.options, self.options.n_modes
+        start = self.initial_state(0.0, bevel_sign=1)
+        d_start = start.depth_m
+        flips = []
+        for r in flips_m:
+            if not math.isfinite(float(r)):
+                raise ValueError(f'flip depth must be finite, got {r!r}')
+            if d_start - 1e-12 <= float(r) <= d0 + 1e-12:
+                flips.append(float(r))
+        s_start = s_now * (-1) ** len(flips)  # the bevel at d_start, before these flips
+        depths = self.grid(d_start, d0)
+        Phi, Gam = self.transitions(depths, speed)
+        sign = _sign_average(depths, flips, s_start)
+        # the measurements: the cutting-path samples before d0, and the tip at d0
+        if cutting_path is None:
+            xs, ys = np.zeros(0), np.zeros(0)
+        elif callable(cutting_path):
+            xs = np.arange(d_start + 1e-3, d0 - 1e-9, 1e-3)
+            ys = np.asarray(cutting_path(xs), dtype=float).reshape(-1)
+            if ys.shape != xs.shape:
+                raise ValueError('cutting_path callable must return one value per depth')
+        else:
+            xs, ys = (np.asarray(a, dtype=float).reshape(-1) for a in cutting_path)
+            if xs.size != ys.size:
+                raise ValueError('cutting_path samples must be two equal-length sequences '
+                                 '(depths, deflections)')
+        keep = np.isfinite(xs) & np.isfinite(ys) & (xs > d_start + 1e-12) & (xs < d0 - 1e-9)
+        xs = np.concatenate([xs[keep], [d0]])
+        ys = np.concatenate([ys[keep], [tip]])
+        # bin them per model step: node k takes the samples in (depths[k-1], depths[k]]
+        node = np.clip(np.searchsorted(depths, xs - 1e-12, side='left'), 1, depths.size - 1)
+        count = np.bincount(node, minlength=depths.size)
+        total = np.bincount(node, weights=ys, minlength=depths.size)
+        z = self.pack(start)
+        D = z.size
+        P = np.zeros((D, D))
+        c = self._out_row()
+        iw0 = 6 * n + 1
+        q2 = (o.observer_force_sd) ** 2
+        w2 = (o.observer_w0_sd_m) ** 2
+        r2 = (o.observer_tip_sd_m) ** 2
+        path = np.empty(depths.size)
+        path[0] = c @ z
+        for k in range(depths.size - 1):
+            z = Phi[k] @ z + Gam[k] * sign[k]
+            P = Phi[k] @ P @ Phi[k].T + q2 * np.outer(Gam[k], Gam[k])
+            P[iw0, iw0] += w2 * (depths[k + 1] - depths[k]) / 1e-3
+            if count[k + 1]:
+                Pc = P @ c
+                gain = Pc / (c @ Pc + r2 / count[k + 1])
+                z = z + gain * (total[k + 1] / count[k + 1] - c @ z)
+                P = P - np.outer(gain, Pc)
+                P = 0.5 * (P + P.T)
+            path[k + 1] = c @ z
+        cp_d = np.concatenate([start.cp_depth_m[:-1], depths])
+        cp = np.concatenate([start.cp_m[:-1], path])
+        return NeedleState(d0, float(z[iw0]), z[:n].copy(), z[n:2 * n].copy(), cp_d, cp, s_now)
 
     def _history_nodes(self, d0: float) -> np.ndarray:
         """Cutting-path nodes of a state at d0: step_m apart back from d0, and the entry."""

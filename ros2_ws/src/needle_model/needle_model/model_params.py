@@ -12,8 +12,8 @@ from rclpy.node import Node
 
 from needle_common.parameters import declare
 
-from .calibration import apply_values, MODES_PARAM, PARAM_NAMES
-from .mechanics import ModelOptions
+from .calibration import apply_values, MODES_PARAM, PARAM_NAMES, REINIT_PARAM
+from .mechanics import ModelOptions, REINITS
 from .params import NeedleParams
 
 _DESCRIPTIONS = {
@@ -36,6 +36,10 @@ def declare_model_params(node: Node, params: NeedleParams, options: ModelOptions
     values[MODES_PARAM] = declare(node, MODES_PARAM, -1, 'Galerkin modes of the controller '
                                   "model; < 0: the node's own (needle_calibrate)", lo=-1, hi=24,
                                   read_only=True)
+    values[REINIT_PARAM] = declare(node, REINIT_PARAM, '', 'how the controller model is '
+                                   're-initialised from image feedback (ModelOptions.reinit); '
+                                   "'': the node's own (needle_calibrate)",
+                                   choices=('',) + REINITS, read_only=True)
     try:
         return apply_values(values, params, options)
     except ValueError as exc:

@@ -87,8 +87,14 @@ class Predictor(Protocol[S]):
 
     def initial_state(self, depth_m: float = 0.0, tip_m: float = 0.0,
                       cutting_path: CuttingPath = None, bevel_sign: int = 1,
-                      speed_mps: float = 0.002) -> S:
-        """State from image feedback: depth d0 [m], tip w0 [m], cutting path, bevel sign."""
+                      speed_mps: float = 0.002,
+                      flips_m: Optional[Sequence[float]] = None) -> S:
+        """
+        State from image feedback: depth d0 [m], tip w0 [m], cutting path, bevel sign.
+
+        ``flips_m``: the flips executed so far [m], for a model that re-initialises from its
+        own propagated state (``ModelOptions.reinit='observer'``); others ignore it.
+        """
         ...
 
     def predict(self, state: Optional[S], depth_end_m: float, speed_mps: float,

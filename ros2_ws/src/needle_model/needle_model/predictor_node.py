@@ -96,6 +96,7 @@ class PredictorNode(Node):
         self._tip: Optional[tuple[float, float]] = None
         self._path: Optional[tuple] = None
         self._joints: Optional[dict] = None
+        self._flips: list[float] = []  # the executed flips seen in the joint states (observer)
         self._plan: list[float] = []
         self.last_prediction = None
         # one identified publisher per input: a second one makes the input untrusted (refused)
@@ -170,6 +171,9 @@ class PredictorNode(Node):
             self.rejects.reject('robot/joint_states', str(exc))
             return
         if self._joint_stamps.accept(msg.header.stamp):
+            if self._joints is not None and bevel_sign(joints['rotation'][0]) != bevel_sign(
+                    self._joints['rotation'][0]):
+                self._flips.append(float(joints['insertion'][0]))  # a flip, seen here
             self._joints = joints
 
     def _on_plan(self, msg: Float64MultiArray) -> None:
@@ -210,7 +214,8 @@ class PredictorNode(Node):
             cp = None
             if self._path is not None and d0 > 0:
                 cp = self._path
-            state = self._model.initial_state(d0, w0, cp, sign, self._speed)
+            state = self._model.initial_state(d0, w0, cp, sign, self._speed,
+                                              [r for r in self._flips if r <= d0])
             plan = [r for r in self._plan if r > d0]
             pred = self._model.predict(state, self._depth_end, self._speed, plan)
         except ValueError as exc:

@@ -346,7 +346,8 @@ class NmpcController:
             after = [r for r in meas.executed_flips_m if r > d_meas]
             sign_meas = meas.bevel_sign * (-1) ** len(after)
             state = model.initial_state(d_meas, float(meas.tip_m), meas.cutting_path,
-                                        int(sign_meas), speed)
+                                        int(sign_meas), speed,
+                                        [r for r in meas.executed_flips_m if r <= d_meas])
             replay = after
         replay = sorted([r for r in replay if r > d_meas] + list(committed))
         end, depths, tips = advance_path(model, state, d_apply, speed, replay)

@@ -30,6 +30,7 @@ import numpy as np
 
 from needle_model.calibration import (
     CALIBRATION_MODES,
+    CALIBRATION_REINIT,
     CalibrationError,
     CalibrationResult,
     fit,
@@ -41,7 +42,7 @@ from needle_model.calibration import (
     prediction_tube,
     write_params_file,
 )
-from needle_model.mechanics import ModelOptions
+from needle_model.mechanics import ModelOptions, REINITS
 from needle_tools.bag import BagError, BagReader, resolve_msg_class
 
 TIP_TOPIC, TRUTH_TOPIC, JOINT_TOPIC = '/tracking/tip', '/sim/tip_truth', '/robot/joint_states'
@@ -133,6 +134,10 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help='Galerkin modes of the calibrated model (written to the params file as '
                     'model_n_modes; docs/needle_model.md: the 4 of the paper cannot fit this '
                     'plant without a distorted damping)')
+    ap.add_argument('--reinit', default=CALIBRATION_REINIT, choices=REINITS,
+                    help='how the calibrated model is re-initialised from image feedback '
+                    '(written to the params file as model_reinit; docs/needle_model.md, '
+                    '"The observer")')
     args = ap.parse_args(argv)
     if not 1 <= args.modes <= 24:
         ap.error('--modes must be in [1, 24]')
@@ -154,7 +159,8 @@ def main(argv: Optional[list[str]] = None) -> int:
               f'{ins.depth_end_m * 1e3:.1f} mm ({ins.dropped} dropped), flips '
               f'{[round(f * 1e3, 1) for f in ins.flips_m]} mm, {ins.speed_mps * 1e3:.2f} mm/s')
     kw = dict(names=args.fit, loss=args.loss, f_scale_m=args.f_scale_mm * 1e-3,
-              auto=not args.no_auto, options=ModelOptions(n_modes=args.modes))
+              auto=not args.no_auto, options=ModelOptions(n_modes=args.modes),
+              reinit=args.reinit)
     try:
         result = fit(data, **kw)
     except CalibrationError as exc:
