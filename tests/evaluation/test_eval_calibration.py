@@ -29,10 +29,13 @@ def test_calibration_fits_each_seed_and_reports_both_prediction_errors(tmp_path,
     run = doc['runs'][0]
     cal = run['calibration']
     assert 'error' not in cal and cal['insertions'] == 2 and cal['n_modes'] == 4
+    assert cal['reinit'] == 'observer'
     assert cal['flips_mm'] == [[], [pytest.approx(45.0)]]  # the protocol's first two
     assert run['pred_err_60mm_points'] > 10
     # the 'model' plant is the model with other Ks, Cs, Q, P: the fit predicts it far better
     assert run['pred_err_60mm_calibrated_mm'] < 0.5 * run['pred_err_60mm_nominal_mm']
+    # each model with the other re-initialisation too, at the same points
+    assert {'pred_err_60mm_nominal_observer_mm', 'pred_err_60mm_calibrated_paper_mm'} <= set(run)
     s = doc['summary'][0]
     assert s['pred_err_60mm_calibrated_mm'] == pytest.approx(run['pred_err_60mm_calibrated_mm'])
     assert s['calibration_refused'] == 0

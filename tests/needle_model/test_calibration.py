@@ -102,6 +102,11 @@ def test_params_file_round_trip_and_overrides(tmp_path) -> None:
     assert apply_values({'model_n_modes': 8})[1].n_modes == 8
     with pytest.raises(ValueError, match='model_n_modes'):
         apply_values({'model_n_modes': 0})
+    assert options.reinit == res.reinit == 'observer'  # model_reinit: the calibrated model's
+    assert apply_values({'model_reinit': 'paper'})[1].reinit == 'paper'
+    assert apply_values({'model_reinit': ''})[1].reinit == 'paper'  # '': the node's own
+    with pytest.raises(ValueError, match='model_reinit'):
+        apply_values({'model_reinit': 'reset'})
     (tmp_path / 'empty.yaml').write_text('nmpc:\n  ros__parameters: {period_s: 1.0}\n')
     with pytest.raises(ValueError, match='no model parameter'):
         load_params_file(str(tmp_path / 'empty.yaml'))

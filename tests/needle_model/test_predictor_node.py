@@ -111,7 +111,7 @@ def test_parameters_declared_with_units_the_model_ones_read_only(ros_context: ob
         assert ro == {'n_modes', 'step_m', 'model', 'params_file', 'use_estimate',
                       'estimate_min', 'estimate_max', 'model_ks_n_m2', 'model_q_n',
                       'model_cs_ns_m2', 'model_p_n', 'model_preinsert_m', 'model_n_modes',
-                      'pinned_publishers', 'pinned_parent_pid'}
+                      'model_reinit', 'pinned_publishers', 'pinned_parent_pid'}
         assert node.describe_parameter('rate_hz').description == 'prediction rate [Hz]'
         assert node.describe_parameter('step_m').description == 'integration depth step [m]'
         res = node.set_parameters([Parameter('model', value='kinematic')])[0]

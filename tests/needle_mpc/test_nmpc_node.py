@@ -168,7 +168,8 @@ def test_nmpc_plans_with_a_calibrated_model_from_its_parameters(ros_context, tmp
     calib = tmp_path / 'calib.yaml'
     calib.write_text(yaml.safe_dump({'/**': {'ros__parameters': {
         'model_ks_n_m2': 2.0e5, 'model_q_n': 1.1, 'model_cs_ns_m2': 5.0e5,
-        'model_p_n': -1.0, 'model_preinsert_m': 0.006, 'model_n_modes': 5}}}))
+        'model_p_n': -1.0, 'model_preinsert_m': 0.006, 'model_n_modes': 5,
+        'model_reinit': 'observer'}}}))
     values = yaml.safe_load(calib.read_text())['/**']['ros__parameters']
     node = NmpcNode(context=ros_context, parameter_overrides=[
         Parameter(k, value=v) for k, v in values.items()])
@@ -177,6 +178,7 @@ def test_nmpc_plans_with_a_calibrated_model_from_its_parameters(ros_context, tmp
         want_p, want_o = load_params_file(str(calib))
         assert model.params == want_p and model.options.preinsert_m == want_o.preinsert_m
         assert model.options.n_modes == want_o.n_modes == 5  # model_n_modes
+        assert model.options.reinit == want_o.reinit == 'observer'  # model_reinit
         assert model.params.p_n == 0.29  # negative: Table 1
     finally:
         node.destroy_node()

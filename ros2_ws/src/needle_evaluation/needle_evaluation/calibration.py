@@ -251,7 +251,7 @@ def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessCon
                      'held': cal.held, 'rms_mm': [r * 1e3 for r in cal.rms_m],
                      'rms_prior_mm': [r * 1e3 for r in cal.rms_prior_m],
                      'flips_mm': [[f * 1e3 for f in r.flips_m] for r in runs],
-                     'fit_wall_s': cal.wall_s, 'n_modes': cal.n_modes})
+                     'fit_wall_s': cal.wall_s, 'n_modes': cal.n_modes, 'reinit': cal.reinit})
     except CalibrationError as exc:
         info['error'] = str(exc)
     info['protocol_wall_s'] = time.perf_counter() - t0

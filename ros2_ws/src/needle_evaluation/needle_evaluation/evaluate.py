@@ -32,6 +32,7 @@ tables; ``--from-json FILE --csv OUT`` writes it from an earlier ``--json`` with
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import json
 import math
 import os
@@ -44,7 +45,12 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from needle_evaluation.calibration import calibrated_run, calibration_summary, PRED_MODELS
+from needle_evaluation.calibration import (
+    calibrated_run,
+    calibration_summary,
+    load_protocol,
+    PRED_MODELS,
+)
 from needle_evaluation.executors import Executor, LocalExecutor, make_executor
 from needle_evaluation.harness import (
     add_plant_effect_arguments,
@@ -58,6 +64,7 @@ from needle_evaluation.harness import (
     SENSING,
     set_progress_hook,
 )
+from needle_model.mechanics import REINITS
 
 # Khadem et al. 2016, Table 3 (experiments): rotations, e_max, e_mean, sigma [mm], clearance
 PAPER_TABLE3 = {
@@ -83,10 +90,12 @@ def run_job(job: tuple) -> dict:
     progress_file = job[4] if len(job) > 4 else None
     if progress_file:
         set_progress_hook(_file_progress(Path(progress_file)))
+    reinit = cfg_kw.get('calibration_reinit')
     cfg_kw, n_cal = _split_calibration(cfg_kw)
     try:
         if n_cal:  # issue 28: calibration insertions, the fit, then the steered run
-            out = calibrated_run(scen, ctrl, seed, HarnessConfig(**cfg_kw), n_cal)
+            protocol = replace(load_protocol(), reinit=reinit) if reinit else None
+            out = calibrated_run(scen, ctrl, seed, HarnessConfig(**cfg_kw), n_cal, protocol)
         else:
             out = run(scen, ctrl, seed, HarnessConfig(**cfg_kw)).summary()
     finally:
@@ -99,6 +108,7 @@ def run_job(job: tuple) -> dict:
 def _split_calibration(cfg_kw: dict) -> tuple[dict, int]:
     """The HarnessConfig fields and the calibration insertions per seed (``--calibration``)."""
     kw = dict(cfg_kw)
+    kw.pop('calibration_reinit', None)
     return kw, int(kw.pop('calibration_insertions', 0) or 0)
 
 
@@ -521,6 +531,9 @@ def add_calibration_arguments(ap: argparse.ArgumentParser) -> None:
                    'steered insertion with the fitted model')
     g.add_argument('--model-params', type=Path, default=None, metavar='FILE',
                    help='the controller model from a needle_calibrate params file')
+    g.add_argument('--calibration-reinit', default=None, choices=REINITS,
+                   help="with --calibration: the calibrated model's re-initialisation "
+                   "(default: the protocol's, 'observer'; docs/needle_model.md)")
 
 
 def calibration_config(args: argparse.Namespace) -> dict:
@@ -540,6 +553,10 @@ def calibration_config(args: argparse.Namespace) -> dict:
         raise ValueError('--calibration and --model-params exclude each other')
     if args.calibration:
         out['calibration_insertions'] = int(args.calibration)
+        if args.calibration_reinit:
+            out['calibration_reinit'] = args.calibration_reinit
+    elif args.calibration_reinit:
+        raise ValueError('--calibration-reinit needs --calibration N')
     if args.model_params is not None:
         params, options = load_params_file(str(args.model_params))
         out['model_params'] = {PARAM_NAMES[k]: v

@@ -53,8 +53,10 @@ observer keeps the model's own state: from the fresh start it propagates the aug
 z with the step maps and the executed flips (the bevel sign on each step), and at each
 measured tip y (the cutting-path samples and the tip, binned per model step) it corrects z by
 the Kalman gain of the measurement y = tip(z) + v.  Its process noise is an unmodelled tip
-force along the bevel force's own input direction, sd ``observer_force_sd`` x Q per step, and
-a random walk of w0 (``observer_w0_sd_m`` per mm); v has sd ``observer_tip_sd_m``.  The state
+force along the bevel force's own input direction, sd ``observer_force_sd`` x Q per step, the
+same direction at each flip with the flip's depth uncertain by ``observer_flip_sd_m`` (where
+the bevel really turns lags the robot's rotation), and a random walk of w0
+(``observer_w0_sd_m`` per mm); v has sd ``observer_tip_sd_m``.  The state
 at d0 is the filtered z: its modes, their previous step, w0, and the filtered tip path as the
 cutting path.  A small force noise trusts the model (right for a model fitted to this tissue's
 insertions from the fresh start, ``needle_model.calibration``), a large one follows the
@@ -121,6 +123,9 @@ class ModelOptions:
         standard deviation per millimetre of insertion [m] (a slow, unmodelled offset).
     observer_tip_sd_m : the observer's measurement noise: the standard deviation of one
         measured tip [m].
+    observer_flip_sd_m : how uncertain the depth at which a flip acts at the tip is [m] (the
+        bevel follows the base through the shaft's torsion, with a lag): the mean bevel sign
+        of the flip's step gets the variance (2 sd / h)^2.
     """
 
     n_modes: int = 4
@@ -134,6 +139,7 @@ class ModelOptions:
     observer_force_sd: float = 0.03
     observer_w0_sd_m: float = 1e-5
     observer_tip_sd_m: float = 6e-5
+    observer_flip_sd_m: float = 3e-4
 
     def __post_init__(self) -> None:
         if isinstance(self.n_modes, bool) or not isinstance(self.n_modes, int) \
@@ -156,7 +162,7 @@ class ModelOptions:
             raise ValueError(f"axial_load must be 'follower' or 'fixed', got {self.axial_load!r}")
         if self.reinit not in REINITS:
             raise ValueError(f'reinit must be one of {REINITS}, got {self.reinit!r}')
-        for name in ('observer_force_sd', 'observer_w0_sd_m'):
+        for name in ('observer_force_sd', 'observer_w0_sd_m', 'observer_flip_sd_m'):
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v)
                                            and v >= 0.0):
@@ -639,9 +645,15 @@ class MechanicsModel:
         r2 = (o.observer_tip_sd_m) ** 2
         path = np.empty(depths.size)
         path[0] = c @ z
+        # a flip's effect at the tip is uncertain in depth (the bevel's torsional lag): the
+        # mean sign of its step is uncertain by 2 sd / h
+        f2 = np.zeros(depths.size - 1)
+        for r in flips:
+            k = int(np.clip(np.searchsorted(depths, r, side='right') - 1, 0, depths.size - 2))
+            f2[k] += (2.0 * o.observer_flip_sd_m / (depths[k + 1] - depths[k])) ** 2
         for k in range(depths.size - 1):
             z = Phi[k] @ z + Gam[k] * sign[k]
-            P = Phi[k] @ P @ Phi[k].T + q2 * np.outer(Gam[k], Gam[k])
+            P = Phi[k] @ P @ Phi[k].T + (q2 + f2[k]) * np.outer(Gam[k], Gam[k])
             P[iw0, iw0] += w2 * (depths[k + 1] - depths[k]) / 1e-3
             if count[k + 1]:
                 Pc = P @ c
