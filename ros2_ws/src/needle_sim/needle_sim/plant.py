@@ -59,7 +59,8 @@ import math
 from typing import Optional
 
 import numpy as np
-from scipy.linalg import solveh_banded
+from scipy.linalg import LinAlgError
+from scipy.linalg.lapack import dpbsv
 
 from needle_model.mechanics import DAMPING, STARTS
 from needle_sim.params import bevel_length_m, NeedleParams
@@ -209,8 +210,12 @@ def _hermite(xi: np.ndarray, h: float) -> np.ndarray:
     """Cubic Hermite shape functions at ``xi`` in [0, 1]: shape xi.shape + (4,)."""
     xi2 = xi * xi
     xi3 = xi2 * xi
-    return np.stack([1.0 - 3.0 * xi2 + 2.0 * xi3, h * (xi - 2.0 * xi2 + xi3),
-                     3.0 * xi2 - 2.0 * xi3, h * (xi3 - xi2)], axis=-1)
+    out = np.empty(xi.shape + (4,))
+    out[..., 0] = 1.0 - 3.0 * xi2 + 2.0 * xi3
+    out[..., 1] = h * (xi - 2.0 * xi2 + xi3)
+    out[..., 2] = 3.0 * xi2 - 2.0 * xi3
+    out[..., 3] = h * (xi3 - xi2)
+    return out
 
 
 class Plant:
@@ -240,6 +245,11 @@ class Plant:
         self._q = nd.q_n * factors[2]
         self._p = nd.p_n * factors[3]
         self._phase = float(rng.uniform(0.0, 2.0 * math.pi))
+        # the layers' starts and scales as arrays (``_layer_scales``, ``_tip_q_scale``)
+        self._layer_start = np.array([layer.start_m for layer in cfg.layers])
+        self._layer_ks = np.array([layer.ks_scale for layer in cfg.layers])
+        self._layer_cs = np.array([layer.cs_scale for layer in cfg.layers])
+        self._layer_qs = np.array([layer.q_scale for layer in cfg.layers])
         # the inclusions, drawn after the twin's draws: (depth, y, radius, scale) rows
         k = int(cfg.n_inclusions) if 'inclusions' in cfg.effects else 0
         self.inclusions = np.column_stack([
@@ -299,15 +309,20 @@ class Plant:
 
     def _layer_scales(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Ks, Cs and Q scales at depths ``x`` (m): arrays shaped like ``x``."""
-        starts = np.array([layer.start_m for layer in self.config.layers])
-        idx = np.clip(np.searchsorted(starts, x, side='right') - 1, 0, len(starts) - 1)
-        ks = np.array([layer.ks_scale for layer in self.config.layers])[idx]
-        cs = np.array([layer.cs_scale for layer in self.config.layers])[idx]
-        qs = np.array([layer.q_scale for layer in self.config.layers])[idx]
+        starts = self._layer_start
+        idx = np.maximum(np.searchsorted(starts, x, side='right') - 1, 0)  # <= len - 1
+        ks = self._layer_ks[idx]
+        cs = self._layer_cs[idx]
+        qs = self._layer_qs[idx]
         cfg = self.config
         wobble = 1.0 + cfg.inhomogeneity * np.sin(
             2.0 * math.pi * x / cfg.inhomogeneity_wavelength_m + self._phase)
         return ks * wobble, cs * wobble, qs
+
+    def _tip_q_scale(self, depth: float) -> float:
+        """The cutting force's layer scale at the tip's depth (``_layer_scales``'s qs)."""
+        i = int(np.searchsorted(self._layer_start, max(depth, 0.0), side='right')) - 1
+        return float(self._layer_qs[max(i, 0)])
 
     def tissue_at(self, depth_m: np.ndarray) -> dict[str, np.ndarray]:
         """
@@ -337,7 +352,7 @@ class Plant:
         elems = np.nonzero(self._s_nodes[1:] > s_in)[0]
         s_a = self._s_nodes[elems]
         lo = np.maximum(s_a, s_in)
-        span = np.clip(self._s_nodes[elems + 1] - lo, 0.0, self._h)
+        span = np.minimum(np.maximum(self._s_nodes[elems + 1] - lo, 0.0), self._h)
         sg = lo[:, None] + span[:, None] * _GAUSS_XI[None, :]  # (k, ng)
         wg = span[:, None] * _GAUSS_W[None, :]
         shp = _hermite((sg - s_a[:, None]) / self._h, self._h)  # (k, ng, 4)
@@ -396,7 +411,7 @@ class Plant:
             return
         xs = self._cp_x[self._cp_filled:last]
         if d_new > d_old:
-            frac = np.clip((xs - d_old) / (d_new - d_old), 0.0, 1.0)
+            frac = np.minimum(np.maximum((xs - d_old) / (d_new - d_old), 0.0), 1.0)
             self._cp_y[self._cp_filled:last] = y_old + frac * (y_new - y_old)
         else:
             self._cp_y[self._cp_filled:last] = y_new
@@ -464,7 +479,7 @@ class Plant:
         first_new = self._cp_filled
         self._record_cp(d_old, depth, y_old, y_old)
         elems, kf, cf, fcp, fcu = self._foundation(depth, d_old)
-        tip_layer_q = self._layer_scales(np.array([max(depth, 0.0)]))[2][0]
+        tip_layer_q = self._tip_q_scale(depth)
         ramp = min(depth / self._bevel_m, 1.0) if self.config.ramp_force else 1.0
         q_y = self._q * tip_layer_q * ramp * math.cos(self._tip_angle)
         p_ax = self._p * tip_layer_q * ramp
@@ -475,11 +490,15 @@ class Plant:
             b += self._assemble_vec(fcp + fcu / dt, elems)
         b[-2] += q_y
         u = np.zeros(self._ndof)
-        u[2:] = solveh_banded(band[:, 2:], b[2:], lower=True, check_finite=False)
+        # LAPACK's banded Cholesky solve, the routine scipy.linalg.solveh_banded calls
+        _c, x, info = dpbsv(band[:, 2:], b[2:], lower=1, overwrite_ab=1, overwrite_b=1)
+        if info > 0:
+            raise LinAlgError(f'{info}th leading minor not positive definite')
+        u[2:] = x
         self._u = u
         if self._cp_filled > first_new and depth > d_old:
             xs = self._cp_x[first_new:self._cp_filled]
-            frac = np.clip((xs - d_old) / (depth - d_old), 0.0, 1.0)
+            frac = np.minimum(np.maximum((xs - d_old) / (depth - d_old), 0.0), 1.0)
             self._cp_y[first_new:self._cp_filled] = y_old + frac * (float(u[-2]) - y_old)
         self._depth = depth
         self._rotation = rotation
@@ -505,7 +524,7 @@ class Plant:
 
     def deflection_at(self, s: np.ndarray) -> np.ndarray:
         """Return the deflection w(s) (m) at needle coordinates ``s`` (m from the clamp), (N,)."""
-        s = np.clip(np.asarray(s, dtype=float), 0.0, self._length)
+        s = np.minimum(np.maximum(np.asarray(s, dtype=float), 0.0), self._length)
         e = np.minimum((s / self._h).astype(int), self._ne - 1)
         xi = (s - e * self._h) / self._h
         shp = _hermite(xi, self._h)
