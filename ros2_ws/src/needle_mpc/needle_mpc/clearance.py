@@ -40,7 +40,7 @@ from .trajectories import Obstacle
 # obstacle scenario, calibration seeds 0-19 (docs/evaluation.md, "clearance").
 DEFAULT_SIGMA_PER_M = 0.020
 DEFAULT_SIGMA0_M = 1.4e-4
-DEFAULT_PLAN_K = 2.5
+DEFAULT_PLAN_K = 2.0
 DEFAULT_PLAN_CAP_M = 0.01
 
 

@@ -159,6 +159,13 @@ class NmpcNode(Node):
             stop_buffer_m=dp('clearance_stop_buffer_m', cd.stop_buffer_m,
                              'the insertion stops this far before the first depth that '
                              'violates the widened clearance', lo=0.0, hi=0.01, units='m'),
+            stop_on_growth=dp('clearance_stop_on_growth', cd.stop_on_growth,
+                              "the stop's widening counts only the uncertainty added beyond "
+                              "the needle's depth now (false: the whole tube)"),
+            escape_within_m=dp('clearance_escape_within_m', cd.escape_within_m,
+                               'a depth limit closer than this ahead of the needle is first '
+                               "answered by re-planning with the check's own tube (the "
+                               'escape plan); 0: never', lo=0.0, hi=0.05, units='m'),
         ) if check else None
         # the insertion speed is the driver's (robot/insertion_speed, latched): the nominal
         # 2 mm/s of ProblemConfig until it arrives, then whatever the driver runs at
