@@ -23,8 +23,10 @@ def test_calibration_fits_each_seed_and_reports_both_prediction_errors(tmp_path,
     assert protocol.n_modes == 8
     monkeypatch.setattr(calibration, 'load_protocol', lambda: replace(protocol, n_modes=4))
     out = tmp_path / 'cal.json'
-    assert evaluate.main(ARGS + ['--calibration', '2', '--json', str(out)]) == 0
-    assert '60 mm prediction error nominal' in capsys.readouterr().out
+    assert evaluate.main(ARGS + ['--calibration', '2', '--calibration-reinit', 'observer',
+                                 '--json', str(out)]) == 0
+    text = capsys.readouterr().out
+    assert '60 mm prediction error nominal' in text
     doc = json.loads(out.read_text())
     run = doc['runs'][0]
     cal = run['calibration']
@@ -36,6 +38,7 @@ def test_calibration_fits_each_seed_and_reports_both_prediction_errors(tmp_path,
     assert run['pred_err_60mm_calibrated_mm'] < 0.5 * run['pred_err_60mm_nominal_mm']
     # each model with the other re-initialisation too, at the same points
     assert {'pred_err_60mm_nominal_observer_mm', 'pred_err_60mm_calibrated_paper_mm'} <= set(run)
+    assert 'the other re-initialisation' in text
     s = doc['summary'][0]
     assert s['pred_err_60mm_calibrated_mm'] == pytest.approx(run['pred_err_60mm_calibrated_mm'])
     assert s['calibration_refused'] == 0

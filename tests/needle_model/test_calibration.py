@@ -102,8 +102,8 @@ def test_params_file_round_trip_and_overrides(tmp_path) -> None:
     assert apply_values({'model_n_modes': 8})[1].n_modes == 8
     with pytest.raises(ValueError, match='model_n_modes'):
         apply_values({'model_n_modes': 0})
-    assert options.reinit == res.reinit == 'observer'  # model_reinit: the calibrated model's
-    assert apply_values({'model_reinit': 'paper'})[1].reinit == 'paper'
+    assert options.reinit == res.reinit == 'paper'  # model_reinit: the calibrated model's
+    assert apply_values({'model_reinit': 'observer'})[1].reinit == 'observer'
     assert apply_values({'model_reinit': ''})[1].reinit == 'paper'  # '': the node's own
     with pytest.raises(ValueError, match='model_reinit'):
         apply_values({'model_reinit': 'reset'})

@@ -49,7 +49,7 @@ def test_calibrate_bags_recovers_the_model_plant_and_writes_the_params_file(
     assert params.q_n == pytest.approx(nominal.q_n * f[2], rel=0.05)
     assert options.preinsert_m == pytest.approx(0.005, rel=0.05)
     assert options.n_modes == 4  # model_n_modes: the model the controller loads
-    assert options.reinit == 'observer'  # model_reinit
+    assert options.reinit == 'paper'  # model_reinit (--reinit observer: the observer)
     assert png.stat().st_size > 10_000
 
 

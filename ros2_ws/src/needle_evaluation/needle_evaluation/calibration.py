@@ -218,9 +218,13 @@ def prediction_errors(result: RunResult, models: Mapping[str, MechanicsModel],
 
 
 def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessConfig,
-                   n: int, protocol: Optional[Protocol] = None) -> dict:
+                   n: int, protocol: Optional[Protocol] = None,
+                   reinit: Optional[str] = None) -> dict:
     """
     ``evaluate.py --calibration N``: n calibration insertions, the fit, the steered insertion.
+
+    ``reinit`` (``--calibration-reinit``): the calibrated model's re-initialisation instead of
+    the protocol's.
 
     The steered run's summary plus ``calibration`` (the fitted values, relative standard errors,
     held quantities, residual rms per insertion, wall times; or ``error`` when the fit refused:
@@ -235,6 +239,9 @@ def calibrated_run(scenario: str, controller: str, seed: int, config: HarnessCon
     values = None
     clearance = config.clearance
     try:
+        if reinit is not None:
+            protocol = replace(protocol if protocol is not None else load_protocol(),
+                               reinit=reinit)
         cal, runs = calibrate(seed, n, config, protocol)
         values = model_param_values(cal)
         # the clearance tube sized for the calibrated model, from its predictions along the

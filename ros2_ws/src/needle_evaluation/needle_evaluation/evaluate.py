@@ -32,7 +32,6 @@ tables; ``--from-json FILE --csv OUT`` writes it from an earlier ``--json`` with
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 import json
 import math
 import os
@@ -48,7 +47,6 @@ import numpy as np
 from needle_evaluation.calibration import (
     calibrated_run,
     calibration_summary,
-    load_protocol,
     PRED_MODELS,
 )
 from needle_evaluation.executors import Executor, LocalExecutor, make_executor
@@ -94,8 +92,8 @@ def run_job(job: tuple) -> dict:
     cfg_kw, n_cal = _split_calibration(cfg_kw)
     try:
         if n_cal:  # issue 28: calibration insertions, the fit, then the steered run
-            protocol = replace(load_protocol(), reinit=reinit) if reinit else None
-            out = calibrated_run(scen, ctrl, seed, HarnessConfig(**cfg_kw), n_cal, protocol)
+            out = calibrated_run(scen, ctrl, seed, HarnessConfig(**cfg_kw), n_cal,
+                                 reinit=reinit)
         else:
             out = run(scen, ctrl, seed, HarnessConfig(**cfg_kw)).summary()
     finally:
@@ -533,7 +531,7 @@ def add_calibration_arguments(ap: argparse.ArgumentParser) -> None:
                    help='the controller model from a needle_calibrate params file')
     g.add_argument('--calibration-reinit', default=None, choices=REINITS,
                    help="with --calibration: the calibrated model's re-initialisation "
-                   "(default: the protocol's, 'observer'; docs/needle_model.md)")
+                   "(default: the protocol's, 'paper'; docs/needle_model.md)")
 
 
 def calibration_config(args: argparse.Namespace) -> dict:

@@ -59,10 +59,11 @@ MODES_PARAM = 'model_n_modes'
 CALIBRATION_MODES = 8
 #: the calibrated model's re-initialisation from image feedback (a string; '': the node's own)
 REINIT_PARAM = 'model_reinit'
-#: the calibrated model re-initialises with the observer (``ModelOptions.reinit``,
-#: docs/needle_model.md, "The observer"): the fit makes the model's open-loop path from the
-#: fresh start good, and the observer keeps that state instead of resetting eta to 0.
-CALIBRATION_REINIT = 'observer'
+#: the calibrated model's default re-initialisation (``ModelOptions.reinit``): the paper's.
+#: 'observer' (docs/needle_model.md, "The observer") halves its scenario II prediction error
+#: but, steering, lets scenario II pass nearer the obstacle (the tube sized for it is
+#: narrower), and does not improve scenario I; so it is an option (``--reinit observer``).
+CALIBRATION_REINIT = 'paper'
 MIN_SPAN_M = 0.02  # an insertion must have tips over at least this depth beyond the start
 MIN_SAMPLES = 10
 DEFAULT_SPEED_MPS = 0.002
