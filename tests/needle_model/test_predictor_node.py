@@ -167,10 +167,20 @@ def test_prediction_uses_the_nmpc_estimate_and_refuses_bad_ones(ros_context: obj
 def test_calibrated_model_parameters_are_applied(ros_context: object) -> None:
     node = PredictorNode(context=ros_context, parameter_overrides=[
         Parameter('model_ks_n_m2', value=2.5e5), Parameter('model_q_n', value=0.9),
-        Parameter('model_preinsert_m', value=0.007)])
+        Parameter('model_preinsert_m', value=0.007), Parameter('model_reinit', value='observer')])
     try:
         p, o = node._model.params, node._model.options
         assert (p.ks_n_m2, p.q_n, o.preinsert_m) == (2.5e5, 0.9, 0.007)
         assert (p.cs_ns_m2, p.p_n) == (9.6e4, 0.29)  # negative: Table 1
+        assert o.reinit == 'observer'  # model_reinit
+        # the observer needs the executed flips: the node takes them from the joint states
+        for k, (d, rot) in enumerate([(0.02, 0.0), (0.03, 0.0), (0.031, np.pi), (0.05, np.pi)]):
+            msg = _joints(d, rot)
+            msg.header.stamp.sec = k + 1
+            node._on_joints(msg)
+        assert node._flips == [0.031]
+        x = np.arange(0.008, 0.0495, 0.002)
+        node._tip, node._path = (0.049, 2e-4), (x, 1e-4 * np.ones(x.size))
+        assert node.step() is not None and node.last_prediction.depth_m[0] == 0.049
     finally:
         node.destroy_node()
