@@ -150,6 +150,21 @@ def test_seeded_deviations_are_deterministic_and_bounded() -> None:
     np.testing.assert_array_equal(ta, tb)
 
 
+def test_layer_lookup_of_the_tip_and_the_tissue_agree_at_the_boundaries() -> None:
+    """The tip's layer scale (one lookup per sub-step) is the layer table's, at every edge."""
+    layers = (TissueLayer(0.0, 0.4, 0.5, 0.6), TissueLayer(0.01, 1.0, 1.0, 1.0),
+              TissueLayer(0.05, 2.0, 1.5, 1.3))
+    plant = Plant(PlantConfig(layers=layers, inhomogeneity=0.0), seed=2)
+    depths = [-1e-3, 0.0, 0.005, 0.01 - 1e-9, 0.01, 0.02, 0.05, 0.12]
+    expected = [0.6, 0.6, 0.6, 0.6, 1.0, 1.0, 1.3, 1.3]
+    for d, q in zip(depths, expected):
+        assert plant._tip_q_scale(d) == q
+        assert plant._layer_scales(np.array([max(d, 0.0)]))[2][0] == q
+    ks = plant.tissue_at(np.array(depths[1:]))['ks_n_m2'] / plant.tissue_at(np.array([0.0]))[
+        'ks_n_m2'][0]
+    np.testing.assert_allclose(ks, [1.0, 1.0, 1.0, 2.5, 2.5, 5.0, 5.0])
+
+
 def test_mesh_refinement_converges() -> None:
     coarse = simulate_insertion(Plant(PlantConfig(n_elements=40), seed=1), 0.08, 0.005)
     fine = simulate_insertion(Plant(PlantConfig(n_elements=120), seed=1), 0.08, 0.005)
