@@ -454,6 +454,9 @@ def main(argv: Optional[list[str]] = None) -> int:
                     'tip sensing: also the sample period)')
     ap.add_argument('--rotation-penalty', type=float, default=None,
                     help="Lambda of eq. 23 [mm^2 per rotation] (default: the scenario's)")
+    ap.add_argument('--target-weight', type=float, default=None,
+                    help="share of the nmpc cost on the horizon's final depth, in [0, 1] "
+                    "(default: the scenario's)")
     ap.add_argument('--no-watchdog', action='store_true',
                     help="disable the robot's watchdog (a needle leaving the image halts it)")
     ap.add_argument('--no-progress', action='store_true')
@@ -489,6 +492,7 @@ def main(argv: Optional[list[str]] = None) -> int:
               'robot_rate_hz': args.robot_rate, 'joint_dt_s': args.joint_dt,
               'period_s': args.period, 'watchdog': not args.no_watchdog,
               'rotation_penalty_mm2': args.rotation_penalty,
+              'target_weight': args.target_weight,
               'plant_effects': list(plant_effects_from_args(args)),
               'adaptation': args.adaptation}
     try:

@@ -140,6 +140,7 @@ class HarnessConfig:
     obstacle_margin_m : the controllers' obstacle margin beyond the radius (obstacle scenario);
         None: the scenario's (1.25 mm).
     rotation_penalty_mm2 : Lambda of eq. 23 (None: the scenario's default).
+    target_weight : share of the cost on the horizon's final depth (None: the scenario's).
     problem_overrides : further keyword arguments of ``needle_mpc.controller.scenario``
         (ProblemConfig fields, target); ``speed_mps`` there is the run's insertion speed, the
         robot's and the controller's (default: the driver's, ``RobotConfig``).
@@ -180,6 +181,7 @@ class HarnessConfig:
     model_options: Optional[ModelOptions] = None
     obstacle_margin_m: Optional[float] = None
     rotation_penalty_mm2: Optional[float] = None
+    target_weight: Optional[float] = None
     problem_overrides: Mapping[str, object] = field(default_factory=dict)
     noise_m: float = 6e-5
     start_depth_m: float = 5e-3
@@ -299,6 +301,8 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
         kw['obstacle_margin_m'] = cfg.obstacle_margin_m
     if cfg.rotation_penalty_mm2 is not None:
         kw['rotation_penalty_mm2'] = cfg.rotation_penalty_mm2
+    if cfg.target_weight is not None:
+        kw['target_weight'] = cfg.target_weight
     # the geometry is the scenario file's (straight.yaml, obstacle.yaml), as in a launched graph
     pc, desired, obstacle = build_scenario(scen.paper_id, geometry=scenario_geometry(scen.name),
                                            **kw)
