@@ -94,10 +94,10 @@ def test_controller_factory():
     assert sa.controller.solver.config.evaluation == 'superposition'
     none = make_controller('none', 'I', HarnessConfig(rotation_penalty_mm2=0.3))
     assert none.controller is None and none.problem.rotation_penalty_mm2 == 0.3
-    # scenario I's default target weight (0.7, tuned) and the --target-weight override
-    assert nmpc.problem.target_weight == 0.7
-    assert make_controller('nmpc', 'I', HarnessConfig(target_weight=0.0)).problem \
-        .target_weight == 0.0
+    # scenario I's default target weight (0: path tracking) and the --target-weight override
+    assert nmpc.problem.target_weight == 0.0
+    assert make_controller('nmpc', 'I', HarnessConfig(target_weight=0.7)).problem \
+        .target_weight == 0.7
 
 
 def test_ultrasound_sensing_needs_the_fe_plant():

@@ -154,10 +154,10 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
     """
     Build the paper's scenarios (Sec. 7.2) as (problem config, desired path, obstacle).
 
-    'I': straight line to the target, horizon 20 mm, path tracking with 0.7 of the weight on
-    the horizon's final node.  'II': cubic around a 4 mm obstacle at 70 mm (3 mm from its
-    centroid), the whole insertion as horizon, half the weight on the target, the obstacle as a
-    hard constraint.  The target, obstacle and path distance
+    'I': straight line to the target, horizon 20 mm, path tracking (``target_weight`` 0; 0.7
+    was measured and is not the default, see below).  'II': cubic around a 4 mm obstacle at
+    70 mm (3 mm from its centroid), the whole insertion as horizon, half the weight on the
+    target, the obstacle as a hard constraint.  The target, obstacle and path distance
     are ``geometry``'s (a scenario file's, ``needle_common.geometry``; default ``PAPER``, the
     paper's numbers) unless given as arguments.  ``problem_kw`` overrides ProblemConfig.
     """
@@ -166,15 +166,15 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
     target_y_m = geo.target_m[1] if target_y_m is None else target_y_m
     distance_m = geo.obstacle_distance_m if distance_m is None else distance_m
     if name == 'I':
-        # target_weight 0.7: 70 % of the cost on the horizon's last node, 20 mm ahead on the
-        # line, which in the last 20 mm is the target itself. With 0 (path only) the controller
-        # foresaw its final offset and kept it. Tuned on tip-sensing FE runs (seeds 0-9
-        # nominal + adaptation / 900000-900003 calibrated): 0 / 0.3 / 0.5 / 0.7 / 1.0 gave
-        # e_max 0.49 / 0.58 / 0.49 / 0.35 / 0.43 and 0.28 / 0.21 / 0.14 / 0.10 / 0.09 mm,
-        # e_mean 0.26 / 0.14 / 0.15 / 0.16 / 0.18 and 0.26 / 0.19 / 0.09 / 0.06 / 0.04 mm,
-        # at most 5 / 4 / 4 / 4 / 4 and 7 / 6 / 5 / 5 / 4 rotations (docs/evaluation.md)
+        # target_weight 0 (path tracking, the paper's scenario I). 0.7 (70 % of the cost on the
+        # horizon's last node, the target in the last 20 mm) was measured in session 3: with tip
+        # sensing it ends nearer the target (fresh seeds 970000-970009: e_max 0.56 -> 0.22 mm
+        # nominal, 0.26 -> 0.19 calibrated), but through the ultrasound chain, the graph's,
+        # every run ended on the + side and worse (e_max 0.14 -> 0.24, e_mean 0.06 -> 0.16 mm),
+        # a bias not yet explained; so it stays an option (--target-weight, the nmpc's
+        # target_weight), not the default (docs/evaluation.md, "Scenario I's target weight")
         cfg = ProblemConfig(horizon_m=0.02, target_depth_m=target_depth_m, u_max=3,
-                            target_weight=0.7)
+                            target_weight=0.0)
         return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
     if name == 'II':
         ob = obstacle if obstacle is not None else obstacle_of(geo)
