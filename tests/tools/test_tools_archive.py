@@ -9,6 +9,7 @@ import array
 import json
 import os
 from pathlib import Path
+import signal
 import subprocess
 import sys
 
@@ -111,23 +112,37 @@ def test_the_recorder_archives_frames_and_the_readers_decode_them(ros_context, e
     assert ('Archive:           /us/image stored PNG (lossless) on /us/image/compressed, '
             'every 2 frame(s) (readers decode it)') in info.stdout.splitlines()
 
-    # replay of the archive bag publishes sensor_msgs/Image again, where the tracker takes it
+    # replay of the archive bag publishes sensor_msgs/Image again, where the tracker takes it.
+    # The replay's wait sees the sink's reader matched on its side, but a best-effort frame sent
+    # before the sink's side has matched the replay's writer is lost (seen once in the suite):
+    # so the bag is looped (its stamps kept) until one whole pass has arrived, in order.
     got: list[Image] = []
+    want = [_content(f) for f in frames]
+
+    def whole_pass() -> bool:
+        seen = [_content(serialize_message(m)) for m in got]
+        return any(seen[i:i + len(want)] == want for i in range(len(seen) - len(want) + 1))
+
     sink = rclpy.create_node('sink', context=ros_context)
     executor.add_node(sink)
     sink.create_subscription(Image, 'us/image', got.append, SENSOR_QOS)
     proc = subprocess.Popen([sys.executable, '-m', 'needle_tools.replay', str(bag),
                              '--topics', '/us/image', '--wait-for-subscribers', '30',
-                             '--no-progress'], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=os.environ)
+                             '--loop', '--keep-stamps', '--no-progress'],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=os.environ)
     try:
-        assert spin_until(executor, lambda: len(got) == 3 or proc.poll() is not None,
+        assert spin_until(executor, lambda: whole_pass() or proc.poll() is not None,
                           timeout=60.0)
+        assert proc.poll() is None  # still looping: it stops on SIGINT, with exit 0
+        proc.send_signal(signal.SIGINT)
         assert proc.wait(30) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert [_content(serialize_message(m)) for m in got] == [_content(f) for f in frames]
+    assert whole_pass()
+    # every frame that arrived is one of the bag's, decoded bit for bit
+    assert all(_content(serialize_message(m)) in want for m in got)
 
 
 def test_an_existing_bag_archived_offline(tmp_path: Path) -> None:
