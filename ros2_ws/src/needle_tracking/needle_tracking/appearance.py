@@ -32,7 +32,7 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from needle_tracking.detection import centre_surround_kernel
+from needle_tracking.detection import centre_surround_kernel, search_window
 
 #: the appearances ``fit_centre`` chooses from, in template order
 APPEARANCES = ('disc', 'ring', 'arc', 'partial_arc')
@@ -514,13 +514,7 @@ def contrast_search(frame: np.ndarray, diameter_px: float, downsample: int = 4,
 
     """
     f = int(downsample)
-    h, w = frame.shape
-    u0, v0, u1, v1 = 0, 0, w, h
-    if around is not None and half_window is not None:
-        u0 = max(0, int(around[0] - half_window))
-        v0 = max(0, int(around[1] - half_window))
-        u1 = min(w, int(around[0] + half_window) + 1)
-        v1 = min(h, int(around[1] + half_window) + 1)
+    u0, v0, u1, v1 = search_window(frame.shape, around, half_window)
     if u1 - u0 < 2 * f or v1 - v0 < 2 * f:
         return []
     small = cv2.resize(frame[v0:v1, u0:u1], ((u1 - u0) // f, (v1 - v0) // f),
@@ -551,13 +545,7 @@ def template_search(frame: np.ndarray, template: np.ndarray, downsample: int = 4
     Returns the centres (u, v) px of the best local maxima of the NCC, best first.
     """
     f = int(downsample)
-    h, w = frame.shape
-    u0, v0, u1, v1 = 0, 0, w, h
-    if around is not None and half_window is not None:
-        u0 = max(0, int(around[0] - half_window))
-        v0 = max(0, int(around[1] - half_window))
-        u1 = min(w, int(around[0] + half_window) + 1)
-        v1 = min(h, int(around[1] + half_window) + 1)
+    u0, v0, u1, v1 = search_window(frame.shape, around, half_window)
     ts = max(3, template.shape[0] // f)
     if (u1 - u0) // f <= ts or (v1 - v0) // f <= ts:
         return []

@@ -489,6 +489,20 @@ def centre_surround_kernel(radius_px: float, inner: float, ring_from: float,
     return kern
 
 
+def search_window(shape: tuple[int, ...], around: Optional[tuple[float, float]],
+                  half_window: Optional[float]) -> tuple[int, int, int, int]:
+    """
+    The window (u0, v0, u1, v1) px a search looks in, u1 and v1 exclusive.
+
+    The whole frame, or the square of ``half_window`` px around ``around`` (u, v) clipped to it.
+    """
+    h, w = shape[:2]
+    if around is None or half_window is None:
+        return 0, 0, w, h
+    return (max(0, int(around[0] - half_window)), max(0, int(around[1] - half_window)),
+            min(w, int(around[0] + half_window) + 1), min(h, int(around[1] + half_window) + 1))
+
+
 def global_search(frame: np.ndarray, mask_diameter_px: int, downsample: int = 4,
                   around: Optional[tuple[float, float]] = None,
                   half_window: Optional[float] = None,
@@ -521,13 +535,7 @@ def global_search(frame: np.ndarray, mask_diameter_px: int, downsample: int = 4,
 
     """
     f = downsample
-    h, w = frame.shape
-    u0, v0, u1, v1 = 0, 0, w, h
-    if around is not None and half_window is not None:
-        u0 = max(0, int(around[0] - half_window))
-        v0 = max(0, int(around[1] - half_window))
-        u1 = min(w, int(around[0] + half_window) + 1)
-        v1 = min(h, int(around[1] + half_window) + 1)
+    u0, v0, u1, v1 = search_window(frame.shape, around, half_window)
     if u1 - u0 < 2 * f or v1 - v0 < 2 * f:
         return []
     sub = frame[v0:v1, u0:u1]
