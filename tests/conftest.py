@@ -97,14 +97,18 @@ def close_context(ctx: object) -> None:
     """
     import rclpy
 
-    gc.collect()
+    from needle_common.leave import leaving
+
+    with leaving('pytest'):  # the collected nodes leave the DDS domain here (below)
+        gc.collect()
     # What survived is alive now (imported modules, fixtures, caches): frozen, the next test's
     # collection scans only what that test allocated, not the whole session's heap again
     # (0.1 s a test on this machine, some 300 tests).  What was still referenced here and
     # is garbage later is collected at the module's end (``_collect_after_module``).
     gc.freeze()
-    rclpy.try_shutdown(context=ctx)
-    ctx.destroy()
+    with leaving('pytest'):
+        rclpy.try_shutdown(context=ctx)
+        ctx.destroy()
 
 
 def _managed(ex: object) -> Iterator[object]:
@@ -112,10 +116,13 @@ def _managed(ex: object) -> Iterator[object]:
     try:
         yield ex
     finally:
+        from needle_common.leave import leaving
+
         nodes = list(ex.get_nodes())
         ex.shutdown(timeout_sec=2.0)
-        for node in nodes:
-            node.destroy_node()
+        with leaving('pytest'):  # one process of the domain at a time (needle_common.leave)
+            for node in nodes:
+                node.destroy_node()
 
 
 @pytest.fixture

@@ -47,6 +47,7 @@ from needle_bringup.scenarios import known_scenarios, scenario_path, scenarios_d
 from needle_common.geometry import DERIVED as DERIVED_GEOMETRY
 from needle_common.geometry import KEYS as GEOMETRY_KEYS
 from needle_common.geometry import ScenarioGeometry
+from needle_common.leave import leave
 from needle_tools.rosargs import split_ros_args
 
 # The node table of docs/CONTRACT.md: launcher name -> python module.
@@ -1248,8 +1249,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         print(f'launch: recorder failed to start ({describe_exit(recorder.poll())})\n'
               f'{recorder.tail()}', file=sys.stderr, flush=True)
         executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        leave(node)
         stop_children(list(reversed(children)) + [recorder], cfg.stop_timeout_s)
         return 1
     # the joint-state subscribers counted for the held start (below), watched from now on
@@ -1357,8 +1357,7 @@ def run(cfg: LaunchConfig, params: dict[str, Any], runs_dir: Path) -> int:
         print(f'launch: {end_reason}; stopping nodes', flush=True)
     finally:
         executor.shutdown(timeout_sec=1.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        leave(node)
         stop_children(list(reversed(children)), cfg.stop_timeout_s)
         if recorder is not None:
             stop_children([recorder], max(cfg.stop_timeout_s, 30.0))

@@ -139,6 +139,8 @@ def _main() -> None:
     import rclpy
     from std_msgs.msg import Bool
 
+    from needle_common.leave import leave
+
     if len(sys.argv) > 1 and sys.argv[1] == '--child':
         rclpy.init()
         node = rclpy.create_node('identity_child')
@@ -172,8 +174,7 @@ def _main() -> None:
     finally:
         child.send_signal(signal.SIGINT)
         child.wait()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        leave(node)
 
 
 if __name__ == '__main__':

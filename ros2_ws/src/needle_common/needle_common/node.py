@@ -12,6 +12,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from needle_common.executor import make_executor
+from needle_common.leave import leave
 from needle_common.parameters import ParameterError
 
 # Once the node is stopping, its cleanup (executor, node, context, interpreter exit) gets this
@@ -105,8 +106,8 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
         # the executor holds the node's handles between wake-ups: release them first, so the
         # node's entities are destroyed now rather than at interpreter exit
         executor.shutdown(timeout_sec=1.0)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        # one process of the domain at a time (needle_common.leave: a Fast DDS teardown
+        # deadlock when a peer's departure is being processed meanwhile)
+        leave(node, who=getattr(node, 'get_name', lambda: '')())
     if code:
         sys.exit(code)

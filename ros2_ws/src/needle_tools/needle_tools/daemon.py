@@ -44,6 +44,8 @@ import threading
 import time
 from typing import Any, Optional
 
+from needle_common.leave import leave
+
 NODE_NAME = '_needle_ros_daemon'
 SETTLE_S = 1.0
 SETTLE_MAX_S = 6.0
@@ -308,8 +310,7 @@ def serve(path: Optional[Path] = None, idle_s: float = IDLE_S) -> int:
                 path.unlink()
         tmp.unlink(missing_ok=True)
         session.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        leave(node)
     return 0
 
 

@@ -173,8 +173,9 @@ class _Session:
         return type_name if type_name else None
 
     def close(self) -> None:
-        self.node.destroy_node()
-        self.rclpy.try_shutdown()
+        from needle_common.leave import leave
+
+        leave(self.node)
 
 
 def cmd_echo(s: _Session, args: argparse.Namespace) -> int:

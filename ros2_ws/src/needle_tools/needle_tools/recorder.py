@@ -50,6 +50,7 @@ from typing import Any, Callable, Optional, Sequence
 from needle_common.contract import CONTRACT_TOPICS, resolve_topic
 from needle_common.executor import drain as drain_subscriptions
 from needle_common.executor import poll
+from needle_common.leave import leave
 from needle_tools.bag import BagWriter, resolve_msg_class, type_definition
 from needle_tools.sequence import SequenceTracker
 
@@ -899,8 +900,7 @@ def record_main(args: argparse.Namespace) -> int:
                             image_every=args.image_every)
     except Exception as exc:  # noqa: BLE001 - e.g. the bag exists
         print(f'recorder: cannot record to {bag}: {exc}', file=sys.stderr)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        leave(node)
         return 2
     print(f'recorder: recording to {bag}', flush=True)
     try:
@@ -910,8 +910,7 @@ def record_main(args: argparse.Namespace) -> int:
     finally:
         summary = recorder.close()
         executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
+        leave(node)
     stats_path = Path(args.stats) if args.stats else bag.parent / f'{bag.name}_recorder.json'
     stats_path.write_text(json.dumps(summary, indent=2))
     print(format_summary(summary), flush=True)

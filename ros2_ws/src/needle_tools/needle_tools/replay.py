@@ -32,6 +32,7 @@ import threading
 import time
 from typing import Any, Callable, Optional, Sequence
 
+from needle_common.leave import leave
 from needle_tools.bag import BagError, BagReader, resolve_msg_class
 from needle_tools.rosargs import quiet_pipe, split_ros_args
 
@@ -360,8 +361,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         # Give reliable subscribers a moment to receive the last messages before leaving.
         time.sleep(0.2)
     finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+        leave(node)
     return 0
 
 

@@ -170,8 +170,9 @@ class _Session:
         return future.result()
 
     def close(self) -> None:
-        self.node.destroy_node()
-        self.rclpy.try_shutdown()
+        from needle_common.leave import leave
+
+        leave(self.node)
 
 
 def _abs(name: str) -> str:

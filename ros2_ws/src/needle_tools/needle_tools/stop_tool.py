@@ -27,6 +27,7 @@ import threading
 import time
 from typing import Any, Callable, Optional
 
+from needle_common.leave import leave
 from needle_tools.rosargs import split_ros_args
 
 STOP_TOPIC = 'robot/stop'
@@ -192,9 +193,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     except KeyboardInterrupt:
         return 1
     finally:
-        if tool is not None:
-            tool.node.destroy_node()
-        rclpy.try_shutdown()
+        leave(tool.node if tool is not None else None)
 
 
 if __name__ == '__main__':
