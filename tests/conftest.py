@@ -93,7 +93,9 @@ def close_context(ctx: object) -> None:
     allocates then.  Destroying its DDS entities there raced that test's discovery and
     deadlocked the suite inside Fast DDS (``PDP::removeReaderProxyData``, waiting on a mutex,
     from ``gc_collect_main`` in a yaml parse): collected here, at the test's end with its
-    context still up, they go while nothing else runs.
+    context still up, they go while nothing else runs.  (The deadlock itself is Fast DDS's
+    ``set_listener(nullptr)`` at participant teardown, docs/faults.md "Shutdown hangs": the
+    fixtures leave the domain under ``needle_common.leave``'s lock, as every process does.)
     """
     import rclpy
 
