@@ -59,6 +59,14 @@ def main(argv: Optional[list] = None) -> int:
                     help='fraction of |error| the tube must cover at every lookahead')
     ap.add_argument('--twin', action='store_true', help="the model's twin plant")
     ap.add_argument('--adaptation', action='store_true')
+    ap.add_argument('--reinit', choices=('paper', 'equilibrium', 'observer'), default=None,
+                    help="the controller model's re-initialisation (ModelOptions.reinit; "
+                         "default: the harness's, the paper's rule)")
+    ap.add_argument('--sigma0', type=float, default=None,
+                    help='the tube the runs steer with: clearance sigma0 [m] (default: the '
+                         "nmpc's)")
+    ap.add_argument('--sigma-per-m', type=float, default=None,
+                    help='the tube the runs steer with: sigma growth [m/m]')
     ap.add_argument('--workers', type=int, default=2)
     ap.add_argument('--json', default=None, help='write the table and the fit here')
     args = ap.parse_args(argv)
@@ -70,6 +78,14 @@ def main(argv: Optional[list] = None) -> int:
               'adaptation': args.adaptation}
     if args.twin:
         cfg_kw['plant_effects'] = ()
+    if args.reinit is not None:
+        from needle_model.mechanics import ModelOptions
+        cfg_kw['model_options'] = ModelOptions(n_modes=4, step_m=5e-4, reinit=args.reinit)
+    tube = {k: v for k, v in (('sigma0_m', args.sigma0), ('sigma_per_m', args.sigma_per_m))
+            if v is not None}
+    if tube:
+        from needle_mpc.clearance import ClearanceConfig
+        cfg_kw['clearance'] = ClearanceConfig(**tube)
     jobs = [(s, cfg_kw) for s in range(args.seed, args.seed + args.runs)]
     with ProcessPoolExecutor(max(1, args.workers)) as ex:
         results = list(ex.map(errors_of, jobs))
