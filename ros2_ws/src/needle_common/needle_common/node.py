@@ -63,6 +63,35 @@ def single_threaded_kernels() -> None:
     cv2.setNumThreads(1)
 
 
+def end_signal_thread() -> None:
+    """
+    Ignore SIGINT/SIGTERM from now on and join rclpy's signal thread, before any teardown.
+
+    rclpy's handler wakes a thread of its own that triggers every executor's SIGINT guard
+    condition, walking the global list without a lock, then shuts the contexts down.  Woken by
+    the first trigger, this thread shut its executor down and so freed that guard condition and
+    the list under the signal thread, when the signal thread had been preempted in the walk:
+    SIGSEGV in ``rcl_trigger_guard_condition`` from rclpy's thread, 0.04-0.15 s after SIGTERM
+    (the driver and the predictor in ``test_kill``, a core dump of a reproduction: 1 of 20
+    stops with a peer SIGKILLed just before).  ``uninstall_signal_handlers`` joins that thread,
+    so the walk has ended when it returns; SIGINT/SIGTERM are ignored first (the stop is under
+    way, and rclpy would otherwise restore the default action, which kills), so rclpy keeps
+    them ignored.  The watchdogs (faulthandler's timer, the launcher's SIGQUIT) still end a
+    stop that hangs.
+    """
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            signal.signal(sig, signal.SIG_IGN)
+        except (ValueError, OSError):  # not the main thread
+            return
+    try:
+        from rclpy.signals import uninstall_signal_handlers
+
+        uninstall_signal_handlers()
+    except Exception:  # noqa: BLE001 - another rclpy: its own shutdown path applies
+        pass
+
+
 def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> None:
     """
     Jazzy ``main()`` idiom: init, spin, clean shutdown on Ctrl-C or external shutdown.
@@ -103,6 +132,7 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
     finally:
         # from here on the process must end within STOP_GRACE_S (stacks dumped if it hangs)
         faulthandler.dump_traceback_later(STOP_GRACE_S, exit=True)
+        end_signal_thread()
         # the executor holds the node's handles between wake-ups: release them first, so the
         # node's entities are destroyed now rather than at interpreter exit
         executor.shutdown(timeout_sec=1.0)
