@@ -1,5 +1,7 @@
 """In-process test of the predictor node: its prediction matches the core's."""
 
+import os
+
 from geometry_msgs.msg import PointStamped, PoseArray
 from helpers import spin_until, wait_for_subscribers
 import numpy as np
@@ -26,20 +28,24 @@ def _joints(insertion: float, rotation: float) -> JointState:
 def test_prediction_matches_core(ros_context: object, executor: object) -> None:
     import rclpy
 
+    # robot/flips pinned to this process (as the launcher pins it to the driver's)
     node = PredictorNode(context=ros_context, parameter_overrides=[
-        Parameter('rate_hz', value=20.0), Parameter('max_depth_m', value=0.14)])
+        Parameter('rate_hz', value=20.0), Parameter('max_depth_m', value=0.14),
+        Parameter('pinned_publishers', value=[f'robot/flips={os.getpid()}'])])
     probe = rclpy.create_node('probe', context=ros_context)
     executor.add_node(node)
     executor.add_node(probe)
     got: list[PoseArray] = []
     probe.create_subscription(PoseArray, 'model/prediction', got.append, 10)
-    from needle_common.qos import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
     pub_tip = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
     pub_path = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
     pub_js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
     pub_cmd = probe.create_publisher(Float64MultiArray, 'mpc/command', STATE_QOS)
-    for pub in (pub_tip, pub_path, pub_js, pub_cmd):
+    pub_flips = probe.create_publisher(Float64MultiArray, 'robot/flips', LATCHED_QOS)
+    for pub in (pub_tip, pub_path, pub_js, pub_cmd, pub_flips):
         assert wait_for_subscribers(executor, pub)
+    pub_flips.publish(Float64MultiArray(data=[0.03]))  # the driver's flip (latched)
     depths = np.linspace(0.0, 0.05, 26)
     cp = 0.4 * depths ** 2
     pub_path.publish(path_to_pose_array(depths, cp, 'tissue', probe.get_clock().now().to_msg()))
@@ -53,9 +59,10 @@ def test_prediction_matches_core(ros_context: object, executor: object) -> None:
     def ready() -> bool:
         return bool(got) and node._plan == [0.07, 0.09] and node._tip is not None \
             and node._path is not None and node._joints is not None and \
-            abs(pose_array_to_path(got[-1])[0][0] - 0.05) < 1e-12
+            node._flips == [0.03] and abs(pose_array_to_path(got[-1])[0][0] - 0.05) < 1e-12
     assert spin_until(executor, ready, timeout=20.0)
     xs, ys = pose_array_to_path(got[-1])
+    # the paper's rule (the default) ignores the executed flips: the same as without them
     model = MechanicsModel()
     state = model.initial_state(0.05, float(cp[-1]), (depths, cp), -1, 0.002)
     ref = model.predict(state, 0.14, 0.002, [0.07, 0.09])
@@ -68,16 +75,21 @@ def test_bad_input_is_rejected_and_node_keeps_running(ros_context: object,
                                                       executor: object) -> None:
     import rclpy
 
-    node = PredictorNode(context=ros_context)
+    # robot/flips pinned to another process (the launcher's driver): this one is an impostor
+    driver_pid = os.getpid() + 1
+    node = PredictorNode(context=ros_context, parameter_overrides=[
+        Parameter('pinned_publishers', value=[f'robot/flips={driver_pid}'])])
     probe = rclpy.create_node('probe2', context=ros_context)
     executor.add_node(node)
     executor.add_node(probe)
-    from needle_common.qos import SENSOR_QOS, STATE_QOS
+    from needle_common.qos import LATCHED_QOS, SENSOR_QOS, STATE_QOS
     pub_tip = probe.create_publisher(PointStamped, 'tracking/tip', SENSOR_QOS)
     pub_js = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
     pub_path = probe.create_publisher(PoseArray, 'tracking/cutting_path', STATE_QOS)
+    pub_flips = probe.create_publisher(Float64MultiArray, 'robot/flips', LATCHED_QOS)
     for pub in (pub_tip, pub_js, pub_path):
         assert wait_for_subscribers(executor, pub)
+    pub_flips.publish(Float64MultiArray(data=[0.01]))
     bad_tip = PointStamped()
     bad_tip.point.x, bad_tip.point.y = 0.05, float('nan')
     pub_tip.publish(bad_tip)
@@ -85,7 +97,13 @@ def test_bad_input_is_rejected_and_node_keeps_running(ros_context: object,
     bad_js.name = ['insertion', 'rotation']
     pub_js.publish(bad_js)
     pub_path.publish(path_to_pose_array([0.0], [0.0], 'tissue', probe.get_clock().now().to_msg()))
-    assert spin_until(executor, lambda: node.rejects.total >= 3, timeout=10.0)
+    assert spin_until(executor, lambda: node.rejects.total >= 3
+                      and node.rejects.impostors['robot/flips'] >= 1, timeout=10.0)
+    # the impostor is refused and named (node, GID, pid; logged as 'impostor on robot/flips')
+    who = node.rejects.last_impostor['robot/flips']
+    assert who.startswith('/probe2 (gid ') and f'pid {os.getpid() & 0xFFFF}' in who, who
+    assert f'pinned pid {driver_pid}' in who
+    assert node._flips == [] and not node._sources.trusted('robot/flips')
     assert node.rejects.counts['tracking/tip'] == 1
     assert node.rejects.counts['robot/joint_states'] == 1
     assert node.rejects.counts['tracking/cutting_path'] == 1
@@ -173,12 +191,21 @@ def test_calibrated_model_parameters_are_applied(ros_context: object) -> None:
         assert (p.ks_n_m2, p.q_n, o.preinsert_m) == (2.5e5, 0.9, 0.007)
         assert (p.cs_ns_m2, p.p_n) == (9.6e4, 0.29)  # negative: Table 1
         assert o.reinit == 'observer'  # model_reinit
-        # the observer needs the executed flips: the node takes them from the joint states
+        # the observer needs the executed flips: the driver's robot/flips, not the joints'
+        # turns (their one owner)
         for k, (d, rot) in enumerate([(0.02, 0.0), (0.03, 0.0), (0.031, np.pi), (0.05, np.pi)]):
             msg = _joints(d, rot)
             msg.header.stamp.sec = k + 1
             node._on_joints(msg)
-        assert node._flips == [0.031]
+        assert node._flips == []
+        node._on_flips(Float64MultiArray(data=[0.0305]))
+        assert node._flips == [0.0305]
+        # a malformed list is refused in one line; the last good one is kept
+        for bad in ([0.04, 0.03], [float('nan')], [-0.01]):
+            node._on_flips(Float64MultiArray(data=bad))
+        assert node.rejects.counts['robot/flips'] == 3 and node._flips == [0.0305]
+        assert 'm: not finite, ascending depths >= # (the last good list is kept)' in next(
+            iter(node.rejects.by_reason))
         x = np.arange(0.008, 0.0495, 0.002)
         node._tip, node._path = (0.049, 2e-4), (x, 1e-4 * np.ones(x.size))
         assert node.step() is not None and node.last_prediction.depth_m[0] == 0.049

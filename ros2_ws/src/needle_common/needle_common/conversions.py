@@ -96,6 +96,14 @@ def plan_from_array(data: Sequence[float]) -> list[float]:
     return sorted(plan)
 
 
+def flips_from_array(data: Sequence[float]) -> list[float]:
+    """robot/flips payload -> the executed flip depths [m], validated (finite, >= 0, ascending)."""
+    depths = [float(v) for v in data]
+    if not all(math.isfinite(d) and d >= 0.0 for d in depths) or depths != sorted(depths):
+        raise ValueError(f'flips {depths[:5]} m: not finite, ascending depths >= 0')
+    return depths
+
+
 def finite_point(x: float, y: float, z: float) -> Optional[str]:
     """Return None when all finite, else a reason string."""
     if not all(math.isfinite(v) for v in (x, y, z)):

@@ -2,14 +2,17 @@
 ``predictor`` node: the model re-initialised from the measured state, predicting under the plan.
 
 Subscribes ``tracking/tip`` (PointStamped), ``tracking/cutting_path`` (PoseArray),
-``robot/joint_states`` (JointState) and ``mpc/command`` (Float64MultiArray of planned flip
-depths); publishes ``model/prediction`` (PoseArray: x = depth, y = predicted tip deflection) at
-``rate_hz``.  With ``use_estimate`` (default) it also takes the nmpc's ``model/estimate`` and
-predicts with the bevel-force scale the nmpc plans with (its ``used_theta``, within
-[``estimate_min``, ``estimate_max``]; ``MechanicsModel.with_bevel_force_scale``), so the
-prediction and the plan come from the same model.  The insertion speed is the driver's
-(``robot/insertion_speed``, latched; a run-time change applies to the next prediction).
-Callbacks only validate and store; the timer computes.
+``robot/joint_states`` (JointState), ``mpc/command`` (Float64MultiArray of planned flip
+depths) and the driver's executed flips ``robot/flips`` (Float64MultiArray, latched: the plan
+depths it executed, their one owner; the ``observer`` re-initialisation replays those behind
+the measured tip, the other rules ignore them), each input through the node's ``SourceGuard``
+with the launcher's pins; publishes ``model/prediction`` (PoseArray: x = depth, y = predicted
+tip deflection) at ``rate_hz``.  With ``use_estimate`` (default) it also takes the nmpc's
+``model/estimate`` and predicts with the bevel-force scale the nmpc plans with (its
+``used_theta``, within [``estimate_min``, ``estimate_max``];
+``MechanicsModel.with_bevel_force_scale``), so the prediction and the plan come from the same
+model.  The insertion speed is the driver's (``robot/insertion_speed``, latched; a run-time
+change applies to the next prediction).  Callbacks only validate and store; the timer computes.
 """
 
 import math
@@ -25,6 +28,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 from needle_common.contract import MAX_INSERTION_SPEED_MPS
 from needle_common.conversions import (
     finite_point,
+    flips_from_array,
     joint_positions,
     path_to_pose_array,
     plan_from_array,
@@ -45,6 +49,7 @@ from .params import NeedleParams
 from .predictor import Predictor
 
 SPEED = 'robot/insertion_speed'  # the driver's insertion speed (m/s, latched)
+FLIPS = 'robot/flips'  # the driver's executed flips (plan depths, m, latched)
 NOMINAL_SPEED_MPS = 2e-3  # until the driver's arrives (the paper's 2 mm/s)
 
 
@@ -96,7 +101,7 @@ class PredictorNode(Node):
         self._tip: Optional[tuple[float, float]] = None
         self._path: Optional[tuple] = None
         self._joints: Optional[dict] = None
-        self._flips: list[float] = []  # the executed flips seen in the joint states (observer)
+        self._flips: list[float] = []  # the driver's executed flips (robot/flips; observer)
         self._plan: list[float] = []
         self.last_prediction = None
         # one identified publisher per input: a second one makes the input untrusted (refused)
@@ -109,6 +114,9 @@ class PredictorNode(Node):
                                      polled(STATE_QOS)))
         self._sources.subscribe(Float64MultiArray, 'mpc/command', self._on_plan, STATE_QOS)
         self._sources.subscribe(Float64, SPEED, self._on_speed, LATCHED_QOS)
+        # the driver's executed flips (latched, its one owner): the observer re-initialisation
+        # replays them (the other rules do not use them)
+        self._sources.subscribe(Float64MultiArray, FLIPS, self._on_flips, LATCHED_QOS)
         if self._use_estimate and isinstance(self._model, MechanicsModel):
             self._sources.subscribe(Float64MultiArray, 'model/estimate', self._on_estimate,
                                     STATE_QOS)
@@ -171,10 +179,13 @@ class PredictorNode(Node):
             self.rejects.reject('robot/joint_states', str(exc))
             return
         if self._joint_stamps.accept(msg.header.stamp):
-            if self._joints is not None and bevel_sign(joints['rotation'][0]) != bevel_sign(
-                    self._joints['rotation'][0]):
-                self._flips.append(float(joints['insertion'][0]))  # a flip, seen here
             self._joints = joints
+
+    def _on_flips(self, msg: Float64MultiArray) -> None:
+        try:
+            self._flips = flips_from_array(msg.data)
+        except ValueError as exc:
+            self.rejects.reject(FLIPS, f'{exc} (the last good list is kept)')
 
     def _on_plan(self, msg: Float64MultiArray) -> None:
         try:

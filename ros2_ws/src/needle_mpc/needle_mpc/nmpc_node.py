@@ -44,7 +44,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
 from needle_common.contract import MAX_INSERTION_SPEED_MPS
-from needle_common.conversions import joint_positions
+from needle_common.conversions import flips_from_array, joint_positions
 from needle_common.diagnostics import Health, NodeDiagnostics, summary
 from needle_common.executor import drain, poll
 from needle_common.geometry import ScenarioGeometry
@@ -278,10 +278,10 @@ class NmpcNode(Node):
             self._speed = speed
 
     def _on_flips(self, msg: Float64MultiArray) -> None:
-        depths = [float(v) for v in msg.data]
-        if not all(math.isfinite(d) and d >= 0.0 for d in depths) or depths != sorted(depths):
-            self.rejector.reject(FLIPS, f'flips {depths[:5]} m: not finite, ascending depths '
-                                 '>= 0 (the cross-check keeps the last good list)')
+        try:
+            depths = flips_from_array(msg.data)
+        except ValueError as exc:
+            self.rejector.reject(FLIPS, f'{exc} (the cross-check keeps the last good list)')
             return
         with self._lock:
             self.inputs.on_driver_flips(depths)
