@@ -1,4 +1,4 @@
-"""Tier A: frame decoding/validation, file sources, geometry and the cubic cutting path."""
+"""Tier A: frame decoding/validation, file sources, geometry and the cutting-path spline."""
 
 import math
 import os
@@ -155,8 +155,58 @@ def test_cutting_path_degree_reduced_for_few_depths() -> None:
     assert not math.isnan(cp.sample(0.02)[-1, 1])
 
 
+def _steered_path(xs: np.ndarray) -> np.ndarray:
+    """A steered needle's tip path: arcs of curvature +-2 /m, the bevel flipped 5 times."""
+    flips = np.array([0.015, 0.045, 0.085, 0.115, 0.128])
+    sign = np.where(np.searchsorted(flips, xs) % 2 == 0, 1.0, -1.0)
+    curv = 2.0 * sign
+    slope = np.concatenate([[0.0], np.cumsum(0.5 * (curv[1:] + curv[:-1]) * np.diff(xs))])
+    return np.concatenate([[0.0], np.cumsum(0.5 * (slope[1:] + slope[:-1]) * np.diff(xs))])
+
+
+def test_cutting_path_follows_a_steered_needle_at_its_newest_depths() -> None:
+    # tracked tips at 15 per mm (30 frames/s at 2 mm/s) with 0.03 mm noise; the flips bend the
+    # path back 5 times, which one cubic cannot follow: near the tip, where the model anchors
+    # the tissue behind it, it was 0.1-0.5 mm off (issue 28, session 4).  The spline's pieces
+    # (a knot every 10 mm) follow it.
+    rng = np.random.default_rng(3)
+    xs = np.linspace(0.005, 0.14, 2026)
+    truth = _steered_path(xs)
+    ys = truth + rng.normal(0.0, 3e-5, xs.size)
+    errors = {}
+    for spacing in (0.0, 0.01):
+        worst = 0.0
+        for end in (0.09, 0.12, 0.13, 0.14):
+            cp = CuttingPath(CuttingPathConfig(knot_spacing_m=spacing))
+            for x, y in zip(xs[xs <= end], ys[xs <= end]):
+                cp.add(x, y)
+            s = cp.sample(end)
+            last = s[:, 0] >= end - 0.01  # the newest 10 mm
+            want = np.interp(s[last, 0], xs, truth)
+            worst = max(worst, float(np.max(np.abs(s[last, 1] - want))))
+        errors[spacing] = worst
+    assert errors[0.01] < 4e-5  # the default: within 0.04 mm over the newest 10 mm
+    assert errors[0.0] > 1e-4  # the paper's single cubic: over 0.1 mm off there
+
+
+def test_cutting_path_pieces_merge_across_a_lost_track() -> None:
+    cp = CuttingPath()
+    xs = np.concatenate([np.linspace(0.0, 0.03, 60), np.linspace(0.055, 0.08, 50)])
+    for x in xs:
+        cp.add(x, 0.2 * x ** 2)
+    s = cp.sample(0.08)
+    assert np.all(np.isfinite(s[:, 1]))
+    assert np.max(np.abs(s[:, 1] - 0.2 * s[:, 0] ** 2)) < 1e-9  # a quadratic, exactly
+    cp2 = CuttingPath()
+    for x in (0.0, 0.02, 0.04, 0.06):  # too few depths per piece: one cubic through them
+        cp2.add(x, x)
+    assert np.allclose(cp2.sample(0.06)[:, 1], cp2.sample(0.06)[:, 0])
+
+
 def test_cutting_path_config_errors() -> None:
     with pytest.raises(ValueError, match='degree'):
         CuttingPathConfig(degree=0)
     with pytest.raises(ValueError, match='sample_step_m'):
         CuttingPathConfig(sample_step_m=float('nan'))
+    with pytest.raises(ValueError, match='knot_spacing_m'):
+        CuttingPathConfig(knot_spacing_m=1e-4)

@@ -2,16 +2,26 @@
 Cutting path: least-squares cubic fit of tracked tip deflections against depth (Section 5).
 
 ROS-free.  The cutting path CP(x) is the path the needle tip has followed; the tracker gives one
-(depth x = probe position, deflection y) sample per frame, and CP is the 3rd-order polynomial
-fitted to them by linear least squares (lower degree while there are too few distinct depths).
+(depth x = probe position, deflection y) sample per frame, and CP is fitted to them by linear
+least squares: a cubic spline with a knot every ``knot_spacing_m`` (10 mm) of depth, or with
+``knot_spacing_m`` 0 the paper's single 3rd-order polynomial over the whole path (lower degree
+while there are too few distinct depths, in both).
+
+Why pieces (session 4, issue 28): the path of a steered needle bends back at every flip (4 to 6
+over 140 mm in scenario I), and one cubic cannot follow that: at the newest depths, where the
+model anchors the tissue behind the tip, the single cubic was 0.10-0.23 mm (rms over the
+depths of 8 runs) and up to 0.53 mm off the true tip path, and it lags the last bend, so the
+model under-predicted the needle's travel in its approach direction; a piece per 10 mm is
+0.05 mm rms.  A cubic is one piece of the spline, so a cubic path is still recovered exactly.
 """
 
 from dataclasses import dataclass
 import math
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 from numpy.polynomial import Polynomial
+from scipy.interpolate import make_lsq_spline
 
 
 @dataclass(frozen=True)
@@ -29,6 +39,10 @@ class CuttingPathConfig:
         Oldest tip samples are dropped beyond this many.
     min_depth_spread_m : float
         Distinct depths closer than this count as one when choosing the usable degree.
+    knot_spacing_m : float
+        Depth between the spline's knots (m), on a grid from depth 0; 0: one polynomial over
+        the whole path (the paper's cubic).  A piece spans 0.5 to 1.5 spacings (the first and
+        the last are merged into their neighbour when shorter).
 
     """
 
@@ -36,6 +50,7 @@ class CuttingPathConfig:
     sample_step_m: float = 1e-3
     max_samples: int = 20000
     min_depth_spread_m: float = 1e-4
+    knot_spacing_m: float = 0.01
 
     def __post_init__(self) -> None:
         if not 1 <= self.degree <= 5:
@@ -46,6 +61,10 @@ class CuttingPathConfig:
             raise ValueError(f'max_samples must be >= 2, got {self.max_samples}')
         if not self.min_depth_spread_m > 0.0:
             raise ValueError(f'min_depth_spread_m must be > 0, got {self.min_depth_spread_m}')
+        if not (math.isfinite(self.knot_spacing_m)
+                and (self.knot_spacing_m == 0.0 or 1e-3 <= self.knot_spacing_m <= 1.0)):
+            raise ValueError(f'knot_spacing_m must be 0 or in [1e-3, 1] m, '
+                             f'got {self.knot_spacing_m}')
 
 
 class CuttingPath:
@@ -55,7 +74,7 @@ class CuttingPath:
         self.config = config
         self._x: list[float] = []
         self._y: list[float] = []
-        self._poly: Optional[Polynomial] = None
+        self._poly: Optional[Callable[[np.ndarray], np.ndarray]] = None
         self._dirty = False
 
     def __len__(self) -> int:
@@ -87,17 +106,19 @@ class CuttingPath:
         self._dirty = True
         return True
 
-    def fit(self) -> Optional[Polynomial]:
+    def fit(self) -> Optional[Callable[[np.ndarray], np.ndarray]]:
         """
-        Least-squares polynomial y(x), or None with no sample.
+        Least-squares spline (or polynomial) y(x), or None with no sample.
 
         The degree is the configured one, reduced to (number of distinct depths - 1); with a
-        single depth the path is the constant mean deflection.
+        single depth the path is the constant mean deflection.  With ``knot_spacing_m`` > 0
+        and more than one piece's depth the fit is the least-squares spline on the knots
+        (``_knots``); else, or when the samples cannot determine every piece, one polynomial.
 
         Returns
         -------
-        numpy.polynomial.Polynomial or None
-            CP(x), x and y in m.
+        callable or None
+            CP(x), x and y in m: a numpy Polynomial (one piece) or a scipy BSpline.
 
         """
         if not self._dirty:
@@ -112,9 +133,49 @@ class CuttingPath:
         deg = min(self.config.degree, distinct - 1)
         if deg <= 0:
             self._poly = Polynomial([float(y.mean())])
-        else:
-            self._poly = Polynomial.fit(x, y, deg)
+            return self._poly
+        self._poly = self._spline(x, y, deg) or Polynomial.fit(x, y, deg)
         return self._poly
+
+    def _spline(self, x: np.ndarray, y: np.ndarray, deg: int
+                ) -> Optional[Callable[[np.ndarray], np.ndarray]]:
+        """The least-squares spline of degree ``deg`` on ``_knots``, or None (one piece)."""
+        order = np.argsort(x, kind='stable')
+        x, y = x[order], y[order]
+        inner = self._knots(x, deg)
+        if inner.size == 0:
+            return None
+        lo, hi = float(x[0]), float(x[-1])
+        t = np.concatenate([[lo] * (deg + 1), inner, [hi] * (deg + 1)])
+        try:
+            return make_lsq_spline(x, y, t, k=deg)
+        except (ValueError, np.linalg.LinAlgError):  # Schoenberg-Whitney not met: one piece
+            return None
+
+    def _knots(self, x: np.ndarray, deg: int) -> np.ndarray:
+        """
+        Interior knots: the multiples of ``knot_spacing_m`` inside the sampled depths.
+
+        The first and the last piece are at least half a spacing long, and every piece holds
+        more than ``deg`` distinct depths (a knot beside a sparser piece, e.g. across a lost
+        track, is dropped), so each piece is determined by its own samples.
+        """
+        k = self.config.knot_spacing_m
+        lo, hi = float(x[0]), float(x[-1])
+        if k <= 0.0 or hi - lo < 2.0 * k:
+            return np.zeros(0)
+        grid = k * np.arange(math.ceil(lo / k), math.floor(hi / k) + 1)
+        knots = [g for g in grid if lo + 0.5 * k <= g <= hi - 0.5 * k]
+        q = np.round(x / self.config.min_depth_spread_m)
+        while knots:
+            edges = np.concatenate([[lo], knots, [hi + 1e-12]])
+            counts = [np.unique(q[(x >= a) & (x < b)]).size for a, b in zip(edges, edges[1:])]
+            poor = [i for i, c in enumerate(counts) if c <= deg]
+            if not poor:
+                break
+            i = poor[0]
+            del knots[min(i, len(knots) - 1)]  # merge the sparse piece with its neighbour
+        return np.asarray(knots, dtype=float)
 
     def sample(self, depth_m: Optional[float] = None) -> np.ndarray:
         """
