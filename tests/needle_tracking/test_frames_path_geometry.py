@@ -209,4 +209,4 @@ def test_cutting_path_config_errors() -> None:
     with pytest.raises(ValueError, match='sample_step_m'):
         CuttingPathConfig(sample_step_m=float('nan'))
     with pytest.raises(ValueError, match='knot_spacing_m'):
-        CuttingPathConfig(knot_spacing_m=1e-4)
+        CuttingPathConfig(knot_spacing_m=-1e-3)

@@ -61,10 +61,8 @@ class CuttingPathConfig:
             raise ValueError(f'max_samples must be >= 2, got {self.max_samples}')
         if not self.min_depth_spread_m > 0.0:
             raise ValueError(f'min_depth_spread_m must be > 0, got {self.min_depth_spread_m}')
-        if not (math.isfinite(self.knot_spacing_m)
-                and (self.knot_spacing_m == 0.0 or 1e-3 <= self.knot_spacing_m <= 1.0)):
-            raise ValueError(f'knot_spacing_m must be 0 or in [1e-3, 1] m, '
-                             f'got {self.knot_spacing_m}')
+        if not (math.isfinite(self.knot_spacing_m) and 0.0 <= self.knot_spacing_m <= 1.0):
+            raise ValueError(f'knot_spacing_m must be in [0, 1] m, got {self.knot_spacing_m}')
 
 
 class CuttingPath:

@@ -11,8 +11,9 @@ interpolated between the two joint samples that bracket it: a tracked frame's ti
 ``probe_wait_s`` of frame time, for the first joint sample at or after its stamp, so the tip is
 the same whichever of the two messages arrived first, live or replayed from a bag; no tip is
 published with a guessed depth).  Publishes ``tracking/tip`` (PointStamped, nothing while the
-track is lost) and, from a timer, ``tracking/cutting_path`` (PoseArray, the cubic fit sampled every
-``path_step_m`` from depth 0 to the current depth).  The tracker runs in the image callback: it
+track is lost) and, from a timer, ``tracking/cutting_path`` (PoseArray, the least-squares cubic
+spline, a knot every ``path_knot_spacing_m``, sampled every ``path_step_m`` from depth 0 to the
+current depth).  The tracker runs in the image callback: it
 takes about a millisecond per frame (scripts/bench_tracker.py), well below the frame period.
 """
 
@@ -89,9 +90,12 @@ class TrackerNode(Node):
             origin_v=p('origin_v', 240.0, 'row of z = 0', -1e5, 1e5, 'px'),
         )
         self._path_config = CuttingPathConfig(
-            degree=p('path_degree', 3, 'cutting path polynomial degree', 1, 5),
+            degree=p('path_degree', 3, 'cutting path polynomial (spline piece) degree', 1, 5),
             sample_step_m=p('path_step_m', 1e-3, 'spacing of the published path samples',
                             1e-5, 0.1, 'm'),
+            knot_spacing_m=p('path_knot_spacing_m', 0.01, 'depth between the knots of the '
+                             'cutting path spline; 0: one polynomial over the whole path '
+                             "(the paper's cubic)", 0.0, 1.0, 'm'),
         )
         path_rate = p('path_rate_hz', 5.0, 'cutting path publishing rate', 0.1, 100.0, 'Hz')
         self._frame_id = p('frame_id', 'tissue', 'frame of the outputs')
