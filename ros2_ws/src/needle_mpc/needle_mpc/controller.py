@@ -170,9 +170,11 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
         # horizon's last node, the target in the last 20 mm) was measured in session 3: with tip
         # sensing it ends nearer the target (fresh seeds 970000-970009: e_max 0.56 -> 0.22 mm
         # nominal, 0.26 -> 0.19 calibrated), but through the ultrasound chain, the graph's,
-        # every run ended on the + side and worse (e_max 0.14 -> 0.24, e_mean 0.06 -> 0.16 mm),
-        # a bias not yet explained; so it stays an option (--target-weight, the nmpc's
-        # target_weight), not the default (docs/evaluation.md, "Scenario I's target weight")
+        # every run ended on the + side and worse (e_max 0.14 -> 0.24, e_mean 0.06 -> 0.16 mm):
+        # session 4 found no image bias but the nominal model over-predicting the last flip,
+        # a final offset under sqrt(Lambda / w) that no flip is worth, and a shared flip parity
+        # (docs/evaluation.md, "Why the ultrasound runs end on one side"); so it stays an
+        # option (--target-weight, the nmpc's target_weight), not the default
         cfg = ProblemConfig(horizon_m=0.02, target_depth_m=target_depth_m, u_max=3,
                             target_weight=0.0)
         return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
