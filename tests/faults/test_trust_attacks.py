@@ -160,7 +160,12 @@ def test_stop_tool_f3_rogue_release_f4_clock_burst_and_shutdown(
         refused = [x.split(']: ', 1)[-1] for x in rig.log().splitlines()
                    if 'release refused' in x]
         print(f'\n{refused[0]}')
-        assert re.search(r'/rogue ' + _named(rogue.pid), refused[0]), refused[0]
+        # every refusal names the culprit: its process always, its node name once the graph
+        # has it (discovery gives a GID before its node's name, and a refusal taken in between
+        # names `_NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_ (gid .., pid ..)`: seen once in
+        # the suite, where this asserted the name on the first refusal)
+        culprit = r'(/rogue|_NODE_NAME_UNKNOWN_) ' + _named(rogue.pid)
+        assert all(re.search(culprit, x) for x in refused), refused
         assert not any('one of' in x for x in refused)
         # the rogue leaves; the tool releases its own stop (refused while the rogue is still a
         # candidate sender, STOP_DEPARTED_S after it left: the tool sends it again each second)
