@@ -101,14 +101,14 @@ def close_context(ctx: object) -> None:
 
     from needle_common.leave import leaving
 
-    with leaving('pytest'):  # the collected nodes leave the DDS domain here (below)
+    with leaving('pytest'):  # the collected nodes and the context leave the DDS domain here
         gc.collect()
-    # What survived is alive now (imported modules, fixtures, caches): frozen, the next test's
-    # collection scans only what that test allocated, not the whole session's heap again
-    # (0.1 s a test on this machine, some 300 tests).  What was still referenced here and
-    # is garbage later is collected at the module's end (``_collect_after_module``).
-    gc.freeze()
-    with leaving('pytest'):
+        # What survived is alive now (imported modules, fixtures, caches): frozen, the next
+        # test's collection scans only what that test allocated, not the whole session's heap
+        # again (0.1 s a test on this machine, some 300 tests).  What was still referenced
+        # here and is garbage later is collected at the module's end
+        # (``_collect_after_module``).
+        gc.freeze()
         rclpy.try_shutdown(context=ctx)
         ctx.destroy()
 

@@ -100,7 +100,8 @@ def leaving(who: str = '', domain_id: Optional[int] = None,
             warn(f'leave: no leave lock ({path}: {exc}); leaving the DDS domain without it')
             fh = None
     if fh is not None:
-        deadline = time.monotonic() + wait_s()
+        wait = wait_s()
+        deadline = time.monotonic() + wait
         while True:
             try:
                 fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -121,7 +122,7 @@ def leaving(who: str = '', domain_id: Optional[int] = None,
         else:
             fh.seek(0)
             holder = fh.read().strip() or 'unknown'
-            warn(f'leave: the leave lock {path} is still held after {wait_s():.1f} s by '
+            warn(f'leave: the leave lock {path} is still held after {wait:.1f} s by '
                  f'pid/name {holder}; leaving the DDS domain without it')
     try:
         yield held

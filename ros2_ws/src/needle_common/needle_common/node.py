@@ -138,6 +138,6 @@ def run_node(factory: Callable[[], Node], args: Optional[list[str]] = None) -> N
         executor.shutdown(timeout_sec=1.0)
         # one process of the domain at a time (needle_common.leave: a Fast DDS teardown
         # deadlock when a peer's departure is being processed meanwhile)
-        leave(node, who=getattr(node, 'get_name', lambda: '')())
+        leave(node)  # named after the node (None: no node was made)
     if code:
         sys.exit(code)
