@@ -25,7 +25,8 @@ def _core(cfg: RobotConfig) -> RobotDriverCore:
 
 OB = Obstacle(0.07, 0.0, 0.002)
 CFG = ClearanceConfig(required_m=1e-3, sigma0_m=1e-4, sigma_per_m=0.02, k=2.0, plan_k=3.0,
-                      plan_cap_m=0.01, stop_buffer_m=5e-4, stop_on_growth=False)
+                      plan_cap_m=0.01, stop_buffer_m=5e-4, stop_on_growth=False,
+                      plan_relief_per_m=0.0, plan_relief_max_m=0.0)
 
 
 @pytest.fixture(scope='module')
@@ -68,6 +69,23 @@ def test_the_tube_widens_with_the_lookahead_and_the_plan_tube_is_capped():
     plan = CFG.plan_keep_out(L)
     assert plan[2] == plan[3] == plan[4]  # no wider beyond plan_cap_m
     assert plan[1] > need[1]  # plan_k > k below the cap
+
+
+def test_the_plan_tube_narrows_beyond_its_cap_by_the_relief_never_below_the_requirement():
+    cfg = replace(CFG, plan_cap_m=0.003, plan_relief_per_m=0.006, plan_relief_max_m=1.5e-4)
+    L = np.array([0.0, 0.003, 0.013, 0.028, 0.06])
+    plan, capped = cfg.plan_keep_out(L), CFG.plan_keep_out(np.minimum(L, 0.003))
+    assert plan[0] == capped[0] and plan[1] == capped[1]  # nothing within the cap
+    assert plan[2] == pytest.approx(capped[2] - 0.006 * 0.010)  # 0.06 mm 10 mm beyond it
+    assert plan[3] == plan[4] == pytest.approx(capped[3] - 1.5e-4)  # at most the max
+    # the check is unchanged, and a relief larger than the tube stops at the requirement
+    np.testing.assert_array_equal(cfg.keep_out(L), replace(cfg, plan_relief_per_m=0.0).keep_out(L))
+    big = replace(cfg, plan_relief_per_m=1.0, plan_relief_max_m=5e-3)
+    assert np.all(big.plan_keep_out(L) >= big.required_m) and big.plan_keep_out(L)[-1] == 1e-3
+    with pytest.raises(ValueError, match='plan_relief_per_m'):
+        replace(cfg, plan_relief_per_m=-0.001)
+    with pytest.raises(ValueError, match='plan_relief_max_m'):
+        replace(cfg, plan_relief_max_m=float('nan'))
 
 
 def test_bad_paths_and_configs_are_refused_by_name():

@@ -59,6 +59,7 @@ from needle_mpc.adaptation import CurvatureEstimator
 from needle_mpc.clearance import ClearanceConfig
 from needle_mpc.controller import (
     advance_path,
+    controller_model_options,
     ControllerConfig,
     make_model,
     NmpcController,
@@ -336,8 +337,7 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
 
 
 def _model_options(cfg: HarnessConfig) -> ModelOptions:
-    return cfg.model_options if cfg.model_options is not None else ModelOptions(
-        n_modes=4, step_m=5e-4)
+    return cfg.model_options if cfg.model_options is not None else controller_model_options()
 
 
 # -- plants ------------------------------------------------------------------------------------

@@ -91,6 +91,14 @@ CuttingPath = Union[None, Callable[[np.ndarray], np.ndarray], tuple[Sequence[flo
                                                                      Sequence[float]]]
 
 
+# The steering nodes' model (the nmpc's and the predictor's): 8 Galerkin modes, not the paper's 4.
+# With 4 the prediction 3-10 mm ahead, where the up-flip beside the obstacle is decided, erred
+# +0.09 to +0.15 mm on average toward the obstacle (sd 0.07 mm) on the independent plant, with 8
+# -0.03 to -0.05 mm (sd 0.04 mm); scenario I ends nearer the target too (docs/evaluation.md,
+# "Issue 29, session 5").  n_modes 4 (the nodes' ``model_n_modes`` / ``n_modes``) is the paper's
+# literal reading; ModelOptions itself keeps the paper's 4 as its default.
+STEERING_MODES = 8
+
 @dataclass(frozen=True)
 class ModelOptions:
     """

@@ -43,7 +43,7 @@ from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
 from needle_model.bevel import bevel_sign
 
 from .kinematic import KinematicModel
-from .mechanics import MechanicsModel, ModelOptions
+from .mechanics import MechanicsModel, ModelOptions, STEERING_MODES
 from .model_params import declare_model_params
 from .params import NeedleParams
 from .predictor import Predictor
@@ -67,7 +67,8 @@ class PredictorNode(Node):
         self._sample = declare(self, 'output_spacing_m', 1e-3, 'spacing of published samples',
                                lo=1e-4, hi=0.01, units='m')
         # the model is built once: read-only
-        n_modes = declare(self, 'n_modes', 4, 'Galerkin modes', lo=1, hi=24, read_only=True)
+        n_modes = declare(self, 'n_modes', STEERING_MODES, 'Galerkin modes', lo=1, hi=24,
+                          read_only=True)
         self._step = declare(self, 'step_m', 5e-4, 'integration depth step', lo=1e-5, hi=5e-3,
                              units='m', read_only=True)
         kind = declare(self, 'model', 'mechanics', "'mechanics' or 'kinematic'",

@@ -36,12 +36,18 @@ import numpy as np
 from .trajectories import Obstacle
 
 # Prediction-error growth: std of (predicted - true) tip per metre of lookahead from the
-# measured tip.  scripts/calibrate_clearance.py on the independent plant, tip sensing, nmpc,
-# obstacle scenario, calibration seeds 0-19 (docs/evaluation.md, "clearance").
-DEFAULT_SIGMA_PER_M = 0.020
-DEFAULT_SIGMA0_M = 1.4e-4
+# measured tip.  The q99 fit of scripts/calibrate_clearance.py on the independent plant, tip
+# sensing, nmpc with the 8-mode model, obstacle scenario, tuning seeds 0-19 (docs/evaluation.md,
+# "Issue 29, session 5"); it was 0.14 mm / 0.020 for the 4-mode model.
+DEFAULT_SIGMA_PER_M = 0.0136
+DEFAULT_SIGMA0_M = 8.9e-5
 DEFAULT_PLAN_K = 2.0
-DEFAULT_PLAN_CAP_M = 0.01
+# the plan's tube stops widening 3 mm ahead (the near field, where the up-flip beside the
+# obstacle is decided) and narrows beyond it by the far prediction's mean error away from the
+# obstacle, so the first flip aims at the clearance the needle will have; the check is unchanged
+DEFAULT_PLAN_CAP_M = 0.003
+DEFAULT_PLAN_RELIEF_PER_M = 0.006
+DEFAULT_PLAN_RELIEF_MAX_M = 1.5e-4
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,12 @@ class ClearanceConfig:
         the controller first re-plans with the check's own tube as the constraint (the
         escape plan) and takes it if it keeps the clearance (or moves the limit deeper); the
         stop stays for when no plan does [m].
+    plan_relief_per_m, plan_relief_max_m : beyond ``plan_cap_m`` the planner's constraint
+        narrows by ``plan_relief_per_m`` per metre of further lookahead, at most
+        ``plan_relief_max_m`` and never below ``required_m``: the mean error of the far
+        prediction away from the obstacle (the model over-bends after a flip, so its far
+        path errs on the safe side), so the plan aims at the clearance the needle will
+        have on average; the check and its stop are unchanged [m/m, m].
     """
 
     required_m: float = 1e-3
@@ -81,12 +93,15 @@ class ClearanceConfig:
     stop_buffer_m: float = 5e-4
     stop_on_growth: bool = True
     escape_within_m: float = 6e-3
+    plan_relief_per_m: float = DEFAULT_PLAN_RELIEF_PER_M
+    plan_relief_max_m: float = DEFAULT_PLAN_RELIEF_MAX_M
 
     def __post_init__(self) -> None:
         if self.plan_k < self.k:
             raise ValueError(f'ClearanceConfig.plan_k ({self.plan_k}) must be >= k ({self.k})')
         for name in ('required_m', 'sigma0_m', 'sigma_per_m', 'k', 'plan_k', 'plan_cap_m',
-                     'stop_buffer_m', 'escape_within_m'):
+                     'stop_buffer_m', 'escape_within_m', 'plan_relief_per_m',
+                     'plan_relief_max_m'):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v < 0.0:
@@ -98,9 +113,19 @@ class ClearanceConfig:
         return self.required_m + self.k * self.sigma(lookahead_m)
 
     def plan_keep_out(self, lookahead_m: np.ndarray) -> np.ndarray:
-        """The planner's constraint: required + plan_k sigma(min(L, plan_cap_m)) [m]."""
-        L = np.minimum(np.asarray(lookahead_m, dtype=float), self.plan_cap_m)
-        return self.required_m + self.plan_k * self.sigma(L)
+        """
+        The planner's constraint [m]: required + plan_k sigma(min(L, plan_cap_m)).
+
+        Beyond plan_cap_m it is narrowed by the relief (at most plan_relief_max_m, never below
+        required_m).
+        """
+        L = np.asarray(lookahead_m, dtype=float)
+        out = self.required_m + self.plan_k * self.sigma(np.minimum(L, self.plan_cap_m))
+        if self.plan_relief_per_m > 0.0 and self.plan_relief_max_m > 0.0:
+            relief = np.minimum(self.plan_relief_per_m * np.maximum(L - self.plan_cap_m, 0.0),
+                                self.plan_relief_max_m)
+            out = np.maximum(out - relief, self.required_m)
+        return out
 
     def sigma(self, lookahead_m: np.ndarray, extra_m: Optional[np.ndarray] = None
               ) -> np.ndarray:

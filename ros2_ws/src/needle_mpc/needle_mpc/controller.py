@@ -25,7 +25,7 @@ import numpy as np
 
 from needle_common.geometry import ScenarioGeometry
 from needle_model.kinematic import KinematicModel
-from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_model.mechanics import MechanicsModel, ModelOptions, STEERING_MODES
 from needle_model.params import NeedleParams
 from needle_model.predictor import ModelState, Predictor
 
@@ -180,17 +180,26 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
         return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
     if name == 'II':
         ob = obstacle if obstacle is not None else obstacle_of(geo)
-        # Lambda 0.5 mm^2: tuned on 20 seeded closed loops (0.05 / 0.3 / 0.5 / 1.0 gave at most
-        # 13 / 7 / 6 / 6 rotations with e_max 0.51 / 0.79 / 1.07 / 1.40 mm; docs/evaluation.md)
+        # Lambda 0.1 mm^2 and the margin at the required 1.0 mm clearance (the clearance tube,
+        # needle_mpc.clearance, adds the prediction's uncertainty): issue 29, session 5, on the
+        # tuning seeds 0-19 with the 8-mode model (Lambda 0.5 kept 1-flip plans that end far
+        # from the target; a 1.25 mm margin bound the plan above the tube).  Session 1 had
+        # Lambda 0.5 and 1.25 mm (docs/evaluation.md)
         cfg = ProblemConfig(horizon_m=0.0, target_depth_m=target_depth_m, u_max=3,
-                            target_weight=0.5, obstacle_margin_m=1.25e-3,
-                            rotation_penalty_mm2=0.5)
+                            target_weight=0.5, obstacle_margin_m=1.0e-3,
+                            rotation_penalty_mm2=0.1)
         path = cubic_around_obstacle(ob, distance_m, target_depth_m, target_y_m)
         return replace(cfg, **problem_kw), path, ob
     raise ValueError(f"scenario must be 'I' or 'II', got {name!r}")
 
 
 MODELS = ('mechanics', 'kinematic')
+
+
+
+def controller_model_options() -> ModelOptions:
+    """The controllers' default ModelOptions: needle_model's STEERING_MODES, a 0.5 mm step."""
+    return ModelOptions(n_modes=STEERING_MODES, step_m=5e-4)
 
 S = TypeVar('S', bound=ModelState)
 
@@ -206,7 +215,7 @@ def make_model(name: str = 'mechanics', params: Optional[NeedleParams] = None,
     applies.
     """
     params = params if params is not None else NeedleParams()
-    options = options if options is not None else ModelOptions(n_modes=4, step_m=5e-4)
+    options = options if options is not None else controller_model_options()
     if name == 'mechanics':
         return MechanicsModel(params, options)
     if name == 'kinematic':

@@ -52,13 +52,14 @@ from needle_common.guards import ClockMonitor, InputRejector, SourceGuard, Stamp
 from needle_common.node import run_node
 from needle_common.parameters import declare, declare_geometry, descriptor, ParameterError
 from needle_common.qos import LATCHED_QOS, polled, SENSOR_QOS, STATE_QOS
-from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_model.mechanics import MechanicsModel
 from needle_model.model_params import declare_model_params
 from needle_model.params import NeedleParams
 
 from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
 from .clearance import ClearanceConfig
 from .controller import (
+    controller_model_options,
     ControllerConfig,
     make_model,
     MODELS,
@@ -115,8 +116,8 @@ class NmpcNode(Node):
         tw = dp('target_weight', -1.0,
                 'share of the cost on the final depth; -1: the scenario default', lo=-1.0,
                 hi=1.0)
-        margin = dp('obstacle_margin_m', 1.25e-3, 'obstacle margin', lo=0.0, hi=0.01,
-                    units='m')
+        margin = dp('obstacle_margin_m', 1.0e-3, "obstacle margin of the plan (the clearance "
+                    "tube adds the prediction's uncertainty)", lo=0.0, hi=0.01, units='m')
         solver = dp('solver', 'exact', 'the solver', choices=SOLVER_NAMES)
         model_name = dp('model', 'mechanics', 'the predictor', choices=MODELS)
         budget = dp('annealing_budget_s', 10.0, 'SA time budget t_c', lo=0.01, hi=60.0,
@@ -158,6 +159,14 @@ class NmpcNode(Node):
                                'a depth limit closer than this ahead of the needle is first '
                                "answered by re-planning with the check's own tube (the "
                                'escape plan); 0: never', lo=0.0, hi=0.05, units='m'),
+            plan_relief_per_m=dp('clearance_plan_relief_per_m', cd.plan_relief_per_m,
+                                 "the planner's constraint narrows by this per metre of "
+                                 'lookahead beyond clearance_plan_cap_m (the far '
+                                 "prediction's mean error away from the obstacle)", lo=0.0,
+                                 hi=0.1, units='m/m'),
+            plan_relief_max_m=dp('clearance_plan_relief_max_m', cd.plan_relief_max_m,
+                                 "at most this relief; never below clearance_required_m",
+                                 lo=0.0, hi=0.005, units='m'),
         ) if check else None
         # the insertion speed is the driver's (robot/insertion_speed, latched): the nominal
         # 2 mm/s of ProblemConfig until it arrives, then whatever the driver runs at
@@ -173,7 +182,7 @@ class NmpcNode(Node):
             if solver in ('annealing', 'paper-sa') else make_solver(solver)
         # a needle_calibrate params file's model_* parameters (negative: Table 1)
         model = make_model(model_name, *declare_model_params(
-            self, NeedleParams(), ModelOptions(n_modes=4, step_m=5e-4)))
+            self, NeedleParams(), controller_model_options()))
         # fill the model's caches (step maps, impulse-response table) before the first decision
         model.transfer(model.initial_state(), pc.target_depth_m, pc.speed_mps)
         estimator = None

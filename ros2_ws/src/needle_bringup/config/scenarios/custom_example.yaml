@@ -84,7 +84,7 @@ predictor:
   ros__parameters:
     rate_hz: 5.0
     model: mechanics
-    n_modes: 4
+    n_modes: 8           # the nmpc's model (needle_model STEERING_MODES; 4: the paper's)
 
 nmpc:
   ros__parameters:

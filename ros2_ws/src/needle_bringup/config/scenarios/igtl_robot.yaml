@@ -64,13 +64,13 @@ predictor:
   ros__parameters:
     rate_hz: 5.0
     model: mechanics
-    n_modes: 4
+    n_modes: 8           # the nmpc's model (needle_model STEERING_MODES; 4: the paper's)
 
 nmpc:
   ros__parameters:
     scenario: 'II'
-    obstacle_margin_m: 0.00125
-    rotation_penalty_mm2: 0.5
+    obstacle_margin_m: 0.001
+    rotation_penalty_mm2: 0.1
     u_max: 3
     horizon_m: -1.0
     solver: exact

@@ -90,13 +90,13 @@ predictor:
   ros__parameters:
     rate_hz: 5.0
     model: mechanics
-    n_modes: 4
+    n_modes: 8           # the nmpc's model (needle_model STEERING_MODES; 4: the paper's)
 
 nmpc:
   ros__parameters:
     scenario: 'II'
-    obstacle_margin_m: 0.00125      # predicted tip path kept radius + 1.25 mm from the centroid
-    rotation_penalty_mm2: 0.5       # Lambda of eq. 23 (tuned, docs/evaluation.md)
+    obstacle_margin_m: 0.001        # predicted tip path kept radius + 1.0 mm (+ the clearance tube)
+    rotation_penalty_mm2: 0.1       # Lambda of eq. 23 (tuned, docs/evaluation.md, issue 29 s5)
     u_max: 3
     horizon_m: -1.0              # scenario default: the whole insertion
     solver: exact
