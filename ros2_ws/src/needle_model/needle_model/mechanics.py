@@ -315,7 +315,9 @@ class MechanicsModel:
             raise ValueError(f'bevel-force scale must be finite and > 0, got {theta}')
         if theta == 1.0:
             return self
-        return MechanicsModel(self.params.replace(q_n=self.params.q_n * theta), self.options)
+        # Q enters neither the integral tables nor the step maps' matrices: share the tables
+        # (with_tissue, bit-identical to a fresh model; 8 modes: a fresh build took 0.15 s)
+        return self.with_tissue(self.params.replace(q_n=self.params.q_n * theta))
 
     def with_tissue(self, params: NeedleParams, options: Optional[ModelOptions] = None
                     ) -> 'MechanicsModel':

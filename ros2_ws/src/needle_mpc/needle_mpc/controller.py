@@ -55,7 +55,7 @@ class ControllerConfig:
         sigma the adaptation's std (``robust_prior_std`` without one): the cost is the
         scenarios' weighted mean and the obstacle constraint must hold in every scenario, so
         the side, the margin and the first flips are chosen for the whole remaining path's
-        uncertainty from the start (empty: the nominal plan only).
+        uncertainty from the start (empty: the nominal plan only; default -1.5, +1.5).
     robust_weight : the weight of each extra scenario (the nominal one has the rest).
     robust_prior_std : sigma of theta without an adaptation, or before it is trusted.
     """
@@ -64,7 +64,11 @@ class ControllerConfig:
     t_max_s: float = 0.5
     min_lead_m: float = 0.0
     clearance: Optional[ClearanceConfig] = field(default_factory=ClearanceConfig)
-    robust_z: tuple[float, ...] = ()
+    # the bevel-force scenarios theta (1 -+ 1.5 sigma) beside the nominal model: issue 29,
+    # session 5, with the 8-mode model they keep a rotation for the tissue being otherwise than
+    # modelled (without them 2 of 10 ultrasound tuning runs took a single flip that ended 0.7
+    # and 2.0 mm off, where the oracle flips thrice; docs/evaluation.md)
+    robust_z: tuple[float, ...] = (-1.5, 1.5)
     robust_weight: float = 0.25
     robust_prior_std: float = 0.2
 
@@ -439,6 +443,31 @@ class NmpcController:
         return PlanResult(plan, d_apply, committed, solution, pdepth, ptip,
                           time.perf_counter() - t0, estimate, check, path_d, path_y, d_meas)
 
+    def prepare(self) -> None:
+        """
+        Build the bevel-force scenario models of the prior and fill their caches.
+
+        As the nominal model's caches are filled before the first decision: the scenario
+        models of ``robust_z`` at theta 1 (their step maps and impulse tables took 0.3 s at
+        the first solve with 8 modes).
+        """
+        base = self.nominal_model
+        if not self.config.robust_z or self.obstacle is None \
+                or not isinstance(base, MechanicsModel):
+            return
+        pc = self.config.problem
+        for z in self.config.robust_z:
+            th = self._scenario_theta(1.0, self.config.robust_prior_std, z)
+            model = self._scenario_models.get(th)
+            if model is None:
+                model = self._scenario_models[th] = base.with_bevel_force_scale(th)
+            model.transfer(model.initial_state(), pc.target_depth_m, pc.speed_mps)
+
+    @staticmethod
+    def _scenario_theta(theta: float, std: float, z: float) -> float:
+        """The scenario's bevel-force scale theta (1 + z std), in [0.5, 2], on a 0.01 grid."""
+        return round(min(max(theta * (1.0 + z * std), 0.5), 2.0) / 0.01) * 0.01
+
     def _robust_problem(self, nominal: Problem, meas: Measurement, d_apply: float,
                         committed: Sequence[float],
                         keep_out: Optional[Callable[[np.ndarray], np.ndarray]],
@@ -462,7 +491,7 @@ class NmpcController:
             std = min(std, estimate.std)
         parts = [(nominal, 1.0 - cfg.robust_weight * len(cfg.robust_z))]
         for z in cfg.robust_z:
-            th = round(min(max(theta * (1.0 + z * std), 0.5), 2.0) / 0.01) * 0.01
+            th = self._scenario_theta(theta, std, z)
             model = self._scenario_models.get(th)
             if model is None:
                 if len(self._scenario_models) > 32:

@@ -165,7 +165,7 @@ class NmpcNode(Node):
                                  "prediction's mean error away from the obstacle)", lo=0.0,
                                  hi=0.1, units='m/m'),
             plan_relief_max_m=dp('clearance_plan_relief_max_m', cd.plan_relief_max_m,
-                                 "at most this relief; never below clearance_required_m",
+                                 'at most this relief; never below clearance_required_m',
                                  lo=0.0, hi=0.005, units='m'),
         ) if check else None
         # the insertion speed is the driver's (robot/insertion_speed, latched): the nominal
@@ -194,6 +194,7 @@ class NmpcNode(Node):
         self.controller = NmpcController(model, solver_obj, desired,
                                          ControllerConfig(pc, t_max, clearance=clearance),
                                          ob, estimator)
+        self.controller.prepare()  # the robust plan's scenario models, before the first decision
         self.fixed_plan = fixed_schedule(self, geometry.target_m[0])  # None: the controller solves
         self.rejector = InputRejector(self)
         self._tip_stamps = StampGuard(self, 'tracking/tip', self.rejector)
