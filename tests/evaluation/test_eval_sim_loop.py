@@ -81,7 +81,8 @@ def test_controller_factory():
     kin = make_controller('kinematic', 'II', cfg)
     assert isinstance(kin.controller.model, KinematicModel)
     assert isinstance(kin.controller.solver, ExactSolver)
-    assert kin.obstacle is not None and kin.problem.obstacle_margin_m == 1.25e-3
+    assert kin.obstacle is not None and kin.problem.obstacle_margin_m == 1.0e-3
+    assert kin.problem.rotation_penalty_mm2 == 0.1  # scenario II's (issue 29, session 5)
     assert (kin.period_s, kin.t_max_s) == (1.0, 1.0)
     nmpc = make_controller('nmpc', 'straight')
     assert isinstance(nmpc.controller.model, MechanicsModel)

@@ -5,8 +5,8 @@ import re
 import numpy as np
 import pytest
 
-from needle_model.mechanics import MechanicsModel, ModelOptions
-from needle_mpc.controller import scenario
+from needle_model.mechanics import MechanicsModel
+from needle_mpc.controller import controller_model_options, scenario
 from needle_mpc.reach import reach_floor
 from needle_tools import report
 
@@ -27,8 +27,7 @@ def test_the_floor_is_the_nominal_models_without_a_calibration():
     fl = s['floor']
     assert fl['model'] == 'nominal model' and fl['theta'] == 1.0
     _pc, desired, ob = scenario('II')
-    want = reach_floor(MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4)), desired,
-                       ob)
+    want = reach_floor(MechanicsModel(options=controller_model_options()), desired, ob)
     assert fl['error_m'] == pytest.approx(want.error_m, abs=2e-6)  # the path from its cubic
     assert fl['clearance_m'] >= 1e-3 - 1e-9 and len(fl['flips_m']) <= 3
     line = next(ln for ln in report.format_run_summary(s) if 'reachability floor' in ln)

@@ -11,7 +11,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from needle_common.conversions import path_to_pose_array, pose_array_to_path
-from needle_model.mechanics import MechanicsModel, ModelOptions
+from needle_model.mechanics import MechanicsModel, ModelOptions, STEERING_MODES
 from needle_model.predictor_node import PredictorNode
 
 pytestmark = pytest.mark.node
@@ -63,7 +63,7 @@ def test_prediction_matches_core(ros_context: object, executor: object) -> None:
     assert spin_until(executor, ready, timeout=20.0)
     xs, ys = pose_array_to_path(got[-1])
     # the paper's rule (the default) ignores the executed flips: the same as without them
-    model = MechanicsModel()
+    model = MechanicsModel(options=ModelOptions(n_modes=STEERING_MODES))  # the node's default
     state = model.initial_state(0.05, float(cp[-1]), (depths, cp), -1, 0.002)
     ref = model.predict(state, 0.14, 0.002, [0.07, 0.09])
     np.testing.assert_allclose(ys, np.interp(xs, ref.depth_m, ref.tip_m), atol=1e-12)
@@ -114,9 +114,9 @@ def test_bad_input_is_rejected_and_node_keeps_running(ros_context: object,
     # no tip yet: a fresh insertion, from the straight pre-insertion (ModelOptions.start)
     assert node.last_prediction.depth_m[0] == pytest.approx(ModelOptions().preinsert_m)
     # a run-time parameter change that is not allowed leaves the old value
-    res = node.set_parameters([Parameter('n_modes', value=8)])
+    res = node.set_parameters([Parameter('n_modes', value=4)])
     assert not res[0].successful
-    assert node.get_parameter('n_modes').value == 4
+    assert node.get_parameter('n_modes').value == STEERING_MODES == 8
 
 
 def test_parameters_declared_with_units_the_model_ones_read_only(ros_context: object) -> None:
@@ -172,7 +172,8 @@ def test_prediction_uses_the_nmpc_estimate_and_refuses_bad_ones(ros_context: obj
     n = len(got)
     assert spin_until(executor, lambda: len(got) > n + 1)
     xs, ys = pose_array_to_path(got[-1])
-    scaled = MechanicsModel().with_bevel_force_scale(1.3)
+    scaled = MechanicsModel(options=ModelOptions(n_modes=STEERING_MODES)).with_bevel_force_scale(
+        1.3)
     ref = scaled.predict(scaled.initial_state(0.03, 1e-3, None, 1, 0.002), 0.14, 0.002, [])
     np.testing.assert_allclose(ys, np.interp(xs, ref.depth_m, ref.tip_m), atol=1e-12)
     # out of bounds and malformed: refused, the scale stays

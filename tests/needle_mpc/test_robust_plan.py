@@ -50,8 +50,9 @@ def test_the_controller_plans_against_the_scenarios(model):
     meas = Measurement(depth_m=0.02, tip_depth_m=0.019, tip_m=4e-4,
                        cutting_path=(np.linspace(0.0, 0.019, 20),
                                      np.linspace(0.0, 4e-4, 20)))
-    plain = NmpcController(model, make_solver('exact'), desired, ControllerConfig(pc, 1.0),
-                           ob).step(meas)
+    assert ControllerConfig(pc, 1.0).robust_z == (-1.5, 1.5)  # the default (issue 29, s5)
+    plain = NmpcController(model, make_solver('exact'), desired,
+                           ControllerConfig(pc, 1.0, robust_z=()), ob).step(meas)
     robust = NmpcController(model, make_solver('exact'), desired,
                             ControllerConfig(pc, 1.0, robust_z=(-1.5, 1.5)), ob).step(meas)
     assert plain.plan_m and robust.plan_m

@@ -241,7 +241,8 @@ def reach_floor_of(geo: dict[str, Any], estimate: Optional[dict[str, Any]] = Non
     radius, target = geo.get('obstacle_radius_m'), geo.get('target_m')
     if coeffs is None or center is None or not radius or target is None:
         return None
-    from needle_model.mechanics import MechanicsModel, ModelOptions
+    from needle_model.mechanics import MechanicsModel
+    from needle_mpc.controller import controller_model_options
     from needle_mpc.reach import reach_floor
     from needle_mpc.trajectories import DesiredPath, Obstacle
 
@@ -249,7 +250,7 @@ def reach_floor_of(geo: dict[str, Any], estimate: Optional[dict[str, Any]] = Non
     xs = np.linspace(0.0, depth, 281)
     desired = DesiredPath(xs, np.polynomial.polynomial.polyval(xs, np.asarray(coeffs, float)))
     ob = Obstacle(float(center[0]), float(center[1]), float(radius))
-    model = MechanicsModel(options=ModelOptions(n_modes=4, step_m=5e-4))
+    model = MechanicsModel(options=controller_model_options())  # the nmpc's model
     theta, which = 1.0, 'nominal model'
     if estimate is not None and estimate.get('used', 1.0) != 1.0:
         theta = float(estimate['used'])
