@@ -61,3 +61,24 @@ def test_the_controller_plans_against_the_scenarios(model):
         ControllerConfig(pc, 1.0, robust_z=(0.0,))
     with pytest.raises(ValueError, match='robust_weight'):
         ControllerConfig(pc, 1.0, robust_z=(-1.0, 1.0, 2.0, -2.0), robust_weight=0.3)
+
+
+def test_the_insertions_rotation_budget_caps_each_plan(model):
+    # scenario I plans up to U_max = 3 rotations per horizon; with the budget spent, none
+    pc, desired, _ = scenario('I')
+    meas = dict(depth_m=0.08, tip_depth_m=0.079, tip_m=1.5e-3,
+                cutting_path=(np.linspace(0.0, 0.079, 40), np.linspace(0.0, 1.5e-3, 40)))
+    assert ControllerConfig(pc, 1.0).max_rotations == 7  # the paper's, the default
+    done6 = (0.01, 0.02, 0.03, 0.04, 0.05, 0.06)
+
+    def plan(budget: int, done: tuple) -> tuple:
+        ctrl = NmpcController(model, make_solver('exact'), desired,
+                              ControllerConfig(pc, 1.0, max_rotations=budget))
+        return ctrl.step(Measurement(executed_flips_m=done, **meas)).plan_m
+
+    assert len(plan(0, done6)) >= 1  # unlimited: this state wants a rotation
+    assert len(plan(7, done6)) >= 1  # one left of 7
+    assert plan(6, done6) == ()  # none left
+    assert plan(7, done6 + (0.07,)) == ()
+    with pytest.raises(ValueError, match='max_rotations'):
+        ControllerConfig(pc, 1.0, max_rotations=-1)

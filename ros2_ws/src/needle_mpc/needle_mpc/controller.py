@@ -48,6 +48,9 @@ class ControllerConfig:
     problem : the optimisation settings; t_max_s : the time offset of the solve [s].
 
     min_lead_m : rotations are planned at least this far beyond d_a [m] (robot reaction).
+    max_rotations : the most rotations of the whole insertion, executed, committed and planned
+        (the paper's 7, Sec. 7.2: each rotation twists the tissue); each plan takes at most
+        the rest (and U_max); 0: no limit.
     clearance : with an obstacle, the true-tip clearance every decision is checked against
         (``needle_mpc.clearance``); None: no check, no depth limit.
     robust_z : with an obstacle and the mechanics model, plan against bevel-force scale
@@ -63,6 +66,7 @@ class ControllerConfig:
     problem: ProblemConfig = field(default_factory=ProblemConfig)
     t_max_s: float = 0.5
     min_lead_m: float = 0.0
+    max_rotations: int = 7
     clearance: Optional[ClearanceConfig] = field(default_factory=ClearanceConfig)
     # the bevel-force scenarios theta (1 -+ 1.5 sigma) beside the nominal model: issue 29,
     # session 5, with the 8-mode model they keep a rotation for the tissue being otherwise than
@@ -76,6 +80,10 @@ class ControllerConfig:
         if not (math.isfinite(self.t_max_s) and self.t_max_s >= 0.0):
             raise ValueError(f'ControllerConfig.t_max_s must be finite and >= 0, '
                              f'got {self.t_max_s}')
+        if isinstance(self.max_rotations, bool) or not isinstance(self.max_rotations, int) \
+                or not 0 <= self.max_rotations <= 100:
+            raise ValueError(f'ControllerConfig.max_rotations must be an integer in [0, 100], '
+                             f'got {self.max_rotations!r}')
         if not (math.isfinite(self.min_lead_m) and self.min_lead_m >= 0.0):
             raise ValueError(f'ControllerConfig.min_lead_m must be finite and >= 0, '
                              f'got {self.min_lead_m}')
@@ -315,6 +323,7 @@ class NmpcController:
         self.solves = 0
         self.escapes = 0  # decisions that took the escape plan (clearance check near a limit)
         self._scenario_models: dict[float, MechanicsModel] = {}
+        self._problem_now = self.config.problem  # this step's (the rotation budget's u_max)
 
     def set_speed(self, speed_mps: float) -> None:
         """
@@ -396,6 +405,11 @@ class NmpcController:
         committed = tuple(r for r in self.sent_plan if d_now - 1e-9 <= r <= d_apply + 1e-9
                           and not any(abs(r - e) <= 1e-9 for e in done))
         pc = self.config.problem
+        budget = self.config.max_rotations
+        if budget > 0 and pc.u_max > budget - len(done) - len(committed):
+            # the insertion's rotation budget: this plan takes at most what is left
+            pc = replace(pc, u_max=max(budget - len(done) - len(committed), 0))
+        self._problem_now = pc
         solution = None
         pdepth, ptip = np.zeros(0), np.zeros(0)
         new: tuple[float, ...] = ()
@@ -498,7 +512,7 @@ class NmpcController:
                     self._scenario_models.clear()
                 model = self._scenario_models[th] = base.with_bevel_force_scale(th)
             st = self._apply_state_and_path(meas, d_apply, committed, model)[0]
-            pb = Problem(model, st, cfg.problem, self.desired, self.obstacle, keep_out)
+            pb = Problem(model, st, self._problem_now, self.desired, self.obstacle, keep_out)
             if pb.n_candidates != nominal.n_candidates:
                 return None
             parts.append((pb, cfg.robust_weight))
@@ -517,6 +531,6 @@ class NmpcController:
         """The problem with the check's tube as its constraint, solved (least violation)."""
         def keep_out(depths: np.ndarray) -> np.ndarray:
             return check_cfg.keep_out(depths - d_meas)
-        pb = Problem(self.model, state, self.config.problem, self.desired, self.obstacle,
+        pb = Problem(self.model, state, self._problem_now, self.desired, self.obstacle,
                      keep_out)
         return pb, self.solver.solve(pb)

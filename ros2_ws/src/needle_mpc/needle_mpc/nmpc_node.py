@@ -110,6 +110,9 @@ class NmpcNode(Node):
                      'horizon in depth; 0: to the target; -1: the scenario default',
                      lo=-1.0, hi=0.2, units='m')
         u_max = dp('u_max', 3, 'most rotations in the horizon', lo=0, hi=8)
+        max_rot = dp('max_rotations', ControllerConfig.max_rotations,
+                     'most rotations of the whole insertion (the paper: 7); 0: no limit',
+                     lo=0, hi=100)
         lam = dp('rotation_penalty_mm2', -1.0, 'Lambda; -1: the scenario default', lo=-1.0,
                  hi=1e3, units='mm^2/rotation')
         grid = dp('grid_m', 1e-3, 'rotation depth grid', lo=1e-4, hi=2e-2, units='m')
@@ -192,7 +195,8 @@ class NmpcNode(Node):
             self.get_logger().warning(f"adaptation needs model 'mechanics' (got "
                                       f"{model_name!r}): planning with the nominal model")
         self.controller = NmpcController(model, solver_obj, desired,
-                                         ControllerConfig(pc, t_max, clearance=clearance),
+                                         ControllerConfig(pc, t_max, clearance=clearance,
+                                                          max_rotations=max_rot),
                                          ob, estimator)
         self.controller.prepare()  # the robust plan's scenario models, before the first decision
         self.fixed_plan = fixed_schedule(self, geometry.target_m[0])  # None: the controller solves
