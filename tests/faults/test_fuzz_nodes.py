@@ -84,7 +84,7 @@ def _fuzz(node: object, probe: object, executor: object, seed: int) -> int:
 
 def _check_predictor(node: object, probe: object, ex: object) -> None:
     from needle_common.qos import LATCHED_QOS, STATE_QOS
-    from needle_model.mechanics import MechanicsModel
+    from needle_model.mechanics import MechanicsModel, ModelOptions, STEERING_MODES
     got: list = []
     probe.create_subscription(PoseArray, 'model/prediction', got.append, 10)
     pub = probe.create_publisher(JointState, 'robot/joint_states', STATE_QOS)
@@ -108,7 +108,8 @@ def _check_predictor(node: object, probe: object, ex: object) -> None:
     ys = np.array([p.position.y for p in got[-1].poses])
     xs = np.array([p.position.x for p in got[-1].poses])
     if node._tip is None:
-        ref = MechanicsModel().predict(None, 0.14, 0.002, [0.06])
+        ref = MechanicsModel(options=ModelOptions(n_modes=STEERING_MODES)).predict(
+            None, 0.14, 0.002, [0.06])  # the predictor's default model
         np.testing.assert_allclose(ys, np.interp(xs, ref.depth_m, ref.tip_m), atol=1e-12)
     assert np.all(np.isfinite(ys))
 

@@ -336,6 +336,11 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
     return ControllerSetup(ctrl, pc, desired, obstacle, period, t_max)
 
 
+# the 'model' plant: the paper's 4-mode mechanics model with perturbed parameters (unless
+# HarnessConfig.model_options gives the model); the oracle's superposition is on the same model
+MODEL_PLANT_OPTIONS = ModelOptions(n_modes=4, step_m=5e-4)
+
+
 def _model_options(cfg: HarnessConfig) -> ModelOptions:
     return cfg.model_options if cfg.model_options is not None else controller_model_options()
 
@@ -440,7 +445,9 @@ def make_plant(kind: str, seed: int, config: HarnessConfig, rng: np.random.Gener
         nominal = NeedleParams()
         params = nominal.replace(ks_n_m2=nominal.ks_n_m2 * f[0], cs_ns_m2=nominal.cs_ns_m2 * f[1],
                                  q_n=nominal.q_n * f[2], p_n=nominal.p_n * f[3])
-        return ModelPlant(params, _model_options(config), speed_mps)
+        options = config.model_options if config.model_options is not None \
+            else MODEL_PLANT_OPTIONS
+        return ModelPlant(params, options, speed_mps)
     if kind == 'fe':
         return FePlant(seed, config.deviation, speed_mps, config.turn_time_s,
                        config.plant_effects)

@@ -32,6 +32,7 @@ which is the default: the controller solves).
 
 from collections import deque
 import math
+import sys
 import threading
 import time
 from typing import Any, Optional
@@ -235,6 +236,12 @@ class NmpcNode(Node):
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.timer = self.create_timer(period, self._on_period)
+        # the solver thread's numpy calls release the GIL many times per solve (the 8-mode
+        # model's step maps and impulse tables: hundreds of small products); with CPython's
+        # 5 ms switch interval a thread busy with callbacks (a message flood) then keeps it
+        # for 5 ms each time, and a 0.06 s table took over 30 s (tests/faults/test_fuzz_nodes)
+        if sys.getswitchinterval() > 5e-4:
+            sys.setswitchinterval(5e-4)
         self._worker = threading.Thread(target=self._work, name='nmpc-solver', daemon=True)
         self._worker.start()
         self.decision_times_s: deque[float] = deque(maxlen=200)  # the last 200 decisions
