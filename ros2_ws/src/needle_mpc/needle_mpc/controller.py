@@ -208,10 +208,10 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
 MODELS = ('mechanics', 'kinematic')
 
 
-
 def controller_model_options() -> ModelOptions:
     """The controllers' default ModelOptions: needle_model's STEERING_MODES, a 0.5 mm step."""
     return ModelOptions(n_modes=STEERING_MODES, step_m=5e-4)
+
 
 S = TypeVar('S', bound=ModelState)
 
