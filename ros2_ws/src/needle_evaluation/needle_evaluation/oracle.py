@@ -390,9 +390,11 @@ def model_oracle(params: NeedleParams, desired: DesiredPath, obstacle: Optional[
     The problem's constraint holds on the model's depth nodes, the same nodes the 'model'
     plant's path is recorded on, so its optimum is the plant's.
     """
+    from needle_evaluation.harness import MODEL_PLANT_OPTIONS  # the 'model' plant's model
+
     cfg = config if config is not None else OracleConfig()
     t0 = time.perf_counter()
-    model = MechanicsModel(params, model_options or ModelOptions(n_modes=4, step_m=5e-4))
+    model = MechanicsModel(params, model_options or MODEL_PLANT_OPTIONS)
     pb = _oracle_problem(model, desired, obstacle, depth_end_m, speed_mps, cfg)
     target = (depth_end_m, float(desired(np.array([depth_end_m]))[0]))
 

@@ -323,7 +323,6 @@ class NmpcController:
         self.solves = 0
         self.escapes = 0  # decisions that took the escape plan (clearance check near a limit)
         self._scenario_models: dict[float, MechanicsModel] = {}
-        self._problem_now = self.config.problem  # this step's (the rotation budget's u_max)
 
     def set_speed(self, speed_mps: float) -> None:
         """
@@ -405,11 +404,10 @@ class NmpcController:
         committed = tuple(r for r in self.sent_plan if d_now - 1e-9 <= r <= d_apply + 1e-9
                           and not any(abs(r - e) <= 1e-9 for e in done))
         pc = self.config.problem
-        budget = self.config.max_rotations
-        if budget > 0 and pc.u_max > budget - len(done) - len(committed):
+        left = self.config.max_rotations - len(done) - len(committed)
+        if self.config.max_rotations > 0 and pc.u_max > left:
             # the insertion's rotation budget: this plan takes at most what is left
-            pc = replace(pc, u_max=max(budget - len(done) - len(committed), 0))
-        self._problem_now = pc
+            pc = replace(pc, u_max=max(left, 0))
         solution = None
         pdepth, ptip = np.zeros(0), np.zeros(0)
         new: tuple[float, ...] = ()
@@ -440,7 +438,7 @@ class NmpcController:
                     and problem is not None and problem.n_candidates:
                 # the limit is near: before stopping, the plan that keeps the check's own
                 # clearance (uncapped, k sigma) if one does, the cheapest of those
-                esc, e_sol = self._escape(state, d_meas, check_cfg)
+                esc, e_sol = self._escape(state, d_meas, check_cfg, pc)
                 e_new = tuple(r for r in e_sol.rotations_m
                               if r > d_apply + self.config.min_lead_m - 1e-12)
                 e_tip = esc.tips(esc.indices_of(e_new)) if e_new else esc.base_m
@@ -471,11 +469,18 @@ class NmpcController:
             return
         pc = self.config.problem
         for z in self.config.robust_z:
-            th = self._scenario_theta(1.0, self.config.robust_prior_std, z)
-            model = self._scenario_models.get(th)
-            if model is None:
-                model = self._scenario_models[th] = base.with_bevel_force_scale(th)
+            model = self._scenario_model(
+                base, self._scenario_theta(1.0, self.config.robust_prior_std, z))
             model.transfer(model.initial_state(), pc.target_depth_m, pc.speed_mps)
+
+    def _scenario_model(self, base: MechanicsModel, theta: float) -> MechanicsModel:
+        """``base`` with the bevel force scaled by ``theta``, kept per theta (at most 33)."""
+        model = self._scenario_models.get(theta)
+        if model is None:
+            if len(self._scenario_models) > 32:
+                self._scenario_models.clear()
+            model = self._scenario_models[theta] = base.with_bevel_force_scale(theta)
+        return model
 
     @staticmethod
     def _scenario_theta(theta: float, std: float, z: float) -> float:
@@ -505,14 +510,9 @@ class NmpcController:
             std = min(std, estimate.std)
         parts = [(nominal, 1.0 - cfg.robust_weight * len(cfg.robust_z))]
         for z in cfg.robust_z:
-            th = self._scenario_theta(theta, std, z)
-            model = self._scenario_models.get(th)
-            if model is None:
-                if len(self._scenario_models) > 32:
-                    self._scenario_models.clear()
-                model = self._scenario_models[th] = base.with_bevel_force_scale(th)
+            model = self._scenario_model(base, self._scenario_theta(theta, std, z))
             st = self._apply_state_and_path(meas, d_apply, committed, model)[0]
-            pb = Problem(model, st, self._problem_now, self.desired, self.obstacle, keep_out)
+            pb = Problem(model, st, nominal.config, self.desired, self.obstacle, keep_out)
             if pb.n_candidates != nominal.n_candidates:
                 return None
             parts.append((pb, cfg.robust_weight))
@@ -526,11 +526,10 @@ class NmpcController:
             return seg_d, seg_y
         return np.concatenate([seg_d, pdepth[1:]]), np.concatenate([seg_y, ptip[1:]])
 
-    def _escape(self, state: ModelState, d_meas: float, check_cfg: ClearanceConfig
-                ) -> tuple[Problem, Solution]:
-        """The problem with the check's tube as its constraint, solved (least violation)."""
+    def _escape(self, state: ModelState, d_meas: float, check_cfg: ClearanceConfig,
+                pc: ProblemConfig) -> tuple[Problem, Solution]:
+        """The problem ``pc`` with the check's tube as its constraint, solved (least violation)."""
         def keep_out(depths: np.ndarray) -> np.ndarray:
             return check_cfg.keep_out(depths - d_meas)
-        pb = Problem(self.model, state, self._problem_now, self.desired, self.obstacle,
-                     keep_out)
+        pb = Problem(self.model, state, pc, self.desired, self.obstacle, keep_out)
         return pb, self.solver.solve(pb)
