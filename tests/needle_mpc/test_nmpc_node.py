@@ -223,3 +223,25 @@ def test_scenario_ii_without_an_obstacle_is_refused_in_one_line(ros_context) -> 
     with pytest.raises(ParameterError, match=r"'obstacle_radius_m' = 0.06 .*refused"):
         NmpcNode(context=ros_context, parameter_overrides=[
             Parameter('scenario', value='II'), Parameter('obstacle_radius_m', value=0.06)])
+
+
+def test_the_bounds_of_the_plan_are_read_only_and_out_of_range_values_refused(ros_context):
+    # the rotation budget and the plan tube's relief bound the motion: no other process may
+    # change them at run time, and an out-of-range value is refused at start naming it
+    node = NmpcNode(context=ros_context, parameter_overrides=[Parameter('scenario', value='II')])
+    try:
+        assert node.controller.config.max_rotations == 7
+        assert node.controller.config.clearance.plan_relief_max_m == 1.5e-4
+        for name, value in (('max_rotations', 20), ('clearance_plan_relief_per_m', 0.05),
+                            ('clearance_plan_relief_max_m', 0.004),
+                            ('obstacle_margin_m', 0.0)):
+            assert node.describe_parameter(name).read_only, name
+            res = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not res.successful and 'read-only' in res.reason, name
+        assert node.controller.config.max_rotations == 7
+    finally:
+        node.destroy_node()
+    for name, value in (('max_rotations', -1), ('clearance_plan_relief_per_m', 1.0),
+                        ('clearance_plan_relief_max_m', 0.01)):
+        with pytest.raises(ParameterError, match=f"'{name}' = .* refused"):
+            NmpcNode(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
