@@ -323,3 +323,40 @@ def test_the_velocity_after_missed_frames_is_per_frame(seed: int) -> None:
     truth = frames[15][1]
     assert abs(u0 + n // 2 - truth[0]) <= 2.0
     assert math.hypot(results[15].u - truth[0], results[15].v - truth[1]) < 1.5
+
+
+@pytest.mark.parametrize('speed_mps', [0.07e-3, 0.3e-3])
+def test_the_centre_does_not_trail_a_needle_moving_sideways(speed_mps: float) -> None:
+    # session 6: the tie of the USAN plateau nearest the prediction (the last centre) lay on
+    # the side the needle came from, and the centre trailed a needle moving sideways by
+    # 0.033-0.039 mm (0.55 px) at every speed.  Tracking the same frames forward and in
+    # reverse order reverses the velocity and keeps every image, so half the difference of
+    # the two errors is the trailing alone (a fixed bias of the echo cancels).
+    from needle_sim.us_sim import UltrasoundSim, UsSimConfig
+    from needle_tracking.geometry import ImageGeometry
+
+    geom = ImageGeometry()
+    n, trailing, err = 100, [], []
+    for seed in (100, 101):
+        sim = UltrasoundSim(UsSimConfig(), seed=seed)
+        frames, truth = [], []
+        for k in range(n):
+            t = k / 30.0
+            x, y0 = 0.05 + 0.002 * t, speed_mps * t - 0.1e-3
+            frames.append(sim.frame(t, x, np.array([[0.0, y0], [x + 0.001, y0]])).image)
+            truth.append(y0)
+        out = {}
+        for name, order in (('fwd', range(n)), ('rev', range(n - 1, -1, -1))):
+            tracker = NeedleTracker(TrackerConfig(), init_uv=None)
+            e = np.full(n, np.nan)
+            for k in order:
+                r = tracker.update(frames[k])
+                if r.ok:
+                    e[k] = (r.u - geom.origin_u) * geom.pixel_size_m - truth[k]
+            out[name] = e[20:80]
+            assert np.isfinite(out[name]).all(), (seed, name)
+        trailing.append(float(np.mean(out['fwd'] - out['rev'])) / 2.0)
+        err.append(float(np.sqrt(np.mean(out['fwd'] ** 2))))
+    # main's tracker: -0.033 / -0.039 mm at these speeds; 0.0000 mm measured now
+    assert abs(np.mean(trailing)) < 0.008e-3, trailing
+    assert max(err) < 0.03e-3, err

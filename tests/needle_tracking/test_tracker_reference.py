@@ -17,6 +17,7 @@ import pytest
 
 from needle_sim.us_sim import UltrasoundSim, UsFaults, UsSimConfig
 from needle_tracking import tracker as tracker_module
+from needle_tracking.appearance import circle_support as _ref_circle_support
 from needle_tracking.detection import Detection, roi_origin, susan_usan_area
 from needle_tracking.synthetic import default_sequences, SyntheticSequence
 from needle_tracking.tracker import NeedleTracker, TrackerConfig, TrackResult
@@ -131,49 +132,71 @@ def _ref_detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size:
     amax = float(area.max())
     if amax <= 0.0:
         return None
-    # Nucleus: maximum USAN; among (near-)ties the one closest to the prediction.
+    r = mask.shape[0] / 2.0  # the mask diameter / 2
+    mask_area = float(mask.sum())
+
+    def refine(nu: int, nv: int) -> tuple[float, float]:
+        # Sub-pixel refinement of the integer nucleus, two estimates:
+        # (a) the peak of the USAN map: centroid of (area - 0.9 max) in a 7x7 window; it
+        #     depends on the blob's outline only, not on the brightness inside;
+        # (b) the centroid of the thresholded pixels inside the mask (weighted by gray level
+        #     above the threshold if ``intensity_weighted``), the mask following the centroid.
+        # ``subpixel`` = 'usan' (a), 'centroid' (b), or 'mean' of both.
+        lo_u, hi_u = max(0, nu - int(r) - 3), min(n, nu + int(r) + 4)
+        lo_v, hi_v = max(0, nv - int(r) - 3), min(n, nv + int(r) + 4)
+        yy, xx = np.mgrid[lo_v:hi_v, lo_u:hi_u].astype(np.float32)
+        bwin = binary[lo_v:hi_v, lo_u:hi_u]
+        pu, pv = float(nu), float(nv)
+        if subpixel != 'centroid':
+            a0v, a0u = max(0, nv - 3), max(0, nu - 3)
+            win = area[a0v:nv + 4, a0u:nu + 4]
+            wgt = np.clip(win - 0.9 * amax, 0.0, None)
+            sw = float(wgt.sum())
+            if sw > 0:
+                wy, wx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
+                pu = a0u + float((wgt * wx).sum() / sw)
+                pv = a0v + float((wgt * wy).sum() / sw)
+        fu, fv = float(nu), float(nv)
+        if subpixel != 'usan':
+            wwin = bwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr) \
+                if intensity_weighted else bwin
+            for _ in range(3):
+                inside = ((xx - fu) ** 2 + (yy - fv) ** 2 <= r * r) * wwin
+                s = float(inside.sum())
+                if s <= 0.0:
+                    break
+                fu = float((inside * xx).sum() / s)
+                fv = float((inside * yy).sum() / s)
+        if subpixel == 'usan':
+            return pu, pv
+        if subpixel == 'mean':
+            return 0.5 * (fu + pu), 0.5 * (fv + pv)
+        return fu, fv
+
+    # Nucleus (session 6): among the (near-)ties of the maximum USAN the one closest to the
+    # prediction; then the tie at its plateau's lateral centre (the mean column of the ties
+    # within 0.3 diameters of it) in its row, unless the two refined centres disagree by more
+    # than 0.05 diameters and the first one's circle has the better edge support.
     cand = np.argwhere(area >= amax - 0.5)
     cu, cv = center[0] - u0, center[1] - v0
     j = int(np.argmin((cand[:, 1] - cu) ** 2 + (cand[:, 0] - cv) ** 2))
     nv, nu = int(cand[j, 0]), int(cand[j, 1])
-    # Sub-pixel refinement of the integer nucleus, two estimates:
-    # (a) the peak of the USAN map: centroid of (area - 0.9 max) in a 7x7 window; it depends
-    #     on the blob's outline only, not on the brightness inside (a brighter upper wall);
-    # (b) the centroid of the thresholded pixels inside the mask (weighted by gray level above
-    #     the threshold if ``intensity_weighted``), the mask following the centroid.
-    # ``subpixel`` = 'usan' (a), 'centroid' (b), or 'mean' of both (the default: lowest
-    # error on both simulators, scripts/eval_tracker.py).
-    r = mask.shape[0] / 2.0  # the mask diameter / 2
-    mask_area = float(mask.sum())
+    fu, fv = refine(nu, nv)
+    near = [i for i in range(len(cand))
+            if (cand[i, 1] - nu) ** 2 + (cand[i, 0] - nv) ** 2 <= (0.3 * mask.shape[0]) ** 2]
+    mu = float(np.mean([cand[i, 1] for i in near]))
+    k = min(near, key=lambda i: ((cand[i, 1] - mu) ** 2 + (cand[i, 0] - nv) ** 2, i))
+    if k != j:
+        ku, kv = refine(int(cand[k, 1]), int(cand[k, 0]))
+        keep_first = (math.hypot(ku - fu, kv - fv) > 0.05 * mask.shape[0]
+                      and _ref_circle_support(filt, fu, fv, mask.shape[0])
+                      > _ref_circle_support(filt, ku, kv, mask.shape[0]))
+        if not keep_first:
+            nv, nu, fu, fv = int(cand[k, 0]), int(cand[k, 1]), ku, kv
     lo_u, hi_u = max(0, nu - int(r) - 3), min(n, nu + int(r) + 4)
     lo_v, hi_v = max(0, nv - int(r) - 3), min(n, nv + int(r) + 4)
     yy, xx = np.mgrid[lo_v:hi_v, lo_u:hi_u].astype(np.float32)
     bwin = binary[lo_v:hi_v, lo_u:hi_u]
-    pu, pv = float(nu), float(nv)
-    if subpixel != 'centroid':
-        a0v, a0u = max(0, nv - 3), max(0, nu - 3)
-        win = area[a0v:nv + 4, a0u:nu + 4]
-        wgt = np.clip(win - 0.9 * amax, 0.0, None)
-        sw = float(wgt.sum())
-        if sw > 0:
-            wy, wx = np.mgrid[0:win.shape[0], 0:win.shape[1]]
-            pu = a0u + float((wgt * wx).sum() / sw)
-            pv = a0v + float((wgt * wy).sum() / sw)
-    fu, fv = float(nu), float(nv)
-    if subpixel != 'usan':
-        wwin = bwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr) \
-            if intensity_weighted else bwin
-        for _ in range(3):
-            inside = ((xx - fu) ** 2 + (yy - fv) ** 2 <= r * r) * wwin
-            s = float(inside.sum())
-            if s <= 0.0:
-                break
-            fu = float((inside * xx).sum() / s)
-            fv = float((inside * yy).sum() / s)
-    if subpixel == 'usan':
-        fu, fv = pu, pv
-    elif subpixel == 'mean':
-        fu, fv = 0.5 * (fu + pu), 0.5 * (fv + pv)
     disc = (xx - fu) ** 2 + (yy - fv) ** 2 <= r * r
     fill = min(1.0, float((bwin * disc).sum()) / mask_area)
     # Contrast: needle vs ROI background (outside a 2r-radius disc) in robust units (median

@@ -32,7 +32,8 @@ from typing import Optional
 import cv2
 import numpy as np
 
-from needle_tracking.detection import centre_surround_kernel, search_window
+from needle_tracking.detection import (  # noqa: F401  (circle_support: its old home)
+    centre_surround_kernel, circle_support, search_window, SUPPORT_BAND, SUPPORT_SECTORS)
 
 #: the appearances ``fit_centre`` chooses from, in template order
 APPEARANCES = ('disc', 'ring', 'arc', 'partial_arc')
@@ -431,62 +432,6 @@ def echo_contrast(filt: np.ndarray, u: float, v: float, diameter_px: float,
     z = lift / max(sigma, SIGMA_FLOOR)
     z_tail = lift / max(sigma, (q95 - med) / 1.645, SIGMA_FLOOR)
     return z, med, sigma, z_tail
-
-
-#: the sectors around the circle ``circle_support`` takes its median over (tested 6 .. 12)
-SUPPORT_SECTORS = 8
-
-#: the width of ``circle_support``'s bands, in radii (at least 1.5 px; tested 0.15 .. 0.4)
-SUPPORT_BAND = 0.25
-
-
-@functools.lru_cache(maxsize=64)
-def _support_masks(diameter_px: float, frac_u: int, frac_v: int, sectors: int, band: float
-                   ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Sector labels of the bands just inside / outside the circle, centre at frac / 4 px."""
-    r = _radius(diameter_px)
-    w = max(1.5, band * r)  # the bands' width
-    h = int(math.ceil(r + w)) + 1
-    yy, xx = np.mgrid[-h:h + 1, -h:h + 1].astype(np.float64)
-    xx -= frac_u / 4.0
-    yy -= frac_v / 4.0
-    d = np.hypot(xx, yy)
-    sector = np.clip(((np.arctan2(xx, -yy) + math.pi) / (2.0 * math.pi)
-                      * sectors).astype(np.int64), 0, sectors - 1)
-    inner = np.where((d >= r - w) & (d < r - 0.5), sector, -1)
-    outer = np.where((d > r + 0.5) & (d <= r + w), sector, -1)
-    inner.flags.writeable = False
-    outer.flags.writeable = False
-    return inner, outer, h
-
-
-def circle_support(filt: np.ndarray, u: float, v: float, diameter_px: float) -> float:
-    """
-    How well the image supports a filled disc of the known diameter centred at (u, v).
-
-    The disc's edge: per each of ``SUPPORT_SECTORS`` sectors around the circle, the mean gray
-    level of a band just inside the circle minus that of a band just outside (``SUPPORT_BAND``
-    radii wide, at least 1.5 px), and the median over the sectors (gray levels; to compare
-    two centres in the same image).  A disc centred on a needle-sized blob has its edge all
-    round; a disc pulled onto a bright structure next to the needle has it on that side only
-    (and none where its edge crosses the needle).  The median ignores the few sectors where
-    clutter touches the needle.  -inf when the bands leave the image.
-    """
-    iu, iv = int(math.floor(u)), int(math.floor(v))
-    fu, fv = int((u - iu) * 4.0), int((v - iv) * 4.0)
-    inner, outer, h = _support_masks(float(diameter_px), fu, fv, SUPPORT_SECTORS, SUPPORT_BAND)
-    rows, cols = filt.shape
-    if iu - h < 0 or iv - h < 0 or iu + h + 1 > cols or iv + h + 1 > rows:
-        return -math.inf
-    win = filt[iv - h:iv + h + 1, iu - h:iu + h + 1].astype(np.float64)
-    diffs = []
-    for band in (inner, outer):
-        lab = band.ravel()
-        keep = lab >= 0
-        cnt = np.bincount(lab[keep], minlength=SUPPORT_SECTORS)
-        tot = np.bincount(lab[keep], weights=win.ravel()[keep], minlength=SUPPORT_SECTORS)
-        diffs.append(tot / np.maximum(cnt, 1))
-    return float(np.median(diffs[0] - diffs[1]))
 
 
 def _median_u8(values: np.ndarray) -> float:

@@ -287,6 +287,118 @@ def _median_blur(img: np.ndarray, ksize: int) -> np.ndarray:
     return cv2.medianBlur(img, ksize)
 
 
+#: the sectors around the circle ``circle_support`` takes its median over (tested 6 .. 12)
+SUPPORT_SECTORS = 8
+
+#: the width of ``circle_support``'s bands, in radii (at least 1.5 px; tested 0.15 .. 0.4)
+SUPPORT_BAND = 0.25
+
+
+@functools.lru_cache(maxsize=64)
+def _support_masks(diameter_px: float, frac_u: int, frac_v: int, sectors: int, band: float
+                   ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Sector labels of the bands just inside / outside the circle, centre at frac / 4 px."""
+    r = 0.5 * float(diameter_px)
+    w = max(1.5, band * r)  # the bands' width
+    h = int(math.ceil(r + w)) + 1
+    yy, xx = np.mgrid[-h:h + 1, -h:h + 1].astype(np.float64)
+    xx -= frac_u / 4.0
+    yy -= frac_v / 4.0
+    d = np.hypot(xx, yy)
+    sector = np.clip(((np.arctan2(xx, -yy) + math.pi) / (2.0 * math.pi)
+                      * sectors).astype(np.int64), 0, sectors - 1)
+    inner = np.where((d >= r - w) & (d < r - 0.5), sector, -1)
+    outer = np.where((d > r + 0.5) & (d <= r + w), sector, -1)
+    inner.flags.writeable = False
+    outer.flags.writeable = False
+    return inner, outer, h
+
+
+def circle_support(filt: np.ndarray, u: float, v: float, diameter_px: float) -> float:
+    """
+    How well the image supports a filled disc of the known diameter centred at (u, v).
+
+    The disc's edge: per each of ``SUPPORT_SECTORS`` sectors around the circle, the mean gray
+    level of a band just inside the circle minus that of a band just outside (``SUPPORT_BAND``
+    radii wide, at least 1.5 px), and the median over the sectors (gray levels; to compare
+    two centres in the same image).  A disc centred on a needle-sized blob has its edge all
+    round; a disc pulled onto a bright structure next to the needle has it on that side only
+    (and none where its edge crosses the needle).  The median ignores the few sectors where
+    clutter touches the needle.  -inf when the bands leave the image.
+    """
+    iu, iv = int(math.floor(u)), int(math.floor(v))
+    fu, fv = int((u - iu) * 4.0), int((v - iv) * 4.0)
+    inner, outer, h = _support_masks(float(diameter_px), fu, fv, SUPPORT_SECTORS, SUPPORT_BAND)
+    rows, cols = filt.shape
+    if iu - h < 0 or iv - h < 0 or iu + h + 1 > cols or iv + h + 1 > rows:
+        return -math.inf
+    win = filt[iv - h:iv + h + 1, iu - h:iu + h + 1].astype(np.float64)
+    diffs = []
+    for band in (inner, outer):
+        lab = band.ravel()
+        keep = lab >= 0
+        cnt = np.bincount(lab[keep], minlength=SUPPORT_SECTORS)
+        tot = np.bincount(lab[keep], weights=win.ravel()[keep], minlength=SUPPORT_SECTORS)
+        diffs.append(tot / np.maximum(cnt, 1))
+    return float(np.median(diffs[0] - diffs[1]))
+
+
+#: the ties of the USAN maximum within this fraction of the mask diameter of the one nearest
+#: the prediction make its plateau, whose lateral centre is the nucleus (``detect_needle``)
+PLATEAU_FRACTION = 0.3
+
+#: two nuclei whose refined centres lie farther apart than this fraction of the mask diameter
+#: disagree (``detect_needle``: the circle support chooses)
+NUCLEUS_AGREE = 0.05
+
+
+def _refine(area: np.ndarray, amax: float, wwin_full: np.ndarray, nu: int,
+            nv: int, r: float, n: int, subpixel: str
+            ) -> tuple[int, int, float, float]:
+    """
+    Sub-pixel refinement of the integer nucleus (nu, nv): (nu, nv, u, v), ROI px.
+
+    Two estimates:
+    (a) the peak of the USAN map: centroid of (area - 0.9 max) in a 7x7 window; it depends on
+        the blob's outline only, not on the brightness inside (a brighter upper wall);
+    (b) the centroid of the thresholded pixels inside the mask (``wwin_full``: weighted by
+        gray level above the threshold, or the binary shape), the mask following the
+        centroid (3 steps).
+    ``subpixel`` = 'usan' (a), 'centroid' (b), or 'mean' of both (the default: lowest error on
+    both simulators, scripts/eval_tracker.py).  Pixel coordinates are a row (xx) and a column
+    (yy) broadcast against the windows: the same values, products and sums as full
+    coordinate grids.
+    """
+    pu, pv = float(nu), float(nv)
+    if subpixel != 'centroid':
+        a0v, a0u = max(0, nv - 3), max(0, nu - 3)
+        win = area[a0v:nv + 4, a0u:nu + 4]
+        wgt = np.maximum(win - 0.9 * amax, 0.0)
+        sw = float(wgt.sum())
+        if sw > 0:
+            pu = a0u + float((wgt * np.arange(win.shape[1])[None, :]).sum() / sw)
+            pv = a0v + float((wgt * np.arange(win.shape[0])[:, None]).sum() / sw)
+    fu, fv = float(nu), float(nv)
+    if subpixel != 'usan':
+        lo_u, hi_u = max(0, nu - int(r) - 3), min(n, nu + int(r) + 4)
+        lo_v, hi_v = max(0, nv - int(r) - 3), min(n, nv + int(r) + 4)
+        xx = np.arange(lo_u, hi_u, dtype=np.float32)[None, :]
+        yy = np.arange(lo_v, hi_v, dtype=np.float32)[:, None]
+        wwin = wwin_full[lo_v:hi_v, lo_u:hi_u]
+        for _ in range(3):
+            inside = ((xx - fu) ** 2 + (yy - fv) ** 2 <= r * r) * wwin
+            s = float(inside.sum())
+            if s <= 0.0:
+                break
+            fu = float((inside * xx).sum() / s)
+            fv = float((inside * yy).sum() / s)
+    if subpixel == 'usan':
+        fu, fv = pu, pv
+    elif subpixel == 'mean':
+        fu, fv = 0.5 * (fu + pu), 0.5 * (fv + pv)
+    return nu, nv, fu, fv
+
+
 def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
                   mask: np.ndarray, median_ksize: int = 5, subpixel: str = 'mean',
                   intensity_weighted: bool = True, figures: bool = True,
@@ -336,51 +448,47 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     amax = float(area.max())
     if amax <= 0.0:
         return None
-    # Nucleus: maximum USAN; among (near-)ties the one closest to the prediction.
+    # Nucleus: maximum USAN.  The thresholded echo (blurred edge, comet tail) is wider than
+    # the mask, so the maximum is a plateau of (near-)ties.  The tie nearest the prediction
+    # lies on the side the needle came from (its last centre), and the refinement below moves
+    # it only part of the way back: the centre trailed a needle moving sideways by about
+    # 0.55 px at any speed (docs/needle_tracking.md, session 6).  So the nucleus is the tie
+    # at the lateral centre of that tie's plateau: the mean column of the ties within
+    # PLATEAU_FRACTION of a diameter of it, in its row.  Laterally the echo is symmetric (the
+    # beam is); axially it is not (the brighter upper wall, the comet tail below), so the
+    # plateau's axial centre is not the needle's and the row stays the one nearest the
+    # prediction.  Where a bright structure touches the needle the plateau reaches onto it:
+    # when the two nuclei's refined centres disagree by more than NUCLEUS_AGREE of a diameter
+    # (twice the trailing), the one whose circle the image's edge supports better is taken.
     cand_v, cand_u = np.divmod((area >= amax - 0.5).ravel().nonzero()[0], n)
     cu, cv = center[0] - u0, center[1] - v0
     j = int(((cand_u - cu) ** 2 + (cand_v - cv) ** 2).argmin()) if cand_v.size > 1 else 0
-    nv, nu = int(cand_v[j]), int(cand_u[j])
-    # Sub-pixel refinement of the integer nucleus, two estimates:
-    # (a) the peak of the USAN map: centroid of (area - 0.9 max) in a 7x7 window; it depends
-    #     on the blob's outline only, not on the brightness inside (a brighter upper wall);
-    # (b) the centroid of the thresholded pixels inside the mask (weighted by gray level above
-    #     the threshold if ``intensity_weighted``), the mask following the centroid.
-    # ``subpixel`` = 'usan' (a), 'centroid' (b), or 'mean' of both (the default: lowest
-    # error on both simulators, scripts/eval_tracker.py).
-    # Pixel coordinates are a row (xx) and a column (yy) broadcast against the windows: the
-    # same values, products and sums as full coordinate grids.
     r = mask.shape[0] / 2.0  # the mask diameter / 2
     mask_area = float(mask.sum())
+    wwin_full = binary * (filt.astype(np.float32) - thr) if intensity_weighted \
+        and subpixel != 'usan' else binary
+    first = _refine(area, amax, wwin_full, int(cand_u[j]), int(cand_v[j]), r, n, subpixel)
+    best = first
+    if cand_v.size > 1:
+        rm = PLATEAU_FRACTION * mask.shape[0]
+        same = (cand_u - cand_u[j]) ** 2 + (cand_v - cand_v[j]) ** 2 <= rm * rm
+        mu, mv = float(cand_u[same].mean()), float(cand_v[same].mean())
+        k = int(np.where(same, (cand_u - mu) ** 2 + (cand_v - cand_v[j]) ** 2, np.inf).argmin())
+        if k != j:
+            mid = _refine(area, amax, wwin_full, int(cand_u[k]), int(cand_v[k]), r, n,
+                          subpixel)
+            best = mid
+            if (math.hypot(mid[2] - first[2], mid[3] - first[3])
+                    > NUCLEUS_AGREE * mask.shape[0]
+                    and circle_support(filt, first[2], first[3], mask.shape[0])
+                    > circle_support(filt, mid[2], mid[3], mask.shape[0])):
+                best = first
+    nu, nv, fu, fv = best
     lo_u, hi_u = max(0, nu - int(r) - 3), min(n, nu + int(r) + 4)
     lo_v, hi_v = max(0, nv - int(r) - 3), min(n, nv + int(r) + 4)
     xx = np.arange(lo_u, hi_u, dtype=np.float32)[None, :]
     yy = np.arange(lo_v, hi_v, dtype=np.float32)[:, None]
     bwin = binary[lo_v:hi_v, lo_u:hi_u]
-    pu, pv = float(nu), float(nv)
-    if subpixel != 'centroid':
-        a0v, a0u = max(0, nv - 3), max(0, nu - 3)
-        win = area[a0v:nv + 4, a0u:nu + 4]
-        wgt = np.maximum(win - 0.9 * amax, 0.0)
-        sw = float(wgt.sum())
-        if sw > 0:
-            pu = a0u + float((wgt * np.arange(win.shape[1])[None, :]).sum() / sw)
-            pv = a0v + float((wgt * np.arange(win.shape[0])[:, None]).sum() / sw)
-    fu, fv = float(nu), float(nv)
-    if subpixel != 'usan':
-        wwin = bwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr) \
-            if intensity_weighted else bwin
-        for _ in range(3):
-            inside = ((xx - fu) ** 2 + (yy - fv) ** 2 <= r * r) * wwin
-            s = float(inside.sum())
-            if s <= 0.0:
-                break
-            fu = float((inside * xx).sum() / s)
-            fv = float((inside * yy).sum() / s)
-    if subpixel == 'usan':
-        fu, fv = pu, pv
-    elif subpixel == 'mean':
-        fu, fv = 0.5 * (fu + pu), 0.5 * (fv + pv)
     disc = (xx - fu) ** 2 + (yy - fv) ** 2 <= r * r
     fill = min(1.0, float((bwin * disc).sum()) / mask_area)
     if not figures:
