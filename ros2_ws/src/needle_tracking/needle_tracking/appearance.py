@@ -33,7 +33,12 @@ import cv2
 import numpy as np
 
 from needle_tracking.detection import (  # noqa: F401  (circle_support: its old home)
-    centre_surround_kernel, circle_support, search_window, SUPPORT_BAND, SUPPORT_SECTORS)
+    centre_surround_kernel,
+    circle_support,
+    search_window,
+    SUPPORT_BAND,
+    SUPPORT_SECTORS,
+)
 
 #: the appearances ``fit_centre`` chooses from, in template order
 APPEARANCES = ('disc', 'ring', 'arc', 'partial_arc')

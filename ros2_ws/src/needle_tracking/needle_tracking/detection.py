@@ -472,7 +472,7 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     if cand_v.size > 1:
         rm = PLATEAU_FRACTION * mask.shape[0]
         same = (cand_u - cand_u[j]) ** 2 + (cand_v - cand_v[j]) ** 2 <= rm * rm
-        mu, mv = float(cand_u[same].mean()), float(cand_v[same].mean())
+        mu = float(cand_u[same].mean())
         k = int(np.where(same, (cand_u - mu) ** 2 + (cand_v - cand_v[j]) ** 2, np.inf).argmin())
         if k != j:
             mid = _refine(area, amax, wwin_full, int(cand_u[k]), int(cand_v[k]), r, n,
