@@ -82,3 +82,37 @@ def test_the_insertions_rotation_budget_caps_each_plan(model):
     assert plan(7, done6 + (0.07,)) == ()
     with pytest.raises(ValueError, match='max_rotations'):
         ControllerConfig(pc, 1.0, max_rotations=-1)
+
+
+def test_the_scenarios_keep_the_models_own_spread_once_the_adaptation_is_sure(model,
+                                                                            monkeypatch):
+    # session 6: the adaptation's std (statistical) shrank to 0.02 and the scenarios collapsed
+    # onto the nominal model; they keep at least robust_min_std (the model's own error)
+    from needle_mpc.adaptation import Estimate
+
+    pc, desired, ob = scenario('II')
+    meas = Measurement(depth_m=0.05, tip_depth_m=0.049, tip_m=1.0e-3,
+                       cutting_path=(np.linspace(0.0, 0.049, 30),
+                                     np.linspace(0.0, 1.0e-3, 30)))
+    assert ControllerConfig(pc, 1.0).robust_min_std == 0.1  # the default
+    with pytest.raises(ValueError, match='robust_min_std'):
+        ControllerConfig(pc, 1.0, robust_min_std=float('nan'))
+
+    def thetas(min_std: float, std: float) -> list[float]:
+        ctrl = NmpcController(model, make_solver('exact'), desired,
+                              ControllerConfig(pc, 1.0, robust_min_std=min_std), ob)
+        seen: list[float] = []
+        build = ctrl._scenario_model
+        monkeypatch.setattr(ctrl, '_scenario_model',
+                            lambda base, th: seen.append(th) or build(base, th))
+        d_apply = ctrl.apply_depth(meas.depth_m)
+        state = ctrl._apply_state_and_path(meas, d_apply, ())[0]
+        nominal = Problem(ctrl.model, state, pc, desired, ob)
+        est = Estimate(theta=1.4, std=std, used_theta=1.4, windows=12, resets=0)
+        assert ctrl._robust_problem(nominal, meas, d_apply, (), None, est) is not None
+        return seen
+
+    assert thetas(0.1, 0.02) == pytest.approx([1.4 * 0.85, 1.4 * 1.15], abs=0.006)
+    assert thetas(0.0, 0.02) == pytest.approx([1.4 * 0.97, 1.4 * 1.03], abs=0.006)
+    # a wider adaptation std is kept (below the 0.2 prior)
+    assert thetas(0.1, 0.15) == pytest.approx([1.4 * 0.775, 1.4 * 1.225], abs=0.006)

@@ -61,6 +61,9 @@ class ControllerConfig:
         uncertainty from the start (empty: the nominal plan only; default -1.5, +1.5).
     robust_weight : the weight of each extra scenario (the nominal one has the rest).
     robust_prior_std : sigma of theta without an adaptation, or before it is trusted.
+    robust_min_std : the least sigma of the scenarios once the adaptation is trusted: its std
+        is statistical (how well the tracked history determines theta) and shrinks with the
+        data, while the model's own error over the remaining path does not.
     """
 
     problem: ProblemConfig = field(default_factory=ProblemConfig)
@@ -75,6 +78,13 @@ class ControllerConfig:
     robust_z: tuple[float, ...] = (-1.5, 1.5)
     robust_weight: float = 0.25
     robust_prior_std: float = 0.2
+    # session 6: once trusted, the adaptation's std was 0.02-0.025 in the ultrasound runs, so
+    # the scenarios collapsed onto the nominal model; with the tracker's trailing removed, 2 of
+    # 10 ultrasound tuning runs then took a single flip and ended 1.1 and 2.0 mm off (their
+    # oracles reach 0.04 and 0.00 mm).  0.1 is the model's own error: its mean |error| 60 mm
+    # ahead (0.33 mm, issue 28's fresh seeds) over the bevel's deflection in 60 mm from a
+    # straight start (3.6 mm)
+    robust_min_std: float = 0.1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_max_s) and self.t_max_s >= 0.0):
@@ -94,9 +104,10 @@ class ControllerConfig:
         if not 0.0 <= self.robust_weight * len(self.robust_z) < 1.0:
             raise ValueError(f'ControllerConfig.robust_weight times the scenarios must be in '
                              f'[0, 1), got {self.robust_weight} x {len(self.robust_z)}')
-        if not (math.isfinite(self.robust_prior_std) and 0.0 <= self.robust_prior_std <= 1.0):
-            raise ValueError(f'ControllerConfig.robust_prior_std must be in [0, 1], '
-                             f'got {self.robust_prior_std}')
+        for name in ('robust_prior_std', 'robust_min_std'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ValueError(f'ControllerConfig.{name} must be in [0, 1], got {v}')
 
 
 @dataclass(frozen=True)
@@ -507,7 +518,7 @@ class NmpcController:
         theta = estimate.used_theta if estimate is not None else 1.0
         std = cfg.robust_prior_std
         if estimate is not None and estimate.used_theta != 1.0:
-            std = min(std, estimate.std)
+            std = max(min(std, estimate.std), cfg.robust_min_std)
         parts = [(nominal, 1.0 - cfg.robust_weight * len(cfg.robust_z))]
         for z in cfg.robust_z:
             model = self._scenario_model(base, self._scenario_theta(theta, std, z))
