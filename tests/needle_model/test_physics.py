@@ -390,3 +390,28 @@ def test_bad_inputs_raise_value_error() -> None:
         m.initial_state(0.05, 0.0, ([0.0, 0.05], [0.0, float('nan')]))
     with pytest.raises(ValueError, match='bevel_sign'):
         m.initial_state(0.05, 0.0, None, 0)
+
+
+def test_the_cutting_path_within_the_preinsertion_is_straight() -> None:
+    # session 6: through the ultrasound chain the tracked "cutting path" within the 5 mm hand
+    # pre-insertion is the body's image after its release (0.3 mm off in the FE plant), not
+    # the straight channel the hand insertion cut; the model takes that channel
+    m = MechanicsModel()
+    full = m.predict(None, DEPTH, SPEED, [0.04])
+    k = int(np.argmin(np.abs(full.depth_m - 0.03)))
+    d0, w0 = full.depth_m[k], full.tip_m[k]
+    xs = np.concatenate([np.linspace(0.0, 0.005, 11), full.depth_m[1: k + 1]])
+    clean = np.concatenate([np.zeros(11), full.tip_m[1: k + 1]])
+    imaged = clean + np.where(xs <= 0.005, 3e-4 * xs / 0.005, 0.0)
+    a = m.initial_state(d0, w0, (xs, imaged), 1)
+    b = m.initial_state(d0, w0, (xs, clean), 1)
+    inside = a.cp_depth_m <= 0.005
+    assert inside.sum() >= 5 and np.all(a.cp_m[inside] == 0.0)
+    np.testing.assert_array_equal(a.cp_m, b.cp_m)
+    np.testing.assert_array_equal(m.predict(a, DEPTH, SPEED, [0.04]).tip_m,
+                                  m.predict(b, DEPTH, SPEED, [0.04]).tip_m)
+    literal = MechanicsModel(options=ModelOptions(straight_preinsertion=False))
+    c = literal.initial_state(d0, w0, (xs, imaged), 1)
+    assert c.cp_m[inside].max() > 2e-4  # as measured
+    with pytest.raises(ValueError, match='straight_preinsertion'):
+        ModelOptions(straight_preinsertion=1)

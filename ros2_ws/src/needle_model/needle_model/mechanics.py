@@ -113,6 +113,12 @@ class ModelOptions:
         (default; a straight needle at rest after a pre-insertion of ``preinsert_m``, as in the
         paper's experiments) or 'zero' (at zero depth, regularised by ``bevel_ramp``).
     preinsert_m : depth of the straight pre-insertion [m] (paper: 5 mm), below the needle length.
+    straight_preinsertion : with start='preinserted', the cutting path of a re-initialisation is
+        the straight pre-insertion's (zero) at depths within ``preinsert_m``, whatever was
+        measured there (default; False: the measured path as given).  The hand insertion cut a
+        straight channel there; an image of the needle's body there shows where the body lies
+        later (on its release at the end of the pre-insertion the shaft moved 0.3 mm sideways
+        in the FE plant), not where the tip cut (session 6, docs/needle_model.md).
     bevel_ramp : the cutting forces are the fraction d / (bevel length) of their value while the
         bevel enters the tissue (depths below D/tan(alpha) = 3.5 mm: matters for start='zero'
         and for re-initialisations that shallow, not for the 5 mm pre-inserted start).
@@ -141,6 +147,7 @@ class ModelOptions:
     damping: str = 'material'
     start: str = 'preinserted'
     preinsert_m: float = 5e-3
+    straight_preinsertion: bool = True
     bevel_ramp: bool = True
     axial_load: str = 'follower'
     reinit: str = 'paper'
@@ -166,6 +173,9 @@ class ModelOptions:
             raise ValueError(f'preinsert_m must be a finite depth > 0 m, got {self.preinsert_m!r}')
         if not isinstance(self.bevel_ramp, bool):
             raise ValueError(f'bevel_ramp must be True or False, got {self.bevel_ramp!r}')
+        if not isinstance(self.straight_preinsertion, bool):
+            raise ValueError(f'straight_preinsertion must be True or False, '
+                             f'got {self.straight_preinsertion!r}')
         if self.axial_load not in ('follower', 'fixed'):
             raise ValueError(f"axial_load must be 'follower' or 'fixed', got {self.axial_load!r}")
         if self.reinit not in REINITS:
@@ -602,6 +612,8 @@ class MechanicsModel:
                                         bevel_sign, float(speed_mps), flips_m)
         nodes = self._history_nodes(depth_m)
         cp = self._eval_cp(cutting_path, nodes, depth_m, tip_m)
+        if self.options.start == 'preinserted' and self.options.straight_preinsertion:
+            cp[:-1][nodes[:-1] <= self.options.preinsert_m + 1e-12] = 0.0
         w0 = float(tip_m)
         if self.options.reinit in ('paper', 'observer'):
             phi = np.zeros(n)
