@@ -260,17 +260,24 @@ def test_the_observer_keeps_the_state_the_paper_rule_discards() -> None:
     y = np.interp(x, truth.depth_m, truth.tip_m) + np.random.default_rng(3).normal(0, 3e-5,
                                                                                    x.size)
     obs = twin.with_tissue(twin.params, ModelOptions(reinit='observer'))
-    err = {'paper': [], 'observer': []}
+    # the paper's rule read literally: the measured path, extrapolated below its first sample
+    # (7 mm) at that sample's value, within the pre-insertion too (session 6: the default takes
+    # the straight pre-insertion's channel there, which removes most of this rule's error)
+    literal = twin.with_tissue(twin.params, ModelOptions(straight_preinsertion=False))
+    err = {'paper': [], 'observer': [], 'literal': []}
     for k in range(10, x.size - 1, 6):
         d0, done = float(x[k]), [r for r in flips if r <= x[k]]
         sign = (-1) ** len(done)
         true_end = float(np.interp(d0 + 0.04, truth.depth_m, truth.tip_m))
-        for name, m in (('paper', twin), ('observer', obs)):
+        for name, m in (('paper', twin), ('observer', obs), ('literal', literal)):
             st = m.initial_state(d0, float(y[k]), (x[:k + 1], y[:k + 1]), sign, SPEED, done)
             assert st.depth_m == d0 and st.bevel_sign == sign
             pred = m.predict(st, d0 + 0.04, SPEED, [r for r in flips if r > d0])
             err[name].append(abs(pred.tip_m[-1] - true_end))
-    assert np.mean(err['observer']) < 0.25 * np.mean(err['paper'])
+    # measured: literal 0.26 mm, paper 0.05 mm, observer 0.018 mm
+    assert np.mean(err['observer']) < 0.25 * np.mean(err['literal'])
+    assert np.mean(err['paper']) < 0.3 * np.mean(err['literal'])
+    assert np.mean(err['observer']) < 0.5 * np.mean(err['paper'])
     assert np.mean(err['observer']) < 0.03e-3
     # the flips are needed; the other rules ignore them; the fresh start is the same
     with pytest.raises(ValueError, match='flips_m'):
