@@ -352,8 +352,8 @@ PLATEAU_FRACTION = 0.3
 NUCLEUS_AGREE = 0.05
 
 
-def _refine(area: np.ndarray, amax: float, wwin_full: np.ndarray, nu: int,
-            nv: int, r: float, n: int, subpixel: str
+def _refine(area: np.ndarray, amax: float, binary: np.ndarray, filt: np.ndarray, thr: float,
+            intensity_weighted: bool, nu: int, nv: int, r: float, n: int, subpixel: str
             ) -> tuple[int, int, float, float]:
     """
     Sub-pixel refinement of the integer nucleus (nu, nv): (nu, nv, u, v), ROI px.
@@ -361,9 +361,9 @@ def _refine(area: np.ndarray, amax: float, wwin_full: np.ndarray, nu: int,
     Two estimates:
     (a) the peak of the USAN map: centroid of (area - 0.9 max) in a 7x7 window; it depends on
         the blob's outline only, not on the brightness inside (a brighter upper wall);
-    (b) the centroid of the thresholded pixels inside the mask (``wwin_full``: weighted by
-        gray level above the threshold, or the binary shape), the mask following the
-        centroid (3 steps).
+    (b) the centroid of the thresholded pixels inside the mask (weighted by gray level above
+        the threshold ``thr`` if ``intensity_weighted``, else the binary shape), the mask
+        following the centroid (3 steps).
     ``subpixel`` = 'usan' (a), 'centroid' (b), or 'mean' of both (the default: lowest error on
     both simulators, scripts/eval_tracker.py).  Pixel coordinates are a row (xx) and a column
     (yy) broadcast against the windows: the same values, products and sums as full
@@ -384,7 +384,9 @@ def _refine(area: np.ndarray, amax: float, wwin_full: np.ndarray, nu: int,
         lo_v, hi_v = max(0, nv - int(r) - 3), min(n, nv + int(r) + 4)
         xx = np.arange(lo_u, hi_u, dtype=np.float32)[None, :]
         yy = np.arange(lo_v, hi_v, dtype=np.float32)[:, None]
-        wwin = wwin_full[lo_v:hi_v, lo_u:hi_u]
+        wwin = binary[lo_v:hi_v, lo_u:hi_u]
+        if intensity_weighted:
+            wwin = wwin * (filt[lo_v:hi_v, lo_u:hi_u].astype(np.float32) - thr)
         for _ in range(3):
             inside = ((xx - fu) ** 2 + (yy - fv) ** 2 <= r * r) * wwin
             s = float(inside.sum())
@@ -465,9 +467,9 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
     j = int(((cand_u - cu) ** 2 + (cand_v - cv) ** 2).argmin()) if cand_v.size > 1 else 0
     r = mask.shape[0] / 2.0  # the mask diameter / 2
     mask_area = float(mask.sum())
-    wwin_full = binary * (filt.astype(np.float32) - thr) if intensity_weighted \
-        and subpixel != 'usan' else binary
-    first = _refine(area, amax, wwin_full, int(cand_u[j]), int(cand_v[j]), r, n, subpixel)
+    refine = functools.partial(_refine, area, amax, binary, filt, thr, intensity_weighted,
+                               r=r, n=n, subpixel=subpixel)
+    first = refine(int(cand_u[j]), int(cand_v[j]))
     best = first
     if cand_v.size > 1:
         rm = PLATEAU_FRACTION * mask.shape[0]
@@ -475,8 +477,7 @@ def detect_needle(frame: np.ndarray, center: tuple[float, float], roi_size: int,
         mu = float(cand_u[same].mean())
         k = int(np.where(same, (cand_u - mu) ** 2 + (cand_v - cand_v[j]) ** 2, np.inf).argmin())
         if k != j:
-            mid = _refine(area, amax, wwin_full, int(cand_u[k]), int(cand_v[k]), r, n,
-                          subpixel)
+            mid = refine(int(cand_u[k]), int(cand_v[k]))
             best = mid
             if (math.hypot(mid[2] - first[2], mid[3] - first[3])
                     > NUCLEUS_AGREE * mask.shape[0]
