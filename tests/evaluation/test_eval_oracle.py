@@ -45,6 +45,45 @@ def test_the_model_plant_oracle_is_the_brute_force_optimum():
     assert res.clearance_m >= 1e-3
 
 
+def test_the_regret_split_is_the_certified_optimum_at_the_runs_own_clearance():
+    # a run that kept more than the required clearance: the exact optimum under 1.3 mm, as
+    # its schedule; the split's oracle is the brute-force optimum under the run's clearance
+    params = NeedleParams().replace(q_n=0.798 * 1.1, ks_n_m2=3.2e5 * 0.9)
+    _pc, desired, ob = scenario('II')
+    cfg = OracleConfig(u_max=2, grid_m=6e-3)
+    wide = model_oracle(params, desired, ob, config=OracleConfig(u_max=2, grid_m=6e-3,
+                                                                   required_m=1.3e-3),
+                        model_options=OPTIONS)
+    run_clear = wide.clearance_m
+    assert run_clear >= 1.3e-3
+    plain = model_oracle(params, desired, ob, run_flips_m=list(wide.flips_m), config=cfg,
+                         model_options=OPTIONS)
+    res = model_oracle(params, desired, ob, run_flips_m=list(wide.flips_m), config=cfg,
+                       model_options=OPTIONS, split_at_m=run_clear)
+    assert (res.error_m, res.flips_m) == (plain.error_m, plain.flips_m)  # the oracle unchanged
+    assert plain.at_clearance is None and res.at_required_m <= run_clear
+    assert res.at_required_m >= run_clear - 1.01e-6  # floored to 1 um
+    model = MechanicsModel(params, OPTIONS)
+    best = math.inf
+    for m in range(3):
+        for flips in itertools.combinations(np.arange(1, 24) * 6e-3, m):
+            _s, d, y = advance_path(model, model.initial_state(), 0.14, 2e-3, list(flips))
+            if ob.clearance_m(d, y) >= res.at_required_m:
+                best = min(best, abs(y[-1] - desired.target[1]))
+    at = res.at_clearance
+    assert at.error_m == pytest.approx(best, abs=1e-9)
+    # the run's own schedule is feasible under its clearance: control >= 0, margin >= 0
+    assert res.error_m <= at.error_m <= res.replay.error_m + 1e-12
+    assert at.error_m > res.error_m  # 0.3 mm more clearance costs reach on this tissue
+    summary = res.summary()
+    assert summary['oracle_at_clearance_mm'] == pytest.approx(at.error_m * 1e3)
+    assert summary['oracle_split_required_mm'] == pytest.approx(res.at_required_m * 1e3)
+    # a run that passed closer than required gets no split
+    close = model_oracle(params, desired, ob, run_flips_m=list(wide.flips_m), config=cfg,
+                         model_options=OPTIONS, split_at_m=0.9e-3)
+    assert close.at_clearance is None and close.summary()['oracle_at_clearance_mm'] is None
+
+
 def test_a_run_that_ends_below_its_oracle_is_flagged():
     orc = OracleResult(2e-3, (0.04,), 1.1e-3, 'search', 3, 0.0)
     assert check_not_beaten(2.1e-3, 1.2e-3, orc)
@@ -85,6 +124,20 @@ def test_the_fe_oracle_is_never_above_the_replayed_run_and_uses_the_plant():
     cfg = OracleConfig(u_max=2, iterations=1, max_sims=5, polish_moves_m=(1e-3,))
     res = fe_oracle(7, desired, ob, depth_end_m=0.025, run_flips_m=[0.008], config=cfg)
     assert res.method == 'search' and res.replay is not None and res.sims <= 5
+    # the split searches again under the run's clearance; the oracle itself is unchanged
+    split = fe_oracle(7, desired, ob, depth_end_m=0.025, run_flips_m=[0.008], config=cfg,
+                      split_at_m=1.2e-3)
+    assert (split.error_m, split.flips_m, split.clearance_m) == (
+        res.error_m, res.flips_m, res.clearance_m)
+    if split.at_clearance is not None:
+        req = split.at_required_m
+        assert cfg.required_m <= req <= min(1.2e-3, split.replay.clearance_m)
+        assert split.at_clearance.sims <= 5
+        assert split.at_clearance.error_m >= res.error_m
+        assert split.at_clearance.clearance_m >= req
+        assert split.at_clearance.error_m <= split.replay.error_m  # the replay is a candidate
+    else:
+        assert split.replay.clearance_m < cfg.required_m
     assert res.replay.flips_m == (0.008,)
     feasible = [c for c in res.candidates if c.clearance_m >= 1e-3]
     assert res.error_m == min(c.error_m for c in feasible)
@@ -113,10 +166,19 @@ def test_evaluate_oracle_columns_on_the_model_plant(tmp_path, capsys):
     assert run['oracle_ok'] is True and run['oracle_clearance_mm'] >= 1.0
     if run['clearance_mm'] >= 1.0 and run['stopped_at_mm'] is None:
         assert run['regret_mm'] >= -1e-6  # no run beats its certified oracle
+        # the split: control + margin, both certified on the model plant
+        assert run['regret_control_mm'] + run['regret_margin_mm'] == pytest.approx(
+            run['regret_mm'])
+        assert run['regret_control_mm'] >= -1e-6 and run['regret_margin_mm'] >= -1e-9
+        assert run['oracle_split_required_mm'] <= run['clearance_mm'] + 1e-9
+        assert 'control' in text and 'margin' in text
     s = doc['summary'][0]
     assert s['oracle_mean_mm'] == pytest.approx(run['oracle_error_mm'])
     assert s['regret_median_mm'] == pytest.approx(run['regret_mm'])
     assert s['oracle_beaten'] == 0 and doc['config']['oracle'] is True
+    if run['regret_control_mm'] is not None:
+        assert s['regret_control_median_mm'] == pytest.approx(run['regret_control_mm'])
+        assert s['regret_margin_median_mm'] == pytest.approx(run['regret_margin_mm'])
 
 
 def test_the_oracle_runs_in_the_runs_dask_task_with_the_local_figures():
@@ -135,7 +197,8 @@ def test_the_oracle_runs_in_the_runs_dask_task_with_the_local_figures():
                                      executor=DaskExecutor(client=client))
     finally:
         cluster.close()
-    keys = ('oracle_error_mm', 'oracle_flips_mm', 'regret_mm', 'oracle_ok', 'error_mm')
+    keys = ('oracle_error_mm', 'oracle_flips_mm', 'regret_mm', 'oracle_ok', 'error_mm',
+            'regret_control_mm', 'regret_margin_mm')
     assert [{k: r[k] for k in keys} for r in dask['runs']] == [
         {k: r[k] for k in keys} for r in local['runs']]
     assert dask['runs'][0]['oracle_error_mm'] is not None

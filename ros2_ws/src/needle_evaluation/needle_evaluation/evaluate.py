@@ -396,17 +396,24 @@ def format_oracle_table(summary: Sequence[dict]) -> str:
     if not rows:
         return ''
     head = (f'{"scenario":9} {"controller":10} {"e_mean":>6} {"oracle":>6} {"regret":>6} '
-            f'{"reg max":>7} {"beaten":>6} {"oracle s":>8} {"sims":>5}')
+            f'{"reg max":>7} {"control":>7} {"ctl max":>7} {"margin":>6} {"beaten":>6} '
+            f'{"oracle s":>8} {"sims":>5}')
     lines = [head, '-' * len(head)]
     for s in rows:
         lines.append(f'{s["scenario"]:9} {s["controller"]:10} {s["e_mean_mm"]:>6.2f} '
                      f'{s["oracle_mean_mm"]:>6.2f} {_fmt(s["regret_median_mm"]):>6} '
-                     f'{_fmt(s["regret_max_mm"]):>7} {s["oracle_beaten"]:>6} '
+                     f'{_fmt(s["regret_max_mm"]):>7} '
+                     f'{_fmt(s.get("regret_control_median_mm")):>7} '
+                     f'{_fmt(s.get("regret_control_max_mm")):>7} '
+                     f'{_fmt(s.get("regret_margin_median_mm")):>6} {s["oracle_beaten"]:>6} '
                      f'{_fmt(s["oracle_wall_s_mean"], ".0f"):>8} '
                      f'{_fmt(s["oracle_sims_mean"], ".1f"):>5}')
     lines.append("(oracle = mean over runs of the best final error reachable on the run's true "
                  'plant with >= 1.0 mm true clearance and <= U_max flips; regret = error - '
-                 'oracle, median and max; beaten = runs that kept the clearance and ended '
+                 'oracle, median and max; control / ctl max / margin = its split, median and '
+                 "max of error - the oracle under the run's own true clearance, median of that "
+                 'oracle - oracle (what the clearance kept beyond 1.0 mm cost); '
+                 'beaten = runs that kept the clearance and ended '
                  'below their oracle (a bug); oracle s / sims = its mean wall time and plant '
                  'simulations per run)')
     return '\n'.join(lines)

@@ -32,6 +32,17 @@ How, by plant (``OracleResult.method``):
   error is below its oracle by more than the actuation tolerance (a bug in the search or in
   the actuation).
 
+**The regret split** (``split_at_m``, on by default in the evaluation): a run that kept the
+required clearance kept some more, and on this scenario every 0.1 mm of extra clearance costs
+0.2-0.3 mm of final error (the reach falls off steeply with the margin).  So the oracle is
+searched again with the run's own true clearance as the requirement (the same search, sharing
+the plant runs; the requirement is lowered to the run's schedule's replayed clearance when
+that is less, so the run's schedule is one of its candidates): ``regret = control + margin``,
+``control = error - oracle(run's clearance)`` (what the controller lost at the clearance it
+kept) and ``margin = oracle(run's clearance) - oracle(required)`` (what the clearance beyond
+the requirement cost: the price of the guarantee under the run's uncertainty, not a control
+error at that clearance).
+
 Plant simulations share their prefixes: the plant's state is kept every ``snapshot_every_m``
 of depth for every flip prefix, and a schedule resumes from the deepest state whose flips
 before it are its own (an exact resume: the same plant steps).
@@ -121,6 +132,9 @@ class OracleResult:
         solves; wall_s : the oracle's wall time [s].
     replay : the run's own schedule on the oracle's actuation (None: not given).
     candidates : every schedule evaluated, in order.
+    at_clearance, at_required_m : the regret split (``split_at_m``): the oracle under the
+        run's own true clearance as the requirement, and that requirement [m] (None: no
+        split asked, or the run did not keep the required clearance).
     """
 
     error_m: float
@@ -131,11 +145,21 @@ class OracleResult:
     wall_s: float
     replay: Optional[Candidate] = None
     candidates: list[Candidate] = field(default_factory=list)
+    at_clearance: Optional['OracleResult'] = None
+    at_required_m: Optional[float] = None
 
     def summary(self) -> dict:
         """JSON-ready figures (mm)."""
         fin = math.isfinite(self.error_m)
-        return {
+        at = self.at_clearance
+        at_fin = at is not None and math.isfinite(at.error_m)
+        split = {
+            'oracle_at_clearance_mm': at.error_m * MM if at_fin else None,
+            'oracle_at_clearance_flips_mm': [f * MM for f in at.flips_m] if at_fin else None,
+            'oracle_split_required_mm': (self.at_required_m * MM
+                                         if self.at_required_m is not None else None),
+        }
+        return {**split,
             'oracle_error_mm': self.error_m * MM if fin else None,
             'oracle_flips_mm': [f * MM for f in self.flips_m],
             'oracle_clearance_mm': self.clearance_m * MM if fin else None,
@@ -277,13 +301,16 @@ def fe_oracle(seed: int, desired: DesiredPath, obstacle: Optional[Obstacle],
               run_flips_m: Optional[Sequence[float]] = None,
               config: Optional[OracleConfig] = None,
               model_options: Optional[ModelOptions] = None,
-              tracking: Optional[ProblemConfig] = None) -> OracleResult:
+              tracking: Optional[ProblemConfig] = None,
+              split_at_m: Optional[float] = None) -> OracleResult:
     """
     The oracle of a run on the FE plant of ``seed`` (module doc, method 'search').
 
     ``run_flips_m``: the run's executed flips, replayed as a candidate and the first start of
     the defect iteration.  ``tracking``: the scenario's problem (path tracking), whose model
-    optimum is one more start.
+    optimum is one more start.  ``split_at_m``: the run's true clearance; the same search is
+    then run again with it as the requirement (``OracleResult.at_clearance``, sharing the
+    plant's runs), which splits the regret (module doc).
     """
     cfg = config if config is not None else OracleConfig()
     t0 = time.perf_counter()
@@ -307,85 +334,128 @@ def fe_oracle(seed: int, desired: DesiredPath, obstacle: Optional[Obstacle],
             paths[k] = (d, y)
         return cands[k]
 
-    def best() -> Optional[Candidate]:
-        ok = [c for c in cands.values() if c.feasible(cfg.required_m)]
+    def best(required_m: float) -> Optional[Candidate]:
+        ok = [c for c in cands.values() if c.feasible(required_m)]
         return min(ok, key=lambda c: (c.error_m, len(c.flips_m))) if ok else None
 
     replay = None
     if run_flips_m is not None:
         flips = [r for r in run_flips_m if lo <= r < hi]
         replay = sim(flips, 'replay')
-    # (1) the defect-corrected exact model optimum, from the run's schedule and from no flip
     model = MechanicsModel(model_params(runner.factors),
                            model_options or ModelOptions(n_modes=4, step_m=5e-4))
-    pb0 = _oracle_problem(model, desired, obstacle, depth_end_m, speed_mps, cfg)
     solver = ExactSolver()
-    starts = [replay.flips_m] if replay is not None and len(replay.flips_m) <= cfg.u_max else []
-    starts.append(())
-    # the model optima of other shapes: a wider margin, and the path-tracking cost of the
-    # scenario (its plans jog beside the obstacle rather than swing wide)
-    wide = reach_problem(model, desired, obstacle, depth_end_m, speed_mps, cfg.u_max,
-                         cfg.grid_m, cfg.required_m + 1.5e-4)
-    starts.append(key(solver.solve(wide).rotations_m))
-    if tracking is not None:
-        pc = replace(tracking, u_max=cfg.u_max, obstacle_margin_m=cfg.required_m,
-                     target_depth_m=depth_end_m, horizon_m=0.0, grid_m=cfg.grid_m)
-        starts.append(key(solver.solve(Problem(model, model.initial_state(), pc, desired,
-                                               obstacle)).rotations_m))
-    starts = list(dict.fromkeys(starts))
-    for start in starts:
-        s = start
-        for _ in range(cfg.iterations):
-            if runner.sims >= cfg.max_sims:
-                break
-            sim(s, 'model')
-            d_p, y_p = paths[key(s)]
-            pm = model.predict(pb0.state, depth_end_m, speed_mps, list(s))
-            delta = np.interp(pb0.depths_m, d_p, y_p) - np.interp(pb0.depths_m, pm.depth_m,
-                                                                pm.tip_m)
-            pb = _oracle_problem(model, desired, obstacle, depth_end_m, speed_mps, cfg)
-            _shift_base(pb, delta)
-            nxt = key(solver.solve(pb).rotations_m)
-            if nxt in cands:
-                break
-            s = nxt
-        if s not in cands and runner.sims < cfg.max_sims:
-            sim(s, 'model')
-    # (2) coordinate search on the plant from the best feasible schedule
-    b = best()
-    improved = b is not None
-    while improved and runner.sims < cfg.max_sims:
-        improved = False
-        cur = b.flips_m
-        moves: list[tuple[float, ...]] = []
-        for j in range(len(cur)):
-            for dm in cfg.polish_moves_m:
-                r = round(cur[j] + dm, 9)
-                if lo <= r < hi and all(abs(r - q) > 1e-9 for i, q in enumerate(cur) if i != j):
-                    moves.append(key(cur[:j] + (r,) + cur[j + 1:]))
-            moves.append(key(cur[:j] + cur[j + 1:]))  # one flip fewer
-        # cheapest first: moves of late flips resume from deep snapshots
-        moves.sort(key=lambda m: -min([x for x in m if x not in cur] or [hi]))
-        for m in moves:
-            if runner.sims >= cfg.max_sims:
-                break
-            c = sim(m, 'polish')
-            if c.feasible(cfg.required_m) and c.error_m < b.error_m - 1e-9:
-                b, improved = c, True
-                break
-    if b is None:
-        b = Candidate((), math.inf, math.nan, 'none')
-    return OracleResult(b.error_m, b.flips_m, b.clearance_m, 'search', runner.sims,
-                        time.perf_counter() - t0, replay, list(cands.values()))
+
+    def search(required_m: float, budget: int) -> Candidate:
+        """
+        The search of the module doc under ``required_m`` until the plant has run ``budget``
+        simulations in all; it shares the plant's runs (and their candidates) with any
+        search before it.
+        """
+        rc = replace(cfg, required_m=required_m)
+        # (1) the defect-corrected exact model optimum, from the run's schedule and from no
+        # flip
+        pb0 = _oracle_problem(model, desired, obstacle, depth_end_m, speed_mps, rc)
+        starts = [replay.flips_m] if replay is not None and len(replay.flips_m) <= cfg.u_max \
+            else []
+        starts.append(())
+        # the model optima of other shapes: a wider margin, and the path-tracking cost of the
+        # scenario (its plans jog beside the obstacle rather than swing wide)
+        wide = reach_problem(model, desired, obstacle, depth_end_m, speed_mps, cfg.u_max,
+                             cfg.grid_m, required_m + 1.5e-4)
+        starts.append(key(solver.solve(wide).rotations_m))
+        if tracking is not None:
+            pc = replace(tracking, u_max=cfg.u_max, obstacle_margin_m=required_m,
+                         target_depth_m=depth_end_m, horizon_m=0.0, grid_m=cfg.grid_m)
+            starts.append(key(solver.solve(Problem(model, model.initial_state(), pc, desired,
+                                                   obstacle)).rotations_m))
+        starts = list(dict.fromkeys(starts))
+        for start in starts:
+            s = start
+            for _ in range(cfg.iterations):
+                if runner.sims >= budget:
+                    break
+                sim(s, 'model')
+                d_p, y_p = paths[key(s)]
+                pm = model.predict(pb0.state, depth_end_m, speed_mps, list(s))
+                delta = np.interp(pb0.depths_m, d_p, y_p) - np.interp(pb0.depths_m, pm.depth_m,
+                                                                    pm.tip_m)
+                pb = _oracle_problem(model, desired, obstacle, depth_end_m, speed_mps, rc)
+                _shift_base(pb, delta)
+                nxt = key(solver.solve(pb).rotations_m)
+                if nxt in cands:
+                    break
+                s = nxt
+            if s not in cands and runner.sims < budget:
+                sim(s, 'model')
+        # (2) coordinate search on the plant from the best feasible schedule
+        b = best(required_m)
+        improved = b is not None
+        while improved and runner.sims < budget:
+            improved = False
+            cur = b.flips_m
+            moves: list[tuple[float, ...]] = []
+            for j in range(len(cur)):
+                for dm in cfg.polish_moves_m:
+                    r = round(cur[j] + dm, 9)
+                    if lo <= r < hi and all(abs(r - q) > 1e-9
+                                            for i, q in enumerate(cur) if i != j):
+                        moves.append(key(cur[:j] + (r,) + cur[j + 1:]))
+                moves.append(key(cur[:j] + cur[j + 1:]))  # one flip fewer
+            # cheapest first: moves of late flips resume from deep snapshots
+            moves.sort(key=lambda m: -min([x for x in m if x not in cur] or [hi]))
+            for m in moves:
+                if runner.sims >= budget:
+                    break
+                c = sim(m, 'polish')
+                if c.feasible(required_m) and c.error_m < b.error_m - 1e-9:
+                    b, improved = c, True
+                    break
+        return b if b is not None else Candidate((), math.inf, math.nan, 'none')
+
+    b = search(cfg.required_m, cfg.max_sims)
+    out = OracleResult(b.error_m, b.flips_m, b.clearance_m, 'search', runner.sims,
+                       time.perf_counter() - t0, replay, list(cands.values()))
+    split = _split_requirement(split_at_m, replay, cfg)
+    if split is not None:
+        t1, n0 = time.perf_counter(), runner.sims
+        a = search(split, n0 + cfg.max_sims)
+        out.at_clearance = OracleResult(a.error_m, a.flips_m, a.clearance_m, 'search',
+                                        runner.sims - n0, time.perf_counter() - t1, replay)
+        out.at_required_m = split
+        out.candidates = list(cands.values())
+        out.wall_s = time.perf_counter() - t0
+    return out
+
+
+def _split_requirement(split_at_m: Optional[float], replay: Optional[Candidate],
+                       cfg: OracleConfig) -> Optional[float]:
+    """
+    The regret split's requirement: the run's own true clearance, floored to 1 um.
+
+    Lowered to the run's schedule's replayed clearance when that is less, so the run's own
+    schedule is always a candidate of the split's search (its control regret is then >= 0 up
+    to the actuation).  None when no split is asked or the run did not keep ``required_m``.
+    """
+    if split_at_m is None or not math.isfinite(split_at_m) or split_at_m < cfg.required_m:
+        return None
+    c = split_at_m
+    if replay is not None and math.isfinite(replay.clearance_m):
+        c = min(c, replay.clearance_m)
+    c = math.floor(c * 1e6) / 1e6 - 1e-9
+    return c if c >= cfg.required_m else None
 
 
 def model_oracle(params: NeedleParams, desired: DesiredPath, obstacle: Optional[Obstacle],
                  depth_end_m: float = 0.14, speed_mps: float = 2e-3,
                  run_flips_m: Optional[Sequence[float]] = None,
                  config: Optional[OracleConfig] = None,
-                 model_options: Optional[ModelOptions] = None) -> OracleResult:
+                 model_options: Optional[ModelOptions] = None,
+                 split_at_m: Optional[float] = None) -> OracleResult:
     """
     The oracle on a mechanics-model plant of ``params``: exact by superposition (module doc).
+
+    ``split_at_m``: as ``fe_oracle``'s (the exact optimum again, under the run's clearance).
 
     The problem's constraint holds on the model's depth nodes, the same nodes the 'model'
     plant's path is recorded on, so its optimum is the plant's.
@@ -411,10 +481,26 @@ def model_oracle(params: NeedleParams, desired: DesiredPath, obstacle: Optional[
     if run_flips_m is not None:
         replay = on_plant([r for r in run_flips_m if 0.0 < r < depth_end_m], 'replay')
         cands.append(replay)
-    ok = [c for c in cands if c.feasible(cfg.required_m)]
-    b = min(ok, key=lambda c: c.error_m) if ok else Candidate((), math.inf, math.nan, 'none')
-    return OracleResult(b.error_m, b.flips_m, b.clearance_m, 'superposition', 1,
-                        time.perf_counter() - t0, replay, cands)
+
+    def pick(required_m: float) -> Candidate:
+        ok = [c for c in cands if c.feasible(required_m)]
+        return min(ok, key=lambda c: c.error_m) if ok else Candidate((), math.inf, math.nan,
+                                                                      'none')
+    b = pick(cfg.required_m)
+    out = OracleResult(b.error_m, b.flips_m, b.clearance_m, 'superposition', 1,
+                       time.perf_counter() - t0, replay, cands)
+    split = _split_requirement(split_at_m, replay, cfg)
+    if split is not None:
+        t1 = time.perf_counter()
+        sol = ExactSolver().solve(_oracle_problem(model, desired, obstacle, depth_end_m,
+                                                  speed_mps, replace(cfg, required_m=split)))
+        cands.append(on_plant(sol.rotations_m, 'exact-split'))
+        a = pick(split)
+        out.at_clearance = OracleResult(a.error_m, a.flips_m, a.clearance_m, 'superposition',
+                                        1, time.perf_counter() - t1, replay)
+        out.at_required_m = split
+        out.wall_s = time.perf_counter() - t0
+    return out
 
 
 def check_not_beaten(error_m: float, clearance_m: float, oracle: OracleResult,
@@ -433,12 +519,17 @@ def check_not_beaten(error_m: float, clearance_m: float, oracle: OracleResult,
 
 
 # -- the evaluation's job -----------------------------------------------------------------------
-def oracle_for_run(summary: dict, cfg_kw: dict, config: Optional[OracleConfig] = None
-                   ) -> dict:
+def oracle_for_run(summary: dict, cfg_kw: dict, config: Optional[OracleConfig] = None,
+                   split: bool = True) -> dict:
     """
     The oracle figures of one evaluation run: its summary and HarnessConfig fields in.
 
-    Out: ``oracle_*``, ``regret_mm`` (= error - oracle) and ``oracle_ok``.
+    Out: ``oracle_*``, ``regret_mm`` (= error - oracle) and ``oracle_ok``; with
+    ``split`` (the default) also the regret split of a run that kept the clearance and
+    completed: ``oracle_at_clearance_mm`` (the oracle under the run's own true clearance),
+    ``regret_control_mm`` (= error - that: what the controller lost at the clearance it kept)
+    and ``regret_margin_mm`` (= that - oracle: what keeping more than the required clearance
+    cost).  The two add up to ``regret_mm``.
 
     Runs without an obstacle get ``oracle_error_mm`` None (scenario I has no requirement; its
     floor is the path-tracking cost, not the target alone).
@@ -448,9 +539,14 @@ def oracle_for_run(summary: dict, cfg_kw: dict, config: Optional[OracleConfig] =
     hc = HarnessConfig(**cfg_kw)
     ocfg = config if config is not None else OracleConfig()
     setup = make_controller('none', summary['scenario'], hc)
-    out: dict[str, Any] = {'oracle_error_mm': None, 'regret_mm': None, 'oracle_ok': None}
+    out: dict[str, Any] = {'oracle_error_mm': None, 'regret_mm': None, 'oracle_ok': None,
+                           'regret_control_mm': None, 'regret_margin_mm': None}
     if setup.obstacle is None:
         return out
+    split_at = None
+    if split and bool(summary['completed']) and summary.get('stopped_at_mm') is None \
+            and summary['clearance_mm'] is not None:
+        split_at = summary['clearance_mm'] / MM
     depth_end = hc.max_depth_m if hc.max_depth_m is not None else setup.problem.target_depth_m
     flips = [f / MM for f in summary['flips_mm']]
     if hc.sensing == 'ultrasound':  # a flip's recorded depth is mid-turn: its planned depth
@@ -463,17 +559,20 @@ def oracle_for_run(summary: dict, cfg_kw: dict, config: Optional[OracleConfig] =
         f = rng.uniform(1.0 - hc.deviation, 1.0 + hc.deviation, 4)
         params = model_params({'ks_n_m2': f[0], 'cs_ns_m2': f[1], 'q_n': f[2], 'p_n': f[3]})
         res = model_oracle(params, setup.desired, setup.obstacle, depth_end, speed, flips,
-                           ocfg, hc.model_options)
+                           ocfg, hc.model_options, split_at)
     else:
         effects = EFFECTS if hc.plant_effects is None else hc.plant_effects
         res = fe_oracle(summary['seed'], setup.desired, setup.obstacle, depth_end, speed,
                         hc.turn_time_s, hc.start_depth_m,
                         PlantConfig(deviation=hc.deviation, effects=effects), flips, ocfg,
-                        hc.model_options, setup.problem)
+                        hc.model_options, setup.problem, split_at)
     out.update(res.summary())
     err = summary['error_mm']
     if out['oracle_error_mm'] is not None:
         out['regret_mm'] = err - out['oracle_error_mm']
+        if out['oracle_at_clearance_mm'] is not None:
+            out['regret_control_mm'] = err - out['oracle_at_clearance_mm']
+            out['regret_margin_mm'] = out['oracle_at_clearance_mm'] - out['oracle_error_mm']
     clear = summary['clearance_mm'] / MM if summary['clearance_mm'] is not None else math.inf
     out['oracle_ok'] = check_not_beaten(err / MM, clear, res, ocfg,
                                         bool(summary['completed'])
@@ -497,9 +596,16 @@ def summarise_oracle(runs: Sequence[dict]) -> dict:
     wall = [r['oracle_wall_s'] for r in runs if r.get('oracle_wall_s') is not None]
     if not orc.size:
         return {}
+    ctl = np.array([r['regret_control_mm'] for r in runs
+                    if r.get('regret_control_mm') is not None])
+    mrg = np.array([r['regret_margin_mm'] for r in runs
+                    if r.get('regret_margin_mm') is not None])
     return {'oracle_mean_mm': float(orc.mean()),
             'regret_median_mm': float(np.median(reg)) if reg.size else None,
             'regret_max_mm': float(reg.max()) if reg.size else None,
+            'regret_control_median_mm': float(np.median(ctl)) if ctl.size else None,
+            'regret_control_max_mm': float(ctl.max()) if ctl.size else None,
+            'regret_margin_median_mm': float(np.median(mrg)) if mrg.size else None,
             'oracle_beaten': int(sum(1 for r in runs if r.get('oracle_ok') is False)),
             'oracle_wall_s_mean': float(np.mean(wall)) if wall else None,
             'oracle_sims_mean': float(np.mean([r['oracle_sims'] for r in runs
