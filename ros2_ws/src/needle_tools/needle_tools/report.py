@@ -222,12 +222,12 @@ def run_summary(run: dict[str, Any], geo: dict[str, Any], with_floor: bool = Tru
         out['decision_s'] = {'p50': _nearest_rank(times, 0.5), 'p95': _nearest_rank(times, 0.95),
                              'max': max(times), 'n': len(times)}
     if with_floor:
-        out['floor'] = reach_floor_of(geo, out.get('estimate'))
+        out['floor'] = reach_floor_of(geo, out.get('estimate'), out.get('clearance_m'))
     return out
 
 
-def reach_floor_of(geo: dict[str, Any], estimate: Optional[dict[str, Any]] = None
-                   ) -> Optional[dict[str, Any]]:
+def reach_floor_of(geo: dict[str, Any], estimate: Optional[dict[str, Any]] = None,
+                   run_clearance_m: Optional[float] = None) -> Optional[dict[str, Any]]:
     """
     The run's reachability floor on a model (``needle_mpc.reach``), or None.
 
@@ -236,6 +236,12 @@ def reach_floor_of(geo: dict[str, Any], estimate: Optional[dict[str, Any]] = Non
     is computed on the calibrated model (the nominal model with the last bevel-force scale the
     nmpc planned with, ``model/estimate``) when the bag has one, else on the nominal model;
     ``model`` says which.  None without an obstacle, a desired path or a target.
+
+    With the run's true clearance (``run_clearance_m``, when it kept the 1.0 mm) the floor is
+    also computed with that clearance as the requirement (``at_clearance_error_m``, on the same
+    model): the regret split of ``needle_evaluation.oracle`` on the model, margin = that floor -
+    the floor (what the clearance kept beyond 1.0 mm cost), control = the run's error - that
+    floor.
     """
     coeffs, center = geo.get('desired_path_coeffs'), geo.get('obstacle_center_m')
     radius, target = geo.get('obstacle_radius_m'), geo.get('target_m')
@@ -257,8 +263,16 @@ def reach_floor_of(geo: dict[str, Any], estimate: Optional[dict[str, Any]] = Non
         which = f'calibrated model (bevel-force scale {theta:.3f} from model/estimate)'
         model = model.with_bevel_force_scale(theta)
     f = reach_floor(model, desired, ob, depth)
-    return {'error_m': f.error_m if math.isfinite(f.error_m) else None, 'flips_m': f.flips_m,
-            'clearance_m': f.clearance_m, 'model': which, 'theta': theta}
+    out = {'error_m': f.error_m if math.isfinite(f.error_m) else None, 'flips_m': f.flips_m,
+           'clearance_m': f.clearance_m, 'model': which, 'theta': theta,
+           'at_clearance_error_m': None, 'at_clearance_required_m': None}
+    if run_clearance_m is not None and math.isfinite(run_clearance_m) \
+            and run_clearance_m >= 1e-3:
+        req = max(math.floor(run_clearance_m * 1e6) / 1e6, 1e-3)
+        fa = reach_floor(model, desired, ob, depth, required_m=req)
+        out['at_clearance_required_m'] = req
+        out['at_clearance_error_m'] = fa.error_m if math.isfinite(fa.error_m) else None
+    return out
 
 
 SUMMARY_HEADER = 'from the bag (needle_report):'
@@ -285,6 +299,15 @@ def format_run_summary(s: dict[str, Any]) -> list[str]:
             text += (f"; this run: {mm(s['final_target_error_m'])}, "
                      f"{mm(s['final_target_error_m'] - fl['error_m'], '+.3f')} from the floor")
         lines.append(text)
+        at = fl.get('at_clearance_error_m')
+        if at is not None and fl['error_m'] is not None \
+                and s['final_target_error_m'] is not None:
+            lines.append(f"  the floor at this run's own clearance "
+                         f"({mm(fl['at_clearance_required_m'])}): {mm(at)}; of the "
+                         f"{mm(s['final_target_error_m'] - fl['error_m'], '+.3f')}, "
+                         f"{mm(at - fl['error_m'], '+.3f')} is the clearance kept beyond "
+                         f"1.0 mm (margin) and {mm(s['final_target_error_m'] - at, '+.3f')} "
+                         'the plan at that clearance (control), on the same model')
     if s['clearance_m'] is not None:
         cx, cy = s['clearance_at_m']
         lines.append(f"  minimum clearance: {mm(s['clearance_m'])} from the obstacle's edge, "
