@@ -133,6 +133,8 @@ def test_the_fe_oracle_is_never_above_the_replayed_run_and_uses_the_plant():
         req = split.at_required_m
         assert cfg.required_m <= req <= min(1.2e-3, split.replay.clearance_m)
         assert split.at_clearance.sims <= 5
+        assert split.summary()['oracle_split_sims'] == split.at_clearance.sims
+        assert split.sims == res.sims  # the oracle's own count: the first search only
         assert split.at_clearance.error_m >= res.error_m
         assert split.at_clearance.clearance_m >= req
         assert split.at_clearance.error_m <= split.replay.error_m  # the replay is a candidate

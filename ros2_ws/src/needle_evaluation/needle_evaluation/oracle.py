@@ -158,6 +158,8 @@ class OracleResult:
             'oracle_at_clearance_flips_mm': [f * MM for f in at.flips_m] if at_fin else None,
             'oracle_split_required_mm': (self.at_required_m * MM
                                          if self.at_required_m is not None else None),
+            'oracle_split_sims': at.sims if at is not None else None,
+            'oracle_split_wall_s': at.wall_s if at is not None else None,
         }
         return {**split,
             'oracle_error_mm': self.error_m * MM if fin else None,
