@@ -350,9 +350,10 @@ def fe_oracle(seed: int, desired: DesiredPath, obstacle: Optional[Obstacle],
 
     def search(required_m: float, budget: int) -> Candidate:
         """
-        The search of the module doc under ``required_m`` until the plant has run ``budget``
-        simulations in all; it shares the plant's runs (and their candidates) with any
-        search before it.
+        The search of the module doc under ``required_m``.
+
+        It stops when the plant has run ``budget`` simulations in all, and shares the plant's
+        runs (and their candidates) with any search before it.
         """
         rc = replace(cfg, required_m=required_m)
         # (1) the defect-corrected exact model optimum, from the run's schedule and from no
