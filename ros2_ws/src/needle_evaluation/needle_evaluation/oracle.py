@@ -347,6 +347,9 @@ def fe_oracle(seed: int, desired: DesiredPath, obstacle: Optional[Obstacle],
     model = MechanicsModel(model_params(runner.factors),
                            model_options or ModelOptions(n_modes=4, step_m=5e-4))
     solver = ExactSolver()
+    # the fresh start and the depth nodes the defects are taken on (the requirement does not
+    # change them: one problem serves every search)
+    pb0 = _oracle_problem(model, desired, obstacle, depth_end_m, speed_mps, cfg)
 
     def search(required_m: float, budget: int) -> Candidate:
         """
@@ -358,7 +361,6 @@ def fe_oracle(seed: int, desired: DesiredPath, obstacle: Optional[Obstacle],
         rc = replace(cfg, required_m=required_m)
         # (1) the defect-corrected exact model optimum, from the run's schedule and from no
         # flip
-        pb0 = _oracle_problem(model, desired, obstacle, depth_end_m, speed_mps, rc)
         starts = [replay.flips_m] if replay is not None and len(replay.flips_m) <= cfg.u_max \
             else []
         starts.append(())
