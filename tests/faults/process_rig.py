@@ -243,6 +243,20 @@ class ProcessRig:
     def depth(self) -> float:
         return self.joints[-1].position[0] if self.joints else 0.0
 
+    def depth_since_status(self) -> float:
+        """
+        The depth of a joint sample from the cycle of the newest status or a later one.
+
+        The driver publishes each cycle's joint sample before its status, but the two topics
+        are not ordered against each other: the halting cycle's sample can arrive after its
+        status.  Samples of one topic are ordered, so one more sample than had arrived when
+        the status was seen is from that cycle or later (the suite once read the sample
+        before the halt, 0.04 mm short of where the needle stopped).
+        """
+        n = len(self.joints)
+        assert self.spin(lambda: len(self.joints) > n)
+        return self.depth()
+
     def last_status(self) -> str:
         return self.status[-1][1] if self.status else ''
 

@@ -102,7 +102,7 @@ def test_f1_f2_no_setting_switched_off_and_no_impostor_tracker_trusted(
         assert rig.spin(lambda: 'tracking/tip untrusted: impostor ' in rig.last_status()), \
             rig.status[-3:]
         assert re.search(_named(imp2.pid), rig.last_status()), rig.last_status()
-        held = rig.depth()
+        held = rig.depth_since_status()
         assert imp2.wait_line('ready', rig)
         rig.spin_for(0.5)
         assert rig.depth() == held
@@ -185,7 +185,7 @@ def test_stop_tool_f3_rogue_release_f4_clock_burst_and_shutdown(
         assert burst.wait_line('done', rig)
         print(f'{burst.text().strip().splitlines()[-1]}; driver halted {t_halt - t_burst:.3f} s '
               'after its first message (status receipt)')
-        stopped_at = rig.depth()
+        stopped_at = rig.depth_since_status()
         rig.spin_for(1.0)
         assert rig.depth() == stopped_at  # held (latched)
         assert 'holding until robot/stop false' in rig.last_status()
