@@ -62,3 +62,50 @@ def test_model_params_file_steers_every_run_and_bad_files_are_refused(tmp_path, 
     with pytest.raises(SystemExit):
         evaluate.main(ARGS + ['--model-params', str(bad)])
     assert 'no model parameter' in capsys.readouterr().err
+
+
+def test_the_params_files_tube_and_clearance_params_steer_as_the_node_would(tmp_path, capsys):
+    # needle_calibrate --out writes the tube sized for the calibrated model into the nmpc
+    # section; --model-params takes it as the nmpc node does, --clearance-param after it
+    from needle_model.calibration import PredictionTube
+
+    res = CalibrationResult(
+        names=('ks_n_m2', 'q_n'), values={'ks_n_m2': 2.5e5, 'q_n': 0.9, 'cs_ns_m2': 9.6e4,
+                                          'p_n': 0.29, 'preinsert_m': 0.005},
+        prior={}, std={'ks_n_m2': 1.0, 'q_n': 0.01}, corr=None, held={}, rms_m=[],
+        rms_prior_m=[], insertions=['x'], median_abs_m=[], n_samples=0, wall_s=0.0,
+        cpu_s=0.0, builds=0, success=True, message='')
+    path = tmp_path / 'calib.yaml'
+    write_params_file(res, str(path), tube=PredictionTube(6e-5, 0.011, 2.0, 0.99, ()))
+    assert evaluate.clearance_params_of_file(str(path)) == {
+        'clearance_sigma0_m': 6e-5, 'clearance_sigma_per_m': 0.011}
+    ap = evaluate.argparse.ArgumentParser()
+    evaluate.add_calibration_arguments(ap)
+    args = ap.parse_args(['--model-params', str(path), '--clearance-param',
+                          'clearance_plan_k=2.5', 'clearance_stop_on_growth=false'])
+    kw = evaluate.calibration_config(args)
+    assert kw['clearance'] == {'clearance_sigma0_m': 6e-5, 'clearance_sigma_per_m': 0.011,
+                               'clearance_plan_k': 2.5, 'clearance_stop_on_growth': False}
+    hc = evaluate.HarnessConfig(**kw)
+    assert (hc.clearance.sigma0_m, hc.clearance.sigma_per_m, hc.clearance.plan_k,
+            hc.clearance.stop_on_growth, hc.clearance.k) == (6e-5, 0.011, 2.5, False, 2.0)
+    # a run records the tube it steered with, and the oracle keeps the run's requirement
+    out = tmp_path / 'cp.json'
+    assert evaluate.main(['--scenario', 'obstacle', '--controller', 'nmpc', '--runs', '1',
+                          '--seed', '3', '--plant', 'model', '--sensing', 'tip', '--period',
+                          '1.0', '--workers', '1', '--no-progress', '--oracle',
+                          '--clearance-param', 'clearance_required_m=0.0012',
+                          'clearance_plan_k=2.5', '--json', str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc['config']['clearance'] == {'clearance_required_m': 0.0012,
+                                          'clearance_plan_k': 2.5}
+    run = doc['runs'][0]
+    assert run['clearance_mm'] >= 1.2 - 1e-6 and run['oracle_clearance_mm'] >= 1.2 - 1e-6
+    assert run['regret_mm'] >= -1e-6
+    for bad, text in ((['clearance_plank=1'], "unknown clearance parameter 'clearance_plank'"),
+                      (['clearance_k'], 'takes NAME=VALUE'),
+                      (['clearance_k=3'], 'plan_k (2.0) must be >= k (3.0)')):
+        capsys.readouterr()
+        with pytest.raises(SystemExit):  # refused before any run, naming what was wrong
+            evaluate.main(ARGS + ['--clearance-param'] + bad)
+        assert text in capsys.readouterr().err

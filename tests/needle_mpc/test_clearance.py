@@ -228,3 +228,27 @@ def test_the_stop_counts_only_the_uncertainty_added_beyond_the_needle():
     y2 = 0.00325 - 0.5 * (d - 0.069)
     into = check_clearance(d, y2, 0.069, OB, cfg, from_depth_m=0.069)
     assert not into.ok and into.depth_limit_m < 0.0705
+
+
+def test_the_node_parameter_names_map_onto_the_config_and_bad_values_are_named():
+    from needle_mpc.clearance import clearance_from_params, CLEARANCE_PARAMS
+
+    assert CLEARANCE_PARAMS['clearance_plan_k'] == 'plan_k'
+    assert CLEARANCE_PARAMS['clearance_stop_on_growth'] == 'stop_on_growth'
+    assert len(CLEARANCE_PARAMS) == len(ClearanceConfig.__dataclass_fields__)
+    got = clearance_from_params({'clearance_plan_k': 1.5, 'clearance_k': 1, 'clearance_sigma0_m':
+                                 5e-5, 'clearance_stop_on_growth': False})
+    assert got == ClearanceConfig(plan_k=1.5, k=1.0, sigma0_m=5e-5, stop_on_growth=False)
+    assert isinstance(got.k, float)
+    base = ClearanceConfig(required_m=2e-3)
+    assert clearance_from_params({}, base) == base
+    assert clearance_from_params({'clearance_k': 1.0}, base).required_m == 2e-3
+    for values, match in (({'clearance_plank': 1.5},
+                           "unknown clearance parameter 'clearance_plank'"),
+                          ({'clearance_k': True}, 'clearance_k must be a number'),
+                          ({'clearance_k': '2'}, 'clearance_k must be a number'),
+                          ({'clearance_stop_on_growth': 1}, 'must be true or false'),
+                          ({'clearance_sigma0_m': float('nan')}, 'sigma0_m must be a finite'),
+                          ({'clearance_k': 3.0}, r'plan_k \(2.0\) must be >= k \(3.0\)')):
+        with pytest.raises(ValueError, match=match):
+            clearance_from_params(values)

@@ -225,6 +225,23 @@ def test_scenario_ii_without_an_obstacle_is_refused_in_one_line(ros_context) -> 
             Parameter('scenario', value='II'), Parameter('obstacle_radius_m', value=0.06)])
 
 
+def test_every_clearance_setting_is_a_node_parameter_of_the_same_name(ros_context):
+    # the evaluation (--clearance-param, a params file's nmpc section) names the tube by the
+    # node's parameters: the two must take the same names to the same ClearanceConfig
+    from needle_mpc.clearance import clearance_from_params, CLEARANCE_PARAMS
+
+    values = {'clearance_plan_k': 1.5, 'clearance_k': 1.25, 'clearance_sigma0_m': 5e-5,
+              'clearance_stop_on_growth': False, 'clearance_required_m': 1.2e-3}
+    node = NmpcNode(context=ros_context, parameter_overrides=[
+        Parameter('scenario', value='II')] + [Parameter(k, value=v) for k, v in values.items()])
+    try:
+        for name in CLEARANCE_PARAMS:
+            assert node.has_parameter(name), name
+        assert node.controller.config.clearance == clearance_from_params(values)
+    finally:
+        node.destroy_node()
+
+
 def test_the_bounds_of_the_plan_are_read_only_and_out_of_range_values_refused(ros_context):
     # the rotation budget and the plan tube's relief bound the motion: no other process may
     # change them at run time, and an out-of-range value is refused at start naming it

@@ -40,7 +40,7 @@ import sys
 import tempfile
 import threading
 import time
-from typing import Callable, Optional, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -63,6 +63,7 @@ from needle_evaluation.harness import (
     set_progress_hook,
 )
 from needle_model.mechanics import REINITS
+from needle_mpc.clearance import clearance_from_params
 
 # Khadem et al. 2016, Table 3 (experiments): rotations, e_max, e_mean, sigma [mm], clearance
 PAPER_TABLE3 = {
@@ -539,7 +540,12 @@ def add_calibration_arguments(ap: argparse.ArgumentParser) -> None:
                    "(config/scenarios/calibration.yaml) into that seed's tissue, fit, then the "
                    'steered insertion with the fitted model')
     g.add_argument('--model-params', type=Path, default=None, metavar='FILE',
-                   help='the controller model from a needle_calibrate params file')
+                   help='the controller model from a needle_calibrate params file, and its '
+                   "nmpc section's clearance_* tube (as the nmpc node takes the file)")
+    g.add_argument('--clearance-param', nargs='+', default=[], metavar='NAME=VALUE',
+                   help="the nmpc node's clearance_* parameters for the tube and the check "
+                   '(e.g. clearance_plan_k=1.5 clearance_k=1.5; after --model-params; '
+                   'docs/needle_mpc.md); the oracle keeps clearance_required_m')
     g.add_argument('--calibration-reinit', default=None, choices=REINITS,
                    help="with --calibration: the calibrated model's re-initialisation "
                    "(default: the protocol's, 'paper'; docs/needle_model.md)")
@@ -566,13 +572,58 @@ def calibration_config(args: argparse.Namespace) -> dict:
             out['calibration_reinit'] = args.calibration_reinit
     elif args.calibration_reinit:
         raise ValueError('--calibration-reinit needs --calibration N')
+    clearance: dict = {}
     if args.model_params is not None:
         params, options = load_params_file(str(args.model_params))
         out['model_params'] = {PARAM_NAMES[k]: v
                                for k, v in model_values(params, options).items()}
         out['model_params'][MODES_PARAM] = int(options.n_modes)
         out['model_params'][REINIT_PARAM] = options.reinit
+        clearance.update(clearance_params_of_file(str(args.model_params)))
+    for item in getattr(args, 'clearance_param', None) or []:
+        name, sep, text = item.partition('=')
+        if not sep or not name:
+            raise ValueError(f'--clearance-param takes NAME=VALUE, got {item!r}')
+        clearance[name.strip()] = _scalar(text.strip())
+    if clearance:
+        clearance_from_params(clearance)  # a bad name or value is refused here, naming it
+        out['clearance'] = clearance
     return out
+
+
+def _scalar(text: str) -> object:
+    """A command-line value: true/false, a number, else the text (refused by the config)."""
+    if text.lower() in ('true', 'false'):
+        return text.lower() == 'true'
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def clearance_params_of_file(path: str) -> dict:
+    """
+    The ``clearance_*`` parameters of a params file's ``/**`` and nmpc sections, in file order.
+
+    As the nmpc node started with ``--params-file`` takes them (``needle_calibrate --out``
+    writes the tube sized for the calibrated model there).  ValueError with the path for a
+    file that is not a mapping of node sections.
+    """
+    import yaml
+
+    from needle_mpc.clearance import CLEARANCE_PARAMS
+
+    with open(path, encoding='utf-8') as fh:
+        doc = yaml.safe_load(fh) or {}
+    if not isinstance(doc, Mapping):
+        raise ValueError(f'{path}: a params file must be a mapping of node sections')
+    found: dict = {}
+    for key, section in doc.items():
+        if key != '/**' and not str(key).endswith('nmpc'):
+            continue
+        rp = section.get('ros__parameters', {}) if isinstance(section, Mapping) else {}
+        found.update({k: v for k, v in (rp or {}).items() if k in CLEARANCE_PARAMS})
+    return found
 
 
 def _json_default(o: object) -> object:

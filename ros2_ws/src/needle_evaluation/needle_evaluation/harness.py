@@ -56,7 +56,7 @@ from needle_model.calibration import apply_values
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 from needle_mpc.adaptation import CurvatureEstimator
-from needle_mpc.clearance import ClearanceConfig
+from needle_mpc.clearance import clearance_from_params, ClearanceConfig
 from needle_mpc.controller import (
     advance_path,
     controller_model_options,
@@ -156,7 +156,10 @@ class HarnessConfig:
     record_frames : keep every k-th frame (0: none) with its ROI, for figures.
     clearance : the controllers' obstacle clearance check and planning tube
         (``needle_mpc.clearance``; the nmpc node's defaults); None: neither (the plan keeps
-        ``obstacle_margin_m`` only and nothing stops the insertion before the obstacle).
+        ``obstacle_margin_m`` only and nothing stops the insertion before the obstacle).  A
+        mapping of the nmpc node's ``clearance_*`` parameters (``clearance_plan_k``: 1.5)
+        stands for the defaults with those values (``clearance_from_params``; what
+        ``evaluate.py --clearance-param`` and a params file's nmpc section give).
     model_params : the controller model's calibrated parameters, the ``model_*`` values of a
         ``needle_calibrate`` params file (``needle_model.calibration.apply_values``; negative:
         Table 1); None: Table 1.  Not the 'model' plant's.
@@ -201,6 +204,15 @@ class HarnessConfig:
     def __post_init__(self) -> None:
         name = type(self).__name__
         _check_calibration_fields(self, name)
+        if isinstance(self.clearance, Mapping):
+            try:
+                object.__setattr__(self, 'clearance', clearance_from_params(self.clearance))
+            except ValueError as exc:
+                raise ValueError(f'{name}.clearance: {exc}') from exc
+        elif self.clearance is not None and not isinstance(self.clearance, ClearanceConfig):
+            raise ValueError(f'{name}.clearance must be a ClearanceConfig, a mapping of the '
+                             f"nmpc node's clearance_* parameters or None, got "
+                             f'{type(self.clearance).__name__}')
         if self.plant_effects is not None:
             object.__setattr__(self, 'plant_effects',
                                check_effects(self.plant_effects, f'{name}.plant_effects'))

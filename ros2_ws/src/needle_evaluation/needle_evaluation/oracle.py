@@ -543,6 +543,10 @@ def oracle_for_run(summary: dict, cfg_kw: dict, config: Optional[OracleConfig] =
 
     hc = HarnessConfig(**cfg_kw)
     ocfg = config if config is not None else OracleConfig()
+    if config is None and hc.clearance is not None:
+        # the same clearance requirement as the run's (``--clearance-param
+        # clearance_required_m``); the tube's other settings are the controller's, not physics
+        ocfg = replace(ocfg, required_m=hc.clearance.required_m)
     setup = make_controller('none', summary['scenario'], hc)
     out: dict[str, Any] = {'oracle_error_mm': None, 'regret_mm': None, 'oracle_ok': None,
                            'regret_control_mm': None, 'regret_margin_mm': None}

@@ -27,9 +27,9 @@ the decision's ``depth_limit_m`` (``inf``: the plan clears).  The nmpc node publ
 applies the same limit.  A limit at the current depth or before it means stop at once.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 import math
-from typing import Optional
+from typing import Mapping, Optional
 
 import numpy as np
 
@@ -139,6 +139,42 @@ class ClearanceConfig:
         if extra_m is not None:
             var = var + np.asarray(extra_m, dtype=float) ** 2
         return np.sqrt(var)
+
+
+# the nmpc node's ROS parameter of each ClearanceConfig field (``clearance_`` + the field's name;
+# the node declares them all, tests/needle_mpc/test_clearance.py), so that a params file or a
+# command line names the tube as the node does
+CLEARANCE_PARAMS: dict[str, str] = {f'clearance_{f.name}': f.name
+                                    for f in fields(ClearanceConfig)}
+
+
+def clearance_from_params(values: Mapping[str, object],
+                          base: Optional[ClearanceConfig] = None) -> ClearanceConfig:
+    """
+    ``base`` (default ``ClearanceConfig()``) with the nmpc node's ``clearance_*`` parameters.
+
+    ``values`` maps the node's parameter names (``clearance_plan_k``, ...) to values: numbers,
+    or the booleans of ``clearance_stop_on_growth``.  ValueError naming the parameter for an
+    unknown name, a wrong type or a value the config refuses (not finite, negative, plan_k < k).
+    """
+    kw: dict[str, object] = {}
+    for name, value in values.items():
+        field_name = CLEARANCE_PARAMS.get(name)
+        if field_name is None:
+            raise ValueError(f'unknown clearance parameter {name!r}; known: '
+                             f'{", ".join(sorted(CLEARANCE_PARAMS))}')
+        if field_name == 'stop_on_growth':
+            if not isinstance(value, bool):
+                raise ValueError(f'{name} must be true or false, got {value!r}')
+        elif isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f'{name} must be a number, got {value!r}')
+        else:
+            value = float(value)
+        kw[field_name] = value
+    try:
+        return replace(base if base is not None else ClearanceConfig(), **kw)
+    except ValueError as exc:
+        raise ValueError(f'clearance parameters {dict(values)}: {exc}') from exc
 
 
 @dataclass(frozen=True)
