@@ -104,7 +104,9 @@ def test_the_params_files_tube_and_clearance_params_steer_as_the_node_would(tmp_
     assert run['regret_mm'] >= -1e-6
     for bad, text in ((['clearance_plank=1'], "unknown clearance parameter 'clearance_plank'"),
                       (['clearance_k'], 'takes NAME=VALUE'),
-                      (['clearance_k=3'], 'plan_k (2.0) must be >= k (3.0)')):
+                      (['clearance_k=3'], 'plan_k (2.0) must be >= k (3.0)'),
+                      (['clearance_sigma0_m=5e-5', '--calibration', '2'],
+                       'clearance_sigma0_m would be overwritten')):
         capsys.readouterr()
         with pytest.raises(SystemExit):  # refused before any run, naming what was wrong
             evaluate.main(ARGS + ['--clearance-param'] + bad)

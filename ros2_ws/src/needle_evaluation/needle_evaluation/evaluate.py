@@ -587,8 +587,16 @@ def calibration_config(args: argparse.Namespace) -> dict:
         clearance[name.strip()] = _scalar(text.strip())
     if clearance:
         clearance_from_params(clearance)  # a bad name or value is refused here, naming it
+        sized = sorted(set(clearance) & set(TUBE_OF_CALIBRATION))
+        if args.calibration and sized:
+            raise ValueError(f'--calibration N sizes the tube for each calibrated model; '
+                             f'{", ".join(sized)} would be overwritten: give one or the other')
         out['clearance'] = clearance
     return out
+
+
+# the tube --calibration N sizes for each calibrated model (needle_evaluation.calibration)
+TUBE_OF_CALIBRATION = ('clearance_sigma0_m', 'clearance_sigma_per_m')
 
 
 def _scalar(text: str) -> object:
