@@ -252,3 +252,19 @@ def test_the_node_parameter_names_map_onto_the_config_and_bad_values_are_named()
                           ({'clearance_k': 3.0}, r'plan_k \(2.0\) must be >= k \(3.0\)')):
         with pytest.raises(ValueError, match=match):
             clearance_from_params(values)
+
+
+def test_a_value_outside_the_nodes_range_is_refused_as_the_node_refuses_it():
+    from needle_mpc.clearance import (
+        CLEARANCE_DECLARATIONS,
+        clearance_from_params,
+        CLEARANCE_PARAMS,
+    )
+
+    assert set(CLEARANCE_DECLARATIONS) == set(CLEARANCE_PARAMS)  # every field, declared
+    assert clearance_from_params({'clearance_sigma0_m': 0.005}).sigma0_m == 0.005  # the edge
+    with pytest.raises(ValueError, match=r"clearance_sigma0_m = 0.006 is outside the nmpc "
+                                         r"node's range \[0, 0.005\] m"):
+        clearance_from_params({'clearance_sigma0_m': 0.006})
+    with pytest.raises(ValueError, match=r'clearance_plan_k = -1 is outside'):
+        clearance_from_params({'clearance_plan_k': -1.0})

@@ -147,6 +147,50 @@ class ClearanceConfig:
 CLEARANCE_PARAMS: dict[str, str] = {f'clearance_{f.name}': f.name
                                     for f in fields(ClearanceConfig)}
 
+# the nmpc node's clearance parameters: name -> (description, lo, hi, units); the node declares
+# them from here and ``clearance_from_params`` holds a value to the same range, so the
+# evaluation (``--clearance-param``, a params file) refuses what the node refuses
+CLEARANCE_DECLARATIONS: dict[str, tuple[str, Optional[float], Optional[float], str]] = {
+    'clearance_required_m': (
+        'clearance from the obstacle boundary the true tip must keep',
+        0.0, 0.01, 'm'),
+    'clearance_sigma0_m': (
+        'std of the tip prediction at zero lookahead (the tip measurement)',
+        0.0, 0.005, 'm'),
+    'clearance_sigma_per_m': (
+        'std growth of the tip prediction per metre of lookahead '
+        '(scripts/calibrate_clearance.py)',
+        0.0, 0.5, 'm/m'),
+    'clearance_k': (
+        'standard deviations the checked clearance is widened by',
+        0.0, 10.0, ''),
+    'clearance_plan_k': (
+        "standard deviations the planner's constraint is widened by (>= clearance_k)",
+        0.0, 10.0, ''),
+    'clearance_plan_cap_m': (
+        "lookahead beyond which the planner's tube stops widening",
+        0.0, 0.2, 'm'),
+    'clearance_stop_buffer_m': (
+        'the insertion stops this far before the first depth that violates the widened '
+        'clearance',
+        0.0, 0.01, 'm'),
+    'clearance_stop_on_growth': (
+        "the stop's widening counts only the uncertainty added beyond the needle's depth "
+        'now (false: the whole tube)',
+        None, None, ''),
+    'clearance_escape_within_m': (
+        'a depth limit closer than this ahead of the needle is first answered by '
+        "re-planning with the check's own tube (the escape plan); 0: never",
+        0.0, 0.05, 'm'),
+    'clearance_plan_relief_per_m': (
+        "the planner's constraint narrows by this per metre of lookahead beyond "
+        "clearance_plan_cap_m (the far prediction's mean error away from the obstacle)",
+        0.0, 0.1, 'm/m'),
+    'clearance_plan_relief_max_m': (
+        'at most this relief; never below clearance_required_m',
+        0.0, 0.005, 'm'),
+}
+
 
 def clearance_from_params(values: Mapping[str, object],
                           base: Optional[ClearanceConfig] = None) -> ClearanceConfig:
@@ -155,7 +199,8 @@ def clearance_from_params(values: Mapping[str, object],
 
     ``values`` maps the node's parameter names (``clearance_plan_k``, ...) to values: numbers,
     or the booleans of ``clearance_stop_on_growth``.  ValueError naming the parameter for an
-    unknown name, a wrong type or a value the config refuses (not finite, negative, plan_k < k).
+    unknown name, a wrong type, a value outside the node's range (``CLEARANCE_DECLARATIONS``)
+    or one the config refuses (not finite, plan_k < k).
     """
     kw: dict[str, object] = {}
     for name, value in values.items():
@@ -170,6 +215,11 @@ def clearance_from_params(values: Mapping[str, object],
             raise ValueError(f'{name} must be a number, got {value!r}')
         else:
             value = float(value)
+            _desc, lo, hi, units = CLEARANCE_DECLARATIONS[name]
+            if math.isfinite(value) and ((lo is not None and value < lo)
+                                         or (hi is not None and value > hi)):
+                raise ValueError(f"{name} = {value:g} is outside the nmpc node's range "
+                                 f'[{lo:g}, {hi:g}]{" " + units if units else ""}')
         kw[field_name] = value
     try:
         return replace(base if base is not None else ClearanceConfig(), **kw)

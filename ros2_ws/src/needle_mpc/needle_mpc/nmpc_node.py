@@ -58,7 +58,12 @@ from needle_model.model_params import declare_model_params
 from needle_model.params import NeedleParams
 
 from .adaptation import CurvatureEstimator, Estimate, ESTIMATE_LABELS
-from .clearance import ClearanceConfig
+from .clearance import (
+    CLEARANCE_DECLARATIONS,
+    clearance_from_params,
+    CLEARANCE_PARAMS,
+    ClearanceConfig,
+)
 from .controller import (
     controller_model_options,
     ControllerConfig,
@@ -136,42 +141,15 @@ class NmpcNode(Node):
                    'obstacle scenario: check each decision against the true-tip clearance '
                    '(needle_mpc.clearance) and publish where the insertion must stop on '
                    'mpc/depth_limit; false: always inf')
-        cd = ClearanceConfig()
-        clearance = ClearanceConfig(
-            required_m=dp('clearance_required_m', cd.required_m,
-                          'clearance from the obstacle boundary the true tip must keep',
-                          lo=0.0, hi=0.01, units='m'),
-            sigma0_m=dp('clearance_sigma0_m', cd.sigma0_m,
-                        'std of the tip prediction at zero lookahead (the tip measurement)',
-                        lo=0.0, hi=0.005, units='m'),
-            sigma_per_m=dp('clearance_sigma_per_m', cd.sigma_per_m,
-                           'std growth of the tip prediction per metre of lookahead '
-                           '(scripts/calibrate_clearance.py)', lo=0.0, hi=0.5, units='m/m'),
-            k=dp('clearance_k', cd.k, 'standard deviations the checked clearance is widened '
-                 'by', lo=0.0, hi=10.0),
-            plan_k=dp('clearance_plan_k', cd.plan_k, "standard deviations the planner's "
-                      'constraint is widened by (>= clearance_k)', lo=0.0, hi=10.0),
-            plan_cap_m=dp('clearance_plan_cap_m', cd.plan_cap_m, "lookahead beyond which the "
-                          "planner's tube stops widening", lo=0.0, hi=0.2, units='m'),
-            stop_buffer_m=dp('clearance_stop_buffer_m', cd.stop_buffer_m,
-                             'the insertion stops this far before the first depth that '
-                             'violates the widened clearance', lo=0.0, hi=0.01, units='m'),
-            stop_on_growth=dp('clearance_stop_on_growth', cd.stop_on_growth,
-                              "the stop's widening counts only the uncertainty added beyond "
-                              "the needle's depth now (false: the whole tube)"),
-            escape_within_m=dp('clearance_escape_within_m', cd.escape_within_m,
-                               'a depth limit closer than this ahead of the needle is first '
-                               "answered by re-planning with the check's own tube (the "
-                               'escape plan); 0: never', lo=0.0, hi=0.05, units='m'),
-            plan_relief_per_m=dp('clearance_plan_relief_per_m', cd.plan_relief_per_m,
-                                 "the planner's constraint narrows by this per metre of "
-                                 'lookahead beyond clearance_plan_cap_m (the far '
-                                 "prediction's mean error away from the obstacle)", lo=0.0,
-                                 hi=0.1, units='m/m'),
-            plan_relief_max_m=dp('clearance_plan_relief_max_m', cd.plan_relief_max_m,
-                                 'at most this relief; never below clearance_required_m',
-                                 lo=0.0, hi=0.005, units='m'),
-        ) if check else None
+        # the clearance_* parameters, from needle_mpc.clearance (one table: the evaluation's
+        # --clearance-param and params files are held to the same names and ranges)
+        clearance = None
+        if check:
+            cd = ClearanceConfig()
+            clearance = clearance_from_params({
+                name: dp(name, getattr(cd, CLEARANCE_PARAMS[name]), desc,
+                         **({'lo': lo, 'hi': hi, 'units': units} if lo is not None else {}))
+                for name, (desc, lo, hi, units) in CLEARANCE_DECLARATIONS.items()})
         # the insertion speed is the driver's (robot/insertion_speed, latched): the nominal
         # 2 mm/s of ProblemConfig until it arrives, then whatever the driver runs at
         kw: dict = {'u_max': u_max, 'grid_m': grid, 'obstacle_margin_m': margin}
