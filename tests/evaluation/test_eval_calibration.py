@@ -102,6 +102,15 @@ def test_the_params_files_tube_and_clearance_params_steer_as_the_node_would(tmp_
     run = doc['runs'][0]
     assert run['clearance_mm'] >= 1.2 - 1e-6 and run['oracle_clearance_mm'] >= 1.2 - 1e-6
     assert run['regret_mm'] >= -1e-6
+    badfile = tmp_path / 'badtube.yaml'
+    badfile.write_text(path.read_text().replace('clearance_sigma0_m: 6.0e-05',
+                                                'clearance_sigma0_m: wide'))
+    assert 'wide' in badfile.read_text()
+    capsys.readouterr()
+    with pytest.raises(SystemExit):  # the file's tube refused, naming the file and the value
+        evaluate.main(ARGS + ['--model-params', str(badfile)])
+    err = capsys.readouterr().err
+    assert str(badfile) in err and "clearance_sigma0_m must be a number, got 'wide'" in err
     for bad, text in ((['clearance_plank=1'], "unknown clearance parameter 'clearance_plank'"),
                       (['clearance_k'], 'takes NAME=VALUE'),
                       (['clearance_k=3'], 'plan_k (2.0) must be >= k (3.0)'),

@@ -579,7 +579,12 @@ def calibration_config(args: argparse.Namespace) -> dict:
                                for k, v in model_values(params, options).items()}
         out['model_params'][MODES_PARAM] = int(options.n_modes)
         out['model_params'][REINIT_PARAM] = options.reinit
-        clearance.update(clearance_params_of_file(str(args.model_params)))
+        from_file = clearance_params_of_file(str(args.model_params))
+        try:
+            clearance_from_params(from_file)
+        except ValueError as exc:
+            raise ValueError(f'{args.model_params}: {exc}') from exc
+        clearance.update(from_file)
     for item in getattr(args, 'clearance_param', None) or []:
         name, sep, text = item.partition('=')
         if not sep or not name:
