@@ -44,13 +44,18 @@ def test_calibration_fits_each_seed_and_reports_both_prediction_errors(tmp_path,
     assert s['calibration_refused'] == 0
 
 
-def test_model_params_file_steers_every_run_and_bad_files_are_refused(tmp_path, capsys):
-    res = CalibrationResult(
+def _fitted() -> CalibrationResult:
+    """A fit's result (Ks, Q determined) to write a params file from."""
+    return CalibrationResult(
         names=('ks_n_m2', 'q_n'), values={'ks_n_m2': 2.5e5, 'q_n': 0.9, 'cs_ns_m2': 9.6e4,
                                           'p_n': 0.29, 'preinsert_m': 0.005},
         prior={}, std={'ks_n_m2': 1.0, 'q_n': 0.01}, corr=None, held={}, rms_m=[],
         rms_prior_m=[], insertions=['x'], median_abs_m=[], n_samples=0, wall_s=0.0,
         cpu_s=0.0, builds=0, success=True, message='')
+
+
+def test_model_params_file_steers_every_run_and_bad_files_are_refused(tmp_path, capsys):
+    res = _fitted()
     path = tmp_path / 'calib.yaml'
     write_params_file(res, str(path))
     out = tmp_path / 'mp.json'
@@ -69,12 +74,7 @@ def test_the_params_files_tube_and_clearance_params_steer_as_the_node_would(tmp_
     # section; --model-params takes it as the nmpc node does, --clearance-param after it
     from needle_model.calibration import PredictionTube
 
-    res = CalibrationResult(
-        names=('ks_n_m2', 'q_n'), values={'ks_n_m2': 2.5e5, 'q_n': 0.9, 'cs_ns_m2': 9.6e4,
-                                          'p_n': 0.29, 'preinsert_m': 0.005},
-        prior={}, std={'ks_n_m2': 1.0, 'q_n': 0.01}, corr=None, held={}, rms_m=[],
-        rms_prior_m=[], insertions=['x'], median_abs_m=[], n_samples=0, wall_s=0.0,
-        cpu_s=0.0, builds=0, success=True, message='')
+    res = _fitted()
     path = tmp_path / 'calib.yaml'
     write_params_file(res, str(path), tube=PredictionTube(6e-5, 0.011, 2.0, 0.99, ()))
     assert evaluate.clearance_params_of_file(str(path)) == {
