@@ -147,8 +147,8 @@ class NmpcNode(Node):
         if check:
             cd = ClearanceConfig()
             clearance = clearance_from_params({
-                name: dp(name, getattr(cd, CLEARANCE_PARAMS[name]), desc,
-                         **({'lo': lo, 'hi': hi, 'units': units} if lo is not None else {}))
+                name: dp(name, getattr(cd, CLEARANCE_PARAMS[name]), desc, lo=lo, hi=hi,
+                         units=units)
                 for name, (desc, lo, hi, units) in CLEARANCE_DECLARATIONS.items()})
         # the insertion speed is the driver's (robot/insertion_speed, latched): the nominal
         # 2 mm/s of ProblemConfig until it arrives, then whatever the driver runs at
