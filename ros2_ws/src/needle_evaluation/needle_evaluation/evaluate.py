@@ -40,7 +40,7 @@ import sys
 import tempfile
 import threading
 import time
-from typing import Callable, Mapping, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -559,6 +559,7 @@ def calibration_config(args: argparse.Namespace) -> dict:
         MODES_PARAM,
         PARAM_NAMES,
         REINIT_PARAM,
+        TUBE_PARAMS,
     )
 
     out: dict = {}
@@ -592,16 +593,13 @@ def calibration_config(args: argparse.Namespace) -> dict:
         clearance[name.strip()] = _scalar(text.strip())
     if clearance:
         clearance_from_params(clearance)  # a bad name or value is refused here, naming it
-        sized = sorted(set(clearance) & set(TUBE_OF_CALIBRATION))
+        sized = sorted(set(clearance) & set(TUBE_PARAMS))  # what --calibration N sizes
         if args.calibration and sized:
             raise ValueError(f'--calibration N sizes the tube for each calibrated model; '
                              f'{", ".join(sized)} would be overwritten: give one or the other')
         out['clearance'] = clearance
     return out
 
-
-# the tube --calibration N sizes for each calibrated model (needle_evaluation.calibration)
-TUBE_OF_CALIBRATION = ('clearance_sigma0_m', 'clearance_sigma_per_m')
 
 
 def _scalar(text: str) -> object:
@@ -622,21 +620,10 @@ def clearance_params_of_file(path: str) -> dict:
     writes the tube sized for the calibrated model there).  ValueError with the path for a
     file that is not a mapping of node sections.
     """
-    import yaml
-
+    from needle_model.calibration import params_file_values
     from needle_mpc.clearance import CLEARANCE_PARAMS
 
-    with open(path, encoding='utf-8') as fh:
-        doc = yaml.safe_load(fh) or {}
-    if not isinstance(doc, Mapping):
-        raise ValueError(f'{path}: a params file must be a mapping of node sections')
-    found: dict = {}
-    for key, section in doc.items():
-        if key != '/**' and not str(key).endswith('nmpc'):
-            continue
-        rp = section.get('ros__parameters', {}) if isinstance(section, Mapping) else {}
-        found.update({k: v for k, v in (rp or {}).items() if k in CLEARANCE_PARAMS})
-    return found
+    return params_file_values(path, tuple(CLEARANCE_PARAMS), ('nmpc',))
 
 
 def _json_default(o: object) -> object:

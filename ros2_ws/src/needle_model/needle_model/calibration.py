@@ -688,10 +688,14 @@ def params_file_text(result: CalibrationResult, header: str = '',
     return '\n'.join(lines) + '\n' + yaml.safe_dump(doc, sort_keys=False)
 
 
+# the nmpc's clearance parameters a prediction tube sets (needle_mpc.clearance's names)
+TUBE_PARAMS = ('clearance_sigma0_m', 'clearance_sigma_per_m')
+
+
 def tube_params(tube: PredictionTube) -> dict[str, float]:
     """The nmpc's clearance parameters of a prediction tube."""
-    return {'clearance_sigma0_m': float(f'{tube.sigma0_m:.4g}'),
-            'clearance_sigma_per_m': float(f'{tube.sigma_per_m:.4g}')}
+    return dict(zip(TUBE_PARAMS, (float(f'{tube.sigma0_m:.4g}'),
+                                  float(f'{tube.sigma_per_m:.4g}'))))
 
 
 def write_params_file(result: CalibrationResult, path: str, header: str = '',
@@ -740,6 +744,28 @@ def apply_values(values: Mapping[str, Any], params: Optional[NeedleParams] = Non
     return params, options
 
 
+def params_file_values(path: str, names: Sequence[str], nodes: Sequence[str]) -> dict[str, Any]:
+    """
+    The parameters ``names`` of a params file's ``/**`` section and its ``nodes``' sections.
+
+    A section is a node's when its key ends in the node's name.  The values are applied in
+    file order, as a node started with ``--params-file`` takes them.  Raises ValueError with
+    the path for a file that is not a mapping of node sections.
+    """
+    with open(path, encoding='utf-8') as fh:
+        doc = yaml.safe_load(fh) or {}
+    if not isinstance(doc, Mapping):
+        raise ValueError(f'{path}: a params file must be a mapping of node sections')
+    wanted = set(names)
+    found: dict[str, Any] = {}
+    for key, section in doc.items():
+        if key != '/**' and not str(key).endswith(tuple(nodes)):
+            continue
+        rp = section.get('ros__parameters', {}) if isinstance(section, Mapping) else {}
+        found.update({k: v for k, v in (rp or {}).items() if k in wanted})
+    return found
+
+
 def load_params_file(path: str, params: Optional[NeedleParams] = None,
                      options: Optional[ModelOptions] = None
                      ) -> tuple[NeedleParams, ModelOptions]:
@@ -749,17 +775,8 @@ def load_params_file(path: str, params: Optional[NeedleParams] = None,
     Sections are applied in file order (``/**`` first as written, then ``nmpc``/``predictor``).
     Raises ValueError with the path for a file without any ``model_*`` parameter.
     """
-    with open(path, encoding='utf-8') as fh:
-        doc = yaml.safe_load(fh) or {}
-    if not isinstance(doc, Mapping):
-        raise ValueError(f'{path}: a params file must be a mapping of node sections')
-    found: dict[str, Any] = {}
-    for key, section in doc.items():
-        if key != '/**' and not str(key).endswith(('nmpc', 'predictor')):
-            continue
-        rp = section.get('ros__parameters', {}) if isinstance(section, Mapping) else {}
-        found.update({k: v for k, v in (rp or {}).items()
-                      if k in PARAM_NAMES.values() or k in (MODES_PARAM, REINIT_PARAM)})
+    found = params_file_values(path, (*PARAM_NAMES.values(), MODES_PARAM, REINIT_PARAM),
+                               ('nmpc', 'predictor'))
     if not found:
         raise ValueError(f'{path}: no model parameter ({", ".join(PARAM_NAMES.values())}) '
                          f'in a /**, nmpc or predictor section')
@@ -772,5 +789,6 @@ def load_params_file(path: str, params: Optional[NeedleParams] = None,
 __all__ = ['apply_values', 'CalibrationError', 'CalibrationResult', 'fit', 'FIT_NAMES',
            'flips_from_joints', 'Insertion', 'insertion_from_samples', 'leave_one_out',
            'load_params_file', 'model_values', 'MODES_PARAM', 'PARAM_NAMES', 'params_file_text',
+           'params_file_values', 'TUBE_PARAMS',
            'predict_insertions', 'prediction_tube', 'PredictionTube', 'REINIT_PARAM',
            'REQUIRED', 'tube_params', 'write_params_file']
