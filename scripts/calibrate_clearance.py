@@ -12,7 +12,10 @@ every L with ``k`` standard deviations:
     k * sqrt(sigma0^2 + (sigma_per_m * L)^2) >= quantile(|error| at L)   for every L,
 
 sigma0 from the lookaheads up to 3 mm, sigma_per_m the smallest growth that satisfies every L.
-Calibrate on seeds you will not evaluate on (docs/evaluation.md names them).
+Calibrate on seeds you will not evaluate on (docs/evaluation.md names them).  Decisions measured
+within the hand pre-insertion (``--min-depth-mm``, default 6) are left out: the ultrasound
+chain's robot inserts from 0 mm and decides there, where the plant holds the needle straight
+and the model does not (errors up to 1.2 mm, which set the near field's quantile before).
 
     python scripts/calibrate_clearance.py --seed 0 --runs 20 --sensing tip --period 1.0
 """
@@ -30,25 +33,52 @@ LOOKAHEADS_MM = (1, 2, 3, 5, 7, 10, 15, 20, 30, 40, 60)
 
 
 def errors_of(args: tuple) -> tuple[int, dict, float, Optional[float]]:
+    """Run (seed, harness kwargs, least measured depth [m]): seed, errors, clearance, stop."""
     from needle_evaluation.harness import HarnessConfig, run
 
-    seed, cfg_kw = args
+    seed, cfg_kw, min_depth_m = args
     res = run('obstacle', 'nmpc', seed, HarnessConfig(**cfg_kw))
+    return (seed, residuals(res, min_depth_m), res.clearance_m, res.stopped_at_m)
+
+
+def residuals(res, min_depth_m: float) -> dict[int, list[float]]:
+    """Predicted - true tip [m] per lookahead [mm], decisions measured >= ``min_depth_m`` deep."""
     d_true, y_true = res.true_m[:, 1], res.true_m[:, 2]
     d_max = float(d_true.max())
     out: dict[int, list[float]] = {L: [] for L in LOOKAHEADS_MM}
     for _t, d0, pd, pt in res.paths:
-        if pd.size < 2:
+        if pd.size < 2 or d0 < min_depth_m:
             continue
         for L in LOOKAHEADS_MM:
             d = d0 + L * 1e-3
             if d > pd[-1] or d > d_max:
                 continue
             out[L].append(float(np.interp(d, pd, pt) - np.interp(d, d_true, y_true)))
-    return seed, out, res.clearance_m, res.stopped_at_m
+    return out
 
 
-def main(argv: Optional[list] = None) -> int:
+def harness_kwargs(args: argparse.Namespace) -> dict:
+    """The HarnessConfig keywords of the runs the tube is calibrated on."""
+    cfg_kw: dict = {'sensing': args.sensing, 'period_s': args.period,
+                    'adaptation': args.adaptation}
+    if args.twin:
+        cfg_kw['plant_effects'] = ()
+    if args.reinit is not None:
+        # the controllers' own model (its modes and step) with that re-initialisation: this
+        # built a 4-mode model, the paper's, after the controllers had moved to 8 (session 5)
+        from dataclasses import replace
+
+        from needle_mpc.controller import controller_model_options
+        cfg_kw['model_options'] = replace(controller_model_options(), reinit=args.reinit)
+    tube = {k: v for k, v in (('sigma0_m', args.sigma0), ('sigma_per_m', args.sigma_per_m))
+            if v is not None}
+    if tube:
+        from needle_mpc.clearance import ClearanceConfig
+        cfg_kw['clearance'] = ClearanceConfig(**tube)
+    return cfg_kw
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--seed', type=int, default=0, help='first seed')
     ap.add_argument('--runs', type=int, default=20)
@@ -67,26 +97,25 @@ def main(argv: Optional[list] = None) -> int:
                          "nmpc's)")
     ap.add_argument('--sigma-per-m', type=float, default=None,
                     help='the tube the runs steer with: sigma growth [m/m]')
+    ap.add_argument('--min-depth-mm', type=float, default=6.0,
+                    help='count the decisions measured at least this deep [mm] (default 6: '
+                    'beyond the 5 mm hand pre-insertion, where the plant holds the needle '
+                    'straight while the model already bends it)')
     ap.add_argument('--workers', type=int, default=2)
     ap.add_argument('--json', default=None, help='write the table and the fit here')
-    args = ap.parse_args(argv)
-    if not 0.5 < args.quantile < 1.0 or args.k <= 0.0 or args.runs < 1:
-        print('calibrate_clearance: --quantile in (0.5, 1), --k > 0, --runs >= 1',
-              file=sys.stderr)
+    return ap
+
+
+def main(argv: Optional[list] = None) -> int:
+    args = parser().parse_args(argv)
+    if not 0.5 < args.quantile < 1.0 or args.k <= 0.0 or args.runs < 1 \
+            or not math.isfinite(args.min_depth_mm) or args.min_depth_mm < 0.0:
+        print('calibrate_clearance: --quantile in (0.5, 1), --k > 0, --runs >= 1, '
+              '--min-depth-mm >= 0', file=sys.stderr)
         return 2
-    cfg_kw = {'sensing': args.sensing, 'period_s': args.period,
-              'adaptation': args.adaptation}
-    if args.twin:
-        cfg_kw['plant_effects'] = ()
-    if args.reinit is not None:
-        from needle_model.mechanics import ModelOptions
-        cfg_kw['model_options'] = ModelOptions(n_modes=4, step_m=5e-4, reinit=args.reinit)
-    tube = {k: v for k, v in (('sigma0_m', args.sigma0), ('sigma_per_m', args.sigma_per_m))
-            if v is not None}
-    if tube:
-        from needle_mpc.clearance import ClearanceConfig
-        cfg_kw['clearance'] = ClearanceConfig(**tube)
-    jobs = [(s, cfg_kw) for s in range(args.seed, args.seed + args.runs)]
+    cfg_kw = harness_kwargs(args)
+    jobs = [(s, cfg_kw, args.min_depth_mm * 1e-3)
+            for s in range(args.seed, args.seed + args.runs)]
     with ProcessPoolExecutor(max(1, args.workers)) as ex:
         results = list(ex.map(errors_of, jobs))
     rows = []
