@@ -146,6 +146,32 @@ def test_invalid_configs_name_the_field():
         Obstacle(0.07, 0.0, -1.0)
 
 
+def test_a_flip_within_the_hand_pre_insertion_counts_before_the_first_tip(model):
+    """No tip yet, a flip done at 4.5 mm: the model's fresh state (5 mm) turns with it."""
+    pc, desired, _ = scenario('I')
+    ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, t_max_s=0.5))
+    start = model.initial_state(bevel_sign=1)
+    assert start.depth_m == pytest.approx(5e-3)
+
+    def state(flips: tuple[float, ...]):
+        meas = Measurement(depth_m=0.0065, bevel_sign=(-1) ** len(flips),
+                           executed_flips_m=flips)
+        return ctrl.predict_apply_state(meas, 0.0075, committed=())
+
+    straight, flipped, twice = state(()), state((0.0045,)), state((0.0045, 0.0048))
+    # the flip acts from the pre-insertion's end, where the model applies it: the mirror
+    ref = model.predict(start, 0.0075, pc.speed_mps, [start.depth_m])
+    assert flipped.bevel_sign == -1 and straight.bevel_sign == 1
+    assert flipped.tip_m == pytest.approx(ref.final_tip_m, abs=1e-12)
+    assert flipped.tip_m == pytest.approx(-straight.tip_m, abs=1e-12)
+    assert abs(straight.tip_m) > 1e-5  # the bevel has bent it, so the sign is seen
+    # two flips within it cancel; one after it still acts at its own depth
+    assert twice.bevel_sign == 1 and twice.tip_m == pytest.approx(straight.tip_m, abs=1e-12)
+    later = state((0.0045, 0.006))
+    ref2 = model.predict(start, 0.0075, pc.speed_mps, [start.depth_m, 0.006])
+    assert later.bevel_sign == 1 and later.tip_m == pytest.approx(ref2.final_tip_m, abs=1e-12)
+
+
 def test_apply_state_uses_the_command_buffer(model):
     pc, desired, _ = scenario('I')
     ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, t_max_s=2.0))

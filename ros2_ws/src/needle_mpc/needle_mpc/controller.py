@@ -382,7 +382,11 @@ class NmpcController:
         speed = self.config.problem.speed_mps
         if meas.tip_depth_m is None or meas.tip_m is None or meas.tip_depth_m <= 0.0:
             d_meas, state = 0.0, model.initial_state(bevel_sign=1)
-            replay = list(meas.executed_flips_m)
+            # the fresh state starts after the hand pre-insertion: a flip executed within it
+            # acts from the start (advance_path leaves out flips before the state's depth, so
+            # the bevel kept its first sign after a flip at 4.5 mm with no tip yet)
+            start = float(state.depth_m)
+            replay = [max(float(r), start) for r in meas.executed_flips_m]
         else:
             d_meas = float(meas.tip_depth_m)
             after = [r for r in meas.executed_flips_m if r > d_meas]
