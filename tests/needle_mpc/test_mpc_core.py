@@ -172,6 +172,31 @@ def test_a_flip_within_the_hand_pre_insertion_counts_before_the_first_tip(model)
     assert later.bevel_sign == 1 and later.tip_m == pytest.approx(ref2.final_tip_m, abs=1e-12)
 
 
+def test_a_tip_within_the_hand_pre_insertion_is_the_straight_needle(model):
+    """The needle is held straight to 5 mm: a tip measured there does not re-initialise."""
+    pc, desired, _ = scenario('I')
+    ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, t_max_s=0.5))
+    path = (np.array([0.0, 0.002, 0.003]), np.array([0.0, 2e-5, 4e-5]))
+
+    def state(tip_depth, tip, flips=()):
+        meas = Measurement(depth_m=0.004, bevel_sign=(-1) ** len(flips), tip_depth_m=tip_depth,
+                           tip_m=tip, cutting_path=path, executed_flips_m=flips)
+        return ctrl.predict_apply_state(meas, 0.006, committed=())
+
+    none = state(None, None)
+    inside = state(0.003, 4e-5)
+    assert inside.depth_m == pytest.approx(0.006)
+    assert inside.tip_m == pytest.approx(none.tip_m, abs=1e-15)
+    assert np.allclose(inside.phi, none.phi, atol=1e-15)
+    # with a flip done at 3.5 mm, after that tip: the bevel turned, as without a tip
+    assert state(0.003, 4e-5, (0.0035,)).bevel_sign == -1
+    # at the pre-insertion's end the measured tip is the state (it was the fresh state before)
+    at_end = state(0.005, 4e-5)
+    ref = model.predict(model.initial_state(0.005, 4e-5, path, 1), 0.006, pc.speed_mps, [])
+    assert at_end.tip_m == pytest.approx(ref.final_tip_m, abs=1e-12)
+    assert abs(at_end.tip_m - none.tip_m) > 1e-5
+
+
 def test_apply_state_uses_the_command_buffer(model):
     pc, desired, _ = scenario('I')
     ctrl = NmpcController(model, ExactSolver(), desired, ControllerConfig(pc, t_max_s=2.0))

@@ -380,12 +380,18 @@ class NmpcController:
         """``predict_apply_state`` with the measured depth and the predicted path to d_apply."""
         model = model if model is not None else self.model
         speed = self.config.problem.speed_mps
-        if meas.tip_depth_m is None or meas.tip_m is None or meas.tip_depth_m <= 0.0:
-            d_meas, state = 0.0, model.initial_state(bevel_sign=1)
-            # the fresh state starts after the hand pre-insertion: a flip executed within it
-            # acts from the start (advance_path leaves out flips before the state's depth, so
-            # the bevel kept its first sign after a flip at 4.5 mm with no tip yet)
-            start = float(state.depth_m)
+        fresh = model.initial_state(bevel_sign=1)
+        start = float(fresh.depth_m)  # the model starts after the hand pre-insertion
+        if meas.tip_depth_m is None or meas.tip_m is None or meas.tip_depth_m <= 0.0 \
+                or meas.tip_depth_m < start - 1e-9:
+            # no tip yet, or one within the pre-insertion, where the needle is held straight
+            # and the model has no state (re-initialised there, it bent the needle from the
+            # measured depth: up to 1.2 mm off 2 mm ahead through ultrasound, and the first
+            # plans flipped at 3 mm, a rotation that only chose the starting bevel; session 9)
+            d_meas, state = 0.0, fresh
+            # a flip executed within it acts from the start (advance_path leaves out flips
+            # before the state's depth, so the bevel kept its first sign after a flip at
+            # 4.5 mm with no tip yet)
             replay = [max(float(r), start) for r in meas.executed_flips_m]
         else:
             d_meas = float(meas.tip_depth_m)
