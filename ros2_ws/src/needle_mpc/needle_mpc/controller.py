@@ -386,7 +386,7 @@ class NmpcController:
                 or meas.tip_depth_m < start - 1e-9:
             # no tip yet, or one within the pre-insertion, where the needle is held straight
             # and the model has no state (re-initialised there, it bent the needle from the
-            # measured depth: up to 1.2 mm off 2 mm ahead through ultrasound, and the first
+            # measured depth: up to 1.0 mm off 2 mm ahead through ultrasound, and the first
             # plans flipped at 3 mm, a rotation that only chose the starting bevel; session 9)
             d_meas, state = 0.0, fresh
             # a flip executed within it acts from the start (advance_path leaves out flips
