@@ -48,8 +48,13 @@ MODULES = {'ros': 'needle_tools.ros_cli', 'echo': 'needle_tools.echo'}
 
 def _verb(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
     tool, rest = args[0], list(args[1:])
+    # the verbs run niced: the test is about what they do to the graph over DDS, not about
+    # the CPU their start-up takes from it.  On the 2 cores of this machine a verb's start-up
+    # (about 0.7 s of a core each) once starved the real-time image chain for 0.5 s; the
+    # driver's watchdog then halted the insertion, as it should, and the run ended 10 s later
+    # on the latched hold (session 9), before the test's SIGINT
     try:
-        return subprocess.run([sys.executable, '-m', MODULES[tool], *rest],
+        return subprocess.run(['nice', '-n', '10', sys.executable, '-m', MODULES[tool], *rest],
                               capture_output=True, text=True, timeout=timeout, env=os.environ)
     except subprocess.TimeoutExpired as exc:  # echo --once of a graph that just ended
         return subprocess.CompletedProcess(exc.cmd, -1, exc.stdout or '', 'timed out')
