@@ -245,17 +245,27 @@ class ProcessRig:
 
     def depth_since_status(self) -> float:
         """
-        The depth of a joint sample from the cycle of the newest status or a later one.
+        The depth where the needle stopped after the newest status (a halt).
 
         The driver publishes each cycle's joint sample before its status, but the two topics
         are not ordered against each other: the halting cycle's sample can arrive after its
-        status.  Samples of one topic are ordered, so one more sample than had arrived when
-        the status was seen is from that cycle or later (the suite once read the sample
-        before the halt, 0.04 mm short of where the needle stopped).
+        status, and so can a few before it, already waiting when the executor took the status.
+        The suite once read the sample before the halt (0.04 mm short of where the needle
+        stopped), and once, waiting for one more sample than had arrived, a sample 0.036 mm
+        short (session 9: 18 ms of insertion, several cycles).  So this waits for the first
+        sample received after the status whose depth equals the one before it: the stage has
+        stopped (while it inserts, each sample is deeper than the last).
         """
         n = len(self.joints)
-        assert self.spin(lambda: len(self.joints) > n)
-        return self.depth()
+
+        def first_still() -> Optional[float]:
+            for i in range(max(n, 1), len(self.joints)):
+                if self.joints[i].position[0] == self.joints[i - 1].position[0]:
+                    return float(self.joints[i].position[0])
+            return None
+
+        assert self.spin(lambda: first_still() is not None), self.status[-3:]
+        return first_still()
 
     def last_status(self) -> str:
         return self.status[-1][1] if self.status else ''
