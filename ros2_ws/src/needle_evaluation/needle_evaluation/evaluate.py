@@ -601,7 +601,6 @@ def calibration_config(args: argparse.Namespace) -> dict:
     return out
 
 
-
 def _scalar(text: str) -> object:
     """A command-line value: true/false, a number, else the text (refused by the config)."""
     if text.lower() in ('true', 'false'):
