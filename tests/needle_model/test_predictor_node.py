@@ -212,3 +212,46 @@ def test_calibrated_model_parameters_are_applied(ros_context: object) -> None:
         assert node.step() is not None and node.last_prediction.depth_m[0] == 0.049
     finally:
         node.destroy_node()
+
+
+def test_prediction_starts_where_the_controllers_plan_does(ros_context: object) -> None:
+    # needle_model.predictor.measured_state, the nmpc's rule: the bevel's sign at the measured
+    # tip (a flip executed after the image's depth undone, then replayed), and the fresh start
+    # while the tip lies within the hand pre-insertion (session 10: the node took the sign now
+    # at the tip, left the flip out, and re-initialised inside the pre-insertion)
+    node = PredictorNode(context=ros_context, parameter_overrides=[
+        Parameter('max_depth_m', value=0.14)])
+    try:
+        model = node._model
+        x = np.arange(0.008, 0.0505, 0.002)
+        cp = 1e-4 * np.ones(x.size)
+        msg = _joints(0.053, np.pi)  # one flip executed, at 52 mm: the bevel is -1 now
+        msg.header.stamp.sec = 1
+        node._on_joints(msg)
+        node._on_flips(Float64MultiArray(data=[0.052]))
+        node._tip, node._path = (0.05, 1e-4), (x, cp)
+        node._plan = [0.052, 0.07]  # the committed flip repeated, and the next one
+        assert node.step() is not None
+        got = node.last_prediction
+        state = model.initial_state(0.05, 1e-4, (x, cp), 1, 0.002, [])
+        ref = model.predict(state, 0.14, 0.002, [0.052, 0.07])
+        assert got.depth_m[0] == 0.05
+        np.testing.assert_array_equal(got.tip_m, ref.tip_m)
+        old = model.predict(model.initial_state(0.05, 1e-4, (x, cp), -1, 0.002, []), 0.14,
+                            0.002, [0.07])
+        assert np.max(np.abs(old.tip_m - ref.tip_m)) > 1e-5  # the test tells the two apart
+
+        # a tip within the 5 mm pre-insertion, a flip there: the fresh start, the flip from 5 mm
+        msg = _joints(0.0045, np.pi)
+        msg.header.stamp.sec = 2
+        node._on_joints(msg)
+        node._on_flips(Float64MultiArray(data=[0.004]))
+        node._tip, node._path, node._plan = (0.003, 2e-5), (x[:1], cp[:1]), [0.02]
+        assert node.step() is not None
+        got = node.last_prediction
+        start = model.options.preinsert_m
+        ref = model.predict(model.initial_state(), 0.14, 0.002, [start, 0.02])
+        assert got.depth_m[0] == pytest.approx(start)
+        np.testing.assert_array_equal(got.tip_m, ref.tip_m)
+    finally:
+        node.destroy_node()

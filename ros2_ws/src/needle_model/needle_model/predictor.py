@@ -16,6 +16,10 @@ made, so ``MechanicsModel`` is a ``Predictor[NeedleState]`` and ``KinematicModel
 ``Predictor[KinematicState]``.  States are frozen dataclasses (``ModelState`` asks for
 ``__dataclass_fields__``): the controller sets the bevel sign of a state with
 ``dataclasses.replace``.
+
+``measured_state`` is the one rule by which a prediction starts from a measurement (the
+nmpc's controller and the predictor node both use it, so the published ``model/prediction``
+starts where the controller's plan does).
 """
 
 from typing import (
@@ -113,3 +117,45 @@ class Predictor(Protocol[S]):
         mean bevel sign on each step.
         """
         ...
+
+
+def measured_state(model: Predictor[S], tip_depth_m: Optional[float], tip_m: Optional[float],
+                   cutting_path: CuttingPath, bevel_sign_now: int,
+                   executed_flips_m: Sequence[float], speed_mps: float
+                   ) -> tuple[S, float, tuple[float, ...]]:
+    """
+    The model state a prediction starts from: at the measured tip, or the fresh start.
+
+    Parameters
+    ----------
+    tip_depth_m, tip_m : the measured tip (depth [m], deflection [m]); None: no tip yet.
+    cutting_path : the measured cutting path (``initial_state``'s).
+    bevel_sign_now : the bevel's sign now (+1 / -1), after every executed flip.
+    executed_flips_m : the flips executed so far [m], ascending.
+
+    Returns
+    -------
+    (state, measured depth [m], the executed flips to replay from the state [m]).  With a tip
+    beyond the model's start depth (the end of the hand pre-insertion): the state re-initialised
+    there, with the bevel's sign at that depth (the flips executed after it undone), and those
+    flips to replay.  With no tip, or one within the pre-insertion, where the needle is held
+    straight and the model has no state (re-initialised there, the model bent the needle from
+    the measured depth: up to 1.0 mm off 2 mm ahead through ultrasound, issue 29 session 9):
+    the fresh state with the bevel at +1, measured depth 0, and every executed flip, one within
+    the pre-insertion acting from its end (the model's own start).
+    """
+    fresh = model.initial_state(bevel_sign=1)
+    start = float(fresh.depth_m)  # the model starts after the hand pre-insertion
+    flips = sorted(float(r) for r in executed_flips_m)
+    if tip_depth_m is None or tip_m is None or tip_depth_m <= 0.0 \
+            or tip_depth_m < start - 1e-9:
+        # the bevel starts at +1 (the contract's direction before any rotation,
+        # needle_common.contract.bevel_sign), not the sign now: that one switches half-way
+        # through a turn, the flip's depth is its start
+        return fresh, 0.0, tuple(max(r, start) for r in flips)
+    d_meas = float(tip_depth_m)
+    after = tuple(r for r in flips if r > d_meas)
+    sign_meas = int(bevel_sign_now) * (-1) ** len(after)
+    state = model.initial_state(d_meas, float(tip_m), cutting_path, int(sign_meas), speed_mps,
+                                [r for r in flips if r <= d_meas])
+    return state, d_meas, after

@@ -46,7 +46,7 @@ from .kinematic import KinematicModel
 from .mechanics import MechanicsModel, ModelOptions, STEERING_MODES
 from .model_params import declare_model_params
 from .params import NeedleParams
-from .predictor import Predictor
+from .predictor import measured_state, Predictor
 
 SPEED = 'robot/insertion_speed'  # the driver's insertion speed (m/s, latched)
 FLIPS = 'robot/flips'  # the driver's executed flips (plan depths, m, latched)
@@ -214,26 +214,31 @@ class PredictorNode(Node):
         drain(self)
         if self._joints is None:
             return None
-        depth = self._joints['insertion'][0]
         sign = bevel_sign(self._joints['rotation'][0])
-        if self._tip is not None and self._tip[0] > 0:
-            d0, w0 = self._tip
-        else:
-            d0, w0 = 0.0, 0.0
-        if d0 >= self._depth_end - 1e-4:
+        tip_d, tip_y = self._tip if self._tip is not None else (None, None)
+        if tip_d is not None and tip_d >= self._depth_end - 1e-4:
             return None
         try:
-            cp = None
-            if self._path is not None and d0 > 0:
-                cp = self._path
-            state = self._model.initial_state(d0, w0, cp, sign, self._speed,
-                                              [r for r in self._flips if r <= d0])
-            plan = [r for r in self._plan if r > d0]
-            pred = self._model.predict(state, self._depth_end, self._speed, plan)
+            # the controller's rule (needle_model.predictor.measured_state): the state at the
+            # measured tip with the bevel's sign there, and the flips executed after it
+            # replayed; the fresh start while the tip lies within the hand pre-insertion.
+            # Before session 10 this node took the sign now at the tip and left out the
+            # executed flips after it, and re-initialised inside the pre-insertion
+            cp = self._path if tip_d is not None and tip_d > 0 else None
+            state, d0, replay = measured_state(self._model, tip_d, tip_y, cp, sign,
+                                               self._flips, self._speed)
+            if d0 >= self._depth_end - 1e-4:
+                return None
+            done = list(replay)
+            # the plan repeats a committed flip until the nmpc's next command: once the driver
+            # has executed it, it is one of the flips replayed
+            plan = [r for r in self._plan if r > d0
+                    and not any(abs(r - e) <= 1e-9 for e in self._flips)]
+            pred = self._model.predict(state, self._depth_end, self._speed,
+                                       sorted(done + plan))
         except ValueError as exc:
-            self.get_logger().error(f'prediction failed from d0={d0}, w0={w0}: {exc}')
+            self.get_logger().error(f'prediction failed from the tip {self._tip}: {exc}')
             return None
-        del depth
         k = max(1, int(round(self._sample / max(self._step, 1e-9))))
         idx = list(range(0, pred.depth_m.size, k))
         if idx[-1] != pred.depth_m.size - 1:

@@ -27,7 +27,7 @@ from needle_common.geometry import ScenarioGeometry
 from needle_model.kinematic import KinematicModel
 from needle_model.mechanics import MechanicsModel, ModelOptions, STEERING_MODES
 from needle_model.params import NeedleParams
-from needle_model.predictor import ModelState, Predictor
+from needle_model.predictor import measured_state, ModelState, Predictor
 
 from .adaptation import CurvatureEstimator, Estimate
 from .clearance import check_clearance, ClearanceCheck, ClearanceConfig
@@ -380,27 +380,11 @@ class NmpcController:
         """``predict_apply_state`` with the measured depth and the predicted path to d_apply."""
         model = model if model is not None else self.model
         speed = self.config.problem.speed_mps
-        fresh = model.initial_state(bevel_sign=1)
-        start = float(fresh.depth_m)  # the model starts after the hand pre-insertion
-        if meas.tip_depth_m is None or meas.tip_m is None or meas.tip_depth_m <= 0.0 \
-                or meas.tip_depth_m < start - 1e-9:
-            # no tip yet, or one within the pre-insertion, where the needle is held straight
-            # and the model has no state (re-initialised there, it bent the needle from the
-            # measured depth: up to 1.0 mm off 2 mm ahead through ultrasound, and the first
-            # plans flipped at 3 mm, a rotation that only chose the starting bevel; session 9)
-            d_meas, state = 0.0, fresh
-            # a flip executed within it acts from the start (advance_path leaves out flips
-            # before the state's depth, so the bevel kept its first sign after a flip at
-            # 4.5 mm with no tip yet)
-            replay = [max(float(r), start) for r in meas.executed_flips_m]
-        else:
-            d_meas = float(meas.tip_depth_m)
-            after = [r for r in meas.executed_flips_m if r > d_meas]
-            sign_meas = meas.bevel_sign * (-1) ** len(after)
-            state = model.initial_state(d_meas, float(meas.tip_m), meas.cutting_path,
-                                        int(sign_meas), speed,
-                                        [r for r in meas.executed_flips_m if r <= d_meas])
-            replay = after
+        # at the measured tip, or the fresh start when there is none or it lies within the hand
+        # pre-insertion (needle_model.predictor.measured_state: the predictor node's rule too)
+        state, d_meas, replay = measured_state(model, meas.tip_depth_m, meas.tip_m,
+                                               meas.cutting_path, meas.bevel_sign,
+                                               meas.executed_flips_m, speed)
         replay = sorted([r for r in replay if r > d_meas] + list(committed))
         end, depths, tips = advance_path(model, state, d_apply, speed, replay)
         return end, d_meas, depths, tips
