@@ -95,10 +95,15 @@ def test_controller_factory():
     assert sa.controller.solver.config.evaluation == 'superposition'
     none = make_controller('none', 'I', HarnessConfig(rotation_penalty_mm2=0.3))
     assert none.controller is None and none.problem.rotation_penalty_mm2 == 0.3
-    # scenario I's default target weight (0: path tracking) and the --target-weight override
-    assert nmpc.problem.target_weight == 0.0
-    assert make_controller('nmpc', 'I', HarnessConfig(target_weight=0.7)).problem \
-        .target_weight == 0.7
+    # scenario I's target weight: the nmpc's 0.7, the paper's path tracking (0) for paper-sa,
+    # and the --target-weight override for either; scenario II keeps its 0.5
+    assert nmpc.problem.target_weight == 0.7
+    assert make_controller('paper-sa', 'I', cfg).problem.target_weight == 0.0
+    assert make_controller('paper-sa', 'II', cfg).problem.target_weight == 0.5
+    assert make_controller('nmpc', 'II', cfg).problem.target_weight == 0.5
+    for name in ('nmpc', 'paper-sa'):
+        assert make_controller(name, 'I', HarnessConfig(target_weight=0.3)).problem \
+            .target_weight == 0.3
 
 
 def test_ultrasound_sensing_needs_the_fe_plant():

@@ -262,3 +262,17 @@ def test_the_bounds_of_the_plan_are_read_only_and_out_of_range_values_refused(ro
                         ('clearance_plan_relief_max_m', 0.01)):
         with pytest.raises(ParameterError, match=f"'{name}' = .* refused"):
             NmpcNode(context=ros_context, parameter_overrides=[Parameter(name, value=value)])
+
+
+def test_scenario_i_target_weight_the_nmpcs_and_the_papers(ros_context):
+    # the nmpc's default puts 0.7 on the horizon's last node; the paper's solver reads the
+    # paper's scenario I (path tracking, weight 0); target_weight overrides either
+    cases = [([], 0.7), ([Parameter('solver', value='paper-sa')], 0.0),
+             ([Parameter('solver', value='paper-sa'), Parameter('target_weight', value=0.4)],
+              0.4), ([Parameter('target_weight', value=0.0)], 0.0)]
+    for params, want in cases:
+        node = NmpcNode(context=ros_context, parameter_overrides=params)
+        try:
+            assert node.controller.config.problem.target_weight == want, params
+        finally:
+            node.destroy_node()

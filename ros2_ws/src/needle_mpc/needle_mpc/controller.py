@@ -165,6 +165,22 @@ class PlanResult:
         return self.clearance.depth_limit_m if self.clearance is not None else math.inf
 
 
+# Scenario I's target weight.  The paper's scenario I tracks the line "regardless of the target
+# position" (Sec. 7.2): weight 0, path tracking, kept for the paper-sa controller and as an
+# option (--target-weight 0, the nmpc's target_weight).  The nmpc puts 0.7 of the cost on the
+# horizon's last node, 20 mm ahead on the line and the target in the last 20 mm: the paper's
+# Table 3 scores the final error, and with path tracking a final drift of 0.3 mm over the last
+# 20 mm costs less than the rotation penalty.  Measured in session 3 on the tuning seeds, kept
+# off then because every ultrasound run ended on the + side; session 4 traced that to a flip
+# inside the hand pre-insertion that all those runs shared, which session 9 removed.  Session
+# 10, fresh seeds, weight 0 -> 0.7: through ultrasound (1080000-1080049, adaptation) e_mean
+# 0.135 -> 0.103 mm, e_max 0.302 -> 0.329 mm, rotations 5.5 -> 4.0 (at most 7 -> 5), 28 of 50
+# runs end on the + side; tip sensing (1080000-1080019) e_mean 0.183 -> 0.064 mm, e_max 0.344
+# -> 0.277 mm; the calibrated model (issue 28, tip, 1080100-1080139) e_mean 0.198 -> 0.073 mm,
+# e_max 0.401 -> 0.208 mm (docs/evaluation.md, "Scenario I's target weight")
+SCENARIO_I_TARGET_WEIGHT = 0.7
+PAPER_SCENARIO_I_TARGET_WEIGHT = 0.0
+
 # the paper's geometry (Sec. 7.2): target at 140 mm, a 4 mm obstacle at 70 mm, the path 3 mm
 # from its centroid (scenario I ignores the obstacle); the scenario files give the same numbers
 PAPER = ScenarioGeometry(obstacle_radius_m=0.002)
@@ -177,10 +193,12 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
     """
     Build the paper's scenarios (Sec. 7.2) as (problem config, desired path, obstacle).
 
-    'I': straight line to the target, horizon 20 mm, path tracking (``target_weight`` 0; 0.7
-    was measured and is not the default, see below).  'II': cubic around a 4 mm obstacle at
-    70 mm (3 mm from its centroid), the whole insertion as horizon, half the weight on the
-    target, the obstacle as a hard constraint.  The target, obstacle and path distance
+    'I': straight line to the target, horizon 20 mm, ``target_weight``
+    ``SCENARIO_I_TARGET_WEIGHT`` (0.7: most of the cost on the horizon's last node, the target
+    in the last 20 mm; the paper's literal path tracking, weight 0, is
+    ``PAPER_SCENARIO_I_TARGET_WEIGHT``, the paper-sa controller's).  'II': cubic around a 4 mm
+    obstacle at 70 mm (3 mm from its centroid), the whole insertion as horizon, half the weight
+    on the target, the obstacle as a hard constraint.  The target, obstacle and path distance
     are ``geometry``'s (a scenario file's, ``needle_common.geometry``; default ``PAPER``, the
     paper's numbers) unless given as arguments.  ``problem_kw`` overrides ProblemConfig.
     """
@@ -189,17 +207,8 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
     target_y_m = geo.target_m[1] if target_y_m is None else target_y_m
     distance_m = geo.obstacle_distance_m if distance_m is None else distance_m
     if name == 'I':
-        # target_weight 0 (path tracking, the paper's scenario I). 0.7 (70 % of the cost on the
-        # horizon's last node, the target in the last 20 mm) was measured in session 3: with tip
-        # sensing it ends nearer the target (fresh seeds 970000-970009: e_max 0.56 -> 0.22 mm
-        # nominal, 0.26 -> 0.19 calibrated), but through the ultrasound chain, the graph's,
-        # every run ended on the + side and worse (e_max 0.14 -> 0.24, e_mean 0.06 -> 0.16 mm):
-        # session 4 found no image bias but the nominal model over-predicting the last flip,
-        # a final offset under sqrt(Lambda / w) that no flip is worth, and a shared flip parity
-        # (docs/evaluation.md, "Why the ultrasound runs end on one side"); so it stays an
-        # option (--target-weight, the nmpc's target_weight), not the default
         cfg = ProblemConfig(horizon_m=0.02, target_depth_m=target_depth_m, u_max=3,
-                            target_weight=0.0)
+                            target_weight=SCENARIO_I_TARGET_WEIGHT)
         return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
     if name == 'II':
         ob = obstacle if obstacle is not None else obstacle_of(geo)

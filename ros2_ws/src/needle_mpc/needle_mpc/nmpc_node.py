@@ -71,6 +71,7 @@ from .controller import (
     MODELS,
     NmpcController,
     PAPER,
+    PAPER_SCENARIO_I_TARGET_WEIGHT,
     scenario,
 )
 from .conversions import (
@@ -159,6 +160,9 @@ class NmpcNode(Node):
             kw['horizon_m'] = horizon
         if tw >= 0.0:
             kw['target_weight'] = tw
+        elif solver == 'paper-sa' and sc == 'I':
+            # the paper's solver with the paper's scenario I cost: path tracking (controller.py)
+            kw['target_weight'] = PAPER_SCENARIO_I_TARGET_WEIGHT
         pc, desired, ob = scenario(sc, geometry=geometry, **kw)
         solver_obj = make_solver(solver, time_budget_s=budget) \
             if solver in ('annealing', 'paper-sa') else make_solver(solver)
