@@ -27,6 +27,7 @@ import sys
 import time
 from typing import Any, Callable, Optional
 
+import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
@@ -279,7 +280,18 @@ def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
     info = figs['info']
     assert not (bag / 'metadata.yaml').exists()
     assert info.truncated and 'recovered' in info.note, info.note
-    assert info.topics['/robot/joint_states'].count > 100
+    # the recovered bag holds the run from before the kill to past its end, without a hole:
+    # joint samples from before the tracker's kill (``_check_halt``: moving_before) to after
+    # the ended status, none more than 0.5 s apart (15 periods at 30 Hz).  Their number is not
+    # a fixed one: it is the time from the recorder's subscription to its kill, and a tracker
+    # whose first line came early was killed 0.2 s into the recording (83 samples, once,
+    # against the > 100 this test asserted until session 10)
+    t_joint = [t for t, _x, _v, _st in figs['joints']]
+    ended = [t for t, s in figs['status'] if s.startswith('ended: ')]
+    assert ended and t_joint and t_joint[-1] >= ended[0], (t_joint[-1:], ended)
+    gaps = np.diff(np.asarray(t_joint)) * 1e-9
+    assert gaps.max() < 0.5, gaps.max()
+    assert info.topics['/robot/joint_states'].count == len(t_joint)
     out = subprocess.run([sys.executable, '-m', 'needle_tools.replay', str(bag),
                           '--topics', '/robot/status', '--rate', '100'],
                          capture_output=True, text=True, timeout=60, env=dict(os.environ))
