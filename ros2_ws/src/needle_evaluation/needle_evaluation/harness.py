@@ -63,7 +63,6 @@ from needle_mpc.controller import (
     ControllerConfig,
     make_model,
     NmpcController,
-    PAPER_SCENARIO_I_TARGET_WEIGHT,
 )
 from needle_mpc.controller import scenario as build_scenario
 from needle_mpc.inputs import ControllerInputs
@@ -317,13 +316,10 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
         kw['rotation_penalty_mm2'] = cfg.rotation_penalty_mm2
     if cfg.target_weight is not None:
         kw['target_weight'] = cfg.target_weight
-    elif name == 'paper-sa' and scen.paper_id == 'I':
-        # the paper's controller with the paper's scenario I: path tracking, regardless of the
-        # target (the nmpc's default puts 0.7 on the horizon's last node; controller.py)
-        kw['target_weight'] = PAPER_SCENARIO_I_TARGET_WEIGHT
     # the geometry is the scenario file's (straight.yaml, obstacle.yaml), as in a launched graph
+    # the paper's controller reads the paper's cost (scenario I: path tracking; controller.py)
     pc, desired, obstacle = build_scenario(scen.paper_id, geometry=scenario_geometry(scen.name),
-                                           **kw)
+                                           literal=name == 'paper-sa', **kw)
     if name == 'paper-sa':
         period, t_max = cfg.sa_period_s, cfg.sa_t_max_s
     else:

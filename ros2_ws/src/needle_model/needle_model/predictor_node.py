@@ -227,15 +227,12 @@ class PredictorNode(Node):
             cp = self._path if tip_d is not None and tip_d > 0 else None
             state, d0, replay = measured_state(self._model, tip_d, tip_y, cp, sign,
                                                self._flips, self._speed)
-            if d0 >= self._depth_end - 1e-4:
-                return None
-            done = list(replay)
             # the plan repeats a committed flip until the nmpc's next command: once the driver
             # has executed it, it is one of the flips replayed
             plan = [r for r in self._plan if r > d0
                     and not any(abs(r - e) <= 1e-9 for e in self._flips)]
             pred = self._model.predict(state, self._depth_end, self._speed,
-                                       sorted(done + plan))
+                                       sorted(list(replay) + plan))
         except ValueError as exc:
             self.get_logger().error(f'prediction failed from the tip {self._tip}: {exc}')
             return None

@@ -189,6 +189,7 @@ PAPER = ScenarioGeometry(obstacle_radius_m=0.002)
 def scenario(name: str, target_depth_m: Optional[float] = None,
              target_y_m: Optional[float] = None, obstacle: Optional[Obstacle] = None,
              distance_m: Optional[float] = None, geometry: Optional[ScenarioGeometry] = None,
+             literal: bool = False,
              **problem_kw: Any) -> tuple[ProblemConfig, DesiredPath, Optional[Obstacle]]:
     """
     Build the paper's scenarios (Sec. 7.2) as (problem config, desired path, obstacle).
@@ -200,7 +201,9 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
     obstacle at 70 mm (3 mm from its centroid), the whole insertion as horizon, half the weight
     on the target, the obstacle as a hard constraint.  The target, obstacle and path distance
     are ``geometry``'s (a scenario file's, ``needle_common.geometry``; default ``PAPER``, the
-    paper's numbers) unless given as arguments.  ``problem_kw`` overrides ProblemConfig.
+    paper's numbers) unless given as arguments.  ``literal``: the paper's own cost where ours
+    differs (scenario I's weight 0; the paper-sa controller's).  ``problem_kw`` overrides
+    ProblemConfig.
     """
     geo = geometry if geometry is not None else PAPER
     target_depth_m = geo.target_m[0] if target_depth_m is None else target_depth_m
@@ -208,7 +211,8 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
     distance_m = geo.obstacle_distance_m if distance_m is None else distance_m
     if name == 'I':
         cfg = ProblemConfig(horizon_m=0.02, target_depth_m=target_depth_m, u_max=3,
-                            target_weight=SCENARIO_I_TARGET_WEIGHT)
+                            target_weight=PAPER_SCENARIO_I_TARGET_WEIGHT if literal
+                            else SCENARIO_I_TARGET_WEIGHT)
         return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
     if name == 'II':
         ob = obstacle if obstacle is not None else obstacle_of(geo)

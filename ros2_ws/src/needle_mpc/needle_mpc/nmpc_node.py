@@ -71,7 +71,6 @@ from .controller import (
     MODELS,
     NmpcController,
     PAPER,
-    PAPER_SCENARIO_I_TARGET_WEIGHT,
     scenario,
 )
 from .conversions import (
@@ -160,10 +159,8 @@ class NmpcNode(Node):
             kw['horizon_m'] = horizon
         if tw >= 0.0:
             kw['target_weight'] = tw
-        elif solver == 'paper-sa' and sc == 'I':
-            # the paper's solver with the paper's scenario I cost: path tracking (controller.py)
-            kw['target_weight'] = PAPER_SCENARIO_I_TARGET_WEIGHT
-        pc, desired, ob = scenario(sc, geometry=geometry, **kw)
+        # the paper's solver reads the paper's cost (scenario I: path tracking; controller.py)
+        pc, desired, ob = scenario(sc, geometry=geometry, literal=solver == 'paper-sa', **kw)
         solver_obj = make_solver(solver, time_budget_s=budget) \
             if solver in ('annealing', 'paper-sa') else make_solver(solver)
         # a needle_calibrate params file's model_* parameters (negative: Table 1)
