@@ -95,6 +95,9 @@ def _check_predictor(node: object, probe: object, ex: object) -> None:
             and wait_for_subscribers(ex, speed))
     node._tip = None  # fuzzed tips may be valid-looking; restart from a fresh insertion
     node._path = None
+    # and fuzzed robot/flips too: a fresh insertion has executed none (since session 10 the
+    # node replays the executed flips from the fresh start, needle_model.predictor.measured_state)
+    node._flips = []
     speed.publish(Float64(data=0.002))
     plan.publish(Float64MultiArray(data=[0.06]))
     js = _joints(0.0, 0.0)
