@@ -27,6 +27,7 @@ import sys
 import time
 from typing import Any, Callable, Optional
 
+from geometry_msgs.msg import PointStamped
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message
@@ -45,7 +46,12 @@ DEPTH_M = 0.06        # long enough that the kill happens mid-insertion
 KILL_AT_M = 0.004     # kill once the insertion passed this depth
 TRACKING_TIMEOUT_S = 0.5
 COMMAND_TIMEOUT_S = 3.0
-HOLD_TIMEOUT_S = 1.0  # held this long after the halt, then the run ends
+# Held this long after the halt, then the run ends.  The nmpc run holds past the command
+# timeout: the kill can stall the graph's DDS traffic (docs/faults.md, "A peer's SIGKILL stalls
+# the graph"), tracking then goes stale first and halts the driver, and the controller's silence
+# must still be detected by its own watchdog within the hold (a 1 s hold ended one such run 20 ms
+# before the command timeout expired).
+HOLD_TIMEOUT_S = {'tracker': 1.0, 'nmpc': COMMAND_TIMEOUT_S + 1.0}
 # The driver's watchdog runs once per tick of its joint-state timer: robot_driver
 # publish_rate_hz 30 in straight.yaml (1x: its node clock is the wall clock).
 CONTROL_PERIOD_S = 1.0 / 30.0
@@ -58,11 +64,14 @@ SCHEDULING_SLACK_S = 1.0
 # running) and, in one run at load average 10, a zero-velocity sample 0.5 s after its stamp.
 DELIVERY_SLACK_S = 1.0
 WATCHDOG_TIMEOUT_S = {'tracker': TRACKING_TIMEOUT_S, 'nmpc': COMMAND_TIMEOUT_S}
+REASON = {'tracker': 'tracking lost', 'nmpc': 'controller silent'}
+WATCHDOG_LOG = re.compile(r'\[WARN\] \[(\d+\.\d+)\] \[robot_driver\]: watchdog: (.+?) for '
+                          r'[0-9.]+ s; insertion halted')
 ALL = ['plant', 'us_sim', 'robot_driver', 'us_ingest', 'tracker', 'predictor', 'nmpc']
 DEPTH = re.compile(r'depth\s+([0-9.]+) mm')
 
 
-def _scenario(tmp: Path) -> Path:
+def _scenario(tmp: Path, victim: str) -> Path:
     data = yaml.safe_load(scenario_path('straight').read_text())
     # keep the graph up after the driver ends the run, so the recorder can be killed after it
     data['launcher'].update(max_depth_m=DEPTH_M, duration_s=90.0, stop_timeout_s=5.0,
@@ -70,7 +79,7 @@ def _scenario(tmp: Path) -> Path:
     common = data['/**']['ros__parameters']
     common.update(max_depth_m=DEPTH_M, target_m=[DEPTH_M, 0.0])
     data['robot_driver']['ros__parameters'].update(
-        watchdog_auto_resume=False, watchdog_hold_timeout_s=HOLD_TIMEOUT_S,
+        watchdog_auto_resume=False, watchdog_hold_timeout_s=HOLD_TIMEOUT_S[victim],
         tracking_timeout_s=TRACKING_TIMEOUT_S, command_timeout_s=COMMAND_TIMEOUT_S)
     path = tmp / 'kill.yaml'
     path.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -155,24 +164,29 @@ def _bag_holds_status(bag: Path, prefix: str) -> bool:
         return False
 
 
-def _halt_figures(bag: Path, t_kill_ns: int, reason: str) -> dict[str, Any]:
+def _halt_figures(bag: Path, t_kill_ns: int) -> dict[str, Any]:
     reader = BagReader(bag)
-    status, joints = [], []
-    for m in reader.messages(['/robot/status', '/robot/joint_states']):
+    status, joints, tips = [], [], []
+    for m in reader.messages(['/robot/status', '/robot/joint_states', '/tracking/tip']):
         if m.topic == '/robot/status':
             status.append((m.log_time_ns, deserialize_message(m.data, String).data))
+        elif m.topic == '/tracking/tip':
+            st = deserialize_message(m.data, PointStamped).header.stamp
+            tips.append(st.sec * 10 ** 9 + st.nanosec)
         else:
             js = deserialize_message(m.data, JointState)
             i = list(js.name).index('insertion')
             joints.append((m.log_time_ns, js.position[i], js.velocity[i],
                            js.header.stamp.sec * 10 ** 9 + js.header.stamp.nanosec))
-    halted = [(t, s) for t, s in status if t >= t_kill_ns and reason in s]
+    # the first halt after the kill, whatever its reason (``_check_halt`` says which may halt)
+    halted = [(t, s) for t, s in status if t >= t_kill_ns and s.startswith('halted: ')]
     zero = [(t, x) for t, x, v, _ in joints if t >= t_kill_ns and v == 0.0]
     # the driver's own time of the first zero-velocity sample (real-time run: its node clock is
     # the wall clock), free of the hop to the recorder
     zero_stamp = [st for t, x, v, st in joints if st >= t_kill_ns and v == 0.0]
     moving_before = [v for t, x, v, _ in joints if t < t_kill_ns][-20:]
     return {'info': reader.info, 'status': status, 'joints': joints, 'halted': halted,
+            'tips': tips,
             'zero': zero, 'moving_before': moving_before,
             'zero_stamp_ns': zero_stamp[0] if zero_stamp else None,
             'halt_status_s': (halted[0][0] - t_kill_ns) * 1e-9 if halted else None,
@@ -181,7 +195,7 @@ def _halt_figures(bag: Path, t_kill_ns: int, reason: str) -> dict[str, Any]:
 
 
 def _run_kill(tmp: Path, victim: str, kill_recorder: bool) -> dict[str, Any]:
-    scen = _scenario(tmp)
+    scen = _scenario(tmp, victim)
     k = Launcher('k', tmp, scen, [victim], record=False)
     launchers = [k]
     try:
@@ -210,9 +224,9 @@ def _run_kill(tmp: Path, victim: str, kill_recorder: bool) -> dict[str, Any]:
         else:
             t_rec_kill = None
             b_rc = b.stop()  # SIGTERM: the recorder finalises the bag
-        figs = _halt_figures(b.bag(), t_kill_ns, {'tracker': 'tracking lost',
-                                                  'nmpc': 'controller silent'}[victim])
-        figs.update(victim=victim, k_rc=k_rc, k_out=k.text(), b_out=b.text(),
+        figs = _halt_figures(b.bag(), t_kill_ns)
+        figs.update(victim=victim, t_kill_ns=t_kill_ns, k_rc=k_rc, k_out=k.text(),
+                    b_out=b.text(),
                     b_rc=b_rc, t_rec_kill_ns=t_rec_kill, bag=b.bag())
         return figs
     finally:
@@ -222,22 +236,39 @@ def _run_kill(tmp: Path, victim: str, kill_recorder: bool) -> dict[str, Any]:
 
 def _report(tmp: Path, figs: dict[str, Any]) -> None:
     out = {k: figs[k] for k in ('victim', 'halt_status_s', 'zero_velocity_s',
-                                'zero_velocity_stamp_s')}
+                                'zero_velocity_stamp_s', 'first_halt', 'victim_detected_s',
+                                'tip_hole_s')}
     out['bound_s'] = halt_bound_s(figs['victim'])
     (tmp / f'kill_{figs["victim"]}.json').write_text(json.dumps(out))
-    print(f'\nSIGKILL {figs["victim"]}: halted status after {figs["halt_status_s"]:.3f} s, '
-          f'insertion velocity 0 after {figs["zero_velocity_s"]:.3f} s (bag receive times); '
-          f'first zero-velocity sample stamped {figs["zero_velocity_stamp_s"]:.3f} s after '
-          f'the kill (driver clock; wall, real-time run); bound {out["bound_s"]:.2f} s')
+    print(f'\nSIGKILL {figs["victim"]}: halted status ({figs["first_halt"]}) after '
+          f'{figs["halt_status_s"]:.3f} s, insertion velocity 0 after '
+          f'{figs["zero_velocity_s"]:.3f} s (bag receive times); first zero-velocity sample '
+          f'stamped {figs["zero_velocity_stamp_s"]:.3f} s after the kill (driver clock; wall, '
+          f'real-time run); {REASON[figs["victim"]]} detected {figs["victim_detected_s"]:.3f} s '
+          f'after the kill (driver log); longest hole in the tip stamps after the kill '
+          f'{figs["tip_hole_s"]:.3f} s; bound {out["bound_s"]:.2f} s')
 
 
-def _check_halt(figs: dict[str, Any], reason: str) -> None:
+def _tip_hole_s(tips: list[int], t_kill_ns: int, t_end_ns: int) -> float:
+    """
+    The longest hole in the tip stamps (tracker: the frame's stamp) that ends after the kill, s.
+
+    A hole ends at the next tip, or at ``t_end_ns`` when none came.  Holes that ended before
+    the kill are not the kill's.
+    """
+    stamps = sorted(tips) + [t_end_ns]
+    holes = [b - a for a, b in zip(stamps, stamps[1:]) if b > t_kill_ns]
+    return max(holes, default=0) * 1e-9
+
+
+def _check_halt(figs: dict[str, Any]) -> None:
     victim = figs['victim']
+    reason = REASON[victim]
     # the launcher of the killed node names it and the signal, and fails
     assert figs['k_rc'] == 1, figs['k_out']
     assert re.search(rf'process {victim} \(pid \d+\) died during the run: killed by signal '
                      r'SIGKILL', figs['k_out']), figs['k_out']
-    # it was moving before the kill, then halted for the stated reason and held
+    # it was moving before the kill, then halted and held
     assert figs['moving_before'] and max(figs['moving_before']) > 0.0
     assert figs['halted'], [s for _, s in figs['status']][-20:]
     assert 'holding until robot/stop false' in figs['halted'][0][1]
@@ -258,12 +289,29 @@ def _check_halt(figs: dict[str, Any], reason: str) -> None:
     assert figs['zero_velocity_stamp_s'] <= bound, (figs['zero_velocity_stamp_s'], bound)
     assert figs['zero_velocity_s'] <= bound + DELIVERY_SLACK_S, (figs['zero_velocity_s'], bound)
     assert figs['halt_status_s'] <= bound + DELIVERY_SLACK_S, (figs['halt_status_s'], bound)
-    # it held, then ended the run; the victim's silence was detected by its own watchdog (under
-    # load a tracking gap at the kill can halt the driver first: seen with a core kept busy,
-    # 'ended: held 2 s after tracking lost' while the log shows 'controller silent' 0.7 s later)
+    # the first halt after the kill is the victim's silence, or, when the nmpc was killed,
+    # tracking lost over a hole in the tip stream longer than the tracking timeout that ended
+    # after the kill: a peer's SIGKILL can stall the graph's DDS traffic for over a second
+    # (docs/faults.md, "A peer's SIGKILL stalls the graph": the driver published no joint state
+    # for 1.73 s, so no frame and no tip was made); halting on it is the fail-safe answer
+    ends = [t for t, s in figs['status'] if s.startswith('ended: ')]
+    t_end = ends[0] if ends else figs['status'][-1][0]
+    figs['tip_hole_s'] = _tip_hole_s(figs['tips'], figs['t_kill_ns'], t_end)
+    first = figs['halted'][0][1]
+    figs['first_halt'] = next((r for r in REASON.values() if f'halted: {r}' in first), first)
+    if victim == 'nmpc' and figs['first_halt'] == REASON['tracker']:
+        assert figs['tip_hole_s'] > TRACKING_TIMEOUT_S, (first, figs['tip_hole_s'])
+    else:
+        assert figs['first_halt'] == reason, first
+    # it held, then ended the run; the victim's silence was detected by its own watchdog, in
+    # time (the driver's log stamps: wall clock, real-time run), whatever halted first (the nmpc
+    # run holds past the command timeout, HOLD_TIMEOUT_S)
     assert any(s.startswith('ended: held') for _, s in figs['status'])
     driver_log = (Path(figs['bag']).parent / 'logs' / 'robot_driver.log').read_text()
-    assert f'watchdog: {reason}' in driver_log, driver_log[-2000:]
+    detected = [float(t) for t, r in WATCHDOG_LOG.findall(driver_log) if r == reason]
+    assert detected, driver_log[-2000:]
+    figs['victim_detected_s'] = detected[0] - figs['t_kill_ns'] * 1e-9
+    assert figs['victim_detected_s'] <= bound, (figs['victim_detected_s'], bound)
     _report(Path(figs['bag']).parents[2], figs)
 
 
@@ -271,7 +319,7 @@ def _check_halt(figs: dict[str, Any], reason: str) -> None:
 def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
         tmp_path: Path) -> None:
     figs = _run_kill(tmp_path, 'tracker', kill_recorder=True)
-    _check_halt(figs, 'tracking lost')
+    _check_halt(figs)
     # the recorder's launcher names the recorder and the signal
     assert figs['b_rc'] == 1, figs['b_out']
     assert re.search(r'process recorder \(pid \d+\) died during the run: killed by signal '
@@ -304,5 +352,5 @@ def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
 @pytest.mark.slow
 def test_sigkill_nmpc_halts_driver(tmp_path: Path) -> None:
     figs = _run_kill(tmp_path, 'nmpc', kill_recorder=False)
-    _check_halt(figs, 'controller silent')
+    _check_halt(figs)
     assert figs['b_rc'] == 0, figs['b_out'][-3000:]  # the rest of the graph stops cleanly
