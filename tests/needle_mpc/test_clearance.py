@@ -213,6 +213,38 @@ def test_only_the_path_still_to_be_cut_is_checked():
     assert check_clearance(d, y, 0.068, OB, CFG, from_depth_m=0.09).ok  # nothing left
 
 
+def test_the_controller_limits_only_the_path_from_where_its_decision_takes_effect(model):
+    # the decision at 40 mm takes effect at d_a = 40 + V t_max = 42 mm (2 mm/s, t_max 1 s): its
+    # plan and its limit reach the robot by then.  The free path comes closest to the obstacle
+    # near 41 mm, 1.1-1.2 mm from its edge, inside the widened disc, and moves away after:
+    # a limit inside [40, 42] mm would arrive behind the needle and stop it at once beside an
+    # obstacle it has passed (seed 1080212 of the tip chain, session 11), so there is none;
+    # checked from the depth now (limit_from_apply false, sessions 3-10) there is
+    free = model.predict(model.initial_state(), 0.08, 2e-3, [])
+    y = lambda d: float(np.interp(d, free.depth_m, free.tip_m))  # noqa: E731
+    ob = Obstacle(0.041, y(0.041) - 0.0031, 0.002)
+    pc, desired, _ = scenario('II', obstacle=ob, u_max=0)
+    meas = Measurement(depth_m=0.04, tip_depth_m=0.04, tip_m=y(0.04))
+    out = {}
+    for from_apply in (True, False):
+        cfg = replace(CFG, limit_from_apply=from_apply)
+        ctrl = NmpcController(model, make_solver('exact'), desired,
+                              ControllerConfig(pc, 1.0, clearance=cfg), ob)
+        out[from_apply] = res = ctrl.step(meas)
+        assert res.measured_depth_m == 0.04 and res.clearance is not None
+    assert out[True].clearance.ok and math.isinf(out[True].depth_limit_m)
+    assert not out[False].clearance.ok and out[False].depth_limit_m < 0.041
+    ch = out[False].clearance  # inside the widened disc, outside the required clearance
+    assert 1e-3 < ch.predicted_clearance_m < ch.needed_m and ch.depth_m < 0.042
+    # a path that still comes closer beyond d_a is limited as before: the obstacle at 46 mm
+    ob2 = Obstacle(0.046, y(0.046) - 0.0031, 0.002)
+    pc2, desired2, _ = scenario('II', obstacle=ob2, u_max=0)
+    ctrl2 = NmpcController(model, make_solver('exact'), desired2,
+                           ControllerConfig(pc2, 1.0, clearance=CFG), ob2)
+    res2 = ctrl2.step(meas)
+    assert not res2.clearance.ok and 0.042 < res2.depth_limit_m < 0.046
+
+
 def test_the_stop_counts_only_the_uncertainty_added_beyond_the_needle():
     # beside the obstacle, 1.23-1.25 mm from its edge on a path that comes 0.02 mm closer within
     # 0.3 mm: the whole tube (1 + 2 sigma0 = 1.28 mm here) would stop the needle for the

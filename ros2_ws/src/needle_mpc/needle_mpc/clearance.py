@@ -76,6 +76,13 @@ class ClearanceConfig:
         the controller first re-plans with the check's own tube as the constraint (the
         escape plan) and takes it if it keeps the clearance (or moves the limit deeper); the
         stop stays for when no plan does [m].
+    limit_from_apply : the controller checks, and limits, the path from the decision's
+        application depth d_a = depth + V t_max on (True), not from the needle's depth now: a
+        decision's plan and its limit reach the robot within the time offset, by d_a, so a
+        limit in [depth, d_a] arrives behind the needle and stops it at once, beside the
+        obstacle it has already passed, for a stretch no decision can change any more; that
+        stretch was the previous decision's to limit (it checked from its own d_a, this
+        decision's depth when the period is t_max).  False: from the depth now (sessions 3-10).
     plan_relief_per_m, plan_relief_max_m : beyond ``plan_cap_m`` the planner's constraint
         narrows by ``plan_relief_per_m`` per metre of further lookahead, at most
         ``plan_relief_max_m`` and never below ``required_m``: the mean error of the far
@@ -93,6 +100,7 @@ class ClearanceConfig:
     stop_buffer_m: float = 5e-4
     stop_on_growth: bool = True
     escape_within_m: float = 6e-3
+    limit_from_apply: bool = True
     plan_relief_per_m: float = DEFAULT_PLAN_RELIEF_PER_M
     plan_relief_max_m: float = DEFAULT_PLAN_RELIEF_MAX_M
 
@@ -178,6 +186,10 @@ CLEARANCE_DECLARATIONS: dict[str, tuple[str, Optional[float], Optional[float], s
         "the stop's widening counts only the uncertainty added beyond the needle's depth "
         'now (false: the whole tube)',
         None, None, ''),
+    'clearance_limit_from_apply': (
+        "the check and its depth limit start at the decision's application depth "
+        'd_a = depth + V t_max, where its plan and limit take effect (false: at the depth now)',
+        None, None, ''),
     'clearance_escape_within_m': (
         'a depth limit closer than this ahead of the needle is first answered by '
         "re-planning with the check's own tube (the escape plan); 0: never",
@@ -208,7 +220,7 @@ def clearance_from_params(values: Mapping[str, object],
         if field_name is None:
             raise ValueError(f'unknown clearance parameter {name!r}; known: '
                              f'{", ".join(sorted(CLEARANCE_PARAMS))}')
-        if field_name == 'stop_on_growth':
+        if field_name in ('stop_on_growth', 'limit_from_apply'):
             if not isinstance(value, bool):
                 raise ValueError(f'{name} must be true or false, got {value!r}')
         elif isinstance(value, bool) or not isinstance(value, (int, float)):

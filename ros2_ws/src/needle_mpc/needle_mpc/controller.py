@@ -346,6 +346,7 @@ class NmpcController:
         self.sent_plan: tuple[float, ...] = ()
         self.solves = 0
         self.escapes = 0  # decisions that took the escape plan (clearance check near a limit)
+        self.last_limit_m = math.inf  # the depth limit the last decision sent [m]
         self._scenario_models: dict[float, MechanicsModel] = {}
 
     def set_speed(self, speed_mps: float) -> None:
@@ -368,6 +369,7 @@ class NmpcController:
         self.sent_plan = ()
         self.solves = 0
         self.escapes = 0
+        self.last_limit_m = math.inf
         self.model = self.nominal_model
         if self.adaptation is not None:
             self.adaptation.reset()
@@ -450,8 +452,14 @@ class NmpcController:
         check = None
         path_d, path_y = self._whole_path(seg_d, seg_y, pdepth, ptip)
         if check_cfg is not None and self.obstacle is not None and path_d.size:
+            # the path this decision can still limit: from d_a (limit_from_apply), where its
+            # plan and its limit take effect; the stretch before it was the previous decision's,
+            # and where that one's limit holds the needle short of d_a, from that limit on (a
+            # needle held there does not reach d_a: a deeper limit would release it)
+            d_from = max(d_now, min(d_apply, self.last_limit_m)) \
+                if check_cfg.limit_from_apply else d_now
             check = check_clearance(path_d, path_y, d_meas, self.obstacle, check_cfg,
-                                    from_depth_m=d_now)
+                                    from_depth_m=d_from)
             if not check.ok and check.depth_limit_m < d_now + check_cfg.escape_within_m \
                     and problem is not None and problem.n_candidates:
                 # the limit is near: before stopping, the plan that keeps the check's own
@@ -462,13 +470,14 @@ class NmpcController:
                 e_tip = esc.tips(esc.indices_of(e_new)) if e_new else esc.base_m
                 e_d, e_y = self._whole_path(seg_d, seg_y, esc.depths_m, e_tip)
                 e_check = check_clearance(e_d, e_y, d_meas, self.obstacle, check_cfg,
-                                          from_depth_m=d_now)
+                                          from_depth_m=d_from)
                 if e_check.ok or e_check.depth_limit_m > check.depth_limit_m:
                     self.escapes += 1
                     new, solution, check = e_new, e_sol, e_check
                     pdepth, ptip, path_d, path_y = esc.depths_m, e_tip, e_d, e_y
         plan = tuple(sorted(committed + new))
         self.sent_plan = plan
+        self.last_limit_m = check.depth_limit_m if check is not None else math.inf
         self.solves += 1
         return PlanResult(plan, d_apply, committed, solution, pdepth, ptip,
                           time.perf_counter() - t0, estimate, check, path_d, path_y, d_meas)
