@@ -18,6 +18,14 @@ chain's robot inserts from 0 mm and decides there, where the plant holds the nee
 and the model does not (errors up to 1.2 mm, which set the near field's quantile before).
 
     python scripts/calibrate_clearance.py --seed 0 --runs 20 --sensing tip --period 1.0
+
+``--closed-loop K ...`` calibrates the tube's k instead: the insertions are steered with the
+chain's tube at each k and the least k whose runs all keep the clearance (plus a reserve) is
+printed (``closed_loop``); the chain's tubes of ``needle_mpc.clearance.CHAIN_TUBES`` came from
+both steps.
+
+    python scripts/calibrate_clearance.py --seed 0 --runs 20 --sensing ultrasound --period 0.5 \
+        --adaptation --closed-loop 1.0 1.5 2.0
 """
 
 import argparse
@@ -32,13 +40,14 @@ import numpy as np
 LOOKAHEADS_MM = (1, 2, 3, 5, 7, 10, 15, 20, 30, 40, 60)
 
 
-def errors_of(args: tuple) -> tuple[int, dict, float, Optional[float]]:
-    """Run (seed, harness kwargs, least measured depth [m]): seed, errors, clearance, stop."""
+def errors_of(args: tuple) -> tuple[int, dict, float, Optional[float], float]:
+    """Run (seed, harness kwargs, least measured depth [m]): seed, errors, clearance, stop, e."""
     from needle_evaluation.harness import HarnessConfig, run
 
     seed, cfg_kw, min_depth_m = args
     res = run('obstacle', 'nmpc', seed, HarnessConfig(**cfg_kw))
-    return (seed, residuals(res, min_depth_m), res.clearance_m, res.stopped_at_m)
+    return (seed, residuals(res, min_depth_m), res.clearance_m, res.stopped_at_m,
+            res.final_error_m)
 
 
 def residuals(res, min_depth_m: float) -> dict[int, list[float]]:
@@ -70,12 +79,55 @@ def harness_kwargs(args: argparse.Namespace) -> dict:
 
         from needle_mpc.controller import controller_model_options
         cfg_kw['model_options'] = replace(controller_model_options(), reinit=args.reinit)
-    tube = {k: v for k, v in (('sigma0_m', args.sigma0), ('sigma_per_m', args.sigma_per_m))
-            if v is not None}
+    # the chain's own tube (needle_mpc.clearance.chain_tube) with these values
+    tube = {k: v for k, v in (('clearance_sigma0_m', args.sigma0),
+                              ('clearance_sigma_per_m', args.sigma_per_m)) if v is not None}
     if tube:
-        from needle_mpc.clearance import ClearanceConfig
-        cfg_kw['clearance'] = ClearanceConfig(**tube)
+        cfg_kw['clearance'] = tube
     return cfg_kw
+
+
+def closed_loop(args: argparse.Namespace, cfg_kw: dict) -> int:
+    """
+    The closed-loop k: steer the seeds with the tube at each k and keep the least that holds.
+
+    For each ``k`` of ``--closed-loop`` the insertions run with ``clearance_k`` =
+    ``clearance_plan_k`` = k (the chain's sigma); printed per k: the least and median true
+    clearance, the runs stopped on the depth limit, the mean final error.  The chain's k is the
+    least k whose runs all keep the required clearance plus ``CLOSED_LOOP_RESERVE_M`` and none
+    stopped: the realized clearance, not the open-loop errors, is what the guarantee is about
+    (the last decisions before the obstacle re-plan from near it, and the 1 mm flip grid
+    rounds each plan's clearance up).
+    """
+    from needle_mpc.clearance import chain_tube, CLOSED_LOOP_RESERVE_M
+
+    tube = chain_tube(args.sensing)
+    need = tube.required_m + CLOSED_LOOP_RESERVE_M
+    chosen = None
+    print(f'{"k":>5} {"least":>7} {"median":>7} {"stopped":>7} {"e_mean":>7}   (true clearance '
+          f'and final error, mm; {args.runs} runs from seed {args.seed}, {args.sensing})')
+    for k in sorted(args.closed_loop):
+        kw = dict(cfg_kw)
+        kw['clearance'] = dict(kw.get('clearance', {}), clearance_k=k, clearance_plan_k=k)
+        jobs = [(s, kw, args.min_depth_mm * 1e-3)
+                for s in range(args.seed, args.seed + args.runs)]
+        with ProcessPoolExecutor(max(1, args.workers)) as ex:
+            results = list(ex.map(errors_of, jobs))
+        clear = np.array([r[2] for r in results])
+        stopped = sum(r[3] is not None for r in results)
+        errors = np.array([r[4] for r in results])
+        holds = stopped == 0 and bool(np.all(clear >= need))
+        print(f'{k:5.2f} {clear.min() * 1e3:7.3f} {np.median(clear) * 1e3:7.3f} {stopped:7d} '
+              f'{errors.mean() * 1e3:7.3f}   {"holds" if holds else "does not hold"}')
+        if holds and chosen is None:
+            chosen = k
+    if chosen is None:
+        print(f'closed loop: no k of {sorted(args.closed_loop)} keeps {need * 1e3:.3f} mm in '
+              'every run')
+        return 1
+    print(f'closed loop: clearance_k = clearance_plan_k = {chosen:g} (the least k whose runs '
+          f'all keep {need * 1e3:.3f} mm and none stopped)')
+    return 0
 
 
 def parser() -> argparse.ArgumentParser:
@@ -101,6 +153,10 @@ def parser() -> argparse.ArgumentParser:
                     help='count the decisions measured at least this deep [mm] (default 6: '
                     'beyond the 5 mm hand pre-insertion, where the plant holds the needle '
                     'straight while the model already bends it)')
+    ap.add_argument('--closed-loop', type=float, nargs='+', default=None, metavar='K',
+                    help="instead of the open-loop fit: steer the seeds with the chain's tube "
+                         'at each k (clearance_k = clearance_plan_k = K) and print the least '
+                         'k whose runs all keep the required clearance plus the reserve')
     ap.add_argument('--workers', type=int, default=2)
     ap.add_argument('--json', default=None, help='write the table and the fit here')
     return ap
@@ -114,6 +170,11 @@ def main(argv: Optional[list] = None) -> int:
               '--min-depth-mm >= 0', file=sys.stderr)
         return 2
     cfg_kw = harness_kwargs(args)
+    if args.closed_loop is not None:
+        if not all(math.isfinite(k) and k > 0.0 for k in args.closed_loop):
+            print('calibrate_clearance: --closed-loop takes k > 0', file=sys.stderr)
+            return 2
+        return closed_loop(args, cfg_kw)
     jobs = [(s, cfg_kw, args.min_depth_mm * 1e-3)
             for s in range(args.seed, args.seed + args.runs)]
     with ProcessPoolExecutor(max(1, args.workers)) as ex:

@@ -1,5 +1,6 @@
 """The harness, full system (scripts/sim_loop.py): determinism, a short run, the factories."""
 
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -82,7 +83,7 @@ def test_controller_factory():
     assert isinstance(kin.controller.model, KinematicModel)
     assert isinstance(kin.controller.solver, ExactSolver)
     assert kin.obstacle is not None and kin.problem.obstacle_margin_m == 1.0e-3
-    assert kin.problem.rotation_penalty_mm2 == 0.1  # scenario II's (issue 29, session 5)
+    assert kin.problem.rotation_penalty_mm2 == 0.05  # scenario II's (issue 29, session 11)
     assert (kin.period_s, kin.t_max_s) == (1.0, 1.0)
     nmpc = make_controller('nmpc', 'straight')
     assert isinstance(nmpc.controller.model, MechanicsModel)
@@ -126,3 +127,35 @@ def test_unknown_controller_and_scenario_rejected():
         run_insertion('straight', 'pid')
     with pytest.raises(ValueError, match='scenario'):
         run_insertion('curvy', 'none')
+
+
+def test_each_sensing_chain_steers_with_its_own_calibrated_tube_as_the_graph_does():
+    import yaml
+
+    from needle_mpc.clearance import (
+        chain_tube,
+        CHAIN_TUBES,
+        CLEARANCE_PARAMS,
+        ClearanceConfig,
+        ULTRASOUND_TUBE,
+    )
+    assert HarnessConfig(sensing='tip').clearance == ClearanceConfig() == chain_tube('tip')
+    us = HarnessConfig(sensing='ultrasound').clearance
+    assert us == ULTRASOUND_TUBE == CHAIN_TUBES['ultrasound'] and us != ClearanceConfig()
+    assert (us.k, us.plan_k) == (1.0, 1.0) and us.sigma0_m < ClearanceConfig().sigma0_m
+    # a mapping of the node's parameters changes the chain's tube, not the node's defaults
+    got = HarnessConfig(sensing='ultrasound', clearance={'clearance_plan_k': 1.5}).clearance
+    assert got == replace(ULTRASOUND_TUBE, plan_k=1.5)
+    assert HarnessConfig(sensing='tip', clearance={'clearance_plan_k': 2.5}).clearance \
+        == replace(ClearanceConfig(), plan_k=2.5)
+    assert HarnessConfig(clearance=None).clearance is None
+    with pytest.raises(ValueError, match="'chain'"):
+        HarnessConfig(clearance='wide')
+    with pytest.raises(ValueError, match='no calibrated clearance tube'):
+        chain_tube('stereo')
+    # the graph's obstacle scenario (an ultrasound chain) sets the same tube on the nmpc
+    nmpc = yaml.safe_load(scenario_path('obstacle').read_text())['nmpc']['ros__parameters']
+    for name, field_name in CLEARANCE_PARAMS.items():
+        assert nmpc.get(name, getattr(ClearanceConfig(), field_name)) \
+            == getattr(ULTRASOUND_TUBE, field_name), name
+    assert nmpc['rotation_penalty_mm2'] == 0.05

@@ -56,7 +56,7 @@ from needle_model.calibration import apply_values
 from needle_model.mechanics import MechanicsModel, ModelOptions
 from needle_model.params import NeedleParams
 from needle_mpc.adaptation import CurvatureEstimator
-from needle_mpc.clearance import clearance_from_params, ClearanceConfig
+from needle_mpc.clearance import chain_tube, clearance_from_params, ClearanceConfig
 from needle_mpc.controller import (
     advance_path,
     controller_model_options,
@@ -112,6 +112,10 @@ def resolve_scenario(name: str | Scenario) -> Scenario:
 
 
 # -- settings ----------------------------------------------------------------------------------
+# HarnessConfig.clearance's default: the sensing chain's calibrated tube (chain_tube)
+CHAIN = 'chain'
+
+
 @dataclass(frozen=True)
 class HarnessConfig:
     """
@@ -155,11 +159,13 @@ class HarnessConfig:
     max_time_s : give up after this much simulated time.
     record_frames : keep every k-th frame (0: none) with its ROI, for figures.
     clearance : the controllers' obstacle clearance check and planning tube
-        (``needle_mpc.clearance``; the nmpc node's defaults); None: neither (the plan keeps
-        ``obstacle_margin_m`` only and nothing stops the insertion before the obstacle).  A
-        mapping of the nmpc node's ``clearance_*`` parameters (``clearance_plan_k``: 1.5)
-        stands for the defaults with those values (``clearance_from_params``; what
-        ``evaluate.py --clearance-param`` and a params file's nmpc section give).
+        (``needle_mpc.clearance``); ``CHAIN`` (the default): the sensing chain's calibrated
+        tube (``chain_tube``: the nmpc node's defaults with tip sensing, the obstacle
+        scenario's through ultrasound); None: neither (the plan keeps ``obstacle_margin_m``
+        only and nothing stops the insertion before the obstacle).  A mapping of the nmpc
+        node's ``clearance_*`` parameters (``clearance_plan_k``: 1.5) stands for the chain's
+        tube with those values (``clearance_from_params``; what ``evaluate.py
+        --clearance-param`` and a params file's nmpc section give).
     model_params : the controller model's calibrated parameters, the ``model_*`` values of a
         ``needle_calibrate`` params file (``needle_model.calibration.apply_values``; negative:
         Table 1); None: Table 1.  Not the 'model' plant's.
@@ -197,22 +203,13 @@ class HarnessConfig:
     watchdog: bool = True
     max_time_s: float = 200.0
     record_frames: int = 0
-    clearance: Optional[ClearanceConfig] = field(default_factory=ClearanceConfig)
+    clearance: object = CHAIN
     model_params: Optional[Mapping[str, float]] = None
     planned_flips_m: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         name = type(self).__name__
         _check_calibration_fields(self, name)
-        if isinstance(self.clearance, Mapping):
-            try:
-                object.__setattr__(self, 'clearance', clearance_from_params(self.clearance))
-            except ValueError as exc:
-                raise ValueError(f'{name}.clearance: {exc}') from exc
-        elif self.clearance is not None and not isinstance(self.clearance, ClearanceConfig):
-            raise ValueError(f'{name}.clearance must be a ClearanceConfig, a mapping of the '
-                             f"nmpc node's clearance_* parameters or None, got "
-                             f'{type(self.clearance).__name__}')
         if self.plant_effects is not None:
             object.__setattr__(self, 'plant_effects',
                                check_effects(self.plant_effects, f'{name}.plant_effects'))
@@ -220,6 +217,18 @@ class HarnessConfig:
             raise ValueError(f'{name}.plant must be one of {PLANTS}, got {self.plant!r}')
         if self.sensing not in SENSING:
             raise ValueError(f'{name}.sensing must be one of {SENSING}, got {self.sensing!r}')
+        if isinstance(self.clearance, str) and self.clearance == CHAIN:
+            object.__setattr__(self, 'clearance', chain_tube(self.sensing))
+        elif isinstance(self.clearance, Mapping):
+            try:
+                object.__setattr__(self, 'clearance', clearance_from_params(
+                    self.clearance, base=chain_tube(self.sensing)))
+            except ValueError as exc:
+                raise ValueError(f'{name}.clearance: {exc}') from exc
+        elif self.clearance is not None and not isinstance(self.clearance, ClearanceConfig):
+            raise ValueError(f"{name}.clearance must be a ClearanceConfig, 'chain', a "
+                             f"mapping of the nmpc node's clearance_* parameters or None, got "
+                             f'{type(self.clearance).__name__}')
         if self.sensing == 'ultrasound' and self.plant != 'fe':
             raise ValueError(f"{name}.sensing 'ultrasound' images the FE plant's needle shape: "
                              f"it needs plant 'fe', got {self.plant!r}")

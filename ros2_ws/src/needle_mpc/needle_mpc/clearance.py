@@ -149,6 +149,32 @@ class ClearanceConfig:
         return np.sqrt(var)
 
 
+# The tube of each sensing chain the evaluation and the scenario files steer with
+# (``chain_tube``).  The tip chain keeps the defaults above.  The ultrasound chain's is its own
+# calibration (session 11): ``scripts/calibrate_clearance.py --sensing ultrasound --period 0.5
+# --adaptation`` on calibration seeds 0-19 fitted sigma0 0.0729 mm and growth 0.0137 (the tip
+# chain's q99 near-field error is 0.18 mm, the tracker's 0.15 mm), and its closed-loop k
+# (``--closed-loop``: the least k whose insertions on those seeds keep the required clearance
+# plus the 0.03 mm reserve, ``CLOSED_LOOP_RESERVE_M``) is 1.0: through ultrasound the least
+# true clearance was 1.057 mm there with k = 1, while the tip chain's seed 3 ends at 0.987 mm
+# with any k <= 1.75 and at 1.048 mm with 2 (docs/evaluation.md, "Issue 29, session 11").
+# The graph's obstacle scenario (an ultrasound chain) sets the same values.  A new chain (an
+# image source, a sensor) runs its own calibration: these are this simulator's.
+CLOSED_LOOP_RESERVE_M = 3e-5
+ULTRASOUND_TUBE = ClearanceConfig(sigma0_m=7.29e-5, sigma_per_m=0.0137, k=1.0, plan_k=1.0)
+CHAIN_TUBES: dict[str, ClearanceConfig] = {'tip': ClearanceConfig(),
+                                           'ultrasound': ULTRASOUND_TUBE}
+
+
+def chain_tube(sensing: str) -> ClearanceConfig:
+    """The calibrated tube of a sensing chain, 'tip' or 'ultrasound' (``CHAIN_TUBES``)."""
+    try:
+        return CHAIN_TUBES[sensing]
+    except KeyError:
+        raise ValueError(f'no calibrated clearance tube for sensing {sensing!r}; known: '
+                         f'{", ".join(sorted(CHAIN_TUBES))}') from None
+
+
 # the nmpc node's ROS parameter of each ClearanceConfig field (``clearance_`` + the field's name;
 # the node declares them all, tests/needle_mpc/test_clearance.py), so that a params file or a
 # command line names the tube as the node does

@@ -181,6 +181,14 @@ class PlanResult:
 SCENARIO_I_TARGET_WEIGHT = 0.7
 PAPER_SCENARIO_I_TARGET_WEIGHT = 0.0
 
+# Scenario II's Lambda (eq. 23) [mm^2].  0.1 from session 5 (0.5 kept 1-flip plans that end
+# far from the target); session 11: 0.05, as the narrower ultrasound tube brought 1-flip plans
+# back (5 of 50 runs through ultrasound, seeds 1080400-1080449, ending 0.46-1.03 mm off with
+# oracles of 0.00-0.05 mm: two more flips cost 0.2 mm^2, more than their gain in the target
+# term); with 0.05 those 5 ended 0.02-0.51 mm off with 3 flips, the other 45 unchanged, and the
+# tip chain unchanged on 1080300-1080349 (docs/evaluation.md, "Issue 29, session 11")
+SCENARIO_II_ROTATION_PENALTY_MM2 = 0.05
+
 # the paper's geometry (Sec. 7.2): target at 140 mm, a 4 mm obstacle at 70 mm, the path 3 mm
 # from its centroid (scenario I ignores the obstacle); the scenario files give the same numbers
 PAPER = ScenarioGeometry(obstacle_radius_m=0.002)
@@ -216,14 +224,14 @@ def scenario(name: str, target_depth_m: Optional[float] = None,
         return replace(cfg, **problem_kw), straight_line(target_depth_m, target_y_m), None
     if name == 'II':
         ob = obstacle if obstacle is not None else obstacle_of(geo)
-        # Lambda 0.1 mm^2 and the margin at the required 1.0 mm clearance (the clearance tube,
+        # Lambda SCENARIO_II_ROTATION_PENALTY_MM2 (0.05 since session 11, 0.1 from session 5)
+        # and the margin at the required 1.0 mm clearance (the clearance tube,
         # needle_mpc.clearance, adds the prediction's uncertainty): issue 29, session 5, on the
-        # tuning seeds 0-19 with the 8-mode model (Lambda 0.5 kept 1-flip plans that end far
-        # from the target; a 1.25 mm margin bound the plan above the tube).  Session 1 had
-        # Lambda 0.5 and 1.25 mm (docs/evaluation.md)
+        # tuning seeds 0-19 with the 8-mode model (a 1.25 mm margin bound the plan above the
+        # tube).  Session 1 had Lambda 0.5 and 1.25 mm (docs/evaluation.md)
         cfg = ProblemConfig(horizon_m=0.0, target_depth_m=target_depth_m, u_max=3,
                             target_weight=0.5, obstacle_margin_m=1.0e-3,
-                            rotation_penalty_mm2=0.1)
+                            rotation_penalty_mm2=SCENARIO_II_ROTATION_PENALTY_MM2)
         path = cubic_around_obstacle(ob, distance_m, target_depth_m, target_y_m)
         return replace(cfg, **problem_kw), path, ob
     raise ValueError(f"scenario must be 'I' or 'II', got {name!r}")

@@ -70,7 +70,7 @@ nmpc:
   ros__parameters:
     scenario: 'II'
     obstacle_margin_m: 0.001
-    rotation_penalty_mm2: 0.1
+    rotation_penalty_mm2: 0.05
     u_max: 3
     horizon_m: -1.0
     solver: exact

@@ -96,7 +96,7 @@ nmpc:
   ros__parameters:
     scenario: 'II'
     obstacle_margin_m: 0.001        # predicted tip path kept radius + 1.0 mm (+ the clearance tube)
-    rotation_penalty_mm2: 0.1       # Lambda of eq. 23 (tuned, docs/evaluation.md, issue 29 s5)
+    rotation_penalty_mm2: 0.05      # Lambda of eq. 23 (docs/evaluation.md, issue 29 s11; 0.1 s5)
     u_max: 3
     horizon_m: -1.0              # scenario default: the whole insertion
     solver: exact
@@ -105,7 +105,13 @@ nmpc:
     # the bevel-force scale re-estimated from the tracked history (model/estimate, recorded)
     adaptation: true
     # the true tip keeps 1 mm from the obstacle's boundary: each decision is checked against
-    # 1 mm + 2 sigma(L) (sigma calibrated by scripts/calibrate_clearance.py), the plan kept in
-    # a 3-sigma tube, and mpc/depth_limit says where to stop when no plan clears
+    # 1 mm + k sigma(L), the plan kept in the plan_k tube, and mpc/depth_limit says where to
+    # stop when no plan clears.  The ultrasound chain's own tube (needle_mpc.clearance
+    # ULTRASOUND_TUBE): sigma from scripts/calibrate_clearance.py on its calibration seeds, k
+    # from its closed-loop calibration (--closed-loop); a new image source calibrates its own
     clearance_check: true
     clearance_required_m: 0.001
+    clearance_sigma0_m: 7.29e-05
+    clearance_sigma_per_m: 0.0137
+    clearance_k: 1.0
+    clearance_plan_k: 1.0
