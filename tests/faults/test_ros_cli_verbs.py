@@ -45,7 +45,9 @@ def _verb(rig: DriverRig, *args: str, timeout: float = 60.0) -> subprocess.Compl
     finally:
         if proc.poll() is None:
             proc.kill()
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+    done = subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+    done.pid = proc.pid  # (the process the driver names, e.g. as a release's publisher)
+    return done
 
 
 def test_pub_resumes_a_latched_driver(ros_context: Any, executor: Any) -> None:
@@ -60,11 +62,19 @@ def test_pub_resumes_a_latched_driver(ros_context: Any, executor: Any) -> None:
     held = r.depth()
     r.spin_for(0.3)
     assert r.last_status().startswith('halted') and r.depth() == held  # latched
+    since = len(r.status)
     out = _verb(r, 'pub', 'robot/stop', 'std_msgs/msg/Bool', '{data: false}', '--once')
     assert out.returncode == 0, out.stderr
     assert 'publishing #1: Bool(data=False)' in out.stdout
-    assert r.spin(lambda: r.running(held))
-    assert r.depth() > held
+    # the release resumed the driver: a 'running' status since the latch and a joint sample
+    # past the held depth, as they came while the verb ran.  Not the state at the verb's exit:
+    # the verb leaves 0.3-3 s after its release took effect (its reliable writer waits for
+    # the ack), and a hole over tracking_timeout_s in this thread's spinning meanwhile (the
+    # rig's tracker and the driver run here; a suite run had one as the verb's participant
+    # left) is a real hole in the tip stream: the driver halts and latches again, rightly.
+    assert r.spin(lambda: 'running' in [s for _, s in r.status[since:]] and r.depth() > held)
+    resumed = [line for line in r.driver.log_lines if line.startswith('resumed by')]
+    assert len(resumed) == 1 and f'pid {out.pid})' in resumed[0], resumed  # the verb's process
 
 
 def test_pub_refuses_a_field_the_type_does_not_have(ros_context: Any) -> None:
