@@ -79,14 +79,14 @@ def test_the_closed_loop_k_is_the_least_whose_runs_all_keep_the_clearance(monkey
     seen = []
 
     def fake_run(job: tuple) -> tuple:
-        # a run's true clearance grows with the tube's k: 1.0 mm + (k - 0.8) 0.1 mm - 0.01 mm
+        # a run's true clearance grows with the tube's k: 1.0 mm + (k - 0.8) 0.15 mm - 0.01 mm
         # per seed; seed 0 stops on the depth limit with k < 1.2
         seed, kw, _min_depth = job
         tube = kw['clearance']
         k = tube['clearance_k']
         assert tube['clearance_plan_k'] == k and tube['clearance_sigma0_m'] == 5e-5
         seen.append((seed, k))
-        clear = 1e-3 + (k - 0.8) * 1e-4 - seed * 1e-5
+        clear = 1e-3 + (k - 0.8) * 1.5e-4 - seed * 1e-5
         return seed, {}, clear, (0.06 if seed == 0 and k < 1.2 else None), 1e-3
 
     monkeypatch.setattr(cc, 'errors_of', fake_run)
@@ -95,11 +95,12 @@ def test_the_closed_loop_k_is_the_least_whose_runs_all_keep_the_clearance(monkey
             '1.15', '1.5']
     assert cc.main(argv) == 0
     out = capsys.readouterr().out
-    # k 1.0: least 1.0 mm (under 1.03) and a stop; 1.15: 1.015 mm and a stop; 1.5: 1.05 mm
+    # the reserve is 0.06 mm: k 1.0: least 1.01 mm and a stop; 1.15: 1.0325 mm and a stop;
+    # 1.5: 1.085 mm, the least that holds
     assert 'clearance_k = clearance_plan_k = 1.5 ' in out
     assert sorted({k for _s, k in seen}) == [1.0, 1.15, 1.5, 2.0]
     assert out.count('does not hold') == 2 and out.count(' holds') == 2
     # nothing holds: it says so and fails
     assert cc.main(['--runs', '3', '--sigma0', '5e-5', '--closed-loop', '0.9', '1.0']) == 1
-    assert 'no k of [0.9, 1.0] keeps 1.030 mm' in capsys.readouterr().out
+    assert 'no k of [0.9, 1.0] keeps 1.060 mm' in capsys.readouterr().out
     assert cc.main(['--runs', '1', '--closed-loop', '0']) == 2

@@ -87,9 +87,9 @@ def test_the_params_files_tube_and_clearance_params_steer_as_the_node_would(tmp_
     assert kw['clearance'] == {'clearance_sigma0_m': 6e-5, 'clearance_sigma_per_m': 0.011,
                                'clearance_plan_k': 2.5, 'clearance_stop_on_growth': False}
     hc = evaluate.HarnessConfig(**kw)
-    # over the chain's own tube (the harness's default sensing is the ultrasound chain, k 1)
+    # over the chain's own tube (the harness's default sensing is the ultrasound chain, k 1.25)
     assert (hc.clearance.sigma0_m, hc.clearance.sigma_per_m, hc.clearance.plan_k,
-            hc.clearance.stop_on_growth, hc.clearance.k) == (6e-5, 0.011, 2.5, False, 1.0)
+            hc.clearance.stop_on_growth, hc.clearance.k) == (6e-5, 0.011, 2.5, False, 1.25)
     tip = evaluate.HarnessConfig(**kw, sensing='tip')
     assert (tip.clearance.plan_k, tip.clearance.k) == (2.5, 2.0)  # the node's default k
     # a run records the tube it steered with, and the oracle keeps the run's requirement

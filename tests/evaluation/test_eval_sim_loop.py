@@ -142,7 +142,7 @@ def test_each_sensing_chain_steers_with_its_own_calibrated_tube_as_the_graph_doe
     assert HarnessConfig(sensing='tip').clearance == ClearanceConfig() == chain_tube('tip')
     us = HarnessConfig(sensing='ultrasound').clearance
     assert us == ULTRASOUND_TUBE == CHAIN_TUBES['ultrasound'] and us != ClearanceConfig()
-    assert (us.k, us.plan_k) == (1.0, 1.0) and us.sigma0_m < ClearanceConfig().sigma0_m
+    assert (us.k, us.plan_k) == (1.25, 1.25) and us.sigma0_m < ClearanceConfig().sigma0_m
     # a mapping of the node's parameters changes the chain's tube, not the node's defaults
     got = HarnessConfig(sensing='ultrasound', clearance={'clearance_plan_k': 1.5}).clearance
     assert got == replace(ULTRASOUND_TUBE, plan_k=1.5)

@@ -113,5 +113,5 @@ nmpc:
     clearance_required_m: 0.001
     clearance_sigma0_m: 7.29e-05
     clearance_sigma_per_m: 0.0137
-    clearance_k: 1.0
-    clearance_plan_k: 1.0
+    clearance_k: 1.25
+    clearance_plan_k: 1.25
