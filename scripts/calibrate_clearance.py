@@ -106,21 +106,22 @@ def closed_loop(args: argparse.Namespace, cfg_kw: dict) -> int:
     chosen = None
     print(f'{"k":>5} {"least":>7} {"median":>7} {"stopped":>7} {"e_mean":>7}   (true clearance '
           f'and final error, mm; {args.runs} runs from seed {args.seed}, {args.sensing})')
-    for k in sorted(args.closed_loop):
-        kw = dict(cfg_kw)
-        kw['clearance'] = dict(kw.get('clearance', {}), clearance_k=k, clearance_plan_k=k)
-        jobs = [(s, kw, args.min_depth_mm * 1e-3)
-                for s in range(args.seed, args.seed + args.runs)]
-        with ProcessPoolExecutor(max(1, args.workers)) as ex:
+    with ProcessPoolExecutor(max(1, args.workers)) as ex:  # one pool for every k
+        for k in sorted(args.closed_loop):
+            kw = dict(cfg_kw)
+            kw['clearance'] = dict(kw.get('clearance', {}), clearance_k=k, clearance_plan_k=k)
+            jobs = [(s, kw, args.min_depth_mm * 1e-3)
+                    for s in range(args.seed, args.seed + args.runs)]
             results = list(ex.map(errors_of, jobs))
-        clear = np.array([r[2] for r in results])
-        stopped = sum(r[3] is not None for r in results)
-        errors = np.array([r[4] for r in results])
-        holds = stopped == 0 and bool(np.all(clear >= need))
-        print(f'{k:5.2f} {clear.min() * 1e3:7.3f} {np.median(clear) * 1e3:7.3f} {stopped:7d} '
-              f'{errors.mean() * 1e3:7.3f}   {"holds" if holds else "does not hold"}')
-        if holds and chosen is None:
-            chosen = k
+            clear = np.array([r[2] for r in results])
+            stopped = sum(r[3] is not None for r in results)
+            errors = np.array([r[4] for r in results])
+            holds = stopped == 0 and bool(np.all(clear >= need))
+            print(f'{k:5.2f} {clear.min() * 1e3:7.3f} {np.median(clear) * 1e3:7.3f} '
+                  f'{stopped:7d} {errors.mean() * 1e3:7.3f}   '
+                  f'{"holds" if holds else "does not hold"}', flush=True)
+            if holds and chosen is None:
+                chosen = k
     if chosen is None:
         print(f'closed loop: no k of {sorted(args.closed_loop)} keeps {need * 1e3:.3f} mm in '
               'every run')
