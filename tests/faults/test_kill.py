@@ -186,7 +186,7 @@ def _halt_figures(bag: Path, t_kill_ns: int) -> dict[str, Any]:
     zero_stamp = [st for t, x, v, st in joints if st >= t_kill_ns and v == 0.0]
     moving_before = [v for t, x, v, _ in joints if t < t_kill_ns][-20:]
     return {'info': reader.info, 'status': status, 'joints': joints, 'halted': halted,
-            'tips': tips,
+            'tips': tips, 'ended': [t for t, s in status if s.startswith('ended: ')],
             'zero': zero, 'moving_before': moving_before,
             'zero_stamp_ns': zero_stamp[0] if zero_stamp else None,
             'halt_status_s': (halted[0][0] - t_kill_ns) * 1e-9 if halted else None,
@@ -294,8 +294,7 @@ def _check_halt(figs: dict[str, Any]) -> None:
     # after the kill: a peer's SIGKILL can stall the graph's DDS traffic for over a second
     # (docs/faults.md, "A peer's SIGKILL stalls the graph": the driver published no joint state
     # for 1.73 s, so no frame and no tip was made); halting on it is the fail-safe answer
-    ends = [t for t, s in figs['status'] if s.startswith('ended: ')]
-    t_end = ends[0] if ends else figs['status'][-1][0]
+    t_end = figs['ended'][0] if figs['ended'] else figs['status'][-1][0]
     figs['tip_hole_s'] = _tip_hole_s(figs['tips'], figs['t_kill_ns'], t_end)
     first = figs['halted'][0][1]
     figs['first_halt'] = next((r for r in REASON.values() if f'halted: {r}' in first), first)
@@ -335,7 +334,7 @@ def test_sigkill_tracker_halts_driver_and_recorder_kill_leaves_a_readable_bag(
     # whose first line came early was killed 0.2 s into the recording (83 samples, once,
     # against the > 100 this test asserted until session 10)
     t_joint = [t for t, _x, _v, _st in figs['joints']]
-    ended = [t for t, s in figs['status'] if s.startswith('ended: ')]
+    ended = figs['ended']
     assert ended and t_joint and t_joint[-1] >= ended[0], (t_joint[-1:], ended)
     gaps = np.diff(np.asarray(t_joint)) * 1e-9
     assert gaps.max() < 0.5, gaps.max()
