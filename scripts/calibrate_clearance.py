@@ -19,6 +19,12 @@ and the model does not (errors up to 1.2 mm, which set the near field's quantile
 
     python scripts/calibrate_clearance.py --seed 0 --runs 20 --sensing tip --period 1.0
 
+It also prints the flip kink fit (``kink_gain_fit``): how much smaller the tissue's jump at a
+flip is than the model's, from the predictions that cross an executed flip, as the fraction
+``flip_kink_gain`` of the controller's ``ControllerConfig`` (``--flip-kink-gain`` steers the runs
+with one; the fit then adds what is left).  It is a measurement of the model, not a default:
+docs/needle_mpc.md, "The flip's kink".
+
 ``--closed-loop K ...`` calibrates the tube's k instead: the insertions are steered with the
 chain's tube at each k and the least k whose runs all keep the clearance (plus a reserve) is
 printed (``closed_loop``); the chain's tubes of ``needle_mpc.clearance.CHAIN_TUBES`` came from
@@ -47,7 +53,63 @@ def errors_of(args: tuple) -> tuple[int, dict, float, Optional[float], float]:
     seed, cfg_kw, min_depth_m = args
     res = run('obstacle', 'nmpc', seed, HarnessConfig(**cfg_kw))
     return (seed, residuals(res, min_depth_m), res.clearance_m, res.stopped_at_m,
-            res.final_error_m)
+            res.final_error_m, kink_residuals(res, min_depth_m))
+
+
+#: the flip kink fit: predictions that cross a flip at most this far ahead of the measured tip
+#: are compared with the true path ``KINK_AFTER_M`` beyond the flip (the kink made, the slow
+#: bend after it still small)
+KINK_LEAD_M = 3e-3
+KINK_AFTER_M = 3e-3
+
+
+def kink_residuals(res, min_depth_m: float) -> list[tuple[float, float]]:
+    """
+    The predictions across a flip: (flip depth, error toward the flip's new bevel side) [m].
+
+    For each decision whose prediction crosses an executed flip within ``KINK_LEAD_M``, the
+    predicted minus the true tip ``KINK_AFTER_M`` after the flip (before the next one), signed
+    toward the bevel's side after the flip: positive where the model's kink is larger than the
+    plant's.
+    """
+    d_true, y_true = res.true_m[:, 1], res.true_m[:, 2]
+    flips = sorted(res.flips_m)
+    out = []
+    for _t, d0, pd, pt in res.paths:
+        if pd.size < 2 or d0 < min_depth_m:
+            continue
+        for j, f in enumerate(flips):
+            d = f + KINK_AFTER_M
+            if not d0 < f <= d0 + KINK_LEAD_M or d > pd[-1] or d > d_true.max() \
+                    or (j + 1 < len(flips) and flips[j + 1] <= d):
+                continue
+            side = (-1) ** (j + 1)  # the bevel sign after the flip, from +1 at the entry
+            out.append((f, side * float(np.interp(d, pd, pt) - np.interp(d, d_true, y_true))))
+    return out
+
+
+def kink_gain_fit(results: list, cfg_kw: dict) -> Optional[tuple[float, float, int]]:
+    """
+    The flip kink gain that removes the mean kink residual, with its standard error and count.
+
+    The residuals (``kink_residuals``) over the controller's nominal model's kink at each flip
+    (``needle_mpc.problem.model_kink_m``), least squares, plus the gain the runs steered with
+    (the correction is linear in it).  None without residuals.
+    """
+    from needle_mpc.controller import make_model
+    from needle_mpc.problem import model_kink_m
+
+    pairs = [p for r in results for p in r[5]]
+    if not pairs:
+        return None
+    model = make_model('mechanics')
+    length = 2e-3
+    a = np.array([model_kink_m(model, f, 2e-3, length) for f, _ in pairs])
+    e = np.array([v for _, v in pairs])
+    gain = float(a @ e / (a @ a))
+    resid = e - gain * a
+    se = float(np.sqrt(np.sum(resid ** 2) / max(len(e) - 1, 1) / (a @ a)))
+    return gain + float(cfg_kw.get('flip_kink_gain', 0.0)), se, len(e)
 
 
 def residuals(res, min_depth_m: float) -> dict[int, list[float]]:
@@ -84,6 +146,8 @@ def harness_kwargs(args: argparse.Namespace) -> dict:
                               ('clearance_sigma_per_m', args.sigma_per_m)) if v is not None}
     if tube:
         cfg_kw['clearance'] = tube
+    if args.flip_kink_gain is not None:
+        cfg_kw['flip_kink_gain'] = args.flip_kink_gain
     return cfg_kw
 
 
@@ -150,6 +214,8 @@ def parser() -> argparse.ArgumentParser:
                          "nmpc's)")
     ap.add_argument('--sigma-per-m', type=float, default=None,
                     help='the tube the runs steer with: sigma growth [m/m]')
+    ap.add_argument('--flip-kink-gain', type=float, default=None,
+                    help="the flip kink gain the runs steer with (default: the chain's)")
     ap.add_argument('--min-depth-mm', type=float, default=6.0,
                     help='count the decisions measured at least this deep [mm] (default 6: '
                     'beyond the 5 mm hand pre-insertion, where the plant holds the needle '
@@ -205,6 +271,11 @@ def main(argv: Optional[list] = None) -> int:
         need = (row['q_mm'] * 1e-3 / args.k) ** 2 - sigma0 ** 2
         if need > 0.0:
             growth = max(growth, math.sqrt(need) / (row['L_mm'] * 1e-3))
+    kink = kink_gain_fit(results, cfg_kw)
+    if kink is not None:
+        print(f'flip kink fit: flip_kink_gain {kink[0]:.3f} (standard error {kink[1]:.3f}, '
+              f'{kink[2]} predictions across a flip; steered with '
+              f'{cfg_kw.get("flip_kink_gain", 0.0):g})')
     clear = [r[2] * 1e3 for r in results if math.isfinite(r[2])]
     stopped = sum(r[3] is not None for r in results)
     print(f'fit (k = {args.k:g}, covers the q{100 * args.quantile:g} at every L): '
@@ -215,8 +286,8 @@ def main(argv: Optional[list] = None) -> int:
     if args.json:
         with open(args.json, 'w') as f:
             json.dump({'args': vars(args), 'rows': rows, 'sigma0_m': sigma0,
-                       'sigma_per_m': growth, 'clearance_mm': clear, 'stopped': stopped}, f,
-                      indent=1)
+                       'sigma_per_m': growth, 'clearance_mm': clear, 'stopped': stopped,
+                       'flip_kink_gain': None if kink is None else kink[0]}, f, indent=1)
     return 0
 
 

@@ -104,3 +104,38 @@ def test_the_closed_loop_k_is_the_least_whose_runs_all_keep_the_clearance(monkey
     assert cc.main(['--runs', '3', '--sigma0', '5e-5', '--closed-loop', '0.9', '1.0']) == 1
     assert 'no k of [0.9, 1.0] keeps 1.060 mm' in capsys.readouterr().out
     assert cc.main(['--runs', '1', '--closed-loop', '0']) == 2
+
+
+def test_the_kink_fit_takes_each_prediction_across_a_flip_and_recovers_the_gain():
+    from needle_mpc.controller import make_model
+    from needle_mpc.problem import model_kink_m
+
+    d = np.linspace(0.0, 0.1, 1001)
+    true_m = np.column_stack([d / 0.002, d, np.zeros_like(d)])
+    kink = model_kink_m(make_model('mechanics'), 0.040, 2e-3, 2e-3)
+    kink20 = model_kink_m(make_model('mechanics'), 0.020, 2e-3, 2e-3)
+    pd = np.linspace(0.0, 0.02, 41)
+    # the second flip (to +1) at 40 mm: the prediction from 38 mm ends gain x the model's kink
+    # too far to +y; from 36 mm it is too far ahead of the flip, from 39.5 mm the one at 41 mm
+    # follows too soon; the first flip (to -1) at 20 mm: too far to -y
+    paths = [(0.0, 0.038, pd + 0.038, np.full(pd.size, 0.3 * kink)),
+             (0.0, 0.036, pd + 0.036, np.full(pd.size, 5e-3)),
+             (0.0, 0.0185, pd + 0.0185, np.full(pd.size, -0.3 * kink20)),
+             (0.0, 0.003, pd + 0.003, np.full(pd.size, 5e-3))]
+    res = SimpleNamespace(true_m=true_m, paths=paths, flips_m=[0.020, 0.040, 0.0425])
+    got = cc.kink_residuals(res, 6e-3)
+    assert [f for f, _ in got] == pytest.approx([0.020])
+    res.flips_m = [0.020, 0.040, 0.050]
+    got = sorted(cc.kink_residuals(res, 6e-3))
+    assert [f for f, _ in got] == pytest.approx([0.020, 0.040])
+    assert [v for _, v in got] == pytest.approx([0.3 * kink20, 0.3 * kink])
+    assert kink20 != pytest.approx(kink, rel=0.02)  # the fit divides by each flip's own kink
+    runs = [(0, {}, 1e-3, None, 1e-3, got)]
+    gain, se, n = cc.kink_gain_fit(runs, {})
+    assert n == 2 and gain == pytest.approx(0.3) and se < 1e-9
+    # the runs steered with a gain: the fit is what is left on top of it
+    assert cc.kink_gain_fit(runs, {'flip_kink_gain': 0.1})[0] == pytest.approx(gain + 0.1)
+    assert cc.kink_gain_fit([(0, {}, 1e-3, None, 1e-3, [])], {}) is None
+    kw = cc.harness_kwargs(cc.parser().parse_args(['--flip-kink-gain', '0.1']))
+    assert kw['flip_kink_gain'] == 0.1
+    assert 'flip_kink_gain' not in cc.harness_kwargs(cc.parser().parse_args([]))

@@ -171,6 +171,8 @@ class HarnessConfig:
         Table 1); None: Table 1.  Not the 'model' plant's.
     planned_flips_m : with controller 'none', the robot executes these flips (a calibration
         insertion, ``needle_evaluation.calibration``); ignored with a controller.
+    flip_kink_gain : the nmpc's flip response correction (``ControllerConfig.flip_kink_gain``;
+        0, the default: the model's own kink; docs/needle_mpc.md, "The flip's kink").
 
     """
 
@@ -206,6 +208,7 @@ class HarnessConfig:
     clearance: object = CHAIN
     model_params: Optional[Mapping[str, float]] = None
     planned_flips_m: tuple[float, ...] = ()
+    flip_kink_gain: float = 0.0
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -353,7 +356,9 @@ def make_controller(name: str, scenario: str | Scenario, config: Optional[Harnes
     if cfg.adaptation and isinstance(model, MechanicsModel):
         adaptation = CurvatureEstimator(model, speed_mps=pc.speed_mps)
     ctrl = NmpcController(model, solver, desired,
-                          ControllerConfig(pc, t_max, clearance=cfg.clearance), obstacle,
+                          ControllerConfig(pc, t_max, clearance=cfg.clearance,
+                                           flip_kink_gain=cfg.flip_kink_gain),
+                          obstacle,
                           adaptation)
     return ControllerSetup(ctrl, pc, desired, obstacle, period, t_max)
 

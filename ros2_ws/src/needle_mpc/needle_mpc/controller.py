@@ -31,7 +31,7 @@ from needle_model.predictor import measured_state, ModelState, Predictor
 
 from .adaptation import CurvatureEstimator, Estimate
 from .clearance import check_clearance, ClearanceCheck, ClearanceConfig
-from .problem import Problem, ProblemConfig
+from .problem import KinkCorrection, Problem, ProblemConfig
 from .solution import Solution, Solver
 from .trajectories import (
     cubic_around_obstacle,
@@ -64,6 +64,12 @@ class ControllerConfig:
     robust_min_std : the least sigma of the scenarios once the adaptation is trusted: its std
         is statistical (how well the tracked history determines theta) and shrinks with the
         data, while the model's own error over the remaining path does not.
+    flip_kink_gain : the flip response correction (``needle_mpc.problem.KinkCorrection``):
+        each flip's kink, the tip's jump in the ``flip_kink_length_m`` after it, is taken as
+        the model's less this fraction of it, in the plan, the check and the path to d_a; 0
+        (the default) is the model.  ``scripts/calibrate_clearance.py`` fits it (0.134 with tip
+        sensing, 0.122 through ultrasound on seeds 0-19); it moves neither chain's frontier
+        (docs/needle_mpc.md, "The flip's kink"), so it stays off.
     """
 
     problem: ProblemConfig = field(default_factory=ProblemConfig)
@@ -85,6 +91,9 @@ class ControllerConfig:
     # ahead (0.33 mm, issue 28's fresh seeds) over the bevel's deflection in 60 mm from a
     # straight start (3.6 mm)
     robust_min_std: float = 0.1
+    # the flip response correction (docs/needle_mpc.md, "The flip's kink"): 0 is the model
+    flip_kink_gain: float = 0.0
+    flip_kink_length_m: float = 2e-3
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.t_max_s) and self.t_max_s >= 0.0):
@@ -108,6 +117,12 @@ class ControllerConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f'ControllerConfig.{name} must be in [0, 1], got {v}')
+        if not (math.isfinite(self.flip_kink_gain) and -1.0 < self.flip_kink_gain < 1.0):
+            raise ValueError(f'ControllerConfig.flip_kink_gain must be in (-1, 1), '
+                             f'got {self.flip_kink_gain!r}')
+        if not (math.isfinite(self.flip_kink_length_m) and 0.0 < self.flip_kink_length_m <= 0.02):
+            raise ValueError(f'ControllerConfig.flip_kink_length_m must be in (0, 0.02] m, '
+                             f'got {self.flip_kink_length_m!r}')
 
 
 @dataclass(frozen=True)
@@ -441,6 +456,7 @@ class NmpcController:
         new: tuple[float, ...] = ()
         check_cfg = self.config.clearance if self.obstacle is not None else None
         state, d_meas, seg_d, seg_y = self._apply_state_and_path(meas, d_apply, committed)
+        kink = self._kink(meas, committed, int(state.bevel_sign), d_meas)
         problem: Optional[Problem] = None
         if pc.horizon_end(d_apply) > d_apply + pc.grid_m + self.config.min_lead_m:
             keep_out = None
@@ -448,10 +464,13 @@ class NmpcController:
                 def keep_out(depths: np.ndarray, c: ClearanceConfig = check_cfg,
                              d0: float = d_meas) -> np.ndarray:
                     return c.plan_keep_out(depths - d0)
-            problem = Problem(self.model, state, pc, self.desired, self.obstacle, keep_out)
+            problem = Problem(self.model, state, pc, self.desired, self.obstacle, keep_out,
+                              kink)
+            if problem.kink_shape is not None and kink is not None:
+                seg_y = seg_y + kink.shift(problem.kink_shape, seg_d)
             if problem.n_candidates:
                 robust = self._robust_problem(problem, meas, d_apply, committed, keep_out,
-                                              estimate)
+                                              estimate, kink)
                 solution = self.solver.solve(robust if robust is not None else problem)
                 new = tuple(r for r in solution.rotations_m
                             if r > d_apply + self.config.min_lead_m - 1e-12)
@@ -472,7 +491,7 @@ class NmpcController:
                     and problem is not None and problem.n_candidates:
                 # the limit is near: before stopping, the plan that keeps the check's own
                 # clearance (uncapped, k sigma) if one does, the cheapest of those
-                esc, e_sol = self._escape(state, d_meas, check_cfg, pc)
+                esc, e_sol = self._escape(state, d_meas, check_cfg, pc, kink)
                 e_new = tuple(r for r in e_sol.rotations_m
                               if r > d_apply + self.config.min_lead_m - 1e-12)
                 e_tip = esc.tips(esc.indices_of(e_new)) if e_new else esc.base_m
@@ -525,7 +544,8 @@ class NmpcController:
     def _robust_problem(self, nominal: Problem, meas: Measurement, d_apply: float,
                         committed: Sequence[float],
                         keep_out: Optional[Callable[[np.ndarray], np.ndarray]],
-                        estimate: Optional[Estimate]) -> Optional[Problem]:
+                        estimate: Optional[Estimate],
+                        kink: Optional[KinkCorrection] = None) -> Optional[Problem]:
         """
         The bevel-force scenarios' problem (``ControllerConfig.robust_z``), or None.
 
@@ -547,7 +567,7 @@ class NmpcController:
         for z in cfg.robust_z:
             model = self._scenario_model(base, self._scenario_theta(theta, std, z))
             st = self._apply_state_and_path(meas, d_apply, committed, model)[0]
-            pb = Problem(model, st, nominal.config, self.desired, self.obstacle, keep_out)
+            pb = Problem(model, st, nominal.config, self.desired, self.obstacle, keep_out, kink)
             if pb.n_candidates != nominal.n_candidates:
                 return None
             parts.append((pb, cfg.robust_weight))
@@ -562,9 +582,25 @@ class NmpcController:
         return np.concatenate([seg_d, pdepth[1:]]), np.concatenate([seg_y, ptip[1:]])
 
     def _escape(self, state: ModelState, d_meas: float, check_cfg: ClearanceConfig,
-                pc: ProblemConfig) -> tuple[Problem, Solution]:
+                pc: ProblemConfig, kink: Optional[KinkCorrection] = None
+                ) -> tuple[Problem, Solution]:
         """The problem ``pc`` with the check's tube as its constraint, solved (least violation)."""
         def keep_out(depths: np.ndarray) -> np.ndarray:
             return check_cfg.keep_out(depths - d_meas)
-        pb = Problem(self.model, state, pc, self.desired, self.obstacle, keep_out)
+        pb = Problem(self.model, state, pc, self.desired, self.obstacle, keep_out, kink)
         return pb, self.solver.solve(pb)
+
+    def _kink(self, meas: Measurement, committed: Sequence[float], sign_after: int,
+              d_meas: float) -> Optional[KinkCorrection]:
+        """The flip response correction of this decision (None when its gain is 0)."""
+        cfg = self.config
+        if cfg.flip_kink_gain == 0.0:
+            return None
+        flips = sorted(set(meas.executed_flips_m) | set(committed))
+        fixed = []
+        s = sign_after
+        for f in reversed(flips):  # the sign before each flip, from the sign after them all
+            s = -s
+            fixed.append((float(f), s))
+        return KinkCorrection(cfg.flip_kink_gain, cfg.flip_kink_length_m, tuple(fixed[::-1]),
+                              d_meas)

@@ -160,6 +160,69 @@ def superposition_basis(model: Predictor[Any], state: ModelState, depth_end_m: f
     return depths, base, np.ascontiguousarray(G)
 
 
+def kink_shape(depths_m: np.ndarray, g_m: np.ndarray, r_m: float, length_m: float
+               ) -> Callable[[np.ndarray], np.ndarray]:
+    """
+    The model's own kink: its response to switching the bevel force on, ``x`` after the switch.
+
+    ``g_m`` is a row of the superposition basis (switched on at ``r_m``); the shape is that
+    response up to ``length_m`` after the switch and held there beyond (0 before it): the tip's
+    jump as the bevel force reverses at the tip, without the slow bend that follows.
+    """
+    def shape(x: np.ndarray) -> np.ndarray:
+        xx = np.clip(np.asarray(x, dtype=float), 0.0, length_m)
+        return np.interp(r_m + xx, depths_m, g_m) - np.interp(r_m, depths_m, g_m)
+    return shape
+
+
+def model_kink_m(model: Predictor[Any], depth_m: float, speed_mps: float, length_m: float
+                 ) -> float:
+    """
+    The model's kink of a flip at ``depth_m`` [m].
+
+    Twice its switch-on response ``length_m`` after the flip (``kink_shape``), on a straight
+    needle inserted from the entry (the fresh start).
+    """
+    d0 = max(float(depth_m) - 2e-3, 0.0)
+    dd = np.linspace(0.0, d0, max(2, int(d0 / 1e-3) + 1))
+    state = model.initial_state(d0, 0.0, (dd, np.zeros_like(dd)), 1, speed_mps, [])
+    end = float(depth_m) + length_m + 2e-3
+    depths, _base, g = superposition_basis(model, state, end, speed_mps,
+                                           np.array([float(depth_m)]))
+    return 2.0 * float(kink_shape(depths, g[0], float(depth_m), length_m)(
+        np.array([length_m]))[0])
+
+
+@dataclass(frozen=True)
+class KinkCorrection:
+    """
+    The flip response correction (``ControllerConfig.flip_kink_gain``).
+
+    Each flip's kink is the model's less the fraction ``gain`` of it (a negative gain: more).
+    fixed : the flips already fixed when the problem is built, (depth, bevel sign before it),
+        executed, in progress or committed; from_m : where the prediction starts (the measured
+        tip), which holds the part of a fixed flip's kink made before it.
+    """
+
+    gain: float
+    length_m: float
+    fixed: tuple[tuple[float, int], ...] = ()
+    from_m: float = 0.0
+
+    def shift(self, shape: Callable[[np.ndarray], np.ndarray], depths_m: np.ndarray
+              ) -> np.ndarray:
+        """The correction [m] of the path at ``depths_m`` for the fixed flips."""
+        out = np.zeros(np.shape(depths_m))
+        for f, s_prev in self.fixed:
+            if f + self.length_m <= self.from_m:
+                continue
+            made = shape(np.array([self.from_m - f]))[0]
+            # the flip's response is -2 s_prev times the switch-on response; the correction is
+            # -gain times it, beyond the part made before the measured tip
+            out += 2.0 * self.gain * s_prev * (shape(np.asarray(depths_m) - f) - made)
+        return out
+
+
 class Problem:
     """
     One NMPC problem instance: superposition basis, weights, desired path, constraint.
@@ -180,7 +243,8 @@ class Problem:
     def __init__(self, model: Predictor[Any], state: Optional[ModelState],
                  config: ProblemConfig, desired: DesiredPath,
                  obstacle: Optional[Obstacle] = None,
-                 keep_out: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> None:
+                 keep_out: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+                 kink: Optional['KinkCorrection'] = None) -> None:
         self.model = model
         self.state: ModelState = state if state is not None else model.initial_state()
         self.config = config
@@ -196,6 +260,18 @@ class Problem:
         self.depths_m, self.base_m, self.G_m = superposition_basis(
             model, self.state, d_end, config.speed_mps, self.candidates_m)
         self.s0 = int(self.state.bevel_sign)
+        self.kink_shape: Optional[Callable[[np.ndarray], np.ndarray]] = None
+        if kink is not None and kink.gain != 0.0 and self.n_candidates:
+            # each candidate's own kink; the fixed flips (before the horizon) take the first
+            # candidate's, the nearest the model has
+            self.kink_shape = kink_shape(self.depths_m, self.G_m[0], float(self.candidates_m[0]),
+                                         kink.length_m)
+            G = self.G_m.copy()
+            for j, r in enumerate(self.candidates_m):
+                own = kink_shape(self.depths_m, self.G_m[j], float(r), kink.length_m)
+                G[j] -= kink.gain * own(self.depths_m - r)
+            self.G_m = G
+            self.base_m = self.base_m + kink.shift(self.kink_shape, self.depths_m)
         self.desired_m = desired(self.depths_m)
         self.weights = horizon_weights(self.depths_m, config.target_weight)
         err = (self.base_m - self.desired_m) * MM
