@@ -111,3 +111,12 @@ def test_a_bad_gain_is_refused_by_name(bad):
         ControllerConfig(flip_kink_gain=bad)
     with pytest.raises(ValueError, match='flip_kink_length_m'):
         ControllerConfig(flip_kink_length_m=0.0)
+
+
+@pytest.mark.parametrize('bad', (float('nan'), 1.0, True, 'x'))
+def test_the_harness_refuses_a_bad_gain_before_any_run(bad):
+    from needle_evaluation.harness import HarnessConfig
+
+    with pytest.raises(ValueError, match='HarnessConfig.flip_kink_gain'):
+        HarnessConfig(flip_kink_gain=bad)
+    assert HarnessConfig(flip_kink_gain=0.134).flip_kink_gain == 0.134

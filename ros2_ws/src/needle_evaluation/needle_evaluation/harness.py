@@ -244,6 +244,10 @@ class HarnessConfig:
             v = getattr(self, f)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f'{name}.{f} must be finite and >= 0, got {v}')
+        g = self.flip_kink_gain
+        if isinstance(g, bool) or not isinstance(g, (int, float)) \
+                or not (math.isfinite(g) and -1.0 < g < 1.0):
+            raise ValueError(f'{name}.flip_kink_gain must be a number in (-1, 1), got {g!r}')
         for f in ('t_max_s', 'obstacle_margin_m'):
             v = getattr(self, f)
             if v is not None and not (math.isfinite(v) and v >= 0.0):
