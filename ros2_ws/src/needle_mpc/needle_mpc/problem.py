@@ -199,6 +199,7 @@ class KinkCorrection:
     The flip response correction (``ControllerConfig.flip_kink_gain``).
 
     Each flip's kink is the model's less the fraction ``gain`` of it (a negative gain: more).
+
     fixed : the flips already fixed when the problem is built, (depth, bevel sign before it),
         executed, in progress or committed; from_m : where the prediction starts (the measured
         tip), which holds the part of a fixed flip's kink made before it.
@@ -244,7 +245,7 @@ class Problem:
                  config: ProblemConfig, desired: DesiredPath,
                  obstacle: Optional[Obstacle] = None,
                  keep_out: Optional[Callable[[np.ndarray], np.ndarray]] = None,
-                 kink: Optional['KinkCorrection'] = None) -> None:
+                 kink: Optional[KinkCorrection] = None) -> None:
         self.model = model
         self.state: ModelState = state if state is not None else model.initial_state()
         self.config = config
