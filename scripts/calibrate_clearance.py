@@ -165,7 +165,7 @@ def closed_loop(args: argparse.Namespace, cfg_kw: dict) -> int:
     """
     from needle_mpc.clearance import chain_tube, CLOSED_LOOP_RESERVE_M
 
-    tube = chain_tube(args.sensing)
+    tube = chain_tube(args.sensing, args.period)
     need = tube.required_m + CLOSED_LOOP_RESERVE_M
     chosen = None
     print(f'{"k":>5} {"least":>7} {"median":>7} {"stopped":>7} {"e_mean":>7}   (true clearance '

@@ -90,8 +90,10 @@ def test_the_params_files_tube_and_clearance_params_steer_as_the_node_would(tmp_
     # over the chain's own tube (the harness's default sensing is the ultrasound chain, k 1.25)
     assert (hc.clearance.sigma0_m, hc.clearance.sigma_per_m, hc.clearance.plan_k,
             hc.clearance.stop_on_growth, hc.clearance.k) == (6e-5, 0.011, 2.5, False, 1.25)
-    tip = evaluate.HarnessConfig(**kw, sensing='tip')
+    tip = evaluate.HarnessConfig(**kw, sensing='tip', period_s=1.0)
     assert (tip.clearance.plan_k, tip.clearance.k) == (2.5, 2.0)  # the node's default k
+    tip = evaluate.HarnessConfig(**kw, sensing='tip')  # at 0.5 s the tip chain's k is 1
+    assert (tip.clearance.plan_k, tip.clearance.k) == (2.5, 1.0)
     # a run records the tube it steered with, and the oracle keeps the run's requirement
     out = tmp_path / 'cp.json'
     assert evaluate.main(['--scenario', 'obstacle', '--controller', 'nmpc', '--runs', '1',

@@ -137,17 +137,28 @@ def test_each_sensing_chain_steers_with_its_own_calibrated_tube_as_the_graph_doe
         CHAIN_TUBES,
         CLEARANCE_PARAMS,
         ClearanceConfig,
+        TIP_TUBE_05,
         ULTRASOUND_TUBE,
     )
-    assert HarnessConfig(sensing='tip').clearance == ClearanceConfig() == chain_tube('tip')
+    # the tip chain at 1.0 s keeps the node's defaults; at the nmpc's default 0.5 s its own k
+    assert HarnessConfig(sensing='tip', period_s=1.0).clearance == ClearanceConfig() \
+        == chain_tube('tip', 1.0) == CHAIN_TUBES['tip']
+    fast = HarnessConfig(sensing='tip').clearance
+    assert fast == chain_tube('tip') == chain_tube('tip', 0.5) == TIP_TUBE_05
+    assert (fast.k, fast.plan_k) == (1.0, 1.0) and replace(fast, k=2.0, plan_k=2.0) \
+        == ClearanceConfig()
+    assert chain_tube('ultrasound', 1.0) == chain_tube('ultrasound') == ULTRASOUND_TUBE
     us = HarnessConfig(sensing='ultrasound').clearance
     assert us == ULTRASOUND_TUBE == CHAIN_TUBES['ultrasound'] and us != ClearanceConfig()
     assert (us.k, us.plan_k) == (1.25, 1.25) and us.sigma0_m < ClearanceConfig().sigma0_m
     # a mapping of the node's parameters changes the chain's tube, not the node's defaults
     got = HarnessConfig(sensing='ultrasound', clearance={'clearance_plan_k': 1.5}).clearance
     assert got == replace(ULTRASOUND_TUBE, plan_k=1.5)
-    assert HarnessConfig(sensing='tip', clearance={'clearance_plan_k': 2.5}).clearance \
+    assert HarnessConfig(sensing='tip', period_s=1.0,
+                         clearance={'clearance_plan_k': 2.5}).clearance \
         == replace(ClearanceConfig(), plan_k=2.5)
+    assert HarnessConfig(sensing='tip', clearance={'clearance_plan_k': 1.5}).clearance \
+        == replace(TIP_TUBE_05, plan_k=1.5)
     assert HarnessConfig(clearance=None).clearance is None
     with pytest.raises(ValueError, match="'chain'"):
         HarnessConfig(clearance='wide')

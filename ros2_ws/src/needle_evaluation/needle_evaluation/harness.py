@@ -160,9 +160,10 @@ class HarnessConfig:
     record_frames : keep every k-th frame (0: none) with its ROI, for figures.
     clearance : the controllers' obstacle clearance check and planning tube
         (``needle_mpc.clearance``); ``CHAIN`` (the default): the sensing chain's calibrated
-        tube (``chain_tube``: the nmpc node's defaults with tip sensing, the obstacle
-        scenario's through ultrasound); None: neither (the plan keeps ``obstacle_margin_m``
-        only and nothing stops the insertion before the obstacle).  A mapping of the nmpc
+        tube at the run's period (``chain_tube``: with tip sensing the nmpc node's defaults,
+        k = 1 at the default 0.5 s; through ultrasound the obstacle scenario's); None:
+        neither (the plan keeps ``obstacle_margin_m`` only and nothing stops the insertion
+        before the obstacle).  A mapping of the nmpc
         node's ``clearance_*`` parameters (``clearance_plan_k``: 1.5) stands for the chain's
         tube with those values (``clearance_from_params``; what ``evaluate.py
         --clearance-param`` and a params file's nmpc section give).
@@ -221,11 +222,11 @@ class HarnessConfig:
         if self.sensing not in SENSING:
             raise ValueError(f'{name}.sensing must be one of {SENSING}, got {self.sensing!r}')
         if isinstance(self.clearance, str) and self.clearance == CHAIN:
-            object.__setattr__(self, 'clearance', chain_tube(self.sensing))
+            object.__setattr__(self, 'clearance', chain_tube(self.sensing, self.period_s))
         elif isinstance(self.clearance, Mapping):
             try:
                 object.__setattr__(self, 'clearance', clearance_from_params(
-                    self.clearance, base=chain_tube(self.sensing)))
+                    self.clearance, base=chain_tube(self.sensing, self.period_s)))
             except ValueError as exc:
                 raise ValueError(f'{name}.clearance: {exc}') from exc
         elif self.clearance is not None and not isinstance(self.clearance, ClearanceConfig):

@@ -167,15 +167,37 @@ CLOSED_LOOP_RESERVE_M = 6e-5
 ULTRASOUND_TUBE = ClearanceConfig(sigma0_m=7.29e-5, sigma_per_m=0.0137, k=1.25, plan_k=1.25)
 CHAIN_TUBES: dict[str, ClearanceConfig] = {'tip': ClearanceConfig(),
                                            'ultrasound': ULTRASOUND_TUBE}
+# A chain's tube at a controller period of its own (sensing, period [s]) -> tube, where the
+# closed-loop calibration at that period chose another k; any other period takes
+# ``CHAIN_TUBES``.  The tip chain at the nmpc's default period, 0.5 s (a tip sample and a
+# decision every 1 mm; session 12): ``calibrate_clearance.py --seed 0 --runs 20 --sensing tip
+# --period 0.5 --adaptation --closed-loop 1.0 1.25 1.5 2.0`` kept at least 1.086 mm with k = 1,
+# 1.25 and 1.5 (1.147 mm with 2), none stopped, so k = 1; at 1.0 s the same rule keeps k = 2
+# (seed 3: 0.987 mm with any k <= 1.75; the decision that commits the jog's flip is up to 2 mm
+# before it there, 1 mm at 0.5 s).  Its sigma stays the tip chain's (the open-loop fit at
+# 0.5 s: sigma0 0.0815 mm, growth 0.0152).  Untouched seeds 1100200-1100249 and
+# 1100300-1100349: docs/evaluation.md, "Issue 29, session 12".
+TIP_TUBE_05 = ClearanceConfig(k=1.0, plan_k=1.0)
+PERIOD_TUBES: dict[tuple[str, float], ClearanceConfig] = {('tip', 0.5): TIP_TUBE_05}
+#: the period a chain's tube is looked up at when none is given: the nmpc node's default
+DEFAULT_TUBE_PERIOD_S = 0.5
 
 
-def chain_tube(sensing: str) -> ClearanceConfig:
-    """The calibrated tube of a sensing chain, 'tip' or 'ultrasound' (``CHAIN_TUBES``)."""
-    try:
-        return CHAIN_TUBES[sensing]
-    except KeyError:
+def chain_tube(sensing: str, period_s: Optional[float] = None) -> ClearanceConfig:
+    """
+    The calibrated tube of a sensing chain, 'tip' or 'ultrasound', at a controller period.
+
+    ``PERIOD_TUBES`` where the chain has one at ``period_s`` [s] (None: the nmpc's default
+    0.5 s), else ``CHAIN_TUBES``.
+    """
+    if sensing not in CHAIN_TUBES:
         raise ValueError(f'no calibrated clearance tube for sensing {sensing!r}; known: '
-                         f'{", ".join(sorted(CHAIN_TUBES))}') from None
+                         f'{", ".join(sorted(CHAIN_TUBES))}')
+    period = DEFAULT_TUBE_PERIOD_S if period_s is None else float(period_s)
+    for (name, at), tube in PERIOD_TUBES.items():
+        if name == sensing and abs(period - at) < 1e-9:
+            return tube
+    return CHAIN_TUBES[sensing]
 
 
 # the nmpc node's ROS parameter of each ClearanceConfig field (``clearance_`` + the field's name;
