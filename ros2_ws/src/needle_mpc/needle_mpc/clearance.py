@@ -150,7 +150,8 @@ class ClearanceConfig:
 
 
 # The tube of each sensing chain the evaluation and the scenario files steer with
-# (``chain_tube``).  The tip chain keeps the defaults above.  The ultrasound chain's is its own
+# (``chain_tube``).  The tip chain keeps the defaults above (at a 1.0 s period; at 0.5 s its
+# own k, ``PERIOD_TUBES`` below).  The ultrasound chain's is its own
 # calibration (session 11): ``scripts/calibrate_clearance.py --sensing ultrasound --period 0.5
 # --adaptation`` on calibration seeds 0-19 fitted sigma0 0.0729 mm and growth 0.0137 (the tip
 # chain's q99 near-field error is 0.18 mm, the tracker's 0.15 mm), and its closed-loop k
