@@ -176,8 +176,8 @@ CHAIN_TUBES: dict[str, ClearanceConfig] = {'tip': ClearanceConfig(),
 # 1.25 and 1.5 (1.147 mm with 2), none stopped, so k = 1; at 1.0 s the same rule keeps k = 2
 # (seed 3: 0.987 mm with any k <= 1.75; the decision that commits the jog's flip is up to 2 mm
 # before it there, 1 mm at 0.5 s).  Its sigma stays the tip chain's (the open-loop fit at
-# 0.5 s: sigma0 0.0815 mm, growth 0.0152).  Untouched seeds 1100200-1100249 and
-# 1100300-1100349: docs/evaluation.md, "Issue 29, session 12".
+# 0.5 s: sigma0 0.0815 mm, growth 0.0152).  Untouched seeds 1100200-1100249, 1100300-1100349
+# and 1100500-1100549: docs/evaluation.md, "Issue 29, session 12".
 TIP_TUBE_05 = ClearanceConfig(k=1.0, plan_k=1.0)
 PERIOD_TUBES: dict[tuple[str, float], ClearanceConfig] = {('tip', 0.5): TIP_TUBE_05}
 #: the period a chain's tube is looked up at when none is given: the nmpc node's default
