@@ -73,6 +73,7 @@ def kink_residuals(res, min_depth_m: float) -> list[tuple[float, float]]:
     plant's.
     """
     d_true, y_true = res.true_m[:, 1], res.true_m[:, 2]
+    d_max = float(d_true.max())
     flips = sorted(res.flips_m)
     out = []
     for _t, d0, pd, pt in res.paths:
@@ -80,7 +81,7 @@ def kink_residuals(res, min_depth_m: float) -> list[tuple[float, float]]:
             continue
         for j, f in enumerate(flips):
             d = f + KINK_AFTER_M
-            if not d0 < f <= d0 + KINK_LEAD_M or d > pd[-1] or d > d_true.max() \
+            if not d0 < f <= d0 + KINK_LEAD_M or d > pd[-1] or d > d_max \
                     or (j + 1 < len(flips) and flips[j + 1] <= d):
                 continue
             side = (-1) ** (j + 1)  # the bevel sign after the flip, from +1 at the entry
@@ -96,15 +97,19 @@ def kink_gain_fit(results: list, cfg_kw: dict) -> Optional[tuple[float, float, i
     (``needle_mpc.problem.model_kink_m``), least squares, plus the gain the runs steered with
     (the correction is linear in it).  None without residuals.
     """
-    from needle_mpc.controller import make_model
+    from needle_mpc.controller import ControllerConfig, make_model, scenario
     from needle_mpc.problem import model_kink_m
 
     pairs = [p for r in results for p in r[5]]
     if not pairs:
         return None
+    # the controller's model, kink length and the scenario's speed; one model call per flip
+    # depth (the decisions before a flip share it)
     model = make_model('mechanics')
-    length = 2e-3
-    a = np.array([model_kink_m(model, f, 2e-3, length) for f, _ in pairs])
+    length = ControllerConfig().flip_kink_length_m
+    speed = scenario('II')[0].speed_mps
+    kinks = {f: model_kink_m(model, f, speed, length) for f in {f for f, _ in pairs}}
+    a = np.array([kinks[f] for f, _ in pairs])
     e = np.array([v for _, v in pairs])
     gain = float(a @ e / (a @ a))
     resid = e - gain * a
@@ -215,7 +220,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument('--sigma-per-m', type=float, default=None,
                     help='the tube the runs steer with: sigma growth [m/m]')
     ap.add_argument('--flip-kink-gain', type=float, default=None,
-                    help="the flip kink gain the runs steer with (default: the chain's)")
+                    help="the flip kink gain the runs steer with (default: the controller's, 0)")
     ap.add_argument('--min-depth-mm', type=float, default=6.0,
                     help='count the decisions measured at least this deep [mm] (default 6: '
                     'beyond the 5 mm hand pre-insertion, where the plant holds the needle '
